@@ -1,0 +1,1 @@
+"""The paper's cooperative learning controller: pure numerics, no bus, no FMU."""

@@ -1,0 +1,1 @@
+"""Co-simulation master, controller nodes, scenarios, observers, experiments and CLI."""
