@@ -1,0 +1,88 @@
+/*
+ * WMRPlant -- interface between the FMI layer (fmi2.c) and the model (model.c).
+ *
+ * model.c knows nothing about FMI types; fmi2.c knows nothing about physics.
+ * All state lives in the ModelInstance: no globals, so any number of
+ * instances can run side by side in one process.
+ */
+#ifndef WMRPLANT_MODEL_H
+#define WMRPLANT_MODEL_H
+
+#include <stddef.h>
+#include "config.h"
+
+/* Same numbering as fmi2Status. */
+typedef enum { OK = 0, Warning = 1, Discard = 2, Error = 3, Fatal = 4 } Status;
+
+/* FMI 2.0 co-simulation states, as bit masks (see the masks in fmi2.c). */
+typedef enum {
+    StartAndEnd        = 1 << 0,
+    Instantiated       = 1 << 1,
+    InitializationMode = 1 << 2,
+    StepComplete       = 1 << 3,
+    StepInProgress     = 1 << 4,
+    StepFailed         = 1 << 5,
+    StepCanceled       = 1 << 6,
+    Terminated         = 1 << 7,
+    ModelError         = 1 << 8,
+    ModelFatal         = 1 << 9
+} ModelState;
+
+typedef void (*LoggerFn)(void *env, const char *instanceName, int status,
+                         const char *category, const char *message, ...);
+typedef void *(*AllocFn)(size_t n, size_t size);
+typedef void (*FreeFn)(void *p);
+
+typedef struct {
+    /* environment (not part of the FMU state) */
+    char *instanceName;
+    LoggerFn logger;
+    AllocFn allocateMemory;
+    FreeFn freeMemory;
+    void *componentEnvironment;
+    int loggingOn;          /* debug messages (category logEvents) */
+
+    /* FMU state (copied by fmi2GetFMUstate / serialized) */
+    ModelState state;
+    double time;
+    ModelData data;
+} ModelInstance;
+
+/* logging, implemented in fmi2.c; errors and warnings are always reported */
+void logEvent(ModelInstance *comp, const char *fmt, ...);
+void logError(ModelInstance *comp, const char *fmt, ...);
+
+/* ---- model API, implemented in model.c ---------------------------------- */
+
+/* default values of all inputs, parameters and the initial state */
+void setStartValues(ModelData *d);
+
+/* Instantiated / InitializationMode: state := initial state from parameters
+ * (x = x0, ..., currents quasi-static for zero voltage). */
+void calculateValues(ModelData *d);
+
+/* Check every parameter (and that every double is finite).  On failure write
+ * a message naming the variable into msg and return Error. */
+Status validateModelData(const ModelData *d, char *msg, size_t len);
+
+/* Check that `value` may be written to `vr` in machine state `state` (causality,
+ * variability, finiteness, physical range).  Does not write anything. */
+Status checkReal(ModelState state, unsigned int vr, double value, char *msg, size_t len);
+
+/* Write a value previously accepted by checkReal; in Instantiated /
+ * InitializationMode the initial state is recomputed. */
+void setReal(ModelState state, ModelData *d, unsigned int vr, double value);
+
+/* Read one variable (time is passed in).  Error for an unknown vr or a
+ * non-finite result (never handed out). */
+Status getReal(const ModelData *d, double time, unsigned int vr, double *value,
+               char *msg, size_t len);
+
+/* Advance by one communication step h from time t (inputs held).  On failure
+ * the data are left unchanged and msg explains why. */
+Status doStep(ModelData *d, double t, double h, char *msg, size_t len);
+
+/* variable name for messages ("?" for an unknown vr) */
+const char *variableName(unsigned int vr);
+
+#endif /* WMRPLANT_MODEL_H */
