@@ -1,0 +1,315 @@
+"""Write a `Trace` as a Rerun recording (.rrd) with a default blueprint.
+
+    from cosim.recorder import write_rrd
+    write_rrd(trace, run_dir / "run.rrd", recording_id=scenario_hash[:16])
+
+Everything is logged in columns from the numpy buffers (`send_columns`, one call per
+entity; ~10-100 ns per scalar), styling once as static data, the layout as a
+blueprint saved into the same file. Nothing opens a socket or starts a viewer.
+Open the file with the Rerun viewer of the same version (0.41).
+
+Timeline: ``sim_time``, a duration (simulated seconds).
+
+Entity paths (``<r>`` is a robot name, e.g. ``robot1``):
+
+    /map/<r>/desired            LineStrips2D, static: desired path (xd, yd) [m], thin, pale robot colour
+    /map/<r>/actual             LineStrips2D, static: actual path (x, y) [m], robot colour
+    /map/<r>/position           Points2D over sim_time: current position (at most 10 000 rows)
+    /map/<r>/target             Points2D over sim_time: current desired position (idem)
+                                (/map carries Transform3D(scale=[1, -1, 1]) so that +y points up
+                                in the 2D view, whose native y axis points down)
+    /<r>/pose/theta             Scalars [rad] (x, y and the desired xd, yd are in /map)
+    /<r>/z/{z1,z2,z31,z32}      Scalars: tracking errors z1, z2, z3_1, z3_2
+    /<r>/z_ratio                Scalars, 4 series: |z| / l_e (>= 1 would be outside the barrier)
+    /barriers/{z1,z2,z31,z32}   Scalars, 2 series: +l_e and -l_e, at the first and last sample
+    /barriers/ratio             Scalars: the line |z|/l_e = 1
+    /<r>/f/{f1,f2}              Scalars: true f (evaluation oracle)
+    /<r>/fhat/{f1,f2}           Scalars: NN output W_hat^T Phi
+    /weights/<r>/{w_norm1,w_norm2}  Scalars: |W_hat[:, j]|
+    /weights_top/<r>/{w1,w2}    Scalars, k series: the k individual weights of channel j with the
+                                largest final |value| (from the ~1 s snapshots), names "W1[index]"
+    /<r>/u/{u_R,u_L}            Scalars [V]
+    /<r>/i/{i_R,i_L}            Scalars [A]
+    /<r>/beta/{beta1,beta2}     Scalars: beta_hat
+    /bus/load                   Scalars [%]
+    /extra/<name>               Scalars: caller-supplied series (fault counters, ...), see `extra_scalars`
+    /events                     TextLog: caller-supplied events, see `events`
+
+Blueprint tabs: "Tracking" (xy map + one z view per error component with all robots and
+the +-l_e barriers), "Learning" (f vs f_hat per robot and channel, weight norms of all
+robots in one view, top individual weights), "Actuation & bus" (voltages, currents,
+beta_hat, bus load), and "Faults & events" when extras or events are given.
+"""
+from __future__ import annotations
+
+import uuid
+from pathlib import Path
+from typing import Iterable, Mapping, Sequence
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from .trace import Trace, TraceError
+
+__all__ = ["write_rrd", "RrdRecorder", "robot_colors", "Z_NAMES", "TIMELINE"]
+
+TIMELINE = "sim_time"
+Z_NAMES = ("z1", "z2", "z31", "z32")
+Z_LABELS = ("z1", "z2", "z3,1", "z3,2")
+F_NAMES = ("f1", "f2")
+U_NAMES = ("u_R", "u_L")
+I_NAMES = ("i_R", "i_L")
+BETA_NAMES = ("beta1", "beta2")
+POSE_NAMES = ("theta",)  # x, y, xd, yd are in /map
+BARRIER_COLOR = (220, 50, 50)
+MAX_MAP_POINTS = 100_000  # per line strip; longer paths are strided
+MAX_MARKER_ROWS = 10_000  # moving position markers: enough for scrubbing, small in the file
+
+# matplotlib's tab10, so plots and recording agree on colours
+_TAB10 = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+          (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]
+
+
+def robot_colors(n: int) -> list[tuple[int, int, int]]:
+    """One RGB colour per robot (tab10, repeating; robot 4 skips red, which marks barriers)."""
+    pal = [c for k, c in enumerate(_TAB10) if k != 3]
+    return [pal[k % len(pal)] for k in range(n)]
+
+
+def _tint(c: Sequence[int], f: float) -> tuple[int, int, int]:
+    """Mix a colour with white (f > 0) or black (f < 0)."""
+    if f >= 0:
+        return tuple(int(round(v + (255 - v) * f)) for v in c)  # type: ignore[return-value]
+    return tuple(int(round(v * (1 + f))) for v in c)  # type: ignore[return-value]
+
+
+def _time_column(t: np.ndarray) -> rr.TimeColumn:
+    """sim_time from float seconds, rounded to the nanosecond (Rerun itself would truncate)."""
+    ns = np.round(np.asarray(t, dtype=np.float64) * 1e9).astype(np.int64)
+    return rr.TimeColumn(TIMELINE, duration=ns.astype("timedelta64[ns]"))
+
+
+def _part(name: str) -> str:
+    return rr.escape_entity_path_part(name)
+
+
+class RrdRecorder:
+    """One recording stream saved to a file; log columns, then `close()`.
+
+    `write_rrd` is the usual entry point; this class is the hook for callers that
+    log more (fault counters, events) into the same file. The blueprint must be
+    known when the file is opened (Rerun writes it first).
+    """
+
+    def __init__(self, path: str | Path, blueprint: rrb.Blueprint | None, *,
+                 application_id: str = "wmr-cosim", recording_id: str | None = None):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        rid = recording_id if recording_id is not None else uuid.uuid4().hex
+        self.rec = rr.RecordingStream(application_id, recording_id=rid, send_properties=False)
+        self.rec.save(str(self.path), default_blueprint=blueprint)
+        self._closed = False
+
+    # -- generic hooks -------------------------------------------------------------
+    def log_scalar_columns(self, entity: str, t: np.ndarray, values: np.ndarray, *,
+                           names: Sequence[str] | str | None = None,
+                           colors: Sequence[Sequence[int]] | Sequence[int] | None = None,
+                           widths: Sequence[float] | float | None = None) -> None:
+        """Send a (T,) or (T, k) array as one Scalars entity over sim_time; styling as static."""
+        t = np.ascontiguousarray(t, dtype=np.float64)
+        v = np.ascontiguousarray(values, dtype=np.float64)
+        if v.shape[0] != t.shape[0]:
+            raise ValueError(f"{entity}: {v.shape[0]} values for {t.shape[0]} times")
+        if names is not None or colors is not None or widths is not None:
+            self.rec.log(entity, rr.SeriesLines(colors=colors, widths=widths, names=names), static=True)
+        if t.shape[0] == 0:
+            return
+        self.rec.send_columns(entity, indexes=[_time_column(t)],
+                              columns=rr.Scalars.columns(scalars=v))
+
+    def log_events(self, entity: str, t: Sequence[float], texts: Sequence[str],
+                   levels: Sequence[str] | None = None) -> None:
+        """Send text events (TextLog) over sim_time."""
+        if len(t) == 0:
+            return
+        t = np.ascontiguousarray(t, dtype=np.float64)
+        cols = rr.TextLog.columns(text=list(texts), level=list(levels) if levels is not None else None)
+        self.rec.send_columns(entity, indexes=[_time_column(t)], columns=cols)
+
+    # -- the trace -------------------------------------------------------------------
+    def log_trace(self, trace: Trace, *, bounds: Sequence[float] | None = None, top_k: int = 8) -> None:
+        tr = trace.truncated()
+        n = tr.n
+        t = np.ascontiguousarray(tr.t, dtype=np.float64)
+        names = [_part(s) for s in tr.names]
+        colors = robot_colors(len(names))
+        l_e = np.asarray(bounds if bounds is not None else tr.l_e, dtype=float).reshape(4)
+        rec = self.rec
+        col = self.log_scalar_columns
+
+        # map (static paths, moving points)
+        rec.log("/map", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
+        step = max(1, int(np.ceil(n / MAX_MAP_POINTS)))
+        for r, (nm, c) in enumerate(zip(names, colors)):
+            actual = np.stack([tr.x[r, ::step], tr.y[r, ::step]], axis=1)
+            desired = np.stack([tr.xd[r, ::step], tr.yd[r, ::step]], axis=1)
+            rec.log(f"/map/{nm}/desired", rr.LineStrips2D([desired], colors=[_tint(c, 0.55)], radii=[0.004],
+                                                          labels=[f"{tr.names[r]} desired"], show_labels=False),
+                    static=True)
+            rec.log(f"/map/{nm}/actual", rr.LineStrips2D([actual], colors=[c], radii=[0.008],
+                                                         labels=[f"{tr.names[r]} actual"], show_labels=False),
+                    static=True)
+            rec.log(f"/map/{nm}/position", rr.Points2D.from_fields(colors=[c], radii=[0.04],
+                                                                     labels=[tr.names[r]], show_labels=True),
+                    static=True)
+            rec.log(f"/map/{nm}/target", rr.Points2D.from_fields(colors=[_tint(c, 0.55)], radii=[0.025]),
+                    static=True)
+            if n:
+                ms = max(1, int(np.ceil(n / MAX_MARKER_ROWS)))
+                tc = [_time_column(t[::ms])]
+                pos = np.stack([tr.x[r, ::ms], tr.y[r, ::ms]], axis=1)
+                tgt = np.stack([tr.xd[r, ::ms], tr.yd[r, ::ms]], axis=1)
+                rec.send_columns(f"/map/{nm}/position", indexes=tc, columns=rr.Points2D.columns(positions=pos))
+                rec.send_columns(f"/map/{nm}/target", indexes=tc, columns=rr.Points2D.columns(positions=tgt))
+
+        # barriers: +-l_e lines spanning the run, and |z|/l_e = 1
+        if n:
+            span = np.array([t[0], t[-1]])
+            for j, zn in enumerate(Z_NAMES):
+                col(f"/barriers/{zn}", span, np.array([[l_e[j], -l_e[j]]] * 2),
+                    names=[f"+l_e ({Z_LABELS[j]})", f"-l_e ({Z_LABELS[j]})"], colors=[BARRIER_COLOR] * 2,
+                    widths=[1.5, 1.5])
+            col("/barriers/ratio", span, np.ones(2), names="|z|/l_e = 1", colors=BARRIER_COLOR, widths=1.5)
+
+        for r, (nm, c) in enumerate(zip(names, colors)):
+            rn = tr.names[r]
+            for j, pn in enumerate(POSE_NAMES):
+                col(f"/{nm}/pose/{pn}", t, getattr(tr, pn)[r], names=f"{rn} {pn}", colors=c)
+            for j, zn in enumerate(Z_NAMES):
+                col(f"/{nm}/z/{zn}", t, tr.z[r, :, j], names=f"{rn} {Z_LABELS[j]}", colors=c, widths=1.5)
+            col(f"/{nm}/z_ratio", t, tr.z_ratio[r], names=[f"{rn} |{s}|/l_e" for s in Z_LABELS],
+                colors=[_tint(c, f) for f in (-0.35, 0.0, 0.35, 0.6)])
+            for j, fn in enumerate(F_NAMES):
+                col(f"/{nm}/f/{fn}", t, tr.f[r, :, j], names=f"{rn} f{j + 1} (true)", colors=(190, 190, 190),
+                    widths=3.0)
+                col(f"/{nm}/fhat/{fn}", t, tr.fhat[r, :, j], names=f"{rn} f̂{j + 1} (NN)", colors=c, widths=1.2)
+                col(f"/weights/{nm}/w_norm{j + 1}", t, tr.w_norm[r, :, j], names=f"{rn} ‖Ŵ{j + 1}‖",
+                    colors=c if j == 0 else _tint(c, 0.45), widths=2.0 if j == 0 else 1.2)
+            for j, un in enumerate(U_NAMES):
+                col(f"/{nm}/u/{un}", t, tr.u[r, :, j], names=f"{rn} {un} [V]",
+                    colors=c if j == 0 else _tint(c, 0.45))
+            for j, iname in enumerate(I_NAMES):
+                col(f"/{nm}/i/{iname}", t, tr.i[r, :, j], names=f"{rn} {iname} [A]",
+                    colors=c if j == 0 else _tint(c, 0.45))
+            for j, bn in enumerate(BETA_NAMES):
+                col(f"/{nm}/beta/{bn}", t, tr.beta[r, :, j], names=f"{rn} β̂{j + 1}",
+                    colors=c if j == 0 else _tint(c, 0.45))
+            # individual weights from the snapshots
+            m = tr.n_snap
+            if m and tr.n_weights and top_k > 0:
+                k = min(top_k, tr.n_weights)
+                ts = np.ascontiguousarray(tr.w_snap_t, dtype=np.float64)
+                for j in range(2):
+                    w = tr.w_snap[r, :, :, j]
+                    idx = np.sort(np.argsort(-np.abs(w[-1]), kind="stable")[:k])
+                    shades = np.linspace(-0.4, 0.5, k)
+                    col(f"/weights_top/{nm}/w{j + 1}", ts, w[:, idx].astype(np.float64),
+                        names=[f"{rn} Ŵ{j + 1}[{i}]" for i in idx], colors=[_tint(c, float(s)) for s in shades])
+
+        col("/bus/load", t, tr.bus_load, names="bus load [%]", colors=(200, 200, 60), widths=1.5)
+
+    def close(self) -> None:
+        if not self._closed:
+            self.rec.flush()
+            self.rec.disconnect()
+            self._closed = True
+
+    def __enter__(self) -> "RrdRecorder":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def make_blueprint(names: Sequence[str], *, with_extras: bool = False, with_events: bool = False,
+                   per_robot_f: bool | None = None) -> rrb.Blueprint:
+    """The default layout (see the module docstring)."""
+    parts = [_part(s) for s in names]
+    if per_robot_f is None:
+        per_robot_f = len(parts) <= 4
+
+    map_view = rrb.Spatial2DView(name="xy paths [m] (desired: pale, actual: solid)", origin="/",
+                                 contents=["+ /map/**"])
+    z_views = [rrb.TimeSeriesView(name=f"{Z_LABELS[j]} with barriers ±l_e", origin="/",
+                                  contents=[f"+ /{p}/z/{zn}" for p in parts] + [f"+ /barriers/{zn}"])
+               for j, zn in enumerate(Z_NAMES)]
+    ratio_view = rrb.TimeSeriesView(name="|z|/l_e (barrier at 1)", origin="/",
+                                    contents=[f"+ /{p}/z_ratio" for p in parts] + ["+ /barriers/ratio"])
+    tracking = rrb.Horizontal(
+        rrb.Vertical(map_view, ratio_view, row_shares=[3, 1]),
+        rrb.Grid(*z_views, grid_columns=2),
+        column_shares=[2, 3], name="Tracking")
+
+    if per_robot_f:
+        f_views = [rrb.TimeSeriesView(name=f"{names[r]}: f{j + 1} (grey) vs f̂{j + 1}", origin="/",
+                                      contents=[f"+ /{p}/f/f{j + 1}", f"+ /{p}/fhat/f{j + 1}"])
+                   for r, p in enumerate(parts) for j in range(2)]
+        f_block = rrb.Grid(*f_views, grid_columns=2)
+    else:
+        f_views = [rrb.TimeSeriesView(name=f"f{j + 1} (grey) vs f̂{j + 1}, all robots", origin="/",
+                                      contents=[c for p in parts for c in (f"+ /{p}/f/f{j + 1}", f"+ /{p}/fhat/f{j + 1}")])
+                   for j in range(2)]
+        f_block = rrb.Vertical(*f_views)
+    learning = rrb.Horizontal(
+        f_block,
+        rrb.Vertical(
+            rrb.TimeSeriesView(name="weight norms ‖Ŵ1‖, ‖Ŵ2‖ (all robots)", origin="/weights"),
+            rrb.TimeSeriesView(name="largest individual weights", origin="/weights_top"),
+        ),
+        column_shares=[3, 2], name="Learning")
+
+    actuation = rrb.Grid(
+        rrb.TimeSeriesView(name="voltages u_R, u_L [V]", origin="/", contents=[f"+ /{p}/u/**" for p in parts]),
+        rrb.TimeSeriesView(name="currents i_R, i_L [A]", origin="/", contents=[f"+ /{p}/i/**" for p in parts]),
+        rrb.TimeSeriesView(name="β̂", origin="/", contents=[f"+ /{p}/beta/**" for p in parts]),
+        rrb.TimeSeriesView(name="bus load [%]", origin="/bus"),
+        grid_columns=2, name="Actuation & bus")
+
+    tabs = [tracking, learning, actuation]
+    if with_extras or with_events:
+        extra: list = []
+        if with_extras:
+            extra.append(rrb.TimeSeriesView(name="extra series", origin="/extra"))
+        if with_events:
+            extra.append(rrb.TextLogView(name="events", origin="/events"))
+        tabs.append(rrb.Vertical(*extra, name="Faults & events"))
+    return rrb.Blueprint(rrb.Tabs(*tabs, active_tab=0), collapse_panels=True)
+
+
+def write_rrd(trace: Trace, path: str | Path, *, bounds: Sequence[float] | None = None,
+              application_id: str = "wmr-cosim", recording_id: str | None = None,
+              extra_scalars: Mapping[str, tuple] | None = None,
+              events: Iterable[tuple] | None = None, top_k: int = 8) -> Path:
+    """Write `trace` (valid part) to `path` with the default blueprint. Returns the path.
+
+    bounds:         l_e (4 numbers) for the barrier lines; default the trace's own `l_e`.
+    extra_scalars:  {"name": (t, values) or (t, values, series_names)} -> /extra/<name>
+    events:         iterable of (t, text) or (t, text, level) -> /events
+    """
+    if trace.n < 1:
+        raise TraceError("the trace is empty (no samples recorded): nothing to write to a recording")
+    extras = dict(extra_scalars or {})
+    ev = list(events or [])
+    bp = make_blueprint(trace.names, with_extras=bool(extras), with_events=bool(ev))
+    with RrdRecorder(path, bp, application_id=application_id, recording_id=recording_id) as rec:
+        rec.log_trace(trace, bounds=bounds, top_k=top_k)
+        for name, spec in extras.items():
+            t, v = spec[0], spec[1]
+            series = spec[2] if len(spec) > 2 else name
+            rec.log_scalar_columns(f"/extra/{_part(name)}", np.asarray(t), np.asarray(v), names=series)
+        if ev:
+            ev.sort(key=lambda e: e[0])
+            rec.log_events("/events", [e[0] for e in ev], [str(e[1]) for e in ev],
+                           [str(e[2]) if len(e) > 2 else "INFO" for e in ev])
+    return Path(path)
