@@ -17,8 +17,14 @@ each substep is one classical RK4 step of the mechanical state (x, y, theta, v, 
 With L_a > 0 the current is written i = i_qs(u, v, omega) + e, i_qs the quasi-static
 (L_a = 0) current; the fast deviation e obeys de/dt = -e/tau_e - di_qs/dt with
 tau_e = L_a / r_a, which is integrated exactly (exponentially) over the substep with
-di_qs/dt frozen at the substep start. This is stable for any step and tends to the
-L_a = 0 solution as L_a -> 0. The C code (plant_fmus/c/model.c) uses the same scheme.
+di_qs/dt frozen at the substep start. The RK4 stages see e through its exact mean over
+the substep, (1/h) int_0^h e ds; the state update uses e(h). This is stable for any step
+and tends to the L_a = 0 scheme as L_a -> 0 (error proportional to L_a).
+
+(Sampling e at the RK4 stage times s = 0, h/2, h instead, as an earlier version did, does
+not: when an input changes, e starts with the jump (u_old - u_new)/r_a and decays within
+tau_e << h, but the stage at s = 0 weights that jump as if it lasted h/6, an error that
+does not shrink with L_a.)  The C code (plant_fmus/c/model.c) uses the same scheme.
 """
 from __future__ import annotations
 
@@ -168,18 +174,17 @@ class ReferencePlant:
             dqR = -g * (vd + p.R * wd) / p.r
             dqL = -g * (vd - p.R * wd) / p.r
             essR, essL = -tau_e * dqR, -tau_e * dqL
-
-            def e_at(sub: float) -> tuple[float, float]:
-                a = math.exp(-sub / tau_e)
-                return essR + (eR0 - essR) * a, essL + (eL0 - essL) * a
+            # e(s) = ess + (e0 - ess) exp(-s / tau_e); its mean over [0, h] and its end value
+            mean = -math.expm1(-h / tau_e) * tau_e / h
+            decay = math.exp(-h / tau_e)
+            ebR, ebL = essR + (eR0 - essR) * mean, essL + (eL0 - essL) * mean
+            ehR, ehL = essR + (eR0 - essR) * decay, essL + (eL0 - essL) * decay
         else:
-            def e_at(sub: float) -> tuple[float, float]:
-                return 0.0, 0.0
+            ebR = ebL = ehR = ehL = 0.0
 
         def deriv(sub: float, th: float, v: float, w: float):
-            eR, eL = e_at(sub)
             qR, qL = self.quasi_static_currents(v, w)
-            vd, wd = self.accelerations(t + sub, v, w, qR + eR, qL + eL)
+            vd, wd = self.accelerations(t + sub, v, w, qR + ebR, qL + ebL)
             return v * math.cos(th), v * math.sin(th), w, vd, wd
 
         th, v, w = s.theta, s.v, s.omega
@@ -193,9 +198,8 @@ class ReferencePlant:
         s.v += h / 6 * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3])
         s.omega += h / 6 * (k1[4] + 2 * k2[4] + 2 * k3[4] + k4[4])
         if La > 0:
-            eR, eL = e_at(h)
             qR, qL = self.quasi_static_currents(s.v, s.omega)
-            s.i_R, s.i_L = qR + eR, qL + eL
+            s.i_R, s.i_L = qR + ehR, qL + ehL
 
     # -- outputs --------------------------------------------------------------
     def currents(self) -> tuple[float, float]:

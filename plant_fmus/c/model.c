@@ -14,7 +14,9 @@
  * equal substeps, each one classical RK4 step of (x, y, theta, v, omega).
  * With L_a > 0, i = i_qs(u, v, omega) + e, where e' = -e/tau_e - di_qs/dt
  * (tau_e = L_a/r_a) is integrated exactly with di_qs/dt frozen at the
- * substep start: stable for any step, and -> the L_a = 0 model as L_a -> 0.
+ * substep start; the RK4 stages see e through its exact mean over the
+ * substep, the state update uses e(h).  Stable for any step, and -> the
+ * L_a = 0 scheme as L_a -> 0 (error proportional to L_a).
  */
 #include <math.h>
 #include <stdio.h>
@@ -263,27 +265,17 @@ typedef struct {
     double uR, uL;          /* clipped inputs, held over the step */
     int inductive;          /* L_a > 0 */
     double tau_e;
-    double essR, essL;      /* e equilibrium for frozen di_qs/dt */
-    double e0R, e0L;        /* e at substep start */
+    double ebR, ebL;        /* mean of e over the substep (seen by the RK4 stages) */
+    double ehR, ehL;        /* e at the substep end */
 } SubstepCtx;
 
-static void e_at(const SubstepCtx *c, double sub, double *eR, double *eL) {
-    if (c->inductive) {
-        const double a = exp(-sub / c->tau_e);
-        *eR = c->essR + (c->e0R - c->essR) * a;
-        *eL = c->essL + (c->e0L - c->essL) * a;
-    } else {
-        *eR = 0.0;
-        *eL = 0.0;
-    }
-}
-
-/* derivative of (x, y, theta, v, omega); s_t, c_t = sin, cos of the time */
-static void deriv(const ModelData *d, const SubstepCtx *c, double eR, double eL,
-                  double s_t, double c_t, double th, double v, double w, double k[5]) {
+/* derivative of (x, y, theta, v, omega) at stage state (th, v, w); s_t, c_t =
+ * sin, cos of the stage time */
+static void deriv(const ModelData *d, const SubstepCtx *c, double s_t, double c_t,
+                  double th, double v, double w, double k[5]) {
     double qR, qL, vd, wd;
     quasi_static_currents(d, c->uR, c->uL, v, w, &qR, &qL);
-    accelerations(d, s_t, c_t, v, w, qR + eR, qL + eL, &vd, &wd);
+    accelerations(d, s_t, c_t, v, w, qR + c->ebR, qL + c->ebL, &vd, &wd);
     k[0] = v * cos(th);
     k[1] = v * sin(th);
     k[2] = w;
@@ -293,20 +285,27 @@ static void deriv(const ModelData *d, const SubstepCtx *c, double eR, double eL,
 
 static void substep(ModelData *d, SubstepCtx *c, double t, double h) {
     double k1[5], k2[5], k3[5], k4[5];
-    double eR, eL, qR, qL;
+    double qR, qL;
 
     if (c->inductive) {
         double vd, wd;
         quasi_static_currents(d, c->uR, c->uL, d->v, d->omega, &qR, &qL);
-        c->e0R = d->i_R - qR;
-        c->e0L = d->i_L - qL;
+        const double e0R = d->i_R - qR;
+        const double e0L = d->i_L - qL;
         /* d i_qs / dt at the substep start, from the accelerations with the actual current */
         accelerations(d, sin(t), cos(t), d->v, d->omega, d->i_R, d->i_L, &vd, &wd);
         const double g = d->k_b * d->n_g / d->r_a;
         const double dqR = -g * (vd + d->R * wd) / d->r;
         const double dqL = -g * (vd - d->R * wd) / d->r;
-        c->essR = -c->tau_e * dqR;
-        c->essL = -c->tau_e * dqL;
+        const double essR = -c->tau_e * dqR;
+        const double essL = -c->tau_e * dqL;
+        /* e(s) = ess + (e0 - ess) exp(-s / tau_e): its mean over [0, h] and its end value */
+        const double mean = -expm1(-h / c->tau_e) * c->tau_e / h;
+        const double decay = exp(-h / c->tau_e);
+        c->ebR = essR + (e0R - essR) * mean;
+        c->ebL = essL + (e0L - essL) * mean;
+        c->ehR = essR + (e0R - essR) * decay;
+        c->ehL = essL + (e0L - essL) * decay;
     }
 
     const double t_mid = t + h / 2;
@@ -315,15 +314,11 @@ static void substep(ModelData *d, SubstepCtx *c, double t, double h) {
     const double sm = sin(t_mid), cm = cos(t_mid);
     const double s1 = sin(t_end), c1 = cos(t_end);
     const double th = d->theta, v = d->v, w = d->omega;
-    double emR, emL;
 
-    e_at(c, 0.0, &eR, &eL);
-    deriv(d, c, eR, eL, s0, c0, th, v, w, k1);
-    e_at(c, h / 2, &emR, &emL);
-    deriv(d, c, emR, emL, sm, cm, th + h / 2 * k1[2], v + h / 2 * k1[3], w + h / 2 * k1[4], k2);
-    deriv(d, c, emR, emL, sm, cm, th + h / 2 * k2[2], v + h / 2 * k2[3], w + h / 2 * k2[4], k3);
-    e_at(c, h, &eR, &eL);
-    deriv(d, c, eR, eL, s1, c1, th + h * k3[2], v + h * k3[3], w + h * k3[4], k4);
+    deriv(d, c, s0, c0, th, v, w, k1);
+    deriv(d, c, sm, cm, th + h / 2 * k1[2], v + h / 2 * k1[3], w + h / 2 * k1[4], k2);
+    deriv(d, c, sm, cm, th + h / 2 * k2[2], v + h / 2 * k2[3], w + h / 2 * k2[4], k3);
+    deriv(d, c, s1, c1, th + h * k3[2], v + h * k3[3], w + h * k3[4], k4);
 
     d->x += h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]);
     d->y += h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]);
@@ -332,10 +327,9 @@ static void substep(ModelData *d, SubstepCtx *c, double t, double h) {
     d->omega += h / 6 * (k1[4] + 2 * k2[4] + 2 * k3[4] + k4[4]);
 
     if (c->inductive) {
-        /* eR, eL hold e_at(h) */
         quasi_static_currents(d, c->uR, c->uL, d->v, d->omega, &qR, &qL);
-        d->i_R = qR + eR;
-        d->i_L = qL + eL;
+        d->i_R = qR + c->ehR;
+        d->i_L = qL + c->ehL;
     }
 }
 
