@@ -1,0 +1,173 @@
+"""Authoring tool for ``bus/wmr.dbc`` (the catalog itself is the DBC file).
+
+The DBC has 129 messages (SYNC + 4 kinds x 32 robots), too many to write by hand,
+so this script writes it from the compact table below. At run time nothing reads
+this table: :mod:`bus.catalog` derives every layout from the DBC file, which stays
+the single source of truth (a test checks that the committed file equals what this
+script writes, so the two cannot drift)::
+
+    python -m bus.gen_dbc bus/wmr.dbc
+
+ID map (11-bit, lower ID wins arbitration; robot k = 0..31 is the k-th ``[[robots]]``):
+
+    0x010         SYNC      master, step counter                 4 B
+    0x020 + k     CMD_kk    robot k -> master, u_R, u_L, step     8 B
+    0x080 + k     SENS_kk   master -> robot k, pose/vel/wheels   32 B
+    0x400 + k     WSEG_kk   robot k -> all, NN-weight segment    64 B
+    0x700 + k     HB_kk     robot k -> all, heartbeat             8 B
+
+so SYNC and commands win over sensor frames, bulk weights come last and
+heartbeats (CANopen-style 0x700 + node) after them.
+"""
+from __future__ import annotations
+
+import sys
+from decimal import Decimal
+from pathlib import Path
+
+N_ROBOTS = 32
+
+ID_SYNC = 0x010
+ID_CMD = 0x020
+ID_SENS = 0x080
+ID_WSEG = 0x400
+ID_HB = 0x700
+
+# name, start bit, length, signed, factor, unit, comment   (all little endian)
+# signed signals use the symmetric range +-(2^(n-1)-1) * factor: the raw value
+# -2^(n-1) is outside the range and marks an invalid frame.
+_STEP = ("step", 32, False, "1", "", "communication step counter k (t = k * dt)")
+LAYOUTS: dict[str, list[tuple]] = {
+    "SYNC": [("step", 0, 32, False, "1", "", "communication step counter k of the master")],
+    "CMD": [
+        ("u_R", 0, 16, True, "0.002", "V", "right-wheel armature voltage, 2 mV resolution, +-65.534 V"),
+        ("u_L", 16, 16, True, "0.002", "V", "left-wheel armature voltage, 2 mV resolution, +-65.534 V"),
+        ("step", 32) + _STEP[1:],
+    ],
+    "SENS": [
+        ("x", 0, 32, True, "0.00001", "m", "position x, 10 um resolution, +-21474 m"),
+        ("y", 32, 32, True, "0.00001", "m", "position y, 10 um resolution, +-21474 m"),
+        ("theta", 64, 32, True, "0.000001", "rad", "heading (continuous), 1 urad resolution, +-2147 rad"),
+        ("v", 96, 32, True, "0.000001", "m/s", "forward velocity, 1 um/s resolution, +-2147 m/s"),
+        ("omega", 128, 32, True, "0.000001", "rad/s", "yaw rate, 1 urad/s resolution, +-2147 rad/s"),
+        ("omega_R", 160, 16, True, "0.005", "rad/s", "right wheel speed, 5 mrad/s resolution, +-163.835 rad/s"),
+        ("omega_L", 176, 16, True, "0.005", "rad/s", "left wheel speed, 5 mrad/s resolution, +-163.835 rad/s"),
+        ("i_R", 192, 16, True, "0.002", "A", "right armature current, 2 mA resolution, +-65.534 A"),
+        ("i_L", 208, 16, True, "0.002", "A", "left armature current, 2 mA resolution, +-65.534 A"),
+        ("step", 224) + _STEP[1:],
+    ],
+    "WSEG": [
+        ("seq", 0, 16, False, "1", "", "weight-array sequence number (wraps)"),
+        ("index", 16, 12, False, "1", "", "segment index 0..count-1"),
+        ("count", 28, 12, False, "1", "", "number of segments of this array"),
+    ]
+    + [(f"D{j}", 40 + 64 * j, 64, False, "1", "", f"payload bytes {5 + 8 * j}..{12 + 8 * j}") for j in range(7)]
+    + [("D7", 488, 24, False, "1", "", "payload bytes 61..63")],
+    "HB": [
+        ("state", 0, 8, False, "1", "", "node state: 0 boot, 1 ready, 2 running, 3 fault"),
+        ("rejects", 16, 16, False, "1", "", "rejected frames so far (saturates at 65535)"),
+        ("step", 32) + _STEP[1:],
+    ],
+}
+# raw ranges narrower than the field width
+RAW_RANGE = {("WSEG", "count"): (1, 4095), ("WSEG", "index"): (0, 4094), ("HB", "state"): (0, 3)}
+LENGTHS = {"SYNC": 4, "CMD": 8, "SENS": 32, "WSEG": 64, "HB": 8}
+BASES = {"CMD": ID_CMD, "SENS": ID_SENS, "WSEG": ID_WSEG, "HB": ID_HB}
+HB_STATES = {0: "boot", 1: "ready", 2: "running", 3: "fault"}
+COMMENTS = {
+    "SYNC": "Step sync from the master: starts communication step k.",
+    "CMD": "Voltage command of robot {k} for step k (controller -> master).",
+    "SENS": "Sensor frame of robot {k} for step k (master -> controller).",
+    "WSEG": "NN-weight segment of robot {k}: 5-byte header + 59 payload bytes (see bus.weights).",
+    "HB": "Heartbeat of robot {k}'s controller node.",
+}
+
+
+def _fmt(d: Decimal) -> str:
+    s = format(d.normalize(), "f")
+    return s
+
+
+def _range(kind: str, name: str, length: int, signed: bool, factor: str) -> tuple[str, str]:
+    f = Decimal(factor)
+    if (kind, name) in RAW_RANGE:
+        lo, hi = RAW_RANGE[(kind, name)]
+    elif signed:
+        hi = 2 ** (length - 1) - 1
+        lo = -hi
+    else:
+        lo, hi = 0, 2**length - 1
+    return _fmt(lo * f), _fmt(hi * f)
+
+
+def _messages():
+    yield "SYNC", ID_SYNC, None, "MASTER", "Vector__XXX"
+    for kind in ("CMD", "SENS", "WSEG", "HB"):
+        for k in range(N_ROBOTS):
+            sender = "MASTER" if kind == "SENS" else f"R{k:02d}"
+            receiver = {"CMD": "MASTER", "SENS": f"R{k:02d}"}.get(kind, "Vector__XXX")
+            yield kind, BASES[kind] + k, k, sender, receiver
+
+
+def dbc_text() -> str:
+    nodes = ["MASTER"] + [f"R{k:02d}" for k in range(N_ROBOTS)]
+    out = [
+        'VERSION "wmr-cosim 1"',
+        "",
+        "NS_ :",
+        "    CM_",
+        "    BA_DEF_",
+        "    BA_",
+        "    VAL_",
+        "    BA_DEF_DEF_",
+        "    SIG_VALTYPE_",
+        "",
+        "BS_:",
+        "",
+        "BU_: " + " ".join(nodes),
+        "",
+    ]
+    comments, frame_ids = [], []
+    for kind, fid, k, sender, receiver in _messages():
+        name = kind if k is None else f"{kind}_{k:02d}"
+        out.append(f"BO_ {fid} {name}: {LENGTHS[kind]} {sender}")
+        for sname, start, length, signed, factor, unit, cm in LAYOUTS[kind]:
+            lo, hi = _range(kind, sname, length, signed, factor)
+            sign = "-" if signed else "+"
+            out.append(f' SG_ {sname} : {start}|{length}@1{sign} ({factor},0) [{lo}|{hi}] "{unit}" {receiver}')
+            comments.append(f'CM_ SG_ {fid} {sname} "{cm}";')
+        out.append("")
+        comments.insert(len(comments) - len(LAYOUTS[kind]), f'CM_ BO_ {fid} "{COMMENTS[kind].format(k=k)}";')
+        frame_ids.append(fid)
+    out.append('CM_ "wmr-cosim CAN FD catalog: 11-bit IDs, up to 32 robots. Generated by bus/gen_dbc.py.";')
+    out.extend(comments)
+    out.append(
+        'BA_DEF_ BO_ "VFrameFormat" ENUM "StandardCAN","ExtendedCAN","reserved","reserved","reserved",'
+        '"reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved",'
+        '"reserved","StandardCAN_FD","ExtendedCAN_FD";'
+    )
+    out.append('BA_DEF_ "BusType" STRING ;')
+    out.append('BA_DEF_DEF_ "VFrameFormat" "StandardCAN";')
+    out.append('BA_DEF_DEF_ "BusType" "CAN FD";')
+    out.append('BA_ "BusType" "CAN FD";')
+    for fid in frame_ids:
+        out.append(f'BA_ "VFrameFormat" BO_ {fid} 14;')
+    states = " ".join(f'{v} "{n}"' for v, n in HB_STATES.items())
+    for k in range(N_ROBOTS):
+        out.append(f"VAL_ {ID_HB + k} state {states} ;")
+    out.append("")
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    text = dbc_text()
+    if argv:
+        Path(argv[0]).write_text(text)
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
