@@ -54,8 +54,6 @@ MAX_DURATION = 1e6  # s
 MAX_STEPS = 2_000_000_000  # duration / dt
 LEARNING_MODES = ("cooperative", "decentralized", "static")
 TRAJECTORY_KINDS = ("ellipse",)
-BUS_SCHEMES = ("virtual", "remote", "socketcan")
-WEIGHT_ENCODINGS = ("float32", "float16", "delta")
 # z1 offset of the default initial state from the trajectory (ERRATA: z1(0) = -0.2 for every robot)
 DEFAULT_X3_OFFSET = 0.2
 
@@ -441,18 +439,7 @@ def _check_controller(c: ControllerParams, given: Any, run: RunConfig) -> Contro
 
 
 def _check_bus(b: BusConfig, run: RunConfig) -> None:
-    url = getattr(b, "url", None)
-    if isinstance(url, str):
-        m = re.match(r"^([a-z][a-z0-9+.-]*)://(\S+)$", url)
-        if not m:
-            raise ScenarioError("bus.url", f"{_describe(url)} is not a bus URL (virtual://NAME, "
-                                "remote://127.0.0.1:PORT or socketcan://IFNAME)")
-        if m.group(1) not in BUS_SCHEMES:
-            raise ScenarioError("bus.url", f"unknown scheme {m.group(1)!r} (expected one of: {', '.join(BUS_SCHEMES)})")
-    enc = getattr(b, "weight_encoding", None)
-    if isinstance(enc, str) and enc not in WEIGHT_ENCODINGS:
-        raise ScenarioError("bus.weight_encoding", f"unknown encoding {_describe(enc)} (expected one of: "
-                            + ", ".join(WEIGHT_ENCODINGS) + ")")
+    """Checks that need the run; the URL, encodings, ... are BusConfig.validate()'s (called below)."""
     wp = getattr(b, "weight_period", None)
     if isinstance(wp, float):
         k = wp / run.dt
@@ -476,8 +463,15 @@ def _call_validate(obj: Any, path: str) -> None:
 
 
 def _field_error_from(exc: Exception, path: str, names: list[str]) -> ScenarioError:
-    """Turn 'plant parameter m must be > 0, got -1' into 'robots[0].plant.m: must be > 0, got -1'."""
+    """Turn 'plant parameter m must be > 0, got -1' into 'robots[0].plant.m: must be > 0, got -1'.
+
+    Messages that already name the field ('bus.url: ...', 'url: ...') keep their text.
+    """
     msg = " ".join(str(exc).split()) or type(exc).__name__
+    last = path.rsplit(".", 1)[-1]
+    m = re.match(rf"^(?:{re.escape(path)}\.|{re.escape(last)}\.)?([A-Za-z_]\w*): (.*)$", msg)
+    if m and m.group(1) in names:
+        return ScenarioError(f"{path}.{m.group(1)}", m.group(2))
     m = re.match(r"^(?:[\w ]*?\b(?:parameter|field))?\s*([A-Za-z_]\w*)\s*[:=]?\s+(.*)$", msg)
     if m and m.group(1) in names:
         return ScenarioError(f"{path}.{m.group(1)}", m.group(2))

@@ -258,9 +258,10 @@ BAD = [
     (lambda d: _set(d, ["bus", "data_bitrate"], -1), "bus.data_bitrate", "must be >= 1"),
     (lambda d: _set(d, ["bus", "weight_period"], 0.0), "bus.weight_period", "must be > 0"),
     (lambda d: _set(d, ["bus", "weight_period"], 0.003), "bus.weight_period", "multiple of run.dt"),
-    (lambda d: _set(d, ["bus", "weight_encoding"], "int8"), "bus.weight_encoding", "unknown encoding"),
-    (lambda d: _set(d, ["bus", "url"], "tcp://x"), "bus.url", "unknown scheme"),
-    (lambda d: _set(d, ["bus", "url"], "can0"), "bus.url", "not a bus URL"),
+    (lambda d: _set(d, ["bus", "weight_encoding"], "int8"), "bus.weight_encoding", "must be one of"),
+    (lambda d: _set(d, ["bus", "url"], "tcp://x"), "bus.url", "unknown bus URL scheme 'tcp'"),
+    (lambda d: _set(d, ["bus", "url"], "can0"), "bus.url", "malformed bus URL"),
+    (lambda d: _set(d, ["bus", "data_bitrate"], 500_000), "bus.data_bitrate", "must be >= nominal_bitrate"),
     (lambda d: _set(d, ["bus", "log"], "../x.log"), "bus.log", "file name"),
     (lambda d: _set(d, ["robots"], []), "robots", "at least 1"),
     (lambda d: _set(d, ["robots"], [{"trajectory": {"kind": "ellipse", "a": 1, "b": 1}}] * 33), "robots", "at most 32"),
@@ -305,6 +306,39 @@ def test_bad_input_names_the_field(mutate, field, fragment):
     assert msg.split(": ", 1)[0] == field, msg
     assert fragment in msg, msg
     assert ei.value.field == field
+
+
+def _generic_cases():
+    """Every field of the dataclasses behind [controller], [controller.rbf], [bus], [robots.plant]:
+    a wrong-typed value must be rejected naming that field (fields added later included)."""
+    from dataclasses import fields
+
+    from bus.config import BusConfig
+    from controller.params import ControllerParams, RBFSpec
+    from plant_fmus.reference import PlantParams
+
+    cases = []
+    for section, cls in (("controller", ControllerParams), ("controller.rbf", RBFSpec), ("bus", BusConfig),
+                         ("robots[1].plant", PlantParams)):
+        for f in fields(cls):
+            if section == "controller" and f.name == "rbf":
+                continue
+            cases.append((section, f.name))
+    return cases
+
+
+@pytest.mark.parametrize("section,name", _generic_cases(), ids=lambda v: str(v))
+def test_every_dataclass_field_is_type_checked(section, name):
+    for wrong in ({"nested": 1}, [[1], [2]]):  # neither fits any scalar or tuple field
+        d = paper_dict()
+        node = d
+        for part in section.replace("[1]", ".1").split("."):
+            node = node[int(part)] if part.isdigit() else node.setdefault(part, {})
+        node[name] = wrong
+        with pytest.raises(ScenarioError) as ei:
+            parse_scenario(d)
+        where = str(ei.value).split(": ", 1)[0]
+        assert where == f"{section}.{name}" or where.startswith(f"{section}.{name}["), str(ei.value)
 
 
 def test_disconnected_graph_is_fine_when_decentralized():
@@ -505,3 +539,20 @@ def test_fuzz_toml_text_round_trip_through_the_loader(tmp_path, doc):
 
 
 _PAPER_DICT = paper_dict()
+
+
+def test_readme_documents_every_field():
+    """scenarios/README.md names every accepted field (a field added to a dataclass needs a line there)."""
+    from dataclasses import fields
+
+    from bus.config import BusConfig
+    from controller.params import ControllerParams, RBFSpec
+    from cosim.scenario import RunConfig
+    from plant_fmus.reference import PlantParams
+
+    text = (SCENARIOS / "README.md").read_text()
+    missing = [f"{sec}.{f.name}" for sec, cls in (("run", RunConfig), ("controller", ControllerParams),
+                                                  ("controller.rbf", RBFSpec), ("bus", BusConfig),
+                                                  ("robots.plant", PlantParams))
+               for f in fields(cls) if f"`{f.name}`" not in text]
+    assert not missing, f"scenarios/README.md does not document: {', '.join(missing)}"
