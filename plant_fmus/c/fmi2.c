@@ -98,11 +98,19 @@ static const char *stateName(ModelState s) {
  * ------------------------------------------------------------------------ */
 static void vlog(ModelInstance *comp, int status, const char *category, const char *fmt,
                  va_list ap) {
-    char buf[MSG_LEN];
+    char buf[MSG_LEN], escaped[2 * MSG_LEN];
+    size_t i, j = 0;
     if (!comp || !comp->logger) return;
     vsnprintf(buf, sizeof(buf), fmt, ap);
-    /* pass the text as an argument, never as a format */
-    comp->logger(comp->componentEnvironment, comp->instanceName, status, category, "%s", buf);
+    /* The logger's message is a printf format.  Pass the finished text as a
+     * format without arguments ('%' doubled): printf-style C loggers print it
+     * as is, and so do hosts that cannot read varargs (Python ctypes callbacks). */
+    for (i = 0; buf[i] && j + 2 < sizeof(escaped); i++) {
+        if (buf[i] == '%') escaped[j++] = '%';
+        escaped[j++] = buf[i];
+    }
+    escaped[j] = '\0';
+    comp->logger(comp->componentEnvironment, comp->instanceName, status, category, escaped);
 }
 
 void logEvent(ModelInstance *comp, const char *fmt, ...) {
