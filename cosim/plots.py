@@ -144,7 +144,7 @@ def plot_approximation(trace: Trace, path: str | Path, *, zoom_seconds: float | 
                 ax.grid(True, alpha=0.3)
             if r == 0:
                 ax_full.set_title(f"channel {j + 1}")
-                ax_zoom.set_title(f"last {zs:g} s")
+                ax_zoom.set_title(f"last {zs:.3g} s")
             if r == R - 1:
                 ax_full.set_xlabel("time [s]")
                 ax_zoom.set_xlabel("time [s]")

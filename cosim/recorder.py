@@ -35,6 +35,9 @@ Entity paths (``<r>`` is a robot name, e.g. ``robot1``):
     /extra/<name>               Scalars: caller-supplied series (fault counters, ...), see `extra_scalars`
     /events                     TextLog: caller-supplied events, see `events`
 
+Recording properties: the recording name is the trace's ``meta["scenario"]`` (if any) and
+every ``trace.meta`` entry is a property (``wmr_cosim``: scenario, sha256, ...).
+
 Blueprint tabs: "Tracking" (xy map + one z view per error component with all robots and
 the +-l_e barriers), "Learning" (f vs f_hat per robot and channel, weight norms of all
 robots in one view, top individual weights), "Actuation & bus" (voltages, currents,
@@ -147,6 +150,11 @@ class RrdRecorder:
         l_e = np.asarray(bounds if bounds is not None else tr.l_e, dtype=float).reshape(4)
         rec = self.rec
         col = self.log_scalar_columns
+        if tr.meta.get("scenario"):
+            rec.send_recording_name(str(tr.meta["scenario"]))
+        meta = {k: str(v) for k, v in sorted(tr.meta.items())}
+        if meta:
+            rec.send_property("wmr_cosim", rr.AnyValues(**meta))
 
         # map (static paths, moving points)
         rec.log("/map", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)

@@ -254,3 +254,15 @@ def test_write_speed_3_robots_50k_samples(tmp_path):
     t_ns, vals = read_series(tmp_path / "big0.rrd", "/robot3/z/z2")
     assert len(vals) == 50_000 and vals[-1][0] == tr.z[2, -1, 1]
 
+
+
+def test_recording_name_and_properties_from_meta(recorded):
+    _, path = recorded
+    props = {}
+    for ch in RrdReader(path).stream().collect().stream().to_chunks():
+        if ch.entity_path.startswith("/__properties"):
+            rb = ch.to_record_batch()
+            for name in rb.schema.names[1:]:
+                props[(ch.entity_path, name)] = rb.column(rb.schema.names.index(name)).to_pylist()[0][0]
+    assert props[("/__properties", "RecordingInfo:name")] == "unit"
+    assert props[("/__properties/wmr_cosim", "scenario")] == "unit"
