@@ -202,15 +202,18 @@ def plot_weights(trace: Trace, path: str | Path, robot: int | str = 1, k: int = 
 
 
 def plot_xy(trace: Trace, path: str | Path) -> Path:
-    """Desired (dashed) and actual (solid) paths in the plane, start points marked."""
+    """Desired (dark, dashed, on top) and actual (solid) paths in the plane, start and end marked."""
     tr = _valid(trace, "the paths")
     fig, ax = plt.subplots(figsize=(7, 6.5))
     step = max(1, tr.n // 20000)
     for r in range(tr.n_robots):
         c = _color(r)
-        ax.plot(tr.xd[r, ::step], tr.yd[r, ::step], color=c, linestyle="--", linewidth=1.0, alpha=0.8,
+        dark = tuple(0.55 * v for v in matplotlib.colors.to_rgb(c))
+        ax.plot(tr.x[r, ::step], tr.y[r, ::step], color=c, linewidth=1.4, alpha=0.7, zorder=2,
+                label=f"{tr.names[r]} actual")
+        # desired on top, dark and dashed, so it stays visible once the robot tracks it
+        ax.plot(tr.xd[r, ::step], tr.yd[r, ::step], color=dark, linestyle="--", linewidth=1.0, zorder=3,
                 label=f"{tr.names[r]} desired")
-        ax.plot(tr.x[r, ::step], tr.y[r, ::step], color=c, linewidth=1.2, label=f"{tr.names[r]} actual")
         ax.plot(tr.x[r, 0], tr.y[r, 0], marker="o", color=c, markersize=6, linestyle="none")
         ax.plot(tr.x[r, -1], tr.y[r, -1], marker="s", color=c, markersize=5, linestyle="none")
     ax.plot([], [], marker="o", color="0.3", linestyle="none", label="start")
