@@ -23,6 +23,17 @@ def _cmd_build_fmu(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bus_load(args: argparse.Namespace) -> int:
+    from bus.load import ScenarioReadError, bus_load_report
+
+    try:
+        text, fits = bus_load_report(args.scenario, as_json=args.json)
+    except ScenarioReadError as exc:
+        raise UserError(str(exc)) from None
+    print(text)
+    return 0 if fits else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="wmr-cosim", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -30,6 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="build", help="output directory (default: build)")
     p.add_argument("--force", action="store_true", help="rebuild even if sources are unchanged")
     p.set_defaults(func=_cmd_build_fmu)
+    p = sub.add_parser("bus-load", help="worst-case CAN bus load of a scenario (exit 1 if over 50 %%)")
+    p.add_argument("scenario", help="scenario TOML file")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.set_defaults(func=_cmd_bus_load)
     return ap
 
 
