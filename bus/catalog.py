@@ -430,9 +430,12 @@ class Catalog:
     def encode_sensor(self, robot: int, step: int, values: Mapping[str, float] | Sequence[float],
                       timestamp: float = 0.0) -> can.Message:
         lay = self._layout("sensor", robot)
-        if isinstance(values, Mapping):
+        tolist = getattr(values, "tolist", None)  # numpy rows: Python floats pack 3x faster
+        if tolist is not None:
+            values = tolist()
+        elif isinstance(values, Mapping):
             values = [values[n] for n in lay.codec.args[:-1]]
-        elif len(values) != len(lay.codec.args) - 1:
+        if len(values) != len(lay.codec.args) - 1:
             raise ValueError(f"sensor frame needs {len(lay.codec.args) - 1} values {lay.codec.args[:-1]}, got {len(values)}")
         return self._msg(lay, lay.codec.encode(*values, step), timestamp)
 

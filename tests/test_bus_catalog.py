@@ -120,6 +120,12 @@ def test_generic_encode_matches_named_encoders():
     assert bytes(a.data) == bytes(b.data)
     m = CAT.encode_sensor(1, 3, dict(zip(SENSOR_FIELDS, range(9))))
     assert CAT.decode(m).fields == {**dict(zip(SENSOR_FIELDS, map(float, range(9)))), "step": 3}
+    import numpy as np
+
+    row = np.array([0.81234567, -0.4, 1.2, 0.9, -0.3, 16.2, 19.1, 2.5, -1.75])
+    assert bytes(CAT.encode_sensor(1, 3, row).data) == bytes(CAT.encode_sensor(1, 3, row.tolist()).data)
+    with pytest.raises(ValueError, match="needs 9 values"):
+        CAT.encode_sensor(1, 3, row[:8])
 
 
 def test_round_trip_every_message_in_the_catalog():
