@@ -76,10 +76,6 @@ static const VariableInfo VARIABLES[NUMBER_OF_VARIABLES] = {
 #define DOUBLE_AT(d, off) (*(double *)((char *)(d) + (off)))
 #define CDOUBLE_AT(d, off) (*(const double *)((const char *)(d) + (off)))
 
-const char *variableName(unsigned int vr) {
-    return vr < NUMBER_OF_VARIABLES ? VARIABLES[vr].name : "?";
-}
-
 void setStartValues(ModelData *d) {
     memset(d, 0, sizeof(*d));
     d->u_R = 0.0;

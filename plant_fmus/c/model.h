@@ -11,6 +11,14 @@
 #include <stddef.h>
 #include "config.h"
 
+/* Internal functions stay out of the shared library's dynamic symbol table
+ * whatever flags an importer compiles with (no interposition between FMUs). */
+#if (defined(__GNUC__) || defined(__clang__)) && !defined(_WIN32)
+#define WMR_INTERNAL __attribute__((visibility("hidden")))
+#else
+#define WMR_INTERNAL
+#endif
+
 /* Same numbering as fmi2Status. */
 typedef enum { OK = 0, Warning = 1, Discard = 2, Error = 3, Fatal = 4 } Status;
 
@@ -49,40 +57,37 @@ typedef struct {
 } ModelInstance;
 
 /* logging, implemented in fmi2.c; errors and warnings are always reported */
-void logEvent(ModelInstance *comp, const char *fmt, ...);
-void logError(ModelInstance *comp, const char *fmt, ...);
+WMR_INTERNAL void logEvent(ModelInstance *comp, const char *fmt, ...);
+WMR_INTERNAL void logError(ModelInstance *comp, const char *fmt, ...);
 
 /* ---- model API, implemented in model.c ---------------------------------- */
 
 /* default values of all inputs, parameters and the initial state */
-void setStartValues(ModelData *d);
+WMR_INTERNAL void setStartValues(ModelData *d);
 
 /* Instantiated / InitializationMode: state := initial state from parameters
  * (x = x0, ..., currents quasi-static for zero voltage). */
-void calculateValues(ModelData *d);
+WMR_INTERNAL void calculateValues(ModelData *d);
 
 /* Check every parameter (and that every double is finite).  On failure write
  * a message naming the variable into msg and return Error. */
-Status validateModelData(const ModelData *d, char *msg, size_t len);
+WMR_INTERNAL Status validateModelData(const ModelData *d, char *msg, size_t len);
 
 /* Check that `value` may be written to `vr` in machine state `state` (causality,
  * variability, finiteness, physical range).  Does not write anything. */
-Status checkReal(ModelState state, unsigned int vr, double value, char *msg, size_t len);
+WMR_INTERNAL Status checkReal(ModelState state, unsigned int vr, double value, char *msg, size_t len);
 
 /* Write a value previously accepted by checkReal; in Instantiated /
  * InitializationMode the initial state is recomputed. */
-void setReal(ModelState state, ModelData *d, unsigned int vr, double value);
+WMR_INTERNAL void setReal(ModelState state, ModelData *d, unsigned int vr, double value);
 
 /* Read one variable (time is passed in).  Error for an unknown vr or a
  * non-finite result (never handed out). */
-Status getReal(const ModelData *d, double time, unsigned int vr, double *value,
+WMR_INTERNAL Status getReal(const ModelData *d, double time, unsigned int vr, double *value,
                char *msg, size_t len);
 
 /* Advance by one communication step h from time t (inputs held).  On failure
  * the data are left unchanged and msg explains why. */
-Status doStep(ModelData *d, double t, double h, char *msg, size_t len);
-
-/* variable name for messages ("?" for an unknown vr) */
-const char *variableName(unsigned int vr);
+WMR_INTERNAL Status doStep(ModelData *d, double t, double h, char *msg, size_t len);
 
 #endif /* WMRPLANT_MODEL_H */
