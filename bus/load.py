@@ -171,7 +171,19 @@ def load_table(n_robots: int, dt: float, cfg: BusConfig | None = None, *, n_weig
 
 # ------------------------------------------------------------------------- consensus
 def consensus_period_limit(rho: float, laplacian_eigmax: float) -> float:
-    """Largest stable weight-exchange period T_max = 2 / (rho * lambda_max) [s] (see module docstring)."""
+    """Largest stable weight-exchange period T_max = 2 / (rho * lambda_max) [s].
+
+    Derivation (details in the module docstring): with the coupling evaluated from the
+    values exchanged at t = kT and held over the period, each weight entry's vector w
+    over the robots obeys w((k+1)T) = (I - rho T L) w(kT). L = L^T >= 0 has eigenvalues
+    0 = lambda_1 < lambda_2 <= ... <= lambda_max on a connected graph; mode k is
+    multiplied by 1 - rho T lambda_k per exchange, so every disagreement mode decays iff
+    |1 - rho T lambda_k| < 1 for k >= 2, i.e. iff rho T lambda_max < 2 (monotonically iff
+    rho T lambda_max < 1). If a node instead integrates its own weight continuously
+    against the held neighbour values, the map is row-stochastic with a positive
+    diagonal and stable for every T, so this bound is exact for the sampled map and
+    sufficient for the other. rho = 2 on the path 1-2-3 (lambda_max = 3): 1/3 s.
+    """
     if not (rho > 0 and laplacian_eigmax > 0 and math.isfinite(rho) and math.isfinite(laplacian_eigmax)):
         raise ValueError("rho and laplacian_eigmax must be finite and > 0")
     return 2.0 / (rho * laplacian_eigmax)

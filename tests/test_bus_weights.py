@@ -331,3 +331,27 @@ def test_crafted_arrays_non_finite_shape_and_malformed_are_rejected():
     r.feed_many(_stream_frames(1, 3, struct.pack("<BBHHHI", 2, 2, 2160, 0, 0, 0) + body[:-200]))  # too short
     assert r.rejects["malformed"] == 2
     assert r.poll() == [] and DESCRIPTOR_BYTES == 12
+
+
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(frames=st.lists(st.tuples(st.integers(0x3F0, 0x42F), st.binary(max_size=64), st.booleans()), max_size=30))
+def test_receiver_fuzz_never_raises_never_delivers_garbage(frames):
+    r = WeightReceiver((0, 1, 2), SHAPE, catalog=CAT)
+    unexpected = wrong_length = full = 0
+    for fid, data, fd in frames:
+        r.feed(can.Message(arbitration_id=fid, data=data, is_fd=fd, is_extended_id=False))
+        if not 0x400 <= fid <= 0x41F:
+            continue  # not a weight frame: ignored
+        if fid - 0x400 not in (0, 1, 2):
+            unexpected += 1
+        elif len(data) != 64:
+            wrong_length += 1
+        else:
+            full += 1
+    assert r.poll() == []
+    assert r.rejects["unexpected_sender"] == unexpected and r.rejects["wrong_length"] == wrong_length
+    assert r.rejects["bad_header"] + r.frames_in == full  # the rest: bad header or taken into an assembly
