@@ -279,3 +279,11 @@ def test_decoder_fuzz_right_length_random_payloads(fid, seed):
             assert fr.fields["payload"] == data[5:]
         else:
             assert fr.fields == m.decode(data, decode_choices=False)
+
+
+def test_bus_imports_nothing_from_the_other_parts():
+    code = ("import sys; import bus, bus.catalog, bus.weights, bus.url, bus.timing, bus.load, bus.log, bus.config; "
+            "bad = [m for m in sys.modules if m.split('.')[0] in ('controller', 'cosim', 'plant_fmus')]; "
+            "print(bad)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT).stdout
+    assert out.strip() == "[]"
