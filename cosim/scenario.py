@@ -616,11 +616,8 @@ _LE_LABELS = ("l_e1", "l_e2", "l_e31", "l_e32")
 
 
 def _check_barriers(c: ControllerParams, robots: list[RobotConfig]) -> None:
-    try:
-        from controller.kinematics import initial_error_ratios
-        from controller.trajectory import Ellipse  # noqa: F401  (used through make_trajectory)
-    except ImportError:  # pragma: no cover - only while the controller module is being written
-        return
+    from controller.kinematics import initial_error_ratios  # lazy: keeps this module light
+
     for k, r in enumerate(robots):
         try:
             ratios = np.asarray(initial_error_ratios(c, r.make_trajectory(), r.x0, r.xi0), dtype=float)
@@ -635,10 +632,8 @@ def _check_barriers(c: ControllerParams, robots: list[RobotConfig]) -> None:
 
 
 def _check_consensus(rho: float, graph: np.ndarray, period: float) -> None:
-    try:
-        from bus.load import consensus_period_limit
-    except ImportError:  # pragma: no cover - only while the bus module is being written
-        return
+    from bus.load import consensus_period_limit  # lazy, like the barrier check
+
     eig = _laplacian_eigmax(graph)
     try:
         limit = float(consensus_period_limit(rho, eig))

@@ -69,7 +69,8 @@ def test_paper_cooperative_matches_section_5():
 
 
 def test_paper_initial_errors_agree_with_the_controller():
-    kin = pytest.importorskip("controller.kinematics")
+    import controller.kinematics as kin
+
     scn = load_scenario(PAPER)
     for r in scn.robots:
         ratios = kin.initial_error_ratios(scn.controller, r.make_trajectory(), r.x0, r.xi0)
@@ -358,7 +359,6 @@ def test_decentralized_rejects_a_nonzero_rho():
 
 
 def test_initial_state_outside_the_barrier_names_x0():
-    pytest.importorskip("controller.kinematics")
     d = paper_dict()
     d["robots"][2]["x0"] = [math.pi / 2, 0.0, 1.2 + 0.43]  # z1 = 1.2 - 1.63 = -0.43, |z1|/0.35 = 1.23
     with pytest.raises(ScenarioError) as ei:
@@ -367,7 +367,6 @@ def test_initial_state_outside_the_barrier_names_x0():
 
 
 def test_initial_velocity_outside_the_barrier_names_xi0():
-    pytest.importorskip("controller.kinematics")
     d = paper_dict()
     d["robots"][0]["xi0"] = [5.0, 0.0]  # z3,1 = xi_v1 - xi1 ~ 1.2 - 5 : far beyond l_e31 = 1.5
     with pytest.raises(ScenarioError) as ei:
@@ -404,7 +403,8 @@ def test_consensus_limit_check_wiring(monkeypatch):
 
 
 def test_consensus_limit_with_the_real_bus_model():
-    load = pytest.importorskip("bus.load")
+    import bus.load as load
+
     limit = load.consensus_period_limit(2.0, 3.0)
     assert load_scenario(PAPER).bus.weight_period < limit  # the paper scenario is stable
     d = paper_dict()
