@@ -254,6 +254,11 @@ class BusScheduler:
             self._lat_max_steps[i] = steps
         return Delivery(item, fid, t, start, done, lat)
 
+    @property
+    def busy_ns(self) -> int:
+        """Total bus time of all frames delivered so far [ns] (cheap; for per-window load)."""
+        return sum(self._busy)
+
     def stats(self) -> dict[str, KindStats]:
         """Per frame kind (and "total"): frames, bits, busy time, load %, latencies."""
         elapsed = self.k * self.step_ns * 1e-9

@@ -45,6 +45,22 @@ def true_f(plant, x3: float, dx3: float, xi, xi_v, dxi_v, v: float, omega: float
             + friction_chained(plant, x3, v, omega))
 
 
+def true_f_scalar(plant, x3: float, dx3: float, xi1: float, xi2: float, xv1: float, xv2: float,
+                  dxv1: float, dxv2: float, v: float, omega: float) -> tuple[float, float]:
+    """true_f in plain float arithmetic (the same formula; cheap enough to call every record)."""
+    ku1 = plant.n_g * plant.k_tau / plant.r_a
+    m, J, R, r = plant.m, plant.J, plant.R, plant.r
+    c = 2.0 * plant.n_g * plant.k_b / (r * r)  # 2 k_u2 / (k_u1 r^2)
+    sv = 1.0 if v > 0 else (-1.0 if v < 0 else 0.0)
+    sw = 1.0 if omega > 0 else (-1.0 if omega < 0 else 0.0)
+    Fv = (plant.b_v * v + plant.f_v * sv) / ku1
+    Fw = (plant.b_w * omega + plant.f_w * sw) / ku1
+    f1 = ((m * x3 * x3 + J) * dxv1 + m * x3 * dxv2 + m * x3 * dx3 * xv1) / ku1 \
+        + c * ((x3 * x3 + R * R) * xi1 + x3 * xi2) + x3 * Fv + Fw
+    f2 = (m * x3 * dxv1 + m * dxv2 + m * dx3 * xv1) / ku1 + c * (x3 * xi1 + xi2) + Fv
+    return f1, f2
+
+
 def true_f_from_telemetry(plant, tel: np.ndarray, v: float, omega: float) -> np.ndarray:
     """true_f from an AdaptiveController's telemetry vector (TEL_* layout) and the measured velocity."""
     from .adaptive import TEL_DXV, TEL_X, TEL_XI, TEL_XV

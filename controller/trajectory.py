@@ -99,6 +99,8 @@ class Ellipse(Trajectory):
         return ((a * c, b * s), (-a * s, b * c), (-a * c, -b * s), (a * s, -b * c), (a * c, b * s))
 
     def position(self, t):
+        if isinstance(t, (float, int)):
+            return self.a * math.cos(t + self.phase), self.b * math.sin(t + self.phase)
         t = np.asarray(t, dtype=float)
         return self.a * np.cos(t + self.phase), self.b * np.sin(t + self.phase)
 

@@ -257,3 +257,15 @@ def test_knowledge_rejects_grid_the_controller_does_not_use(tmp_path):
         load_knowledge(npz, expect_grid=RBFSpec(width=1.5))
     with pytest.raises(KnowledgeError, match="robots"):
         load_knowledge(npz, expect_robots=2)
+
+
+def test_oracle_scalar_formula_equals_matrix_formula():
+    from controller.oracle import true_f, true_f_scalar
+    from plant_fmus import PlantParams
+    rng = np.random.default_rng(5)
+    p = PlantParams(m=7.0, J=3.0, R=0.25, r=0.06)
+    for _ in range(50):
+        x3, dx3, xi1, xi2, xv1, xv2, dxv1, dxv2, v, w = rng.normal(size=10)
+        a = true_f(p, x3, dx3, (xi1, xi2), (xv1, xv2), (dxv1, dxv2), v, w)
+        b = true_f_scalar(p, x3, dx3, xi1, xi2, xv1, xv2, dxv1, dxv2, v, w)
+        assert np.allclose(a, b, rtol=1e-12, atol=1e-12)

@@ -1,0 +1,182 @@
+"""The paper's experiments end to end (`wmr-cosim paper`).
+
+Runs, each a full co-simulation (FMUs, controller nodes, modelled CAN FD bus):
+
+    cooperative            learning with the consensus weight law (39)         Figs. 3-6
+    decentralized          learning with (40) (rho = 0)                        Figs. 12-14 (learning part)
+    static-cooperative     static controller (58) with the cooperative W_bar   Figs. 7-8
+    static-decentralized   static controller (58) with the decentralized W_bar
+    exchange-{A,B}-{cooperative,decentralized}
+                           the robots swap trajectories (A: 1->2, 2->3, 3->1; B: 1->3, 2->1, 3->2),
+                           each keeping its own W_bar, static controller         Figs. 9-11, 13-14
+    cooperative-frozen-beta, decentralized-frozen-beta
+                           learning with beta_hat frozen at nominal (the NN alone; ERRATA)
+
+and the offline approximation error of every robot's W_bar on its own NN-input orbit and on
+the other robots' orbits (sampled X and true f from the last 10 % of the learning runs),
+for both kinds of knowledge, with the ratio decentralized / cooperative on foreign orbits.
+"""
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from controller import RBFNetwork, load_knowledge
+
+from .metrics import write_json_atomic
+from .run import fit_window, run_scenario
+from .scenario import Scenario, load_scenario
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+PERMUTATIONS = {"A": (1, 2, 0), "B": (2, 0, 1)}  # robot r takes trajectory PERM[r] (0-based)
+
+
+def paper_scenarios(duration: float | None = None) -> dict[str, Scenario]:
+    out = {}
+    for name, file in [("cooperative", "paper-cooperative.toml"), ("decentralized", "paper-decentralized.toml"),
+                       ("cooperative-frozen-beta", "paper-cooperative-frozen-beta.toml"),
+                       ("decentralized-frozen-beta", "paper-decentralized-frozen-beta.toml")]:
+        sc = load_scenario(SCENARIO_DIR / file)
+        if duration is not None:
+            sc = sc.with_overrides({"run.duration": float(duration),
+                                    "run.knowledge_window": [0.9 * float(duration), float(duration)]})
+        out[name] = fit_window(sc)
+    return out
+
+
+def static_scenario(base: Scenario, knowledge: Path, name: str, perm: tuple[int, ...] | None = None) -> Scenario:
+    ov: dict = {"run.learning": "static", "run.knowledge": str(knowledge), "run.name": name}
+    if perm is not None:
+        for r, j in enumerate(perm):
+            tr = dict(base.robots[j].trajectory)
+            ov[f"robots[{r}].trajectory"] = tr
+            # same offset from the new trajectory as in the paper: z1(0) = -0.2, at rest
+            x1, x2, x3 = base.robots[r].x0
+            x3d0 = base.robots[r].make_trajectory().chained(0.0)[2]
+            x3d_new = base.robots[j].make_trajectory().chained(0.0)[2]
+            ov[f"robots[{r}].x0"] = [x1, x2, x3 - x3d0 + x3d_new]
+    return base.with_overrides(ov)
+
+
+def offline_approximation(knowledge_files: dict[str, Path], orbit_files: dict[str, Path], spec) -> dict:
+    """RMS of f - W_bar_i^T Phi(X) over each robot's orbit samples, relative to RMS f.
+
+    Returns {kind: {robot_i: {orbit_j: rel_err}}} plus, per robot, the mean error on foreign
+    orbits and the ratio decentralized / cooperative of those means.
+    """
+    net = RBFNetwork(spec)
+    res: dict = {}
+    for kind, kfile in knowledge_files.items():
+        kn = load_knowledge(kfile, expect_grid=spec)
+        orb = np.load(orbit_files[kind], allow_pickle=False)
+        X, F = orb["X"], orb["f"]  # (R, S, 6), (R, S, 2)
+        table = {}
+        for i, name in enumerate(kn.robots):
+            row = {}
+            for j, oname in enumerate(kn.robots):
+                ok = np.all(np.isfinite(X[j]), axis=1) & np.all(np.isfinite(F[j]), axis=1)
+                Xs, Fs = X[j][ok], F[j][ok]
+                if len(Xs) == 0:
+                    row[oname] = math.nan
+                    continue
+                step = max(1, len(Xs) // 400)
+                Xs, Fs = Xs[::step], Fs[::step]
+                pred = np.array([net.phi(x) @ kn.W_bar[i] for x in Xs])
+                row[oname] = float(np.sqrt(np.mean((Fs - pred) ** 2)) / np.sqrt(np.mean(Fs ** 2)))
+            table[name] = row
+        res[kind] = table
+    return res
+
+
+def _foreign_summary(table: dict, names: list[str]) -> dict:
+    out = {}
+    for kind, rows in table.items():
+        own = [rows[n][n] for n in names]
+        foreign = [np.mean([rows[n][m] for m in names if m != n]) for n in names]
+        out[kind] = {"own_orbit": dict(zip(names, own)), "foreign_orbits_mean": dict(zip(names, foreign))}
+    return out
+
+
+def run_paper(out: str | Path, duration: float | None = None, *, progress: bool = True, log=print) -> dict:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    scs = paper_scenarios(duration)
+    t_all = time.perf_counter()
+    metrics: dict = {"duration_s": scs["cooperative"].run.duration, "experiments": {}}
+    runs: dict[str, Path] = {}
+
+    def do(name: str, sc: Scenario) -> dict:
+        d = out / name
+        log(f"[{len(runs) + 1}] {name}: {sc.run.duration:g} s, learning={sc.run.learning}, "
+            f"freeze_beta={sc.controller.freeze_beta}")
+        m = run_scenario(sc, d, progress=progress)
+        runs[name] = d
+        metrics["experiments"][name] = m
+        worst = max(r["pos_rms_m"] or math.inf for r in m["robots"].values())
+        viol = sum(r["constraint_violations"] for r in m["robots"].values())
+        log(f"    wall {m['wall_s']:.1f} s (rtf {m['rtf']:.1f}), worst pos_rms {worst * 1e3:.3f} mm, "
+            f"violations {viol}, spread {m['consensus_spread']:.4f}, bus {m['bus']['load_pct']:.1f} %")
+        return m
+
+    for name in ("cooperative", "decentralized", "cooperative-frozen-beta", "decentralized-frozen-beta"):
+        do(name, scs[name])
+    base = scs["cooperative"]
+    for kind in ("cooperative", "decentralized"):
+        do(f"static-{kind}", static_scenario(base, runs[kind] / "knowledge.npz", f"static-{kind}"))
+    for pname, perm in PERMUTATIONS.items():
+        for kind in ("cooperative", "decentralized"):
+            name = f"exchange-{pname}-{kind}"
+            do(name, static_scenario(base, runs[kind] / "knowledge.npz", name, perm))
+    names = base.names
+    spec = base.controller.rbf
+    approx = {}
+    for suffix in ("", "-frozen-beta"):
+        kfiles = {k: runs[k + suffix] / "knowledge.npz" for k in ("cooperative", "decentralized")}
+        ofiles = {k: runs[k + suffix] / "orbits.npz" for k in ("cooperative", "decentralized")}
+        # orbits of the cooperative run (both kinds track the same trajectories): one common test set
+        ofiles = {k: ofiles["cooperative"] for k in ofiles}
+        table = offline_approximation(kfiles, ofiles, spec)
+        summ = _foreign_summary(table, names)
+        ratio = {n: summ["decentralized"]["foreign_orbits_mean"][n] / summ["cooperative"]["foreign_orbits_mean"][n]
+                 for n in names}
+        approx["frozen_beta" if suffix else "adaptive_beta"] = {"relative_rms_error": table, "summary": summ,
+                                                                 "foreign_ratio_dec_over_coop": ratio}
+    metrics["offline_approximation"] = approx
+    metrics["verdicts"] = verdicts(metrics)
+    metrics["wall_s"] = time.perf_counter() - t_all
+    write_json_atomic(out / "metrics.json", metrics)
+    from .report import write_report
+    write_report(out, metrics, runs)
+    return metrics
+
+
+def verdicts(m: dict) -> dict:
+    ex = m["experiments"]
+
+    def worst(name, key="pos_rms_m"):
+        return max(r[key] for r in ex[name]["robots"].values())
+
+    def viol(name):
+        return sum(r["constraint_violations"] for r in ex[name]["robots"].values())
+
+    v = {}
+    v["cooperative: no violation, pos_rms <= 1e-3 m, spread <= 1e-2"] = (
+        viol("cooperative") == 0 and worst("cooperative") <= 1e-3 and ex["cooperative"]["consensus_spread"] <= 1e-2)
+    v["decentralized: no violation, spread >= 0.2"] = (
+        viol("decentralized") == 0 and ex["decentralized"]["consensus_spread"] >= 0.2)
+    for p, perm in PERMUTATIONS.items():
+        c = f"exchange-{p}-cooperative"
+        d = f"exchange-{p}-decentralized"
+        v[f"{c}: no violation, pos_rms <= 1e-2 m"] = viol(c) == 0 and worst(c) <= 1e-2
+        # robots moved to or from trajectory 3 (index 2)
+        moved = [r for r, j in enumerate(perm) if j == 2 or r == 2]
+        rc = list(ex[c]["robots"].values())
+        rd = list(ex[d]["robots"].values())
+        v[f"{d}: robots moved to/from trajectory 3 violate or track >= 10x worse than with cooperative knowledge"] = all(
+            rd[r]["constraint_violations"] > 0 or rd[r]["pos_rms_m"] >= 10 * rc[r]["pos_rms_m"] for r in moved)
+    fr = m["offline_approximation"]["frozen_beta"]["foreign_ratio_dec_over_coop"]
+    v["offline error on foreign orbits, decentralized / cooperative >= 10 (frozen beta)"] = min(fr.values()) >= 10
+    return v
