@@ -1,4 +1,16 @@
-"""`wmr-cosim` command line. User errors: one line on stderr, exit code 2."""
+"""`wmr-cosim`: FMI co-simulation of cooperating wheeled mobile robots over CAN FD.
+
+Commands:
+  paper      run the paper's experiments (500 s each) and write DIR/report.md with figures
+  run        run one scenario into a run directory (trace.rrd, metrics.json, bus.log, ...)
+  plant      real-time: only the plant FMUs and the bus bridge (controllers elsewhere)
+  controller real-time: one robot's controller node on a bus
+  bus-load   worst-case CAN bus load of a scenario (no simulation)
+  build-fmu  build and validate the WMRPlant FMU
+
+User errors (bad scenario, bad knowledge file, bad bus URL, bad arguments) print one
+line on stderr and exit with code 2.
+"""
 from __future__ import annotations
 
 import argparse
@@ -8,6 +20,48 @@ from pathlib import Path
 
 class UserError(Exception):
     """A problem with the user's input: reported as one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2 (argparse prints usage + error otherwise)
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        sys.exit(2)
+
+
+def _user_errors():
+    """Exception types that mean the user's input is wrong."""
+    from bus.url import BusURLError
+    from controller.knowledge import KnowledgeError
+
+    from .scenario import ScenarioError
+    return (ScenarioError, KnowledgeError, BusURLError)
+
+
+def _load(path: str, duration: float | None = None, realtime: bool = False):
+    from .run import fit_window
+    from .scenario import load_scenario
+
+    sc = load_scenario(path)
+    over = {}
+    if duration is not None:
+        over["run.duration"] = float(duration)
+    if realtime:
+        over["run.realtime"] = True
+    if over:
+        if duration is not None and sc.run.knowledge_window[1] > duration:
+            over["run.knowledge_window"] = [0.9 * float(duration), float(duration)]
+        sc = sc.with_overrides(over)
+    return fit_window(sc)
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not (v > 0 and v < 1e7):
+        raise argparse.ArgumentTypeError(f"must be > 0 s, got {text}")
+    return v
 
 
 def _cmd_build_fmu(args: argparse.Namespace) -> int:
@@ -34,17 +88,107 @@ def _cmd_bus_load(args: argparse.Namespace) -> int:
     return 0 if fits else 1
 
 
+def _summary(m: dict) -> str:
+    rows = []
+    for name, r in m["robots"].items():
+        pos = r["pos_rms_m"]
+        rows.append(f"  {name}: pos_rms {pos * 1e3:.3f} mm, max |z|/l_e {max(r['z_max_ratio']):.3f}, "
+                    f"violations {r['constraint_violations']}, u_peak {r['u_peak_V']:.1f} V"
+                    if pos is not None else f"  {name}: no samples")
+    rtf = m.get("rtf")
+    rows.append(f"  consensus_spread {m['consensus_spread']:.4f}, bus load {m['bus']['load_pct']:.1f} %, "
+                f"wall {m['wall_s']:.1f} s" + (f", rtf {rtf:.1f}" if rtf else ""))
+    return "\n".join(rows)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    sc = _load(args.scenario, args.duration, args.realtime)
+    if sc.run.realtime:
+        from .realtime import run_realtime
+        m = run_realtime(sc, Path(args.out), progress=not args.quiet)
+    else:
+        from .run import run_scenario
+        m = run_scenario(sc, Path(args.out), progress=not args.quiet)
+    print(f"{args.out}: {sc.run.name}, {sc.run.duration:g} s")
+    print(_summary(m))
+    return 0
+
+
+def _cmd_paper(args: argparse.Namespace) -> int:
+    from .experiments import run_paper
+
+    m = run_paper(Path(args.out), args.duration, progress=not args.quiet)
+    print(f"{args.out}/report.md written ({m['wall_s']:.0f} s)")
+    for k, ok in m["verdicts"].items():
+        print(f"  {'PASS' if ok else 'MISS'}: {k}")
+    return 0
+
+
+def _cmd_plant(args: argparse.Namespace) -> int:
+    from .realtime import run_plant_process
+
+    sc = _load(args.scenario, args.duration, True)
+    m = run_plant_process(sc, args.bus, Path(args.out) if args.out else None, progress=not args.quiet,
+                          start_timeout=args.wait)
+    print(_summary(m))
+    return 0
+
+
+def _cmd_controller(args: argparse.Namespace) -> int:
+    from .realtime import run_controller_process
+
+    sc = _load(args.scenario, None, True)
+    if not (1 <= args.robot <= sc.n_robots):
+        raise UserError(f"--robot: {args.robot} is not a robot of this scenario (1..{sc.n_robots})")
+    stats = run_controller_process(sc, args.robot - 1, args.bus, idle_timeout=args.idle_timeout)
+    print(" ".join(f"{k}={v}" for k, v in stats.items()))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="wmr-cosim", description=__doc__)
-    sub = ap.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("build-fmu", help="build and validate DIR/WMRPlant.fmu")
-    p.add_argument("--out", default="build", help="output directory (default: build)")
-    p.add_argument("--force", action="store_true", help="rebuild even if sources are unchanged")
-    p.set_defaults(func=_cmd_build_fmu)
+    ap = _Parser(prog="wmr-cosim", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("paper", help="run the paper's experiments and write DIR/report.md")
+    p.add_argument("--out", default="results/paper", help="output directory (default: results/paper)")
+    p.add_argument("--duration", type=_positive, default=None, help="seconds per experiment (default: 500)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=_cmd_paper)
+
+    p = sub.add_parser("run", help="run one scenario into a run directory")
+    p.add_argument("scenario", help="scenario TOML file (see scenarios/README.md)")
+    p.add_argument("--out", required=True, help="run directory to write")
+    p.add_argument("--duration", type=_positive, default=None, help="override run.duration [s]")
+    p.add_argument("--realtime", action="store_true", help="pace the steps to the wall clock (HIL mode)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("plant", help="real-time plant side only: FMUs + bus bridge")
+    p.add_argument("--scenario", required=True)
+    p.add_argument("--bus", required=True, help="bus URL: virtual://NAME, remote://127.0.0.1:PORT, socketcan://IF")
+    p.add_argument("--duration", type=_positive, default=None)
+    p.add_argument("--out", default=None, help="run directory for metrics.json and bus.log")
+    p.add_argument("--wait", type=_positive, default=10.0, help="seconds to wait for the controllers' heartbeats")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_cmd_plant)
+
+    p = sub.add_parser("controller", help="real-time: one robot's controller node")
+    p.add_argument("--scenario", required=True)
+    p.add_argument("--robot", type=int, required=True, help="robot number, 1-based")
+    p.add_argument("--bus", required=True, help="bus URL")
+    p.add_argument("--idle-timeout", type=_positive, default=5.0,
+                   help="exit after this many seconds without a SYNC frame (default 5)")
+    p.set_defaults(func=_cmd_controller)
+
     p = sub.add_parser("bus-load", help="worst-case CAN bus load of a scenario (exit 1 if over 50 %%)")
     p.add_argument("scenario", help="scenario TOML file")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=_cmd_bus_load)
+
+    p = sub.add_parser("build-fmu", help="build and validate DIR/WMRPlant.fmu")
+    p.add_argument("--out", default="build", help="output directory (default: build)")
+    p.add_argument("--force", action="store_true", help="rebuild even if sources are unchanged")
+    p.set_defaults(func=_cmd_build_fmu)
     return ap
 
 
@@ -56,6 +200,15 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as exc:
         print(f"wmr-cosim: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("wmr-cosim: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001
+        if isinstance(exc, _user_errors()):
+            print(f"wmr-cosim: error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}",
+                  file=sys.stderr)
+            return 2
+        raise
 
 
 if __name__ == "__main__":
