@@ -105,7 +105,9 @@ def open_bus(url: str = "virtual://wmr", *, receive_own_messages: bool = False, 
 
     u = parse_bus_url(url)
     if u.scheme == "virtual":
-        return can.Bus(interface="virtual", channel=u.channel, fd=True, receive_own_messages=receive_own_messages)
+        from .virtual import FastVirtualBus  # python-can's virtual bus, cheaper per-receiver copy
+
+        return FastVirtualBus(channel=u.channel, fd=True, receive_own_messages=receive_own_messages)
     if u.scheme == "socketcan":
         ok, why = socketcan_available()
         if not ok:
