@@ -7,7 +7,9 @@ same channel. Only two things differ, both for speed in the co-simulation's hot 
 * ``send`` copies the message for each receiver field by field (a new `can.Message` with
   its own ``bytearray``) instead of ``copy.deepcopy`` (about 4x cheaper; same result:
   every receiver gets an independent message with channel, is_rx and timestamp set);
-* ``recv(0)`` polls the queue with ``get_nowait`` instead of a zero-timeout wait.
+* ``recv(0)`` polls the queue with ``get_nowait`` instead of a zero-timeout wait, and the
+  receive queue is a ``queue.SimpleQueue`` (C-implemented, unbounded; other virtual buses on
+  the channel put into it exactly as into a ``queue.Queue``).
 
 Timestamps are preserved (``preserve_timestamps=True``): the co-simulation stamps frames
 with simulated time.
@@ -19,7 +21,7 @@ import time
 from typing import Any, Optional
 
 import can
-from can.interfaces.virtual import VirtualBus
+from can.interfaces.virtual import VirtualBus, channels_lock
 
 Message = can.Message
 
@@ -29,6 +31,10 @@ class FastVirtualBus(VirtualBus):
                  preserve_timestamps: bool = True, **kwargs: Any) -> None:
         super().__init__(channel=channel, receive_own_messages=receive_own_messages,
                          preserve_timestamps=preserve_timestamps, **kwargs)
+        with channels_lock:  # swap our receive queue for a SimpleQueue, in place in the channel list
+            fast: queue.SimpleQueue = queue.SimpleQueue()
+            self.channel[self.channel.index(self.queue)] = fast
+            self.queue = fast  # type: ignore[assignment]
 
     def _recv_internal(self, timeout: Optional[float]):
         self._check_if_open()
