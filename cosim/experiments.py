@@ -18,6 +18,7 @@ for both kinds of knowledge, with the ratio decentralized / cooperative on forei
 """
 from __future__ import annotations
 
+import json
 import math
 import time
 from pathlib import Path
@@ -100,7 +101,23 @@ def _foreign_summary(table: dict, names: list[str]) -> dict:
     return out
 
 
-def run_paper(out: str | Path, duration: float | None = None, *, progress: bool = True, log=print) -> dict:
+def _finished(d: Path, sc: Scenario) -> dict | None:
+    """The metrics of a complete earlier run of exactly this scenario in d, else None."""
+    need = ["metrics.json", "trace.npz", "orbits.npz", "scenario.resolved.toml"]
+    if sc.run.learning != "static":
+        need += ["knowledge.npz", "knowledge.json"]
+    if not all((d / f).is_file() for f in need):
+        return None
+    try:
+        m = json.loads((d / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return m if m.get("scenario_sha256") == sc.sha256() else None
+
+
+def run_paper(out: str | Path, duration: float | None = None, *, progress: bool = True, log=print,
+              fresh: bool = False) -> dict:
+    """Run every experiment (reusing finished runs of identical scenarios unless `fresh`)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     scs = paper_scenarios(duration)
@@ -112,7 +129,11 @@ def run_paper(out: str | Path, duration: float | None = None, *, progress: bool 
         d = out / name
         log(f"[{len(runs) + 1}] {name}: {sc.run.duration:g} s, learning={sc.run.learning}, "
             f"freeze_beta={sc.controller.freeze_beta}")
-        m = run_scenario(sc, d, progress=progress)
+        m = None if fresh else _finished(d, sc)
+        if m is not None:
+            log(f"    reusing {d} (finished run of the same resolved scenario, sha256 {sc.sha256()[:12]})")
+        else:
+            m = run_scenario(sc, d, progress=progress)
         runs[name] = d
         metrics["experiments"][name] = m
         worst = max(r["pos_rms_m"] or math.inf for r in m["robots"].values())
