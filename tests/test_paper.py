@@ -1,0 +1,57 @@
+"""The paper pipeline end to end at a short duration: every experiment, the report, the figures."""
+import json
+
+import numpy as np
+
+from cosim.experiments import PERMUTATIONS, paper_scenarios, run_paper
+
+
+def test_paper_scenarios_start_every_robot_at_the_paper_offset():
+    base = paper_scenarios(10.0)["cooperative"]
+    assert base.run.knowledge_window == (9.0, 10.0)
+    for rb in base.robots:
+        x3d0 = rb.make_trajectory().chained(0.0)[2]
+        assert abs(rb.x0[2] - x3d0 - 0.2) < 1e-12 and rb.xi0 == (0.0, 0.0)
+
+
+def test_paper_short_run_writes_report_figures_and_metrics(tmp_path, fmu_path):
+    lines = []
+    m = run_paper(tmp_path, 2.0, progress=False, log=lines.append)
+    names = {"cooperative", "decentralized", "cooperative-frozen-beta", "decentralized-frozen-beta",
+             "static-cooperative", "static-decentralized", "exchange-A-cooperative", "exchange-A-decentralized",
+             "exchange-B-cooperative", "exchange-B-decentralized"}
+    assert set(m["experiments"]) == names
+    for n in names:
+        assert (tmp_path / n / "metrics.json").is_file() and (tmp_path / n / "trace.rrd").is_file()
+    # exchanged robots really run on the other trajectories
+    for p, perm in PERMUTATIONS.items():
+        from cosim.scenario import load_scenario
+        sc = load_scenario(tmp_path / f"exchange-{p}-cooperative" / "scenario.resolved.toml")
+        base = load_scenario(tmp_path / "cooperative" / "scenario.resolved.toml")
+        for r, j in enumerate(perm):
+            assert sc.robots[r].trajectory == base.robots[j].trajectory
+            x3d0 = sc.robots[r].make_trajectory().chained(0.0)[2]
+            assert abs(sc.robots[r].x0[2] - x3d0 - 0.2) < 1e-12
+        assert sc.run.learning == "static"
+    disk = json.loads((tmp_path / "metrics.json").read_text())
+    assert set(disk["verdicts"]) == set(m["verdicts"]) and all(isinstance(v, bool) for v in disk["verdicts"].values())
+    approx = disk["offline_approximation"]
+    for kind in ("adaptive_beta", "frozen_beta"):
+        table = approx[kind]["relative_rms_error"]
+        assert set(table) == {"cooperative", "decentralized"}
+        for rows in table.values():
+            assert set(rows) == {"robot1", "robot2", "robot3"}
+            for row in rows.values():
+                assert all(v is None or v >= 0 for v in row.values())
+        assert set(approx[kind]["foreign_ratio_dec_over_coop"]) == {"robot1", "robot2", "robot3"}
+    report = (tmp_path / "report.md").read_text()
+    assert "## Verdicts" in report and "| exchange-B-decentralized |" in report
+    figs = sorted(p.name for p in (tmp_path / "figures").glob("*.png"))
+    assert "cooperative-tracking-errors.png" in figs and "cooperative-weights-robot2.png" in figs
+    assert "exchange-A-cooperative-xy.png" in figs
+    for f in figs:
+        assert f"figures/{f}" in report
+    # a second call reuses every finished run instead of running it again
+    lines.clear()
+    run_paper(tmp_path, 2.0, progress=False, log=lines.append)
+    assert sum("reusing" in s for s in lines) == len(names)
