@@ -254,6 +254,39 @@ class BusScheduler:
             self._lat_max_steps[i] = steps
         return Delivery(item, fid, t, start, done, lat)
 
+    def state(self, encode_item: Callable[[Any], Any]) -> dict:
+        """Queued and in-flight frames and the statistics (for checkpoints); items via encode_item."""
+        inflight = None
+        if self._inflight is not None:
+            done, (item, fid, t, start, d, bits, dur) = self._inflight
+            inflight = [done, encode_item(item), fid, t, start, d, bits, dur]
+        return {
+            "k": self.k, "seqno": self._seqno, "bus_free": self._bus_free, "max_backlog": self.max_backlog,
+            "ready": [[fid, sn, t, nb, encode_item(it)] for fid, sn, t, nb, it in self._ready],
+            "future": [[t, sn, fid, nb, encode_item(it)] for t, sn, fid, nb, it in self._future],
+            "inflight": inflight,
+            "stats": [list(self._frames), list(self._bits), list(self._busy), list(self._lat_sum),
+                      list(self._lat_max), list(self._lat_max_steps)],
+        }
+
+    def load_state(self, st: dict, decode_item: Callable[[Any], Any]) -> None:
+        """Restore `state()` (heap lists are stored in heap order, so they stay valid heaps)."""
+        self.k, self._seqno, self._bus_free = int(st["k"]), int(st["seqno"]), int(st["bus_free"])
+        self.max_backlog = int(st["max_backlog"])
+        self._ready = [(int(fid), int(sn), int(t), int(nb), decode_item(it)) for fid, sn, t, nb, it in st["ready"]]
+        self._future = [(int(t), int(sn), int(fid), int(nb), decode_item(it)) for t, sn, fid, nb, it in st["future"]]
+        fl = st["inflight"]
+        if fl is None:
+            self._inflight = None
+        else:
+            done, it, fid, t, start, d, bits, dur = fl
+            self._inflight = (int(done), (decode_item(it), int(fid), int(t), int(start), int(d), int(bits), int(dur)))
+        names = ("_frames", "_bits", "_busy", "_lat_sum", "_lat_max", "_lat_max_steps")
+        for name, vals in zip(names, st["stats"]):
+            if len(vals) != len(getattr(self, name)):
+                raise ValueError("scheduler state has a different set of frame kinds")
+            setattr(self, name, [int(v) for v in vals])
+
     @property
     def busy_ns(self) -> int:
         """Total bus time of all frames delivered so far [ns] (cheap; for per-window load)."""

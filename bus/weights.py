@@ -190,6 +190,23 @@ class WeightSender:
         """Make the next delta exchange a key-frame (e.g. a node joined)."""
         self._force_key = True
 
+    def state(self) -> dict:
+        """Everything that evolves (for checkpoints): seq, exchange count, pending key-frame, mirror.
+
+        The error-feedback residual of capped deltas is W - mirror, so the mirror is all of it.
+        """
+        return {"seq": self._seq, "exchanges": self._exchanges, "force_key": self._force_key,
+                "mirror": None if self._mirror is None else self._mirror.copy(),
+                "last": None if self.last is None else list(self.last)}
+
+    def load_state(self, st: dict) -> None:
+        self._seq = int(st["seq"]) & 0xFFFF
+        self._exchanges = int(st["exchanges"])
+        self._force_key = bool(st["force_key"])
+        m = st["mirror"]
+        self._mirror = None if m is None else np.array(m, dtype=np.float64).reshape(self.shape)
+        self.last = None if st["last"] is None else ExchangeStats(*st["last"])
+
     def encode(self, weights, timestamp: float = 0.0) -> list[can.Message]:
         """Frames of one exchange; increments seq. Raises ValueError for bad input."""
         W = np.asarray(weights, dtype=np.float64)
@@ -349,6 +366,34 @@ class WeightReceiver:
     def latest(self, sender: int) -> Delivered | None:
         p = self._peers.get(sender)
         return None if p is None else p.latest
+
+    def state(self) -> dict:
+        """Per-sender reassembly buffers, delta bases and latest arrays, rejects (for checkpoints)."""
+        peers = {}
+        for j, p in self._peers.items():
+            peers[str(j)] = {
+                "asm_seq": p.asm_seq, "asm_count": p.asm_count, "have": p.have, "done_seq": p.done_seq,
+                "segs": [b"" if x is None else bytes(x) for x in p.segs], "seg_set": [x is not None for x in p.segs],
+                "mirror": None if p.mirror is None else p.mirror.copy(), "mirror_seq": p.mirror_seq,
+                "latest": None if p.latest is None else {"seq": p.latest.seq, "array": p.latest.array.copy()},
+            }
+        return {"peers": peers, "rejects": dict(self.rejects.counts), "pending": sorted(self._pending),
+                "frames_in": self.frames_in, "arrays_in": self.arrays_in}
+
+    def load_state(self, st: dict) -> None:
+        for j, pd in st["peers"].items():
+            p = self._peers[int(j)]
+            p.asm_seq, p.asm_count, p.have, p.done_seq = pd["asm_seq"], int(pd["asm_count"]), int(pd["have"]), pd["done_seq"]
+            p.segs = [bytes(b) if ok else None for b, ok in zip(pd["segs"], pd["seg_set"])]
+            p.mirror = None if pd["mirror"] is None else np.array(pd["mirror"], dtype=np.float64).reshape(self.shape)
+            p.mirror_seq = pd["mirror_seq"]
+            lt = pd["latest"]
+            p.latest = None if lt is None else Delivered(int(j), int(lt["seq"]),
+                                                        np.array(lt["array"], dtype=np.float64).reshape(self.shape))
+        self.rejects.counts = {k: int(v) for k, v in st["rejects"].items()}
+        self._pending = {int(j): self._peers[int(j)].latest for j in st["pending"]
+                         if self._peers[int(j)].latest is not None}
+        self.frames_in, self.arrays_in = int(st["frames_in"]), int(st["arrays_in"])
 
     def _feed(self, sender: int, data):
         rej = self.rejects
