@@ -21,6 +21,10 @@ modules (imported lazily): the initial state must lie inside the barrier bounds
 (`controller.kinematics.initial_error_ratios`), and the NN-weight exchange period
 must keep the consensus stable (`bus.load.consensus_period_limit`).
 
+The optional [faults] section (`cosim.faults.FaultConfig`: injected faults and the
+nodes' reaction timeouts) is checked the same way; a scenario without it, or with only
+defaults in it, resolves and hashes exactly as before the section existed.
+
 The schema, with units and defaults, is documented in scenarios/README.md.
 """
 from __future__ import annotations
@@ -43,6 +47,9 @@ import numpy as np
 from bus.config import BusConfig
 from controller.params import ControllerParams, RBFSpec
 from plant_fmus.reference import PlantParams
+
+from .faults import BABBLE_PAYLOADS, FOREIGN_KINDS, KINDS as FRAME_KINDS, Babble, FaultConfig, ForeignWeights, \
+    Silence, parse_node
 
 __all__ = [
     "ScenarioError", "RunConfig", "RobotConfig", "Scenario",
@@ -106,6 +113,29 @@ _BOUNDS: dict[str, tuple[float | None, bool, float | None, bool]] = {
     "robots.x0": (-1e6, True, 1e6, True),
     "robots.xi0": (-1e6, True, 1e6, True),
     "graph.adjacency": (0.0, True, 1e6, True),
+    # [faults]
+    "faults.start": (0.0, True, MAX_DURATION, True),
+    "faults.stop": (0.0, False, MAX_DURATION, True),
+    "faults.silent.start": (0.0, True, MAX_DURATION, True),
+    "faults.silent.stop": (0.0, False, MAX_DURATION, True),
+    "faults.babble.id": (0, True, 0x7FF, True),
+    "faults.babble.rate_hz": (0.0, False, 1e6, True),
+    "faults.babble.start": (0.0, True, MAX_DURATION, True),
+    "faults.babble.stop": (0.0, False, MAX_DURATION, True),
+    "faults.babble.dlc": (0, True, 64, True),
+    "faults.foreign_weights.robot": (1, True, 32, True),
+    "faults.foreign_weights.period": (0.0, False, MAX_DURATION, True),
+    "faults.foreign_weights.start": (0.0, True, MAX_DURATION, True),
+    "faults.foreign_weights.stop": (0.0, False, MAX_DURATION, True),
+    "faults.command_timeout": (0.0, True, 1e3, True),
+    "faults.sensor_wait": (0.0, True, 1.0, True),
+    "faults.sensor_hold_steps": (0, True, 1000, True),
+    "faults.neighbour_timeout": (0.0, True, MAX_DURATION, True),
+    "faults.weight_parity": (0.0, True, 1.0, True),
+    **{f"faults.{sec}.{kind}": (0.0, True, 1.0, True) for sec in ("loss", "duplicate", "reorder", "bitflip")
+       for kind in FRAME_KINDS},
+    **{f"faults.{sec}.{kind}": (0, True, 1000, True) for sec in ("delay_steps", "delay_random_steps")
+       for kind in FRAME_KINDS},
 }
 _MAX_RBF_SIZE = 1_000_000  # neurons per output channel
 _MAX_STR = 4096
@@ -194,6 +224,7 @@ class Scenario:
     bus: BusConfig
     robots: tuple[RobotConfig, ...]
     source: Path | None = None  # the file it came from (not part of equality or the hash)
+    faults: FaultConfig = field(default_factory=FaultConfig)  # [faults]; all defaults = no faults
 
     # -- derived ------------------------------------------------------------
     @property
@@ -215,7 +246,7 @@ class Scenario:
     def to_dict(self) -> dict:
         """The fully resolved scenario (every default filled in) as plain TOML-able data."""
         run = _plain(self.run)
-        return {
+        out = {
             "run": run,
             "graph": {"adjacency": [[float(v) for v in row] for row in np.asarray(self.graph)]},
             "controller": _plain(self.controller),
@@ -231,6 +262,9 @@ class Scenario:
                 for r in self.robots
             ],
         }
+        if not self.faults.is_default():  # only then: fault-free scenarios keep their resolved form and hash
+            out["faults"] = _plain(self.faults)
+        return out
 
     def to_toml(self) -> str:
         import tomli_w
@@ -329,7 +363,7 @@ def parse_scenario(data: Mapping, base_dir: str | Path | None = None, *, source:
 
 def _parse(data: Mapping, base_dir: Path, source: Path | None) -> Scenario:
     top = _table(data, "")
-    _no_unknown(top, ("run", "graph", "controller", "bus", "robots"), "")
+    _no_unknown(top, ("run", "graph", "controller", "bus", "robots", "faults"), "")
 
     run = _parse_run(_table(top.get("run", {}), "run"), base_dir)
     controller = _build_dataclass(ControllerParams, top.get("controller", {}), "controller")
@@ -343,8 +377,84 @@ def _parse(data: Mapping, base_dir: Path, source: Path | None) -> Scenario:
     if run.learning == "cooperative" and len(robots) > 1:
         _check_consensus(controller.rho, graph, bus.weight_period)
 
+    faults = _parse_faults(top.get("faults", {}), run, robots, bus, controller)
+
     graph.setflags(write=False)
-    return Scenario(run=run, graph=graph, controller=controller, bus=bus, robots=tuple(robots), source=source)
+    return Scenario(run=run, graph=graph, controller=controller, bus=bus, robots=tuple(robots), source=source,
+                    faults=faults)
+
+
+_FAULT_LISTS = {"silent": (Silence, ("node", "start", "stop")), "babble": (Babble, ("id", "rate_hz")),
+                "foreign_weights": (ForeignWeights, ("robot",))}
+_MAX_FAULT_ITEMS = 64
+
+
+def _parse_faults(raw: Any, run: RunConfig, robots: list[RobotConfig], bus: BusConfig,
+                  controller: ControllerParams) -> FaultConfig:
+    tbl = _table(raw, "faults")
+    for key, (_, required) in _FAULT_LISTS.items():
+        if key not in tbl:
+            continue
+        v = tbl[key]
+        if isinstance(v, Mapping):  # one table for a one-element list: babble = { id = 0x100, ... }
+            v = [v]
+        if not isinstance(v, list):
+            raise ScenarioError(f"faults.{key}", f"expected a table or an array of tables, got {_describe(v)}")
+        if len(v) > _MAX_FAULT_ITEMS:
+            raise ScenarioError(f"faults.{key}", f"at most {_MAX_FAULT_ITEMS} entries, got {len(v)}")
+        for i, item in enumerate(v):
+            t = _table(item, f"faults.{key}[{i}]")
+            for req in required:
+                if req not in t:
+                    raise ScenarioError(f"faults.{key}[{i}].{req}", "required")
+        if v:
+            tbl[key] = v
+        else:
+            del tbl[key]
+    fc = _build_dataclass(FaultConfig, tbl, "faults")
+    if fc.stop <= fc.start:
+        raise ScenarioError("faults.stop", f"must be > faults.start = {fc.start:g}, got {fc.stop:g}")
+    names = [r.name for r in robots]
+    for i, s in enumerate(fc.silent):
+        p = f"faults.silent[{i}]"
+        try:
+            parse_node(s.node, names)
+        except ValueError as exc:
+            raise ScenarioError(f"{p}.node", str(exc)) from None
+        if s.stop <= s.start:
+            raise ScenarioError(f"{p}.stop", f"must be > {p}.start = {s.start:g}, got {s.stop:g}")
+    from bus.timing import FD_LENGTHS
+    for i, b in enumerate(fc.babble):
+        p = f"faults.babble[{i}]"
+        if b.dlc not in FD_LENGTHS:
+            raise ScenarioError(f"{p}.dlc", f"{b.dlc} is not a CAN FD data length ({', '.join(map(str, FD_LENGTHS))})")
+        if b.payload not in BABBLE_PAYLOADS:
+            raise ScenarioError(f"{p}.payload", f"unknown payload {_describe(b.payload)} (expected one of: "
+                                + ", ".join(BABBLE_PAYLOADS) + ")")
+        if b.stop <= b.start:
+            raise ScenarioError(f"{p}.stop", f"must be > {p}.start = {b.start:g}, got {b.stop:g}")
+    for i, f in enumerate(fc.foreign_weights):
+        p = f"faults.foreign_weights[{i}]"
+        if f.kind not in FOREIGN_KINDS:
+            raise ScenarioError(f"{p}.kind", f"unknown kind {_describe(f.kind)} (expected one of: "
+                                + ", ".join(FOREIGN_KINDS) + ")")
+        if f.kind == "stale" and not (run.learning == "cooperative" and f.robot <= len(robots)):
+            raise ScenarioError(f"{p}.robot", "a stale replay needs a robot of this scenario that sends weights "
+                                '(run.learning = "cooperative")')
+        if f.stop <= f.start:
+            raise ScenarioError(f"{p}.stop", f"must be > {p}.start = {f.start:g}, got {f.stop:g}")
+    if fc.reentry not in ("retime", "wait"):
+        raise ScenarioError("faults.reentry", f'unknown mode {_describe(fc.reentry)} (expected "retime" or "wait")')
+    if fc.sensor_wait >= run.dt:
+        raise ScenarioError("faults.sensor_wait", f"{fc.sensor_wait:g} s must be shorter than run.dt = {run.dt:g} s")
+    if fc.weight_parity > 0:
+        from bus.weights import full_frames
+        n = full_frames(math.prod(controller.rbf.n) * 2,
+                        "float32" if bus.weight_encoding == "float32" else "float16")
+        if n >= 256:
+            raise ScenarioError("faults.weight_parity", f"needs exchanges of at most 255 frames; a full "
+                                f"{bus.weight_encoding} array is {n} (use float16 or delta)")
+    return fc
 
 
 def _parse_run(tbl: dict, base_dir: Path) -> RunConfig:
