@@ -9,7 +9,14 @@ Per robot (the "last 10 %" is the final tenth of the run's duration, from the tr
     w_norm               |W_hat[:, j]| per channel at the end
     u_peak_V, i_peak_A   peak |voltage| applied and |current| over the run
 Per run: consensus_spread (max_ij |W_i - W_j| / mean_i |W_i| at the end), bus (load %,
-frames by kind, weight exchanges, rejected frames, worst latency), wall_s, rtf.
+frames by kind, weight exchanges, rejected frames, worst latency), wall_s, rtf, and
+faults (`Cosimulation.fault_report`): injected faults by kind ("injected": lost,
+corrupted, delayed, duplicated, reordered, silenced frames, babble frames, foreign
+weight arrays), the plant bridge's reactions ("plant": deadline misses, safe stops,
+zero-voltage steps, stale / duplicate / future / foreign commands), each controller's
+("controllers": sensor holds and timeouts, neighbour drops and rejoins, weight arrays
+accepted and rejected by reason, parity-rebuilt arrays), weight frames of non-neighbours,
+and the events (time, level, text; the first 1000).
 """
 from __future__ import annotations
 
@@ -121,6 +128,9 @@ def cosim_metrics(sim) -> dict:
         "wall_s": sim.wall_s,
         "rtf": duration / sim.wall_s if sim.wall_s > 0 else None,
     }
+    report = getattr(sim, "fault_report", None)
+    if report is not None:
+        out["faults"] = report()
     return _clean(out)
 
 

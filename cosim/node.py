@@ -10,6 +10,37 @@ Frames go out through `send(msg)`: in lockstep mode the master's bus model queue
 (arbitration, bus time), in real-time mode they go straight to the python-can bus. The
 node code is the same for a virtual bus, python-can-remote and SocketCAN hardware.
 
+Surviving faults (all optional keywords; their defaults are the behaviour without them):
+
+* **Lost sensor frame**: with a `timer` hook, SYNC(k) arms a deadline `sensor_wait_ns`
+  later. If the sensor frame of step k has not come by then, the node runs the controller
+  on its last measurement if that is at most `sensor_hold_steps` steps old, else it
+  commands 0 V (no controller step, counted, reported as an event and in the heartbeat
+  state "fault") until a measurement comes again. Without a timer the node acts only on
+  frames, as before.
+* **Implausible steps**: a sensor frame is used only if its step is newer than the last
+  one and either equals the last SYNC's step or is at most `sensor_hold_steps + 2` past
+  the last measurement (so a lost SYNC does not stop the node, and a corrupted or random
+  step number cannot freeze it). A SYNC arms a deadline only for the next few steps.
+* **A gap** (the controller was not stepped for more than max(1, `sensor_hold_steps`)
+  steps: silence, sensor timeout): the velocity-difference filter restarts from the new
+  measurement, and after an outage longer than the neighbour timeout the next weight
+  exchange is a key-frame. The robot has
+  usually stopped meanwhile (the bridge's safe stop) while its reference moved on, so
+  its errors may lie beyond the barriers, where the BLF laws are undefined. With
+  ``reentry="retime"`` the node then delays its reference by the whole number of steps
+  (searched over the gap plus 2 s) that puts the stopped robot deepest inside the
+  barriers (smallest max |z|/l_e, which must be below 0.9), as a robot at rest starts at
+  t = 0, and tracks the delayed reference from there (``ref_delay_steps``, reported); the
+  same search is retried every 0.1 s while the robot stands at 0 V after a barrier
+  violation. With ``"wait"`` it keeps the schedule and commands 0 V until the errors are
+  back inside by themselves (the behaviour without fault handling).
+* **Neighbours**: arrays are accepted only from graph neighbours, complete, CRC-verified
+  and finite (`WeightReceiver`); a neighbour without an accepted array for
+  `neighbour_timeout_steps` is dropped from the consensus sum and rejoins with its next
+  array. With `weight_parity > 0` exchanges carry erasure-code parity frames
+  (`cosim.fec`) so that lost frames are rebuilt.
+
 `NodePort` is one python-can bus interface shared by the nodes of one process (several
 controllers behind one CAN adapter); it dispatches received frames by ID.
 """
@@ -21,11 +52,19 @@ from typing import Callable
 import can
 import numpy as np
 
-from bus.catalog import Catalog
+from bus.catalog import Catalog, RejectCounter
 from bus.weights import WeightReceiver, WeightSender
 from controller import AdaptiveController, BarrierViolation, KnowledgeAccumulator
 
 U_LIMIT = 65.5  # |u| the command frame can carry [V] (DBC range 65.534 V)
+MAX_EVENTS = 10_000  # per node; later events are counted, not kept
+
+COUNT_KEYS = ("commands_sent", "weight_exchanges", "weight_frames_sent", "weight_arrays_accepted",
+              "barrier_violations", "saturated_commands", "ignored_frames",
+              # fault handling
+              "sensor_holds", "sensor_timeout_steps", "stale_sensor_frames", "implausible_sensor_frames",
+              "filter_restarts", "neighbour_drops", "neighbour_rejoins", "weight_arrays_refused",
+              "weight_encode_errors", "parity_frames_sent", "events_dropped")
 
 
 class ControllerNode:
@@ -33,7 +72,10 @@ class ControllerNode:
                  neighbours: tuple[int, ...] = (), weight_sender: WeightSender | None = None,
                  weight_period_steps: int = 0, weight_offset: int = 0,
                  knowledge_window: tuple[float, float] | None = None, heartbeat_period_steps: int = 0,
-                 send: Callable[[can.Message], None] | None = None):
+                 send: Callable[[can.Message], None] | None = None,
+                 timer: Callable[[int, int], None] | None = None, sensor_wait_ns: int = 0,
+                 sensor_hold_steps: int = 0, neighbour_timeout_steps: int = 0, weight_parity: float = 0.0,
+                 reentry: str = "wait"):
         self.index = index
         self.ctrl = ctrl
         self.cat = catalog
@@ -47,10 +89,26 @@ class ControllerNode:
         self.period = int(weight_period_steps)
         self.offset = int(weight_offset)
         self.hb_period = int(heartbeat_period_steps)
+        self.timer = timer  # timer(delay_ns, step): call on_sensor_deadline(step) delay_ns from now
+        self.wait_ns = int(sensor_wait_ns)
+        self.hold_steps = int(sensor_hold_steps)
+        self.window = self.hold_steps + 2  # how far past the last measurement a sensor step may jump
+        self.max_gap = max(1, self.hold_steps)  # missed controller steps tolerated without a restart
+        self.nbr_timeout = int(neighbour_timeout_steps)
+        self.parity = float(weight_parity)
+        if reentry not in ("wait", "retime"):
+            raise ValueError(f"reentry must be 'wait' or 'retime', got {reentry!r}")
+        self.reentry = reentry
+        self.ref_delay_steps = 0  # the reference runs this many steps behind the schedule (re-entry)
+        self.viol_since = -1  # step the current barrier violation began
         self.receiver = None
+        self.fec = None
         if self.neighbours and ctrl.learn:
             self.receiver = WeightReceiver(self.neighbours, ctrl.W.shape, catalog=catalog,
                                            on_array=self._on_array)
+            if self.parity > 0:
+                from .fec import ErasureDecoder
+                self.fec = ErasureDecoder(catalog, self.neighbours, self.receiver.feed)
         self.acc = None
         if knowledge_window is not None and ctrl.learn:
             self.acc = KnowledgeAccumulator(knowledge_window[0], knowledge_window[1], ctrl.W.shape)
@@ -60,11 +118,16 @@ class ControllerNode:
         self.pose = (0.0, 0.0, 0.0)
         self.vel = (0.0, 0.0)
         self.u = (0.0, 0.0)
-        self.counts = {"commands_sent": 0, "weight_exchanges": 0, "weight_frames_sent": 0,
-                       "weight_arrays_accepted": 0, "barrier_violations": 0, "saturated_commands": 0,
-                       "ignored_frames": 0}
+        self.counts = {k: 0 for k in COUNT_KEYS}
         self.z_max = np.zeros(4)
         self.violating = False
+        # fault handling state
+        self.ctrl_step = -1  # last step the controller itself was stepped
+        self.sensor_timeout = False  # commanding 0 V for want of a measurement
+        self.nbr_seen: dict[int, int] = {}  # neighbour -> step of its last accepted array
+        self.nbr_dropped: set[int] = set()
+        self.nbr_check = 0  # next step at which a neighbour can have timed out
+        self.events: list[tuple[int, str, str]] = []  # (step, text, level)
 
     # -- receive --------------------------------------------------------------------
     def interested(self) -> set[int]:
@@ -75,66 +138,218 @@ class ControllerNode:
         fid = msg.arbitration_id
         if fid == self.sync_id:
             fr = self.cat.decode(msg)
-            if fr is not None:
-                self.sync_step = int(fr.fields["step"])
+            if fr is None:
+                return
+            k = int(fr.fields["step"])
+            self.sync_step = k
+            if k > self.done_step:
+                if self.meas_step == k:  # the sensor frame came first
+                    self.compute(k)
+                elif self.timer is not None and k - self.done_step <= self.window:
+                    self.timer(self.wait_ns, k)
         elif fid == self.sensor_id:
             fr = self.cat.decode(msg)
-            if fr is not None:
-                f = fr.fields
-                self.pose = (f["x"], f["y"], f["theta"])
-                self.vel = (f["v"], f["omega"])
-                self.meas_step = int(f["step"])
+            if fr is None:
+                return
+            f = fr.fields
+            s = int(f["step"])
+            if s <= self.meas_step:
+                self.counts["stale_sensor_frames"] += 1
+                return
+            if s != self.sync_step and s - self.meas_step > self.window:
+                self.counts["implausible_sensor_frames"] += 1
+                return
+            self.pose = (f["x"], f["y"], f["theta"])
+            self.vel = (f["v"], f["omega"])
+            self.meas_step = s
+            if s > self.done_step:
+                if s > self.sync_step:  # SYNC(s) lost or late: the sensor frame carries the step
+                    self.sync_step = s
+                self.compute(s)
         elif fid in self.weight_ids:
             if self.receiver is not None:
-                self.receiver.feed(msg)
-            return
+                if self.fec is not None:
+                    self.fec.feed(self.weight_ids[fid], msg)
+                else:
+                    self.receiver.feed(msg)
         else:
             if self.cat.kind_of(fid) is None:
                 self.cat.rejects.add("unknown_id")
             else:
                 self.counts["ignored_frames"] += 1
-            return
-        if self.sync_step == self.meas_step and self.meas_step > self.done_step:
-            self.compute(self.meas_step)
+
+    def on_sensor_deadline(self, k: int) -> None:
+        """The sensor frame of step k has not come in time: hold the last measurement or stop."""
+        if self.done_step >= k or self.sync_step != k:
+            return  # answered already, or a newer SYNC superseded it
+        age = k - self.meas_step
+        if self.meas_step >= 0 and age <= self.hold_steps:
+            self.counts["sensor_holds"] += 1
+            self.compute(k)
+        else:
+            self.counts["sensor_timeout_steps"] += 1
+            if not self.sensor_timeout:
+                self.sensor_timeout = True
+                self._event(k, f"no sensor frame for {age} steps: commanding 0 V", "WARN")
+            self._act(k, 0.0, 0.0)
 
     def _on_array(self, sender: int, seq: int, W: np.ndarray) -> None:
-        self.ctrl.set_neighbour(sender, W)
+        try:
+            self.ctrl.set_neighbour(sender, W)  # refuses non-neighbours, wrong shapes, non-finite values
+        except (KeyError, ValueError):
+            self.counts["weight_arrays_refused"] += 1
+            return
         self.counts["weight_arrays_accepted"] += 1
+        self.nbr_seen[sender] = self.done_step
+        if sender in self.nbr_dropped:
+            self.nbr_dropped.discard(sender)
+            self.counts["neighbour_rejoins"] += 1
+            self._event(self.done_step, f"neighbour robot {sender + 1} rejoins the consensus", "INFO")
 
     # -- act ------------------------------------------------------------------------------
     def compute(self, k: int) -> None:
-        t = k * self.dt
+        c = self.ctrl
+        if self.ctrl_step >= 0 and k - self.ctrl_step - 1 > self.max_gap:
+            self._restart(k)
+        if self.sensor_timeout and self.meas_step == k:
+            self.sensor_timeout = False
+            self._event(k, "sensor frames back: control resumes", "INFO")
+        t = (k - self.ref_delay_steps) * self.dt if self.ref_delay_steps else k * self.dt
         try:
-            uR, uL = self.ctrl.step(t, self.pose, self.vel)
+            uR, uL = c.step(t, self.pose, self.vel)
+            if self.violating:
+                self._event(k, "errors back inside the barriers: control resumes", "INFO")
             self.violating = False
-        except BarrierViolation:
+        except BarrierViolation as exc:
             # the BLF laws are undefined beyond a barrier: safe stop until the error is back inside
             uR, uL = 0.0, 0.0
             self.counts["barrier_violations"] += 1
+            if not self.violating:
+                self._event(k, f"barrier violation ({exc}): commanding 0 V", "ERROR")
+                self.viol_since = k
             self.violating = True
+            if self.reentry == "retime":
+                stride = max(1, int(round(0.1 / self.dt)))
+                if (k - self.viol_since) % stride == stride - 1 and self._retime(k, k - self.viol_since):
+                    self._reset_filter()
+        self.ctrl_step = k
         if not (math.isfinite(uR) and math.isfinite(uL)):
             uR, uL = 0.0, 0.0
         if abs(uR) > U_LIMIT or abs(uL) > U_LIMIT:
             self.counts["saturated_commands"] += 1
             uR = min(max(uR, -U_LIMIT), U_LIMIT)
             uL = min(max(uL, -U_LIMIT), U_LIMIT)
+        np.maximum(self.z_max, c.tel[4:8], out=self.z_max)
+        self._act(k, uR, uL)
+
+    def _chained(self) -> tuple[tuple[float, float, float], tuple[float, float]]:
+        """Chained state x = (theta, x c + y s, x s - y c) and velocity xi = (omega, v - x3 omega) measured."""
+        x, y, th = self.pose
+        v, w = self.vel
+        c, s = math.cos(th), math.sin(th)
+        x3 = x * s - y * c
+        return (th, x * c + y * s, x3), (w, v - x3 * w)
+
+    def _reset_filter(self) -> None:
+        c = self.ctrl
+        _, xi = self._chained()
+        c.xi_prev[0], c.xi_prev[1] = xi  # the next backward difference starts from this measurement
+        c.varrho[:] = 0.0
+
+    def _restart(self, k: int) -> None:
+        """The controller missed steps: restart the velocity difference, make the next exchange a key-frame."""
+        self._reset_filter()
+        self.counts["filter_restarts"] += 1
+        gap = k - self.ctrl_step - 1
+        if self.sender is not None and gap > max(self.nbr_timeout, self.period):
+            self.sender.force_keyframe()  # a long outage: whatever the receivers hold, start afresh
+        self._event(k, f"controller restarts after {gap} missed steps", "WARN")
+        if self.reentry == "retime":
+            self._retime(k, gap)
+
+    def _retime(self, k: int, gap: int) -> bool:
+        """Delay the reference so that the (stopped) robot starts as deep inside its barriers as it can."""
+        from controller.kinematics import initial_error_ratios
+
+        c = self.ctrl
+        x0, xi0 = self._chained()
+
+        def worst(delay: int) -> float:
+            r = initial_error_ratios(c.p, c.traj, x0, xi0, (k - delay) * self.dt)
+            return float(np.max(r)) if np.all(np.isfinite(r)) else math.inf
+
+        now = self.ref_delay_steps
+        w_now = worst(now)
+        stride = max(1, int(round(0.01 / self.dt)))
+        horizon = gap + int(round(2.0 / self.dt))
+        best, best_d = w_now, now
+        for d in range(now + stride, min(now + horizon, k) + 1, stride):
+            w = worst(d)
+            if w < best:
+                best, best_d = w, d
+        if best_d != now and best < 0.9 and best < w_now - 0.05:
+            self.ref_delay_steps = best_d
+            self._event(k, f"re-entry: reference delayed by {best_d * self.dt:.3f} s "
+                           f"(max |z|/l_e {best:.2f} instead of {w_now:.2f})", "INFO")
+            return True
+        if w_now >= 1.0 and best >= 0.9:
+            self._event(k, "re-entry: no reference delay puts the robot inside its barriers: waiting", "WARN")
+        return False
+
+    def _act(self, k: int, uR: float, uL: float) -> None:
+        """Send the command of step k and do the step's periodic work (weights, heartbeat, timeouts)."""
+        t = k * self.dt
         self.u = (uR, uL)
-        np.maximum(self.z_max, self.ctrl.tel[4:8], out=self.z_max)
         self.done_step = k
         self.send(self.cat.encode_command(self.index, k, uR, uL))
         self.counts["commands_sent"] += 1
         if self.acc is not None:
             self.acc.update(t, self.ctrl.W)
+        if self.nbr_timeout and k >= self.nbr_check and self.nbr_seen:
+            self._check_neighbours(k)
         if self.sender is not None and self.period > 0 and k % self.period == self.offset:
-            frames = self.sender.encode(self.ctrl.W)
+            try:
+                frames = self.sender.encode(self.ctrl.W)
+            except ValueError as exc:  # own weights not finite / beyond float16: nothing goes out
+                self.counts["weight_encode_errors"] += 1
+                if self.counts["weight_encode_errors"] == 1:
+                    self._event(k, f"weights not sent: {exc}", "ERROR")
+                frames = []
+            if frames and self.parity > 0:
+                from .fec import parity_frames
+                par = parity_frames(frames, self.parity, self.cat.weight_layout)
+                self.counts["parity_frames_sent"] += len(par)
+                frames = frames + par
             for m in frames:
                 self.send(m)
-            self.counts["weight_exchanges"] += 1
-            self.counts["weight_frames_sent"] += len(frames)
+            if frames:
+                self.counts["weight_exchanges"] += 1
+                self.counts["weight_frames_sent"] += len(frames)
         if self.hb_period > 0 and k % self.hb_period == self.offset % self.hb_period:
             rej = sum(self.cat.rejects.as_dict().values())
-            self.send(self.cat.encode_heartbeat(self.index, k, "fault" if self.violating else "running",
-                                                rejects=min(rej, 0xFFFF)))
+            state = "fault" if (self.violating or self.sensor_timeout) else "running"
+            self.send(self.cat.encode_heartbeat(self.index, k, state, rejects=min(rej, 0xFFFF)))
+
+    def _check_neighbours(self, k: int) -> None:
+        T = self.nbr_timeout
+        nxt = math.inf
+        for j in list(self.ctrl.nbr):
+            seen = self.nbr_seen.get(j, k)
+            if k - seen > T:
+                self.ctrl.drop_neighbour(j)
+                self.nbr_dropped.add(j)
+                self.counts["neighbour_drops"] += 1
+                self._event(k, f"neighbour robot {j + 1} dropped from the consensus "
+                               f"(no verified weights for {(k - seen) * self.dt:.2f} s)", "WARN")
+            else:
+                nxt = min(nxt, seen + T + 1)
+        self.nbr_check = int(nxt) if nxt < math.inf else 2**62
+
+    def _event(self, k: int, text: str, level: str) -> None:
+        if len(self.events) < MAX_EVENTS:
+            self.events.append((int(k), text, level))
+        else:
+            self.counts["events_dropped"] += 1
 
     def rejects(self) -> dict[str, int]:
         out = dict(self.cat.rejects.as_dict())
@@ -143,6 +358,66 @@ class ControllerNode:
                 out[f"weight_{key}"] = n
         return {k: v for k, v in out.items() if v}
 
+    # -- checkpoints ------------------------------------------------------------------------
+    def state(self) -> dict:
+        """Everything of the node that evolves (numpy arrays, bytes and plain values; no pickle)."""
+        c = self.ctrl
+        st = {
+            "ctrl": c.state_arrays(), "tel": c.tel.copy(),
+            "nbr_order": list(c.nbr), "nbr": {str(j): W.copy() for j, W in c.nbr.items()},
+            "steps": [self.sync_step, self.meas_step, self.done_step, self.ctrl_step, self.nbr_check,
+                      self.ref_delay_steps],
+            "pose": np.array(self.pose + self.vel + self.u, dtype=float),
+            "counts": dict(self.counts), "z_max": self.z_max.copy(),
+            "flags": [bool(self.violating), bool(self.sensor_timeout), int(self.viol_since)],
+            "nbr_seen": {str(j): s for j, s in self.nbr_seen.items()}, "nbr_dropped": sorted(self.nbr_dropped),
+            "events": [list(e) for e in self.events], "cat_rejects": dict(self.cat.rejects.counts),
+        }
+        if c._fast is not None:
+            st["kernel"] = {"ref": c._fast.ref.copy(), "gbuf": c._fast.gbuf.copy()}
+        if self.acc is not None:
+            st["acc"] = {"sum": self.acc.sum.copy(), "count": self.acc.count}
+        if self.sender is not None:
+            st["sender"] = self.sender.state()
+        if self.receiver is not None:
+            st["receiver"] = self.receiver.state()
+        if self.fec is not None:
+            st["fec"] = self.fec.state()
+        return st
+
+    def load_state(self, st: dict) -> None:
+        c = self.ctrl
+        c.load_state_arrays(st["ctrl"])
+        c.tel[:] = st["tel"]
+        c.nbr.clear()
+        for j in st["nbr_order"]:  # insertion order: the consensus sum adds in this order
+            c.nbr[int(j)] = np.array(st["nbr"][str(j)], dtype=float)
+        c._recompute_neighbour_sum()
+        (self.sync_step, self.meas_step, self.done_step, self.ctrl_step, self.nbr_check,
+         self.ref_delay_steps) = (int(v) for v in st["steps"])
+        p = [float(v) for v in st["pose"]]
+        self.pose, self.vel, self.u = tuple(p[0:3]), tuple(p[3:5]), tuple(p[5:7])
+        self.counts.update({k: int(v) for k, v in st["counts"].items()})
+        self.z_max[:] = st["z_max"]
+        self.violating, self.sensor_timeout = bool(st["flags"][0]), bool(st["flags"][1])
+        self.viol_since = int(st["flags"][2])
+        self.nbr_seen = {int(j): int(s) for j, s in st["nbr_seen"].items()}
+        self.nbr_dropped = {int(j) for j in st["nbr_dropped"]}
+        self.events = [(int(k), str(t), str(lv)) for k, t, lv in st["events"]]
+        self.cat.rejects.counts = {k: int(v) for k, v in st["cat_rejects"].items()}
+        if "kernel" in st and c._fast is not None:
+            c._fast.ref[:] = st["kernel"]["ref"]
+            c._fast.gbuf[:] = st["kernel"]["gbuf"]
+        if self.acc is not None:
+            self.acc.sum[:] = st["acc"]["sum"]
+            self.acc.count = int(st["acc"]["count"])
+        if self.sender is not None:
+            self.sender.load_state(st["sender"])
+        if self.receiver is not None:
+            self.receiver.load_state(st["receiver"])
+        if self.fec is not None:
+            self.fec.load_state(st["fec"])
+
 
 class NodePort:
     """One python-can bus shared by the nodes of this process; dispatches frames by ID.
@@ -150,22 +425,45 @@ class NodePort:
     A frame one local node sends is handed to the other local nodes directly (local
     loopback, as SocketCAN echoes a frame to the other sockets of the host) and goes out
     on the bus once; the bus itself does not echo it back.
+
+    Weight frames of robots none of the local nodes listens to (not a graph neighbour of
+    any of them) are counted in ``filtered`` ("weight_not_neighbour"). `set_offline`
+    takes a local node off the bus (it receives nothing) and puts it back.
     """
 
     def __init__(self, bus: can.BusABC, nodes: list[ControllerNode]):
         self.bus = bus
         self.nodes = nodes
+        self.offline: set[int] = set()
+        self.filtered = RejectCounter()
         self.routes: dict[int, list[ControllerNode]] = {}
-        for n in nodes:
+        self._known = {fid for n in nodes for fid in n.interested()}
+        self._route()
+        self.catalog = nodes[0].cat if nodes else Catalog()
+
+    def _route(self) -> None:
+        self.routes = {}
+        for n in self.nodes:
+            if id(n) in self.offline:
+                continue
             for fid in n.interested():
                 self.routes.setdefault(fid, []).append(n)
-        self.catalog = nodes[0].cat if nodes else Catalog()
+
+    def set_offline(self, node: ControllerNode, offline: bool) -> None:
+        if offline:
+            self.offline.add(id(node))
+        else:
+            self.offline.discard(id(node))
+        self._route()
 
     def dispatch(self, msg: can.Message, origin: ControllerNode | None = None) -> None:
         targets = self.routes.get(msg.arbitration_id)
         if targets is None:
-            if self.catalog.kind_of(msg.arbitration_id) is None:
+            kind = self.catalog.kind_of(msg.arbitration_id)
+            if kind is None:
                 self.catalog.rejects.add("unknown_id")
+            elif kind[0] == "weight" and msg.arbitration_id not in self._known:
+                self.filtered.add("weight_not_neighbour")
             return
         for node in targets:
             if node is not origin:

@@ -1,0 +1,263 @@
+"""Checkpoints of a lockstep co-simulation, and resuming from them.
+
+``wmr-cosim run SCENARIO --out DIR --checkpoint-every S`` stages the run in
+``DIR/checkpoint/`` instead of a hidden directory beside DIR, and every S seconds of
+*simulated* time writes the whole co-simulation there (`Cosimulation.state()`): every
+FMU's state by FMI state serialization, every controller (weights, beta, filters,
+neighbour arrays in their consensus order, knowledge accumulator), every node's step
+counters, measurement and flags, the weight senders (seq, mirror = error-feedback base,
+pending key-frame) and receivers (per-peer reassembly buffers, delta bases, rejects),
+the erasure decoders, the bus model (queued and in-flight frames field by field, timers,
+statistics), the plant bridge (voltages, last command steps, watchdog, counters), the
+fault injector (its Generator's state and draw buffer, held and captured frames), the
+trace, NN-input samples and fault series (what the Rerun recording and metrics.json are
+made from), the events, and the byte length of bus.log.
+
+Files in DIR/checkpoint/::
+
+    checkpoint.json         pointer: step, state file name and sha256, scenario sha256,
+                            bus.log byte length and last timestamp, checkpoint period
+    state-<step>.npz        the state: numpy arrays plus the JSON part (no pickle)
+    scenario.resolved.toml  the scenario being run (every override applied)
+    bus.log                 the candump log so far
+    lock                    held (flock) by the process running or resuming the run
+
+A checkpoint is written to a temporary file, flushed to disk and renamed; then the
+pointer is replaced the same way; only then is the previous state file removed. A
+process killed at any moment leaves a pointer to a complete checkpoint (or none).
+
+``wmr-cosim resume DIR`` truncates bus.log to the recorded length (frames logged after
+the checkpoint are dropped, not duplicated), restores the state into a freshly built
+co-simulation of the recorded scenario and runs to the end; the result (FMU outputs,
+weights, trace, metrics except wall time, bus.log) is bit-identical to an uninterrupted
+run. When the run completes, its files are moved into DIR and DIR/checkpoint/ removed.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMAT = "wmr-cosim/checkpoint"
+VERSION = 1
+CHECKPOINT_DIR = "checkpoint"
+POINTER = "checkpoint.json"
+_JSON_KEY = "__state_json__"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used (one line; a user error: exit code 2)."""
+
+
+# ---------------------------------------------------------------------------------------
+# nested state <-> (JSON, arrays)
+
+
+def _split(obj: Any, arrays: dict, path: str = "s") -> Any:
+    if isinstance(obj, np.ndarray):
+        if obj.dtype == object:
+            raise TypeError(f"{path}: object arrays cannot be checkpointed")
+        key = f"a{len(arrays)}"
+        arrays[key] = obj
+        return {"$a": key}
+    if isinstance(obj, (bytes, bytearray, memoryview)):
+        key = f"a{len(arrays)}"
+        arrays[key] = np.frombuffer(bytes(obj), dtype=np.uint8)
+        return {"$b": key}
+    if isinstance(obj, dict):
+        out = {}
+        for k, v in obj.items():
+            if not isinstance(k, str):
+                raise TypeError(f"{path}: non-string key {k!r}")
+            if k.startswith("$"):
+                raise TypeError(f"{path}: reserved key {k!r}")
+            out[k] = _split(v, arrays, f"{path}.{k}")
+        return out
+    if isinstance(obj, (list, tuple)):
+        return [_split(v, arrays, f"{path}[{i}]") for i, v in enumerate(obj)]
+    if isinstance(obj, (bool, type(None), str)):
+        return obj
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.floating,)):
+        return float(obj)
+    if isinstance(obj, (int, float)):
+        return obj
+    raise TypeError(f"{path}: cannot checkpoint a {type(obj).__name__}")
+
+
+def _join(obj: Any, arrays) -> Any:
+    if isinstance(obj, dict):
+        if len(obj) == 1 and "$a" in obj:
+            return arrays[obj["$a"]]
+        if len(obj) == 1 and "$b" in obj:
+            return arrays[obj["$b"]].tobytes()
+        return {k: _join(v, arrays) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_join(v, arrays) for v in obj]
+    return obj
+
+
+# ---------------------------------------------------------------------------------------
+# files
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _fsync_dir(d: Path) -> None:
+    try:
+        fd = os.open(d, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _write_atomic(path: Path, write) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    _fsync_dir(path.parent)
+
+
+def checkpoint_dir(out_dir: str | Path) -> Path:
+    return Path(out_dir) / CHECKPOINT_DIR
+
+
+class Checkpointer:
+    """Callable for `Cosimulation.run(checkpoint=...)`: writes DIR/checkpoint/ every `every_steps`."""
+
+    def __init__(self, ckdir: Path, every_steps: int, scenario_sha256: str, log_name: str | None):
+        self.dir = Path(ckdir)
+        self.every_steps = int(every_steps)
+        self.scenario_sha256 = scenario_sha256
+        self.log_name = log_name
+        self.written = 0
+
+    def __call__(self, sim) -> Path:
+        return save_checkpoint(sim, self.dir, every_steps=self.every_steps, scenario_sha256=self.scenario_sha256,
+                               log_name=self.log_name)
+
+
+def save_checkpoint(sim, ckdir: Path, *, every_steps: int, scenario_sha256: str, log_name: str | None) -> Path:
+    ckdir = Path(ckdir)
+    state = sim.state()
+    arrays: dict[str, np.ndarray] = {}
+    doc = _split(state, arrays)
+    blob = json.dumps(doc, separators=(",", ":")).encode()
+    arrays[_JSON_KEY] = np.frombuffer(blob, dtype=np.uint8)
+    name = f"state-{sim.k:012d}.npz"
+    path = ckdir / name
+    _write_atomic(path, lambda fh: np.savez(fh, **arrays))
+    log_bytes, last_ts = None, None
+    if log_name is not None and sim.logger is not None:
+        f = sim.logger.file
+        f.flush()
+        os.fsync(f.fileno())
+        log_bytes = os.fstat(f.fileno()).st_size
+        last_ts = sim.logger.last_timestamp
+    pointer = {
+        "format": FORMAT, "version": VERSION, "step": int(sim.k), "steps_total": int(sim.n_steps),
+        "t": sim.k * sim.dt, "state": name, "state_sha256": _sha256(path),
+        "scenario": "scenario.resolved.toml", "scenario_sha256": scenario_sha256,
+        "every_steps": int(every_steps), "log": log_name, "log_bytes": log_bytes, "log_last_timestamp": last_ts,
+    }
+    old = None
+    pp = ckdir / POINTER
+    if pp.exists():
+        try:
+            old = json.loads(pp.read_text()).get("state")
+        except (OSError, ValueError, AttributeError):
+            old = None
+    text = (json.dumps(pointer, indent=2) + "\n").encode()
+    _write_atomic(pp, lambda fh: fh.write(text))
+    if old and old != name:
+        try:
+            (ckdir / old).unlink()
+        except OSError:
+            pass
+    return path
+
+
+def read_pointer(out_dir: str | Path) -> tuple[Path, dict]:
+    """(checkpoint dir, pointer) of a run directory; CheckpointError (one line) if there is none usable."""
+    out_dir = Path(out_dir)
+    ckdir = checkpoint_dir(out_dir)
+    pp = ckdir / POINTER
+    if not out_dir.is_dir():
+        raise CheckpointError(f"{out_dir}: no such run directory")
+    if not pp.is_file():
+        raise CheckpointError(f"{out_dir}: no checkpoint to resume ({CHECKPOINT_DIR}/{POINTER} not found; "
+                              "start runs with --checkpoint-every)")
+    try:
+        ptr = json.loads(pp.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise CheckpointError(f"{pp}: not a readable checkpoint pointer ({type(exc).__name__})") from None
+    if not isinstance(ptr, dict) or ptr.get("format") != FORMAT:
+        raise CheckpointError(f"{pp}: not a wmr-cosim checkpoint")
+    if ptr.get("version") != VERSION:
+        raise CheckpointError(f"{pp}: unsupported checkpoint version {ptr.get('version')!r}")
+    need = {"step": int, "steps_total": int, "state": str, "state_sha256": str, "scenario": str,
+            "scenario_sha256": str, "every_steps": int}
+    for key, tp in need.items():
+        v = ptr.get(key)
+        if not isinstance(v, tp) or isinstance(v, bool):
+            raise CheckpointError(f"{pp}: field {key!r} missing or of the wrong type")
+    for key in ("state", "scenario"):
+        if Path(ptr[key]).name != ptr[key] or ptr[key] in (".", ".."):
+            raise CheckpointError(f"{pp}: field {key!r} must be a file name in {CHECKPOINT_DIR}/")
+    if ptr["log"] is not None:
+        if not isinstance(ptr["log"], str) or Path(ptr["log"]).name != ptr["log"]:
+            raise CheckpointError(f"{pp}: field 'log' must be a file name")
+        if not isinstance(ptr.get("log_bytes"), int) or ptr["log_bytes"] < 0:
+            raise CheckpointError(f"{pp}: field 'log_bytes' missing or of the wrong type")
+        lt = ptr.get("log_last_timestamp")
+        if lt is not None and not (isinstance(lt, (int, float)) and math.isfinite(lt)):
+            raise CheckpointError(f"{pp}: field 'log_last_timestamp' must be a finite number")
+    if not (0 < ptr["step"] < ptr["steps_total"]) or ptr["every_steps"] < 1:
+        raise CheckpointError(f"{pp}: inconsistent steps")
+    return ckdir, ptr
+
+
+def load_state_file(ckdir: Path, ptr: dict) -> dict:
+    path = ckdir / ptr["state"]
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint state file not found")
+    if _sha256(path) != ptr["state_sha256"]:
+        raise CheckpointError(f"{path}: checksum mismatch (the state file is not the one the pointer names)")
+    try:
+        if not zipfile.is_zipfile(path):
+            raise CheckpointError(f"{path}: not an npz archive")
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        doc = json.loads(arrays.pop(_JSON_KEY).tobytes().decode("utf-8"))
+        return _join(doc, arrays)
+    except CheckpointError:
+        raise
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{path}: unreadable checkpoint state ({type(exc).__name__})") from None

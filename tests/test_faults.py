@@ -1,0 +1,477 @@
+"""Fault injection (cosim.faults) and the nodes' and bridge's reactions, end to end in lockstep.
+
+The issue's figures, each against a fault-free run of the same scenario and seed:
+5 % sensor + command loss on a 60 s cooperative run, 20 % weight-frame loss, one
+controller silent for 1 s, bit-flipped and foreign weight frames; plus a babbling node,
+delays, duplicates, reordering, a silent plant side and determinism.
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bus.catalog import Catalog
+from bus.timing import BusScheduler
+from bus.weights import WeightReceiver, WeightSender
+from cosim.fec import ErasureDecoder, parity_count, parity_frames
+from cosim.faults import Babble, FaultConfig, ForeignWeights, KindRates, KindSteps, Silence
+from cosim.master import Cosimulation, _TimedScheduler
+from cosim.metrics import consensus_spread, cosim_metrics
+from cosim.run import fit_window
+from cosim.scenario import ScenarioError, load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+COOP = ROOT / "scenarios" / "paper-cooperative.toml"
+
+
+def scenario(duration: float, **over):
+    sc = fit_window(load_scenario(COOP).replace_run(duration=duration))
+    return sc.with_overrides(over) if over else sc
+
+
+class Result:
+    """What a test needs of a finished run (the FMUs are closed)."""
+
+    def __init__(self, sim: Cosimulation, hooks=None):
+        self.metrics = cosim_metrics(sim)
+        self.trace = sim.trace.truncated()
+        self.nodes = sim.nodes
+        self.counters = sim.counters
+        self.events = sim.all_events()
+        self.spread = consensus_spread([n.ctrl.W for n in sim.nodes])
+        self.faults = sim.faults
+        self.port = sim.node_port
+        self.sched = sim.sched
+        self.hooks = hooks
+        self.dt = sim.dt
+
+    def pos_rms(self, t1: float, t2: float = np.inf) -> np.ndarray:
+        tr = self.trace
+        sel = (tr.t >= t1 - 1e-9) & (tr.t <= t2 + 1e-9)
+        d2 = (tr.x[:, sel] - tr.xd[:, sel]) ** 2 + (tr.y[:, sel] - tr.yd[:, sel]) ** 2
+        return np.sqrt(d2.mean(axis=1))
+
+    def violations(self) -> list[int]:
+        return [n.counts["barrier_violations"] for n in self.nodes]
+
+
+class ArrayAudit:
+    """Records what every sender sent (sha256 of the array per seq) and what every receiver accepted."""
+
+    def __init__(self, sim: Cosimulation):
+        self.sent: dict[tuple[int, int], str] = {}
+        self.accepted: list[tuple[int, int, int, str]] = []  # (receiver, sender, seq, sha)
+        for node in sim.nodes:
+            if node.sender is not None:
+                node.sender.encode = self._wrap_encode(node.index, node.sender, node.sender.encode)
+            if node.receiver is not None:
+                node.receiver.on_array = self._wrap_accept(node.index, node.receiver.on_array)
+
+    @staticmethod
+    def sha(a: np.ndarray) -> str:
+        return hashlib.sha256(np.ascontiguousarray(a, dtype="<f8").tobytes()).hexdigest()
+
+    def _wrap_encode(self, r, sender, encode):
+        def wrapped(W, *a, **kw):
+            msgs = encode(W, *a, **kw)
+            self.sent[(r, sender.last.seq)] = self.sha(sender.mirror)
+            return msgs
+        return wrapped
+
+    def _wrap_accept(self, r, on_array):
+        def wrapped(sender, seq, W):
+            self.accepted.append((r, sender, seq, self.sha(W)))
+            return on_array(sender, seq, W)
+        return wrapped
+
+    def all_genuine(self) -> bool:
+        """Every accepted array is exactly what its sender sent under that seq."""
+        return all(self.sent.get((s, q)) == h for _, s, q, h in self.accepted)
+
+
+def run(sc, audit: bool = False) -> Result:
+    with Cosimulation(sc) as sim:
+        hooks = ArrayAudit(sim) if audit else None
+        sim.run()
+        return Result(sim, hooks)
+
+
+# ---------------------------------------------------------------------------------------
+# the 60 s figures
+
+
+@pytest.fixture(scope="module")
+def ref60():
+    return run(scenario(60.0))
+
+
+@pytest.fixture(scope="module")
+def loss5():
+    return run(scenario(60.0, **{"faults.loss.sensor": 0.05, "faults.loss.command": 0.05}))
+
+
+@pytest.fixture(scope="module")
+def wloss20():
+    return run(scenario(60.0, **{"faults.loss.weight": 0.2, "faults.weight_parity": 0.5}), audit=True)
+
+
+def test_five_percent_sensor_and_command_loss(ref60, loss5):
+    inj = loss5.metrics["faults"]["injected"]["lost"]
+    n = 60.0 / 0.002 * 3
+    assert 0.04 * n < inj["sensor"] < 0.06 * n and 0.04 * n < inj["command"] < 0.06 * n
+    # reactions: lost sensor frames -> held measurement; lost commands -> the bridge holds the last one
+    holds = sum(nd.counts["sensor_holds"] for nd in loss5.nodes)
+    assert holds == inj["sensor"]  # never 6 in a row at 5 %: every loss is bridged by a hold
+    assert loss5.counters.deadline_misses == inj["command"] and loss5.counters.safe_stops == 0
+    # no constraint violation, tracking in the last 10 s at most 3x the fault-free run's
+    assert loss5.violations() == [0, 0, 0]
+    assert max(max(r["z_max_ratio"]) for r in loss5.metrics["robots"].values()) < 1.0
+    faulty, clean = loss5.pos_rms(50.0), ref60.pos_rms(50.0)
+    print("pos RMS last 10 s [mm]: fault-free", np.round(clean * 1e3, 3), "5 % loss", np.round(faulty * 1e3, 3))
+    assert np.all(faulty <= 3.0 * clean), (faulty, clean)
+
+
+def test_twenty_percent_weight_frame_loss(ref60, wloss20):
+    m = wloss20.metrics
+    inj = m["faults"]["injected"]["lost"]["weight"]
+    frames = m["bus"]["frames"]["weight"]
+    assert 0.18 < inj / frames < 0.22
+    # only complete, verified arrays are used: every accepted array is bit for bit what was sent
+    audit = wloss20.hooks
+    assert audit.accepted and audit.all_genuine()
+    rebuilt = sum(nd.fec.rebuilt_arrays for nd in wloss20.nodes)
+    rejects = {}
+    for nd in wloss20.nodes:
+        for k, v in nd.receiver.rejects.as_dict().items():
+            rejects[k] = rejects.get(k, 0) + v
+    assert rejects.get("incomplete", 0) > 0  # some exchanges lost more frames than the parity covers
+    print("20 % weight loss: arrays accepted", len(audit.accepted), "of", sum(len(n.neighbours) for n in wloss20.nodes)
+          * 600, "| rebuilt from parity", rebuilt, "| rejects", rejects,
+          f"| spread {wloss20.spread:.4f} vs fault-free {ref60.spread:.4f}", "| bus load", round(m["bus"]["load_pct"], 1))
+    assert wloss20.spread <= 2.0 * ref60.spread
+    assert wloss20.violations() == [0, 0, 0]
+
+
+def test_without_parity_twenty_percent_loss_leaves_no_complete_array():
+    """Why weight_parity exists: 0.8^16 = 2.8 % for a capped delta, 0.8^147 ~ 6e-15 for a key-frame."""
+    res = run(scenario(6.0, **{"faults.loss.weight": 0.2}), audit=True)
+    assert res.hooks.accepted == []
+    assert all(nd.receiver.rejects["incomplete"] > 0 for nd in res.nodes)
+
+
+# ---------------------------------------------------------------------------------------
+# silence
+
+
+@pytest.fixture(scope="module")
+def silent2():
+    # robot 2 (the middle of the path graph) is silent for 1 s; neighbours time out after 0.5 s here
+    return run(scenario(16.0, **{"faults.silent": [{"node": "controller:2", "start": 10.0, "stop": 11.0}],
+                                 "faults.neighbour_timeout": 0.5}))
+
+
+def test_silent_controller_zero_voltage_within_the_timeout(silent2):
+    ev = [(t, text) for t, text, _ in silent2.events]
+    t_silent = next(t for t, text in ev if "controller:robot2 goes silent" in text)
+    t_stop = next(t for t, text in ev if "robot2: no valid command" in text)
+    latency = t_stop - t_silent
+    print(f"silent controller: 0 V {latency * 1e3:.0f} ms after the silence began (timeout 20 ms)")
+    assert 0 < latency <= 0.020 + 1e-9
+    tr = silent2.trace
+    during = (tr.t >= t_stop - 1e-9) & (tr.t < 11.0 - 1e-9)
+    assert during.sum() >= 95 and np.all(tr.u[1, during] == 0.0)
+    assert silent2.counters.safe_stops == 1
+    assert silent2.counters.deadline_misses == 500  # exactly the silent steps, robot 2 only
+
+
+def test_silent_controller_others_keep_tracking_and_it_rejoins(silent2, ref60):
+    ev = [(t, text) for t, text, _ in silent2.events]
+    # the others: tracking as good as without the fault (within 3x; errors are a few mm)
+    for r in (0, 2):
+        assert silent2.violations()[r] == 0
+        faulty, clean = silent2.pos_rms(12.0, 16.0)[r], ref60.pos_rms(12.0, 16.0)[r]
+        assert faulty <= 3.0 * clean + 2e-3, (r, faulty, clean)
+    # robot 2 rejoins: commands applied again at once, re-entry, tracking again, neighbours take its weights
+    assert any(abs(t - 11.0) < 1e-9 and "robot2: valid command again" in text for t, text in ev)
+    assert any("robot2: re-entry: reference delayed" in text for t, text in ev)
+    assert silent2.violations()[1] == 0
+    assert silent2.pos_rms(14.0, 16.0)[1] < 0.05
+    drops = [(t, text) for t, text in ev if "neighbour robot 2 dropped" in text]
+    rejoins = [(t, text) for t, text in ev if "neighbour robot 2 rejoins" in text]
+    assert len(drops) == 2 and len(rejoins) == 2  # robots 1 and 3 both
+    assert all(10.4 < t < 11.0 for t, _ in drops) and all(11.0 < t < 12.5 for t, _ in rejoins)
+    print("silent controller: neighbours drop it at", [round(t, 3) for t, _ in drops], "rejoin at",
+          [round(t, 3) for t, _ in rejoins], "| robot 2 pos RMS 14-16 s", round(silent2.pos_rms(14.0, 16.0)[1] * 1e3, 2),
+          "mm | others", np.round(silent2.pos_rms(12.0, 16.0)[[0, 2]] * 1e3, 2), "mm vs fault-free",
+          np.round(ref60.pos_rms(12.0, 16.0)[[0, 2]] * 1e3, 2))
+
+
+def test_silent_plant_side_times_out_sensor_and_command():
+    res = run(scenario(3.0, **{"faults.silent": [{"node": "plant:3", "start": 1.0, "stop": 1.3}]}))
+    n3 = res.nodes[2]
+    # no sensor frames for 150 steps: 5 held, the rest commanded 0 V by the node; the bridge times out too
+    assert n3.counts["sensor_holds"] == 5 and n3.counts["sensor_timeout_steps"] == 145
+    assert res.counters.offline_commands > 0 and res.counters.safe_stops == 1
+    assert res.violations() == [0, 0, 0]
+    texts = [text for _, text, _ in res.events]
+    assert any("controller:robot3: no sensor frame for 6 steps" in t for t in texts)
+    assert any("controller:robot3: sensor frames back" in t for t in texts)
+
+
+# ---------------------------------------------------------------------------------------
+# bit flips and foreign weights
+
+
+def test_bit_flipped_weight_frames_are_all_rejected():
+    res = run(scenario(5.0, **{"faults.bitflip.weight": 0.02}), audit=True)
+    fi = res.faults
+    corrupted = set(fi.corrupted_weights)
+    assert fi.counts["corrupted"][3] > 20 and corrupted
+    accepted = {(s, q) for _, s, q, _ in res.hooks.accepted}
+    assert not (accepted & corrupted)  # zero accepted
+    assert res.hooks.all_genuine()
+    rej = {}
+    for nd in res.nodes:
+        for k, v in nd.receiver.rejects.as_dict().items():
+            rej[k] = rej.get(k, 0) + v
+    assert sum(rej.values()) >= len(corrupted)  # each corrupted array rejected (and its delta successors)
+    print("bit flips:", fi.counts["corrupted"][3], "weight frames flipped in", len(corrupted), "arrays; accepted",
+          len(accepted & corrupted), "; rejects", rej)
+
+
+def test_foreign_and_bad_weight_arrays_are_rejected_and_counted():
+    over = {"faults.foreign_weights": [
+        {"robot": 5, "kind": "valid", "period": 1.0, "start": 0.25},       # no graph neighbour of anyone
+        {"robot": 2, "kind": "corrupted", "period": 2.0, "start": 0.45},   # on robot 2's (a neighbour's) ID
+        {"robot": 2, "kind": "incomplete", "period": 2.0, "start": 0.85},
+        {"robot": 2, "kind": "nonfinite", "period": 2.0, "start": 1.25},
+        {"robot": 2, "kind": "stale", "period": 2.0, "start": 1.65}]}
+    res = run(scenario(6.0, **over), audit=True)
+    fi = res.faults
+    n = fi.injected_arrays
+    assert n == {"valid": 6, "corrupted": 3, "incomplete": 3, "nonfinite": 3, "stale": 3}
+    # robot 5: filtered (no local node listens to it), all frames counted, nothing accepted
+    assert res.port.filtered["weight_not_neighbour"] == 6 * 147
+    assert not any(s == 4 for _, s, _, _ in res.hooks.accepted)
+    # on robot 2's ID: nothing injected is accepted (injected seqs start at 0x8000; replays are not re-accepted)
+    assert res.hooks.all_genuine()
+    assert not any(s == 1 and q >= 0x8000 for _, s, q, _ in res.hooks.accepted)
+    pairs = [(r, s, q) for r, s, q, _ in res.hooks.accepted]
+    assert len(pairs) == len(set(pairs))
+    for r in (0, 2):  # robot 2's neighbours
+        rej = res.nodes[r].receiver.rejects
+        assert rej["nonfinite"] == 3
+        assert rej["checksum"] + rej["malformed"] + rej["shape"] >= 3
+        assert rej["incomplete"] >= 3
+        assert rej["duplicate"] + rej["stale"] >= 3
+        assert np.all(np.isfinite(res.nodes[r].ctrl.nbr_sum))
+    m = res.metrics["faults"]
+    assert m["weight_frames_not_neighbour"] == 6 * 147
+    assert m["injected"]["foreign_weight_arrays"] == n
+    print("foreign weights: injected", n, "| robot 1 rejects", res.nodes[0].receiver.rejects.as_dict(),
+          "| filtered frames", res.port.filtered["weight_not_neighbour"])
+
+
+# ---------------------------------------------------------------------------------------
+# babbling node, delays, duplicates, reordering
+
+
+def test_babbling_node_starves_low_priority_traffic_but_not_commands():
+    res = run(scenario(4.0, **{"faults.babble": {"id": 0x100, "rate_hz": 20000, "start": 1.0, "stop": 2.5}}))
+    st = res.sched.stats()
+    assert res.metrics["faults"]["injected"]["babble_frames"]["0x100"] > 5000
+    # higher priority: every command applied in its own step, sensor frames never late
+    assert res.counters.deadline_misses == 0 and res.counters.commands_applied == 3 * 2000
+    assert st["command"].worst_latency_steps == 0 and st["sensor"].worst_latency_steps == 0
+    # lower priority: weights and heartbeats wait through the whole babble
+    assert st["weight"].worst_latency_steps > 600 and st["heartbeat"].worst_latency_steps > 600
+    texts = [text for _, text, _ in res.events]
+    assert sum("dropped from the consensus" in t for t in texts) == 4
+    assert sum("rejoins the consensus" in t for t in texts) == 4
+    assert res.nodes[0].cat.rejects["unknown_id"] > 5000  # the babble frames, counted by the receivers
+    print("babble 0x100 @ 20 kHz for 1.5 s: worst latency [steps] command", st["command"].worst_latency_steps,
+          "sensor", st["sensor"].worst_latency_steps, "weight", st["weight"].worst_latency_steps,
+          "heartbeat", st["heartbeat"].worst_latency_steps)
+
+
+def test_command_delay_makes_every_command_stale_and_the_watchdog_stops_the_robots():
+    res = run(scenario(0.5, **{"faults.delay_steps.command": 1}))
+    c = res.counters
+    assert c.commands_applied == 0 and c.stale_commands == 3 * 249 and c.safe_stops == 3
+    assert np.all(res.trace.u[:, res.trace.t >= 0.02] == 0.0)
+
+
+def test_sensor_delay_is_bridged_by_held_measurements():
+    res = run(scenario(3.0, **{"faults.delay_steps.sensor": 1}))
+    for nd in res.nodes:  # every step on the previous step's measurement (step 0 has none: 0 V)
+        assert nd.counts["sensor_holds"] == 1499 and nd.counts["sensor_timeout_steps"] == 1
+    assert res.violations() == [0, 0, 0]
+
+
+def test_duplicates_delays_and_reordering_of_weights_are_harmless(ref60):
+    res = run(scenario(4.0, **{"faults.duplicate.weight": 0.05, "faults.duplicate.command": 0.2,
+                               "faults.reorder.weight": 0.1, "faults.delay_random_steps.weight": 3}), audit=True)
+    fi = res.faults.counts
+    assert fi["duplicated"][3] > 0 and fi["reordered"][3] > 0 and fi["delayed"][3] > 0
+    assert res.counters.duplicate_commands == fi["duplicated"][1]
+    assert res.hooks.all_genuine() and len(res.hooks.accepted) > 100
+    assert res.violations() == [0, 0, 0]
+
+
+def test_fault_runs_are_bit_identical_for_the_same_seed_and_differ_for_another():
+    over = {"faults.loss.sensor": 0.05, "faults.loss.weight": 0.1, "faults.bitflip.weight": 0.01,
+            "faults.reorder.weight": 0.05, "faults.weight_parity": 0.3}
+    a, b = run(scenario(1.5, **over)), run(scenario(1.5, **over))
+    c = run(scenario(1.5, **over, **{"run.seed": 1}))
+    assert a.trace.equals(b.trace)
+    assert all(np.array_equal(x.ctrl.W, y.ctrl.W) for x, y in zip(a.nodes, b.nodes))
+    assert a.faults.counts == b.faults.counts
+    assert a.faults.counts != c.faults.counts
+
+
+def test_fault_free_metrics_have_an_empty_injected_section(ref60):
+    f = ref60.metrics["faults"]
+    assert f["injected"] == {} and f["plant"]["deadline_misses"] == 0 and f["events"] == []
+    assert ref60.faults is None
+
+
+def test_recording_shows_fault_series_and_events(tmp_path):
+    from rerun.chunk import RrdReader
+
+    from cosim.run import run_scenario
+
+    sc = scenario(1.5, **{"faults.silent": [{"node": "controller:1", "start": 0.5, "stop": 0.7}],
+                          "faults.loss.sensor": 0.05})
+    m = run_scenario(sc, tmp_path / "run")
+    paths = {ch.entity_path for ch in RrdReader(tmp_path / "run" / "trace.rrd").stream().collect().stream().to_chunks()}
+    assert "/events" in paths and "/extra/lost" in paths and "/extra/zero_voltage_steps" in paths
+    assert m["faults"]["plant"]["safe_stops"] == 1
+
+
+# ---------------------------------------------------------------------------------------
+# units: erasure code, timed scheduler, configuration
+
+
+def test_erasure_code_rebuilds_any_n_of_n_plus_p_frames():
+    rng = np.random.default_rng(3)
+    cat = Catalog()
+    for n_values, enc in ((4320, "float16"), (300, "float16"), (4320, "delta")):
+        snd = WeightSender(0, (n_values // 2, 2), enc, max_frames=16, catalog=cat)
+        got = []
+        rx = WeightReceiver([0], (n_values // 2, 2), catalog=cat, on_array=lambda s, q, W: got.append(W.copy()))
+        dec = ErasureDecoder(cat, [0], rx.feed)
+        W = rng.normal(size=(n_values // 2, 2))
+        for ex in range(6):
+            W = W + rng.normal(size=W.shape) * 0.01
+            data = snd.encode(W)
+            par = parity_frames(data, 0.4, cat.weight_layout)
+            assert len(par) == parity_count(len(data), 0.4)
+            frames = data + par
+            keep = sorted(rng.choice(len(frames), size=len(data), replace=False))  # exactly n of n + p
+            for i in rng.permutation(keep):
+                dec.feed(0, frames[i])
+            assert got and np.array_equal(got[-1], snd.mirror), (n_values, enc, ex)
+            got.clear()
+
+
+def test_erasure_code_never_lets_a_corrupted_frame_through():
+    """A flipped bit in a data frame, or in a parity frame the rebuild used, fails the array's CRC; a
+    corrupted parity frame that was not needed leaves the (correct) array."""
+    rng = np.random.default_rng(4)
+    cat = Catalog()
+    snd = WeightSender(0, (2160, 2), "float16", catalog=cat)
+    got = []
+    rx = WeightReceiver([0], (2160, 2), catalog=cat, on_array=lambda s, q, W: got.append(W))
+    dec = ErasureDecoder(cat, [0], rx.feed)
+    good = 0
+    for trial in range(12):
+        data = snd.encode(rng.normal(size=(2160, 2)))
+        frames = data + parity_frames(data, 0.3, cat.weight_layout)
+        lost = set(rng.choice(len(data), size=10, replace=False).tolist())
+        bad = int(rng.choice([i for i in range(len(frames)) if i not in lost]))
+        for i, m in enumerate(frames):
+            if i in lost:
+                continue
+            if i == bad:
+                d = bytearray(m.data)
+                d[5 + int(rng.integers(0, 59))] ^= 1 << int(rng.integers(0, 8))
+                m = m.__class__(arbitration_id=m.arbitration_id, is_extended_id=False, is_fd=True, data=d)
+            dec.feed(0, m)
+        if got:
+            assert np.array_equal(got.pop(), snd.mirror)
+            good += 1
+    # rejected as checksum, malformed (non-zero padding) or nonfinite (a flipped float16 exponent)
+    assert rx.rejects.total + good == 12 and good < 12
+
+
+def test_timed_scheduler_equals_the_bus_scheduler_without_timers():
+    rng = np.random.default_rng(5)
+    kinds = Catalog().kind_map()
+    a, b = BusScheduler(2_000_000, kinds=kinds), _TimedScheduler(2_000_000, kinds=kinds)
+    ids = list(kinds) + [0x100, 0x7FF]
+    for k in range(400):
+        for _ in range(int(rng.integers(0, 25))):
+            fid = int(rng.choice(ids))
+            nb = int(rng.choice([4, 8, 32, 64]))
+            t = k * 2_000_000 + int(rng.integers(0, 2_500_000))
+            a.enqueue(fid, nb, t, (fid, t))
+            b.enqueue(fid, nb, t, (fid, t))
+        da, db = a.advance(), b.advance()
+        assert da == db
+    assert a.stats() == b.stats()
+
+
+def test_timers_fire_between_frames_at_their_bus_time():
+    s = _TimedScheduler(2_000_000, kinds=Catalog().kind_map())
+    fired = []
+    s.on_timer = lambda t, node, step: (fired.append((t, node, step)), s.enqueue(0x20, 8, t, "cmd"))
+    s.enqueue(0x400, 64, 0, "w1")
+    s.enqueue(0x401, 64, 0, "w2")
+    s.add_timer(100_000, 7, 0)  # during w1 (0..169.6 us): fires when the wire is free again
+    out = s.advance()
+    assert fired == [(100_000, 7, 0)]
+    assert [d.item for d in out][:2] == ["w1", "cmd"]  # the command wins arbitration over w2
+
+
+def test_fault_config_errors_name_the_field():
+    cases = [({"faults.loss.sensor": 1.5}, "faults.loss.sensor"), ({"faults.loss.sensr": 0.1}, "faults.loss.sensr"),
+             ({"faults.delay_steps.command": 0.5}, "faults.delay_steps.command"),
+             ({"faults.silent": [{"node": "controller:4", "start": 1, "stop": 2}]}, "faults.silent[0].node"),
+             ({"faults.silent": [{"node": "plant:1", "start": 2, "stop": 1}]}, "faults.silent[0].stop"),
+             ({"faults.silent": [{"node": "plant:1"}]}, "faults.silent[0].start"),
+             ({"faults.babble": {"id": 0x800, "rate_hz": 10}}, "faults.babble[0].id"),
+             ({"faults.babble": {"id": 1, "rate_hz": 0}}, "faults.babble[0].rate_hz"),
+             ({"faults.babble": {"id": 1, "rate_hz": 10, "payload": "x"}}, "faults.babble[0].payload"),
+             ({"faults.foreign_weights": [{"robot": 33}]}, "faults.foreign_weights[0].robot"),
+             ({"faults.foreign_weights": [{"robot": 2, "kind": "evil"}]}, "faults.foreign_weights[0].kind"),
+             ({"faults.sensor_wait": 0.002}, "faults.sensor_wait"), ({"faults.reentry": "pray"}, "faults.reentry"),
+             ({"faults.weight_parity": 0.5, "bus.weight_encoding": "float32"}, "faults.weight_parity"),
+             ({"faults.command_timeout": float("nan")}, "faults.command_timeout"),
+             ({"faults.loss": 0.1}, "faults.loss"), ({"faults.silent": 3}, "faults.silent")]
+    base = scenario(1.0)
+    for over, where in cases:
+        with pytest.raises(ScenarioError) as ei:
+            base.with_overrides(over)
+        assert str(ei.value).split(": ", 1)[0] == where, (over, str(ei.value))
+        assert "\n" not in str(ei.value)
+
+
+def test_fault_free_scenarios_resolve_and_hash_as_before(tmp_path):
+    base = load_scenario(COOP)
+    assert "faults" not in base.to_dict()
+    assert base.with_overrides({"faults.loss.sensor": 0.0}).sha256() == base.sha256()
+    faulty = base.with_overrides({"faults.loss.sensor": 0.05, "faults.babble": {"id": 0x100, "rate_hz": 100}})
+    assert faulty.sha256() != base.sha256()
+    again = load_scenario(faulty.dump_resolved(tmp_path / "r.toml"))
+    assert again == faulty and again.faults == faulty.faults
+
+
+def test_readme_documents_every_fault_field():
+    text = (ROOT / "scenarios" / "README.md").read_text()
+    missing = [f"{cls.__name__}.{f.name}" for cls in (FaultConfig, KindRates, KindSteps, Silence, Babble, ForeignWeights)
+               for f in fields(cls) if f"`{f.name}`" not in text]
+    assert not missing, missing
