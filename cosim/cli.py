@@ -3,13 +3,28 @@
 Commands:
   paper      run the paper's experiments (500 s each) and write DIR/report.md with figures
   run        run one scenario into a run directory (trace.rrd, metrics.json, bus.log, ...)
+  resume     continue a run started with --checkpoint-every after a crash or kill
   plant      real-time: only the plant FMUs and the bus bridge (controllers elsewhere)
   controller real-time: one robot's controller node on a bus
   bus-load   worst-case CAN bus load of a scenario (no simulation)
   build-fmu  build and validate the WMRPlant FMU
 
-User errors (bad scenario, bad knowledge file, bad bus URL, bad arguments) print one
-line on stderr and exit with code 2.
+User errors (bad scenario, bad knowledge file, bad bus URL, bad arguments, a directory
+without a usable checkpoint) print one line on stderr and exit with code 2.
+
+Faults: `run --fault KEY=VALUE` (repeatable) sets a field of the scenario's [faults]
+section (scenarios/README.md): KEY is the dotted path below [faults], VALUE a TOML value
+(a bare word is a string), e.g.
+
+    --fault loss.sensor=0.05 --fault loss.command=0.05 --fault bitflip.weight=0.01
+    --fault weight_parity=0.5 --fault command_timeout=0.05
+    --fault 'silent=[{node="controller:2", start=10.0, stop=11.0}]'
+    --fault 'babble={id=0x100, rate_hz=2000, start=5.0, stop=6.0}'
+
+Checkpoints: `run --checkpoint-every S` stages the run in DIR/checkpoint/ and saves the
+whole co-simulation there every S simulated seconds (atomically: written to a temporary
+file and renamed); `resume DIR` continues from the last checkpoint and gives the same
+result, bit for bit, as an uninterrupted run (cosim/checkpoint.py).
 """
 from __future__ import annotations
 
@@ -33,16 +48,17 @@ def _user_errors():
     from bus.url import BusURLError
     from controller.knowledge import KnowledgeError
 
+    from .checkpoint import CheckpointError
     from .scenario import ScenarioError
-    return (ScenarioError, KnowledgeError, BusURLError)
+    return (ScenarioError, KnowledgeError, BusURLError, CheckpointError)
 
 
-def _load(path: str, duration: float | None = None, realtime: bool = False):
+def _load(path: str, duration: float | None = None, realtime: bool = False, faults: list | None = None):
     from .run import fit_window
     from .scenario import load_scenario
 
     sc = load_scenario(path)
-    over = {}
+    over = {f"faults.{key}": value for key, value in (faults or [])}
     if duration is not None:
         over["run.duration"] = float(duration)
     if realtime:
@@ -52,6 +68,22 @@ def _load(path: str, duration: float | None = None, realtime: bool = False):
             over["run.knowledge_window"] = [0.9 * float(duration), float(duration)]
         sc = sc.with_overrides(over)
     return fit_window(sc)
+
+
+def _fault(text: str) -> tuple[str, object]:
+    """--fault KEY=VALUE: (KEY, VALUE as TOML, or the bare word as a string)."""
+    import tomllib
+
+    key, sep, value = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE (e.g. loss.sensor=0.05), got {text!r}")
+    if not all(part and all(c.isalnum() or c in "_-[]" for c in part) for part in key.split(".")):
+        raise argparse.ArgumentTypeError(f"{key!r} is not a field path below [faults] (e.g. loss.sensor)")
+    try:
+        return key, tomllib.loads(f"v = {value}")["v"]
+    except (tomllib.TOMLDecodeError, RecursionError):
+        return key, value.strip()
 
 
 def _positive(text: str) -> float:
@@ -102,14 +134,27 @@ def _summary(m: dict) -> str:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    sc = _load(args.scenario, args.duration, args.realtime)
+    sc = _load(args.scenario, args.duration, args.realtime, args.fault)
     if sc.run.realtime:
+        if args.checkpoint_every is not None:
+            raise UserError("--checkpoint-every: not available in real-time mode")
+        if sc.faults.injects:
+            raise UserError("--fault / [faults]: fault injection is a lockstep feature (not with --realtime)")
         from .realtime import run_realtime
         m = run_realtime(sc, Path(args.out), progress=not args.quiet)
     else:
         from .run import run_scenario
-        m = run_scenario(sc, Path(args.out), progress=not args.quiet)
+        m = run_scenario(sc, Path(args.out), progress=not args.quiet, checkpoint_every=args.checkpoint_every)
     print(f"{args.out}: {sc.run.name}, {sc.run.duration:g} s")
+    print(_summary(m))
+    return 0
+
+
+def _cmd_resume(args: argparse.Namespace) -> int:
+    from .run import resume_run
+
+    sc, m = resume_run(Path(args.dir), progress=not args.quiet)
+    print(f"{args.dir}: {sc.run.name}, {sc.run.duration:g} s (resumed)")
     print(_summary(m))
     return 0
 
@@ -160,8 +205,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="run directory to write")
     p.add_argument("--duration", type=_positive, default=None, help="override run.duration [s]")
     p.add_argument("--realtime", action="store_true", help="pace the steps to the wall clock (HIL mode)")
+    p.add_argument("--fault", type=_fault, action="append", default=[], metavar="KEY=VALUE",
+                   help="set a [faults] field, e.g. loss.sensor=0.05 (repeatable; see scenarios/README.md)")
+    p.add_argument("--checkpoint-every", type=_positive, default=None, metavar="SECONDS",
+                   help="save the whole co-simulation in DIR/checkpoint/ every SECONDS of simulated time "
+                        "(resume with: wmr-cosim resume DIR)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("resume", help="continue a checkpointed run (run --checkpoint-every) in DIR")
+    p.add_argument("dir", metavar="DIR", help="the run directory (its checkpoint is in DIR/checkpoint/)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=_cmd_resume)
 
     p = sub.add_parser("plant", help="real-time plant side only: FMUs + bus bridge")
     p.add_argument("--scenario", required=True)
