@@ -152,19 +152,21 @@ def checkpoint_dir(out_dir: str | Path) -> Path:
 class Checkpointer:
     """Callable for `Cosimulation.run(checkpoint=...)`: writes DIR/checkpoint/ every `every_steps`."""
 
-    def __init__(self, ckdir: Path, every_steps: int, scenario_sha256: str, log_name: str | None):
+    def __init__(self, ckdir: Path, every_steps: int, scenario_sha256: str, log_name: str | None,
+                 source: str | None = None):
         self.dir = Path(ckdir)
         self.every_steps = int(every_steps)
         self.scenario_sha256 = scenario_sha256
         self.log_name = log_name
-        self.written = 0
+        self.source = source
 
     def __call__(self, sim) -> Path:
         return save_checkpoint(sim, self.dir, every_steps=self.every_steps, scenario_sha256=self.scenario_sha256,
-                               log_name=self.log_name)
+                               log_name=self.log_name, source=self.source)
 
 
-def save_checkpoint(sim, ckdir: Path, *, every_steps: int, scenario_sha256: str, log_name: str | None) -> Path:
+def save_checkpoint(sim, ckdir: Path, *, every_steps: int, scenario_sha256: str, log_name: str | None,
+                    source: str | None = None) -> Path:
     ckdir = Path(ckdir)
     state = sim.state()
     arrays: dict[str, np.ndarray] = {}
@@ -184,7 +186,7 @@ def save_checkpoint(sim, ckdir: Path, *, every_steps: int, scenario_sha256: str,
     pointer = {
         "format": FORMAT, "version": VERSION, "step": int(sim.k), "steps_total": int(sim.n_steps),
         "t": sim.k * sim.dt, "state": name, "state_sha256": _sha256(path),
-        "scenario": "scenario.resolved.toml", "scenario_sha256": scenario_sha256,
+        "scenario": "scenario.resolved.toml", "scenario_sha256": scenario_sha256, "source": source,
         "every_steps": int(every_steps), "log": log_name, "log_bytes": log_bytes, "log_last_timestamp": last_ts,
     }
     old = None
@@ -239,6 +241,8 @@ def read_pointer(out_dir: str | Path) -> tuple[Path, dict]:
         lt = ptr.get("log_last_timestamp")
         if lt is not None and not (isinstance(lt, (int, float)) and math.isfinite(lt)):
             raise CheckpointError(f"{pp}: field 'log_last_timestamp' must be a finite number")
+    if ptr.get("source") is not None and not isinstance(ptr["source"], str):
+        raise CheckpointError(f"{pp}: field 'source' must be a path or null")
     if not (0 < ptr["step"] < ptr["steps_total"]) or ptr["every_steps"] < 1:
         raise CheckpointError(f"{pp}: inconsistent steps")
     return ckdir, ptr

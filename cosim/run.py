@@ -24,6 +24,7 @@ sits beside complete-looking results.
 """
 from __future__ import annotations
 
+import dataclasses
 import fcntl
 import os
 import shutil
@@ -171,7 +172,8 @@ def _run_checkpointed(sc: Scenario, out_dir: Path, every_s: float, *, progress: 
                 (out_dir / name).unlink()
         sc.dump_resolved(stage / "scenario.resolved.toml")
         log = stage / sc.bus.log if sc.bus.log else None
-        ck = Checkpointer(stage, every, sc.sha256(), sc.bus.log or None)
+        ck = Checkpointer(stage, every, sc.sha256(), sc.bus.log or None,
+                          str(sc.source) if sc.source is not None else None)
         with Cosimulation(sc, fmu_path=fmu_path, knowledge=knowledge, log_path=log, progress=progress) as sim:
             sim.run(checkpoint=ck)
             return _finish(sim, sc, stage, out_dir)
@@ -191,6 +193,8 @@ def resume_run(out_dir: str | Path, *, progress: bool = False, fmu_path=None) ->
         sc = load_scenario(stage / ptr["scenario"])
         if sc.sha256() != ptr["scenario_sha256"]:
             raise CheckpointError(f"{stage / ptr['scenario']}: scenario differs from the one checkpointed")
+        if ptr.get("source"):  # the file the run was started from (resolved files name it)
+            sc = dataclasses.replace(sc, source=Path(ptr["source"]))
         if sc.run.n_steps != ptr["steps_total"]:
             raise CheckpointError(f"{stage / 'checkpoint.json'}: step count differs from the scenario's")
         state = load_state_file(stage, ptr)
@@ -204,7 +208,7 @@ def resume_run(out_dir: str | Path, *, progress: bool = False, fmu_path=None) ->
                 raise CheckpointError(f"{log}: bus log missing or shorter than at the checkpoint")
             with open(log, "r+b") as fh:  # drop what was logged after the checkpoint
                 fh.truncate(ptr["log_bytes"])
-        ck = Checkpointer(stage, ptr["every_steps"], ptr["scenario_sha256"], ptr["log"])
+        ck = Checkpointer(stage, ptr["every_steps"], ptr["scenario_sha256"], ptr["log"], ptr.get("source"))
         with Cosimulation(sc, fmu_path=fmu_path, knowledge=knowledge, log_path=log, progress=progress,
                           log_append=True) as sim:
             try:

@@ -1,0 +1,247 @@
+"""Checkpoint and resume (cosim.checkpoint): atomic files, bit-identical continuation, one-line errors.
+
+The main test kills a `wmr-cosim run --checkpoint-every 1` with SIGKILL once a checkpoint
+exists, resumes it with `wmr-cosim resume DIR`, and compares everything the run leaves
+(final FMU outputs and states, weights, beta, trace, orbits, knowledge, metrics except
+wall time, bus.log) with an uninterrupted run of the same scenario.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import cosim.master as master
+from cosim.checkpoint import CheckpointError, read_pointer
+from cosim.run import fit_window, resume_run, run_scenario
+from cosim.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+COOP = ROOT / "scenarios" / "paper-cooperative.toml"
+FAULTS = {"faults.loss.sensor": 0.05, "faults.loss.command": 0.05, "faults.loss.weight": 0.1,
+          "faults.weight_parity": 0.5, "faults.delay_random_steps.weight": 2, "faults.duplicate.weight": 0.05,
+          "faults.reorder.weight": 0.05, "faults.reorder.sensor": 0.02, "faults.bitflip.weight": 0.01,
+          "faults.bitflip.command": 0.01,
+          "faults.silent": [{"node": "controller:2", "start": 1.0, "stop": 2.5}, {"node": "plant:3", "start": 1.9, "stop": 2.2}],
+          "faults.babble": {"id": 0x100, "rate_hz": 3000, "start": 1.8, "stop": 3.5},
+          "faults.foreign_weights": [{"robot": 5, "period": 0.7}, {"robot": 1, "kind": "stale", "period": 0.9},
+                                     {"robot": 3, "kind": "nonfinite", "period": 1.1}]}
+NPZ_FILES = ("final_state.npz", "trace.npz", "orbits.npz", "knowledge.npz")
+
+
+def _scenario(duration, **over):
+    sc = fit_window(load_scenario(COOP).replace_run(duration=duration))
+    return sc.with_overrides(over) if over else sc
+
+
+def assert_same_run(a: Path, b: Path) -> None:
+    for name in NPZ_FILES:
+        with np.load(a / name, allow_pickle=False) as za, np.load(b / name, allow_pickle=False) as zb:
+            assert set(za.files) == set(zb.files), name
+            for k in za.files:
+                x, y = za[k], zb[k]
+                assert np.array_equal(x, y, equal_nan=x.dtype.kind == "f"), (name, k)
+    ma, mb = (json.loads((d / "metrics.json").read_text()) for d in (a, b))
+    for m in (ma, mb):
+        m.pop("wall_s")
+        m.pop("rtf")
+    assert ma == mb
+    assert (a / "bus.log").read_bytes() == (b / "bus.log").read_bytes()
+    assert (a / "scenario.resolved.toml").read_text() == (b / "scenario.resolved.toml").read_text()
+
+
+class Killed(Exception):
+    pass
+
+
+def _run_until_killed(monkeypatch, sc, out: Path, stop_step: int, every: float) -> None:
+    """run_scenario with checkpoints, 'killed' (an exception) at stop_step, after the last checkpoint."""
+    orig = master.Cosimulation.run
+
+    def run(self, until_step=None, *, checkpoint=None):
+        orig(self, until_step=stop_step, checkpoint=checkpoint)
+        raise Killed
+
+    monkeypatch.setattr(master.Cosimulation, "run", run)
+    with pytest.raises(Killed):
+        run_scenario(sc, out, checkpoint_every=every)
+    monkeypatch.setattr(master.Cosimulation, "run", orig)
+
+
+@pytest.mark.parametrize("over", [{}, FAULTS], ids=["fault-free", "every-fault"])
+def test_resume_is_bit_identical_in_process(tmp_path, monkeypatch, over):
+    sc = _scenario(4.0, **over)
+    run_scenario(sc, tmp_path / "a")
+    _run_until_killed(monkeypatch, sc, tmp_path / "b", stop_step=1117, every=0.5)
+    ckdir, ptr = read_pointer(tmp_path / "b")
+    assert ptr["step"] == 1000  # checkpoints at 250, 500, ... steps; the last before 1117
+    assert sorted(p.name for p in ckdir.glob("state-*.npz")) == ["state-000000001000.npz"]
+    assert not (tmp_path / "b" / "metrics.json").exists()
+    sc2, m = resume_run(tmp_path / "b")
+    assert sc2 == sc
+    assert not (tmp_path / "b" / "checkpoint").exists()
+    assert_same_run(tmp_path / "a", tmp_path / "b")
+    if over:  # the faults really were active across the checkpoint
+        inj = m["faults"]["injected"]
+        assert inj["lost"]["sensor"] > 0 and inj["babble_frames"]["0x100"] > 0 and inj["reordered"]
+
+
+def test_checkpoint_writes_are_atomic(tmp_path, monkeypatch):
+    """A crash while writing a checkpoint leaves the previous one intact and no temporary files."""
+    sc = _scenario(2.0)
+    calls = {"n": 0}
+    real_savez = np.savez
+
+    def savez(fh, **arrays):
+        calls["n"] += 1
+        if calls["n"] == 3:  # the third checkpoint dies half-way through writing its state
+            fh.write(b"PK\x03\x04 half a zip")
+            raise Killed
+        return real_savez(fh, **arrays)
+
+    monkeypatch.setattr(np, "savez", savez)
+    with pytest.raises(Killed):
+        run_scenario(sc, tmp_path / "run", checkpoint_every=0.5)
+    monkeypatch.setattr(np, "savez", real_savez)
+    ckdir, ptr = read_pointer(tmp_path / "run")
+    assert ptr["step"] == 500
+    assert sorted(p.name for p in ckdir.iterdir()) == ["bus.log", "checkpoint.json", "lock", "scenario.resolved.toml",
+                                                        "state-000000000500.npz"]
+    resume_run(tmp_path / "run")
+    run_scenario(sc, tmp_path / "ref")
+    assert_same_run(tmp_path / "ref", tmp_path / "run")
+
+
+def test_resume_refuses_what_is_not_a_usable_checkpoint(tmp_path, monkeypatch):
+    with pytest.raises(CheckpointError, match="no checkpoint to resume"):
+        resume_run(tmp_path)
+    with pytest.raises(CheckpointError, match="no such run directory"):
+        resume_run(tmp_path / "nope")
+    sc = _scenario(1.0)
+    _run_until_killed(monkeypatch, sc, tmp_path / "run", stop_step=300, every=0.4)
+    ckdir, ptr = read_pointer(tmp_path / "run")
+    pointer = ckdir / "checkpoint.json"
+    good = pointer.read_text()
+    state = ckdir / ptr["state"]
+    cases = [
+        ("{not json", "not a readable checkpoint pointer"),
+        (json.dumps({**ptr, "format": "other"}), "not a wmr-cosim checkpoint"),
+        (json.dumps({**ptr, "version": 99}), "unsupported checkpoint version"),
+        (json.dumps({**ptr, "state": "../../etc/passwd"}), "must be a file name"),
+        (json.dumps({**ptr, "step": "200"}), "wrong type"),
+        (json.dumps({**ptr, "state_sha256": "0" * 64}), "checksum mismatch"),
+    ]
+    for text, fragment in cases:
+        pointer.write_text(text)
+        with pytest.raises(CheckpointError, match=fragment) as ei:
+            resume_run(tmp_path / "run")
+        assert "\n" not in str(ei.value)
+    # a pickle where the state should be: refused before anything is unpickled
+    import hashlib
+    import pickle
+
+    marker = tmp_path / "pwned"
+
+    class Evil:
+        def __reduce__(self):
+            return (Path.touch, (marker,))
+
+    backup = state.read_bytes()
+    state.write_bytes(pickle.dumps(Evil()))
+    pointer.write_text(json.dumps({**ptr, "state_sha256": hashlib.sha256(state.read_bytes()).hexdigest()}))
+    with pytest.raises(CheckpointError, match="not an npz archive"):
+        resume_run(tmp_path / "run")
+    assert not marker.exists()
+    # an npz holding an object array (a pickle inside the zip)
+    with open(state, "wb") as fh:
+        np.savez(fh, __state_json__=np.frombuffer(b"{}", np.uint8), a0=np.array([Evil()], dtype=object))
+    pointer.write_text(json.dumps({**ptr, "state_sha256": hashlib.sha256(state.read_bytes()).hexdigest()}))
+    with pytest.raises(CheckpointError, match="unreadable checkpoint state"):
+        resume_run(tmp_path / "run")
+    assert not marker.exists()
+    # intact again: resumes
+    state.write_bytes(backup)
+    pointer.write_text(good)
+    resume_run(tmp_path / "run")
+    assert (tmp_path / "run" / "metrics.json").exists()
+
+
+def test_a_checkpointed_run_takes_the_lock(tmp_path, monkeypatch):
+    import fcntl
+
+    sc = _scenario(1.0)
+    _run_until_killed(monkeypatch, sc, tmp_path / "run", stop_step=300, every=0.4)
+    with open(tmp_path / "run" / "checkpoint" / "lock", "a+") as fh:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        with pytest.raises(CheckpointError, match="another process"):
+            resume_run(tmp_path / "run")
+
+
+def _cli(*args: str, **kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "cosim.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=ROOT, **kw)
+
+
+def test_sigkill_mid_run_then_resume_is_bit_identical_to_an_uninterrupted_run(tmp_path):
+    faults = ["--fault", "loss.sensor=0.05", "--fault", "loss.weight=0.1", "--fault", "weight_parity=0.5",
+              "--fault", "bitflip.weight=0.01", "--fault", 'silent=[{node="controller:2", start=3.0, stop=4.0}]']
+    common = [str(COOP), "--duration", "30", "--quiet", *faults]
+    ref = _cli("run", *common, "--out", str(tmp_path / "ref"))  # runs alongside the one to be killed
+    victim = _cli("run", *common, "--out", str(tmp_path / "run"), "--checkpoint-every", "1")
+    pointer = tmp_path / "run" / "checkpoint" / "checkpoint.json"
+    deadline = time.monotonic() + 120
+    step = 0
+    while time.monotonic() < deadline and victim.poll() is None:
+        if pointer.exists():
+            try:
+                step = json.loads(pointer.read_text())["step"]
+            except (OSError, ValueError, KeyError):
+                step = 0
+            if step >= 3000:  # 6 s of 30 simulated, in the middle of the run
+                break
+        time.sleep(0.02)
+    assert victim.poll() is None, "the run ended before it could be killed"
+    os.kill(victim.pid, signal.SIGKILL)
+    victim.wait()
+    assert victim.returncode == -signal.SIGKILL
+    assert not (tmp_path / "run" / "metrics.json").exists() and not (tmp_path / "run" / "trace.rrd").exists()
+    killed_at = json.loads(pointer.read_text())["step"]
+    assert 3000 <= killed_at < 15000
+    res = _cli("resume", str(tmp_path / "run"), "--quiet")
+    out, err = res.communicate(timeout=300)
+    assert res.returncode == 0, err
+    assert "(resumed)" in out
+    out, err = ref.communicate(timeout=300)
+    assert ref.returncode == 0, err
+    assert not (tmp_path / "run" / "checkpoint").exists()
+    assert_same_run(tmp_path / "ref", tmp_path / "run")
+    print(f"killed after the checkpoint at step {killed_at} (t = {killed_at * 0.002:g} s); resumed run identical")
+
+
+def test_cli_checkpoint_errors_are_one_line(tmp_path):
+    cases = [
+        (["resume", str(tmp_path)], "no checkpoint to resume"),
+        (["run", str(COOP), "--out", str(tmp_path / "x"), "--checkpoint-every", "-1"], "--checkpoint-every"),
+        (["run", str(COOP), "--out", str(tmp_path / "x"), "--checkpoint-every", "1", "--realtime"],
+         "--checkpoint-every: not available in real-time mode"),
+    ]
+    for args, fragment in cases:
+        p = _cli(*args)
+        out, err = p.communicate(timeout=60)
+        assert p.returncode == 2, (args, err)
+        assert err.count("\n") == 1 and fragment in err and "Traceback" not in err, err
+    assert not (tmp_path / "x").exists()
+
+
+def test_non_candump_logs_cannot_be_checkpointed(tmp_path):
+    sc = _scenario(0.5, **{"bus.log": "bus.asc"})
+    with pytest.raises(CheckpointError, match="candump"):
+        run_scenario(sc, tmp_path / "run", checkpoint_every=0.1)
