@@ -1,0 +1,416 @@
+"""Hostile and malformed input, end to end: the CLI with broken scenario files, tampered or pickled
+learned-knowledge files and bad arguments; the nodes and the plant bridge fed random CAN frames.
+
+Every user error must give ONE line on stderr naming what is wrong, exit code 2, no traceback,
+no output left behind that looks complete (no metrics.json / trace.rrd), and never run code
+from a file (pickles are never loaded: a pickle whose unpickling would create a marker file
+must leave no marker).
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import pickle
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+import tomli_w
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from bus.catalog import Catalog
+from controller import Knowledge, save_knowledge
+from controller.params import RBFSpec
+from cosim import cli
+from cosim.master import Cosimulation
+from cosim.run import fit_window
+from cosim.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+COOP = ROOT / "scenarios" / "paper-cooperative.toml"
+PAPER = tomllib.loads(COOP.read_text())
+
+
+def wmr(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "cosim.cli", *args], capture_output=True, text=True, cwd=ROOT,
+                          timeout=timeout)
+
+
+def assert_user_error(res: subprocess.CompletedProcess, out: Path | None, fragment: str = "") -> str:
+    err = res.stderr
+    assert res.returncode == 2, (res.returncode, err, res.stdout)
+    assert err.count("\n") == 1 and err.endswith("\n"), repr(err)
+    assert "Traceback" not in err and "error" in err, err
+    assert fragment in err, (fragment, err)
+    if out is not None:
+        assert not (out / "metrics.json").exists() and not (out / "trace.rrd").exists()
+    return err.strip()
+
+
+def _toml(d: dict) -> str:
+    return tomli_w.dumps(d)
+
+
+def _with(path: list, value) -> str:
+    d = json.loads(json.dumps(PAPER))
+    node = d
+    for p in path[:-1]:
+        node = node.setdefault(p, {}) if isinstance(p, str) else node[p]
+    node[path[-1]] = value
+    return _toml(d)
+
+
+# ---------------------------------------------------------------------------------------
+# broken scenario files through `wmr-cosim run`
+
+BROKEN = {
+    "broken-toml": ("[run\nname = 1\n", "invalid TOML"),
+    "not-utf8": (b"\xff\xfe[run]\n", "not UTF-8"),
+    "wrong-type": (_with(["run", "duration"], "long"), 'run.duration: expected a number, got "long"'),
+    "unknown-field": (_with(["bus", "weight_periode"], 0.1), "bus.weight_periode: unknown field"),
+    "missing-required": (_toml({"run": {"learning": "static"}}), "run.knowledge: required"),
+    "nan": ("[controller]\nk1 = nan\n", "controller.k1: expected a finite number"),
+    "inf": ("[run]\nduration = inf\n", "run.duration: expected a finite number"),
+    "huge-number": ("[run]\nduration = 1e300\n", "run.duration: must be <="),
+    "huge-int": ("[run]\nseed = 99999999999999999999999999\n", "run.seed: must be <="),
+    "deep-nesting": ("a = " + "[" * 5000 + "]" * 5000 + "\n", "error"),
+    "bad-fault": ("[faults]\nloss = { sensor = 1.5 }\n", "faults.loss.sensor: must be <= 1"),
+    "bad-silence": ('[faults]\nsilent = [{ node = "controller:7", start = 1.0, stop = 2.0 }]\n',
+                    "faults.silent[0].node"),
+    "array-for-table": ("run = [1, 2]\n", "run: expected a table"),
+}
+
+
+@pytest.mark.parametrize("name", list(BROKEN))
+def test_broken_scenario_file(tmp_path, name):
+    text, fragment = BROKEN[name]
+    f = tmp_path / "s.toml"
+    (f.write_bytes if isinstance(text, bytes) else f.write_text)(text)
+    out = tmp_path / "out"
+    assert_user_error(wmr("run", str(f), "--out", str(out), "--quiet"), out, fragment)
+    assert not out.exists()
+
+
+def test_missing_and_directory_scenarios(tmp_path):
+    out = tmp_path / "out"
+    assert_user_error(wmr("run", str(tmp_path / "nope.toml"), "--out", str(out)), out, "not found")
+    assert_user_error(wmr("run", str(tmp_path), "--out", str(out)), out, "is a directory")
+
+
+# ---------------------------------------------------------------------------------------
+# fuzzed scenarios through the CLI (in-process main(): same code path, no interpreter start-up)
+
+_PATHS = [["run", "duration"], ["run", "dt"], ["run", "seed"], ["run", "learning"], ["run", "name"],
+          ["run", "record_period"], ["controller", "k1"], ["controller", "l_e"], ["controller", "gamma_w"],
+          ["controller", "rbf", "n"], ["controller", "rbf", "width"], ["bus", "weight_period"], ["bus", "url"],
+          ["bus", "log"], ["graph", "adjacency"], ["robots"], ["robots", 0, "x0"], ["robots", 1, "plant"],
+          ["faults"], ["faults", "loss"], ["faults", "silent"], ["faults", "babble"], ["faults", "command_timeout"],
+          ["nonsense"], ["run", "nonsense"]]
+_VALUES = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True), st.integers(min_value=-2**70, max_value=2**70),
+    st.booleans(), st.text(max_size=30), st.lists(st.floats(allow_nan=False, width=32), max_size=7),
+    st.lists(st.integers(-5, 5), max_size=7), st.dictionaries(st.text(max_size=8), st.integers(-3, 3), max_size=3),
+    st.just([[0, 1, 0], [1, 0, 1], [0, 1, 0]]), st.just({"sensor": 0.01}), st.just([{"node": "plant:1"}]))
+
+
+def _cli_main(args: list[str]) -> tuple[int, str]:
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        try:
+            rc = cli.main(args)
+        except SystemExit as exc:  # argparse
+            rc = int(exc.code)
+    return rc, err.getvalue()
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
+                                                                  HealthCheck.too_slow])
+@given(mutations=st.lists(st.tuples(st.sampled_from(_PATHS), _VALUES), min_size=1, max_size=3),
+       drop=st.lists(st.sampled_from(["run", "graph", "controller", "bus", "robots"]), max_size=2))
+def test_fuzzed_scenarios_through_the_cli(tmp_path_factory, mutations, drop):
+    d = json.loads(json.dumps(PAPER))
+    for k in drop:
+        d.pop(k, None)
+    for path, value in mutations:
+        node = d
+        try:
+            for p in path[:-1]:
+                node = node.setdefault(p, {}) if isinstance(p, str) else node[p]
+            node[path[-1]] = value
+        except (KeyError, IndexError, TypeError, AttributeError):
+            continue
+    try:
+        text = tomli_w.dumps(d)
+    except (TypeError, ValueError):
+        return  # not representable in TOML at all
+    base = tmp_path_factory.mktemp("fz")
+    f = base / "s.toml"
+    f.write_text(text)
+    out = base / "out"
+    rc, err = _cli_main(["run", str(f), "--out", str(out), "--duration", "0.004", "--quiet"])
+    if rc == 0:
+        assert (out / "metrics.json").exists()
+    else:
+        assert rc == 2, err
+        assert err.count("\n") == 1 and "Traceback" not in err, err
+        assert not out.exists() or not (out / "metrics.json").exists()
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(text=st.text(max_size=200))
+def test_random_text_as_a_scenario(tmp_path_factory, text):
+    base = tmp_path_factory.mktemp("tx")
+    f = base / "s.toml"
+    f.write_text(text, encoding="utf-8")
+    try:
+        tomllib.loads(text)
+        valid_toml = True
+    except tomllib.TOMLDecodeError:
+        valid_toml = False
+    rc, err = _cli_main(["run", str(f), "--out", str(base / "out"), "--duration", "0.004", "--quiet"])
+    assert rc in (0, 2), err
+    if rc == 2:
+        assert err.count("\n") == 1 and "Traceback" not in err
+    if not valid_toml:
+        assert rc == 2 and "invalid TOML" in err
+
+
+# ---------------------------------------------------------------------------------------
+# learned-knowledge files through a static scenario
+
+
+class Evil:
+    """Unpickling this creates the marker file: the test proves nothing unpickles it."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.touch, (self.marker,))
+
+
+@pytest.fixture(scope="module")
+def knowledge_dir(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("kn")
+    spec = RBFSpec()
+    kn = Knowledge(W_bar=np.zeros((3, spec.size, 2)), robots=["robot1", "robot2", "robot3"], grid=spec,
+                   window=(0.0, 1.0), samples=10, scenario={"name": "x", "sha256": "0" * 64})
+    save_knowledge(d / "good", kn)
+    return d
+
+
+def _static_run(tmp_path: Path, npz: Path) -> tuple[subprocess.CompletedProcess, Path]:
+    sc = tmp_path / "static.toml"
+    sc.write_text(f'[run]\nlearning = "static"\nknowledge = "{npz}"\nduration = 0.1\n')
+    out = tmp_path / "out"
+    return wmr("run", str(sc), "--out", str(out), "--quiet"), out
+
+
+def _copy_knowledge(src: Path, dst: Path) -> tuple[Path, Path]:
+    npz, meta = dst / "k.npz", dst / "k.json"
+    npz.write_bytes((src / "good.npz").read_bytes())
+    meta.write_text((src / "good.json").read_text())
+    return npz, meta
+
+
+def test_good_knowledge_runs(tmp_path, knowledge_dir):
+    npz, _ = _copy_knowledge(knowledge_dir, tmp_path)
+    res, out = _static_run(tmp_path, npz)
+    assert res.returncode == 0, res.stderr
+    assert (out / "metrics.json").exists()
+
+
+@pytest.mark.parametrize("case", ["checksum", "truncated", "wrong-grid", "wrong-robots", "bad-json", "pickle",
+                                  "object-array", "missing-npz"])
+def test_hostile_knowledge_files(tmp_path, knowledge_dir, case):
+    npz, meta = _copy_knowledge(knowledge_dir, tmp_path)
+    marker = tmp_path / "pwned"
+    m = json.loads(meta.read_text())
+    fragment = ""
+    if case == "checksum":
+        m["sha256"] = "f" * 64
+        meta.write_text(json.dumps(m))
+        fragment = "checksum mismatch"
+    elif case == "truncated":
+        npz.write_bytes(npz.read_bytes()[: npz.stat().st_size // 2])
+        fragment = "k.npz"
+    elif case == "wrong-grid":
+        m["width"] = 1.5
+        meta.write_text(json.dumps(m))
+        fragment = "does not match the controller"
+    elif case == "wrong-robots":
+        m["robots"], m["shape"] = ["a", "b"], [2, m["shape"][1], 2]
+        meta.write_text(json.dumps(m))
+        fragment = "2 robots"
+    elif case == "bad-json":
+        meta.write_text("{ this is not json")
+        fragment = "not valid JSON"
+    elif case == "pickle":  # a pickle disguised as .npz
+        npz.write_bytes(pickle.dumps(Evil(marker)))
+        fragment = "not an npz archive"
+    elif case == "object-array":  # a real zip whose array is a pickled object
+        with open(npz, "wb") as fh:
+            np.savez(fh, W_bar=np.array([Evil(marker)], dtype=object))
+        fragment = "unreadable weights"
+    elif case == "missing-npz":
+        npz.unlink()
+        fragment = "run.knowledge: file not found"
+    res, out = _static_run(tmp_path, npz)
+    assert_user_error(res, out, fragment)
+    assert not marker.exists()
+
+
+# ---------------------------------------------------------------------------------------
+# bad arguments
+
+BAD_ARGS = {
+    "duration-word": (["--duration", "abc"], "argument --duration"),
+    "duration-negative": (["--duration", "-1"], "argument --duration"),
+    "duration-nan": (["--duration", "nan"], "argument --duration"),
+    "duration-inf": (["--duration", "inf"], "argument --duration"),
+    "duration-huge": (["--duration", "1e9"], "argument --duration"),
+    "duration-too-short": (["--duration", "1e-6"], "run.duration"),
+    "fault-no-value": (["--fault", "loss"], "argument --fault: expected KEY=VALUE"),
+    "fault-empty-key": (["--fault", "=1"], "argument --fault"),
+    "fault-bad-key": (["--fault", "loss..sensor=1"], "argument --fault"),
+    "fault-unknown": (["--fault", "lost.sensor=0.1"], "faults.lost: unknown field"),
+    "fault-nan": (["--fault", "loss.sensor=nan"], "faults.loss.sensor: expected a finite number"),
+    "fault-huge": (["--fault", "loss.sensor=1e400"], "faults.loss.sensor"),
+    "fault-word": (["--fault", "loss.sensor=lots"], 'faults.loss.sensor: expected a number, got "lots"'),
+    "fault-babble-no-id": (["--fault", "babble.rate_hz=5"], "faults.babble[0].id: required"),
+    "fault-silence-robot": (["--fault", 'silent=[{node="controller:9", start=1.0, stop=2.0}]'],
+                            "faults.silent[0].node"),
+    "checkpoint-negative": (["--checkpoint-every", "-2"], "argument --checkpoint-every"),
+    "unknown-option": (["--bogus"], "unrecognized arguments"),
+}
+
+
+@pytest.mark.parametrize("name", list(BAD_ARGS))
+def test_bad_arguments(tmp_path, name):
+    extra, fragment = BAD_ARGS[name]
+    out = tmp_path / "out"
+    assert_user_error(wmr("run", str(COOP), "--out", str(out), "--quiet", *extra), out, fragment)
+    assert not out.exists()
+
+
+def test_missing_arguments_and_resume_of_a_non_run_directory(tmp_path):
+    assert_user_error(wmr("run", str(COOP)), None, "--out")
+    assert_user_error(wmr("resume"), None, "DIR")
+    (tmp_path / "some.txt").write_text("not a run")
+    assert_user_error(wmr("resume", str(tmp_path)), None, "no checkpoint to resume")
+    assert_user_error(wmr("resume", str(tmp_path / "some.txt")), None, "no such run directory")
+    (tmp_path / "checkpoint").mkdir()
+    (tmp_path / "checkpoint" / "checkpoint.json").write_text('{"format": "wmr-cosim/checkpoint", "version": 1}')
+    assert_user_error(wmr("resume", str(tmp_path)), None, "missing or of the wrong type")
+    assert not (tmp_path / "metrics.json").exists()
+
+
+# ---------------------------------------------------------------------------------------
+# CAN frames: random frames into the nodes and the bridge never raise, and are counted
+
+
+@pytest.fixture(scope="module")
+def sim():
+    sc = fit_window(load_scenario(COOP).replace_run(duration=2.0)).with_overrides({"faults.weight_parity": 0.3})
+    s = Cosimulation(sc)
+    s.run(until_step=60)  # nodes mid-run: measurements, neighbours, reassemblies in flight
+    yield s
+    s.close()
+
+
+CAT = Catalog()
+_IDS = sorted(CAT.kind_map())
+_frames = st.builds(
+    lambda fid, ext, data, fd, brs, rtr, err: can.Message(arbitration_id=fid, is_extended_id=ext, data=data, is_fd=fd,
+                                                          bitrate_switch=brs, is_remote_frame=rtr, is_error_frame=err,
+                                                          check=False),
+    fid=st.one_of(st.sampled_from(_IDS), st.integers(0, 0x7FF)), ext=st.booleans(), data=st.binary(max_size=64),
+    fd=st.booleans(), brs=st.booleans(), rtr=st.booleans(), err=st.booleans())
+
+
+def _weight_frame(fid: int, seq: int, index: int, count: int, payload: bytes) -> can.Message:
+    wl = CAT.weight_layout
+    h = (seq << wl.seq[0]) | (index << wl.index[0]) | (count << wl.count[0])
+    return can.Message(arbitration_id=fid, is_extended_id=False, is_fd=True,
+                       data=h.to_bytes(wl.header_bytes, "little") + payload.ljust(wl.payload_bytes, b"\0")[:wl.payload_bytes])
+
+
+_weights = st.builds(_weight_frame, fid=st.sampled_from([CAT.frame_id("weight", r) for r in range(4)]),
+                     seq=st.integers(0, 0xFFFF), index=st.integers(0, 300), count=st.integers(0, 300),
+                     payload=st.binary(min_size=59, max_size=59))
+_valid = st.one_of(
+    st.builds(lambda r, k, v: CAT.encode_sensor(r, k, v), r=st.integers(0, 3), k=st.integers(0, 2**32 - 1),
+              v=st.lists(st.floats(-60, 60), min_size=9, max_size=9)),
+    st.builds(lambda r, k, a, b: CAT.encode_command(r, k, a, b), r=st.integers(0, 3), k=st.integers(0, 2**32 - 1),
+              a=st.floats(-65, 65), b=st.floats(-65, 65)),
+    st.builds(lambda k: CAT.encode_sync(k), k=st.integers(0, 2**32 - 1)))
+
+
+def _sane(s: Cosimulation) -> None:
+    for n in s.nodes:
+        c = n.ctrl
+        assert np.all(np.isfinite(c.W)) and np.all(np.isfinite(c.nbr_sum)) and np.all(np.isfinite(c.beta))
+        assert all(np.all(np.isfinite(W)) for W in c.nbr.values())
+        assert all(math.isfinite(v) for v in n.u)
+    assert np.all(np.isfinite(s.u))
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(frames=st.lists(st.one_of(_frames, _weights, _valid), min_size=1, max_size=40))
+def test_random_frames_never_raise_and_are_counted(sim, frames):
+    node = sim.nodes[1]  # robot 2: two neighbours, parity decoder
+    before = (sim.cat.rejects.total, node.cat.rejects.total)
+    bad_for_node = bad_for_bridge = 0
+    fresh = Catalog()
+    for m in frames:
+        kind = fresh.kind_of(m.arbitration_id)
+        undecodable = kind is not None and kind[0] != "weight" and fresh.decode(m) is None
+        if m.arbitration_id in (node.sync_id, node.sensor_id) and undecodable:
+            bad_for_node += 1
+        if kind is not None and kind[0] == "command" and kind[1] < sim.R and undecodable:
+            bad_for_bridge += 1
+        node.on_message(m)
+        sim.node_port.dispatch(m)
+        sim._master_recv(m)
+    _sane(sim)
+    # every undecodable frame on an ID they read was counted once by that receiver's catalog
+    assert node.cat.rejects.total - before[1] >= 2 * bad_for_node  # via on_message and via the port
+    assert sim.cat.rejects.total - before[0] >= bad_for_bridge
+
+
+def test_random_payloads_at_high_rate_on_the_bus():
+    """Babbling nodes with random payloads on robot 2's own sensor, command and weight IDs."""
+    sc = fit_window(load_scenario(COOP).replace_run(duration=2.0)).with_overrides({"faults.babble": [
+        {"id": CAT.frame_id("sensor", 1), "rate_hz": 2000, "start": 0.5, "stop": 1.5, "dlc": 32},
+        {"id": CAT.frame_id("command", 1), "rate_hz": 2000, "start": 0.5, "stop": 1.5, "dlc": 8},
+        {"id": CAT.frame_id("weight", 1), "rate_hz": 2000, "start": 0.5, "stop": 1.5, "dlc": 64},
+        {"id": 0x3FF, "rate_hz": 1000, "start": 0.5, "stop": 1.5, "dlc": 12}]})
+    with Cosimulation(sc) as s:
+        sent, accepted = {}, []
+        for nd in s.nodes:  # what each sender sent under each seq, what each receiver accepted
+            enc = nd.sender.encode
+
+            def encode(W, _enc=enc, _nd=nd):
+                msgs = _enc(W)
+                sent[(_nd.index, _nd.sender.last.seq)] = _nd.sender.mirror
+                return msgs
+            nd.sender.encode = encode
+            prev = nd.receiver.on_array
+            nd.receiver.on_array = lambda j, q, W, _prev=prev: (accepted.append((j, q, W.copy())), _prev(j, q, W))
+        s.run()
+        _sane(s)
+        n2 = s.nodes[1]
+        assert n2.counts["implausible_sensor_frames"] + n2.cat.rejects.total > 500
+        c = s.counters
+        assert c.future_commands + c.stale_commands + s.cat.rejects.total > 500
+        assert sum(s.nodes[r].receiver.rejects.total for r in (0, 2)) > 100
+        assert accepted and all(np.array_equal(sent[(j, q)], W) for j, q, W in accepted)  # never a garbage array
+        assert s.cat.rejects["unknown_id"] > 0  # 0x3FF
+        assert [n.counts["barrier_violations"] for n in s.nodes] == [0, 0, 0]
