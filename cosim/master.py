@@ -80,29 +80,38 @@ class BridgeCounters:
 
 
 class _TimedScheduler(BusScheduler):
-    """`BusScheduler` plus timers: (t_ns, node, step) fired at their bus time, between frames.
+    """`BusScheduler` plus timers: (t_ns, nodes, step) fired at their bus time, between frames.
 
     `advance` is the parent's, step for step (a test checks identical deliveries), with one
     addition: whenever the wire is idle and about to arbitrate at time `now`, every timer
     due by `now` fires first (its callback may queue frames), and an idle wire waits for
-    the next timer as for the next queued frame.
+    the next timer as for the next queued frame. Timers of several nodes for the same time
+    and step share one entry (a bit mask of nodes): every node receives SYNC at the same
+    instant, so their sensor deadlines coincide.
     """
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        self._timers: list = []  # heap (t_ns, seqno, node, step)
+        self._timers: list = []  # heap of [t_ns, seqno, node mask, step, pending]
         self._tseq = 0
-        self.on_timer = None  # on_timer(t_ns, node, step)
+        self._tlast: list | None = None
+        self.on_timer = None  # on_timer(t_ns, node mask, step)
 
     def add_timer(self, t_ns: int, node: int, step: int) -> None:
+        last = self._tlast
+        if last is not None and last[4] and last[0] == t_ns and last[3] == step:
+            last[2] |= 1 << node
+            return
         self._tseq += 1
-        heapq.heappush(self._timers, (int(t_ns), self._tseq, node, step))
+        self._tlast = entry = [t_ns, self._tseq, 1 << node, step, True]
+        heapq.heappush(self._timers, entry)
 
     def _fire(self, now: int) -> None:
         timers = self._timers
         while timers and timers[0][0] <= now:
-            t, _, node, step = heapq.heappop(timers)
-            self.on_timer(t, node, step)
+            entry = heapq.heappop(timers)
+            entry[4] = False
+            self.on_timer(entry[0], entry[2], entry[3])
 
     def advance(self, on_delivery=None):
         step = self.step_ns
@@ -159,14 +168,17 @@ class _TimedScheduler(BusScheduler):
 
     def state(self, encode_item):
         st = super().state(encode_item)
-        st["timers"] = [list(t) for t in self._timers]
+        st["timers"] = [[int(v) for v in t[:4]] for t in self._timers]  # heap order
         st["tseq"] = self._tseq
+        st["tlast"] = next((i for i, t in enumerate(self._timers) if t is self._tlast), None)
         return st
 
     def load_state(self, st, decode_item) -> None:
         super().load_state(st, decode_item)
-        self._timers = [tuple(int(v) for v in t) for t in st["timers"]]
+        self._timers = [[int(t), int(sn), int(mask), int(step), True] for t, sn, mask, step in st["timers"]]
         self._tseq = int(st["tseq"])
+        i = st.get("tlast")
+        self._tlast = self._timers[i] if i is not None else None
 
 
 def _steps(seconds: float, dt: float) -> int:
@@ -289,15 +301,15 @@ class Cosimulation:
 
     # -- bus glue ------------------------------------------------------------------------
     def _make_send(self, r: int):
+        # a node's frame enters its controller's transmit queue when the node sends it
+        if self.fault_cfg.injects:
+            def send(msg: can.Message) -> None:
+                self.faults.send(r, msg, self._node_now)
+            return send
         enqueue = self.sched.enqueue
 
         def send(msg: can.Message) -> None:
-            # a node's frame enters its controller's transmit queue when the node sends it
-            fi = self.faults
-            if fi is None:
-                enqueue(msg.arbitration_id, len(msg.data), self._node_now, (r, msg))
-            else:
-                fi.send(r, msg, self._node_now)
+            enqueue(msg.arbitration_id, len(msg.data), self._node_now, (r, msg))
         return send
 
     def _make_timer(self, r: int):
@@ -307,9 +319,15 @@ class Cosimulation:
             add(self._node_now + delay_ns, r, step)
         return timer
 
-    def _on_timer(self, t_ns: int, r: int, step: int) -> None:
+    def _on_timer(self, t_ns: int, mask: int, step: int) -> None:
         self._node_now = t_ns
-        self.nodes[r].on_sensor_deadline(step)
+        nodes = self.nodes
+        r = 0
+        while mask:
+            if mask & 1 and nodes[r].done_step < step:  # (the usual case: answered already)
+                nodes[r].on_sensor_deadline(step)
+            mask >>= 1
+            r += 1
 
     def _set_offline(self, side: str, r: int, offline: bool) -> None:
         if side == "controller":
@@ -323,13 +341,30 @@ class Cosimulation:
         else:
             self.events_dropped += 1
 
+    def _on_delivery_faults(self, d) -> None:
+        """Delivery through the manipulator (loss, bit flips): the receivers get its frame, if any."""
+        msg = self.faults.deliver(d.item[0], d.item[1], self.k, d.t_done)
+        if msg is not None:
+            self._deliver(d, d.item[0], msg)
+
     def _on_delivery(self, d) -> None:
+        # the hot path of fault-free runs: _deliver inlined
         origin, msg = d.item
-        fi = self.faults
-        if fi is not None:
-            msg = fi.deliver(origin, msg, self.k, d.t_done)
-            if msg is None:
-                return
+        msg.timestamp = d.t_done * 1e-9
+        if self.logger is not None:
+            self.logger.on_message_received(msg)
+        self._node_now = d.t_done
+        if origin >= 0:
+            self.node_port.transmit(msg, self.nodes[origin])
+            self._master_recv(self.master_bus.recv(0))
+        elif origin == ORIGIN_MASTER:
+            self.master_bus.send(msg)
+            self.node_port.recv_one()
+        else:
+            self.node_port.dispatch(msg)
+            self._master_recv(msg)
+
+    def _deliver(self, d, origin: int, msg) -> None:
         msg.timestamp = d.t_done * 1e-9
         if self.logger is not None:
             self.logger.on_message_received(msg)
@@ -404,7 +439,7 @@ class Cosimulation:
                 continue
             m = cat.encode_sensor(r, k, y[r])
             enqueue(m.arbitration_id, len(m.data), t_ns, (ORIGIN_MASTER, m))
-        sched.advance(on_delivery=self._on_delivery)
+        sched.advance(on_delivery=self._on_delivery_faults if fi is not None else self._on_delivery)
         self._drain_master()  # anything else on the channel
         self.node_port.drain()
         if fi is not None:

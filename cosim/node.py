@@ -126,7 +126,7 @@ class ControllerNode:
         self.sensor_timeout = False  # commanding 0 V for want of a measurement
         self.nbr_seen: dict[int, int] = {}  # neighbour -> step of its last accepted array
         self.nbr_dropped: set[int] = set()
-        self.nbr_check = 0  # next step at which a neighbour can have timed out
+        self.nbr_check = 2**62  # next step at which a neighbour can have timed out
         self.events: list[tuple[int, str, str]] = []  # (step, text, level)
 
     # -- receive --------------------------------------------------------------------
@@ -201,6 +201,8 @@ class ControllerNode:
             return
         self.counts["weight_arrays_accepted"] += 1
         self.nbr_seen[sender] = self.done_step
+        if self.nbr_timeout and self.done_step + self.nbr_timeout + 1 < self.nbr_check:
+            self.nbr_check = self.done_step + self.nbr_timeout + 1
         if sender in self.nbr_dropped:
             self.nbr_dropped.discard(sender)
             self.counts["neighbour_rejoins"] += 1
@@ -209,29 +211,17 @@ class ControllerNode:
     # -- act ------------------------------------------------------------------------------
     def compute(self, k: int) -> None:
         c = self.ctrl
-        if self.ctrl_step >= 0 and k - self.ctrl_step - 1 > self.max_gap:
-            self._restart(k)
-        if self.sensor_timeout and self.meas_step == k:
-            self.sensor_timeout = False
-            self._event(k, "sensor frames back: control resumes", "INFO")
-        t = (k - self.ref_delay_steps) * self.dt if self.ref_delay_steps else k * self.dt
+        if k - self.ctrl_step > self.max_gap + 1 or self.sensor_timeout:  # (rare: keeps the usual step lean)
+            self._irregular(k)
+        d = self.ref_delay_steps
         try:
-            uR, uL = c.step(t, self.pose, self.vel)
-            if self.violating:
-                self._event(k, "errors back inside the barriers: control resumes", "INFO")
-            self.violating = False
+            uR, uL = c.step((k - d) * self.dt if d else k * self.dt, self.pose, self.vel)
         except BarrierViolation as exc:
-            # the BLF laws are undefined beyond a barrier: safe stop until the error is back inside
-            uR, uL = 0.0, 0.0
-            self.counts["barrier_violations"] += 1
-            if not self.violating:
-                self._event(k, f"barrier violation ({exc}): commanding 0 V", "ERROR")
-                self.viol_since = k
-            self.violating = True
-            if self.reentry == "retime":
-                stride = max(1, int(round(0.1 / self.dt)))
-                if (k - self.viol_since) % stride == stride - 1 and self._retime(k, k - self.viol_since):
-                    self._reset_filter()
+            uR, uL = self._violation(k, exc)
+        else:
+            if self.violating:
+                self.violating = False
+                self._event(k, "errors back inside the barriers: control resumes", "INFO")
         self.ctrl_step = k
         if not (math.isfinite(uR) and math.isfinite(uL)):
             uR, uL = 0.0, 0.0
@@ -241,6 +231,26 @@ class ControllerNode:
             uL = min(max(uL, -U_LIMIT), U_LIMIT)
         np.maximum(self.z_max, c.tel[4:8], out=self.z_max)
         self._act(k, uR, uL)
+
+    def _irregular(self, k: int) -> None:
+        if self.ctrl_step >= 0 and k - self.ctrl_step - 1 > self.max_gap:
+            self._restart(k)
+        if self.sensor_timeout and self.meas_step == k:
+            self.sensor_timeout = False
+            self._event(k, "sensor frames back: control resumes", "INFO")
+
+    def _violation(self, k: int, exc: Exception) -> tuple[float, float]:
+        """The BLF laws are undefined beyond a barrier: 0 V until the error is back inside (or re-entry)."""
+        self.counts["barrier_violations"] += 1
+        if not self.violating:
+            self._event(k, f"barrier violation ({exc}): commanding 0 V", "ERROR")
+            self.viol_since = k
+        self.violating = True
+        if self.reentry == "retime":
+            stride = max(1, int(round(0.1 / self.dt)))
+            if (k - self.viol_since) % stride == stride - 1 and self._retime(k, k - self.viol_since):
+                self._reset_filter()
+        return 0.0, 0.0
 
     def _chained(self) -> tuple[tuple[float, float, float], tuple[float, float]]:
         """Chained state x = (theta, x c + y s, x s - y c) and velocity xi = (omega, v - x3 omega) measured."""
@@ -305,7 +315,7 @@ class ControllerNode:
         self.counts["commands_sent"] += 1
         if self.acc is not None:
             self.acc.update(t, self.ctrl.W)
-        if self.nbr_timeout and k >= self.nbr_check and self.nbr_seen:
+        if k >= self.nbr_check:
             self._check_neighbours(k)
         if self.sender is not None and self.period > 0 and k % self.period == self.offset:
             try:

@@ -432,8 +432,9 @@ def test_timers_fire_between_frames_at_their_bus_time():
     s.enqueue(0x400, 64, 0, "w1")
     s.enqueue(0x401, 64, 0, "w2")
     s.add_timer(100_000, 7, 0)  # during w1 (0..169.6 us): fires when the wire is free again
+    s.add_timer(100_000, 2, 0)  # same time and step: one entry, node mask 0b10000100
     out = s.advance()
-    assert fired == [(100_000, 7, 0)]
+    assert fired == [(100_000, (1 << 7) | (1 << 2), 0)]
     assert [d.item for d in out][:2] == ["w1", "cmd"]  # the command wins arbitration over w2
 
 
