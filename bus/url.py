@@ -99,22 +99,30 @@ def socketcan_available() -> tuple[bool, str]:
     return True, ""
 
 
-def open_bus(url: str = "virtual://wmr", *, receive_own_messages: bool = False, timeout: float = 5.0):
-    """A python-can bus for a bus URL, CAN FD enabled."""
+def open_bus(url: str = "virtual://wmr", *, receive_own_messages: bool = False, timeout: float = 5.0,
+             can_filters: list[dict] | None = None):
+    """A python-can bus for a bus URL, CAN FD enabled.
+
+    ``can_filters`` (python-can's ``[{"can_id", "can_mask", "extended"}]``) is an acceptance
+    filter applied where the interface can: in the kernel for SocketCAN, in the relay for
+    python-can-remote (the client hands its config to the server's bus, so rejected frames
+    never cross the socket), in software for the virtual bus.
+    """
     import can
 
     u = parse_bus_url(url)
     if u.scheme == "virtual":
         from .virtual import FastVirtualBus  # python-can's virtual bus, cheaper per-receiver copy
 
-        return FastVirtualBus(channel=u.channel, fd=True, receive_own_messages=receive_own_messages)
+        return FastVirtualBus(channel=u.channel, fd=True, receive_own_messages=receive_own_messages,
+                              can_filters=can_filters)
     if u.scheme == "socketcan":
         ok, why = socketcan_available()
         if not ok:
             raise BusUnavailableError(f"{url}: SocketCAN is unavailable on this machine: {why}")
         try:
             return can.Bus(interface="socketcan", channel=u.channel, fd=True,
-                           receive_own_messages=receive_own_messages)
+                           receive_own_messages=receive_own_messages, can_filters=can_filters)
         except (OSError, can.CanError) as exc:
             raise BusUnavailableError(f"{url}: cannot open SocketCAN interface {u.channel!r}: {_one_line(exc)}") from None
     # remote: probe the TCP port first for a clear message (python-can-remote's own errors are noisy)
@@ -126,7 +134,8 @@ def open_bus(url: str = "virtual://wmr", *, receive_own_messages: bool = False, 
             f"{url}: cannot connect to a python-can-remote server at {u.host}:{u.port} ({_one_line(exc)})"
         ) from None
     try:
-        return can.Bus(interface="remote", channel=u.channel, fd=True)
+        extra = {"can_filters": can_filters} if can_filters else {}
+        return can.Bus(interface="remote", channel=u.channel, fd=True, **extra)
     except Exception as exc:  # noqa: BLE001 - the remote client raises assorted types
         raise BusUnavailableError(f"{url}: python-can-remote handshake failed: {_one_line(exc)}") from None
 

@@ -121,15 +121,25 @@ def _cmd_bus_load(args: argparse.Namespace) -> int:
 
 
 def _summary(m: dict) -> str:
+    def num(v, fmt: str) -> str:  # real-time plant side: controller-only figures may be unknown (None)
+        return format(v, fmt) if isinstance(v, (int, float)) else "n/a"
+
     rows = []
     for name, r in m["robots"].items():
         pos = r["pos_rms_m"]
-        rows.append(f"  {name}: pos_rms {pos * 1e3:.3f} mm, max |z|/l_e {max(r['z_max_ratio']):.3f}, "
-                    f"violations {r['constraint_violations']}, u_peak {r['u_peak_V']:.1f} V"
+        zr = [v for v in (r.get("z_max_ratio") or []) if v is not None]
+        rows.append(f"  {name}: pos_rms {pos * 1e3:.3f} mm, max |z|/l_e {num(max(zr) if zr else None, '.3f')}, "
+                    f"violations {num(r['constraint_violations'], 'd')}, u_peak {r['u_peak_V']:.1f} V"
                     if pos is not None else f"  {name}: no samples")
     rtf = m.get("rtf")
-    rows.append(f"  consensus_spread {m['consensus_spread']:.4f}, bus load {m['bus']['load_pct']:.1f} %, "
+    rows.append(f"  consensus_spread {num(m['consensus_spread'], '.4f')}, bus load {m['bus']['load_pct']:.1f} %, "
                 f"wall {m['wall_s']:.1f} s" + (f", rtf {rtf:.1f}" if rtf else ""))
+    rt = m.get("realtime")
+    if rt:
+        j = rt["jitter_us"]
+        rows.append(f"  realtime: deadline misses {rt['deadline_misses']} ({100 * rt['deadline_miss_fraction']:.2f} %), "
+                    f"jitter p50/p99/max {num(j['p50'], '.0f')}/{num(j['p99'], '.0f')}/{num(j['max'], '.0f')} us, "
+                    f"overruns {rt['overruns']}")
     return "\n".join(rows)
 
 
@@ -162,7 +172,7 @@ def _cmd_resume(args: argparse.Namespace) -> int:
 def _cmd_paper(args: argparse.Namespace) -> int:
     from .experiments import run_paper
 
-    m = run_paper(Path(args.out), args.duration, progress=not args.quiet)
+    m = run_paper(Path(args.out), args.duration, progress=not args.quiet, fresh=args.fresh)
     print(f"{args.out}/report.md written ({m['wall_s']:.0f} s)")
     for k, ok in m["verdicts"].items():
         print(f"  {'PASS' if ok else 'MISS'}: {k}")
@@ -185,7 +195,8 @@ def _cmd_controller(args: argparse.Namespace) -> int:
     sc = _load(args.scenario, None, True)
     if not (1 <= args.robot <= sc.n_robots):
         raise UserError(f"--robot: {args.robot} is not a robot of this scenario (1..{sc.n_robots})")
-    stats = run_controller_process(sc, args.robot - 1, args.bus, idle_timeout=args.idle_timeout)
+    stats = run_controller_process(sc, args.robot - 1, args.bus, idle_timeout=args.idle_timeout,
+                                   stats_path=args.stats)
     print(" ".join(f"{k}={v}" for k, v in stats.items()))
     return 0
 
@@ -197,6 +208,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("paper", help="run the paper's experiments and write DIR/report.md")
     p.add_argument("--out", default="results/paper", help="output directory (default: results/paper)")
     p.add_argument("--duration", type=_positive, default=None, help="seconds per experiment (default: 500)")
+    p.add_argument("--fresh", action="store_true",
+                   help="re-run every experiment (default: reuse finished runs of the identical scenario in DIR)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=_cmd_paper)
 
@@ -233,6 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bus", required=True, help="bus URL")
     p.add_argument("--idle-timeout", type=_positive, default=5.0,
                    help="exit after this many seconds without a SYNC frame (default 5)")
+    p.add_argument("--stats", default=None, metavar="FILE", help="also write the node's counters to FILE as JSON")
     p.set_defaults(func=_cmd_controller)
 
     p = sub.add_parser("bus-load", help="worst-case CAN bus load of a scenario (exit 1 if over 50 %%)")
@@ -267,4 +281,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # `python -m cosim.cli`: run the imported module's main, so that UserError raised by other
+    # modules (which import cosim.cli, not __main__) is the class main() catches
+    from cosim.cli import main as _main
+
+    sys.exit(_main())

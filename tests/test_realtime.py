@@ -1,0 +1,414 @@
+"""Real-time (HIL) mode: wall-clock pacing, the command bridge, controllers in other processes.
+
+Expectations come from outside the code under test: the wall clock (time.perf_counter
+around the loop), the scenario (steps, robots, weight period), the frames a scripted
+responder sends, and a lockstep run of the same scenario. Every test stops what it
+started (threads, servers, child processes); `_no_leftovers` checks /proc.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bus.catalog import Catalog
+from bus.url import open_bus, start_remote_server
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIO = ROOT / "scenarios" / "paper-cooperative.toml"
+CLI = [sys.executable, "-m", "cosim.cli"]
+RT_DURATION = 3.0
+
+
+def _load(duration: float, realtime: bool = True):
+    from cosim.cli import _load as cli_load
+
+    return cli_load(str(SCENARIO), duration, realtime)
+
+
+def _processes_mentioning(text: str) -> list[str]:
+    """Command lines of live processes that contain `text` (zombies have none)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit() or int(d.name) == os.getpid():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if text in cmd:
+            out.append(f"{d.name}: {cmd}")
+    return out
+
+
+def _no_leftovers(text: str, wait: float = 3.0) -> None:
+    deadline = time.monotonic() + wait
+    while _processes_mentioning(text) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert _processes_mentioning(text) == []
+
+
+def _last_second_rms(trace_t, x, y, xd, yd, t_end: float) -> np.ndarray:
+    sel = trace_t >= t_end - 1.0 - 1e-9
+    e2 = (x[:, sel] - xd[:, sel]) ** 2 + (y[:, sel] - yd[:, sel]) ** 2
+    return np.sqrt(e2.mean(axis=1))
+
+
+# ------------------------------------------------------------------------------------------
+# the all-in-one run: controllers in separate OS processes over python-can-remote
+
+
+@pytest.fixture(scope="module")
+def rt_run(tmp_path_factory):
+    """`wmr-cosim run --realtime` (3 s) as a subprocess, plus a lockstep run of the same scenario."""
+    base = tmp_path_factory.mktemp("rt")
+    out = base / "run"
+    t = time.perf_counter()
+    proc = subprocess.run(CLI + ["run", str(SCENARIO), "--realtime", "--duration", str(RT_DURATION),
+                                 "--out", str(out), "--quiet"],
+                          capture_output=True, text=True, timeout=120, cwd=base)
+    wall = time.perf_counter() - t
+    from cosim.master import Cosimulation
+
+    with Cosimulation(_load(RT_DURATION, realtime=False)) as sim:
+        sim.run()
+        lock = sim.trace.truncated()
+    return {"proc": proc, "out": out, "base": base, "wall": wall, "lockstep": lock}
+
+
+def test_realtime_run_writes_a_run_directory(rt_run):
+    proc, out = rt_run["proc"], rt_run["out"]
+    assert proc.returncode == 0, proc.stderr
+    for name in ("metrics.json", "bus.log", "trace.rrd", "trace.npz", "scenario.resolved.toml"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    assert not list(rt_run["base"].glob(".run.partial-*"))  # staging directory moved in, none left behind
+    m = json.loads((out / "metrics.json").read_text())
+    rt = m["realtime"]
+    sc = _load(RT_DURATION)
+    assert m["mode"] == "realtime" and m["steps"] == rt["steps"] == sc.run.n_steps == 1500
+    assert rt["bus_url"].startswith("remote://127.0.0.1:")
+    j = rt["jitter_us"]
+    assert 0 <= j["p50"] <= j["p90"] <= j["p99"] <= j["max"]
+    # the loop keeps the wall clock except for the time it slipped with host stalls (measured 0.16-0.76 s)
+    assert rt["loop_wall_s"] == pytest.approx(RT_DURATION + rt["slipped_s"], abs=0.1)
+    assert rt["slipped_s"] < 0.4 * RT_DURATION
+    assert rt["rtf"] == pytest.approx(RT_DURATION / rt["loop_wall_s"])
+    for name in sc.names:
+        r = m["robots"][name]
+        assert r["pos_rms_m"] is not None and r["u_peak_V"] > 0 and r["i_peak_A"] > 0
+        assert len(r["z_max_ratio"]) == 4  # from the controller process
+        # lockstep reaches 0.83 of a barrier here; a held command may touch one for a step (measured 0-1)
+        assert r["constraint_violations"] < 0.01 * rt["steps"]
+    # the candump log holds the frames the plant side saw: one SYNC per step, a sensor frame per robot and step
+    from bus.log import open_reader
+
+    cat = Catalog()
+    kinds: dict[str, int] = {}
+    for msg in open_reader(out / "bus.log"):
+        fr = cat.decode(msg)
+        assert fr is not None
+        kinds[fr.kind] = kinds.get(fr.kind, 0) + 1
+    assert kinds["sync"] == 1500 and kinds["sensor"] == 3 * 1500
+    assert kinds["command"] >= 0.95 * 3 * 1500
+    assert rt["deadline_misses"] == sum(rt["deadline_misses_by_robot"].values())
+    _no_leftovers(str(rt_run["base"]))
+
+
+def test_every_robot_gets_its_commands_in_time(rt_run):
+    m = json.loads((rt_run["out"] / "metrics.json").read_text())
+    rt = m["realtime"]
+    steps = rt["steps"]
+    for name, ctl in rt["controllers"].items():
+        assert ctl["outcome"] == "stopped"  # ended by the parent's SIGTERM, counters written
+        assert ctl["commands_sent"] >= steps - 1  # the controller answered (about) every SYNC
+        # measured 3-14 % per robot over 8 runs on a shared 2-core VM (relay round trip ~0.9 ms median,
+        # host stalls of 1-10 ms); 25 % still means 3 of 4 steps on their own command
+        assert rt["deadline_misses_by_robot"][name] < 0.25 * steps, rt["deadline_misses_by_robot"]
+        lat = rt["command_latency_us"][name]
+        assert lat["p50"] < 1e6 * m["dt_s"]  # median SYNC -> command well inside one step
+
+
+def test_weights_travel_between_controller_processes(rt_run):
+    m = json.loads((rt_run["out"] / "metrics.json").read_text())
+    rt = m["realtime"]
+    ctl = rt["controllers"]
+    sc = _load(RT_DURATION)
+    expected = round(RT_DURATION / sc.bus.weight_period)  # exchanges per robot over the run
+    names = sc.names
+    for r, name in enumerate(names):
+        assert abs(ctl[name]["weight_exchanges"] - expected) <= 1
+        # every weight frame a controller sent was seen on the bus by the plant process
+        assert ctl[name]["weight_queue_max"] <= 147 + 16  # paced: at most a key-frame and a delta queued
+        assert rt["weight_frames_seen_by_robot"][name] == ctl[name]["weight_frames_sent"] - ctl[name]["weight_frames_unsent"]
+        assert rt["weight_exchanges_seen_by_robot"][name] >= ctl[name]["weight_exchanges"] - 1
+        # arrays accepted = the exchanges of its graph neighbours (path graph 1 - 2 - 3), none lost
+        nbrs = [j for j in range(len(names)) if sc.graph[r, j] != 0]
+        sent = sum(ctl[names[j]]["weight_exchanges"] for j in nbrs)
+        assert sent - len(nbrs) <= ctl[name]["weight_arrays_accepted"] <= sent
+        assert ctl[name]["rejected_frames"] == 0
+    assert ctl[names[1]]["weight_arrays_accepted"] > ctl[names[0]]["weight_arrays_accepted"]  # two neighbours
+
+
+def test_realtime_tracks_like_lockstep(rt_run):
+    from cosim.trace import Trace
+
+    tr = Trace.load_npz(rt_run["out"] / "trace.npz")
+    lock = rt_run["lockstep"]
+    assert tr.n == lock.n
+    np.testing.assert_allclose(tr.t, lock.t)
+    np.testing.assert_allclose(tr.xd, lock.xd)  # the plant side knows the references from the scenario
+    rt_err = _last_second_rms(tr.t, tr.x, tr.y, tr.xd, tr.yd, RT_DURATION)
+    ls_err = _last_second_rms(lock.t, lock.x, lock.y, lock.xd, lock.yd, RT_DURATION)
+    # robots at rest would be ~1 m off after 3 s; tracking keeps them near the initial 0.2 m offset
+    assert np.all(rt_err < 0.25) and rt_err.mean() < 0.2, rt_err
+    # held commands and asynchronous weights cost little: within 5 mm of lockstep (measured: < 1 mm)
+    assert np.all(np.abs(rt_err - ls_err) < 5e-3), (rt_err, ls_err)
+    assert np.all(np.isnan(tr.z)) and np.all(np.isnan(tr.f))  # telemetry lives in the controllers
+
+
+# ------------------------------------------------------------------------------------------
+# pacing and the command bridge, in this process on a virtual bus
+
+
+def _loop(duration: float, url: str):
+    from cosim.realtime import PlantLoop
+
+    sc = _load(duration)
+    bus = open_bus(url)
+    return sc, bus, PlantLoop(sc, bus, bus_url=url)
+
+
+def test_wall_clock_pacing_without_controllers():
+    """Nobody answers: every step waits for its deadline, holds u = 0, and the loop still keeps time."""
+    duration = 1.5
+    sc, bus, loop = _loop(duration, f"virtual://pace-{uuid.uuid4().hex[:8]}")
+    try:
+        t = time.perf_counter()
+        loop.run()
+        wall = time.perf_counter() - t
+        m = loop.metrics()
+    finally:
+        loop.close()
+        bus.shutdown()
+    assert 0.95 * duration <= wall <= 1.5 * duration, wall
+    rt = m["realtime"]
+    n = sc.run.n_steps
+    assert rt["steps"] == n == 750
+    assert rt["deadline_misses"] == 3 * n and all(v == n for v in rt["deadline_misses_by_robot"].values())
+    assert rt["late_commands"] == rt["stale_commands"] == 0
+    j = rt["jitter_us"]
+    assert j["p50"] is not None and j["p50"] < 100.0  # the spin puts the typical start within microseconds
+    assert j["p50"] <= j["p90"] <= j["p99"] <= j["max"]
+    assert all(r["u_peak_V"] == 0.0 for r in m["robots"].values())  # the initial command (0 V) held
+
+
+class _Responder(threading.Thread):
+    """Answers SYNC(k) for robot 0 on even steps only, replays each answer once (stale), and sends a
+    command from a robot the scenario does not have."""
+
+    def __init__(self, url: str):
+        super().__init__(daemon=True)
+        self.bus = open_bus(url)
+        self.cat = Catalog()
+        self.stop = threading.Event()
+        self.sent: dict[int, tuple[float, float]] = {}
+
+    def run(self) -> None:
+        cat, bus = self.cat, self.bus
+        sync_id = cat.frame_id("sync")
+        while not self.stop.is_set():
+            msg = bus.recv(0.02)
+            if msg is None or msg.arbitration_id != sync_id:
+                continue
+            k = int(cat.decode(msg).fields["step"])
+            if k % 2 == 0:
+                u = (round(1.0 + 0.01 * k, 3), -2.0)
+                self.sent[k] = u
+                bus.send(cat.encode_command(0, k, *u))
+                bus.send(cat.encode_command(0, k, 9.0, 9.0))  # duplicate: stale
+            bus.send(cat.encode_command(7, k, 5.0, 5.0))  # a robot this scenario does not have
+        bus.shutdown()
+
+
+def test_bridge_holds_the_last_command_and_rejects_stale_and_foreign():
+    url = f"virtual://bridge-{uuid.uuid4().hex[:8]}"
+    sc, bus, loop = _loop(0.5, url)
+    resp = _Responder(url)
+    resp.start()
+    try:
+        loop.run()
+        m = loop.metrics()
+        tr = loop.trace.truncated()
+    finally:
+        resp.stop.set()
+        resp.join(2)
+        loop.close()
+        bus.shutdown()
+    n = sc.run.n_steps
+    rt = m["realtime"]
+    answered = len(resp.sent)
+    assert answered >= n // 2 - 1
+    # robot 0: a miss on every odd step (nothing sent) and on any even one whose answer came late
+    assert n // 2 <= rt["deadline_misses_by_robot"]["robot1"] <= n // 2 + 5
+    assert rt["deadline_misses_by_robot"]["robot2"] == rt["deadline_misses_by_robot"]["robot3"] == n
+    assert rt["stale_commands"] >= answered - 5  # every duplicate ignored
+    assert rt["foreign_commands"] >= n - 5
+    # what was applied during each recorded step: the command of that step if even, else the one before
+    for j in range(tr.n):
+        k = int(round(tr.t[j] / sc.run.dt))
+        kk = k if k % 2 == 0 else k - 1
+        if kk in resp.sent and np.isfinite(loop.cmd_latency[0, kk]):  # kk applied in time
+            np.testing.assert_allclose(tr.u[0, j], resp.sent[kk], atol=1e-3)
+    np.testing.assert_array_equal(tr.u[1:], 0.0)
+
+
+# ------------------------------------------------------------------------------------------
+# the separate commands and their one-line errors
+
+
+def _one_line_error(proc) -> str:
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("wmr-cosim: error: ")
+    return lines[0]
+
+
+def test_plant_without_controllers_names_the_missing_robots(tmp_path):
+    """robot2's controller is on the bus, robot1's and robot3's are not."""
+    from cosim.realtime import run_controller_process
+
+    sc = _load(2.0)
+    wait = 2.0
+    with start_remote_server(0, channel=f"miss-{uuid.uuid4().hex[:8]}") as server:
+        stop = threading.Event()
+        errors = []
+
+        def controller():
+            try:
+                run_controller_process(sc, 1, server.url, idle_timeout=30.0, stop=stop)
+            except Exception as exc:  # noqa: BLE001
+                errors.append(exc)
+
+        th = threading.Thread(target=controller, daemon=True)
+        th.start()
+        try:
+            t = time.perf_counter()
+            proc = subprocess.run(CLI + ["plant", "--scenario", str(SCENARIO), "--bus", server.url, "--wait",
+                                         str(wait), "--out", str(tmp_path / "run"), "--quiet"],
+                                  capture_output=True, text=True, timeout=60, cwd=tmp_path)
+            elapsed = time.perf_counter() - t
+        finally:
+            stop.set()
+            th.join(5)
+    assert not th.is_alive() and errors == []
+    assert proc.returncode == 2
+    line = _one_line_error(proc)
+    assert "robot1" in line and "robot3" in line and "robot2" not in line
+    assert f"within {wait:g} s" in line
+    assert wait <= elapsed < wait + 15.0  # waited the full time, then gave up (interpreter start included)
+    assert not (tmp_path / "run").exists() and not list(tmp_path.glob(".run.partial-*"))
+
+
+def test_controller_with_a_bad_bus_url_exits_2(tmp_path):
+    import socket
+
+    with socket.socket() as s:  # a loopback port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    for url, words in ((f"remote://127.0.0.1:{port}", "cannot connect"), ("can://x", "unknown bus URL scheme")):
+        proc = subprocess.run(CLI + ["controller", "--scenario", str(SCENARIO), "--robot", "1", "--bus", url],
+                              capture_output=True, text=True, timeout=60, cwd=tmp_path)
+        assert proc.returncode == 2, proc.stderr
+        assert words in _one_line_error(proc)
+
+
+def test_controller_without_a_plant_gives_up_after_its_idle_timeout():
+    from cosim.realtime import NoPlant, run_controller_process
+
+    sc = _load(1.0)
+    url = f"virtual://noplant-{uuid.uuid4().hex[:8]}"
+    probe = open_bus(url)  # a listener on the same channel sees the node's heartbeats
+    try:
+        t = time.perf_counter()
+        with pytest.raises(NoPlant, match="robot3: no SYNC frame"):
+            run_controller_process(sc, 2, url, idle_timeout=0.5)
+        elapsed = time.perf_counter() - t
+        cat = Catalog()
+        states = []
+        while (msg := probe.recv(0)) is not None:
+            fr = cat.decode(msg)
+            if fr is not None and fr.kind == "heartbeat":
+                states.append((fr.robot, fr.fields["state"]))
+    finally:
+        probe.shutdown()
+    assert 0.5 <= elapsed < 10.0
+    assert len(states) >= 3 and all(s == (2, 1) for s in states)  # robot index 2, state "ready", ~every 0.1 s
+    assert math.isfinite(elapsed)
+
+
+# ------------------------------------------------------------------------------------------
+# the pieces that keep the loops on time
+
+
+def test_acceptance_filters_on_virtual_and_remote_buses():
+    """open_bus(url, can_filters=...): the relay drops what a python-can-remote client did not ask for."""
+    from cosim.realtime import acceptance_filters
+
+    cat = Catalog()
+    want = {cat.frame_id("sync"), cat.frame_id("sensor", 1)}
+    frames = [cat.encode_sync(3), cat.encode_sensor(0, 3, [0.0] * 9), cat.encode_sensor(1, 3, [1.0] * 9),
+              cat.encode_command(2, 3, 1.0, -1.0)]
+    channel = f"filt-{uuid.uuid4().hex[:8]}"
+    with start_remote_server(0, channel=channel) as server:
+        for url in (f"virtual://{channel}", server.url):
+            rx = open_bus(url, can_filters=acceptance_filters(want))
+            tx = open_bus(url)
+            try:
+                time.sleep(0.05)
+                for m in frames:
+                    tx.send(m)
+                got = []
+                t_end = time.monotonic() + 1.0
+                while len(got) < 2 and time.monotonic() < t_end:
+                    m = rx.recv(0.1)
+                    if m is not None:
+                        got.append(m.arbitration_id)
+                while (m := rx.recv(0.1)) is not None:  # nothing else follows
+                    got.append(m.arbitration_id)
+            finally:
+                rx.shutdown()
+                tx.shutdown()
+            assert got == [cat.frame_id("sync"), cat.frame_id("sensor", 1)], url
+
+
+def test_paced_tx_lets_weights_out_after_commands_only():
+    from cosim.realtime import PacedTx
+
+    cat = Catalog()
+    out = []
+    tx = PacedTx(out.append, cat, per_step=4)
+    segs = [cat.encode_segment(0, 1, i, 10, bytes(cat.weight_layout.payload_bytes)) for i in range(10)]
+    for m in segs:
+        tx(m)
+    assert out == [] and not tx.pending  # queued; no command yet, so no budget
+    hb = cat.encode_heartbeat(0, 0, "running")
+    tx(hb)
+    assert out == [hb] and not tx.pending  # heartbeats pass, open no budget
+    cmd = cat.encode_command(0, 5, 1.0, 1.0)
+    tx(cmd)
+    assert out == [hb, cmd] and tx.pending  # the command first, at once
+    assert tx.release() == 4 and out[2:] == segs[:4] and not tx.pending
+    tx(cat.encode_command(0, 6, 1.0, 1.0))
+    assert tx.release() == 4 and out[7:] == segs[4:8]
+    tx(cat.encode_command(0, 7, 1.0, 1.0))
+    assert tx.release() == 2 and out[-2:] == segs[8:] and len(tx.queue) == 0  # FIFO, nothing lost
+    assert tx.max_queued == 10
