@@ -118,7 +118,7 @@ def _finished(d: Path, sc: Scenario) -> dict | None:
 def run_paper(out: str | Path, duration: float | None = None, *, progress: bool = True, log=print,
               fresh: bool = False) -> dict:
     """Run every experiment (reusing finished runs of identical scenarios unless `fresh`)."""
-    out = Path(out)
+    out = Path(out).resolve()  # the static scenarios name knowledge files by absolute path
     out.mkdir(parents=True, exist_ok=True)
     scs = paper_scenarios(duration)
     t_all = time.perf_counter()

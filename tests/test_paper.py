@@ -14,9 +14,10 @@ def test_paper_scenarios_start_every_robot_at_the_paper_offset():
         assert abs(rb.x0[2] - x3d0 - 0.2) < 1e-12 and rb.xi0 == (0.0, 0.0)
 
 
-def test_paper_short_run_writes_report_figures_and_metrics(tmp_path, fmu_path):
+def test_paper_short_run_writes_report_figures_and_metrics(tmp_path, fmu_path, monkeypatch):
     lines = []
-    m = run_paper(tmp_path, 2.0, progress=False, log=lines.append)
+    monkeypatch.chdir(tmp_path.parent)  # a relative --out, as in the README's first command
+    m = run_paper(tmp_path.name, 2.0, progress=False, log=lines.append)
     names = {"cooperative", "decentralized", "cooperative-frozen-beta", "decentralized-frozen-beta",
              "static-cooperative", "static-decentralized", "exchange-A-cooperative", "exchange-A-decentralized",
              "exchange-B-cooperative", "exchange-B-decentralized"}
@@ -53,5 +54,5 @@ def test_paper_short_run_writes_report_figures_and_metrics(tmp_path, fmu_path):
         assert f"figures/{f}" in report
     # a second call reuses every finished run instead of running it again
     lines.clear()
-    run_paper(tmp_path, 2.0, progress=False, log=lines.append)
+    run_paper(tmp_path.name, 2.0, progress=False, log=lines.append)
     assert sum("reusing" in s for s in lines) == len(names)
