@@ -9,8 +9,9 @@ real python-can bus instead of the modelled one and the controllers anywhere on 
       in bus.recv, then a 0.3 ms spin)              sensor frame the ControllerNode
     send SYNC(k), every robot's sensor frame   -->  computes and sends CMD(k); at its
     collect CMD(k) until t_k + dt - 0.2 ms     <--  period its weight segments (paced,
-      (own ID only, step k or newer; otherwise      below); neighbours' segments are
-      the last command is held: deadline miss)      folded in as they arrive
+      (own ID only, step k or k+1; otherwise the    below); neighbours' segments are
+      last command is held: deadline miss; 0 V      folded in as they arrive; sensor
+      after [faults] command_timeout)               deadline and hold as in lockstep
     doStep every FMU, record, write bus.log
 
 Pacing. Steps start on the grid t0 + k dt (``time.perf_counter``; nothing drifts). A
@@ -22,8 +23,8 @@ gap. Such slips are counted and their time reported (the real-time factor drops 
 exactly that); the jitter of the late step is still measured against the grid it missed.
 
 Measured per run (metrics.json "realtime"): step start jitter (actual - scheduled)
-p50/p90/p99/max in us, deadline misses per robot, late commands (for an older step),
-stale ones (not newer than the last applied), commands from IDs outside the scenario,
+p50/p90/p99/max in us, deadline misses per robot, stale commands (for an older step: late),
+duplicates, commands more than a step ahead, IDs outside the scenario, safe stops,
 overruns (a step's work ended after the next step's start), slips, the command latency
 SYNC sent -> own command received per robot, the real-time factor, frames seen by kind,
 and the modelled CAN FD load/latency of those frames (``bus.timing.BusScheduler`` used
@@ -37,7 +38,11 @@ Keeping the loops on time in Python:
   * the controller's bus has acceptance filters for the node's IDs: kernel filters on
     SocketCAN, relay-side on python-can-remote, so other robots' traffic costs nothing;
   * weight segments wait in a priority-aware transmit queue (`PacedTx`): never before a
-    command, at most 4 per step, once the node is idle after its command.
+    command, once the node is idle after it, about as fast as the scenario's CAN FD bus
+    would carry them and every exchange within one weight period;
+  * waits end at their timeout: python-can-remote and SocketCAN buses wait in select();
+    the plant's in-process bus is python-can's own VirtualBus; buses that cannot (the
+    project's FastVirtualBus: CPython 3.11 SimpleQueue.get(timeout)) are polled.
 
 Entry points (``cosim.cli``):
 
@@ -53,6 +58,11 @@ Entry points (``cosim.cli``):
     127.0.0.1 (free port) in a thread of this process, one controller OS process per robot
     (``python -m cosim.cli controller``) on it, the plant loop here on the relay's virtual
     channel. For ``remote://`` and ``socketcan://`` URLs the same processes on that bus.
+
+Injected faults (`[faults]` loss, delay, ...) act on lockstep's modelled bus and are
+refused here; the reactions (watchdog, sensor wait/hold, neighbour timeout, parity,
+re-entry) are the same as in lockstep. The node is built as the master builds it
+(`make_controller_node`).
 
 The controller side never looks at the interface type: it gets its bus from
 ``bus.open_bus(url, can_filters=...)`` and nothing else differs between a virtual bus,
@@ -97,6 +107,7 @@ _X, _Y, _TH, _V, _W, _WR, _WL, _IR, _IL = range(9)
 SPIN_S = 3e-4  # the last 0.3 ms before a step start is busy-waited (sleep/select wake-up is coarser)
 SLIP_AFTER = 0.5  # a step starting later than this fraction of dt re-anchors the schedule
 TX_IDLE_S = 3e-4  # a node lets its queued weight segments out after this long without a frame
+POLL_S = 5e-5  # sleep between polls of a bus that cannot be waited on (see `_selectable`)
 _HB_STATE_NAMES = {v: k for k, v in HB_STATES.items()}
 
 
@@ -158,17 +169,31 @@ def deadline_margin(dt: float) -> float:
 
 
 def make_controller_node(sc: Scenario, r: int, send: Callable[[can.Message], None], *,
-                         knowledge=None, backend: str = "numba") -> ControllerNode:
-    """Robot r's ControllerNode built as `cosim.master.Cosimulation` builds its nodes (same gains,
-    neighbours, weight sender, staggered weight offset, heartbeat period)."""
-    from controller import AdaptiveController
+                         knowledge=None, backend: str = "numba",
+                         timer: Callable[[int, int], None] | None = None) -> ControllerNode:
+    """Robot r's ControllerNode built as `cosim.master.Cosimulation` builds its nodes: same gains,
+    neighbours, weight sender, staggered weight offset, heartbeat period and [faults] reactions
+    (sensor wait and hold, neighbour timeout, weight parity, re-entry). `timer(delay_ns, step)`
+    schedules `node.on_sensor_deadline(step)` (real time: `_Timers`)."""
     from bus.weights import WeightSender
+    from controller import AdaptiveController
+
+    from .faults import FaultConfig
+    from .master import _steps
 
     run, R, A = sc.run, sc.n_robots, sc.graph
+    fc = getattr(sc, "faults", None) or FaultConfig()
     learning = run.learning
     cparams = replace(sc.controller, rho=sc.controller.rho if learning == "cooperative" else 0.0)
     period_steps = max(1, int(round(sc.bus.weight_period / run.dt)))
     hb_steps = int(round(sc.bus.heartbeat_period / run.dt)) if sc.bus.heartbeat_period > 0 else 0
+    dt_ns = int(round(run.dt * 1e9))
+    wait_ns = int(round(fc.sensor_wait * 1e9)) if fc.sensor_wait > 0 else dt_ns // 2
+    if fc.neighbour_timeout > 0:
+        nbr_timeout = _steps(fc.neighbour_timeout, run.dt)
+    else:  # as the master: three exchanges lost, plus the wait for the next key-frame after a broken delta chain
+        key = sc.bus.weight_keyframe_every if sc.bus.weight_encoding == "delta" else 0
+        nbr_timeout = (3 + key) * period_steps
     rb = sc.robots[r]
     neighbours = tuple(j for j in range(R) if A[r, j] != 0) if learning == "cooperative" else ()
     learn = learning != "static"
@@ -176,30 +201,69 @@ def make_controller_node(sc: Scenario, r: int, send: Callable[[can.Message], Non
     ctrl = AdaptiveController(cparams, rb.make_trajectory(), run.dt, neighbours={j: A[r, j] for j in neighbours},
                               W0=W0, learn=learn, backend=backend)
     sender = WeightSender.from_config(r, ctrl.W.shape, sc.bus) if (learning == "cooperative" and R > 1) else None
-    return ControllerNode(r, ctrl, Catalog(brs=sc.bus.brs), run.dt, neighbours=neighbours, weight_sender=sender,
+    return ControllerNode(r, ctrl, Catalog(), run.dt, neighbours=neighbours, weight_sender=sender,
                           weight_period_steps=period_steps, weight_offset=(r * period_steps) // R,
                           knowledge_window=run.knowledge_window if learn else None,
-                          heartbeat_period_steps=hb_steps, send=send)
+                          heartbeat_period_steps=hb_steps, send=send, timer=timer, sensor_wait_ns=wait_ns,
+                          sensor_hold_steps=fc.sensor_hold_steps, neighbour_timeout_steps=nbr_timeout,
+                          weight_parity=fc.weight_parity, reentry=fc.reentry)
+
+
+class _Timers:
+    """The node's sensor-deadline timers on the wall clock (lockstep: the bus model's timers)."""
+
+    def __init__(self):
+        import heapq
+
+        self._heap: list[tuple[float, int]] = []
+        self._push, self._pop = heapq.heappush, heapq.heappop
+        self.node: ControllerNode | None = None
+
+    def __call__(self, delay_ns: int, step: int) -> None:
+        self._push(self._heap, (time.monotonic() + delay_ns * 1e-9, step))
+
+    def wait(self, now: float, longest: float) -> float:
+        """How long the loop may block before the next timer is due."""
+        return min(longest, max(0.0, self._heap[0][0] - now)) if self._heap else longest
+
+    def fire(self, now: float) -> None:
+        h, node = self._heap, self.node
+        while h and h[0][0] <= now:
+            _, step = self._pop(h)
+            if node.done_step < step:  # (the usual case: answered already)
+                node.on_sensor_deadline(step)
 
 
 class PacedTx:
     """A node's transmit path with CAN priorities: weight segments never delay a command.
 
     Commands and heartbeats go out at once. Weight segments (the lowest-priority bulk
-    traffic) wait in a FIFO; each command opens a budget of `per_step` of them, which the
-    controller loop lets out (`release`) once the node has been idle for a moment after
-    its command, as a CAN controller's priority queue lets bulk frames out between the
-    periodic ones. A key-frame (147 segments) then drains in 37 steps, inside the 50-step
-    weight period, instead of landing on the bus (or python-can-remote relay) in one burst
-    that holds up every node's next commands. The same for every interface: the node only
-    sees `send`.
+    traffic) wait in a FIFO, let out at a rate of max(`per_step`, ceil(queued / period)) per
+    step, fixed when an exchange is queued and kept until the queue is empty; `per_step` is
+    the node's share of the frames the scenario's CAN FD bus has free wire time for in a step
+    (`bus_share`: 2 at 2 ms, 8 at 5 ms for the paper scenario), so weights come about as soon
+    as on lockstep's modelled bus. Each command opens that budget,
+    which the controller loop lets out (`release`) once the node has been idle for a moment
+    after its command, as a CAN controller's priority queue lets bulk frames out between
+    the periodic ones. Every exchange is thus out within one weight period, before the next
+    one, at any step size: the paper scenario at 2 ms lets a 147-segment key-frame out at 3
+    per step, its 16-segment deltas at 2. Why pace at all: through python-can-remote each
+    segment costs ~0.1 ms of the relay's time, and 3 nodes letting whole key-frames out at
+    once (or 4 per step) made most commands of the first 70 steps miss their deadline
+    (measured). Why not slower: the learning is sensitive to how old the neighbours' weights
+    are (a fixed 1 per step fell behind at 5 ms steps; draining over 2 periods put the
+    tracking 17 mm off lockstep's, draining over one with deltas at 1 per step 12 mm). The
+    same for every interface: the node only sees `send`.
     """
 
-    def __init__(self, transmit: Callable[[can.Message], None], catalog: Catalog, per_step: int = 4):
+    def __init__(self, transmit: Callable[[can.Message], None], catalog: Catalog, period_steps: int,
+                 per_step: int = 1):
         from collections import deque
 
         self.transmit = transmit
-        self.per_step = int(per_step)
+        self.window = max(1, int(period_steps))
+        self.per_step = max(1, int(per_step))
+        self.rate = 0  # segments per step while the queue drains
         self.budget = 0
         self.queue: deque[can.Message] = deque()
         self.max_queued = 0
@@ -210,13 +274,18 @@ class PacedTx:
     def __call__(self, msg: can.Message) -> None:
         fid = msg.arbitration_id
         if fid in self._weight:
-            self.queue.append(msg)
-            if len(self.queue) > self.max_queued:
-                self.max_queued = len(self.queue)
+            q = self.queue
+            q.append(msg)
+            n = len(q)
+            if n > self.max_queued:
+                self.max_queued = n
+            rate = max(self.per_step, -(-n // self.window))
+            if rate > self.rate:
+                self.rate = rate
             return
         self.transmit(msg)
         if fid in self._command:
-            self.budget = self.per_step
+            self.budget = self.rate if self.queue else 0
 
     @property
     def pending(self) -> bool:
@@ -229,7 +298,25 @@ class PacedTx:
         for _ in range(n):
             self.transmit(q.popleft())
         self.budget -= n
+        if not q:
+            self.rate = 0
         return n
+
+
+def bus_share(sc: Scenario) -> int:
+    """64-byte frames per step one node may send: the step's wire time left by SYNC, the sensor
+    frames and the commands (worst-case lengths, `bus.timing`), shared among the robots."""
+    from bus.timing import frame_time
+
+    b = sc.bus
+    cat = Catalog()
+
+    def ft(kind: str) -> float:
+        return frame_time(cat.length(kind), b.nominal_bitrate, b.data_bitrate, brs=b.brs)
+
+    R = sc.n_robots
+    free = sc.run.dt - ft("sync") - R * (ft("sensor") + ft("command"))
+    return max(1, int(free / ft("weight")) // R)
 
 
 def warm_up(sc: Scenario, r: int, knowledge=None) -> float:
@@ -243,7 +330,7 @@ def warm_up(sc: Scenario, r: int, knowledge=None) -> float:
     """
     t = time.perf_counter()
     frames: list[can.Message] = []
-    tmp = make_controller_node(sc, r, frames.append, knowledge=knowledge)
+    tmp = make_controller_node(sc, r, frames.append, knowledge=knowledge, timer=lambda delay_ns, step: None)
     x, y, th, v, w = sc.robots[r].initial_pose()
     for k in range(3):
         tmp.on_message(tmp.cat.encode_sync(k))
@@ -273,6 +360,28 @@ def _tcp_nodelay(bus) -> None:
             pass
 
 
+def _selectable(bus) -> bool:
+    """True if `bus.recv(timeout)` is a wait that ends at its timeout: select() on a file
+    descriptor (python-can-remote, SocketCAN) or python-can's own virtual bus (`queue.Queue`).
+
+    Other buses are polled (`recv(0)` and short sleeps). `bus.virtual.FastVirtualBus`
+    receives into a `queue.SimpleQueue`, whose `get(timeout)` in CPython 3.11 waits with a
+    negative timeout, i.e. until the next frame, when its remaining time has run out by the
+    time it re-checks (a sub-millisecond timeout, or the thread preempted at that instant):
+    a loop waiting for a frame nobody sends before it sends its own next one hangs there.
+    """
+    import queue
+
+    from can.interfaces.virtual import VirtualBus
+
+    if isinstance(bus, VirtualBus):
+        return type(bus.queue) is queue.Queue
+    try:
+        return bus.fileno() >= 0
+    except Exception:  # noqa: BLE001 - NotImplementedError for buses without a descriptor
+        return False
+
+
 def acceptance_filters(ids) -> list[dict]:
     """python-can `can_filters` passing exactly these 11-bit IDs."""
     return [{"can_id": int(i), "can_mask": 0x7FF, "extended": False} for i in sorted(ids)]
@@ -295,14 +404,17 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
     r = int(robot_index0)
     if not 0 <= r < sc.n_robots:
         raise UserError(f"robot index {r} outside 0..{sc.n_robots - 1}")
+    check_realtime_scenario(sc)
     parse_bus_url(bus_url)  # one-line BusURLError before any heavy work
     if sc.run.learning == "static" and knowledge is None:
         from controller import load_knowledge
         knowledge = load_knowledge(sc.run.knowledge, expect_grid=sc.controller.rbf, expect_robots=sc.n_robots)
     name = sc.robots[r].name
     port: NodePort | None = None
-    tx = PacedTx(lambda m: port.transmit(m, node), Catalog())
-    node = make_controller_node(sc, r, tx, knowledge=knowledge)
+    period_steps = max(1, int(round(sc.bus.weight_period / sc.run.dt)))
+    tx = PacedTx(lambda m: port.transmit(m, node), Catalog(), period_steps, bus_share(sc))
+    timers = _Timers()
+    node = timers.node = make_controller_node(sc, r, tx, knowledge=knowledge, timer=timers)
     bus = open_bus(bus_url, can_filters=acceptance_filters(node.interested()))
     _tcp_nodelay(bus)
     stop = stop if stop is not None else threading.Event()
@@ -316,6 +428,7 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
     try:
         warm_up(sc, r, knowledge)
         port = NodePort(bus, [node])
+        can_block = _selectable(bus)
         hb_period = min(0.1, sc.bus.heartbeat_period) if sc.bus.heartbeat_period > 0 else 0.1
         quiet = _QuietGC().__enter__()
         last_sync = node.sync_step
@@ -323,7 +436,14 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
         t_start = time.monotonic()
         while not stop.is_set():
             try:
-                got = port.drain(timeout=TX_IDLE_S if tx.pending else 0.05)
+                wait = timers.wait(time.monotonic(), TX_IDLE_S if tx.pending else 0.05)
+                if can_block:
+                    got = port.drain(timeout=wait)
+                else:
+                    got = port.drain(0.0)
+                    if not got:
+                        time.sleep(min(wait, 2e-4))
+                timers.fire(time.monotonic())
                 if not got and tx.pending:
                     tx.release()  # idle since the command: the bulk frames may go
             except Exception as exc:  # noqa: BLE001 - the bus went away (server stopped, interface down)
@@ -380,7 +500,10 @@ def _controller_stats(node: ControllerNode, name: str, outcome: str, syncs: int,
         "weight_frames_sent": c["weight_frames_sent"], "weight_arrays_accepted": c["weight_arrays_accepted"],
         "barrier_violations": c["barrier_violations"], "saturated_commands": c["saturated_commands"],
         "rejected_frames": int(sum(rej.values())),
+        "sensor_holds": c["sensor_holds"], "sensor_timeout_steps": c["sensor_timeout_steps"],
+        "neighbour_drops": c["neighbour_drops"],
         "run_wall_s": round(t_last - t_first, 3) if t_first is not None else 0.0,
+        "counts": {k: int(v) for k, v in c.items()},
         "z_max_ratio": node.z_max.tolist(),
         "w_norm": np.sqrt((node.ctrl.W ** 2).sum(axis=0)).tolist(),
         "rejects": rej,
@@ -454,9 +577,20 @@ class PlantLoop:
         self.jitter = np.zeros(self.n_steps)  # s, actual - scheduled step start
         self.cmd_latency = np.full((R, self.n_steps), np.nan)  # s, SYNC sent -> own command received
         self.misses = np.zeros(R, dtype=np.int64)
-        self.late = np.zeros(R, dtype=np.int64)
-        self.stale = np.zeros(R, dtype=np.int64)
+        self.stale = np.zeros(R, dtype=np.int64)  # for an older step: came after its deadline
+        self.duplicate = np.zeros(R, dtype=np.int64)  # not newer than the last applied one
+        self.future = np.zeros(R, dtype=np.int64)  # more than one step ahead (as the lockstep bridge)
         self.foreign_commands = 0
+        # watchdog (as the lockstep bridge): 0 V once no valid command came for [faults] command_timeout
+        from .faults import FaultConfig
+        from .master import _steps
+
+        fc = getattr(sc, "faults", None) or FaultConfig()
+        self.cmd_timeout_steps = _steps(fc.command_timeout, self.dt)
+        self.safe = [False] * R
+        self.safe_stops = 0
+        self.zero_voltage_steps = 0
+        self.events: list[tuple[float, str, str]] = []
         self.overruns = 0
         self.max_lag_steps = 0
         self.slips = 0  # steps that started more than slip_after late: the grid was re-anchored
@@ -474,6 +608,7 @@ class PlantLoop:
         self.t0 = 0.0
         self._t_step = 0.0
         self._kind_of = self.cat.kind_of
+        self._can_block = _selectable(bus)
         self.gc: _QuietGC | None = None
 
     # -- receive path ------------------------------------------------------------------
@@ -515,17 +650,25 @@ class PlantLoop:
         if fr is None:
             return
         step = int(fr.fields["step"])
-        if step <= self.last_cmd_step[r]:
-            self.stale[r] += 1
+        k = self.k
+        if step < k:
+            self.stale[r] += 1  # missed its step's deadline: the held command stays
             return
-        if step < self.k:
-            self.late[r] += 1  # missed its step's deadline: the held command stays
+        if step <= self.last_cmd_step[r]:
+            self.duplicate[r] += 1
+            return
+        if step > k + 1:
+            self.future[r] += 1
             return
         self.u[r, 0] = fr.fields["u_R"]
         self.u[r, 1] = fr.fields["u_L"]
         self.last_cmd_step[r] = step
-        if step == self.k:
-            self.cmd_latency[r, self.k] = time.perf_counter() - self._t_step
+        if step == k:
+            self.cmd_latency[r, k] = time.perf_counter() - self._t_step
+        if self.safe[r]:
+            self.safe[r] = False
+            self.events.append((k * self.dt, f"{self.sc.robots[r].name}: valid command again: leaving the "
+                                             "safe stop", "INFO"))
 
     def _send(self, msg: can.Message) -> None:
         msg.timestamp = time.time()
@@ -536,17 +679,33 @@ class PlantLoop:
         self.frames_seen[kname] = self.frames_seen.get(kname, 0) + 1
         self.sched.enqueue(msg.arbitration_id, len(msg.data), None, None)
 
-    def _wait_until(self, t_target: float) -> None:
-        """Serve received frames until t_target - SPIN_S, then busy-wait to t_target."""
-        recv, on = self.bus.recv, self._on_frame
-        pc = time.perf_counter
+    def _recv_until(self, t_until: float) -> can.Message | None:
+        """The next frame, or None once the perf_counter passes t_until (see `_selectable`)."""
+        recv, pc = self.bus.recv, time.perf_counter
+        if self._can_block:
+            rem = t_until - pc()
+            return recv(rem if rem > 0 else 0.0)
         while True:
-            rem = t_target - pc() - SPIN_S
+            msg = recv(0.0)
+            if msg is not None:
+                return msg
+            rem = t_until - pc()
             if rem <= 0:
-                break
-            msg = recv(rem)
+                return None
+            time.sleep(POLL_S if rem > POLL_S else rem)
+
+    def _serve_until(self, t_until: float) -> None:
+        """Handle the frames that come until t_until."""
+        get, on, pc = self._recv_until, self._on_frame, time.perf_counter
+        while pc() < t_until:
+            msg = get(t_until)
             if msg is not None:
                 on(msg)
+
+    def _wait_until(self, t_target: float) -> None:
+        """Serve received frames until t_target - SPIN_S, then busy-wait to t_target."""
+        self._serve_until(t_target - SPIN_S)
+        pc = time.perf_counter
         while pc() < t_target:
             pass
 
@@ -554,7 +713,7 @@ class PlantLoop:
     def wait_for_controllers(self, timeout: float, check: Callable[[], None] | None = None) -> float:
         """Block until every robot's controller has sent a frame; returns the seconds waited."""
         t_start = time.monotonic()
-        recv, on = self.bus.recv, self._on_frame
+        get, on = self._recv_until, self._on_frame
         next_check = t_start
         while not self.seen.all():
             now = time.monotonic()
@@ -567,7 +726,7 @@ class PlantLoop:
             if check is not None and now >= next_check:
                 check()
                 next_check = now + 0.2
-            msg = recv(min(0.05, max(1e-3, timeout - (now - t_start))))
+            msg = get(time.perf_counter() + min(0.05, max(1e-3, timeout - (now - t_start))))
             if msg is not None:
                 on(msg)
         # frames seen while waiting belong to no step: start the statistics clean
@@ -575,8 +734,8 @@ class PlantLoop:
         self.sched = BusScheduler(self.dt_ns, self.sc.bus.nominal_bitrate, self.sc.bus.data_bitrate,
                                   brs=self.sc.bus.brs, kinds=self.cat.kind_map())
         self.frames_seen.clear()
-        self.stale[:] = 0
-        self.late[:] = 0
+        for a in (self.stale, self.duplicate, self.future):
+            a[:] = 0
         self.foreign_commands = 0
         return time.monotonic() - t_start
 
@@ -584,7 +743,7 @@ class PlantLoop:
     def run(self, check: Callable[[], None] | None = None, check_every_s: float = 0.25) -> None:
         n, dt, R = self.n_steps, self.dt, self.R
         cat, y, u, plants = self.cat, self.y, self.u, self.plants
-        recv, on, send = self.bus.recv, self._on_frame, self._send
+        get, on, send = self._recv_until, self._on_frame, self._send
         pc = time.perf_counter
         last_cmd = self.last_cmd_step
         check_steps = max(1, int(round(check_every_s / dt)))
@@ -626,15 +785,15 @@ class PlantLoop:
                             break
                     if done:
                         break
-                    rem = deadline - pc()
-                    if rem <= 0:
+                    if pc() >= deadline:
                         break
-                    msg = recv(rem)
+                    msg = get(deadline)
                     if msg is not None:
                         on(msg)
                 for r in range(R):
                     if last_cmd[r] < k:
                         self.misses[r] += 1
+                        self._watchdog(r, k)
                 if k % self.record_every == 0:
                     self._record(k)
                 np.maximum(self.u_peak, np.abs(u).max(axis=1), out=self.u_peak)
@@ -655,12 +814,8 @@ class PlantLoop:
                     self._show(k + 1)
             self.k = n
             self.loop_wall_s = pc() - t_begin
-            # commands answering the last step arrive after it: drain them (counted as late, logged)
-            t_end = pc() + min(0.05, 5 * dt)
-            while pc() < t_end:
-                msg = recv(max(0.0, t_end - pc()))
-                if msg is not None:
-                    on(msg)
+            # commands answering the last step arrive after it: drain them (counted as stale, logged)
+            self._serve_until(pc() + min(0.05, 5 * dt))
             self._flush_log()
         finally:
             quiet.__exit__()
@@ -668,6 +823,20 @@ class PlantLoop:
                 self.loop_wall_s = pc() - t_begin
             if self.progress:
                 print(file=sys.stderr)
+
+    def _watchdog(self, r: int, k: int) -> None:
+        """No command for step k: hold the last one, or 0 V once none came for command_timeout."""
+        n = self.cmd_timeout_steps
+        if n <= 0:
+            return
+        if not self.safe[r] and k - self.last_cmd_step[r] >= n:
+            self.safe[r] = True
+            self.safe_stops += 1
+            self.events.append((k * self.dt, f"{self.sc.robots[r].name}: no valid command for "
+                                             f"{n * self.dt * 1e3:.0f} ms: 0 V (safe stop)", "WARN"))
+        if self.safe[r]:
+            self.u[r] = 0.0
+            self.zero_voltage_steps += 1
 
     def _show(self, k: int) -> None:
         j = self.jitter[:k] * 1e6
@@ -747,9 +916,13 @@ class PlantLoop:
             "deadline_misses": misses,
             "deadline_miss_fraction": misses / (steps * self.R),
             "deadline_misses_by_robot": {rb.name: int(self.misses[r]) for r, rb in enumerate(sc.robots)},
-            "late_commands": int(self.late.sum()),
             "stale_commands": int(self.stale.sum()),
+            "duplicate_commands": int(self.duplicate.sum()),
+            "future_commands": int(self.future.sum()),
             "foreign_commands": int(self.foreign_commands),
+            "command_timeout_s": self.cmd_timeout_steps * self.dt,
+            "safe_stops": int(self.safe_stops),
+            "zero_voltage_steps": int(self.zero_voltage_steps),
             "overruns": int(self.overruns),
             "slips": int(self.slips),
             "slipped_s": self.slipped_s,
@@ -780,7 +953,7 @@ class PlantLoop:
             "rejected_total": int(self.cat.rejects.total),
             "max_backlog_frames": int(self.sched.max_backlog),
             "deadline_misses": misses,
-            "stale_commands": int(self.stale.sum() + self.late.sum()),
+            "stale_commands": int(self.stale.sum()),
             "modelled": "load and latency of the frames seen, modelled by bus.timing.BusScheduler",
         }
         out = {
@@ -821,19 +994,29 @@ def _write_run_dir(stage: Path, loop: PlantLoop, metrics: dict) -> None:
     trace = loop.trace.truncated()
     if trace.n:
         write_rrd(trace, stage / "trace.rrd", bounds=sc.controller.l_e,
-                  recording_id=f"{sc.run.name}-realtime-{sc.sha256()[:12]}")
+                  recording_id=f"{sc.run.name}-realtime-{sc.sha256()[:12]}", events=loop.events or None)
         trace.save_npz(stage / "trace.npz")
     if not (stage / "scenario.resolved.toml").exists():
         sc.dump_resolved(stage / "scenario.resolved.toml")
     write_json_atomic(stage / "metrics.json", metrics)
 
 
+def check_realtime_scenario(sc: Scenario) -> None:
+    """Injected faults act on the modelled bus of lockstep mode; a real-time run refuses them (one line)."""
+    fc = getattr(sc, "faults", None)
+    if fc is not None and fc.injects:
+        raise UserError("[faults]: injected faults (loss, delay, duplicate, reorder, bitflip, silent, babble, "
+                        "foreign_weights) need the modelled bus of lockstep mode; real-time runs keep only the "
+                        "reactions (command_timeout, sensor_wait, sensor_hold_steps, neighbour_timeout, ...)")
+
+
 def _run_plant(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bool, start_timeout: float,
                check: Callable[[], None] | None = None, collect: Callable[[], dict] | None = None,
-               plant_url: str | None = None) -> dict:
-    """The plant loop on `plant_url` (default `bus_url`: the URL the controllers use)."""
+               plant_bus: Callable[[], can.BusABC] | None = None) -> dict:
+    """The plant loop on `plant_bus()` (default `open_bus(bus_url)`: the URL the controllers use)."""
+    check_realtime_scenario(sc)
     t_wall = time.perf_counter()
-    bus = open_bus(plant_url or bus_url)
+    bus = plant_bus() if plant_bus is not None else open_bus(bus_url)
     _tcp_nodelay(bus)
     loop = None
     try:
@@ -961,6 +1144,7 @@ def run_realtime(sc: Scenario, out_dir: str | Path, *, progress: bool = False, s
     from .run import _commit, _stage
 
     out_dir = Path(out_dir)
+    check_realtime_scenario(sc)
     url = sc.bus.url
     scheme = parse_bus_url(url).scheme
     stage = _stage(out_dir)
@@ -969,25 +1153,29 @@ def run_realtime(sc: Scenario, out_dir: str | Path, *, progress: bool = False, s
     ctrls: _Controllers | None = None
     try:
         scenario_file = sc.dump_resolved(stage / "scenario.resolved.toml")
-        plant_url = None
+        plant_bus = None
         if scheme == "virtual":
             # the relay runs in this process; the plant sits on its virtual channel (no websocket hop):
-            # 25-30 % less command latency than a relay process with the plant as one more client
+            # 25-30 % less command latency than a relay process with the plant as one more client.
+            # python-can's own VirtualBus (queue.Queue): its timed recv ends at its timeout (`_selectable`)
             channel = f"wmr-rt-{uuid.uuid4().hex[:8]}"
             server = start_remote_server(0, channel=channel, mode="thread")
             bus_url = server.url
-            plant_url = f"virtual://{channel}"
+
+            def plant_bus():
+                from can.interfaces.virtual import VirtualBus
+                return VirtualBus(channel=channel, fd=True, preserve_timestamps=True)
         else:
             bus_url = url
         # children: idle timeout long enough for every one of them to start; they are stopped with SIGTERM
         ctrls = _Controllers(sc, scenario_file, bus_url, work, idle_timeout=max(10.0, start_timeout))
         ctrls.start()
         swi = sys.getswitchinterval()
-        if server is not None and plant_url is not None:
+        if server is not None:
             sys.setswitchinterval(SWITCH_INTERVAL_S)
         try:
             m = _run_plant(sc, bus_url, stage, progress=progress, start_timeout=start_timeout, check=ctrls.check,
-                           collect=ctrls.collect, plant_url=plant_url)
+                           collect=ctrls.collect, plant_bus=plant_bus)
         finally:
             sys.setswitchinterval(swi)
         m["realtime"]["relay"] = (f"python-can-remote on {server.url} (thread of the plant process)"

@@ -67,19 +67,34 @@ def _last_second_rms(trace_t, x, y, xd, yd, t_end: float) -> np.ndarray:
 # the all-in-one run: controllers in separate OS processes over python-can-remote
 
 
+# The paper scenario at 5 ms steps (ERRATA: 1 ms and 2 ms behave the same; lockstep at 5 ms tracks
+# within 1.3 mm of 2 ms here). At 2 ms the relay's round trip (python-can-remote, ~0.9-1.2 ms median
+# on these 2-core VMs) leaves 3-14 % of the steps on a held command when the machine is quiet and
+# 13-30 % when other jobs run, and a 20-90 ms freeze of a controller process in the first second's
+# transient (z31 reaches 0.8 l_e even in lockstep) can push a robot into its barrier: measured and
+# reported, too load-dependent to assert in CI. At 5 ms: 0.3-2.3 % misses, no barrier, no safe stop,
+# within 0.65 mm of lockstep, with other jobs running (measured). The 2 ms loop itself (pacing, the
+# bridge's rules) is tested below without the relay.
+RT_OVERRIDES = {"run.dt": 0.005}
+
+
+def _rt_scenario(duration: float, realtime: bool = True):
+    return _load(duration, realtime).with_overrides(RT_OVERRIDES)
+
+
 @pytest.fixture(scope="module")
 def rt_run(tmp_path_factory):
     """`wmr-cosim run --realtime` (3 s) as a subprocess, plus a lockstep run of the same scenario."""
     base = tmp_path_factory.mktemp("rt")
     out = base / "run"
+    scenario = _rt_scenario(RT_DURATION, realtime=False).dump_resolved(base / "scenario.toml")
     t = time.perf_counter()
-    proc = subprocess.run(CLI + ["run", str(SCENARIO), "--realtime", "--duration", str(RT_DURATION),
-                                 "--out", str(out), "--quiet"],
+    proc = subprocess.run(CLI + ["run", str(scenario), "--realtime", "--out", str(out), "--quiet"],
                           capture_output=True, text=True, timeout=120, cwd=base)
     wall = time.perf_counter() - t
     from cosim.master import Cosimulation
 
-    with Cosimulation(_load(RT_DURATION, realtime=False)) as sim:
+    with Cosimulation(_rt_scenario(RT_DURATION, realtime=False)) as sim:
         sim.run()
         lock = sim.trace.truncated()
     return {"proc": proc, "out": out, "base": base, "wall": wall, "lockstep": lock}
@@ -93,8 +108,8 @@ def test_realtime_run_writes_a_run_directory(rt_run):
     assert not list(rt_run["base"].glob(".run.partial-*"))  # staging directory moved in, none left behind
     m = json.loads((out / "metrics.json").read_text())
     rt = m["realtime"]
-    sc = _load(RT_DURATION)
-    assert m["mode"] == "realtime" and m["steps"] == rt["steps"] == sc.run.n_steps == 1500
+    sc = _rt_scenario(RT_DURATION)
+    assert m["mode"] == "realtime" and m["steps"] == rt["steps"] == sc.run.n_steps == 600
     assert rt["bus_url"].startswith("remote://127.0.0.1:")
     j = rt["jitter_us"]
     assert 0 <= j["p50"] <= j["p90"] <= j["p99"] <= j["max"]
@@ -106,8 +121,7 @@ def test_realtime_run_writes_a_run_directory(rt_run):
         r = m["robots"][name]
         assert r["pos_rms_m"] is not None and r["u_peak_V"] > 0 and r["i_peak_A"] > 0
         assert len(r["z_max_ratio"]) == 4  # from the controller process
-        # lockstep reaches 0.83 of a barrier here; a held command may touch one for a step (measured 0-1)
-        assert r["constraint_violations"] < 0.01 * rt["steps"]
+        assert r["constraint_violations"] == 0  # lockstep reaches 0.83 of a barrier here
     # the candump log holds the frames the plant side saw: one SYNC per step, a sensor frame per robot and step
     from bus.log import open_reader
 
@@ -117,8 +131,8 @@ def test_realtime_run_writes_a_run_directory(rt_run):
         fr = cat.decode(msg)
         assert fr is not None
         kinds[fr.kind] = kinds.get(fr.kind, 0) + 1
-    assert kinds["sync"] == 1500 and kinds["sensor"] == 3 * 1500
-    assert kinds["command"] >= 0.95 * 3 * 1500
+    assert kinds["sync"] == 600 and kinds["sensor"] == 3 * 600
+    assert kinds["command"] >= 0.95 * 3 * 600
     assert rt["deadline_misses"] == sum(rt["deadline_misses_by_robot"].values())
     _no_leftovers(str(rt_run["base"]))
 
@@ -130,9 +144,8 @@ def test_every_robot_gets_its_commands_in_time(rt_run):
     for name, ctl in rt["controllers"].items():
         assert ctl["outcome"] == "stopped"  # ended by the parent's SIGTERM, counters written
         assert ctl["commands_sent"] >= steps - 1  # the controller answered (about) every SYNC
-        # measured 3-14 % per robot over 8 runs on a shared 2-core VM (relay round trip ~0.9 ms median,
-        # host stalls of 1-10 ms); 25 % still means 3 of 4 steps on their own command
-        assert rt["deadline_misses_by_robot"][name] < 0.25 * steps, rt["deadline_misses_by_robot"]
+        # measured 0.3-2.3 % per robot at 5 ms with other jobs running, 6.3 % once (see RT_OVERRIDES)
+        assert rt["deadline_misses_by_robot"][name] < 0.10 * steps, rt["deadline_misses_by_robot"]
         lat = rt["command_latency_us"][name]
         assert lat["p50"] < 1e6 * m["dt_s"]  # median SYNC -> command well inside one step
 
@@ -141,13 +154,13 @@ def test_weights_travel_between_controller_processes(rt_run):
     m = json.loads((rt_run["out"] / "metrics.json").read_text())
     rt = m["realtime"]
     ctl = rt["controllers"]
-    sc = _load(RT_DURATION)
+    sc = _rt_scenario(RT_DURATION)
     expected = round(RT_DURATION / sc.bus.weight_period)  # exchanges per robot over the run
     names = sc.names
     for r, name in enumerate(names):
         assert abs(ctl[name]["weight_exchanges"] - expected) <= 1
         # every weight frame a controller sent was seen on the bus by the plant process
-        assert ctl[name]["weight_queue_max"] <= 147 + 16  # paced: at most a key-frame and a delta queued
+        assert ctl[name]["weight_queue_max"] <= 147 + 16  # paced: each exchange out before the next
         assert rt["weight_frames_seen_by_robot"][name] == ctl[name]["weight_frames_sent"] - ctl[name]["weight_frames_unsent"]
         assert rt["weight_exchanges_seen_by_robot"][name] >= ctl[name]["weight_exchanges"] - 1
         # arrays accepted = the exchanges of its graph neighbours (path graph 1 - 2 - 3), none lost
@@ -170,8 +183,9 @@ def test_realtime_tracks_like_lockstep(rt_run):
     ls_err = _last_second_rms(lock.t, lock.x, lock.y, lock.xd, lock.yd, RT_DURATION)
     # robots at rest would be ~1 m off after 3 s; tracking keeps them near the initial 0.2 m offset
     assert np.all(rt_err < 0.25) and rt_err.mean() < 0.2, rt_err
-    # held commands and asynchronous weights cost little: within 5 mm of lockstep (measured: < 1 mm)
-    assert np.all(np.abs(rt_err - ls_err) < 5e-3), (rt_err, ls_err)
+    # a few held commands and weights paced to the bus's capacity cost little: within 6 mm of
+    # lockstep (measured 0.2-0.65 mm at 5 ms, 3.1 mm in the run with 6.3 % misses; 0.1-4.1 mm at 2 ms)
+    assert np.all(np.abs(rt_err - ls_err) < 6e-3), (rt_err, ls_err)
     assert np.all(np.isnan(tr.z)) and np.all(np.isnan(tr.f))  # telemetry lives in the controllers
 
 
@@ -204,7 +218,10 @@ def test_wall_clock_pacing_without_controllers():
     n = sc.run.n_steps
     assert rt["steps"] == n == 750
     assert rt["deadline_misses"] == 3 * n and all(v == n for v in rt["deadline_misses_by_robot"].values())
-    assert rt["late_commands"] == rt["stale_commands"] == 0
+    assert rt["stale_commands"] == rt["duplicate_commands"] == rt["future_commands"] == 0
+    # the watchdog: [faults] command_timeout = 20 ms = 10 steps without a command, then 0 V from step 9 on
+    assert rt["command_timeout_s"] == pytest.approx(0.02)
+    assert rt["safe_stops"] == 3 and rt["zero_voltage_steps"] == 3 * (n - 9)
     j = rt["jitter_us"]
     assert j["p50"] is not None and j["p50"] < 100.0  # the spin puts the typical start within microseconds
     assert j["p50"] <= j["p90"] <= j["p99"] <= j["max"]
@@ -212,8 +229,8 @@ def test_wall_clock_pacing_without_controllers():
 
 
 class _Responder(threading.Thread):
-    """Answers SYNC(k) for robot 0 on even steps only, replays each answer once (stale), and sends a
-    command from a robot the scenario does not have."""
+    """Answers SYNC(k) for robot 0 on even steps only and replays each answer once (duplicate); sends
+    robot 1 commands three steps ahead (future) and a command from a robot the scenario does not have."""
 
     def __init__(self, url: str):
         super().__init__(daemon=True)
@@ -234,7 +251,8 @@ class _Responder(threading.Thread):
                 u = (round(1.0 + 0.01 * k, 3), -2.0)
                 self.sent[k] = u
                 bus.send(cat.encode_command(0, k, *u))
-                bus.send(cat.encode_command(0, k, 9.0, 9.0))  # duplicate: stale
+                bus.send(cat.encode_command(0, k, 9.0, 9.0))  # duplicate
+            bus.send(cat.encode_command(1, k + 3, 3.0, 3.0))  # more than one step ahead
             bus.send(cat.encode_command(7, k, 5.0, 5.0))  # a robot this scenario does not have
         bus.shutdown()
 
@@ -259,9 +277,18 @@ def test_bridge_holds_the_last_command_and_rejects_stale_and_foreign():
     assert answered >= n // 2 - 1
     # robot 0: a miss on every odd step (nothing sent) and on any even one whose answer came late
     assert n // 2 <= rt["deadline_misses_by_robot"]["robot1"] <= n // 2 + 5
-    assert rt["deadline_misses_by_robot"]["robot2"] == rt["deadline_misses_by_robot"]["robot3"] == n
-    assert rt["stale_commands"] >= answered - 5  # every duplicate ignored
-    assert rt["foreign_commands"] >= n - 5
+    # robot2 is only ever sent commands 3 steps ahead: rejected, except when one comes so late that it
+    # is the next step's command (the lockstep bridge's rule too); robot3 is never sent one
+    assert n - 5 <= rt["deadline_misses_by_robot"]["robot2"] <= n
+    assert rt["deadline_misses_by_robot"]["robot3"] == n
+    assert rt["duplicate_commands"] >= answered - 5  # every replay ignored
+    assert rt["future_commands"] >= n - 10 and rt["foreign_commands"] >= n - 5
+    # robot3 never gets a valid command: 0 V after the 20 ms command timeout (10 steps), from step 9 on;
+    # robot2 too (a late-accepted command may lift its safe stop for a step); robot1 never stops
+    assert rt["safe_stops"] >= 2
+    assert rt["zero_voltage_steps"] >= 2 * (n - 9) - 10
+    assert f"robot3: no valid command for 20 ms: 0 V (safe stop)" in [e[1] for e in loop.events]
+    assert not any(e[1].startswith("robot1") for e in loop.events)
     # what was applied during each recorded step: the command of that step if even, else the one before
     for j in range(tr.n):
         k = int(round(tr.t[j] / sc.run.dt))
@@ -331,6 +358,31 @@ def test_controller_with_a_bad_bus_url_exits_2(tmp_path):
         assert words in _one_line_error(proc)
 
 
+def test_injected_faults_are_refused_in_real_time(tmp_path):
+    """Fault injection acts on lockstep's modelled bus: a real-time run says so at once (exit 2)."""
+    from cosim.cli import UserError
+    from cosim.realtime import run_controller_process, run_plant_process, run_realtime
+
+    sc = _load(1.0).with_overrides({"faults.loss.command": 0.05})
+    for call in (lambda: run_realtime(sc, tmp_path / "run"), lambda: run_plant_process(sc, "virtual://x"),
+                 lambda: run_controller_process(sc, 0, "virtual://x")):
+        with pytest.raises(UserError, match=r"^\[faults\]: injected faults"):
+            call()
+    assert list(tmp_path.iterdir()) == []
+    # the reactions alone are fine: a longer command timeout is honoured by the bridge
+    sc2 = _load(0.1).with_overrides({"faults.command_timeout": 0.05})
+    _, bus, loop = _loop(0.1, f"virtual://ct-{uuid.uuid4().hex[:8]}")
+    loop.close()
+    bus.shutdown()
+    from cosim.realtime import PlantLoop
+
+    bus = open_bus(f"virtual://ct-{uuid.uuid4().hex[:8]}")
+    try:
+        assert PlantLoop(sc2, bus).cmd_timeout_steps == 25
+    finally:
+        bus.shutdown()
+
+
 def test_controller_without_a_plant_gives_up_after_its_idle_timeout():
     from cosim.realtime import NoPlant, run_controller_process
 
@@ -395,8 +447,8 @@ def test_paced_tx_lets_weights_out_after_commands_only():
 
     cat = Catalog()
     out = []
-    tx = PacedTx(out.append, cat, per_step=4)
-    segs = [cat.encode_segment(0, 1, i, 10, bytes(cat.weight_layout.payload_bytes)) for i in range(10)]
+    tx = PacedTx(out.append, cat, period_steps=10)  # drains whatever is queued within 10 steps
+    segs = [cat.encode_segment(0, 1, i, 30, bytes(cat.weight_layout.payload_bytes)) for i in range(30)]
     for m in segs:
         tx(m)
     assert out == [] and not tx.pending  # queued; no command yet, so no budget
@@ -406,9 +458,14 @@ def test_paced_tx_lets_weights_out_after_commands_only():
     cmd = cat.encode_command(0, 5, 1.0, 1.0)
     tx(cmd)
     assert out == [hb, cmd] and tx.pending  # the command first, at once
-    assert tx.release() == 4 and out[2:] == segs[:4] and not tx.pending
-    tx(cat.encode_command(0, 6, 1.0, 1.0))
-    assert tx.release() == 4 and out[7:] == segs[4:8]
-    tx(cat.encode_command(0, 7, 1.0, 1.0))
-    assert tx.release() == 2 and out[-2:] == segs[8:] and len(tx.queue) == 0  # FIFO, nothing lost
-    assert tx.max_queued == 10
+    assert tx.release() == 3 and out[2:] == segs[:3] and not tx.pending  # ceil(30 / 10)
+    sent = 3
+    steps = 1
+    while tx.queue:
+        tx(cat.encode_command(0, 5 + steps, 1.0, 1.0))
+        n = tx.release()
+        assert out[-n:] == segs[sent:sent + n]  # FIFO
+        sent += n
+        steps += 1
+    assert sent == 30 and steps <= 10  # all out within one period, nothing lost
+    assert tx.max_queued == 30
