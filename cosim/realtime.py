@@ -694,6 +694,14 @@ class PlantLoop:
                 return None
             time.sleep(POLL_S if rem > POLL_S else rem)
 
+    def _drain_now(self) -> None:
+        """Handle every frame already received (no waiting)."""
+        recv, on = self.bus.recv, self._on_frame
+        msg = recv(0.0)
+        while msg is not None:
+            on(msg)
+            msg = recv(0.0)
+
     def _serve_until(self, t_until: float) -> None:
         """Handle the frames that come until t_until."""
         get, on, pc = self._recv_until, self._on_frame, time.perf_counter
@@ -786,6 +794,7 @@ class PlantLoop:
                     if done:
                         break
                     if pc() >= deadline:
+                        self._drain_now()  # what came while this thread was held up was in time
                         break
                     msg = get(deadline)
                     if msg is not None:

@@ -228,74 +228,76 @@ def test_wall_clock_pacing_without_controllers():
     assert all(r["u_peak_V"] == 0.0 for r in m["robots"].values())  # the initial command (0 V) held
 
 
-class _Responder(threading.Thread):
-    """Answers SYNC(k) for robot 0 on even steps only and replays each answer once (duplicate); sends
-    robot 1 commands three steps ahead (future) and a command from a robot the scenario does not have."""
+class _ScriptedBus:
+    """A bus whose "other side" answers every SYNC(k) at once, the same way every time:
 
-    def __init__(self, url: str):
-        super().__init__(daemon=True)
-        self.bus = open_bus(url)
+    robot1: its command for k on even steps only, then the same command again (a duplicate), and
+    from step 3 on a command for step k - 3 (stale); robot2: a command for step k + 3 (future);
+    an ID of a robot the scenario does not have. No file descriptor: the plant loop polls it."""
+
+    def __init__(self):
+        from collections import deque
+
         self.cat = Catalog()
-        self.stop = threading.Event()
+        self.inbox = deque()
         self.sent: dict[int, tuple[float, float]] = {}
+        self._sync = self.cat.frame_id("sync")
 
-    def run(self) -> None:
-        cat, bus = self.cat, self.bus
-        sync_id = cat.frame_id("sync")
-        while not self.stop.is_set():
-            msg = bus.recv(0.02)
-            if msg is None or msg.arbitration_id != sync_id:
-                continue
-            k = int(cat.decode(msg).fields["step"])
-            if k % 2 == 0:
-                u = (round(1.0 + 0.01 * k, 3), -2.0)
-                self.sent[k] = u
-                bus.send(cat.encode_command(0, k, *u))
-                bus.send(cat.encode_command(0, k, 9.0, 9.0))  # duplicate
-            bus.send(cat.encode_command(1, k + 3, 3.0, 3.0))  # more than one step ahead
-            bus.send(cat.encode_command(7, k, 5.0, 5.0))  # a robot this scenario does not have
-        bus.shutdown()
+    def send(self, msg, timeout=None) -> None:
+        if msg.arbitration_id != self._sync:
+            return
+        cat, box = self.cat, self.inbox
+        k = int(cat.decode(msg).fields["step"])
+        if k % 2 == 0:
+            u = (round(1.0 + 0.01 * k, 3), -2.0)
+            self.sent[k] = u
+            box.append(cat.encode_command(0, k, *u))
+            box.append(cat.encode_command(0, k, 9.0, 9.0))  # duplicate
+        if k >= 3:
+            box.append(cat.encode_command(0, k - 3, 7.0, 7.0))  # stale: an older step
+        box.append(cat.encode_command(1, k + 3, 3.0, 3.0))  # more than one step ahead
+        box.append(cat.encode_command(7, k, 5.0, 5.0))  # a robot this scenario does not have
+
+    def recv(self, timeout=None):
+        return self.inbox.popleft() if self.inbox else None
+
+    def fileno(self) -> int:
+        raise NotImplementedError
+
+    def shutdown(self) -> None:
+        pass
 
 
 def test_bridge_holds_the_last_command_and_rejects_stale_and_foreign():
-    url = f"virtual://bridge-{uuid.uuid4().hex[:8]}"
-    sc, bus, loop = _loop(0.5, url)
-    resp = _Responder(url)
-    resp.start()
+    from cosim.realtime import PlantLoop
+
+    sc = _load(0.5)
+    bus = _ScriptedBus()
+    loop = PlantLoop(sc, bus)
     try:
         loop.run()
         m = loop.metrics()
         tr = loop.trace.truncated()
     finally:
-        resp.stop.set()
-        resp.join(2)
         loop.close()
-        bus.shutdown()
     n = sc.run.n_steps
     rt = m["realtime"]
-    answered = len(resp.sent)
-    assert answered >= n // 2 - 1
-    # robot 0: a miss on every odd step (nothing sent) and on any even one whose answer came late
-    assert n // 2 <= rt["deadline_misses_by_robot"]["robot1"] <= n // 2 + 5
-    # robot2 is only ever sent commands 3 steps ahead: rejected, except when one comes so late that it
-    # is the next step's command (the lockstep bridge's rule too); robot3 is never sent one
-    assert n - 5 <= rt["deadline_misses_by_robot"]["robot2"] <= n
-    assert rt["deadline_misses_by_robot"]["robot3"] == n
-    assert rt["duplicate_commands"] >= answered - 5  # every replay ignored
-    assert rt["future_commands"] >= n - 10 and rt["foreign_commands"] >= n - 5
-    # robot3 never gets a valid command: 0 V after the 20 ms command timeout (10 steps), from step 9 on;
-    # robot2 too (a late-accepted command may lift its safe stop for a step); robot1 never stops
-    assert rt["safe_stops"] >= 2
-    assert rt["zero_voltage_steps"] >= 2 * (n - 9) - 10
-    assert f"robot3: no valid command for 20 ms: 0 V (safe stop)" in [e[1] for e in loop.events]
-    assert not any(e[1].startswith("robot1") for e in loop.events)
-    # what was applied during each recorded step: the command of that step if even, else the one before
+    assert n == 250 and len(bus.sent) == n // 2
+    # robot1 misses every odd step (held command), robot2's commands are all too far ahead
+    assert rt["deadline_misses_by_robot"] == {"robot1": n // 2, "robot2": n, "robot3": n}
+    assert rt["duplicate_commands"] == n // 2 and rt["stale_commands"] == n - 3
+    assert rt["future_commands"] == n and rt["foreign_commands"] == n
+    # the watchdog: no valid command for 20 ms = 10 steps, 0 V from step 9 on, for robot2 and robot3
+    assert rt["safe_stops"] == 2 and rt["zero_voltage_steps"] == 2 * (n - 9)
+    assert [e[1] for e in loop.events] == [f"{name}: no valid command for 20 ms: 0 V (safe stop)"
+                                            for name in ("robot2", "robot3")]
+    assert [e[0] for e in loop.events] == [pytest.approx(9 * sc.run.dt)] * 2
+    # applied during each recorded step: robot1's command of that step if even, else the one before
     for j in range(tr.n):
         k = int(round(tr.t[j] / sc.run.dt))
-        kk = k if k % 2 == 0 else k - 1
-        if kk in resp.sent and np.isfinite(loop.cmd_latency[0, kk]):  # kk applied in time
-            np.testing.assert_allclose(tr.u[0, j], resp.sent[kk], atol=1e-3)
+        np.testing.assert_allclose(tr.u[0, j], bus.sent[k - k % 2], atol=1e-3)
     np.testing.assert_array_equal(tr.u[1:], 0.0)
+    assert all(v["p50"] is not None for v in [rt["command_latency_us"]["robot1"]])
 
 
 # ------------------------------------------------------------------------------------------
