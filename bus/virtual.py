@@ -7,9 +7,11 @@ same channel. Only two things differ, both for speed in the co-simulation's hot 
 * ``send`` copies the message for each receiver field by field (a new `can.Message` with
   its own ``bytearray``) instead of ``copy.deepcopy`` (about 4x cheaper; same result:
   every receiver gets an independent message with channel, is_rx and timestamp set);
-* ``recv(0)`` polls the queue with ``get_nowait`` instead of a zero-timeout wait, and the
-  receive queue is a ``queue.SimpleQueue`` (C-implemented, unbounded; other virtual buses on
-  the channel put into it exactly as into a ``queue.Queue``).
+* ``recv(0)`` polls the queue with ``get_nowait`` instead of a zero-timeout wait.
+
+(A ``queue.SimpleQueue`` receive queue would be faster still, but on CPython 3.11 its timed
+``get`` can wait forever when the remaining time turns negative inside the C code: a timed
+``recv`` could hang. The receive queue stays python-can's ``queue.Queue``.)
 
 Timestamps are preserved (``preserve_timestamps=True``): the co-simulation stamps frames
 with simulated time.
@@ -21,7 +23,7 @@ import time
 from typing import Any, Optional
 
 import can
-from can.interfaces.virtual import VirtualBus, channels_lock
+from can.interfaces.virtual import VirtualBus
 
 Message = can.Message
 
@@ -31,10 +33,6 @@ class FastVirtualBus(VirtualBus):
                  preserve_timestamps: bool = True, **kwargs: Any) -> None:
         super().__init__(channel=channel, receive_own_messages=receive_own_messages,
                          preserve_timestamps=preserve_timestamps, **kwargs)
-        with channels_lock:  # swap our receive queue for a SimpleQueue, in place in the channel list
-            fast: queue.SimpleQueue = queue.SimpleQueue()
-            self.channel[self.channel.index(self.queue)] = fast
-            self.queue = fast  # type: ignore[assignment]
 
     def _recv_internal(self, timeout: Optional[float]):
         self._check_if_open()

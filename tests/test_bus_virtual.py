@@ -53,3 +53,15 @@ def test_receivers_get_independent_copies_and_own_messages_only_if_asked():
     finally:
         for b in (tx, rx1, rx2):
             b.shutdown()
+
+
+def test_timed_receive_returns_after_its_timeout():
+    import time
+    b = open_bus("virtual://timed-recv")
+    try:
+        for timeout in (1e-6, 1e-4, 0.02):
+            t0 = time.perf_counter()
+            assert b.recv(timeout) is None
+            assert time.perf_counter() - t0 < timeout + 0.5
+    finally:
+        b.shutdown()
