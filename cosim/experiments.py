@@ -49,7 +49,10 @@ def paper_scenarios(duration: float | None = None) -> dict[str, Scenario]:
 
 
 def static_scenario(base: Scenario, knowledge: Path, name: str, perm: tuple[int, ...] | None = None) -> Scenario:
-    ov: dict = {"run.learning": "static", "run.knowledge": str(knowledge), "run.name": name}
+    # a robot that crosses a barrier stays stopped (0 V) as in the paper's comparison, instead of
+    # re-entering on a delayed reference (faults.reentry = "retime", meant for outages)
+    ov: dict = {"run.learning": "static", "run.knowledge": str(knowledge), "run.name": name,
+                "faults.reentry": "wait"}
     if perm is not None:
         for r, j in enumerate(perm):
             tr = dict(base.robots[j].trajectory)

@@ -291,7 +291,9 @@ class ControllerNode:
         now = self.ref_delay_steps
         w_now = worst(now)
         stride = max(1, int(round(0.01 / self.dt)))
-        horizon = gap + int(round(2.0 / self.dt))
+        # search at most the last 10 s of the gap (plus 2 s): a robot stopped for long would otherwise
+        # make every retry scan its whole outage (O(outage) evaluations every 0.1 s)
+        horizon = min(gap, int(round(10.0 / self.dt))) + int(round(2.0 / self.dt))
         best, best_d = w_now, now
         for d in range(now + stride, min(now + horizon, k) + 1, stride):
             w = worst(d)
