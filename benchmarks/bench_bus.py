@@ -18,11 +18,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bus.catalog import SENSOR_FIELDS, Catalog  # noqa: E402
-from bus.config import BusConfig  # noqa: E402
-from bus.timing import BusScheduler, frame_time  # noqa: E402
-from bus.url import open_bus  # noqa: E402
-from bus.weights import WeightReceiver, WeightSender  # noqa: E402
+from wmr_cosim.bus.catalog import SENSOR_FIELDS, Catalog  # noqa: E402
+from wmr_cosim.bus.config import BusConfig  # noqa: E402
+from wmr_cosim.bus.timing import BusScheduler, frame_time  # noqa: E402
+from wmr_cosim.bus.url import open_bus  # noqa: E402
+from wmr_cosim.bus.weights import WeightReceiver, WeightSender  # noqa: E402
 
 
 def best_us(fn, n: int, repeat: int = 5) -> float:

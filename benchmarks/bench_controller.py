@@ -13,11 +13,11 @@ import time
 
 import numpy as np
 
-from controller.adaptive import AdaptiveController
-from controller.kinematics import pose_from_chained
-from controller.params import ControllerParams
-from controller.trajectory import Ellipse
-from plant_fmus import ReferencePlant
+from wmr_cosim.controller.adaptive import AdaptiveController
+from wmr_cosim.controller.kinematics import pose_from_chained
+from wmr_cosim.controller.params import ControllerParams
+from wmr_cosim.controller.trajectory import Ellipse
+from wmr_cosim.plant_fmus import ReferencePlant
 
 
 def run(backend: str, steps: int, dt: float = 0.002, exchange_every: int = 50) -> tuple[list[float], float]:

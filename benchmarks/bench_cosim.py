@@ -20,10 +20,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from cosim.direct import direct_closed_loop
-from cosim.master import Cosimulation
-from cosim.run import fit_window
-from cosim.scenario import load_scenario
+from wmr_cosim.cosim.direct import direct_closed_loop
+from wmr_cosim.cosim.master import Cosimulation
+from wmr_cosim.cosim.run import fit_window
+from wmr_cosim.cosim.scenario import load_scenario
 
 SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper-cooperative.toml"
 

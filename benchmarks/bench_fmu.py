@@ -20,7 +20,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from plant_fmus import OUTPUT_NAMES, PlantFMU, default_fmu  # noqa: E402
+from wmr_cosim.plant_fmus import OUTPUT_NAMES, PlantFMU, default_fmu  # noqa: E402
 
 
 def best_of(repeat: int, steps: int, run) -> float:

@@ -17,8 +17,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from cosim.recorder import write_rrd  # noqa: E402
-from cosim.trace import Trace  # noqa: E402
+from wmr_cosim.cosim.recorder import write_rrd  # noqa: E402
+from wmr_cosim.cosim.trace import Trace  # noqa: E402
 
 
 def synthetic_trace(n_robots: int, n_samples: int, n_weights: int = 2160, n_snap: int = 500,

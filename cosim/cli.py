@@ -45,8 +45,8 @@ class _Parser(argparse.ArgumentParser):
 
 def _user_errors():
     """Exception types that mean the user's input is wrong."""
-    from bus.url import BusURLError
-    from controller.knowledge import KnowledgeError
+    from wmr_cosim.bus.url import BusURLError
+    from wmr_cosim.controller.knowledge import KnowledgeError
 
     from .checkpoint import CheckpointError
     from .scenario import ScenarioError
@@ -97,7 +97,7 @@ def _positive(text: str) -> float:
 
 
 def _cmd_build_fmu(args: argparse.Namespace) -> int:
-    from plant_fmus.build import build_fmu, validate
+    from wmr_cosim.plant_fmus.build import build_fmu, validate
 
     path = build_fmu(Path(args.out), force=args.force)
     problems = validate(path)
@@ -110,7 +110,7 @@ def _cmd_build_fmu(args: argparse.Namespace) -> int:
 
 
 def _cmd_bus_load(args: argparse.Namespace) -> int:
-    from bus.load import ScenarioReadError, bus_load_report
+    from wmr_cosim.bus.load import ScenarioReadError, bus_load_report
 
     try:
         text, fits = bus_load_report(args.scenario, as_json=args.json)
@@ -283,6 +283,6 @@ def main(argv: list[str] | None = None) -> int:
 if __name__ == "__main__":
     # `python -m cosim.cli`: run the imported module's main, so that UserError raised by other
     # modules (which import cosim.cli, not __main__) is the class main() catches
-    from cosim.cli import main as _main
+    from wmr_cosim.cosim.cli import main as _main
 
     sys.exit(_main())

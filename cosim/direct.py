@@ -11,9 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller import AdaptiveController, ControllerParams, pose_from_chained
-from controller.trajectory import Trajectory
-from plant_fmus import PlantParams, ReferencePlant
+from wmr_cosim.controller import AdaptiveController, ControllerParams, pose_from_chained
+from wmr_cosim.controller.trajectory import Trajectory
+from wmr_cosim.plant_fmus import PlantParams, ReferencePlant
 
 
 @dataclass

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from controller import RBFNetwork, load_knowledge
+from wmr_cosim.controller import RBFNetwork, load_knowledge
 
 from .metrics import write_json_atomic
 from .run import fit_window, run_scenario

@@ -397,7 +397,7 @@ class FaultInjector:
 
     def _inject(self, f: dict, t_ns: int) -> None:
         import can
-        from bus.weights import WeightSender
+        from wmr_cosim.bus.weights import WeightSender
 
         kind, r = f["cfg"].kind, f["r"]
         fid = self.cat.frame_id("weight", r)
@@ -510,7 +510,7 @@ def _nonfinite_stream(cat, r: int, seq: int, W: np.ndarray, rng) -> list[bytes]:
     """A well-formed float16 weight exchange (correct CRC) whose array holds NaN and inf."""
     import struct
 
-    from bus.weights import _DESC, FMT_FLOAT16, _crc
+    from wmr_cosim.bus.weights import _DESC, FMT_FLOAT16, _crc
 
     h = W.astype("<f2")
     flat = h.reshape(-1)

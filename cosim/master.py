@@ -41,14 +41,14 @@ from pathlib import Path
 import can
 import numpy as np
 
-from bus import open_bus
-from bus.catalog import Catalog
-from bus.timing import BusScheduler
-from bus.weights import WeightSender
-from controller import AdaptiveController, Knowledge
-from controller.oracle import true_f_scalar
-from plant_fmus import OUTPUT_NAMES
-from plant_fmus.fmu import PlantFMU
+from wmr_cosim.bus import open_bus
+from wmr_cosim.bus.catalog import Catalog
+from wmr_cosim.bus.timing import BusScheduler
+from wmr_cosim.bus.weights import WeightSender
+from wmr_cosim.controller import AdaptiveController, Knowledge
+from wmr_cosim.controller.oracle import true_f_scalar
+from wmr_cosim.plant_fmus import OUTPUT_NAMES
+from wmr_cosim.plant_fmus.fmu import PlantFMU
 
 from .faults import ORIGIN_MASTER, FaultConfig, FaultInjector
 from .node import ControllerNode, NodePort
@@ -201,7 +201,7 @@ class Cosimulation:
         self.n_steps = run.n_steps
         self.progress = progress
         if fmu_path is None:
-            from plant_fmus.build import default_fmu
+            from wmr_cosim.plant_fmus.build import default_fmu
             fmu_path = default_fmu()
         self.fmu_path = Path(fmu_path)
         # --- plants -----------------------------------------------------------------------

@@ -52,9 +52,9 @@ from typing import Callable
 import can
 import numpy as np
 
-from bus.catalog import Catalog, RejectCounter
-from bus.weights import WeightReceiver, WeightSender
-from controller import AdaptiveController, BarrierViolation, KnowledgeAccumulator
+from wmr_cosim.bus.catalog import Catalog, RejectCounter
+from wmr_cosim.bus.weights import WeightReceiver, WeightSender
+from wmr_cosim.controller import AdaptiveController, BarrierViolation, KnowledgeAccumulator
 
 U_LIMIT = 65.5  # |u| the command frame can carry [V] (DBC range 65.534 V)
 MAX_EVENTS = 10_000  # per node; later events are counted, not kept
@@ -279,7 +279,7 @@ class ControllerNode:
 
     def _retime(self, k: int, gap: int) -> bool:
         """Delay the reference so that the (stopped) robot starts as deep inside its barriers as it can."""
-        from controller.kinematics import initial_error_ratios
+        from wmr_cosim.controller.kinematics import initial_error_ratios
 
         c = self.ctrl
         x0, xi0 = self._chained()

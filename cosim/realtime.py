@@ -90,9 +90,9 @@ from typing import Callable
 import can
 import numpy as np
 
-from bus.catalog import HB_STATES, Catalog
-from bus.timing import BusScheduler
-from bus.url import open_bus, parse_bus_url
+from wmr_cosim.bus.catalog import HB_STATES, Catalog
+from wmr_cosim.bus.timing import BusScheduler
+from wmr_cosim.bus.url import open_bus, parse_bus_url
 
 from .cli import UserError
 from .metrics import robot_metrics, write_json_atomic
@@ -175,8 +175,8 @@ def make_controller_node(sc: Scenario, r: int, send: Callable[[can.Message], Non
     neighbours, weight sender, staggered weight offset, heartbeat period and [faults] reactions
     (sensor wait and hold, neighbour timeout, weight parity, re-entry). `timer(delay_ns, step)`
     schedules `node.on_sensor_deadline(step)` (real time: `_Timers`)."""
-    from bus.weights import WeightSender
-    from controller import AdaptiveController
+    from wmr_cosim.bus.weights import WeightSender
+    from wmr_cosim.controller import AdaptiveController
 
     from .faults import FaultConfig
     from .master import _steps
@@ -306,7 +306,7 @@ class PacedTx:
 def bus_share(sc: Scenario) -> int:
     """64-byte frames per step one node may send: the step's wire time left by SYNC, the sensor
     frames and the commands (worst-case lengths, `bus.timing`), shared among the robots."""
-    from bus.timing import frame_time
+    from wmr_cosim.bus.timing import frame_time
 
     b = sc.bus
     cat = Catalog()
@@ -407,7 +407,7 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
     check_realtime_scenario(sc)
     parse_bus_url(bus_url)  # one-line BusURLError before any heavy work
     if sc.run.learning == "static" and knowledge is None:
-        from controller import load_knowledge
+        from wmr_cosim.controller import load_knowledge
         knowledge = load_knowledge(sc.run.knowledge, expect_grid=sc.controller.rbf, expect_robots=sc.n_robots)
     name = sc.robots[r].name
     port: NodePort | None = None
@@ -527,7 +527,7 @@ class PlantLoop:
 
     def __init__(self, sc: Scenario, bus: can.BusABC, *, fmu_path=None, log_path=None, progress: bool = False,
                  bus_url: str = ""):
-        from plant_fmus.fmu import PlantFMU
+        from wmr_cosim.plant_fmus.fmu import PlantFMU
 
         self.sc = sc
         self.bus = bus
@@ -539,7 +539,7 @@ class PlantLoop:
         self.progress = progress
         self.margin = deadline_margin(self.dt)
         if fmu_path is None:
-            from plant_fmus.build import default_fmu
+            from wmr_cosim.plant_fmus.build import default_fmu
             fmu_path = default_fmu()
         self.plants = []
         for rb in sc.robots:
@@ -561,7 +561,7 @@ class PlantLoop:
                                   kinds=self.cat.kind_map())
         self.logger = None
         if log_path is not None:
-            from bus.log import open_logger
+            from wmr_cosim.bus.log import open_logger
             self.logger = open_logger(log_path)
         self._pending_log: list[can.Message] = []
         self.trajs = [rb.make_trajectory() for rb in sc.robots]
@@ -1088,7 +1088,7 @@ class _Controllers:
         self.procs: list[subprocess.Popen] = []
         self.stats_files = [workdir / f"controller{r + 1}.json" for r in range(sc.n_robots)]
         self.err_files = [workdir / f"controller{r + 1}.stderr" for r in range(sc.n_robots)]
-        self.cmds = [[sys.executable, "-m", "cosim.cli", "controller", "--scenario", str(scenario_file),
+        self.cmds = [[sys.executable, "-m", "wmr_cosim.cosim.cli", "controller", "--scenario", str(scenario_file),
                       "--robot", str(r + 1), "--bus", bus_url, "--idle-timeout", f"{idle_timeout:g}",
                       "--stats", str(self.stats_files[r])] for r in range(sc.n_robots)]
 
@@ -1148,7 +1148,7 @@ def run_realtime(sc: Scenario, out_dir: str | Path, *, progress: bool = False, s
     start the controllers where they run with `wmr-cosim controller` and this machine's
     plant side with `wmr-cosim plant`).
     """
-    from bus.url import start_remote_server
+    from wmr_cosim.bus.url import start_remote_server
 
     from .run import _commit, _stage
 

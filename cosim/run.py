@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from controller import Knowledge, load_knowledge, save_knowledge
+from wmr_cosim.controller import Knowledge, load_knowledge, save_knowledge
 
 from .master import Cosimulation
 from .metrics import cosim_metrics, write_json_atomic

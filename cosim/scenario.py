@@ -44,9 +44,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from bus.config import BusConfig
-from controller.params import ControllerParams, RBFSpec
-from plant_fmus.reference import PlantParams
+from wmr_cosim.bus.config import BusConfig
+from wmr_cosim.controller.params import ControllerParams, RBFSpec
+from wmr_cosim.plant_fmus.reference import PlantParams
 
 from .faults import BABBLE_PAYLOADS, FOREIGN_KINDS, KINDS as FRAME_KINDS, Babble, FaultConfig, ForeignWeights, \
     Silence, parse_node
@@ -208,7 +208,7 @@ class RobotConfig:
 
     def make_trajectory(self):
         """The controller's trajectory object (`controller.trajectory`)."""
-        from controller.trajectory import Ellipse
+        from wmr_cosim.controller.trajectory import Ellipse
 
         tr = self.trajectory
         if tr["kind"] == "ellipse":
@@ -423,7 +423,7 @@ def _parse_faults(raw: Any, run: RunConfig, robots: list[RobotConfig], bus: BusC
             raise ScenarioError(f"{p}.node", str(exc)) from None
         if s.stop <= s.start:
             raise ScenarioError(f"{p}.stop", f"must be > {p}.start = {s.start:g}, got {s.stop:g}")
-    from bus.timing import FD_LENGTHS
+    from wmr_cosim.bus.timing import FD_LENGTHS
     for i, b in enumerate(fc.babble):
         p = f"faults.babble[{i}]"
         if b.dlc not in FD_LENGTHS:
@@ -448,7 +448,7 @@ def _parse_faults(raw: Any, run: RunConfig, robots: list[RobotConfig], bus: BusC
     if fc.sensor_wait >= run.dt:
         raise ScenarioError("faults.sensor_wait", f"{fc.sensor_wait:g} s must be shorter than run.dt = {run.dt:g} s")
     if fc.weight_parity > 0:
-        from bus.weights import full_frames
+        from wmr_cosim.bus.weights import full_frames
         n = full_frames(math.prod(controller.rbf.n) * 2,
                         "float32" if bus.weight_encoding == "float32" else "float16")
         if n >= 256:
@@ -726,7 +726,7 @@ _LE_LABELS = ("l_e1", "l_e2", "l_e31", "l_e32")
 
 
 def _check_barriers(c: ControllerParams, robots: list[RobotConfig]) -> None:
-    from controller.kinematics import initial_error_ratios  # lazy: keeps this module light
+    from wmr_cosim.controller.kinematics import initial_error_ratios  # lazy: keeps this module light
 
     for k, r in enumerate(robots):
         try:
@@ -742,7 +742,7 @@ def _check_barriers(c: ControllerParams, robots: list[RobotConfig]) -> None:
 
 
 def _check_consensus(rho: float, graph: np.ndarray, period: float) -> None:
-    from bus.load import consensus_period_limit  # lazy, like the barrier check
+    from wmr_cosim.bus.load import consensus_period_limit  # lazy, like the barrier check
 
     eig = _laplacian_eigmax(graph)
     try:

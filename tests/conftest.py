@@ -7,6 +7,6 @@ import pytest
 @pytest.fixture(scope="session")
 def fmu_path() -> Path:
     """The WMRPlant FMU, built (only if its sources changed) by plant_fmus.default_fmu()."""
-    from plant_fmus import default_fmu
+    from wmr_cosim.plant_fmus import default_fmu
 
     return default_fmu()

@@ -13,8 +13,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bus import gen_dbc
-from bus.catalog import DBC_PATH, KINDS, REJECT_REASONS, SENSOR_FIELDS, Catalog, EncodeRangeError
+from wmr_cosim.bus import gen_dbc
+from wmr_cosim.bus.catalog import DBC_PATH, KINDS, REJECT_REASONS, SENSOR_FIELDS, Catalog, EncodeRangeError
 
 ROOT = Path(__file__).resolve().parents[1]
 CAT = Catalog()
@@ -282,8 +282,8 @@ def test_decoder_fuzz_right_length_random_payloads(fid, seed):
 
 
 def test_bus_imports_nothing_from_the_other_parts():
-    code = ("import sys; import bus, bus.catalog, bus.weights, bus.url, bus.timing, bus.load, bus.log, bus.config; "
-            "bad = [m for m in sys.modules if m.split('.')[0] in ('controller', 'cosim', 'plant_fmus')]; "
+    code = ("import sys; import wmr_cosim.bus, wmr_cosim.bus.catalog, wmr_cosim.bus.weights, wmr_cosim.bus.url, wmr_cosim.bus.timing, wmr_cosim.bus.load, wmr_cosim.bus.log, wmr_cosim.bus.config; "
+            "bad = [m for m in sys.modules if m.split('.')[:2] in (['wmr_cosim', 'controller'], ['wmr_cosim', 'cosim'], ['wmr_cosim', 'plant_fmus'])]; "
             "print(bad)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT).stdout
     assert out.strip() == "[]"

@@ -7,11 +7,11 @@ from dataclasses import fields, replace
 import numpy as np
 import pytest
 
-from bus.config import BusConfig
-from bus.load import (
+from wmr_cosim.bus.config import BusConfig
+from wmr_cosim.bus.load import (
     consensus_period_limit, disagreement_radius, held_consensus_matrix, laplacian_eigmax, load_table,
 )
-from cosim.cli import main
+from wmr_cosim.cosim.cli import main
 
 PATH3 = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], dtype=float)
 

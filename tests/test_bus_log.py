@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bus.catalog import DBC_PATH, Catalog
-from bus.log import SUFFIXES, open_logger, open_reader
-from bus.weights import WeightSender
+from wmr_cosim.bus.catalog import DBC_PATH, Catalog
+from wmr_cosim.bus.log import SUFFIXES, open_logger, open_reader
+from wmr_cosim.bus.weights import WeightSender
 
 ROOT = Path(__file__).resolve().parents[1]
 CAT = Catalog()

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from bus.timing import BusScheduler, fd_length, frame_bits, frame_bits_split, frame_time, frame_time_ns
+from wmr_cosim.bus.timing import BusScheduler, fd_length, frame_bits, frame_bits_split, frame_time, frame_time_ns
 
 US = 1e-6
 

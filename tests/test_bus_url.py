@@ -12,8 +12,8 @@ from pathlib import Path
 import can
 import pytest
 
-from bus.catalog import Catalog
-from bus.url import (
+from wmr_cosim.bus.catalog import Catalog
+from wmr_cosim.bus.url import (
     BusUnavailableError, BusURLError, open_bus, parse_bus_url, socketcan_available, start_remote_server,
 )
 
@@ -116,8 +116,8 @@ def test_server_refuses_non_loopback_addresses():
 _ECHO = textwrap.dedent("""
     import sys
     sys.path.insert(0, sys.argv[2])
-    from bus.catalog import Catalog
-    from bus.url import open_bus
+    from wmr_cosim.bus.catalog import Catalog
+    from wmr_cosim.bus.url import open_bus
     cat = Catalog()
     bus = open_bus(sys.argv[1])
     print("ready", flush=True)

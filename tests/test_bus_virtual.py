@@ -1,8 +1,8 @@
 """FastVirtualBus behaves as python-can's virtual bus (interoperable, independent copies)."""
 import can
 
-from bus import open_bus
-from bus.virtual import FastVirtualBus
+from wmr_cosim.bus import open_bus
+from wmr_cosim.bus.virtual import FastVirtualBus
 
 FIELDS = ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "dlc", "is_fd",
           "bitrate_switch", "error_state_indicator")

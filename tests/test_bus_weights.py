@@ -10,8 +10,8 @@ import can
 import numpy as np
 import pytest
 
-from bus.catalog import Catalog
-from bus.weights import (
+from wmr_cosim.bus.catalog import Catalog
+from wmr_cosim.bus.weights import (
     DESCRIPTOR_BYTES, ENCODINGS, WEIGHT_REJECT_REASONS, WeightReceiver, WeightSender, delta_frames, full_frames,
     worst_case_frames,
 )

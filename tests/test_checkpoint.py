@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import cosim.master as master
-from cosim.checkpoint import CheckpointError, read_pointer
-from cosim.run import fit_window, resume_run, run_scenario
-from cosim.scenario import load_scenario
+import wmr_cosim.cosim.master as master
+from wmr_cosim.cosim.checkpoint import CheckpointError, read_pointer
+from wmr_cosim.cosim.run import fit_window, resume_run, run_scenario
+from wmr_cosim.cosim.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 COOP = ROOT / "scenarios" / "paper-cooperative.toml"
@@ -186,7 +186,7 @@ def test_a_checkpointed_run_takes_the_lock(tmp_path, monkeypatch):
 
 
 def _cli(*args: str, **kw) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "cosim.cli", *args], stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-m", "wmr_cosim.cosim.cli", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, cwd=ROOT, **kw)
 
 

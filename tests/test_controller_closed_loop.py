@@ -4,10 +4,10 @@ import math
 import numpy as np
 import pytest
 
-from controller import AdaptiveController, ControllerParams, Ellipse, pose_from_chained
-from controller.oracle import chained_matrices, true_f_from_telemetry
-from cosim.direct import PAPER_ADJACENCY, PAPER_TRAJECTORIES, PAPER_X0, direct_closed_loop
-from plant_fmus import PlantParams, ReferencePlant
+from wmr_cosim.controller import AdaptiveController, ControllerParams, Ellipse, pose_from_chained
+from wmr_cosim.controller.oracle import chained_matrices, true_f_from_telemetry
+from wmr_cosim.cosim.direct import PAPER_ADJACENCY, PAPER_TRAJECTORIES, PAPER_X0, direct_closed_loop
+from wmr_cosim.plant_fmus import PlantParams, ReferencePlant
 
 DT = 0.002
 

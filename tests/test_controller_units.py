@@ -7,12 +7,12 @@ import zipfile
 import numpy as np
 import pytest
 
-from controller import (AdaptiveController, ControllerParams, Ellipse, FunctionTrajectory, Knowledge,
+from wmr_cosim.controller import (AdaptiveController, ControllerParams, Ellipse, FunctionTrajectory, Knowledge,
                         KnowledgeAccumulator, KnowledgeError, RBFNetwork, RBFSpec, chained_state,
                         chained_velocity, initial_error_ratios, load_knowledge, pose_from_chained,
                         save_knowledge)
-from controller.kinematics import kinematic_laws, lyapunov_v2_rate, velocity_from_chained
-from controller.trajectory import (REF_DDXI1, REF_DXI1, REF_DXI2, REF_X1, REF_X2, REF_X3, REF_XI1,
+from wmr_cosim.controller.kinematics import kinematic_laws, lyapunov_v2_rate, velocity_from_chained
+from wmr_cosim.controller.trajectory import (REF_DDXI1, REF_DXI1, REF_DXI2, REF_X1, REF_X2, REF_X3, REF_XI1,
                                    REF_XI2)
 
 
@@ -260,8 +260,8 @@ def test_knowledge_rejects_grid_the_controller_does_not_use(tmp_path):
 
 
 def test_oracle_scalar_formula_equals_matrix_formula():
-    from controller.oracle import true_f, true_f_scalar
-    from plant_fmus import PlantParams
+    from wmr_cosim.controller.oracle import true_f, true_f_scalar
+    from wmr_cosim.plant_fmus import PlantParams
     rng = np.random.default_rng(5)
     p = PlantParams(m=7.0, J=3.0, R=0.25, r=0.06)
     for _ in range(50):

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cosim.direct import direct_closed_loop
-from cosim.master import Cosimulation
-from cosim.run import fit_window, run_scenario
-from cosim.scenario import load_scenario
-from cosim.trace import Trace
+from wmr_cosim.cosim.direct import direct_closed_loop
+from wmr_cosim.cosim.master import Cosimulation
+from wmr_cosim.cosim.run import fit_window, run_scenario
+from wmr_cosim.cosim.scenario import load_scenario
+from wmr_cosim.cosim.trace import Trace
 
 ROOT = Path(__file__).resolve().parent.parent
 COOP = ROOT / "scenarios" / "paper-cooperative.toml"

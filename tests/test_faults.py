@@ -14,15 +14,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bus.catalog import Catalog
-from bus.timing import BusScheduler
-from bus.weights import WeightReceiver, WeightSender
-from cosim.fec import ErasureDecoder, parity_count, parity_frames
-from cosim.faults import Babble, FaultConfig, ForeignWeights, KindRates, KindSteps, Silence
-from cosim.master import Cosimulation, _TimedScheduler
-from cosim.metrics import consensus_spread, cosim_metrics
-from cosim.run import fit_window
-from cosim.scenario import ScenarioError, load_scenario
+from wmr_cosim.bus.catalog import Catalog
+from wmr_cosim.bus.timing import BusScheduler
+from wmr_cosim.bus.weights import WeightReceiver, WeightSender
+from wmr_cosim.cosim.fec import ErasureDecoder, parity_count, parity_frames
+from wmr_cosim.cosim.faults import Babble, FaultConfig, ForeignWeights, KindRates, KindSteps, Silence
+from wmr_cosim.cosim.master import Cosimulation, _TimedScheduler
+from wmr_cosim.cosim.metrics import consensus_spread, cosim_metrics
+from wmr_cosim.cosim.run import fit_window
+from wmr_cosim.cosim.scenario import ScenarioError, load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 COOP = ROOT / "scenarios" / "paper-cooperative.toml"
@@ -342,7 +342,7 @@ def test_fault_free_metrics_have_an_empty_injected_section(ref60):
 def test_recording_shows_fault_series_and_events(tmp_path):
     from rerun.chunk import RrdReader
 
-    from cosim.run import run_scenario
+    from wmr_cosim.cosim.run import run_scenario
 
     sc = scenario(1.5, **{"faults.silent": [{"node": "controller:1", "start": 0.5, "stop": 0.7}],
                           "faults.loss.sensor": 0.05})

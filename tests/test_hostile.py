@@ -25,13 +25,13 @@ import tomli_w
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bus.catalog import Catalog
-from controller import Knowledge, save_knowledge
-from controller.params import RBFSpec
-from cosim import cli
-from cosim.master import Cosimulation
-from cosim.run import fit_window
-from cosim.scenario import load_scenario
+from wmr_cosim.bus.catalog import Catalog
+from wmr_cosim.controller import Knowledge, save_knowledge
+from wmr_cosim.controller.params import RBFSpec
+from wmr_cosim.cosim import cli
+from wmr_cosim.cosim.master import Cosimulation
+from wmr_cosim.cosim.run import fit_window
+from wmr_cosim.cosim.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 COOP = ROOT / "scenarios" / "paper-cooperative.toml"
@@ -39,7 +39,7 @@ PAPER = tomllib.loads(COOP.read_text())
 
 
 def wmr(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "cosim.cli", *args], capture_output=True, text=True, cwd=ROOT,
+    return subprocess.run([sys.executable, "-m", "wmr_cosim.cosim.cli", *args], capture_output=True, text=True, cwd=ROOT,
                           timeout=timeout)
 
 

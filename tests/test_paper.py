@@ -3,7 +3,7 @@ import json
 
 import numpy as np
 
-from cosim.experiments import PERMUTATIONS, paper_scenarios, run_paper
+from wmr_cosim.cosim.experiments import PERMUTATIONS, paper_scenarios, run_paper
 
 
 def test_paper_scenarios_start_every_robot_at_the_paper_offset():
@@ -26,7 +26,7 @@ def test_paper_short_run_writes_report_figures_and_metrics(tmp_path, fmu_path, m
         assert (tmp_path / n / "metrics.json").is_file() and (tmp_path / n / "trace.rrd").is_file()
     # exchanged robots really run on the other trajectories
     for p, perm in PERMUTATIONS.items():
-        from cosim.scenario import load_scenario
+        from wmr_cosim.cosim.scenario import load_scenario
         sc = load_scenario(tmp_path / f"exchange-{p}-cooperative" / "scenario.resolved.toml")
         base = load_scenario(tmp_path / "cooperative" / "scenario.resolved.toml")
         for r, j in enumerate(perm):

@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from plant_fmus import (OUTPUT_NAMES, PlantFMU, PlantFMUError, PlantParams, ReferencePlant,
+from wmr_cosim.plant_fmus import (OUTPUT_NAMES, PlantFMU, PlantFMUError, PlantParams, ReferencePlant,
                         build_fmu, validate)
-from plant_fmus import build as build_mod
+from wmr_cosim.plant_fmus import build as build_mod
 
 PKG = Path(build_mod.__file__).resolve().parent
 INITIAL_STATE = ("x0", "y0", "theta0", "v0", "omega0")
@@ -157,7 +157,7 @@ def test_build_is_cached_and_rebuilt_on_change(tmp_path, monkeypatch):
 
 
 def test_cli_build_fmu(tmp_path, capsys):
-    from cosim.cli import main
+    from wmr_cosim.cosim.cli import main
 
     assert main(["build-fmu", "--out", str(tmp_path)]) == 0
     assert "valid FMI 2.0" in capsys.readouterr().out
@@ -506,7 +506,7 @@ class RawInstance:
         from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE,
                                fmi2CallbackFreeMemoryTYPE, fmi2CallbackFunctions,
                                fmi2CallbackLoggerTYPE)
-        from plant_fmus.fmu import _unzipped
+        from wmr_cosim.plant_fmus.fmu import _unzipped
 
         unzipdir, md = _unzipped(Path(fmu_path))
         self.md = md

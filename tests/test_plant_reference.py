@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from plant_fmus import PlantParams, ReferencePlant
+from wmr_cosim.plant_fmus import PlantParams, ReferencePlant
 
 
 def u_sines(t: float) -> tuple[float, float]:

@@ -20,17 +20,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bus.catalog import Catalog
-from bus.url import open_bus, start_remote_server
+from wmr_cosim.bus.catalog import Catalog
+from wmr_cosim.bus.url import open_bus, start_remote_server
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "scenarios" / "paper-cooperative.toml"
-CLI = [sys.executable, "-m", "cosim.cli"]
+CLI = [sys.executable, "-m", "wmr_cosim.cosim.cli"]
 RT_DURATION = 3.0
 
 
 def _load(duration: float, realtime: bool = True):
-    from cosim.cli import _load as cli_load
+    from wmr_cosim.cosim.cli import _load as cli_load
 
     return cli_load(str(SCENARIO), duration, realtime)
 
@@ -92,7 +92,7 @@ def rt_run(tmp_path_factory):
     proc = subprocess.run(CLI + ["run", str(scenario), "--realtime", "--out", str(out), "--quiet"],
                           capture_output=True, text=True, timeout=120, cwd=base)
     wall = time.perf_counter() - t
-    from cosim.master import Cosimulation
+    from wmr_cosim.cosim.master import Cosimulation
 
     with Cosimulation(_rt_scenario(RT_DURATION, realtime=False)) as sim:
         sim.run()
@@ -123,7 +123,7 @@ def test_realtime_run_writes_a_run_directory(rt_run):
         assert len(r["z_max_ratio"]) == 4  # from the controller process
         assert r["constraint_violations"] == 0  # lockstep reaches 0.83 of a barrier here
     # the candump log holds the frames the plant side saw: one SYNC per step, a sensor frame per robot and step
-    from bus.log import open_reader
+    from wmr_cosim.bus.log import open_reader
 
     cat = Catalog()
     kinds: dict[str, int] = {}
@@ -172,7 +172,7 @@ def test_weights_travel_between_controller_processes(rt_run):
 
 
 def test_realtime_tracks_like_lockstep(rt_run):
-    from cosim.trace import Trace
+    from wmr_cosim.cosim.trace import Trace
 
     tr = Trace.load_npz(rt_run["out"] / "trace.npz")
     lock = rt_run["lockstep"]
@@ -194,7 +194,7 @@ def test_realtime_tracks_like_lockstep(rt_run):
 
 
 def _loop(duration: float, url: str):
-    from cosim.realtime import PlantLoop
+    from wmr_cosim.cosim.realtime import PlantLoop
 
     sc = _load(duration)
     bus = open_bus(url)
@@ -269,7 +269,7 @@ class _ScriptedBus:
 
 
 def test_bridge_holds_the_last_command_and_rejects_stale_and_foreign():
-    from cosim.realtime import PlantLoop
+    from wmr_cosim.cosim.realtime import PlantLoop
 
     sc = _load(0.5)
     bus = _ScriptedBus()
@@ -313,7 +313,7 @@ def _one_line_error(proc) -> str:
 
 def test_plant_without_controllers_names_the_missing_robots(tmp_path):
     """robot2's controller is on the bus, robot1's and robot3's are not."""
-    from cosim.realtime import run_controller_process
+    from wmr_cosim.cosim.realtime import run_controller_process
 
     sc = _load(2.0)
     wait = 2.0
@@ -362,8 +362,8 @@ def test_controller_with_a_bad_bus_url_exits_2(tmp_path):
 
 def test_injected_faults_are_refused_in_real_time(tmp_path):
     """Fault injection acts on lockstep's modelled bus: a real-time run says so at once (exit 2)."""
-    from cosim.cli import UserError
-    from cosim.realtime import run_controller_process, run_plant_process, run_realtime
+    from wmr_cosim.cosim.cli import UserError
+    from wmr_cosim.cosim.realtime import run_controller_process, run_plant_process, run_realtime
 
     sc = _load(1.0).with_overrides({"faults.loss.command": 0.05})
     for call in (lambda: run_realtime(sc, tmp_path / "run"), lambda: run_plant_process(sc, "virtual://x"),
@@ -376,7 +376,7 @@ def test_injected_faults_are_refused_in_real_time(tmp_path):
     _, bus, loop = _loop(0.1, f"virtual://ct-{uuid.uuid4().hex[:8]}")
     loop.close()
     bus.shutdown()
-    from cosim.realtime import PlantLoop
+    from wmr_cosim.cosim.realtime import PlantLoop
 
     bus = open_bus(f"virtual://ct-{uuid.uuid4().hex[:8]}")
     try:
@@ -386,7 +386,7 @@ def test_injected_faults_are_refused_in_real_time(tmp_path):
 
 
 def test_controller_without_a_plant_gives_up_after_its_idle_timeout():
-    from cosim.realtime import NoPlant, run_controller_process
+    from wmr_cosim.cosim.realtime import NoPlant, run_controller_process
 
     sc = _load(1.0)
     url = f"virtual://noplant-{uuid.uuid4().hex[:8]}"
@@ -415,7 +415,7 @@ def test_controller_without_a_plant_gives_up_after_its_idle_timeout():
 
 def test_acceptance_filters_on_virtual_and_remote_buses():
     """open_bus(url, can_filters=...): the relay drops what a python-can-remote client did not ask for."""
-    from cosim.realtime import acceptance_filters
+    from wmr_cosim.cosim.realtime import acceptance_filters
 
     cat = Catalog()
     want = {cat.frame_id("sync"), cat.frame_id("sensor", 1)}
@@ -445,7 +445,7 @@ def test_acceptance_filters_on_virtual_and_remote_buses():
 
 
 def test_paced_tx_lets_weights_out_after_commands_only():
-    from cosim.realtime import PacedTx
+    from wmr_cosim.cosim.realtime import PacedTx
 
     cat = Catalog()
     out = []

@@ -13,7 +13,7 @@ import tomli_w
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cosim.scenario import RobotConfig, Scenario, ScenarioError, load_scenario, parse_scenario
+from wmr_cosim.cosim.scenario import RobotConfig, Scenario, ScenarioError, load_scenario, parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
@@ -69,7 +69,7 @@ def test_paper_cooperative_matches_section_5():
 
 
 def test_paper_initial_errors_agree_with_the_controller():
-    import controller.kinematics as kin
+    import wmr_cosim.controller.kinematics as kin
 
     scn = load_scenario(PAPER)
     for r in scn.robots:
@@ -314,9 +314,9 @@ def _generic_cases():
     a wrong-typed value must be rejected naming that field (fields added later included)."""
     from dataclasses import fields
 
-    from bus.config import BusConfig
-    from controller.params import ControllerParams, RBFSpec
-    from plant_fmus.reference import PlantParams
+    from wmr_cosim.bus.config import BusConfig
+    from wmr_cosim.controller.params import ControllerParams, RBFSpec
+    from wmr_cosim.plant_fmus.reference import PlantParams
 
     cases = []
     for section, cls in (("controller", ControllerParams), ("controller.rbf", RBFSpec), ("bus", BusConfig),
@@ -382,9 +382,9 @@ def test_consensus_limit_check_wiring(monkeypatch):
         calls.append((rho, eig))
         return 0.33
 
-    fake = types.ModuleType("bus.load")
+    fake = types.ModuleType("wmr_cosim.bus.load")
     fake.consensus_period_limit = fake_limit
-    monkeypatch.setitem(sys.modules, "bus.load", fake)
+    monkeypatch.setitem(sys.modules, "wmr_cosim.bus.load", fake)
     d = paper_dict()
     d["bus"]["weight_period"] = 0.5
     with pytest.raises(ScenarioError) as ei:
@@ -403,7 +403,7 @@ def test_consensus_limit_check_wiring(monkeypatch):
 
 
 def test_consensus_limit_with_the_real_bus_model():
-    import bus.load as load
+    import wmr_cosim.bus.load as load
 
     limit = load.consensus_period_limit(2.0, 3.0)
     assert load_scenario(PAPER).bus.weight_period < limit  # the paper scenario is stable
@@ -545,10 +545,10 @@ def test_readme_documents_every_field():
     """scenarios/README.md names every accepted field (a field added to a dataclass needs a line there)."""
     from dataclasses import fields
 
-    from bus.config import BusConfig
-    from controller.params import ControllerParams, RBFSpec
-    from cosim.scenario import RunConfig
-    from plant_fmus.reference import PlantParams
+    from wmr_cosim.bus.config import BusConfig
+    from wmr_cosim.controller.params import ControllerParams, RBFSpec
+    from wmr_cosim.cosim.scenario import RunConfig
+    from wmr_cosim.plant_fmus.reference import PlantParams
 
     text = (SCENARIOS / "README.md").read_text()
     missing = [f"{sec}.{f.name}" for sec, cls in (("run", RunConfig), ("controller", ControllerParams),

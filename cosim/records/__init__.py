@@ -1,0 +1,1 @@
+"""Records of a run: trace, sampling, metrics, Rerun recording, plots, run directory."""
