@@ -1,0 +1,180 @@
+"""bus/weights.py: the cases mutation testing found untested (docs/mutation.md).
+
+Expectations are computed here from the documented stream layout (12-byte descriptor,
+59 stream bytes per 64-byte frame, float16 = 2 B, pairs = 4 B per entry, bitmap =
+ceil(n/8) B + 2 B per entry) and from the CAN FD frame length, not from the sender.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from wmr_cosim.bus.catalog import Catalog
+from wmr_cosim.bus.weights import ExchangeStats, WeightReceiver, WeightSender, body_bytes, worst_case_frames
+
+SHAPE = (2160, 2)
+N = SHAPE[0] * SHAPE[1]
+CAT = Catalog()
+PER = 59
+
+
+def frames(stream_bytes):
+    return math.ceil(stream_bytes / PER)
+
+
+def _changed(W, m, seed, amount=0.5):
+    W2 = W.copy()
+    W2.ravel()[np.random.default_rng(seed).choice(W.size, m, replace=False)] += amount
+    return W2
+
+
+def test_exchange_bus_time_is_frames_times_frame_duration():
+    # without a bit-rate switch every one of the 712 worst-case bits of a 64-byte FD frame
+    # runs at the nominal rate (frame length: timing module docstring / facts table)
+    st = ExchangeStats(0, "float16", 147, 0, N, 147 * 712, False)
+    assert st.bus_time(1e6, 5e6, brs=False) == pytest.approx(147 * 712e-6, rel=1e-12)
+    assert st.bus_time(1e6, 5e6) == pytest.approx(147 * 169.6e-6, rel=1e-12)
+    one = ExchangeStats(0, "float16", 1, 0, N, 712, False)
+    assert one.bus_time(500e3, 2e6) == pytest.approx(407e-6, rel=1e-12)
+
+
+def test_sender_argument_checks():
+    WeightSender(0, (1, 255), catalog=CAT)  # the descriptor's cols field is one byte
+    with pytest.raises(ValueError):
+        WeightSender(0, (1, 256), catalog=CAT)
+    with pytest.raises(ValueError):
+        WeightSender(0, (0, 2), catalog=CAT)
+    with pytest.raises(ValueError):
+        WeightSender(0, (5, 0), catalog=CAT)
+    for bad in (math.inf, math.nan, -1e-9):
+        with pytest.raises(ValueError):
+            WeightSender(0, SHAPE, "delta", threshold=bad, catalog=CAT)
+    with pytest.raises(ValueError):
+        WeightSender(0, SHAPE, "delta", keyframe_every=0, catalog=CAT)
+    with pytest.raises(ValueError):
+        WeightSender(0, SHAPE, "delta", max_frames=-1, catalog=CAT)
+    with pytest.raises(ValueError):
+        WeightSender(0, SHAPE, "float64", catalog=CAT)
+    s = WeightSender(0, SHAPE, "delta", keyframe_every=1, max_frames=0, threshold=0.0, catalog=CAT)
+    assert s.keyframe_every == 1
+
+
+def test_sender_uses_the_given_catalog():
+    """A catalog without bit-rate switch gives frames without BRS (not the default catalog's)."""
+    s = WeightSender(2, SHAPE, "float16", catalog=Catalog(brs=False))
+    msgs = s.encode(np.zeros(SHAPE))
+    assert msgs and not any(m.bitrate_switch for m in msgs)
+    assert all(m.bitrate_switch for m in WeightSender(2, SHAPE, "float16", catalog=CAT).encode(np.zeros(SHAPE)))
+
+
+def test_force_keyframe_makes_exactly_the_next_exchange_a_keyframe():
+    s = WeightSender(1, SHAPE, "delta", keyframe_every=100, catalog=CAT)
+    W = np.zeros(SHAPE)
+    fmts = []
+    for k in range(6):
+        if k == 3:
+            s.force_keyframe()
+        W = _changed(W, 5, k)
+        s.encode(W)
+        fmts.append(s.last.fmt)
+    assert fmts == ["float16", "delta-pairs", "delta-pairs", "float16", "delta-pairs", "delta-pairs"]
+
+
+def test_keyframe_every_k_exchanges():
+    s = WeightSender(1, SHAPE, "delta", keyframe_every=3, catalog=CAT)
+    W = np.zeros(SHAPE)
+    fmts = []
+    for k in range(7):
+        W = _changed(W, 5, k)
+        s.encode(W)
+        fmts.append(s.last.fmt == "float16")
+    assert fmts == [True, False, False, True, False, False, True]
+
+
+@pytest.mark.parametrize("m", [10, 300, 1000, 3000, 4049, 4050, 4320])
+def test_delta_format_and_length_follow_the_byte_counts(m):
+    """pairs 4m B, bitmap 540 + 2m B, key-frame 8640 B: the shortest is sent (a tie: the key-frame)."""
+    s = WeightSender(1, SHAPE, "delta", threshold=1e-3, keyframe_every=1000, catalog=CAT)
+    r = WeightReceiver((1,), SHAPE, catalog=CAT)
+    W = np.zeros(SHAPE)
+    r.feed_many(s.encode(W))
+    W2 = _changed(W, m, m)
+    r.feed_many(s.encode(W2))
+    pairs, bitmap, key = 4 * m, 540 + 2 * m, 2 * N
+    best = min(pairs, bitmap, key)
+    if key == best:
+        fmt, entries = "float16", N
+    elif pairs <= bitmap:
+        fmt, entries = "delta-pairs", m
+    else:
+        fmt, entries = "delta-bitmap", m
+    assert (s.last.fmt, s.last.entries) == (fmt, entries)
+    assert s.last.frames == frames(12 + best) and s.last.stream_bytes == 12 + best
+    assert body_bytes({"float16": 2, "delta-pairs": 3, "delta-bitmap": 4}[fmt], N, m) == best
+    (d,) = r.poll()
+    assert np.abs(d.array - W2).max() <= 0.5 * 2.0**-11 + 1e-3
+
+
+@pytest.mark.parametrize("max_frames", [1, 5, 20, 60])
+def test_capped_delta_carries_the_most_entries_that_fit(max_frames):
+    """Everything changed, at most max_frames frames: m = max(cap // 4, (cap - 540) // 2), cap = 59 f - 12."""
+    s = WeightSender(1, SHAPE, "delta", threshold=1e-3, keyframe_every=1000, max_frames=max_frames, catalog=CAT)
+    r = WeightReceiver((1,), SHAPE, catalog=CAT)
+    W = np.zeros(SHAPE)
+    r.feed_many(s.encode(W))
+    W2 = W + np.linspace(0.1, 1.0, N).reshape(SHAPE)  # all different sizes
+    r.feed_many(s.encode(W2))
+    cap = PER * max_frames - 12
+    m = max(cap // 4, (cap - 540) // 2)
+    assert s.last.truncated and s.last.entries == m and s.last.frames <= max_frames
+    assert s.last.fmt == ("delta-pairs" if cap // 4 >= (cap - 540) // 2 else "delta-bitmap")
+    (d,) = r.poll()
+    sent = np.flatnonzero(d.array.ravel() != 0)
+    # the largest differences went first: exactly the m largest entries of W2 - 0
+    assert set(sent) == set(np.argsort(W2.ravel())[N - m:])
+
+
+def test_frames_in_counts_frames_taken_into_assemblies():
+    s = WeightSender(1, SHAPE, "float16", catalog=CAT)
+    r = WeightReceiver((1,), SHAPE, catalog=CAT)
+    msgs = s.encode(np.ones(SHAPE))
+    r.feed_many(msgs[:100])
+    assert r.frames_in == 100 and r.arrays_in == 0
+    r.feed_many(msgs[100:])
+    assert r.frames_in == 147 and r.arrays_in == 1
+
+
+def test_receiver_state_round_trip_mid_assembly_and_delta_base():
+    """A receiver restored from state() finishes a half-received array and applies the next delta."""
+    s = WeightSender(1, SHAPE, "delta", keyframe_every=100, catalog=CAT)
+    r = WeightReceiver((1, 2), SHAPE, catalog=CAT)
+    W0 = np.full(SHAPE, 0.25)
+    r.feed_many(s.encode(W0))
+    W1 = _changed(W0, 400, 1)
+    part = s.encode(W1)
+    r.feed_many(part[:3])
+    r2 = WeightReceiver((1, 2), SHAPE, catalog=CAT)
+    r2.load_state(r.state())
+    assert r2.latest(1).seq == 0 and np.array_equal(r2.latest(1).array, W0)
+    assert r2.frames_in == r.frames_in and r2.arrays_in == 1
+    r2.feed_many(part[3:])
+    (d,) = r2.poll()
+    assert d.seq == 1 and np.array_equal(d.array, s.mirror)
+    W2 = _changed(W1, 20, 2)
+    r2.feed_many(s.encode(W2))
+    (d,) = r2.poll()
+    assert d.seq == 2 and np.array_equal(d.array, s.mirror)
+
+
+def test_worst_case_frames_by_hand():
+    # float32: 12 + 4 n B; float16: 12 + 2 n B
+    assert worst_case_frames(N, "float32") == (float(frames(12 + 4 * N)), frames(12 + 4 * N))
+    key = frames(12 + 2 * N)
+    assert worst_case_frames(N, "delta", keyframe_every=1) == (float(key), key)
+    assert worst_case_frames(N, "delta", keyframe_every=4, max_frames=0) == (float(key), key)
+    assert worst_case_frames(N, "delta", keyframe_every=4, max_frames=200) == (float(key), key)
+    assert worst_case_frames(N, "delta", keyframe_every=4, max_frames=7) == ((key + 3 * 7) / 4, key)
+    with pytest.raises(ValueError):
+        worst_case_frames(N, "float64")
