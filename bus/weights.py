@@ -167,6 +167,12 @@ class WeightSender:
         self._per_frame = wl.payload_bytes
         if full_frames(self.n_values, "float32" if encoding == "float32" else "float16", self._per_frame) > wl.max_count:
             raise ValueError(f"weight array of {self.n_values} values needs more than {wl.max_count} segments")
+        if encoding == "delta" and self.max_frames and self.n_values > 65536:
+            # no pairs format (16-bit indices): every delta carries the whole bitmap
+            least = _frames_for(DESCRIPTOR_BYTES + body_bytes(FMT_BITMAP, self.n_values, 1), self._per_frame)
+            if self.max_frames < least:
+                raise ValueError(f"max_frames = {self.max_frames} cannot hold a delta of {self.n_values} values "
+                                 f"(the bitmap alone needs {least} frames)")
         self._fid = self.catalog.frame_id("weight", robot)
         self._seq = 0
         self._exchanges = 0

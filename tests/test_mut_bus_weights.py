@@ -178,3 +178,24 @@ def test_worst_case_frames_by_hand():
     assert worst_case_frames(N, "delta", keyframe_every=4, max_frames=7) == ((key + 3 * 7) / 4, key)
     with pytest.raises(ValueError):
         worst_case_frames(N, "float64")
+
+
+def test_capped_delta_of_a_large_array_refuses_a_cap_it_cannot_meet():
+    """Regression: above 65536 values there is no pairs format, so every delta carries the
+    ceil(n/8)-byte bitmap; a max_frames below that was accepted and then exceeded (170 frames
+    with 0 entries for max_frames = 10). Now refused at construction; a sufficient cap holds."""
+    shape = (40000, 2)
+    n = 80000
+    least = frames(12 + (n + 7) // 8 + 2)  # descriptor + bitmap + one float16 entry
+    with pytest.raises(ValueError, match="max_frames"):
+        WeightSender(1, shape, "delta", max_frames=least - 1, catalog=CAT)
+    s = WeightSender(1, shape, "delta", max_frames=least + 3, keyframe_every=100, catalog=CAT)
+    W = np.zeros(shape)
+    s.encode(W)
+    s.encode(W + np.linspace(0.1, 1.0, n).reshape(shape))
+    cap = PER * (least + 3) - 12
+    assert s.last.fmt == "delta-bitmap" and s.last.truncated
+    assert s.last.entries == (cap - (n + 7) // 8) // 2 and s.last.frames <= least + 3
+    # float16/float32 and uncapped deltas of such arrays are unaffected
+    WeightSender(1, shape, "delta", max_frames=0, catalog=CAT)
+    WeightSender(1, shape, "float16", max_frames=1, catalog=CAT)
