@@ -93,7 +93,7 @@ def test_keyframe_every_k_exchanges():
     assert fmts == [True, False, False, True, False, False, True]
 
 
-@pytest.mark.parametrize("m", [10, 300, 1000, 3000, 4049, 4050, 4320])
+@pytest.mark.parametrize("m", [10, 200, 270, 271, 300, 1000, 3000, 4049, 4050, 4320])
 def test_delta_format_and_length_follow_the_byte_counts(m):
     """pairs 4m B, bitmap 540 + 2m B, key-frame 8640 B: the shortest is sent (a tie: the key-frame)."""
     s = WeightSender(1, SHAPE, "delta", threshold=1e-3, keyframe_every=1000, catalog=CAT)
@@ -199,3 +199,27 @@ def test_capped_delta_of_a_large_array_refuses_a_cap_it_cannot_meet():
     # float16/float32 and uncapped deltas of such arrays are unaffected
     WeightSender(1, shape, "delta", max_frames=0, catalog=CAT)
     WeightSender(1, shape, "float16", max_frames=1, catalog=CAT)
+
+
+def test_feed_never_raises_on_a_non_message():
+    r = WeightReceiver((1,), SHAPE, catalog=CAT)
+    assert r.feed(object()) is False and r.feed(None) is False
+    assert r.rejects["malformed"] == 2
+
+
+@pytest.mark.parametrize("window", [16, 3])
+def test_stale_window_boundary_during_an_assembly(window):
+    """While seq s is being assembled, a frame of seq s - window is stale, s - window - 1 is newer
+    (16-bit serial arithmetic) and starts a new assembly (the abandoned one counts as incomplete)."""
+    s = WeightSender(1, SHAPE, "float16", catalog=CAT)
+    ex = [s.encode(np.full(SHAPE, float(k))) for k in range(window + 2)]
+    top = window + 1
+    r = WeightReceiver((1,), SHAPE, catalog=CAT, stale_window=window)
+    r.feed_many(ex[top][:10])
+    assert not r.feed(ex[1][0])  # age = window: stale
+    assert r.rejects["stale"] == 1 and r.rejects["incomplete"] == 0
+    assert r.feed(ex[0][0])  # age = window + 1: taken as newer
+    assert r.rejects["incomplete"] == 1 and r.rejects["stale"] == 1
+    r.feed_many(ex[0][1:])
+    (d,) = r.poll()
+    assert d.seq == 0 and np.all(d.array == 0.0)
