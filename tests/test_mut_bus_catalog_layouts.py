@@ -1,0 +1,162 @@
+"""bus/catalog.py codecs on DBC layouts that bus/wmr.dbc does not use, against cantools.
+
+wmr.dbc is byte-aligned little-endian throughout, so its tests only exercise the struct
+fast path. The catalog compiles any DBC, though: unaligned little-endian signals go
+through the shift/mask code, big-endian ones fall back to cantools, extended-ID messages
+are skipped, float signals are range- and finiteness-checked. Each layout here is checked
+on random values (encode bytes and decoded values identical to cantools) and on random
+payloads (decoded exactly as cantools, or rejected iff a raw value lies outside the raw
+values cantools gives the DBC minimum and maximum).
+"""
+from __future__ import annotations
+
+import math
+import random
+import struct
+
+import can
+import cantools
+import pytest
+
+from wmr_cosim.bus.catalog import Catalog, EncodeRangeError
+
+HEAD = '''VERSION ""
+
+NS_ :
+    SIG_VALTYPE_
+
+BS_:
+
+BU_: MASTER R00 R01
+
+'''
+
+LAYOUTS = {
+    # unaligned little-endian, signed and unsigned, with offsets: shift/mask code
+    "bits": ("command", 0, '''BO_ 32 CMD_00: 8 R00
+ SG_ u_R : 0|12@1- (0.01,0) [-20|20] "V" MASTER
+ SG_ u_L : 12|20@1+ (0.5,-100) [-100|400000] "V" MASTER
+ SG_ step : 32|32@1+ (1,0) [0|4294967295] "" MASTER
+''', "bits"),
+    # a 3-bit and a 13-bit signal, a signed one spanning bytes, an unused gap
+    "bits-gap": ("heartbeat", 1, '''BO_ 1793 HB_01: 8 R01
+ SG_ state : 1|3@1+ (1,0) [0|5] "" MASTER
+ SG_ rejects : 5|13@1- (1,0) [-4000|4000] "" MASTER
+ SG_ step : 24|32@1+ (1,0) [0|4000000000] "" MASTER
+''', "bits"),
+    # big-endian (Motorola) signals: cantools codec
+    "motorola": ("heartbeat", 0, '''BO_ 1792 HB_00: 8 R00
+ SG_ state : 7|8@0+ (1,0) [0|3] "" MASTER
+ SG_ rejects : 23|16@0- (1,0) [-30000|30000] "" MASTER
+ SG_ step : 39|32@0+ (1,0) [0|4294967295] "" MASTER
+''', "cantools"),
+    # byte-aligned with offsets, unsigned 8/16 bit, a float64 with a range, gaps: struct
+    "struct-offsets": ("command", 1, '''BO_ 33 CMD_01: 16 R01
+ SG_ u_R : 8|16@1+ (0.01,-300) [-300|300] "V" MASTER
+ SG_ u_L : 32|64@1- (1,0) [-1000|1000] "V" MASTER
+ SG_ step : 104|8@1+ (1,0) [0|200] "" MASTER
+''', "struct"),
+}
+VALTYPES = {"struct-offsets": "SIG_VALTYPE_ 33 u_L : 2;\n"}
+
+
+def _catalog(tmp_path, name):
+    kind, robot, text, fast = LAYOUTS[name]
+    p = tmp_path / f"{name}.dbc"
+    p.write_text(HEAD + text + "\n" + VALTYPES.get(name, ""))
+    db = cantools.database.load_file(str(p), strict=True)
+    return Catalog(p), db.messages[0], kind, robot, fast
+
+
+def _value(sig, rng):
+    r = rng.random()
+    v = sig.minimum if r < 0.1 else sig.maximum if r < 0.2 else rng.uniform(sig.minimum, sig.maximum)
+    if sig.conversion.scale == 1 and not sig.is_float:
+        v = int(round(v))
+    return v
+
+
+def _raw_in_range(sig, raw):
+    conv = sig.conversion.numeric_scaled_to_raw
+    return conv(sig.minimum) <= raw <= conv(sig.maximum)
+
+
+@pytest.mark.parametrize("name", list(LAYOUTS))
+def test_layout_codec_identical_to_cantools(tmp_path, name):
+    cat, m, kind, robot, fast = _catalog(tmp_path, name)
+    assert cat.codec_kind(kind, robot) == fast
+    rng = random.Random(name)
+    for _ in range(300):
+        values = {s.name: _value(s, rng) for s in m.signals}
+        msg = cat.encode(kind, robot, values)
+        assert bytes(msg.data) == bytes(m.encode(values, strict=True)), values
+        assert msg.arbitration_id == m.frame_id and len(msg.data) == m.length
+        fr = cat.decode(msg)
+        assert fr is not None and (fr.kind, fr.robot) == (kind, robot)
+        ref = m.decode(bytes(msg.data), decode_choices=False)
+        assert fr.fields.keys() == ref.keys()
+        for k, v in ref.items():
+            assert fr.fields[k] == pytest.approx(v, rel=1e-12, abs=1e-12), k
+    assert cat.rejects.total == 0
+    # random payloads: decoded as cantools does, or rejected as out of range
+    rejected = accepted = 0
+    for _ in range(600):
+        data = bytes(rng.randrange(256) for _ in range(m.length))
+        fr = cat.decode(can.Message(arbitration_id=m.frame_id, data=data, is_fd=True, is_extended_id=False))
+        raw = m.decode(data, decode_choices=False, scaling=False)
+        ok = all(math.isfinite(raw[s.name]) if s.is_float else _raw_in_range(s, raw[s.name]) for s in m.signals)
+        ok = ok and all(s.minimum <= m.decode(data, decode_choices=False)[s.name] <= s.maximum
+                        for s in m.signals if s.is_float)
+        if ok:
+            accepted += 1
+            assert fr is not None, data.hex()
+            ref = m.decode(data, decode_choices=False)
+            for k, v in ref.items():
+                assert fr.fields[k] == pytest.approx(v, rel=1e-12, abs=1e-12), k
+        else:
+            rejected += 1
+            assert fr is None, data.hex()
+    assert rejected and accepted
+    assert cat.rejects.as_dict().keys() <= {"out_of_range", "non_finite"}
+    assert sum(cat.rejects.as_dict().values()) == rejected
+
+
+@pytest.mark.parametrize("name", list(LAYOUTS))
+def test_layout_encoder_refuses_out_of_range(tmp_path, name):
+    cat, m, kind, robot, _ = _catalog(tmp_path, name)
+    base = {s.name: s.minimum for s in m.signals}
+    for s in m.signals:
+        span = s.maximum - s.minimum
+        for bad in (s.maximum + max(span * 1e-3, 1), s.minimum - max(span * 1e-3, 1)):
+            with pytest.raises(EncodeRangeError):
+                cat.encode(kind, robot, {**base, s.name: bad})
+        cat.encode(kind, robot, {**base, s.name: s.maximum})  # the bounds themselves are valid
+
+
+def test_float64_signal_non_finite_and_out_of_range_rejected(tmp_path):
+    cat, m, kind, robot, _ = _catalog(tmp_path, "struct-offsets")
+    good = cat.encode(kind, robot, {"u_R": 1.0, "u_L": 2.5, "step": 3})
+    for bad, reason in ((math.nan, "non_finite"), (math.inf, "non_finite"), (1000.5, "out_of_range"),
+                        (-1000.5, "out_of_range")):
+        data = bytearray(good.data)
+        data[4:12] = struct.pack("<d", bad)
+        assert cat.decode(can.Message(arbitration_id=33, data=bytes(data), is_fd=True, is_extended_id=False)) is None
+    assert cat.rejects.as_dict() == {"non_finite": 2, "out_of_range": 2}
+
+
+def test_extended_id_messages_are_not_part_of_the_catalog(tmp_path):
+    text = LAYOUTS["bits"][2] + '''
+BO_ 2147483681 CMD_01: 8 R01
+ SG_ u_R : 0|16@1- (0.002,0) [-65.534|65.534] "V" MASTER
+ SG_ u_L : 16|16@1- (0.002,0) [-65.534|65.534] "V" MASTER
+ SG_ step : 32|32@1+ (1,0) [0|4294967295] "" MASTER
+'''
+    p = tmp_path / "ext.dbc"
+    p.write_text(HEAD + text)
+    db = cantools.database.load_file(str(p), strict=True)
+    assert db.get_message_by_name("CMD_01").is_extended_frame
+    cat = Catalog(p)
+    assert cat.kind_of(33) is None and cat.kind_of(32) == ("command", 0)
+    with pytest.raises(ValueError):
+        cat.encode_command(1, 0, 0.0, 0.0)
+    assert cat.kind_map() == {32: "command"}
