@@ -160,3 +160,40 @@ BO_ 2147483681 CMD_01: 8 R01
     with pytest.raises(ValueError):
         cat.encode_command(1, 0, 0.0, 0.0)
     assert cat.kind_map() == {32: "command"}
+
+
+def test_segment_header_count_and_index_bounds():
+    cat = Catalog()
+    wl = cat.weight_layout
+    payload = bytes(range(wl.payload_bytes))
+    for seq, index, count in ((0, 0, 1), (65535, wl.max_count - 1, wl.max_count), (7, 3, 4)):
+        msg = cat.encode_segment(2, seq, index, count, payload)
+        fr = cat.decode(msg)
+        assert fr is not None and fr.fields == {"seq": seq, "index": index, "count": count, "payload": payload}
+        ref = cat.message("weight", 2).decode(bytes(msg.data))
+        assert (ref["seq"], ref["index"], ref["count"]) == (seq, index, count)
+    for seq, index, count in ((0, 0, 0), (0, 1, 1), (-1, 0, 1), (65536, 0, 1), (0, 0, wl.max_count + 1)):
+        with pytest.raises(EncodeRangeError):
+            cat.segment_bytes(seq, index, count, payload)
+    with pytest.raises(ValueError):
+        cat.segment_bytes(0, 0, 1, payload[:-1])
+    # count = 0 on the wire (header built by hand) is out of range
+    data = (0).to_bytes(wl.header_bytes, "little") + payload
+    assert cat.decode_segment_header(data) is None
+
+
+def test_cantools_codec_signal_without_range(tmp_path):
+    """A big-endian signal with no DBC range ([0|0]) accepts any value its bits hold."""
+    p = tmp_path / "norange.dbc"
+    p.write_text(HEAD + '''BO_ 1792 HB_00: 8 R00
+ SG_ state : 7|8@0+ (1,0) [0|3] "" MASTER
+ SG_ rejects : 23|16@0- (1,0) [0|0] "" MASTER
+ SG_ step : 39|32@0+ (1,0) [0|4294967295] "" MASTER
+''')
+    cat = Catalog(p)
+    m = cantools.database.load_file(str(p)).messages[0]
+    assert m.get_signal_by_name("rejects").minimum is None
+    for v in (-32768, -5, 0, 32767):
+        msg = cat.encode("heartbeat", 0, {"state": 1, "rejects": v, "step": 9})
+        assert bytes(msg.data) == bytes(m.encode({"state": 1, "rejects": v, "step": 9}))
+        assert cat.decode(msg).fields["rejects"] == v
