@@ -175,6 +175,8 @@ def load_knowledge(path: str | Path, expect_grid: RBFSpec | None = None,
         raise KnowledgeError(f"{where}: RBF grid {spec} does not match the controller's {expect_grid}")
     if expect_robots is not None and len(robots) != expect_robots:
         raise KnowledgeError(f"{where}: knowledge for {len(robots)} robots, scenario has {expect_robots}")
+    if not npz.is_file():  # is_zipfile() is False for a missing file too: say which it is
+        raise KnowledgeError(f"{npz}: weights file not found")
     try:
         if not zipfile.is_zipfile(npz):
             raise KnowledgeError(f"{npz}: not an npz archive")
