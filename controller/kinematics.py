@@ -41,7 +41,7 @@ from .trajectory import (REF_DDXI1, REF_DXI1, REF_DXI2, REF_X1, REF_X2, REF_X3, 
 
 
 def wrap_angle(a: float) -> float:
-    """Wrap to (-pi, pi]."""
+    """Wrap to [-pi, pi) (a - 2 pi floor((a + pi) / 2 pi); the numba kernel uses the same formula)."""
     return a - 2.0 * math.pi * math.floor((a + math.pi) / (2.0 * math.pi))
 
 
