@@ -295,3 +295,16 @@ def test_state_arrays_round_trip_continues_identically(backend):
         ub = b.step(k * DT, *pose_vel(k * DT))
         assert ua == ub
     assert np.array_equal(a.W, b.W) and np.array_equal(a.beta, b.beta) and np.array_equal(a.varrho, b.varrho)
+
+
+def test_telemetry_slices_cover_exactly_their_entries():
+    idx = list(range(A.TEL_SIZE))
+    assert idx[A.TEL_Z] == [A.TEL_Z1, A.TEL_Z2, A.TEL_Z31, A.TEL_Z32]
+    assert idx[A.TEL_RATIO] == [A.TEL_R1, A.TEL_R2, A.TEL_R31, A.TEL_R32]
+    assert idx[A.TEL_FHAT] == [A.TEL_FH1, A.TEL_FH2] and idx[A.TEL_U] == [A.TEL_UR, A.TEL_UL]
+    assert idx[A.TEL_X] == [A.TEL_X0, A.TEL_X1, A.TEL_X2, A.TEL_X3, A.TEL_X4, A.TEL_X5]
+    assert idx[A.TEL_XV] == [A.TEL_XV1, A.TEL_XV2] and idx[A.TEL_DXV] == [A.TEL_DXV1, A.TEL_DXV2]
+    assert idx[A.TEL_XI] == [A.TEL_XI1, A.TEL_XI2] and idx[A.TEL_BETA] == [A.TEL_B1, A.TEL_B2]
+    # the 29 names are distinct and fill the vector
+    names = [getattr(A, n) for n in dir(A) if n.startswith("TEL_") and isinstance(getattr(A, n), int) and n != "TEL_SIZE"]
+    assert sorted(names) == idx
