@@ -144,8 +144,18 @@ def test_float64_signal_non_finite_and_out_of_range_rejected(tmp_path):
     assert cat.rejects.as_dict() == {"non_finite": 2, "out_of_range": 2}
 
 
-def test_extended_id_messages_are_not_part_of_the_catalog(tmp_path):
-    text = LAYOUTS["bits"][2] + '''
+def test_extended_id_and_foreign_messages_are_not_part_of_the_catalog(tmp_path):
+    """Messages that are not the catalog's (unknown name prefix, 29-bit ID) are skipped, wherever
+    they stand in the file; the ones after them still load."""
+    text = '''BO_ 5 FOO_00: 8 R00
+ SG_ a : 0|8@1+ (1,0) [0|255] "" MASTER
+
+BO_ 2147483681 CMD_01: 8 R01
+ SG_ u_R : 0|16@1- (0.002,0) [-65.534|65.534] "V" MASTER
+ SG_ u_L : 16|16@1- (0.002,0) [-65.534|65.534] "V" MASTER
+ SG_ step : 32|32@1+ (1,0) [0|4294967295] "" MASTER
+
+''' + LAYOUTS["bits"][2] + '''
 BO_ 2147483681 CMD_01: 8 R01
  SG_ u_R : 0|16@1- (0.002,0) [-65.534|65.534] "V" MASTER
  SG_ u_L : 16|16@1- (0.002,0) [-65.534|65.534] "V" MASTER
@@ -159,7 +169,16 @@ BO_ 2147483681 CMD_01: 8 R01
     assert cat.kind_of(33) is None and cat.kind_of(32) == ("command", 0)
     with pytest.raises(ValueError):
         cat.encode_command(1, 0, 0.0, 0.0)
-    assert cat.kind_map() == {32: "command"}
+    assert cat.kind_map() == {32: "command"} and cat.kind_of(5) is None
+    assert cat.n_robots == 1  # robot 0 only: the extended CMD_01 does not count
+    p2 = tmp_path / "sync-only.dbc"
+    p2.write_text(HEAD + '''BO_ 16 SYNC: 4 MASTER
+ SG_ step : 0|32@1+ (1,0) [0|4294967295] "" Vector__XXX
+''')
+    only = Catalog(p2)
+    assert only.n_robots == 0 and only.decode(only.encode_sync(7)).fields == {"step": 7}
+    with pytest.raises(ValueError):
+        only.encode_command(0, 0, 0.0, 0.0)
 
 
 def test_segment_header_count_and_index_bounds():
@@ -172,7 +191,7 @@ def test_segment_header_count_and_index_bounds():
         assert fr is not None and fr.fields == {"seq": seq, "index": index, "count": count, "payload": payload}
         ref = cat.message("weight", 2).decode(bytes(msg.data))
         assert (ref["seq"], ref["index"], ref["count"]) == (seq, index, count)
-    for seq, index, count in ((0, 0, 0), (0, 1, 1), (-1, 0, 1), (65536, 0, 1), (0, 0, wl.max_count + 1)):
+    for seq, index, count in ((0, 0, 0), (0, 1, 1), (0, -1, 1), (-1, 0, 1), (65536, 0, 1), (0, 0, wl.max_count + 1)):
         with pytest.raises(EncodeRangeError):
             cat.segment_bytes(seq, index, count, payload)
     with pytest.raises(ValueError):
