@@ -308,3 +308,11 @@ def test_telemetry_slices_cover_exactly_their_entries():
     # the 29 names are distinct and fill the vector
     names = [getattr(A, n) for n in dir(A) if n.startswith("TEL_") and isinstance(getattr(A, n), int) and n != "TEL_SIZE"]
     assert sorted(names) == idx
+
+
+def test_numba_backend_needs_a_six_dimensional_lattice():
+    from wmr_cosim.controller import RBFSpec
+    five = RBFSpec(lo=(0,) * 5, hi=(1,) * 5, n=(2,) * 5)
+    with pytest.raises(ValueError, match="6-dimensional"):
+        AdaptiveController(ControllerParams(rbf=five), Ellipse(0.8, 1.0), DT, backend="numba")
+    AdaptiveController(ControllerParams(rbf=five), Ellipse(0.8, 1.0), DT, backend="numpy")  # fine without numba
