@@ -56,8 +56,15 @@ LAYOUTS = {
  SG_ u_L : 32|64@1- (1,0) [-1000|1000] "V" MASTER
  SG_ step : 104|8@1+ (1,0) [0|200] "" MASTER
 ''', "struct"),
+    # float32 signals with a scale and offset (raw = (phys - offset) / scale, as a float)
+    "float-scaled": ("command", 0, '''BO_ 32 CMD_00: 12 R00
+ SG_ u_R : 0|32@1- (0.5,1) [-100|100] "V" MASTER
+ SG_ u_L : 32|32@1- (2,-3) [-1000|1000] "V" MASTER
+ SG_ step : 64|32@1+ (1,0) [0|4294967295] "" MASTER
+''', "struct"),
 }
-VALTYPES = {"struct-offsets": "SIG_VALTYPE_ 33 u_L : 2;\n"}
+VALTYPES = {"struct-offsets": "SIG_VALTYPE_ 33 u_L : 2;\n",
+            "float-scaled": "SIG_VALTYPE_ 32 u_R : 1;\nSIG_VALTYPE_ 32 u_L : 1;\n"}
 
 
 def _catalog(tmp_path, name):
@@ -201,18 +208,58 @@ def test_segment_header_count_and_index_bounds():
     assert cat.decode_segment_header(data) is None
 
 
-def test_cantools_codec_signal_without_range(tmp_path):
-    """A big-endian signal with no DBC range ([0|0]) accepts any value its bits hold."""
+@pytest.mark.parametrize("order", ["0", "1"], ids=["motorola-cantools", "intel-struct"])
+def test_signal_without_range(tmp_path, order):
+    """A signal with no DBC range ([0|0]) accepts any value its bits hold (both codecs)."""
     p = tmp_path / "norange.dbc"
-    p.write_text(HEAD + '''BO_ 1792 HB_00: 8 R00
- SG_ state : 7|8@0+ (1,0) [0|3] "" MASTER
- SG_ rejects : 23|16@0- (1,0) [0|0] "" MASTER
- SG_ step : 39|32@0+ (1,0) [0|4294967295] "" MASTER
+    start = {"0": (7, 23, 39), "1": (0, 8, 24)}[order]
+    p.write_text(HEAD + f'''BO_ 1792 HB_00: 8 R00
+ SG_ state : {start[0]}|8@{order}+ (1,0) [0|3] "" MASTER
+ SG_ rejects : {start[1]}|16@{order}- (1,0) [0|0] "" MASTER
+ SG_ step : {start[2]}|32@{order}+ (1,0) [0|4294967295] "" MASTER
 ''')
     cat = Catalog(p)
     m = cantools.database.load_file(str(p)).messages[0]
     assert m.get_signal_by_name("rejects").minimum is None
+    assert cat.codec_kind("heartbeat", 0) == ("cantools" if order == "0" else "struct")
     for v in (-32768, -5, 0, 32767):
         msg = cat.encode("heartbeat", 0, {"state": 1, "rejects": v, "step": 9})
         assert bytes(msg.data) == bytes(m.encode({"state": 1, "rejects": v, "step": 9}))
         assert cat.decode(msg).fields["rejects"] == v
+
+
+def test_reject_counter():
+    from wmr_cosim.bus.catalog import RejectCounter
+    c = RejectCounter()
+    assert c["x"] == 0 and c.total == 0 and c.as_dict() == {}
+    c.add("b")
+    c.add("a", 3)
+    c.add("b")
+    assert (c["a"], c["b"], c.total) == (3, 2, 5)
+    assert list(c.as_dict().items()) == [("a", 3), ("b", 2)] and repr(c) == "RejectCounter({'a': 3, 'b': 2})"
+    c.clear()
+    assert c.total == 0
+
+
+def test_named_encoders_defaults_and_messages():
+    cat = Catalog()
+    for msg in (cat.encode_sync(3), cat.encode_command(1, 3, 0.5, -0.5), cat.encode_heartbeat(2, 3, "ready"),
+                cat.encode_sensor(0, 3, [0.0] * 9), cat.encode_segment(1, 0, 0, 1, bytes(59))):
+        assert msg.timestamp == 0.0 and msg.is_fd and msg.bitrate_switch and not msg.is_extended_id
+    assert cat.encode_sync(3, timestamp=1.25).timestamp == 1.25
+    assert Catalog(brs=False).encode_sync(1).bitrate_switch is False
+    hb = cat.decode(cat.encode_heartbeat(2, 3, "ready", timestamp=2.5))
+    assert hb.fields == {"state": 1, "rejects": 0, "step": 3}
+    assert cat.decode(cat.encode_heartbeat(2, 3, "fault", rejects=10**6)).fields["rejects"] == 65535
+    assert cat.decode(cat.encode_heartbeat(2, 3, 2, rejects=7)).fields == {"state": 2, "rejects": 7, "step": 3}
+    with pytest.raises(ValueError, match=r"outside 0\.\.31"):
+        cat.encode_command(32, 0, 0.0, 0.0)
+    with pytest.raises(ValueError, match=r"outside 0\.\.31"):
+        cat.frame_id("sensor", -1)
+    with pytest.raises(ValueError):
+        cat.encode_sensor(0, 0, [0.0] * 8)
+    with pytest.raises(ValueError):
+        cat.encode("weight", 0, {})
+    assert cat.length("sensor") == 32 and cat.n_robots == 32
+    with pytest.raises(KeyError):
+        cat.length("nothing")
