@@ -168,7 +168,8 @@ def _compile(msg, args: Sequence[str]) -> _Codec:
     """Build encode/decode functions for one cantools message (see module docstring)."""
     sigs = sorted(msg.signals, key=lambda s: s.start)
     env: dict[str, Any] = {"_OOR": _OOR, "_NONFINITE": _NONFINITE, "_isfinite": math.isfinite,
-                           "EncodeRangeError": EncodeRangeError}
+                           "EncodeRangeError": EncodeRangeError,
+                           "inf": math.inf}  # repr(math.inf) in the range check of a range-less signal
     for s in sigs:
         if type(s.conversion).__name__ not in ("IdentityConversion", "LinearConversion") or s.conversion.choices:
             env[f"_conv_{s.name}"] = s.conversion.numeric_scaled_to_raw
