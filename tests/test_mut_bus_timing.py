@@ -226,3 +226,14 @@ def test_state_round_trip_continues_identically():
     assert seen_inflight
     with pytest.raises(ValueError):
         BusScheduler(150_000, kinds={0x010: "sync"}).load_state(st, decode_item=tuple)
+
+
+def test_defaults_are_the_paper_bus():
+    # 1 Mbit/s nominal, 5 Mbit/s data, FD with BRS, 11-bit IDs
+    assert frame_time_ns(64) == ref_ns(64, 1_000_000, 5_000_000) == 169_600
+    assert frame_time(64) == pytest.approx(169.6e-6, rel=1e-12)
+    s = BusScheduler(2_000_000, kinds=KINDS)
+    assert (s.nominal_bitrate, s.data_bitrate, s.brs, s.fd) == (1_000_000, 5_000_000, True, True)
+    assert s.max_backlog == 0 and s.k == 0 and s.pending() == 0
+    s.advance()
+    assert s.max_backlog == 0 and s.k == 1 and s.busy_ns == 0
