@@ -316,3 +316,8 @@ def test_numba_backend_needs_a_six_dimensional_lattice():
     with pytest.raises(ValueError, match="6-dimensional"):
         AdaptiveController(ControllerParams(rbf=five), Ellipse(0.8, 1.0), DT, backend="numba")
     AdaptiveController(ControllerParams(rbf=five), Ellipse(0.8, 1.0), DT, backend="numpy")  # fine without numba
+
+
+def test_options_are_keyword_only():
+    with pytest.raises(TypeError):
+        AdaptiveController(ControllerParams(), Ellipse(0.8, 1.0), DT, {1: 0.3})
