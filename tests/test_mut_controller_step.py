@@ -111,6 +111,9 @@ def _cases():
          (-0.4, 0.3), 2, (2.0, 2.0), True),
         ("beta-lo-neg", ControllerParams(gamma_beta=(50.0, 20.0)), Ellipse(0.8, 1.0), 0.4, (-0.03, 0.02, -0.05),
          (-0.4, 0.3), 2, (0.5, 0.5), True),
+        # beta2 on the upper bound with an outward (positive) rate: the projection drops it
+        ("beta-hi-out", ControllerParams(gamma_beta=(50.0, 20.0)), Ellipse(0.8, 1.0), 0.4, (0.03, -0.02, 0.05),
+         (1.0, 0.0), 2, (2.0, 2.0), True),
     ]
 
 
@@ -170,7 +173,9 @@ def test_beta_cases_really_exercise_the_projection():
         nominal = np.array([20.0, 4.0])
         on_box = np.isclose(st["beta"], 0.5 * nominal) | np.isclose(st["beta"], 2.0 * nominal)
         pushed += int(np.sum(on_box & np.isclose(beta_exp, st["beta"], rtol=0, atol=0)))
-    assert pushed >= 2
+        if case[0] == "beta-hi-out":  # beta2 held on the upper bound (an outward rate was dropped)
+            assert st["beta"][1] == 8.0 and beta_exp[1] == 8.0 and beta_exp[0] < 40.0
+    assert pushed >= 3
 
 
 def test_sign_of_an_exactly_zero_error_is_zero():
