@@ -190,3 +190,21 @@ def test_read_scenario_bus_refuses(tmp_path, body, word):
 def test_read_scenario_bus_directory(tmp_path):
     with pytest.raises(ScenarioReadError, match="directory"):
         read_scenario_bus(tmp_path)
+
+
+def test_read_scenario_bus_other_os_errors_name_the_reason(tmp_path):
+    f = tmp_path / "file.toml"
+    f.write_text("")
+    with pytest.raises(ScenarioReadError, match=r"cannot read \(Not a directory\)$"):
+        read_scenario_bus(f / "inner.toml")  # a path through a file: NotADirectoryError
+
+
+def test_disagreement_radius_of_two_robots():
+    A = np.array([[0.0, 1.3], [1.3, 0.0]])  # L has eigenvalues 0 and 2.6
+    for rho, T in ((2.0, 0.1), (1.0, 0.5)):
+        assert disagreement_radius(held_consensus_matrix(A, rho, T)) == pytest.approx(abs(1 - rho * T * 2.6), rel=1e-12)
+
+
+def test_header_bit_rates_are_in_mbit_per_s():
+    t = load_table(1, 0.002, BusConfig(nominal_bitrate=999_999, data_bitrate=2_500_000))
+    assert "0.999999 Mbit/s / 2.5 Mbit/s BRS" in t.format().splitlines()[0]
