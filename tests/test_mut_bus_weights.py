@@ -223,3 +223,49 @@ def test_stale_window_boundary_during_an_assembly(window):
     r.feed_many(ex[0][1:])
     (d,) = r.poll()
     assert d.seq == 0 and np.all(d.array == 0.0)
+
+
+def test_descriptor_of_a_full_array_on_the_wire():
+    """<fmt:u8 cols:u8 rows:u16 base_seq:u16 n_entries:u16 crc32:u32>, n_entries = 0 for full arrays,
+    crc32 = zlib over the first 8 bytes then the reconstructed array as little-endian float64."""
+    import struct
+    import zlib
+    s = WeightSender(1, SHAPE, "float16", catalog=CAT)
+    W = np.linspace(-2, 2, N).reshape(SHAPE)
+    msgs = s.encode(W)
+    desc = bytes(msgs[0].data[5:17])
+    fmt, cols, rows, base, n_entries, crc = struct.unpack("<BBHHHI", desc)
+    assert (fmt, cols, rows, base, n_entries) == (2, 2, 2160, 0, 0)
+    recon = W.astype("<f2").astype("<f8")
+    assert crc == zlib.crc32(recon.tobytes(), zlib.crc32(desc[:8]))
+    assert bytes(msgs[0].data[17:64]) == W.astype("<f2").tobytes()[:47]
+
+
+def test_bitmap_length_rounds_up():
+    assert body_bytes(4, 8, 0) == 1 and body_bytes(4, 9, 0) == 2 and body_bytes(4, 9, 3) == 2 + 6
+    assert body_bytes(4, 4321, 5) == 541 + 10 and body_bytes(3, 4321, 5) == 20
+
+
+def test_keyframe_that_exactly_fills_the_cap_is_sent():
+    """53 x 1 values: a key-frame is 12 + 106 = 118 B = exactly 2 frames; with max_frames = 2 it fits."""
+    s = WeightSender(1, (53, 1), "delta", keyframe_every=100, max_frames=2, catalog=CAT)
+    r = WeightReceiver((1,), (53, 1), catalog=CAT)
+    r.feed_many(s.encode(np.zeros((53, 1))))
+    W = np.linspace(1, 2, 53).reshape(53, 1)  # everything changes: a key-frame is the shortest
+    r.feed_many(s.encode(W))
+    assert (s.last.fmt, s.last.frames, s.last.truncated) == ("float16", 2, False)
+    assert np.array_equal(r.poll()[-1].array, W.astype(np.float16).astype(np.float64))
+
+
+def test_above_65536_values_deltas_use_the_bitmap():
+    """16-bit indices cannot address value 65536: such arrays never send index pairs."""
+    shape = (32769, 2)  # 65538 values
+    s = WeightSender(1, shape, "delta", keyframe_every=100, catalog=CAT)
+    r = WeightReceiver((1,), shape, catalog=CAT)
+    W = np.zeros(shape)
+    r.feed_many(s.encode(W))
+    W.ravel()[[5, 40000, 65537]] = 0.5
+    r.feed_many(s.encode(W))
+    assert s.last.fmt == "delta-bitmap" and s.last.entries == 3
+    (d,) = r.poll()[-1:]
+    assert d.seq == 1 and np.array_equal(d.array, W)
