@@ -269,3 +269,82 @@ def test_above_65536_values_deltas_use_the_bitmap():
     assert s.last.fmt == "delta-bitmap" and s.last.entries == 3
     (d,) = r.poll()[-1:]
     assert d.seq == 1 and np.array_equal(d.array, W)
+
+
+def _frames_of(robot, seq, stream):
+    count = -(-len(stream) // PER)
+    stream = stream.ljust(count * PER, b"\0")
+    return [CAT.encode_segment(robot, seq, i, count, stream[i * PER:(i + 1) * PER]) for i in range(count)]
+
+
+def test_nonzero_padding_is_malformed():
+    """The CRC covers descriptor and array, not the zero padding: the padding is checked on its own."""
+    s = WeightSender(1, SHAPE, "float16", catalog=CAT)
+    r = WeightReceiver((1,), SHAPE, catalog=CAT)
+    msgs = s.encode(np.ones(SHAPE))
+    assert (12 + 2 * N) % PER != 0  # the last frame has padding
+    last = bytearray(msgs[-1].data)
+    last[-1] = 0x01
+    msgs[-1] = CAT.encode_segment(1, 0, len(msgs) - 1, len(msgs), bytes(last[5:]))
+    r.feed_many(msgs)
+    assert r.poll() == [] and r.rejects.as_dict() == {"malformed": 1}
+
+
+def test_pairs_index_beyond_the_array_is_malformed_and_the_frame_counted_as_taken():
+    import struct
+    r = WeightReceiver((1,), SHAPE, catalog=CAT)
+    s = WeightSender(1, SHAPE, "float16", catalog=CAT)
+    r.feed_many(s.encode(np.zeros(SHAPE)))  # base: seq 0
+    idx = np.array([5, N], dtype="<u2")  # the second index is one past the end
+    vals = np.array([0.5, 0.5], dtype="<f2")
+    stream = struct.pack("<BBHHHI", 3, 2, 2160, 0, 2, 0) + idx.tobytes() + vals.tobytes()
+    (frame,) = _frames_of(1, 1, stream)
+    assert r.feed(frame) is True  # a weight frame taken into (and completing) an assembly
+    assert r.poll()[-1].seq == 0 and r.rejects.as_dict() == {"malformed": 1}
+
+
+def test_feed_returns_false_for_every_refused_frame():
+    s = WeightSender(1, SHAPE, "float16", catalog=CAT)
+    r = WeightReceiver((1,), SHAPE, catalog=CAT, stale_window=4)
+    a, b = s.encode(np.zeros(SHAPE)), s.encode(np.ones(SHAPE))
+    assert all(r.feed(m) for m in b)  # seq 1 delivered
+    assert r.feed(b[0]) is False and r.rejects["duplicate"] == 1  # replay of the completed array
+    assert r.feed(a[0]) is False and r.rejects["stale"] == 1  # older than the completed array
+    c = s.encode(np.full(SHAPE, 2.0))
+    assert r.feed(c[0]) is True and r.feed(c[0]) is False and r.rejects["duplicate"] == 2
+    bad = CAT.encode_segment(1, 2, 1, 5, bytes(59))  # same seq, other segment count
+    assert r.feed(bad) is False and r.rejects["inconsistent"] == 1
+    hdr0 = bytearray(c[0].data)
+    hdr0[3] = hdr0[4] = 0  # count = 0
+    assert r.feed(can_msg(0x401, bytes(hdr0))) is False and r.rejects["bad_header"] == 1
+
+
+def can_msg(fid, data):
+    import can
+    return can.Message(arbitration_id=fid, data=data, is_fd=True, is_extended_id=False)
+
+
+def test_sender_state_round_trip_continues_identically():
+    a = WeightSender(1, SHAPE, "delta", keyframe_every=4, max_frames=6, catalog=CAT)
+    W = np.zeros(SHAPE)
+    for k in range(3):
+        W = _changed(W, 400, k)
+        a.encode(W)
+    b = WeightSender(1, SHAPE, "delta", keyframe_every=4, max_frames=6, catalog=CAT)
+    b.load_state(a.state())
+    assert np.array_equal(b.mirror, a.mirror) and b.last == a.last
+    for k in range(3, 7):
+        W = _changed(W, 400, k)
+        ma, mb = a.encode(W), b.encode(W)
+        assert [bytes(m.data) for m in ma] == [bytes(m.data) for m in mb]
+    fresh = WeightSender(1, SHAPE, "delta", catalog=CAT)
+    st = fresh.state()
+    assert st["mirror"] is None and st["last"] is None and st["seq"] == 0
+    fresh.load_state(st)
+    assert fresh.mirror is None
+
+
+def test_frames_carry_the_given_timestamp():
+    s = WeightSender(1, SHAPE, "float16", catalog=CAT)
+    assert {m.timestamp for m in s.encode(np.zeros(SHAPE))} == {0.0}
+    assert {m.timestamp for m in s.encode(np.zeros(SHAPE), timestamp=3.5)} == {3.5}
