@@ -348,3 +348,57 @@ def test_frames_carry_the_given_timestamp():
     s = WeightSender(1, SHAPE, "float16", catalog=CAT)
     assert {m.timestamp for m in s.encode(np.zeros(SHAPE))} == {0.0}
     assert {m.timestamp for m in s.encode(np.zeros(SHAPE), timestamp=3.5)} == {3.5}
+
+
+def _pairs_stream(idx, vals, base_array, seq_base=0):
+    """A crafted pairs delta on base_array with a CRC computed here over the result."""
+    import struct
+    import zlib
+    idx = np.asarray(idx, dtype="<u2")
+    vals = np.asarray(vals, dtype="<f2")
+    result = base_array.ravel().copy()
+    ok = idx < result.size
+    np.add.at(result, idx[ok].astype(np.intp), vals[ok].astype(np.float64))
+    head = struct.pack("<BBHHH", 3, SHAPE[1], SHAPE[0], seq_base, len(idx))
+    crc = zlib.crc32(result.astype("<f8").tobytes(), zlib.crc32(head))
+    return head + struct.pack("<I", crc) + idx.tobytes() + vals.tobytes()
+
+
+@pytest.mark.parametrize("idx, ok", [([5], True), ([5, 9, 700], True), ([9, 5], False), ([5, 5], False),
+                                     ([5, 7, N], False), ([5, N], False)])
+def test_crafted_pairs_deltas(idx, ok):
+    """Indices must be strictly increasing and inside the array, even when the CRC matches."""
+    r = WeightReceiver((1,), SHAPE, catalog=CAT)
+    base = np.zeros(SHAPE)
+    r.feed_many(WeightSender(1, SHAPE, "float16", catalog=CAT).encode(base))
+    r.poll()
+    (frame,) = _frames_of(1, 1, _pairs_stream(idx, [0.5] * len(idx), base))
+    assert r.feed(frame) is True
+    got = r.poll()
+    if ok:
+        expect = np.zeros(N)
+        expect[idx] = 0.5
+        assert len(got) == 1 and np.array_equal(got[0].array.ravel(), expect) and r.rejects.total == 0
+    else:
+        assert got == [] and r.rejects.as_dict() == {"malformed": 1}
+
+
+def test_receiver_uses_the_given_catalog(tmp_path):
+    """A catalog whose WSEG_01 has another ID: sender and receiver built on it talk to each other."""
+    from wmr_cosim.bus.catalog import DBC_PATH
+    p = tmp_path / "moved.dbc"
+    p.write_text(DBC_PATH.read_text().replace("BO_ 1025 WSEG_01:", "BO_ 1280 WSEG_01:"))
+    cat = Catalog(p)
+    assert cat.frame_id("weight", 1) == 0x500
+    s = WeightSender(1, SHAPE, "float16", catalog=cat)
+    r = WeightReceiver((1,), SHAPE, catalog=cat)
+    msgs = s.encode(np.ones(SHAPE))
+    assert {m.arbitration_id for m in msgs} == {0x500}
+    r.feed_many(msgs)
+    assert [d.seq for d in r.poll()] == [0]
+
+
+def test_worst_case_with_a_keyframe_every_exchange():
+    key = frames(12 + 2 * N)
+    assert worst_case_frames(N, "delta", keyframe_every=1, max_frames=7) == (float(key), key)
+    assert worst_case_frames(N, "delta", keyframe_every=0, max_frames=7) == (float(key), key)  # treated as 1

@@ -326,3 +326,15 @@ def test_numba_backend_needs_a_six_dimensional_lattice():
 def test_options_are_keyword_only():
     with pytest.raises(TypeError):
         AdaptiveController(ControllerParams(), Ellipse(0.8, 1.0), DT, {1: 0.3})
+
+
+@pytest.mark.parametrize("traj", [Ellipse(0.8, 1.0), Ellipse(1.2, 1.0, phase=0.3), FunctionTrajectory(lissajous)],
+                         ids=["ellipse", "ellipse-phase", "lissajous"])
+def test_numba_kernel_reference_vector_is_the_chained_reference(traj):
+    """The kernel evaluates ellipses itself: its reference vector equals Trajectory.chained(t), all 12 entries."""
+    c = AdaptiveController(ControllerParams(), traj, DT, backend="numba")
+    for t in (0.3, 2.0, 4.4):
+        r = traj.chained(t)
+        pose = pose_from_chained(r[REF_X1] + 0.01, r[REF_X2], r[REF_X3] + 0.01)
+        c.step(t, pose, velocity_from_chained(r[REF_X3], r[REF_XI1], r[REF_XI2]))
+        assert np.allclose(c._fast.ref, r, rtol=1e-12, atol=1e-12)
