@@ -402,3 +402,21 @@ def test_worst_case_with_a_keyframe_every_exchange():
     key = frames(12 + 2 * N)
     assert worst_case_frames(N, "delta", keyframe_every=1, max_frames=7) == (float(key), key)
     assert worst_case_frames(N, "delta", keyframe_every=0, max_frames=7) == (float(key), key)  # treated as 1
+
+
+def test_delta_that_exactly_fills_the_cap_is_not_truncated():
+    """56 changed entries as pairs: 12 + 224 B = 236 B = exactly 4 frames = the cap."""
+    s = WeightSender(1, SHAPE, "delta", keyframe_every=100, max_frames=4, catalog=CAT)
+    W = np.zeros(SHAPE)
+    s.encode(W)
+    s.encode(_changed(W, 56, 3))
+    assert (s.last.fmt, s.last.entries, s.last.frames, s.last.truncated) == ("delta-pairs", 56, 4, False)
+    s.encode(_changed(s.mirror, 57, 4))  # one more: truncated to 56
+    assert (s.last.entries, s.last.frames, s.last.truncated) == (56, 4, True)
+
+
+def test_worst_case_defaults():
+    key = frames(12 + 2 * N)
+    # defaults: key-frame every 10 exchanges, no cap (a delta can be as long as a key-frame)
+    assert worst_case_frames(N, "delta") == (float(key), key)
+    assert worst_case_frames(N, "float16") == (float(key), key)
