@@ -62,9 +62,16 @@ LAYOUTS = {
  SG_ u_L : 32|32@1- (2,-3) [-1000|1000] "V" MASTER
  SG_ step : 64|32@1+ (1,0) [0|4294967295] "" MASTER
 ''', "struct"),
+    # a float32 that does not start on a byte: neither struct nor shift/mask code can pack it
+    "float-unaligned": ("command", 0, '''BO_ 32 CMD_00: 8 R00
+ SG_ u_R : 4|32@1- (1,0) [-1000|1000] "V" MASTER
+ SG_ u_L : 36|16@1- (0.01,0) [-300|300] "V" MASTER
+ SG_ step : 52|12@1+ (1,0) [0|4095] "" MASTER
+''', "cantools"),
 }
 VALTYPES = {"struct-offsets": "SIG_VALTYPE_ 33 u_L : 2;\n",
-            "float-scaled": "SIG_VALTYPE_ 32 u_R : 1;\nSIG_VALTYPE_ 32 u_L : 1;\n"}
+            "float-scaled": "SIG_VALTYPE_ 32 u_R : 1;\nSIG_VALTYPE_ 32 u_L : 1;\n",
+            "float-unaligned": "SIG_VALTYPE_ 32 u_R : 1;\n"}
 
 
 def _catalog(tmp_path, name):
