@@ -276,6 +276,9 @@ def _cantools_codec(msg, args: Sequence[str]) -> _Codec:
             if s.is_float:
                 if not math.isfinite(r):
                     return _NONFINITE
+                phys = s.conversion.raw_to_scaled(r, False)  # range-checked like the compiled codecs
+                if (s.minimum is not None and phys < s.minimum) or (s.maximum is not None and phys > s.maximum):
+                    return _OOR
             else:
                 lo, hi = bounds[n]
                 if not (lo <= r <= hi):
