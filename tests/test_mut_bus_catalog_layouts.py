@@ -259,6 +259,8 @@ def test_named_encoders_defaults_and_messages():
     assert hb.fields == {"state": 1, "rejects": 0, "step": 3}
     assert cat.decode(cat.encode_heartbeat(2, 3, "fault", rejects=10**6)).fields["rejects"] == 65535
     assert cat.decode(cat.encode_heartbeat(2, 3, 2, rejects=7)).fields == {"state": 2, "rejects": 7, "step": 3}
+    for name, value in {"boot": 0, "ready": 1, "running": 2, "fault": 3}.items():  # the heartbeat states
+        assert cat.decode(cat.encode_heartbeat(0, 1, name)).fields["state"] == value
     with pytest.raises(ValueError, match=r"outside 0\.\.31"):
         cat.encode_command(32, 0, 0.0, 0.0)
     with pytest.raises(ValueError, match=r"outside 0\.\.31"):

@@ -137,6 +137,9 @@ def test_scheduler_equals_the_continuous_reference(seed, step_us, rates):
     assert st["total"].mean_latency_us == pytest.approx(
         sum(ref[f[3]][1] - f[0] for f in frames) / len(frames) / 1e3, rel=1e-12)
     assert sched.busy_ns == sum(busy.values())
+    assert st["total"].busy_s == pytest.approx(sum(busy.values()) * 1e-9, rel=1e-12)
+    assert st["total"].load_pct == pytest.approx(100 * sum(busy.values()) / elapsed, rel=1e-12)
+    assert st["total"].worst_latency_us == pytest.approx(max(lat_max.values()) / 1e3, rel=1e-12)
     assert "other" in st  # 0x123 is counted as "other"
 
 
