@@ -57,6 +57,19 @@ def test_rows_from_the_frame_formula(n, dt, cfg):
     assert t.total_pct == pytest.approx(total, rel=1e-12) and t.fits == (total <= 50.0)
     burst_ms = key * fd_us(64, nom, dat)[0] / 1e3 if cfg.weight_encoding != "float32" else F["float32"] * fd_us(64, nom, dat)[0] / 1e3
     assert f"burst {burst_ms:.1f} ms/robot" in rows["weight"].note
+    if cfg.weight_encoding == "delta":
+        d = min(key, cfg.weight_max_frames) if cfg.weight_max_frames else key
+        assert rows["weight"].note.startswith(
+            f"key-frame {key} frames every {cfg.weight_keyframe_every} exchanges, deltas <= {d};")
+    else:
+        assert rows["weight"].note.startswith(f"{math.ceil(F[cfg.weight_encoding])} frames per exchange;")
+
+
+def test_delta_note_without_a_cap():
+    t = load_table(3, 0.002, BusConfig(weight_encoding="delta", weight_max_frames=0, weight_keyframe_every=5))
+    note = {r.kind: r for r in t.rows}["weight"].note
+    key = math.ceil((12 + 2 * 4320) / 59)
+    assert note.startswith(f"key-frame {key} frames every 5 exchanges, deltas <= {key};")
 
 
 def test_no_brs_runs_everything_at_the_nominal_rate():
