@@ -272,3 +272,35 @@ def test_named_encoders_defaults_and_messages():
     assert cat.length("sensor") == 32 and cat.n_robots == 32
     with pytest.raises(KeyError):
         cat.length("nothing")
+
+
+def test_weight_layout_from_another_dbc(tmp_path):
+    """A WSEG layout with a 56-bit header (seq 16, index 16, count 24 bits) and index range
+    [0|100], count [1|200]: header 7 bytes, payload 57, at most 101 segments (index + 1)."""
+    payload = "".join(f' SG_ D{i} : {56 + 64 * i}|64@1+ (1,0) [0|18446744073709551615] "" Vector__XXX\n' for i in range(7))
+    p = tmp_path / "wseg.dbc"
+    p.write_text(HEAD + '''BO_ 1024 WSEG_00: 64 R00
+ SG_ seq : 0|16@1+ (1,0) [0|65535] "" Vector__XXX
+ SG_ index : 16|16@1+ (1,0) [0|100] "" Vector__XXX
+ SG_ count : 32|24@1+ (1,0) [1|200] "" Vector__XXX
+''' + payload + ''' SG_ D7 : 504|8@1+ (1,0) [0|255] "" Vector__XXX
+''')
+    cat = Catalog(p)
+    wl = cat.weight_layout
+    assert (wl.header_bytes, wl.payload_bytes, wl.length, wl.max_count) == (7, 57, 64, 101)
+    assert wl.seq == (0, 0xFFFF) and wl.index == (16, 0xFFFF) and wl.count == (32, 0xFFFFFF)
+    msg = cat.encode_segment(0, 9, 100, 101, bytes(range(57)))
+    ref = cantools.database.load_file(str(p)).messages[0].decode(bytes(msg.data))
+    assert (ref["seq"], ref["index"], ref["count"]) == (9, 100, 101)
+    assert cat.decode(msg).fields["payload"] == bytes(range(57))
+    with pytest.raises(EncodeRangeError):
+        cat.encode_segment(0, 9, 0, 102, bytes(57))
+
+
+def test_dbc_is_loaded_strictly(tmp_path):
+    """Overlapping signals are an error in the DBC, not silently accepted."""
+    p = tmp_path / "overlap.dbc"
+    p.write_text(HEAD + LAYOUTS["bits"][2].replace("SG_ u_L : 12|20@1+", "SG_ u_L : 8|20@1+"))
+    with pytest.raises(Exception):
+        Catalog(p)
+    cantools.database.load_file(str(p), strict=False)  # loadable when not strict: the check is the catalog's
