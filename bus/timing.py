@@ -18,7 +18,7 @@ and the rest at the data rate. The 34 are the arbitration field up to the BRS bi
 (SOF, 11 ID bits, RRS, IDE, FDF, res, BRS = 17 bits, plus floor(16/4) = 4 worst-case
 stuff bits = 21) and the tail after the CRC delimiter sample point (CRC delimiter,
 ACK slot, ACK delimiter, 7 EOF, 3 intermission = 13). This split reproduces every
-entry of the table in ``facts/CAN.md`` exactly: FD 1M/5M 8 B = 34 + 113/5 = 56.6 us,
+entry of the usual CAN FD frame-time table exactly (docs/design.md, "The bus"): FD 1M/5M 8 B = 34 + 113/5 = 56.6 us,
 64 B = 34 + 678/5 = 169.6 us; FD 1M/8M 64 B = 118.75 us, 8 B = 48.125 us;
 FD 500k/2M 8 B = 124.5 us, 64 B = 407 us. For a 29-bit ID the arbitration part is
 36 bits + 8 stuff bits, so 57 nominal bits. Without BRS (or classic CAN) every bit

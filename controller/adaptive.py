@@ -1,6 +1,6 @@
 """Adaptive NN controller (37) with the cooperative weight law (39) and the corrected beta law.
 
-Per control step, from the measured pose and velocity (ERRATA-corrected):
+Per control step, from the measured pose and velocity (corrected as in docs/errata.md, C4-C7):
 
     z3 = xi_v - xi,  X = [xi_v1, xi_v2, xi_v1', xi_v2', x3', x3],  f^ = W^T Phi(X)
     s  = z31 (xi_v1' - varrho1)/(l31^2 - z31^2) + z32 (xi_v2' - varrho2)/(l32^2 - z32^2)

@@ -14,7 +14,7 @@ Kinematic laws (l1, l2 the error bounds l_e1, l_e2):
     xi_v2 = alpha' + A k2 z2 xi1d^2 + (A / B) z1 xi1d                   (23)
     xi_v1 = xi1d + k3 x1e,  x1e = wrap(x1d - x1)                        (25)
 
-alpha' and xi_v' are derived here in closed form (ERRATA: the paper prints no formula):
+alpha' and xi_v' are derived here in closed form (the paper prints no formula; docs/errata.md C2):
 
     z1'  = x2d xi1d - x2 xi1
     alpha' = xi2d + k1 (l1^2 - 3 z1^2) z1' xi1d + k1 B z1 xi1d'

@@ -10,7 +10,7 @@ with the matrices of (61) in the units of (8) (forces divided by k_u1 = n_g k_ta
     F1 = Lambda^T F,  F = [b_v v + f_v sign v, b_w omega + f_w sign omega] / k_u1
 
 evaluated with the measured xi and the controller's xi_v, xi_v' and the PLANT's parameters
-(ERRATA). Never used inside the controller: it knows the plant. `plant` is any object with
+(docs/errata.md C3). Never used inside the controller: it knows the plant. `plant` is any object with
 the attributes m, J, R, r, r_a, k_b, k_tau, n_g, b_v, b_w, f_v, f_w (plant_fmus.PlantParams).
 """
 from __future__ import annotations

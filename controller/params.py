@@ -1,4 +1,4 @@
-"""Controller constants. Paper values are the defaults; the ones the paper omits use ERRATA's."""
+"""Controller constants. Paper values are the defaults; docs/errata.md gives the ones the paper omits."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -27,18 +27,18 @@ class ControllerParams:
     k1: float = 1.3
     k2: float = 1.5
     k3: float = 1.5
-    # error bounds l_e1, l_e2, l_e31, l_e32 (ERRATA: the controller needs the error bounds)
+    # error bounds l_e1, l_e2, l_e31, l_e32 (the controller needs the error bounds: docs/errata.md T2)
     l_e: tuple[float, float, float, float] = (0.35, 0.35, 1.5, 1.2)
     # dynamic law (37)
     k41: float = 2.0
     k42: float = 2.0
     Kv: tuple[float, float] = (60.0, 60.0)
-    k_s: float = 0.5  # robust gain (ERRATA: must exceed |tau~| ~ 0.14)
+    k_s: float = 0.5  # robust gain (must exceed |tau~| <= 0.12: docs/errata.md K2)
     eps_pinv: float = 1e-3  # regularisation of (z3^T)^+ = z3 / (|z3|^2 + eps^2)
     # weight law (39): W' = gamma_w Phi z3^T - rho sum_j a_ij (W_i - W_j)
     gamma_w: float = 300.0
     rho: float = 2.0
-    # beta law (ERRATA-corrected (41)): beta' = Proj(-Gamma_beta U^T Lambda z3)
+    # beta law ((41) corrected, docs/errata.md C6): beta' = Proj(-Gamma_beta U^T Lambda z3)
     gamma_beta: tuple[float, float] = (0.05, 0.01)
     beta_box: tuple[float, float] = (0.5, 2.0)  # projection box, multiples of the nominal beta
     nominal_r: float = 0.05  # nominal wheel radius for beta(0) = [1/r, R/r]

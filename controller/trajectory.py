@@ -1,7 +1,7 @@
 """Reference trajectories and the chained-form reference x_d = Omega(q_d), xi_d (paper (14)).
 
 A trajectory is a planar curve p(t) = (x_d(t), y_d(t)) given with its first four time
-derivatives. From it, in closed form (ERRATA: theta_d = atan2(y', x'), v_d, omega_d):
+derivatives. From it, in closed form (docs/errata.md T1: theta_d = atan2(y', x'), v_d, omega_d):
 
     theta_d = atan2(y', x')            v_d = sqrt(x'^2 + y'^2)
     omega_d = (y'' x' - x'' y') / (x'^2 + y'^2)

@@ -1,6 +1,6 @@
 """Pure-Python reference of the WMRPlant equations (the C FMU's independent twin).
 
-Physics (paper (7)-(9) in physical units, see ERRATA "Model"):
+Physics (paper (7)-(9) in physical units, see docs/errata.md M2-M3):
 
     omega_R,L = (v +- R*omega) / r                      wheel speeds [rad/s]
     L_a di/dt = u - r_a i - k_b n_g omega_wheel          armature (L_a = 0: algebraic)

@@ -20,7 +20,7 @@ PATH3 = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], dtype=float)
 def test_paper_scenario_defaults_fit_with_hand_computed_sums():
     t = load_table(3, 0.002)  # BusConfig() defaults: 1M/5M BRS, delta every 0.1 s
     rows = {r.kind: r for r in t.rows}
-    # hand sums (facts/CAN.md formulas; 34 nominal bits, the rest at 5 Mbit/s):
+    # hand sums (the frame-length formulas of docs/design.md; 34 nominal bits, the rest at 5 Mbit/s):
     # SYNC 4 B: stuff(22+32)=67, +28+12 = 107 bits -> 34 + 73/5 = 48.6 us, 500/s
     # CMD 8 B: 147 bits -> 56.6 us, 1500/s; SENS 32 B: stuff(278)=347, +33+12 = 392 -> 105.6 us, 1500/s
     # WSEG 64 B: 169.6 us; (147 + 9*16)/10 = 29.1 frames per exchange, 3 robots, every 0.1 s

@@ -1,4 +1,5 @@
-"""Frame-length formulas against facts/CAN.md, and the per-step arbitration / spill-over model."""
+"""Frame-length formulas (docs/design.md, "The bus") against hand counts and the usual frame-time table, and the
+per-step arbitration / spill-over model."""
 from __future__ import annotations
 
 import pytest

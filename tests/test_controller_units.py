@@ -50,7 +50,7 @@ def test_chained_reference_derivatives_match_finite_differences(traj):
 
 
 def test_paper_ellipse_chained_bounds_match_errata():
-    """ERRATA: on the paper's ellipses x3d lies in [0.8, 1.2] and |x2d| <= 0.2."""
+    """docs/errata.md T2: on the paper's ellipses x3d lies in [0.8, 1.2] and |x2d| <= 0.2."""
     ts = np.linspace(0, 2 * math.pi, 400)
     for a, b in [(0.8, 1.0), (1.0, 0.8), (1.2, 1.0)]:
         tr = Ellipse(a, b)

@@ -67,7 +67,7 @@ def _last_second_rms(trace_t, x, y, xd, yd, t_end: float) -> np.ndarray:
 # the all-in-one run: controllers in separate OS processes over python-can-remote
 
 
-# The paper scenario at 5 ms steps (ERRATA: 1 ms and 2 ms behave the same; lockstep at 5 ms tracks
+# The paper scenario at 5 ms steps (docs/errata.md K3: 1 ms and 2 ms behave the same; lockstep at 5 ms tracks
 # within 1.3 mm of 2 ms here). At 2 ms the relay's round trip (python-can-remote, ~0.9-1.2 ms median
 # on these 2-core VMs) leaves 3-14 % of the steps on a held command when the machine is quiet and
 # 13-30 % when other jobs run, and a 20-90 ms freeze of a controller process in the first second's

@@ -62,7 +62,7 @@ def test_paper_cooperative_matches_section_5():
     assert [(r.trajectory["a"], r.trajectory["b"]) for r in scn.robots] == [(0.8, 1.0), (1.0, 0.8), (1.2, 1.0)]
     assert [r.x0 for r in scn.robots] == [(math.pi / 2, 0.0, 1.0), (math.pi / 2, 0.0, 1.2), (math.pi / 2, 0.0, 1.4)]
     assert all(r.xi0 == (0.0, 0.0) for r in scn.robots)
-    # ERRATA: every robot starts at z1 = x3_d(0) - x3(0) = -0.2. On the ellipse (a cos t, b sin t),
+    # docs/errata.md T3: every robot starts at z1 = x3_d(0) - x3(0) = -0.2. On the ellipse (a cos t, b sin t),
     # at t = 0: position (a, 0), heading pi/2, so x3_d = a sin(pi/2) - 0 = a.
     for r in scn.robots:
         assert r.trajectory["a"] - r.x0[2] == pytest.approx(-0.2)
