@@ -8,6 +8,7 @@ each AdaptiveController (numba) driving a Python ReferencePlant with the FMU's n
 ||tau~|| along the run. Not a test: the figures are quoted in docs/errata.md.
 
     nice -n 10 python benchmarks/errata_figures.py [--duration 30]
+    nice -n 10 python benchmarks/errata_figures.py --beta-drift 500     # beta_hat drift (about 3 min)
 """
 from __future__ import annotations
 
@@ -68,7 +69,8 @@ def closed_loop(params: ControllerParams, dt: float, duration: float) -> dict:
             plants[i].step(us[i][0], us[i][1], dt)
     last = slice(max(0, n - int(round(5.0 / dt))), n)
     du = np.diff(uu[:, :, last], axis=2)  # step-to-step change of the command: a Nyquist-rate oscillation shows here
-    return {"crossed": crossed, "rms_mm": None if crossed else np.sqrt((err[:, last] ** 2).mean(axis=1)) * 1e3,
+    beta = np.array([c.beta / c.beta_nom for c in ctrls])  # final beta_hat / nominal, per robot
+    return {"crossed": crossed, "beta_ratio": beta, "rms_mm": None if crossed else np.sqrt((err[:, last] ** 2).mean(axis=1)) * 1e3,
             "du_rms": None if crossed else float(np.sqrt((du ** 2).mean(axis=2)).max()),
             "u_peak": u_peak, "f_peak": f_peak, "tau_peak": tau_peak}
 
@@ -87,7 +89,15 @@ def show(label: str, r: dict) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=30.0)
+    ap.add_argument("--beta-drift", type=float, default=0.0, metavar="T",
+                    help="instead: one cooperative run of T s at the defaults; print beta_hat / nominal at its end")
     args = ap.parse_args()
+    if args.beta_drift > 0:
+        r = closed_loop(ControllerParams(), 0.002, args.beta_drift)
+        show(f"defaults, {args.beta_drift:g} s", r)
+        for i, b in enumerate(r["beta_ratio"]):
+            print(f"  robot {i + 1}: beta_hat / nominal = {b[0]:.4f}, {b[1]:.4f}")
+        return
     T = args.duration
     t0 = time.perf_counter()
     print(f"closed loop, 3 robots, cooperative rho = 2, {T:g} s, Python plant at h_max = 1e-4\n")
