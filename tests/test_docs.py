@@ -56,6 +56,8 @@ def test_errata_section_references_exist():
     ref = re.compile(r"docs/errata\.md(?:,? (?:section )?|#)?\s*([A-Z]\d+)(?:\s*-\s*([A-Z]\d+))?")
     missing = []
     for p in _tracked():
+        if p == "tests/test_docs.py":  # its docstring shows the forms
+            continue
         try:
             text = (ROOT / p).read_text(encoding="utf-8")
         except UnicodeDecodeError:
