@@ -4,7 +4,9 @@ Modules: :mod:`bus.catalog` (DBC codecs, reject counters), :mod:`bus.weights`
 (weight segmentation / reassembly), :mod:`bus.url` (``open_bus``, loopback
 python-can-remote server), :mod:`bus.timing` (frame lengths, per-step scheduler),
 :mod:`bus.load` (analytic load table, consensus period limit), :mod:`bus.log`
-(candump / asc / blf logs), :mod:`bus.config` (the scenario's ``[bus]`` table).
+(candump / asc / blf logs), :mod:`bus.config` (the scenario's ``[bus]`` table),
+:mod:`bus.fec` (erasure-code parity for weight exchanges), :mod:`bus.frames`
+(``can.Message`` <-> plain values).
 The common names are re-exported here, imported on first use so that
 ``import bus.config`` stays light.
 """
@@ -33,6 +35,12 @@ _EXPORTS = {
     "consensus_period_limit": "load",
     "open_logger": "log",
     "open_reader": "log",
+    "log_channel": "log",
+    "parity_count": "fec",
+    "parity_frames": "fec",
+    "ErasureDecoder": "fec",
+    "message_to_values": "frames",
+    "message_from_values": "frames",
 }
 __all__ = sorted(_EXPORTS)
 

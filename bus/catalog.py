@@ -376,6 +376,13 @@ class Catalog:
         self._wseg = [by_kind["weight"].get(k) for k in range(n)]
         self._kind_of = {fid: (lay.kind, lay.robot) for fid, lay in self._by_id.items()}
 
+    @classmethod
+    def for_bus(cls, cfg) -> "Catalog":
+        """The catalog for a scenario's [bus] settings (`bus.config.BusConfig`): every frame
+        it encodes carries the bit-rate switch flag `cfg.brs`. The one way the co-simulation
+        builds catalogs, so that no frame kind disagrees about BRS."""
+        return cls(brs=cfg.brs)
+
     # ---------------------------------------------------------------- look-ups
     def frame_id(self, kind: str, robot: int | None = None) -> int:
         return self._layout(kind, robot).frame_id

@@ -12,6 +12,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
+from .log import check_log_name
+from .url import parse_bus_url
+
 WEIGHT_ENCODINGS = ("float32", "float16", "delta")
 
 
@@ -31,8 +34,6 @@ class BusConfig:
 
     def validate(self) -> None:
         """Raise ValueError("bus.<field>: ...") for values no bus could use."""
-        from .url import parse_bus_url
-
         try:
             parse_bus_url(self.url)
         except ValueError as exc:
@@ -54,6 +55,11 @@ class BusConfig:
             raise ValueError("bus.weight_max_frames: must be >= 0")
         if not (math.isfinite(self.heartbeat_period) and self.heartbeat_period >= 0):
             raise ValueError("bus.heartbeat_period: must be >= 0")
+        if self.log:
+            try:
+                check_log_name(self.log)
+            except ValueError as exc:
+                raise ValueError(f"bus.log: {exc}") from None
 
     @classmethod
     def field_types(cls) -> dict[str, type]:

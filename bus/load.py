@@ -59,10 +59,7 @@ builds both maps (tests simulate them just below and above the bound).
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import tomllib
-from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -73,10 +70,6 @@ from .weights import worst_case_frames
 
 PAPER_WEIGHTS = 2160 * 2
 LIMIT_PCT = 50.0
-
-
-class ScenarioReadError(ValueError):
-    """A scenario file that ``bus-load`` cannot read (one-line message)."""
 
 
 class LoadRow(NamedTuple):
@@ -223,59 +216,3 @@ def disagreement_radius(M: np.ndarray) -> float:
 
 
 # ------------------------------------------------------------------------- bus-load CLI
-def read_scenario_bus(path: str | Path) -> tuple[int, float, BusConfig]:
-    """(robots, dt, BusConfig) from a scenario TOML: [[robots]], run.dt, [bus]. Minimal on purpose."""
-    p = Path(path)
-    try:
-        with p.open("rb") as f:
-            data = tomllib.load(f)
-    except FileNotFoundError:
-        raise ScenarioReadError(f"{p}: no such file") from None
-    except IsADirectoryError:
-        raise ScenarioReadError(f"{p}: is a directory") from None
-    except OSError as exc:
-        raise ScenarioReadError(f"{p}: cannot read ({exc.strerror or exc})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioReadError(f"{p}: invalid TOML: {exc}") from None
-    robots = data.get("robots", [])
-    if not isinstance(robots, list) or not all(isinstance(r, dict) for r in robots):
-        raise ScenarioReadError("robots: must be an array of tables ([[robots]])")
-    run = data.get("run", {})
-    if not isinstance(run, dict):
-        raise ScenarioReadError("run: must be a table")
-    dt = run.get("dt", 0.002)
-    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not (dt > 0 and math.isfinite(dt)):
-        raise ScenarioReadError(f"run.dt: must be a number > 0, got {dt!r}")
-    table = data.get("bus", {})
-    if not isinstance(table, dict):
-        raise ScenarioReadError("bus: must be a table")
-    types = BusConfig.field_types()
-    values = {}
-    for key, val in table.items():
-        if key not in types:
-            raise ScenarioReadError(f"bus.{key}: unknown field")
-        want = types[key]
-        ok = (isinstance(val, bool) if want is bool
-              else isinstance(val, (int, float)) and not isinstance(val, bool) if want is float
-              else isinstance(val, want) and not isinstance(val, bool))
-        if not ok:
-            raise ScenarioReadError(f"bus.{key}: expected {want.__name__}, got {type(val).__name__} {val!r}")
-        values[key] = float(val) if want is float else val
-    cfg = BusConfig(**values)
-    try:
-        cfg.validate()
-    except ValueError as exc:
-        raise ScenarioReadError(str(exc)) from None
-    return len(robots), float(dt), cfg
-
-
-def bus_load_report(path: str | Path, as_json: bool = False) -> tuple[str, bool]:
-    """(text, fits) for ``wmr-cosim bus-load``."""
-    n, dt, cfg = read_scenario_bus(path)
-    table = load_table(n, dt, cfg)
-    if as_json:
-        d = table.to_dict()
-        d["scenario"] = str(path)
-        return json.dumps(d, indent=2), table.fits
-    return table.format(), table.fits
-

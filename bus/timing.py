@@ -154,6 +154,35 @@ class BusScheduler:
         self._lat_max = [0] * nk
         self._lat_max_steps = [0] * nk
         self.max_backlog = 0
+        # timers: [t_ns, seqno, node mask, step, pending] fired at their bus time, between frames
+        self._timers: list = []
+        self._tseq = 0
+        self._tlast: list | None = None
+        self.on_timer: Callable[[int, int, int], None] | None = None  # on_timer(t_ns, node mask, step)
+
+    def add_timer(self, t_ns: int, node: int, step: int) -> None:
+        """Call ``on_timer(t_ns, 1 << node, step)`` when the bus model reaches t_ns.
+
+        Timers fire whenever the wire is idle and about to arbitrate at a time >= t_ns,
+        before that arbitration (the callback may queue frames that then compete), and an
+        idle wire waits for the next timer as for the next queued frame. Timers of several
+        nodes for the same time and step share one entry (a bit mask of nodes): every node
+        receives SYNC at the same instant, so their sensor deadlines coincide.
+        """
+        last = self._tlast
+        if last is not None and last[4] and last[0] == t_ns and last[3] == step:
+            last[2] |= 1 << node
+            return
+        self._tseq += 1
+        self._tlast = entry = [t_ns, self._tseq, 1 << node, step, True]
+        heapq.heappush(self._timers, entry)
+
+    def _fire(self, now: int) -> None:
+        timers = self._timers
+        while timers and timers[0][0] <= now:
+            entry = heapq.heappop(timers)
+            entry[4] = False
+            self.on_timer(entry[0], entry[2], entry[3])
 
     def _frame(self, n_bytes: int) -> tuple[int, int]:
         ft = self._ft.get(n_bytes)
@@ -189,7 +218,8 @@ class BusScheduler:
 
         ``on_delivery(d)`` is called at each delivery, before the bus arbitrates again,
         so a node's reaction (e.g. a command answering SYNC + sensor frame) may be
-        enqueued at ``t_ns = d.t_done`` and still compete within this step.
+        enqueued at ``t_ns = d.t_done`` and still compete within this step. Timers
+        (:meth:`add_timer`) fire between frames at their bus time.
         """
         step = self.step_ns
         t0 = self.k * step
@@ -212,13 +242,19 @@ class BusScheduler:
                 return out
         now = max(self._bus_free, t0)
         pop, push = heapq.heappop, heapq.heappush
+        timers = self._timers
         while now < t_end:
+            if timers and timers[0][0] <= now:
+                self._fire(now)
             while future and future[0][0] <= now:
                 t, sn, fid, nb, item = pop(future)
                 push(ready, (fid, sn, t, nb, item))
             if not ready:
-                if future and future[0][0] < t_end:
-                    now = future[0][0]
+                nxt = future[0][0] if future else t_end
+                if timers and timers[0][0] < nxt:
+                    nxt = timers[0][0]
+                if nxt < t_end:
+                    now = nxt
                     continue
                 break
             fid, sn, t, nb, item = pop(ready)
@@ -267,6 +303,9 @@ class BusScheduler:
             "inflight": inflight,
             "stats": [list(self._frames), list(self._bits), list(self._busy), list(self._lat_sum),
                       list(self._lat_max), list(self._lat_max_steps)],
+            "timers": [[int(v) for v in t[:4]] for t in self._timers],  # heap order
+            "tseq": self._tseq,
+            "tlast": next((i for i, t in enumerate(self._timers) if t is self._tlast), None),
         }
 
     def load_state(self, st: dict, decode_item: Callable[[Any], Any]) -> None:
@@ -286,6 +325,10 @@ class BusScheduler:
             if len(vals) != len(getattr(self, name)):
                 raise ValueError("scheduler state has a different set of frame kinds")
             setattr(self, name, [int(v) for v in vals])
+        self._timers = [[int(t), int(sn), int(mask), int(step), True] for t, sn, mask, step in st.get("timers", [])]
+        self._tseq = int(st.get("tseq", 0))
+        i = st.get("tlast")
+        self._tlast = self._timers[i] if i is not None else None
 
     @property
     def busy_ns(self) -> int:

@@ -28,6 +28,8 @@ import threading
 import time
 from typing import NamedTuple
 
+from wmr_cosim.errors import UserError
+
 _NAME = re.compile(r"[A-Za-z0-9_.\-]{1,64}\Z")
 _IFNAME = re.compile(r"[A-Za-z0-9_.\-]{1,15}\Z")  # Linux IFNAMSIZ - 1
 _HOST = re.compile(r"[A-Za-z0-9.\-]{1,253}\Z")
@@ -35,7 +37,7 @@ SCHEMES = ("virtual", "remote", "socketcan")
 _USAGE = "expected virtual://NAME, remote://HOST:PORT or socketcan://IFNAME"
 
 
-class BusURLError(ValueError):
+class BusURLError(UserError, ValueError):
     """A bus URL that cannot be used (one-line message)."""
 
 

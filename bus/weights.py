@@ -101,6 +101,16 @@ def _crc(head: bytes, a: np.ndarray) -> int:
     return zlib.crc32(np.ascontiguousarray(a, dtype="<f8").tobytes(), zlib.crc32(head))
 
 
+def float16_stream(h: np.ndarray) -> bytes:
+    """The byte stream of a float16 key-frame exchange of the (rows, cols) array `h`: descriptor,
+    CRC over descriptor + values, values; for any values, non-finite ones included (the fault
+    manipulator injects such arrays to test that receivers refuse them)."""
+    h = np.ascontiguousarray(h, dtype="<f2")
+    rows, cols = h.shape
+    head = _DESC.pack(FMT_FLOAT16, cols, rows, 0, 0, 0)[:8]
+    return head + struct.pack("<I", _crc(head, h.astype(np.float64))) + h.tobytes()
+
+
 def _frames_for(stream_bytes: int, per_frame: int = 59) -> int:
     return -(-stream_bytes // per_frame)
 

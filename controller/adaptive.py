@@ -32,24 +32,12 @@ from .params import ControllerParams
 from .rbf import RBFNetwork
 from .trajectory import Trajectory
 
-# telemetry layout
-(TEL_Z1, TEL_Z2, TEL_Z31, TEL_Z32, TEL_R1, TEL_R2, TEL_R31, TEL_R32, TEL_FH1, TEL_FH2, TEL_UR, TEL_UL,
- TEL_X0, TEL_X1, TEL_X2, TEL_X3, TEL_X4, TEL_X5, TEL_XV1, TEL_XV2, TEL_DXV1, TEL_DXV2,
- TEL_XI1, TEL_XI2, TEL_VR1, TEL_VR2, TEL_B1, TEL_B2, TEL_X1E) = range(29)
-TEL_SIZE = 29
-TEL_Z = slice(TEL_Z1, TEL_Z32 + 1)
-TEL_RATIO = slice(TEL_R1, TEL_R32 + 1)
-TEL_FHAT = slice(TEL_FH1, TEL_FH2 + 1)
-TEL_U = slice(TEL_UR, TEL_UL + 1)
-TEL_X = slice(TEL_X0, TEL_X5 + 1)
-TEL_XV = slice(TEL_XV1, TEL_XV2 + 1)
-TEL_DXV = slice(TEL_DXV1, TEL_DXV2 + 1)
-TEL_XI = slice(TEL_XI1, TEL_XI2 + 1)
-TEL_BETA = slice(TEL_B1, TEL_B2 + 1)
-
-
-class BarrierViolation(RuntimeError):
-    """A tracking error reached its barrier: the BLF laws are undefined beyond it."""
+# the telemetry layout and the barrier exception are shared with the numba kernel (fast.py)
+from .telemetry import (TEL_B1, TEL_B2, TEL_BETA, TEL_DXV, TEL_DXV1, TEL_DXV2, TEL_FH1, TEL_FH2,  # noqa: E402,F401
+                        TEL_FHAT, TEL_R1, TEL_R2, TEL_R31, TEL_R32, TEL_RATIO, TEL_SIZE, TEL_U, TEL_UL, TEL_UR,
+                        TEL_VR1, TEL_VR2, TEL_X, TEL_X0, TEL_X1, TEL_X1E, TEL_X2, TEL_X3, TEL_X4, TEL_X5, TEL_XI,
+                        TEL_XI1, TEL_XI2, TEL_XV, TEL_XV1, TEL_XV2, TEL_Z, TEL_Z1, TEL_Z2, TEL_Z31, TEL_Z32,
+                        BarrierViolation)
 
 
 def _sign(a: float) -> float:
@@ -96,7 +84,7 @@ class AdaptiveController:
         self.tel = np.zeros(TEL_SIZE)
         self._fast = None
         if backend == "numba":
-            from . import fast
+            from . import fast  # deferred: numba costs ~0.5 s to import; fast.py does not import this module
             self._fast = fast.Kernel(self)
 
     # -- consensus input --------------------------------------------------------

@@ -12,6 +12,7 @@ import math
 import numpy as np
 from numba import njit
 
+from .telemetry import BarrierViolation
 from .trajectory import REF_SIZE, Ellipse
 
 # parameter vector layout
@@ -309,7 +310,6 @@ class Kernel:
                              float(vel[1]), self.traj, self.ref, self.P, c.W, c.nbr_sum, c.a_sum, c.beta,
                              c.xi_prev, c.varrho, c.k, c.learn, self.axes, self.axes_n, self.gbuf, c.tel)
         if status:
-            from .adaptive import BarrierViolation
             name = ("z1", "z2", "z3")[status - 1]
             raise BarrierViolation(f"{name} reached its barrier at t = {t:.4f} s")
         c.k += 1

@@ -24,13 +24,15 @@ from pathlib import Path
 
 import numpy as np
 
+from wmr_cosim.errors import UserError
+
 from .params import RBFSpec
 
 FORMAT = "wmr-cosim/knowledge"
 VERSION = 1
 
 
-class KnowledgeError(ValueError):
+class KnowledgeError(UserError, ValueError):
     """A learned-knowledge file that cannot be used; the message is one line."""
 
 

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .telemetry import TEL_DXV, TEL_X, TEL_XI, TEL_XV
+
 
 def _sign(a):
     return np.sign(a)
@@ -63,6 +65,5 @@ def true_f_scalar(plant, x3: float, dx3: float, xi1: float, xi2: float, xv1: flo
 
 def true_f_from_telemetry(plant, tel: np.ndarray, v: float, omega: float) -> np.ndarray:
     """true_f from an AdaptiveController's telemetry vector (TEL_* layout) and the measured velocity."""
-    from .adaptive import TEL_DXV, TEL_X, TEL_XI, TEL_XV
     X = tel[TEL_X]
     return true_f(plant, X[5], X[4], tel[TEL_XI], tel[TEL_XV], tel[TEL_DXV], v, omega)
