@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 from wmr_cosim.cosim.direct import direct_closed_loop
-from wmr_cosim.cosim.master import Cosimulation
+from wmr_cosim.cosim.engine import Cosimulation
 from wmr_cosim.cosim.run import fit_window
 from wmr_cosim.cosim.scenario import load_scenario
 

@@ -1,4 +1,4 @@
-"""Time `cosim.recorder.write_rrd` on a synthetic 3-robot trace (default 50 000 samples).
+"""Time `cosim.records.recorder.write_rrd` on a synthetic 3-robot trace (default 50 000 samples).
 
     .venv/bin/python benchmarks/bench_recorder.py [--samples 50000] [--robots 3] [--repeat 3]
 
@@ -17,8 +17,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from wmr_cosim.cosim.recorder import write_rrd  # noqa: E402
-from wmr_cosim.cosim.trace import Trace  # noqa: E402
+from wmr_cosim.cosim.records.recorder import write_rrd  # noqa: E402
+from wmr_cosim.cosim.records.trace import Trace  # noqa: E402
 
 
 def synthetic_trace(n_robots: int, n_samples: int, n_weights: int = 2160, n_snap: int = 500,

@@ -38,12 +38,15 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from wmr_cosim.errors import UserError
+
+from .records.rundir import atomic_write
 
 FORMAT = "wmr-cosim/checkpoint"
 VERSION = 1
@@ -52,7 +55,7 @@ POINTER = "checkpoint.json"
 _JSON_KEY = "__state_json__"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError, ValueError):
     """A checkpoint that cannot be used (one line; a user error: exit code 2)."""
 
 
@@ -117,34 +120,6 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _fsync_dir(d: Path) -> None:
-    try:
-        fd = os.open(d, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _write_atomic(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    _fsync_dir(path.parent)
-
-
 def checkpoint_dir(out_dir: str | Path) -> Path:
     return Path(out_dir) / CHECKPOINT_DIR
 
@@ -175,7 +150,7 @@ def save_checkpoint(sim, ckdir: Path, *, every_steps: int, scenario_sha256: str,
     arrays[_JSON_KEY] = np.frombuffer(blob, dtype=np.uint8)
     name = f"state-{sim.k:012d}.npz"
     path = ckdir / name
-    _write_atomic(path, lambda fh: np.savez(fh, **arrays))
+    atomic_write(path, lambda fh: np.savez(fh, **arrays), durable=True)
     log_bytes, last_ts = None, None
     if log_name is not None and sim.logger is not None:
         f = sim.logger.file
@@ -197,7 +172,7 @@ def save_checkpoint(sim, ckdir: Path, *, every_steps: int, scenario_sha256: str,
         except (OSError, ValueError, AttributeError):
             old = None
     text = (json.dumps(pointer, indent=2) + "\n").encode()
-    _write_atomic(pp, lambda fh: fh.write(text))
+    atomic_write(pp, lambda fh: fh.write(text), durable=True)
     if old and old != name:
         try:
             (ckdir / old).unlink()

@@ -29,28 +29,17 @@ result, bit for bit, as an uninterrupted run (cosim/checkpoint.py).
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
-
-class UserError(Exception):
-    """A problem with the user's input: reported as one line, exit code 2."""
+from wmr_cosim.errors import UserError
 
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # one line, exit 2 (argparse prints usage + error otherwise)
         print(f"{self.prog}: error: {message}", file=sys.stderr)
         sys.exit(2)
-
-
-def _user_errors():
-    """Exception types that mean the user's input is wrong."""
-    from wmr_cosim.bus.url import BusURLError
-    from wmr_cosim.controller.knowledge import KnowledgeError
-
-    from .checkpoint import CheckpointError
-    from .scenario import ScenarioError
-    return (ScenarioError, KnowledgeError, BusURLError, CheckpointError)
 
 
 def _load(path: str, duration: float | None = None, realtime: bool = False, faults: list | None = None):
@@ -110,14 +99,22 @@ def _cmd_build_fmu(args: argparse.Namespace) -> int:
 
 
 def _cmd_bus_load(args: argparse.Namespace) -> int:
-    from wmr_cosim.bus.load import ScenarioReadError, bus_load_report
+    import json
 
-    try:
-        text, fits = bus_load_report(args.scenario, as_json=args.json)
-    except ScenarioReadError as exc:
-        raise UserError(str(exc)) from None
-    print(text)
-    return 0 if fits else 1
+    from wmr_cosim.bus.load import load_table
+
+    from .scenario import load_scenario
+
+    sc = load_scenario(args.scenario)
+    n_weights = 2 * math.prod(sc.controller.rbf.n)
+    table = load_table(sc.n_robots, sc.run.dt, sc.bus, n_weights=n_weights)
+    if args.json:
+        d = table.to_dict()
+        d["scenario"] = str(args.scenario)
+        print(json.dumps(d, indent=2))
+    else:
+        print(table.format())
+    return 0 if table.fits else 1
 
 
 def _summary(m: dict) -> str:
@@ -266,23 +263,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except UserError as exc:
-        print(f"wmr-cosim: error: {exc}", file=sys.stderr)
+    except UserError as exc:  # the one user-error root (wmr_cosim.errors): one line, exit 2
+        text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        print(f"wmr-cosim: error: {text}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("wmr-cosim: interrupted", file=sys.stderr)
         return 130
-    except Exception as exc:  # noqa: BLE001
-        if isinstance(exc, _user_errors()):
-            print(f"wmr-cosim: error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}",
-                  file=sys.stderr)
-            return 2
-        raise
 
 
 if __name__ == "__main__":
-    # `python -m cosim.cli`: run the imported module's main, so that UserError raised by other
-    # modules (which import cosim.cli, not __main__) is the class main() catches
-    from wmr_cosim.cosim.cli import main as _main
-
-    sys.exit(_main())
+    sys.exit(main())

@@ -27,7 +27,7 @@ import numpy as np
 
 from wmr_cosim.controller import RBFNetwork, load_knowledge
 
-from .metrics import write_json_atomic
+from .records.rundir import write_json_atomic
 from .run import fit_window, run_scenario
 from .scenario import Scenario, load_scenario
 

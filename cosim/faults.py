@@ -24,11 +24,14 @@ are active in every run, faults injected or not.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Callable
 
+import can
 import numpy as np
+
+from wmr_cosim.bus.weights import WeightSender, float16_stream
+from wmr_cosim.timebase import period_steps, steps, to_ns
 
 __all__ = ["FaultConfig", "KindRates", "KindSteps", "Silence", "Babble", "ForeignWeights", "FaultInjector",
            "KINDS", "FOREIGN_KINDS", "BABBLE_PAYLOADS", "ORIGIN_MASTER", "ORIGIN_INJECT", "origin_babble",
@@ -199,14 +202,14 @@ class FaultInjector:
     """
 
     def __init__(self, cfg: FaultConfig, *, seed: int, dt: float, names: list[str], catalog,
-                 enqueue: Callable, weight_shape: tuple[int, int], events: list, set_offline: Callable):
+                 enqueue: Callable, weight_shape: tuple[int, int], event: Callable, set_offline: Callable):
         self.cfg = cfg
         self.dt = dt
-        self.dt_ns = int(round(dt * 1e9))
+        self.dt_ns = to_ns(dt)
         self.names = list(names)
         self.cat = catalog
         self.enqueue = enqueue  # enqueue(fid, n_bytes, t_ns, item)
-        self.events = events  # shared with the master: (t, text, level)
+        self.event = event  # event(t, text, level): the plant bridge's capped event list
         self.set_offline = set_offline  # set_offline(side, r, bool)
         self.rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed), FAULT_STREAM])))
         self.u = _Uniform(self.rng)
@@ -244,7 +247,7 @@ class FaultInjector:
         self.foreign = []
         for f in cfg.foreign_weights:
             self.foreign.append({"cfg": f, "r": f.robot - 1, "k0": self._step(f.start), "k1": self._step(f.stop),
-                                 "every": max(1, int(round(f.period / dt))), "seq": 0x8000, "sender": None})
+                                 "every": period_steps(f.period, dt), "seq": 0x8000, "sender": None})
         self._capture_ids = {catalog.frame_id("weight", f["r"]): f["r"] for f in self.foreign
                              if f["cfg"].kind == "stale"}
         self.captured: dict[int, dict] = {r: {"seq": None, "frames": [], "complete": None}
@@ -252,13 +255,13 @@ class FaultInjector:
         self.held: dict[int, tuple] = {}  # reorder: fid -> (origin, msg, t_ns, k_held)
 
     def _step(self, t: float) -> int:
-        return int(math.ceil(t / self.dt - 1e-9)) if t < MAX_TIME else 2**62
+        return steps(t, self.dt) if t < MAX_TIME else 2**62
 
     def _ns(self, t: float) -> int:
-        return int(round(t * 1e9)) if t < MAX_TIME else 2**62
+        return to_ns(t) if t < MAX_TIME else 2**62
 
     def _event(self, t: float, text: str, level: str = "WARN") -> None:
-        self.events.append((t, text, level))
+        self.event(t, text, level)
 
     # -- per step -----------------------------------------------------------------------
     def begin_step(self, k: int) -> None:
@@ -362,8 +365,6 @@ class FaultInjector:
             data = self.rng.integers(0, 256, c.dlc, dtype=np.uint8).tobytes()
         else:
             data = (b"\xff" if c.payload == "ones" else b"\x00") * c.dlc
-        import can
-
         msg = can.Message(arbitration_id=c.id, is_extended_id=False, is_fd=True, bitrate_switch=self.cat.brs,
                           data=data)
         b["pending"] = True
@@ -396,9 +397,6 @@ class FaultInjector:
             c["complete"] = list(c["frames"])
 
     def _inject(self, f: dict, t_ns: int) -> None:
-        import can
-        from wmr_cosim.bus.weights import WeightSender
-
         kind, r = f["cfg"].kind, f["r"]
         fid = self.cat.frame_id("weight", r)
         if kind == "stale":
@@ -497,8 +495,6 @@ class FaultInjector:
 
 
 def _copy(msg, data=None):
-    import can
-
     return can.Message(timestamp=msg.timestamp, arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
                        is_remote_frame=msg.is_remote_frame, is_error_frame=msg.is_error_frame, is_fd=msg.is_fd,
                        bitrate_switch=msg.bitrate_switch, error_state_indicator=msg.error_state_indicator,
@@ -508,18 +504,11 @@ def _copy(msg, data=None):
 
 def _nonfinite_stream(cat, r: int, seq: int, W: np.ndarray, rng) -> list[bytes]:
     """A well-formed float16 weight exchange (correct CRC) whose array holds NaN and inf."""
-    import struct
-
-    from wmr_cosim.bus.weights import _DESC, FMT_FLOAT16, _crc
-
     h = W.astype("<f2")
     flat = h.reshape(-1)
     flat[int(rng.integers(0, flat.size))] = np.float16(np.nan)
     flat[int(rng.integers(0, flat.size))] = np.float16(np.inf)
-    recon = h.astype(np.float64)
-    rows, cols = W.shape
-    head = _DESC.pack(FMT_FLOAT16, cols, rows, 0, 0, 0)[:8]
-    stream = head + struct.pack("<I", _crc(head, recon)) + h.tobytes()
+    stream = float16_stream(h)
     per = cat.weight_layout.payload_bytes
     count = -(-len(stream) // per)
     stream = stream.ljust(count * per, b"\0")

@@ -39,7 +39,7 @@ Surviving faults (all optional keywords; their defaults are the behaviour withou
   and finite (`WeightReceiver`); a neighbour without an accepted array for
   `neighbour_timeout_steps` is dropped from the consensus sum and rejoins with its next
   array. With `weight_parity > 0` exchanges carry erasure-code parity frames
-  (`cosim.fec`) so that lost frames are rebuilt.
+  (`bus.fec`) so that lost frames are rebuilt.
 
 `NodePort` is one python-can bus interface shared by the nodes of one process (several
 controllers behind one CAN adapter); it dispatches received frames by ID.
@@ -53,8 +53,10 @@ import can
 import numpy as np
 
 from wmr_cosim.bus.catalog import Catalog, RejectCounter
+from wmr_cosim.bus.fec import ErasureDecoder, parity_frames
 from wmr_cosim.bus.weights import WeightReceiver, WeightSender
 from wmr_cosim.controller import AdaptiveController, BarrierViolation, KnowledgeAccumulator
+from wmr_cosim.timebase import period_steps, steps
 
 U_LIMIT = 65.5  # |u| the command frame can carry [V] (DBC range 65.534 V)
 MAX_EVENTS = 10_000  # per node; later events are counted, not kept
@@ -107,7 +109,6 @@ class ControllerNode:
             self.receiver = WeightReceiver(self.neighbours, ctrl.W.shape, catalog=catalog,
                                            on_array=self._on_array)
             if self.parity > 0:
-                from .fec import ErasureDecoder
                 self.fec = ErasureDecoder(catalog, self.neighbours, self.receiver.feed)
         self.acc = None
         if knowledge_window is not None and ctrl.learn:
@@ -247,7 +248,7 @@ class ControllerNode:
             self.viol_since = k
         self.violating = True
         if self.reentry == "retime":
-            stride = max(1, int(round(0.1 / self.dt)))
+            stride = period_steps(0.1, self.dt)
             if (k - self.viol_since) % stride == stride - 1 and self._retime(k, k - self.viol_since):
                 self._reset_filter()
         return 0.0, 0.0
@@ -290,10 +291,10 @@ class ControllerNode:
 
         now = self.ref_delay_steps
         w_now = worst(now)
-        stride = max(1, int(round(0.01 / self.dt)))
+        stride = period_steps(0.01, self.dt)
         # search at most the last 10 s of the gap (plus 2 s): a robot stopped for long would otherwise
         # make every retry scan its whole outage (O(outage) evaluations every 0.1 s)
-        horizon = min(gap, int(round(10.0 / self.dt))) + int(round(2.0 / self.dt))
+        horizon = min(gap, steps(10.0, self.dt)) + steps(2.0, self.dt)
         best, best_d = w_now, now
         for d in range(now + stride, min(now + horizon, k) + 1, stride):
             w = worst(d)
@@ -328,7 +329,6 @@ class ControllerNode:
                     self._event(k, f"weights not sent: {exc}", "ERROR")
                 frames = []
             if frames and self.parity > 0:
-                from .fec import parity_frames
                 par = parity_frames(frames, self.parity, self.cat.weight_layout)
                 self.counts["parity_frames_sent"] += len(par)
                 frames = frames + par

@@ -1,15 +1,4 @@
-"""One run of a scenario into a run directory.
-
-DIR/
-    trace.rrd                Rerun recording with its default blueprint
-    metrics.json             see cosim.metrics
-    bus.log                  candump log of every frame on the bus (sim-time stamps)
-    scenario.resolved.toml   the scenario with every default filled in
-    trace.npz                the numpy trace (for reports and plots; no pickle)
-    orbits.npz               NN inputs X and true f over the last 10 % (offline approximation checks)
-    knowledge.npz + .json    learning runs: W_bar over the knowledge window
-    final_state.npz          the state at the end: FMU outputs y (R, 9) and serialized FMU
-                             states, weights W (R, N, 2), beta (R, 2), step k
+"""One run of a scenario into a run directory (the files: `cosim.records.rundir`).
 
 Files are written into a staging directory beside DIR and moved in only when the run
 has finished, so an interrupted or failed run never leaves files that look complete.
@@ -25,23 +14,31 @@ sits beside complete-looking results.
 from __future__ import annotations
 
 import dataclasses
-import fcntl
-import os
 import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
+from wmr_cosim.controller import Knowledge, load_knowledge
 
-from wmr_cosim.controller import Knowledge, load_knowledge, save_knowledge
+from wmr_cosim.timebase import period_steps
 
-from .master import Cosimulation
-from .metrics import cosim_metrics, write_json_atomic
-from .recorder import write_rrd
-from .scenario import Scenario
-
-RUN_FILES = ("trace.rrd", "metrics.json", "bus.log", "scenario.resolved.toml", "trace.npz", "orbits.npz",
-             "knowledge.npz", "knowledge.json", "final_state.npz")
+from .checkpoint import (
+    Checkpointer,
+    CheckpointError,
+    checkpoint_dir,
+    load_state_file,
+    read_pointer,
+)
+from .engine import Cosimulation
+from .records.metrics import (
+    bus_metrics,
+    consensus_spread,
+    node_rejects,
+    robot_metrics,
+    run_metrics,
+)
+from .records.rundir import RUN_FILES, commit, lock_dir, stage_dir, write_run_files
+from .scenario import Scenario, load_scenario
 
 
 def fit_window(sc: Scenario) -> Scenario:
@@ -51,25 +48,6 @@ def fit_window(sc: Scenario) -> Scenario:
         d = sc.run.duration
         return sc.with_overrides({"run.knowledge_window": [0.9 * d, d]})
     return sc
-
-
-def _stage(out_dir: Path) -> Path:
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-", dir=out_dir.parent))
-
-
-def _commit(stage: Path, out_dir: Path) -> None:
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for name in RUN_FILES:
-        old = out_dir / name
-        if old.exists():
-            old.unlink()
-    for f in stage.iterdir():
-        if f.name not in RUN_FILES:
-            continue  # checkpoint files
-        f.chmod(0o644)  # temp files are created 0600
-        os.replace(f, out_dir / f.name)
-    shutil.rmtree(stage, ignore_errors=True)
 
 
 def knowledge_of(sim: Cosimulation) -> Knowledge | None:
@@ -83,47 +61,41 @@ def knowledge_of(sim: Cosimulation) -> Knowledge | None:
                      freeze_beta=bool(sc.controller.freeze_beta))
 
 
+def lockstep_metrics(sim: Cosimulation) -> dict:
+    """metrics.json of a finished (or interrupted) lockstep co-simulation."""
+    s = sim.system
+    sc, nodes, sampler = sim.sc, s.nodes, s.sampler
+    duration = sim.k * sim.dt
+    robots = {}
+    for r, node in enumerate(nodes):
+        robots[sc.robots[r].name] = robot_metrics(
+            sampler.trace, r, z_max=node.z_max, violations=node.counts["barrier_violations"], W=node.ctrl.W,
+            u_peak=sampler.u_peak[r], i_peak=sampler.i_peak[r], duration=duration)
+    bus = bus_metrics(s.sched, s.bridge, node_rejects(s.cat.rejects.as_dict(), nodes),
+                      weight_exchanges=sum(n.counts["weight_exchanges"] for n in nodes),
+                      weight_arrays_accepted=int(sum(n.counts["weight_arrays_accepted"] for n in nodes)))
+    return run_metrics(sc, steps=sim.k, dt=sim.dt, robots=robots, consensus=consensus_spread([n.ctrl.W for n in nodes]),
+                       bus=bus, wall_s=sim.wall_s, faults=s.fault_report())
+
+
 def _finish(sim: Cosimulation, sc: Scenario, stage: Path, out_dir: Path) -> dict:
     """Write the run files of a finished co-simulation into `stage`, then move them into `out_dir`."""
-    metrics = cosim_metrics(sim)
-    trace = sim.trace.truncated()
-    n = trace.n
-    tail = trace.t >= trace.t[-1] - 0.1 * sc.run.duration if n else np.zeros(0, bool)
-    orbits = {"X": sim.X_rec[:, :n][:, tail], "f": trace.f[:, tail]}
+    s = sim.system
+    metrics = lockstep_metrics(sim)
     kn = knowledge_of(sim) if sc.run.learning != "static" else None
-    final = {"k": np.array(sim.k), "y": sim.y.copy(), "W": np.stack([nd.ctrl.W for nd in sim.nodes]),
-             "beta": np.stack([nd.ctrl.beta for nd in sim.nodes])}
-    for r, p in enumerate(sim.plants):
+    final = {"k": np.array(sim.k), "y": s.y.copy(), "W": np.stack([nd.ctrl.W for nd in s.nodes]),
+             "beta": np.stack([nd.ctrl.beta for nd in s.nodes])}
+    for r, p in enumerate(s.plants):
         final[f"fmu_state_{r}"] = np.frombuffer(p.get_state_bytes(), dtype=np.uint8)
-    extras = sim.fault_series()
-    events = sim.all_events()
+    orbits = s.sampler.orbits(sc.run.duration)
+    extras = s.sampler.fault_series()
+    events = s.all_events()
+    trace = s.sampler.trace
     sim.close()
-    trace.save_npz(stage / "trace.npz")
-    np.savez_compressed(stage / "orbits.npz", **orbits)
-    with open(stage / "final_state.npz", "wb") as fh:
-        np.savez(fh, **final)
-    write_rrd(trace, stage / "trace.rrd", bounds=sc.controller.l_e, recording_id=f"{sc.run.name}-{sc.sha256()[:12]}",
-              extra_scalars=extras, events=events)
-    sc.dump_resolved(stage / "scenario.resolved.toml")
-    if kn is not None:
-        save_knowledge(stage / "knowledge", kn)
-        metrics["knowledge"] = {"file": "knowledge.npz", "window": list(kn.window), "samples": kn.samples}
-    write_json_atomic(stage / "metrics.json", metrics)
-    _commit(stage, out_dir)
+    write_run_files(stage, sc=sc, trace=trace, metrics=metrics, recording_id=f"{sc.run.name}-{sc.sha256()[:12]}",
+                    orbits=orbits, final=final, knowledge=kn, extra_scalars=extras, events=events)
+    commit(stage, out_dir)
     return metrics
-
-
-def _lock(stage: Path):
-    """Hold DIR/checkpoint/lock for the life of this process's run (released by the kernel on a kill)."""
-    from .checkpoint import CheckpointError
-
-    fh = open(stage / "lock", "a+")
-    try:
-        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        fh.close()
-        raise CheckpointError(f"{stage.parent}: another process is running or resuming this run") from None
-    return fh
 
 
 def run_scenario(sc: Scenario, out_dir: str | Path, *, progress: bool = False, fmu_path=None,
@@ -139,7 +111,7 @@ def run_scenario(sc: Scenario, out_dir: str | Path, *, progress: bool = False, f
     if checkpoint_every is not None:
         return _run_checkpointed(sc, out_dir, checkpoint_every, progress=progress, fmu_path=fmu_path,
                                  knowledge=knowledge)
-    stage = _stage(out_dir)
+    stage = stage_dir(out_dir)
     try:
         log = stage / sc.bus.log if sc.bus.log else None
         with Cosimulation(sc, fmu_path=fmu_path, knowledge=knowledge, log_path=log, progress=progress) as sim:
@@ -152,17 +124,15 @@ def run_scenario(sc: Scenario, out_dir: str | Path, *, progress: bool = False, f
 
 
 def _run_checkpointed(sc: Scenario, out_dir: Path, every_s: float, *, progress: bool, fmu_path, knowledge) -> dict:
-    from .checkpoint import CheckpointError, Checkpointer, checkpoint_dir
-
     if not (every_s > 0 and np.isfinite(every_s)):
         raise CheckpointError(f"--checkpoint-every: must be > 0 s, got {every_s!r}")
     if sc.bus.log and not sc.bus.log.lower().endswith(".log"):
         raise CheckpointError(f"bus.log: checkpoints need a candump .log (or no log), not {sc.bus.log!r}")
-    every = max(1, int(round(every_s / sc.run.dt)))
+    every = period_steps(every_s, sc.run.dt)
     out_dir.mkdir(parents=True, exist_ok=True)
     stage = checkpoint_dir(out_dir)
     stage.mkdir(exist_ok=True)
-    lock = _lock(stage)
+    lock = lock_dir(stage, str(out_dir), CheckpointError)
     try:
         for f in stage.iterdir():  # an older, abandoned checkpoint of this directory
             if f.name != "lock":
@@ -183,12 +153,9 @@ def _run_checkpointed(sc: Scenario, out_dir: Path, every_s: float, *, progress: 
 
 def resume_run(out_dir: str | Path, *, progress: bool = False, fmu_path=None) -> tuple[Scenario, dict]:
     """Continue the checkpointed run in `out_dir` from its last checkpoint; returns (scenario, metrics)."""
-    from .checkpoint import CheckpointError, Checkpointer, load_state_file, read_pointer
-    from .scenario import load_scenario
-
     out_dir = Path(out_dir)
     stage, ptr = read_pointer(out_dir)
-    lock = _lock(stage)
+    lock = lock_dir(stage, str(out_dir), CheckpointError)
     try:
         sc = load_scenario(stage / ptr["scenario"])
         if sc.sha256() != ptr["scenario_sha256"]:

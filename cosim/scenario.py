@@ -29,7 +29,6 @@ The schema, with units and defaults, is documented in scenarios/README.md.
 """
 from __future__ import annotations
 
-import dataclasses
 import difflib
 import hashlib
 import json
@@ -44,6 +43,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from wmr_cosim.errors import UserError
 from wmr_cosim.bus.config import BusConfig
 from wmr_cosim.controller.params import ControllerParams, RBFSpec
 from wmr_cosim.plant_fmus.reference import PlantParams
@@ -141,7 +141,7 @@ _MAX_RBF_SIZE = 1_000_000  # neurons per output channel
 _MAX_STR = 4096
 
 
-class ScenarioError(ValueError):
+class ScenarioError(UserError, ValueError):
     """An invalid scenario; str(exc) is one line starting with the dotted field path."""
 
     def __init__(self, field_path: str, message: str):

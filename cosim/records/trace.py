@@ -39,6 +39,8 @@ from typing import Any
 
 import numpy as np
 
+from wmr_cosim.errors import UserError
+
 __all__ = ["Trace", "TraceError", "SERIES", "DEFAULT_L_E"]
 
 DEFAULT_L_E = (0.35, 0.35, 1.5, 1.2)
@@ -53,7 +55,7 @@ SERIES: dict[str, tuple[int, ...] | None] = {
 }
 
 
-class TraceError(ValueError):
+class TraceError(UserError, ValueError):
     """An empty, inconsistent or unreadable trace."""
 
 

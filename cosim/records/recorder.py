@@ -1,6 +1,6 @@
 """Write a `Trace` as a Rerun recording (.rrd) with a default blueprint.
 
-    from wmr_cosim.cosim.recorder import write_rrd
+    from wmr_cosim.cosim.records.recorder import write_rrd
     write_rrd(trace, run_dir / "run.rrd", recording_id=scenario_hash[:16])
 
 Everything is logged in columns from the numpy buffers (`send_columns`, one call per

@@ -20,11 +20,7 @@ and the events (time, level, text; the first 1000).
 """
 from __future__ import annotations
 
-import json
 import math
-import os
-import tempfile
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -42,14 +38,14 @@ def consensus_spread(Ws: list[np.ndarray]) -> float:
     return worst / mean_norm if mean_norm > 0 else 0.0
 
 
-def _clean(x: Any) -> Any:
+def clean_json(x: Any) -> Any:
     """JSON-safe: numpy to Python, non-finite floats to None."""
     if isinstance(x, dict):
-        return {str(k): _clean(v) for k, v in x.items()}
+        return {str(k): clean_json(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
+        return [clean_json(v) for v in x]
     if isinstance(x, np.ndarray):
-        return _clean(x.tolist())
+        return clean_json(x.tolist())
     if isinstance(x, (np.floating, float)):
         x = float(x)
         return x if math.isfinite(x) else None
@@ -83,68 +79,61 @@ def robot_metrics(trace, r: int, *, z_max: np.ndarray, violations: int, W: np.nd
     }
 
 
-def bus_metrics(sched, nodes, bridge_counters, master_rejects: dict) -> dict:
+def bus_metrics(sched, bridge, rejected: dict, *, weight_exchanges: int, weight_arrays_accepted,
+                frames: dict | None = None) -> dict:
+    """The "bus" section: load and latency from the scheduler's statistics (the modelled bus, or
+    in real time the frames seen, modelled), `frames` by kind (default: the scheduler's counts)."""
     stats = sched.stats()
-    rejected: dict[str, int] = dict(master_rejects)
-    for n in nodes:
-        for k, v in n.rejects().items():
-            rejected[k] = rejected.get(k, 0) + v
+    total = stats.get("total")
     return {
-        "load_pct": stats["total"].load_pct,
-        "frames": {k: s.frames for k, s in stats.items()},
+        "load_pct": total.load_pct if total is not None else 0.0,
+        "frames": {k: s.frames for k, s in stats.items()} if frames is None else frames,
         "load_pct_by_kind": {k: s.load_pct for k, s in stats.items()},
         "worst_latency_us": {k: s.worst_latency_us for k, s in stats.items()},
         "worst_latency_steps": {k: s.worst_latency_steps for k, s in stats.items()},
-        "weight_exchanges": int(sum(n.counts["weight_exchanges"] for n in nodes)),
-        "weight_arrays_accepted": int(sum(n.counts["weight_arrays_accepted"] for n in nodes)),
+        "weight_exchanges": int(weight_exchanges),
+        "weight_arrays_accepted": weight_arrays_accepted,
         "rejected_frames": rejected,
         "rejected_total": int(sum(rejected.values())),
         "max_backlog_frames": int(sched.max_backlog),
-        "deadline_misses": int(bridge_counters.deadline_misses),
-        "stale_commands": int(bridge_counters.stale_commands),
+        "deadline_misses": int(bridge.deadline_misses),
+        "stale_commands": int(bridge.stale_commands),
     }
 
 
-def cosim_metrics(sim) -> dict:
-    """Metrics of a finished (or interrupted) Cosimulation."""
-    sc = sim.sc
-    duration = sim.k * sim.dt
-    robots = {}
-    for r, node in enumerate(sim.nodes):
-        robots[sc.robots[r].name] = robot_metrics(
-            sim.trace, r, z_max=node.z_max, violations=node.counts["barrier_violations"], W=node.ctrl.W,
-            u_peak=sim.u_peak[r], i_peak=sim.i_peak[r], duration=duration)
+def node_rejects(catalog_rejects: dict, nodes) -> dict:
+    """Frames rejected by the plant side's catalog plus every node's."""
+    rejected: dict[str, int] = dict(catalog_rejects)
+    for n in nodes:
+        for k, v in n.rejects().items():
+            rejected[k] = rejected.get(k, 0) + v
+    return rejected
+
+
+def run_metrics(sc, *, steps: int, dt: float, robots: dict, consensus, bus: dict, wall_s: float,
+                faults: dict | None = None, realtime: dict | None = None) -> dict:
+    """metrics.json of a run, one layout for both clocks ("mode" and "realtime" only in real time)."""
+    duration = steps * dt
     out = {
         "scenario": sc.run.name,
         "scenario_sha256": sc.sha256(),
         "learning": sc.run.learning,
         "freeze_beta": bool(sc.controller.freeze_beta),
-        "duration_s": duration,
-        "dt_s": sim.dt,
-        "steps": sim.k,
-        "robots": robots,
-        "consensus_spread": consensus_spread([n.ctrl.W for n in sim.nodes]),
-        "bus": bus_metrics(sim.sched, sim.nodes, sim.counters, sim.cat.rejects.as_dict()),
-        "wall_s": sim.wall_s,
-        "rtf": duration / sim.wall_s if sim.wall_s > 0 else None,
     }
-    report = getattr(sim, "fault_report", None)
-    if report is not None:
-        out["faults"] = report()
-    return _clean(out)
-
-
-def write_json_atomic(path: str | Path, data: dict) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(_clean(data), fh, indent=2, sort_keys=False)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    if realtime is not None:
+        out["mode"] = "realtime"
+    out.update({
+        "duration_s": duration,
+        "dt_s": dt,
+        "steps": steps,
+        "robots": robots,
+        "consensus_spread": consensus,
+        "bus": bus,
+    })
+    if realtime is not None:
+        out["realtime"] = realtime
+    out["wall_s"] = wall_s
+    out["rtf"] = (realtime or {}).get("rtf") if realtime is not None else (duration / wall_s if wall_s > 0 else None)
+    if faults is not None:
+        out["faults"] = faults
+    return clean_json(out)

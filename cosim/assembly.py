@@ -1,0 +1,292 @@
+"""Scenario -> system: the one place that builds the parts of a co-simulation.
+
+libcosim's `inject_system_structure` habit: a resolved `Scenario` goes in, a `System`
+comes out, and nothing else in the project constructs these parts:
+
+* the catalog (`Catalog.for_bus`: every `[bus]` field honoured, BRS included, for every
+  frame kind and every node);
+* the plants (`PlantFMU` instances of the WMRPlant FMU, parameters and initial poses
+  from the scenario);
+* the plant bridge (`cosim.bridge.PlantBridge`: acceptance window, watchdog, events);
+* the bus model / frame statistics (`bus.timing.BusScheduler`);
+* the controller nodes (`make_node`: gains, neighbours, weight sender, staggered weight
+  offset, heartbeat period, [faults] reactions; the real-time controller process builds
+  its one node with it too);
+* the fault manipulator (`cosim.faults.FaultInjector`, only if the scenario injects);
+* the sampler and trace (`records.sampler.Sampler`);
+* the CAN logger (`bus.log.open_logger`, one channel-name rule for every clock).
+
+`assemble(sc, nodes=True)` is the lockstep system: the nodes run in this process and
+send into the modelled bus at the bus time of the event they react to (`System.now`).
+`assemble(sc, nodes=False)` is the plant side of a real-time run: plants, bridge,
+sampler and logger; the controllers are elsewhere on the bus. Either way the buses come
+from `bus_factory(url)` (default `bus.open_bus`).
+"""
+from __future__ import annotations
+
+import uuid
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+import can
+import numpy as np
+from wmr_cosim.bus import open_bus
+from wmr_cosim.bus.catalog import Catalog
+from wmr_cosim.bus.log import log_channel, open_logger
+from wmr_cosim.bus.timing import BusScheduler
+from wmr_cosim.bus.weights import WeightSender
+from wmr_cosim.controller import AdaptiveController, Knowledge
+from wmr_cosim.plant_fmus.build import default_fmu
+from wmr_cosim.plant_fmus.fmu import PlantFMU
+
+from wmr_cosim.timebase import period_steps, steps, to_ns
+
+from .bridge import PlantBridge
+from .faults import FaultConfig, FaultInjector
+from .node import ControllerNode, NodePort
+from .records.sampler import FAULT_SERIES, Sampler
+from .scenario import Scenario
+
+__all__ = ["System", "assemble", "make_node", "make_catalog", "make_scheduler", "node_timing", "NodeTiming"]
+
+
+def make_catalog(sc: Scenario) -> Catalog:
+    return Catalog.for_bus(sc.bus)
+
+
+def make_scheduler(sc: Scenario, cat: Catalog) -> BusScheduler:
+    b = sc.bus
+    return BusScheduler(to_ns(sc.run.dt), b.nominal_bitrate, b.data_bitrate, brs=b.brs, kinds=cat.kind_map())
+
+
+def faults_of(sc: Scenario) -> FaultConfig:
+    return getattr(sc, "faults", None) or FaultConfig()
+
+
+@dataclass(frozen=True)
+class NodeTiming:
+    """A scenario's node timing in steps / ns (the `wmr_cosim.timebase` rule)."""
+    weight_period_steps: int
+    heartbeat_period_steps: int  # 0: no heartbeats
+    sensor_wait_ns: int
+    neighbour_timeout_steps: int
+    command_timeout_steps: int
+
+
+def node_timing(sc: Scenario) -> NodeTiming:
+    run, b, fc = sc.run, sc.bus, faults_of(sc)
+    period = period_steps(b.weight_period, run.dt)
+    if fc.neighbour_timeout > 0:
+        nbr = steps(fc.neighbour_timeout, run.dt)
+    else:  # three exchanges lost, plus the wait for the next key-frame after a broken delta chain
+        key = b.weight_keyframe_every if b.weight_encoding == "delta" else 0
+        nbr = (3 + key) * period
+    return NodeTiming(
+        weight_period_steps=period,
+        heartbeat_period_steps=steps(b.heartbeat_period, run.dt),
+        sensor_wait_ns=to_ns(fc.sensor_wait) if fc.sensor_wait > 0 else to_ns(run.dt) // 2,
+        neighbour_timeout_steps=nbr,
+        command_timeout_steps=steps(fc.command_timeout, run.dt),
+    )
+
+
+def make_node(sc: Scenario, r: int, send: Callable[[can.Message], None], *,
+              timer: Callable[[int, int], None] | None = None, knowledge: Knowledge | None = None,
+              backend: str = "numba") -> ControllerNode:
+    """Robot r's controller node: the one construction for every clock and process.
+
+    `send(msg)` takes the node's frames; `timer(delay_ns, step)` schedules
+    `node.on_sensor_deadline(step)`; `knowledge` is W-bar for static runs."""
+    run, R, A = sc.run, sc.n_robots, sc.graph
+    fc = faults_of(sc)
+    tm = node_timing(sc)
+    learning = run.learning
+    cparams = replace(sc.controller, rho=sc.controller.rho if learning == "cooperative" else 0.0)
+    neighbours = tuple(j for j in range(R) if A[r, j] != 0) if learning == "cooperative" else ()
+    learn = learning != "static"
+    W0 = knowledge.for_robot(r) if (knowledge is not None and learning == "static") else None
+    ctrl = AdaptiveController(cparams, sc.robots[r].make_trajectory(), run.dt,
+                              neighbours={j: A[r, j] for j in neighbours}, W0=W0, learn=learn, backend=backend)
+    sender = WeightSender.from_config(r, ctrl.W.shape, sc.bus) if (learning == "cooperative" and R > 1) else None
+    period = tm.weight_period_steps
+    return ControllerNode(r, ctrl, make_catalog(sc), run.dt, neighbours=neighbours, weight_sender=sender,
+                          weight_period_steps=period, weight_offset=(r * period) // R,
+                          knowledge_window=run.knowledge_window if learn else None,
+                          heartbeat_period_steps=tm.heartbeat_period_steps, send=send, timer=timer,
+                          sensor_wait_ns=tm.sensor_wait_ns, sensor_hold_steps=fc.sensor_hold_steps,
+                          neighbour_timeout_steps=tm.neighbour_timeout_steps, weight_parity=fc.weight_parity,
+                          reentry=fc.reentry)
+
+
+@dataclass(eq=False)
+class System:
+    """Everything one co-simulation is made of (see the module docstring)."""
+    sc: Scenario
+    cat: Catalog
+    plants: list[PlantFMU]
+    y: np.ndarray  # (R, 9) latest FMU outputs
+    bridge: PlantBridge
+    sched: BusScheduler
+    sampler: Sampler
+    logger: can.Listener | None
+    url: str
+    timing: NodeTiming
+    buses: list = field(default_factory=list)  # opened here, shut down by close()
+    nodes: list[ControllerNode] = field(default_factory=list)
+    node_port: NodePort | None = None
+    faults: FaultInjector | None = None
+    master_bus: can.BusABC | None = None
+    now: int = 0  # bus time [ns] of the event the in-process nodes are reacting to
+
+    @property
+    def trace(self):
+        return self.sampler.trace
+
+    def set_offline(self, side: str, r: int, offline: bool) -> None:
+        """Take robot r's controller node or plant side off the bus (injected silence) and back."""
+        if side == "controller":
+            self.node_port.set_offline(self.nodes[r], offline)
+        else:
+            self.bridge.offline[r] = offline
+
+    def fault_totals(self) -> list[int]:
+        """Cumulative fault counters in `FAULT_SERIES` order (the recording's /extra series)."""
+        tot = self.faults.totals() if self.faults is not None else {}
+        tot["deadline_misses"] = self.bridge.deadline_misses
+        tot["zero_voltage_steps"] = self.bridge.zero_voltage_steps
+        for key in ("sensor_holds", "sensor_timeout_steps", "neighbour_drops"):
+            tot[key] = sum(n.counts[key] for n in self.nodes)
+        tot["weight_rejects"] = sum(n.receiver.rejects.total for n in self.nodes if n.receiver is not None)
+        return [tot.get(name, 0) for name in FAULT_SERIES]
+
+    def all_events(self) -> list[tuple[float, str, str]]:
+        """Bridge, manipulator and node events, by time: (t [s], text, level)."""
+        dt = self.sc.run.dt
+        ev = [(round(t, 9), text, level) for t, text, level in self.bridge.events]
+        for n, rb in zip(self.nodes, self.sc.robots):
+            ev.extend((round(k * dt, 9), f"controller:{rb.name}: {text}", level) for k, text, level in n.events)
+        ev.sort(key=lambda e: e[0])
+        return ev
+
+    def fault_report(self) -> dict:
+        """The `faults` section of metrics.json: what was injected, how the bridge and nodes reacted."""
+        dt = self.sc.run.dt
+        keys = ("sensor_holds", "sensor_timeout_steps", "stale_sensor_frames", "implausible_sensor_frames",
+                "barrier_violations", "filter_restarts", "neighbour_drops", "neighbour_rejoins",
+                "weight_arrays_accepted", "weight_arrays_refused", "weight_encode_errors", "parity_frames_sent")
+        ctrls = {}
+        for n, rb in zip(self.nodes, self.sc.robots):
+            d = {k: n.counts[k] for k in keys}
+            d["weight_rejects"] = n.receiver.rejects.as_dict() if n.receiver is not None else {}
+            d["reference_delay_s"] = n.ref_delay_steps * dt
+            if n.fec is not None:
+                d["parity_rebuilt_arrays"] = n.fec.rebuilt_arrays
+                d["parity_rebuilt_frames"] = n.fec.rebuilt_frames
+            ctrls[rb.name] = d
+        events = self.all_events()
+        return {
+            "injected": self.faults.report() if self.faults is not None else {},
+            "plant": self.bridge.report(),
+            "controllers": ctrls,
+            "weight_frames_not_neighbour": self.node_port.filtered["weight_not_neighbour"] if self.node_port else 0,
+            "neighbour_timeout_s": self.timing.neighbour_timeout_steps * dt,
+            "events": [{"t": t, "level": lv, "text": text} for t, text, lv in events[:1000]],
+            "events_total": len(events) + self.bridge.events_dropped + sum(n.counts["events_dropped"]
+                                                                           for n in self.nodes),
+        }
+
+    def close(self) -> None:
+        for p in self.plants:
+            try:
+                p.close()
+            except Exception:  # noqa: BLE001 - closing must not mask the run's own outcome
+                pass
+        self.plants = []
+        for b in self.buses:
+            try:
+                b.shutdown()
+            except Exception:  # noqa: BLE001
+                pass
+        self.buses = []
+        if self.logger is not None:
+            self.logger.stop()
+            self.logger = None
+
+
+def assemble(sc: Scenario, *, nodes: bool = True, bus_factory: Callable[[str], can.BusABC] = open_bus,
+             fmu_path: str | Path | None = None, knowledge: Knowledge | None = None,
+             log_path: str | Path | None = None, log_append: bool = False, backend: str = "numba") -> System:
+    """Build the system of `sc` (module docstring). `nodes=False`: the real-time plant side."""
+    run, R = sc.run, sc.n_robots
+    cat = make_catalog(sc)
+    tm = node_timing(sc)
+    fmu = Path(fmu_path) if fmu_path is not None else default_fmu()
+    plants = []
+    for rb in sc.robots:
+        x, y, th, v, w = rb.initial_pose()
+        plants.append(PlantFMU(fmu, params=asdict(rb.plant), x0=x, y0=y, theta0=th, v0=v, omega0=w, name=rb.name))
+    ys = np.array([p.outputs() for p in plants])
+    bridge = PlantBridge(sc.names, cat, run.dt, tm.command_timeout_steps)
+    sched = make_scheduler(sc, cat)
+    url = sc.bus.url
+    buses: list = []
+    logger = None
+    try:
+        if log_path is not None:
+            logger = open_logger(log_path, log_channel(url), append=log_append)
+        if not nodes:
+            sampler = Sampler(sc, trajectories=[rb.make_trajectory() for rb in sc.robots], sched=sched,
+                              mode="realtime")
+            return System(sc, cat, plants, ys, bridge, sched, sampler, logger, url, tm)
+        if url.startswith("virtual://"):
+            url = f"{url}-{uuid.uuid4().hex[:8]}"  # private channel: runs in one process never mix
+        master_bus = bus_factory(url)
+        buses.append(master_bus)
+        node_bus = bus_factory(url)
+        buses.append(node_bus)
+        system = System(sc, cat, plants, ys, bridge, sched, None, logger, url, tm, buses=buses,
+                        master_bus=master_bus)
+        fc = faults_of(sc)
+        enqueue = sched.enqueue
+        for r in range(R):
+            system.nodes.append(make_node(sc, r, _modelled_send(system, r, fc.injects), timer=_modelled_timer(system, r),
+                                          knowledge=knowledge, backend=backend))
+        system.node_port = NodePort(node_bus, system.nodes)
+        if fc.injects:
+            system.faults = FaultInjector(fc, seed=run.seed, dt=run.dt, names=sc.names, catalog=cat, enqueue=enqueue,
+                                          weight_shape=system.nodes[0].ctrl.W.shape, event=bridge.event,
+                                          set_offline=system.set_offline)
+        system.sampler = Sampler(sc, trajectories=[n.ctrl.traj for n in system.nodes], nodes=system.nodes,
+                                 sched=sched, fault_totals=system.fault_totals if fc.injects else None,
+                                 n_weights=system.nodes[0].ctrl.W.shape[0])
+        return system
+    except BaseException:
+        for p in plants:
+            p.close()
+        for b in buses:
+            b.shutdown()
+        if logger is not None:
+            logger.stop()
+        raise
+
+
+def _modelled_send(system: System, r: int, through_faults: bool):
+    """Node r's frames enter its controller's transmit queue in the bus model at `system.now`."""
+    if through_faults:
+        def send(msg: can.Message) -> None:
+            system.faults.send(r, msg, system.now)
+        return send
+    enqueue = system.sched.enqueue
+
+    def send(msg: can.Message) -> None:
+        enqueue(msg.arbitration_id, len(msg.data), system.now, (r, msg))
+    return send
+
+
+def _modelled_timer(system: System, r: int):
+    add = system.sched.add_timer
+
+    def timer(delay_ns: int, step: int) -> None:
+        add(system.now + delay_ns, r, step)
+    return timer

@@ -1,0 +1,580 @@
+"""The two clocks of `cosim.engine.Engine`: lockstep over the modelled bus, and the wall clock.
+
+A clock does the part of a step that depends on time and transport:
+
+    begin_step(k)   before the step's frames go out
+    exchange(k)     SYNC(k) + sensor frames out; frames carried until the step's commands
+                    are in (every frame for the plant side into `PlantBridge.accept`)
+    end_step(k)     after the plants' doStep
+    start(engine) / finish(engine)   around a run; status() for the progress line;
+    quiesce(), state(), load_state() for checkpoints
+
+**LockstepClock** (the default; bit-identical runs). The step's 2 ms of bus time are
+played by `bus.timing.BusScheduler`: whenever the wire is idle the lowest queued 11-bit
+ID wins, and each frame is handed to the python-can buses (the bridge's and the nodes')
+when its worst-case transmission ends. The in-process nodes react at once: on SYNC(k) +
+their sensor frame they compute and queue their command (and at their exchange period
+their weight segments) at that bus time, so a command competes in the same step; frames
+that do not fit wait for the next. Sensor deadlines are the scheduler's timers. The
+fault manipulator (`cosim.faults.FaultInjector`), if the scenario injects faults, sits
+where frames enter the model (delay, duplication, reordering, silence, babbling and
+injected nodes) and where they leave it (loss, bit flips on a copy).
+
+**WallClock** (real time, HIL). Steps start on the grid t0 + k dt (`time.perf_counter`;
+nothing drifts). The plant side sends SYNC(k) and the sensor frames on a real python-can
+bus and collects commands until t_k + dt - margin (`deadline_margin`). A step that
+starts more than dt/2 late (the host stalled the process: on 2-core VMs a spinning
+process alone loses 1-10 ms several times a second) re-anchors the grid at its actual
+start instead of running a burst of back-to-back steps whose deadlines have passed: the
+simulated plant pauses with the host, the control loop sees no gap. Such slips are
+counted and their time reported; the jitter of the late step is still measured against
+the grid it missed. Waits serve received frames until 0.3 ms before the step start,
+then busy-wait. Garbage collection is off in the loop (setup objects frozen; a young
+collection in slack time at most every 0.5 s). Frames seen are also fed to a
+`BusScheduler` for the modelled load and latency of the traffic.
+"""
+from __future__ import annotations
+
+import gc
+import queue
+import socket
+import time
+from typing import Callable
+
+import can
+import numpy as np
+from can.interfaces.virtual import VirtualBus
+from wmr_cosim.bus.catalog import HB_STATES
+
+from wmr_cosim.errors import UserError
+
+from .assembly import System, make_scheduler
+from .faults import ORIGIN_MASTER
+
+__all__ = ["LockstepClock", "WallClock", "QuietGC", "deadline_margin", "percentiles", "selectable", "tcp_nodelay",
+           "ControllersMissing", "SPIN_S", "SLIP_AFTER"]
+
+SPIN_S = 3e-4  # the last 0.3 ms before a step start is busy-waited (sleep/select wake-up is coarser)
+SLIP_AFTER = 0.5  # a step starting later than this fraction of dt re-anchors the schedule
+POLL_S = 5e-5  # sleep between polls of a bus that cannot be waited on (see `selectable`)
+_HB_STATE_NAMES = {v: k for k, v in HB_STATES.items()}
+
+
+class LockstepClock:
+    """Steps as fast as they compute, over the modelled CAN FD bus (module docstring)."""
+
+    label = ""
+
+    def __init__(self, system: System):
+        self.s = s = system
+        s.sched.on_timer = self._on_timer
+        fi = s.faults
+        if fi is not None:
+            self._enqueue_master = lambda fid, nb, t, item: fi.send(ORIGIN_MASTER, item[1], t)
+            self._on_deliver = self._on_delivery_faults
+        else:
+            self._enqueue_master = s.sched.enqueue
+            self._on_deliver = self._on_delivery
+
+    # -- the step -----------------------------------------------------------------------
+    def begin_step(self, k: int) -> None:
+        if self.s.faults is not None:
+            self.s.faults.begin_step(k)
+
+    def exchange(self, k: int) -> None:
+        s = self.s
+        t_ns = k * s.sched.step_ns
+        cat, y, enqueue = s.cat, s.y, self._enqueue_master
+        m = cat.encode_sync(k)
+        enqueue(m.arbitration_id, len(m.data), t_ns, (ORIGIN_MASTER, m))
+        offline = s.bridge.offline
+        for r in range(len(s.plants)):
+            if offline[r]:
+                continue
+            m = cat.encode_sensor(r, k, y[r])
+            enqueue(m.arbitration_id, len(m.data), t_ns, (ORIGIN_MASTER, m))
+        s.sched.advance(on_delivery=self._on_deliver)
+        self.quiesce()  # anything else on the channels
+        if s.faults is not None:
+            s.faults.end_step(k)
+
+    def end_step(self, k: int) -> None:
+        pass
+
+    # -- deliveries --------------------------------------------------------------------------
+    def _on_timer(self, t_ns: int, mask: int, step: int) -> None:
+        s = self.s
+        s.now = t_ns
+        nodes = s.nodes
+        r = 0
+        while mask:
+            if mask & 1 and nodes[r].done_step < step:  # (the usual case: answered already)
+                nodes[r].on_sensor_deadline(step)
+            mask >>= 1
+            r += 1
+
+    def _on_delivery_faults(self, d) -> None:
+        """Delivery through the manipulator (loss, bit flips): the receivers get its frame, if any."""
+        msg = self.s.faults.deliver(d.item[0], d.item[1], self.s.bridge.k, d.t_done)
+        if msg is not None:
+            self._deliver(d, d.item[0], msg)
+
+    def _on_delivery(self, d) -> None:
+        origin, msg = d.item
+        self._deliver(d, origin, msg)
+
+    def _deliver(self, d, origin: int, msg) -> None:
+        s = self.s
+        msg.timestamp = d.t_done * 1e-9
+        if s.logger is not None:
+            s.logger.on_message_received(msg)
+        s.now = d.t_done
+        if origin >= 0:  # a node's frame: the other nodes (local loopback) and the bridge's bus
+            s.node_port.transmit(msg, s.nodes[origin])
+            m = s.master_bus.recv(0)
+            if m is not None:
+                s.bridge.accept(m)
+        elif origin == ORIGIN_MASTER:
+            s.master_bus.send(msg)
+            s.node_port.recv_one()
+        else:  # a foreign node (babbling, injecting): every receiver gets it
+            s.node_port.dispatch(msg)
+            s.bridge.accept(msg)
+
+    def quiesce(self) -> None:
+        """Hand over every frame still waiting on the python-can channels."""
+        s = self.s
+        recv, accept = s.master_bus.recv, s.bridge.accept
+        msg = recv(0)
+        while msg is not None:
+            accept(msg)
+            msg = recv(0)
+        s.node_port.drain()
+
+    # -- run, checkpoints ------------------------------------------------------------------
+    def start(self, engine) -> None:
+        pass
+
+    def finish(self, engine) -> None:
+        pass
+
+    def status(self) -> str:
+        return ""
+
+    def state(self) -> dict:
+        return {"now": self.s.now}
+
+    def load_state(self, st: dict) -> None:
+        self.s.now = int(st["now"])
+
+
+# ---------------------------------------------------------------------------------------
+# the wall clock
+
+
+def deadline_margin(dt: float) -> float:
+    """Time reserved at the end of a step for recording and doStep (~0.1 ms for 3 robots) [s]."""
+    return min(2e-4, 0.1 * dt)
+
+
+def percentiles(a: np.ndarray) -> dict:
+    """p50/p90/p99/max/mean of a sample (None for an empty one), as in metrics.json."""
+    a = np.asarray(a, dtype=float)
+    if a.size == 0:
+        return {"p50": None, "p90": None, "p99": None, "max": None, "mean": None}
+    p50, p90, p99 = np.percentile(a, [50, 90, 99])
+    return {"p50": float(p50), "p90": float(p90), "p99": float(p99), "max": float(a.max()), "mean": float(a.mean())}
+
+
+class ControllersMissing(UserError):
+    """The plant side saw no frame from some robots' controllers within the wait time."""
+
+
+class QuietGC:
+    """Automatic garbage collection off inside a real-time loop; `maybe_collect` in slack time.
+
+    A generation-2 collection of a process holding numpy/numba/cantools state costs
+    10-25 ms: a dozen missed steps. Setup objects are frozen (never scanned again),
+    the automatic collector is off, and the loop calls `maybe_collect()` where it has
+    slack: a young-generation collection (~0.1 ms) at most every `every_s`.
+    """
+
+    def __init__(self, every_s: float = 0.5):
+        self.every_s = every_s
+        self.next = 0.0
+        self.collections = 0
+        self.max_s = 0.0
+        self._was_enabled = gc.isenabled()
+
+    def __enter__(self) -> "QuietGC":
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        self.next = time.perf_counter() + self.every_s
+        return self
+
+    def maybe_collect(self, now: float) -> None:
+        if now >= self.next:
+            gc.collect(1)
+            t = time.perf_counter()
+            self.max_s = max(self.max_s, t - now)
+            self.collections += 1
+            self.next = t + self.every_s
+
+    def __exit__(self, *exc) -> None:
+        if self._was_enabled:
+            gc.enable()
+        gc.unfreeze()
+
+
+def tcp_nodelay(bus) -> None:
+    """python-can-remote clients write small frames back to back: switch Nagle off (no-op otherwise)."""
+    sock = getattr(bus, "socket", None)
+    if isinstance(sock, socket.socket) and sock.family in (socket.AF_INET, socket.AF_INET6):
+        try:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        except OSError:
+            pass
+
+
+def selectable(bus) -> bool:
+    """True if `bus.recv(timeout)` is a wait that ends at its timeout: select() on a file
+    descriptor (python-can-remote, SocketCAN) or python-can's own virtual bus (`queue.Queue`).
+
+    Other buses are polled (`recv(0)` and short sleeps). `bus.virtual.FastVirtualBus`
+    receives into a `queue.SimpleQueue`, whose `get(timeout)` in CPython 3.11 waits with a
+    negative timeout, i.e. until the next frame, when its remaining time has run out by the
+    time it re-checks (a sub-millisecond timeout, or the thread preempted at that instant):
+    a loop waiting for a frame nobody sends before it sends its own next one hangs there.
+    """
+    if isinstance(bus, VirtualBus):
+        return type(bus.queue) is queue.Queue
+    try:
+        return bus.fileno() >= 0
+    except Exception:  # noqa: BLE001 - NotImplementedError for buses without a descriptor
+        return False
+
+
+class WallClock:
+    """The plant side paced to the wall clock over a real python-can bus (module docstring).
+
+    `check()` (optional) is called every `check_every_s` in the loop and while waiting for
+    the controllers (the all-in-one run raises there when a controller process died)."""
+
+    label = " realtime"
+
+    def __init__(self, system: System, bus: can.BusABC, *, bus_url: str = "",
+                 check: Callable[[], None] | None = None, check_every_s: float = 0.25):
+        s = self.s = system
+        self.bus = bus
+        self.bus_url = bus_url
+        self.check = check
+        self.dt = dt = s.sc.run.dt
+        R = s.sc.n_robots
+        n = s.sc.run.n_steps
+        self.margin = deadline_margin(dt)
+        self.slip_after = SLIP_AFTER * dt
+        self.check_steps = max(1, int(round(check_every_s / dt)))
+        cat = s.cat
+        self.own_ids = {}  # every frame ID a robot's controller sends -> robot
+        for r in range(R):
+            for kind in ("command", "weight", "heartbeat"):
+                self.own_ids[cat.frame_id(kind, r)] = r
+        self._kind_of = cat.kind_of
+        self._can_block = selectable(bus)
+        self._pending_log: list[can.Message] = []
+        # statistics
+        self.jitter = np.zeros(n)  # s, actual - scheduled step start
+        self.cmd_latency = np.full((R, n), np.nan)  # s, SYNC sent -> own command received
+        self.overruns = 0
+        self.max_lag_steps = 0
+        self.slips = 0
+        self.slipped_s = 0.0
+        self.frames_seen: dict[str, int] = {}
+        self.weight_frames = np.zeros(R, dtype=np.int64)
+        self.weight_exchanges = np.zeros(R, dtype=np.int64)  # seq changes seen per sender
+        self._weight_seq = [-1] * R
+        self.hb_seen = np.zeros(R, dtype=np.int64)
+        self.hb_faults = np.zeros(R, dtype=np.int64)
+        self.hb_state: list[str | None] = [None] * R
+        self.seen = np.zeros(R, dtype=bool)
+        self.loop_wall_s = 0.0
+        self.gc: QuietGC | None = None
+        self.t0 = 0.0
+        self._t_begin = 0.0
+        self._t_k = 0.0
+        self._t_step = 0.0
+        self.steps_done = 0
+
+    # -- receive path ------------------------------------------------------------------
+    def on_frame(self, msg: can.Message) -> None:
+        """Every frame the plant side receives (commands, weights, heartbeats, anything).
+
+        Anything a bus can carry is counted before use; nothing raises."""
+        fid = msg.arbitration_id
+        if len(msg.data) > 64:
+            self.s.cat.rejects.add("oversize")  # longer than any CAN FD frame: counted, never used
+            return
+        self._pending_log.append(msg)
+        kind = self._kind_of(fid)
+        kname = kind[0] if kind is not None else "other"
+        self.frames_seen[kname] = self.frames_seen.get(kname, 0) + 1
+        self.s.sched.enqueue(fid, len(msg.data), None, None)
+        r = self.own_ids.get(fid)
+        if r is not None:
+            self.seen[r] = True
+        if kname in ("weight", "heartbeat") and r is None:
+            self.s.cat.rejects.add("not_a_robot_of_the_scenario")
+            return
+        if kname == "weight":
+            self.weight_frames[r] += 1
+            fr = self.s.cat.decode(msg)
+            if fr is not None and fr.fields["seq"] != self._weight_seq[r]:
+                self._weight_seq[r] = fr.fields["seq"]
+                self.weight_exchanges[r] += 1
+            return
+        if kname == "heartbeat":
+            fr = self.s.cat.decode(msg)
+            if fr is not None:
+                self.hb_seen[r] += 1
+                st = _HB_STATE_NAMES.get(int(fr.fields["state"]), "?")
+                self.hb_state[r] = st
+                if st == "fault":
+                    self.hb_faults[r] += 1
+            return
+        bridge = self.s.bridge
+        r = bridge.accept(msg)
+        if r >= 0 and bridge.last_cmd_step[r] == bridge.k:
+            self.cmd_latency[r, bridge.k] = time.perf_counter() - self._t_step
+
+    def _send(self, msg: can.Message) -> None:
+        msg.timestamp = time.time()
+        self.bus.send(msg)
+        self._pending_log.append(msg)
+        kind = self._kind_of(msg.arbitration_id)
+        kname = kind[0] if kind is not None else "other"
+        self.frames_seen[kname] = self.frames_seen.get(kname, 0) + 1
+        self.s.sched.enqueue(msg.arbitration_id, len(msg.data), None, None)
+
+    def _recv_until(self, t_until: float) -> can.Message | None:
+        """The next frame, or None once the perf_counter passes t_until (see `selectable`)."""
+        recv, pc = self.bus.recv, time.perf_counter
+        if self._can_block:
+            rem = t_until - pc()
+            return recv(rem if rem > 0 else 0.0)
+        while True:
+            msg = recv(0.0)
+            if msg is not None:
+                return msg
+            rem = t_until - pc()
+            if rem <= 0:
+                return None
+            time.sleep(POLL_S if rem > POLL_S else rem)
+
+    def _drain_now(self) -> None:
+        recv, on = self.bus.recv, self.on_frame
+        msg = recv(0.0)
+        while msg is not None:
+            on(msg)
+            msg = recv(0.0)
+
+    def _serve_until(self, t_until: float) -> None:
+        get, on, pc = self._recv_until, self.on_frame, time.perf_counter
+        while pc() < t_until:
+            msg = get(t_until)
+            if msg is not None:
+                on(msg)
+
+    def _wait_until(self, t_target: float) -> None:
+        """Serve received frames until t_target - SPIN_S, then busy-wait to t_target."""
+        self._serve_until(t_target - SPIN_S)
+        pc = time.perf_counter
+        while pc() < t_target:
+            pass
+
+    # -- start -------------------------------------------------------------------------------
+    def wait_for_controllers(self, timeout: float) -> float:
+        """Block until every robot's controller has sent a frame; returns the seconds waited.
+
+        Raises `ControllersMissing` (one line naming the robots) after `timeout` s."""
+        t_start = time.monotonic()
+        get, on = self._recv_until, self.on_frame
+        next_check = t_start
+        s = self.s
+        while not self.seen.all():
+            now = time.monotonic()
+            if now - t_start > timeout:
+                missing = [s.sc.robots[r].name for r in range(len(self.seen)) if not self.seen[r]]
+                where = self.bus_url or "the bus"
+                raise ControllersMissing(
+                    f"no controller for {', '.join(missing)} on {where} within {timeout:g} s "
+                    f"(start each with: wmr-cosim controller --scenario S --robot K --bus {where})")
+            if self.check is not None and now >= next_check:
+                self.check()
+                next_check = now + 0.2
+            msg = get(time.perf_counter() + min(0.05, max(1e-3, timeout - (now - t_start))))
+            if msg is not None:
+                on(msg)
+        # frames seen while waiting belong to no step: start the statistics clean
+        self._flush_log()
+        s.sched = make_scheduler(s.sc, s.cat)
+        s.sampler.sched = s.sched
+        self.frames_seen.clear()
+        s.bridge.reset_counts()
+        return time.monotonic() - t_start
+
+    # -- the step -------------------------------------------------------------------------------
+    def start(self, engine) -> None:
+        self.gc = QuietGC().__enter__()
+        self.t0 = time.perf_counter() + 0.01
+        self._t_begin = self.t0  # t0 moves with slips; the wall time does not
+
+    def begin_step(self, k: int) -> None:
+        pc = time.perf_counter
+        t_k = self.t0 + k * self.dt
+        if pc() < t_k:
+            self._wait_until(t_k)
+        start = self._t_step = pc()
+        lag = start - t_k
+        self.jitter[k] = lag
+        if lag > self.slip_after:
+            # too late for this step's commands: slip the grid (the plant pauses with the host)
+            # instead of a burst of back-to-back steps on held commands
+            steps_behind = int(lag / self.dt)
+            if steps_behind > self.max_lag_steps:
+                self.max_lag_steps = steps_behind
+            self.slips += 1
+            self.slipped_s += lag
+            self.t0 += lag
+            t_k = start
+        self._t_k = t_k
+
+    def exchange(self, k: int) -> None:
+        s = self.s
+        cat, y, send = s.cat, s.y, self._send
+        send(cat.encode_sync(k))
+        for r in range(len(s.plants)):
+            send(cat.encode_sensor(r, k, y[r]))
+        # collect the commands of step k until the deadline
+        deadline = self._t_k + self.dt - self.margin
+        last_cmd = s.bridge.last_cmd_step
+        get, on, pc = self._recv_until, self.on_frame, time.perf_counter
+        R = len(last_cmd)
+        while True:
+            done = True
+            for r in range(R):
+                if last_cmd[r] < k:
+                    done = False
+                    break
+            if done:
+                break
+            if pc() >= deadline:
+                self._drain_now()  # what came while this thread was held up was in time
+                break
+            msg = get(deadline)
+            if msg is not None:
+                on(msg)
+
+    def end_step(self, k: int) -> None:
+        pc = time.perf_counter
+        t_next = self._t_k + self.dt
+        if t_next - pc() > 2e-4:
+            self._flush_log()  # else later: the frames wait in the list, in order
+        self.s.sched.advance()
+        now = pc()
+        if now > t_next:
+            self.overruns += 1
+        elif t_next - now > 1e-3:
+            self.gc.maybe_collect(now)
+        self.steps_done = k + 1
+        if self.check is not None and k % self.check_steps == 0:
+            self.check()
+
+    def finish(self, engine) -> None:
+        pc = time.perf_counter
+        try:
+            if engine.k >= engine.n_steps:
+                self.loop_wall_s = pc() - self._t_begin
+                # commands answering the last step arrive after it: drain them (counted as stale, logged)
+                self._serve_until(pc() + min(0.05, 5 * self.dt))
+            self._flush_log()
+        finally:
+            if self.gc is not None:
+                self.gc.__exit__()
+            if self.loop_wall_s == 0.0:
+                self.loop_wall_s = pc() - self._t_begin
+
+    def status(self) -> str:
+        k = self.steps_done
+        if not k:
+            return ""
+        j = self.jitter[:k] * 1e6
+        return (f"misses {self.s.bridge.deadline_misses}  jitter p99 {np.percentile(j, 99):6.0f} us  "
+                f"overruns {self.overruns}")
+
+    def _flush_log(self) -> None:
+        pend = self._pending_log
+        if pend:
+            logger = self.s.logger
+            if logger is not None:
+                log = logger.on_message_received
+                for m in pend:
+                    log(m)
+            pend.clear()
+
+    def quiesce(self) -> None:
+        raise NotImplementedError("real-time runs have no checkpoints")
+
+    def state(self) -> dict:
+        raise NotImplementedError("real-time runs have no checkpoints")
+
+    def load_state(self, st: dict) -> None:
+        raise NotImplementedError("real-time runs have no checkpoints")
+
+    # -- the "realtime" section of metrics.json ----------------------------------------------------
+    def report(self, controllers: dict[int, dict]) -> dict:
+        s = self.s
+        sc, k, R = s.sc, self.steps_done, s.sc.n_robots
+        b = s.bridge
+        steps = max(1, k)
+        lat = {}
+        for r, rb in enumerate(sc.robots):
+            a = self.cmd_latency[r, :k]
+            lat[rb.name] = percentiles(a[np.isfinite(a)] * 1e6)
+        names = [rb.name for rb in sc.robots]
+        rt = {
+            "bus_url": self.bus_url,
+            "dt_s": self.dt,
+            "steps": k,
+            "loop_wall_s": self.loop_wall_s,
+            "rtf": k * self.dt / self.loop_wall_s if self.loop_wall_s > 0 else None,
+            "jitter_us": percentiles(self.jitter[:k] * 1e6),
+            "deadline_margin_us": self.margin * 1e6,
+            "spin_us": SPIN_S * 1e6,
+            "deadline_misses": b.deadline_misses,
+            "deadline_miss_fraction": b.deadline_misses / (steps * R),
+            "deadline_misses_by_robot": {n: int(b.misses[r]) for r, n in enumerate(names)},
+            "stale_commands": b.stale_commands,
+            "duplicate_commands": b.duplicate_commands,
+            "future_commands": b.future_commands,
+            "foreign_commands": int(b.foreign_commands),
+            "command_timeout_s": b.timeout_steps * self.dt,
+            "safe_stops": int(b.safe_stops),
+            "zero_voltage_steps": int(b.zero_voltage_steps),
+            "overruns": int(self.overruns),
+            "slips": int(self.slips),
+            "slipped_s": self.slipped_s,
+            "slip_after_us": self.slip_after * 1e6,
+            "max_lag_steps": int(self.max_lag_steps),
+            "command_latency_us": lat,
+            "weight_frames_seen_by_robot": {n: int(self.weight_frames[r]) for r, n in enumerate(names)},
+            "weight_exchanges_seen_by_robot": {n: int(self.weight_exchanges[r]) for r, n in enumerate(names)},
+            "heartbeats_by_robot": {n: int(self.hb_seen[r]) for r, n in enumerate(names)},
+            "heartbeat_faults_by_robot": {n: int(self.hb_faults[r]) for r, n in enumerate(names)},
+            "heartbeat_last_state_by_robot": {n: self.hb_state[r] for r, n in enumerate(names)},
+            "gc_collections": self.gc.collections if self.gc is not None else 0,
+        }
+        if controllers:
+            rt["controllers"] = {names[r]: cs for r, cs in sorted(controllers.items())}
+        return rt
+
