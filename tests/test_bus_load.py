@@ -205,9 +205,9 @@ def test_cli_bus_load_text_and_overload_exit_code(tmp_path, capsys):
 
 @pytest.mark.parametrize("bus, msg", [
     ("bogus = 1", "bus.bogus: unknown field"),
-    ('data_bitrate = "5M"', "bus.data_bitrate: expected int"),
-    ("brs = 1", "bus.brs: expected bool"),
-    ("weight_period = true", "bus.weight_period: expected float"),
+    ('data_bitrate = "5M"', "bus.data_bitrate: expected an integer"),
+    ("brs = 1", "bus.brs: expected true or false"),
+    ("weight_period = true", "bus.weight_period: expected a number"),
     ('weight_encoding = "int8"', "bus.weight_encoding: must be one of float32, float16, delta"),
     ('url = "udp_multicast://x"', "bus.url: unknown bus URL scheme"),
     ("weight_period = -0.1", "bus.weight_period: must be > 0"),
@@ -221,7 +221,7 @@ def test_cli_bus_load_bad_fields_exit_2(tmp_path, capsys, bus, msg):
 
 def test_cli_bus_load_missing_and_broken_files(tmp_path, capsys):
     assert main(["bus-load", str(tmp_path / "nope.toml")]) == 2
-    assert "no such file" in capsys.readouterr().err
+    assert "scenario file not found" in capsys.readouterr().err
     bad = tmp_path / "bad.toml"
     bad.write_text("[bus\nurl = 3")
     assert main(["bus-load", str(bad)]) == 2

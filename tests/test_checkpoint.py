@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import wmr_cosim.cosim.master as master
+import wmr_cosim.cosim.engine as master
 from wmr_cosim.cosim.checkpoint import CheckpointError, read_pointer
 from wmr_cosim.cosim.run import fit_window, resume_run, run_scenario
 from wmr_cosim.cosim.scenario import load_scenario
@@ -245,3 +245,55 @@ def test_non_candump_logs_cannot_be_checkpointed(tmp_path):
     sc = _scenario(0.5, **{"bus.log": "bus.asc"})
     with pytest.raises(CheckpointError, match="candump"):
         run_scenario(sc, tmp_path / "run", checkpoint_every=0.1)
+
+
+# ------------------------------------------------------------------------------------------
+# resume at state boundaries: a checkpoint taken while something is half-way through
+
+BOUNDARY = {"run.knowledge_window": [2.0, 3.0], "faults.loss.weight": 0.05, "faults.weight_parity": 0.5,
+            "faults.silent": [{"node": "controller:2", "start": 1.0, "stop": 1.6}],
+            "faults.babble": {"id": 0x100, "rate_hz": 3000, "start": 2.2, "stop": 2.6}}
+
+
+def _weights_queued(sim) -> int:
+    s = sim.sched
+    items = [it for *_, it in s._ready] + [it for *_, it in s._future] + ([s._inflight[1][0]] if s._inflight else [])
+    wids = {sim.cat.frame_id("weight", r) for r in range(sim.R)}
+    return sum(1 for it in items if it[1].arbitration_id in wids)
+
+
+@pytest.fixture(scope="module")
+def boundary_reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("boundary") / "ref"
+    run_scenario(_scenario(3.0, **BOUNDARY), out)
+    return out  # read only
+
+
+@pytest.mark.parametrize("case, every, stop, holds", [
+    # checkpoint at step 1010: a 135-frame weight exchange queued in the bus model, inside the knowledge window
+    ("weights-in-flight-in-knowledge-window", 1.01, 1050,
+     lambda sim: _weights_queued(sim) > 0 and all(n.acc.count > 0 for n in sim.nodes)),
+    # checkpoint at step 606: controller 2 silent since 1.0 s, its robot in the watchdog's safe stop
+    ("safe-stop-during-an-outage", 1.212, 700, lambda sim: sim.bridge.safe[1] and sim.faults.offline[("controller", 1)]),
+    # checkpoint at step 1111: a babbling node's frame pending in the bus model, weight loss and parity active
+    ("babbling-node-active", 2.222, 1150, lambda sim: any(b["pending"] for b in sim.faults.babblers)),
+])
+def test_resume_at_state_boundaries_is_bit_identical(tmp_path, monkeypatch, boundary_reference, case, every, stop,
+                                                     holds):
+    import wmr_cosim.cosim.checkpoint as ck
+
+    seen = []
+    real = ck.save_checkpoint
+
+    def save(sim, *args, **kw):
+        seen.append((sim.k, bool(holds(sim))))
+        return real(sim, *args, **kw)
+
+    monkeypatch.setattr(ck, "save_checkpoint", save)
+    sc = _scenario(3.0, **BOUNDARY)
+    _run_until_killed(monkeypatch, sc, tmp_path / "run", stop_step=stop, every=every)
+    k_last, held = seen[-1]
+    assert held, (case, seen)  # the checkpoint really fell on the boundary
+    assert read_pointer(tmp_path / "run")[1]["step"] == k_last
+    resume_run(tmp_path / "run")
+    assert_same_run(boundary_reference, tmp_path / "run")

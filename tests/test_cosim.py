@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from wmr_cosim.cosim.direct import direct_closed_loop
-from wmr_cosim.cosim.master import Cosimulation
+from wmr_cosim.cosim.engine import Cosimulation
 from wmr_cosim.cosim.run import fit_window, run_scenario
 from wmr_cosim.cosim.scenario import load_scenario
-from wmr_cosim.cosim.trace import Trace
+from wmr_cosim.cosim.records.trace import Trace
 
 ROOT = Path(__file__).resolve().parent.parent
 COOP = ROOT / "scenarios" / "paper-cooperative.toml"

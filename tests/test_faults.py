@@ -17,10 +17,11 @@ import pytest
 from wmr_cosim.bus.catalog import Catalog
 from wmr_cosim.bus.timing import BusScheduler
 from wmr_cosim.bus.weights import WeightReceiver, WeightSender
-from wmr_cosim.cosim.fec import ErasureDecoder, parity_count, parity_frames
+from wmr_cosim.bus.fec import ErasureDecoder, parity_count, parity_frames
 from wmr_cosim.cosim.faults import Babble, FaultConfig, ForeignWeights, KindRates, KindSteps, Silence
-from wmr_cosim.cosim.master import Cosimulation, _TimedScheduler
-from wmr_cosim.cosim.metrics import consensus_spread, cosim_metrics
+from wmr_cosim.cosim.engine import Cosimulation
+from wmr_cosim.cosim.records.metrics import consensus_spread
+from wmr_cosim.cosim.run import lockstep_metrics
 from wmr_cosim.cosim.run import fit_window
 from wmr_cosim.cosim.scenario import ScenarioError, load_scenario
 
@@ -37,10 +38,10 @@ class Result:
     """What a test needs of a finished run (the FMUs are closed)."""
 
     def __init__(self, sim: Cosimulation, hooks=None):
-        self.metrics = cosim_metrics(sim)
+        self.metrics = lockstep_metrics(sim)
         self.trace = sim.trace.truncated()
         self.nodes = sim.nodes
-        self.counters = sim.counters
+        self.counters = sim.bridge
         self.events = sim.all_events()
         self.spread = consensus_spread([n.ctrl.W for n in sim.nodes])
         self.faults = sim.faults
@@ -408,25 +409,66 @@ def test_erasure_code_never_lets_a_corrupted_frame_through():
     assert rx.rejects.total + good == 12 and good < 12
 
 
-def test_timed_scheduler_equals_the_bus_scheduler_without_timers():
+def _reference_arbitration(frames, step_ns: int, n_steps: int):
+    """An independent model of the CAN bus: continuous time, one wire, lowest ID wins.
+
+    frames: (t_enqueued, id, n_bytes, tag); whenever the wire is idle, the frame with the
+    lowest ID among those enqueued by then starts (equal IDs: the one sent first); a frame is delivered
+    in the step in which its transmission ends (ending exactly on a step boundary: the
+    earlier step). Returns {step: [(tag, t_start, t_done), ...]}."""
+    from wmr_cosim.bus.timing import frame_time_ns
+
+    pending = sorted((t, i, fid, nb, tag) for i, (t, fid, nb, tag) in enumerate(frames))
+    out: dict[int, list] = {}
+    now, ready = 0, []
+    while pending or ready:
+        while pending and pending[0][0] <= now:
+            t, i, fid, nb, tag = pending.pop(0)
+            ready.append((fid, t, i, nb, tag))
+        if not ready:
+            now = pending[0][0]
+            continue
+        ready.sort()
+        fid, t, i, nb, tag = ready.pop(0)
+        done = now + frame_time_ns(nb, 1_000_000, 5_000_000, True, True)
+        k = (done - 1) // step_ns
+        if k < n_steps:
+            out.setdefault(k, []).append((tag, now, done))
+        now = done
+    return out
+
+
+def test_bus_scheduler_matches_an_independent_arbitration_model():
+    """The per-step scheduler (spill-over, in-flight frames across step ends, idle waits for
+    later frames, timers absent) delivers exactly what a continuous-time model of one wire
+    with ID arbitration delivers, frame for frame and nanosecond for nanosecond."""
     rng = np.random.default_rng(5)
     kinds = Catalog().kind_map()
-    a, b = BusScheduler(2_000_000, kinds=kinds), _TimedScheduler(2_000_000, kinds=kinds)
+    step, n_steps = 2_000_000, 400
     ids = list(kinds) + [0x100, 0x7FF]
-    for k in range(400):
+    frames = []
+    for k in range(n_steps):
         for _ in range(int(rng.integers(0, 25))):
-            fid = int(rng.choice(ids))
-            nb = int(rng.choice([4, 8, 32, 64]))
-            t = k * 2_000_000 + int(rng.integers(0, 2_500_000))
-            a.enqueue(fid, nb, t, (fid, t))
-            b.enqueue(fid, nb, t, (fid, t))
-        da, db = a.advance(), b.advance()
-        assert da == db
-    assert a.stats() == b.stats()
+            frames.append((k * step + int(rng.integers(0, 2_500_000)), int(rng.choice(ids)),
+                           int(rng.choice([4, 8, 32, 64])), len(frames)))
+    ref = _reference_arbitration(frames, step, n_steps)
+    sched = BusScheduler(step, kinds=kinds)
+    by_step: dict[int, list] = {}
+    for t, fid, nb, tag in frames:
+        by_step.setdefault(t // step, []).append((t, fid, nb, tag))
+    got = {}
+    for k in range(n_steps):
+        for t, fid, nb, tag in sorted(by_step.get(k, [])):  # senders hand frames over in time order
+            sched.enqueue(fid, nb, t, tag)
+        d = sched.advance()
+        if d:
+            got[k] = [(x.item, x.t_start, x.t_done) for x in d]
+    assert got == ref
+    assert sum(len(v) for v in ref.values()) > 3000  # a busy bus: spill-over happens
 
 
 def test_timers_fire_between_frames_at_their_bus_time():
-    s = _TimedScheduler(2_000_000, kinds=Catalog().kind_map())
+    s = BusScheduler(2_000_000, kinds=Catalog().kind_map())
     fired = []
     s.on_timer = lambda t, node, step: (fired.append((t, node, step)), s.enqueue(0x20, 8, t, "cmd"))
     s.enqueue(0x400, 64, 0, "w1")

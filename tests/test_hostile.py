@@ -29,7 +29,7 @@ from wmr_cosim.bus.catalog import Catalog
 from wmr_cosim.controller import Knowledge, save_knowledge
 from wmr_cosim.controller.params import RBFSpec
 from wmr_cosim.cosim import cli
-from wmr_cosim.cosim.master import Cosimulation
+from wmr_cosim.cosim.engine import Cosimulation
 from wmr_cosim.cosim.run import fit_window
 from wmr_cosim.cosim.scenario import load_scenario
 
@@ -378,7 +378,7 @@ def test_random_frames_never_raise_and_are_counted(sim, frames):
             bad_for_bridge += 1
         node.on_message(m)
         sim.node_port.dispatch(m)
-        sim._master_recv(m)
+        sim.bridge.accept(m)
     _sane(sim)
     # every undecodable frame on an ID they read was counted once by that receiver's catalog
     assert node.cat.rejects.total - before[1] >= 2 * bad_for_node  # via on_message and via the port
@@ -408,7 +408,7 @@ def test_random_payloads_at_high_rate_on_the_bus():
         _sane(s)
         n2 = s.nodes[1]
         assert n2.counts["implausible_sensor_frames"] + n2.cat.rejects.total > 500
-        c = s.counters
+        c = s.bridge
         assert c.future_commands + c.stale_commands + s.cat.rejects.total > 500
         assert sum(s.nodes[r].receiver.rejects.total for r in (0, 2)) > 100
         assert accepted and all(np.array_equal(sent[(j, q)], W) for j, q, W in accepted)  # never a garbage array

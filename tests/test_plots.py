@@ -9,8 +9,8 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
-from wmr_cosim.cosim import plots
-from wmr_cosim.cosim.trace import Trace, TraceError
+from wmr_cosim.cosim.records import plots
+from wmr_cosim.cosim.records.trace import Trace, TraceError
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from bench_recorder import synthetic_trace  # noqa: E402

@@ -92,7 +92,7 @@ def rt_run(tmp_path_factory):
     proc = subprocess.run(CLI + ["run", str(scenario), "--realtime", "--out", str(out), "--quiet"],
                           capture_output=True, text=True, timeout=120, cwd=base)
     wall = time.perf_counter() - t
-    from wmr_cosim.cosim.master import Cosimulation
+    from wmr_cosim.cosim.engine import Cosimulation
 
     with Cosimulation(_rt_scenario(RT_DURATION, realtime=False)) as sim:
         sim.run()
@@ -172,7 +172,7 @@ def test_weights_travel_between_controller_processes(rt_run):
 
 
 def test_realtime_tracks_like_lockstep(rt_run):
-    from wmr_cosim.cosim.trace import Trace
+    from wmr_cosim.cosim.records.trace import Trace
 
     tr = Trace.load_npz(rt_run["out"] / "trace.npz")
     lock = rt_run["lockstep"]
@@ -362,7 +362,7 @@ def test_controller_with_a_bad_bus_url_exits_2(tmp_path):
 
 def test_injected_faults_are_refused_in_real_time(tmp_path):
     """Fault injection acts on lockstep's modelled bus: a real-time run says so at once (exit 2)."""
-    from wmr_cosim.cosim.cli import UserError
+    from wmr_cosim.errors import UserError
     from wmr_cosim.cosim.realtime import run_controller_process, run_plant_process, run_realtime
 
     sc = _load(1.0).with_overrides({"faults.loss.command": 0.05})

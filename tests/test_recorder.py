@@ -10,8 +10,8 @@ import pyarrow as pa
 import pytest
 from rerun.chunk import RrdReader
 
-from wmr_cosim.cosim.recorder import robot_colors, write_rrd
-from wmr_cosim.cosim.trace import Trace, TraceError
+from wmr_cosim.cosim.records.recorder import robot_colors, write_rrd
+from wmr_cosim.cosim.records.trace import Trace, TraceError
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from bench_recorder import synthetic_trace  # noqa: E402

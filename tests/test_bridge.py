@@ -1,0 +1,122 @@
+"""The plant bridge: acceptance window and watchdog pinned to the exact step.
+
+The expectation is a second, independent statement of the rules (`_Reference`), written
+from docs/design.md, not from cosim/bridge.py: a command for robot r and step s is
+applied in step k iff r is a robot of the scenario, the frame decodes, r's plant side is
+on the bus, k <= s <= k + 1 and s is newer than the last applied step; the watchdog
+switches robot r to 0 V in the first step k with no command for k and
+k - last_applied >= command_timeout_steps, and keeps it there until a valid command.
+Both clocks use this one class (the engine calls begin/accept/settle); test_faults.py and
+test_realtime.py pin the same timing end to end in each clock.
+"""
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from wmr_cosim.bus.catalog import Catalog
+from wmr_cosim.cosim.bridge import PlantBridge
+
+DT = 0.002
+NAMES = ["robot1", "robot2", "robot3"]
+
+
+class _Reference:
+    def __init__(self, R: int, timeout: int):
+        self.R, self.timeout = R, timeout
+        self.u = np.zeros((R, 2))
+        self.last = [-1] * R
+        self.safe = [False] * R
+        self.zero_steps = 0
+        self.safe_stops = 0
+
+    def offer(self, k: int, r: int, s: int, uR: float, uL: float, ok: bool) -> None:
+        if not (0 <= r < self.R) or not ok:
+            return
+        if k <= s <= k + 1 and s > self.last[r]:
+            self.u[r] = (uR, uL)
+            self.last[r] = s
+            self.safe[r] = False
+
+    def deadline(self, k: int) -> None:
+        for r in range(self.R):
+            if self.last[r] >= k or self.timeout <= 0:
+                continue
+            if not self.safe[r] and k - self.last[r] >= self.timeout:
+                self.safe[r] = True
+                self.safe_stops += 1
+            if self.safe[r]:
+                self.u[r] = 0.0
+                self.zero_steps += 1
+
+
+_cmd = st.tuples(st.integers(0, 4), st.integers(-3, 3), st.floats(-20, 20, allow_nan=False).map(lambda v: round(v, 3)),
+                 st.booleans())
+
+
+@settings(deadline=None)
+@given(steps=st.lists(st.lists(_cmd, max_size=5), min_size=1, max_size=60), timeout=st.integers(0, 6))
+def test_bridge_matches_the_reference_rules_step_by_step(steps, timeout):
+    cat = Catalog()
+    b = PlantBridge(NAMES, cat, DT, timeout)
+    ref = _Reference(len(NAMES), timeout)
+    for k, offers in enumerate(steps):
+        b.begin(k)
+        for r, ds, v, corrupt in offers:
+            s = max(0, k + ds)
+            msg = cat.encode_command(r, s, v, -v)  # r = 3, 4: robots this scenario does not have
+            if corrupt:
+                msg.data = msg.data[:-1]  # wrong length: undecodable
+            b.accept(msg)
+            ref.offer(k, r, s, v, -v, not corrupt)
+        b.settle(k)
+        ref.deadline(k)
+        np.testing.assert_allclose(b.u, ref.u, atol=1e-3)  # the DBC carries 1 mV... 2 mV steps
+        assert list(b.last_cmd_step) == ref.last
+        assert b.safe == ref.safe
+    assert b.zero_voltage_steps == ref.zero_steps and b.safe_stops == ref.safe_stops
+
+
+def test_watchdog_switches_to_zero_exactly_at_the_timeout_step():
+    """Last command applied at step L, timeout n steps: 0 V from step L + n on, not one step later."""
+    cat = Catalog()
+    for n in (1, 2, 10, 25):
+        for L in (0, 3, 7):
+            b = PlantBridge(NAMES, cat, DT, n)
+            zero_from = None
+            for k in range(L + n + 5):
+                b.begin(k)
+                if k <= L:
+                    for r in range(3):
+                        b.accept(cat.encode_command(r, k, 5.0, 5.0))
+                b.settle(k)
+                if zero_from is None and np.all(b.u == 0.0):
+                    zero_from = k
+            assert zero_from == L + n, (n, L, zero_from)
+            assert b.safe_stops == 3 and b.zero_voltage_steps == 3 * 5
+            assert [e[0] for e in b.events] == [(L + n) * DT] * 3
+
+
+def test_one_step_ahead_is_accepted_two_are_not():
+    cat = Catalog()
+    b = PlantBridge(NAMES, cat, DT, 10)
+    b.begin(5)
+    assert b.accept(cat.encode_command(0, 6, 1.0, 1.0)) == 0  # k + 1: in the window
+    assert b.accept(cat.encode_command(1, 7, 1.0, 1.0)) == -1  # k + 2: a corrupted step number
+    assert b.accept(cat.encode_command(2, 4, 1.0, 1.0)) == -1  # k - 1: too late
+    assert (b.future_commands, b.stale_commands) == (1, 1)
+    b.settle(5)
+    assert list(b.misses) == [0, 1, 1]  # robot1's command for step 6 covers step 5 too
+
+
+def test_events_are_capped_and_counted():
+    cat = Catalog()
+    b = PlantBridge(NAMES, cat, DT, 1, max_events=4)
+    for k in range(20):
+        b.begin(k)
+        if k % 2:  # every robot back on every other step: a safe stop and a return each time
+            for r in range(3):
+                b.accept(cat.encode_command(r, k, 1.0, 1.0))
+        b.settle(k)
+    assert len(b.events) == 4 and b.events_dropped > 0
+    assert len(b.events) + b.events_dropped == 2 * b.safe_stops  # each stop, and each return (k odd)
