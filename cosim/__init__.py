@@ -1,1 +1,2 @@
-"""Co-simulation master, controller nodes, scenarios, observers, experiments and CLI."""
+"""Co-simulation: scenario, faults, nodes, plant bridge, assembly, the engine and its two clocks,
+records, checkpoints, real-time processes, experiments and the CLI (see docs/design.md)."""

@@ -47,6 +47,7 @@ from can.interfaces.virtual import VirtualBus
 from wmr_cosim.bus.catalog import HB_STATES
 
 from wmr_cosim.errors import UserError
+from wmr_cosim.timebase import period_steps
 
 from .assembly import System, make_scheduler
 from .faults import ORIGIN_MASTER
@@ -274,7 +275,7 @@ class WallClock:
         n = s.sc.run.n_steps
         self.margin = deadline_margin(dt)
         self.slip_after = SLIP_AFTER * dt
-        self.check_steps = max(1, int(round(check_every_s / dt)))
+        self.check_steps = period_steps(check_every_s, dt)
         cat = s.cat
         self.own_ids = {}  # every frame ID a robot's controller sends -> robot
         for r in range(R):

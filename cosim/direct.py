@@ -14,6 +14,7 @@ import numpy as np
 from wmr_cosim.controller import AdaptiveController, ControllerParams, pose_from_chained
 from wmr_cosim.controller.trajectory import Trajectory
 from wmr_cosim.plant_fmus import PlantParams, ReferencePlant
+from wmr_cosim.timebase import steps
 
 
 @dataclass
@@ -52,7 +53,7 @@ def direct_closed_loop(params: ControllerParams, trajectories: list[Trajectory],
                                         W0=None if W0 is None else W0[i], learn=learn))
         x, y, th = pose_from_chained(*x0s[i])
         plants.append(ReferencePlant.create(plant, x0=x, y0=y, theta0=th))
-    n = int(round(duration / dt))
+    n = steps(duration, dt)
     t_arr = np.arange(n) * dt
     err = np.zeros((R, n))
     zmax = np.zeros((R, 4))

@@ -10,7 +10,7 @@ Runs, each a full co-simulation (FMUs, controller nodes, modelled CAN FD bus):
                            the robots swap trajectories (A: 1->2, 2->3, 3->1; B: 1->3, 2->1, 3->2),
                            each keeping its own W_bar, static controller         Figs. 9-11, 13-14
     cooperative-frozen-beta, decentralized-frozen-beta
-                           learning with beta_hat frozen at nominal (the NN alone; ERRATA)
+                           learning with beta_hat frozen at nominal (the NN alone; docs/errata.md)
 
 and the offline approximation error of every robot's W_bar on its own NN-input orbit and on
 the other robots' orbits (sampled X and true f from the last 10 % of the learning runs),

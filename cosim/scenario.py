@@ -44,6 +44,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from wmr_cosim.errors import UserError
+from wmr_cosim.timebase import period_steps, steps
 from wmr_cosim.bus.config import BusConfig
 from wmr_cosim.controller.params import ControllerParams, RBFSpec
 from wmr_cosim.plant_fmus.reference import PlantParams
@@ -61,10 +62,10 @@ MAX_DURATION = 1e6  # s
 MAX_STEPS = 2_000_000_000  # duration / dt
 LEARNING_MODES = ("cooperative", "decentralized", "static")
 TRAJECTORY_KINDS = ("ellipse",)
-# z1 offset of the default initial state from the trajectory (ERRATA: z1(0) = -0.2 for every robot)
+# z1 offset of the default initial state from the trajectory (docs/errata.md: z1(0) = -0.2 for every robot)
 DEFAULT_X3_OFFSET = 0.2
 
-# Section 5: trajectories (a cos t, b sin t) and printed initial chained states (ERRATA reading).
+# Section 5: trajectories (a cos t, b sin t) and printed initial chained states (as read in docs/errata.md).
 PAPER_ROBOTS = (
     {"name": "robot1", "trajectory": {"kind": "ellipse", "a": 0.8, "b": 1.0}, "x0": (math.pi / 2, 0.0, 1.0)},
     {"name": "robot2", "trajectory": {"kind": "ellipse", "a": 1.0, "b": 0.8}, "x0": (math.pi / 2, 0.0, 1.2)},
@@ -169,8 +170,8 @@ class RunConfig:
 
     @property
     def n_steps(self) -> int:
-        """Number of communication steps (duration rounded to the step)."""
-        return int(round(self.duration / self.dt))
+        """Number of communication steps (`wmr_cosim.timebase.steps`: the duration covered in full)."""
+        return steps(self.duration, self.dt)
 
     @property
     def dt_us(self) -> int:
@@ -178,8 +179,8 @@ class RunConfig:
 
     @property
     def record_every(self) -> int:
-        """Steps per trace sample."""
-        return int(round(self.record_period / self.dt))
+        """Steps per trace sample (`wmr_cosim.timebase.period_steps`)."""
+        return period_steps(self.record_period, self.dt)
 
     @property
     def rho_active(self) -> bool:
@@ -627,7 +628,7 @@ def _parse_robots(raw: Any) -> list[RobotConfig]:
             x0 = _convert(tbl["x0"], tuple[float, float, float], f"{p}.x0")
         elif paper is not None and "trajectory" not in tbl:
             x0 = tuple(float(v) for v in paper["x0"])
-        else:  # same offset from the trajectory as the paper's robots (ERRATA: z1(0) = -0.2)
+        else:  # same offset from the trajectory as the paper's robots (docs/errata.md: z1(0) = -0.2)
             x0 = _default_x0(traj)
         xi0 = _convert(tbl["xi0"], tuple[float, float], f"{p}.xi0") if "xi0" in tbl else (0.0, 0.0)
 

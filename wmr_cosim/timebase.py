@@ -8,8 +8,8 @@ number of steps by the one rule of :func:`steps`:
     steps(seconds, dt) = round(seconds / dt)   if seconds / dt is within 1e-9 of an integer
                          ceil(seconds / dt)    otherwise
 
-so that a duration meant as a multiple of dt (0.1 s at 2 ms: 50 steps) is exactly that
-multiple despite binary floating point (0.1 / 0.002 = 50.000000000000007), and any other
+so that a duration meant as a multiple of dt (0.7 s at 0.1 s: 7 steps) is exactly that
+multiple despite binary floating point (0.7 / 0.1 = 6.999999999999999), and any other
 duration is covered in full (a 5 ms timeout at 2 ms waits 3 steps, not 2). Periods use
 :func:`period_steps`, which is the same rule but at least one step.
 """

@@ -35,6 +35,7 @@ from wmr_cosim.controller.telemetry import (
     TEL_Z,
 )
 from wmr_cosim.plant_fmus import OUTPUT_NAMES
+from wmr_cosim.timebase import period_steps
 
 from .trace import SERIES, Trace
 
@@ -63,7 +64,7 @@ class Sampler:
         n_rec = n_steps // self.record_every + 1
         if self.nodes:
             snap_every_s = max(1.0, run.duration / 500.0)
-            self.snap_every = max(1, int(round(snap_every_s / run.dt)))
+            self.snap_every = period_steps(snap_every_s, run.dt)
             n_snap = n_steps // self.snap_every + 1
         else:
             self.snap_every, n_snap, n_weights = 0, 0, 0

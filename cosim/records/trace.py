@@ -15,7 +15,7 @@ Arrays (R robots, T samples, K snapshots, N neurons; valid up to `n` / `n_snap`)
     x, y, theta, xd, yd (R,T)   m, m, rad, m, m (pose and desired position)
     z (R,T,4)                   z1, z2, z3_1, z3_2
     z_ratio (R,T,4)             |z| / l_e
-    f (R,T,2)                   true f (evaluation oracle, ERRATA)
+    f (R,T,2)                   true f (evaluation oracle, docs/errata.md)
     fhat (R,T,2)                NN output W_hat^T Phi
     w_norm (R,T,2)              |W_hat[:, j]| per output channel j
     u (R,T,2)                   u_R, u_L [V]
