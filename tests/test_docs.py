@@ -10,8 +10,6 @@ DOCS = ROOT / "docs"
 
 # Paths a user who clones the repository does not have.
 OUTSIDE = re.compile(r"/work/|\.\./shared|\bERRATA\b|DESIGN\.md|facts/CAN\.md")
-# Being rewritten in the cosim/ restructuring; empty this once they cite docs/ too.
-PENDING = ("cosim/", "README.md")
 
 
 def _tracked() -> list[str]:
@@ -37,7 +35,7 @@ def _anchor(heading: str) -> str:
 def test_no_tracked_file_points_outside_the_repository():
     bad = []
     for p in _tracked():
-        if p.startswith(PENDING) or p == "tests/test_docs.py":
+        if p == "tests/test_docs.py":
             continue
         try:
             text = (ROOT / p).read_text(encoding="utf-8")
