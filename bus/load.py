@@ -124,8 +124,10 @@ class LoadTable(NamedTuple):
 
 
 def load_table(n_robots: int, dt: float, cfg: BusConfig | None = None, *, n_weights: int = PAPER_WEIGHTS,
-               limit_pct: float = LIMIT_PCT, catalog=None) -> LoadTable:
-    """Worst-case load per frame kind (see module docstring)."""
+               limit_pct: float = LIMIT_PCT, catalog=None, parity: float = 0.0) -> LoadTable:
+    """Worst-case load per frame kind (see module docstring). `n_weights` = 0: no weight exchange
+    (decentralized or static runs); `parity`: erasure-code parity frames per data frame
+    (`bus.fec.parity_count`: ceil(parity * n) more frames per exchange)."""
     cfg = BusConfig() if cfg is None else cfg
     if n_robots < 0 or not (dt > 0 and math.isfinite(dt)):
         raise ValueError("n_robots must be >= 0 and dt > 0")
@@ -155,6 +157,9 @@ def load_table(n_robots: int, dt: float, cfg: BusConfig | None = None, *, n_weig
                     f"deltas <= {d}; burst {burst * t64 * 1e3:.1f} ms/robot")
         else:
             note = f"{burst} frames per exchange; burst {burst * t64 * 1e3:.1f} ms/robot"
+        if parity > 0:
+            mean_f = mean_f + math.ceil(parity * mean_f)
+            note += f"; + parity {parity:g}"
         rows.append(row("weight", n_robots * mean_f / cfg.weight_period, wl.length, note))
     if n_robots and cfg.heartbeat_period > 0:
         rows.append(row("heartbeat", n_robots / cfg.heartbeat_period, catalog.length("heartbeat"),

@@ -106,8 +106,9 @@ def _cmd_bus_load(args: argparse.Namespace) -> int:
     from .scenario import load_scenario
 
     sc = load_scenario(args.scenario)
-    n_weights = 2 * math.prod(sc.controller.rbf.n)
-    table = load_table(sc.n_robots, sc.run.dt, sc.bus, n_weights=n_weights)
+    shares = sc.run.learning == "cooperative" and sc.n_robots > 1  # only cooperative learning sends weights
+    n_weights = 2 * math.prod(sc.controller.rbf.n) if shares else 0
+    table = load_table(sc.n_robots, sc.run.dt, sc.bus, n_weights=n_weights, parity=sc.faults.weight_parity)
     if args.json:
         d = table.to_dict()
         d["scenario"] = str(args.scenario)

@@ -236,3 +236,24 @@ def test_every_busconfig_field_has_a_simple_type():
     for f in fields(BusConfig):
         assert isinstance(getattr(BusConfig(), f.name), types[f.name])
     BusConfig().validate()
+
+
+def test_cli_bus_load_counts_weights_only_where_they_flow(tmp_path, capsys):
+    """Decentralized learning sends no weights: its budget is the control frames alone (hand sums from
+    the frame times above: SYNC 48.6 us x 500/s, CMD 56.6 us and SENS 105.6 us x 1500/s, HB 56.6 us
+    x 30/s = 2.43 + 8.49 + 15.84 + 0.17 %); parity frames add ceil(0.5 n) per exchange of n."""
+    p = _write(tmp_path)
+    assert main(["bus-load", str(p), "--json"]) == 0
+    coop = json.loads(capsys.readouterr().out)
+    dec = tmp_path / "dec.toml"
+    dec.write_text(p.read_text().replace("[run]", '[run]\nlearning = "decentralized"', 1))
+    assert main(["bus-load", str(dec), "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert {r["kind"] for r in d["rows"]} == {"sync", "command", "sensor", "heartbeat"}
+    assert d["total_pct"] == pytest.approx(2.43 + 8.49 + 15.84 + 0.17, abs=0.02)
+    par = tmp_path / "par.toml"
+    par.write_text(p.read_text() + "\n[faults]\nweight_parity = 0.5\n")
+    assert main(["bus-load", str(par), "--json"]) == 0
+    w = {r["kind"]: r for r in json.loads(capsys.readouterr().out)["rows"]}["weight"]
+    w0 = {r["kind"]: r for r in coop["rows"]}["weight"]
+    assert w["frames_per_s"] / w0["frames_per_s"] == pytest.approx(1.5, rel=0.02)
