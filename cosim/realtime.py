@@ -100,7 +100,14 @@ from .clocks import ControllersMissing, QuietGC, WallClock, selectable, tcp_node
 from .engine import Engine
 from .node import ControllerNode, NodePort
 from .records.metrics import bus_metrics, clean_json, robot_metrics, run_metrics
-from .records.rundir import commit, stage_dir, write_json_atomic, write_run_files
+from .records.rundir import (
+    commit,
+    run_files,
+    run_lock,
+    stage_dir,
+    write_json_atomic,
+    write_run_files,
+)
 from .scenario import Scenario
 
 __all__ = ["ControllersMissing", "NoPlant", "PacedTx", "PlantLoop", "acceptance_filters", "run_controller_process",
@@ -497,14 +504,15 @@ def run_plant_process(sc: Scenario, bus_url: str, out_dir: str | Path | None = N
         return _run_plant(sc, bus_url, None, progress=progress, start_timeout=start_timeout)
     out_dir = Path(out_dir)
     parse_bus_url(bus_url)
-    stage = stage_dir(out_dir)
-    try:
-        m = _run_plant(sc, bus_url, stage, progress=progress, start_timeout=start_timeout)
-        commit(stage, out_dir)
-    except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        raise
-    return m
+    with run_lock(out_dir):
+        stage = stage_dir(out_dir)
+        try:
+            m = _run_plant(sc, bus_url, stage, progress=progress, start_timeout=start_timeout)
+            commit(stage, out_dir, run_files(sc))
+        except BaseException:
+            shutil.rmtree(stage, ignore_errors=True)
+            raise
+        return m
 
 
 # ---------------------------------------------------------------------------------------
@@ -582,6 +590,12 @@ def run_realtime(sc: Scenario, out_dir: str | Path, *, progress: bool = False, s
     """
     out_dir = Path(out_dir)
     check_realtime_scenario(sc)
+    parse_bus_url(sc.bus.url)
+    with run_lock(out_dir):
+        return _run_realtime(sc, out_dir, progress=progress, start_timeout=start_timeout)
+
+
+def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout: float) -> dict:
     url = sc.bus.url
     scheme = parse_bus_url(url).scheme
     stage = stage_dir(out_dir)
@@ -617,7 +631,7 @@ def run_realtime(sc: Scenario, out_dir: str | Path, *, progress: bool = False, s
         m["realtime"]["relay"] = (f"python-can-remote on {server.url} (thread of the plant process)"
                                   if server is not None else None)
         write_json_atomic(stage / "metrics.json", m)
-        commit(stage, out_dir)
+        commit(stage, out_dir, run_files(sc))
         return m
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)

@@ -37,7 +37,14 @@ from .records.metrics import (
     robot_metrics,
     run_metrics,
 )
-from .records.rundir import RUN_FILES, commit, lock_dir, stage_dir, write_run_files
+from .records.rundir import (
+    commit,
+    lock_dir,
+    run_files,
+    run_lock,
+    stage_dir,
+    write_run_files,
+)
 from .scenario import Scenario, load_scenario
 
 
@@ -94,7 +101,7 @@ def _finish(sim: Cosimulation, sc: Scenario, stage: Path, out_dir: Path) -> dict
     sim.close()
     write_run_files(stage, sc=sc, trace=trace, metrics=metrics, recording_id=f"{sc.run.name}-{sc.sha256()[:12]}",
                     orbits=orbits, final=final, knowledge=kn, extra_scalars=extras, events=events)
-    commit(stage, out_dir)
+    commit(stage, out_dir, run_files(sc))
     return metrics
 
 
@@ -108,19 +115,20 @@ def run_scenario(sc: Scenario, out_dir: str | Path, *, progress: bool = False, f
     out_dir = Path(out_dir)
     if sc.run.learning == "static" and knowledge is None:
         knowledge = load_knowledge(sc.run.knowledge, expect_grid=sc.controller.rbf, expect_robots=sc.n_robots)
-    if checkpoint_every is not None:
-        return _run_checkpointed(sc, out_dir, checkpoint_every, progress=progress, fmu_path=fmu_path,
-                                 knowledge=knowledge)
-    stage = stage_dir(out_dir)
-    try:
-        log = stage / sc.bus.log if sc.bus.log else None
-        with Cosimulation(sc, fmu_path=fmu_path, knowledge=knowledge, log_path=log, progress=progress) as sim:
-            sim.run()
-            metrics = _finish(sim, sc, stage, out_dir)
-    except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        raise
-    return metrics
+    with run_lock(out_dir):
+        if checkpoint_every is not None:
+            return _run_checkpointed(sc, out_dir, checkpoint_every, progress=progress, fmu_path=fmu_path,
+                                     knowledge=knowledge)
+        stage = stage_dir(out_dir)
+        try:
+            log = stage / sc.bus.log if sc.bus.log else None
+            with Cosimulation(sc, fmu_path=fmu_path, knowledge=knowledge, log_path=log, progress=progress) as sim:
+                sim.run()
+                metrics = _finish(sim, sc, stage, out_dir)
+        except BaseException:
+            shutil.rmtree(stage, ignore_errors=True)
+            raise
+        return metrics
 
 
 def _run_checkpointed(sc: Scenario, out_dir: Path, every_s: float, *, progress: bool, fmu_path, knowledge) -> dict:
@@ -137,7 +145,7 @@ def _run_checkpointed(sc: Scenario, out_dir: Path, every_s: float, *, progress: 
         for f in stage.iterdir():  # an older, abandoned checkpoint of this directory
             if f.name != "lock":
                 f.unlink() if f.is_file() else shutil.rmtree(f, ignore_errors=True)
-        for name in RUN_FILES:
+        for name in run_files(sc):
             if (out_dir / name).exists():
                 (out_dir / name).unlink()
         sc.dump_resolved(stage / "scenario.resolved.toml")
@@ -155,6 +163,11 @@ def resume_run(out_dir: str | Path, *, progress: bool = False, fmu_path=None) ->
     """Continue the checkpointed run in `out_dir` from its last checkpoint; returns (scenario, metrics)."""
     out_dir = Path(out_dir)
     stage, ptr = read_pointer(out_dir)
+    with run_lock(out_dir):
+        return _resume(out_dir, stage, ptr, progress=progress, fmu_path=fmu_path)
+
+
+def _resume(out_dir: Path, stage: Path, ptr: dict, *, progress: bool, fmu_path) -> tuple[Scenario, dict]:
     lock = lock_dir(stage, str(out_dir), CheckpointError)
     try:
         sc = load_scenario(stage / ptr["scenario"])

@@ -100,3 +100,39 @@ def test_bad_log_suffix_is_one_line_and_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("wmr-cosim: error: bus.log: ") and "Traceback" not in err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("name", ["frames.log", "bus.asc"])
+def test_the_configured_log_name_reaches_the_run_directory(tmp_path, name):
+    sc = fit_window(load_scenario(COOP).replace_run(duration=0.1)).with_overrides({"bus.log": name})
+    run_scenario(sc, tmp_path / "run")
+    files = {p.name for p in (tmp_path / "run").iterdir()}
+    assert name in files and "bus.log" not in files
+    n = sum(1 for _ in can.LogReader(str(tmp_path / "run" / name)))
+    assert n >= 50 * (1 + 3 + 3)  # every SYNC, sensor frame and command of the 50 steps
+
+
+def test_two_runs_into_one_directory_at_once_the_second_is_refused(tmp_path):
+    """The run directory is locked for the whole run: a second run into it gets one line, exit 2."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "wmr_cosim.cosim.cli", "run", str(COOP), "--quiet", "--out", str(out), "--duration"]
+    first = subprocess.Popen(cmd + ["300"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # killed below
+    try:
+        lock = tmp_path / ".run.lock"
+        import time
+
+        t0 = time.monotonic()
+        while not lock.exists() and time.monotonic() - t0 < 60:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        second = subprocess.run(cmd + ["1"], capture_output=True, text=True, timeout=120)
+        assert first.poll() is None  # the first run was still going
+        assert second.returncode == 2, second.stderr
+        assert second.stderr.count("\n") == 1 and "another run is writing this run directory" in second.stderr
+    finally:
+        first.kill()
+        first.wait()
+    assert not out.exists() or not (out / "metrics.json").exists()  # neither left a result behind

@@ -35,11 +35,20 @@ from wmr_cosim.errors import UserError
 from .metrics import clean_json
 from .recorder import write_rrd
 
-__all__ = ["RUN_FILES", "atomic_write", "write_json_atomic", "stage_dir", "commit", "lock_dir",
+__all__ = ["RUN_FILES", "run_files", "run_lock", "atomic_write", "write_json_atomic", "stage_dir", "commit", "lock_dir",
            "write_run_files", "DirectoryLocked"]
 
 RUN_FILES = ("trace.rrd", "metrics.json", "bus.log", "scenario.resolved.toml", "trace.npz", "orbits.npz",
              "knowledge.npz", "knowledge.json", "final_state.npz")
+
+
+def run_files(sc) -> tuple[str, ...]:
+    """The files a run of `sc` writes: RUN_FILES with the scenario's own `[bus] log` name
+    (none if the log is off)."""
+    names = [n for n in RUN_FILES if n != "bus.log"]
+    if sc.bus.log:
+        names.insert(2, sc.bus.log)
+    return tuple(names)
 
 
 class DirectoryLocked(UserError):
@@ -94,15 +103,15 @@ def stage_dir(out_dir: Path) -> Path:
     return Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-", dir=out_dir.parent))
 
 
-def commit(stage: Path, out_dir: Path) -> None:
-    """Move the run files of `stage` into `out_dir` (replacing an older run's), remove `stage`."""
+def commit(stage: Path, out_dir: Path, names: tuple[str, ...] = RUN_FILES) -> None:
+    """Move the run files `names` of `stage` into `out_dir` (replacing an older run's), remove `stage`."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    for name in RUN_FILES:
+    for name in set(names) | set(RUN_FILES):
         old = out_dir / name
         if old.exists():
             old.unlink()
     for f in stage.iterdir():
-        if f.name not in RUN_FILES:
+        if f.name not in names:
             continue  # checkpoint files
         f.chmod(0o644)  # temp files are created 0600
         os.replace(f, out_dir / f.name)
@@ -118,6 +127,20 @@ def lock_dir(d: Path, what: str, error: type[UserError] = DirectoryLocked):
     except OSError:
         fh.close()
         raise error(f"{what}: another process is running or resuming this run") from None
+    return fh
+
+
+def run_lock(out_dir: Path):
+    """Hold the lock of run directory `out_dir` (a hidden file beside it) for this process's run:
+    two runs into one directory at once would lose one result; the second gets one line."""
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    fh = open(out_dir.parent / f".{out_dir.name}.lock", "a+")
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.close()
+        raise DirectoryLocked(f"{out_dir}: another run is writing this run directory") from None
     return fh
 
 
