@@ -1,0 +1,456 @@
+"""Every figure a run reports, recomputed by this file's own code from the run's files.
+
+Two short lockstep runs of the paper's cooperative scenario (fixed seed 0) are made once per
+module, with `record_period = dt` so that the trace holds every control step:
+
+* `healthy`: 3 s, nothing injected;
+* `outage`:  3 s, controller 1 silent on [1.0, 2.0) s with `faults.reentry = "wait"`: its robot
+  stops (watchdog, 0 V) while the reference runs on, so after the outage its errors are beyond
+  the barriers and the node counts barrier violations.
+
+The expectations come from trace.npz, final_state.npz, bus.log and the scenario, through
+formulas written here (RMS windows, the ellipse reference and the chained z1, the CAN FD
+frame length, the consensus spread), never from the functions that produced metrics.json.
+Hand-computed cases cover `verdicts()` and the real-time percentile helper.
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from wmr_cosim.bus.load import load_table
+from wmr_cosim.cosim.experiments import paper_scenarios, verdicts
+from wmr_cosim.cosim.realtime import _pct as jitter_percentiles
+from wmr_cosim.cosim.run import run_scenario
+from wmr_cosim.cosim.trace import Trace
+
+REPO = Path(__file__).resolve().parent.parent
+DURATION = 3.0
+DT = 0.002
+N_STEPS = int(round(DURATION / DT))
+L_E = np.array([0.35, 0.35, 1.5, 1.2])  # the paper's / ERRATA's barriers (scenarios/README.md)
+# the paper's ellipses (scenarios/paper-cooperative.toml): x_d = a cos t, y_d = b sin t
+ELLIPSES = [(0.8, 1.0), (1.0, 0.8), (1.2, 1.0)]
+SILENT = (1.0, 2.0)  # controller 1 off the bus in the outage run
+
+
+# ----------------------------------------------------------------------------- the runs
+def _short(name: str, extra: dict) -> "object":
+    sc = paper_scenarios(DURATION)["cooperative"]
+    ov = {"run.record_period": DT, "run.seed": 0, "run.name": name}
+    ov.update(extra)
+    return sc.with_overrides(ov)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, fmu_path):
+    base = tmp_path_factory.mktemp("figures")
+    out = {}
+    for name, extra in [
+        ("healthy", {}),
+        ("outage", {"faults.reentry": "wait",
+                    "faults.silent": [{"node": "controller:1", "start": SILENT[0], "stop": SILENT[1]}]}),
+    ]:
+        sc = _short(name, extra)
+        d = base / name
+        returned = run_scenario(sc, d, fmu_path=fmu_path)
+        out[name] = {"dir": d, "sc": sc, "returned": returned,
+                     "m": json.loads((d / "metrics.json").read_text()),
+                     "trace": Trace.load_npz(d / "trace.npz"),
+                     "final": dict(np.load(d / "final_state.npz", allow_pickle=False))}
+    return out
+
+
+@pytest.fixture(scope="module")
+def healthy(runs):
+    return runs["healthy"]
+
+
+@pytest.fixture(scope="module")
+def outage(runs):
+    return runs["outage"]
+
+
+# ------------------------------------------------------------------ independent formulas
+def last_tenth(t: np.ndarray, duration: float) -> np.ndarray:
+    """The documented window: samples within the final tenth of the duration, from the last sample."""
+    return t >= t[-1] - 0.1 * duration
+
+
+def rms(a: np.ndarray, axis=0):
+    a = np.asarray(a, dtype=float)
+    return np.sqrt(np.nanmean(a ** 2, axis=axis))
+
+
+def ellipse_ref(r: int, t: np.ndarray):
+    a, b = ELLIPSES[r]
+    xd, yd = a * np.cos(t), b * np.sin(t)
+    thd = np.arctan2(b * np.cos(t), -a * np.sin(t))  # heading of the velocity (-a sin t, b cos t)
+    return xd, yd, thd
+
+
+def chained_z1(r: int, t, x, y, th):
+    """z1 = x3d - x3 with x3 = x sin(theta) - y cos(theta) (chained form, paper (10))."""
+    xd, yd, thd = ellipse_ref(r, t)
+    return (xd * np.sin(thd) - yd * np.cos(thd)) - (x * np.sin(th) - y * np.cos(th))
+
+
+FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+
+
+def fd_frame_us(n_bytes: int, nominal=1e6, data=5e6) -> float:
+    """Worst-case CAN FD frame time, 11-bit ID, BRS: stuff(22 + 8n) + CRC + 12 bits, 34 at nominal."""
+    n = next(L for L in FD_LENGTHS if L >= n_bytes)
+    body = 22 + 8 * n
+    bits = body + (body - 1) // 4 + (28 if n <= 16 else 33) + 9 + 3
+    return (34 / nominal + (bits - 34) / data) * 1e6
+
+
+def test_frame_formula_against_hand_values():
+    # the 1M/5M figures worked out by hand: 8 B = 147 bits -> 34 + 113/5 us; 64 B = 712 bits -> 34 + 678/5 us
+    assert fd_frame_us(8) == pytest.approx(56.6, abs=1e-9)
+    assert fd_frame_us(64) == pytest.approx(169.6, abs=1e-9)
+    assert fd_frame_us(4) == pytest.approx(34 + (22 + 32 + 13 + 28 + 12 - 34) / 5, abs=1e-9)  # 107 bits
+    assert fd_frame_us(9) == fd_frame_us(12)  # rounded up to a valid FD length
+
+
+KINDS = [("sync", 0x010, 0x010), ("command", 0x020, 0x07F), ("sensor", 0x080, 0x0FF),
+         ("weight", 0x400, 0x4FF), ("heartbeat", 0x700, 0x7FF)]
+
+
+def parse_bus_log(path: Path):
+    """candump log lines `(t) iface ID##<flags><hex>` -> list of (t, id, data bytes)."""
+    out = []
+    pat = re.compile(r"^\((\d+\.\d+)\)\s+\S+\s+([0-9A-Fa-f]+)##([0-9A-Fa-f])([0-9A-Fa-f]*)")
+    for line in path.read_text().splitlines():
+        m = pat.match(line)
+        assert m, f"not a CAN FD candump line: {line!r}"
+        out.append((float(m.group(1)), int(m.group(2), 16), bytes.fromhex(m.group(4))))
+    return out
+
+
+def kind_of(fid: int) -> str:
+    for kind, lo, hi in KINDS:
+        if lo <= fid <= hi:
+            return kind
+    return "other"
+
+
+# ------------------------------------------------------------------- per-robot figures
+def test_run_returns_what_it_writes_and_counts_steps(healthy):
+    m = healthy["m"]
+    assert healthy["returned"] == m
+    assert m["steps"] == N_STEPS and m["dt_s"] == DT
+    assert m["duration_s"] == pytest.approx(N_STEPS * DT, rel=1e-12)
+    assert m["rtf"] == pytest.approx(m["duration_s"] / m["wall_s"], rel=1e-9)
+    tr = healthy["trace"]
+    assert tr.n == N_STEPS  # record_period = dt: one sample per control step
+    np.testing.assert_allclose(tr.t, np.arange(N_STEPS) * DT, rtol=0, atol=1e-9)
+
+
+def test_reference_in_the_trace_is_the_paper_ellipse(healthy):
+    tr = healthy["trace"]
+    for r in range(3):
+        xd, yd, _ = ellipse_ref(r, tr.t)
+        np.testing.assert_allclose(tr.xd[r], xd, atol=1e-12)
+        np.testing.assert_allclose(tr.yd[r], yd, atol=1e-12)
+
+
+def test_z1_in_the_trace_is_the_chained_error_of_the_recorded_pose(healthy):
+    # the node sees the pose through its sensor frame, quantized to the DBC's resolution
+    # (bus/wmr.dbc SENS_xx: x, y 1e-5 m, theta 1e-6 rad); with the same rounding the chained z1
+    # of the recorded pose matches to 4e-16 (measured); unquantized it differs by up to 7e-6 m
+    tr = healthy["trace"]
+    for r in range(3):
+        x, y = np.round(tr.x[r] / 1e-5) * 1e-5, np.round(tr.y[r] / 1e-5) * 1e-5
+        th = np.round(tr.theta[r] / 1e-6) * 1e-6
+        np.testing.assert_allclose(tr.z[r, :, 0], chained_z1(r, tr.t, x, y, th), rtol=0, atol=1e-12)
+
+
+def test_pos_rms_last_tenth(healthy):
+    tr, m = healthy["trace"], healthy["m"]
+    sel = last_tenth(tr.t, DURATION)
+    assert sel.sum() == pytest.approx(0.1 * N_STEPS, abs=2)
+    for r, name in enumerate(tr.names):
+        xd, yd, _ = ellipse_ref(r, tr.t[sel])
+        e2 = (tr.x[r, sel] - xd) ** 2 + (tr.y[r, sel] - yd) ** 2
+        assert m["robots"][name]["pos_rms_m"] == pytest.approx(math.sqrt(e2.mean()), rel=1e-9)
+
+
+def test_z_rms_f_err_rms_f_rms_last_tenth(healthy):
+    tr, m = healthy["trace"], healthy["m"]
+    sel = last_tenth(tr.t, DURATION)
+    for r, name in enumerate(tr.names):
+        rm = m["robots"][name]
+        np.testing.assert_allclose(rm["z_rms"], [rms(tr.z[r, sel, j]) for j in range(4)], rtol=1e-9)
+        f, fh = tr.f[r, sel], tr.fhat[r, sel]
+        np.testing.assert_allclose(rm["f_err_rms"], [rms(f[:, j] - fh[:, j]) for j in range(2)], rtol=1e-9)
+        np.testing.assert_allclose(rm["f_rms"], [rms(f[:, j]) for j in range(2)], rtol=1e-9)
+        assert all(v > 0 for v in rm["f_rms"])  # a live oracle, not an empty window
+
+
+def test_z_max_ratio_is_the_max_over_every_step(healthy):
+    tr, m = healthy["trace"], healthy["m"]
+    for r, name in enumerate(tr.names):
+        own = np.nanmax(np.abs(tr.z[r]), axis=0) / L_E
+        np.testing.assert_allclose(m["robots"][name]["z_max_ratio"], own, rtol=1e-9)
+        # z1 starts at the paper's offset -0.2: the max is at least 0.2 / 0.35
+        assert m["robots"][name]["z_max_ratio"][0] >= 0.2 / 0.35 - 1e-9
+
+
+def test_no_violation_when_every_error_stays_inside(healthy):
+    tr, m = healthy["trace"], healthy["m"]
+    for r, name in enumerate(tr.names):
+        assert np.nanmax(np.abs(tr.z[r]) / L_E) < 1
+        assert m["robots"][name]["constraint_violations"] == 0
+
+
+def test_u_peak_and_i_peak(healthy):
+    tr, m, fin = healthy["trace"], healthy["m"], healthy["final"]
+    for r, name in enumerate(tr.names):
+        rm = m["robots"][name]
+        # the trace holds the voltage applied at every step (record_period = dt)
+        assert rm["u_peak_V"] == pytest.approx(np.abs(tr.u[r]).max(), rel=1e-12)
+        # currents: the trace holds the outputs before each step; the last step's are in final_state y
+        i_all = np.concatenate([np.abs(tr.i[r]).ravel(), np.abs(fin["y"][r, 7:9])])
+        assert rm["i_peak_A"] == pytest.approx(i_all.max(), rel=1e-12)
+        assert rm["u_peak_V"] > 0 and rm["i_peak_A"] > 0
+
+
+def test_w_norm_and_consensus_spread_from_the_final_weights(healthy):
+    m, W = healthy["m"], healthy["final"]["W"].astype(float)  # (R, N, 2)
+    R = W.shape[0]
+    for r, name in enumerate(healthy["trace"].names):
+        np.testing.assert_allclose(m["robots"][name]["w_norm"],
+                                   [math.sqrt(float(np.sum(W[r, :, j] ** 2))) for j in range(2)], rtol=1e-9)
+    # spread = max_ij |W_i - W_j|_F / mean_i |W_i|_F (metrics.py docstring), written out here
+    norms = [math.sqrt(float(np.sum(W[i] ** 2))) for i in range(R)]
+    pair = max(math.sqrt(float(np.sum((W[i] - W[j]) ** 2))) for i in range(R) for j in range(R) if i < j)
+    assert m["consensus_spread"] == pytest.approx(pair / (sum(norms) / R), rel=1e-9)
+    assert 0 < m["consensus_spread"] < 2
+
+
+def test_knowledge_lies_near_the_final_weights(healthy):
+    # W_bar (mean of W_hat over [2.7, 3.0] s) must lie close to the final weights, not be zero or
+    # another run's (measured |W_bar - W_end| / |W_end| = 0.015-0.020 for the three robots)
+    Wb = np.load(healthy["dir"] / "knowledge.npz", allow_pickle=False)["W_bar"]
+    W = healthy["final"]["W"]
+    for r in range(3):
+        rel = np.linalg.norm(Wb[r] - W[r]) / np.linalg.norm(W[r])
+        assert 0 < rel < 0.05
+
+
+# ------------------------------------------------------------------ constraint violations
+def test_violations_are_the_steps_that_raised(outage):
+    """A step whose laws raised (barrier reached) leaves the node's telemetry as it was, so the
+    trace repeats the z of the last step that computed, exactly; a silent controller records
+    nothing (NaN). Measured (seed 0): 500 violating steps, i.e. every step from 2.0 s to the end."""
+    tr, m = outage["trace"], outage["m"]
+    r = 0
+    z = tr.z[r]
+    ran = np.all(np.isfinite(z), axis=1)
+    stale = np.zeros(tr.n, bool)  # the same z as the last sample at which the controller ran
+    last = None
+    for j in np.flatnonzero(ran):
+        stale[j] = last is not None and bool(np.all(z[j] == last))
+        last = z[j]
+    silent = (tr.t >= SILENT[0] - 1e-9) & (tr.t < SILENT[1] - 1e-9)
+    assert not ran[silent].any() and ran[~silent].all()
+    count = int(stale.sum())
+    assert m["robots"]["robot1"]["constraint_violations"] == count
+    assert count > 0
+    # independent of the telemetry: a node whose laws raised commands exactly 0 V (a running
+    # controller never does otherwise), and lockstep applies the command of the same step
+    zero_v = ran & np.all(tr.u[r] == 0.0, axis=1)
+    assert np.array_equal(zero_v, stale)
+    assert tr.t[stale].min() >= SILENT[1] - 1e-9  # only after the outage
+    # the other robots' controllers ran throughout and stayed inside
+    for name in ("robot2", "robot3"):
+        assert m["robots"][name]["constraint_violations"] == 0
+
+
+def test_outage_robot_stands_still_at_zero_volts(outage):
+    tr = outage["trace"]
+    after = tr.t >= SILENT[0] + 0.03  # the plant's 20 ms command watchdog has fired
+    quiet = after & (tr.t < SILENT[1])
+    assert np.all(tr.u[0, quiet] == 0.0)
+
+
+# ------------------------------------------------------------------------- bus figures
+@pytest.mark.parametrize("run", ["healthy", "outage"])
+def test_bus_frames_and_load_from_the_log(runs, run):
+    d, m = runs[run]["dir"], runs[run]["m"]
+    frames = parse_bus_log(d / "bus.log")
+    counts: dict[str, int] = {}
+    busy: dict[str, float] = {}
+    for _, fid, data in frames:
+        k = kind_of(fid)
+        counts[k] = counts.get(k, 0) + 1
+        busy[k] = busy.get(k, 0.0) + fd_frame_us(len(data))
+    bus = m["bus"]
+    assert "other" not in counts
+    assert {k: v for k, v in bus["frames"].items() if k != "total"} == counts
+    assert bus["frames"]["total"] == len(frames)
+    dur_us = m["duration_s"] * 1e6
+    for k, us in busy.items():
+        assert bus["load_pct_by_kind"][k] == pytest.approx(100 * us / dur_us, rel=1e-9)
+    assert bus["load_pct"] == pytest.approx(100 * sum(busy.values()) / dur_us, rel=1e-9)
+    # one SYNC per step, one command and one sensor frame per robot per step, minus the silent ones
+    assert counts["sync"] == N_STEPS
+    silent_steps = int(round((SILENT[1] - SILENT[0]) / DT)) if run == "outage" else 0
+    assert counts["command"] == 3 * N_STEPS - silent_steps
+    assert counts["sensor"] == 3 * N_STEPS
+
+
+def test_sync_latency_and_frame_contents(healthy):
+    frames = parse_bus_log(healthy["dir"] / "bus.log")
+    syncs = [(t, int.from_bytes(data, "little")) for t, fid, data in frames if fid == 0x010]
+    assert [k for _, k in syncs] == list(range(N_STEPS))  # SYNC(k) carries the step number
+    # SYNC(k) is queued at k dt: its latency is its delivery time minus k dt (log stamps are in us)
+    worst = max(t - k * DT for t, k in syncs) * 1e6
+    assert healthy["m"]["bus"]["worst_latency_us"]["sync"] == pytest.approx(worst, abs=1.0)
+    assert worst >= fd_frame_us(4) - 1.0
+
+
+def test_weight_exchanges_counted_as_bursts_on_the_wire(healthy):
+    """Each exchange is one burst of a robot's weight frames; bursts are 100 ms apart."""
+    frames = parse_bus_log(healthy["dir"] / "bus.log")
+    bursts = 0
+    for r in range(3):
+        ts = [t for t, fid, _ in frames if fid == 0x400 + r]
+        assert ts, f"robot {r + 1} sent no weights"
+        bursts += 1 + sum(1 for a, b in zip(ts, ts[1:]) if b - a > 0.05)
+    assert healthy["m"]["bus"]["weight_exchanges"] == bursts
+    # one exchange per robot every 0.1 s from t = 0: 30 per robot in 3 s
+    assert bursts == 3 * 30
+
+
+def test_bus_load_table_against_own_formula_and_the_wire(healthy):
+    """`wmr-cosim bus-load --json` vs frames/s and frame times worked out here, sizes from the log."""
+    out = subprocess.run([sys.executable, "-m", "wmr_cosim.cosim.cli", "bus-load",
+                          str(REPO / "scenarios" / "paper-cooperative.toml"), "--json"],
+                         capture_output=True, text=True, check=True).stdout
+    table = json.loads(out)
+    rows = {r["kind"]: r for r in table["rows"]}
+    frames = parse_bus_log(healthy["dir"] / "bus.log")
+    size = {}
+    for _, fid, data in frames:
+        size.setdefault(kind_of(fid), set()).add(len(data))
+    # frames per weight exchange: robot 1's (ID 0x400: IDs count robots from 0) first exchange is a
+    # full key-frame; it is one burst, ended by the first gap > 20 ms (exchanges are 100 ms apart)
+    w1 = [t for t, fid, _ in frames if fid == 0x400]
+    key = 1 + next(i for i, (a, b) in enumerate(zip(w1, w1[1:])) if b - a > 0.02)
+    n, dt, T = 3, 0.002, 0.1
+    expect_fps = {"sync": 1 / dt, "command": n / dt, "sensor": n / dt,
+                  "weight": n * (key + 9 * 16) / 10 / T,  # key-frame every 10 exchanges, deltas <= 16
+                  "heartbeat": n / 0.1}
+    assert set(rows) == set(expect_fps)
+    total = 0.0
+    for kind, fps in expect_fps.items():
+        row = rows[kind]
+        assert size[kind] == {row["bytes"]}, kind  # the table's frame size is what goes on the wire
+        assert row["frames_per_s"] == pytest.approx(fps, rel=1e-12), kind
+        assert row["us_per_frame"] == pytest.approx(fd_frame_us(row["bytes"]), rel=1e-12), kind
+        assert row["load_pct"] == pytest.approx(fps * fd_frame_us(row["bytes"]) * 1e-4, rel=1e-12), kind
+        total += fps * fd_frame_us(row["bytes"]) * 1e-4
+    assert table["total_pct"] == pytest.approx(total, rel=1e-12)
+    assert table["fits"] == (total <= 50.0)
+    # the worst case bounds what the run put on the wire
+    assert healthy["m"]["bus"]["load_pct"] <= table["total_pct"] + 1e-9
+
+
+def test_load_table_scales_with_robots_and_period():
+    # hand sums: 1 robot at dt = 1 ms, 1M/5M, no weights: SYNC 1000 x 48.6 us + 1000 x 56.6 + 1000 x 105.6
+    from wmr_cosim.bus.config import BusConfig
+
+    t = load_table(1, 0.001, BusConfig(heartbeat_period=0.0), n_weights=0)
+    assert {r.kind for r in t.rows} == {"sync", "command", "sensor"}
+    assert t.total_pct == pytest.approx((48.6 + 56.6 + 105.6) * 1000 * 1e-4, rel=1e-12)
+
+
+# -------------------------------------------------------------------------- verdicts()
+def _exp(pos_mm, viol=0, spread=0.0):
+    return {"robots": {f"robot{i + 1}": {"pos_rms_m": p * 1e-3, "constraint_violations": v}
+                       for i, (p, v) in enumerate(zip(pos_mm, viol if isinstance(viol, list) else [viol] * 3))},
+            "consensus_spread": spread}
+
+
+def _paper_metrics(**changes):
+    ex = {
+        "cooperative": _exp([0.5, 0.7, 0.6], spread=0.003),
+        "decentralized": _exp([0.4, 0.3, 0.4], spread=0.4),
+        "exchange-A-cooperative": _exp([4.0, 4.2, 3.0]),
+        "exchange-A-decentralized": _exp([5.0, 900.0, 800.0], viol=[0, 10, 20]),
+        "exchange-B-cooperative": _exp([4.7, 2.0, 3.0]),
+        "exchange-B-decentralized": _exp([700.0, 5.0, 600.0], viol=[30, 0, 40]),
+    }
+    ex.update(changes)
+    ratios = {"robot1": 13.1, "robot2": 13.1, "robot3": 21.0}
+    return {"experiments": ex, "offline_approximation": {"frozen_beta": {"foreign_ratio_dec_over_coop": ratios}}}
+
+
+def _by_prefix(v: dict) -> dict:
+    return {k.split(":")[0]: b for k, b in v.items()}
+
+
+def test_verdicts_all_pass_on_the_readme_figures():
+    v = verdicts(_paper_metrics())
+    assert len(v) == 7 and all(v.values())
+
+
+@pytest.mark.parametrize("change, failing", [
+    ({"cooperative": _exp([0.5, 1.01, 0.6], spread=0.003)}, "cooperative"),            # 1.01 mm > 1 mm
+    ({"cooperative": _exp([0.5, 0.7, 0.6], spread=0.0101)}, "cooperative"),            # spread > 0.01
+    ({"cooperative": _exp([0.5, 0.7, 0.6], viol=[0, 0, 1], spread=0.003)}, "cooperative"),
+    ({"decentralized": _exp([0.4, 0.3, 0.4], spread=0.199)}, "decentralized"),         # spread < 0.2
+    ({"exchange-A-cooperative": _exp([4.0, 10.5, 3.0])}, "exchange-A-cooperative"),    # 10.5 mm > 10
+    ({"exchange-B-cooperative": _exp([4.0, 1.0, 3.0], viol=[0, 1, 0])}, "exchange-B-cooperative"),
+    # A moves robot 2 to trajectory 3 and robot 3 away from it: robot 3 tracking only 5x worse than
+    # with cooperative knowledge (15 mm vs 3 mm) and not crossing -> fails
+    ({"exchange-A-decentralized": _exp([5.0, 900.0, 15.0], viol=[0, 10, 0])}, "exchange-A-decentralized"),
+])
+def test_verdicts_fail_on_the_right_claim(change, failing):
+    v = _by_prefix(verdicts(_paper_metrics(**change)))
+    assert v[failing] is False
+    assert all(b for k, b in v.items() if k != failing)
+
+
+def test_verdicts_decentralized_exchange_rule_hand_cases():
+    # B: robots 1 (to trajectory 3) and 3 (from it) must violate or track >= 10x worse; robot 2 is free
+    # (cooperative B: robot 1 4.7 mm, robot 3 3.0 mm)
+    ok = _paper_metrics(**{"exchange-B-decentralized": _exp([47.1, 1.0, 30.1], viol=[0, 0, 0])})
+    assert _by_prefix(verdicts(ok))["exchange-B-decentralized"] is True   # 47.1 >= 47, 30.1 >= 30
+    bad = _paper_metrics(**{"exchange-B-decentralized": _exp([46.9, 1.0, 30.1], viol=[0, 0, 0])})
+    assert _by_prefix(verdicts(bad))["exchange-B-decentralized"] is False  # 46.9 < 47
+    crossed = _paper_metrics(**{"exchange-B-decentralized": _exp([5.0, 1.0, 30.1], viol=[1, 0, 0])})
+    assert _by_prefix(verdicts(crossed))["exchange-B-decentralized"] is True  # robot 1 crossed a barrier
+
+
+def test_verdicts_offline_ratio_needs_every_robot():
+    m = _paper_metrics()
+    m["offline_approximation"]["frozen_beta"]["foreign_ratio_dec_over_coop"]["robot2"] = 9.99
+    v = verdicts(m)
+    assert [k for k, b in v.items() if not b] == [
+        "offline error on foreign orbits, decentralized / cooperative >= 10 (frozen beta)"]
+
+
+# ------------------------------------------------------------- real-time jitter figures
+def test_jitter_percentiles_hand_computed():
+    # 1..10: linear-interpolation percentiles (numpy's default, the usual definition):
+    # p50 at rank 4.5 -> 5.5; p90 at rank 8.1 -> 9.1; p99 at rank 8.91 -> 9.91
+    s = jitter_percentiles(np.arange(1.0, 11.0)[::-1].copy())
+    assert s == pytest.approx({"p50": 5.5, "p90": 9.1, "p99": 9.91, "max": 10.0, "mean": 5.5})
+    one = jitter_percentiles(np.array([7.0]))
+    assert one == {"p50": 7.0, "p90": 7.0, "p99": 7.0, "max": 7.0, "mean": 7.0}
+    # 99 zeros and one 100: p99 at rank 98.01 -> 0.01 x 100 = 1.0
+    s = jitter_percentiles(np.r_[np.zeros(99), 100.0])
+    assert s["p50"] == 0.0 and s["p90"] == 0.0 and s["p99"] == pytest.approx(1.0) and s["max"] == 100.0
+    assert s["mean"] == pytest.approx(1.0)
+    assert jitter_percentiles(np.zeros(0)) == {"p50": None, "p90": None, "p99": None, "max": None, "mean": None}
