@@ -4,6 +4,8 @@ Two short lockstep runs of the paper's cooperative scenario (fixed seed 0) are m
 module, with `record_period = dt` so that the trace holds every control step:
 
 * `healthy`: 3 s, nothing injected;
+* `decimated`: the same with the default record_period (every 5th step in the trace): the
+  same simulation, so its every-step figures must equal those recomputed from `healthy`'s trace;
 * `outage`:  3 s, controller 1 silent on [1.0, 2.0) s with `faults.reentry = "wait"`: its robot
   stops (watchdog, 0 V) while the reference runs on, so after the outage its errors are beyond
   the barriers and the node counts barrier violations.
@@ -42,9 +44,9 @@ SILENT = (1.0, 2.0)  # controller 1 off the bus in the outage run
 
 
 # ----------------------------------------------------------------------------- the runs
-def _short(name: str, extra: dict) -> "object":
+def _short(name: str, extra: dict):
     sc = paper_scenarios(DURATION)["cooperative"]
-    ov = {"run.record_period": DT, "run.seed": 0, "run.name": name}
+    ov = {"run.record_period": DT, "run.seed": 0, "run.name": name}  # every step in the trace
     ov.update(extra)
     return sc.with_overrides(ov)
 
@@ -55,6 +57,7 @@ def runs(tmp_path_factory, fmu_path):
     out = {}
     for name, extra in [
         ("healthy", {}),
+        ("decimated", {"run.record_period": 5 * DT}),
         ("outage", {"faults.reentry": "wait",
                     "faults.silent": [{"node": "controller:1", "start": SILENT[0], "stop": SILENT[1]}]}),
     ]:
@@ -150,6 +153,7 @@ def test_run_returns_what_it_writes_and_counts_steps(healthy):
     assert m["steps"] == N_STEPS and m["dt_s"] == DT
     assert m["duration_s"] == pytest.approx(N_STEPS * DT, rel=1e-12)
     assert m["rtf"] == pytest.approx(m["duration_s"] / m["wall_s"], rel=1e-9)
+    assert tuple(healthy["sc"].controller.l_e) == tuple(L_E)  # the barriers this file assumes
     tr = healthy["trace"]
     assert tr.n == N_STEPS  # record_period = dt: one sample per control step
     np.testing.assert_allclose(tr.t, np.arange(N_STEPS) * DT, rtol=0, atol=1e-9)
@@ -309,6 +313,41 @@ def test_bus_frames_and_load_from_the_log(runs, run):
     assert counts["sensor"] == 3 * N_STEPS
 
 
+def decode_commands(frames):
+    """{(robot, step): (t, u_R, u_L)} of the command frames (DBC CMD_xx: int16 u_R, u_L at 2 mV, uint32 step)."""
+    out = {}
+    for t, fid, data in frames:
+        if 0x020 <= fid <= 0x07F:
+            uR = int.from_bytes(data[0:2], "little", signed=True) * 0.002
+            uL = int.from_bytes(data[2:4], "little", signed=True) * 0.002
+            out.setdefault((fid - 0x020, int.from_bytes(data[4:8], "little")), (t, uR, uL))
+    return out
+
+
+@pytest.mark.parametrize("run", ["healthy", "outage"])
+def test_deadline_misses_and_applied_voltages_from_the_log(runs, run):
+    """A robot's step k is served iff its controller's command for step k is on the wire within
+    step k; the trace's voltage is that command (held, or 0 V after 20 ms, otherwise)."""
+    d, m, tr = runs[run]["dir"], runs[run]["m"], runs[run]["trace"]
+    cmds = decode_commands(parse_bus_log(d / "bus.log"))
+    misses = 0
+    for r in range(3):
+        last = (0.0, 0.0)
+        missed_since = None
+        for k in range(N_STEPS):
+            c = cmds.get((r, k))
+            if c is not None and c[0] <= (k + 1) * DT + 1e-7:
+                last, missed_since = (c[1], c[2]), None
+            else:
+                misses += 1
+                missed_since = k if missed_since is None else missed_since
+                if k - missed_since + 1 >= int(round(0.020 / DT)):  # plant watchdog: 0 V after 20 ms
+                    last = (0.0, 0.0)
+            np.testing.assert_allclose(tr.u[r, k], last, rtol=0, atol=1e-9, err_msg=f"robot {r + 1} step {k}")
+    assert m["bus"]["deadline_misses"] == misses
+    assert misses == (0 if run == "healthy" else int(round((SILENT[1] - SILENT[0]) / DT)))
+
+
 def test_sync_latency_and_frame_contents(healthy):
     frames = parse_bus_log(healthy["dir"] / "bus.log")
     syncs = [(t, int.from_bytes(data, "little")) for t, fid, data in frames if fid == 0x010]
@@ -454,3 +493,46 @@ def test_jitter_percentiles_hand_computed():
     assert s["p50"] == 0.0 and s["p90"] == 0.0 and s["p99"] == pytest.approx(1.0) and s["max"] == 100.0
     assert s["mean"] == pytest.approx(1.0)
     assert jitter_percentiles(np.zeros(0)) == {"p50": None, "p90": None, "p99": None, "max": None, "mean": None}
+
+
+# ----------------------------------------------------------------------- decimated trace
+def test_decimated_trace_every_step_figures_equal_the_full_trace_recomputation(runs):
+    full, dec = runs["healthy"], runs["decimated"]
+    tf, td, m = full["trace"], dec["trace"], dec["m"]
+    # the recording does not change the simulation: the decimated trace is every 5th sample
+    assert td.n == N_STEPS // 5
+    np.testing.assert_array_equal(td.t, tf.t[::5])
+    np.testing.assert_array_equal(td.x, tf.x[:, ::5])
+    for r, name in enumerate(tf.names):
+        rm = m["robots"][name]
+        # figures over every control step come from the run, not from the decimated trace
+        np.testing.assert_allclose(rm["z_max_ratio"], np.nanmax(np.abs(tf.z[r]), axis=0) / L_E, rtol=1e-9)
+        assert rm["u_peak_V"] == pytest.approx(np.abs(tf.u[r]).max(), rel=1e-12)
+        i_all = np.concatenate([np.abs(tf.i[r]).ravel(), np.abs(full["final"]["y"][r, 7:9])])
+        assert rm["i_peak_A"] == pytest.approx(i_all.max(), rel=1e-12)
+        assert rm["constraint_violations"] == 0
+        # last-10 % figures come from the trace's own samples
+        sel = last_tenth(td.t, DURATION)
+        xd, yd, _ = ellipse_ref(r, td.t[sel])
+        pos = math.sqrt(float(np.mean((td.x[r, sel] - xd) ** 2 + (td.y[r, sel] - yd) ** 2)))
+        assert rm["pos_rms_m"] == pytest.approx(pos, rel=1e-9)
+        np.testing.assert_allclose(rm["f_rms"], [rms(td.f[r, sel, j]) for j in range(2)], rtol=1e-9)
+    np.testing.assert_array_equal(dec["final"]["W"], full["final"]["W"])
+    assert m["consensus_spread"] == pytest.approx(full["m"]["consensus_spread"], rel=1e-12)
+    assert m["bus"]["frames"] == full["m"]["bus"]["frames"]
+
+
+def test_bus_load_series_in_the_trace_from_the_log(healthy):
+    """trace.bus_load[k] = 100 x (bus time of the frames that ended during step k) / dt. The log's
+    stamps are rounded to 1 us, so a frame ending within 1 us of a step boundary may fall on either
+    side: compare the running sums, which may differ by at most one frame (169.6 us) at a boundary."""
+    tr = healthy["trace"]
+    frames = parse_bus_log(healthy["dir"] / "bus.log")
+    per_step = np.zeros(N_STEPS)
+    for t, _, data in frames:
+        k = min(N_STEPS - 1, max(0, math.ceil(round(t * 1e6) / (DT * 1e6)) - 1))
+        per_step[k] += fd_frame_us(len(data))
+    mine = np.cumsum(per_step)
+    code = np.cumsum(tr.bus_load * DT / 100 * 1e6)
+    assert np.max(np.abs(mine - code)) <= fd_frame_us(64) + 1e-6
+    assert code[-1] == pytest.approx(mine[-1], rel=1e-9)
