@@ -181,15 +181,15 @@ def _ex(paper, name):
 def test_paper_cooperative_learning(paper):
     m = _ex(paper, "cooperative")
     assert violations(m) == [0, 0, 0]
-    assert worst(m) <= 1e-3  # README: 0.70 mm
-    assert m["consensus_spread"] <= 0.01  # README: 0.0029
+    assert worst(m) <= 1e-3  # measured (500 s, seed 0, this commit): 0.698 mm; README 0.70 mm
+    assert m["consensus_spread"] <= 0.01  # measured 0.0029
 
 
 @pytest.mark.slow
 def test_paper_decentralized_learning_does_not_agree(paper):
     m = _ex(paper, "decentralized")
     assert violations(m) == [0, 0, 0]
-    assert m["consensus_spread"] >= 0.2  # README: 0.41
+    assert m["consensus_spread"] >= 0.2  # measured 0.4129
 
 
 @pytest.mark.slow
@@ -201,28 +201,29 @@ def test_paper_cooperative_knowledge_no_violation(paper, name):
 @pytest.mark.slow
 @pytest.mark.parametrize("p", sorted(PERMUTATIONS))
 def test_paper_exchange_cooperative_knowledge_tracks(paper, p):
-    assert worst(_ex(paper, f"exchange-{p}-cooperative")) <= 10e-3  # README: 4.2 mm (A), 4.7 mm (B)
+    assert worst(_ex(paper, f"exchange-{p}-cooperative")) <= 10e-3  # measured 4.22 mm (A), 4.74 mm (B)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("p", sorted(PERMUTATIONS))
 def test_paper_exchange_decentralized_knowledge_crosses(paper, p):
     v = violations(_ex(paper, f"exchange-{p}-decentralized"))
-    # README: A robots 2, 3 cross; B robots 1, 3 (and 2 briefly): every robot moved to or from
+    # measured: A robots 2, 3 cross (244706, 241010 steps); B robots 1, 3 (245056, 247176; robot 2
+    # 5423 steps): every robot moved to or from
     # trajectory 3 crosses a barrier
     assert all(v[r] > 0 for r in moved_to_or_from_traj3(PERMUTATIONS[p])), v
 
 
 @pytest.mark.slow
 def test_paper_static_decentralized_knowledge_crosses(paper):
-    assert sum(violations(_ex(paper, "static-decentralized"))) > 0  # README: robots 1 and 3
+    assert sum(violations(_ex(paper, "static-decentralized"))) > 0  # measured: robots 1 and 3 (244202, 28486 steps)
 
 
 @pytest.mark.slow
 def test_paper_offline_ratio_frozen_beta(paper):
     ratio = paper["offline_approximation"]["frozen_beta"]["foreign_ratio_dec_over_coop"]
     assert set(ratio) == set(NAMES)
-    assert min(ratio.values()) >= 10  # README: 13.1, 13.1, 21.0
+    assert min(ratio.values()) >= 10  # measured 13.08, 13.07, 21.00
 
 
 @pytest.mark.slow
