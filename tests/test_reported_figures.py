@@ -29,9 +29,9 @@ import pytest
 
 from wmr_cosim.bus.load import load_table
 from wmr_cosim.cosim.experiments import paper_scenarios, verdicts
-from wmr_cosim.cosim.realtime import _pct as jitter_percentiles
+from wmr_cosim.cosim.clocks import percentiles as jitter_percentiles
 from wmr_cosim.cosim.run import run_scenario
-from wmr_cosim.cosim.trace import Trace
+from wmr_cosim.cosim.records.trace import Trace
 
 REPO = Path(__file__).resolve().parent.parent
 DURATION = 3.0
