@@ -27,7 +27,13 @@ import numpy as np
 
 
 def _rms(a: np.ndarray, axis=0) -> np.ndarray:
-    return np.sqrt(np.nanmean(a * a, axis=axis))
+    """RMS ignoring NaN (samples without telemetry); NaN, without a warning, where nothing is left."""
+    a = np.asarray(a, dtype=float)
+    ok = ~np.isnan(a)
+    n = ok.sum(axis=axis)
+    s = np.where(ok, a * a, 0.0).sum(axis=axis)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.sqrt(np.where(n > 0, s / np.maximum(n, 1), np.nan))
 
 
 def consensus_spread(Ws: list[np.ndarray]) -> float:
