@@ -107,6 +107,19 @@ def bench_scheduler(steps: int) -> None:
     print(f"scheduler: {per:.1f} us per 2 ms step ({st['total'].frames / steps:.2f} frames/step, "
           f"{st['total'].load_pct:.1f} % modelled load, weight worst latency "
           f"{st['weight'].worst_latency_us / 1e3:.1f} ms)")
+    # the mix of tests/test_bus_timing.py (which asserts only < 2 ms per step): 6 frames per step
+    kinds = {0x010: "sync", 0x020: "command", 0x021: "command", 0x080: "sensor", 0x400: "weight", 0x401: "weight"}
+    best = float("inf")
+    for _ in range(5):
+        s = BusScheduler(2_000_000, 1_000_000, 5_000_000, kinds=kinds)
+        t0 = time.perf_counter()
+        for k in range(5000):
+            t = s.now_ns
+            for fid, nb in ((0x010, 4), (0x020, 8), (0x021, 8), (0x080, 32), (0x400, 64), (0x401, 64)):
+                s.enqueue(fid, nb, t)
+            s.advance()
+        best = min(best, (time.perf_counter() - t0) / 5000 * 1e6)
+    print(f"scheduler, test mix (6 frames per 2 ms step, 5000 steps): best of 5 {best:.1f} us per step")
 
 
 def bench_weights() -> None:

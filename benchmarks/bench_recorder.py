@@ -54,8 +54,14 @@ def main() -> int:
     ap.add_argument("--samples", type=int, default=50_000)
     ap.add_argument("--robots", type=int, default=3)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--weights", type=int, default=2160, help="neurons per robot in the weight snapshots")
+    ap.add_argument("--snapshots", type=int, default=500)
+    ap.add_argument("--test-size", action="store_true",
+                    help="the trace of tests/test_recorder.py (64 neurons, 50 snapshots)")
     args = ap.parse_args()
-    tr = synthetic_trace(args.robots, args.samples)
+    if args.test_size:
+        args.weights, args.snapshots = 64, 50
+    tr = synthetic_trace(args.robots, args.samples, n_weights=args.weights, n_snap=args.snapshots)
     times = []
     with tempfile.TemporaryDirectory() as d:
         for k in range(args.repeat):
@@ -64,7 +70,8 @@ def main() -> int:
             write_rrd(tr, path, recording_id=f"bench{k}")
             times.append(time.perf_counter() - t0)
             size = path.stat().st_size
-    print(f"write_rrd: {args.robots} robots x {args.samples} samples: best {min(times):.3f} s "
+    print(f"write_rrd: {args.robots} robots x {args.samples} samples, {args.snapshots} snapshots of "
+          f"{args.weights} x 2 weights: best {min(times):.3f} s "
           f"(all: {', '.join(f'{x:.3f}' for x in times)}), file {size / 1e6:.1f} MB")
     return 0
 

@@ -1,7 +1,46 @@
-"""Shared pytest fixtures."""
+"""Shared pytest fixtures and the hypothesis profiles.
+
+Profiles (docs/testing.md):
+
+- ``ci`` (the default): deterministic. ``derandomize=True`` derives every example from the test's
+  own source, so two runs of the suite try the same inputs; no example database (nothing is
+  replayed from an earlier run or another machine); no deadline (a loaded 2-core machine);
+  ``print_blob=True`` so a failure prints the ``@reproduce_failure`` line.
+- ``fuzz``: randomized, 10x the examples of every test, for hand runs:
+  ``python -m pytest --hypothesis-profile=fuzz tests/...`` or ``HYPOTHESIS_PROFILE=fuzz``.
+
+Tests ask for ``max_examples=examples(n)``: n under ``ci``, n times the profile's factor otherwise.
+"""
+from __future__ import annotations
+
+import os
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+# the number of examples a test asks for is scaled by max_examples / _BASE of the loaded profile
+_BASE = 100
+FUZZ_FACTOR = 10
+
+settings.register_profile("ci", max_examples=_BASE, derandomize=True, database=None, deadline=None,
+                          print_blob=True)
+settings.register_profile("fuzz", max_examples=FUZZ_FACTOR * _BASE, derandomize=False, database=None,
+                          deadline=None, print_blob=True)
+# the hypothesis pytest plugin loads --hypothesis-profile later (pytest_configure), overriding this
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+def examples(n: int) -> int:
+    """`n` examples under the ci profile, scaled by the loaded profile (fuzz: 10 n).
+
+    Called in ``@settings(max_examples=examples(n))``, i.e. at import of the test module, which
+    pytest does after the plugin has loaded the profile named on the command line."""
+    return max(1, n * settings().max_examples // _BASE)
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: long runs (minutes of simulated time); deselect with -m 'not slow'")
 
 
 @pytest.fixture(scope="session")

@@ -12,6 +12,7 @@ import cantools
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from conftest import examples
 
 from wmr_cosim.bus import gen_dbc
 from wmr_cosim.bus.catalog import DBC_PATH, KINDS, REJECT_REASONS, SENSOR_FIELDS, Catalog, EncodeRangeError
@@ -87,9 +88,12 @@ def _field_order(kind):
     return {"sync": (), "command": ("u_R", "u_L"), "sensor": SENSOR_FIELDS, "heartbeat": ("state", "rejects")}[kind]
 
 
+_SEEDS = {"sync": 11, "command": 12, "sensor": 13, "heartbeat": 14}
+
+
 @pytest.mark.parametrize("kind", ["sync", "command", "sensor", "heartbeat"])
 def test_fast_path_identical_to_cantools_on_random_values(kind):
-    rng = random.Random(hash(kind) & 0xFFFF)
+    rng = random.Random(_SEEDS[kind])  # fixed: str hashes change per process (PYTHONHASHSEED)
     for trial in range(300):
         robot = None if kind == "sync" else rng.randrange(32)
         msg_def = CAT.message(kind, robot)
@@ -232,7 +236,7 @@ def test_float_signals_reject_non_finite(tmp_path):
     assert cat.rejects["out_of_range"] == 1
 
 
-@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(400), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(fid=st.integers(0, 0x7FF), data=st.binary(max_size=64), fd=st.booleans(), ext=st.booleans())
 def test_decoder_fuzz_never_raises_and_counts(fid, data, fd, ext):
     cat = Catalog()
@@ -260,7 +264,7 @@ def _raw_in_range(sig, raw) -> bool:
 _KNOWN = sorted(m.frame_id for m in DB.messages)
 
 
-@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(400), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(fid=st.sampled_from(_KNOWN), seed=st.binary(min_size=64, max_size=64))
 def test_decoder_fuzz_right_length_random_payloads(fid, seed):
     """Random bytes of the right length: either decode exactly as cantools, or out_of_range."""

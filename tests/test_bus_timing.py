@@ -136,17 +136,30 @@ def test_on_delivery_reaction_competes_in_the_same_step():
     assert d[1].t_start == d[0].t_done  # cmd won arbitration against the waiting weight frame
 
 
-def test_scheduler_cost_per_step_is_small():
+def test_scheduler_sustained_load_delivers_every_frame_in_its_step():
+    """5000 steps of 2 ms with SYNC, two commands, a sensor frame and two weight frames each:
+    48.6 + 2 x 56.6 + 105.6 + 2 x 169.6 = 606.6 us of frames, so each step delivers exactly its own
+    six frames, by ascending ID, back to back from the step start. The cost per step (10-60 us
+    measured on a loaded 2-core machine) is printed by benchmarks/bench_bus.py; the bound here is
+    only that modelling 2 ms of bus takes less than 2 ms (30x above the loaded figure)."""
     import time
 
-    s = _sched(step_us=2000)
+    step_ns = 2_000_000
+    s = _sched(step_us=step_ns // 1000)
+    mix = ((0x401, 64), (0x080, 32), (0x010, 4), (0x400, 64), (0x021, 8), (0x020, 8))  # enqueued out of order
     n = 5000
     t0 = time.perf_counter()
     for k in range(n):
         t = s.now_ns
-        for fid, nb in ((0x010, 4), (0x020, 8), (0x021, 8), (0x080, 32), (0x400, 64), (0x401, 64)):
-            s.enqueue(fid, nb, t)
-        s.advance()
+        assert t == k * step_ns
+        for fid, nb in mix:
+            s.enqueue(fid, nb, t, item=(k, fid))
+        d = s.advance()
+        assert [x.item for x in d] == [(k, fid) for fid in (0x010, 0x020, 0x021, 0x080, 0x400, 0x401)]
+        assert d[0].t_start == t and all(b.t_start == a.t_done for a, b in zip(d, d[1:]))
+        assert d[-1].t_done - t == pytest.approx(606.6e3, abs=300)  # ns; the table rounds to 0.1 us
     per_step = (time.perf_counter() - t0) / n
-    assert per_step < 200e-6  # generous (a 2-core VM); the benchmark reports the real figure
-    assert s.stats()["total"].frames == 6 * n
+    assert per_step < step_ns * 1e-9, per_step
+    st = s.stats()
+    assert st["total"].frames == 6 * n
+    assert st["weight"].frames == st["command"].frames == 2 * n and st["sensor"].frames == st["sync"].frames == n

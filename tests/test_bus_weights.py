@@ -335,9 +335,10 @@ def test_crafted_arrays_non_finite_shape_and_malformed_are_rejected():
 
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
+from conftest import examples  # noqa: E402
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(300), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(frames=st.lists(st.tuples(st.integers(0x3F0, 0x42F), st.binary(max_size=64), st.booleans()), max_size=30))
 def test_receiver_fuzz_never_raises_never_delivers_garbage(frames):
     r = WeightReceiver((0, 1, 2), SHAPE, catalog=CAT)

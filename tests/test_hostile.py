@@ -24,6 +24,7 @@ import pytest
 import tomli_w
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from conftest import examples
 
 from wmr_cosim.bus.catalog import Catalog
 from wmr_cosim.controller import Knowledge, save_knowledge
@@ -130,7 +131,7 @@ def _cli_main(args: list[str]) -> tuple[int, str]:
     return rc, err.getvalue()
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
+@settings(max_examples=examples(40), deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
                                                                   HealthCheck.too_slow])
 @given(mutations=st.lists(st.tuples(st.sampled_from(_PATHS), _VALUES), min_size=1, max_size=3),
        drop=st.lists(st.sampled_from(["run", "graph", "controller", "bus", "robots"]), max_size=2))
@@ -163,7 +164,7 @@ def test_fuzzed_scenarios_through_the_cli(tmp_path_factory, mutations, drop):
         assert not out.exists() or not (out / "metrics.json").exists()
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=examples(40), deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(text=st.text(max_size=200))
 def test_random_text_as_a_scenario(tmp_path_factory, text):
     base = tmp_path_factory.mktemp("tx")
@@ -317,12 +318,9 @@ def test_missing_arguments_and_resume_of_a_non_run_directory(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def sim():
-    sc = fit_window(load_scenario(COOP).replace_run(duration=2.0)).with_overrides({"faults.weight_parity": 0.3})
-    s = Cosimulation(sc)
-    s.run(until_step=60)  # nodes mid-run: measurements, neighbours, reassemblies in flight
-    yield s
-    s.close()
+def frames_scenario():
+    """The (immutable) scenario of the frame fuzz; every example builds its own Cosimulation from it."""
+    return fit_window(load_scenario(COOP).replace_run(duration=2.0)).with_overrides({"faults.weight_parity": 0.3})
 
 
 CAT = Catalog()
@@ -362,9 +360,16 @@ def _sane(s: Cosimulation) -> None:
     assert np.all(np.isfinite(s.u))
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=examples(300), deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(frames=st.lists(st.one_of(_frames, _weights, _valid), min_size=1, max_size=40))
-def test_random_frames_never_raise_and_are_counted(sim, frames):
+def test_random_frames_never_raise_and_are_counted(frames_scenario, frames):
+    # fresh state per example (a shared simulation would carry one example's frames into the next)
+    with Cosimulation(frames_scenario) as sim:
+        sim.run(until_step=60)  # nodes mid-run: measurements, neighbours, reassemblies in flight
+        _feed_random_frames(sim, frames)
+
+
+def _feed_random_frames(sim: Cosimulation, frames) -> None:
     node = sim.nodes[1]  # robot 2: two neighbours, parity decoder
     before = (sim.cat.rejects.total, node.cat.rejects.total)
     bad_for_node = bad_for_bridge = 0

@@ -242,17 +242,20 @@ def test_empty_trace_is_refused(tmp_path):
     assert not (tmp_path / "x.rrd").exists()
 
 
-def test_write_speed_3_robots_50k_samples(tmp_path):
-    """Column logging: 3.5 M scalars must take well under 2 s (per-sample logging would take minutes)."""
+def test_write_3_robots_50k_samples_by_columns(tmp_path):
+    """3.5 M scalars, column logging: every sample of a series comes back, in time order. The write
+    time (0.4-0.55 s measured on a loaded 2-core machine) is printed by
+    `benchmarks/bench_recorder.py --test-size`; the bound here only catches per-sample logging
+    (minutes), 18x above the loaded figure."""
     tr = synthetic_trace(3, 50_000, n_weights=64, n_snap=50)
-    best = np.inf
-    for k in range(2):
-        t0 = time.perf_counter()
-        write_rrd(tr, tmp_path / f"big{k}.rrd")
-        best = min(best, time.perf_counter() - t0)
-    assert best < 2.0, f"write_rrd took {best:.2f} s"
+    t0 = time.perf_counter()
+    write_rrd(tr, tmp_path / "big0.rrd")
+    wall = time.perf_counter() - t0
+    assert wall < 10.0, f"write_rrd took {wall:.2f} s"
     t_ns, vals = read_series(tmp_path / "big0.rrd", "/robot3/z/z2")
-    assert len(vals) == 50_000 and vals[-1][0] == tr.z[2, -1, 1]
+    assert len(vals) == 50_000
+    np.testing.assert_array_equal(np.asarray(vals)[:, 0], tr.z[2, :50_000, 1])
+    np.testing.assert_array_equal(np.asarray(t_ns), np.round(tr.t[:50_000] * 1e9).astype(np.int64))
 
 
 

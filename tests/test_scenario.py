@@ -12,6 +12,7 @@ import pytest
 import tomli_w
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from conftest import examples
 
 from wmr_cosim.cosim.scenario import RobotConfig, Scenario, ScenarioError, load_scenario, parse_scenario
 
@@ -177,7 +178,7 @@ def test_run_derived_sizes():
 
 
 @given(x=st.floats(-5, 5), y=st.floats(-5, 5), th=st.floats(-10, 10), v=st.floats(-3, 3), w=st.floats(-3, 3))
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=examples(200), deadline=None)
 def test_initial_pose_inverts_the_chained_transform(x, y, th, v, w):
     # forward map as the paper prints it (10): x1 = th, x2 = x c + y s, x3 = x s - y c; eta = Lambda xi
     c, s = math.cos(th), math.sin(th)
@@ -497,7 +498,7 @@ def _check_only_scenario_error(d):
 
 
 @given(st.lists(st.tuples(st.sampled_from(_FIELD_PATHS), st.one_of(_values, st.just(_DELETE))), min_size=1, max_size=4))
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(300), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 def test_fuzz_mutated_scenarios_raise_only_scenario_error(mutations):
     d = copy.deepcopy(_PAPER_DICT)
     for path, value in mutations:
@@ -509,13 +510,13 @@ def test_fuzz_mutated_scenarios_raise_only_scenario_error(mutations):
 
 
 @given(_values)
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=examples(150), deadline=None)
 def test_fuzz_arbitrary_documents(doc):
     _check_only_scenario_error(doc)
 
 
 @given(st.binary(max_size=300))
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=examples(200), deadline=None)
 def test_fuzz_random_bytes_file(tmp_path_factory, data):
     p = tmp_path_factory.mktemp("fz") / "s.toml"
     p.write_bytes(data)
@@ -528,9 +529,9 @@ def test_fuzz_random_bytes_file(tmp_path_factory, data):
 @given(st.dictionaries(st.sampled_from(["run", "graph", "controller", "bus", "robots", "x"]),
                        st.dictionaries(st.text(min_size=1, max_size=10), _scalars.filter(lambda v: v is not None),
                                        max_size=4), max_size=4))
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-def test_fuzz_toml_text_round_trip_through_the_loader(tmp_path, doc):
-    p = tmp_path / "s.toml"
+@settings(max_examples=examples(150), deadline=None)
+def test_fuzz_toml_text_round_trip_through_the_loader(tmp_path_factory, doc):
+    p = tmp_path_factory.mktemp("tt") / "s.toml"  # a fresh file per example
     p.write_text(tomli_w.dumps(doc))
     try:
         load_scenario(p)
