@@ -51,8 +51,74 @@ def test_priorities_follow_ids():
     assert len(set(all_ids)) == len(all_ids) == 129
 
 
-def test_generator_matches_committed_dbc():
-    assert gen_dbc.dbc_text() == DBC_PATH.read_text()
+# The catalog as designed (README "How one step works" and "The bus budget"), written here and not
+# taken from bus/gen_dbc.py: kind -> (ID of robot 0, bytes, sender, signals). A signal is (name, start
+# bit, length, signed, scale, unit); every signal is little-endian with offset 0 and the range its raw
+# bits allow (symmetric for signed ones). Resolutions: positions 10 um, angles and velocities 1e-6,
+# wheel speeds 5 mrad/s, voltages 2 mV, currents 2 mA; a weight segment is a 40-bit header (seq, segment
+# index, segment count) and 59 raw payload bytes (7 x 64 + 24 bits).
+_DESIGN = {
+    "SYNC": (0x010, 4, "MASTER", [("step", 0, 32, False, 1, None)]),
+    "CMD": (0x020, 8, "R", [("u_R", 0, 16, True, 0.002, "V"), ("u_L", 16, 16, True, 0.002, "V"),
+                            ("step", 32, 32, False, 1, None)]),
+    "SENS": (0x080, 32, "MASTER", [
+        ("x", 0, 32, True, 1e-5, "m"), ("y", 32, 32, True, 1e-5, "m"), ("theta", 64, 32, True, 1e-6, "rad"),
+        ("v", 96, 32, True, 1e-6, "m/s"), ("omega", 128, 32, True, 1e-6, "rad/s"),
+        ("omega_R", 160, 16, True, 0.005, "rad/s"), ("omega_L", 176, 16, True, 0.005, "rad/s"),
+        ("i_R", 192, 16, True, 0.002, "A"), ("i_L", 208, 16, True, 0.002, "A"), ("step", 224, 32, False, 1, None)]),
+    "WSEG": (0x400, 64, "R", [("seq", 0, 16, False, 1, None), ("index", 16, 12, False, 1, None),
+                              ("count", 28, 12, False, 1, None)]
+             + [(f"D{i}", 40 + 64 * i, 64, False, 1, None) for i in range(7)] + [("D7", 488, 24, False, 1, None)]),
+    "HB": (0x700, 8, "R", [("state", 0, 8, False, 1, None), ("rejects", 16, 16, False, 1, None),
+                           ("step", 32, 32, False, 1, None)]),
+}
+N_ROBOTS = 32
+
+
+def _check_against_design(db) -> None:
+    expected = {}
+    for kind, (base, length, sender, sigs) in _DESIGN.items():
+        if kind == "SYNC":
+            expected["SYNC"] = (base, length, [sender], sigs)
+            continue
+        for k in range(N_ROBOTS):
+            expected[f"{kind}_{k:02d}"] = (base + k, length, [sender if sender == "MASTER" else f"R{k:02d}"], sigs)
+    got = {m.name: m for m in db.messages}
+    assert set(got) == set(expected)
+    for name, (fid, length, senders, sigs) in expected.items():
+        m = got[name]
+        assert (m.frame_id, m.length, m.senders) == (fid, length, senders), name
+        assert m.is_fd and not m.is_extended_frame, name
+        assert [s.name for s in m.signals] == [x[0] for x in sigs], name
+        for s, (sname, start, nbits, signed, scale, unit) in zip(m.signals, sigs):
+            assert (s.start, s.length, s.is_signed, s.byte_order, s.offset) == (start, nbits, signed, "little_endian", 0)
+            assert s.scale == pytest.approx(scale, rel=1e-12) and (s.unit or None) == unit, (name, sname)
+            lo, hi = ((-(2 ** (nbits - 1) - 1), 2 ** (nbits - 1) - 1) if signed else (0, 2 ** nbits - 1))
+            if sname == "count":  # a segment count of 0 is no segment; 4095 is the 12-bit maximum
+                lo, hi = 1, 4095
+            elif sname == "index":
+                lo, hi = 0, 4094
+            elif sname == "state":  # heartbeat states 0..3
+                lo, hi = 0, 3
+            assert s.minimum == pytest.approx(lo * scale) and s.maximum == pytest.approx(hi * scale), (name, sname)
+        bits = sorted((s.start, s.start + s.length) for s in m.signals)  # no overlap, inside the frame
+        assert all(a[1] <= b[0] for a, b in zip(bits, bits[1:])) and bits[-1][1] <= 8 * m.length, name
+        # cantools encodes the bounds of every signal and decodes them back
+        for pick in (0, 1):
+            vals = {s.name: (s.minimum, s.maximum)[pick] for s in m.signals}
+            back = m.decode(m.encode(vals, strict=True), decode_choices=False, scaling=True)
+            assert back == pytest.approx(vals), name
+
+
+def test_committed_dbc_is_the_designed_catalog():
+    _check_against_design(DB)
+    # an FD bus: cantools reads every frame as FD (VFrameFormat = StandardCAN_FD) and the bus type
+    assert DB.dbc.attributes["BusType"].value == "CAN FD"
+
+
+def test_generator_writes_the_designed_catalog():
+    """bus/gen_dbc.py's text, parsed by cantools, against the same design table (not against the file)."""
+    _check_against_design(cantools.database.load_string(gen_dbc.dbc_text(), database_format="dbc"))
 
 
 def test_cantools_dump_shows_every_message():
@@ -179,7 +245,10 @@ def test_encode_refuses_out_of_range_and_non_finite():
         CAT.encode_sync(2**32)
     with pytest.raises(ValueError, match="robot"):
         CAT.encode_command(32, 1, 0.0, 0.0)
-    assert CAT.encode_command(0, 1, 65.534, -65.534) is not None
+    # the range bounds themselves encode, byte for byte as cantools does
+    msg = CAT.encode_command(0, 1, 65.534, -65.534)
+    ref = DB.get_message_by_name("CMD_00").encode({"u_R": 65.534, "u_L": -65.534, "step": 1}, strict=True)
+    assert bytes(msg.data) == bytes(ref)
 
 
 def _fd(fid, data, **kw):

@@ -189,17 +189,55 @@ def test_remote_server_in_a_child_process_binds_loopback():
         finally:
             a.shutdown()
             b.shutdown()
-        out = subprocess.run(["ss", "-ltn"], capture_output=True, text=True).stdout if _has("ss") else ""
-        if out:
-            lines = [ln for ln in out.splitlines() if f":{srv.port} " in ln]
-            assert lines and all("127.0.0.1:" in ln for ln in lines)
+        # the kernel's socket table: every listening socket on the server's port is bound to 127.0.0.1
+        listening = _listening_addresses(srv.port)
+        assert listening and set(listening) == {"127.0.0.1"}, listening
     finally:
         srv.stop()
     with pytest.raises(BusUnavailableError):
         open_bus(srv.url)
 
 
-def _has(cmd: str) -> bool:
-    from shutil import which
+def _listening_addresses(port: int) -> list[str]:
+    """Local addresses of the TCP sockets in LISTEN state on `port`, from /proc/net/tcp and tcp6
+    (hex address and port; state 0A = LISTEN), for IPv4 and IPv6 alike."""
+    import ipaddress
 
-    return which(cmd) is not None
+    found = []
+    for name, size in (("tcp", 4), ("tcp6", 16)):
+        table = Path("/proc/net") / name
+        if not table.exists():
+            continue
+        for line in table.read_text().splitlines()[1:]:
+            local, state = line.split()[1], line.split()[3]
+            addr_hex, port_hex = local.split(":")
+            if state != "0A" or int(port_hex, 16) != port:
+                continue
+            raw = bytes.fromhex(addr_hex)
+            # the kernel prints each 32-bit word in host (little-endian) order
+            raw = b"".join(raw[i:i + 4][::-1] for i in range(0, size, 4))
+            ip = ipaddress.ip_address(raw)
+            if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped:
+                ip = ip.ipv4_mapped
+            found.append(str(ip))
+    return found
+
+
+def test_listening_addresses_reads_the_kernel_table():
+    """The /proc parser itself, against sockets of known addresses."""
+    with socket.socket() as a:
+        a.bind(("127.0.0.1", 0))
+        port = a.getsockname()[1]
+        assert _listening_addresses(port) == []  # bound, not listening
+        a.listen()
+        assert _listening_addresses(port) == ["127.0.0.1"]
+    assert _listening_addresses(port) == []
+    if socket.has_ipv6:
+        try:
+            b = socket.socket(socket.AF_INET6)
+            b.bind(("::1", 0))
+        except OSError:
+            return
+        with b:
+            b.listen()
+            assert _listening_addresses(b.getsockname()[1]) == ["::1"]

@@ -2,15 +2,17 @@
 flips), sender/staleness checks, delta coding with key-frames, caps and base checks."""
 from __future__ import annotations
 
+import math
 import random
 import struct
 import zlib
 
 import can
+import cantools
 import numpy as np
 import pytest
 
-from wmr_cosim.bus.catalog import Catalog
+from wmr_cosim.bus.catalog import DBC_PATH, Catalog
 from wmr_cosim.bus.weights import (
     DESCRIPTOR_BYTES, ENCODINGS, WEIGHT_REJECT_REASONS, WeightReceiver, WeightSender, delta_frames, full_frames,
     worst_case_frames,
@@ -72,11 +74,27 @@ def test_analytic_frame_counts_match_the_sender():
     s, _ = pair("delta", threshold=1e-3, max_frames=0)
     W = smooth(np.random.default_rng(2))
     s.encode(W)
-    for m in (1, 10, 300, 2000):
+    # independently of bus/weights.py: payload bytes per WSEG frame from the DBC (64 B minus the
+    # seq/index/count header signals), a 12-byte descriptor, and the body of the shorter sparse form:
+    # pairs (u16 index + f16 value per entry) or bitmap (one bit per value + f16 per entry); a full
+    # float16 array (2 B per value) when that is not longer
+    wseg = cantools.database.load_file(str(DBC_PATH)).get_message_by_name("WSEG_01")
+    header_bits = sum(sig.length for sig in wseg.signals if sig.name in ("seq", "index", "count"))
+    assert header_bits % 8 == 0
+    per_frame = wseg.length - header_bits // 8
+    assert per_frame == 59
+    for m in (1, 10, 300, 2000, 4000, 4100):
         W2 = W.copy()
         W2.ravel()[np.random.default_rng(m).choice(n, m, replace=False)] += 0.5
         s.encode(W2)
-        assert s.last.frames == delta_frames(n, s.last.entries) or s.last.fmt == "float16"
+        body = min(4 * m, math.ceil(n / 8) + 2 * m)
+        fmt = "delta-pairs" if 4 * m <= math.ceil(n / 8) + 2 * m else "delta-bitmap"
+        if 2 * n <= body:
+            body, fmt = 2 * n, "float16"
+        assert s.last.fmt == fmt, (m, s.last)
+        if fmt != "float16":
+            assert s.last.entries == m
+        assert s.last.frames == math.ceil((12 + body) / per_frame), (m, s.last)
         W = W2
     # 10 changed entries: pairs, 12 + 40 bytes -> 1 frame; 300: bitmap 540 + 600 + 12 -> 20 frames
     assert delta_frames(n, 10) == 1 and delta_frames(n, 300) == 20

@@ -88,7 +88,8 @@ def test_oracle_f_satisfies_the_error_dynamics():
         f = true_f_from_telemetry(plant_p, tel, s.v, s.omega)
         rows.append((t, tel, f, np.array(u), s.v, s.omega))
         plant.step(u[0], u[1], DT)
-    checked = 0
+    # the balance is f ~ Lambda^T B u (both about 1 V-equivalent per unit: 50x the tolerance below); the
+    # residual of (31) is at most 0.46 % of |f| here (finite-difference z3', h_max = dt / 4): 1 % allowed
     for k in range(300, 1400, 7):
         t, tel, f, u, v, w = rows[k]
         z3 = tel[2:4]
@@ -100,6 +101,6 @@ def test_oracle_f_satisfies_the_error_dynamics():
         tau_d = Lam.T @ np.array([0.1 * math.sin(t), 0.1 * math.cos(t)]) / ku1
         lhs = M1 @ dz3
         rhs = f - C1 @ z3 - tau_d - Lam.T @ B @ u
-        assert np.allclose(lhs, rhs, atol=0.02 * np.abs(f).max()), (t, lhs, rhs)
-        checked += 1
-    assert checked > 100
+        tol = 0.01 * np.abs(f).max()
+        assert np.allclose(lhs, rhs, rtol=0, atol=tol), (t, lhs, rhs)
+        assert np.abs(Lam.T @ B @ u).max() > 10 * tol  # a comparison of large terms, not of two zeros

@@ -120,7 +120,6 @@ def test_kinematic_laws_make_v2_rate_negative():
     rng = np.random.default_rng(7)
     l1, l2 = p.l_e[0], p.l_e[1]
     tr = Ellipse(0.8, 1.0)
-    n_checked = 0
     for _ in range(400):
         t = rng.uniform(0, 2 * math.pi)
         ref = tr.chained(t)
@@ -141,8 +140,6 @@ def test_kinematic_laws_make_v2_rate_negative():
         assert v2dot == pytest.approx(lyapunov_v2_rate(p, kin, ref, x2, xi1), rel=1e-9, abs=1e-12)
         assert v2dot == pytest.approx(-(p.k1 * z1 ** 2 + p.k2 * z2 ** 2) * ref[REF_XI1] ** 2, rel=1e-9, abs=1e-12)
         assert v2dot < 0
-        n_checked += 1
-    assert n_checked == 400
 
 
 def test_rbf_lattice_equals_direct_sum():
@@ -269,3 +266,67 @@ def test_oracle_scalar_formula_equals_matrix_formula():
         a = true_f(p, x3, dx3, (xi1, xi2), (xv1, xv2), (dxv1, dxv2), v, w)
         b = true_f_scalar(p, x3, dx3, xi1, xi2, xv1, xv2, dxv1, dxv2, v, w)
         assert np.allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------
+# the consensus term of (39), independently of the shared neighbour-sum code
+
+
+_GRAPHS = {
+    # weighted, non-0/1 a_ij; a_ij != a_ji in the directed one
+    "path": [[0, 0.7, 0], [0.7, 0, 1.9], [0, 1.9, 0]],
+    "star": [[0, 0.5, 1.5, 2.5, 0.25], [0.5, 0, 0, 0, 0], [1.5, 0, 0, 0, 0], [2.5, 0, 0, 0, 0], [0.25, 0, 0, 0, 0]],
+    "complete": [[0, 1.1, 0.3, 2.2], [1.1, 0, 0.9, 0.4], [0.3, 0.9, 0, 1.7], [2.2, 0.4, 1.7, 0]],
+    "directed-ring": [[0, 0.6, 0, 0, 1.3], [2.1, 0, 0.8, 0, 0], [0, 0.45, 0, 3.0, 0], [0, 0, 1.2, 0, 0.2],
+                      [0.9, 0, 0, 1.6, 0]],
+}
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+@pytest.mark.parametrize("graph", list(_GRAPHS))
+def test_consensus_term_equals_the_direct_weighted_sum(graph, backend):
+    """W_i(k+1) - W_i(k) = dt (gamma_w Phi z3^T - rho sum_j a_ij (W_i - W_j)): the learning part is the same
+    for a controller without neighbours (it does not depend on W), so the difference of the two updates must
+    be -dt rho sum_j a_ij (W_i - W_j), computed here term by term from the adjacency matrix. Also after
+    dropping a neighbour (the sum runs over present neighbours only) and after a neighbour's update."""
+    from wmr_cosim.controller import pose_from_chained
+    from wmr_cosim.cosim.direct import PAPER_X0
+
+    A = np.array(_GRAPHS[graph])
+    n = len(A)
+    dt, rho = 0.002, 1.7
+    p = ControllerParams(rho=rho)
+    rng = np.random.default_rng(100 + n)
+    size = AdaptiveController(p, Ellipse(0.8, 1.0), dt, backend="numpy").W.shape
+    Ws = [rng.normal(size=size) for _ in range(n)]
+    pose = pose_from_chained(*PAPER_X0[0])
+    for i in range(n):
+        nbrs = {j: A[i, j] for j in range(n) if A[i, j] != 0}
+        ctrl = AdaptiveController(p, Ellipse(0.8, 1.0), dt, neighbours=nbrs, W0=Ws[i], backend=backend)
+        alone = AdaptiveController(p, Ellipse(0.8, 1.0), dt, W0=Ws[i], backend=backend)
+        for j in nbrs:
+            ctrl.set_neighbour(j, Ws[j])
+        present = dict(nbrs)
+        held = {j: Ws[j] for j in nbrs}
+        for step in range(3):
+            before = ctrl.W.copy()
+            t = step * dt
+            ctrl.step(t, pose, (0.0, 0.0))
+            alone_before = alone.W.copy()
+            alone.step(t, pose, (0.0, 0.0))
+            consensus = np.zeros(size)
+            for j, a in present.items():
+                consensus += a * (before - held[j])
+            got = (ctrl.W - before) - (alone.W - alone_before)
+            np.testing.assert_allclose(got, -dt * rho * consensus, rtol=1e-9, atol=1e-13)
+            assert np.abs(consensus).max() > 0.1  # the term is not zero in this check
+            if step == 0:  # drop the neighbour with the largest a_ij, update another one
+                j_drop = max(present, key=present.get)
+                ctrl.drop_neighbour(j_drop)
+                del present[j_drop]
+                if not present:  # a leaf of the star: give it back with new weights
+                    present[j_drop] = nbrs[j_drop]
+                j_new = next(iter(present))
+                held[j_new] = held[j_new] + rng.normal(size=size)
+                ctrl.set_neighbour(j_new, held[j_new])
+            alone.W[:] = ctrl.W  # same W going into the next step

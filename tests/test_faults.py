@@ -127,12 +127,13 @@ def test_five_percent_sensor_and_command_loss(ref60, loss5):
     holds = sum(nd.counts["sensor_holds"] for nd in loss5.nodes)
     assert holds == inj["sensor"]  # never 6 in a row at 5 %: every loss is bridged by a hold
     assert loss5.counters.deadline_misses == inj["command"] and loss5.counters.safe_stops == 0
-    # no constraint violation, tracking in the last 10 s at most 3x the fault-free run's
+    # no constraint violation, tracking in the last 10 s within 10 % of the fault-free run's (measured
+    # 0.99-1.02 x: a held measurement or command for one 2 ms step costs almost nothing; seeded, so exact)
     assert loss5.violations() == [0, 0, 0]
     assert max(max(r["z_max_ratio"]) for r in loss5.metrics["robots"].values()) < 1.0
     faulty, clean = loss5.pos_rms(50.0), ref60.pos_rms(50.0)
     print("pos RMS last 10 s [mm]: fault-free", np.round(clean * 1e3, 3), "5 % loss", np.round(faulty * 1e3, 3))
-    assert np.all(faulty <= 3.0 * clean), (faulty, clean)
+    assert np.all(faulty <= 1.1 * clean), (faulty, clean)
 
 
 def test_twenty_percent_weight_frame_loss(ref60, wloss20):
@@ -152,7 +153,7 @@ def test_twenty_percent_weight_frame_loss(ref60, wloss20):
     print("20 % weight loss: arrays accepted", len(audit.accepted), "of", sum(len(n.neighbours) for n in wloss20.nodes)
           * 600, "| rebuilt from parity", rebuilt, "| rejects", rejects,
           f"| spread {wloss20.spread:.4f} vs fault-free {ref60.spread:.4f}", "| bus load", round(m["bus"]["load_pct"], 1))
-    assert wloss20.spread <= 2.0 * ref60.spread
+    assert wloss20.spread <= 1.25 * ref60.spread  # measured 1.08 x
     assert wloss20.violations() == [0, 0, 0]
 
 
@@ -180,7 +181,9 @@ def test_silent_controller_zero_voltage_within_the_timeout(silent2):
     t_stop = next(t for t, text in ev if "robot2: no valid command" in text)
     latency = t_stop - t_silent
     print(f"silent controller: 0 V {latency * 1e3:.0f} ms after the silence began (timeout 20 ms)")
-    assert 0 < latency <= 0.020 + 1e-9
+    # the last command robot 2 sent is the one of the step before the silence: 0 V exactly at the first
+    # step that starts command_timeout after that step's start (a later watchdog fails this)
+    assert t_stop == pytest.approx(_expected_stop_step(10.0, 0.002, 0.020) * 0.002, abs=1e-9)
     tr = silent2.trace
     during = (tr.t >= t_stop - 1e-9) & (tr.t < 11.0 - 1e-9)
     assert during.sum() >= 95 and np.all(tr.u[1, during] == 0.0)
@@ -188,13 +191,45 @@ def test_silent_controller_zero_voltage_within_the_timeout(silent2):
     assert silent2.counters.deadline_misses == 500  # exactly the silent steps, robot 2 only
 
 
+def _expected_stop_step(silence_start: float, dt: float, timeout: float) -> int:
+    """The step the watchdog must apply 0 V in, from the scenario alone: the silent controller's last
+    command is for step k0 = start / dt - 1 (the command of step k0 + 1 would be sent after the start);
+    0 V from the first step k whose start is command_timeout or more after step k0's start."""
+    k0 = round(silence_start / dt) - 1
+    k = k0 + 1
+    while (k - k0) * dt < timeout - 1e-12:
+        k += 1
+    return k
+
+
+@pytest.mark.parametrize("dt, timeout", [(0.002, 0.020), (0.002, 0.031), (0.005, 0.020), (0.005, 0.050)])
+def test_watchdog_applies_zero_volts_exactly_when_the_command_timeout_has_elapsed(dt, timeout):
+    start, stop = 1.0, 1.3
+    res = run(scenario(2.0, **{"run.dt": dt, "run.record_period": dt, "faults.command_timeout": timeout,
+                               "faults.silent": [{"node": "controller:2", "start": start, "stop": stop}]}))
+    k_stop, k_back = _expected_stop_step(start, dt, timeout), round(stop / dt)
+    tr = res.trace
+    k = np.round(tr.t / dt).astype(int)
+    assert np.array_equal(k, np.arange(tr.n))  # every step recorded
+    zero = (tr.u[1] == 0.0).all(axis=1)
+    # held: the last command (of step start/dt - 1) up to k_stop - 1; 0 V from k_stop until the controller is back
+    held = (k >= round(start / dt)) & (k < k_stop)
+    assert held.any() and not zero[held].any()
+    assert np.all(tr.u[1, held] == tr.u[1, round(start / dt) - 1])
+    assert np.array_equal(np.flatnonzero(zero & (k > 10)), np.arange(k_stop, k_back))
+    stops = [t for t, text, _ in res.events if "robot2: no valid command" in text]
+    assert stops == [pytest.approx(k_stop * dt, abs=1e-9)]
+    assert res.counters.safe_stops == 1 and res.counters.zero_voltage_steps == k_back - k_stop
+
+
 def test_silent_controller_others_keep_tracking_and_it_rejoins(silent2, ref60):
     ev = [(t, text) for t, text, _ in silent2.events]
-    # the others: tracking as good as without the fault (within 3x; errors are a few mm)
+    # the others: tracking barely worse than without the fault while robot 2 re-enters
+    # (measured 1.57 x and 1.23 x the fault-free 12-16 s RMS of 17 and 43 mm)
     for r in (0, 2):
         assert silent2.violations()[r] == 0
         faulty, clean = silent2.pos_rms(12.0, 16.0)[r], ref60.pos_rms(12.0, 16.0)[r]
-        assert faulty <= 3.0 * clean + 2e-3, (r, faulty, clean)
+        assert faulty <= 2.0 * clean, (r, faulty, clean)
     # robot 2 rejoins: commands applied again at once, re-entry, tracking again, neighbours take its weights
     assert any(abs(t - 11.0) < 1e-9 and "robot2: valid command again" in text for t, text in ev)
     assert any("robot2: re-entry: reference delayed" in text for t, text in ev)

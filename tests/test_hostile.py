@@ -22,7 +22,7 @@ import can
 import numpy as np
 import pytest
 import tomli_w
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from conftest import examples
 
@@ -135,6 +135,7 @@ def _cli_main(args: list[str]) -> tuple[int, str]:
                                                                   HealthCheck.too_slow])
 @given(mutations=st.lists(st.tuples(st.sampled_from(_PATHS), _VALUES), min_size=1, max_size=3),
        drop=st.lists(st.sampled_from(["run", "graph", "controller", "bus", "robots"]), max_size=2))
+@example(mutations=[(["bus", "log"], "x")], drop=[])  # a log name python-can cannot write (bus/config.py)
 def test_fuzzed_scenarios_through_the_cli(tmp_path_factory, mutations, drop):
     d = json.loads(json.dumps(PAPER))
     for k in drop:
@@ -154,6 +155,37 @@ def test_fuzzed_scenarios_through_the_cli(tmp_path_factory, mutations, drop):
     base = tmp_path_factory.mktemp("fz")
     f = base / "s.toml"
     f.write_text(text)
+    out = base / "out"
+    rc, err = _cli_main(["run", str(f), "--out", str(out), "--duration", "0.004", "--quiet"])
+    if rc == 0:
+        assert (out / "metrics.json").exists()
+    else:
+        assert rc == 2, err
+        assert err.count("\n") == 1 and "Traceback" not in err, err
+        assert not out.exists() or not (out / "metrics.json").exists()
+
+
+_TEXT_FIELDS = [["run", "name"], ["run", "learning"], ["run", "knowledge"], ["bus", "url"], ["bus", "log"],
+                ["bus", "weight_encoding"], ["robots", 1, "name"], ["robots", 0, "trajectory", "kind"],
+                ["faults", "reentry"]]
+_TEXTS = st.one_of(st.text(max_size=24), st.from_regex(r"[A-Za-z0-9_.-]{1,12}", fullmatch=True),
+                   st.from_regex(r"[a-z]{1,8}\.(log|asc|blf|csv|txt|gz|db|mf4|trc|x)", fullmatch=True),
+                   st.from_regex(r"(virtual|remote|socketcan)://[a-z0-9.:]{0,12}", fullmatch=True))
+
+
+@settings(max_examples=examples(60), deadline=None)
+@given(path=st.sampled_from(_TEXT_FIELDS), value=_TEXTS)
+@example(path=["bus", "log"], value="x")  # python-can cannot write a log without a known suffix (bus/config.py)
+def test_fuzzed_text_fields_through_the_cli(tmp_path_factory, path, value):
+    """One string field of the paper scenario replaced: either it runs, or one line, exit 2, no output."""
+    d = json.loads(json.dumps(PAPER))
+    node = d
+    for p in path[:-1]:
+        node = node.setdefault(p, {}) if isinstance(p, str) else node[p]
+    node[path[-1]] = value
+    base = tmp_path_factory.mktemp("tf")
+    f = base / "s.toml"
+    f.write_text(tomli_w.dumps(d))
     out = base / "out"
     rc, err = _cli_main(["run", str(f), "--out", str(out), "--duration", "0.004", "--quiet"])
     if rc == 0:
