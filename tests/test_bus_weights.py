@@ -359,7 +359,7 @@ from conftest import examples  # noqa: E402
 @settings(max_examples=examples(300), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(frames=st.lists(st.tuples(st.integers(0x3F0, 0x42F), st.binary(max_size=64), st.booleans()), max_size=30))
 def test_receiver_fuzz_never_raises_never_delivers_garbage(frames):
-    r = WeightReceiver((0, 1, 2), SHAPE, catalog=CAT)
+    r = WeightReceiver((0, 1, 2), SHAPE, catalog=Catalog())  # fresh counters per example (not the module's CAT)
     unexpected = wrong_length = full = 0
     for fid, data, fd in frames:
         r.feed(can.Message(arbitration_id=fid, data=data, is_fd=fd, is_extended_id=False))

@@ -9,6 +9,7 @@ must leave no marker).
 from __future__ import annotations
 
 import contextlib
+import copy
 import io
 import json
 import math
@@ -350,9 +351,14 @@ def test_missing_arguments_and_resume_of_a_non_run_directory(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def frames_scenario():
-    """The (immutable) scenario of the frame fuzz; every example builds its own Cosimulation from it."""
-    return fit_window(load_scenario(COOP).replace_run(duration=2.0)).with_overrides({"faults.weight_parity": 0.3})
+def frames_sim():
+    """A co-simulation at step 60 and its state there (Cosimulation.state(), the checkpoint state): every
+    example of the frame fuzz restores that state first, so no example sees another's frames (building a
+    fresh Cosimulation per example costs 0.05-0.2 s, 15-50 s per run)."""
+    sc = fit_window(load_scenario(COOP).replace_run(duration=2.0)).with_overrides({"faults.weight_parity": 0.3})
+    with Cosimulation(sc) as s:
+        s.run(until_step=60)  # nodes mid-run: measurements, neighbours, reassemblies in flight
+        yield s, s.state()
 
 
 CAT = Catalog()
@@ -394,11 +400,32 @@ def _sane(s: Cosimulation) -> None:
 
 @settings(max_examples=examples(300), deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(frames=st.lists(st.one_of(_frames, _weights, _valid), min_size=1, max_size=40))
-def test_random_frames_never_raise_and_are_counted(frames_scenario, frames):
-    # fresh state per example (a shared simulation would carry one example's frames into the next)
-    with Cosimulation(frames_scenario) as sim:
-        sim.run(until_step=60)  # nodes mid-run: measurements, neighbours, reassemblies in flight
-        _feed_random_frames(sim, frames)
+def test_random_frames_never_raise_and_are_counted(frames_sim, frames):
+    sim, start = frames_sim
+    sim.load_state(copy.deepcopy(start))  # the same starting state for every example
+    _feed_random_frames(sim, frames)
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return isinstance(b, (list, tuple)) and len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return np.array_equal(np.asarray(a), np.asarray(b), equal_nan=np.asarray(a).dtype.kind == "f")
+    return a == b or (isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b))
+
+
+def test_restoring_the_frame_fuzz_state_undoes_an_example(frames_sim):
+    """What the fuzz relies on: after random frames, load_state(start) gives back exactly `start`."""
+    sim, start = frames_sim
+    sim.load_state(copy.deepcopy(start))
+    frames = [_weight_frame(CAT.frame_id("weight", 0), 7, i, 3, bytes(range(59))) for i in range(2)]
+    frames += [CAT.encode_sensor(1, 61, [0.5] * 9), CAT.encode_sync(61)]
+    _feed_random_frames(sim, frames)
+    assert not _same(sim.state(), start)  # the frames changed something
+    sim.load_state(copy.deepcopy(start))
+    assert _same(sim.state(), start)
 
 
 def _feed_random_frames(sim: Cosimulation, frames) -> None:

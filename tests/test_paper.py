@@ -1,5 +1,6 @@
 """The paper pipeline end to end at a short duration: every experiment, the report, the figures."""
 import json
+import math
 
 import numpy as np
 
@@ -43,7 +44,8 @@ def test_paper_short_run_writes_report_figures_and_metrics(tmp_path, fmu_path, m
         for rows in table.values():
             assert set(rows) == {"robot1", "robot2", "robot3"}
             for row in rows.values():
-                assert all(v is None or v >= 0 for v in row.values())
+                # every orbit has samples after 2 s, and no W_bar predicts f exactly: finite and > 0
+                assert all(v is not None and math.isfinite(v) and v > 0 for v in row.values()), row
         assert set(approx[kind]["foreign_ratio_dec_over_coop"]) == {"robot1", "robot2", "robot3"}
     report = (tmp_path / "report.md").read_text()
     assert "## Verdicts" in report and "| exchange-B-decentralized |" in report
