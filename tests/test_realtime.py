@@ -18,7 +18,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from test_hostile import _frames as _hostile_frames
+from test_hostile import _valid as _hostile_valid
+from test_hostile import _weights as _hostile_weights
 
+from conftest import examples
 from wmr_cosim.bus.catalog import Catalog
 from wmr_cosim.bus.url import open_bus, start_remote_server
 
@@ -320,6 +326,78 @@ def test_bridge_holds_the_last_command_and_rejects_stale_and_foreign():
     np.testing.assert_array_equal(tr.u[1:], 0.0)
     lat = rt["command_latency_us"]["robot1"]
     assert 0 <= lat["p50"] <= lat["p90"] <= lat["p99"] <= lat["max"]  # measured on robot1's commands
+
+
+class _StrangerBus(_ScriptedBus):
+    """Answers every SYNC(k) with one frame of a fourth node the scenario (3 robots) does not have."""
+
+    def __init__(self, kind: str):
+        super().__init__()
+        self.kind = kind
+
+    def send(self, msg, timeout=None) -> None:
+        if msg.arbitration_id != self._sync:
+            return
+        k = int(self.cat.decode(msg).fields["step"])
+        if self.kind == "weight":
+            self.inbox.append(self.cat.encode_segment(3, k & 0xFFFF, 0, 1, bytes(self.cat.weight_layout.payload_bytes)))
+        else:
+            self.inbox.append(self.cat.encode_heartbeat(3, k, "running"))
+
+
+@pytest.mark.xfail(strict=True, raises=KeyError,
+                   reason="cosim/realtime.py PlantLoop._on_frame looks up wseg_ids[fid] / hb_ids[fid] for every weight "
+                          "or heartbeat ID of the catalog, but these hold only the scenario's robots: a valid frame "
+                          "of a 4th node (WSEG 0x403, HB 0x703) raises KeyError and ends the plant loop (found by a "
+                          "hypothesis fuzz of random frames into the real-time bridge)")
+@pytest.mark.parametrize("kind", ["weight", "heartbeat"])
+def test_plant_loop_ignores_frames_of_a_robot_the_scenario_does_not_have(kind):
+    from wmr_cosim.cosim.realtime import PlantLoop
+
+    sc = _load(0.1)
+    bus = _StrangerBus(kind)
+    loop = PlantLoop(sc, bus)
+    try:
+        loop.run()
+        m = loop.metrics()
+    finally:
+        loop.close()
+    rt = m["realtime"]
+    assert rt["steps"] == sc.run.n_steps == 50
+    # nothing attributed to the scenario's robots; no controller answered: every step a miss
+    assert set(rt["weight_frames_seen_by_robot"].values()) == {0}
+    assert rt["deadline_misses"] == 3 * 50
+
+
+def _of_a_fourth_robot(msg) -> bool:
+    """WSEG / HB IDs of robots 4..32 (the xfail above: they end the plant loop until realtime.py is fixed)."""
+    return 0x403 <= msg.arbitration_id <= 0x41F or 0x703 <= msg.arbitration_id <= 0x71F
+
+
+@settings(max_examples=examples(10), deadline=None)  # 0.4 s each: the loop's start-up and wall-clock steps
+@given(frames=st.lists(st.one_of(_hostile_frames, _hostile_weights, _hostile_valid).filter(
+    lambda m: not _of_a_fourth_robot(m)), min_size=1, max_size=60))
+def test_random_frames_into_the_real_time_bridge_never_raise(frames):
+    """Random, malformed and valid-looking frames arrive at the plant loop (15 steps): it never raises,
+    runs every step and applies only finite voltages within the command range."""
+    from wmr_cosim.cosim.realtime import PlantLoop
+
+    class Bus(_ScriptedBus):
+        def send(self, msg, timeout=None) -> None:  # the frames arrive whatever the loop sends
+            pass
+
+    bus = Bus()
+    bus.inbox.extend(frames)
+    sc = _load(0.03)
+    loop = PlantLoop(sc, bus)
+    try:
+        loop.run()
+        m = loop.metrics()
+        tr = loop.trace.truncated()
+    finally:
+        loop.close()
+    assert m["realtime"]["steps"] == sc.run.n_steps == 15
+    assert np.all(np.isfinite(tr.u)) and np.all(np.abs(tr.u) <= 65.534)
 
 
 # ------------------------------------------------------------------------------------------
