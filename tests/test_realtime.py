@@ -345,11 +345,6 @@ class _StrangerBus(_ScriptedBus):
             self.inbox.append(self.cat.encode_heartbeat(3, k, "running"))
 
 
-@pytest.mark.xfail(strict=True, raises=KeyError,
-                   reason="cosim/realtime.py PlantLoop._on_frame looks up wseg_ids[fid] / hb_ids[fid] for every weight "
-                          "or heartbeat ID of the catalog, but these hold only the scenario's robots: a valid frame "
-                          "of a 4th node (WSEG 0x403, HB 0x703) raises KeyError and ends the plant loop (found by a "
-                          "hypothesis fuzz of random frames into the real-time bridge)")
 @pytest.mark.parametrize("kind", ["weight", "heartbeat"])
 def test_plant_loop_ignores_frames_of_a_robot_the_scenario_does_not_have(kind):
     from wmr_cosim.cosim.realtime import PlantLoop
@@ -364,19 +359,15 @@ def test_plant_loop_ignores_frames_of_a_robot_the_scenario_does_not_have(kind):
         loop.close()
     rt = m["realtime"]
     assert rt["steps"] == sc.run.n_steps == 50
-    # nothing attributed to the scenario's robots; no controller answered: every step a miss
+    # nothing attributed to the scenario's robots; no controller answered: every step a miss;
+    # the stranger's 50 frames are counted as rejects
     assert set(rt["weight_frames_seen_by_robot"].values()) == {0}
     assert rt["deadline_misses"] == 3 * 50
-
-
-def _of_a_fourth_robot(msg) -> bool:
-    """WSEG / HB IDs of robots 4..32 (the xfail above: they end the plant loop until realtime.py is fixed)."""
-    return 0x403 <= msg.arbitration_id <= 0x41F or 0x703 <= msg.arbitration_id <= 0x71F
+    assert m["bus"]["rejected_frames"].get("not_a_robot_of_the_scenario", 0) >= 49
 
 
 @settings(max_examples=examples(10), deadline=None)  # 0.4 s each: the loop's start-up and wall-clock steps
-@given(frames=st.lists(st.one_of(_hostile_frames, _hostile_weights, _hostile_valid).filter(
-    lambda m: not _of_a_fourth_robot(m)), min_size=1, max_size=60))
+@given(frames=st.lists(st.one_of(_hostile_frames, _hostile_weights, _hostile_valid), min_size=1, max_size=60))
 def test_random_frames_into_the_real_time_bridge_never_raise(frames):
     """Random, malformed and valid-looking frames arrive at the plant loop (15 steps): it never raises,
     runs every step and applies only finite voltages within the command range."""
