@@ -118,16 +118,21 @@ def commit(stage: Path, out_dir: Path, names: tuple[str, ...] = RUN_FILES) -> No
     shutil.rmtree(stage, ignore_errors=True)
 
 
-def lock_dir(d: Path, what: str, error: type[UserError] = DirectoryLocked):
-    """Hold `d`/lock for the life of this process (released by the kernel on a kill);
-    raises `error` (one line) if another process holds it."""
-    fh = open(d / "lock", "a+")
+def _flock(path: Path, error: UserError):
+    """Hold an exclusive lock on `path` for the life of this process (the kernel releases it on a
+    kill); raise `error` if another process holds it. Returns the open file (close to release)."""
+    fh = open(path, "a+")
     try:
         fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
         fh.close()
-        raise error(f"{what}: another process is running or resuming this run") from None
+        raise error from None
     return fh
+
+
+def lock_dir(d: Path, what: str, error: type[UserError] = DirectoryLocked):
+    """Hold `d`/lock (a checkpoint directory) while running or resuming its run."""
+    return _flock(d / "lock", error(f"{what}: another process is running or resuming this run"))
 
 
 def run_lock(out_dir: Path):
@@ -135,13 +140,8 @@ def run_lock(out_dir: Path):
     two runs into one directory at once would lose one result; the second gets one line."""
     out_dir = Path(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    fh = open(out_dir.parent / f".{out_dir.name}.lock", "a+")
-    try:
-        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        fh.close()
-        raise DirectoryLocked(f"{out_dir}: another run is writing this run directory") from None
-    return fh
+    return _flock(out_dir.parent / f".{out_dir.name}.lock",
+                  DirectoryLocked(f"{out_dir}: another run is writing this run directory"))
 
 
 def write_run_files(stage: Path, *, sc, trace, metrics: dict, recording_id: str, orbits: dict | None = None,

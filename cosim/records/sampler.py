@@ -37,7 +37,7 @@ from wmr_cosim.controller.telemetry import (
 from wmr_cosim.plant_fmus import OUTPUT_NAMES
 from wmr_cosim.timebase import period_steps
 
-from .trace import SERIES, Trace
+from .trace import Trace
 
 __all__ = ["Sampler", "FAULT_SERIES"]
 
@@ -152,31 +152,16 @@ class Sampler:
 
     def state(self) -> dict:
         tr = self.trace
-        n, m = tr.n, tr.n_snap
-        d = {"n": n, "n_snap": m, "t": tr.t[:n].copy(), "w_snap_t": tr.w_snap_t[:m].copy(),
-             "w_snap": tr.w_snap[:, :m].copy()}
-        for name, tail in SERIES.items():
-            a = getattr(tr, name)
-            d[name] = (a[:n] if tail is None else a[:, :n]).copy()
+        n = tr.n
+        d = {"n": n, "n_snap": tr.n_snap, **tr.arrays()}
         return {"trace": d, "X": self.X[:, :n].copy(),
                 "fault_rec": None if self.fault_rec is None else self.fault_rec[:n].copy(),
                 "u_peak": self.u_peak.copy(), "i_peak": self.i_peak.copy(), "busy_prev": self.busy_prev}
 
     def load_state(self, st: dict) -> None:
-        tr, d = self.trace, st["trace"]
-        n, m = int(d["n"]), int(d["n_snap"])
-        if n > tr.capacity or m > tr.snap_capacity:
-            raise ValueError("checkpoint trace does not fit this scenario's trace")
-        tr.t[:n] = d["t"]
-        tr.w_snap_t[:m] = d["w_snap_t"]
-        tr.w_snap[:, :m] = d["w_snap"]
-        for name, tail in SERIES.items():
-            dst = getattr(tr, name)
-            if tail is None:
-                dst[:n] = d[name]
-            else:
-                dst[:, :n] = d[name]
-        tr.n, tr.n_snap = n, m
+        d = st["trace"]
+        n = int(d["n"])
+        self.trace.put(d, n, int(d["n_snap"]))
         self.X[:, :n] = st["X"]
         if (st["fault_rec"] is None) != (self.fault_rec is None):
             raise ValueError("checkpoint and scenario disagree about injected faults")

@@ -195,6 +195,30 @@ class Trace:
             np.savez_compressed(fh, **arrays)
         return path
 
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Copies of the filled part: t, w_snap_t, w_snap and every series (checkpoints)."""
+        n, m = self.n, self.n_snap
+        d = {"t": self.t[:n].copy(), "w_snap_t": self.w_snap_t[:m].copy(), "w_snap": self.w_snap[:, :m].copy()}
+        for name, tail in SERIES.items():
+            a = getattr(self, name)
+            d[name] = (a[:n] if tail is None else a[:, :n]).copy()
+        return d
+
+    def put(self, data, n: int, m: int) -> None:
+        """Fill the first n samples and m snapshots from `data` (as `arrays()` gives them)."""
+        if n > self.capacity or m > self.snap_capacity:
+            raise ValueError("the samples do not fit this trace")
+        self.t[:n] = data["t"]
+        self.w_snap_t[:m] = data["w_snap_t"]
+        self.w_snap[:, :m] = data["w_snap"]
+        for name, tail in SERIES.items():
+            dst = getattr(self, name)
+            if tail is None:
+                dst[:n] = data[name]
+            else:
+                dst[:, :n] = data[name]
+        self.n, self.n_snap = n, m
+
     @classmethod
     def load_npz(cls, path: str | Path) -> "Trace":
         path = Path(path)
@@ -218,18 +242,9 @@ class Trace:
             raise TraceError(f"{path}: inconsistent sizes")
         tr = cls.allocate(names, T, N, K, l_e=data["l_e"], meta=json.loads(str(data["meta_json"])))
         try:
-            tr.t[:n] = data["t"]
-            tr.w_snap_t[:m] = data["w_snap_t"]
-            tr.w_snap[:, :m] = data["w_snap"]
-            for name, tail in SERIES.items():
-                dst = getattr(tr, name)
-                if tail is None:
-                    dst[:n] = data[name]
-                else:
-                    dst[:, :n] = data[name]
+            tr.put(data, n, m)
         except ValueError as exc:
             raise TraceError(f"{path}: inconsistent array shapes ({exc})") from None
-        tr.n, tr.n_snap = n, m
         return tr
 
     def equals(self, other: "Trace") -> bool:
