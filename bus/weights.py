@@ -189,7 +189,7 @@ class WeightSender:
         """From a :class:`bus.config.BusConfig`."""
         return cls(robot, shape, cfg.weight_encoding, threshold=cfg.weight_threshold,
                    keyframe_every=cfg.weight_keyframe_every, max_frames=cfg.weight_max_frames,
-                   catalog=catalog if catalog is not None else Catalog(brs=cfg.brs))
+                   catalog=catalog if catalog is not None else Catalog.for_bus(cfg))
 
     @property
     def mirror(self) -> np.ndarray | None:
