@@ -68,7 +68,7 @@ def bench_pacing(duration: float) -> None:
 
 
 def bench_run(duration: float, dt: float, base: Path, k: int, lock_err: np.ndarray) -> None:
-    from wmr_cosim.cosim.trace import Trace
+    from wmr_cosim.cosim.records.trace import Trace
 
     out = base / f"run{k}"
     scenario = _load(duration, False, dt).dump_resolved(base / f"scenario{k}.toml")
@@ -108,7 +108,7 @@ def main() -> int:
         bench_pacing(args.pacing_duration)
     if args.runs <= 0:
         return 0
-    from wmr_cosim.cosim.master import Cosimulation
+    from wmr_cosim.cosim.engine import Cosimulation
 
     with Cosimulation(_load(args.duration, False, args.dt)) as sim:
         sim.run()

@@ -137,7 +137,7 @@ class FaultConfig:
     sensor_wait: float = 0.0  # s after SYNC a node waits for its sensor frame (0 = half a step)
     sensor_hold_steps: int = 5  # steps a node reuses its last measurement, then commands 0 V
     neighbour_timeout: float = 0.0  # s without a verified array before a neighbour is dropped (0 = auto)
-    weight_parity: float = 0.0  # erasure-code parity frames per weight frame (0 = none), see cosim.fec
+    weight_parity: float = 0.0  # erasure-code parity frames per weight frame (0 = none), see bus.fec
     reentry: str = "retime"  # after a gap: "retime" (delay the reference to start inside the barriers) | "wait"
 
     @property

@@ -123,7 +123,7 @@ def test_realtime_run_writes_a_run_directory(rt_run):
     assert rt["loop_wall_s"] == pytest.approx(RT_DURATION + rt["slipped_s"], abs=0.1)
     assert 0 <= rt["slipped_s"] <= rt["loop_wall_s"]
     assert rt["rtf"] == pytest.approx(RT_DURATION / rt["loop_wall_s"])
-    from wmr_cosim.cosim.trace import Trace
+    from wmr_cosim.cosim.records.trace import Trace
 
     tr = Trace.load_npz(out / "trace.npz")
     for r, name in enumerate(sc.names):

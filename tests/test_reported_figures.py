@@ -37,7 +37,7 @@ REPO = Path(__file__).resolve().parent.parent
 DURATION = 3.0
 DT = 0.002
 N_STEPS = int(round(DURATION / DT))
-L_E = np.array([0.35, 0.35, 1.5, 1.2])  # the paper's / ERRATA's barriers (scenarios/README.md)
+L_E = np.array([0.35, 0.35, 1.5, 1.2])  # the paper's barriers as corrected in docs/errata.md (scenarios/README.md)
 # the paper's ellipses (scenarios/paper-cooperative.toml): x_d = a cos t, y_d = b sin t
 ELLIPSES = [(0.8, 1.0), (1.0, 0.8), (1.2, 1.0)]
 SILENT = (1.0, 2.0)  # controller 1 off the bus in the outage run
