@@ -1,4 +1,4 @@
-"""Time `cosim.recorder.write_rrd` on a synthetic 3-robot trace (default 50 000 samples).
+"""Time `cosim.records.recorder.write_rrd` on a synthetic 3-robot trace (default 50 000 samples).
 
     .venv/bin/python benchmarks/bench_recorder.py [--samples 50000] [--robots 3] [--repeat 3]
 
@@ -17,8 +17,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from wmr_cosim.cosim.recorder import write_rrd  # noqa: E402
-from wmr_cosim.cosim.trace import Trace  # noqa: E402
+from wmr_cosim.cosim.records.recorder import write_rrd  # noqa: E402
+from wmr_cosim.cosim.records.trace import Trace  # noqa: E402
 
 
 def synthetic_trace(n_robots: int, n_samples: int, n_weights: int = 2160, n_snap: int = 500,
@@ -54,8 +54,14 @@ def main() -> int:
     ap.add_argument("--samples", type=int, default=50_000)
     ap.add_argument("--robots", type=int, default=3)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--weights", type=int, default=2160, help="neurons per robot in the weight snapshots")
+    ap.add_argument("--snapshots", type=int, default=500)
+    ap.add_argument("--test-size", action="store_true",
+                    help="the trace of tests/test_recorder.py (64 neurons, 50 snapshots)")
     args = ap.parse_args()
-    tr = synthetic_trace(args.robots, args.samples)
+    if args.test_size:
+        args.weights, args.snapshots = 64, 50
+    tr = synthetic_trace(args.robots, args.samples, n_weights=args.weights, n_snap=args.snapshots)
     times = []
     with tempfile.TemporaryDirectory() as d:
         for k in range(args.repeat):
@@ -64,7 +70,8 @@ def main() -> int:
             write_rrd(tr, path, recording_id=f"bench{k}")
             times.append(time.perf_counter() - t0)
             size = path.stat().st_size
-    print(f"write_rrd: {args.robots} robots x {args.samples} samples: best {min(times):.3f} s "
+    print(f"write_rrd: {args.robots} robots x {args.samples} samples, {args.snapshots} snapshots of "
+          f"{args.weights} x 2 weights: best {min(times):.3f} s "
           f"(all: {', '.join(f'{x:.3f}' for x in times)}), file {size / 1e6:.1f} MB")
     return 0
 

@@ -101,6 +101,16 @@ def _crc(head: bytes, a: np.ndarray) -> int:
     return zlib.crc32(np.ascontiguousarray(a, dtype="<f8").tobytes(), zlib.crc32(head))
 
 
+def float16_stream(h: np.ndarray) -> bytes:
+    """The byte stream of a float16 key-frame exchange of the (rows, cols) array `h`: descriptor,
+    CRC over descriptor + values, values; for any values, non-finite ones included (the fault
+    manipulator injects such arrays to test that receivers refuse them)."""
+    h = np.ascontiguousarray(h, dtype="<f2")
+    rows, cols = h.shape
+    head = _DESC.pack(FMT_FLOAT16, cols, rows, 0, 0, 0)[:8]
+    return head + struct.pack("<I", _crc(head, h.astype(np.float64))) + h.tobytes()
+
+
 def _frames_for(stream_bytes: int, per_frame: int = 59) -> int:
     return -(-stream_bytes // per_frame)
 
@@ -185,7 +195,7 @@ class WeightSender:
         """From a :class:`bus.config.BusConfig`."""
         return cls(robot, shape, cfg.weight_encoding, threshold=cfg.weight_threshold,
                    keyframe_every=cfg.weight_keyframe_every, max_frames=cfg.weight_max_frames,
-                   catalog=catalog if catalog is not None else Catalog(brs=cfg.brs))
+                   catalog=catalog if catalog is not None else Catalog.for_bus(cfg))
 
     @property
     def mirror(self) -> np.ndarray | None:

@@ -10,12 +10,14 @@ with the matrices of (61) in the units of (8) (forces divided by k_u1 = n_g k_ta
     F1 = Lambda^T F,  F = [b_v v + f_v sign v, b_w omega + f_w sign omega] / k_u1
 
 evaluated with the measured xi and the controller's xi_v, xi_v' and the PLANT's parameters
-(ERRATA). Never used inside the controller: it knows the plant. `plant` is any object with
+(docs/errata.md C3). Never used inside the controller: it knows the plant. `plant` is any object with
 the attributes m, J, R, r, r_a, k_b, k_tau, n_g, b_v, b_w, f_v, f_w (plant_fmus.PlantParams).
 """
 from __future__ import annotations
 
 import numpy as np
+
+from .telemetry import TEL_DXV, TEL_X, TEL_XI, TEL_XV
 
 
 def _sign(a):
@@ -63,6 +65,5 @@ def true_f_scalar(plant, x3: float, dx3: float, xi1: float, xi2: float, xv1: flo
 
 def true_f_from_telemetry(plant, tel: np.ndarray, v: float, omega: float) -> np.ndarray:
     """true_f from an AdaptiveController's telemetry vector (TEL_* layout) and the measured velocity."""
-    from .adaptive import TEL_DXV, TEL_X, TEL_XI, TEL_XV
     X = tel[TEL_X]
     return true_f(plant, X[5], X[4], tel[TEL_XI], tel[TEL_XV], tel[TEL_DXV], v, omega)

@@ -20,7 +20,7 @@ PATH3 = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], dtype=float)
 def test_paper_scenario_defaults_fit_with_hand_computed_sums():
     t = load_table(3, 0.002)  # BusConfig() defaults: 1M/5M BRS, delta every 0.1 s
     rows = {r.kind: r for r in t.rows}
-    # hand sums (facts/CAN.md formulas; 34 nominal bits, the rest at 5 Mbit/s):
+    # hand sums (the frame-length formulas of docs/design.md; 34 nominal bits, the rest at 5 Mbit/s):
     # SYNC 4 B: stuff(22+32)=67, +28+12 = 107 bits -> 34 + 73/5 = 48.6 us, 500/s
     # CMD 8 B: 147 bits -> 56.6 us, 1500/s; SENS 32 B: stuff(278)=347, +33+12 = 392 -> 105.6 us, 1500/s
     # WSEG 64 B: 169.6 us; (147 + 9*16)/10 = 29.1 frames per exchange, 3 robots, every 0.1 s
@@ -205,9 +205,9 @@ def test_cli_bus_load_text_and_overload_exit_code(tmp_path, capsys):
 
 @pytest.mark.parametrize("bus, msg", [
     ("bogus = 1", "bus.bogus: unknown field"),
-    ('data_bitrate = "5M"', "bus.data_bitrate: expected int"),
-    ("brs = 1", "bus.brs: expected bool"),
-    ("weight_period = true", "bus.weight_period: expected float"),
+    ('data_bitrate = "5M"', "bus.data_bitrate: expected an integer"),
+    ("brs = 1", "bus.brs: expected true or false"),
+    ("weight_period = true", "bus.weight_period: expected a number"),
     ('weight_encoding = "int8"', "bus.weight_encoding: must be one of float32, float16, delta"),
     ('url = "udp_multicast://x"', "bus.url: unknown bus URL scheme"),
     ("weight_period = -0.1", "bus.weight_period: must be > 0"),
@@ -221,7 +221,7 @@ def test_cli_bus_load_bad_fields_exit_2(tmp_path, capsys, bus, msg):
 
 def test_cli_bus_load_missing_and_broken_files(tmp_path, capsys):
     assert main(["bus-load", str(tmp_path / "nope.toml")]) == 2
-    assert "no such file" in capsys.readouterr().err
+    assert "scenario file not found" in capsys.readouterr().err
     bad = tmp_path / "bad.toml"
     bad.write_text("[bus\nurl = 3")
     assert main(["bus-load", str(bad)]) == 2
@@ -236,3 +236,24 @@ def test_every_busconfig_field_has_a_simple_type():
     for f in fields(BusConfig):
         assert isinstance(getattr(BusConfig(), f.name), types[f.name])
     BusConfig().validate()
+
+
+def test_cli_bus_load_counts_weights_only_where_they_flow(tmp_path, capsys):
+    """Decentralized learning sends no weights: its budget is the control frames alone (hand sums from
+    the frame times above: SYNC 48.6 us x 500/s, CMD 56.6 us and SENS 105.6 us x 1500/s, HB 56.6 us
+    x 30/s = 2.43 + 8.49 + 15.84 + 0.17 %); parity frames add ceil(0.5 n) per exchange of n."""
+    p = _write(tmp_path)
+    assert main(["bus-load", str(p), "--json"]) == 0
+    coop = json.loads(capsys.readouterr().out)
+    dec = tmp_path / "dec.toml"
+    dec.write_text(p.read_text().replace("[run]", '[run]\nlearning = "decentralized"', 1))
+    assert main(["bus-load", str(dec), "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert {r["kind"] for r in d["rows"]} == {"sync", "command", "sensor", "heartbeat"}
+    assert d["total_pct"] == pytest.approx(2.43 + 8.49 + 15.84 + 0.17, abs=0.02)
+    par = tmp_path / "par.toml"
+    par.write_text(p.read_text() + "\n[faults]\nweight_parity = 0.5\n")
+    assert main(["bus-load", str(par), "--json"]) == 0
+    w = {r["kind"]: r for r in json.loads(capsys.readouterr().out)["rows"]}["weight"]
+    w0 = {r["kind"]: r for r in coop["rows"]}["weight"]
+    assert w["frames_per_s"] / w0["frames_per_s"] == pytest.approx(1.5, rel=0.02)

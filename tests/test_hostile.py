@@ -9,6 +9,7 @@ must leave no marker).
 from __future__ import annotations
 
 import contextlib
+import copy
 import io
 import json
 import math
@@ -22,14 +23,15 @@ import can
 import numpy as np
 import pytest
 import tomli_w
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
+from conftest import examples
 
 from wmr_cosim.bus.catalog import Catalog
 from wmr_cosim.controller import Knowledge, save_knowledge
 from wmr_cosim.controller.params import RBFSpec
 from wmr_cosim.cosim import cli
-from wmr_cosim.cosim.master import Cosimulation
+from wmr_cosim.cosim.engine import Cosimulation
 from wmr_cosim.cosim.run import fit_window
 from wmr_cosim.cosim.scenario import load_scenario
 
@@ -130,10 +132,11 @@ def _cli_main(args: list[str]) -> tuple[int, str]:
     return rc, err.getvalue()
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
+@settings(max_examples=examples(40), deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
                                                                   HealthCheck.too_slow])
 @given(mutations=st.lists(st.tuples(st.sampled_from(_PATHS), _VALUES), min_size=1, max_size=3),
        drop=st.lists(st.sampled_from(["run", "graph", "controller", "bus", "robots"]), max_size=2))
+@example(mutations=[(["bus", "log"], "x")], drop=[])  # a log name python-can cannot write (bus/config.py)
 def test_fuzzed_scenarios_through_the_cli(tmp_path_factory, mutations, drop):
     d = json.loads(json.dumps(PAPER))
     for k in drop:
@@ -163,7 +166,38 @@ def test_fuzzed_scenarios_through_the_cli(tmp_path_factory, mutations, drop):
         assert not out.exists() or not (out / "metrics.json").exists()
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+_TEXT_FIELDS = [["run", "name"], ["run", "learning"], ["run", "knowledge"], ["bus", "url"], ["bus", "log"],
+                ["bus", "weight_encoding"], ["robots", 1, "name"], ["robots", 0, "trajectory", "kind"],
+                ["faults", "reentry"]]
+_TEXTS = st.one_of(st.text(max_size=24), st.from_regex(r"[A-Za-z0-9_.-]{1,12}", fullmatch=True),
+                   st.from_regex(r"[a-z]{1,8}\.(log|asc|blf|csv|txt|gz|db|mf4|trc|x)", fullmatch=True),
+                   st.from_regex(r"(virtual|remote|socketcan)://[a-z0-9.:]{0,12}", fullmatch=True))
+
+
+@settings(max_examples=examples(60), deadline=None)
+@given(path=st.sampled_from(_TEXT_FIELDS), value=_TEXTS)
+@example(path=["bus", "log"], value="x")  # python-can cannot write a log without a known suffix (bus/config.py)
+def test_fuzzed_text_fields_through_the_cli(tmp_path_factory, path, value):
+    """One string field of the paper scenario replaced: either it runs, or one line, exit 2, no output."""
+    d = json.loads(json.dumps(PAPER))
+    node = d
+    for p in path[:-1]:
+        node = node.setdefault(p, {}) if isinstance(p, str) else node[p]
+    node[path[-1]] = value
+    base = tmp_path_factory.mktemp("tf")
+    f = base / "s.toml"
+    f.write_text(tomli_w.dumps(d))
+    out = base / "out"
+    rc, err = _cli_main(["run", str(f), "--out", str(out), "--duration", "0.004", "--quiet"])
+    if rc == 0:
+        assert (out / "metrics.json").exists()
+    else:
+        assert rc == 2, err
+        assert err.count("\n") == 1 and "Traceback" not in err, err
+        assert not out.exists() or not (out / "metrics.json").exists()
+
+
+@settings(max_examples=examples(40), deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(text=st.text(max_size=200))
 def test_random_text_as_a_scenario(tmp_path_factory, text):
     base = tmp_path_factory.mktemp("tx")
@@ -317,12 +351,14 @@ def test_missing_arguments_and_resume_of_a_non_run_directory(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def sim():
+def frames_sim():
+    """A co-simulation at step 60 and its state there (Cosimulation.state(), the checkpoint state): every
+    example of the frame fuzz restores that state first, so no example sees another's frames (building a
+    fresh Cosimulation per example costs 0.05-0.2 s, 15-50 s per run)."""
     sc = fit_window(load_scenario(COOP).replace_run(duration=2.0)).with_overrides({"faults.weight_parity": 0.3})
-    s = Cosimulation(sc)
-    s.run(until_step=60)  # nodes mid-run: measurements, neighbours, reassemblies in flight
-    yield s
-    s.close()
+    with Cosimulation(sc) as s:
+        s.run(until_step=60)  # nodes mid-run: measurements, neighbours, reassemblies in flight
+        yield s, s.state()
 
 
 CAT = Catalog()
@@ -362,9 +398,37 @@ def _sane(s: Cosimulation) -> None:
     assert np.all(np.isfinite(s.u))
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=examples(300), deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(frames=st.lists(st.one_of(_frames, _weights, _valid), min_size=1, max_size=40))
-def test_random_frames_never_raise_and_are_counted(sim, frames):
+def test_random_frames_never_raise_and_are_counted(frames_sim, frames):
+    sim, start = frames_sim
+    sim.load_state(copy.deepcopy(start))  # the same starting state for every example
+    _feed_random_frames(sim, frames)
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return isinstance(b, (list, tuple)) and len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return np.array_equal(np.asarray(a), np.asarray(b), equal_nan=np.asarray(a).dtype.kind == "f")
+    return a == b or (isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b))
+
+
+def test_restoring_the_frame_fuzz_state_undoes_an_example(frames_sim):
+    """What the fuzz relies on: after random frames, load_state(start) gives back exactly `start`."""
+    sim, start = frames_sim
+    sim.load_state(copy.deepcopy(start))
+    frames = [_weight_frame(CAT.frame_id("weight", 0), 7, i, 3, bytes(range(59))) for i in range(2)]
+    frames += [CAT.encode_sensor(1, 61, [0.5] * 9), CAT.encode_sync(61)]
+    _feed_random_frames(sim, frames)
+    assert not _same(sim.state(), start)  # the frames changed something
+    sim.load_state(copy.deepcopy(start))
+    assert _same(sim.state(), start)
+
+
+def _feed_random_frames(sim: Cosimulation, frames) -> None:
     node = sim.nodes[1]  # robot 2: two neighbours, parity decoder
     before = (sim.cat.rejects.total, node.cat.rejects.total)
     bad_for_node = bad_for_bridge = 0
@@ -378,7 +442,7 @@ def test_random_frames_never_raise_and_are_counted(sim, frames):
             bad_for_bridge += 1
         node.on_message(m)
         sim.node_port.dispatch(m)
-        sim._master_recv(m)
+        sim.bridge.accept(m)
     _sane(sim)
     # every undecodable frame on an ID they read was counted once by that receiver's catalog
     assert node.cat.rejects.total - before[1] >= 2 * bad_for_node  # via on_message and via the port
@@ -408,7 +472,7 @@ def test_random_payloads_at_high_rate_on_the_bus():
         _sane(s)
         n2 = s.nodes[1]
         assert n2.counts["implausible_sensor_frames"] + n2.cat.rejects.total > 500
-        c = s.counters
+        c = s.bridge
         assert c.future_commands + c.stale_commands + s.cat.rejects.total > 500
         assert sum(s.nodes[r].receiver.rejects.total for r in (0, 2)) > 100
         assert accepted and all(np.array_equal(sent[(j, q)], W) for j, q, W in accepted)  # never a garbage array

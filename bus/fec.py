@@ -10,7 +10,7 @@ any n of the n + p frames rebuild the exchange (an MDS code).
 Parity frames travel on the sender's WSEG ID with the same ``seq`` and ``count = n`` and
 ``index = n + j`` (j = 0..p-1); a plain `bus.weights.WeightReceiver` rejects them
 ("bad_header", index >= count), which is why only nodes that know the code should be
-sent parity (``[faults] weight_parity`` applies to every node of the scenario).
+sent parity (a scenario's weight parity applies to every one of its nodes).
 
 Code: data segment i has the element y_i = i, parity segment j the element x_j = 255 - j
 (distinct while n + p <= 256); parity_j = sum_i D_i / (x_j + y_i) (Cauchy matrix; any

@@ -15,7 +15,7 @@ Arrays (R robots, T samples, K snapshots, N neurons; valid up to `n` / `n_snap`)
     x, y, theta, xd, yd (R,T)   m, m, rad, m, m (pose and desired position)
     z (R,T,4)                   z1, z2, z3_1, z3_2
     z_ratio (R,T,4)             |z| / l_e
-    f (R,T,2)                   true f (evaluation oracle, ERRATA)
+    f (R,T,2)                   true f (evaluation oracle, docs/errata.md)
     fhat (R,T,2)                NN output W_hat^T Phi
     w_norm (R,T,2)              |W_hat[:, j]| per output channel j
     u (R,T,2)                   u_R, u_L [V]
@@ -39,6 +39,8 @@ from typing import Any
 
 import numpy as np
 
+from wmr_cosim.errors import UserError
+
 __all__ = ["Trace", "TraceError", "SERIES", "DEFAULT_L_E"]
 
 DEFAULT_L_E = (0.35, 0.35, 1.5, 1.2)
@@ -53,7 +55,7 @@ SERIES: dict[str, tuple[int, ...] | None] = {
 }
 
 
-class TraceError(ValueError):
+class TraceError(UserError, ValueError):
     """An empty, inconsistent or unreadable trace."""
 
 
@@ -193,6 +195,30 @@ class Trace:
             np.savez_compressed(fh, **arrays)
         return path
 
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Copies of the filled part: t, w_snap_t, w_snap and every series (checkpoints)."""
+        n, m = self.n, self.n_snap
+        d = {"t": self.t[:n].copy(), "w_snap_t": self.w_snap_t[:m].copy(), "w_snap": self.w_snap[:, :m].copy()}
+        for name, tail in SERIES.items():
+            a = getattr(self, name)
+            d[name] = (a[:n] if tail is None else a[:, :n]).copy()
+        return d
+
+    def put(self, data, n: int, m: int) -> None:
+        """Fill the first n samples and m snapshots from `data` (as `arrays()` gives them)."""
+        if n > self.capacity or m > self.snap_capacity:
+            raise ValueError("the samples do not fit this trace")
+        self.t[:n] = data["t"]
+        self.w_snap_t[:m] = data["w_snap_t"]
+        self.w_snap[:, :m] = data["w_snap"]
+        for name, tail in SERIES.items():
+            dst = getattr(self, name)
+            if tail is None:
+                dst[:n] = data[name]
+            else:
+                dst[:, :n] = data[name]
+        self.n, self.n_snap = n, m
+
     @classmethod
     def load_npz(cls, path: str | Path) -> "Trace":
         path = Path(path)
@@ -216,18 +242,9 @@ class Trace:
             raise TraceError(f"{path}: inconsistent sizes")
         tr = cls.allocate(names, T, N, K, l_e=data["l_e"], meta=json.loads(str(data["meta_json"])))
         try:
-            tr.t[:n] = data["t"]
-            tr.w_snap_t[:m] = data["w_snap_t"]
-            tr.w_snap[:, :m] = data["w_snap"]
-            for name, tail in SERIES.items():
-                dst = getattr(tr, name)
-                if tail is None:
-                    dst[:n] = data[name]
-                else:
-                    dst[:, :n] = data[name]
+            tr.put(data, n, m)
         except ValueError as exc:
             raise TraceError(f"{path}: inconsistent array shapes ({exc})") from None
-        tr.n, tr.n_snap = n, m
         return tr
 
     def equals(self, other: "Trace") -> bool:
