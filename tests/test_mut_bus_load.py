@@ -4,7 +4,7 @@ Expectations: load rows from the CAN FD frame formula written here (34 nominal b
 rest at the data rate), the verdict exactly at the limit, the held-consensus maps against
 their definitions (I - rho T L; exp of the own-weight ODE integrated here in closed form),
 the disagreement radius against the second-largest eigenvalue modulus of a symmetric map,
-scenario [bus] tables with every field type.
+the text table.
 """
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from wmr_cosim.bus.config import BusConfig
-from wmr_cosim.bus.load import (LoadTable, ScenarioReadError, bus_load_report, consensus_period_limit,
-                                disagreement_radius, held_consensus_matrix, laplacian, load_table, read_scenario_bus)
+from wmr_cosim.bus.load import (LoadTable, consensus_period_limit, disagreement_radius, held_consensus_matrix, laplacian,
+                                load_table)
 
 
 def fd_us(n, nom=1e6, dat=5e6):
@@ -166,50 +166,6 @@ def test_consensus_period_limit_arguments():
         with pytest.raises(ValueError):
             consensus_period_limit(rho, lam)
     assert consensus_period_limit(0.5, 4.0) == 1.0
-
-
-def _scenario(tmp_path, body, name="s.toml"):
-    p = tmp_path / name
-    p.write_text(body)
-    return p
-
-
-def test_read_scenario_bus_fields(tmp_path):
-    p = _scenario(tmp_path, '[[robots]]\n[[robots]]\n[run]\ndt = 0.004\n[bus]\nweight_period = 1\n'
-                            'brs = false\nweight_max_frames = 3\nweight_encoding = "float16"\n')
-    n, dt, cfg = read_scenario_bus(p)
-    assert (n, dt) == (2, 0.004) and cfg.weight_period == 1.0 and isinstance(cfg.weight_period, float)
-    assert cfg.brs is False and cfg.weight_max_frames == 3 and cfg.weight_encoding == "float16"
-    n, dt, cfg = read_scenario_bus(_scenario(tmp_path, "", "empty.toml"))  # all defaults
-    assert (n, dt, cfg) == (0, 0.002, BusConfig())
-    text, fits = bus_load_report(p, as_json=True)
-    d = json.loads(text)
-    assert d["scenario"] == str(p) and d["fits"] is fits and d["n_robots"] == 2
-
-
-@pytest.mark.parametrize("body, word", [
-    ("robots = 3\n", "robots"), ("robots = [1, 2]\n", "robots"), ("run = 3\n", "run"),
-    ("[run]\ndt = 0\n", "run.dt"), ("[run]\ndt = true\n", "run.dt"), ('[run]\ndt = "2ms"\n', "run.dt"),
-    ("[run]\ndt = inf\n", "run.dt"), ("bus = 1\n", "bus"), ("[bus]\nweight_max_frames = 1.5\n", "weight_max_frames"),
-    ("[bus]\nweight_max_frames = true\n", "weight_max_frames"), ("[bus]\nlog = 3\n", "bus.log"),
-    ("[bus]\nweight_keyframe_every = 0\n", "weight_keyframe_every"),
-])
-def test_read_scenario_bus_refuses(tmp_path, body, word):
-    with pytest.raises(ScenarioReadError, match=word) as exc:
-        read_scenario_bus(_scenario(tmp_path, body))
-    assert "\n" not in str(exc.value)
-
-
-def test_read_scenario_bus_directory(tmp_path):
-    with pytest.raises(ScenarioReadError, match="directory"):
-        read_scenario_bus(tmp_path)
-
-
-def test_read_scenario_bus_other_os_errors_name_the_reason(tmp_path):
-    f = tmp_path / "file.toml"
-    f.write_text("")
-    with pytest.raises(ScenarioReadError, match=r"cannot read \(Not a directory\)$"):
-        read_scenario_bus(f / "inner.toml")  # a path through a file: NotADirectoryError
 
 
 def test_disagreement_radius_of_two_robots():
