@@ -59,3 +59,11 @@ def test_a_timer_due_during_a_frame_fires_when_the_wire_is_free_before_arbitrati
     assert events[:2] == [("frame", "w"), ("timer", 100_000)]
     assert [x.item for x in d] == ["w", "sync", "w2"]
     assert d[1].t_start == 169_600
+
+
+def test_a_later_timer_does_not_delay_an_earlier_queued_frame():
+    s, fired = _sched()
+    s.enqueue(0x020, 8, 50_000, item="cmd")  # sent at 50 us on an idle wire
+    s.add_timer(120_000, 0, 0)
+    d = s.advance()
+    assert [(x.item, x.t_start) for x in d] == [("cmd", 50_000)] and fired == [(120_000, 1, 0)]
