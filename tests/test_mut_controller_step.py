@@ -1,7 +1,7 @@
 """One control step of AdaptiveController, both backends, against an independent reference.
 
 The reference below is written from the formulas of controller/adaptive.py's docstring
-(ERRATA-corrected (37), (39), projected beta law) in matrix form: u solves
+(the docs/errata.md corrections of (37), (39) and the projected beta law) in matrix form: u solves
 Lambda B(beta) u = tau with numpy's linear solver, Phi is the direct sum over all 2160
 centres (RBFNetwork.phi_direct, not the lattice product or the numba loops), the chained
 transform is written out here. Only kinematics.kinematic_laws (xi_v and its derivative,
