@@ -211,3 +211,12 @@ def test_state_round_trip_restores_every_counter_and_the_watchdog():
     ev = c.events
     c.load_state(st)
     assert c.events is ev and len(ev) == len(st["events"])
+
+
+def test_a_new_bridge_is_at_step_zero():
+    """Before the first begin(k) the current step is 0: commands for steps 0 and 1 are in the window."""
+    b, cat = _bridge()
+    assert b.k == 0 and b.state()["k"] == 0
+    assert b.accept(cat.encode_command(0, 1, 1.0, 1.0)) == 0  # k + 1
+    assert b.accept(cat.encode_command(1, 0, 1.0, 1.0)) == 1  # k
+    assert b.accept(cat.encode_command(2, 2, 1.0, 1.0)) == -1 and b.future_commands == 1  # k + 2
