@@ -220,3 +220,14 @@ def test_a_new_bridge_is_at_step_zero():
     assert b.accept(cat.encode_command(0, 1, 1.0, 1.0)) == 0  # k + 1
     assert b.accept(cat.encode_command(1, 0, 1.0, 1.0)) == 1  # k
     assert b.accept(cat.encode_command(2, 2, 1.0, 1.0)) == -1 and b.future_commands == 1  # k + 2
+
+
+def test_the_safe_stop_event_gives_the_timeout_in_whole_milliseconds():
+    for steps, dt, text in [(1000, 0.002, "2000 ms"), (3, 0.0005, "2 ms"), (7, 0.001, "7 ms")]:
+        cat = Catalog()
+        b = PlantBridge(["r"], cat, dt, steps)
+        for k in range(steps):
+            b.begin(k)
+            b.settle(k)
+        assert b.events == [(pytest.approx((steps - 1) * dt), f"r: no valid command for {text}: 0 V (safe stop)",
+                             "WARN")], steps
