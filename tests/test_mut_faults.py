@@ -345,16 +345,19 @@ def test_valid_foreign_arrays_every_period_with_their_own_sequence_numbers():
 
 @pytest.mark.parametrize("kind, reject", [("incomplete", None), ("corrupted", "checksum"), ("nonfinite", "nonfinite")])
 def test_bad_foreign_arrays_are_never_accepted(kind, reject):
+    n = 60  # arrays: the corrupted kind flips one of the 8 bits of a byte, each equally likely
     rig = Rig(FaultConfig(foreign_weights=(ForeignWeights(robot=2, kind=kind, period=0.002),)))
-    for k in range(3):
+    for k in range(n):
         rig.fi.begin_step(k)
     frames = [q[3][1] for q in rig.queued]
     per = 2 if kind == "incomplete" else 5  # incomplete: the first half (5 // 2 = 2 frames)
-    assert len(frames) == 3 * per and rig.fi.injected_arrays[kind] == 3
+    assert len(frames) == n * per and rig.fi.injected_arrays[kind] == n
     got, rx = _received(rig, 1, frames)
     assert got == []
-    if reject:
-        assert rx.rejects[reject] >= 3
+    if kind == "nonfinite":
+        assert rx.rejects["nonfinite"] == n
+    if kind == "corrupted":  # mostly the CRC; a flip in the stream's descriptor is refused as its shape/format
+        assert rx.rejects.total == n and rx.rejects["checksum"] > n // 2
     if kind == "corrupted":  # one payload bit flipped: the segment headers stay valid
         for fr in frames:
             assert rig.cat.decode_segment_header(fr.data) is not None
@@ -425,3 +428,46 @@ def test_max_time_means_never():
     assert rig.fi.k_stop == 2**62 and rig.fi.k_start == 0 and MAX_TIME == 1e6
     k = 10**9  # about 23 days of 2 ms steps: still inside the window
     assert rig.fi.deliver(0, rig.cmd(0, 0), k, k * DT_NS) is None
+
+
+def test_the_manipulator_takes_its_settings_by_keyword_only():
+    with pytest.raises(TypeError):
+        FaultInjector(FaultConfig(), 15, DT, NAMES, Catalog(), lambda *a: None, SHAPE, lambda *a: None,
+                      lambda *a: None)
+
+
+def test_fault_config_defaults_are_the_documented_ones():
+    """scenarios/README.md, [faults]: every default (start 0, stop 1e6, command_timeout 0.02, ...)."""
+    c = FaultConfig()
+    assert (c.start, c.stop, c.command_timeout, c.sensor_wait, c.sensor_hold_steps, c.neighbour_timeout,
+            c.weight_parity, c.reentry) == (0.0, 1e6, 0.02, 0.0, 5, 0.0, 0.0, "retime")
+    assert (c.silent, c.babble, c.foreign_weights) == ((), (), ())
+    b, f = Babble(), ForeignWeights()
+    assert (b.id, b.rate_hz, b.start, b.stop, b.dlc, b.payload) == (0x100, 1000.0, 0.0, 1e6, 64, "random")
+    assert (f.kind, f.period, f.start, f.stop) == ("valid", 1.0, 0.0, 1e6)
+
+
+class _Fixed:
+    """A stand-in for the uniform draws: always the same value."""
+
+    def __init__(self, v):
+        self.v = v
+
+    def __call__(self):
+        return self.v
+
+
+@pytest.mark.parametrize("name, where", [("loss", "deliver"), ("bitflip", "deliver"), ("duplicate", "send"),
+                                         ("reorder", "send")])
+def test_a_fault_of_probability_p_happens_iff_the_draw_is_below_p(name, where):
+    """Draws are uniform on [0, 1): the fault happens for u < p (probability exactly p), not for u = p."""
+    counter = {"loss": "lost", "bitflip": "corrupted", "duplicate": "duplicated", "reorder": "reordered"}[name]
+    for u, hit in [(0.25, False), (0.2499999, True), (0.0, True), (0.9, False)]:
+        rig = Rig(FaultConfig(**{name: KindRates(command=0.25)}))
+        rig.fi.u = _Fixed(u)
+        m = rig.cmd(0, 0)
+        if where == "deliver":
+            rig.fi.deliver(0, m, 0, 100)
+        else:
+            rig.fi.send(0, m, 100)
+        assert rig.fi.counts[counter][1] == int(hit), (name, u)
