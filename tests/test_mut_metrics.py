@@ -39,10 +39,13 @@ def _trace(n=10, dt=1.0):
 
 def test_robot_metrics_use_the_last_tenth_of_the_run():
     t, x, y, xd, yd, z, f, fhat = _trace()
+    x[1], y[1] = 5.0, 5.0
     # duration 20 s, t[-1] = 9: the last 10 % is t >= 9 - 2 = 7: samples 7, 8, 9
-    x[0, 7:] = [3.0, 0.0, 6.0]
-    y[0, 7:] = [4.0, 1.0, 8.0]          # distances 5, 1, 10 -> RMS sqrt((25 + 1 + 100) / 3)
+    xd[0], yd[0] = 2.0, -1.5            # the reference point (the error is actual - desired)
+    x[0, 7:] = np.array([3.0, 0.0, 6.0]) + 2.0
+    y[0, 7:] = np.array([4.0, 1.0, 8.0]) - 1.5   # distances 5, 1, 10 -> RMS sqrt((25 + 1 + 100) / 3)
     x[0, :7] = 100.0                    # outside the window: must not count
+    xd[1], yd[1] = 5.0, 5.0             # robot 1 sits on its reference
     z[0, 7:, 0] = [1.0, 2.0, 2.0]       # RMS sqrt(9 / 3) = sqrt(3)
     z[0, 7:, 3] = [-3.0, 0.0, 0.0]      # RMS sqrt(9 / 3) = sqrt(3)
     z[0, :7] = 50.0
