@@ -231,3 +231,9 @@ def test_the_safe_stop_event_gives_the_timeout_in_whole_milliseconds():
             b.settle(k)
         assert b.events == [(pytest.approx((steps - 1) * dt), f"r: no valid command for {text}: 0 V (safe stop)",
                              "WARN")], steps
+
+
+def test_max_events_is_keyword_only():
+    with pytest.raises(TypeError):
+        PlantBridge(NAMES, Catalog(), DT, 10, 4)
+    assert PlantBridge(NAMES, Catalog(), DT, 10, max_events=4).max_events == 4
