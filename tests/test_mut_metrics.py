@@ -201,3 +201,16 @@ def test_run_metrics_real_time_layout():
     # a real-time section without an RTF: null, not simulated time over wall time
     m = run_metrics(_sc(), steps=100, dt=0.005, robots={}, consensus=None, bus={}, wall_s=0.5, realtime={})
     assert m["rtf"] is None and m["mode"] == "realtime"
+
+
+def test_rtf_is_simulated_over_wall_time_for_any_positive_wall_time():
+    for wall, rtf in [(0.5, 20.0), (1.0, 10.0), (40.0, 0.25)]:
+        m = run_metrics(_sc(), steps=5000, dt=0.002, robots={}, consensus=None, bus={}, wall_s=wall)
+        assert m["rtf"] == pytest.approx(rtf), wall
+
+
+def test_robot_metrics_takes_its_figures_by_keyword_only():
+    t, x, y, xd, yd, z, f, fhat = _trace()
+    tr = _Trace(t=t, x=x, y=y, xd=xd, yd=yd, z=z, f=f, fhat=fhat)
+    with pytest.raises(TypeError):
+        robot_metrics(tr, 0, np.zeros(4), 0, np.ones((1, 2)), 0.0, 0.0, 1.0)
