@@ -214,3 +214,11 @@ def test_robot_metrics_takes_its_figures_by_keyword_only():
     tr = _Trace(t=t, x=x, y=y, xd=xd, yd=yd, z=z, f=f, fhat=fhat)
     with pytest.raises(TypeError):
         robot_metrics(tr, 0, np.zeros(4), 0, np.ones((1, 2)), 0.0, 0.0, 1.0)
+
+
+def test_bus_and_run_metrics_take_their_figures_by_keyword_only():
+    bridge = SimpleNamespace(deadline_misses=0, stale_commands=0)
+    with pytest.raises(TypeError):
+        bus_metrics(_Sched(), bridge, {}, 0, 0)
+    with pytest.raises(TypeError):
+        run_metrics(_sc(), 10, 0.002, {}, None, {}, 1.0)
