@@ -471,3 +471,22 @@ def test_a_fault_of_probability_p_happens_iff_the_draw_is_below_p(name, where):
         else:
             rig.fi.send(0, m, 100)
         assert rig.fi.counts[counter][1] == int(hit), (name, u)
+
+
+def test_frame_origins_are_distinct_and_never_a_node():
+    """The lockstep clock routes a delivered frame by its origin: nodes r >= 0, the plant side,
+    injected arrays and every babbling node must each have their own (negative) origin."""
+    from wmr_cosim.cosim.faults import ORIGIN_INJECT, ORIGIN_MASTER
+
+    origins = [ORIGIN_MASTER, ORIGIN_INJECT] + [origin_babble(i) for i in range(8)]
+    assert len(set(origins)) == len(origins) and max(origins) < 0
+
+
+def test_two_babblers_each_get_their_frames_back():
+    rig = Rig(FaultConfig(babble=(Babble(id=0x100, rate_hz=100.0), Babble(id=0x101, rate_hz=100.0))))
+    rig.fi.begin_step(0)
+    assert [(q[0], q[3][0]) for q in rig.queued] == [(0x100, origin_babble(0)), (0x101, origin_babble(1))]
+    for fid, _, t, (origin, msg) in list(rig.queued):
+        rig.fi.deliver(origin, msg, 0, t + 1000)
+    assert rig.fi.babble_frames == [1, 1] and len(rig.queued) == 4  # each queued its next frame
+    assert rig.fi.report()["babble_frames"] == {"0x100": 1, "0x101": 1}
