@@ -317,3 +317,9 @@ def test_load_state_file_refusals(tmp_path):
                                                                                    np.uint8)))
     out = load_state_file(d, ptr)
     assert out["n"] == 1 and np.array_equal(out["v"], np.arange(3))
+
+
+def test_save_checkpoint_takes_its_settings_by_keyword_only(tmp_path):
+    with pytest.raises(TypeError):
+        save_checkpoint(_Sim(1, {"k": 1}), tmp_path, 1, "0" * 64, None)
+    assert not (tmp_path / "checkpoint.json").exists()
