@@ -323,3 +323,20 @@ def test_save_checkpoint_takes_its_settings_by_keyword_only(tmp_path):
     with pytest.raises(TypeError):
         save_checkpoint(_Sim(1, {"k": 1}), tmp_path, 1, "0" * 64, None)
     assert not (tmp_path / "checkpoint.json").exists()
+
+
+def test_the_state_and_the_pointer_are_flushed_to_disk_before_their_rename(tmp_path, monkeypatch):
+    """The module docstring: each file is written to a temporary file, flushed to disk and renamed."""
+    import os
+
+    synced = []
+    real = os.fsync
+
+    def fsync(fd):
+        synced.append(os.path.basename(os.readlink(f"/proc/self/fd/{fd}")))
+        return real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    save_checkpoint(_Sim(5, {"k": 5}), tmp_path, every_steps=5, scenario_sha256="0" * 64, log_name=None)
+    assert any(n.startswith("state-000000000005.npz.") and n.endswith(".tmp") for n in synced), synced
+    assert any(n.startswith("checkpoint.json.") and n.endswith(".tmp") for n in synced), synced
