@@ -574,6 +574,7 @@ class WallClock:
             "heartbeat_faults_by_robot": {n: int(self.hb_faults[r]) for r, n in enumerate(names)},
             "heartbeat_last_state_by_robot": {n: self.hb_state[r] for r, n in enumerate(names)},
             "gc_collections": self.gc.collections if self.gc is not None else 0,
+            "events": [{"t": round(t, 9), "level": lv, "text": text} for t, text, lv in b.events[:1000]],
         }
         if controllers:
             rt["controllers"] = {names[r]: cs for r, cs in sorted(controllers.items())}

@@ -464,8 +464,10 @@ def check_realtime_scenario(sc: Scenario) -> None:
 
 def _run_plant(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bool, start_timeout: float,
                check: Callable[[], None] | None = None, collect: Callable[[], dict] | None = None,
-               plant_bus: Callable[[], can.BusABC] | None = None) -> dict:
-    """The plant loop on `plant_bus()` (default `open_bus(bus_url)`: the URL the controllers use)."""
+               plant_bus: Callable[[], can.BusABC] | None = None,
+               started: Callable[[PlantLoop], None] | None = None) -> dict:
+    """The plant loop on `plant_bus()` (default `open_bus(bus_url)`: the URL the controllers use);
+    `started(loop)` is called once every controller is present, before the first step."""
     check_realtime_scenario(sc)
     t_wall = time.perf_counter()
     bus = plant_bus() if plant_bus is not None else open_bus(bus_url)
@@ -475,6 +477,8 @@ def _run_plant(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bool
         log = stage / sc.bus.log if (stage is not None and sc.bus.log) else None
         loop = PlantLoop(sc, bus, log_path=log, progress=progress, bus_url=bus_url, check=check)
         waited = loop.wait_for_controllers(start_timeout)
+        if started is not None:
+            started(loop)
         if progress:
             print(f"  [{sc.run.name} realtime] controllers of {', '.join(sc.names)} present after {waited:.1f} s; "
                   f"running {sc.run.duration:g} s at dt = {sc.run.dt * 1e3:g} ms", file=sys.stderr)
@@ -528,6 +532,8 @@ class _Controllers:
         self.procs: list[subprocess.Popen] = []
         self.stats_files = [workdir / f"controller{r + 1}.json" for r in range(sc.n_robots)]
         self.err_files = [workdir / f"controller{r + 1}.stderr" for r in range(sc.n_robots)]
+        self.loop: PlantLoop | None = None  # set once the run has started (`tolerate`)
+        self.died: dict[int, str] = {}  # robot -> why, for processes that died during the run
         self.cmds = [[sys.executable, "-m", "wmr_cosim.cosim.cli", "controller", "--scenario", str(scenario_file),
                       "--robot", str(r + 1), "--bus", bus_url, "--idle-timeout", f"{idle_timeout:g}",
                       "--stats", str(self.stats_files[r])] for r in range(sc.n_robots)]
@@ -547,14 +553,26 @@ class _Controllers:
             return ""
         return lines[-1].strip() if lines else ""
 
+    def tolerate(self, loop: PlantLoop) -> None:
+        """From now on (every controller was present) a dying controller is an event, not an abort:
+        the plant bridge's watchdog stops its robot and the other robots go on."""
+        self.loop = loop
+
     def check(self) -> None:
-        """Raise if a controller process has died."""
+        """Before the run: raise if a controller process has died. During it: record the death
+        (an ERROR event at the current step, once per robot)."""
         for r, p in enumerate(self.procs):
             rc = p.poll()
-            if rc is not None and rc != 0:
-                why = self._last_error(r).removeprefix("wmr-cosim: error: ") or f"exit code {rc}"
+            if rc is None or rc == 0 or r in self.died:
+                continue
+            why = self._last_error(r).removeprefix("wmr-cosim: error: ") or f"exit code {rc}"
+            name = self.sc.robots[r].name
+            if self.loop is None:
                 err = UserError if rc == 2 else RuntimeError  # 2: the child reported a user error
-                raise err(f"controller process of {self.sc.robots[r].name} failed: {why}")
+                raise err(f"controller process of {name} failed: {why}")
+            self.died[r] = why
+            b = self.loop.system.bridge
+            b.event(b.k * b.dt, f"{name}: controller process died ({why}); the watchdog stops the robot", "ERROR")
 
     def stop(self, timeout: float = 5.0) -> None:
         """SIGTERM (the node ends its loop and writes its counters), then SIGKILL what is left."""
@@ -625,9 +643,10 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
             sys.setswitchinterval(SWITCH_INTERVAL_S)
         try:
             m = _run_plant(sc, bus_url, stage, progress=progress, start_timeout=start_timeout, check=ctrls.check,
-                           collect=ctrls.collect, plant_bus=plant_bus)
+                           collect=ctrls.collect, plant_bus=plant_bus, started=ctrls.tolerate)
         finally:
             sys.setswitchinterval(swi)
+        m["realtime"]["controller_processes_died"] = {sc.robots[r].name: why for r, why in sorted(ctrls.died.items())}
         m["realtime"]["relay"] = (f"python-can-remote on {server.url} (thread of the plant process)"
                                   if server is not None else None)
         write_json_atomic(stage / "metrics.json", m)

@@ -561,3 +561,55 @@ def test_paced_tx_lets_weights_out_after_commands_only():
         steps += 1
     assert sent == 30 and steps <= 10  # all out within one period, nothing lost
     assert tx.max_queued == 30
+
+
+def test_a_controller_killed_mid_run_stops_its_robot_and_the_run_goes_on(tmp_path):
+    """kill -9 of robot2's controller process during `wmr-cosim run --realtime`: the run finishes
+    (exit 0, a complete run directory), robot2's watchdog applies 0 V from command_timeout after
+    the death on, the death is an ERROR event, and the other robots keep getting commands."""
+    import signal
+
+    tag = f"kill-{uuid.uuid4().hex[:8]}"
+    out = tmp_path / tag
+    duration = 4.0
+    scenario = _rt_scenario(duration, realtime=False).dump_resolved(tmp_path / "scenario.toml")
+    proc = subprocess.Popen(CLI + ["run", str(scenario), "--realtime", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    err_lines: list[str] = []
+    reader = threading.Thread(target=lambda: err_lines.extend(iter(proc.stderr.readline, "")), daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 120
+        # the plant side says so once every controller is present and the steps begin
+        while not any("present after" in ln for ln in err_lines) and time.monotonic() < deadline:
+            assert proc.poll() is None, "".join(err_lines)[-2000:]
+            time.sleep(0.05)
+        hits = [h for h in _processes_mentioning(tag) if " controller " in h and "--robot 2 " in h]
+        assert hits, "robot2's controller process not found"
+        time.sleep(1.0)
+        os.kill(int(hits[0].split(":")[0]), signal.SIGKILL)
+        proc.wait(timeout=120)
+        reader.join(10)
+        stderr = "".join(err_lines)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, stderr[-2000:]
+    m = json.loads((out / "metrics.json").read_text())
+    rt = m["realtime"]
+    assert list(rt["controller_processes_died"]) == ["robot2"]
+    died = [e for e in rt["events"] if e["level"] == "ERROR" and "robot2: controller process died" in e["text"]]
+    assert len(died) == 1
+    stops = [e for e in rt["events"] if e["text"].startswith("robot2: no valid command")]
+    assert stops and stops[0]["t"] <= died[0]["t"] + 0.3  # safe stop at most command_timeout + a check period later
+    assert rt["safe_stops"] >= 1 and rt["zero_voltage_steps"] > 0
+    misses = rt["deadline_misses_by_robot"]
+    n = rt["steps"]
+    assert n == _rt_scenario(duration).run.n_steps
+    remaining = n - int(round(died[0]["t"] / m["dt_s"]))
+    assert misses["robot2"] >= remaining - 2  # nothing answers robot2's SYNCs after the death
+    assert misses["robot1"] < 0.5 * n and misses["robot3"] < 0.5 * n  # the others go on
+    for name in ("trace.rrd", "trace.npz", "bus.log"):
+        assert (out / name).is_file()
+    _no_leftovers(tag)
