@@ -368,7 +368,9 @@ def test_stale_replays_need_a_captured_exchange():
     rig.fi.begin_step(0)
     assert rig.queued == [] and rig.fi.injected_arrays["stale"] == 0  # nothing captured yet
     snd = WeightSender(1, SHAPE, "float16", catalog=rig.cat)
+    snd._seq = 0x1234
     msgs = snd.encode(np.full(SHAPE, 0.25))
+    assert snd.last.seq == 0x1234
     for m in msgs[:-1]:  # an incomplete exchange is not kept
         rig.fi.deliver(1, m, 0, 100)
     rig.fi.begin_step(1)
@@ -490,3 +492,40 @@ def test_two_babblers_each_get_their_frames_back():
         rig.fi.deliver(origin, msg, 0, t + 1000)
     assert rig.fi.babble_frames == [1, 1] and len(rig.queued) == 4  # each queued its next frame
     assert rig.fi.report()["babble_frames"] == {"0x100": 1, "0x101": 1}
+
+
+def test_a_segment_index_beyond_its_count_does_not_complete_a_capture():
+    rig = Rig(FaultConfig(foreign_weights=(ForeignWeights(robot=2, kind="stale", period=0.002),)))
+    fid = rig.cat.frame_id("weight", 1)
+    rig.fi.deliver(1, rig.cat.encode_segment(1, 7, 0, 2, bytes(59)), 0, 100)
+    # index 2 of count 2 is not a segment of the exchange (the encoder refuses it: built by hand,
+    # header = seq | index << 16 | count << 28, bus/wmr.dbc)
+    bad = rig.cat.encode_segment(1, 7, 1, 2, bytes(59))
+    bad.data = bytearray((7 | 2 << 16 | 2 << 28).to_bytes(5, "little") + bytes(59))
+    assert rig.cat.decode_segment_header(bad.data)["index"] == 2
+    rig.fi.deliver(1, bad, 0, 100)
+    rig.fi.begin_step(0)
+    assert rig.queued == [] and rig.fi.injected_arrays["stale"] == 0
+    rig.fi.deliver(1, rig.cat.encode_segment(1, 7, 1, 2, bytes(59)), 0, 100)  # index 1 of 2: complete
+    rig.fi.begin_step(1)
+    assert {q[0] for q in rig.queued} == {fid} and rig.fi.injected_arrays["stale"] == 1
+
+
+def test_a_corrupted_array_differs_from_the_valid_one_in_the_drawn_bit():
+    """Draws fixed at 0.99: the last frame, the last payload byte, bit int(0.99 * 8) = 7."""
+    rig = Rig(FaultConfig(foreign_weights=(ForeignWeights(robot=2, kind="corrupted", period=0.002),)))
+    twin = np.random.Generator(np.random.PCG64())
+    twin.bit_generator.state = rig.fi.rng.bit_generator.state
+    W = twin.normal(0.0, 0.5, SHAPE)  # the array the injector draws first
+    snd = WeightSender(1, SHAPE, "float16", catalog=rig.cat)
+    snd._seq = 0x8000
+    valid = [bytes(m.data) for m in snd.encode(W)]
+    rig.fi.u = _Fixed(0.99)
+    rig.fi.begin_step(0)
+    got = [bytes(q[3][1].data) for q in rig.queued]
+    assert got[:-1] == valid[:-1]
+    hb = rig.cat.weight_layout.header_bytes
+    i = hb + int(0.99 * (len(valid[-1]) - hb))
+    want = bytearray(valid[-1])
+    want[i] ^= 0x80
+    assert got[-1] == bytes(want)
