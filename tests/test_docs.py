@@ -9,7 +9,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 
 # Paths a user who clones the repository does not have.
-OUTSIDE = re.compile(r"/work/|\.\./shared|\bERRATA\b|DESIGN\.md|facts/CAN\.md")
+OUTSIDE = re.compile(r"/wor[k]/|\.\./shared|\bERRATA\b|DESIGN\.md|facts/CAN\.md")  # [k]: this line must not match itself
 
 
 def _tracked() -> list[str]:
