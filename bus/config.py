@@ -31,6 +31,7 @@ class BusConfig:
     weight_keyframe_every: int = 10  # delta: a full float16 key-frame every N exchanges
     weight_max_frames: int = 16  # delta: at most this many frames per delta exchange (0 = no cap)
     heartbeat_period: float = 0.1  # controller-node heartbeat period [s] (0 = none)
+    allow_overload: bool = False  # run even if the worst-case load or a step's frames exceed the bus (cosim.feasibility)
 
     def validate(self) -> None:
         """Raise ValueError("bus.<field>: ...") for values no bus could use."""

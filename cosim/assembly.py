@@ -40,6 +40,7 @@ from wmr_cosim.controller import AdaptiveController, Knowledge
 from wmr_cosim.plant_fmus.build import default_fmu
 from wmr_cosim.plant_fmus.fmu import PlantFMU
 
+from wmr_cosim.bus.url import BusURLError
 from wmr_cosim.timebase import period_steps, steps, to_ns
 
 from .bridge import PlantBridge
@@ -48,7 +49,18 @@ from .node import ControllerNode, NodePort
 from .records.sampler import FAULT_SERIES, Sampler
 from .scenario import Scenario
 
-__all__ = ["System", "assemble", "make_node", "make_catalog", "make_scheduler", "node_timing", "NodeTiming"]
+__all__ = ["System", "assemble", "check_lockstep_url", "make_node", "make_catalog", "make_scheduler", "node_timing", "NodeTiming"]
+
+
+def check_lockstep_url(url: str) -> None:
+    """Lockstep delivers every frame through the bus model inside this process, so it needs a
+    bus that hands a sent frame to the other in-process endpoint at once: python-can's virtual
+    bus. A relay or a kernel bus delivers later, on its own schedule, and the results would
+    depend on it (issue 9, item 11): refused, with the modes that do support those URLs."""
+    if not url.startswith("virtual://"):
+        scheme = url.split("://", 1)[0] if "://" in url else url
+        raise BusURLError(f"bus.url: {scheme}:// is not supported by lockstep runs (they model the bus "
+                          f"over virtual://); use run --realtime, or wmr-cosim plant + wmr-cosim controller")
 
 
 def make_catalog(sc: Scenario) -> Catalog:
@@ -219,6 +231,8 @@ def assemble(sc: Scenario, *, nodes: bool = True, bus_factory: Callable[[str], c
              log_path: str | Path | None = None, log_append: bool = False, backend: str = "numba") -> System:
     """Build the system of `sc` (module docstring). `nodes=False`: the real-time plant side."""
     run, R = sc.run, sc.n_robots
+    if nodes:
+        check_lockstep_url(sc.bus.url)
     cat = make_catalog(sc)
     tm = node_timing(sc)
     fmu = Path(fmu_path) if fmu_path is not None else default_fmu()
@@ -239,8 +253,7 @@ def assemble(sc: Scenario, *, nodes: bool = True, bus_factory: Callable[[str], c
             sampler = Sampler(sc, trajectories=[rb.make_trajectory() for rb in sc.robots], sched=sched,
                               mode="realtime")
             return System(sc, cat, plants, ys, bridge, sched, sampler, logger, url, tm)
-        if url.startswith("virtual://"):
-            url = f"{url}-{uuid.uuid4().hex[:8]}"  # private channel: runs in one process never mix
+        url = f"{url}-{uuid.uuid4().hex[:8]}"  # private channel: runs in one process never mix
         master_bus = bus_factory(url)
         buses.append(master_bus)
         node_bus = bus_factory(url)

@@ -10,7 +10,9 @@ Commands:
   build-fmu  build and validate the WMRPlant FMU
 
 User errors (bad scenario, bad knowledge file, bad bus URL, bad arguments, a directory
-without a usable checkpoint) print one line on stderr and exit with code 2.
+without a usable checkpoint, a scenario the bus or the machine cannot carry) print one line on
+stderr and exit with code 2. Exit code 1: the run finished, but a robot never received a
+valid command (metrics.json "failures").
 
 Faults: `run --fault KEY=VALUE` (repeatable) sets a field of the scenario's [faults]
 section (scenarios/README.md): KEY is the dotted path below [faults], VALUE a TOML value
@@ -29,7 +31,6 @@ result, bit for bit, as an uninterrupted run (cosim/checkpoint.py).
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
@@ -43,6 +44,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _load(path: str, duration: float | None = None, realtime: bool = False, faults: list | None = None):
+    from .feasibility import check_feasible
     from .run import fit_window
     from .scenario import load_scenario
 
@@ -56,7 +58,9 @@ def _load(path: str, duration: float | None = None, realtime: bool = False, faul
         if duration is not None and sc.run.knowledge_window[1] > duration:
             over["run.knowledge_window"] = [0.9 * float(duration), float(duration)]
         sc = sc.with_overrides(over)
-    return fit_window(sc)
+    sc = fit_window(sc)
+    check_feasible(sc)
+    return sc
 
 
 def _fault(text: str) -> tuple[str, object]:
@@ -101,21 +105,29 @@ def _cmd_build_fmu(args: argparse.Namespace) -> int:
 def _cmd_bus_load(args: argparse.Namespace) -> int:
     import json
 
-    from wmr_cosim.bus.load import load_table
-
+    from .feasibility import scenario_load_table, step_cycle
     from .scenario import load_scenario
 
     sc = load_scenario(args.scenario)
-    shares = sc.run.learning == "cooperative" and sc.n_robots > 1  # only cooperative learning sends weights
-    n_weights = 2 * math.prod(sc.controller.rbf.n) if shares else 0
-    table = load_table(sc.n_robots, sc.run.dt, sc.bus, n_weights=n_weights, parity=sc.faults.weight_parity)
+    table, cycle = scenario_load_table(sc), step_cycle(sc)
     if args.json:
         d = table.to_dict()
         d["scenario"] = str(args.scenario)
+        d["step_cycle"] = {"dt_ns": cycle.dt_ns, "commands_done_ns": cycle.commands_done_ns,
+                           "sensor_wait_ns": cycle.sensor_wait_ns, "sensors_done_ns": cycle.sensors_done_ns,
+                           "fits": cycle.fits}
         print(json.dumps(d, indent=2))
     else:
         print(table.format())
-    return 0 if table.fits else 1
+        print(f"{cycle.format()}: {'fits' if cycle.fits else 'DOES NOT FIT'}")
+    return 0 if table.fits and cycle.fits else 1
+
+
+def _volts(r: dict) -> str:
+    cmd, app = r["u_cmd_peak_V"], r["u_applied_peak_V"]
+    if r.get("commanded") is False:
+        return "NEVER COMMANDED"
+    return f"u_peak {cmd:.1f} V" if app == cmd else f"u_peak commanded {cmd:.1f} V, applied {app:.3g} V"
 
 
 def _summary(m: dict) -> str:
@@ -127,11 +139,13 @@ def _summary(m: dict) -> str:
         pos = r["pos_rms_m"]
         zr = [v for v in (r.get("z_max_ratio") or []) if v is not None]
         rows.append(f"  {name}: pos_rms {pos * 1e3:.3f} mm, max |z|/l_e {num(max(zr) if zr else None, '.3f')}, "
-                    f"violations {num(r['constraint_violations'], 'd')}, u_peak {r['u_peak_V']:.1f} V"
+                    f"violations {num(r['constraint_violations'], 'd')}, {_volts(r)}"
                     if pos is not None else f"  {name}: no samples")
     rtf = m.get("rtf")
     rows.append(f"  consensus_spread {num(m['consensus_spread'], '.4f')}, bus load {m['bus']['load_pct']:.1f} %, "
                 f"wall {m['wall_s']:.1f} s" + (f", rtf {rtf:.1f}" if rtf else ""))
+    for line in m.get("failures", []):
+        rows.append(f"  FAILED: {line}")
     rt = m.get("realtime")
     if rt:
         j = rt["jitter_us"]
@@ -155,7 +169,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         m = run_scenario(sc, Path(args.out), progress=not args.quiet, checkpoint_every=args.checkpoint_every)
     print(f"{args.out}: {sc.run.name}, {sc.run.duration:g} s")
     print(_summary(m))
-    return 0
+    return 1 if m.get("failures") else 0
 
 
 def _cmd_resume(args: argparse.Namespace) -> int:
@@ -164,13 +178,14 @@ def _cmd_resume(args: argparse.Namespace) -> int:
     sc, m = resume_run(Path(args.dir), progress=not args.quiet)
     print(f"{args.dir}: {sc.run.name}, {sc.run.duration:g} s (resumed)")
     print(_summary(m))
-    return 0
+    return 1 if m.get("failures") else 0
 
 
 def _cmd_paper(args: argparse.Namespace) -> int:
     from .experiments import run_paper
 
-    m = run_paper(Path(args.out), args.duration, progress=not args.quiet, fresh=args.fresh)
+    m = run_paper(Path(args.out), args.duration, progress=not args.quiet, fresh=args.fresh,
+                  log=(lambda *a, **k: None) if args.quiet else print)
     print(f"{args.out}/report.md written ({m['wall_s']:.0f} s)")
     for k, ok in m["verdicts"].items():
         print(f"  {'PASS' if ok else 'MISS'}: {k}")
@@ -184,7 +199,7 @@ def _cmd_plant(args: argparse.Namespace) -> int:
     m = run_plant_process(sc, args.bus, Path(args.out) if args.out else None, progress=not args.quiet,
                           start_timeout=args.wait)
     print(_summary(m))
-    return 0
+    return 1 if m.get("failures") else 0
 
 
 def _cmd_controller(args: argparse.Namespace) -> int:

@@ -32,6 +32,7 @@ from wmr_cosim.bus.frames import message_from_values, message_to_values
 from wmr_cosim.controller import Knowledge
 
 from .assembly import System, assemble
+from .feasibility import check_feasible
 from .clocks import LockstepClock
 from .scenario import Scenario
 
@@ -152,6 +153,7 @@ class Cosimulation(Engine):
     def __init__(self, scenario: Scenario, *, fmu_path: str | Path | None = None,
                  knowledge: Knowledge | None = None, log_path: str | Path | None = None,
                  progress: bool = False, backend: str = "numba", log_append: bool = False):
+        check_feasible(scenario)  # before anything is built: bus load, step cycle, memory
         system = assemble(scenario, nodes=True, fmu_path=fmu_path, knowledge=knowledge, log_path=log_path,
                           log_append=log_append, backend=backend)
         super().__init__(system, LockstepClock(system), progress=progress)

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from wmr_cosim.controller import RBFNetwork, load_knowledge
+from wmr_cosim.errors import UserError
 
 from .records.rundir import write_json_atomic
 from .run import fit_window, run_scenario
@@ -46,6 +47,24 @@ def paper_scenarios(duration: float | None = None) -> dict[str, Scenario]:
                                     "run.knowledge_window": [0.9 * float(duration), float(duration)]})
         out[name] = fit_window(sc)
     return out
+
+
+def window_steps(sc: Scenario) -> int:
+    """Control steps k (t = k dt, 0 <= k < n_steps) inside the knowledge window [t1, t2]: the
+    samples of W_bar (`controller.KnowledgeAccumulator`, which compares the same floats)."""
+    t1, t2 = sc.run.knowledge_window
+    dt, n = sc.run.dt, sc.run.n_steps
+    lo = max(0, math.ceil(t1 / dt) - 1)
+    return sum(1 for k in range(lo, min(n, math.floor(t2 / dt) + 2)) if t1 <= k * dt <= t2)
+
+
+def check_knowledge_window(sc: Scenario) -> None:
+    """The paper's static runs need the learning runs' knowledge: refuse a window without samples."""
+    if sc.run.learning != "static" and window_steps(sc) == 0:
+        t1, t2 = sc.run.knowledge_window
+        raise UserError(f"--duration: {sc.run.duration:g} s leaves no control step (dt = {sc.run.dt:g} s) in the "
+                        f"knowledge window [{t1:g}, {t2:g}] s, so no knowledge is learned for the static runs; "
+                        f"use a longer --duration")
 
 
 def static_scenario(base: Scenario, knowledge: Path, name: str, perm: tuple[int, ...] | None = None) -> Scenario:
@@ -122,8 +141,10 @@ def run_paper(out: str | Path, duration: float | None = None, *, progress: bool 
               fresh: bool = False) -> dict:
     """Run every experiment (reusing finished runs of identical scenarios unless `fresh`)."""
     out = Path(out).resolve()  # the static scenarios name knowledge files by absolute path
-    out.mkdir(parents=True, exist_ok=True)
     scs = paper_scenarios(duration)
+    for sc in scs.values():
+        check_knowledge_window(sc)
+    out.mkdir(parents=True, exist_ok=True)
     t_all = time.perf_counter()
     metrics: dict = {"duration_s": scs["cooperative"].run.duration, "experiments": {}}
     runs: dict[str, Path] = {}

@@ -430,7 +430,9 @@ class PlantLoop(Engine):
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)  # z, f, f^ are NaN: telemetry is in the controllers
                 m = robot_metrics(s.sampler.trace, r, z_max=z_max, violations=0, W=np.full((1, 2), np.nan),
-                                  u_peak=s.sampler.u_peak[r], i_peak=s.sampler.i_peak[r], duration=duration)
+                                  u_peak=s.sampler.u_peak[r], i_peak=s.sampler.i_peak[r], duration=duration,
+                                  u_applied_peak=s.sampler.u_applied_peak[r],
+                                  commands_applied=k - int(s.bridge.misses[r]))
             m["constraint_violations"] = cs.get("barrier_violations")
             m["w_norm"] = cs.get("w_norm")
             if not cs:

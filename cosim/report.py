@@ -49,7 +49,7 @@ def write_report(out: Path, metrics: dict, runs: dict[str, Path]) -> Path:
         lines.append(f"- {'PASS' if ok else 'MISS'}: {k}")
     lines += ["", "## Metrics", "",
               "| experiment | robot | pos_rms [mm] | max z/l_e | violations | f_err_rms / f_rms (1, 2) | "
-              "u_peak [V] | i_peak [A] | spread | bus load % | wall [s] | rtf |",
+              "u_cmd / u_applied peak [V] | i_peak [A] | spread | bus load % | wall [s] | rtf |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, m in metrics["experiments"].items():
         first = True
@@ -59,7 +59,7 @@ def write_report(out: Path, metrics: dict, runs: dict[str, Path]) -> Path:
             fr = r["f_rms"] or [None, None]
             rel = " / ".join(_fmt(a / b if a is not None and b else None) for a, b in zip(fe, fr))
             lines.append(f"| {name if first else ''} | {rname} | {_fmt(r['pos_rms_m'], 1e3)} | {_fmt(zmax)} | "
-                         f"{r['constraint_violations']} | {rel} | {_fmt(r['u_peak_V'])} | {_fmt(r['i_peak_A'])} | "
+                         f"{r['constraint_violations']} | {rel} | {_fmt(r['u_cmd_peak_V'])} / {_fmt(r['u_applied_peak_V'])} | {_fmt(r['i_peak_A'])} | "
                          f"{_fmt(m['consensus_spread']) if first else ''} | "
                          f"{_fmt(m['bus']['load_pct']) if first else ''} | "
                          f"{_fmt(m['wall_s']) if first else ''} | {_fmt(m['rtf']) if first else ''} |")

@@ -77,7 +77,8 @@ def lockstep_metrics(sim: Cosimulation) -> dict:
     for r, node in enumerate(nodes):
         robots[sc.robots[r].name] = robot_metrics(
             sampler.trace, r, z_max=node.z_max, violations=node.counts["barrier_violations"], W=node.ctrl.W,
-            u_peak=sampler.u_peak[r], i_peak=sampler.i_peak[r], duration=duration)
+            u_peak=sampler.u_peak[r], i_peak=sampler.i_peak[r], duration=duration,
+            u_applied_peak=sampler.u_applied_peak[r], commands_applied=sim.k - int(s.bridge.misses[r]))
     bus = bus_metrics(s.sched, s.bridge, node_rejects(s.cat.rejects.as_dict(), nodes),
                       weight_exchanges=sum(n.counts["weight_exchanges"] for n in nodes),
                       weight_arrays_accepted=int(sum(n.counts["weight_arrays_accepted"] for n in nodes)))

@@ -377,6 +377,7 @@ def _parse(data: Mapping, base_dir: Path, source: Path | None) -> Scenario:
     _check_barriers(controller, robots)
     if run.learning == "cooperative" and len(robots) > 1:
         _check_consensus(controller.rho, graph, bus.weight_period)
+        _check_weight_stream(controller, bus)
 
     faults = _parse_faults(top.get("faults", {}), run, robots, bus, controller)
 
@@ -537,6 +538,9 @@ def _check_controller(c: ControllerParams, given: Any, run: RunConfig) -> Contro
             raise ScenarioError(f"controller.rbf.hi[{k}]", f"must exceed controller.rbf.lo[{k}] = {a:g}, got {b:g}")
     if math.prod(rbf.n) > _MAX_RBF_SIZE:
         raise ScenarioError("controller.rbf.n", f"{math.prod(rbf.n)} centres is more than {_MAX_RBF_SIZE}")
+    w2 = rbf.width * rbf.width
+    if not (w2 > 0 and math.isfinite(1.0 / w2)):
+        raise ScenarioError("controller.rbf.width", f"{rbf.width:g} is too small (1/width^2 must be a finite number)")
     given_rho = isinstance(given, Mapping) and "rho" in given
     if run.learning == "cooperative" and c.rho <= 0:
         raise ScenarioError("controller.rho", 'must be > 0 for run.learning = "cooperative" '
@@ -547,6 +551,17 @@ def _check_controller(c: ControllerParams, given: Any, run: RunConfig) -> Contro
         c = replace(c, rho=0.0)
     _call_validate(c, "controller")
     return c
+
+
+def _check_weight_stream(c: ControllerParams, b: BusConfig) -> None:
+    """Cooperative runs send each robot's (neurons, 2) weight array: the stream must carry that shape."""
+    from wmr_cosim.bus.weights import WeightSender
+
+    try:
+        WeightSender(0, (c.rbf.size, 2), "float16" if b.weight_encoding == "delta" else b.weight_encoding)
+    except ValueError as exc:
+        raise ScenarioError("controller.rbf.n", f"{c.rbf.size} centres cannot be exchanged over the bus "
+                                                f"({exc}); use fewer centres or run.learning = \"decentralized\"")
 
 
 def _check_bus(b: BusConfig, run: RunConfig) -> None:

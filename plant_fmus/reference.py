@@ -32,6 +32,8 @@ import math
 from dataclasses import dataclass, field, fields, replace
 
 K_U1_DEFAULT = 10 * 0.2639 / 1.6  # n_g k_tau / r_a of the paper
+# classical RK4 is stable for h * lambda in [-2.785, 0] on the real axis; keep a margin
+RK4_STABLE_HLAMBDA = 2.5
 
 
 @dataclass(frozen=True)
@@ -76,6 +78,26 @@ class PlantParams:
         for name in ("d_v", "d_w"):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"plant parameter {name} must be finite")
+        lam_v, lam_w = self.decay_rates()
+        for name, lam, mode in (("m", lam_v, "speed"), ("J", lam_w, "yaw-rate")):
+            if not (math.isfinite(lam) and lam * self.h_max <= RK4_STABLE_HLAMBDA):
+                raise ValueError(
+                    f"plant parameter {name} {getattr(self, name):g} is too small for the solver step: the {mode} "
+                    f"mode decays with time constant {1 / lam:.3g} s and RK4 is stable only for h_max <= "
+                    f"{RK4_STABLE_HLAMBDA / lam:.3g} s (h_max = {self.h_max:g} s); raise {name} or lower h_max")
+
+    def decay_rates(self) -> tuple[float, float]:
+        """|eigenvalues| [1/s] of the linear part of the speed and yaw-rate dynamics that the
+        RK4 substeps integrate (back-EMF through the quasi-static current, plus viscous friction):
+
+            lambda_v = (2 n_g^2 k_tau k_b / (r_a r^2) + b_v) / m
+            lambda_w = (2 R^2 n_g^2 k_tau k_b / (r_a r^2) + b_w) / J
+        """
+        emf = 2.0 * self.n_g ** 2 * self.k_tau * self.k_b / (self.r_a * self.r ** 2)
+        try:
+            return (emf + self.b_v) / self.m, (self.R ** 2 * emf + self.b_w) / self.J
+        except (OverflowError, ZeroDivisionError):
+            return math.inf, math.inf
 
     @classmethod
     def names(cls) -> list[str]:

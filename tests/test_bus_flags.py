@@ -36,7 +36,7 @@ def _kinds_and_brs(log: Path) -> dict[str, set[bool]]:
 
 @pytest.mark.parametrize("brs", [False, True])
 def test_lockstep_log_has_the_scenarios_brs_on_every_kind(tmp_path, brs):
-    sc = fit_window(load_scenario(COOP).replace_run(duration=0.3)).with_overrides({"bus.brs": brs})
+    sc = fit_window(load_scenario(COOP).replace_run(duration=0.3)).with_overrides({"bus.brs": brs, "bus.allow_overload": not brs})
     run_scenario(sc, tmp_path / "run")
     seen = _kinds_and_brs(tmp_path / "run" / "bus.log")
     # SYNC, sensors, commands and weights logged (without BRS the 64-byte weight frames take
@@ -49,7 +49,7 @@ def test_lockstep_log_has_the_scenarios_brs_on_every_kind(tmp_path, brs):
 def test_realtime_frames_follow_brs_false(tmp_path):
     """Plant side and controller nodes (threads here, on one virtual channel) both send without BRS."""
     sc = fit_window(load_scenario(COOP).replace_run(duration=0.4)).with_overrides(
-        {"bus.brs": False, "run.dt": 0.005, "run.realtime": True})
+        {"bus.brs": False, "run.dt": 0.005, "run.realtime": True, "bus.allow_overload": True})
     url = f"virtual://brs-{uuid.uuid4().hex[:8]}"
     stop = threading.Event()
     errors: list[BaseException] = []

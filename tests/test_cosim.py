@@ -48,7 +48,7 @@ def test_lockstep_is_bit_identical_for_the_same_scenario(fmu_path):
     ("paper-decentralized.toml", {}, 2e-4),
     # full float16 arrays every 0.1 s on a 1M/8M bus: the weights the nodes fold in are the direct loop's
     # to float16 precision, a little later (segments spread over ~10 steps)
-    ("paper-cooperative.toml", {"bus.weight_encoding": "float16", "bus.data_bitrate": 8_000_000}, 5e-3),
+    ("paper-cooperative.toml", {"bus.weight_encoding": "float16", "bus.data_bitrate": 8_000_000, "bus.allow_overload": True}, 5e-3),
     # the default delta coding caps every exchange at 16 frames: during learning the neighbours' copies
     # lag (error feedback, key-frame every 1 s); measured 7-13 mm here
     ("paper-cooperative.toml", {}, 2e-2),
@@ -91,10 +91,10 @@ def test_run_directory_has_every_record(tmp_path, fmu_path):
     assert disk["scenario_sha256"] == sc.sha256() == m["scenario_sha256"]
     for r in disk["robots"].values():
         for key in ("pos_rms_m", "z_rms", "z_max_ratio", "constraint_violations", "f_err_rms", "f_rms",
-                    "w_norm", "u_peak_V", "i_peak_A"):
+                    "w_norm", "u_cmd_peak_V", "i_peak_A"):
             assert key in r
         assert len(r["z_max_ratio"]) == 4 and 0 < max(r["z_max_ratio"]) < 1
-        assert 5 < r["u_peak_V"] < 40
+        assert 5 < r["u_cmd_peak_V"] < 40
     bus = disk["bus"]
     assert bus["frames"]["sync"] == sc.run.n_steps
     assert bus["frames"]["command"] == bus["frames"]["sensor"] == 3 * sc.run.n_steps

@@ -158,7 +158,7 @@ def test_fuzzed_scenarios_through_the_cli(tmp_path_factory, mutations, drop):
     f.write_text(text)
     out = base / "out"
     rc, err = _cli_main(["run", str(f), "--out", str(out), "--duration", "0.004", "--quiet"])
-    if rc == 0:
+    if rc in (0, 1):  # 1: it ran, and a robot never got a command (metrics "failures")
         assert (out / "metrics.json").exists()
     else:
         assert rc == 2, err
@@ -189,7 +189,7 @@ def test_fuzzed_text_fields_through_the_cli(tmp_path_factory, path, value):
     f.write_text(tomli_w.dumps(d))
     out = base / "out"
     rc, err = _cli_main(["run", str(f), "--out", str(out), "--duration", "0.004", "--quiet"])
-    if rc == 0:
+    if rc in (0, 1):
         assert (out / "metrics.json").exists()
     else:
         assert rc == 2, err

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from types import SimpleNamespace
 
 import numpy as np
@@ -63,8 +64,14 @@ def test_robot_metrics_use_the_last_tenth_of_the_run():
     np.testing.assert_allclose(m["w_norm"], [5.0, 1.0])
     np.testing.assert_allclose(m["z_max_ratio"], [0.1, 0.2, 0.3, 0.4])
     assert m["constraint_violations"] == 7 and type(m["constraint_violations"]) is int
-    assert m["u_peak_V"] == 12.5 and type(m["u_peak_V"]) is float
+    assert m["u_cmd_peak_V"] == 12.5 and type(m["u_cmd_peak_V"]) is float
     assert m["i_peak_A"] == 3.0 and type(m["i_peak_A"]) is float
+    assert m["u_applied_peak_V"] == 12.5 and m["commands_applied"] is None and m["commanded"] is None
+    for n, want in ((0, False), (1, True), (np.int64(7), True)):
+        mm = robot_metrics(tr, 0, z_max=np.zeros(4), violations=0, W=np.ones((1, 2)), u_peak=12.5, i_peak=3.0,
+                           duration=20.0, u_applied_peak=np.float64(2.0), commands_applied=n)
+        assert mm["u_cmd_peak_V"] == 12.5 and mm["u_applied_peak_V"] == 2.0 and type(mm["u_applied_peak_V"]) is float
+        assert mm["commands_applied"] == n and type(mm["commands_applied"]) is int and mm["commanded"] is want
     # robot 1 is all zeros: its figures are 0, robot 0's do not leak into it
     m1 = robot_metrics(tr, 1, z_max=np.zeros(4), violations=0, W=np.zeros((3, 2)), u_peak=0, i_peak=0, duration=20.0)
     assert m1["pos_rms_m"] == 0.0 and not np.any(m1["z_rms"]) and not np.any(m1["f_rms"])
@@ -88,7 +95,8 @@ def test_an_empty_trace_gives_nan_positions():
     n = 0
     tr = _Trace(t=np.zeros(0), x=np.zeros((1, n)), y=np.zeros((1, n)), xd=np.zeros((1, n)), yd=np.zeros((1, n)),
                 z=np.zeros((1, n, 4)), f=np.zeros((1, n, 2)), fhat=np.zeros((1, n, 2)))
-    with np.errstate(all="ignore"), pytest.warns(RuntimeWarning):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # NaN, and no "Mean of empty slice" on stderr
         m = robot_metrics(tr, 0, z_max=np.zeros(4), violations=0, W=np.ones((1, 2)), u_peak=0, i_peak=0,
                           duration=1.0)
     assert math.isnan(m["pos_rms_m"])
@@ -180,10 +188,15 @@ def test_run_metrics_lockstep_layout_and_rtf():
                     consensus=np.float64(0.25), bus={"load_pct": 10.0}, wall_s=2.5, faults={"injected": {}})
     assert m == {"scenario": "demo", "scenario_sha256": "ab" * 32, "learning": "cooperative", "freeze_beta": False,
                  "duration_s": 10.0, "dt_s": 0.002, "steps": 5000, "robots": {"robot1": {"pos_rms_m": 1e-3}},
-                 "consensus_spread": 0.25, "bus": {"load_pct": 10.0}, "wall_s": 2.5, "rtf": 4.0,
+                 "consensus_spread": 0.25, "bus": {"load_pct": 10.0}, "failures": [], "wall_s": 2.5, "rtf": 4.0,
                  "faults": {"injected": {}}}
     assert list(m) == ["scenario", "scenario_sha256", "learning", "freeze_beta", "duration_s", "dt_s", "steps",
-                       "robots", "consensus_spread", "bus", "wall_s", "rtf", "faults"]
+                       "robots", "consensus_spread", "bus", "failures", "wall_s", "rtf", "faults"]
+    # a robot that never got a command is named in failures; one not known on this side (None) is not
+    m = run_metrics(_sc(), steps=5, dt=0.002, robots={"a": {"commanded": False}, "b": {"commanded": True},
+                                                      "c": {"commanded": None}, "d": {}},
+                    consensus=None, bus={}, wall_s=1.0)
+    assert m["failures"] == ["a: never received a valid command"]
     assert type(m["freeze_beta"]) is bool
     # no wall time measured: no RTF; no faults section unless given
     m = run_metrics(_sc(), steps=10, dt=0.5, robots={}, consensus=None, bus={}, wall_s=0.0)

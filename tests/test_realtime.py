@@ -133,7 +133,7 @@ def test_realtime_run_writes_a_run_directory(rt_run):
         pos = np.sqrt(np.mean((tr.x[r, sel] - tr.xd[r, sel]) ** 2 + (tr.y[r, sel] - tr.yd[r, sel]) ** 2))
         assert r_m["pos_rms_m"] == pytest.approx(pos, rel=1e-9)
         # peaks over every step; the trace holds every record_every-th step
-        assert r_m["u_peak_V"] >= np.abs(tr.u[r]).max() > 0 and r_m["i_peak_A"] > 0
+        assert r_m["u_cmd_peak_V"] >= np.abs(tr.u[r]).max() > 0 and r_m["i_peak_A"] > 0
         assert len(r_m["z_max_ratio"]) == 4  # from the controller process
         assert r_m["constraint_violations"] == 0  # lockstep reaches 0.83 of a barrier here
     # the candump log holds the frames the plant side saw: one SYNC per step, a sensor frame per robot and step
@@ -252,7 +252,7 @@ def test_wall_clock_pacing_without_controllers():
     j = rt["jitter_us"]
     # jitter figures (p50 0.4-124 us, p99 up to 6 ms under load) are printed by benchmarks/bench_realtime.py
     assert 0 <= j["p50"] <= j["p90"] <= j["p99"] <= j["max"]
-    assert all(r["u_peak_V"] == 0.0 for r in m["robots"].values())  # the initial command (0 V) held
+    assert all(r["u_cmd_peak_V"] == 0.0 for r in m["robots"].values())  # the initial command (0 V) held
 
 
 class _ScriptedBus:

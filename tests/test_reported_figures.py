@@ -221,11 +221,11 @@ def test_u_peak_and_i_peak(healthy):
     for r, name in enumerate(tr.names):
         rm = m["robots"][name]
         # the trace holds the voltage applied at every step (record_period = dt)
-        assert rm["u_peak_V"] == pytest.approx(np.abs(tr.u[r]).max(), rel=1e-12)
+        assert rm["u_cmd_peak_V"] == pytest.approx(np.abs(tr.u[r]).max(), rel=1e-12)
         # currents: the trace holds the outputs before each step; the last step's are in final_state y
         i_all = np.concatenate([np.abs(tr.i[r]).ravel(), np.abs(fin["y"][r, 7:9])])
         assert rm["i_peak_A"] == pytest.approx(i_all.max(), rel=1e-12)
-        assert rm["u_peak_V"] > 0 and rm["i_peak_A"] > 0
+        assert rm["u_cmd_peak_V"] > 0 and rm["i_peak_A"] > 0
 
 
 def test_w_norm_and_consensus_spread_from_the_final_weights(healthy):
@@ -507,7 +507,7 @@ def test_decimated_trace_every_step_figures_equal_the_full_trace_recomputation(r
         rm = m["robots"][name]
         # figures over every control step come from the run, not from the decimated trace
         np.testing.assert_allclose(rm["z_max_ratio"], np.nanmax(np.abs(tf.z[r]), axis=0) / L_E, rtol=1e-9)
-        assert rm["u_peak_V"] == pytest.approx(np.abs(tf.u[r]).max(), rel=1e-12)
+        assert rm["u_cmd_peak_V"] == pytest.approx(np.abs(tf.u[r]).max(), rel=1e-12)
         i_all = np.concatenate([np.abs(tf.i[r]).ravel(), np.abs(full["final"]["y"][r, 7:9])])
         assert rm["i_peak_A"] == pytest.approx(i_all.max(), rel=1e-12)
         assert rm["constraint_violations"] == 0

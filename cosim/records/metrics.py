@@ -7,8 +7,13 @@ Per robot (the "last 10 %" is the final tenth of the run's duration, from the tr
     constraint_violations  control steps at which an error had reached its barrier
     f_err_rms, f_rms     RMS of f - f^ and of f per channel, last 10 %
     w_norm               |W_hat[:, j]| per channel at the end
-    u_peak_V, i_peak_A   peak |voltage| applied and |current| over the run
-Per run: consensus_spread (max_ij |W_i - W_j| / mean_i |W_i| at the end), bus (load %,
+    u_cmd_peak_V         peak |voltage| commanded (what the plant bridge applied to the FMU inputs)
+    u_applied_peak_V     peak |voltage| at the motors: the command clipped to the plant's u_max
+    i_peak_A             peak |current| over the run
+    commands_applied     steps for which a valid command for that step reached the plant
+    commanded            false if no valid command ever reached the plant: a failed run
+Per run: failures (one line per robot that never got a command; the CLI exits 1),
+consensus_spread (max_ij |W_i - W_j| / mean_i |W_i| at the end), bus (load %,
 frames by kind, weight exchanges, rejected frames, worst latency), wall_s, rtf, and
 faults (`Cosimulation.fault_report`): injected faults by kind ("injected": lost,
 corrupted, delayed, duplicated, reordered, silenced frames, babble frames, foreign
@@ -63,13 +68,17 @@ def clean_json(x: Any) -> Any:
 
 
 def robot_metrics(trace, r: int, *, z_max: np.ndarray, violations: int, W: np.ndarray,
-                  u_peak: float, i_peak: float, duration: float) -> dict:
+                  u_peak: float, i_peak: float, duration: float, u_applied_peak: float | None = None,
+                  commands_applied: int | None = None) -> dict:
+    """One robot's figures; `u_peak` is the commanded peak, `u_applied_peak` (default: the same)
+    the peak after the plant's supply limit; `commands_applied` None: not known on this side."""
     tr = trace.truncated()
     t = tr.t
     sel = t >= t[-1] - 0.1 * duration if len(t) else slice(0, 0)
     dx = tr.x[r, sel] - tr.xd[r, sel]
     dy = tr.y[r, sel] - tr.yd[r, sel]
-    pos = float(np.sqrt(np.nanmean(dx * dx + dy * dy))) if np.any(sel) else math.nan
+    d2 = dx * dx + dy * dy
+    pos = float(np.sqrt(np.nanmean(d2))) if np.any(~np.isnan(d2)) else math.nan
     f = tr.f[r, sel]
     fe = f - tr.fhat[r, sel]
     return {
@@ -80,8 +89,11 @@ def robot_metrics(trace, r: int, *, z_max: np.ndarray, violations: int, W: np.nd
         "f_err_rms": _rms(fe),
         "f_rms": _rms(f),
         "w_norm": np.sqrt((W * W).sum(axis=0)),
-        "u_peak_V": float(u_peak),
+        "u_cmd_peak_V": float(u_peak),
+        "u_applied_peak_V": float(u_peak if u_applied_peak is None else u_applied_peak),
         "i_peak_A": float(i_peak),
+        "commands_applied": None if commands_applied is None else int(commands_applied),
+        "commanded": None if commands_applied is None else bool(commands_applied > 0),
     }
 
 
@@ -136,6 +148,8 @@ def run_metrics(sc, *, steps: int, dt: float, robots: dict, consensus, bus: dict
         "consensus_spread": consensus,
         "bus": bus,
     })
+    out["failures"] = [f"{name}: never received a valid command" for name, rb in robots.items()
+                       if rb.get("commanded") is False]
     if realtime is not None:
         out["realtime"] = realtime
     out["wall_s"] = wall_s

@@ -17,6 +17,8 @@ What a sample holds:
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from wmr_cosim.controller.oracle import true_f_scalar
 from wmr_cosim.controller.telemetry import (
@@ -60,14 +62,9 @@ class Sampler:
         self.sched = sched
         self.plant_params = [rb.plant for rb in sc.robots]
         self.record_every = run.record_every
-        n_steps = run.n_steps
-        n_rec = n_steps // self.record_every + 1
-        if self.nodes:
-            snap_every_s = max(1.0, run.duration / 500.0)
-            self.snap_every = period_steps(snap_every_s, run.dt)
-            n_snap = n_steps // self.snap_every + 1
-        else:
-            self.snap_every, n_snap, n_weights = 0, 0, 0
+        n_rec, self.snap_every, n_snap = self._sizes(sc, bool(self.nodes))
+        if not self.nodes:
+            n_weights = 0
         meta = {"scenario": run.name, "sha256": sc.sha256()}
         if mode is not None:
             meta["mode"] = mode
@@ -75,9 +72,33 @@ class Sampler:
         self.X = np.full((R, n_rec, 6), np.nan)  # NN inputs at the samples (offline approximation)
         self.fault_totals = fault_totals
         self.fault_rec = np.zeros((n_rec, len(FAULT_SERIES))) if fault_totals is not None else None
-        self.u_peak = np.zeros(R)
+        self.u_peak = np.zeros(R)  # commanded
+        self.u_applied_peak = np.zeros(R)  # after each plant's supply limit u_max (0 = none)
+        self.u_limit = np.array([rb.plant.u_max if rb.plant.u_max > 0 else np.inf for rb in sc.robots])
         self.i_peak = np.zeros(R)
         self.busy_prev = 0.0
+
+    @staticmethod
+    def _sizes(sc, with_nodes: bool) -> tuple[int, int, int]:
+        """(trace samples, steps per W snapshot (0: none), W snapshots) of a run of `sc`."""
+        run = sc.run
+        n_steps = run.n_steps
+        n_rec = n_steps // run.record_every + 1
+        if not with_nodes:
+            return n_rec, 0, 0
+        snap_every = period_steps(max(1.0, run.duration / 500.0), run.dt)
+        return n_rec, snap_every, n_steps // snap_every + 1
+
+    @classmethod
+    def memory_bytes(cls, sc, *, with_nodes: bool = True) -> int:
+        """Bytes the sampler of a run of `sc` preallocates (its trace included): what
+        `cosim.feasibility` checks before a run starts."""
+        R = sc.n_robots
+        n_rec, _, n_snap = cls._sizes(sc, with_nodes)
+        n_weights = math.prod(sc.controller.rbf.n) if with_nodes else 0
+        faults = getattr(sc, "faults", None)
+        fault_cols = len(FAULT_SERIES) if (with_nodes and faults is not None and faults.injects) else 0
+        return 8 * (n_rec * (Trace.floats_per_sample(R) + R * 6 + fault_cols) + n_snap) + 4 * R * n_snap * n_weights * 2
 
     # -- per step ------------------------------------------------------------------------
     def sample(self, k: int, y: np.ndarray, u: np.ndarray) -> None:
@@ -87,7 +108,9 @@ class Sampler:
             self.trace.add_snapshot(k * self.dt, np.stack([n.ctrl.W for n in self.nodes]))
 
     def track_voltages(self, u: np.ndarray) -> None:
-        np.maximum(self.u_peak, np.abs(u).max(axis=1), out=self.u_peak)
+        a = np.abs(u).max(axis=1)
+        np.maximum(self.u_peak, a, out=self.u_peak)
+        np.maximum(self.u_applied_peak, np.minimum(a, self.u_limit), out=self.u_applied_peak)
 
     def track_currents(self, y: np.ndarray) -> None:
         np.maximum(self.i_peak, np.abs(y[:, _IR:_IL + 1]).max(axis=1), out=self.i_peak)
@@ -156,7 +179,7 @@ class Sampler:
         d = {"n": n, "n_snap": tr.n_snap, **tr.arrays()}
         return {"trace": d, "X": self.X[:, :n].copy(),
                 "fault_rec": None if self.fault_rec is None else self.fault_rec[:n].copy(),
-                "u_peak": self.u_peak.copy(), "i_peak": self.i_peak.copy(), "busy_prev": self.busy_prev}
+                "u_peak": self.u_peak.copy(), "u_applied_peak": self.u_applied_peak.copy(), "i_peak": self.i_peak.copy(), "busy_prev": self.busy_prev}
 
     def load_state(self, st: dict) -> None:
         d = st["trace"]
@@ -168,5 +191,6 @@ class Sampler:
         if self.fault_rec is not None:
             self.fault_rec[:n] = st["fault_rec"]
         self.u_peak[:] = st["u_peak"]
+        self.u_applied_peak[:] = st["u_applied_peak"]
         self.i_peak[:] = st["i_peak"]
         self.busy_prev = float(st["busy_prev"])

@@ -33,6 +33,7 @@ filled further (checkpoints) or read (reports).
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -104,6 +105,12 @@ class Trace:
         return cls(names=names, l_e=l_e, meta=dict(meta or {}), **arrays)
 
     # -- sizes ------------------------------------------------------------------------
+    @staticmethod
+    def floats_per_sample(n_robots: int) -> int:
+        """float64 values per trace sample (`allocate`): t, bus_load and every robot's series."""
+        per_robot = sum(math.prod(tail) for tail in SERIES.values() if tail is not None)
+        return 1 + sum(1 for tail in SERIES.values() if tail is None) + n_robots * per_robot
+
     @property
     def n_robots(self) -> int:
         return len(self.names)
