@@ -7,6 +7,7 @@ Commands:
   plant      real-time: only the plant FMUs and the bus bridge (controllers elsewhere)
   controller real-time: one robot's controller node on a bus
   bus-load   worst-case CAN bus load of a scenario (no simulation)
+  sweep      many runs over axes of scenario fields, on Dask (results table + report)
   build-fmu  build and validate the WMRPlant FMU
 
 User errors (bad scenario, bad knowledge file, bad bus URL, bad arguments, a directory
@@ -77,6 +78,16 @@ def _fault(text: str) -> tuple[str, object]:
         return key, tomllib.loads(f"v = {value}")["v"]
     except (tomllib.TOMLDecodeError, RecursionError):
         return key, value.strip()
+
+
+def _workers(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of worker processes, got {text!r}") from None
+    if not 1 <= n <= 1024:
+        raise argparse.ArgumentTypeError(f"must be between 1 and 1024, got {n}")
+    return n
 
 
 def _positive(text: str) -> float:
@@ -185,11 +196,22 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     from .experiments import run_paper
 
     m = run_paper(Path(args.out), args.duration, progress=not args.quiet, fresh=args.fresh,
-                  log=(lambda *a, **k: None) if args.quiet else print)
+                  log=(lambda *a, **k: None) if args.quiet else print, workers=args.workers, scheduler=args.scheduler)
     print(f"{args.out}/report.md written ({m['wall_s']:.0f} s)")
     for k, ok in m["verdicts"].items():
         print(f"  {'PASS' if ok else 'MISS'}: {k}")
     return 0
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from .sweep import run_sweep
+
+    res = run_sweep(args.sweep, Path(args.out), workers=args.workers, scheduler=args.scheduler,
+                    progress=not args.quiet, skip_invalid=args.skip_invalid)
+    c = res["counts"]
+    print(f"{args.out}: {len(res['rows'])} runs: ok {c.get('ok', 0)}, reused {c.get('reused', 0)}, "
+          f"failed {c.get('failed', 0)}, invalid {c.get('invalid', 0)} (results.csv, results.parquet, report.md)")
+    return 1 if c.get("failed", 0) or c.get("invalid", 0) else 0
 
 
 def _cmd_plant(args: argparse.Namespace) -> int:
@@ -223,6 +245,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive, default=None, help="seconds per experiment (default: 500)")
     p.add_argument("--fresh", action="store_true",
                    help="re-run every experiment (default: reuse finished runs of the identical scenario in DIR)")
+    p.add_argument("--workers", type=_workers, default=None,
+                   help="runs in parallel on an embedded Dask cluster (default: one per core; 1: one after the other)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="an existing Dask scheduler instead")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=_cmd_paper)
 
@@ -266,6 +291,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", help="scenario TOML file")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.set_defaults(func=_cmd_bus_load)
+
+    p = sub.add_parser("sweep", help="many runs over axes of scenario fields (Dask), into DIR/results.*")
+    p.add_argument("sweep", help="sweep file (TOML; see studies/README.md)")
+    p.add_argument("--out", required=True, help="sweep directory (run directories in DIR/runs/)")
+    p.add_argument("--workers", type=_workers, default=None,
+                   help="worker processes of the embedded Dask cluster (default: one per core; 1: no Dask)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="an existing Dask scheduler, e.g. tcp://127.0.0.1:8786 (instead of --workers)")
+    p.add_argument("--skip-invalid", action="store_true",
+                   help="record points that do not validate as rows with status 'invalid' and run the others")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=_cmd_sweep)
 
     p = sub.add_parser("build-fmu", help="build and validate DIR/WMRPlant.fmu")
     p.add_argument("--out", default="build", help="output directory (default: build)")

@@ -28,6 +28,7 @@ import numpy as np
 from wmr_cosim.controller import RBFNetwork, load_knowledge
 from wmr_cosim.errors import UserError
 
+from .executor import Executor, RunJob
 from .records.rundir import write_json_atomic
 from .run import fit_window, run_scenario
 from .scenario import Scenario, load_scenario
@@ -138,8 +139,13 @@ def _finished(d: Path, sc: Scenario) -> dict | None:
 
 
 def run_paper(out: str | Path, duration: float | None = None, *, progress: bool = True, log=print,
-              fresh: bool = False) -> dict:
-    """Run every experiment (reusing finished runs of identical scenarios unless `fresh`)."""
+              fresh: bool = False, workers: int | None = 1, scheduler: str | None = None) -> dict:
+    """Run every experiment (reusing finished runs of identical scenarios unless `fresh`).
+
+    The four learning runs go to the executor together (`cosim.executor`: `workers` processes of
+    an embedded Dask cluster, or `scheduler`'s cluster; `workers=1`: here, one after the other),
+    then the six static and exchange runs that need their knowledge. Every run is deterministic,
+    so the metrics do not depend on the number of workers (only wall_s and rtf do)."""
     out = Path(out).resolve()  # the static scenarios name knowledge files by absolute path
     scs = paper_scenarios(duration)
     for sc in scs.values():
@@ -148,33 +154,44 @@ def run_paper(out: str | Path, duration: float | None = None, *, progress: bool 
     t_all = time.perf_counter()
     metrics: dict = {"duration_s": scs["cooperative"].run.duration, "experiments": {}}
     runs: dict[str, Path] = {}
+    order: list[str] = []
 
-    def do(name: str, sc: Scenario) -> dict:
-        d = out / name
-        log(f"[{len(runs) + 1}] {name}: {sc.run.duration:g} s, learning={sc.run.learning}, "
-            f"freeze_beta={sc.controller.freeze_beta}")
-        m = None if fresh else _finished(d, sc)
-        if m is not None:
-            log(f"    reusing {d} (finished run of the same resolved scenario, sha256 {sc.sha256()[:12]})")
-        else:
-            m = run_scenario(sc, d, progress=progress)
-        runs[name] = d
-        metrics["experiments"][name] = m
-        worst = max(r["pos_rms_m"] or math.inf for r in m["robots"].values())
-        viol = sum(r["constraint_violations"] for r in m["robots"].values())
-        log(f"    wall {m['wall_s']:.1f} s (rtf {m['rtf']:.1f}), worst pos_rms {worst * 1e3:.3f} mm, "
-            f"violations {viol}, spread {m['consensus_spread']:.4f}, bus {m['bus']['load_pct']:.1f} %")
-        return m
+    with Executor(workers=workers, scheduler=scheduler) as ex:
+        def phase(todo: dict[str, Scenario]) -> None:
+            jobs = {}
+            for name, sc in todo.items():
+                d = out / name
+                order.append(name)
+                runs[name] = d
+                log(f"[{len(order)}] {name}: {sc.run.duration:g} s, learning={sc.run.learning}, "
+                    f"freeze_beta={sc.controller.freeze_beta}")
+                m = None if fresh else _finished(d, sc)
+                if m is not None:
+                    log(f"    reusing {d} (finished run of the same resolved scenario, sha256 {sc.sha256()[:12]})")
+                    metrics["experiments"][name] = m
+                else:
+                    jobs[name] = RunJob(sc.to_toml(), str(d), reuse=False, progress=progress and ex.local)
+            for name, res in ex.run_all(jobs):
+                if res["status"] == "failed":
+                    raise UserError(f"{name}: {res['error']}")
+                m = metrics["experiments"][name] = res["metrics"]
+                worst = max(r["pos_rms_m"] or math.inf for r in m["robots"].values())
+                viol = sum(r["constraint_violations"] for r in m["robots"].values())
+                log(f"    {name}: wall {m['wall_s']:.1f} s (rtf {m['rtf']:.1f}), worst pos_rms {worst * 1e3:.3f} mm, "
+                    f"violations {viol}, spread {m['consensus_spread']:.4f}, bus {m['bus']['load_pct']:.1f} %")
 
-    for name in ("cooperative", "decentralized", "cooperative-frozen-beta", "decentralized-frozen-beta"):
-        do(name, scs[name])
-    base = scs["cooperative"]
-    for kind in ("cooperative", "decentralized"):
-        do(f"static-{kind}", static_scenario(base, runs[kind] / "knowledge.npz", f"static-{kind}"))
-    for pname, perm in PERMUTATIONS.items():
+        phase({name: scs[name] for name in ("cooperative", "decentralized", "cooperative-frozen-beta",
+                                            "decentralized-frozen-beta")})
+        base = scs["cooperative"]
+        static = {}
         for kind in ("cooperative", "decentralized"):
-            name = f"exchange-{pname}-{kind}"
-            do(name, static_scenario(base, runs[kind] / "knowledge.npz", name, perm))
+            static[f"static-{kind}"] = static_scenario(base, runs[kind] / "knowledge.npz", f"static-{kind}")
+        for pname, perm in PERMUTATIONS.items():
+            for kind in ("cooperative", "decentralized"):
+                name = f"exchange-{pname}-{kind}"
+                static[name] = static_scenario(base, runs[kind] / "knowledge.npz", name, perm)
+        phase(static)
+    metrics["experiments"] = {name: metrics["experiments"][name] for name in order}
     names = base.names
     spec = base.controller.rbf
     approx = {}

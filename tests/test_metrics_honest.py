@@ -86,7 +86,7 @@ def test_paper_quiet_prints_only_the_result_and_refuses_an_empty_knowledge_windo
 
     seen = {}
 
-    def fake_run_paper(out, duration, *, progress=True, log=print, fresh=False):
+    def fake_run_paper(out, duration, *, progress=True, log=print, fresh=False, **executor):
         seen.update(progress=progress)
         log("[1] cooperative: ...")
         return {"wall_s": 1.0, "verdicts": {"a": True, "b": False}}

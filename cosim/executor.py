@@ -1,0 +1,175 @@
+"""Many runs at once: in this process, on an embedded Dask `LocalCluster`, or on a Dask cluster.
+
+    with Executor(workers=2) as ex:                  # LocalCluster, one process per worker
+        for key, result in ex.run_all(jobs):         # jobs: {key: RunJob}; results as they finish
+            ...
+
+`workers=1` without a scheduler runs the jobs here, one after the other (no Dask at all).
+`scheduler="tcp://host:8786"` uses an existing cluster. The embedded cluster binds
+127.0.0.1 only and has no dashboard.
+
+What a worker gets is small and plain: the resolved scenario as TOML text (`RunJob.scenario`),
+the run directory to write, and flags. It builds the WMRPlant FMU once, in its own folder
+(`_worker_fmu`: the worker's local directory; here: the project's build folder), and reuses it
+for every job; FMU handles never cross a process boundary. What comes back is a small dict
+(`run_job`'s result: status, the metrics, the one-line error); traces, recordings and logs
+stay in the run directories, which must be on a filesystem every worker and the caller see
+(one machine: any folder; a cluster: a shared mount).
+
+A job that fails (a user error, an exception in the run, a worker that died) gives a result
+with status "failed" and a one-line error; it never stops the other jobs.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+__all__ = ["RunJob", "Executor", "run_job", "default_workers"]
+
+
+@dataclass(frozen=True)
+class RunJob:
+    scenario: str  # resolved scenario TOML (Scenario.to_toml())
+    out_dir: str  # absolute path of the run directory
+    reuse: bool = True  # a finished run of the same resolved scenario in out_dir is returned as is
+    progress: bool = False  # the run's own progress line (only for jobs run in this process)
+
+
+def default_workers() -> int:
+    """One worker per core this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+_FMU: Path | None = None
+
+
+def _worker_fmu() -> Path:
+    """The FMU of this worker process: built once into its own folder, then reused."""
+    global _FMU
+    if _FMU is None or not _FMU.is_file():
+        from wmr_cosim.plant_fmus.build import build_fmu, default_fmu
+
+        try:
+            from distributed import get_worker
+
+            folder = Path(get_worker().local_directory) / "wmr-fmu"
+        except (ImportError, ValueError):
+            folder = None
+        _FMU = build_fmu(folder) if folder is not None else default_fmu()
+    return _FMU
+
+
+def finished_metrics(out_dir: Path, sha256: str) -> dict | None:
+    """The metrics of a complete earlier run of the scenario with this hash in out_dir, else None."""
+    f = Path(out_dir) / "metrics.json"
+    if not (Path(out_dir) / "scenario.resolved.toml").is_file():
+        return None
+    try:
+        m = json.loads(f.read_text())
+    except (OSError, ValueError):
+        return None
+    return m if isinstance(m, dict) and m.get("scenario_sha256") == sha256 else None
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text}" if not isinstance(exc, _user_error()) else text
+
+
+def _user_error():
+    from wmr_cosim.errors import UserError
+
+    return UserError
+
+
+def run_job(job: RunJob) -> dict:
+    """Run one job (in a worker or here): {"status": "ok"|"reused"|"failed", "metrics", "error", "wall_s"}."""
+    t0 = time.perf_counter()
+    try:
+        from .run import run_scenario
+        from .scenario import parse_scenario
+
+        sc = parse_scenario(tomllib.loads(job.scenario))
+        out = Path(job.out_dir)
+        if job.reuse:
+            m = finished_metrics(out, sc.sha256())
+            if m is not None:
+                return {"status": "reused", "metrics": m, "error": None, "wall_s": 0.0}
+        m = run_scenario(sc, out, progress=job.progress, fmu_path=_worker_fmu())
+        return {"status": "ok", "metrics": m, "error": None, "wall_s": time.perf_counter() - t0}
+    except Exception as exc:  # noqa: BLE001 - a failed job is a result, not the end of the sweep
+        return {"status": "failed", "metrics": None, "error": _one_line(exc), "wall_s": time.perf_counter() - t0}
+
+
+class Executor:
+    """Runs `RunJob`s here (workers=1), on an embedded LocalCluster, or on a scheduler's cluster."""
+
+    def __init__(self, workers: int | None = None, scheduler: str | None = None):
+        from wmr_cosim.errors import UserError
+
+        if workers is not None and workers < 1:
+            raise UserError(f"--workers: must be >= 1, got {workers}")
+        self.scheduler = scheduler
+        self.workers = workers if workers is not None else (None if scheduler else default_workers())
+        self.client = None
+        self.cluster = None
+
+    @property
+    def local(self) -> bool:
+        return self.scheduler is None and self.workers == 1
+
+    def __enter__(self) -> "Executor":
+        if self.local:
+            return self
+        from wmr_cosim.errors import UserError
+
+        try:
+            from distributed import Client, LocalCluster
+        except ImportError:  # pragma: no cover - a dependency of the project
+            raise UserError("--workers/--scheduler need dask distributed (pip install distributed)") from None
+        if self.scheduler is not None:
+            try:
+                self.client = Client(self.scheduler, timeout="10s")
+            except (OSError, TimeoutError, ValueError) as exc:
+                raise UserError(f"--scheduler: cannot connect to {self.scheduler} ({' '.join(str(exc).split())[:120]})") \
+                    from None
+        else:
+            self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
+                                        host="127.0.0.1", dashboard_address=None, silence_logs=logging.ERROR,
+                                        worker_dashboard_address=None)
+            self.client = Client(self.cluster)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.client is not None:
+            self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+        self.client = self.cluster = None
+
+    def run_all(self, jobs: dict) -> Iterator[tuple[object, dict]]:
+        """Yield (key, result) for every job, in the order they finish."""
+        if self.client is None:
+            for key, job in jobs.items():
+                yield key, run_job(job)
+            return
+        from distributed import as_completed
+
+        futures = {self.client.submit(run_job, job, key=f"wmr-run-{i}-{time.time_ns()}", pure=False): key
+                   for i, (key, job) in enumerate(jobs.items())}
+        for fut in as_completed(list(futures)):
+            key = futures[fut]
+            try:
+                res = fut.result()
+            except Exception as exc:  # noqa: BLE001 - e.g. KilledWorker: the job failed, the others go on
+                res = {"status": "failed", "metrics": None, "error": _one_line(exc), "wall_s": None}
+            yield key, res
