@@ -8,6 +8,8 @@ Commands:
   controller real-time: one robot's controller node on a bus
   bus-load   worst-case CAN bus load of a scenario (no simulation)
   sweep      many runs over axes of scenario fields, on Dask (results table + report)
+  compare    several run directories in one Rerun recording, the same quantities overlaid
+  export-log convert a run's CAN log to another format (.mf4, .asc, .blf, .log, .log.gz)
   build-fmu  build and validate the WMRPlant FMU
 
 User errors (bad scenario, bad knowledge file, bad bus URL, bad arguments, a directory
@@ -236,6 +238,14 @@ def _cmd_controller(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from .compare import compare_runs
+
+    out = compare_runs(args.runs, args.out)
+    print(f"{out}: {len(args.runs)} runs (open with: rerun {out})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="wmr-cosim", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -303,6 +313,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="record points that do not validate as rows with status 'invalid' and run the others")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=_cmd_sweep)
+
+    p = sub.add_parser("compare", help="several runs in one Rerun recording (each under its run name)")
+    p.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run directories (trace.npz, metrics.json, ...)")
+    p.add_argument("--out", required=True, metavar="FILE.rrd", help="the recording to write")
+    p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser("build-fmu", help="build and validate DIR/WMRPlant.fmu")
     p.add_argument("--out", default="build", help="output directory (default: build)")

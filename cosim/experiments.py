@@ -208,6 +208,8 @@ def run_paper(out: str | Path, duration: float | None = None, *, progress: bool 
                                                                  "foreign_ratio_dec_over_coop": ratio}
     metrics["offline_approximation"] = approx
     metrics["verdicts"] = verdicts(metrics)
+    from .compare import write_paper_recordings
+    write_paper_recordings(out, runs, metrics["verdicts"])  # verdicts into each trace.rrd, compare-*.rrd
     metrics["wall_s"] = time.perf_counter() - t_all
     write_json_atomic(out / "metrics.json", metrics)
     from .report import write_report

@@ -44,6 +44,12 @@ def write_report(out: Path, metrics: dict, runs: dict[str, Path]) -> Path:
                  "(WMRPlant FMUs, controller nodes, NN weights over the modelled CAN FD bus). "
                  "Run directories (Rerun `trace.rrd`, `metrics.json`, `bus.log`, resolved scenario, knowledge) "
                  "are beside this file; `metrics.json` here holds every experiment's metrics.")
+    recs = sorted(out.glob("compare-*.rrd"))
+    if recs:
+        lines += ["", "## Recordings", "",
+                  "Each run's `trace.rrd` holds its scenario, metrics and these verdicts (tab \"About\"). "
+                  "Runs side by side, the same quantities of both in one view (open with `rerun FILE`):", ""]
+        lines += [f"- [{p.name}]({p.name})" for p in recs]
     lines += ["", "## Verdicts", ""]
     for k, ok in metrics["verdicts"].items():
         lines.append(f"- {'PASS' if ok else 'MISS'}: {k}")

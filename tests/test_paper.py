@@ -54,6 +54,14 @@ def test_paper_short_run_writes_report_figures_and_metrics(tmp_path, fmu_path, m
     assert "exchange-A-cooperative-xy.png" in figs
     for f in figs:
         assert f"figures/{f}" in report
+    # comparison recordings, linked from the report; the verdicts are in every run's recording
+    from rerun.chunk import RrdReader
+    for f in ("compare-cooperative-vs-decentralized.rrd", "compare-exchange-A.rrd", "compare-exchange-B.rrd"):
+        assert (tmp_path / f).is_file() and f"]({f})" in report
+    verdict_docs = [ch for ch in RrdReader(tmp_path / "static-cooperative" / "trace.rrd").stream().collect().stream()
+                    .to_chunks() if ch.entity_path == "/about/verdicts"]
+    text = verdict_docs[0].to_record_batch().column("TextDocument:text").to_pylist()[0][0]
+    assert all(k in text for k in m["verdicts"])
     # a second call reuses every finished run instead of running it again
     lines.clear()
     run_paper(tmp_path.name, 2.0, progress=False, log=lines.append)

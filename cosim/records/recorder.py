@@ -25,6 +25,7 @@ Entity paths (``<r>`` is a robot name, e.g. ``robot1``):
     /barriers/ratio             Scalars: the line |z|/l_e = 1
     /<r>/f/{f1,f2}              Scalars: true f (evaluation oracle)
     /<r>/fhat/{f1,f2}           Scalars: NN output W_hat^T Phi
+    /<r>/f_err/{f1,f2}          Scalars: |f - f_hat| (approximation error)
     /weights/<r>/{w_norm1,w_norm2}  Scalars: |W_hat[:, j]|
     /weights_top/<r>/{w1,w2}    Scalars, k series: the k individual weights of channel j with the
                                 largest final |value| (from the ~1 s snapshots), names "W1[index]"
@@ -34,6 +35,9 @@ Entity paths (``<r>`` is a robot name, e.g. ``robot1``):
     /bus/load                   Scalars [%]
     /extra/<name>               Scalars: caller-supplied series (fault counters, ...), see `extra_scalars`
     /events                     TextLog: caller-supplied events, see `events`
+    /about/scenario             TextDocument, static: the resolved scenario TOML (scenario.resolved.toml)
+    /about/metrics              TextDocument, static: metrics.json as JSON text
+    /about/verdicts             TextDocument, static (markdown): the paper's verdicts, where `paper` made them
 
 Recording properties: the recording name is the trace's ``meta["scenario"]`` (if any) and
 every ``trace.meta`` entry is a property (``wmr_cosim``: scenario, sha256, ...).
@@ -41,7 +45,8 @@ every ``trace.meta`` entry is a property (``wmr_cosim``: scenario, sha256, ...).
 Blueprint tabs: "Tracking" (xy map + one z view per error component with all robots and
 the +-l_e barriers), "Learning" (f vs f_hat per robot and channel, weight norms of all
 robots in one view, top individual weights), "Actuation & bus" (voltages, currents,
-beta_hat, bus load), and "Faults & events" when extras or events are given.
+beta_hat, bus load), "Faults & events" when extras or events are given, and "About" (scenario,
+metrics, verdicts) when any of them is given: the .rrd alone says what run it is.
 """
 from __future__ import annotations
 
@@ -55,7 +60,7 @@ import rerun.blueprint as rrb
 
 from .trace import Trace, TraceError
 
-__all__ = ["write_rrd", "RrdRecorder", "robot_colors", "Z_NAMES", "TIMELINE"]
+__all__ = ["write_rrd", "RrdRecorder", "robot_colors", "Z_NAMES", "TIMELINE", "about_texts", "add_about"]
 
 TIMELINE = "sim_time"
 Z_NAMES = ("z1", "z2", "z31", "z32")
@@ -140,78 +145,93 @@ class RrdRecorder:
         cols = rr.TextLog.columns(text=list(texts), level=list(levels) if levels is not None else None)
         self.rec.send_columns(entity, indexes=[_time_column(t)], columns=cols)
 
+    def log_about(self, about: Mapping[str, tuple[str, str]], prefix: str = "") -> None:
+        """Static text documents {name: (text, media type)} -> <prefix>/about/<name>."""
+        for name, (text, media) in about.items():
+            self.rec.log(f"{prefix}/about/{_part(name)}", rr.TextDocument(text, media_type=media), static=True)
+
     # -- the trace -------------------------------------------------------------------
-    def log_trace(self, trace: Trace, *, bounds: Sequence[float] | None = None, top_k: int = 8) -> None:
+    def log_trace(self, trace: Trace, *, bounds: Sequence[float] | None = None, top_k: int = 8,
+                  prefix: str = "", label: str = "", shade: float = 0.0, properties: bool = True) -> None:
+        """Log the trace's entities (module docstring) under `prefix` (e.g. "/cooperative": a
+        comparison recording holds several runs). `label` starts every series name, `shade`
+        tints the robot colours (see `_tint`); `properties`: also set the recording name and
+        properties from the trace's meta (one run per recording)."""
+        P = prefix.rstrip("/")
+        lab = f"{label} " if label else ""
         tr = trace.truncated()
         n = tr.n
         t = np.ascontiguousarray(tr.t, dtype=np.float64)
         names = [_part(s) for s in tr.names]
-        colors = robot_colors(len(names))
+        colors = [_tint(c, shade) if shade else c for c in robot_colors(len(names))]
         l_e = np.asarray(bounds if bounds is not None else tr.l_e, dtype=float).reshape(4)
         rec = self.rec
         col = self.log_scalar_columns
-        if tr.meta.get("scenario"):
-            rec.send_recording_name(str(tr.meta["scenario"]))
-        meta = {k: str(v) for k, v in sorted(tr.meta.items())}
-        if meta:
-            rec.send_property("wmr_cosim", rr.AnyValues(**meta))
+        if properties:
+            if tr.meta.get("scenario"):
+                rec.send_recording_name(str(tr.meta["scenario"]))
+            meta = {k: str(v) for k, v in sorted(tr.meta.items())}
+            if meta:
+                rec.send_property("wmr_cosim", rr.AnyValues(**meta))
 
         # map (static paths, moving points)
-        rec.log("/map", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
+        rec.log(f"{P}/map", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
         step = max(1, int(np.ceil(n / MAX_MAP_POINTS)))
         for r, (nm, c) in enumerate(zip(names, colors)):
             actual = np.stack([tr.x[r, ::step], tr.y[r, ::step]], axis=1)
             desired = np.stack([tr.xd[r, ::step], tr.yd[r, ::step]], axis=1)
-            rec.log(f"/map/{nm}/desired", rr.LineStrips2D([desired], colors=[_tint(c, 0.55)], radii=[0.004],
-                                                          labels=[f"{tr.names[r]} desired"], show_labels=False),
+            rec.log(f"{P}/map/{nm}/desired", rr.LineStrips2D([desired], colors=[_tint(c, 0.55)], radii=[0.004],
+                                                          labels=[f"{lab}{tr.names[r]} desired"], show_labels=False),
                     static=True)
-            rec.log(f"/map/{nm}/actual", rr.LineStrips2D([actual], colors=[c], radii=[0.008],
-                                                         labels=[f"{tr.names[r]} actual"], show_labels=False),
+            rec.log(f"{P}/map/{nm}/actual", rr.LineStrips2D([actual], colors=[c], radii=[0.008],
+                                                         labels=[f"{lab}{tr.names[r]} actual"], show_labels=False),
                     static=True)
-            rec.log(f"/map/{nm}/position", rr.Points2D.from_fields(colors=[c], radii=[0.04],
-                                                                     labels=[tr.names[r]], show_labels=True),
+            rec.log(f"{P}/map/{nm}/position", rr.Points2D.from_fields(colors=[c], radii=[0.04],
+                                                                     labels=[f"{lab}{tr.names[r]}"], show_labels=True),
                     static=True)
-            rec.log(f"/map/{nm}/target", rr.Points2D.from_fields(colors=[_tint(c, 0.55)], radii=[0.025]),
+            rec.log(f"{P}/map/{nm}/target", rr.Points2D.from_fields(colors=[_tint(c, 0.55)], radii=[0.025]),
                     static=True)
             if n:
                 ms = max(1, int(np.ceil(n / MAX_MARKER_ROWS)))
                 tc = [_time_column(t[::ms])]
                 pos = np.stack([tr.x[r, ::ms], tr.y[r, ::ms]], axis=1)
                 tgt = np.stack([tr.xd[r, ::ms], tr.yd[r, ::ms]], axis=1)
-                rec.send_columns(f"/map/{nm}/position", indexes=tc, columns=rr.Points2D.columns(positions=pos))
-                rec.send_columns(f"/map/{nm}/target", indexes=tc, columns=rr.Points2D.columns(positions=tgt))
+                rec.send_columns(f"{P}/map/{nm}/position", indexes=tc, columns=rr.Points2D.columns(positions=pos))
+                rec.send_columns(f"{P}/map/{nm}/target", indexes=tc, columns=rr.Points2D.columns(positions=tgt))
 
         # barriers: +-l_e lines spanning the run, and |z|/l_e = 1
         if n:
             span = np.array([t[0], t[-1]])
             for j, zn in enumerate(Z_NAMES):
-                col(f"/barriers/{zn}", span, np.array([[l_e[j], -l_e[j]]] * 2),
-                    names=[f"+l_e ({Z_LABELS[j]})", f"-l_e ({Z_LABELS[j]})"], colors=[BARRIER_COLOR] * 2,
+                col(f"{P}/barriers/{zn}", span, np.array([[l_e[j], -l_e[j]]] * 2),
+                    names=[f"{lab}+l_e ({Z_LABELS[j]})", f"{lab}-l_e ({Z_LABELS[j]})"], colors=[BARRIER_COLOR] * 2,
                     widths=[1.5, 1.5])
-            col("/barriers/ratio", span, np.ones(2), names="|z|/l_e = 1", colors=BARRIER_COLOR, widths=1.5)
+            col(f"{P}/barriers/ratio", span, np.ones(2), names=f"{lab}|z|/l_e = 1", colors=BARRIER_COLOR, widths=1.5)
 
         for r, (nm, c) in enumerate(zip(names, colors)):
-            rn = tr.names[r]
+            rn = f"{lab}{tr.names[r]}"
             for j, pn in enumerate(POSE_NAMES):
-                col(f"/{nm}/pose/{pn}", t, getattr(tr, pn)[r], names=f"{rn} {pn}", colors=c)
+                col(f"{P}/{nm}/pose/{pn}", t, getattr(tr, pn)[r], names=f"{rn} {pn}", colors=c)
             for j, zn in enumerate(Z_NAMES):
-                col(f"/{nm}/z/{zn}", t, tr.z[r, :, j], names=f"{rn} {Z_LABELS[j]}", colors=c, widths=1.5)
-            col(f"/{nm}/z_ratio", t, tr.z_ratio[r], names=[f"{rn} |{s}|/l_e" for s in Z_LABELS],
+                col(f"{P}/{nm}/z/{zn}", t, tr.z[r, :, j], names=f"{rn} {Z_LABELS[j]}", colors=c, widths=1.5)
+            col(f"{P}/{nm}/z_ratio", t, tr.z_ratio[r], names=[f"{rn} |{s}|/l_e" for s in Z_LABELS],
                 colors=[_tint(c, f) for f in (-0.35, 0.0, 0.35, 0.6)])
             for j, fn in enumerate(F_NAMES):
-                col(f"/{nm}/f/{fn}", t, tr.f[r, :, j], names=f"{rn} f{j + 1} (true)", colors=(190, 190, 190),
+                col(f"{P}/{nm}/f/{fn}", t, tr.f[r, :, j], names=f"{rn} f{j + 1} (true)", colors=(190, 190, 190),
                     widths=3.0)
-                col(f"/{nm}/fhat/{fn}", t, tr.fhat[r, :, j], names=f"{rn} f̂{j + 1} (NN)", colors=c, widths=1.2)
-                col(f"/weights/{nm}/w_norm{j + 1}", t, tr.w_norm[r, :, j], names=f"{rn} ‖Ŵ{j + 1}‖",
+                col(f"{P}/{nm}/fhat/{fn}", t, tr.fhat[r, :, j], names=f"{rn} f̂{j + 1} (NN)", colors=c, widths=1.2)
+                col(f"{P}/{nm}/f_err/{fn}", t, np.abs(tr.f[r, :, j] - tr.fhat[r, :, j]), names=f"{rn} |f{j + 1} - f̂{j + 1}|",
+                    colors=c if j == 0 else _tint(c, 0.45))
+                col(f"{P}/weights/{nm}/w_norm{j + 1}", t, tr.w_norm[r, :, j], names=f"{rn} ‖Ŵ{j + 1}‖",
                     colors=c if j == 0 else _tint(c, 0.45), widths=2.0 if j == 0 else 1.2)
             for j, un in enumerate(U_NAMES):
-                col(f"/{nm}/u/{un}", t, tr.u[r, :, j], names=f"{rn} {un} [V]",
+                col(f"{P}/{nm}/u/{un}", t, tr.u[r, :, j], names=f"{rn} {un} [V]",
                     colors=c if j == 0 else _tint(c, 0.45))
             for j, iname in enumerate(I_NAMES):
-                col(f"/{nm}/i/{iname}", t, tr.i[r, :, j], names=f"{rn} {iname} [A]",
+                col(f"{P}/{nm}/i/{iname}", t, tr.i[r, :, j], names=f"{rn} {iname} [A]",
                     colors=c if j == 0 else _tint(c, 0.45))
             for j, bn in enumerate(BETA_NAMES):
-                col(f"/{nm}/beta/{bn}", t, tr.beta[r, :, j], names=f"{rn} β̂{j + 1}",
+                col(f"{P}/{nm}/beta/{bn}", t, tr.beta[r, :, j], names=f"{rn} β̂{j + 1}",
                     colors=c if j == 0 else _tint(c, 0.45))
             # individual weights from the snapshots
             m = tr.n_snap
@@ -222,10 +242,10 @@ class RrdRecorder:
                     w = tr.w_snap[r, :, :, j]
                     idx = np.sort(np.argsort(-np.abs(w[-1]), kind="stable")[:k])
                     shades = np.linspace(-0.4, 0.5, k)
-                    col(f"/weights_top/{nm}/w{j + 1}", ts, w[:, idx].astype(np.float64),
+                    col(f"{P}/weights_top/{nm}/w{j + 1}", ts, w[:, idx].astype(np.float64),
                         names=[f"{rn} Ŵ{j + 1}[{i}]" for i in idx], colors=[_tint(c, float(s)) for s in shades])
 
-        col("/bus/load", t, tr.bus_load, names="bus load [%]", colors=(200, 200, 60), widths=1.5)
+        col(f"{P}/bus/load", t, tr.bus_load, names=f"{lab}bus load [%]", colors=(200, 200, 60), widths=1.5)
 
     def close(self) -> None:
         if not self._closed:
@@ -240,8 +260,32 @@ class RrdRecorder:
         self.close()
 
 
+def about_texts(scenario_toml: str | None = None, metrics: Mapping | None = None,
+                verdicts: Mapping[str, bool] | None = None) -> dict[str, tuple[str, str]]:
+    """The /about documents: {name: (text, media type)} for those given."""
+    import json
+
+    out: dict[str, tuple[str, str]] = {}
+    if scenario_toml is not None:
+        out["scenario"] = (str(scenario_toml), rr.MediaType.TEXT)
+    if metrics is not None:
+        from .metrics import clean_json
+
+        out["metrics"] = (json.dumps(clean_json(dict(metrics)), indent=2) + "\n", rr.MediaType.TEXT)
+    if verdicts is not None:
+        lines = ["# Verdicts of `wmr-cosim paper`", ""]
+        lines += [f"- **{'PASS' if ok else 'MISS'}**: {k}" for k, ok in verdicts.items()]
+        out["verdicts"] = ("\n".join(lines) + "\n", rr.MediaType.MARKDOWN)
+    return out
+
+
+def _about_tab(names: Sequence[str], prefix: str = "", name: str = "About"):
+    views = [rrb.TextDocumentView(name=n, origin=f"{prefix}/about/{n}") for n in names]
+    return rrb.Horizontal(*views, name=name)
+
+
 def make_blueprint(names: Sequence[str], *, with_extras: bool = False, with_events: bool = False,
-                   per_robot_f: bool | None = None) -> rrb.Blueprint:
+                   per_robot_f: bool | None = None, about: Sequence[str] = ()) -> rrb.Blueprint:
     """The default layout (see the module docstring)."""
     parts = [_part(s) for s in names]
     if per_robot_f is None:
@@ -272,6 +316,7 @@ def make_blueprint(names: Sequence[str], *, with_extras: bool = False, with_even
     learning = rrb.Horizontal(
         f_block,
         rrb.Vertical(
+            rrb.TimeSeriesView(name="|f - f̂| (all robots)", origin="/", contents=[f"+ /{p}/f_err/**" for p in parts]),
             rrb.TimeSeriesView(name="weight norms ‖Ŵ1‖, ‖Ŵ2‖ (all robots)", origin="/weights"),
             rrb.TimeSeriesView(name="largest individual weights", origin="/weights_top"),
         ),
@@ -292,26 +337,33 @@ def make_blueprint(names: Sequence[str], *, with_extras: bool = False, with_even
         if with_events:
             extra.append(rrb.TextLogView(name="events", origin="/events"))
         tabs.append(rrb.Vertical(*extra, name="Faults & events"))
+    if about:
+        tabs.append(_about_tab(about))
     return rrb.Blueprint(rrb.Tabs(*tabs, active_tab=0), collapse_panels=True)
 
 
 def write_rrd(trace: Trace, path: str | Path, *, bounds: Sequence[float] | None = None,
               application_id: str = "wmr-cosim", recording_id: str | None = None,
               extra_scalars: Mapping[str, tuple] | None = None,
-              events: Iterable[tuple] | None = None, top_k: int = 8) -> Path:
+              events: Iterable[tuple] | None = None, top_k: int = 8, scenario_toml: str | None = None,
+              metrics: Mapping | None = None, verdicts: Mapping[str, bool] | None = None) -> Path:
     """Write `trace` (valid part) to `path` with the default blueprint. Returns the path.
 
     bounds:         l_e (4 numbers) for the barrier lines; default the trace's own `l_e`.
     extra_scalars:  {"name": (t, values) or (t, values, series_names)} -> /extra/<name>
     events:         iterable of (t, text) or (t, text, level) -> /events
+    scenario_toml, metrics, verdicts: the run's resolved scenario text, metrics dict and the
+                    paper's verdicts -> /about/{scenario,metrics,verdicts} (text documents)
     """
     if trace.n < 1:
         raise TraceError("the trace is empty (no samples recorded): nothing to write to a recording")
     extras = dict(extra_scalars or {})
     ev = list(events or [])
-    bp = make_blueprint(trace.names, with_extras=bool(extras), with_events=bool(ev))
+    about = about_texts(scenario_toml, metrics, verdicts)
+    bp = make_blueprint(trace.names, with_extras=bool(extras), with_events=bool(ev), about=tuple(about))
     with RrdRecorder(path, bp, application_id=application_id, recording_id=recording_id) as rec:
         rec.log_trace(trace, bounds=bounds, top_k=top_k)
+        rec.log_about(about)
         for name, spec in extras.items():
             t, v = spec[0], spec[1]
             series = spec[2] if len(spec) > 2 else name
@@ -321,3 +373,40 @@ def write_rrd(trace: Trace, path: str | Path, *, bounds: Sequence[float] | None 
             rec.log_events("/events", [e[0] for e in ev], [str(e[1]) for e in ev],
                            [str(e[2]) if len(e) > 2 else "INFO" for e in ev])
     return Path(path)
+
+
+def add_about(path: str | Path, about: Mapping[str, tuple[str, str]], names: Sequence[str]) -> Path:
+    """Add /about documents (`about_texts`) to an existing recording written by `write_rrd`
+    (the paper's verdicts, known only after every run): the file is rewritten with the same
+    recording id, every chunk it had, the new documents and its blueprint with them in the
+    "About" tab; written beside `path` and renamed over it. `names`: the trace's robot names."""
+    import os
+    import tempfile
+
+    from rerun.chunk import RrdReader
+
+    path = Path(path)
+    reader = RrdReader(path)
+    recs = reader.recordings()
+    if len(recs) != 1:
+        raise TraceError(f"{path}: expected one recording, found {len(recs)}")
+    chunks = list(reader.stream().collect().stream().to_chunks())
+    paths = {ch.entity_path for ch in chunks}
+    have = [n for n in ("scenario", "metrics", "verdicts") if f"/about/{n}" in paths or n in about]
+    bp = make_blueprint(names, with_extras=any(p.startswith("/extra/") for p in paths),
+                        with_events="/events" in paths, about=tuple(have))
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp.rrd", dir=path.parent)
+    os.close(fd)
+    try:
+        rec = RrdRecorder(tmp, bp, application_id=recs[0].application_id, recording_id=recs[0].recording_id)
+        replaced = {f"/about/{_part(n)}" for n in about}
+        rec.rec.send_chunks([ch for ch in chunks if ch.entity_path not in replaced])
+        rec.log_about(about)
+        rec.close()
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path

@@ -154,8 +154,10 @@ def write_run_files(stage: Path, *, sc, trace, metrics: dict, recording_id: str,
     trace = trace.truncated()
     if trace.n:
         trace.save_npz(stage / "trace.npz")
+        resolved = stage / "scenario.resolved.toml"
         write_rrd(trace, stage / "trace.rrd", bounds=sc.controller.l_e, recording_id=recording_id,
-                  extra_scalars=extra_scalars or None, events=events or None)
+                  extra_scalars=extra_scalars or None, events=events or None, metrics=metrics,
+                  scenario_toml=resolved.read_text(encoding="utf-8") if resolved.exists() else sc.to_toml())
     if orbits is not None:
         atomic_write(stage / "orbits.npz", lambda fh: np.savez_compressed(fh, **orbits))
     if final is not None:

@@ -1,0 +1,191 @@
+"""`wmr-cosim compare RUN_DIR... --out FILE.rrd`: several runs in one Rerun recording.
+
+Each run is read from its run directory (trace.npz, metrics.json, scenario.resolved.toml)
+and logged under its own entity prefix, its run name (`[run] name`; two runs of the same
+name get their directory names, and a number if those collide too):
+
+    /<run>/...                  the run's entities as in its trace.rrd (recorder module docstring)
+    /<run>/about/{scenario,metrics}   its resolved scenario and metrics as text documents
+    /about/runs                 which run directory each prefix came from
+
+The blueprint overlays the same quantity of every run in one view: xy paths, z errors
+with each run's barriers, |z|/l_e, |f - f_hat|, weight norms, voltages, bus load. Runs
+of different robot counts or durations work: a series one run lacks is simply absent,
+and the others are shown alone. Series names start with the run name; run k's robot
+colours are tinted (run 1 as in its own recording, run 2 darker, run 3 lighter, ...).
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import rerun as rr
+import rerun.blueprint as rrb
+
+from wmr_cosim.errors import UserError
+
+from .records.recorder import F_NAMES, Z_LABELS, Z_NAMES, RrdRecorder, _part, _about_tab, about_texts
+from .records.trace import Trace, TraceError
+
+__all__ = ["CompareError", "RunData", "load_run", "compare_runs", "make_compare_blueprint", "SHADES"]
+
+SHADES = (0.0, -0.45, 0.45, -0.7, 0.65, -0.25, 0.25)
+
+
+class CompareError(UserError):
+    """A run directory that cannot be compared, or a bad output path."""
+
+
+@dataclass
+class RunData:
+    dir: Path
+    name: str
+    trace: Trace
+    metrics: dict | None
+    scenario_toml: str | None
+
+
+def load_run(run_dir: str | Path) -> RunData:
+    d = Path(run_dir)
+    if not d.is_dir():
+        raise CompareError(f"{d}: not a run directory")
+    if not (d / "trace.npz").is_file():
+        raise CompareError(f"{d}: no trace.npz (not a finished run directory)")
+    try:
+        tr = Trace.load_npz(d / "trace.npz")
+    except TraceError as exc:
+        raise CompareError(f"{d / 'trace.npz'}: {str(exc).splitlines()[0]}") from None
+    if tr.n < 1:
+        raise CompareError(f"{d / 'trace.npz'}: the trace is empty")
+    metrics = None
+    if (d / "metrics.json").is_file():
+        try:
+            metrics = json.loads((d / "metrics.json").read_text(encoding="utf-8"))
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise CompareError(f"{d / 'metrics.json'}: not JSON ({exc})") from None
+    toml = None
+    if (d / "scenario.resolved.toml").is_file():
+        toml = (d / "scenario.resolved.toml").read_text(encoding="utf-8", errors="replace")
+    name = str(tr.meta.get("scenario") or d.name)
+    return RunData(d, name, tr, metrics, toml)
+
+
+def unique_names(runs: Sequence[RunData]) -> list[str]:
+    """Run names, made unique: a shared name becomes the directory name, then gets a number."""
+    names = [r.name for r in runs]
+    out: list[str] = []
+    for r in runs:
+        cand = r.dir.name if names.count(r.name) > 1 else r.name
+        base, i = cand, 2
+        while cand in out:
+            cand, i = f"{base}-{i}", i + 1
+        out.append(cand)
+    return out
+
+
+def make_compare_blueprint(runs: Sequence[tuple[str, Sequence[str]]]) -> rrb.Blueprint:
+    """runs: (prefix, robot names) per run. One view per quantity, every run in it."""
+    P = [(prefix, [_part(s) for s in names]) for prefix, names in runs]
+
+    def each(fmt: str) -> list[str]:
+        return [f"+ {pre}/{fmt.format(r=r)}" for pre, rs in P for r in rs]
+
+    map_view = rrb.Spatial2DView(name="xy paths [m], every run", origin="/",
+                                 contents=[f"+ {pre}/map/**" for pre, _ in P])
+    z_views = [rrb.TimeSeriesView(name=f"{Z_LABELS[j]} with barriers ±l_e, every run", origin="/",
+                                  contents=each("{r}/z/" + zn) + [f"+ {pre}/barriers/{zn}" for pre, _ in P])
+               for j, zn in enumerate(Z_NAMES)]
+    ratio = rrb.TimeSeriesView(name="|z|/l_e (barrier at 1), every run", origin="/",
+                               contents=each("{r}/z_ratio") + [f"+ {pre}/barriers/ratio" for pre, _ in P])
+    tracking = rrb.Horizontal(rrb.Vertical(map_view, ratio, row_shares=[3, 1]), rrb.Grid(*z_views, grid_columns=2),
+                              column_shares=[2, 3], name="Tracking")
+    ferr = [rrb.TimeSeriesView(name=f"|f{j + 1} - f̂{j + 1}|, every run", origin="/", contents=each("{r}/f_err/" + fn))
+            for j, fn in enumerate(F_NAMES)]
+    learning = rrb.Horizontal(
+        rrb.Vertical(*ferr),
+        rrb.TimeSeriesView(name="weight norms ‖Ŵ1‖, ‖Ŵ2‖, every run", origin="/",
+                           contents=[f"+ {pre}/weights/**" for pre, _ in P]),
+        name="Learning")
+    actuation = rrb.Grid(
+        rrb.TimeSeriesView(name="voltages u_R, u_L [V], every run", origin="/", contents=each("{r}/u/**")),
+        rrb.TimeSeriesView(name="currents i_R, i_L [A], every run", origin="/", contents=each("{r}/i/**")),
+        rrb.TimeSeriesView(name="bus load [%], every run", origin="/", contents=[f"+ {pre}/bus/**" for pre, _ in P]),
+        grid_columns=2, name="Actuation & bus")
+    about = rrb.Tabs(rrb.TextDocumentView(name="runs", origin="/about/runs"),
+                     *[rrb.TextDocumentView(name=f"{pre.lstrip('/')}: {what}", origin=f"{pre}/about/{what}")
+                       for pre, _ in P for what in ("scenario", "metrics")], name="About")
+    return rrb.Blueprint(rrb.Tabs(tracking, learning, actuation, about, active_tab=0), collapse_panels=True)
+
+
+def check_out(out: str | Path) -> Path:
+    out = Path(out)
+    if out.suffix.lower() != ".rrd":
+        raise CompareError(f"--out {out}: the comparison is a Rerun recording and must end in .rrd")
+    if out.is_dir():
+        raise CompareError(f"--out {out}: is a directory")
+    return out
+
+
+def compare_runs(run_dirs: Sequence[str | Path], out: str | Path, *, recording_id: str | None = None,
+                 verdicts: dict | None = None, top_k: int = 0) -> Path:
+    """Write `out` (.rrd): every run of `run_dirs` under its own prefix (module docstring).
+
+    All inputs are read before anything is written; the file is written beside `out`
+    and renamed over it, so a failure leaves no half-written recording."""
+    out = check_out(out)
+    if not run_dirs:
+        raise CompareError("compare: give at least one run directory")
+    runs = [load_run(d) for d in run_dirs]
+    names = unique_names(runs)
+    prefixes = ["/" + _part(n) for n in names]
+    bp = make_compare_blueprint([(p, r.trace.names) for p, r in zip(prefixes, runs)])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp.rrd", dir=out.parent)
+    os.close(fd)
+    try:
+        rid = recording_id or uuid.uuid4().hex
+        with RrdRecorder(tmp, bp, recording_id=rid) as rec:
+            rec.rec.send_recording_name("compare: " + ", ".join(names))
+            table = ["# Runs in this recording", "", "| prefix | run | directory |", "| --- | --- | --- |"]
+            for k, (pre, name, run) in enumerate(zip(prefixes, names, runs)):
+                rec.log_trace(run.trace, prefix=pre, label=name, shade=SHADES[k % len(SHADES)], top_k=top_k,
+                              properties=False)
+                rec.log_about(about_texts(run.scenario_toml, run.metrics), prefix=pre)
+                table.append(f"| `{pre}` | {run.name} | `{run.dir.name}` |")
+            if verdicts:
+                table += ["", *about_texts(verdicts=verdicts)["verdicts"][0].splitlines()]
+            rec.rec.log("/about/runs", rr.TextDocument("\n".join(table) + "\n", media_type=rr.MediaType.MARKDOWN),
+                        static=True)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, out)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return out
+
+
+def paper_pairs(runs: dict[str, Path]) -> dict[str, list[Path]]:
+    """The comparisons `wmr-cosim paper` writes: file name -> run directories."""
+    pairs = {"compare-cooperative-vs-decentralized.rrd": ["cooperative", "decentralized"]}
+    for name in runs:
+        if name.startswith("exchange-") and name.endswith("-cooperative"):
+            stem = name[:-len("-cooperative")]
+            if f"{stem}-decentralized" in runs:
+                pairs[f"compare-{stem}.rrd"] = [name, f"{stem}-decentralized"]
+    return {f: [runs[n] for n in names] for f, names in pairs.items() if all(n in runs for n in names)}
+
+
+def write_paper_recordings(out: Path, runs: dict[str, Path], verdicts: dict) -> list[Path]:
+    """After `paper`: the verdicts into every run's trace.rrd, and the comparison recordings."""
+    from .records.recorder import add_about
+
+    for d in runs.values():
+        if (d / "trace.rrd").is_file() and (d / "trace.npz").is_file():
+            add_about(d / "trace.rrd", about_texts(verdicts=verdicts), Trace.load_npz(d / "trace.npz").names)
+    return [compare_runs(dirs, Path(out) / fname, verdicts=verdicts) for fname, dirs in paper_pairs(runs).items()]
