@@ -1,27 +1,47 @@
-"""CAN log files of a run: candump ``.log`` (default), Vector ``.asc`` and ``.blf``.
+"""CAN log files of a run: candump ``.log`` (default) and ``.log.gz``, Vector ``.asc`` and
+``.blf``, ASAM MDF4 ``.mf4``.
 
 ``open_logger(path)`` returns python-can's writer for the suffix (a ``can.Listener``:
 call it with each message, or ``.on_message_received(msg)``; ``.stop()`` closes the
-file). These three formats keep CAN FD frames (FD and BRS flags, 64 bytes) intact;
+file). These formats keep CAN FD frames (FD and BRS flags, 64 bytes) intact;
 python-can's ``.csv``, ``.db`` and ``.trc`` writers drop the FD flag or FD frames, so
-they are refused. ``open_reader(path)`` reads a log back (``.asc`` with absolute
-timestamps, as written). Decode a candump log with the catalog::
+they are refused. ``.mf4`` is python-can's ``MF4Writer`` (asammdf), with the project's DBC
+attached and the frames' own time stamps (simulated seconds in lockstep) as its time axis;
+asammdf decodes it with ``MDF(path).extract_bus_logging({"CAN": [(dbc, 0)]})``. ``.log.gz``
+is the candump text, gzip-compressed. ``open_reader(path)`` reads any of them back (``.asc``
+with absolute timestamps, as written); ``convert_log(src, dst)`` converts between them.
+Decode a candump log with the catalog::
 
     python -m cantools decode bus/wmr.dbc < run/bus.log
+    zcat run/bus.log.gz | python -m cantools decode bus/wmr.dbc
 """
 from __future__ import annotations
 
+import gzip
+import os
+import tempfile
+import tomllib
 from pathlib import Path
 
 import can
+from wmr_cosim.errors import UserError
 
-SUFFIXES = (".log", ".asc", ".blf")
+SUFFIXES = (".log", ".log.gz", ".asc", ".blf", ".mf4")
 DEFAULT_CHANNEL = "vcan0"  # the candump interface name of buses that have none of their own
+
+
+def log_suffix(name: str) -> str:
+    """The lower-case format suffix of a file name (``.log.gz`` counts as one)."""
+    p = Path(name)
+    suffix = p.suffix.lower()
+    if suffix == ".gz" and Path(p.stem).suffix:
+        suffix = Path(p.stem).suffix.lower() + suffix
+    return suffix
 
 
 def check_log_name(name: str) -> str:
     """The lower-case suffix of a log file name, or ValueError naming the accepted ones."""
-    suffix = Path(name).suffix.lower()
+    suffix = log_suffix(name)
     if suffix not in SUFFIXES:
         raise ValueError(
             f"{Path(name).name}: unsupported CAN log suffix {suffix or '(none)'!r}; use one of {', '.join(SUFFIXES)}"
@@ -43,7 +63,7 @@ def log_channel(bus_url: str | None) -> str:
 
 
 def open_logger(path: str | Path, channel: str = DEFAULT_CHANNEL, *, append: bool = False) -> can.Listener:
-    """A python-can log writer chosen by suffix (.log candump, .asc, .blf).
+    """A python-can log writer chosen by suffix (.log candump, .log.gz, .asc, .blf, .mf4).
 
     ``channel`` is the interface name written into candump lines (``cantools decode``
     needs one there; the virtual bus leaves ``msg.channel`` empty; see
@@ -56,7 +76,98 @@ def open_logger(path: str | Path, channel: str = DEFAULT_CHANNEL, *, append: boo
         return can.CanutilsLogWriter(str(path), channel=channel, append=append)
     if append:
         raise ValueError(f"{Path(path).name}: only a candump .log can be appended to")
+    if suffix == ".log.gz":  # level 6: the size of level 9 (within 0.3 %) at 60 % of its time
+        return can.CanutilsLogWriter(gzip.open(path, "wt", compresslevel=6), channel=channel)
+    if suffix == ".mf4":
+        return _mf4_writer(path)
     return can.Logger(str(path))
+
+
+def _mf4_writer(path: str | Path) -> can.Listener:
+    """python-can's MF4Writer with the DBC attached, on the messages' own time axis, batched.
+
+    MF4Writer measures time from its creation on the wall clock; a lockstep run stamps frames
+    in simulated seconds from 0, which would come out negative. Here the file's time axis is
+    the time stamps as written (simulated seconds; the header's start time is then the epoch,
+    1970-01-01 UTC, so that readers which add it, python-can's MF4Reader, get them back), or,
+    for wall-clock stamps (real-time runs, after 2001), seconds since the first frame with the
+    header's start time at that frame. MF4Writer appends every frame to the MDF on its own (about 130 us a frame, more than the
+    co-simulation step itself); here data frames are collected and appended in blocks of
+    `MF4_BLOCK` rows, the same records in the same channel group.
+    """
+    from datetime import datetime, timezone
+
+    try:
+        import numpy as np
+        from can.io.mf4 import STD_DTYPE, MF4Writer
+        from can.util import len2dlc
+    except ImportError as exc:  # pragma: no cover - asammdf is a dependency
+        raise ValueError(f"{Path(path).name}: .mf4 logs need asammdf ({exc})") from None
+    from .catalog import DBC_PATH
+
+    class _Writer(MF4Writer):
+        _first = True
+
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            self._rows: list[tuple] = []
+            self._ts: list[float] = []
+
+        def on_message_received(self, msg: can.Message) -> None:
+            ts = msg.timestamp
+            if self._first:
+                self._first = False
+                ts0 = ts or 0.0
+                if ts0 > 1e9:
+                    self._mdf.header.start_time = datetime.fromtimestamp(ts0, timezone.utc)
+                    self._start_time = self.last_timestamp = ts0
+                else:  # simulated seconds: the header starts at t = 0 (the epoch), so readers add 0
+                    self._mdf.header.start_time = datetime.fromtimestamp(0, timezone.utc)
+                    self._start_time = self.last_timestamp = 0.0
+            if msg.is_remote_frame or msg.is_error_frame:
+                super().on_message_received(msg)
+                return
+            if ts is None:
+                ts = self.last_timestamp
+            elif ts > self.last_timestamp:
+                self.last_timestamp = ts
+            self._ts.append(ts - self._start_time)
+            self._rows.append((msg.channel, msg.arbitration_id, msg.is_extended_id, msg.is_fd, msg.bitrate_switch,
+                               msg.error_state_indicator, msg.dlc, bytes(msg.data), msg.is_rx))
+            if len(self._rows) >= MF4_BLOCK:
+                self._flush_rows()
+
+        def _flush_rows(self) -> None:
+            rows, ts = self._rows, self._ts
+            if not rows:
+                return
+            n = len(rows)
+            rec = np.zeros(n, dtype=STD_DTYPE)
+            ch, fid, ext, fd, brs, esi, dlc, data, rx = zip(*rows)
+            rec["CAN_DataFrame.BusChannel"] = [can.util.channel2int(c) or 0 for c in ch]
+            rec["CAN_DataFrame.ID"] = fid
+            rec["CAN_DataFrame.IDE"] = ext
+            rec["CAN_DataFrame.Dir"] = [0 if r else 1 for r in rx]
+            size = np.fromiter((len(d) for d in data), dtype=np.uint8, count=n)
+            rec["CAN_DataFrame.DataLength"] = size
+            rec["CAN_DataFrame.DataBytes"] = np.frombuffer(b"".join(d.ljust(64, b"\0") for d in data),
+                                                           dtype=np.uint8).reshape(n, 64)
+            fd_a = np.asarray(fd, dtype=bool)
+            rec["CAN_DataFrame.DLC"] = [len2dlc(d) if f else d for d, f in zip(dlc, fd)]
+            rec["CAN_DataFrame.EDL"] = fd_a
+            rec["CAN_DataFrame.BRS"] = np.asarray(brs, dtype=bool) & fd_a
+            rec["CAN_DataFrame.ESI"] = np.asarray(esi, dtype=bool) & fd_a
+            self._mdf.extend(0, [(np.asarray(ts, dtype="<f8"), None), (rec, None)])
+            self._rows, self._ts = [], []
+
+        def stop(self) -> None:
+            self._flush_rows()
+            super().stop()
+
+    return _Writer(str(path), database=str(DBC_PATH))
+
+
+MF4_BLOCK = 65536
 
 
 def open_reader(path: str | Path):
@@ -64,4 +175,79 @@ def open_reader(path: str | Path):
     suffix = check_log_name(str(path))
     if suffix == ".asc":
         return can.ASCReader(str(path), relative_timestamp=False)
+    if suffix == ".mf4":
+        from can.io.mf4 import MF4Reader
+
+        return MF4Reader(str(path))
     return can.LogReader(str(path))
+
+
+def convert_log(src: str | Path, dst: str | Path, channel: str = DEFAULT_CHANNEL) -> int:
+    """Write every frame of log `src` into a new log `dst` (formats by suffix); returns the count."""
+    check_log_name(str(src))
+    check_log_name(str(dst))
+    n = 0
+    writer = open_logger(dst, channel)
+    try:
+        for msg in open_reader(src):
+            if not isinstance(msg.channel, str):
+                msg.channel = None  # MF4/BLF bus numbers: candump lines get `channel`
+            writer.on_message_received(msg)
+            n += 1
+    finally:
+        writer.stop()
+    return n
+
+
+class LogError(UserError):
+    """A run directory without a usable CAN log, or a bad export format or path."""
+
+
+def run_log(run_dir: str | Path) -> Path:
+    """The CAN log of a run directory: its scenario's `[bus] log`, else the one bus.* log there."""
+    d = Path(run_dir)
+    if not d.is_dir():
+        raise LogError(f"{d}: not a run directory")
+    name = None
+    try:
+        name = tomllib.loads((d / "scenario.resolved.toml").read_text(encoding="utf-8"))["bus"]["log"]
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    if isinstance(name, str) and name and (d / name).is_file():
+        return d / name
+    found = sorted(p for p in d.glob("bus.*") if p.is_file() and log_suffix(p.name) in SUFFIXES)
+    if len(found) != 1:
+        what = "no CAN log" if not found else f"several CAN logs ({', '.join(p.name for p in found)})"
+        raise LogError(f"{d}: {what} and no [bus] log file in scenario.resolved.toml")
+    return found[0]
+
+
+def export_log(run_dir: str | Path, fmt: str, out: str | Path | None = None, channel: str = DEFAULT_CHANNEL) -> Path:
+    """Convert a run's CAN log into format `fmt` (mf4, asc, blf, log, log.gz), written to `out`
+    (default: beside it, same stem) through a temporary file renamed at the end."""
+    src = run_log(run_dir)
+    suffix = "." + fmt.strip().lower().lstrip(".")
+    if suffix not in SUFFIXES:
+        raise LogError(f"--to {fmt}: unknown log format; use one of {', '.join(s[1:] for s in SUFFIXES)}")
+    stem = src.name[:-len(log_suffix(src.name))]
+    dst = Path(out) if out is not None else src.with_name(stem + suffix)
+    if log_suffix(dst.name) != suffix:
+        raise LogError(f"--out {dst}: the name must end in {suffix} (the format of --to)")
+    if dst.is_dir():
+        raise LogError(f"--out {dst}: is a directory")
+    if dst.resolve() == src.resolve():
+        raise LogError(f"{src}: is already {suffix}")
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{dst.name}.partial-", suffix=suffix, dir=dst.parent)
+    os.close(fd)
+    try:
+        try:
+            convert_log(src, tmp, channel)
+        except (OSError, ValueError, EOFError, gzip.BadGzipFile) as exc:
+            raise LogError(f"{src}: cannot be read as {log_suffix(src.name)} ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from None
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, dst)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return dst

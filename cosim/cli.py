@@ -246,6 +246,14 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export_log(args: argparse.Namespace) -> int:
+    from wmr_cosim.bus.log import export_log
+
+    out = export_log(Path(args.dir), args.to, args.out)
+    print(f"{out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="wmr-cosim", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -318,6 +326,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run directories (trace.npz, metrics.json, ...)")
     p.add_argument("--out", required=True, metavar="FILE.rrd", help="the recording to write")
     p.set_defaults(func=_cmd_compare)
+
+    p = sub.add_parser("export-log", help="convert a run's CAN log (e.g. candump .log -> .mf4 for asammdf/CANape)")
+    p.add_argument("dir", metavar="RUN_DIR", help="the run directory")
+    p.add_argument("--to", required=True, metavar="FORMAT", help="mf4, asc, blf, log or log.gz")
+    p.add_argument("--out", default=None, metavar="FILE", help="output file (default: RUN_DIR/bus.FORMAT)")
+    p.set_defaults(func=_cmd_export_log)
 
     p = sub.add_parser("build-fmu", help="build and validate DIR/WMRPlant.fmu")
     p.add_argument("--out", default="build", help="output directory (default: build)")

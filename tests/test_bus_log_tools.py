@@ -1,0 +1,148 @@
+"""Logs CAN tools open (issue 13): the .mf4 log of a run decodes in asammdf with bus/wmr.dbc into
+the frames and values cantools decodes from the candump log of the same run; `export-log`
+converts a run's log; logs that cannot be appended to are refused with checkpoints."""
+from __future__ import annotations
+
+import gzip
+import io
+import re
+from pathlib import Path
+
+import cantools
+import numpy as np
+import pytest
+from asammdf import MDF
+from cantools.logreader import Parser
+
+from wmr_cosim.bus.catalog import DBC_PATH
+from wmr_cosim.cosim.cli import main
+from wmr_cosim.cosim.run import fit_window, run_scenario
+from wmr_cosim.cosim.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+COOP = ROOT / "scenarios" / "paper-cooperative.toml"
+DB = cantools.database.load_file(DBC_PATH)
+
+
+@pytest.fixture(scope="module")
+def two_logs(tmp_path_factory, fmu_path):
+    """The same 0.4 s lockstep run (bit-identical frames) logged as candump and as MF4."""
+    base = tmp_path_factory.mktemp("logs")
+    sc = fit_window(load_scenario(COOP).replace_run(duration=0.4))
+    run_scenario(sc.with_overrides({"bus.log": "bus.log"}), base / "candump", fmu_path=fmu_path)
+    run_scenario(sc.with_overrides({"bus.log": "bus.mf4"}), base / "mf4", fmu_path=fmu_path)
+    return base
+
+
+def cantools_frames(text: str):
+    """{frame id: (timestamps [s], [raw signal dicts], [physical signal dicts])} by cantools alone."""
+    out: dict[int, tuple[list, list, list]] = {}
+    for fr in Parser(io.StringIO(text)):
+        if fr is None:
+            continue
+        msg = DB.get_message_by_frame_id(fr.frame_id)
+        ts, raw, phys = out.setdefault(fr.frame_id, ([], [], []))
+        ts.append(fr.timestamp.timestamp())
+        raw.append(msg.decode(fr.data, decode_choices=False, scaling=False))
+        phys.append(msg.decode(fr.data, decode_choices=False))
+    return out
+
+
+def asammdf_frames(path):
+    """{frame id: (timestamps, {signal: raw}, {signal: physical})} from MDF.extract_bus_logging."""
+    dec = MDF(path).extract_bus_logging({"CAN": [(str(DBC_PATH), 0)]})
+    out = {}
+    for i, g in enumerate(dec.groups):
+        m = re.search(r"ID=0x([0-9A-Fa-f]+)", g.channel_group.acq_name or "")
+        if not m:
+            continue
+        names = [c.name for c in g.channels[1:]]
+        raw = {n: dec.get(n, group=i, raw=True).samples for n in names}
+        phys = {n: dec.get(n, group=i).samples for n in names}
+        out[int(m.group(1), 16)] = (dec.get(names[0], group=i).timestamps, raw, phys)
+    return out
+
+
+def assert_same_decoding(ct, am):
+    assert set(am) == set(ct) and len(ct) >= 10  # SYNC, 3 commands, 3 sensors, weights, heartbeats
+    for fid, (ts, raws, physs) in ct.items():
+        msg = DB.get_message_by_frame_id(fid)
+        ats, araw, aphys = am[fid]
+        assert len(ats) == len(ts), msg.name
+        np.testing.assert_allclose(ats, ts, rtol=0, atol=1e-6)  # candump keeps microseconds
+        for sig in msg.signals:
+            a = np.asarray(araw[sig.name])
+            np.testing.assert_array_equal(a, np.array([r[sig.name] for r in raws], dtype=a.dtype), err_msg=sig.name)
+            if not sig.choices:
+                np.testing.assert_allclose(np.asarray(aphys[sig.name], dtype=float),
+                                           np.array([p[sig.name] for p in physs], dtype=float),
+                                           rtol=1e-12, atol=abs(sig.scale) / 2, err_msg=sig.name)
+
+
+def test_mf4_log_decodes_in_asammdf_like_the_candump_log_in_cantools(two_logs):
+    ct = cantools_frames((two_logs / "candump" / "bus.log").read_text())
+    am = asammdf_frames(two_logs / "mf4" / "bus.mf4")
+    assert_same_decoding(ct, am)
+    assert sum(len(v[0]) for v in ct.values()) > 1000
+
+
+@pytest.mark.parametrize("fmt", ["mf4", "log.gz", "blf", "asc"])
+def test_export_log_converts_the_candump_log(two_logs, tmp_path, fmt):
+    out = tmp_path / f"bus.{fmt}"
+    assert main(["export-log", str(two_logs / "candump"), "--to", fmt, "--out", str(out)]) == 0
+    ct = cantools_frames((two_logs / "candump" / "bus.log").read_text())
+    if fmt == "mf4":
+        assert_same_decoding(ct, asammdf_frames(out))
+    elif fmt == "log.gz":  # the documented one-liner: zcat bus.log.gz | cantools decode
+        assert_same_decoding(ct, {fid: (np.array(t), {s.name: [r[s.name] for r in raw] for s in DB.get_message_by_frame_id(fid).signals},
+                                        {s.name: [p[s.name] for p in phys] for s in DB.get_message_by_frame_id(fid).signals})
+                                  for fid, (t, raw, phys) in cantools_frames(gzip.open(out, "rt").read()).items()})
+    else:  # back to candump through python-can's reader for the format, then cantools
+        back = tmp_path / "back.log"
+        from wmr_cosim.bus.log import convert_log
+        convert_log(out, back)
+        t2 = cantools_frames(back.read_text())
+        assert {k: len(v[0]) for k, v in t2.items()} == {k: len(v[0]) for k, v in ct.items()}
+        assert all(t2[k][1] == ct[k][1] for k in ct)
+
+
+def test_export_log_from_mf4_back_to_candump_keeps_every_frame(two_logs, tmp_path):
+    out = tmp_path / "bus.log"
+    assert main(["export-log", str(two_logs / "mf4"), "--to", "log", "--out", str(out)]) == 0
+    a = (two_logs / "candump" / "bus.log").read_text()
+    assert out.read_text() == a  # same frames, same simulated-time stamps, same channel name
+
+
+@pytest.mark.parametrize("case", ["not-a-dir", "no-log", "bad-format", "same-format", "out-suffix", "out-dir"])
+def test_export_log_bad_input_is_one_line_exit_2(two_logs, tmp_path, capsys, case):
+    d, fmt, extra = two_logs / "candump", "mf4", []
+    if case == "not-a-dir":
+        d = tmp_path / "missing"
+    elif case == "no-log":
+        d = tmp_path
+    elif case == "bad-format":
+        fmt = "csv"
+    elif case == "same-format":
+        fmt = "log"
+    elif case == "out-suffix":
+        extra = ["--out", str(tmp_path / "x.asc")]
+    else:
+        (tmp_path / "x.mf4").mkdir()
+        extra = ["--out", str(tmp_path / "x.mf4")]
+    before = sorted(p.name for p in tmp_path.iterdir())
+    assert main(["export-log", str(d), "--to", fmt, *extra]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("wmr-cosim: error: ")
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+    assert not list((two_logs / "candump").glob(".bus*partial*"))
+
+
+@pytest.mark.parametrize("log", ["bus.mf4", "bus.log.gz"])
+def test_checkpoints_refuse_logs_that_cannot_be_truncated(tmp_path, capsys, log):
+    scen = tmp_path / "s.toml"
+    scen.write_text(f'[bus]\nlog = "{log}"\n')
+    rc = main(["run", str(scen), "--out", str(tmp_path / "run"), "--duration", "0.1", "--checkpoint-every", "0.05",
+               "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "checkpoints need a candump .log" in err
+    assert not (tmp_path / "run").exists()
