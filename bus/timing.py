@@ -159,6 +159,9 @@ class BusScheduler:
         self._tseq = 0
         self._tlast: list | None = None
         self.on_timer: Callable[[int, int, int], None] | None = None  # on_timer(t_ns, node mask, step)
+        # observer((kind index, id, t_enqueue, t_start, t_done, item)) at every delivery; must only read
+        # (one tuple, so that a list's append can be the observer)
+        self.observer: Callable[[tuple], None] | None = None
 
     def add_timer(self, t_ns: int, node: int, step: int) -> None:
         """Call ``on_timer(t_ns, 1 << node, step)`` when the bus model reaches t_ns.
@@ -288,6 +291,8 @@ class BusScheduler:
             steps -= 1  # ending exactly on the boundary still belongs to the earlier step
         if steps > self._lat_max_steps[i]:
             self._lat_max_steps[i] = steps
+        if self.observer is not None:
+            self.observer((i, fid, t, start, done, item))
         return Delivery(item, fid, t, start, done, lat)
 
     def state(self, encode_item: Callable[[Any], Any]) -> dict:
@@ -329,6 +334,11 @@ class BusScheduler:
         self._tseq = int(st.get("tseq", 0))
         i = st.get("tlast")
         self._tlast = self._timers[i] if i is not None else None
+
+    @property
+    def kind_names(self) -> list[str]:
+        """Frame kinds in statistics order (the observer's kind index), "other" last."""
+        return list(self._kind_names)
 
     @property
     def busy_ns(self) -> int:

@@ -46,6 +46,24 @@ def text_of(path, entity):
     raise AssertionError(f"{entity} not in {path}")
 
 
+def series_all(path, entity):
+    """(times [ns], values (T, k)) of a Scalars entity, time-sorted."""
+    ts, vs = [], []
+    for ch in chunks(path):
+        if ch.entity_path != entity or ch.is_static:
+            continue
+        rb = ch.to_record_batch()
+        names = rb.schema.names
+        if "Scalars:scalars" not in names:
+            continue
+        ts.append(rb.column(names.index("sim_time")).cast(pa.int64()).to_numpy())
+        vs.extend(rb.column(names.index("Scalars:scalars")).to_pylist())
+    assert ts, f"{entity} not in {path}"
+    t = np.concatenate(ts)
+    o = np.argsort(t, kind="stable")
+    return t[o], np.asarray(vs, dtype=float)[o]
+
+
 def series(path, entity):
     """(times [ns], first column of the values) of a Scalars entity, time-sorted."""
     ts, vs = [], []
@@ -161,3 +179,132 @@ def test_compare_bad_input_is_one_line_exit_2_and_writes_nothing(runs, tmp_path,
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("wmr-cosim: error: ") and "Traceback" not in err
     assert sorted(p.name for p in tmp_path.iterdir() if p.suffix in (".rrd", ".txt") and p.is_file()) == []
+
+
+# ---------------------------------------------------------------------------------------------
+# the bus in the trace
+
+def _kind_bytes():
+    """Frame kind -> data bytes on the wire, from the DBC (cantools) and the catalog's ID map."""
+    import cantools
+
+    from wmr_cosim.bus.catalog import DBC_PATH, Catalog
+    db = cantools.database.load_file(DBC_PATH)
+    out = {}
+    for fid, kind in Catalog().kind_map().items():
+        out.setdefault(kind, db.get_message_by_frame_id(fid).length)
+    return out
+
+
+def _candump_frames(path):
+    """[(id, data bytes)] of a candump FD log, parsed here (not with python-can)."""
+    out = []
+    for line in Path(path).read_text().splitlines():
+        _, _, frame = line.split()[:3]
+        fid, data = frame.split("##")
+        out.append((int(fid, 16), bytes.fromhex(data[1:])))
+    return out
+
+
+def test_bus_latency_is_at_least_the_frame_time_and_is_arbitration_plus_frame(runs):
+    from wmr_cosim.bus.timing import fd_length, frame_time_ns
+    sc = load_scenario(runs / "coop" / "scenario.resolved.toml")
+    rrd = runs / "coop" / "trace.rrd"
+    kinds = _kind_bytes()
+    seen = 0
+    for kind, nbytes in kinds.items():
+        ft_us = frame_time_ns(fd_length(nbytes), sc.bus.nominal_bitrate, sc.bus.data_bitrate, brs=sc.bus.brs) / 1e3
+        try:
+            t, lat = series_all(rrd, f"/bus/latency/{kind}")
+        except AssertionError:
+            continue  # no frame of this kind in the run
+        _, arb = series_all(rrd, f"/bus/arbitration/{kind}")
+        ok = ~np.isnan(lat[:, 0])
+        assert ok.all() if kind in ("sync", "command", "sensor") else ok.any(), kind  # every step / some windows
+        lat, arb = lat[ok], arb[ok]
+        assert (lat >= ft_us - 1e-9).all(), kind  # no frame arrives faster than the wire allows
+        assert (lat[:, 0] <= lat[:, 1]).all() and (lat[:, 1] <= lat[:, 2]).all()
+        assert (arb >= 0).all()
+        # every frame of a kind has the same length: latency = arbitration delay + frame time
+        np.testing.assert_allclose(lat[:, 2], arb[:, 1] + ft_us, rtol=0, atol=1e-6)
+        seen += 1
+    assert seen >= 4  # sync, command, sensor, weight at least
+
+
+def test_bus_rates_add_up_to_the_frames_in_the_log(runs):
+    from wmr_cosim.bus.catalog import Catalog
+    sc = load_scenario(runs / "coop" / "scenario.resolved.toml")
+    rrd = runs / "coop" / "trace.rrd"
+    km = Catalog().kind_map()
+    frames = _candump_frames(runs / "coop" / "bus.log")
+    for kind in ("sync", "command", "sensor", "weight"):
+        t, rate = series_all(rrd, f"/bus/rate/{kind}")
+        window = np.full(len(t), sc.run.record_period)
+        window[0] = sc.run.dt
+        counted = rate[:, 0] * window
+        logged = sum(1 for fid, _ in frames if km.get(fid) == kind)
+        assert np.allclose(counted, np.round(counted))
+        assert 0 <= logged - counted.sum() <= counted.max() + 1e-9, kind  # the tail after the last sample
+
+
+def test_weight_exchanges_match_the_complete_arrays_in_the_log(runs):
+    from wmr_cosim.bus.timing import frame_time_ns
+    sc = load_scenario(runs / "coop" / "scenario.resolved.toml")
+    rrd = runs / "coop" / "trace.rrd"
+    frames = _candump_frames(runs / "coop" / "bus.log")
+    ft_ms = frame_time_ns(64, sc.bus.nominal_bitrate, sc.bus.data_bitrate, brs=sc.bus.brs) / 1e6
+    for r, name in enumerate(sc.names):
+        last = []
+        for fid, data in frames:
+            if fid == 0x400 + r:
+                h = int.from_bytes(data[:5], "little")
+                if (h >> 16) & 0xFFF == ((h >> 28) & 0xFFF) - 1:
+                    last.append((h >> 28) & 0xFFF)
+        t, v = series_all(rrd, f"/bus/weight_exchange/{name}")
+        assert len(last) >= 2 and list(v[:, 0].astype(int)) == last
+        assert (v[:, 1] >= v[:, 0] * ft_ms - 1e-9).all()  # count frames take at least count frame times
+
+
+def test_bus_series_state_round_trips_mid_window():
+    """A checkpoint between two samples: the restored series go on exactly as the original."""
+    from types import SimpleNamespace
+
+    from wmr_cosim.cosim.records.sampler import BusSeries
+
+    rng = np.random.default_rng(3)
+    kinds = ["command", "sensor", "sync", "weight", "other"]
+    seg = iter(range(10**6))
+
+    def frames(n):
+        out = []
+        for _ in range(n):
+            i = int(rng.integers(0, 5))
+            t = int(rng.integers(0, 10**6))
+            st = t + int(rng.integers(0, 10**5))
+            item = None
+            if i == 3:  # a weight segment: seq 7, index k of 3
+                h = 7 | (next(seg) % 3) << 16 | 3 << 28
+                item = (0, SimpleNamespace(data=h.to_bytes(5, "little") + bytes(59)))
+            out.append((i, 0x400 if i == 3 else 0x80, t, st, st + 50_000, item))
+        return out
+
+    a, b = BusSeries(kinds, 6, ["r1"]), None
+    for j in range(6):
+        batch = frames(int(rng.integers(0, 40)))
+        half = len(batch) // 2
+        for f in batch[:half]:
+            for s_ in [a] if b is None else [a, b]:
+                s_.on_frame(f)
+        if j == 3:  # checkpoint here, through JSON as cosim/checkpoint.py stores non-array state
+            st = a.state(j)
+            arrays = {k: st.pop(k) for k in ("stats", "backlog")}
+            st = json.loads(json.dumps(st)) | arrays
+            b = BusSeries(kinds, 6, ["r1"])
+            b.load_state(st, j)
+        for s_ in [a] if b is None else [a, b]:
+            for f in batch[half:]:
+                s_.on_frame(f)
+            s_.close_window(j, 0.01, j)
+    np.testing.assert_array_equal(a.stats, b.stats)
+    np.testing.assert_array_equal(a.backlog, b.backlog)
+    assert a.exchanges == b.exchanges and len(a.exchanges) >= 3

@@ -33,6 +33,12 @@ Entity paths (``<r>`` is a robot name, e.g. ``robot1``):
     /<r>/i/{i_R,i_L}            Scalars [A]
     /<r>/beta/{beta1,beta2}     Scalars: beta_hat
     /bus/load                   Scalars [%]
+    /bus/latency/<kind>         Scalars, 3 series: latency queued -> end of frame, p50/p90/max per window [us]
+    /bus/arbitration/<kind>     Scalars, 2 series: arbitration delay queued -> start, p90/max [us]
+    /bus/rate/<kind>            Scalars: frames per second of the kind (its ID range) in the window
+    /bus/backlog                Scalars: frames queued at the sample
+    /bus/weight_exchange/<r>    Scalars as points, 2 series: frames and ms queued -> delivered of each
+                                NN-weight array <r> sent (at its last frame's delivery)
     /extra/<name>               Scalars: caller-supplied series (fault counters, ...), see `extra_scalars`
     /events                     TextLog: caller-supplied events, see `events`
     /about/scenario             TextDocument, static: the resolved scenario TOML (scenario.resolved.toml)
@@ -45,7 +51,8 @@ every ``trace.meta`` entry is a property (``wmr_cosim``: scenario, sha256, ...).
 Blueprint tabs: "Tracking" (xy map + one z view per error component with all robots and
 the +-l_e barriers), "Learning" (f vs f_hat per robot and channel, weight norms of all
 robots in one view, top individual weights), "Actuation & bus" (voltages, currents,
-beta_hat, bus load), "Faults & events" when extras or events are given, and "About" (scenario,
+beta_hat, bus load), "Bus" (latencies per kind, arbitration delays, rates, backlog,
+weight exchanges, events) when the bus series are given, "Faults & events" when extras or events are given, and "About" (scenario,
 metrics, verdicts) when any of them is given: the .rrd alone says what run it is.
 """
 from __future__ import annotations
@@ -123,13 +130,16 @@ class RrdRecorder:
     def log_scalar_columns(self, entity: str, t: np.ndarray, values: np.ndarray, *,
                            names: Sequence[str] | str | None = None,
                            colors: Sequence[Sequence[int]] | Sequence[int] | None = None,
-                           widths: Sequence[float] | float | None = None) -> None:
-        """Send a (T,) or (T, k) array as one Scalars entity over sim_time; styling as static."""
+                           widths: Sequence[float] | float | None = None, points: bool = False) -> None:
+        """Send a (T,) or (T, k) array as one Scalars entity over sim_time; styling as static
+        (`points`: markers instead of lines, for events such as weight exchanges)."""
         t = np.ascontiguousarray(t, dtype=np.float64)
         v = np.ascontiguousarray(values, dtype=np.float64)
         if v.shape[0] != t.shape[0]:
             raise ValueError(f"{entity}: {v.shape[0]} values for {t.shape[0]} times")
-        if names is not None or colors is not None or widths is not None:
+        if points:
+            self.rec.log(entity, rr.SeriesPoints(colors=colors, names=names, marker_sizes=widths), static=True)
+        elif names is not None or colors is not None or widths is not None:
             self.rec.log(entity, rr.SeriesLines(colors=colors, widths=widths, names=names), static=True)
         if t.shape[0] == 0:
             return
@@ -284,8 +294,26 @@ def _about_tab(names: Sequence[str], prefix: str = "", name: str = "About"):
     return rrb.Horizontal(*views, name=name)
 
 
+def _bus_tab(kinds: Sequence[str], *, with_exchanges: bool, with_events: bool, prefix: str = ""):
+    P = prefix
+    lat = [rrb.TimeSeriesView(name=f"{k}: latency queued → end of frame [µs] (p50, p90, max per window)",
+                              origin=f"{P}/bus/latency/{_part(k)}") for k in kinds]
+    left = rrb.Grid(*lat, grid_columns=2)
+    right = [rrb.TimeSeriesView(name="arbitration delay queued → start [µs] (p90, max)", origin=f"{P}/bus/arbitration"),
+             rrb.TimeSeriesView(name="frames per second per kind (ID range)", origin=f"{P}/bus/rate"),
+             rrb.TimeSeriesView(name="load [%] and backlog [frames queued]", origin="/",
+                                contents=[f"+ {P}/bus/load", f"+ {P}/bus/backlog"])]
+    if with_exchanges:
+        right.append(rrb.TimeSeriesView(name="weight arrays: frames, ms queued → delivered (one point each)",
+                                        origin=f"{P}/bus/weight_exchange"))
+    if with_events:
+        right.append(rrb.TextLogView(name="events (safe stops, deadline misses, node events)", origin=f"{P}/events"))
+    return rrb.Horizontal(left, rrb.Vertical(*right), column_shares=[3, 2], name="Bus")
+
+
 def make_blueprint(names: Sequence[str], *, with_extras: bool = False, with_events: bool = False,
-                   per_robot_f: bool | None = None, about: Sequence[str] = ()) -> rrb.Blueprint:
+                   per_robot_f: bool | None = None, about: Sequence[str] = (),
+                   bus_kinds: Sequence[str] = (), with_exchanges: bool = False) -> rrb.Blueprint:
     """The default layout (see the module docstring)."""
     parts = [_part(s) for s in names]
     if per_robot_f is None:
@@ -330,6 +358,8 @@ def make_blueprint(names: Sequence[str], *, with_extras: bool = False, with_even
         grid_columns=2, name="Actuation & bus")
 
     tabs = [tracking, learning, actuation]
+    if bus_kinds:
+        tabs.append(_bus_tab(bus_kinds, with_exchanges=with_exchanges, with_events=with_events))
     if with_extras or with_events:
         extra: list = []
         if with_extras:
@@ -350,7 +380,9 @@ def write_rrd(trace: Trace, path: str | Path, *, bounds: Sequence[float] | None 
     """Write `trace` (valid part) to `path` with the default blueprint. Returns the path.
 
     bounds:         l_e (4 numbers) for the barrier lines; default the trace's own `l_e`.
-    extra_scalars:  {"name": (t, values) or (t, values, series_names)} -> /extra/<name>
+    extra_scalars:  {"name": (t, values) or (t, values, series_names)} -> /extra/<name>; names
+                    "bus/<quantity>/<kind>" (`Sampler.fault_series`) -> /bus/<quantity>/<kind>
+                    and the "Bus" tab
     events:         iterable of (t, text) or (t, text, level) -> /events
     scenario_toml, metrics, verdicts: the run's resolved scenario text, metrics dict and the
                     paper's verdicts -> /about/{scenario,metrics,verdicts} (text documents)
@@ -358,9 +390,12 @@ def write_rrd(trace: Trace, path: str | Path, *, bounds: Sequence[float] | None 
     if trace.n < 1:
         raise TraceError("the trace is empty (no samples recorded): nothing to write to a recording")
     extras = dict(extra_scalars or {})
+    bus = {k[4:]: extras.pop(k) for k in list(extras) if k.startswith("bus/")}
     ev = list(events or [])
     about = about_texts(scenario_toml, metrics, verdicts)
-    bp = make_blueprint(trace.names, with_extras=bool(extras), with_events=bool(ev), about=tuple(about))
+    kinds = [k.split("/", 1)[1] for k in bus if k.startswith("latency/")]
+    bp = make_blueprint(trace.names, with_extras=bool(extras), with_events=bool(ev), about=tuple(about),
+                        bus_kinds=kinds, with_exchanges=any(k.startswith("weight_exchange/") for k in bus))
     with RrdRecorder(path, bp, application_id=application_id, recording_id=recording_id) as rec:
         rec.log_trace(trace, bounds=bounds, top_k=top_k)
         rec.log_about(about)
@@ -368,6 +403,11 @@ def write_rrd(trace: Trace, path: str | Path, *, bounds: Sequence[float] | None 
             t, v = spec[0], spec[1]
             series = spec[2] if len(spec) > 2 else name
             rec.log_scalar_columns(f"/extra/{_part(name)}", np.asarray(t), np.asarray(v), names=series)
+        for name, spec in bus.items():
+            series = spec[2] if len(spec) > 2 else name
+            rec.log_scalar_columns("/bus/" + "/".join(_part(p) for p in name.split("/")), np.asarray(spec[0]),
+                                   np.asarray(spec[1]), names=series, points=name.startswith("weight_exchange/"),
+                                   widths=4.0 if name.startswith("weight_exchange/") else None)
         if ev:
             ev.sort(key=lambda e: e[0])
             rec.log_events("/events", [e[0] for e in ev], [str(e[1]) for e in ev],

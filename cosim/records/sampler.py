@@ -13,7 +13,13 @@ What a sample holds:
   stays in the controller processes) those series stay NaN;
 * the bus load of the window since the last sample (`sched.busy_ns`);
 * with injected faults: the cumulative fault counters (`fault_totals()`), for the
-  recording's /extra/<name> series.
+  recording's /extra/<name> series;
+* with the modelled bus (`sched`, lockstep): per record window and frame kind (ID range),
+  the frame rate, the latency (queued -> end of transmission) p50 / p90 / max, the
+  arbitration delay (queued -> start of transmission) p90 / max, the backlog (frames
+  queued at the sample), and every NN-weight array as an exchange (sender, frames, time
+  on the bus, from its first segment queued to its last delivered); `BusSeries`, fed by
+  the scheduler's `observer` hook. The recording shows them in its "Bus" tab.
 """
 from __future__ import annotations
 
@@ -41,7 +47,7 @@ from wmr_cosim.timebase import period_steps
 
 from .trace import Trace
 
-__all__ = ["Sampler", "FAULT_SERIES"]
+__all__ = ["Sampler", "FAULT_SERIES", "BusSeries"]
 
 _X, _Y, _TH, _V, _W, _WR, _WL, _IR, _IL = range(9)
 assert OUTPUT_NAMES == ("x", "y", "theta", "v", "omega", "omega_R", "omega_L", "i_R", "i_L")
@@ -49,6 +55,107 @@ assert OUTPUT_NAMES == ("x", "y", "theta", "v", "omega", "omega_R", "omega_L", "
 FAULT_SERIES = ("lost", "corrupted", "delayed", "duplicated", "reordered", "silenced", "babble", "injected",
                 "deadline_misses", "zero_voltage_steps", "sensor_holds", "sensor_timeout_steps",
                 "weight_rejects", "neighbour_drops")
+
+
+class BusSeries:
+    """Bus statistics per record window, from every delivery the scheduler reports.
+
+    The scheduler's observer is `self.frames.append` (one tuple a frame, no Python call);
+    `close_window` goes through the window's frames once per sample and sorts each kind's
+    few latencies."""
+
+    STATS = ("frames_per_s", "lat_p50_us", "lat_p90_us", "lat_max_us", "arb_p90_us", "arb_max_us")
+
+    def __init__(self, kind_names, n_rec: int, robot_names):
+        self.kinds = list(kind_names)
+        K = len(self.kinds)
+        self.weight_kind = self.kinds.index("weight") if "weight" in self.kinds else -1
+        self.names = list(robot_names)
+        self.stats = np.full((n_rec, K, len(self.STATS)), np.nan)
+        self.backlog = np.full(n_rec, np.nan)
+        self.frames: list[tuple] = []  # (kind index, id, t_enqueue, t_start, t_done, item) since the last drain
+        self.on_frame = self.frames.append
+        self.lat: list[list[int]] = [[] for _ in range(K)]
+        self.arb: list[list[int]] = [[] for _ in range(K)]
+        self.w_first: dict[int, int] = {}  # sender -> queued time of the current array's first segment [ns]
+        self.exchanges: list[list[int]] = []  # [sender, seq, frames, t_first_queued, t_last_done] (ns)
+
+    def _drain(self) -> None:
+        lat, arb, wk = self.lat, self.arb, self.weight_kind
+        for i, fid, t, start, done, item in self.frames:
+            lat[i].append(done - t)
+            arb[i].append(start - t)
+            if i == wk:
+                self._weight_frame(fid, t, done, item)
+        self.frames.clear()
+
+    def _weight_frame(self, fid: int, t: int, done: int, item) -> None:
+        msg = item[1] if isinstance(item, tuple) and len(item) == 2 else item  # lockstep: (origin, msg)
+        data = getattr(msg, "data", None)
+        if data is None or len(data) < 5:
+            return
+        h = int.from_bytes(bytes(data[:5]), "little")  # seq:16 | index:12 | count:12 (bus.weights)
+        index, count = (h >> 16) & 0xFFF, (h >> 28) & 0xFFF
+        sender = fid & 0x1F
+        if index == 0 or sender not in self.w_first:
+            self.w_first[sender] = t
+        if index == count - 1:
+            self.exchanges.append([sender, h & 0xFFFF, count, self.w_first.pop(sender), done])
+
+    def close_window(self, j: int, window_s: float, backlog: int) -> None:
+        self._drain()
+        row = self.stats[j]
+        for i, (lat, arb) in enumerate(zip(self.lat, self.arb)):
+            n = len(lat)
+            if not n:
+                row[i, 0] = 0.0
+                continue
+            lat.sort()
+            arb.sort()
+            p90 = min(n - 1, -(-9 * n // 10) - 1)  # nearest rank
+            row[i] = (n / window_s, lat[(n - 1) // 2] * 1e-3, lat[p90] * 1e-3, lat[-1] * 1e-3,
+                      arb[p90] * 1e-3, arb[-1] * 1e-3)
+            lat.clear()
+            arb.clear()
+        self.backlog[j] = backlog
+
+    def series(self, t: np.ndarray, n: int) -> dict[str, tuple]:
+        """Recording series: "bus/<quantity>/<kind>" -> (t, values, series names) (see recorder)."""
+        out: dict[str, tuple] = {}
+        st = self.stats[:n]
+        for i, kind in enumerate(self.kinds):
+            if not np.nansum(st[:, i, 0]):
+                continue  # no frame of this kind in the run
+            out[f"bus/rate/{kind}"] = (t, st[:, i, 0], f"{kind} frames/s")
+            out[f"bus/latency/{kind}"] = (t, st[:, i, 1:4], [f"{kind} latency p50 [us]", f"{kind} latency p90 [us]",
+                                                               f"{kind} latency max [us]"])
+            out[f"bus/arbitration/{kind}"] = (t, st[:, i, 4:6], [f"{kind} arbitration delay p90 [us]",
+                                                                 f"{kind} arbitration delay max [us]"])
+        out["bus/backlog"] = (t, self.backlog[:n], "frames queued at the sample")
+        if self.exchanges:
+            ex = np.asarray(self.exchanges, dtype=np.int64)
+            for sender in sorted(set(ex[:, 0].tolist())):
+                e = ex[ex[:, 0] == sender]
+                name = self.names[sender] if sender < len(self.names) else f"node {sender}"
+                out[f"bus/weight_exchange/{name}"] = (
+                    e[:, 4] * 1e-9, np.stack([e[:, 2], (e[:, 4] - e[:, 3]) * 1e-6], axis=1).astype(float),
+                    [f"{name} weight array: frames", f"{name} weight array: queued -> delivered [ms]"])
+        return out
+
+    def state(self, n: int) -> dict:
+        self._drain()
+        return {"stats": self.stats[:n].copy(), "backlog": self.backlog[:n].copy(), "lat": [list(v) for v in self.lat],
+                "arb": [list(v) for v in self.arb], "w_first": [[k, v] for k, v in self.w_first.items()],
+                "exchanges": [list(e) for e in self.exchanges]}
+
+    def load_state(self, st: dict, n: int) -> None:
+        self.stats[:n] = st["stats"]
+        self.backlog[:n] = st["backlog"]
+        self.frames.clear()
+        self.lat = [[int(x) for x in v] for v in st["lat"]]
+        self.arb = [[int(x) for x in v] for v in st["arb"]]
+        self.w_first = {int(k): int(v) for k, v in st["w_first"]}
+        self.exchanges = [[int(x) for x in e] for e in st["exchanges"]]
 
 
 class Sampler:
@@ -77,6 +184,10 @@ class Sampler:
         self.u_limit = np.array([rb.plant.u_max if rb.plant.u_max > 0 else np.inf for rb in sc.robots])
         self.i_peak = np.zeros(R)
         self.busy_prev = 0.0
+        self.bus = None
+        if sched is not None and hasattr(sched, "observer"):
+            self.bus = BusSeries(sched.kind_names, n_rec, sc.names)
+            sched.observer = self.bus.on_frame
 
     @staticmethod
     def _sizes(sc, with_nodes: bool) -> tuple[int, int, int]:
@@ -98,7 +209,9 @@ class Sampler:
         n_weights = math.prod(sc.controller.rbf.n) if with_nodes else 0
         faults = getattr(sc, "faults", None)
         fault_cols = len(FAULT_SERIES) if (with_nodes and faults is not None and faults.injects) else 0
-        return 8 * (n_rec * (Trace.floats_per_sample(R) + R * 6 + fault_cols) + n_snap) + 4 * R * n_snap * n_weights * 2
+        bus_cols = 7 * len(BusSeries.STATS) + 1  # BusSeries: 5 kinds + "other" (+ 1 spare), and the backlog
+        return (8 * (n_rec * (Trace.floats_per_sample(R) + R * 6 + fault_cols + bus_cols) + n_snap)
+                + 4 * R * n_snap * n_weights * 2)
 
     # -- per step ------------------------------------------------------------------------
     def sample(self, k: int, y: np.ndarray, u: np.ndarray) -> None:
@@ -153,18 +266,22 @@ class Sampler:
             window = self.record_every * dt if j else dt
             tr.bus_load[j] = 100.0 * (busy - self.busy_prev) / window
             self.busy_prev = busy
+            if self.bus is not None:
+                self.bus.close_window(j, window, self.sched.pending())
         if self.fault_rec is not None:
             self.fault_rec[j] = self.fault_totals()
         tr.n = j + 1
 
     # -- results ---------------------------------------------------------------------------
     def fault_series(self) -> dict[str, tuple]:
-        """Cumulative fault counters at the samples, for the recording's /extra/<name> entities."""
-        if self.fault_rec is None:
-            return {}
+        """The recording's extra series: the cumulative fault counters at the samples
+        (/extra/<name>) and the bus series ("bus/..." names -> /bus/..., the "Bus" tab)."""
         n = self.trace.n
         t = self.trace.t[:n]
-        return {name: (t, self.fault_rec[:n, i]) for i, name in enumerate(FAULT_SERIES)}
+        out = {} if self.fault_rec is None else {name: (t, self.fault_rec[:n, i]) for i, name in enumerate(FAULT_SERIES)}
+        if self.bus is not None:
+            out.update(self.bus.series(t, n))
+        return out
 
     def orbits(self, duration: float) -> dict:
         """NN inputs X and true f over the last 10 % of the run (offline approximation checks)."""
@@ -179,7 +296,8 @@ class Sampler:
         d = {"n": n, "n_snap": tr.n_snap, **tr.arrays()}
         return {"trace": d, "X": self.X[:, :n].copy(),
                 "fault_rec": None if self.fault_rec is None else self.fault_rec[:n].copy(),
-                "u_peak": self.u_peak.copy(), "u_applied_peak": self.u_applied_peak.copy(), "i_peak": self.i_peak.copy(), "busy_prev": self.busy_prev}
+                "u_peak": self.u_peak.copy(), "u_applied_peak": self.u_applied_peak.copy(), "i_peak": self.i_peak.copy(), "busy_prev": self.busy_prev,
+                "bus": None if self.bus is None else self.bus.state(n)}
 
     def load_state(self, st: dict) -> None:
         d = st["trace"]
@@ -194,3 +312,5 @@ class Sampler:
         self.u_applied_peak[:] = st["u_applied_peak"]
         self.i_peak[:] = st["i_peak"]
         self.busy_prev = float(st["busy_prev"])
+        if self.bus is not None and st.get("bus") is not None:
+            self.bus.load_state(st["bus"], n)

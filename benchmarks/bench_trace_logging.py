@@ -1,0 +1,82 @@
+"""What the trace-review records cost: the bus series in the step loop, and the recording.
+
+Runs the cooperative paper scenario (lockstep, candump log on) and prints, alternating runs
+with and without the bus series (best of N each, noise on this machine about +-10 %):
+  * the step loop's wall time with the bus series (scheduler observer + per-window
+    statistics) and without them (observer detached), and the difference as a share;
+  * the time to write trace.rrd with and without the bus series and the /about documents;
+  * everything the recording costs (step-loop share of the bus series + write_rrd with all
+    series) as a share of the run's wall time: the logging budget is 10 %.
+
+Usage: python benchmarks/bench_trace_logging.py [--duration 20] [--repeat 3]
+"""
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+from wmr_cosim.cosim.engine import Cosimulation
+from wmr_cosim.cosim.records.recorder import write_rrd
+from wmr_cosim.cosim.run import fit_window
+from wmr_cosim.cosim.scenario import load_scenario
+
+SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper-cooperative.toml"
+
+
+def one_run(sc, bus_series: bool, d: Path):
+    with Cosimulation(sc, log_path=d / "bus.log") as sim:
+        if not bus_series:
+            sim.system.sched.observer = None
+            sim.system.sampler.bus = None
+        sim.run(until_step=1)  # JIT cache load, FMU warm-up
+        t0 = time.perf_counter()
+        sim.run()
+        wall = time.perf_counter() - t0
+        extras = sim.system.sampler.fault_series()
+        trace = sim.system.sampler.trace.truncated()
+        events = sim.system.all_events()
+    return wall, trace, extras, events
+
+
+def time_rrd(trace, path: Path, **kw) -> float:
+    t0 = time.perf_counter()
+    write_rrd(trace, path, **kw)
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--repeat", type=int, default=3)
+    args = ap.parse_args()
+    sc = fit_window(load_scenario(SCENARIO).replace_run(duration=args.duration))
+    toml = sc.to_toml()
+    with_bus, without = [], []
+    rrd_plain, rrd_all = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp)
+        for _ in range(args.repeat):
+            w0, trace, _, events = one_run(sc, False, d)
+            without.append(w0)
+            w1, trace, extras, events = one_run(sc, True, d)
+            with_bus.append(w1)
+            rrd_plain.append(time_rrd(trace, d / "plain.rrd", events=events or None))
+            rrd_all.append(time_rrd(trace, d / "all.rrd", extra_scalars=extras, events=events or None,
+                                    scenario_toml=toml, metrics={"placeholder": 1}))
+        size_plain, size_all = (d / "plain.rrd").stat().st_size, (d / "all.rrd").stat().st_size
+    w0, w1 = min(without), min(with_bus)
+    r0, r1 = min(rrd_plain), min(rrd_all)
+    run_wall = w1 + r1
+    print(f"cooperative scenario, {args.duration:g} s simulated, best of {args.repeat}")
+    print(f"step loop without bus series {w0:.2f} s, with {w1:.2f} s: {100 * (w1 - w0) / w0:+.1f} %")
+    print(f"write_rrd without bus series/about {r0:.2f} s ({size_plain / 1e6:.1f} MB), "
+          f"with {r1:.2f} s ({size_all / 1e6:.1f} MB)")
+    print(f"recording cost, share of run wall time (step loop + write_rrd = {run_wall:.2f} s): "
+          f"bus series in the loop {100 * max(0.0, w1 - w0) / run_wall:.1f} %, write_rrd {100 * r1 / run_wall:.1f} %, "
+          f"total {100 * (max(0.0, w1 - w0) + r1) / run_wall:.1f} % (budget 10 %)")
+
+
+if __name__ == "__main__":
+    main()
