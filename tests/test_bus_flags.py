@@ -83,13 +83,14 @@ def test_realtime_frames_follow_brs_false(tmp_path):
 
 @pytest.mark.parametrize("name, ok", [("bus.log", True), ("trace.asc", True), ("x.BLF", True), ("", True),
                                       ("x", False), ("bus.csv", False), ("bus.trc", False), ("bus.db", False),
-                                      ("bus.mf4", False), ("bus.log.gz", False), (".log", False)])
+                                      ("bus.mf4", True), ("bus.log.gz", True), ("x.LOG.GZ", True), ("bus.gz", False),
+                                      ("bus.asc.gz", False), (".log", False)])
 def test_bus_log_accepts_exactly_the_suffixes_the_logger_writes(name, ok):
     sc = load_scenario(COOP)
     if ok:
         assert sc.with_overrides({"bus.log": name}).bus.log == name
     else:
-        with pytest.raises(ScenarioError, match=r"^bus\.log: .*unsupported CAN log suffix .*\.log, \.asc, \.blf"):
+        with pytest.raises(ScenarioError, match=r"^bus\.log: .*unsupported CAN log suffix .*\.log, \.log\.gz, \.asc, \.blf, \.mf4"):
             sc.with_overrides({"bus.log": name})
 
 
