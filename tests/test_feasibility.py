@@ -186,6 +186,7 @@ def _allocated_bytes(s: Sampler) -> int:
     tr = s.trace
     n = sum(v.nbytes for v in vars(tr).values() if isinstance(v, np.ndarray) and v is not tr.l_e)
     n += s.X.nbytes + (s.fault_rec.nbytes if s.fault_rec is not None else 0)
+    n += s.bus.stats.nbytes + s.bus.backlog.nbytes if s.bus is not None else 0  # the bus series
     return n
 
 

@@ -23,6 +23,7 @@ What a sample holds:
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -55,6 +56,14 @@ assert OUTPUT_NAMES == ("x", "y", "theta", "v", "omega", "omega_R", "omega_L", "
 FAULT_SERIES = ("lost", "corrupted", "delayed", "duplicated", "reordered", "silenced", "babble", "injected",
                 "deadline_misses", "zero_voltage_steps", "sensor_holds", "sensor_timeout_steps",
                 "weight_rejects", "neighbour_drops")
+
+
+@functools.cache
+def _n_bus_kinds() -> int:
+    """Frame kinds of the bus statistics (the catalog's kinds and "other", as `BusScheduler`)."""
+    from wmr_cosim.bus.catalog import Catalog
+
+    return len(set(Catalog().kind_map().values())) + 1
 
 
 class BusSeries:
@@ -209,7 +218,7 @@ class Sampler:
         n_weights = math.prod(sc.controller.rbf.n) if with_nodes else 0
         faults = getattr(sc, "faults", None)
         fault_cols = len(FAULT_SERIES) if (with_nodes and faults is not None and faults.injects) else 0
-        bus_cols = 7 * len(BusSeries.STATS) + 1  # BusSeries: 5 kinds + "other" (+ 1 spare), and the backlog
+        bus_cols = _n_bus_kinds() * len(BusSeries.STATS) + 1  # BusSeries: its statistics and the backlog
         return (8 * (n_rec * (Trace.floats_per_sample(R) + R * 6 + fault_cols + bus_cols) + n_snap)
                 + 4 * R * n_snap * n_weights * 2)
 
