@@ -213,7 +213,7 @@ def test_a_trace_that_cannot_fit_is_refused_with_its_size(tmp_path):
     f = tmp_path / "long.toml"
     f.write_text('[run]\nname = "long"\nduration = 1e6\n')
     rc, _, err = _main(["run", str(f), "--out", str(tmp_path / "o"), "--quiet"])
-    _one_line_error(rc, err, "run.duration", "76.0 GB", "record_period")
+    _one_line_error(rc, err, "run.duration", f"{Sampler.memory_bytes(load_scenario(f)) / 1e9:.1f} GB", "record_period")
     assert Sampler.memory_bytes(load_scenario(f)) > memory_limit()
     assert not (tmp_path / "o").exists()
 

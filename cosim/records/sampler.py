@@ -73,15 +73,16 @@ class BusSeries:
     `close_window` goes through the window's frames once per sample and sorts each kind's
     few latencies."""
 
-    STATS = ("frames_per_s", "lat_p50_us", "lat_p90_us", "lat_max_us", "arb_p90_us", "arb_max_us")
+    STATS = ("frames_per_s", "lat_p50_ns", "lat_p90_ns", "lat_max_ns", "arb_p90_ns", "arb_max_ns")
 
     def __init__(self, kind_names, n_rec: int, robot_names):
         self.kinds = list(kind_names)
         K = len(self.kinds)
         self.weight_kind = self.kinds.index("weight") if "weight" in self.kinds else -1
         self.names = list(robot_names)
-        self.stats = np.full((n_rec, K, len(self.STATS)), np.nan)
-        self.backlog = np.full(n_rec, np.nan)
+        # float32: frames/s, and ns (whole numbers, exact below 16.7 ms); `series` gives us in float64
+        self.stats = np.full((n_rec, K, len(self.STATS)), np.nan, dtype=np.float32)
+        self.backlog = np.full(n_rec, np.nan, dtype=np.float32)
         self.frames: list[tuple] = []  # (kind index, id, t_enqueue, t_start, t_done, item) since the last drain
         self.on_frame = self.frames.append
         self.lat: list[list[int]] = [[] for _ in range(K)]
@@ -122,8 +123,7 @@ class BusSeries:
             lat.sort()
             arb.sort()
             p90 = min(n - 1, -(-9 * n // 10) - 1)  # nearest rank
-            row[i] = (n / window_s, lat[(n - 1) // 2] * 1e-3, lat[p90] * 1e-3, lat[-1] * 1e-3,
-                      arb[p90] * 1e-3, arb[-1] * 1e-3)
+            row[i] = (n / window_s, lat[(n - 1) // 2], lat[p90], lat[-1], arb[p90], arb[-1])  # ns
             lat.clear()
             arb.clear()
         self.backlog[j] = backlog
@@ -131,7 +131,8 @@ class BusSeries:
     def series(self, t: np.ndarray, n: int) -> dict[str, tuple]:
         """Recording series: "bus/<quantity>/<kind>" -> (t, values, series names) (see recorder)."""
         out: dict[str, tuple] = {}
-        st = self.stats[:n]
+        st = self.stats[:n].astype(np.float64)
+        st[:, :, 1:] *= 1e-3  # ns -> us
         for i, kind in enumerate(self.kinds):
             if not np.nansum(st[:, i, 0]):
                 continue  # no frame of this kind in the run
@@ -140,7 +141,7 @@ class BusSeries:
                                                                f"{kind} latency max [us]"])
             out[f"bus/arbitration/{kind}"] = (t, st[:, i, 4:6], [f"{kind} arbitration delay p90 [us]",
                                                                  f"{kind} arbitration delay max [us]"])
-        out["bus/backlog"] = (t, self.backlog[:n], "frames queued at the sample")
+        out["bus/backlog"] = (t, self.backlog[:n].astype(np.float64), "frames queued at the sample")
         if self.exchanges:
             ex = np.asarray(self.exchanges, dtype=np.int64)
             for sender in sorted(set(ex[:, 0].tolist())):
@@ -218,9 +219,9 @@ class Sampler:
         n_weights = math.prod(sc.controller.rbf.n) if with_nodes else 0
         faults = getattr(sc, "faults", None)
         fault_cols = len(FAULT_SERIES) if (with_nodes and faults is not None and faults.injects) else 0
-        bus_cols = _n_bus_kinds() * len(BusSeries.STATS) + 1  # BusSeries: its statistics and the backlog
-        return (8 * (n_rec * (Trace.floats_per_sample(R) + R * 6 + fault_cols + bus_cols) + n_snap)
-                + 4 * R * n_snap * n_weights * 2)
+        bus_cols = _n_bus_kinds() * len(BusSeries.STATS) + 1  # BusSeries (float32): its statistics, the backlog
+        return (8 * (n_rec * (Trace.floats_per_sample(R) + R * 6 + fault_cols) + n_snap)
+                + 4 * (n_rec * bus_cols + R * n_snap * n_weights * 2))
 
     # -- per step ------------------------------------------------------------------------
     def sample(self, k: int, y: np.ndarray, u: np.ndarray) -> None:
