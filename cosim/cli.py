@@ -9,10 +9,14 @@ Commands:
   bus-load   worst-case CAN bus load of a scenario (no simulation)
   build-fmu  build and validate the WMRPlant FMU
 
-User errors (bad scenario, bad knowledge file, bad bus URL, bad arguments, a directory
-without a usable checkpoint, a scenario the bus or the machine cannot carry) print one line on
-stderr and exit with code 2. Exit code 1: the run finished, but a robot never received a
-valid command (metrics.json "failures").
+Exit codes: 0 done; 1 bus-load over its limit, an invalid FMU (build-fmu), a run that
+finished but a robot never received a valid command (metrics.json "failures"), or a bug (a
+traceback); 2 a user error (bad scenario, knowledge file, bus URL, arguments, --out, a
+directory without a usable checkpoint, a scenario the bus or the machine cannot carry), one
+line on stderr, checked before simulating; 3 the output could not be written (disk full, I/O
+error), one line, the previous results untouched; 130 interrupted (SIGINT), 143 terminated
+(SIGTERM): the staging directory and the lock are removed, the previous results untouched (a
+checkpoint is kept for resume).
 
 Faults: `run --fault KEY=VALUE` (repeatable) sets a field of the scenario's [faults]
 section (scenarios/README.md): KEY is the dotted path below [faults], VALUE a TOML value
@@ -31,10 +35,20 @@ result, bit for bit, as an uninterrupted run (cosim/checkpoint.py).
 from __future__ import annotations
 
 import argparse
+import errno
+import os
+import signal
 import sys
 from pathlib import Path
 
-from wmr_cosim.errors import UserError
+from wmr_cosim.errors import StorageError, UserError
+
+# errno of an OSError that means "the output could not be written" (exit 3, not a traceback)
+_STORAGE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EIO, errno.EROFS, errno.EFBIG})
+
+
+class Terminated(BaseException):
+    """SIGTERM: unwinds like KeyboardInterrupt, so every staging directory and lock is cleaned."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -92,7 +106,7 @@ def _positive(text: str) -> float:
 def _cmd_build_fmu(args: argparse.Namespace) -> int:
     from wmr_cosim.plant_fmus.build import build_fmu, validate
 
-    path = build_fmu(Path(args.out), force=args.force)
+    path = build_fmu(Path(args.out), force=args.force)  # one line (BuildOutputError) for a file as --out
     problems = validate(path)
     if problems:
         for p in problems:
@@ -156,7 +170,10 @@ def _summary(m: dict) -> str:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    from .records.rundir import check_output, run_inputs
+
     sc = _load(args.scenario, args.duration, args.realtime, args.fault)
+    check_output(Path(args.out), sc=sc, inputs=run_inputs(sc))  # before anything is simulated
     if sc.run.realtime:
         if args.checkpoint_every is not None:
             raise UserError("--checkpoint-every: not available in real-time mode")
@@ -183,7 +200,9 @@ def _cmd_resume(args: argparse.Namespace) -> int:
 
 def _cmd_paper(args: argparse.Namespace) -> int:
     from .experiments import run_paper
+    from .records.rundir import check_dir_name
 
+    check_dir_name(args.out)
     m = run_paper(Path(args.out), args.duration, progress=not args.quiet, fresh=args.fresh,
                   log=(lambda *a, **k: None) if args.quiet else print)
     print(f"{args.out}/report.md written ({m['wall_s']:.0f} s)")
@@ -196,6 +215,10 @@ def _cmd_plant(args: argparse.Namespace) -> int:
     from .realtime import run_plant_process
 
     sc = _load(args.scenario, args.duration, True)
+    if args.out:
+        from .records.rundir import check_output, run_inputs
+
+        check_output(Path(args.out), sc=sc, inputs=run_inputs(sc))
     m = run_plant_process(sc, args.bus, Path(args.out) if args.out else None, progress=not args.quiet,
                           start_timeout=args.wait)
     print(_summary(m))
@@ -274,18 +297,49 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _on_sigterm(signum, frame):
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # one unwinding; a second SIGTERM does not cut the cleanup
+    raise Terminated
+
+
+def _one_line(exc: BaseException) -> str:
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
+    old = None
+    if args.command in ("run", "resume", "paper", "plant") and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        try:
+            old = signal.signal(signal.SIGTERM, _on_sigterm)
+        except ValueError:  # not the main thread
+            old = None
     try:
         return int(args.func(args) or 0)
     except UserError as exc:  # the one user-error root (wmr_cosim.errors): one line, exit 2
-        text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(f"wmr-cosim: error: {text}", file=sys.stderr)
+        print(f"wmr-cosim: error: {_one_line(exc)}", file=sys.stderr)
         return 2
+    except StorageError as exc:  # the output could not be written: one line, exit 3
+        print(f"wmr-cosim: error: {_one_line(exc)}", file=sys.stderr)
+        return 3
+    except OSError as exc:
+        if exc.errno not in _STORAGE_ERRNOS:
+            raise
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"wmr-cosim: error: {where}{os.strerror(exc.errno).lower()} while writing the output; "
+              "the previous results are untouched", file=sys.stderr)
+        return 3
     except KeyboardInterrupt:
-        print("wmr-cosim: interrupted", file=sys.stderr)
+        print("wmr-cosim: interrupted; the unfinished run was removed, earlier results are untouched", file=sys.stderr)
         return 130
+    except Terminated:
+        print("wmr-cosim: terminated (SIGTERM); the unfinished run was removed, earlier results are untouched",
+              file=sys.stderr)
+        return 143
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
 
 
 if __name__ == "__main__":

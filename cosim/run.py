@@ -1,20 +1,26 @@
-"""One run of a scenario into a run directory (the files: `cosim.records.rundir`).
+"""One run of a scenario into a run directory (the files and the swap: `cosim.records.rundir`).
 
-Files are written into a staging directory beside DIR and moved in only when the run
-has finished, so an interrupted or failed run never leaves files that look complete.
+Before anything is simulated, DIR is checked (`rundir.check_output`: not a file, not a
+dangling symlink, a name the staging directory fits beside, a writable parent, no file in it
+that no run wrote, none of the run's inputs in it, enough free space) and locked. Files are
+written into a staging directory beside DIR; when the run has finished, the stage and DIR
+are swapped as directories (`rundir.commit`), so DIR holds the old run or the new one,
+whole, whatever happens, and an interrupted or failed run never leaves files that look
+complete. A full disk is a `StorageError` (one line, exit 3), the old results untouched.
 
 With checkpoints (``run_scenario(..., checkpoint_every=S)``, CLI ``--checkpoint-every``)
-the staging directory is DIR/checkpoint/ instead (see `cosim.checkpoint`): the state
-is saved there every S simulated seconds, `resume_run(DIR)` (``wmr-cosim resume DIR``)
-continues from the last checkpoint after a crash or kill, and the completed run's files
-are moved into DIR as usual and DIR/checkpoint/ removed. Starting a checkpointed run
-removes the run files of an earlier run in DIR first, so that a run in progress never
-sits beside complete-looking results.
+the state is saved in DIR/checkpoint/ every S simulated seconds (see `cosim.checkpoint`);
+`resume_run(DIR)` (``wmr-cosim resume DIR``) continues from the last checkpoint after a
+crash or kill. DIR keeps its previous results until the run completes; then the run is
+swapped in like any other, and the old DIR, checkpoint included, removed: a finished run
+always supersedes the checkpoint.
 """
 from __future__ import annotations
 
 import dataclasses
+import os
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +34,7 @@ from .checkpoint import (
     checkpoint_dir,
     load_state_file,
     read_pointer,
+    verify_log_prefix,
 )
 from .engine import Cosimulation
 from .records.metrics import (
@@ -38,11 +45,17 @@ from .records.metrics import (
     run_metrics,
 )
 from .records.rundir import (
+    STORAGE_ERRNOS,
+    check_output,
     commit,
     lock_dir,
+    read_manifest,
+    resolve_out,
     run_files,
+    run_inputs,
     run_lock,
     stage_dir,
+    storage_error,
     write_run_files,
 )
 from .scenario import Scenario, load_scenario
@@ -86,8 +99,28 @@ def lockstep_metrics(sim: Cosimulation) -> dict:
                        bus=bus, wall_s=sim.wall_s, faults=s.fault_report())
 
 
-def _finish(sim: Cosimulation, sc: Scenario, stage: Path, out_dir: Path) -> dict:
-    """Write the run files of a finished co-simulation into `stage`, then move them into `out_dir`."""
+def _link_or_copy(src: Path, dst: Path) -> None:
+    """`src` (a regular file of the checkpoint, never through a symlink) as `dst` in the stage:
+    a hard link (same file system: no copy), else a copy."""
+    fd = os.open(src, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
+    try:
+        if not os.path.samestat(os.fstat(fd), os.lstat(src)):
+            raise CheckpointError(f"{src}: changed while the run was being finished")
+        try:
+            os.link(src, dst, follow_symlinks=False)
+            return
+        except OSError:
+            pass
+        with os.fdopen(os.dup(fd), "rb") as fi, open(dst, "xb") as fo:
+            shutil.copyfileobj(fi, fo, 1 << 20)
+    finally:
+        os.close(fd)
+
+
+def _finish(sim: Cosimulation, sc: Scenario, stage: Path | None, out_dir: Path, carry: Path | None = None) -> dict:
+    """Write the run files of a finished co-simulation into `stage` (a new one beside `out_dir` if
+    None; `carry`: the checkpoint directory whose bus log and scenario are the run's), then swap
+    it in as `out_dir`."""
     s = sim.system
     metrics = lockstep_metrics(sim)
     kn = knowledge_of(sim) if sc.run.learning != "static" else None
@@ -100,9 +133,19 @@ def _finish(sim: Cosimulation, sc: Scenario, stage: Path, out_dir: Path) -> dict
     events = s.all_events()
     trace = s.sampler.trace
     sim.close()
-    write_run_files(stage, sc=sc, trace=trace, metrics=metrics, recording_id=f"{sc.run.name}-{sc.sha256()[:12]}",
-                    orbits=orbits, final=final, knowledge=kn, extra_scalars=extras, events=events)
-    commit(stage, out_dir, run_files(sc))
+    if stage is None:
+        stage = stage_dir(out_dir)
+    try:
+        if carry is not None:
+            for name in (sc.bus.log, "scenario.resolved.toml"):
+                if name:
+                    _link_or_copy(carry / name, stage / name)
+        write_run_files(stage, sc=sc, trace=trace, metrics=metrics, recording_id=f"{sc.run.name}-{sc.sha256()[:12]}",
+                        orbits=orbits, final=final, knowledge=kn, extra_scalars=extras, events=events)
+        commit(stage, out_dir, run_files(sc))
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
     return metrics
 
 
@@ -110,52 +153,61 @@ def run_scenario(sc: Scenario, out_dir: str | Path, *, progress: bool = False, f
                  knowledge: Knowledge | None = None, checkpoint_every: float | None = None) -> dict:
     """Run `sc` (lockstep) and write its run directory; returns the metrics.
 
-    `checkpoint_every` (simulated seconds): stage in DIR/checkpoint/ and save the state
-    there that often, so that `resume_run(DIR)` can continue after a crash or kill.
+    `checkpoint_every` (simulated seconds): save the state in DIR/checkpoint/ that often, so
+    that `resume_run(DIR)` can continue after a crash or kill.
     """
     out_dir = Path(out_dir)
+    if checkpoint_every is not None:
+        if not (checkpoint_every > 0 and np.isfinite(checkpoint_every)):
+            raise CheckpointError(f"--checkpoint-every: must be > 0 s, got {checkpoint_every!r}")
+        if sc.bus.log and not sc.bus.log.lower().endswith(".log"):
+            raise CheckpointError(f"bus.log: checkpoints need a candump .log (or no log), not {sc.bus.log!r}")
+    check_output(out_dir, sc=sc, inputs=run_inputs(sc))  # before loading anything big
     if sc.run.learning == "static" and knowledge is None:
         knowledge = load_knowledge(sc.run.knowledge, expect_grid=sc.controller.rbf, expect_robots=sc.n_robots)
-    with run_lock(out_dir):
+    with run_lock(out_dir, sc=sc, inputs=run_inputs(sc)) as real:
         if checkpoint_every is not None:
-            return _run_checkpointed(sc, out_dir, checkpoint_every, progress=progress, fmu_path=fmu_path,
-                                     knowledge=knowledge)
-        stage = stage_dir(out_dir)
+            try:
+                return _run_checkpointed(sc, real, checkpoint_every, progress=progress, fmu_path=fmu_path,
+                                         knowledge=knowledge)
+            except OSError as exc:
+                if exc.errno in STORAGE_ERRNOS:
+                    raise storage_error(exc, out_dir, checkpoint=True) from None
+                raise
+        stage = stage_dir(real)
         try:
             log = stage / sc.bus.log if sc.bus.log else None
             with Cosimulation(sc, fmu_path=fmu_path, knowledge=knowledge, log_path=log, progress=progress) as sim:
                 sim.run()
-                metrics = _finish(sim, sc, stage, out_dir)
+                metrics = _finish(sim, sc, stage, real)
+        except OSError as exc:
+            shutil.rmtree(stage, ignore_errors=True)
+            if exc.errno in STORAGE_ERRNOS:
+                raise storage_error(exc, out_dir) from None
+            raise
         except BaseException:
             shutil.rmtree(stage, ignore_errors=True)
             raise
         return metrics
 
 
-def _run_checkpointed(sc: Scenario, out_dir: Path, every_s: float, *, progress: bool, fmu_path, knowledge) -> dict:
-    if not (every_s > 0 and np.isfinite(every_s)):
-        raise CheckpointError(f"--checkpoint-every: must be > 0 s, got {every_s!r}")
-    if sc.bus.log and not sc.bus.log.lower().endswith(".log"):
-        raise CheckpointError(f"bus.log: checkpoints need a candump .log (or no log), not {sc.bus.log!r}")
+def _run_checkpointed(sc: Scenario, real: Path, every_s: float, *, progress: bool, fmu_path, knowledge) -> dict:
     every = period_steps(every_s, sc.run.dt)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    stage = checkpoint_dir(out_dir)
-    stage.mkdir(exist_ok=True)
-    lock = lock_dir(stage, str(out_dir), CheckpointError)
+    real.mkdir(exist_ok=True)
+    ck = checkpoint_dir(real)
+    if os.path.lexists(ck):  # an abandoned checkpoint of an earlier run into DIR: this run supersedes it
+        shutil.rmtree(ck)  # (check_output refused a symlink or a file no checkpoint writes in it)
+    ck.mkdir()
+    base = read_manifest(real)
+    lock = lock_dir(ck, str(real), CheckpointError)
     try:
-        for f in stage.iterdir():  # an older, abandoned checkpoint of this directory
-            if f.name != "lock":
-                f.unlink() if f.is_file() else shutil.rmtree(f, ignore_errors=True)
-        for name in run_files(sc):
-            if (out_dir / name).exists():
-                (out_dir / name).unlink()
-        sc.dump_resolved(stage / "scenario.resolved.toml")
-        log = stage / sc.bus.log if sc.bus.log else None
-        ck = Checkpointer(stage, every, sc.sha256(), sc.bus.log or None,
-                          str(sc.source) if sc.source is not None else None)
+        sc.dump_resolved(ck / "scenario.resolved.toml")
+        log = ck / sc.bus.log if sc.bus.log else None
+        cp = Checkpointer(ck, every, sc.sha256(), sc.bus.log or None, str(sc.source) if sc.source is not None else None,
+                          results=base["run_id"] if base else None)
         with Cosimulation(sc, fmu_path=fmu_path, knowledge=knowledge, log_path=log, progress=progress) as sim:
-            sim.run(checkpoint=ck)
-            return _finish(sim, sc, stage, out_dir)
+            sim.run(checkpoint=cp)
+            return _finish(sim, sc, None, real, carry=ck)
     finally:
         lock.close()
 
@@ -163,35 +215,53 @@ def _run_checkpointed(sc: Scenario, out_dir: Path, every_s: float, *, progress: 
 def resume_run(out_dir: str | Path, *, progress: bool = False, fmu_path=None) -> tuple[Scenario, dict]:
     """Continue the checkpointed run in `out_dir` from its last checkpoint; returns (scenario, metrics)."""
     out_dir = Path(out_dir)
-    stage, ptr = read_pointer(out_dir)
-    with run_lock(out_dir):
-        return _resume(out_dir, stage, ptr, progress=progress, fmu_path=fmu_path)
+    read_pointer(out_dir)  # one line for what is not a checkpointed run, before anything is created
+    resolve_out(out_dir)
+    with run_lock(out_dir) as real:  # (also finishes or undoes a swap a crash interrupted)
+        stage, ptr = read_pointer(real)
+        try:
+            return _resume(out_dir, real, stage, ptr, progress=progress, fmu_path=fmu_path)
+        except OSError as exc:
+            if exc.errno in STORAGE_ERRNOS:
+                raise storage_error(exc, out_dir, checkpoint=True) from None
+            raise
 
 
-def _resume(out_dir: Path, stage: Path, ptr: dict, *, progress: bool, fmu_path) -> tuple[Scenario, dict]:
+def _resume(out_dir: Path, real: Path, stage: Path, ptr: dict, *, progress: bool, fmu_path) -> tuple[Scenario, dict]:
     lock = lock_dir(stage, str(out_dir), CheckpointError)
     try:
-        sc = load_scenario(stage / ptr["scenario"])
+        cur = read_manifest(real)
+        if (cur["run_id"] if cur else None) != ptr.get("results"):
+            when = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(cur["finished_unix"])) if cur else "?"
+            raise CheckpointError(f"{out_dir}: its results (finished {when}) are newer than its checkpoint; resuming "
+                                  f"would replace them (remove {out_dir}/{stage.name} to keep them)")
+        scen = stage / ptr["scenario"]
+        if scen.is_symlink() or not scen.is_file():
+            raise CheckpointError(f"{scen}: missing, or a symlink (checkpoint files are never followed)")
+        sc = load_scenario(scen)
         if sc.sha256() != ptr["scenario_sha256"]:
             raise CheckpointError(f"{stage / ptr['scenario']}: scenario differs from the one checkpointed")
         if ptr.get("source"):  # the file the run was started from (resolved files name it)
             sc = dataclasses.replace(sc, source=Path(ptr["source"]))
         if sc.run.n_steps != ptr["steps_total"]:
             raise CheckpointError(f"{stage / 'checkpoint.json'}: step count differs from the scenario's")
+        check_output(out_dir, inputs=[i for i in run_inputs(sc) if i[0] == "run.knowledge"], estimate=0)
         state = load_state_file(stage, ptr)
         knowledge = None
         if sc.run.learning == "static":
             knowledge = load_knowledge(sc.run.knowledge, expect_grid=sc.controller.rbf, expect_robots=sc.n_robots)
-        log = None
+        log, log_hash, ident = None, None, None
         if ptr["log"] is not None:
             log = stage / ptr["log"]
-            if not log.is_file() or log.stat().st_size < ptr["log_bytes"]:
-                raise CheckpointError(f"{log}: bus log missing or shorter than at the checkpoint")
-            with open(log, "r+b") as fh:  # drop what was logged after the checkpoint
-                fh.truncate(ptr["log_bytes"])
-        ck = Checkpointer(stage, ptr["every_steps"], ptr["scenario_sha256"], ptr["log"], ptr.get("source"))
+            log_hash, ident = verify_log_prefix(stage, ptr)
+        ck = Checkpointer(stage, ptr["every_steps"], ptr["scenario_sha256"], ptr["log"], ptr.get("source"),
+                          results=ptr.get("results"), log_hash=log_hash)
         with Cosimulation(sc, fmu_path=fmu_path, knowledge=knowledge, log_path=log, progress=progress,
                           log_append=True) as sim:
+            if sim.logger is not None:
+                fs = os.fstat(sim.logger.file.fileno())
+                if ident is not None and (fs.st_dev, fs.st_ino) != ident:
+                    raise CheckpointError(f"{log}: replaced while resuming; not appending to it")
             try:
                 sim.load_state(state)
             except (KeyError, ValueError, TypeError, IndexError) as exc:
@@ -202,6 +272,6 @@ def _resume(out_dir: Path, stage: Path, ptr: dict, *, progress: bool, fmu_path) 
             if sim.k != ptr["step"]:
                 raise CheckpointError(f"{stage / ptr['state']}: state is for step {sim.k}, pointer says {ptr['step']}")
             sim.run(checkpoint=ck)
-            return sc, _finish(sim, sc, stage, out_dir)
+            return sc, _finish(sim, sc, None, real, carry=stage)
     finally:
         lock.close()

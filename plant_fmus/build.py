@@ -30,6 +30,8 @@ import xml.etree.ElementTree as ET
 from contextlib import contextmanager
 from pathlib import Path
 
+from wmr_cosim.errors import UserError
+
 MODEL_IDENTIFIER = "WMRPlant"
 PACKAGE_DIR = Path(__file__).resolve().parent
 SOURCE_DIR = PACKAGE_DIR / "c"
@@ -42,6 +44,23 @@ CFLAGS = ("-shared", "-fPIC", "-O2", "-std=c99", "-ffp-contract=off",
           "-fvisibility=hidden", "-Wall", "-Wextra")
 LIBS = ("-lm",)
 _RECIPE_VERSION = "1"  # bump when the layout of the .fmu changes
+
+
+class BuildOutputError(UserError):
+    """`build-fmu --out` names something that is not, and cannot become, a directory (one line)."""
+
+
+def _check_out_dir(out_dir: Path) -> None:
+    raw = Path(out_dir)
+    for p in (raw, *raw.parents):  # the first existing component decides
+        if os.path.lexists(p):
+            if os.path.islink(p) and not os.path.exists(p):
+                raise BuildOutputError(f"--out {raw}: {p} is a symlink to {os.path.realpath(p)}, which does not exist")
+            if not os.path.isdir(p):
+                raise BuildOutputError(f"--out {raw}: {p} exists and is not a directory")
+            if not os.access(p, os.W_OK | os.X_OK):
+                raise BuildOutputError(f"--out {raw}: cannot write in {p}")
+            return
 
 
 def _fmi_headers_dir() -> Path:
@@ -154,7 +173,10 @@ def _compile(cc: str, sources_dir: Path, names: list[str], target: Path) -> None
 
 
 def build_fmu(out_dir: Path, force: bool = False) -> Path:
-    """Build ``out_dir/WMRPlant.fmu`` if its inputs changed (or if forced); return its path."""
+    """Build ``out_dir/WMRPlant.fmu`` if its inputs changed (or if forced); return its path.
+
+    BuildOutputError (one line) if ``out_dir`` is a file, a dangling symlink or not writable."""
+    _check_out_dir(out_dir)
     out_dir = Path(out_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     fmu = out_dir / f"{MODEL_IDENTIFIER}.fmu"

@@ -111,10 +111,12 @@ def test_save_checkpoint_writes_the_state_and_a_pointer(tmp_path):
     path = save_checkpoint(sim, ckdir, every_steps=250, scenario_sha256="ab" * 32, log_name="bus.log", source="s.toml")
     assert path == ckdir / "state-000000000250.npz"
     ptr = json.loads((ckdir / "checkpoint.json").read_text())
-    assert ptr == {"format": "wmr-cosim/checkpoint", "version": 1, "step": 250, "steps_total": 1000,
+    assert ptr == {"format": "wmr-cosim/checkpoint", "version": 2, "step": 250, "steps_total": 1000,
                    "t": pytest.approx(0.5), "state": "state-000000000250.npz", "state_sha256": _sha(path),
                    "scenario": "scenario.resolved.toml", "scenario_sha256": "ab" * 32, "source": "s.toml",
-                   "every_steps": 250, "log": "bus.log", "log_bytes": 29, "log_last_timestamp": 0.498}
+                   "every_steps": 250, "log": "bus.log", "log_bytes": 29,
+                   "log_sha256": hashlib.sha256(b"(0.000000) can0 010#00000000\n").hexdigest(),
+                   "log_last_timestamp": 0.498, "results": None}
     assert (ckdir / "checkpoint.json").read_text().endswith("}\n")
     # the npz holds no pickle and reads back to the state
     with np.load(path, allow_pickle=False) as z:
@@ -183,7 +185,10 @@ def test_checkpointer_passes_its_settings(tmp_path, monkeypatch):
     sim = object()
     assert c(sim) == tmp_path / "x"
     assert seen == {"sim": sim, "ckdir": tmp_path, "every_steps": 7, "scenario_sha256": "cd" * 32,
-                    "log_name": "bus.log", "source": "a.toml"}
+                    "log_name": "bus.log", "source": "a.toml", "results": None, "log_hash": c.log_hash}
+    c2 = Checkpointer(str(tmp_path), 7, "cd" * 32, None, results="r1")
+    c2(sim)
+    assert seen["results"] == "r1" and seen["log_hash"] is c2.log_hash and c2.log_hash is not c.log_hash
 
 
 def test_checkpoint_errors_are_user_errors():
@@ -193,10 +198,11 @@ def test_checkpoint_errors_are_user_errors():
 
 # -- read_pointer: every rule -------------------------------------------------------------
 
-GOOD = {"format": "wmr-cosim/checkpoint", "version": 1, "step": 1, "steps_total": 2, "t": 0.002,
+GOOD = {"format": "wmr-cosim/checkpoint", "version": 2, "step": 1, "steps_total": 2, "t": 0.002,
         "state": "state-000000000001.npz", "state_sha256": "0" * 64, "scenario": "scenario.resolved.toml",
         "scenario_sha256": "0" * 64, "source": None, "every_steps": 1, "log": None, "log_bytes": None,
-        "log_last_timestamp": None}
+        "log_sha256": None, "log_last_timestamp": None, "results": None}
+SHA = "5e" * 32  # a well-formed log_sha256
 
 
 def _write(tmp_path: Path, ptr) -> Path:
@@ -209,9 +215,9 @@ def _write(tmp_path: Path, ptr) -> Path:
 @pytest.mark.parametrize("ptr", [
     GOOD,
     {**GOOD, "step": 998, "steps_total": 999, "every_steps": 500},
-    {**GOOD, "log": "bus.log", "log_bytes": 0},
-    {**GOOD, "log": "bus.log", "log_bytes": 10, "log_last_timestamp": 3},
-    {**GOOD, "log": "bus.log", "log_bytes": 10, "log_last_timestamp": 0.5},
+    {**GOOD, "log": "bus.log", "log_sha256": SHA, "log_bytes": 0},
+    {**GOOD, "log": "bus.log", "log_sha256": SHA, "log_bytes": 10, "log_last_timestamp": 3},
+    {**GOOD, "log": "bus.log", "log_sha256": SHA, "log_bytes": 10, "log_last_timestamp": 0.5},
     {**GOOD, "source": "scenarios/a.toml"},
 ])
 def test_read_pointer_accepts_a_consistent_pointer(tmp_path, ptr):
@@ -230,7 +236,8 @@ def _without(key):
     ("[1, 2]", "not a wmr-cosim checkpoint"),
     ({**GOOD, "format": "x"}, "not a wmr-cosim checkpoint"),
     (_without("format"), "not a wmr-cosim checkpoint"),
-    ({**GOOD, "version": 2}, "unsupported checkpoint version 2"),
+    ({**GOOD, "version": 1}, "unsupported checkpoint version 1"),
+    ({**GOOD, "version": 3}, "unsupported checkpoint version 3"),
     (_without("version"), "unsupported checkpoint version None"),
     *[(_without(k), f"field '{k}' missing or of the wrong type")
       for k in ("step", "steps_total", "state", "state_sha256", "scenario", "scenario_sha256", "every_steps")],
@@ -244,12 +251,17 @@ def _without(key):
     ({**GOOD, "scenario": ".."}, "field 'scenario' must be a file name"),
     ({**GOOD, "log": 5, "log_bytes": 1}, "field 'log' must be a file name"),
     ({**GOOD, "log": "a/bus.log", "log_bytes": 1}, "field 'log' must be a file name"),
-    ({**GOOD, "log": "bus.log"}, "field 'log_bytes' missing or of the wrong type"),
-    ({**GOOD, "log": "bus.log", "log_bytes": -1}, "field 'log_bytes' missing"),
-    ({**GOOD, "log": "bus.log", "log_bytes": "3"}, "field 'log_bytes' missing"),
-    ({**GOOD, "log": "bus.log", "log_bytes": 1, "log_last_timestamp": "0.5"}, "'log_last_timestamp' must be a finite"),
-    ({**GOOD, "log": "bus.log", "log_bytes": 1, "log_last_timestamp": math.inf}, "'log_last_timestamp' must be a fin"),
-    ({**GOOD, "log": "bus.log", "log_bytes": 1, "log_last_timestamp": math.nan}, "'log_last_timestamp' must be a fin"),
+    ({**GOOD, "log": "bus.log", "log_sha256": SHA}, "field 'log_bytes' missing or of the wrong type"),
+    ({**GOOD, "log": "bus.log", "log_bytes": 1}, "field 'log_sha256' missing or not a sha256"),
+    ({**GOOD, "log": "bus.log", "log_bytes": 1, "log_sha256": "AB" * 32}, "field 'log_sha256' missing or not a sha256"),
+    ({**GOOD, "log": "bus.log", "log_bytes": 1, "log_sha256": SHA[:-1]}, "field 'log_sha256' missing or not a sha256"),
+    ({**GOOD, "log": "bus.log", "log_bytes": True, "log_sha256": SHA}, "field 'log_bytes' missing"),
+    ({**GOOD, "results": 5}, "field 'results' must be a run id or null"),
+    ({**GOOD, "log": "bus.log", "log_sha256": SHA, "log_bytes": -1}, "field 'log_bytes' missing"),
+    ({**GOOD, "log": "bus.log", "log_sha256": SHA, "log_bytes": "3"}, "field 'log_bytes' missing"),
+    ({**GOOD, "log": "bus.log", "log_sha256": SHA, "log_bytes": 1, "log_last_timestamp": "0.5"}, "'log_last_timestamp' must be a finite"),
+    ({**GOOD, "log": "bus.log", "log_sha256": SHA, "log_bytes": 1, "log_last_timestamp": math.inf}, "'log_last_timestamp' must be a fin"),
+    ({**GOOD, "log": "bus.log", "log_sha256": SHA, "log_bytes": 1, "log_last_timestamp": math.nan}, "'log_last_timestamp' must be a fin"),
     ({**GOOD, "source": 3}, "field 'source' must be a path or null"),
     ({**GOOD, "step": 0}, "inconsistent steps"),
     ({**GOOD, "step": 2, "steps_total": 2}, "inconsistent steps"),

@@ -8,11 +8,20 @@ frame on stderr and exits with code 2, with no traceback and nothing half-writte
 Every package may import this leaf; it imports nothing of the project. The specific
 errors (`ScenarioError`, `KnowledgeError`, `BusURLError`, `CheckpointError`, ...) derive
 from it where they are defined, and also from `ValueError` where callers expect one.
+
+A `StorageError` is not the user's input but the machine's: the run's output could not be
+written (disk full, quota, I/O error, read-only file system). The CLI prints one line and
+exits with code 3; the previous results in the run directory are untouched and no staging
+directory is left behind.
 """
 from __future__ import annotations
 
-__all__ = ["UserError"]
+__all__ = ["UserError", "StorageError"]
 
 
 class UserError(Exception):
     """A problem with the user's input: reported as one line, exit code 2."""
+
+
+class StorageError(Exception):
+    """The run's files could not be written (disk full, I/O): one line, exit code 3."""

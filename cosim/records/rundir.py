@@ -1,45 +1,93 @@
-"""The run directory: the one atomic write, staging, commit, lock, and the files of a finished run.
+"""The run directory: the one atomic write, staging, the directory swap, locks, and the files of a run.
 
 DIR/
     trace.rrd                Rerun recording with its default blueprint
     metrics.json             see `records.metrics`
-    bus.log                  candump log of every frame on the bus
+    bus.log                  candump log of every frame on the bus (or the `[bus] log` name)
     scenario.resolved.toml   the scenario with every default filled in
     trace.npz                the numpy trace (for reports and plots; no pickle)
     orbits.npz               NN inputs X and true f over the last 10 % (offline approximation checks)
     knowledge.npz + .json    learning runs: W_bar over the knowledge window
     final_state.npz          the state at the end: FMU outputs y (R, 9) and serialized FMU
                              states, weights W (R, N, 2), beta (R, 2), step k
+    .wmr-run.json            the manifest, written last: run id, finish time, the files the run wrote
+    checkpoint/              only while a checkpointed run is unfinished (`cosim.checkpoint`)
 
-Files are written into a staging directory beside DIR (`stage_dir`) and moved in only
-when the run has finished (`commit`), so an interrupted or failed run never leaves files
-that look complete. Every file written on its own goes through `atomic_write`: a
-temporary file in the same directory, flushed (and fsynced where asked), renamed over
-the target. Nothing here knows an engine: the writers take the trace, arrays and dicts.
+Where. `resolve_out(DIR)` is the directory the user sees: a symlinked DIR (or a symlinked
+parent) is followed once, so the results land in the symlink's target, and everything else
+(staging, lock, the old run set aside) lives beside that target, on its file system. A
+mount point cannot be swapped and is refused.
+
+Staging and the swap. A run writes into a hidden sibling `.NAME.partial-XXXXXXXX`
+(`stage_dir`), never into DIR. `commit` fsyncs the staged files, writes the manifest last
+(the stage is now complete), then swaps *directories*: `renameat2(RENAME_EXCHANGE)` where the
+kernel and file system have it (one atomic step; the old run is then at the stage's name),
+else `rename(DIR, .NAME.old-XXXXXXXX)` + `rename(stage, DIR)`. Only then is the old run
+discarded (`discard_old`): the files a run wrote are deleted, anything else found in it (a
+file the user put there during the run) is moved into the new DIR, or kept with a warning.
+
+States a crash can leave, and what `recover` (run under the lock before the next run or
+resume into DIR) does with them:
+
+    DIR old, .partial-X incomplete (no manifest)     remove the stage          -> old run
+    DIR old, .partial-X complete (crash before swap) remove the stage          -> old run
+    DIR new, .partial-X = old run (after exchange)   discard it                -> new run
+    DIR missing, .old-X and .partial-X complete      rename the stage to DIR   -> new run
+    DIR missing, .old-X, no complete stage           rename .old-X back to DIR -> old run
+    DIR new, .old-X (crash before the discard)       discard it                -> new run
+
+so DIR always holds one whole run (the old or the new one) after `recover`. A stage is
+removed only by a process holding DIR's lock (`run_lock`), i.e. when no live run owns it.
+
+What is never done: delete a file the run did not write (`check_output` refuses a DIR holding
+foreign files or the run's own inputs, before anything is simulated), follow a symlink
+inside a run directory (lstat, O_NOFOLLOW; a symlink in DIR is refused).
+
+Every file written on its own goes through `atomic_write`: a temporary file in the same
+directory, flushed (and fsynced where asked), renamed over the target. Nothing here knows an
+engine: the writers take the trace, arrays and dicts.
 """
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import errno
 import fcntl
 import json
+import math
 import os
 import shutil
+import stat
+import sys
 import tempfile
+import time
+import uuid
 from pathlib import Path
-from typing import IO, Callable
+from typing import IO, Callable, Iterable
 
 import numpy as np
 from wmr_cosim.controller import Knowledge, save_knowledge
 
-from wmr_cosim.errors import UserError
+from wmr_cosim.errors import StorageError, UserError
 
 from .metrics import clean_json
 from .recorder import write_rrd
 
-__all__ = ["RUN_FILES", "run_files", "run_lock", "atomic_write", "write_json_atomic", "stage_dir", "commit", "lock_dir",
-           "write_run_files", "DirectoryLocked"]
+__all__ = ["RUN_FILES", "MANIFEST", "run_files", "run_lock", "atomic_write", "write_json_atomic", "stage_dir",
+           "commit", "lock_dir", "write_run_files", "DirectoryLocked", "OutputError", "resolve_out",
+           "check_output", "recover", "run_inputs", "check_dir_name", "read_manifest", "estimate_bytes", "storage_error", "STORAGE_ERRNOS"]
 
 RUN_FILES = ("trace.rrd", "metrics.json", "bus.log", "scenario.resolved.toml", "trace.npz", "orbits.npz",
              "knowledge.npz", "knowledge.json", "final_state.npz")
+MANIFEST = ".wmr-run.json"
+MANIFEST_FORMAT = "wmr-cosim/run"
+CHECKPOINT = "checkpoint"  # the name of cosim.checkpoint's directory inside DIR
+LOG_SUFFIXES = (".log", ".asc", ".blf")
+STAGE = ".partial-"
+OLD = ".old-"
+SUFFIX_LEN = 8  # tempfile.mkdtemp's random part
+EXTRA = 1 + len(STAGE) + SUFFIX_LEN  # ".NAME.partial-XXXXXXXX" is the longest name derived from NAME
+STORAGE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EIO, errno.EROFS, errno.EFBIG, errno.EXDEV})
 
 
 def run_files(sc) -> tuple[str, ...]:
@@ -55,9 +103,36 @@ class DirectoryLocked(UserError):
     """Another process holds the run directory's lock."""
 
 
+class OutputError(UserError):
+    """--out cannot take this run (checked before anything is simulated): one line, exit 2."""
+
+
+def storage_error(exc: OSError, out_dir, *, checkpoint: bool = False) -> StorageError:
+    """The one-line `StorageError` for an OSError met while writing the run of `out_dir`."""
+    why = (os.strerror(exc.errno) if exc.errno else str(exc)).lower()
+    if checkpoint:
+        return StorageError(f"{out_dir}: {why} while writing the run; the previous results are untouched and the "
+                            f"last checkpoint is kept (make room, then: wmr-cosim resume {out_dir})")
+    return StorageError(f"{out_dir}: {why} while writing the run; the previous results are untouched "
+                        "and nothing partial is left")
+
+
+def run_inputs(sc) -> list[tuple[str, Path]]:
+    """The files a run of `sc` reads, as (label, path): a run directory must not hold them."""
+    out = []
+    if getattr(sc, "source", None) is not None:
+        out.append(("the scenario file", Path(sc.source)))
+    if sc.run.learning == "static" and sc.run.knowledge:
+        npz = Path(sc.run.knowledge).with_suffix(".npz")
+        out += [("run.knowledge", npz), ("run.knowledge", npz.with_suffix(".json"))]
+    for label, p in getattr(sc, "input_files", lambda: ())():  # e.g. key files, where a scenario names them
+        out.append((label, Path(p)))
+    return out
+
+
 def fsync_dir(d: Path) -> None:
     try:
-        fd = os.open(d, os.O_RDONLY)
+        fd = os.open(d, os.O_RDONLY | os.O_DIRECTORY)
     except OSError:
         return
     try:
@@ -97,51 +172,436 @@ def write_json_atomic(path: str | Path, data: dict, *, durable: bool = False) ->
     return atomic_write(path, lambda fh: fh.write(text), durable=durable)
 
 
-def stage_dir(out_dir: Path) -> Path:
-    """A fresh staging directory beside `out_dir` (same file system: the commit is a rename)."""
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.partial-", dir=out_dir.parent))
+# ---------------------------------------------------------------------------------------
+# where a run directory is, and whether it can take a run
 
 
-def commit(stage: Path, out_dir: Path, names: tuple[str, ...] = RUN_FILES) -> None:
-    """Move the run files `names` of `stage` into `out_dir` (replacing an older run's), remove `stage`."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for name in set(names) | set(RUN_FILES):
-        old = out_dir / name
-        if old.exists():
-            old.unlink()
-    for f in stage.iterdir():
-        if f.name not in names:
-            continue  # checkpoint files
-        f.chmod(0o644)  # temp files are created 0600
-        os.replace(f, out_dir / f.name)
-    shutil.rmtree(stage, ignore_errors=True)
+def resolve_out(out_dir: str | Path) -> Path:
+    """The directory a run into `out_dir` writes: symlinks followed to where the user sees the
+    results. OutputError (one line) for a regular file, a dangling symlink, a mount point."""
+    real = check_dir_name(out_dir)
+    if real.name in ("", ".", ".."):
+        raise OutputError(f"{out_dir}: the file-system root cannot be a run directory")
+    if os.path.ismount(real):
+        raise OutputError(f"{out_dir}: a mount point; a run replaces its whole directory, so use a directory "
+                          f"inside it (e.g. --out {out_dir}/run)")
+    return real
 
 
-def _flock(path: Path, error: UserError):
-    """Hold an exclusive lock on `path` for the life of this process (the kernel releases it on a
-    kill); raise `error` if another process holds it. Returns the open file (close to release)."""
-    fh = open(path, "a+")
+def check_dir_name(out_dir: str | Path, what: str = "--out") -> Path:
+    """`out_dir` resolved (symlinks followed) if it is, or can become, a directory; else OutputError:
+    a regular file, a symlink to a file or to nothing, a file where a parent should be."""
+    out = Path(out_dir)
+    if str(out_dir) == "" or "\x00" in str(out_dir):
+        raise OutputError(f"{what} {str(out_dir)!r}: not a directory name")
     try:
-        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        if os.path.lexists(out):
+            real = Path(os.path.realpath(out))
+            if not os.path.exists(real):
+                raise OutputError(f"{out}: a symlink to {real}, which does not exist")
+            if not real.is_dir():
+                kind = "a symlink to a file" if out.is_symlink() else "exists and is not a directory"
+                raise OutputError(f"{out}: {kind}; {what} must name a directory")
+        else:
+            real = Path(os.path.realpath(out.parent)) / out.name
+            for a in (real.parent, *real.parent.parents):  # the first existing ancestor must be a directory
+                if os.path.lexists(a):
+                    if not a.is_dir():
+                        raise OutputError(f"{out}: {a} exists and is not a directory")
+                    break
+    except OSError as exc:  # ELOOP, ENAMETOOLONG, EACCES while resolving
+        raise OutputError(f"{what} {out}: {os.strerror(exc.errno).lower() if exc.errno else exc}") from None
+    return real
+
+
+def _existing_ancestor(p: Path) -> Path:
+    for a in (p, *p.parents):
+        if os.path.isdir(a):
+            return a
+    return Path("/")
+
+
+def read_manifest(d: Path) -> dict | None:
+    """The manifest of run directory (or complete stage) `d`, or None (none, a symlink, unreadable)."""
+    try:
+        fd = os.open(Path(d) / MANIFEST, os.O_RDONLY | os.O_NOFOLLOW)
     except OSError:
-        fh.close()
-        raise error from None
-    return fh
+        return None
+    try:
+        with os.fdopen(fd, "rb") as fh:
+            m = json.loads(fh.read(1 << 20).decode("utf-8"))
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None
+    if not isinstance(m, dict) or m.get("format") != MANIFEST_FORMAT or not isinstance(m.get("files"), list):
+        return None
+    return m
 
 
-def lock_dir(d: Path, what: str, error: type[UserError] = DirectoryLocked):
+def _checkpoint_file_ok(name: str) -> bool:
+    return (name in ("checkpoint.json", "scenario.resolved.toml", "lock") or name.endswith(".tmp")
+            or (name.startswith("state-") and name.endswith(".npz")) or name.lower().endswith(LOG_SUFFIXES))
+
+
+def _foreign(real: Path, allowed: set[str]) -> str | None:
+    """The first entry of run directory `real` that no run wrote (a message), or None."""
+    try:
+        entries = sorted(os.scandir(real), key=lambda e: e.name)
+    except OSError as exc:
+        return f"cannot be read ({os.strerror(exc.errno).lower()})"
+    m = read_manifest(real)
+    allowed = allowed | set(RUN_FILES) | {MANIFEST} | set(m["files"] if m else ())
+    for e in entries:
+        if e.is_symlink():
+            return f"{e.name} is a symlink; run directories hold no symlinks (remove it)"
+        if e.name == CHECKPOINT and e.is_dir(follow_symlinks=False):
+            for c in sorted(os.scandir(e.path), key=lambda c: c.name):
+                if c.is_symlink() or not c.is_file(follow_symlinks=False) or not _checkpoint_file_ok(c.name):
+                    return (f"{CHECKPOINT}/{c.name} is not a file a checkpoint writes; a run replaces its whole "
+                            "directory (move it, or choose another --out)")
+            continue
+        if e.name not in allowed or not e.is_file(follow_symlinks=False):
+            return (f"holds {e.name!r}, which no run wrote; a run replaces its whole directory "
+                    "(choose a new or empty --out, or move it)")
+    return None
+
+
+def estimate_bytes(sc) -> int:
+    """A lower bound of what a run of `sc` writes: the candump lines of SYNC, the sensor frames
+    and the commands (about 40 bytes each), and the compressed trace (a quarter of its 30
+    float64 per robot and sample), twice (trace.npz and trace.rrd)."""
+    steps = int(sc.run.n_steps)
+    robots = int(sc.n_robots)
+    log = steps * (1 + 2 * robots) * 40 if sc.bus.log else 0
+    samples = steps // max(1, int(sc.run.record_every)) + 1
+    return int(log + 2 * samples * robots * 30 * 8 // 4)
+
+
+def check_output(out_dir: str | Path, *, sc=None, inputs: Iterable[tuple[str, str | Path]] = (),
+                 estimate: int | None = None, what: str = "--out") -> Path:
+    """Check, before anything is simulated, that a run can write `out_dir`; returns `resolve_out`.
+
+    One line (OutputError, exit 2) for: a regular file or a dangling symlink, a name too long
+    for the staging directory beside it, a parent that cannot be written, a DIR holding files
+    no run wrote or a symlink, a DIR that is or holds one of the run's `inputs` ((label,
+    path) pairs: scenario, knowledge files, key files), and less free space than
+    `estimate` bytes (default: `estimate_bytes(sc)`)."""
+    real = resolve_out(out_dir)
+    anc = _existing_ancestor(real.parent)
+    try:
+        name_max = os.pathconf(anc, "PC_NAME_MAX")
+        path_max = os.pathconf(anc, "PC_PATH_MAX")
+    except (OSError, ValueError):
+        name_max, path_max = 255, 4096
+    n = len(os.fsencode(real.name))
+    if n + EXTRA > name_max:
+        raise OutputError(f"{what}: the name {real.name[:24]}... is {n} bytes; at most {name_max - EXTRA} "
+                          f"(NAME_MAX {name_max} less {EXTRA} for the staging directory beside it)")
+    for part in real.parent.relative_to(anc).parts:
+        if len(os.fsencode(part)) > name_max:
+            raise OutputError(f"{what}: the directory name {part[:24]}... is longer than NAME_MAX {name_max}")
+    if len(os.fsencode(str(real))) + EXTRA + 64 > path_max:
+        raise OutputError(f"{what}: the path {str(real)[:24]}... is too long ({len(str(real))} bytes; "
+                          f"PATH_MAX {path_max})")
+    if not os.access(anc, os.W_OK | os.X_OK):
+        raise OutputError(f"{what}: cannot write in {anc} ({'read-only file system' if _read_only(anc) else 'permission denied'})")
+    if real.is_dir():
+        names = set(run_files(sc)) if sc is not None else set()
+        bad = _foreign(real, names)
+        if bad:
+            raise OutputError(f"{out_dir}: {bad}")
+    for label, p in inputs:
+        if not p:
+            continue
+        rp = Path(os.path.realpath(p))
+        if rp == real or real in rp.parents:
+            raise OutputError(f"{what} {out_dir}: holds this run's input {p} ({label}); a run replaces its whole "
+                              "directory, so choose another --out")
+    if estimate is None and sc is not None:
+        estimate = estimate_bytes(sc)
+    if estimate:
+        try:
+            free = shutil.disk_usage(anc).free
+        except OSError:
+            free = None
+        if free is not None and free < estimate:
+            raise OutputError(f"{what}: {free / 1e6:.1f} MB free in {anc}, the run writes at least "
+                              f"{estimate / 1e6:.1f} MB")
+    return real
+
+
+def _read_only(d: Path) -> bool:
+    try:
+        return bool(os.statvfs(d).f_flag & os.ST_RDONLY)
+    except OSError:
+        return False
+
+
+# ---------------------------------------------------------------------------------------
+# locks
+
+
+class _Lock:
+    """An exclusive flock on `path` held until `close()` (the kernel drops it on a kill).
+
+    The file is opened without following a symlink; after locking, it must still be the
+    file at `path` (a holder that finished may have unlinked it), else it is opened again.
+    `unlink`: remove the file on close, while still holding the lock."""
+
+    def __init__(self, path: Path, error: UserError, *, unlink: bool):
+        self.path, self.unlink, self.fd = Path(path), unlink, None
+        while True:
+            try:
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+            except OSError as exc:
+                if exc.errno == errno.ELOOP:
+                    raise OutputError(f"{self.path}: a symlink where a lock file belongs") from None
+                raise
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                os.close(fd)
+                raise error from None
+            try:
+                st = os.lstat(self.path)
+            except FileNotFoundError:
+                os.close(fd)
+                continue
+            fs = os.fstat(fd)
+            if (st.st_dev, st.st_ino) == (fs.st_dev, fs.st_ino):
+                self.fd = fd
+                return
+            os.close(fd)
+
+    def close(self) -> None:
+        if self.fd is None:
+            return
+        if self.unlink:
+            try:
+                os.unlink(self.path)
+            except OSError:
+                pass
+        os.close(self.fd)
+        self.fd = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def lock_dir(d: Path, what: str, error: type[UserError] = DirectoryLocked) -> _Lock:
     """Hold `d`/lock (a checkpoint directory) while running or resuming its run."""
-    return _flock(d / "lock", error(f"{what}: another process is running or resuming this run"))
+    return _Lock(Path(d) / "lock", error(f"{what}: another process is running or resuming this run"), unlink=False)
 
 
-def run_lock(out_dir: Path):
-    """Hold the lock of run directory `out_dir` (a hidden file beside it) for this process's run:
-    two runs into one directory at once would lose one result; the second gets one line."""
-    out_dir = Path(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    return _flock(out_dir.parent / f".{out_dir.name}.lock",
-                  DirectoryLocked(f"{out_dir}: another run is writing this run directory"))
+class _RunLock(_Lock):
+    def __init__(self, real: Path, out_dir):
+        super().__init__(real.parent / f".{real.name}.lock",
+                         DirectoryLocked(f"{out_dir}: another run is writing this run directory"), unlink=True)
+        self.real = real
+
+    def __enter__(self) -> Path:
+        return self.real
+
+
+def run_lock(out_dir: str | Path, *, sc=None, inputs: Iterable[tuple[str, str | Path]] = (),
+             estimate: int | None = None) -> _RunLock:
+    """Hold the lock of run directory `out_dir` (a hidden file beside it, removed again at the
+    end) for this process's run: two runs into one directory at once would lose one result;
+    the second gets one line. `check_output` first (nothing is created for a refused DIR), then,
+    holding the lock, `recover` DIR from a crashed swap and remove stale stages, then check
+    again. `with run_lock(DIR) as real:` gives the resolved directory."""
+    inputs = list(inputs)
+    real = check_output(out_dir, sc=sc, inputs=inputs, estimate=estimate)
+    real.parent.mkdir(parents=True, exist_ok=True)
+    lock = _RunLock(real, out_dir)
+    try:
+        recover(real)
+        check_output(out_dir, sc=sc, inputs=inputs, estimate=0)
+    except BaseException:
+        lock.close()
+        raise
+    return lock
+
+
+# ---------------------------------------------------------------------------------------
+# staging, the swap, recovery
+
+
+def stage_dir(out_dir: str | Path) -> Path:
+    """A fresh staging directory beside `out_dir`'s resolved location (its file system: the
+    commit is a rename)."""
+    real = resolve_out(out_dir)
+    real.parent.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=f".{real.name}{STAGE}", dir=real.parent))
+
+
+_RENAME_EXCHANGE = 2
+_AT_FDCWD = -100
+_renameat2_fn = None
+
+
+def _renameat2():
+    global _renameat2_fn
+    if _renameat2_fn is None:
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+            fn = libc.renameat2
+            fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+            fn.restype = ctypes.c_int
+            _renameat2_fn = fn
+        except (OSError, AttributeError):
+            _renameat2_fn = False
+    return _renameat2_fn or None
+
+
+def exchange(a: Path, b: Path) -> bool:
+    """Swap the directory entries `a` and `b` in one atomic step (renameat2 RENAME_EXCHANGE).
+    False where the kernel, libc or file system does not offer it; OSError for a real failure."""
+    fn = _renameat2()
+    if fn is None:
+        return False
+    if fn(_AT_FDCWD, os.fsencode(str(a)), _AT_FDCWD, os.fsencode(str(b)), _RENAME_EXCHANGE) == 0:
+        return True
+    e = ctypes.get_errno()
+    if e in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EPERM):
+        return False
+    raise OSError(e, os.strerror(e), str(a), None, str(b))
+
+
+def _fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def commit(stage: Path, out_dir: str | Path, names: tuple[str, ...] = RUN_FILES) -> Path:
+    """Make the complete run in `stage` the run directory `out_dir`; returns the resolved DIR.
+
+    The stage keeps only `names` (anything else in it is the run's own scratch), its files are
+    fsynced, the manifest is written last, then the directories are swapped and the old run
+    discarded (module docstring: the states a crash can leave). On an error before the swap
+    the old DIR is untouched and the stage is left to the caller (who removes it)."""
+    stage = Path(stage)
+    real = resolve_out(out_dir)
+    if stage.parent != real.parent:
+        raise ValueError(f"{stage}: not a stage beside {real}")
+    files = []
+    for e in sorted(os.scandir(stage), key=lambda e: e.name):
+        if e.name in names and e.is_file(follow_symlinks=False):
+            os.chmod(e.path, 0o644)  # temp files are created 0600
+            _fsync_file(Path(e.path))
+            files.append(e.name)
+        elif e.is_dir(follow_symlinks=False):
+            shutil.rmtree(e.path)
+        else:
+            os.unlink(e.path)
+    manifest = {"format": MANIFEST_FORMAT, "version": 1, "run_id": uuid.uuid4().hex,
+                "finished_unix": time.time(), "files": files}
+    write_json_atomic(stage / MANIFEST, manifest, durable=True)  # from here on the stage is complete
+    os.chmod(stage, 0o755)  # mkdtemp made it 0700
+    fsync_dir(stage)
+    if not os.path.lexists(real):
+        os.rename(stage, real)
+        fsync_dir(real.parent)
+        return real
+    if exchange(stage, real):
+        fsync_dir(real.parent)
+        discard_old(stage, real)  # the old run now sits at the stage's name
+    else:
+        old = real.parent / f".{real.name}{OLD}{stage.name[-SUFFIX_LEN:]}"
+        os.rename(real, old)
+        try:
+            os.rename(stage, real)
+        except BaseException:
+            os.rename(old, real)  # undo: the old run stays
+            raise
+        fsync_dir(real.parent)
+        discard_old(old, real)
+    return real
+
+
+def _owned(name: str, manifest: dict | None) -> bool:
+    """A file a run (or a stage of one) wrote, by name: the manifest's files where there is one,
+    else (a stage, or a run directory of an older version) the run files and logs."""
+    if name in (MANIFEST, CHECKPOINT) or name.endswith(".tmp"):
+        return True
+    if manifest is not None:
+        return name in manifest["files"]
+    return name in RUN_FILES or name.lower().endswith(LOG_SUFFIXES)
+
+
+def discard_old(d: Path, real: Path | None) -> bool:
+    """Remove the old run (or an abandoned stage) `d`: the files runs write are deleted
+    (symlinks unlinked, never followed); anything else is moved into the run directory
+    `real` if it has no entry of that name, else `d` is kept with a warning. True if `d` is gone."""
+    d = Path(d)
+    manifest = read_manifest(d)
+    kept = []
+    try:
+        entries = list(os.scandir(d))
+    except FileNotFoundError:
+        return True
+    for e in entries:
+        if _owned(e.name, manifest):
+            if e.is_dir(follow_symlinks=False):
+                shutil.rmtree(e.path)
+            else:
+                os.unlink(e.path)
+        elif real is not None and os.path.isdir(real) and not os.path.lexists(real / e.name):
+            os.rename(e.path, real / e.name)  # the user's, put there during the run: it stays in DIR
+        else:
+            kept.append(e.name)
+    if kept:
+        print(f"wmr-cosim: warning: {d} kept: it holds {', '.join(sorted(kept)[:3])}, which no run wrote",
+              file=sys.stderr)
+        return False
+    os.rmdir(d)
+    return True
+
+
+def _siblings(real: Path, infix: str) -> list[Path]:
+    prefix = f".{real.name}{infix}"
+    out = []
+    try:
+        for e in os.scandir(real.parent):
+            if (e.name.startswith(prefix) and len(e.name) == len(prefix) + SUFFIX_LEN
+                    and e.is_dir(follow_symlinks=False)):
+                out.append(Path(e.path))
+    except FileNotFoundError:
+        pass
+    return out
+
+
+def _finished(d: Path) -> float:
+    m = read_manifest(d)
+    try:
+        return float(m["finished_unix"]) if m else -math.inf
+    except (TypeError, ValueError, KeyError):
+        return -math.inf
+
+
+def recover(real: Path) -> None:
+    """Finish or undo a swap a crash interrupted, and remove stale stages of `real` (module
+    docstring: the states). Call only while holding `run_lock` of `real`."""
+    stages, olds = _siblings(real, STAGE), _siblings(real, OLD)
+    if not os.path.lexists(real):
+        complete = [p for p in stages if read_manifest(p) is not None]
+        pick = None
+        if complete:  # the new run was complete: finish the swap
+            pick = max(complete, key=_finished)
+            stages.remove(pick)
+        elif olds:  # undo: the old run back in place
+            pick = max(olds, key=lambda p: (_finished(p), os.lstat(p).st_mtime))
+            olds.remove(pick)
+        if pick is not None:
+            os.rename(pick, real)
+            fsync_dir(real.parent)
+    for d in stages + olds:
+        discard_old(d, real if os.path.isdir(real) else None)
 
 
 def write_run_files(stage: Path, *, sc, trace, metrics: dict, recording_id: str, orbits: dict | None = None,
