@@ -32,6 +32,7 @@ resume into DIR) does with them:
     DIR old, .partial-X incomplete (no manifest)     remove the stage          -> old run
     DIR old, .partial-X complete (crash before swap) remove the stage          -> old run
     DIR new, .partial-X = old run (after exchange)   discard it                -> new run
+                                                     (commit renames it .old-X at once)
     DIR missing, .old-X and .partial-X complete      rename the stage to DIR   -> new run
     DIR missing, .old-X, no complete stage           rename .old-X back to DIR -> old run
     DIR new, .old-X (crash before the discard)       discard it                -> new run
@@ -57,11 +58,13 @@ import json
 import math
 import os
 import shutil
+import signal
 import stat
 import sys
 import tempfile
 import time
 import uuid
+from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Callable, Iterable
 
@@ -255,7 +258,9 @@ def _foreign(real: Path, allowed: set[str]) -> str | None:
             return f"{e.name} is a symlink; run directories hold no symlinks (remove it)"
         if e.name == CHECKPOINT and e.is_dir(follow_symlinks=False):
             for c in sorted(os.scandir(e.path), key=lambda c: c.name):
-                if c.is_symlink() or not c.is_file(follow_symlinks=False) or not _checkpoint_file_ok(c.name):
+                if c.is_symlink():
+                    return f"{CHECKPOINT}/{c.name} is a symlink; run directories hold no symlinks (remove it)"
+                if not c.is_file(follow_symlinks=False) or not _checkpoint_file_ok(c.name):
                     return (f"{CHECKPOINT}/{c.name} is not a file a checkpoint writes; a run replaces its whole "
                             "directory (move it, or choose another --out)")
             continue
@@ -304,11 +309,6 @@ def check_output(out_dir: str | Path, *, sc=None, inputs: Iterable[tuple[str, st
                           f"PATH_MAX {path_max})")
     if not os.access(anc, os.W_OK | os.X_OK):
         raise OutputError(f"{what}: cannot write in {anc} ({'read-only file system' if _read_only(anc) else 'permission denied'})")
-    if real.is_dir():
-        names = set(run_files(sc)) if sc is not None else set()
-        bad = _foreign(real, names)
-        if bad:
-            raise OutputError(f"{out_dir}: {bad}")
     for label, p in inputs:
         if not p:
             continue
@@ -316,6 +316,11 @@ def check_output(out_dir: str | Path, *, sc=None, inputs: Iterable[tuple[str, st
         if rp == real or real in rp.parents:
             raise OutputError(f"{what} {out_dir}: holds this run's input {p} ({label}); a run replaces its whole "
                               "directory, so choose another --out")
+    if real.is_dir():
+        names = set(run_files(sc)) if sc is not None else set()
+        bad = _foreign(real, names)
+        if bad:
+            raise OutputError(f"{out_dir}: {bad}")
     if estimate is None and sc is not None:
         estimate = estimate_bytes(sc)
     if estimate:
@@ -478,13 +483,31 @@ def _fsync_file(path: Path) -> None:
         os.close(fd)
 
 
+@contextmanager
+def _signals_deferred():
+    """SIGINT and SIGTERM wait (blocked) until the block ends: the swap is not cut in the middle
+    by a Python-level handler (a kill -9 still is: `recover` handles that)."""
+    sigs = {signal.SIGINT, signal.SIGTERM}
+    try:
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+    except (AttributeError, OSError, ValueError):
+        old = None
+    try:
+        yield
+    finally:
+        if old is not None:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 def commit(stage: Path, out_dir: str | Path, names: tuple[str, ...] = RUN_FILES) -> Path:
     """Make the complete run in `stage` the run directory `out_dir`; returns the resolved DIR.
 
     The stage keeps only `names` (anything else in it is the run's own scratch), its files are
     fsynced, the manifest is written last, then the directories are swapped and the old run
-    discarded (module docstring: the states a crash can leave). On an error before the swap
-    the old DIR is untouched and the stage is left to the caller (who removes it)."""
+    discarded (module docstring: the states a crash can leave). An error before the swap
+    raises with the old DIR untouched and the stage left to the caller (who removes it); after
+    the swap nothing raises (a leftover is reported and removed by the next `recover`), and the
+    stage's name is free again, so a caller's cleanup cannot touch the old run."""
     stage = Path(stage)
     real = resolve_out(out_dir)
     if stage.parent != real.parent:
@@ -501,27 +524,40 @@ def commit(stage: Path, out_dir: str | Path, names: tuple[str, ...] = RUN_FILES)
             os.unlink(e.path)
     manifest = {"format": MANIFEST_FORMAT, "version": 1, "run_id": uuid.uuid4().hex,
                 "finished_unix": time.time(), "files": files}
-    write_json_atomic(stage / MANIFEST, manifest, durable=True)  # from here on the stage is complete
-    os.chmod(stage, 0o755)  # mkdtemp made it 0700
-    fsync_dir(stage)
-    if not os.path.lexists(real):
-        os.rename(stage, real)
-        fsync_dir(real.parent)
-        return real
-    if exchange(stage, real):
-        fsync_dir(real.parent)
-        discard_old(stage, real)  # the old run now sits at the stage's name
-    else:
+    with _signals_deferred():
+        write_json_atomic(stage / MANIFEST, manifest, durable=True)  # from here on the stage is complete
+        os.chmod(stage / MANIFEST, 0o644)
+        os.chmod(stage, 0o755)  # mkdtemp made it 0700
+        fsync_dir(stage)
         old = real.parent / f".{real.name}{OLD}{stage.name[-SUFFIX_LEN:]}"
-        os.rename(real, old)
-        try:
+        if not os.path.lexists(real):
             os.rename(stage, real)
-        except BaseException:
-            os.rename(old, real)  # undo: the old run stays
-            raise
-        fsync_dir(real.parent)
-        discard_old(old, real)
+            fsync_dir(real.parent)
+            return real
+        if exchange(stage, real):  # one atomic step; the old run now sits at the stage's name
+            fsync_dir(real.parent)
+            try:
+                os.rename(stage, old)
+            except OSError as exc:
+                _warn(f"{stage}: the previous run stays there ({exc.strerror}); the next run removes it")
+                return real
+        else:
+            os.rename(real, old)
+            try:
+                os.rename(stage, real)
+            except BaseException:
+                os.rename(old, real)  # undo: the old run stays
+                raise
+            fsync_dir(real.parent)
+        try:
+            discard_old(old, real)
+        except OSError as exc:
+            _warn(f"{old}: not fully removed ({exc.strerror}); the next run into {real.name} removes it")
     return real
+
+
+def _warn(text: str) -> None:
+    print(f"wmr-cosim: warning: {text}", file=sys.stderr)
 
 
 def _owned(name: str, manifest: dict | None) -> bool:
@@ -545,6 +581,7 @@ def discard_old(d: Path, real: Path | None) -> bool:
         entries = list(os.scandir(d))
     except FileNotFoundError:
         return True
+    entries.sort(key=lambda e: e.name == MANIFEST)  # the manifest last: it says what else is ours
     for e in entries:
         if _owned(e.name, manifest):
             if e.is_dir(follow_symlinks=False):
@@ -556,8 +593,7 @@ def discard_old(d: Path, real: Path | None) -> bool:
         else:
             kept.append(e.name)
     if kept:
-        print(f"wmr-cosim: warning: {d} kept: it holds {', '.join(sorted(kept)[:3])}, which no run wrote",
-              file=sys.stderr)
+        _warn(f"{d} kept: it holds {', '.join(sorted(kept)[:3])}, which no run wrote")
         return False
     os.rmdir(d)
     return True
