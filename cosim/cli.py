@@ -44,7 +44,7 @@ from pathlib import Path
 from wmr_cosim.errors import StorageError, UserError
 
 # errno of an OSError that means "the output could not be written" (exit 3, not a traceback)
-_STORAGE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EIO, errno.EROFS, errno.EFBIG})
+_STORAGE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG})
 
 
 class Terminated(BaseException):

@@ -341,7 +341,7 @@ def test_missing_arguments_and_resume_of_a_non_run_directory(tmp_path):
     assert_user_error(wmr("resume", str(tmp_path)), None, "no checkpoint to resume")
     assert_user_error(wmr("resume", str(tmp_path / "some.txt")), None, "no such run directory")
     (tmp_path / "checkpoint").mkdir()
-    (tmp_path / "checkpoint" / "checkpoint.json").write_text('{"format": "wmr-cosim/checkpoint", "version": 1}')
+    (tmp_path / "checkpoint" / "checkpoint.json").write_text('{"format": "wmr-cosim/checkpoint", "version": 2}')
     assert_user_error(wmr("resume", str(tmp_path)), None, "missing or of the wrong type")
     assert not (tmp_path / "metrics.json").exists()
 

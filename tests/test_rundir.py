@@ -348,6 +348,12 @@ def test_every_bad_out_is_one_line_exit_2_before_simulating(tmp_path, capsys, no
         assert _run(out) == 2, what
         line = _one_line(capsys.readouterr().err)
         assert fragment in line, (what, line)
+    (tmp_path / "here").mkdir()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(tmp_path / "here")
+        for out in (".", str(tmp_path)):  # the directory the user is in, or one holding it
+            assert _run(out) == 2
+            assert "the current directory" in _one_line(capsys.readouterr().err)
     assert not no_simulation
     after = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file() and not p.is_symlink()}
     assert after == before  # nothing written, nothing removed

@@ -59,7 +59,6 @@ import math
 import os
 import shutil
 import signal
-import stat
 import sys
 import tempfile
 import time
@@ -188,6 +187,13 @@ def resolve_out(out_dir: str | Path) -> Path:
     if os.path.ismount(real):
         raise OutputError(f"{out_dir}: a mount point; a run replaces its whole directory, so use a directory "
                           f"inside it (e.g. --out {out_dir}/run)")
+    try:
+        cwd = Path(os.path.realpath(os.getcwd()))
+    except OSError:
+        cwd = None
+    if cwd is not None and (real == cwd or real in cwd.parents):
+        raise OutputError(f"{out_dir}: the current directory or one holding it; a run replaces its whole "
+                          "directory, so name a directory inside it")
     return real
 
 
