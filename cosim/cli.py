@@ -331,11 +331,12 @@ def main(argv: list[str] | None = None) -> int:
               "the previous results are untouched", file=sys.stderr)
         return 3
     except KeyboardInterrupt:
-        print("wmr-cosim: interrupted; the unfinished run was removed, earlier results are untouched", file=sys.stderr)
+        print("wmr-cosim: interrupted: unfinished run removed (a checkpoint stays for resume), earlier results "
+              "are untouched", file=sys.stderr)
         return 130
     except Terminated:
-        print("wmr-cosim: terminated (SIGTERM); the unfinished run was removed, earlier results are untouched",
-              file=sys.stderr)
+        print("wmr-cosim: terminated (SIGTERM): unfinished run removed (a checkpoint stays for resume), earlier "
+              "results are untouched", file=sys.stderr)
         return 143
     finally:
         if old is not None:
