@@ -11,6 +11,8 @@ ID map (11-bit IDs, lower ID wins arbitration; robot ``k`` is 0-based, 0..31)::
                                             i_R, i_L, step                          32 B
     0x400 + k   WSEG_kk   robot k -> all    NN-weight segment (see bus.weights)     64 B
     0x700 + k   HB_kk     robot k -> all    state, rejects, step                     8 B
+    0x740       HELLO     master -> all     version, n_robots, dt, hash (start-up)  16 B
+    0x741 + k   HELLO_kk  robot k -> all    version, n_robots, dt, hash (start-up)  16 B
 
 Signals are little-endian scaled integers (resolution / range, half an LSB is the
 worst quantisation error): x, y 10 um / +-21 km (int32); theta 1 urad / +-2147 rad
@@ -29,6 +31,7 @@ API::
     msg = cat.encode_command(robot, step, u_R, u_L)
     msg = cat.encode_sensor(robot, step, values)   # mapping or sequence in SENSOR_FIELDS order
     msg = cat.encode_heartbeat(robot, step, state, rejects=0)
+    msg = cat.encode_hello(robot, n_robots, dt, digest)  # robot None: the master (real-time start-up)
     frame = cat.decode(msg)              # Frame(kind, robot, fields) or None (rejected, counted)
     cat.rejects.as_dict()                # {"unknown_id": 3, "wrong_length": 1, ...}
 
@@ -58,8 +61,8 @@ import cantools
 
 DBC_PATH = Path(__file__).with_name("wmr.dbc")
 
-KINDS = ("sync", "command", "sensor", "weight", "heartbeat")
-_PREFIX = {"SYNC": "sync", "CMD": "command", "SENS": "sensor", "WSEG": "weight", "HB": "heartbeat"}
+KINDS = ("sync", "command", "sensor", "weight", "heartbeat", "hello")
+_PREFIX = {"SYNC": "sync", "CMD": "command", "SENS": "sensor", "WSEG": "weight", "HB": "heartbeat", "HELLO": "hello"}
 SENSOR_FIELDS = ("x", "y", "theta", "v", "omega", "omega_R", "omega_L", "i_R", "i_L")
 COMMAND_FIELDS = ("u_R", "u_L")
 HB_STATES = {"boot": 0, "ready": 1, "running": 2, "fault": 3}
@@ -110,7 +113,7 @@ class RejectCounter:
 
 class Frame(NamedTuple):
     kind: str  # one of KINDS
-    robot: int | None  # 0-based robot index (None for SYNC)
+    robot: int | None  # 0-based robot index (None for SYNC and the master's HELLO)
     fields: dict[str, Any]
 
 
@@ -378,6 +381,8 @@ class Catalog:
         self._sens = [by_kind["sensor"].get(k) for k in range(n)]
         self._hb = [by_kind["heartbeat"].get(k) for k in range(n)]
         self._wseg = [by_kind["weight"].get(k) for k in range(n)]
+        self._hello = [by_kind["hello"].get(k) for k in range(n)]
+        self._hello_master = by_kind["hello"].get(None)
         self._kind_of = {fid: (lay.kind, lay.robot) for fid, lay in self._by_id.items()}
 
     @classmethod
@@ -416,8 +421,11 @@ class Catalog:
     def _layout(self, kind: str, robot: int | None) -> _Layout:
         if kind == "sync":
             lay = self._sync
+        elif kind == "hello" and robot is None:
+            lay = self._hello_master
         else:
-            table = {"command": self._cmd, "sensor": self._sens, "heartbeat": self._hb, "weight": self._wseg}[kind]
+            table = {"command": self._cmd, "sensor": self._sens, "heartbeat": self._hb, "weight": self._wseg,
+                     "hello": self._hello}[kind]
             if not isinstance(robot, int) or not 0 <= robot < len(table):
                 raise ValueError(f"robot index {robot!r} outside 0..{len(table) - 1}")
             lay = table[robot]
@@ -456,6 +464,13 @@ class Catalog:
         if isinstance(state, str):
             state = HB_STATES[state]
         return self._msg(lay, lay.codec.encode(state, min(int(rejects), 65535), step), timestamp)
+
+    def encode_hello(self, robot: int | None, n_robots: int, dt: float, digest: int, version: int = 1,
+                     timestamp: float = 0.0) -> can.Message:
+        """The start-up HELLO of robot `robot`'s controller (None: the master): the sender's
+        scenario hash `digest` (64-bit unsigned), its robot count and dt (cosim/handshake.py)."""
+        lay = self._layout("hello", robot)
+        return self._msg(lay, lay.codec.encode(version, n_robots, dt, digest), timestamp)
 
     def encode(self, kind: str, robot: int | None, fields: Mapping[str, Any], timestamp: float = 0.0) -> can.Message:
         """Generic encoder: all DBC signals of the frame by name (not for weight frames)."""

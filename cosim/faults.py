@@ -216,7 +216,8 @@ class FaultInjector:
         self.k_start = self._step(cfg.start)
         self.k_stop = self._step(cfg.stop)
         self.kind_idx = {fid: KINDS.index(kind) for fid, (kind, _) in ((f, catalog.kind_of(f))
-                                                                         for f in catalog.kind_map())}
+                                                                         for f in catalog.kind_map())
+                         if kind in KINDS}  # not the start-up HELLO of real-time runs
         self.p_loss = cfg.loss.values()
         self.p_flip = cfg.bitflip.values()
         self.p_dup = cfg.duplicate.values()

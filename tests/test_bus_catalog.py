@@ -29,10 +29,10 @@ def _all_layouts():
 
 def test_dbc_loads_with_every_message_fd_and_11_bit():
     names = {m.name for m in DB.messages}
-    assert len(DB.messages) == 1 + 4 * 32
-    assert "SYNC" in names
+    assert len(DB.messages) == 1 + 4 * 32 + 1 + 32  # ... and the start-up HELLO of the master and of each robot
+    assert {"SYNC", "HELLO"} <= names
     for k in range(32):
-        assert {f"CMD_{k:02d}", f"SENS_{k:02d}", f"WSEG_{k:02d}", f"HB_{k:02d}"} <= names
+        assert {f"CMD_{k:02d}", f"SENS_{k:02d}", f"WSEG_{k:02d}", f"HB_{k:02d}", f"HELLO_{k:02d}"} <= names
     for m in DB.messages:
         assert m.is_fd, m.name
         assert not m.is_extended_frame
@@ -47,8 +47,11 @@ def test_priorities_follow_ids():
     assert max(ids["command"]) < min(ids["sensor"])
     assert max(ids["sensor"]) < min(ids["weight"])
     assert max(ids["weight"]) < min(ids["heartbeat"])
-    all_ids = [CAT.frame_id("sync")] + sum(ids.values(), [])
-    assert len(set(all_ids)) == len(all_ids) == 129
+    # the start-up HELLO (real-time handshake, never during the steps) comes after every heartbeat
+    hello = [CAT.frame_id("hello", None)] + [CAT.frame_id("hello", k) for k in range(32)]
+    assert max(ids["heartbeat"]) < min(hello)
+    all_ids = [CAT.frame_id("sync")] + sum(ids.values(), []) + hello
+    assert len(set(all_ids)) == len(all_ids) == 162
 
 
 # The catalog as designed (README "How one step works" and "The bus budget"), written here and not
@@ -71,6 +74,9 @@ _DESIGN = {
              + [(f"D{i}", 40 + 64 * i, 64, False, 1, None) for i in range(7)] + [("D7", 488, 24, False, 1, None)]),
     "HB": (0x700, 8, "R", [("state", 0, 8, False, 1, None), ("rejects", 16, 16, False, 1, None),
                            ("step", 32, 32, False, 1, None)]),
+    # the master's HELLO at 0x740, robot k's at 0x741 + k: version, robot count, dt (1 us), 64-bit scenario digest
+    "HELLO": (0x740, 16, "MASTER+R", [("version", 0, 8, False, 1, None), ("n_robots", 8, 8, False, 1, None),
+                                      ("dt", 32, 32, False, 1e-6, "s"), ("hash", 64, 64, False, 1, None)]),
 }
 N_ROBOTS = 32
 
@@ -80,6 +86,11 @@ def _check_against_design(db) -> None:
     for kind, (base, length, sender, sigs) in _DESIGN.items():
         if kind == "SYNC":
             expected["SYNC"] = (base, length, [sender], sigs)
+            continue
+        if kind == "HELLO":
+            expected["HELLO"] = (base, length, ["MASTER"], sigs)
+            for k in range(N_ROBOTS):
+                expected[f"HELLO_{k:02d}"] = (base + 1 + k, length, [f"R{k:02d}"], sigs)
             continue
         for k in range(N_ROBOTS):
             expected[f"{kind}_{k:02d}"] = (base + k, length, [sender if sender == "MASTER" else f"R{k:02d}"], sigs)
@@ -199,7 +210,7 @@ def test_generic_encode_matches_named_encoders():
 
 
 def test_round_trip_every_message_in_the_catalog():
-    """Every one of the 129 messages encodes and decodes back to its own kind and robot."""
+    """Every one of the 162 messages encodes and decodes back to its own kind and robot."""
     for m in DB.messages:
         kind, robot = CAT.kind_of(m.frame_id)
         if kind == "weight":
