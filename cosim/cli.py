@@ -10,7 +10,10 @@ Commands:
   build-fmu  build and validate the WMRPlant FMU
 
 User errors (bad scenario, bad knowledge file, bad bus URL, bad arguments, a directory
-without a usable checkpoint) print one line on stderr and exit with code 2.
+without a usable checkpoint, plant and controllers started on different scenarios) print
+one line on stderr and exit with code 2. A real-time process whose bus goes away (the
+relay stopped) prints one line and exits with code 3; the plant side's run directory then
+holds the steps done, marked incomplete (metrics.json "complete": false).
 
 Faults: `run --fault KEY=VALUE` (repeatable) sets a field of the scenario's [faults]
 section (scenarios/README.md): KEY is the dotted path below [faults], VALUE a TOML value
@@ -267,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as exc:  # the one user-error root (wmr_cosim.errors): one line, exit 2
         text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         print(f"wmr-cosim: error: {text}", file=sys.stderr)
-        return 2
+        return int(getattr(exc, "exit_code", 2))  # 3: the bus went away during a real-time run (BusLost)
     except KeyboardInterrupt:
         print("wmr-cosim: interrupted", file=sys.stderr)
         return 130

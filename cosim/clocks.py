@@ -51,13 +51,15 @@ from wmr_cosim.timebase import period_steps
 
 from .assembly import System, make_scheduler
 from .faults import ORIGIN_MASTER
+from .handshake import VERSION as HELLO_VERSION, ScenarioMismatch, handshake_digest, mismatch_text
 
 __all__ = ["LockstepClock", "WallClock", "QuietGC", "deadline_margin", "percentiles", "selectable", "tcp_nodelay",
-           "ControllersMissing", "SPIN_S", "SLIP_AFTER"]
+           "ControllersMissing", "BusLost", "SPIN_S", "SLIP_AFTER", "HELLO_EVERY_S"]
 
 SPIN_S = 3e-4  # the last 0.3 ms before a step start is busy-waited (sleep/select wake-up is coarser)
 SLIP_AFTER = 0.5  # a step starting later than this fraction of dt re-anchors the schedule
 POLL_S = 5e-5  # sleep between polls of a bus that cannot be waited on (see `selectable`)
+HELLO_EVERY_S = 0.25  # the plant side's HELLO while it waits for the controllers (and at once after each new one)
 _HB_STATE_NAMES = {v: k for k, v in HB_STATES.items()}
 
 
@@ -191,6 +193,27 @@ class ControllersMissing(UserError):
     """The plant side saw no frame from some robots' controllers within the wait time."""
 
 
+class BusLost(UserError):
+    """The bus went away (the relay stopped, the interface went down): one line, exit 3.
+
+    Not a mistake in the input (exit 2) but the loss of the run's environment. If it
+    happens during the steps, the plant side still writes its run directory, marked
+    incomplete (metrics.json "complete": false, "incomplete_reason"); `steps` is the number
+    of steps done (None before the run). `written` says whether the run files were staged."""
+
+    exit_code = 3
+
+    def __init__(self, text: str, steps: int | None = None):
+        super().__init__(text)
+        self.steps = steps
+        self.written = False
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+
+
 class QuietGC:
     """Automatic garbage collection off inside a real-time loop; `maybe_collect` in slack time.
 
@@ -282,6 +305,10 @@ class WallClock:
             for kind in ("command", "weight", "heartbeat"):
                 self.own_ids[cat.frame_id(kind, r)] = r
         self._kind_of = cat.kind_of
+        # the start-up handshake (cosim/handshake.py): robot -> HELLO ID, and this side's HELLO fields
+        self._hello_ids = {cat.frame_id("hello", r): r for r in range(R)}
+        self.hello = {"version": HELLO_VERSION, "n_robots": R, "dt": dt, "hash": handshake_digest(s.sc)}
+        self.hello_ok = np.zeros(R, dtype=bool)
         self._can_block = selectable(bus)
         self._pending_log: list[can.Message] = []
         # statistics
@@ -327,6 +354,8 @@ class WallClock:
         if kname in ("weight", "heartbeat") and r is None:
             self.s.cat.rejects.add("not_a_robot_of_the_scenario")
             return
+        if kname == "hello":  # start-up only (`wait_for_controllers`); during the steps: counted, not used
+            return
         if kname == "weight":
             self.weight_frames[r] += 1
             fr = self.s.cat.decode(msg)
@@ -348,9 +377,20 @@ class WallClock:
         if r >= 0 and bridge.last_cmd_step[r] == bridge.k:
             self.cmd_latency[r, bridge.k] = time.perf_counter() - self._t_step
 
+    def _lost(self, exc: BaseException) -> BusLost:
+        k = self.steps_done
+        where = self.bus_url or "the bus"
+        if not self._t_begin:
+            return BusLost(f"lost the bus {where} before the run: {_one_line(exc)}")
+        return BusLost(f"lost the bus {where} at t = {k * self.dt:.3f} s (step {k} of {self.s.sc.run.n_steps}): "
+                       f"{_one_line(exc)}", steps=k)
+
     def _send(self, msg: can.Message) -> None:
         msg.timestamp = time.time()
-        self.bus.send(msg)
+        try:
+            self.bus.send(msg)
+        except Exception as exc:  # noqa: BLE001 - the relay went away (WebsocketClosed, OSError, CanError)
+            raise self._lost(exc) from None
         self._pending_log.append(msg)
         kind = self._kind_of(msg.arbitration_id)
         kname = kind[0] if kind is not None else "other"
@@ -360,24 +400,36 @@ class WallClock:
     def _recv_until(self, t_until: float) -> can.Message | None:
         """The next frame, or None once the perf_counter passes t_until (see `selectable`)."""
         recv, pc = self.bus.recv, time.perf_counter
-        if self._can_block:
-            rem = t_until - pc()
-            return recv(rem if rem > 0 else 0.0)
-        while True:
+        try:
+            if self._can_block:
+                rem = t_until - pc()
+                return recv(rem if rem > 0 else 0.0)
             msg = recv(0.0)
+        except Exception as exc:  # noqa: BLE001 - the relay went away (WebsocketClosed, OSError, CanError)
+            raise self._lost(exc) from None
+        while True:
             if msg is not None:
                 return msg
             rem = t_until - pc()
             if rem <= 0:
                 return None
             time.sleep(POLL_S if rem > POLL_S else rem)
+            try:
+                msg = recv(0.0)
+            except Exception as exc:  # noqa: BLE001
+                raise self._lost(exc) from None
 
     def _drain_now(self) -> None:
         recv, on = self.bus.recv, self.on_frame
-        msg = recv(0.0)
-        while msg is not None:
-            on(msg)
+        try:
             msg = recv(0.0)
+            while msg is not None:
+                on(msg)
+                msg = recv(0.0)
+        except BusLost:
+            raise
+        except Exception as exc:  # noqa: BLE001 - the relay went away
+            raise self._lost(exc) from None
 
     def _serve_until(self, t_until: float) -> None:
         get, on, pc = self._recv_until, self.on_frame, time.perf_counter
@@ -394,28 +446,62 @@ class WallClock:
             pass
 
     # -- start -------------------------------------------------------------------------------
-    def wait_for_controllers(self, timeout: float) -> float:
-        """Block until every robot's controller has sent a frame; returns the seconds waited.
+    def send_hello(self) -> None:
+        h = self.hello
+        self._send(self.s.cat.encode_hello(None, h["n_robots"], h["dt"], h["hash"], version=h["version"]))
 
-        Raises `ControllersMissing` (one line naming the robots) after `timeout` s."""
+    def on_hello(self, msg: can.Message) -> None:
+        """A controller's HELLO (start-up handshake, cosim/handshake.py): the same scenario digest, or
+        `ScenarioMismatch` after this side's HELLO has gone out once more (the controller stops too)."""
+        r = self._hello_ids[msg.arbitration_id]
+        self._pending_log.append(msg)
+        self.seen[r] = True
+        fr = self.s.cat.decode(msg)
+        if fr is None:
+            return  # counted as a reject; the controller's next HELLO may do
+        f = fr.fields
+        if int(f["version"]) != self.hello["version"] or int(f["hash"]) != self.hello["hash"]:
+            self.send_hello()
+            self._flush_log()
+            raise ScenarioMismatch(mismatch_text(f"{self.s.sc.robots[r].name}'s controller", f, "this plant side",
+                                                 self.hello))
+        if not self.hello_ok[r]:
+            self.hello_ok[r] = True
+            self.send_hello()  # the controller that just announced itself sees this side's HELLO
+
+    def wait_for_controllers(self, timeout: float) -> float:
+        """Block until every robot's controller has sent its HELLO with this scenario's digest (the
+        start-up handshake); returns the seconds waited. This side's HELLO goes out every
+        `HELLO_EVERY_S` and at once after each controller's first.
+
+        Raises `ControllersMissing` (one line naming the robots) after `timeout` s, and
+        `ScenarioMismatch` (one line) at a controller's HELLO with another digest."""
         t_start = time.monotonic()
         get, on = self._recv_until, self.on_frame
-        next_check = t_start
+        next_check = next_hello = t_start
         s = self.s
-        while not self.seen.all():
+        hello_ids = self._hello_ids
+        while not self.hello_ok.all():
             now = time.monotonic()
             if now - t_start > timeout:
-                missing = [s.sc.robots[r].name for r in range(len(self.seen)) if not self.seen[r]]
+                missing = [s.sc.robots[r].name + ("" if not self.seen[r] else " (frames, but no HELLO)")
+                           for r in range(len(self.seen)) if not self.hello_ok[r]]
                 where = self.bus_url or "the bus"
                 raise ControllersMissing(
                     f"no controller for {', '.join(missing)} on {where} within {timeout:g} s "
                     f"(start each with: wmr-cosim controller --scenario S --robot K --bus {where})")
+            if now >= next_hello:
+                self.send_hello()
+                next_hello = now + HELLO_EVERY_S
             if self.check is not None and now >= next_check:
                 self.check()
                 next_check = now + 0.2
             msg = get(time.perf_counter() + min(0.05, max(1e-3, timeout - (now - t_start))))
             if msg is not None:
-                on(msg)
+                if msg.arbitration_id in hello_ids and len(msg.data) <= 64:
+                    self.on_hello(msg)
+                else:
+                    on(msg)
         # frames seen while waiting belong to no step: start the statistics clean
         self._flush_log()
         s.sched = make_scheduler(s.sc, s.cat)

@@ -96,8 +96,9 @@ from wmr_cosim.errors import UserError
 from wmr_cosim.timebase import period_steps
 
 from .assembly import assemble, make_catalog, make_node
-from .clocks import ControllersMissing, QuietGC, WallClock, selectable, tcp_nodelay
+from .clocks import BusLost, ControllersMissing, QuietGC, WallClock, selectable, tcp_nodelay
 from .engine import Engine
+from .handshake import VERSION as HELLO_VERSION, ScenarioMismatch, handshake_digest, mismatch_text
 from .node import ControllerNode, NodePort
 from .records.metrics import bus_metrics, clean_json, robot_metrics, run_metrics
 from .records.rundir import (
@@ -110,7 +111,7 @@ from .records.rundir import (
 )
 from .scenario import Scenario
 
-__all__ = ["ControllersMissing", "NoPlant", "PacedTx", "PlantLoop", "acceptance_filters", "run_controller_process",
+__all__ = ["BusLost", "ControllersMissing", "NoPlant", "PacedTx", "ScenarioMismatch", "close_bus", "PlantLoop", "acceptance_filters", "run_controller_process",
            "run_plant_process", "run_realtime", "warm_up"]
 
 TX_IDLE_S = 3e-4  # a node lets its queued weight segments out after this long without a frame
@@ -119,6 +120,61 @@ SWITCH_INTERVAL_S = 5e-4  # GIL hand-over while the relay's threads share the pl
 
 class NoPlant(UserError):
     """A controller process saw no SYNC frame within its idle timeout."""
+
+
+def close_bus(bus) -> None:
+    """Shut `bus` down whatever state its connection is in. python-can-remote's shutdown raises
+    when the relay has gone away, and python-can would then retry it when the bus object is
+    collected at exit, printing a traceback: the bus is marked shut down here either way."""
+    try:
+        bus.shutdown()
+    except Exception:  # noqa: BLE001 - WebsocketClosed, OSError, ...
+        sock = getattr(bus, "socket", None)
+        try:
+            if sock is not None:
+                sock.close()
+        except Exception:  # noqa: BLE001
+            pass
+        try:
+            can.BusABC.shutdown(bus)
+        except Exception:  # noqa: BLE001
+            pass
+
+
+class _HelloTap:
+    """A controller's bus until the start-up handshake is done (cosim/handshake.py): it checks the
+    plant side's HELLO (another scenario digest: this side's HELLO once more, then
+    `ScenarioMismatch`) and refuses a SYNC that comes before it. `send` is the bus's own."""
+
+    def __init__(self, bus, cat: Catalog, r: int, hello: dict, name: str, bus_url: str):
+        self.bus = bus
+        self.send = bus.send
+        self.cat, self.r, self.hello, self.name, self.bus_url = cat, r, hello, name, bus_url
+        self.master_id = cat.frame_id("hello", None)
+        self.sync_id = cat.frame_id("sync")
+        self.ok = False
+
+    def my_hello(self) -> can.Message:
+        h = self.hello
+        return self.cat.encode_hello(self.r, h["n_robots"], h["dt"], h["hash"], version=h["version"])
+
+    def recv(self, timeout=None):
+        msg = self.bus.recv(timeout)
+        if msg is not None and not self.ok:
+            fid = msg.arbitration_id
+            if fid == self.master_id:
+                fr = self.cat.decode(msg)
+                if fr is not None:
+                    f = fr.fields
+                    if int(f["version"]) != self.hello["version"] or int(f["hash"]) != self.hello["hash"]:
+                        self.bus.send(self.my_hello())  # the plant side stops too
+                        raise ScenarioMismatch(f"{self.name}: " + mismatch_text(
+                            f"the plant side on {self.bus_url}", f, "this controller", self.hello))
+                    self.ok = True
+            elif fid == self.sync_id:
+                raise ScenarioMismatch(f"{self.name}: SYNC on {self.bus_url} before the plant side's HELLO "
+                                       "(the plant side runs another version of wmr-cosim?)")
+        return msg
 
 
 # ---------------------------------------------------------------------------------------
@@ -286,12 +342,15 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
         knowledge = load_knowledge(sc.run.knowledge, expect_grid=sc.controller.rbf, expect_robots=sc.n_robots)
     name = sc.robots[r].name
     port: NodePort | None = None
+    cat = make_catalog(sc)
+    hello = {"version": HELLO_VERSION, "n_robots": sc.n_robots, "dt": sc.run.dt, "hash": handshake_digest(sc)}
     tx = PacedTx(lambda m: port.transmit(m, node), make_catalog(sc), period_steps(sc.bus.weight_period, sc.run.dt),
                  bus_share(sc))
     timers = _Timers()
     node = timers.node = make_node(sc, r, tx, knowledge=knowledge, timer=timers)
-    bus = open_bus(bus_url, can_filters=acceptance_filters(node.interested()))
+    bus = open_bus(bus_url, can_filters=acceptance_filters(set(node.interested()) | {cat.frame_id("hello", None)}))
     tcp_nodelay(bus)
+    tap = _HelloTap(bus, cat, r, hello, name, bus_url)
     stop = stop if stop is not None else threading.Event()
     old_handler = None
     if threading.current_thread() is threading.main_thread():
@@ -302,7 +361,7 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
     t_first = t_last = None
     try:
         warm_up(sc, r, knowledge)
-        port = NodePort(bus, [node])
+        port = NodePort(tap, [node])  # the tap until the plant side's HELLO has matched
         can_block = selectable(bus)
         hb_period = min(0.1, sc.bus.heartbeat_period) if sc.bus.heartbeat_period > 0 else 0.1
         quiet = QuietGC().__enter__()
@@ -321,12 +380,18 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
                 timers.fire(time.monotonic())
                 if not got and tx.pending:
                     tx.release()  # idle since the command: the bulk frames may go
+            except ScenarioMismatch:
+                outcome = "scenario mismatch"
+                raise
             except Exception as exc:  # noqa: BLE001 - the bus went away (server stopped, interface down)
                 if t_first is not None and time.monotonic() - t_last > 0.2:
                     outcome = "bus closed after the run"
                     break
+                outcome = "bus lost"
                 why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-                raise UserError(f"{name}: lost the bus {bus_url}: {why}") from None
+                raise BusLost(f"{name}: lost the bus {bus_url}: {why}") from None
+            if tap.ok and port.bus is tap:
+                port.bus = bus  # handshake done: frames straight from the bus
             now = time.monotonic()
             if node.sync_step != last_sync:
                 last_sync = node.sync_step
@@ -342,7 +407,12 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
                                   "(is the plant side running?)")
                 if now - t_hb >= hb_period:
                     t_hb = now
-                    port.transmit(node.cat.encode_heartbeat(r, 0, "ready"), node)
+                    try:
+                        port.transmit(node.cat.encode_heartbeat(r, 0, "ready"), node)
+                        port.transmit(tap.my_hello(), node)  # the start-up handshake, until the first SYNC
+                    except Exception as exc:  # noqa: BLE001 - the bus went away before the run
+                        outcome = "bus lost"
+                        raise BusLost(f"{name}: lost the bus {bus_url}: {_first_line(exc)}") from None
             elif now - t_last > idle_timeout:
                 outcome = "idle"
                 break
@@ -353,16 +423,17 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
             quiet.__exit__()
         if old_handler is not None:
             signal.signal(signal.SIGTERM, old_handler)
-        try:
-            bus.shutdown()
-        except Exception:  # noqa: BLE001
-            pass
+        close_bus(bus)
         stats = _controller_stats(node, name, outcome, syncs, t_first, t_last)
         stats["weight_frames_unsent"] = len(tx.queue)  # still queued when the run ended
         stats["weight_queue_max"] = tx.max_queued
         if stats_path is not None:
             write_json_atomic(stats_path, stats)
     return {k: v for k, v in stats.items() if not isinstance(v, (list, dict))}
+
+
+def _first_line(exc: BaseException) -> str:
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
 
 
 def _controller_stats(node: ControllerNode, name: str, outcome: str, syncs: int, t_first, t_last) -> dict:
@@ -482,23 +553,33 @@ def _run_plant(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bool
         if progress:
             print(f"  [{sc.run.name} realtime] controllers of {', '.join(sc.names)} present after {waited:.1f} s; "
                   f"running {sc.run.duration:g} s at dt = {sc.run.dt * 1e3:g} ms", file=sys.stderr)
-        loop.run()
+        lost: BusLost | None = None
+        try:
+            loop.run()
+        except BusLost as exc:  # the relay went away during the steps: keep what was recorded
+            lost = exc
+            b = loop.system.bridge
+            b.event(loop.clock.steps_done * loop.dt, str(exc), "ERROR")
         controllers = collect() if collect is not None else {}
         metrics = loop.metrics(controllers, wall_s=time.perf_counter() - t_wall)
+        metrics["complete"] = lost is None
+        if lost is not None:
+            metrics["incomplete_reason"] = str(lost)
         events = loop.system.all_events()
         trace = loop.trace
         loop.close()
         if stage is not None:
             write_run_files(stage, sc=sc, trace=trace, metrics=metrics,
                             recording_id=f"{sc.run.name}-realtime-{sc.sha256()[:12]}", events=events)
+        if lost is not None:
+            lost.written = stage is not None
+            lost.metrics = json.loads(json.dumps(clean_json(metrics)))
+            raise lost
         return json.loads(json.dumps(clean_json(metrics)))
     finally:
         if loop is not None:
             loop.close()
-        try:
-            bus.shutdown()
-        except Exception:  # noqa: BLE001
-            pass
+        close_bus(bus)
 
 
 def run_plant_process(sc: Scenario, bus_url: str, out_dir: str | Path | None = None, *, progress: bool = False,
@@ -513,10 +594,24 @@ def run_plant_process(sc: Scenario, bus_url: str, out_dir: str | Path | None = N
         try:
             m = _run_plant(sc, bus_url, stage, progress=progress, start_timeout=start_timeout)
             commit(stage, out_dir, run_files(sc))
+        except BusLost as exc:
+            if not exc.written:
+                shutil.rmtree(stage, ignore_errors=True)
+                raise
+            commit(stage, out_dir, run_files(sc))  # what was recorded, marked incomplete
+            raise _incomplete(exc, out_dir) from None
         except BaseException:
             shutil.rmtree(stage, ignore_errors=True)
             raise
         return m
+
+
+def _incomplete(exc: BusLost, out_dir: Path) -> BusLost:
+    """The same one line, saying where the incomplete run directory is."""
+    new = BusLost(f"{exc}; {out_dir} holds the {exc.steps} steps done, marked incomplete", steps=exc.steps)
+    new.written = True
+    new.metrics = getattr(exc, "metrics", None)
+    return new
 
 
 # ---------------------------------------------------------------------------------------
@@ -641,9 +736,14 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
         swi = sys.getswitchinterval()
         if server is not None:
             sys.setswitchinterval(SWITCH_INTERVAL_S)
+        lost: BusLost | None = None
         try:
             m = _run_plant(sc, bus_url, stage, progress=progress, start_timeout=start_timeout, check=ctrls.check,
                            collect=ctrls.collect, plant_bus=plant_bus, started=ctrls.tolerate)
+        except BusLost as exc:  # a remote:// or socketcan:// bus that went away (the relay thread here cannot)
+            if not exc.written:
+                raise
+            lost, m = exc, exc.metrics
         finally:
             sys.setswitchinterval(swi)
         m["realtime"]["controller_processes_died"] = {sc.robots[r].name: why for r, why in sorted(ctrls.died.items())}
@@ -651,6 +751,8 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
                                   if server is not None else None)
         write_json_atomic(stage / "metrics.json", m)
         commit(stage, out_dir, run_files(sc))
+        if lost is not None:
+            raise _incomplete(lost, out_dir) from None
         return m
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)

@@ -16,6 +16,7 @@ import time
 import uuid
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -566,7 +567,8 @@ def test_paced_tx_lets_weights_out_after_commands_only():
 def test_a_controller_killed_mid_run_stops_its_robot_and_the_run_goes_on(tmp_path):
     """kill -9 of robot2's controller process during `wmr-cosim run --realtime`: the run finishes
     (exit 0, a complete run directory), robot2's watchdog applies 0 V from command_timeout after
-    the death on, the death is an ERROR event, and the other robots keep getting commands."""
+    the death on, the death is an ERROR event, and the other robots keep getting commands. Before
+    that, a 65-byte frame sent through the relay is counted and changes nothing (issue 9 item 1)."""
     import signal
 
     tag = f"kill-{uuid.uuid4().hex[:8]}"
@@ -586,7 +588,17 @@ def test_a_controller_killed_mid_run_stops_its_robot_and_the_run_goes_on(tmp_pat
             time.sleep(0.05)
         hits = [h for h in _processes_mentioning(tag) if " controller " in h and "--robot 2 " in h]
         assert hits, "robot2's controller process not found"
-        time.sleep(1.0)
+        # a frame longer than any CAN FD frame, on robot1's command ID, through the relay (its URL is on
+        # the controllers' command lines): counted by the plant side, the run goes on (issue 9 item 1)
+        relay = hits[0].split(" --bus ")[1].split()[0]
+        assert relay.startswith("remote://127.0.0.1:")
+        inj = open_bus(relay)
+        try:
+            inj.send(can.Message(arbitration_id=Catalog().frame_id("command", 0), is_extended_id=False, is_fd=True,
+                                 data=bytes(range(65)), check=False))
+            time.sleep(1.0)
+        finally:
+            inj.shutdown()
         os.kill(int(hits[0].split(":")[0]), signal.SIGKILL)
         proc.wait(timeout=120)
         reader.join(10)
@@ -610,6 +622,7 @@ def test_a_controller_killed_mid_run_stops_its_robot_and_the_run_goes_on(tmp_pat
     remaining = n - int(round(died[0]["t"] / m["dt_s"]))
     assert misses["robot2"] >= remaining - 2  # nothing answers robot2's SYNCs after the death
     assert misses["robot1"] < 0.5 * n and misses["robot3"] < 0.5 * n  # the others go on
+    assert m["bus"]["rejected_frames"].get("oversize") == 1 and m["complete"] is True
     for name in ("trace.rrd", "trace.npz", "bus.log"):
         assert (out / name).is_file()
     _no_leftovers(tag)

@@ -1,0 +1,80 @@
+"""The start-up handshake of real-time mode: the plant side and every controller run one scenario.
+
+Before the first SYNC every process announces a HELLO frame (bus/wmr.dbc: the master's at
+0x740, robot k's controller at 0x741 + k) with the digest of the scenario it runs, its dt
+and its robot count. A process that receives a HELLO with another digest sends its own
+once more (so the other side sees the mismatch too) and stops with one line naming both
+digests, dts and robot counts (`ScenarioMismatch`, exit 2). The plant side starts the steps
+only when every robot's controller has sent a HELLO with its digest; a controller acts on
+no SYNC before the plant's matching HELLO.
+
+What is hashed (`handshake_digest`): the resolved scenario, `Scenario.to_dict()` (every
+default filled in), as canonical JSON: keys sorted at every level, separators "," and ":",
+no NaN or infinity, UTF-8; prefixed with the line ``wmr-cosim handshake 1``; SHA-256; the
+first 8 bytes, little endian, as an unsigned 64-bit integer. Left out are the fields that
+may legitimately differ between the processes of one run (`EXCLUDED`):
+
+    run.name              a label (recording id, file names)
+    run.duration          the plant side ends the run; controllers run while SYNCs come
+    run.knowledge_window  follows run.duration (``--duration``); lockstep knowledge output only
+    run.record_period     the plant side's trace sampling
+    run.realtime          the mode of the process
+    run.knowledge         a path on the controller's machine (the file itself is checked when
+                          it is loaded: grid, robots, sha256)
+    bus.url               each process's way onto the bus (the relay's virtual channel,
+                          remote://HOST:PORT, socketcan://IF on each machine)
+    bus.log               the plant side's log file name
+
+Everything else is in: dt, seed, learning mode, graph, every controller gain and the RBF
+grid, every robot's name, plant parameters, trajectory and initial state, the bus bit rates,
+weight-exchange and heartbeat settings, and the [faults] reactions. Two files that differ
+only in key order, comments or the excluded fields give the same digest.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+
+from wmr_cosim.errors import UserError
+
+__all__ = ["EXCLUDED", "VERSION", "ScenarioMismatch", "handshake_digest", "handshake_dict", "describe",
+           "mismatch_text"]
+
+VERSION = 1
+EXCLUDED = ("run.name", "run.duration", "run.knowledge_window", "run.record_period", "run.realtime",
+            "run.knowledge", "bus.url", "bus.log")
+_PREFIX = b"wmr-cosim handshake 1\n"
+
+
+class ScenarioMismatch(UserError):
+    """The other side of a real-time run announced another scenario (one line, exit 2)."""
+
+
+def handshake_dict(sc) -> dict:
+    """The resolved scenario without the `EXCLUDED` fields (what `handshake_digest` hashes)."""
+    d = sc.to_dict()
+    for path in EXCLUDED:
+        section, key = path.split(".")
+        d.get(section, {}).pop(key, None)
+    return d
+
+
+def handshake_digest(sc) -> int:
+    """64-bit digest of `handshake_dict(sc)` as canonical JSON (module docstring)."""
+    blob = json.dumps(handshake_dict(sc), sort_keys=True, separators=(",", ":"), allow_nan=False,
+                      ensure_ascii=False).encode("utf-8")
+    return int.from_bytes(hashlib.sha256(_PREFIX + blob).digest()[:8], "little")
+
+
+def describe(digest: int, dt: float, n_robots: int) -> str:
+    return f"{int(digest):016x} (dt {dt * 1e3:g} ms, {int(n_robots)} robots)"
+
+
+def mismatch_text(who_else: str, theirs: dict, who_me: str, mine: dict) -> str:
+    """One line: both sides' digests, dts and robot counts; `theirs`/`mine` are HELLO fields."""
+    if int(theirs.get("version", VERSION)) != VERSION:
+        return (f"scenario handshake: {who_else} speaks handshake version {int(theirs['version'])}, "
+                f"{who_me} version {VERSION} (run the same wmr-cosim on both sides)")
+    return (f"scenario mismatch: {who_else} runs scenario {describe(theirs['hash'], theirs['dt'], theirs['n_robots'])}, "
+            f"{who_me} {describe(mine['hash'], mine['dt'], mine['n_robots'])}; start every process from the "
+            f"same scenario (the digest covers the resolved scenario except {', '.join(EXCLUDED)})")

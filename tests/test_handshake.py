@@ -1,0 +1,213 @@
+"""The real-time start-up handshake (cosim/handshake.py, issue 9 item 12), without processes.
+
+Expectations: the digest as docs/design.md defines it, recomputed here from the resolved TOML
+file (tomllib, not `Scenario.to_dict`); scenario files rewritten in a random key order; a
+table of hashed and excluded fields; cantools decoding the HELLO bytes from bus/wmr.dbc; and
+the frames a scripted bus sees the plant side and a controller send. The processes
+(`wmr-cosim plant` / `controller` over the python-can-remote relay) are in
+tests/test_realtime_faults.py.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import random
+import tomllib
+from pathlib import Path
+
+import cantools
+import pytest
+import tomli_w
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from conftest import examples
+from wmr_cosim.bus.catalog import DBC_PATH, Catalog
+from wmr_cosim.cosim.handshake import EXCLUDED, ScenarioMismatch, handshake_digest
+from wmr_cosim.cosim.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIO = ROOT / "scenarios" / "paper-cooperative.toml"
+CAT = Catalog()
+DB = cantools.database.load_file(str(DBC_PATH))
+
+
+def _base(tmp_path: Path, **run) -> tuple[dict, Path]:
+    sc = load_scenario(SCENARIO).replace_run(duration=2.0, **run)
+    path = sc.dump_resolved(tmp_path / "resolved.toml")
+    return tomllib.loads(path.read_text()), path
+
+
+def _shuffled(obj, rng: random.Random):
+    """The same TOML data with the keys of every table in another order."""
+    if isinstance(obj, dict):
+        items = list(obj.items())
+        rng.shuffle(items)
+        return {k: _shuffled(v, rng) for k, v in items}
+    if isinstance(obj, list):
+        return [_shuffled(v, rng) for v in obj]
+    return obj
+
+
+def _write(tmp_path: Path, name: str, data: dict) -> Path:
+    p = tmp_path / name
+    p.write_text(tomli_w.dumps(data))
+    return p
+
+
+def test_digest_is_the_documented_sha256_of_the_canonical_json(tmp_path):
+    data, path = _base(tmp_path)
+    for dotted in EXCLUDED:
+        section, key = dotted.split(".")
+        data[section].pop(key, None)
+    blob = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False, ensure_ascii=False)
+    expect = int.from_bytes(hashlib.sha256(b"wmr-cosim handshake 1\n" + blob.encode()).digest()[:8], "little")
+    assert handshake_digest(load_scenario(path)) == expect
+
+
+@settings(max_examples=examples(10), deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_the_same_scenario_in_another_key_order_has_the_same_digest(tmp_path_factory, seed):
+    tmp = tmp_path_factory.mktemp("order")
+    data, path = _base(tmp)
+    ref = handshake_digest(load_scenario(path))
+    rng = random.Random(seed)
+    other = _write(tmp, "shuffled.toml", _shuffled(data, rng))
+    assert other.read_text() != tomli_w.dumps(data)  # another file (tens of tables and keys reordered)
+    assert handshake_digest(load_scenario(other)) == ref
+
+
+# fields that may differ between the processes of one run: the digest stays
+_EXCLUDED_CHANGES = [("run", "name", "rt-plant-side"), ("run", "duration", 7.5), ("run", "record_period", 0.05),
+                     ("run", "realtime", True), ("run", "knowledge_window", [1.0, 2.0]),
+                     ("bus", "url", "remote://127.0.0.1:54701"), ("bus", "log", "frames.asc")]
+# fields that change what the co-simulation does: the digest changes
+_HASHED_CHANGES = [("run", "dt", 0.005), ("run", "dt", 0.0025), ("run", "seed", 1), ("controller", "freeze_beta", True),
+                   ("bus", "weight_period", 0.05), ("bus", "data_bitrate", 2_000_000), ("bus", "heartbeat_period", 0.2),
+                   ("controller", "k1", None), ("robots", "m", 9.5), ("robots", "phase", 0.1)]
+
+
+@pytest.mark.parametrize("section,key,value", _EXCLUDED_CHANGES)
+def test_fields_that_differ_per_process_are_not_hashed(tmp_path, section, key, value):
+    assert f"{section}.{key}" in EXCLUDED
+    data, path = _base(tmp_path)
+    data[section][key] = value
+    assert handshake_digest(load_scenario(_write(tmp_path, "other.toml", data))) == \
+        handshake_digest(load_scenario(path))
+
+
+@pytest.mark.parametrize("section,key,value", _HASHED_CHANGES)
+def test_every_other_field_is_hashed(tmp_path, section, key, value):
+    data, path = _base(tmp_path)
+    if section == "robots":  # robot 2's plant mass, robot 2's reference phase
+        r = data["robots"][1]
+        (r["plant"] if key == "m" else r["trajectory"])[key] = value  # mass; phase of the ellipse
+    elif value is None:  # a controller gain, 10 % up
+        data[section][key] = data[section][key] * 1.1
+    else:
+        data[section][key] = value
+    assert handshake_digest(load_scenario(_write(tmp_path, "other.toml", data))) != \
+        handshake_digest(load_scenario(path))
+
+
+@settings(max_examples=examples(30), deadline=None)
+@given(robot=st.one_of(st.none(), st.integers(0, 31)), n=st.integers(1, 32), dt_us=st.integers(1, 10**6),
+       digest=st.integers(0, 2**64 - 1))
+def test_hello_frames_decode_with_cantools(robot, n, dt_us, digest):
+    msg = CAT.encode_hello(robot, n, dt_us * 1e-6, digest)
+    dbm = DB.get_message_by_frame_id(msg.arbitration_id)
+    assert dbm.name == ("HELLO" if robot is None else f"HELLO_{robot:02d}") and msg.is_fd and len(msg.data) == 16
+    got = dbm.decode(bytes(msg.data))
+    assert got["version"] == 1 and got["n_robots"] == n and got["hash"] == digest
+    assert got["dt"] == pytest.approx(dt_us * 1e-6, abs=5e-7)
+    fr = CAT.decode(msg)
+    assert (fr.kind, fr.robot, fr.fields["hash"]) == ("hello", robot, digest)
+
+
+# ------------------------------------------------------------------------------------------
+# both sides' reactions, on a scripted bus
+
+
+class _Bus:
+    def __init__(self, inbox=()):
+        self.inbox = list(inbox)
+        self.sent = []
+
+    def send(self, msg, timeout=None):
+        self.sent.append(msg)
+
+    def recv(self, timeout=None):
+        return self.inbox.pop(0) if self.inbox else None
+
+    def fileno(self):
+        raise NotImplementedError
+
+    def shutdown(self):
+        pass
+
+
+def _plant(sc, bus):
+    from wmr_cosim.cosim.realtime import PlantLoop
+
+    return PlantLoop(sc, bus)
+
+
+def _rt(sc):
+    from wmr_cosim.cosim.run import fit_window
+
+    return fit_window(sc).with_overrides({"run.realtime": True})
+
+
+def test_plant_side_starts_only_on_matching_hellos_and_answers_each():
+    sc = _rt(load_scenario(SCENARIO).replace_run(duration=0.1))
+    d = handshake_digest(sc)
+    hb = [CAT.encode_heartbeat(r, 0, "ready") for r in range(3)]  # heartbeats alone do not start a run
+    bus = _Bus(hb + [CAT.encode_hello(r, 3, sc.run.dt, d) for r in range(3)])
+    loop = _plant(sc, bus)
+    try:
+        loop.wait_for_controllers(5.0)
+    finally:
+        loop.close()
+    hellos = [CAT.decode(m) for m in bus.sent]
+    assert all(fr.kind == "hello" and fr.robot is None and fr.fields["hash"] == d for fr in hellos)
+    assert len(hellos) >= 1 + 3  # at once, then once after each robot's first HELLO
+
+
+def test_plant_side_refuses_a_controller_on_another_scenario():
+    sc = _rt(load_scenario(SCENARIO).replace_run(duration=0.1))
+    other = sc.with_overrides({"run.dt": 0.005})
+    bus = _Bus([CAT.encode_hello(0, 3, sc.run.dt, handshake_digest(sc)),
+                CAT.encode_hello(1, 3, 0.005, handshake_digest(other))])
+    loop = _plant(sc, bus)
+    try:
+        with pytest.raises(ScenarioMismatch) as ei:
+            loop.wait_for_controllers(5.0)
+    finally:
+        loop.close()
+    text = str(ei.value)
+    assert "\n" not in text and "robot2's controller" in text
+    assert f"{handshake_digest(other):016x} (dt 5 ms" in text and f"{handshake_digest(sc):016x} (dt 2 ms" in text
+    last = CAT.decode(bus.sent[-1])  # the plant's HELLO went out after the mismatch: the controller stops too
+    assert last.kind == "hello" and last.robot is None and last.fields["hash"] == handshake_digest(sc)
+
+
+def test_controller_refuses_a_plant_on_another_scenario_and_a_sync_before_hello():
+    from wmr_cosim.cosim.realtime import _HelloTap
+
+    sc = _rt(load_scenario(SCENARIO).replace_run(duration=0.1))
+    mine = {"version": 1, "n_robots": 3, "dt": sc.run.dt, "hash": handshake_digest(sc)}
+    # another scenario's HELLO: this side's HELLO once more, then one line
+    bus = _Bus([CAT.encode_hello(None, 3, 0.005, mine["hash"] ^ 1)])
+    tap = _HelloTap(bus, CAT, 2, mine, "robot3", "remote://127.0.0.1:1")
+    with pytest.raises(ScenarioMismatch, match=r"^robot3: scenario mismatch: the plant side on remote://127\.0\.0\.1:1"):
+        tap.recv(0)
+    fr = CAT.decode(bus.sent[-1])
+    assert (fr.kind, fr.robot, fr.fields["hash"]) == ("hello", 2, mine["hash"])
+    # a SYNC before any HELLO
+    tap = _HelloTap(_Bus([CAT.encode_sync(0)]), CAT, 2, mine, "robot3", "x")
+    with pytest.raises(ScenarioMismatch, match="SYNC on x before the plant side's HELLO"):
+        tap.recv(0)
+    # the matching HELLO, then SYNCs pass
+    tap = _HelloTap(_Bus([CAT.encode_hello(None, 3, sc.run.dt, mine["hash"]), CAT.encode_sync(0)]), CAT, 2, mine,
+                    "robot3", "x")
+    assert tap.recv(0) is not None and tap.ok and tap.recv(0).arbitration_id == CAT.frame_id("sync")
