@@ -111,8 +111,8 @@ from .records.rundir import (
 )
 from .scenario import Scenario
 
-__all__ = ["BusLost", "ControllersMissing", "NoPlant", "PacedTx", "ScenarioMismatch", "close_bus", "PlantLoop", "acceptance_filters", "run_controller_process",
-           "run_plant_process", "run_realtime", "warm_up"]
+__all__ = ["BusLost", "ControllersMissing", "NoPlant", "PacedTx", "PlantLoop", "ScenarioMismatch", "acceptance_filters",
+           "close_bus", "run_controller_process", "run_plant_process", "run_realtime", "warm_up"]
 
 TX_IDLE_S = 3e-4  # a node lets its queued weight segments out after this long without a frame
 SWITCH_INTERVAL_S = 5e-4  # GIL hand-over while the relay's threads share the plant's process (default 5 ms)
