@@ -115,6 +115,7 @@ __all__ = ["BusLost", "ControllersMissing", "NoPlant", "PacedTx", "PlantLoop", "
            "close_bus", "run_controller_process", "run_plant_process", "run_realtime", "warm_up"]
 
 TX_IDLE_S = 3e-4  # a node lets its queued weight segments out after this long without a frame
+AFTER_RUN_S = 1.0  # a controller whose bus closes this long after the last SYNC ends quietly (exit 0), else BusLost
 SWITCH_INTERVAL_S = 5e-4  # GIL hand-over while the relay's threads share the plant's process (default 5 ms)
 
 
@@ -384,7 +385,9 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
                 outcome = "scenario mismatch"
                 raise
             except Exception as exc:  # noqa: BLE001 - the bus went away (server stopped, interface down)
-                if t_first is not None and time.monotonic() - t_last > 0.2:
+                # after the run: no SYNC for a while, none in this very drain (a process held up by the
+                # host sees the SYNCs still queued before the close: the bus went away mid-run)
+                if t_first is not None and node.sync_step == last_sync and time.monotonic() - t_last > AFTER_RUN_S:
                     outcome = "bus closed after the run"
                     break
                 outcome = "bus lost"
