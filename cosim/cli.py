@@ -17,7 +17,10 @@ directory without a usable checkpoint, a scenario the bus or the machine cannot 
 line on stderr, checked before simulating; 3 the output could not be written (disk full, I/O
 error), one line, the previous results untouched; 130 interrupted (SIGINT), 143 terminated
 (SIGTERM): the staging directory and the lock are removed, the previous results untouched (a
-checkpoint is kept for resume).
+checkpoint is kept for resume). 3 is also a real-time process whose bus went away
+(the relay stopped): one line; the plant side's run directory then holds the steps done,
+marked incomplete (metrics.json "complete": false). Plant and controllers started on
+different scenarios: one line, exit 2 on both sides.
 
 Faults: `run --fault KEY=VALUE` (repeatable) sets a field of the scenario's [faults]
 section (scenarios/README.md): KEY is the dotted path below [faults], VALUE a TOML value
@@ -356,7 +359,7 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except UserError as exc:  # the one user-error root (wmr_cosim.errors): one line, exit 2
         print(f"wmr-cosim: error: {_one_line(exc)}", file=sys.stderr)
-        return 2
+        return int(getattr(exc, "exit_code", 2))  # 3: the bus went away during a real-time run (BusLost)
     except StorageError as exc:  # the output could not be written: one line, exit 3
         print(f"wmr-cosim: error: {_one_line(exc)}", file=sys.stderr)
         return 3
