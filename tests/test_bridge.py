@@ -3,7 +3,9 @@
 The expectation is a second, independent statement of the rules (`_Reference`), written
 from docs/design.md, not from cosim/bridge.py: a command for robot r and step s is
 applied in step k iff r is a robot of the scenario, the frame decodes, r's plant side is
-on the bus, k <= s <= k + 1 and s is newer than the last applied step; the watchdog
+on the bus, s == k (the step it answers: SYNC(k)) and no other command for step k came
+before it; a second, different command for step k is a conflict and the robot gets the
+voltages it had before step k's first command ("hold") or 0 V ("zero"); the watchdog
 switches robot r to 0 V in the first step k with no command for k and
 k - last_applied >= command_timeout_steps, and keeps it there until a valid command.
 Both clocks use this one class (the engine calls begin/accept/settle); test_faults.py and
@@ -22,21 +24,30 @@ NAMES = ["robot1", "robot2", "robot3"]
 
 
 class _Reference:
-    def __init__(self, R: int, timeout: int):
-        self.R, self.timeout = R, timeout
+    def __init__(self, R: int, timeout: int, reaction: str = "hold", u_max: float = 65.5):
+        self.R, self.timeout, self.reaction, self.u_max = R, timeout, reaction, u_max
         self.u = np.zeros((R, 2))
         self.last = [-1] * R
         self.safe = [False] * R
         self.zero_steps = 0
         self.safe_stops = 0
+        self.first: dict[int, tuple] = {}  # r -> (k, (uR, uL), state before it) of step k's first command
+        self.conflicts: set[tuple[int, int]] = set()
 
     def offer(self, k: int, r: int, s: int, uR: float, uL: float, ok: bool) -> None:
-        if not (0 <= r < self.R) or not ok:
+        if not (0 <= r < self.R) or not ok or s != k or max(abs(uR), abs(uL)) > self.u_max:
             return
-        if k <= s <= k + 1 and s > self.last[r]:
-            self.u[r] = (uR, uL)
-            self.last[r] = s
-            self.safe[r] = False
+        if r in self.first and self.first[r][0] == k:
+            if self.first[r][1] != (uR, uL) and (r, k) not in self.conflicts:
+                self.conflicts.add((r, k))
+                u, last, safe = self.first[r][2]
+                self.u[r] = u if self.reaction == "hold" else 0.0
+                self.last[r], self.safe[r] = last, safe
+            return
+        self.first[r] = (k, (uR, uL), (self.u[r].copy(), self.last[r], self.safe[r]))
+        self.u[r] = (uR, uL)
+        self.last[r] = s
+        self.safe[r] = False
 
     def deadline(self, k: int) -> None:
         for r in range(self.R):
@@ -50,16 +61,18 @@ class _Reference:
                 self.zero_steps += 1
 
 
-_cmd = st.tuples(st.integers(0, 4), st.integers(-3, 3), st.floats(-20, 20, allow_nan=False).map(lambda v: round(v, 3)),
-                 st.booleans())
+# voltages on the frame's 2 mV grid (so that equal values are equal frames), some beyond the limit of 20 V
+_cmd = st.tuples(st.integers(0, 4), st.integers(-3, 3), st.sampled_from([0, 1, -1, 2500, -9999, 10001, 16000]).map(
+    lambda i: i * 0.002), st.booleans())
 
 
 @settings(deadline=None)
-@given(steps=st.lists(st.lists(_cmd, max_size=5), min_size=1, max_size=60), timeout=st.integers(0, 6))
-def test_bridge_matches_the_reference_rules_step_by_step(steps, timeout):
+@given(steps=st.lists(st.lists(_cmd, max_size=5), min_size=1, max_size=60), timeout=st.integers(0, 6),
+       reaction=st.sampled_from(["hold", "zero"]))
+def test_bridge_matches_the_reference_rules_step_by_step(steps, timeout, reaction):
     cat = Catalog()
-    b = PlantBridge(NAMES, cat, DT, timeout)
-    ref = _Reference(len(NAMES), timeout)
+    b = PlantBridge(NAMES, cat, DT, timeout, conflict=reaction, u_max=20.0)
+    ref = _Reference(len(NAMES), timeout, reaction, 20.0)
     for k, offers in enumerate(steps):
         b.begin(k)
         for r, ds, v, corrupt in offers:
@@ -75,6 +88,7 @@ def test_bridge_matches_the_reference_rules_step_by_step(steps, timeout):
         assert list(b.last_cmd_step) == ref.last
         assert b.safe == ref.safe
     assert b.zero_voltage_steps == ref.zero_steps and b.safe_stops == ref.safe_stops
+    assert b.conflict_steps.sum() == len(ref.conflicts)
 
 
 def test_watchdog_switches_to_zero_exactly_at_the_timeout_step():
@@ -97,16 +111,20 @@ def test_watchdog_switches_to_zero_exactly_at_the_timeout_step():
             assert [e[0] for e in b.events] == [(L + n) * DT] * 3
 
 
-def test_one_step_ahead_is_accepted_two_are_not():
+def test_only_the_step_it_answers_is_accepted():
+    """A genuine CMD(k) answers SYNC(k) of the current step: k + 1 (the forgery of issue 9 item 10), k + 2
+    and k - 1 are all refused and counted."""
     cat = Catalog()
     b = PlantBridge(NAMES, cat, DT, 10)
     b.begin(5)
-    assert b.accept(cat.encode_command(0, 6, 1.0, 1.0)) == 0  # k + 1: in the window
+    assert b.accept(cat.encode_command(0, 6, 65.5, -65.5)) == -1  # k + 1: no SYNC(6) has been sent
     assert b.accept(cat.encode_command(1, 7, 1.0, 1.0)) == -1  # k + 2: a corrupted step number
     assert b.accept(cat.encode_command(2, 4, 1.0, 1.0)) == -1  # k - 1: too late
-    assert (b.future_commands, b.stale_commands) == (1, 1)
+    assert (b.future_commands, b.stale_commands) == (2, 1)
+    assert b.accept(cat.encode_command(0, 5, 1.0, 2.0)) == 0  # the genuine one still gets in
     b.settle(5)
-    assert list(b.misses) == [0, 1, 1]  # robot1's command for step 6 covers step 5 too
+    assert list(b.misses) == [0, 1, 1]
+    np.testing.assert_allclose(b.u[0], [1.0, 2.0])
 
 
 def test_events_are_capped_and_counted():

@@ -44,8 +44,8 @@ def test_each_refusal_lands_in_its_own_counter():
                                     data=bytes(cat.length(kind)))) == -1
     assert b.accept(cat.encode_sync(4)) == -1
     assert b.foreign_commands == 2 and cat.rejects["unknown_id"] == 1
-    # the same step again: a duplicate (robot2); an older step: stale; two ahead: future
-    assert b.accept(cat.encode_command(1, 4, 9.0, 9.0)) == -1
+    # the same frame again: a duplicate (robot2); an older step: stale; two ahead: future
+    assert b.accept(cat.encode_command(1, 4, 3.5, -2.25)) == -1
     assert b.accept(cat.encode_command(0, 3, 9.0, 9.0)) == -1
     assert b.accept(cat.encode_command(2, 6, 9.0, 9.0)) == -1
     assert list(b.duplicate) == [0, 1, 0] and list(b.stale) == [1, 0, 0] and list(b.future) == [0, 0, 1]
@@ -57,18 +57,18 @@ def test_each_refusal_lands_in_its_own_counter():
 
 
 def test_a_stale_command_is_stale_even_if_it_is_also_a_duplicate():
-    """Rule order: 'older than the current step' is checked before 'not newer than the last applied'."""
+    """Rule order: 'not the current step' is checked before 'the same frame again'."""
     b, cat = _bridge()
     b.begin(2)
     assert b.accept(cat.encode_command(0, 2, 1.0, 1.0)) == 0
     b.settle(2)
     b.begin(3)
-    assert b.accept(cat.encode_command(0, 2, 1.0, 1.0)) == -1  # step 2 < 3, and 2 <= last applied 2
+    assert b.accept(cat.encode_command(0, 2, 1.0, 1.0)) == -1  # step 2 < 3, and the frame applied at 2
     assert (b.stale_commands, b.duplicate_commands) == (1, 0)
-    # a step ahead, then the current step: the current one is older than the last applied: a duplicate
-    assert b.accept(cat.encode_command(1, 4, 1.0, 1.0)) == 1
-    assert b.accept(cat.encode_command(1, 3, 1.0, 1.0)) == -1
-    assert (b.stale_commands, b.duplicate_commands) == (1, 1)
+    # a step ahead is future; the current step after it is still applied (the future one changed nothing)
+    assert b.accept(cat.encode_command(1, 4, 1.0, 1.0)) == -1
+    assert b.accept(cat.encode_command(1, 3, 1.0, 1.0)) == 1
+    assert (b.stale_commands, b.duplicate_commands, b.future_commands) == (1, 0, 1)
 
 
 def test_offline_plant_side_refuses_before_the_window_rules():
@@ -214,12 +214,12 @@ def test_state_round_trip_restores_every_counter_and_the_watchdog():
 
 
 def test_a_new_bridge_is_at_step_zero():
-    """Before the first begin(k) the current step is 0: commands for steps 0 and 1 are in the window."""
+    """Before the first begin(k) the current step is 0: only commands for step 0 are accepted."""
     b, cat = _bridge()
     assert b.k == 0 and b.state()["k"] == 0
-    assert b.accept(cat.encode_command(0, 1, 1.0, 1.0)) == 0  # k + 1
+    assert b.accept(cat.encode_command(0, 1, 1.0, 1.0)) == -1 and b.future_commands == 1  # k + 1
     assert b.accept(cat.encode_command(1, 0, 1.0, 1.0)) == 1  # k
-    assert b.accept(cat.encode_command(2, 2, 1.0, 1.0)) == -1 and b.future_commands == 1  # k + 2
+    assert b.accept(cat.encode_command(2, 2, 1.0, 1.0)) == -1 and b.future_commands == 2  # k + 2
 
 
 def test_the_safe_stop_event_gives_the_timeout_in_whole_milliseconds():
