@@ -25,6 +25,7 @@ velocity over a 2 ms period sees at most 2.5e-4 m/s^2 of quantisation noise.
 API::
 
     cat = Catalog()                      # bus/wmr.dbc (or Catalog(path)); own reject counter
+    cat = Catalog(secured=True)          # bus/wmr_secoc.dbc: 16-byte CMD frames with a MAC field
     msg = cat.encode_sync(step)
     msg = cat.encode_command(robot, step, u_R, u_L)
     msg = cat.encode_sensor(robot, step, values)   # mapping or sequence in SENSOR_FIELDS order
@@ -57,6 +58,7 @@ import can
 import cantools
 
 DBC_PATH = Path(__file__).with_name("wmr.dbc")
+SECURED_DBC_PATH = Path(__file__).with_name("wmr_secoc.dbc")  # authenticated commands (bus.secoc)
 
 KINDS = ("sync", "command", "sensor", "weight", "heartbeat")
 _PREFIX = {"SYNC": "sync", "CMD": "command", "SENS": "sensor", "WSEG": "weight", "HB": "heartbeat"}
@@ -366,8 +368,8 @@ def _load(path: str):
 class Catalog:
     """The message catalog and codecs of one node (each node gets its own reject counter)."""
 
-    def __init__(self, path: str | Path | None = None, *, brs: bool = True) -> None:
-        self.path = Path(path) if path is not None else DBC_PATH
+    def __init__(self, path: str | Path | None = None, *, brs: bool = True, secured: bool = False) -> None:
+        self.path = Path(path) if path is not None else (SECURED_DBC_PATH if secured else DBC_PATH)
         self.db, self._by_id, by_kind, self.weight_layout = _load(str(self.path.resolve()))
         self.brs = bool(brs)
         self.rejects = RejectCounter()
@@ -379,13 +381,16 @@ class Catalog:
         self._hb = [by_kind["heartbeat"].get(k) for k in range(n)]
         self._wseg = [by_kind["weight"].get(k) for k in range(n)]
         self._kind_of = {fid: (lay.kind, lay.robot) for fid, lay in self._by_id.items()}
+        # secured command frames (bus.secoc): the encoder leaves the MAC field zero for SecOC to fill
+        self.secured = any(lay is not None and "mac" in lay.codec.args for lay in self._cmd)
 
     @classmethod
-    def for_bus(cls, cfg) -> "Catalog":
+    def for_bus(cls, cfg, secured: bool = False) -> "Catalog":
         """The catalog for a scenario's [bus] settings (`bus.config.BusConfig`): every frame
         it encodes carries the bit-rate switch flag `cfg.brs`. The one way the co-simulation
-        builds catalogs, so that no frame kind disagrees about BRS."""
-        return cls(brs=cfg.brs)
+        builds catalogs, so that no frame kind disagrees about BRS. `secured`: the catalog of
+        authenticated runs (`[security] auth`)."""
+        return cls(brs=cfg.brs, secured=secured)
 
     # ---------------------------------------------------------------- look-ups
     def frame_id(self, kind: str, robot: int | None = None) -> int:
@@ -436,6 +441,8 @@ class Catalog:
 
     def encode_command(self, robot: int, step: int, u_R: float, u_L: float, timestamp: float = 0.0) -> can.Message:
         lay = self._layout("command", robot)
+        if self.secured:
+            return self._msg(lay, lay.codec.encode(u_R, u_L, 0, step), timestamp)
         return self._msg(lay, lay.codec.encode(u_R, u_L, step), timestamp)
 
     def encode_sensor(self, robot: int, step: int, values: Mapping[str, float] | Sequence[float],

@@ -13,6 +13,10 @@ weight         n * F / weight_period       64 B; F = worst-case mean frames per 
 heartbeat      n / heartbeat_period        DBC length of HB_kk
 =============  ==========================  ===============================================
 
+With authenticated frames (``mac_bytes`` > 0, :mod:`bus.secoc`) the command frame is
+the secured catalog's (16 B: PDU + MAC field) and every weight exchange carries
+4 + mac_bytes more stream bytes (freshness + MAC), which the frame counts include.
+
 F is 147 (float16) or 294 (float32) for 2160 x 2 weights; for ``delta`` the worst case
 is one float16 key-frame every ``weight_keyframe_every`` exchanges and deltas of
 ``weight_max_frames`` frames in between (every robot broadcasts once per exchange,
@@ -124,17 +128,19 @@ class LoadTable(NamedTuple):
 
 
 def load_table(n_robots: int, dt: float, cfg: BusConfig | None = None, *, n_weights: int = PAPER_WEIGHTS,
-               limit_pct: float = LIMIT_PCT, catalog=None, parity: float = 0.0) -> LoadTable:
+               limit_pct: float = LIMIT_PCT, catalog=None, parity: float = 0.0, mac_bytes: int = 0) -> LoadTable:
     """Worst-case load per frame kind (see module docstring). `n_weights` = 0: no weight exchange
     (decentralized or static runs); `parity`: erasure-code parity frames per data frame
-    (`bus.fec.parity_count`: ceil(parity * n) more frames per exchange)."""
+    (`bus.fec.parity_count`: ceil(parity * n) more frames per exchange); `mac_bytes` > 0:
+    authenticated frames (bus.secoc) with a MAC of that many bytes."""
     cfg = BusConfig() if cfg is None else cfg
     if n_robots < 0 or not (dt > 0 and math.isfinite(dt)):
         raise ValueError("n_robots must be >= 0 and dt > 0")
     if catalog is None:
         from .catalog import Catalog
 
-        catalog = Catalog()
+        catalog = Catalog(secured=mac_bytes > 0)
+    prefix = 4 + mac_bytes if mac_bytes > 0 else 0  # bus.secoc: freshness + MAC in front of each weight stream
     nom, dat, brs = cfg.nominal_bitrate, cfg.data_bitrate, cfg.brs
 
     def row(kind: str, fps: float, nbytes: int, note: str) -> LoadRow:
@@ -143,13 +149,14 @@ def load_table(n_robots: int, dt: float, cfg: BusConfig | None = None, *, n_weig
 
     rows = [
         row("sync", 1.0 / dt, catalog.length("sync"), "1 per step"),
-        row("command", n_robots / dt, catalog.length("command"), "1 per robot per step"),
+        row("command", n_robots / dt, catalog.length("command"),
+            f"1 per robot per step{f'; MAC {mac_bytes} B in an 8-byte field' if mac_bytes else ''}"),
         row("sensor", n_robots / dt, catalog.length("sensor"), "1 per robot per step"),
     ]
     if n_robots and n_weights:
         wl = catalog.weight_layout
         mean_f, burst = worst_case_frames(n_weights, cfg.weight_encoding, cfg.weight_keyframe_every,
-                                          cfg.weight_max_frames, wl.payload_bytes)
+                                          cfg.weight_max_frames, wl.payload_bytes, prefix)
         t64 = frame_time(wl.length, nom, dat, True, brs)
         if cfg.weight_encoding == "delta":
             d = min(burst, cfg.weight_max_frames) if cfg.weight_max_frames else burst
@@ -157,6 +164,8 @@ def load_table(n_robots: int, dt: float, cfg: BusConfig | None = None, *, n_weig
                     f"deltas <= {d}; burst {burst * t64 * 1e3:.1f} ms/robot")
         else:
             note = f"{burst} frames per exchange; burst {burst * t64 * 1e3:.1f} ms/robot"
+        if prefix:
+            note += f"; freshness + MAC {prefix} B per exchange"
         if parity > 0:
             mean_f = mean_f + math.ceil(parity * mean_f)
             note += f"; + parity {parity:g}"

@@ -38,6 +38,13 @@ Encodings (``BusConfig.weight_encoding``):
   ``threshold + 2^-11 |W|`` per entry (float16 accuracy plus the threshold) whenever a
   delta is not truncated.
 
+Authenticated arrays (``secoc``, :mod:`bus.secoc`): the stream is prefixed with a
+4-byte freshness value (the sender's exchange counter) and a truncated MAC over the WSEG
+ID, seq, segment count, freshness and the rest of the padded stream. The receiver checks
+the MAC before anything else ("bad_mac": a forged array, a spoofed neighbour, a frame
+spliced in) and then that the freshness value is newer than the last accepted one from
+that sender ("replay"). The prefix costs 4 + mac_bytes bytes per exchange.
+
 Receiver (:class:`WeightReceiver`): accepts only configured senders; keeps one
 reassembly per sender; delivers only complete, CRC-verified, finite arrays, newer
 than anything seen from that sender; everything else is counted in
@@ -71,6 +78,8 @@ WEIGHT_REJECT_REASONS = (
     "unexpected_sender", "wrong_length", "bad_header", "stale", "duplicate", "inconsistent",
     # per array
     "incomplete", "malformed", "shape", "no_base", "checksum", "nonfinite",
+    # per array, authenticated streams (bus.secoc)
+    "bad_mac", "replay",
 )
 
 
@@ -127,27 +136,28 @@ def body_bytes(fmt: int, n_values: int, n_entries: int = 0) -> int:
     raise ValueError(f"unknown weight format {fmt}")
 
 
-def full_frames(n_values: int, encoding: str, per_frame: int = 59) -> int:
-    """Frames of one full-array exchange (float32 / float16; delta key-frames are float16)."""
+def full_frames(n_values: int, encoding: str, per_frame: int = 59, prefix: int = 0) -> int:
+    """Frames of one full-array exchange (float32 / float16; delta key-frames are float16).
+    `prefix`: bytes in front of the stream (freshness + MAC of authenticated arrays)."""
     fmt = FMT_FLOAT32 if encoding == "float32" else FMT_FLOAT16
-    return _frames_for(DESCRIPTOR_BYTES + body_bytes(fmt, n_values), per_frame)
+    return _frames_for(prefix + DESCRIPTOR_BYTES + body_bytes(fmt, n_values), per_frame)
 
 
-def delta_frames(n_values: int, n_entries: int, per_frame: int = 59) -> int:
+def delta_frames(n_values: int, n_entries: int, per_frame: int = 59, prefix: int = 0) -> int:
     """Frames of a delta carrying n_entries changed values (shorter of pairs and bitmap)."""
     pairs = body_bytes(FMT_PAIRS, n_values, n_entries) if n_values <= 65536 else math.inf
-    return _frames_for(DESCRIPTOR_BYTES + min(pairs, body_bytes(FMT_BITMAP, n_values, n_entries)), per_frame)
+    return _frames_for(prefix + DESCRIPTOR_BYTES + min(pairs, body_bytes(FMT_BITMAP, n_values, n_entries)), per_frame)
 
 
 def worst_case_frames(n_values: int, encoding: str, keyframe_every: int = 10, max_frames: int = 0,
-                      per_frame: int = 59) -> tuple[float, int]:
+                      per_frame: int = 59, prefix: int = 0) -> tuple[float, int]:
     """(worst-case mean frames per exchange, largest single exchange) for one sender."""
     if encoding not in ENCODINGS:
         raise ValueError(f"unknown weight encoding {encoding!r}; expected one of {ENCODINGS}")
     if encoding != "delta":
-        f = full_frames(n_values, encoding, per_frame)
+        f = full_frames(n_values, encoding, per_frame, prefix)
         return float(f), f
-    key = full_frames(n_values, "float16", per_frame)
+    key = full_frames(n_values, "float16", per_frame, prefix)
     k = max(1, int(keyframe_every))
     d = min(key, max_frames) if max_frames > 0 else key
     return (key + (k - 1) * d) / k, key
@@ -158,7 +168,7 @@ class WeightSender:
 
     def __init__(self, robot: int, shape: tuple[int, int] = (2160, 2), encoding: str = "float16", *,
                  threshold: float = 1e-3, keyframe_every: int = 10, max_frames: int = 0,
-                 catalog: Catalog | None = None) -> None:
+                 catalog: Catalog | None = None, secoc=None) -> None:
         if encoding not in ENCODINGS:
             raise ValueError(f"unknown weight encoding {encoding!r}; expected one of {ENCODINGS}")
         rows, cols = (int(shape[0]), int(shape[1]))
@@ -175,11 +185,16 @@ class WeightSender:
         self.threshold, self.keyframe_every, self.max_frames = float(threshold), int(keyframe_every), int(max_frames)
         wl = self.catalog.weight_layout
         self._per_frame = wl.payload_bytes
-        if full_frames(self.n_values, "float32" if encoding == "float32" else "float16", self._per_frame) > wl.max_count:
+        self.secoc = secoc  # bus.secoc.SecOC: authenticated arrays, or None
+        self._prefix = secoc.weight_prefix_bytes if secoc is not None else 0
+        self._fresh = 0  # freshness counter of authenticated arrays (one per exchange)
+        if full_frames(self.n_values, "float32" if encoding == "float32" else "float16", self._per_frame,
+                       self._prefix) > wl.max_count:
             raise ValueError(f"weight array of {self.n_values} values needs more than {wl.max_count} segments")
         if encoding == "delta" and self.max_frames and self.n_values > 65536:
             # no pairs format (16-bit indices): every delta carries the whole bitmap
-            least = _frames_for(DESCRIPTOR_BYTES + body_bytes(FMT_BITMAP, self.n_values, 1), self._per_frame)
+            least = _frames_for(self._prefix + DESCRIPTOR_BYTES + body_bytes(FMT_BITMAP, self.n_values, 1),
+                                self._per_frame)
             if self.max_frames < least:
                 raise ValueError(f"max_frames = {self.max_frames} cannot hold a delta of {self.n_values} values "
                                  f"(the bitmap alone needs {least} frames)")
@@ -191,11 +206,12 @@ class WeightSender:
         self.last: ExchangeStats | None = None
 
     @classmethod
-    def from_config(cls, robot: int, shape: tuple[int, int], cfg, catalog: Catalog | None = None) -> "WeightSender":
+    def from_config(cls, robot: int, shape: tuple[int, int], cfg, catalog: Catalog | None = None,
+                    secoc=None) -> "WeightSender":
         """From a :class:`bus.config.BusConfig`."""
         return cls(robot, shape, cfg.weight_encoding, threshold=cfg.weight_threshold,
                    keyframe_every=cfg.weight_keyframe_every, max_frames=cfg.weight_max_frames,
-                   catalog=catalog if catalog is not None else Catalog.for_bus(cfg))
+                   catalog=catalog if catalog is not None else Catalog.for_bus(cfg), secoc=secoc)
 
     @property
     def mirror(self) -> np.ndarray | None:
@@ -213,7 +229,7 @@ class WeightSender:
         """
         return {"seq": self._seq, "exchanges": self._exchanges, "force_key": self._force_key,
                 "mirror": None if self._mirror is None else self._mirror.copy(),
-                "last": None if self.last is None else list(self.last)}
+                "last": None if self.last is None else list(self.last), "fresh": self._fresh}
 
     def load_state(self, st: dict) -> None:
         self._seq = int(st["seq"]) & 0xFFFF
@@ -222,6 +238,7 @@ class WeightSender:
         m = st["mirror"]
         self._mirror = None if m is None else np.array(m, dtype=np.float64).reshape(self.shape)
         self.last = None if st["last"] is None else ExchangeStats(*st["last"])
+        self._fresh = int(st.get("fresh", 0))
 
     def encode(self, weights, timestamp: float = 0.0) -> list[can.Message]:
         """Frames of one exchange; increments seq. Raises ValueError for bad input."""
@@ -248,7 +265,7 @@ class WeightSender:
         self._mirror = recon.reshape(self.shape)
         self._seq = (seq + 1) & 0xFFFF
         self._exchanges += 1
-        self.last = ExchangeStats(seq, FMT_NAMES[fmt], len(msgs), len(stream), n_entries,
+        self.last = ExchangeStats(seq, FMT_NAMES[fmt], len(msgs), self._prefix + len(stream), n_entries,
                                   len(msgs) * frame_bits(64), truncated)
         return msgs
 
@@ -279,7 +296,7 @@ class WeightSender:
         pairs_ok = n <= 65536
         cost = min(4 * m if pairs_ok else math.inf, bm + 2 * m)
         key_cost = 2 * n
-        cap = self.max_frames * self._per_frame - DESCRIPTOR_BYTES if self.max_frames else math.inf
+        cap = self.max_frames * self._per_frame - DESCRIPTOR_BYTES - self._prefix if self.max_frames else math.inf
         truncated = False
         if key_cost <= cost and key_cost <= cap:
             body_b, recon = self._f16(W)
@@ -303,8 +320,12 @@ class WeightSender:
 
     def _segments(self, seq: int, stream: bytes, timestamp: float) -> list[can.Message]:
         per = self._per_frame
-        count = _frames_for(len(stream), per)
-        stream = stream.ljust(count * per, b"\0")
+        P = self._prefix
+        count = _frames_for(P + len(stream), per)
+        stream = stream.ljust(count * per - P, b"\0")
+        if P:
+            self._fresh = (self._fresh + 1) & 0xFFFFFFFF
+            stream = self.secoc.weight_prefix(self._fid, seq, count, self._fresh, stream) + stream
         seg = self.catalog.segment_bytes
         brs = self.catalog.brs
         fid = self._fid
@@ -316,7 +337,7 @@ class WeightSender:
 
 
 class _Peer:
-    __slots__ = ("asm_seq", "asm_count", "segs", "have", "done_seq", "mirror", "mirror_seq", "latest")
+    __slots__ = ("asm_seq", "asm_count", "segs", "have", "done_seq", "mirror", "mirror_seq", "latest", "fresh")
 
     def __init__(self) -> None:
         self.asm_seq = None
@@ -327,6 +348,7 @@ class _Peer:
         self.mirror = None  # last delivered array (base for deltas)
         self.mirror_seq = None
         self.latest = None  # Delivered
+        self.fresh = -1  # freshness value of the last authentic array (bus.secoc)
 
 
 class WeightReceiver:
@@ -334,7 +356,7 @@ class WeightReceiver:
 
     def __init__(self, senders: Iterable[int], shape: tuple[int, int] = (2160, 2), *,
                  catalog: Catalog | None = None, on_array: Callable[[int, int, np.ndarray], None] | None = None,
-                 stale_window: int = 16) -> None:
+                 stale_window: int = 16, secoc=None) -> None:
         self.catalog = catalog if catalog is not None else Catalog()
         self.shape = (int(shape[0]), int(shape[1]))
         self.n_values = self.shape[0] * self.shape[1]
@@ -347,6 +369,8 @@ class WeightReceiver:
         self._pending: dict[int, Delivered] = {}
         self._wl = self.catalog.weight_layout
         self._per_frame = self._wl.payload_bytes
+        self.secoc = secoc  # bus.secoc.SecOC: only authentic, fresh arrays; or None
+        self._prefix = secoc.weight_prefix_bytes if secoc is not None else 0
         self.frames_in = 0
         self.arrays_in = 0
 
@@ -392,6 +416,7 @@ class WeightReceiver:
                 "segs": [b"" if x is None else bytes(x) for x in p.segs], "seg_set": [x is not None for x in p.segs],
                 "mirror": None if p.mirror is None else p.mirror.copy(), "mirror_seq": p.mirror_seq,
                 "latest": None if p.latest is None else {"seq": p.latest.seq, "array": p.latest.array.copy()},
+                "fresh": p.fresh,
             }
         return {"peers": peers, "rejects": dict(self.rejects.counts), "pending": sorted(self._pending),
                 "frames_in": self.frames_in, "arrays_in": self.arrays_in}
@@ -403,6 +428,7 @@ class WeightReceiver:
             p.segs = [bytes(b) if ok else None for b, ok in zip(pd["segs"], pd["seg_set"])]
             p.mirror = None if pd["mirror"] is None else np.array(pd["mirror"], dtype=np.float64).reshape(self.shape)
             p.mirror_seq = pd["mirror_seq"]
+            p.fresh = int(pd.get("fresh", -1))
             lt = pd["latest"]
             p.latest = None if lt is None else Delivered(int(j), int(lt["seq"]),
                                                         np.array(lt["array"], dtype=np.float64).reshape(self.shape))
@@ -455,7 +481,7 @@ class WeightReceiver:
         stream = b"".join(peer.segs)
         peer.asm_seq, peer.segs = None, []
         peer.done_seq = seq
-        arr = self._complete(peer, stream, count)
+        arr = self._complete(peer, stream, count, sender, seq)
         if arr is None:
             return True
         self.arrays_in += 1
@@ -464,8 +490,19 @@ class WeightReceiver:
         self._pending[sender] = d
         return d
 
-    def _complete(self, peer: _Peer, stream: bytes, count: int) -> np.ndarray | None:
+    def _complete(self, peer: _Peer, stream: bytes, count: int, sender: int, seq: int) -> np.ndarray | None:
         rej = self.rejects
+        P = self._prefix
+        if P:
+            fresh = self.secoc.verify_weights(self.catalog.frame_id("weight", sender), seq, count, stream)
+            if fresh is None:
+                rej.add("bad_mac")
+                return None
+            if fresh <= peer.fresh:
+                rej.add("replay")
+                return None
+            peer.fresh = fresh
+            stream = stream[P:]
         fmt, cols, rows, base, n_entries, crc = _DESC.unpack_from(stream, 0)
         if (rows, cols) != self.shape:
             rej.add("shape")
@@ -476,7 +513,7 @@ class WeightReceiver:
         except ValueError:
             rej.add("malformed")
             return None
-        if _frames_for(DESCRIPTOR_BYTES + blen, self._per_frame) != count or stream[DESCRIPTOR_BYTES + blen:].strip(b"\0"):
+        if _frames_for(P + DESCRIPTOR_BYTES + blen, self._per_frame) != count or stream[DESCRIPTOR_BYTES + blen:].strip(b"\0"):
             rej.add("malformed")  # wrong segment count for this body, or non-zero padding
             return None
         o = DESCRIPTOR_BYTES

@@ -34,6 +34,7 @@ import numpy as np
 from wmr_cosim.bus import open_bus
 from wmr_cosim.bus.catalog import Catalog
 from wmr_cosim.bus.log import log_channel, open_logger
+from wmr_cosim.bus.secoc import SecOC, SecurityConfig
 from wmr_cosim.bus.timing import BusScheduler
 from wmr_cosim.bus.weights import WeightSender
 from wmr_cosim.controller import AdaptiveController, Knowledge
@@ -51,8 +52,23 @@ from .scenario import Scenario
 __all__ = ["System", "assemble", "make_node", "make_catalog", "make_scheduler", "node_timing", "NodeTiming"]
 
 
+def security_of(sc: Scenario) -> SecurityConfig:
+    return getattr(sc, "security", None) or SecurityConfig()
+
+
 def make_catalog(sc: Scenario) -> Catalog:
-    return Catalog.for_bus(sc.bus)
+    return Catalog.for_bus(sc.bus, secured=security_of(sc).auth)
+
+
+def make_secoc(sc: Scenario) -> SecOC | None:
+    """The scenario's frame authentication (reads the key file), or None."""
+    return SecOC.from_config(security_of(sc))
+
+
+def make_bridge(sc: Scenario, cat: Catalog) -> PlantBridge:
+    sec = security_of(sc)
+    return PlantBridge(sc.names, cat, sc.run.dt, node_timing(sc).command_timeout_steps, conflict=sec.conflict,
+                       u_max=sec.command_u_max, secoc=make_secoc(sc))
 
 
 def make_scheduler(sc: Scenario, cat: Catalog) -> BusScheduler:
@@ -108,15 +124,18 @@ def make_node(sc: Scenario, r: int, send: Callable[[can.Message], None], *,
     W0 = knowledge.for_robot(r) if (knowledge is not None and learning == "static") else None
     ctrl = AdaptiveController(cparams, sc.robots[r].make_trajectory(), run.dt,
                               neighbours={j: A[r, j] for j in neighbours}, W0=W0, learn=learn, backend=backend)
-    sender = WeightSender.from_config(r, ctrl.W.shape, sc.bus) if (learning == "cooperative" and R > 1) else None
+    secoc = make_secoc(sc)
+    cat = make_catalog(sc)
+    sender = (WeightSender.from_config(r, ctrl.W.shape, sc.bus, catalog=cat, secoc=secoc)
+              if (learning == "cooperative" and R > 1) else None)
     period = tm.weight_period_steps
-    return ControllerNode(r, ctrl, make_catalog(sc), run.dt, neighbours=neighbours, weight_sender=sender,
+    return ControllerNode(r, ctrl, cat, run.dt, neighbours=neighbours, weight_sender=sender,
                           weight_period_steps=period, weight_offset=(r * period) // R,
                           knowledge_window=run.knowledge_window if learn else None,
                           heartbeat_period_steps=tm.heartbeat_period_steps, send=send, timer=timer,
                           sensor_wait_ns=tm.sensor_wait_ns, sensor_hold_steps=fc.sensor_hold_steps,
                           neighbour_timeout_steps=tm.neighbour_timeout_steps, weight_parity=fc.weight_parity,
-                          reentry=fc.reentry)
+                          reentry=fc.reentry, secoc=secoc, u_limit=security_of(sc).command_u_max)
 
 
 @dataclass(eq=False)
@@ -227,7 +246,7 @@ def assemble(sc: Scenario, *, nodes: bool = True, bus_factory: Callable[[str], c
         x, y, th, v, w = rb.initial_pose()
         plants.append(PlantFMU(fmu, params=asdict(rb.plant), x0=x, y0=y, theta0=th, v0=v, omega0=w, name=rb.name))
     ys = np.array([p.outputs() for p in plants])
-    bridge = PlantBridge(sc.names, cat, run.dt, tm.command_timeout_steps)
+    bridge = make_bridge(sc, cat)
     sched = make_scheduler(sc, cat)
     url = sc.bus.url
     buses: list = []

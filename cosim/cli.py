@@ -42,11 +42,12 @@ class _Parser(argparse.ArgumentParser):
         sys.exit(2)
 
 
-def _load(path: str, duration: float | None = None, realtime: bool = False, faults: list | None = None):
+def _load(path: str, duration: float | None = None, realtime: bool = False, faults: list | None = None,
+          key_file: str | None = None):
     from .run import fit_window
     from .scenario import load_scenario
 
-    sc = load_scenario(path)
+    sc = load_scenario(path, _keys(key_file))
     over = {f"faults.{key}": value for key, value in (faults or [])}
     if duration is not None:
         over["run.duration"] = float(duration)
@@ -57,6 +58,11 @@ def _load(path: str, duration: float | None = None, realtime: bool = False, faul
             over["run.knowledge_window"] = [0.9 * float(duration), float(duration)]
         sc = sc.with_overrides(over)
     return fit_window(sc)
+
+
+def _keys(key_file: str | None) -> dict | None:
+    """--key-file: authenticated frames with this key (bus/secoc.py); only its path enters the scenario."""
+    return {"security.auth": True, "security.key_file": str(Path(key_file).absolute())} if key_file else None
 
 
 def _fault(text: str) -> tuple[str, object]:
@@ -105,10 +111,11 @@ def _cmd_bus_load(args: argparse.Namespace) -> int:
 
     from .scenario import load_scenario
 
-    sc = load_scenario(args.scenario)
+    sc = load_scenario(args.scenario, _keys(args.key_file))
     shares = sc.run.learning == "cooperative" and sc.n_robots > 1  # only cooperative learning sends weights
     n_weights = 2 * math.prod(sc.controller.rbf.n) if shares else 0
-    table = load_table(sc.n_robots, sc.run.dt, sc.bus, n_weights=n_weights, parity=sc.faults.weight_parity)
+    table = load_table(sc.n_robots, sc.run.dt, sc.bus, n_weights=n_weights, parity=sc.faults.weight_parity,
+                       mac_bytes=sc.security.mac_bytes if sc.security.auth else 0)
     if args.json:
         d = table.to_dict()
         d["scenario"] = str(args.scenario)
@@ -142,7 +149,7 @@ def _summary(m: dict) -> str:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    sc = _load(args.scenario, args.duration, args.realtime, args.fault)
+    sc = _load(args.scenario, args.duration, args.realtime, args.fault, args.key_file)
     if sc.run.realtime:
         if args.checkpoint_every is not None:
             raise UserError("--checkpoint-every: not available in real-time mode")
@@ -180,7 +187,7 @@ def _cmd_paper(args: argparse.Namespace) -> int:
 def _cmd_plant(args: argparse.Namespace) -> int:
     from .realtime import run_plant_process
 
-    sc = _load(args.scenario, args.duration, True)
+    sc = _load(args.scenario, args.duration, True, key_file=args.key_file)
     m = run_plant_process(sc, args.bus, Path(args.out) if args.out else None, progress=not args.quiet,
                           start_timeout=args.wait)
     print(_summary(m))
@@ -190,7 +197,7 @@ def _cmd_plant(args: argparse.Namespace) -> int:
 def _cmd_controller(args: argparse.Namespace) -> int:
     from .realtime import run_controller_process
 
-    sc = _load(args.scenario, None, True)
+    sc = _load(args.scenario, None, True, key_file=args.key_file)
     if not (1 <= args.robot <= sc.n_robots):
         raise UserError(f"--robot: {args.robot} is not a robot of this scenario (1..{sc.n_robots})")
     stats = run_controller_process(sc, args.robot - 1, args.bus, idle_timeout=args.idle_timeout,
@@ -222,6 +229,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="save the whole co-simulation in DIR/checkpoint/ every SECONDS of simulated time "
                         "(resume with: wmr-cosim resume DIR)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument("--key-file", default=None, metavar="FILE",
+                   help="authenticate command and weight frames with the key in FILE (hex, chmod 600; bus/secoc.py)")
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("resume", help="continue a checkpointed run (run --checkpoint-every) in DIR")
@@ -236,6 +245,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="run directory for metrics.json and bus.log")
     p.add_argument("--wait", type=_positive, default=10.0, help="seconds to wait for the controllers' heartbeats")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--key-file", default=None, metavar="FILE",
+                   help="authenticate command and weight frames with the key in FILE (hex, chmod 600; bus/secoc.py)")
     p.set_defaults(func=_cmd_plant)
 
     p = sub.add_parser("controller", help="real-time: one robot's controller node")
@@ -245,11 +256,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--idle-timeout", type=_positive, default=5.0,
                    help="exit after this many seconds without a SYNC frame (default 5)")
     p.add_argument("--stats", default=None, metavar="FILE", help="also write the node's counters to FILE as JSON")
+    p.add_argument("--key-file", default=None, metavar="FILE",
+                   help="authenticate command and weight frames with the key in FILE (hex, chmod 600; bus/secoc.py)")
     p.set_defaults(func=_cmd_controller)
 
     p = sub.add_parser("bus-load", help="worst-case CAN bus load of a scenario (exit 1 if over 50 %%)")
     p.add_argument("scenario", help="scenario TOML file")
     p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.add_argument("--key-file", default=None, metavar="FILE",
+                   help="authenticate command and weight frames with the key in FILE (hex, chmod 600; bus/secoc.py)")
     p.set_defaults(func=_cmd_bus_load)
 
     p = sub.add_parser("build-fmu", help="build and validate DIR/WMRPlant.fmu")

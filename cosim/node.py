@@ -41,6 +41,10 @@ Surviving faults (all optional keywords; their defaults are the behaviour withou
   array. With `weight_parity > 0` exchanges carry erasure-code parity frames
   (`bus.fec`) so that lost frames are rebuilt.
 
+**Authenticated frames** (`secoc`, `bus.secoc`, ``[security] auth``): the node's command
+frames carry a truncated MAC (the step is their freshness value) and its weight arrays a
+freshness value and a MAC; arrays from neighbours count only if authentic and fresh.
+
 `NodePort` is one python-can bus interface shared by the nodes of one process (several
 controllers behind one CAN adapter); it dispatches received frames by ID.
 """
@@ -77,13 +81,15 @@ class ControllerNode:
                  send: Callable[[can.Message], None] | None = None,
                  timer: Callable[[int, int], None] | None = None, sensor_wait_ns: int = 0,
                  sensor_hold_steps: int = 0, neighbour_timeout_steps: int = 0, weight_parity: float = 0.0,
-                 reentry: str = "wait"):
+                 reentry: str = "wait", secoc=None, u_limit: float = U_LIMIT):
         self.index = index
         self.ctrl = ctrl
         self.cat = catalog
         self.dt = dt
         self.neighbours = tuple(neighbours)
         self.send = send
+        self.secoc = secoc  # bus.secoc.SecOC: sign commands, verify neighbours' arrays; or None
+        self.u_limit = min(float(u_limit), U_LIMIT)  # saturation: never above the bridge's plausibility limit
         self.sync_id = catalog.frame_id("sync")
         self.sensor_id = catalog.frame_id("sensor", index)
         self.weight_ids = {catalog.frame_id("weight", j): j for j in self.neighbours}
@@ -107,7 +113,7 @@ class ControllerNode:
         self.fec = None
         if self.neighbours and ctrl.learn:
             self.receiver = WeightReceiver(self.neighbours, ctrl.W.shape, catalog=catalog,
-                                           on_array=self._on_array)
+                                           on_array=self._on_array, secoc=secoc)
             if self.parity > 0:
                 self.fec = ErasureDecoder(catalog, self.neighbours, self.receiver.feed)
         self.acc = None
@@ -226,10 +232,11 @@ class ControllerNode:
         self.ctrl_step = k
         if not (math.isfinite(uR) and math.isfinite(uL)):
             uR, uL = 0.0, 0.0
-        if abs(uR) > U_LIMIT or abs(uL) > U_LIMIT:
+        lim = self.u_limit
+        if abs(uR) > lim or abs(uL) > lim:
             self.counts["saturated_commands"] += 1
-            uR = min(max(uR, -U_LIMIT), U_LIMIT)
-            uL = min(max(uL, -U_LIMIT), U_LIMIT)
+            uR = min(max(uR, -lim), lim)
+            uL = min(max(uL, -lim), lim)
         np.maximum(self.z_max, c.tel[4:8], out=self.z_max)
         self._act(k, uR, uL)
 
@@ -314,7 +321,10 @@ class ControllerNode:
         t = k * self.dt
         self.u = (uR, uL)
         self.done_step = k
-        self.send(self.cat.encode_command(self.index, k, uR, uL))
+        msg = self.cat.encode_command(self.index, k, uR, uL)
+        if self.secoc is not None:
+            self.secoc.sign_command(msg)
+        self.send(msg)
         self.counts["commands_sent"] += 1
         if self.acc is not None:
             self.acc.update(t, self.ctrl.W)

@@ -25,6 +25,11 @@ The optional [faults] section (`cosim.faults.FaultConfig`: injected faults and t
 nodes' reaction timeouts) is checked the same way; a scenario without it, or with only
 defaults in it, resolves and hashes exactly as before the section existed.
 
+The optional [security] section (`bus.secoc.SecurityConfig`: command conflicts, the
+voltage plausibility limit, authenticated frames and the key file's path) likewise
+resolves and hashes as before when absent or all defaults; the key file is checked here
+(exists, owner-only, a usable key) and its path resolved like run.knowledge.
+
 The schema, with units and defaults, is documented in scenarios/README.md.
 """
 from __future__ import annotations
@@ -46,6 +51,7 @@ import numpy as np
 from wmr_cosim.errors import UserError
 from wmr_cosim.timebase import period_steps, steps
 from wmr_cosim.bus.config import BusConfig
+from wmr_cosim.bus.secoc import MAC_MAX, MAC_MIN, KeyFileError, SecurityConfig, load_key
 from wmr_cosim.controller.params import ControllerParams, RBFSpec
 from wmr_cosim.plant_fmus.reference import PlantParams
 
@@ -133,6 +139,9 @@ _BOUNDS: dict[str, tuple[float | None, bool, float | None, bool]] = {
     "faults.sensor_hold_steps": (0, True, 1000, True),
     "faults.neighbour_timeout": (0.0, True, MAX_DURATION, True),
     "faults.weight_parity": (0.0, True, 1.0, True),
+    # [security]
+    "security.command_u_max": (0.0, False, 65.534, True),
+    "security.mac_bytes": (MAC_MIN, True, MAC_MAX, True),
     **{f"faults.{sec}.{kind}": (0.0, True, 1.0, True) for sec in ("loss", "duplicate", "reorder", "bitflip")
        for kind in FRAME_KINDS},
     **{f"faults.{sec}.{kind}": (0, True, 1000, True) for sec in ("delay_steps", "delay_random_steps")
@@ -226,6 +235,7 @@ class Scenario:
     robots: tuple[RobotConfig, ...]
     source: Path | None = None  # the file it came from (not part of equality or the hash)
     faults: FaultConfig = field(default_factory=FaultConfig)  # [faults]; all defaults = no faults
+    security: SecurityConfig = field(default_factory=SecurityConfig)  # [security]; all defaults = none
 
     # -- derived ------------------------------------------------------------
     @property
@@ -265,6 +275,8 @@ class Scenario:
         }
         if not self.faults.is_default():  # only then: fault-free scenarios keep their resolved form and hash
             out["faults"] = _plain(self.faults)
+        if not self.security.is_default():  # likewise: the key file's path only, never the key
+            out["security"] = _plain(self.security)
         return out
 
     def to_toml(self) -> str:
@@ -320,8 +332,12 @@ class Scenario:
 # loading
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Read, validate and resolve a scenario file. Raises only `ScenarioError`."""
+def load_scenario(path: str | Path, overrides: Mapping[str, Any] | None = None) -> Scenario:
+    """Read, validate and resolve a scenario file. Raises only `ScenarioError`.
+
+    `overrides` (dotted paths, as `Scenario.with_overrides`) are set in the file's data
+    before it is validated (the CLI's ``--key-file``: a scenario with ``security.auth``
+    and no key file of its own is valid with it)."""
     path = Path(path)
     try:
         raw = path.read_bytes()
@@ -341,6 +357,8 @@ def load_scenario(path: str | Path) -> Scenario:
         raise ScenarioError("", f"{path}: invalid TOML: {exc}") from None
     except RecursionError:
         raise ScenarioError("", f"{path}: invalid TOML: nested too deeply") from None
+    for key, value in (overrides or {}).items():
+        _set_dotted(data, key, value)
     return parse_scenario(data, path.resolve().parent, source=path.resolve())
 
 
@@ -364,7 +382,7 @@ def parse_scenario(data: Mapping, base_dir: str | Path | None = None, *, source:
 
 def _parse(data: Mapping, base_dir: Path, source: Path | None) -> Scenario:
     top = _table(data, "")
-    _no_unknown(top, ("run", "graph", "controller", "bus", "robots", "faults"), "")
+    _no_unknown(top, ("run", "graph", "controller", "bus", "robots", "faults", "security"), "")
 
     run = _parse_run(_table(top.get("run", {}), "run"), base_dir)
     controller = _build_dataclass(ControllerParams, top.get("controller", {}), "controller")
@@ -379,10 +397,33 @@ def _parse(data: Mapping, base_dir: Path, source: Path | None) -> Scenario:
         _check_consensus(controller.rho, graph, bus.weight_period)
 
     faults = _parse_faults(top.get("faults", {}), run, robots, bus, controller)
+    security = _parse_security(top.get("security", {}), base_dir)
 
     graph.setflags(write=False)
     return Scenario(run=run, graph=graph, controller=controller, bus=bus, robots=tuple(robots), source=source,
-                    faults=faults)
+                    faults=faults, security=security)
+
+
+def _parse_security(raw: Any, base_dir: Path) -> SecurityConfig:
+    sc = _build_dataclass(SecurityConfig, raw, "security")
+    if sc.conflict not in ("hold", "zero"):
+        raise ScenarioError("security.conflict", f'unknown reaction {_describe(sc.conflict)} (expected "hold" or "zero")')
+    key_file = sc.key_file
+    if key_file:
+        if "\x00" in key_file:
+            raise ScenarioError("security.key_file", "path contains a NUL character")
+        kp = Path(key_file).expanduser()
+        if not kp.is_absolute():
+            kp = base_dir / kp
+        key_file = str(kp.absolute())
+    if sc.auth:
+        if not key_file:
+            raise ScenarioError("security.key_file", "required when security.auth = true (or give --key-file)")
+        try:
+            load_key(key_file)
+        except KeyFileError as exc:
+            raise ScenarioError("", str(exc)) from None
+    return replace(sc, key_file=key_file)
 
 
 _FAULT_LISTS = {"silent": (Silence, ("node", "start", "stop")), "babble": (Babble, ("id", "rate_hz")),

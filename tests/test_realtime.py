@@ -279,7 +279,7 @@ class _ScriptedBus:
             u = (round(1.0 + 0.01 * k, 3), -2.0)
             self.sent[k] = u
             box.append(cat.encode_command(0, k, *u))
-            box.append(cat.encode_command(0, k, 9.0, 9.0))  # duplicate
+            box.append(cat.encode_command(0, k, *u))  # duplicate (a different one would be a conflict)
         if k >= 3:
             box.append(cat.encode_command(0, k - 3, 7.0, 7.0))  # stale: an older step
         box.append(cat.encode_command(1, k + 3, 3.0, 3.0))  # more than one step ahead
