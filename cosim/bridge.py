@@ -30,8 +30,9 @@ command, unless no valid command has come for `command_timeout_steps` steps (ste
 last applied step >= that many), when the watchdog applies 0 V from step k on (a safe
 stop, an event) until the next valid command (an event too).
 
-Refusals that an attack repeats every step (conflicts, implausible voltages, bad MACs,
-replays) are events once per episode (when they start after a step without them).
+Refusals that an attack repeats every step (future steps, conflicts, implausible
+voltages, bad MACs, replays) are events once per episode (when they start after a step
+without them).
 Events are kept up to `max_events` (later ones are counted in `events_dropped`).
 """
 from __future__ import annotations
@@ -49,7 +50,7 @@ _SCALARS = ("commands_applied", "foreign_commands", "offline_commands", "safe_st
 _PER_ROBOT = ("misses", "stale", "duplicate", "future", "conflict", "conflict_steps", "implausible", "bad_mac",
               "replay")
 # refusals reported as events once per episode
-_EPISODES = ("conflict", "implausible", "bad_mac", "replay")
+_EPISODES = ("conflict", "implausible", "bad_mac", "replay", "future")
 
 
 class PlantBridge:
@@ -175,6 +176,7 @@ class PlantBridge:
         if step != k:
             if step > k:
                 self.future[r] += 1
+                self._episode("future", r, f"command for step {step} during step {k}: refused (future)")
             elif sec is not None and step <= self.cand_step[r]:
                 self.replay[r] += 1  # authentic, and its step already had a command
                 self._episode("replay", r, f"replayed command for step {step}: refused")

@@ -132,7 +132,9 @@ def test_report_is_the_plant_side_section_of_metrics():
                           "foreign_commands": 1, "offline_commands": 0,
                           "command_timeout_s": pytest.approx(3 * DT)}
     assert b.commands_applied == 2 + 6
-    assert [(round(t / DT), lv) for t, _, lv in b.events] == [(2, "WARN"), (4, "WARN")]
+    # the future command (an event per episode), robot3's safe stop, robot1's
+    assert [(round(t / DT), lv) for t, _, lv in b.events] == [(2, "WARN"), (2, "WARN"), (4, "WARN")]
+    assert "robot2: command for step 5 during step 2: refused (future)" == b.events[0][1]
 
 
 def test_event_texts_name_the_robot_the_timeout_and_the_return():
