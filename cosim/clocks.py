@@ -59,6 +59,8 @@ SPIN_S = 3e-4  # the last 0.3 ms before a step start is busy-waited (sleep/selec
 SLIP_AFTER = 0.5  # a step starting later than this fraction of dt re-anchors the schedule
 POLL_S = 5e-5  # sleep between polls of a bus that cannot be waited on (see `selectable`)
 _HB_STATE_NAMES = {v: k for k, v in HB_STATES.items()}
+_AUTHORITY_KEYS = ("conflicting_commands", "conflict_steps", "conflict_reaction", "implausible_commands",
+                   "command_u_max_V", "auth")  # PlantBridge.report(): command authority, authenticated frames
 
 
 class LockstepClock:
@@ -576,6 +578,7 @@ class WallClock:
             "gc_collections": self.gc.collections if self.gc is not None else 0,
             "events": [{"t": round(t, 9), "level": lv, "text": text} for t, text, lv in b.events[:1000]],
         }
+        rt.update((key, v) for key, v in b.report().items() if key in _AUTHORITY_KEYS)  # only when non-zero / auth
         if controllers:
             rt["controllers"] = {names[r]: cs for r, cs in sorted(controllers.items())}
         return rt

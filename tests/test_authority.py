@@ -458,3 +458,57 @@ def test_a_checkpoint_carries_the_conflict_state(clean):
             np.testing.assert_array_equal(getattr(tr, name), getattr(whole["trace"], name))
         assert b.bridge.report() == whole["bridge"].report()
         assert list(b.bridge.conflict_steps) == [4, 0, 0]
+
+
+class _SecuredScriptedBus:
+    """The controllers' side of a real-time run, scripted: on every SYNC(k) robot 1's genuine signed
+    command for k, a forgery without the key, and the genuine frame of step k - 2 again (a replay)."""
+
+    def __init__(self, secoc):
+        from collections import deque
+
+        self.cat = Catalog(secured=True)
+        self.secoc = secoc
+        self.inbox = deque()
+        self.sent: dict[int, can.Message] = {}
+        self._sync = self.cat.frame_id("sync")
+
+    def send(self, msg, timeout=None) -> None:
+        if msg.arbitration_id != self._sync:
+            return
+        k = int(self.cat.decode(msg).fields["step"])
+        genuine = self.secoc.sign_command(self.cat.encode_command(0, k, 2.0 + 0.01 * k, -1.0))
+        forged = self.cat.encode_command(0, k, 60.0, 60.0)  # MAC field zero: no key
+        self.inbox.extend([forged, genuine] + ([self.sent[k - 2]] if k >= 2 else []))
+        self.sent[k] = genuine
+
+    def recv(self, timeout=None):
+        return self.inbox.popleft() if self.inbox else None
+
+    def fileno(self) -> int:
+        raise NotImplementedError
+
+    def shutdown(self) -> None:
+        pass
+
+
+def test_the_real_time_plant_side_authenticates_commands(key_file):
+    from wmr_cosim.cosim.cli import _load as cli_load
+    from wmr_cosim.cosim.realtime import PlantLoop
+
+    sc = cli_load(str(ROOT / "scenarios" / "paper-cooperative.toml"), 0.25, True, key_file=str(key_file))
+    sc = sc.with_overrides({"run.dt": 0.005, "run.record_period": 0.005})
+    bus = _SecuredScriptedBus(SecOC(load_key(key_file), 8))
+    loop = PlantLoop(sc, bus)
+    try:
+        loop.run()
+        m = loop.metrics()
+        tr = loop.trace.truncated()
+    finally:
+        loop.close()
+    n = sc.run.n_steps
+    rt = m["realtime"]
+    assert rt["auth"] == {"mac_bytes": 8, "bad_mac": n, "replay": n - 2, "stale_freshness": 0}
+    assert rt["deadline_misses_by_robot"]["robot1"] == 0
+    k = np.rint(tr.t / sc.run.dt).astype(int)
+    np.testing.assert_allclose(tr.u[0, :, 0], 2.0 + 0.01 * k, atol=1e-3)  # the genuine command, every step
