@@ -412,7 +412,10 @@ def _parse_security(raw: Any, base_dir: Path) -> SecurityConfig:
     if key_file:
         if "\x00" in key_file:
             raise ScenarioError("security.key_file", "path contains a NUL character")
-        kp = Path(key_file).expanduser()
+        try:
+            kp = Path(key_file).expanduser()
+        except RuntimeError:  # "~nosuchuser/...": taken literally
+            kp = Path(key_file)
         if not kp.is_absolute():
             kp = base_dir / kp
         key_file = str(kp.absolute())

@@ -512,3 +512,32 @@ def test_the_real_time_plant_side_authenticates_commands(key_file):
     assert rt["deadline_misses_by_robot"]["robot1"] == 0
     k = np.rint(tr.t / sc.run.dt).astype(int)
     np.testing.assert_allclose(tr.u[0, :, 0], 2.0 + 0.01 * k, atol=1e-3)  # the genuine command, every step
+
+
+@pytest.mark.parametrize("table, field", [
+    ({"conflict": "maybe"}, "security.conflict"),
+    ({"mac_bytes": 3}, "security.mac_bytes"),
+    ({"mac_bytes": 9}, "security.mac_bytes"),
+    ({"command_u_max": 0.0}, "security.command_u_max"),
+    ({"command_u_max": 70.0}, "security.command_u_max"),
+    ({"auth": True}, "security.key_file"),
+    ({"auth": "yes"}, "security.auth"),
+    ({"key": "00"}, "security.key"),
+])
+def test_security_fields_are_checked_with_one_line_naming_the_field(table, field):
+    from wmr_cosim.cosim.scenario import parse_scenario
+
+    with pytest.raises(ScenarioError) as ei:
+        parse_scenario({"security": table})
+    assert str(ei.value).startswith(field + ":") and "\n" not in str(ei.value)
+
+
+def test_security_section_resolves_and_hashes_as_before_when_default(tmp_path, key_file):
+    from wmr_cosim.cosim.scenario import parse_scenario
+
+    a, b = parse_scenario({}), parse_scenario({"security": {"conflict": "hold", "mac_bytes": 8}})
+    assert "security" not in a.to_dict() and a.sha256() == b.sha256()
+    c = parse_scenario({"security": {"auth": True, "key_file": str(key_file), "conflict": "zero"}})
+    assert c.sha256() != a.sha256() and c.to_dict()["security"]["key_file"] == str(key_file)
+    back = load_scenario(c.dump_resolved(tmp_path / "s.toml"))
+    assert back == c and back.security.auth and back.security.conflict == "zero"
