@@ -316,9 +316,10 @@ def test_bridge_holds_the_last_command_and_rejects_stale_and_foreign():
     assert rt["future_commands"] == n and rt["foreign_commands"] == n
     # the watchdog: no valid command for 20 ms = 10 steps, 0 V from step 9 on, for robot2 and robot3
     assert rt["safe_stops"] == 2 and rt["zero_voltage_steps"] == 2 * (n - 9)
-    assert [e[1] for e in loop.events] == [f"{name}: no valid command for 20 ms: 0 V (safe stop)"
-                                            for name in ("robot2", "robot3")]
-    assert [e[0] for e in loop.events] == [pytest.approx(9 * sc.run.dt)] * 2
+    # robot2's commands for k + 3: one "future" episode from step 0 on (an event once, counted every step)
+    assert [e[1] for e in loop.events] == ["robot2: command for step 3 during step 0: refused (future)"] + [
+        f"{name}: no valid command for 20 ms: 0 V (safe stop)" for name in ("robot2", "robot3")]
+    assert [e[0] for e in loop.events] == [0.0] + [pytest.approx(9 * sc.run.dt)] * 2
     # applied during each recorded step: robot1's command of that step if even, else the one before
     for j in range(tr.n):
         k = int(round(tr.t[j] / sc.run.dt))
