@@ -7,10 +7,13 @@ Commands:
   plant      real-time: only the plant FMUs and the bus bridge (controllers elsewhere)
   controller real-time: one robot's controller node on a bus
   bus-load   worst-case CAN bus load of a scenario (no simulation)
+  sweep      many runs over axes of scenario fields, on Dask (results table + report)
   build-fmu  build and validate the WMRPlant FMU
 
 User errors (bad scenario, bad knowledge file, bad bus URL, bad arguments, a directory
-without a usable checkpoint) print one line on stderr and exit with code 2.
+without a usable checkpoint, a scenario the bus or the machine cannot carry) print one line on
+stderr and exit with code 2. Exit code 1: the run finished, but a robot never received a
+valid command (metrics.json "failures").
 
 Faults: `run --fault KEY=VALUE` (repeatable) sets a field of the scenario's [faults]
 section (scenarios/README.md): KEY is the dotted path below [faults], VALUE a TOML value
@@ -29,7 +32,6 @@ result, bit for bit, as an uninterrupted run (cosim/checkpoint.py).
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
@@ -44,6 +46,7 @@ class _Parser(argparse.ArgumentParser):
 
 def _load(path: str, duration: float | None = None, realtime: bool = False, faults: list | None = None,
           key_file: str | None = None):
+    from .feasibility import check_feasible
     from .run import fit_window
     from .scenario import load_scenario
 
@@ -57,7 +60,9 @@ def _load(path: str, duration: float | None = None, realtime: bool = False, faul
         if duration is not None and sc.run.knowledge_window[1] > duration:
             over["run.knowledge_window"] = [0.9 * float(duration), float(duration)]
         sc = sc.with_overrides(over)
-    return fit_window(sc)
+    sc = fit_window(sc)
+    check_feasible(sc)
+    return sc
 
 
 def _keys(key_file: str | None) -> dict | None:
@@ -79,6 +84,16 @@ def _fault(text: str) -> tuple[str, object]:
         return key, tomllib.loads(f"v = {value}")["v"]
     except (tomllib.TOMLDecodeError, RecursionError):
         return key, value.strip()
+
+
+def _workers(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of worker processes, got {text!r}") from None
+    if not 1 <= n <= 1024:
+        raise argparse.ArgumentTypeError(f"must be between 1 and 1024, got {n}")
+    return n
 
 
 def _positive(text: str) -> float:
@@ -107,22 +122,29 @@ def _cmd_build_fmu(args: argparse.Namespace) -> int:
 def _cmd_bus_load(args: argparse.Namespace) -> int:
     import json
 
-    from wmr_cosim.bus.load import load_table
-
+    from .feasibility import scenario_load_table, step_cycle
     from .scenario import load_scenario
 
     sc = load_scenario(args.scenario, _keys(args.key_file))
-    shares = sc.run.learning == "cooperative" and sc.n_robots > 1  # only cooperative learning sends weights
-    n_weights = 2 * math.prod(sc.controller.rbf.n) if shares else 0
-    table = load_table(sc.n_robots, sc.run.dt, sc.bus, n_weights=n_weights, parity=sc.faults.weight_parity,
-                       mac_bytes=sc.security.mac_bytes if sc.security.auth else 0)
+    table, cycle = scenario_load_table(sc), step_cycle(sc)
     if args.json:
         d = table.to_dict()
         d["scenario"] = str(args.scenario)
+        d["step_cycle"] = {"dt_ns": cycle.dt_ns, "commands_done_ns": cycle.commands_done_ns,
+                           "sensor_wait_ns": cycle.sensor_wait_ns, "sensors_done_ns": cycle.sensors_done_ns,
+                           "fits": cycle.fits}
         print(json.dumps(d, indent=2))
     else:
         print(table.format())
-    return 0 if table.fits else 1
+        print(f"{cycle.format()}: {'fits' if cycle.fits else 'DOES NOT FIT'}")
+    return 0 if table.fits and cycle.fits else 1
+
+
+def _volts(r: dict) -> str:
+    cmd, app = r["u_cmd_peak_V"], r["u_applied_peak_V"]
+    if r.get("commanded") is False:
+        return "NEVER COMMANDED"
+    return f"u_peak {cmd:.1f} V" if app == cmd else f"u_peak commanded {cmd:.1f} V, applied {app:.3g} V"
 
 
 def _summary(m: dict) -> str:
@@ -134,11 +156,13 @@ def _summary(m: dict) -> str:
         pos = r["pos_rms_m"]
         zr = [v for v in (r.get("z_max_ratio") or []) if v is not None]
         rows.append(f"  {name}: pos_rms {pos * 1e3:.3f} mm, max |z|/l_e {num(max(zr) if zr else None, '.3f')}, "
-                    f"violations {num(r['constraint_violations'], 'd')}, u_peak {r['u_peak_V']:.1f} V"
+                    f"violations {num(r['constraint_violations'], 'd')}, {_volts(r)}"
                     if pos is not None else f"  {name}: no samples")
     rtf = m.get("rtf")
     rows.append(f"  consensus_spread {num(m['consensus_spread'], '.4f')}, bus load {m['bus']['load_pct']:.1f} %, "
                 f"wall {m['wall_s']:.1f} s" + (f", rtf {rtf:.1f}" if rtf else ""))
+    for line in m.get("failures", []):
+        rows.append(f"  FAILED: {line}")
     rt = m.get("realtime")
     if rt:
         j = rt["jitter_us"]
@@ -162,7 +186,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         m = run_scenario(sc, Path(args.out), progress=not args.quiet, checkpoint_every=args.checkpoint_every)
     print(f"{args.out}: {sc.run.name}, {sc.run.duration:g} s")
     print(_summary(m))
-    return 0
+    return 1 if m.get("failures") else 0
 
 
 def _cmd_resume(args: argparse.Namespace) -> int:
@@ -171,17 +195,29 @@ def _cmd_resume(args: argparse.Namespace) -> int:
     sc, m = resume_run(Path(args.dir), progress=not args.quiet)
     print(f"{args.dir}: {sc.run.name}, {sc.run.duration:g} s (resumed)")
     print(_summary(m))
-    return 0
+    return 1 if m.get("failures") else 0
 
 
 def _cmd_paper(args: argparse.Namespace) -> int:
     from .experiments import run_paper
 
-    m = run_paper(Path(args.out), args.duration, progress=not args.quiet, fresh=args.fresh)
+    m = run_paper(Path(args.out), args.duration, progress=not args.quiet, fresh=args.fresh,
+                  log=(lambda *a, **k: None) if args.quiet else print, workers=args.workers, scheduler=args.scheduler)
     print(f"{args.out}/report.md written ({m['wall_s']:.0f} s)")
     for k, ok in m["verdicts"].items():
         print(f"  {'PASS' if ok else 'MISS'}: {k}")
     return 0
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from .sweep import run_sweep
+
+    res = run_sweep(args.sweep, Path(args.out), workers=args.workers, scheduler=args.scheduler,
+                    progress=not args.quiet, skip_invalid=args.skip_invalid)
+    c = res["counts"]
+    print(f"{args.out}: {len(res['rows'])} runs: ok {c.get('ok', 0)}, reused {c.get('reused', 0)}, "
+          f"failed {c.get('failed', 0)}, invalid {c.get('invalid', 0)} (results.csv, results.parquet, report.md)")
+    return 1 if c.get("failed", 0) or c.get("invalid", 0) else 0
 
 
 def _cmd_plant(args: argparse.Namespace) -> int:
@@ -191,7 +227,7 @@ def _cmd_plant(args: argparse.Namespace) -> int:
     m = run_plant_process(sc, args.bus, Path(args.out) if args.out else None, progress=not args.quiet,
                           start_timeout=args.wait)
     print(_summary(m))
-    return 0
+    return 1 if m.get("failures") else 0
 
 
 def _cmd_controller(args: argparse.Namespace) -> int:
@@ -215,6 +251,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive, default=None, help="seconds per experiment (default: 500)")
     p.add_argument("--fresh", action="store_true",
                    help="re-run every experiment (default: reuse finished runs of the identical scenario in DIR)")
+    p.add_argument("--workers", type=_workers, default=None,
+                   help="runs in parallel on an embedded Dask cluster (default: one per core; 1: one after the other)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="an existing Dask scheduler instead")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=_cmd_paper)
 
@@ -266,6 +305,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--key-file", default=None, metavar="FILE",
                    help="authenticate command and weight frames with the key in FILE (hex, chmod 600; bus/secoc.py)")
     p.set_defaults(func=_cmd_bus_load)
+
+    p = sub.add_parser("sweep", help="many runs over axes of scenario fields (Dask), into DIR/results.*")
+    p.add_argument("sweep", help="sweep file (TOML; see studies/README.md)")
+    p.add_argument("--out", required=True, help="sweep directory (run directories in DIR/runs/)")
+    p.add_argument("--workers", type=_workers, default=None,
+                   help="worker processes of the embedded Dask cluster (default: one per core; 1: no Dask)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="an existing Dask scheduler, e.g. tcp://127.0.0.1:8786 (instead of --workers)")
+    p.add_argument("--skip-invalid", action="store_true",
+                   help="record points that do not validate as rows with status 'invalid' and run the others")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=_cmd_sweep)
 
     p = sub.add_parser("build-fmu", help="build and validate DIR/WMRPlant.fmu")
     p.add_argument("--out", default="build", help="output directory (default: build)")

@@ -26,7 +26,9 @@ from pathlib import Path
 import numpy as np
 
 from wmr_cosim.controller import RBFNetwork, load_knowledge
+from wmr_cosim.errors import UserError
 
+from .executor import Executor, RunJob
 from .records.rundir import write_json_atomic
 from .run import fit_window, run_scenario
 from .scenario import Scenario, load_scenario
@@ -46,6 +48,24 @@ def paper_scenarios(duration: float | None = None) -> dict[str, Scenario]:
                                     "run.knowledge_window": [0.9 * float(duration), float(duration)]})
         out[name] = fit_window(sc)
     return out
+
+
+def window_steps(sc: Scenario) -> int:
+    """Control steps k (t = k dt, 0 <= k < n_steps) inside the knowledge window [t1, t2]: the
+    samples of W_bar (`controller.KnowledgeAccumulator`, which compares the same floats)."""
+    t1, t2 = sc.run.knowledge_window
+    dt, n = sc.run.dt, sc.run.n_steps
+    lo = max(0, math.ceil(t1 / dt) - 1)
+    return sum(1 for k in range(lo, min(n, math.floor(t2 / dt) + 2)) if t1 <= k * dt <= t2)
+
+
+def check_knowledge_window(sc: Scenario) -> None:
+    """The paper's static runs need the learning runs' knowledge: refuse a window without samples."""
+    if sc.run.learning != "static" and window_steps(sc) == 0:
+        t1, t2 = sc.run.knowledge_window
+        raise UserError(f"--duration: {sc.run.duration:g} s leaves no control step (dt = {sc.run.dt:g} s) in the "
+                        f"knowledge window [{t1:g}, {t2:g}] s, so no knowledge is learned for the static runs; "
+                        f"use a longer --duration")
 
 
 def static_scenario(base: Scenario, knowledge: Path, name: str, perm: tuple[int, ...] | None = None) -> Scenario:
@@ -119,41 +139,59 @@ def _finished(d: Path, sc: Scenario) -> dict | None:
 
 
 def run_paper(out: str | Path, duration: float | None = None, *, progress: bool = True, log=print,
-              fresh: bool = False) -> dict:
-    """Run every experiment (reusing finished runs of identical scenarios unless `fresh`)."""
+              fresh: bool = False, workers: int | None = 1, scheduler: str | None = None) -> dict:
+    """Run every experiment (reusing finished runs of identical scenarios unless `fresh`).
+
+    The four learning runs go to the executor together (`cosim.executor`: `workers` processes of
+    an embedded Dask cluster, or `scheduler`'s cluster; `workers=1`: here, one after the other),
+    then the six static and exchange runs that need their knowledge. Every run is deterministic,
+    so the metrics do not depend on the number of workers (only wall_s and rtf do)."""
     out = Path(out).resolve()  # the static scenarios name knowledge files by absolute path
-    out.mkdir(parents=True, exist_ok=True)
     scs = paper_scenarios(duration)
+    for sc in scs.values():
+        check_knowledge_window(sc)
+    out.mkdir(parents=True, exist_ok=True)
     t_all = time.perf_counter()
     metrics: dict = {"duration_s": scs["cooperative"].run.duration, "experiments": {}}
     runs: dict[str, Path] = {}
+    order: list[str] = []
 
-    def do(name: str, sc: Scenario) -> dict:
-        d = out / name
-        log(f"[{len(runs) + 1}] {name}: {sc.run.duration:g} s, learning={sc.run.learning}, "
-            f"freeze_beta={sc.controller.freeze_beta}")
-        m = None if fresh else _finished(d, sc)
-        if m is not None:
-            log(f"    reusing {d} (finished run of the same resolved scenario, sha256 {sc.sha256()[:12]})")
-        else:
-            m = run_scenario(sc, d, progress=progress)
-        runs[name] = d
-        metrics["experiments"][name] = m
-        worst = max(r["pos_rms_m"] or math.inf for r in m["robots"].values())
-        viol = sum(r["constraint_violations"] for r in m["robots"].values())
-        log(f"    wall {m['wall_s']:.1f} s (rtf {m['rtf']:.1f}), worst pos_rms {worst * 1e3:.3f} mm, "
-            f"violations {viol}, spread {m['consensus_spread']:.4f}, bus {m['bus']['load_pct']:.1f} %")
-        return m
+    with Executor(workers=workers, scheduler=scheduler) as ex:
+        def phase(todo: dict[str, Scenario]) -> None:
+            jobs = {}
+            for name, sc in todo.items():
+                d = out / name
+                order.append(name)
+                runs[name] = d
+                log(f"[{len(order)}] {name}: {sc.run.duration:g} s, learning={sc.run.learning}, "
+                    f"freeze_beta={sc.controller.freeze_beta}")
+                m = None if fresh else _finished(d, sc)
+                if m is not None:
+                    log(f"    reusing {d} (finished run of the same resolved scenario, sha256 {sc.sha256()[:12]})")
+                    metrics["experiments"][name] = m
+                else:
+                    jobs[name] = RunJob(sc.to_toml(), str(d), reuse=False, progress=progress and ex.local)
+            for name, res in ex.run_all(jobs):
+                if res["status"] == "failed":
+                    raise UserError(f"{name}: {res['error']}")
+                m = metrics["experiments"][name] = res["metrics"]
+                worst = max(r["pos_rms_m"] or math.inf for r in m["robots"].values())
+                viol = sum(r["constraint_violations"] for r in m["robots"].values())
+                log(f"    {name}: wall {m['wall_s']:.1f} s (rtf {m['rtf']:.1f}), worst pos_rms {worst * 1e3:.3f} mm, "
+                    f"violations {viol}, spread {m['consensus_spread']:.4f}, bus {m['bus']['load_pct']:.1f} %")
 
-    for name in ("cooperative", "decentralized", "cooperative-frozen-beta", "decentralized-frozen-beta"):
-        do(name, scs[name])
-    base = scs["cooperative"]
-    for kind in ("cooperative", "decentralized"):
-        do(f"static-{kind}", static_scenario(base, runs[kind] / "knowledge.npz", f"static-{kind}"))
-    for pname, perm in PERMUTATIONS.items():
+        phase({name: scs[name] for name in ("cooperative", "decentralized", "cooperative-frozen-beta",
+                                            "decentralized-frozen-beta")})
+        base = scs["cooperative"]
+        static = {}
         for kind in ("cooperative", "decentralized"):
-            name = f"exchange-{pname}-{kind}"
-            do(name, static_scenario(base, runs[kind] / "knowledge.npz", name, perm))
+            static[f"static-{kind}"] = static_scenario(base, runs[kind] / "knowledge.npz", f"static-{kind}")
+        for pname, perm in PERMUTATIONS.items():
+            for kind in ("cooperative", "decentralized"):
+                name = f"exchange-{pname}-{kind}"
+                static[name] = static_scenario(base, runs[kind] / "knowledge.npz", name, perm)
+        phase(static)
+    metrics["experiments"] = {name: metrics["experiments"][name] for name in order}
     names = base.names
     spec = base.controller.rbf
     approx = {}
