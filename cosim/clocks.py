@@ -61,6 +61,8 @@ SLIP_AFTER = 0.5  # a step starting later than this fraction of dt re-anchors th
 POLL_S = 5e-5  # sleep between polls of a bus that cannot be waited on (see `selectable`)
 HELLO_EVERY_S = 0.25  # the plant side's HELLO while it waits for the controllers (and at once after each new one)
 _HB_STATE_NAMES = {v: k for k, v in HB_STATES.items()}
+_AUTHORITY_KEYS = ("conflicting_commands", "conflict_steps", "conflict_reaction", "implausible_commands",
+                   "command_u_max_V", "auth")  # PlantBridge.report(): command authority, authenticated frames
 
 
 class LockstepClock:
@@ -662,6 +664,7 @@ class WallClock:
             "gc_collections": self.gc.collections if self.gc is not None else 0,
             "events": [{"t": round(t, 9), "level": lv, "text": text} for t, text, lv in b.events[:1000]],
         }
+        rt.update((key, v) for key, v in b.report().items() if key in _AUTHORITY_KEYS)  # only when non-zero / auth
         if controllers:
             rt["controllers"] = {names[r]: cs for r, cs in sorted(controllers.items())}
         return rt

@@ -40,7 +40,8 @@ def weights_on_bus(sc) -> int:
 def scenario_load_table(sc) -> LoadTable:
     """The worst-case bus-load table of the resolved scenario `sc` (`wmr-cosim bus-load`)."""
     return load_table(sc.n_robots, sc.run.dt, sc.bus, n_weights=weights_on_bus(sc), catalog=make_catalog(sc),
-                      parity=sc.faults.weight_parity)
+                      parity=sc.faults.weight_parity,
+                      mac_bytes=sc.security.mac_bytes if sc.security.auth else 0)  # authenticated frames
 
 
 @dataclass(frozen=True)
