@@ -298,9 +298,11 @@ class Kernel:
         self.ref = np.zeros(REF_SIZE)
         self.traj = np.zeros(4)
         tr = ctrl.traj
-        if isinstance(tr, Ellipse):
+        # the kernel evaluates only the unplaced ellipse (rotation 0, centre 0, ccw); every other
+        # trajectory is evaluated in Python (trajectory.chained) and handed in as `ref`
+        self.ellipse = isinstance(tr, Ellipse) and not tr.placed
+        if self.ellipse:
             self.traj[:] = (1.0, tr.a, tr.b, tr.phase)
-        self.ellipse = isinstance(tr, Ellipse)
 
     def step(self, t, pose, vel):
         c = self.ctrl

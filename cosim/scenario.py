@@ -47,6 +47,8 @@ from wmr_cosim.errors import UserError
 from wmr_cosim.timebase import period_steps, steps
 from wmr_cosim.bus.config import BusConfig
 from wmr_cosim.controller.params import ControllerParams, RBFSpec
+from wmr_cosim.controller.trajectory import KINDS as TRAJECTORY_CLASSES, PLACEMENT as TRAJECTORY_PLACEMENT, \
+    make_trajectory as _make_trajectory, placement_fields as _placement_fields
 from wmr_cosim.plant_fmus.reference import PlantParams
 
 from .faults import BABBLE_PAYLOADS, FOREIGN_KINDS, KINDS as FRAME_KINDS, Babble, FaultConfig, ForeignWeights, \
@@ -61,7 +63,8 @@ MAX_ROBOTS = 32
 MAX_DURATION = 1e6  # s
 MAX_STEPS = 2_000_000_000  # duration / dt
 LEARNING_MODES = ("cooperative", "decentralized", "static")
-TRAJECTORY_KINDS = ("ellipse",)
+TRAJECTORY_KINDS = tuple(TRAJECTORY_CLASSES)  # ellipse, circle, lemniscate, limacon (controller/trajectory.py)
+MIN_TRAJECTORY_SPEED = 1e-3  # m/s: the heading atan2(y', x') of the reference needs it moving
 # z1 offset of the default initial state from the trajectory (docs/errata.md: z1(0) = -0.2 for every robot)
 DEFAULT_X3_OFFSET = 0.2
 
@@ -111,6 +114,11 @@ _BOUNDS: dict[str, tuple[float | None, bool, float | None, bool]] = {
     "robots.trajectory.a": (0.0, False, 1e4, True),
     "robots.trajectory.b": (0.0, False, 1e4, True),
     "robots.trajectory.phase": (-1e4, True, 1e4, True),
+    "robots.trajectory.radius": (0.0, False, 1e4, True),
+    "robots.trajectory.rotation": (-1e4, True, 1e4, True),
+    "robots.trajectory.cx": (-1e4, True, 1e4, True),
+    "robots.trajectory.cy": (-1e4, True, 1e4, True),
+    "robots.trajectory.rate": (0.0, False, 100.0, True),
     "robots.x0": (-1e6, True, 1e6, True),
     "robots.xi0": (-1e6, True, 1e6, True),
     "graph.adjacency": (0.0, True, 1e6, True),
@@ -190,7 +198,7 @@ class RunConfig:
 @dataclass(frozen=True)
 class RobotConfig:
     name: str
-    trajectory: dict  # {"kind": "ellipse", "a": ..., "b": ..., "phase": ...}
+    trajectory: dict  # {"kind": "ellipse", "a": ..., "b": ..., "phase": ...}; kinds: controller.trajectory.KINDS
     x0: tuple[float, float, float]  # chained state [x1, x2, x3] = [theta, x c + y s, x s - y c]
     xi0: tuple[float, float]  # chained velocity [xi1, xi2]
     plant: PlantParams = field(default_factory=PlantParams)
@@ -209,12 +217,7 @@ class RobotConfig:
 
     def make_trajectory(self):
         """The controller's trajectory object (`controller.trajectory`)."""
-        from wmr_cosim.controller.trajectory import Ellipse
-
-        tr = self.trajectory
-        if tr["kind"] == "ellipse":
-            return Ellipse(tr["a"], tr["b"], tr.get("phase", 0.0))
-        raise ValueError(f"unknown trajectory kind {tr['kind']!r}")  # unreachable after validation
+        return _make_trajectory(self.trajectory)  # ValueError for an unknown kind: unreachable after validation
 
 
 @dataclass(frozen=True, eq=False)
@@ -639,7 +642,22 @@ def _parse_robots(raw: Any) -> list[RobotConfig]:
     return out
 
 
+_TRAJ_SHAPE_HELP = {
+    "ellipse": "semi-axis of the ellipse, m",
+    "circle": "radius of the circle, m",
+    "lemniscate": "half-width a / half-height b of the figure eight, m",
+    "limacon": "limacon r = b + a cos s, m",
+}
+
+
 def _parse_trajectory(raw: Any, p: str) -> dict:
+    """One trajectory table -> its resolved dict (controller.trajectory.make_trajectory reads it).
+
+    Every kind: its shape fields (required), then phase (always written) and the placement fields
+    rotation, cx, cy, direction, rate (controller.trajectory.PLACEMENT). For an ellipse a placement
+    field is written only when it differs from its default, so every ellipse scenario written before
+    these fields existed resolves and hashes exactly as before; the other kinds write all of them.
+    """
     tbl = _table(raw, p)
     if "kind" not in tbl:
         raise ScenarioError(f"{p}.kind", "required (one of: " + ", ".join(TRAJECTORY_KINDS) + ")")
@@ -647,25 +665,49 @@ def _parse_trajectory(raw: Any, p: str) -> dict:
     if kind not in TRAJECTORY_KINDS:
         raise ScenarioError(f"{p}.kind", f"unknown kind {_describe(kind)} (expected one of: "
                             + ", ".join(TRAJECTORY_KINDS) + ")")
-    # kind == "ellipse": x_d = a cos(t + phase), y_d = b sin(t + phase)
-    _no_unknown(tbl, ("kind", "a", "b", "phase"), p)
+    shape = TRAJECTORY_CLASSES[kind][1]
+    placement = _placement_fields(kind)
+    _no_unknown(tbl, ("kind", *shape, *placement), p)
     out: dict[str, Any] = {"kind": kind}
-    for key in ("a", "b"):
+    for key in shape:
         if key not in tbl:
-            raise ScenarioError(f"{p}.{key}", "required (semi-axis of the ellipse, m)")
+            raise ScenarioError(f"{p}.{key}", f"required ({_TRAJ_SHAPE_HELP[kind]})")
         out[key] = _convert(tbl[key], float, f"{p}.{key}", bounds_key=f"robots.trajectory.{key}")
-    out["phase"] = (_convert(tbl["phase"], float, f"{p}.phase", bounds_key="robots.trajectory.phase")
-                    if "phase" in tbl else 0.0)
+    for key in placement:
+        default = TRAJECTORY_PLACEMENT[key]
+        if key not in tbl:
+            value = default
+        elif key == "direction":
+            value = _convert(tbl[key], str, f"{p}.{key}")
+            if value not in ("ccw", "cw"):
+                raise ScenarioError(f"{p}.{key}", f'expected "ccw" or "cw", got {_describe(value)}')
+        else:
+            value = _convert(tbl[key], float, f"{p}.{key}", bounds_key=f"robots.trajectory.{key}")
+        if key == "phase" or kind != "ellipse" or value != default:
+            out[key] = value
+    if kind == "limacon" and out["a"] == out["b"]:
+        raise ScenarioError(f"{p}.b", f"a = b = {out['b']:g} is a cardioid: the reference stops at its cusp "
+                            "(heading undefined); choose b != a")
+    try:
+        vmin = _make_trajectory(out).min_speed()
+    except (ValueError, ArithmeticError) as exc:
+        raise ScenarioError(p, f"cannot evaluate the trajectory: {exc}") from None
+    if not (vmin >= MIN_TRAJECTORY_SPEED):
+        raise ScenarioError(p, f"the reference slows to {vmin:.3g} m/s; its heading atan2(y', x') needs at least "
+                            f"{MIN_TRAJECTORY_SPEED:g} m/s everywhere")
     return out
 
 
 def _default_x0(traj: dict) -> tuple[float, float, float]:
-    """Chained desired state at t = 0 with x3 shifted by +0.2 (z1(0) = -0.2, as in the paper)."""
-    a, b, ph = traj["a"], traj["b"], traj.get("phase", 0.0)
-    x, y = a * math.cos(ph), b * math.sin(ph)
-    th = math.atan2(b * math.cos(ph), -a * math.sin(ph))
-    c, s = math.cos(th), math.sin(th)
-    return (th, x * c + y * s, x * s - y * c + DEFAULT_X3_OFFSET)
+    """Chained desired state at t = 0 with x3 shifted by +0.2 (z1(0) = -0.2, as in the paper).
+
+    For the paper's ellipse this is (atan2(b cos ph, -a sin ph), x cos th + y sin th,
+    x sin th - y cos th + 0.2) with (x, y) = (a cos ph, b sin ph), as before other kinds existed.
+    """
+    from wmr_cosim.controller.trajectory import REF_X1, REF_X2, REF_X3
+
+    ref = _make_trajectory(traj).chained(0.0)
+    return (float(ref[REF_X1]), float(ref[REF_X2]), float(ref[REF_X3]) + DEFAULT_X3_OFFSET)
 
 
 def _parse_graph(raw: Any, n: int, run: RunConfig) -> np.ndarray:

@@ -268,7 +268,7 @@ BAD = [
     (lambda d: _set(d, ["robots"], []), "robots", "at least 1"),
     (lambda d: _set(d, ["robots"], [{"trajectory": {"kind": "ellipse", "a": 1, "b": 1}}] * 33), "robots", "at most 32"),
     (lambda d: _set(d, ["robots"], {"name": "r"}), "robots", "array of tables"),
-    (lambda d: _set(d, ["robots", 0, "trajectory", "kind"], "circle"), "robots[0].trajectory.kind", "unknown kind"),
+    (lambda d: _set(d, ["robots", 0, "trajectory", "kind"], "spiral"), "robots[0].trajectory.kind", "unknown kind"),
     (lambda d: _del(d, ["robots", 0, "trajectory", "kind"]), "robots[0].trajectory.kind", "required"),
     (lambda d: _del(d, ["robots", 1, "trajectory", "b"]), "robots[1].trajectory.b", "required"),
     (lambda d: _set(d, ["robots", 1, "trajectory", "a"], -1.0), "robots[1].trajectory.a", "must be > 0"),
