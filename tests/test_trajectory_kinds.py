@@ -232,28 +232,47 @@ def test_bad_trajectory_names_the_field(traj, field, fragment):
 # -- closed loop: a few seconds of lockstep co-simulation per kind -------------------------------
 
 @pytest.fixture(scope="module")
-def study_run(fmu_path):
-    """The study's four robots (one per kind), cooperative, 10 s of lockstep co-simulation."""
-    from wmr_cosim.cosim.engine import Cosimulation
+def study_run(fmu_path, tmp_path_factory):
+    """The study's four robots (one per kind), cooperative: a 10 s run directory (lockstep)."""
+    from wmr_cosim.cosim.run import run_scenario
 
     sc = load_scenario(STUDY / "cooperative.toml").replace_run(duration=10.0)
-    with Cosimulation(sc, fmu_path=fmu_path) as sim:
-        sim.run()
-        tr = sim.trace.truncated()
-        zmax = [n.z_max.copy() for n in sim.nodes]
-        viol = [n.counts["barrier_violations"] for n in sim.nodes]
-    return sc, tr, zmax, viol
+    out = tmp_path_factory.mktemp("study") / "run"
+    metrics = run_scenario(sc, out, fmu_path=fmu_path)
+    with np.load(out / "trace.npz", allow_pickle=False) as z:
+        tr = {k: z[k] for k in ("t", "x", "y", "xd", "yd")}
+    return sc, out, tr, metrics
 
 
 @pytest.mark.parametrize("r", range(4), ids=["ellipse", "circle", "lemniscate", "limacon"])
 def test_every_kind_is_tracked_inside_the_barriers(study_run, r):
-    sc, tr, zmax, viol = study_run
-    assert sc.robots[r].trajectory["kind"] == ["ellipse", "circle", "lemniscate", "limacon"][r]
-    assert viol[r] == 0 and np.all(zmax[r] < 0.9), zmax[r]
-    err = np.hypot(tr.x[r] - tr.xd[r], tr.y[r] - tr.yd[r])
+    sc, _, tr, metrics = study_run
+    rb = sc.robots[r]
+    assert rb.trajectory["kind"] == ["ellipse", "circle", "lemniscate", "limacon"][r]
+    m = metrics["robots"][rb.name]
+    assert m["constraint_violations"] == 0 and max(m["z_max_ratio"]) < 0.9, m["z_max_ratio"]
+    err = np.hypot(tr["x"][r] - tr["xd"][r], tr["y"][r] - tr["yd"][r])
     assert err[0] == pytest.approx(0.2, abs=1e-3)  # z1(0) = -0.2 at rest: 0.2 m off
-    # the robot stays with its moving reference (measured max 0.20-0.25 m; the slow references, 0.4-0.6
-    # rad/s, pull z1 in slowly, z1' ~ -k1 omega_d^2 z1), where standing still at the start would not
-    assert err.max() < 0.3, err.max()
-    assert np.hypot(tr.x[r][0] - tr.xd[r], tr.y[r][0] - tr.yd[r]).max() > 0.45
+    # the robot stays with its moving reference, where standing still at the start would not. Measured
+    # max 0.22-0.25 m (the slow references, 0.4 rad/s, pull z1 in slowly: z1' ~ -k1 omega_d^2 z1) and
+    # 0.38 m for the circle, whose neighbours' weights, learned on other orbits, pull its f^ off during
+    # the transient (decentralized it stays within 0.2 m)
+    assert err.max() < 0.45, err.max()
+    assert np.hypot(tr["x"][r][0] - tr["xd"][r], tr["y"][r][0] - tr["yd"][r]).max() > 0.9
     assert err[-50:].max() < err.max()  # and it is no longer at its worst
+
+
+def test_run_orbits_agree_with_the_analytic_orbits(study_run):
+    """orbits.npz (NN inputs of the last 10 %, here 9-10 s) lies on the robot's own analytic orbit:
+    measured 0.06-0.15 grid spacings from it, and at least 0.23 from every other robot's."""
+    from wmr_cosim.controller.orbits import directed, nn_orbit, normalise, run_orbits
+
+    sc, out, _, _ = study_run
+    rbf = sc.controller.rbf
+    X = run_orbits(out)
+    assert X.shape[:1] == (4,) and X.shape[2] == 6 and X.shape[1] >= 90 and np.all(np.isfinite(X))
+    analytic = [normalise(nn_orbit(rb.make_trajectory()), rbf) for rb in sc.robots]
+    for r in range(4):
+        d = [float(directed(normalise(X[r], rbf), o).mean()) for o in analytic]
+        own = d.pop(r)
+        assert own < 0.2 and own < 0.7 * min(d), (r, own, d)
