@@ -317,42 +317,10 @@ def make_trajectory(spec: dict) -> Trajectory:
 
 
 def chained_many(traj: Trajectory, t) -> np.ndarray:
-    """`chained_from_derivatives` over an array of times at once: shape (len(t), REF_SIZE).
-
-    The same formulas in numpy; needs a trajectory whose `derivatives` accepts arrays (every
-    `Curve`). Used for orbits over a whole period (`controller.orbits`).
-    """
-    t = np.asarray(t, dtype=float)
-    (x, y), (xd1, yd1), (xd2, yd2), (xd3, yd3), (xd4, yd4) = traj.derivatives(t)
-    D = xd1 * xd1 + yd1 * yd1
-    if np.any(D <= 0.0):
-        raise ValueError("reference trajectory has zero speed: heading undefined")
-    N = yd2 * xd1 - xd2 * yd1
-    Nd = yd3 * xd1 - xd3 * yd1
-    Ndd = yd4 * xd1 + yd3 * xd2 - xd4 * yd1 - xd3 * yd2
-    Dd = 2.0 * (xd1 * xd2 + yd1 * yd2)
-    Ddd = 2.0 * (xd2 * xd2 + xd1 * xd3 + yd2 * yd2 + yd1 * yd3)
-    w = N / D
-    q = Nd * D - N * Dd
-    wd = q / (D * D)
-    wdd = (Ndd * D - N * Ddd) / (D * D) - 2.0 * Dd * q / (D * D * D)
-    v = np.sqrt(D)
-    vd = Dd / (2.0 * v)
-    th = np.arctan2(yd1, xd1)
-    c, s = np.cos(th), np.sin(th)
-    x2 = x * c + y * s
-    x3 = x * s - y * c
+    """`chained_from_derivatives` at every time of an array: shape (len(t), REF_SIZE).
+    Used for orbits over a whole period (`controller.orbits`)."""
+    t = np.atleast_1d(np.asarray(t, dtype=float))
     out = np.empty((t.size, REF_SIZE))
-    out[:, REF_X1] = th
-    out[:, REF_X2] = x2
-    out[:, REF_X3] = x3
-    out[:, REF_XI1] = w
-    out[:, REF_XI2] = v - x3 * w
-    out[:, REF_DXI1] = wd
-    out[:, REF_DDXI1] = wdd
-    out[:, REF_DXI2] = vd - x2 * w * w - x3 * wd
-    out[:, REF_XD] = x
-    out[:, REF_YD] = y
-    out[:, REF_V] = v
-    out[:, REF_W] = w
+    for i, ti in enumerate(t):
+        out[i] = chained_from_derivatives(*traj.derivatives(float(ti)))
     return out

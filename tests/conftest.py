@@ -43,6 +43,23 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "slow: long runs (minutes of simulated time); deselect with -m 'not slow'")
 
 
+def run_cli(args: list[str]) -> tuple[int, str, str]:
+    """`wmr-cosim ARGS` in this process (the same code path as the command, no interpreter
+    start-up): (exit code, stdout, stderr)."""
+    import contextlib
+    import io
+
+    from wmr_cosim.cosim import cli
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
+        try:
+            rc = cli.main(args)
+        except SystemExit as exc:  # argparse
+            rc = int(exc.code)
+    return rc, out.getvalue(), err.getvalue()
+
+
 @pytest.fixture(scope="session")
 def fmu_path() -> Path:
     """The WMRPlant FMU, built (only if its sources changed) by plant_fmus.default_fmu()."""

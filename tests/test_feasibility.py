@@ -5,8 +5,6 @@ commanded), 14 (memory bound) and 15 (tracebacks from scenarios that validated).
 """
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import math
 import warnings
@@ -17,10 +15,9 @@ import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from conftest import examples
+from conftest import examples, run_cli
 from wmr_cosim.bus.timing import frame_time_ns
 from wmr_cosim.bus.url import BusURLError
-from wmr_cosim.cosim import cli
 from wmr_cosim.cosim.engine import Cosimulation
 from wmr_cosim.cosim.feasibility import check_feasible, memory_limit, scenario_load_table, step_cycle
 from wmr_cosim.cosim.records.sampler import Sampler
@@ -49,14 +46,6 @@ def _scenario(n_robots: int = 3, *, run: dict | None = None, bus: dict | None = 
     return parse_scenario(d)
 
 
-def _main(args: list[str]) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
-        try:
-            rc = cli.main(args)
-        except SystemExit as exc:
-            rc = int(exc.code)
-    return rc, out.getvalue(), err.getvalue()
 
 
 def _one_line_error(rc: int, err: str, *fragments: str) -> None:
@@ -75,7 +64,7 @@ def test_lockstep_refuses_buses_that_deliver_on_their_own_schedule(tmp_path, url
         Cosimulation(sc)
     f = tmp_path / "s.toml"
     f.write_text(f'[run]\nname = "x"\nduration = 0.01\n[bus]\nurl = "{url}"\n')
-    rc, _, err = _main(["run", str(f), "--out", str(tmp_path / "out"), "--quiet"])
+    rc, _, err = run_cli(["run", str(f), "--out", str(tmp_path / "out"), "--quiet"])
     _one_line_error(rc, err, "bus.url", "--realtime")
     assert not (tmp_path / "out").exists()
 
@@ -126,7 +115,7 @@ def test_run_refuses_what_bus_load_refuses(tmp_path):
     for name, (text, want) in cases.items():
         f = tmp_path / f"{name.replace(' ', '_')}.toml"
         f.write_text(text)
-        rc, out, err = _main(["bus-load", str(f), "--json"])
+        rc, out, err = run_cli(["bus-load", str(f), "--json"])
         assert rc == want, (name, rc, err)
         d = json.loads(out)
         assert d["n_robots"] == 3
@@ -134,7 +123,7 @@ def test_run_refuses_what_bus_load_refuses(tmp_path):
         table = scenario_load_table(sc)
         assert d["total_pct"] == pytest.approx(table.total_pct)
         o = tmp_path / f"o-{f.stem}"
-        rc, _, err = _main(["run", str(f), "--out", str(o), "--duration", "0.02", "--quiet"])
+        rc, _, err = run_cli(["run", str(f), "--out", str(o), "--duration", "0.02", "--quiet"])
         if want:
             _one_line_error(rc, err, "allow_overload")
             assert not o.exists()
@@ -156,7 +145,7 @@ def test_allow_overload_runs_and_reports_robots_never_commanded(tmp_path):
     f = tmp_path / "r32.toml"
     f.write_text(tomli_w.dumps(d))
     out = tmp_path / "o"
-    rc, text, err = _main(["run", str(f), "--out", str(out), "--quiet"])
+    rc, text, err = run_cli(["run", str(f), "--out", str(out), "--quiet"])
     m = json.loads((out / "metrics.json").read_text())
     never = [name for name, r in m["robots"].items() if r["commands_applied"] == 0]
     assert never, "the overloaded bus should starve some robots"
@@ -173,7 +162,7 @@ def test_a_robot_silenced_for_the_whole_run_is_a_failure(tmp_path):
     f = tmp_path / "s.toml"
     f.write_text('[run]\nname = "mute"\nduration = 0.05\n'
                  '[faults]\nsilent = [{node = "controller:2", start = 0.0, stop = 1.0}]\n')
-    rc, text, err = _main(["run", str(f), "--out", str(tmp_path / "o"), "--quiet"])
+    rc, text, err = run_cli(["run", str(f), "--out", str(tmp_path / "o"), "--quiet"])
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert m["failures"] == ["robot2: never received a valid command"], m["failures"]
     assert m["robots"]["robot1"]["commands_applied"] == m["steps"]
@@ -211,7 +200,7 @@ def test_a_trace_that_cannot_fit_is_refused_with_its_size(tmp_path):
     check_feasible(sc, limit_bytes=need)
     f = tmp_path / "long.toml"
     f.write_text('[run]\nname = "long"\nduration = 1e6\n')
-    rc, _, err = _main(["run", str(f), "--out", str(tmp_path / "o"), "--quiet"])
+    rc, _, err = run_cli(["run", str(f), "--out", str(tmp_path / "o"), "--quiet"])
     _one_line_error(rc, err, "run.duration", "76.0 GB", "record_period")
     assert Sampler.memory_bytes(load_scenario(f)) > memory_limit()
     assert not (tmp_path / "o").exists()
@@ -291,7 +280,7 @@ def test_scenario_field_errors_instead_of_tracebacks(tmp_path):
     for name, (text, field) in cases.items():
         f = tmp_path / "s.toml"
         f.write_text(text)
-        rc, _, err = _main(["run", str(f), "--out", str(tmp_path / "o"), "--duration", "0.01", "--quiet"])
+        rc, _, err = run_cli(["run", str(f), "--out", str(tmp_path / "o"), "--duration", "0.01", "--quiet"])
         _one_line_error(rc, err, field)
         assert not (tmp_path / "o").exists(), name
 

@@ -1,8 +1,6 @@
 """Metrics that say what they measure (issue 9, item 16)."""
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import math
 import warnings
@@ -11,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from wmr_cosim.cosim import cli
+from conftest import run_cli
 from wmr_cosim.cosim.engine import Cosimulation
 from wmr_cosim.cosim.experiments import paper_scenarios, window_steps
 from wmr_cosim.cosim.records.metrics import robot_metrics
@@ -23,14 +21,6 @@ ROOT = Path(__file__).resolve().parent.parent
 COOP = ROOT / "scenarios" / "paper-cooperative.toml"
 
 
-def _main(args: list[str]) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
-        try:
-            rc = cli.main(args)
-        except SystemExit as exc:
-            rc = int(exc.code)
-    return rc, out.getvalue(), err.getvalue()
 
 
 def test_commanded_and_applied_voltages_are_reported_apart():
@@ -75,7 +65,7 @@ def test_metrics_of_an_empty_window_warn_nothing():
 
 def test_paper_quiet_prints_only_the_result_and_refuses_an_empty_knowledge_window(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    rc, out, err = _main(["paper", "--duration", "0.002", "--out", "p", "--quiet"])
+    rc, out, err = run_cli(["paper", "--duration", "0.002", "--out", "p", "--quiet"])
     assert rc == 2 and err.count("\n") == 1 and "knowledge window" in err and "--duration" in err, err
     assert not (tmp_path / "p").exists()
     assert window_steps(paper_scenarios(0.002)["cooperative"]) == 0
@@ -92,7 +82,7 @@ def test_paper_quiet_prints_only_the_result_and_refuses_an_empty_knowledge_windo
         return {"wall_s": 1.0, "verdicts": {"a": True, "b": False}}
     monkeypatch.setattr(experiments, "run_paper", fake_run_paper)
     for quiet in (True, False):
-        rc, out, err = _main(["paper", "--duration", "1", "--out", "p"] + (["--quiet"] if quiet else []))
+        rc, out, err = run_cli(["paper", "--duration", "1", "--out", "p"] + (["--quiet"] if quiet else []))
         assert rc == 0 and err == "" and seen["progress"] is (not quiet)
         assert ("[1] cooperative" in out) is (not quiet)
         assert out.splitlines()[-3:] == ["p/report.md written (1 s)", "  PASS: a", "  MISS: b"]

@@ -1,8 +1,6 @@
 """Sweeps (`wmr-cosim sweep`, cosim/sweep.py) on the executor (cosim/executor.py, Dask distributed)."""
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import os
 import signal
@@ -16,7 +14,7 @@ import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 import pytest
 
-from wmr_cosim.cosim import cli
+from conftest import run_cli
 from wmr_cosim.cosim.run import run_scenario
 from wmr_cosim.cosim.scenario import load_scenario
 from wmr_cosim.cosim.sweep import SweepError, flatten, load_sweep, resolve_points, run_sweep
@@ -33,14 +31,6 @@ def _sweep(tmp_path: Path, axes: str, *, extra: str = "", name: str = "s", overr
     return f
 
 
-def _main(args: list[str]) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
-        try:
-            rc = cli.main(args)
-        except SystemExit as exc:
-            rc = int(exc.code)
-    return rc, out.getvalue(), err.getvalue()
 
 
 def _rows(out: Path) -> list[dict]:
@@ -60,7 +50,7 @@ def _same_metrics(a: dict, b: dict) -> None:
 
 def test_grid_sweep_on_two_workers_gives_one_row_per_point_with_the_runs_metrics(tmp_path):
     f = _sweep(tmp_path, '"controller.gamma_w" = [150.0, 600.0]\n"controller.k1" = [1.0, 1.3]\n')
-    rc, text, err = _main(["sweep", str(f), "--out", str(tmp_path / "o"), "--workers", "2"])
+    rc, text, err = run_cli(["sweep", str(f), "--out", str(tmp_path / "o"), "--workers", "2"])
     assert rc == 0, err
     rows = _rows(tmp_path / "o")
     assert len(rows) == 4 and {r["status"] for r in rows} == {"ok"}
@@ -95,24 +85,24 @@ def test_rerun_skips_finished_points_and_a_killed_sweep_resumes(tmp_path):
     done_before = {p.name: (p / "metrics.json").stat().st_mtime_ns for p in (out / "runs").iterdir()
                    if (p / "metrics.json").is_file()}
     assert 1 <= len(done_before) < 4
-    rc, _, err = _main(["sweep", str(f), "--out", str(out), "--workers", "1"])
+    rc, _, err = run_cli(["sweep", str(f), "--out", str(out), "--workers", "1"])
     assert rc == 0, err
     rows = _rows(out)
     assert [r["status"] for r in rows].count("reused") == len(done_before)
     assert [r["status"] for r in rows].count("ok") == 4 - len(done_before)
     for name, mtime in done_before.items():  # finished runs are not run again
         assert (out / "runs" / name / "metrics.json").stat().st_mtime_ns == mtime
-    rc, _, _ = _main(["sweep", str(f), "--out", str(out), "--workers", "1", "--quiet"])
+    rc, _, _ = run_cli(["sweep", str(f), "--out", str(out), "--workers", "1", "--quiet"])
     assert rc == 0 and {r["status"] for r in _rows(out)} == {"reused"}
 
 
 def test_bad_points_are_refused_up_front_or_recorded(tmp_path):
     f = _sweep(tmp_path, '"controller.gamma_w" = [300.0, -1.0]\n')
-    rc, _, err = _main(["sweep", str(f), "--out", str(tmp_path / "o")])
+    rc, _, err = run_cli(["sweep", str(f), "--out", str(tmp_path / "o")])
     assert rc == 2 and err.count("\n") == 1 and "point 1 (controller.gamma_w=-1)" in err and \
         "controller.gamma_w" in err, err
     assert not (tmp_path / "o").exists()  # nothing ran
-    rc, text, err = _main(["sweep", str(f), "--out", str(tmp_path / "o"), "--workers", "1", "--skip-invalid"])
+    rc, text, err = run_cli(["sweep", str(f), "--out", str(tmp_path / "o"), "--workers", "1", "--skip-invalid"])
     assert rc == 1
     rows = _rows(tmp_path / "o")
     assert [r["status"] for r in rows] == ["ok", "invalid"]
@@ -130,7 +120,7 @@ def test_a_point_that_fails_at_run_time_is_recorded_and_the_sweep_goes_on(tmp_pa
     run_scenario(sc, good)
     f = _sweep(tmp_path, f'"run.knowledge" = ["{good / "knowledge.npz"}", "{bad}"]\n',
                overrides='"run.learning" = "static"\n')
-    rc, _, err = _main(["sweep", str(f), "--out", str(tmp_path / "o"), "--workers", "1"])
+    rc, _, err = run_cli(["sweep", str(f), "--out", str(tmp_path / "o"), "--workers", "1"])
     assert rc == 1
     rows = _rows(tmp_path / "o")
     assert [r["status"] for r in rows] == ["ok", "failed"]
@@ -177,7 +167,7 @@ def test_random_and_zip_modes_and_repetitions(tmp_path):
 def test_sweep_file_errors_are_one_line_naming_the_field(tmp_path, text, field):
     f = tmp_path / "bad.toml"
     f.write_text(text.replace("BASE", str(COOP)))
-    rc, _, err = _main(["sweep", str(f), "--out", str(tmp_path / "o")])
+    rc, _, err = run_cli(["sweep", str(f), "--out", str(tmp_path / "o")])
     assert rc == 2 and err.count("\n") == 1 and "Traceback" not in err, err
     assert field in err, err
     assert not (tmp_path / "o").exists()
@@ -213,7 +203,7 @@ def test_the_scheduler_path_runs_on_a_cluster_started_by_hand(tmp_path):
             assert time.monotonic() < deadline, "the hand-started cluster did not come up"
             time.sleep(0.5)
         f = _sweep(tmp_path, '"controller.gamma_w" = [200.0, 400.0]\n')
-        rc, _, err = _main(["sweep", str(f), "--out", str(tmp_path / "o"), "--scheduler", addr, "--quiet"])
+        rc, _, err = run_cli(["sweep", str(f), "--out", str(tmp_path / "o"), "--scheduler", addr, "--quiet"])
         assert rc == 0, err
         rows = _rows(tmp_path / "o")
         assert [r["status"] for r in rows] == ["ok", "ok"]
@@ -227,7 +217,7 @@ def test_the_scheduler_path_runs_on_a_cluster_started_by_hand(tmp_path):
                 p.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 p.kill()
-    rc, _, err = _main(["sweep", str(f), "--out", str(tmp_path / "o2"), "--scheduler", addr])
+    rc, _, err = run_cli(["sweep", str(f), "--out", str(tmp_path / "o2"), "--scheduler", addr])
     assert rc == 2 and "--scheduler" in err and err.count("\n") == 1, err
 
 
