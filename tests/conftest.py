@@ -41,6 +41,36 @@ def examples(n: int) -> int:
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "slow: long runs (minutes of simulated time); deselect with -m 'not slow'")
+    config.addinivalue_line("markers", "socketcan: needs AF_CAN and vcan0/vcan1 (CAN FD); where the kernel has none: "
+                            "tools/vcan-guest -- .venv/bin/python -m pytest -m socketcan")
+
+
+def _socketcan_missing() -> str:
+    """'' if AF_CAN works and vcan0, vcan1 exist, else why not."""
+    from wmr_cosim.bus.url import socketcan_available
+
+    ok, why = socketcan_available()
+    if not ok:
+        return why
+    missing = [i for i in ("vcan0", "vcan1") if not Path(f"/sys/class/net/{i}").exists()]
+    return f"no {' and no '.join(missing)} (tools/vcan-guest creates them)" if missing else ""
+
+
+def pytest_collection_modifyitems(config, items):
+    """`socketcan` tests skip where AF_CAN or vcan0/vcan1 are missing, except under
+    WMR_REQUIRE_SOCKETCAN=1 (CI's guest run), where that is an error: they must run there."""
+    marked = [it for it in items if "socketcan" in it.keywords]
+    if not marked:
+        return
+    why = _socketcan_missing()
+    if not why:
+        return
+    if os.environ.get("WMR_REQUIRE_SOCKETCAN") == "1":
+        raise pytest.UsageError(f"WMR_REQUIRE_SOCKETCAN=1 but SocketCAN is unusable here: {why}")
+    skip = pytest.mark.skip(reason=f"SocketCAN unavailable ({why}): tools/vcan-guest -- "
+                                   ".venv/bin/python -m pytest -m socketcan")
+    for it in marked:
+        it.add_marker(skip)
 
 
 @pytest.fixture(scope="session")

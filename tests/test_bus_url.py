@@ -85,7 +85,7 @@ def test_socketcan_is_unavailable_here_with_a_clear_message():
     assert "SocketCAN is unavailable on this machine" in str(ei.value) and "\n" not in str(ei.value)
 
 
-@pytest.mark.skipif(not socketcan_available()[0], reason=f"SocketCAN unavailable: {socketcan_available()[1]}")
+@pytest.mark.socketcan
 def test_socketcan_vcan0_fd_round_trip():  # pragma: no cover - needs a vcan0 with mtu 72
     a, b = open_bus("socketcan://vcan0"), open_bus("socketcan://vcan0")
     try:
@@ -241,3 +241,20 @@ def test_listening_addresses_reads_the_kernel_table():
         with b:
             b.listen()
             assert _listening_addresses(b.getsockname()[1]) == ["::1"]
+
+
+def test_the_readme_can0_bit_rates_are_the_bus_defaults():
+    """The README's `ip link set can0 type can ...` line (not runnable here: no CAN controller) sets
+    the [bus] defaults, in the kernel's documented form, with CAN FD on."""
+    import re
+
+    from wmr_cosim.bus.config import BusConfig
+
+    text = (ROOT / "README.md").read_text()
+    lines = [ln.strip() for ln in text.splitlines() if "ip link set can0 type can" in ln]
+    assert len(lines) == 1, lines
+    m = re.fullmatch(r"sudo ip link set can0 type can bitrate (\d+) dbitrate (\d+) fd on", lines[0])
+    assert m, lines[0]
+    cfg = BusConfig()
+    assert (int(m.group(1)), int(m.group(2))) == (cfg.nominal_bitrate, cfg.data_bitrate)
+    assert "sudo ip link set up can0" in text

@@ -1,0 +1,181 @@
+/*
+ * wmr_node -- a foreign controller node in C: raw SocketCAN (CAN FD), codecs generated from
+ * bus/wmr.dbc by `cantools generate_c_source` (build.py). It knows the bus only through the
+ * generated wmr.h: frame IDs, lengths and signal layouts are the DBC's, nothing is written here.
+ *
+ *   wmr_node IFNAME U_R U_L [IDLE_S]
+ *
+ * Robot WMR_ROBOT (two digits, 0-based DBC index, chosen at compile time: -DWMR_ROBOT=02).
+ * Until the first SYNC it sends a heartbeat (state "ready") every 100 ms, as the Python
+ * controllers do. For every step k it answers SYNC(k) and the robot's sensor frame of step k
+ * with one command frame CMD(k) carrying the constant voltages U_R, U_L. It stops on SIGTERM or
+ * SIGINT, or IDLE_S seconds (default 30) without a SYNC, and prints its counters as one JSON line.
+ *
+ * Frames the DBC does not allow (classic CAN for these CAN FD messages, a length other than the
+ * DBC's, extended or remote frames, which the kernel filter already keeps out) are counted in
+ * "rejected" and never used.
+ */
+#include <errno.h>
+#include <math.h>
+#include <net/if.h>
+#include <poll.h>
+#include <signal.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/ioctl.h>
+#include <sys/socket.h>
+#include <time.h>
+#include <unistd.h>
+
+#include <linux/can.h>
+#include <linux/can/raw.h>
+
+#include "wmr.h"
+
+#ifndef WMR_ROBOT
+#error "compile with -DWMR_ROBOT=NN (the robot's two-digit DBC index)"
+#endif
+
+#define PASTE3_(a, b, c) a##b##c
+#define PASTE3(a, b, c) PASTE3_(a, b, c)
+#define MSG(prefix, suffix) PASTE3(prefix, WMR_ROBOT, suffix)
+
+#define CMD_ID MSG(WMR_CMD_, _FRAME_ID)
+#define CMD_LEN MSG(WMR_CMD_, _LENGTH)
+#define SENS_ID MSG(WMR_SENS_, _FRAME_ID)
+#define SENS_LEN MSG(WMR_SENS_, _LENGTH)
+#define HB_ID MSG(WMR_HB_, _FRAME_ID)
+#define HB_LEN MSG(WMR_HB_, _LENGTH)
+#define HB_READY MSG(WMR_HB_, _STATE_READY_CHOICE)
+#define INDEX_(n) (1##n - 100)
+#define INDEX(n) INDEX_(n)
+
+static volatile sig_atomic_t stop_flag = 0;
+static void on_signal(int sig) { (void)sig; stop_flag = 1; }
+
+static double now_s(void) {
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
+static int send_fd(int s, uint32_t id, const uint8_t *data, int len) {
+    struct canfd_frame f;
+    memset(&f, 0, sizeof f);
+    f.can_id = id;
+    f.len = (uint8_t)len;
+    f.flags = CANFD_BRS;
+    memcpy(f.data, data, (size_t)len);
+    return write(s, &f, CANFD_MTU) == CANFD_MTU ? 0 : -1;
+}
+
+int main(int argc, char **argv) {
+    if (argc < 4) {
+        fprintf(stderr, "usage: %s IFNAME U_R U_L [IDLE_S]\n", argv[0]);
+        return 2;
+    }
+    const char *ifname = argv[1];
+    const double u_r = atof(argv[2]), u_l = atof(argv[3]);
+    const double idle_s = argc > 4 ? atof(argv[4]) : 30.0;
+
+    int s = socket(PF_CAN, SOCK_RAW, CAN_RAW);
+    if (s < 0) { perror("wmr_node: socket(PF_CAN)"); return 1; }
+    int on = 1;
+    if (setsockopt(s, SOL_CAN_RAW, CAN_RAW_FD_FRAMES, &on, sizeof on) < 0) {
+        perror("wmr_node: CAN_RAW_FD_FRAMES");
+        return 1;
+    }
+    /* kernel acceptance filter: standard data frames with the SYNC or our sensor ID only */
+    struct can_filter flt[2] = {
+        {WMR_SYNC_FRAME_ID, CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_SFF_MASK},
+        {SENS_ID, CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_SFF_MASK},
+    };
+    if (setsockopt(s, SOL_CAN_RAW, CAN_RAW_FILTER, flt, sizeof flt) < 0) {
+        perror("wmr_node: CAN_RAW_FILTER");
+        return 1;
+    }
+    struct ifreq ifr;
+    memset(&ifr, 0, sizeof ifr);
+    strncpy(ifr.ifr_name, ifname, IFNAMSIZ - 1);
+    if (ioctl(s, SIOCGIFINDEX, &ifr) < 0) { perror("wmr_node: SIOCGIFINDEX"); return 1; }
+    struct sockaddr_can addr;
+    memset(&addr, 0, sizeof addr);
+    addr.can_family = AF_CAN;
+    addr.can_ifindex = ifr.ifr_ifindex;
+    if (bind(s, (struct sockaddr *)&addr, sizeof addr) < 0) { perror("wmr_node: bind"); return 1; }
+    signal(SIGTERM, on_signal);
+    signal(SIGINT, on_signal);
+
+    long syncs = 0, sensors = 0, commands = 0, rejected = 0, heartbeats = 0;
+    int64_t sync_step = -1, answered = -1, sens_step = -1;
+    double last_v = NAN, last_w = NAN;
+    double t_last = now_s(), t_hb = 0.0;
+    const double t_start = t_last;
+    int started = 0;
+
+    while (!stop_flag) {
+        double t = now_s();
+        if (!started && t - t_hb >= 0.1) {
+            struct MSG(wmr_hb_, _t) hb;
+            uint8_t buf[64];
+            MSG(wmr_hb_, _init)(&hb);
+            hb.state = MSG(wmr_hb_, _state_encode)((double)HB_READY);
+            int n = MSG(wmr_hb_, _pack)(buf, &hb, sizeof buf);
+            if (n == HB_LEN && send_fd(s, HB_ID, buf, n) == 0) heartbeats++;
+            t_hb = t;
+        }
+        if (t - (started ? t_last : t_start) > idle_s) break;
+        struct pollfd p = {s, POLLIN, 0};
+        int r = poll(&p, 1, 50);
+        if (r < 0) { if (errno == EINTR) continue; perror("wmr_node: poll"); return 1; }
+        if (r == 0) continue;
+        struct canfd_frame f;
+        ssize_t nb = read(s, &f, sizeof f);
+        if (nb < 0) { if (errno == EINTR) continue; perror("wmr_node: read"); return 1; }
+        if (nb != CANFD_MTU || (f.can_id & (CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG))) {
+            rejected++; /* classic CAN frame (every message of the DBC is CAN FD), or not a data frame */
+            continue;
+        }
+        uint32_t id = f.can_id & CAN_SFF_MASK;
+        if (id == WMR_SYNC_FRAME_ID) {
+            struct wmr_sync_t m;
+            if (f.len != WMR_SYNC_LENGTH || wmr_sync_unpack(&m, f.data, f.len) != 0) { rejected++; continue; }
+            sync_step = (int64_t)wmr_sync_step_decode(m.step);
+            syncs++;
+            started = 1;
+            t_last = now_s();
+        } else if (id == SENS_ID) {
+            struct MSG(wmr_sens_, _t) m;
+            if (f.len != SENS_LEN || MSG(wmr_sens_, _unpack)(&m, f.data, f.len) != 0) { rejected++; continue; }
+            sens_step = (int64_t)MSG(wmr_sens_, _step_decode)(m.step);
+            last_v = MSG(wmr_sens_, _v_decode)(m.v);
+            last_w = MSG(wmr_sens_, _omega_decode)(m.omega);
+            sensors++;
+        } else {
+            rejected++;
+            continue;
+        }
+        if (sync_step >= 0 && sens_step == sync_step && answered != sync_step) {
+            struct MSG(wmr_cmd_, _t) c;
+            uint8_t buf[64];
+            MSG(wmr_cmd_, _init)(&c);
+            c.u_r = MSG(wmr_cmd_, _u_r_encode)(u_r);
+            c.u_l = MSG(wmr_cmd_, _u_l_encode)(u_l);
+            c.step = MSG(wmr_cmd_, _step_encode)((double)sync_step);
+            int n = MSG(wmr_cmd_, _pack)(buf, &c, sizeof buf);
+            if (n == CMD_LEN && send_fd(s, CMD_ID, buf, n) == 0) commands++;
+            answered = sync_step;
+        }
+    }
+    close(s);
+    char v[32] = "null", w[32] = "null";
+    if (!isnan(last_v)) snprintf(v, sizeof v, "%.9g", last_v);
+    if (!isnan(last_w)) snprintf(w, sizeof w, "%.9g", last_w);
+    printf("{\"robot_index\": %d, \"syncs\": %ld, \"sensors\": %ld, \"commands\": %ld, \"rejected\": %ld, "
+           "\"heartbeats\": %ld, \"last_step\": %lld, \"v\": %s, \"omega\": %s}\n",
+           INDEX(WMR_ROBOT), syncs, sensors, commands, rejected, heartbeats, (long long)sync_step, v, w);
+    fflush(stdout);
+    return 0;
+}
