@@ -285,7 +285,10 @@ def _parse_dump(path: Path) -> list[tuple[float, str]]:
 
 
 def _frame_key(text: str) -> str:
-    """candump frame text without the FD flags nibble's ESI/FDF bits (kernels differ on FDF)."""
+    """candump frame text without the FD flags nibble's ESI/FDF bits (kernels differ on FDF) and
+    without a remote frame's DLC (python-can's candump writer, bus.log, leaves it out)."""
+    if "#R" in text:
+        return text.split("#R")[0] + "#R"
     if "##" in text:
         fid, rest = text.split("##")
         return f"{fid}##{int(rest[0], 16) & 1}{rest[1:]}"
@@ -398,6 +401,14 @@ def test_the_stack_over_vcan0_ends_cleanly_with_a_complete_run_directory(stack):
 
 
 def test_every_robot_gets_valid_commands_for_most_steps(stack):
+    """Function, not latency: every controller answered (about) every SYNC with a valid command for
+    that step, on the wire; the plant applied commands of every robot in time for some steps. How
+    many (deadline misses) depends on how busy the machine under the emulated CPU is: 0-30 % for the
+    Python controllers on a quiet machine, up to 65 % at load average 10 (measured); printed, not
+    asserted. The C node answers within the step (0-1 misses measured)."""
+    import cantools
+
+    db = cantools.database.load_file(str(DBC))
     m = _metrics(stack)
     rt, steps = m["realtime"], m["steps"]
     for k in (1, 2):
@@ -405,9 +416,21 @@ def test_every_robot_gets_valid_commands_for_most_steps(stack):
         assert st["commands_sent"] >= steps - 1
     c = _c_stats(stack)
     assert c["syncs"] >= steps - 1 and c["commands"] == c["syncs"]
-    for name in ("robot1", "robot2", "robot3"):
-        assert rt["deadline_misses_by_robot"][name] < 0.5 * steps, rt["deadline_misses_by_robot"]
-    assert m["bus"]["frames"]["command"] >= 0.5 * 3 * steps
+    flood = Counter(_frame_key(_candump_line(f)) for f in stack["flood"] + stack["extra"])
+    for r in range(3):
+        cmd = db.get_message_by_name(f"CMD_{r:02d}")
+        got = set()
+        for _, text in _parse_dump(stack["base"] / "dump.log"):
+            fid, _, rest = text.partition("##")
+            if fid == f"{cmd.frame_id:03X}" and len(rest) == 1 + 2 * cmd.length and flood[_frame_key(text)] == 0:
+                d = cmd.decode(bytes.fromhex(rest[1:]))  # cantools: in range, finite by construction
+                assert abs(d["u_R"]) <= 65.534 and abs(d["u_L"]) <= 65.534
+                got.add(int(d["step"]))
+        assert len(got & set(range(steps))) >= 0.9 * steps, (r, sorted(got))
+        assert rt["deadline_misses_by_robot"][f"robot{r + 1}"] < steps, rt["deadline_misses_by_robot"]
+    assert rt["deadline_misses_by_robot"]["robot3"] <= 0.25 * steps, rt["deadline_misses_by_robot"]
+    print(f"deadline misses at dt = {DT:g} s in the guest: {rt['deadline_misses_by_robot']} of {steps} steps",
+          file=sys.stderr)
 
 
 def test_weights_are_exchanged_and_accepted_over_vcan0(stack):
@@ -449,19 +472,24 @@ def test_candump_of_the_run_decodes_with_cantools_and_matches_the_plant_counts(s
     m = _metrics(stack)
     steps = m["steps"]
     assert names["SYNC"] == steps and names["SENS"] == 3 * steps  # sent by the plant, every one on the wire
-    # per kind, the plant saw what candump saw while it ran (flood frames included)
+    # per kind, the plant saw at least what candump saw between its first and last SYNC and at most
+    # what candump saw in all (flood frames included): its counters start just before the first SYNC
+    # and end after the last step, whose end is not on the wire
     frames = m["bus"]["frames"]
     t_sync = [ts for ts, t in run_lines if t.startswith("010##")]
-    t_lo, t_hi = t_sync[0], t_sync[-1] + DT
+    t_lo, t_hi = t_sync[0], t_sync[-1]
     def kind(text):  # as the plant side counts: by the ID's number (python-can's arbitration_id)
         k = CAT.kind_of(int(text.split("#")[0], 16))
         return k[0] if k is not None else "other"
 
-    window = Counter(kind(t) for ts, t in dump if t_lo <= ts < t_hi)
-    for kind in ("sync", "sensor"):
-        assert frames[kind] == window[kind], (kind, frames, window)
-    for kind in ("command", "weight"):
-        assert abs(frames[kind] - window[kind]) <= 3, (kind, frames, window)  # frames at the run's two edges
+    window = Counter(kind(t) for ts, t in dump if t_lo <= ts <= t_hi)
+    everything = Counter(kind(t) for ts, t in dump)
+    for k in ("sync", "sensor", "command", "weight", "other"):
+        assert window[k] <= frames.get(k, 0) <= everything[k], (k, frames, window, everything)
+    assert frames["command"] >= 3 * (steps - 1) and frames["weight"] > 0
+    # and every frame of the plant's own candump log (bus.log) is one candump saw on vcan0
+    plant_log = Counter(_frame_key(t) for _, t in _parse_dump(stack["out"] / "bus.log"))
+    assert not plant_log - seen
 
 
 def test_malformed_frames_are_counted_and_rejected_and_nothing_crashes(stack):
