@@ -257,6 +257,10 @@ def _cmd_plant(args: argparse.Namespace) -> int:
 
 
 def _cmd_controller(args: argparse.Namespace) -> int:
+    # a controller node writes no CAN log: keep python-can from importing asammdf (and pandas) for
+    # its MF4 writer at `import can`, 0.45 s of the node's start-up here and ~10x that in the
+    # emulated SocketCAN guest (tools/vcan-guest)
+    sys.modules.setdefault("asammdf", None)
     from .realtime import run_controller_process
 
     sc = _load(args.scenario, None, True, key_file=args.key_file)

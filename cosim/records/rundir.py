@@ -73,7 +73,6 @@ from wmr_cosim.controller import Knowledge, save_knowledge
 from wmr_cosim.errors import StorageError, UserError
 
 from .metrics import clean_json
-from .recorder import write_rrd
 
 __all__ = ["RUN_FILES", "MANIFEST", "run_files", "run_lock", "atomic_write", "write_json_atomic", "stage_dir",
            "commit", "lock_dir", "write_run_files", "DirectoryLocked", "OutputError", "resolve_out",
@@ -656,6 +655,8 @@ def write_run_files(stage: Path, *, sc, trace, metrics: dict, recording_id: str,
     trace = trace.truncated()
     if trace.n:
         trace.save_npz(stage / "trace.npz")
+        from .recorder import write_rrd  # rerun (0.4 s of imports) only where a recording is written
+
         write_rrd(trace, stage / "trace.rrd", bounds=sc.controller.l_e, recording_id=recording_id,
                   extra_scalars=extra_scalars or None, events=events or None)
     if orbits is not None:
