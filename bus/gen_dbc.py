@@ -1,12 +1,13 @@
 """Authoring tool for ``bus/wmr.dbc`` (the catalog itself is the DBC file).
 
-The DBC has 129 messages (SYNC + 4 kinds x 32 robots), too many to write by hand,
+The DBC has 162 messages (SYNC + 4 kinds x 32 robots + 33 HELLO), too many to write by hand,
 so this script writes it from the compact table below. At run time nothing reads
 this table: :mod:`bus.catalog` derives every layout from the DBC file, which stays
 the single source of truth (a test checks that the committed file equals what this
 script writes, so the two cannot drift)::
 
     python -m bus.gen_dbc bus/wmr.dbc
+    python -m bus.gen_dbc --secoc bus/wmr_secoc.dbc   # authenticated frames (bus.secoc)
 
 ID map (11-bit, lower ID wins arbitration; robot k = 0..31 is the k-th ``[[robots]]``):
 
@@ -15,9 +16,18 @@ ID map (11-bit, lower ID wins arbitration; robot k = 0..31 is the k-th ``[[robot
     0x080 + k     SENS_kk   master -> robot k, pose/vel/wheels   32 B
     0x400 + k     WSEG_kk   robot k -> all, NN-weight segment    64 B
     0x700 + k     HB_kk     robot k -> all, heartbeat             8 B
+    0x740         HELLO     master -> all, start-up handshake    16 B
+    0x741 + k     HELLO_kk  robot k -> all, start-up handshake   16 B
 
 so SYNC and commands win over sensor frames, bulk weights come last and
-heartbeats (CANopen-style 0x700 + node) after them.
+heartbeats (CANopen-style 0x700 + node) after them. HELLO frames are sent only
+before the first SYNC of a real-time run (cosim/handshake.py), never during the steps.
+
+``--secoc`` writes the catalog of authenticated runs (``[security] auth = true``,
+:mod:`bus.secoc`): the same IDs and layouts, except that CMD_kk is 16 bytes, the 8-byte
+authentic PDU followed by the signal ``mac`` (bytes 8..15: the truncated MAC, zero-filled
+beyond ``mac_bytes``). Weight frames keep their layout: the MAC of a weight array and its
+freshness value travel at the start of the segmented stream (bus.weights).
 """
 from __future__ import annotations
 
@@ -82,6 +92,33 @@ COMMENTS = {
     "HB": "Heartbeat of robot {k}'s controller node.",
 }
 
+# HELLO: the start-up handshake of real-time mode (cosim/handshake.py): every node announces the
+# hash of the scenario it runs before the first SYNC; the master's HELLO at 0x740, robot k's at
+# 0x741 + k (one ID per sender, as CAN requires). Sent only before the steps begin.
+ID_HELLO = 0x740
+LAYOUTS["HELLO"] = [
+    ("version", 0, 8, False, "1", "", "handshake protocol version (1)"),
+    ("n_robots", 8, 8, False, "1", "", "robots in the sender's scenario"),
+    ("dt", 32, 32, False, "0.000001", "s", "the sender's communication step dt, 1 us resolution"),
+    ("hash", 64, 64, False, "1", "", "first 8 bytes (little endian) of the sender's scenario hash"),
+]
+LENGTHS["HELLO"] = 16
+COMMENTS["HELLO"] = "Start-up handshake of {who}: the hash of the scenario it runs (real-time mode)."
+
+
+# the secured command frame (bus.secoc): authentic PDU + MAC field
+SECOC_MAC = ("mac", 64, 64, False, "1", "", "truncated MAC of the frame (first mac_bytes bytes), zero-filled; bus.secoc")
+SECOC_LENGTHS = {"CMD": 16}
+SECOC_COMMENTS = {"CMD": "Authenticated voltage command of robot {k} for step k: 8-byte PDU + MAC (bus.secoc)."}
+
+
+def _tables(secured: bool) -> tuple[dict, dict, dict]:
+    """(layouts, lengths, comments) of the plain or the secured catalog."""
+    if not secured:
+        return LAYOUTS, LENGTHS, COMMENTS
+    layouts = dict(LAYOUTS, CMD=LAYOUTS["CMD"] + [SECOC_MAC])
+    return layouts, dict(LENGTHS, **SECOC_LENGTHS), dict(COMMENTS, **SECOC_COMMENTS)
+
 
 def _fmt(d: Decimal) -> str:
     s = format(d.normalize(), "f")
@@ -107,9 +144,13 @@ def _messages():
             sender = "MASTER" if kind == "SENS" else f"R{k:02d}"
             receiver = {"CMD": "MASTER", "SENS": f"R{k:02d}"}.get(kind, "Vector__XXX")
             yield kind, BASES[kind] + k, k, sender, receiver
+    yield "HELLO", ID_HELLO, None, "MASTER", "Vector__XXX"
+    for k in range(N_ROBOTS):
+        yield "HELLO", ID_HELLO + 1 + k, k, f"R{k:02d}", "Vector__XXX"
 
 
-def dbc_text() -> str:
+def dbc_text(secured: bool = False) -> str:
+    layouts, lengths, msg_comments = _tables(secured)
     nodes = ["MASTER"] + [f"R{k:02d}" for k in range(N_ROBOTS)]
     out = [
         'VERSION "wmr-cosim 1"',
@@ -130,16 +171,22 @@ def dbc_text() -> str:
     comments, frame_ids = [], []
     for kind, fid, k, sender, receiver in _messages():
         name = kind if k is None else f"{kind}_{k:02d}"
-        out.append(f"BO_ {fid} {name}: {LENGTHS[kind]} {sender}")
-        for sname, start, length, signed, factor, unit, cm in LAYOUTS[kind]:
+        out.append(f"BO_ {fid} {name}: {lengths[kind]} {sender}")
+        for sname, start, length, signed, factor, unit, cm in layouts[kind]:
             lo, hi = _range(kind, sname, length, signed, factor)
             sign = "-" if signed else "+"
             out.append(f' SG_ {sname} : {start}|{length}@1{sign} ({factor},0) [{lo}|{hi}] "{unit}" {receiver}')
             comments.append(f'CM_ SG_ {fid} {sname} "{cm}";')
         out.append("")
-        comments.insert(len(comments) - len(LAYOUTS[kind]), f'CM_ BO_ {fid} "{COMMENTS[kind].format(k=k)}";')
+        who = "the master" if k is None else f"robot {k}'s controller node"
+        comments.insert(len(comments) - len(layouts[kind]),
+                        f'CM_ BO_ {fid} "{msg_comments[kind].format(k=k, who=who)}";')
         frame_ids.append(fid)
-    out.append('CM_ "wmr-cosim CAN FD catalog: 11-bit IDs, up to 32 robots. Generated by bus/gen_dbc.py.";')
+    if secured:
+        out.append('CM_ "wmr-cosim CAN FD catalog with authenticated commands (bus.secoc): 11-bit IDs, up to 32 '
+                   'robots. Generated by bus/gen_dbc.py --secoc.";')
+    else:
+        out.append('CM_ "wmr-cosim CAN FD catalog: 11-bit IDs, up to 32 robots. Generated by bus/gen_dbc.py.";')
     out.extend(comments)
     out.append(
         'BA_DEF_ BO_ "VFrameFormat" ENUM "StandardCAN","ExtendedCAN","reserved","reserved","reserved",'
@@ -160,8 +207,10 @@ def dbc_text() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    text = dbc_text()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    secured = "--secoc" in argv
+    argv = [a for a in argv if a != "--secoc"]
+    text = dbc_text(secured)
     if argv:
         Path(argv[0]).write_text(text)
     else:

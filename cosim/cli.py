@@ -12,10 +12,17 @@ Commands:
   export-log convert a run's CAN log to another format (.mf4, .asc, .blf, .log, .log.gz)
   build-fmu  build and validate the WMRPlant FMU
 
-User errors (bad scenario, bad knowledge file, bad bus URL, bad arguments, a directory
-without a usable checkpoint, a scenario the bus or the machine cannot carry) print one line on
-stderr and exit with code 2. Exit code 1: the run finished, but a robot never received a
-valid command (metrics.json "failures").
+Exit codes: 0 done; 1 bus-load over its limit, an invalid FMU (build-fmu), a run that
+finished but a robot never received a valid command (metrics.json "failures"), or a bug (a
+traceback); 2 a user error (bad scenario, knowledge file, bus URL, arguments, --out, a
+directory without a usable checkpoint, a scenario the bus or the machine cannot carry), one
+line on stderr, checked before simulating; 3 the output could not be written (disk full, I/O
+error), one line, the previous results untouched; 130 interrupted (SIGINT), 143 terminated
+(SIGTERM): the staging directory and the lock are removed, the previous results untouched (a
+checkpoint is kept for resume). 3 is also a real-time process whose bus went away
+(the relay stopped): one line; the plant side's run directory then holds the steps done,
+marked incomplete (metrics.json "complete": false). Plant and controllers started on
+different scenarios: one line, exit 2 on both sides.
 
 Faults: `run --fault KEY=VALUE` (repeatable) sets a field of the scenario's [faults]
 section (scenarios/README.md): KEY is the dotted path below [faults], VALUE a TOML value
@@ -34,10 +41,20 @@ result, bit for bit, as an uninterrupted run (cosim/checkpoint.py).
 from __future__ import annotations
 
 import argparse
+import errno
+import os
+import signal
 import sys
 from pathlib import Path
 
-from wmr_cosim.errors import UserError
+from wmr_cosim.errors import StorageError, UserError
+
+# errno of an OSError that means "the output could not be written" (exit 3, not a traceback)
+_STORAGE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG})
+
+
+class Terminated(BaseException):
+    """SIGTERM: unwinds like KeyboardInterrupt, so every staging directory and lock is cleaned."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -46,12 +63,13 @@ class _Parser(argparse.ArgumentParser):
         sys.exit(2)
 
 
-def _load(path: str, duration: float | None = None, realtime: bool = False, faults: list | None = None):
+def _load(path: str, duration: float | None = None, realtime: bool = False, faults: list | None = None,
+          key_file: str | None = None):
     from .feasibility import check_feasible
     from .run import fit_window
     from .scenario import load_scenario
 
-    sc = load_scenario(path)
+    sc = load_scenario(path, _keys(key_file))
     over = {f"faults.{key}": value for key, value in (faults or [])}
     if duration is not None:
         over["run.duration"] = float(duration)
@@ -64,6 +82,11 @@ def _load(path: str, duration: float | None = None, realtime: bool = False, faul
     sc = fit_window(sc)
     check_feasible(sc)
     return sc
+
+
+def _keys(key_file: str | None) -> dict | None:
+    """--key-file: authenticated frames with this key (bus/secoc.py); only its path enters the scenario."""
+    return {"security.auth": True, "security.key_file": str(Path(key_file).absolute())} if key_file else None
 
 
 def _fault(text: str) -> tuple[str, object]:
@@ -105,7 +128,7 @@ def _positive(text: str) -> float:
 def _cmd_build_fmu(args: argparse.Namespace) -> int:
     from wmr_cosim.plant_fmus.build import build_fmu, validate
 
-    path = build_fmu(Path(args.out), force=args.force)
+    path = build_fmu(Path(args.out), force=args.force)  # one line (BuildOutputError) for a file as --out
     problems = validate(path)
     if problems:
         for p in problems:
@@ -121,7 +144,7 @@ def _cmd_bus_load(args: argparse.Namespace) -> int:
     from .feasibility import scenario_load_table, step_cycle
     from .scenario import load_scenario
 
-    sc = load_scenario(args.scenario)
+    sc = load_scenario(args.scenario, _keys(args.key_file))
     table, cycle = scenario_load_table(sc), step_cycle(sc)
     if args.json:
         d = table.to_dict()
@@ -169,7 +192,10 @@ def _summary(m: dict) -> str:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    sc = _load(args.scenario, args.duration, args.realtime, args.fault)
+    from .records.rundir import check_output, run_inputs
+
+    sc = _load(args.scenario, args.duration, args.realtime, args.fault, args.key_file)
+    check_output(Path(args.out), sc=sc, inputs=run_inputs(sc))  # before anything is simulated
     if sc.run.realtime:
         if args.checkpoint_every is not None:
             raise UserError("--checkpoint-every: not available in real-time mode")
@@ -196,7 +222,9 @@ def _cmd_resume(args: argparse.Namespace) -> int:
 
 def _cmd_paper(args: argparse.Namespace) -> int:
     from .experiments import run_paper
+    from .records.rundir import check_dir_name
 
+    check_dir_name(args.out)
     m = run_paper(Path(args.out), args.duration, progress=not args.quiet, fresh=args.fresh,
                   log=(lambda *a, **k: None) if args.quiet else print, workers=args.workers, scheduler=args.scheduler)
     print(f"{args.out}/report.md written ({m['wall_s']:.0f} s)")
@@ -219,7 +247,11 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 def _cmd_plant(args: argparse.Namespace) -> int:
     from .realtime import run_plant_process
 
-    sc = _load(args.scenario, args.duration, True)
+    sc = _load(args.scenario, args.duration, True, key_file=args.key_file)
+    if args.out:
+        from .records.rundir import check_output, run_inputs
+
+        check_output(Path(args.out), sc=sc, inputs=run_inputs(sc))
     m = run_plant_process(sc, args.bus, Path(args.out) if args.out else None, progress=not args.quiet,
                           start_timeout=args.wait)
     print(_summary(m))
@@ -227,9 +259,13 @@ def _cmd_plant(args: argparse.Namespace) -> int:
 
 
 def _cmd_controller(args: argparse.Namespace) -> int:
+    # a controller node writes no CAN log: keep python-can from importing asammdf (and pandas) for
+    # its MF4 writer at `import can`, 0.45 s of the node's start-up here and ~10x that in the
+    # emulated SocketCAN guest (tools/vcan-guest)
+    sys.modules.setdefault("asammdf", None)
     from .realtime import run_controller_process
 
-    sc = _load(args.scenario, None, True)
+    sc = _load(args.scenario, None, True, key_file=args.key_file)
     if not (1 <= args.robot <= sc.n_robots):
         raise UserError(f"--robot: {args.robot} is not a robot of this scenario (1..{sc.n_robots})")
     stats = run_controller_process(sc, args.robot - 1, args.bus, idle_timeout=args.idle_timeout,
@@ -280,6 +316,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="save the whole co-simulation in DIR/checkpoint/ every SECONDS of simulated time "
                         "(resume with: wmr-cosim resume DIR)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument("--key-file", default=None, metavar="FILE",
+                   help="authenticate command and weight frames with the key in FILE (hex, chmod 600; bus/secoc.py)")
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("resume", help="continue a checkpointed run (run --checkpoint-every) in DIR")
@@ -294,6 +332,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="run directory for metrics.json and bus.log")
     p.add_argument("--wait", type=_positive, default=10.0, help="seconds to wait for the controllers' heartbeats")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--key-file", default=None, metavar="FILE",
+                   help="authenticate command and weight frames with the key in FILE (hex, chmod 600; bus/secoc.py)")
     p.set_defaults(func=_cmd_plant)
 
     p = sub.add_parser("controller", help="real-time: one robot's controller node")
@@ -303,11 +343,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--idle-timeout", type=_positive, default=5.0,
                    help="exit after this many seconds without a SYNC frame (default 5)")
     p.add_argument("--stats", default=None, metavar="FILE", help="also write the node's counters to FILE as JSON")
+    p.add_argument("--key-file", default=None, metavar="FILE",
+                   help="authenticate command and weight frames with the key in FILE (hex, chmod 600; bus/secoc.py)")
     p.set_defaults(func=_cmd_controller)
 
     p = sub.add_parser("bus-load", help="worst-case CAN bus load of a scenario (exit 1 if over 50 %%)")
     p.add_argument("scenario", help="scenario TOML file")
     p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.add_argument("--key-file", default=None, metavar="FILE",
+                   help="authenticate command and weight frames with the key in FILE (hex, chmod 600; bus/secoc.py)")
     p.set_defaults(func=_cmd_bus_load)
 
     p = sub.add_parser("sweep", help="many runs over axes of scenario fields (Dask), into DIR/results.*")
@@ -340,18 +384,50 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _on_sigterm(signum, frame):
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # one unwinding; a second SIGTERM does not cut the cleanup
+    raise Terminated
+
+
+def _one_line(exc: BaseException) -> str:
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
+    old = None
+    if args.command in ("run", "resume", "paper", "plant") and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        try:
+            old = signal.signal(signal.SIGTERM, _on_sigterm)
+        except ValueError:  # not the main thread
+            old = None
     try:
         return int(args.func(args) or 0)
     except UserError as exc:  # the one user-error root (wmr_cosim.errors): one line, exit 2
-        text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(f"wmr-cosim: error: {text}", file=sys.stderr)
-        return 2
+        print(f"wmr-cosim: error: {_one_line(exc)}", file=sys.stderr)
+        return int(getattr(exc, "exit_code", 2))  # 3: the bus went away during a real-time run (BusLost)
+    except StorageError as exc:  # the output could not be written: one line, exit 3
+        print(f"wmr-cosim: error: {_one_line(exc)}", file=sys.stderr)
+        return 3
+    except OSError as exc:
+        if exc.errno not in _STORAGE_ERRNOS:
+            raise
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"wmr-cosim: error: {where}{os.strerror(exc.errno).lower()} while writing the output; "
+              "the previous results are untouched", file=sys.stderr)
+        return 3
     except KeyboardInterrupt:
-        print("wmr-cosim: interrupted", file=sys.stderr)
+        print("wmr-cosim: interrupted: unfinished run removed (a checkpoint stays for resume), earlier results "
+              "are untouched", file=sys.stderr)
         return 130
+    except Terminated:
+        print("wmr-cosim: terminated (SIGTERM): unfinished run removed (a checkpoint stays for resume), earlier "
+              "results are untouched", file=sys.stderr)
+        return 143
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
 
 
 if __name__ == "__main__":
