@@ -294,7 +294,7 @@ def test_a_full_disk_is_one_line_exit_3_and_the_old_run_stays(tmp_path, tmpfs, c
 def test_a_disk_error_while_writing_the_files_is_exit_3(tmp_path, monkeypatch, capsys):
     assert _run(tmp_path / "run") == 0
     old = _contents(tmp_path / "run")
-    import wmr_cosim.cosim.records.rundir as mod
+    import wmr_cosim.cosim.records.recorder as mod  # write_run_files imports write_rrd from it when it writes
 
     def full(*a, **k):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
