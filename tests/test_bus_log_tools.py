@@ -146,3 +146,18 @@ def test_checkpoints_refuse_logs_that_cannot_be_truncated(tmp_path, capsys, log)
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1 and "checkpoints need a candump .log" in err
     assert not (tmp_path / "run").exists()
+
+
+def test_a_run_after_export_log_replaces_the_export_with_the_old_run(tmp_path):
+    """export-log writes bus.mf4 beside bus.log: it describes that run, so the next run into the
+    directory is not refused for it and it goes with the old run; a file no run or export wrote
+    still stops the next run."""
+    sc = fit_window(load_scenario(COOP).replace_run(duration=0.05))
+    d = tmp_path / "run"
+    run_scenario(sc, d)
+    assert main(["export-log", str(d), "--to", "mf4"]) == 0 and (d / "bus.mf4").is_file()
+    assert main(["run", str(COOP), "--out", str(d), "--duration", "0.05", "--quiet"]) == 0
+    assert not (d / "bus.mf4").exists() and (d / "bus.log").is_file()
+    (d / "notes.mf4").write_bytes(b"mine")  # not an export of this run's log (another stem)
+    assert main(["run", str(COOP), "--out", str(d), "--duration", "0.05", "--quiet"]) == 2
+    assert (d / "notes.mf4").read_bytes() == b"mine"

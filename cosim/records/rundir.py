@@ -70,6 +70,7 @@ from typing import IO, Callable, Iterable
 import numpy as np
 from wmr_cosim.controller import Knowledge, save_knowledge
 
+from wmr_cosim.bus.log import SUFFIXES as LOG_FORMATS, log_suffix
 from wmr_cosim.errors import StorageError, UserError
 
 from .metrics import clean_json
@@ -83,7 +84,7 @@ RUN_FILES = ("trace.rrd", "metrics.json", "bus.log", "scenario.resolved.toml", "
 MANIFEST = ".wmr-run.json"
 MANIFEST_FORMAT = "wmr-cosim/run"
 CHECKPOINT = "checkpoint"  # the name of cosim.checkpoint's directory inside DIR
-LOG_SUFFIXES = (".log", ".asc", ".blf")
+LOG_SUFFIXES = LOG_FORMATS  # every CAN log format a run writes or `wmr-cosim export-log` converts to
 STAGE = ".partial-"
 OLD = ".old-"
 SUFFIX_LEN = 8  # tempfile.mkdtemp's random part
@@ -245,6 +246,17 @@ def read_manifest(d: Path) -> dict | None:
     return m
 
 
+def _log_stem(name: str) -> str | None:
+    suffix = log_suffix(name)
+    return name[:-len(suffix)] if suffix in LOG_FORMATS else None
+
+
+def _export_of(name: str, files) -> bool:
+    """`name` is a CAN log with the stem of one of `files`' CAN logs (bus.mf4 of bus.log)."""
+    stem = _log_stem(name)
+    return stem is not None and any(_log_stem(f) == stem for f in files if f != name)
+
+
 def _checkpoint_file_ok(name: str) -> bool:
     return (name in ("checkpoint.json", "scenario.resolved.toml", "lock") or name.endswith(".tmp")
             or (name.startswith("state-") and name.endswith(".npz")) or name.lower().endswith(LOG_SUFFIXES))
@@ -269,7 +281,7 @@ def _foreign(real: Path, allowed: set[str]) -> str | None:
                     return (f"{CHECKPOINT}/{c.name} is not a file a checkpoint writes; a run replaces its whole "
                             "directory (move it, or choose another --out)")
             continue
-        if e.name not in allowed or not e.is_file(follow_symlinks=False):
+        if (e.name not in allowed and not _export_of(e.name, allowed)) or not e.is_file(follow_symlinks=False):
             return (f"holds {e.name!r}, which no run wrote; a run replaces its whole directory "
                     "(choose a new or empty --out, or move it)")
     return None
@@ -571,7 +583,9 @@ def _owned(name: str, manifest: dict | None) -> bool:
     if name in (MANIFEST, CHECKPOINT) or name.endswith(".tmp"):
         return True
     if manifest is not None:
-        return name in manifest["files"]
+        # the run's files, and exports of its CAN log (`export-log`: bus.log -> bus.mf4 beside it),
+        # which describe the old run and go with it
+        return name in manifest["files"] or _export_of(name, manifest["files"])
     return name in RUN_FILES or name.lower().endswith(LOG_SUFFIXES)
 
 
