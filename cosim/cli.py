@@ -10,6 +10,7 @@ Commands:
   sweep      many runs over axes of scenario fields, on Dask (results table + report)
   compare    several run directories in one Rerun recording, the same quantities overlaid
   export-log convert a run's CAN log to another format (.mf4, .asc, .blf, .log, .log.gz)
+  handshake  the scenario digest a real-time node announces (for a foreign ECU's HELLO frame)
   build-fmu  build and validate the WMRPlant FMU
 
 Exit codes: 0 done; 1 bus-load over its limit, an invalid FMU (build-fmu), a run that
@@ -244,6 +245,15 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 1 if c.get("failed", 0) or c.get("invalid", 0) else 0
 
 
+def _cmd_handshake(args: argparse.Namespace) -> int:
+    from .handshake import handshake_digest
+    from .scenario import load_scenario
+
+    sc = load_scenario(args.scenario)
+    print(f"{handshake_digest(sc):016x} {sc.n_robots} {sc.run.dt:g}")
+    return 0
+
+
 def _cmd_plant(args: argparse.Namespace) -> int:
     from .realtime import run_plant_process
 
@@ -376,6 +386,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--to", required=True, metavar="FORMAT", help="mf4, asc, blf, log or log.gz")
     p.add_argument("--out", default=None, metavar="FILE", help="output file (default: RUN_DIR/bus.FORMAT)")
     p.set_defaults(func=_cmd_export_log)
+
+    p = sub.add_parser("handshake", help="the scenario digest, robot count and dt a node announces in its HELLO frame")
+    p.add_argument("scenario", help="scenario TOML file")
+    p.set_defaults(func=_cmd_handshake)
 
     p = sub.add_parser("build-fmu", help="build and validate DIR/WMRPlant.fmu")
     p.add_argument("--out", default="build", help="output directory (default: build)")

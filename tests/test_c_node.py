@@ -21,7 +21,7 @@ def test_the_c_node_builds_from_the_dbc_with_the_dbc_layouts(tmp_path):
     assert p.returncode == 2 and "usage" in p.stderr  # it runs; without arguments: usage, exit 2
     full = cantools.database.load_file(str(ROOT / "bus" / "wmr.dbc"))
     sub = cantools.database.load_file(str(tmp_path / "wmr.dbc"))
-    assert sorted(m.name for m in sub.messages) == sorted(messages_for(2)) == ["CMD_01", "HB_01", "SENS_01", "SYNC"]
+    assert sorted(m.name for m in sub.messages) == sorted(messages_for(2)) == ["CMD_01", "HB_01", "HELLO_01", "SENS_01", "SYNC"]
     for m in sub.messages:
         ref = full.get_message_by_name(m.name)
         assert (m.frame_id, m.length, m.is_fd) == (ref.frame_id, ref.length, ref.is_fd)

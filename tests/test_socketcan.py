@@ -339,7 +339,15 @@ def stack(tmp_path_factory):
         t = time.monotonic()
         node = build_c_node(3, base / "c_node")
         t_build = time.monotonic() - t
-        procs["robot3"] = _popen([str(node), "vcan0", f"{U_R:g}", f"{U_L:g}", f"{START_S:g}"], base / "c3.log")
+        # the node announces the scenario it was configured for (the start-up handshake), as
+        # `wmr-cosim handshake scenario.toml` prints it: digest, robots, dt
+        from wmr_cosim.cosim.handshake import handshake_digest
+        from wmr_cosim.cosim.scenario import load_scenario
+
+        scn = load_scenario(base / "scenario.toml")
+        hello = [f"{handshake_digest(scn):016x}", str(scn.n_robots), f"{scn.run.dt:g}"]
+        procs["robot3"] = _popen([str(node), "vcan0", f"{U_R:g}", f"{U_L:g}", *hello, f"{START_S:g}"],
+                                 base / "c3.log")
         deadline = time.monotonic() + START_S + 120
         while "present after" not in (base / "plant.log").read_text() and time.monotonic() < deadline:
             assert procs["plant"].poll() is None, (base / "plant.log").read_text()[-2000:]

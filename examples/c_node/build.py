@@ -4,7 +4,7 @@
 
 K is 1-based, as in `wmr-cosim controller --robot K`. The generated C is not committed: it is made
 from the DBC at every build, so a changed or extended DBC (new signals, new frames) is what the node
-is compiled against. Only the messages this node uses (SYNC and the robot's CMD, SENS and HB) are
+is compiled against. Only the messages this node uses (SYNC and the robot's CMD, SENS, HB and HELLO) are
 kept (same layouts, same names; the subset is written to DIR/wmr.dbc), so the generated code is
 ~50 kB instead of ~2 MB and gcc takes well under a second, even in an emulated guest. The code is
 made by the generator behind `cantools generate_c_source` (`cantools.database.can.c_source.generate`),
@@ -26,7 +26,7 @@ DBC = HERE.parents[1] / "bus" / "wmr.dbc"
 
 def messages_for(robot: int) -> list[str]:
     i = f"{robot - 1:02d}"
-    return ["SYNC", f"CMD_{i}", f"SENS_{i}", f"HB_{i}"]
+    return ["SYNC", f"CMD_{i}", f"SENS_{i}", f"HB_{i}", f"HELLO_{i}"]
 
 
 def build(robot: int, out: Path, dbc: Path = DBC, cc: str = "gcc") -> Path:

@@ -3,11 +3,14 @@
  * bus/wmr.dbc by `cantools generate_c_source` (build.py). It knows the bus only through the
  * generated wmr.h: frame IDs, lengths and signal layouts are the DBC's, nothing is written here.
  *
- *   wmr_node IFNAME U_R U_L [IDLE_S]
+ *   wmr_node IFNAME U_R U_L SCENARIO_HASH N_ROBOTS DT_S [IDLE_S]
  *
  * Robot WMR_ROBOT (two digits, 0-based DBC index, chosen at compile time: -DWMR_ROBOT=02).
- * Until the first SYNC it sends a heartbeat (state "ready") every 100 ms, as the Python
- * controllers do. For every step k it answers SYNC(k) and the robot's sensor frame of step k
+ * Until the first SYNC it sends a heartbeat (state "ready") and its HELLO frame every 100 ms,
+ * as the Python controllers do: the start-up handshake of real-time mode, announcing the
+ * scenario it was configured for (SCENARIO_HASH: the 16 hex digits `wmr-cosim handshake
+ * SCENARIO` prints, with its robot count and dt); the plant side starts only when every robot
+ * has announced its scenario. For every step k it answers SYNC(k) and the robot's sensor frame of step k
  * with one command frame CMD(k) carrying the constant voltages U_R, U_L. It stops on SIGTERM or
  * SIGINT, or IDLE_S seconds (default 30) without a SYNC, and prints its counters as one JSON line.
  *
@@ -49,6 +52,8 @@
 #define HB_ID MSG(WMR_HB_, _FRAME_ID)
 #define HB_LEN MSG(WMR_HB_, _LENGTH)
 #define HB_READY MSG(WMR_HB_, _STATE_READY_CHOICE)
+#define HELLO_ID MSG(WMR_HELLO_, _FRAME_ID)
+#define HELLO_LEN MSG(WMR_HELLO_, _LENGTH)
 #define INDEX_(n) (1##n - 100)
 #define INDEX(n) INDEX_(n)
 
@@ -72,13 +77,22 @@ static int send_fd(int s, uint32_t id, const uint8_t *data, int len) {
 }
 
 int main(int argc, char **argv) {
-    if (argc < 4) {
-        fprintf(stderr, "usage: %s IFNAME U_R U_L [IDLE_S]\n", argv[0]);
+    if (argc < 7) {
+        fprintf(stderr, "usage: %s IFNAME U_R U_L SCENARIO_HASH N_ROBOTS DT_S [IDLE_S]\n", argv[0]);
         return 2;
     }
     const char *ifname = argv[1];
     const double u_r = atof(argv[2]), u_l = atof(argv[3]);
-    const double idle_s = argc > 4 ? atof(argv[4]) : 30.0;
+    char *end = NULL;
+    const unsigned long long scenario_hash = strtoull(argv[4], &end, 16);
+    if (end == argv[4] || *end != '\0') {
+        fprintf(stderr, "wmr_node: SCENARIO_HASH: expected hex digits (wmr-cosim handshake SCENARIO), got %s\n",
+                argv[4]);
+        return 2;
+    }
+    const int n_robots = atoi(argv[5]);
+    const double dt_s = atof(argv[6]);
+    const double idle_s = argc > 7 ? atof(argv[7]) : 30.0;
 
     int s = socket(PF_CAN, SOCK_RAW, CAN_RAW);
     if (s < 0) { perror("wmr_node: socket(PF_CAN)"); return 1; }
@@ -124,6 +138,14 @@ int main(int argc, char **argv) {
             hb.state = MSG(wmr_hb_, _state_encode)((double)HB_READY);
             int n = MSG(wmr_hb_, _pack)(buf, &hb, sizeof buf);
             if (n == HB_LEN && send_fd(s, HB_ID, buf, n) == 0) heartbeats++;
+            struct MSG(wmr_hello_, _t) h;
+            MSG(wmr_hello_, _init)(&h);
+            h.version = 1;
+            h.n_robots = (uint8_t)n_robots;
+            h.dt = MSG(wmr_hello_, _dt_encode)(dt_s);
+            h.hash = (uint64_t)scenario_hash; /* factor 1, offset 0: the raw value (a double would round it) */
+            n = MSG(wmr_hello_, _pack)(buf, &h, sizeof buf);
+            if (n == HELLO_LEN) send_fd(s, HELLO_ID, buf, n);
             t_hb = t;
         }
         if (t - (started ? t_last : t_start) > idle_s) break;
