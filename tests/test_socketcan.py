@@ -473,13 +473,15 @@ def test_candump_of_the_run_decodes_with_cantools_and_matches_the_plant_counts(s
     assert p.returncode == 0, p.stderr[-2000:]
     out = p.stdout.splitlines()
     assert len(out) == len(run_lines)
-    pat = re.compile(r" :: (SYNC|CMD_\d\d|SENS_\d\d|WSEG_\d\d|HB_\d\d)\(")
+    # every frame is one of the catalog's, the start-up HELLOs of the handshake included
+    pat = re.compile(r" :: (SYNC|CMD_\d\d|SENS_\d\d|WSEG_\d\d|HB_\d\d|HELLO|HELLO_\d\d)\(")
     bad = [ln for ln in out if not pat.search(ln)]
     assert not bad, bad[:5]
     names = Counter(pat.search(ln).group(1).split("_")[0] for ln in out)
     m = _metrics(stack)
     steps = m["steps"]
     assert names["SYNC"] == steps and names["SENS"] == 3 * steps  # sent by the plant, every one on the wire
+    assert names["HELLO"] >= 1 + 3  # the plant's and every controller's (Python and C) handshake
     # per kind, the plant saw at least what candump saw between its first and last SYNC and at most
     # what candump saw in all (flood frames included): its counters start just before the first SYNC
     # and end after the last step, whose end is not on the wire
