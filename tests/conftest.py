@@ -17,18 +17,22 @@ import os
 from pathlib import Path
 
 import pytest
-from hypothesis import settings
 
 # the number of examples a test asks for is scaled by max_examples / _BASE of the loaded profile
 _BASE = 100
 FUZZ_FACTOR = 10
 
-settings.register_profile("ci", max_examples=_BASE, derandomize=True, database=None, deadline=None,
-                          print_blob=True)
-settings.register_profile("fuzz", max_examples=FUZZ_FACTOR * _BASE, derandomize=False, database=None,
-                          deadline=None, print_blob=True)
-# the hypothesis pytest plugin loads --hypothesis-profile later (pytest_configure), overriding this
-settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+# WMR_TESTS_WITHOUT_HYPOTHESIS=1: for runs of test files that use no hypothesis, where its import
+# is what start-up costs most (the SocketCAN tests in the emulated guest: about 35 s there)
+if os.environ.get("WMR_TESTS_WITHOUT_HYPOTHESIS") != "1":
+    from hypothesis import settings
+
+    settings.register_profile("ci", max_examples=_BASE, derandomize=True, database=None, deadline=None,
+                              print_blob=True)
+    settings.register_profile("fuzz", max_examples=FUZZ_FACTOR * _BASE, derandomize=False, database=None,
+                              deadline=None, print_blob=True)
+    # the hypothesis pytest plugin loads --hypothesis-profile later (pytest_configure), overriding this
+    settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 def examples(n: int) -> int:
@@ -36,6 +40,8 @@ def examples(n: int) -> int:
 
     Called in ``@settings(max_examples=examples(n))``, i.e. at import of the test module, which
     pytest does after the plugin has loaded the profile named on the command line."""
+    from hypothesis import settings
+
     return max(1, n * settings().max_examples // _BASE)
 
 
