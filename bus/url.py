@@ -89,6 +89,27 @@ def parse_bus_url(url: str) -> BusURL:
     return BusURL("remote", f"ws://{ws_host}:{port}/", host, port)
 
 
+SOCKETCAN_RCVBUF = 8 << 20  # bytes: ~100 000 CAN FD frames of 72 bytes (+ kernel overhead)
+
+
+def _large_receive_buffer(bus) -> None:
+    """The kernel drops frames a raw CAN socket cannot buffer (the default ~200 kB holds a
+    few thousand): a process held up for a moment (a loaded host, an emulated CPU) would lose
+    weight segments and count fewer frames than were on the wire. Ask for SOCKETCAN_RCVBUF
+    (SO_RCVBUFFORCE where permitted, else SO_RCVBUF up to the system's rmem_max)."""
+    sock = getattr(bus, "socket", None)
+    if sock is None:
+        return
+    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+        if opt is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, SOCKETCAN_RCVBUF)
+            return
+        except OSError:
+            continue
+
+
 def socketcan_available() -> tuple[bool, str]:
     """(True, "") if this kernel can create a CAN_RAW socket, else (False, reason)."""
     if not hasattr(socket, "AF_CAN") or not hasattr(socket, "CAN_RAW"):
@@ -123,10 +144,12 @@ def open_bus(url: str = "virtual://wmr", *, receive_own_messages: bool = False, 
         if not ok:
             raise BusUnavailableError(f"{url}: SocketCAN is unavailable on this machine: {why}")
         try:
-            return can.Bus(interface="socketcan", channel=u.channel, fd=True,
-                           receive_own_messages=receive_own_messages, can_filters=can_filters)
+            bus = can.Bus(interface="socketcan", channel=u.channel, fd=True,
+                          receive_own_messages=receive_own_messages, can_filters=can_filters)
         except (OSError, can.CanError) as exc:
             raise BusUnavailableError(f"{url}: cannot open SocketCAN interface {u.channel!r}: {_one_line(exc)}") from None
+        _large_receive_buffer(bus)
+        return bus
     # remote: probe the TCP port first for a clear message (python-can-remote's own errors are noisy)
     try:
         with socket.create_connection((u.host, u.port), timeout=timeout):

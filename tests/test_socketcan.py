@@ -150,6 +150,28 @@ def test_vcan1_is_a_separate_bus():
             x.shutdown()
 
 
+def test_a_burst_the_reader_is_late_for_is_kept_by_the_large_receive_buffer():
+    """3000 frames sent while the receiver reads nothing (a process held up): every one arrives.
+    The default buffer of a raw CAN socket (rmem_default, ~208 kB of ~0.8 kB per buffered frame)
+    holds a few hundred; open_bus asks for 8 MiB. Without it the plant side lost weight segments
+    in the emulated guest (fewer frames counted than candump saw on the wire)."""
+    import socket as so
+
+    from wmr_cosim.bus.url import SOCKETCAN_RCVBUF
+
+    tx, rx = open_bus("socketcan://vcan0"), open_bus("socketcan://vcan0")
+    try:
+        assert rx.socket.getsockopt(so.SOL_SOCKET, so.SO_RCVBUF) >= SOCKETCAN_RCVBUF
+        n = 3000
+        for i in range(n):
+            tx.send(_fd(0x123, i.to_bytes(4, "little")))
+        got = _recv_all(rx)
+        assert [int.from_bytes(m.data[:4], "little") for m in got] == list(range(n))
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+
+
 def test_an_interface_that_does_not_exist_is_a_one_line_error():
     from wmr_cosim.bus.url import BusUnavailableError
 
