@@ -138,7 +138,7 @@ class Executor:
             raise UserError("--workers/--scheduler need dask distributed (pip install distributed)") from None
         if self.scheduler is not None:
             try:
-                self.client = Client(self.scheduler, timeout="10s")
+                self.client = Client(self.scheduler, timeout="5s")
             except (OSError, TimeoutError, ValueError) as exc:
                 raise UserError(f"--scheduler: cannot connect to {self.scheduler} ({' '.join(str(exc).split())[:120]})") \
                     from None
