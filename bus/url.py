@@ -100,7 +100,8 @@ def _large_receive_buffer(bus) -> None:
     sock = getattr(bus, "socket", None)
     if sock is None:
         return
-    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+    force = getattr(socket, "SO_RCVBUFFORCE", 33 if sys.platform.startswith("linux") else None)  # not in Python's socket
+    for opt in (force, socket.SO_RCVBUF):
         if opt is None:
             continue
         try:

@@ -161,7 +161,10 @@ def test_a_burst_the_reader_is_late_for_is_kept_by_the_large_receive_buffer():
 
     tx, rx = open_bus("socketcan://vcan0"), open_bus("socketcan://vcan0")
     try:
-        assert rx.socket.getsockopt(so.SOL_SOCKET, so.SO_RCVBUF) >= SOCKETCAN_RCVBUF
+        got_buf = rx.socket.getsockopt(so.SOL_SOCKET, so.SO_RCVBUF)
+        if os.geteuid() != 0 and got_buf < SOCKETCAN_RCVBUF:
+            pytest.skip(f"not root: the receive buffer is capped at {got_buf} bytes (net.core.rmem_max)")
+        assert got_buf >= SOCKETCAN_RCVBUF  # root (CI's guest): SO_RCVBUFFORCE
         n = 3000
         for i in range(n):
             tx.send(_fd(0x123, i.to_bytes(4, "little")))
