@@ -17,8 +17,6 @@ colours are tinted (run 1 as in its own recording, run 2 darker, run 3 lighter, 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,7 +27,8 @@ import rerun.blueprint as rrb
 
 from wmr_cosim.errors import UserError
 
-from .records.recorder import F_NAMES, Z_LABELS, Z_NAMES, RrdRecorder, _part, _about_tab, about_texts
+from .records.recorder import (F_NAMES, Z_LABELS, Z_NAMES, RrdRecorder, _about_tab, _part, about_texts,
+                               replaced_atomically)
 from .records.trace import Trace, TraceError
 
 __all__ = ["CompareError", "RunData", "load_run", "compare_runs", "make_compare_blueprint", "SHADES"]
@@ -145,9 +144,7 @@ def compare_runs(run_dirs: Sequence[str | Path], out: str | Path, *, recording_i
     prefixes = ["/" + _part(n) for n in names]
     bp = make_compare_blueprint([(p, r.trace.names) for p, r in zip(prefixes, runs)])
     out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=out.name + ".", suffix=".tmp.rrd", dir=out.parent)
-    os.close(fd)
-    try:
+    with replaced_atomically(out) as tmp:
         rid = recording_id or uuid.uuid4().hex
         with RrdRecorder(tmp, bp, recording_id=rid) as rec:
             rec.rec.send_recording_name("compare: " + ", ".join(names))
@@ -161,12 +158,6 @@ def compare_runs(run_dirs: Sequence[str | Path], out: str | Path, *, recording_i
                 table += ["", *about_texts(verdicts=verdicts)["verdicts"][0].splitlines()]
             rec.rec.log("/about/runs", rr.TextDocument("\n".join(table) + "\n", media_type=rr.MediaType.MARKDOWN),
                         static=True)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, out)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     return out
 
 

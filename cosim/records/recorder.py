@@ -57,9 +57,12 @@ metrics, verdicts) when any of them is given: the .rrd alone says what run it is
 """
 from __future__ import annotations
 
+import os
+import tempfile
 import uuid
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterable, Mapping, Sequence
+from typing import Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 import rerun as rr
@@ -415,14 +418,26 @@ def write_rrd(trace: Trace, path: str | Path, *, bounds: Sequence[float] | None 
     return Path(path)
 
 
+@contextmanager
+def replaced_atomically(path: Path) -> Iterator[str]:
+    """A temporary .rrd beside `path` (rerun writes recordings to a path, not a file object):
+    renamed onto `path` when the block succeeds, removed when it does not."""
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp.rrd", dir=path.parent)
+    os.close(fd)
+    try:
+        yield tmp
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
 def add_about(path: str | Path, about: Mapping[str, tuple[str, str]], names: Sequence[str]) -> Path:
     """Add /about documents (`about_texts`) to an existing recording written by `write_rrd`
     (the paper's verdicts, known only after every run): the file is rewritten with the same
     recording id, every chunk it had, the new documents and its blueprint with them in the
     "About" tab; written beside `path` and renamed over it. `names`: the trace's robot names."""
-    import os
-    import tempfile
-
     from rerun.chunk import RrdReader
 
     path = Path(path)
@@ -435,18 +450,10 @@ def add_about(path: str | Path, about: Mapping[str, tuple[str, str]], names: Seq
     have = [n for n in ("scenario", "metrics", "verdicts") if f"/about/{n}" in paths or n in about]
     bp = make_blueprint(names, with_extras=any(p.startswith("/extra/") for p in paths),
                         with_events="/events" in paths, about=tuple(have))
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp.rrd", dir=path.parent)
-    os.close(fd)
-    try:
+    with replaced_atomically(path) as tmp:
         rec = RrdRecorder(tmp, bp, application_id=recs[0].application_id, recording_id=recs[0].recording_id)
         replaced = {f"/about/{_part(n)}" for n in about}
         rec.rec.send_chunks([ch for ch in chunks if ch.entity_path not in replaced])
         rec.log_about(about)
         rec.close()
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     return path
