@@ -59,6 +59,7 @@ from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import can
 import cantools
+from .frames import fd_message
 
 DBC_PATH = Path(__file__).with_name("wmr.dbc")
 SECURED_DBC_PATH = Path(__file__).with_name("wmr_secoc.dbc")  # authenticated commands (bus.secoc)
@@ -439,8 +440,7 @@ class Catalog:
         return lay
 
     def _msg(self, lay: _Layout, data: bytes, timestamp: float) -> can.Message:
-        return can.Message(timestamp=timestamp, arbitration_id=lay.frame_id, is_extended_id=False,
-                           is_fd=True, bitrate_switch=self.brs, data=data)
+        return fd_message(lay.frame_id, data, self.brs, timestamp)
 
     # ---------------------------------------------------------------- encoders
     def encode_sync(self, step: int, timestamp: float = 0.0) -> can.Message:

@@ -7,7 +7,30 @@ from __future__ import annotations
 
 import can
 
-__all__ = ["message_to_values", "message_from_values"]
+__all__ = ["message_to_values", "message_from_values", "fd_message"]
+
+_new = object.__new__
+
+
+def fd_message(arbitration_id: int, data, bitrate_switch: bool, timestamp: float = 0.0) -> can.Message:
+    """``can.Message(timestamp=timestamp, arbitration_id=arbitration_id, is_extended_id=False,
+    is_fd=True, bitrate_switch=bitrate_switch, data=data)``, attribute for attribute, without
+    the keyword parsing of ``Message.__init__`` (a quarter of its cost: catalog frames are
+    built several times per step)."""
+    m = _new(can.Message)
+    m.timestamp = timestamp
+    m.arbitration_id = arbitration_id
+    m.is_extended_id = False
+    m.is_remote_frame = False
+    m.is_error_frame = False
+    m.channel = None
+    m.is_fd = True
+    m.is_rx = True
+    m.bitrate_switch = bitrate_switch
+    m.error_state_indicator = False
+    m.data = d = bytearray(data)
+    m.dlc = len(d)
+    return m
 
 
 def message_to_values(m: can.Message) -> list:

@@ -18,15 +18,18 @@ Decode a candump log with the catalog::
 from __future__ import annotations
 
 import gzip
+import importlib
 import os
 import tempfile
 import tomllib
 from pathlib import Path
 
 import can
+from can.io.canutils import CAN_ERR_BUSERROR, CAN_ERR_FLAG, CANFD_BRS, CANFD_ESI
 from wmr_cosim.errors import UserError
 
 SUFFIXES = (".log", ".log.gz", ".asc", ".blf", ".mf4")
+APPENDABLE = (".log", ".log.gz")  # formats a resumed checkpoint truncates and appends to (CandumpWriter)
 DEFAULT_CHANNEL = "vcan0"  # the candump interface name of buses that have none of their own
 
 
@@ -62,25 +65,141 @@ def log_channel(bus_url: str | None) -> str:
     return DEFAULT_CHANNEL
 
 
-def open_logger(path: str | Path, channel: str = DEFAULT_CHANNEL, *, append: bool = False) -> can.Listener:
+def open_logger(path: str | Path, channel: str = DEFAULT_CHANNEL, *, append: bool = False,
+                python_can: bool = False) -> can.Listener:
     """A python-can log writer chosen by suffix (.log candump, .log.gz, .asc, .blf, .mf4).
 
     ``channel`` is the interface name written into candump lines (``cantools decode``
     needs one there; the virtual bus leaves ``msg.channel`` empty; see
-    :func:`log_channel`). ``append`` continues an existing candump log (resuming a
-    checkpointed run); the other formats cannot be appended to.
+    :func:`log_channel`). ``append`` continues an existing candump log, plain or gzip
+    (resuming a checkpointed run); the other formats cannot be appended to. ``python_can``:
+    candump logs through python-can's ``CanutilsLogWriter`` (one write per frame; the reference
+    the tests hold `CandumpWriter` to).
     """
     suffix = check_log_name(str(path))
     Path(path).parent.mkdir(parents=True, exist_ok=True)
+    if python_can and suffix in APPENDABLE:  # python-can's own writer: the reference of CandumpWriter
+        if suffix == ".log":
+            return can.CanutilsLogWriter(str(path), channel=channel, append=append)
+        return can.CanutilsLogWriter(gzip.open(path, "at" if append else "wt"), channel=channel)
     if suffix == ".log":
-        return can.CanutilsLogWriter(str(path), channel=channel, append=append)
+        return CandumpWriter(path, channel, append=append)
+    if suffix == ".log.gz":
+        return CandumpWriter(path, channel, append=append, compresslevel=GZIP_LEVEL)
     if append:
-        raise ValueError(f"{Path(path).name}: only a candump .log can be appended to")
-    if suffix == ".log.gz":  # level 6: the size of level 9 (within 0.3 %) at 60 % of its time
-        return can.CanutilsLogWriter(gzip.open(path, "wt", compresslevel=6), channel=channel)
+        raise ValueError(f"{Path(path).name}: only a candump .log or .log.gz can be appended to")
     if suffix == ".mf4":
         return _mf4_writer(path)
     return can.Logger(str(path))
+
+
+GZIP_LEVEL = 6  # .log.gz: see CandumpWriter
+WRITE_FRAMES = 4096  # frames buffered between writes
+
+
+class _LogFile:
+    """What a checkpoint sees of a `CandumpWriter`'s file: ``flush()`` writes the buffered frames
+    (for .log.gz as a complete gzip member), then the file ends where a resume may append."""
+
+    def __init__(self, writer: "CandumpWriter") -> None:
+        self._w = writer
+
+    def flush(self) -> None:
+        self._w.flush()
+
+    def fileno(self) -> int:
+        return self._w.raw.fileno()
+
+    @property
+    def name(self) -> str:
+        return self._w.raw.name
+
+
+class CandumpWriter(can.Listener):
+    """candump -L text (``candump -L`` / python-can ``.log``), plain or gzip, buffered.
+
+    The lines are byte for byte those of python-can's `can.CanutilsLogWriter` (the same
+    time-stamp rule: a frame without a time stamp, or stamped before the first frame, gets the
+    first frame's; the same channel, flags and R/T suffix), but frames are collected and written
+    every `WRITE_FRAMES` frames and at ``stop()``/``flush()`` instead of one ``write`` a frame.
+
+    ``compresslevel`` (``.log.gz``): every write is one complete gzip member (RFC 1952: mtime 0,
+    no name, so equal frames give equal bytes). A gzip file may hold any number of members, and
+    ``gzip``/``zcat``/python-can's reader read them as one stream; so the file always ends at a
+    member boundary after a flush, and resuming a checkpoint truncates it there and appends new
+    members, exactly as for the plain text. Level 6: within 1 % of level 9's size.
+    """
+
+    def __init__(self, path: str | Path, channel: str = DEFAULT_CHANNEL, *, append: bool = False,
+                 compresslevel: int | None = None) -> None:
+        self.raw = open(path, "ab" if append else "wb")  # noqa: SIM115 - closed by stop()
+        self.channel = channel
+        self.level = compresslevel
+        self.last_timestamp: float | None = None
+        self.frames = 0
+        self._lines: list[str] = []
+        self._prefix: dict[tuple, str] = {}
+        self.file = _LogFile(self)
+
+    def on_message_received(self, msg: can.Message) -> None:
+        ts = msg.timestamp
+        first = self.last_timestamp
+        if first is None:
+            first = self.last_timestamp = ts or 0.0
+        if ts is None or ts < first:
+            ts = first
+        key = (msg.arbitration_id, msg.is_extended_id, msg.is_error_frame, msg.is_remote_frame, msg.is_fd,
+               msg.bitrate_switch, msg.error_state_indicator, msg.is_rx, msg.channel)
+        pre = self._prefix.get(key)
+        if pre is None:
+            pre = self._prefix[key] = self._line_parts(msg)
+        lines = self._lines
+        if pre[1] is None:  # remote frame: no data
+            lines.append(f"({ts:f}){pre[0]}")
+        else:
+            lines.append(f"({ts:f}){pre[0]}{msg.data.hex().upper()}{pre[1]}")
+        if len(lines) >= WRITE_FRAMES:
+            self.flush()
+
+    def _line_parts(self, msg: can.Message) -> tuple[str, str | None]:
+        """(the line after the time stamp up to the data, the end after the data or None for a
+        remote frame's complete line): python-can's layout, computed once per kind of frame."""
+        channel = msg.channel if msg.channel is not None else self.channel
+        if isinstance(channel, int) or (isinstance(channel, str) and channel.isdigit()):
+            channel = f"can{channel}"
+        s = f" {channel}"
+        if msg.is_error_frame:
+            s += f" {CAN_ERR_FLAG | CAN_ERR_BUSERROR:08X}#"
+        elif msg.is_extended_id:
+            s += f" {msg.arbitration_id:08X}#"
+        else:
+            s += f" {msg.arbitration_id:03X}#"
+        eol = "\n" if msg.is_error_frame else (" R\n" if msg.is_rx else " T\n")
+        if msg.is_remote_frame:
+            return s + "R" + eol, None
+        if msg.is_fd:
+            flags = (CANFD_BRS if msg.bitrate_switch else 0) | (CANFD_ESI if msg.error_state_indicator else 0)
+            s += f"#{flags:X}"
+        return s, eol
+
+    def flush(self) -> None:
+        """Write the buffered frames (one gzip member for .log.gz) and flush the file."""
+        lines = self._lines
+        if lines:
+            data = "".join(lines).encode("utf-8")
+            self.frames += len(lines)
+            self._lines = []
+            if self.level is not None:
+                data = gzip.compress(data, compresslevel=self.level, mtime=0)
+            self.raw.write(data)
+        self.raw.flush()
+
+    def stop(self) -> None:
+        if not self.raw.closed:
+            try:
+                self.flush()
+            finally:
+                self.raw.close()
 
 
 def _mf4_writer(path: str | Path) -> can.Listener:
@@ -99,9 +218,10 @@ def _mf4_writer(path: str | Path) -> can.Listener:
 
     try:
         import numpy as np
-        from can.io.mf4 import STD_DTYPE, MF4Writer
+        mf4 = mf4_module()
+        STD_DTYPE, MF4Writer = mf4.STD_DTYPE, mf4.MF4Writer
         from can.util import len2dlc
-    except ImportError as exc:  # pragma: no cover - asammdf is a dependency
+    except (ImportError, AttributeError) as exc:  # pragma: no cover - asammdf is a dependency
         raise ValueError(f"{Path(path).name}: .mf4 logs need asammdf ({exc})") from None
     from .catalog import DBC_PATH
 
@@ -170,15 +290,27 @@ def _mf4_writer(path: str | Path) -> can.Listener:
 MF4_BLOCK = 65536
 
 
+def mf4_module():
+    """python-can's ``can.io.mf4`` with asammdf loaded (the CLI imports python-can without it,
+    `cosim.cli._import_can_lean`: then the module is executed again, now that asammdf imports)."""
+    import can.io.mf4 as mf4
+
+    if mf4.asammdf is None:
+        try:
+            import asammdf  # noqa: F401
+        except ImportError:
+            return mf4
+        mf4 = importlib.reload(mf4)
+    return mf4
+
+
 def open_reader(path: str | Path):
     """Iterate the messages of a log written by :func:`open_logger`."""
     suffix = check_log_name(str(path))
     if suffix == ".asc":
         return can.ASCReader(str(path), relative_timestamp=False)
     if suffix == ".mf4":
-        from can.io.mf4 import MF4Reader
-
-        return MF4Reader(str(path))
+        return mf4_module().MF4Reader(str(path))
     return can.LogReader(str(path))
 
 

@@ -17,10 +17,12 @@ comes out, and nothing else in the project constructs these parts:
 * the CAN logger (`bus.log.open_logger`, one channel-name rule for every clock).
 
 `assemble(sc, nodes=True)` is the lockstep system: the nodes run in this process and
-send into the modelled bus at the bus time of the event they react to (`System.now`).
+send into the modelled bus at the bus time of the event they react to (`System.now`); the
+bus model hands every delivered frame to its receivers directly (no python-can bus in the
+loop; `transport="python-can"` keeps the old path through two virtual buses as a reference).
 `assemble(sc, nodes=False)` is the plant side of a real-time run: plants, bridge,
-sampler and logger; the controllers are elsewhere on the bus. Either way the buses come
-from `bus_factory(url)` (default `bus.open_bus`).
+sampler and logger; the controllers are elsewhere on the bus. Buses come from
+`bus_factory(url)` (default `bus.open_bus`).
 """
 from __future__ import annotations
 
@@ -50,7 +52,9 @@ from .node import ControllerNode, NodePort
 from .records.sampler import FAULT_SERIES, Sampler
 from .scenario import Scenario
 
-__all__ = ["System", "assemble", "check_lockstep_url", "make_node", "make_catalog", "make_scheduler", "node_timing", "NodeTiming"]
+TRANSPORTS = ("direct", "python-can")  # lockstep frame paths (`assemble`)
+
+__all__ = ["System", "assemble", "TRANSPORTS", "check_lockstep_url", "make_node", "make_catalog", "make_scheduler", "node_timing", "NodeTiming"]
 
 
 def check_lockstep_url(url: str) -> None:
@@ -247,8 +251,14 @@ class System:
 
 def assemble(sc: Scenario, *, nodes: bool = True, bus_factory: Callable[[str], can.BusABC] = open_bus,
              fmu_path: str | Path | None = None, knowledge: Knowledge | None = None,
-             log_path: str | Path | None = None, log_append: bool = False, backend: str = "numba") -> System:
-    """Build the system of `sc` (module docstring). `nodes=False`: the real-time plant side."""
+             log_path: str | Path | None = None, log_append: bool = False, backend: str = "numba",
+             transport: str = "direct") -> System:
+    """Build the system of `sc` (module docstring). `nodes=False`: the real-time plant side.
+
+    `transport` (lockstep only): "direct" hands each delivered frame object to its receivers
+    (`NodePort` without a bus, the bridge) in this process; "python-can" sends it through a
+    pair of python-can virtual buses first, as before (the reference: same frames, same order,
+    same results, bit for bit; tests/test_fast_lockstep.py)."""
     run, R = sc.run, sc.n_robots
     if nodes:
         check_lockstep_url(sc.bus.url)
@@ -267,16 +277,20 @@ def assemble(sc: Scenario, *, nodes: bool = True, bus_factory: Callable[[str], c
     logger = None
     try:
         if log_path is not None:
-            logger = open_logger(log_path, log_channel(url), append=log_append)
+            logger = open_logger(log_path, log_channel(url), append=log_append, python_can=transport == "python-can")
         if not nodes:
             sampler = Sampler(sc, trajectories=[rb.make_trajectory() for rb in sc.robots], sched=sched,
                               mode="realtime")
             return System(sc, cat, plants, ys, bridge, sched, sampler, logger, url, tm)
-        url = f"{url}-{uuid.uuid4().hex[:8]}"  # private channel: runs in one process never mix
-        master_bus = bus_factory(url)
-        buses.append(master_bus)
-        node_bus = bus_factory(url)
-        buses.append(node_bus)
+        if transport not in TRANSPORTS:
+            raise ValueError(f"transport must be one of {', '.join(TRANSPORTS)}, not {transport!r}")
+        master_bus = node_bus = None
+        if transport == "python-can":  # the reference path: every frame through python-can's virtual bus
+            url = f"{url}-{uuid.uuid4().hex[:8]}"  # private channel: runs in one process never mix
+            master_bus = bus_factory(url)
+            buses.append(master_bus)
+            node_bus = bus_factory(url)
+            buses.append(node_bus)
         system = System(sc, cat, plants, ys, bridge, sched, None, logger, url, tm, buses=buses,
                         master_bus=master_bus)
         fc = faults_of(sc)

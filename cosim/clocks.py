@@ -11,7 +11,8 @@ A clock does the part of a step that depends on time and transport:
 
 **LockstepClock** (the default; bit-identical runs). The step's 2 ms of bus time are
 played by `bus.timing.BusScheduler`: whenever the wire is idle the lowest queued 11-bit
-ID wins, and each frame is handed to the python-can buses (the bridge's and the nodes')
+ID wins, and each frame is handed to its receivers (the bridge and the nodes, directly; or
+through two python-can virtual buses with `transport="python-can"`, the reference path)
 when its worst-case transmission ends. The in-process nodes react at once: on SYNC(k) +
 their sensor frame they compute and queue their command (and at their exchange period
 their weight segments) at that bus time, so a command competes in the same step; frames
@@ -74,12 +75,16 @@ class LockstepClock:
         self.s = s = system
         s.sched.on_timer = self._on_timer
         fi = s.faults
+        self.direct = s.master_bus is None  # assemble(transport="direct"): no python-can bus in the loop
+        if self.direct:
+            self._deliver = self._deliver_direct
+            self.quiesce = self._quiesce_direct
         if fi is not None:
             self._enqueue_master = lambda fid, nb, t, item: fi.send(ORIGIN_MASTER, item[1], t)
             self._on_deliver = self._on_delivery_faults
         else:
             self._enqueue_master = s.sched.enqueue
-            self._on_deliver = self._on_delivery
+            self._on_deliver = self._on_delivery_direct if self.direct else self._on_delivery
 
     # -- the step -----------------------------------------------------------------------
     def begin_step(self, k: int) -> None:
@@ -145,6 +150,42 @@ class LockstepClock:
         else:  # a foreign node (babbling, injecting): every receiver gets it
             s.node_port.dispatch(msg)
             s.bridge.accept(msg)
+
+    def _on_delivery_direct(self, d) -> None:
+        """`_on_delivery` + `_deliver_direct` in one call (the usual path: no faults)."""
+        s = self.s
+        origin, msg = d.item
+        t = d.t_done
+        msg.timestamp = t * 1e-9
+        if s.logger is not None:
+            s.logger.on_message_received(msg)
+        s.now = t
+        if origin >= 0:
+            s.node_port.dispatch(msg, s.nodes[origin])
+            s.bridge.accept(msg)
+        else:  # ORIGIN_MASTER (foreign origins come only from the fault manipulator)
+            s.node_port.dispatch(msg)
+
+    def _deliver_direct(self, d, origin: int, msg) -> None:
+        """`_deliver` without the python-can buses: the same receivers in the same order, the same
+        frame object (the bus copies only made each receiver its own `can.Message`; no receiver
+        changes a frame it gets)."""
+        s = self.s
+        msg.timestamp = d.t_done * 1e-9
+        if s.logger is not None:
+            s.logger.on_message_received(msg)
+        s.now = d.t_done
+        if origin >= 0:  # a node's frame: the other nodes (local loopback), then the plant side
+            s.node_port.dispatch(msg, s.nodes[origin])
+            s.bridge.accept(msg)
+        elif origin == ORIGIN_MASTER:
+            s.node_port.dispatch(msg)
+        else:  # a foreign node (babbling, injecting): every receiver gets it
+            s.node_port.dispatch(msg)
+            s.bridge.accept(msg)
+
+    def _quiesce_direct(self) -> None:
+        """Nothing waits anywhere: the direct transport has delivered every frame already."""
 
     def quiesce(self) -> None:
         """Hand over every frame still waiting on the python-can channels."""

@@ -152,10 +152,11 @@ class Cosimulation(Engine):
 
     def __init__(self, scenario: Scenario, *, fmu_path: str | Path | None = None,
                  knowledge: Knowledge | None = None, log_path: str | Path | None = None,
-                 progress: bool = False, backend: str = "numba", log_append: bool = False):
+                 progress: bool = False, backend: str = "numba", log_append: bool = False,
+                 transport: str = "direct"):
         check_feasible(scenario)  # before anything is built: bus load, step cycle, memory
         system = assemble(scenario, nodes=True, fmu_path=fmu_path, knowledge=knowledge, log_path=log_path,
-                          log_append=log_append, backend=backend)
+                          log_append=log_append, backend=backend, transport=transport)
         super().__init__(system, LockstepClock(system), progress=progress)
 
     # the parts, for callers and tests

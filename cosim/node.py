@@ -451,9 +451,12 @@ class NodePort:
     Weight frames of robots none of the local nodes listens to (not a graph neighbour of
     any of them) are counted in ``filtered`` ("weight_not_neighbour"). `set_offline`
     takes a local node off the bus (it receives nothing) and puts it back.
+
+    ``bus=None`` is the port of the lockstep clock's direct transport: the bus model in this
+    process delivers every frame itself (`dispatch`), so nothing goes out and nothing waits.
     """
 
-    def __init__(self, bus: can.BusABC, nodes: list[ControllerNode]):
+    def __init__(self, bus: can.BusABC | None, nodes: list[ControllerNode]):
         self.bus = bus
         self.nodes = nodes
         self.offline: set[int] = set()
@@ -493,6 +496,8 @@ class NodePort:
 
     def recv_one(self) -> bool:
         """Handle one frame if one is waiting (non-blocking)."""
+        if self.bus is None:
+            return False
         msg = self.bus.recv(0)
         if msg is None:
             return False
@@ -501,6 +506,8 @@ class NodePort:
 
     def drain(self, timeout: float = 0.0) -> int:
         """Handle every frame waiting on the bus (the first wait up to `timeout`); returns how many."""
+        if self.bus is None:
+            return 0
         recv = self.bus.recv
         n = 0
         msg = recv(timeout)
@@ -512,5 +519,6 @@ class NodePort:
 
     def transmit(self, msg: can.Message, origin: ControllerNode | None = None) -> None:
         """Send on the bus and loop back to the other local nodes."""
-        self.bus.send(msg)
+        if self.bus is not None:
+            self.bus.send(msg)
         self.dispatch(msg, origin)
