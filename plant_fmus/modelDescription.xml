@@ -169,7 +169,7 @@
     </ScalarVariable>
     <!-- index 29 -->
     <ScalarVariable name="h_max" valueReference="28" causality="parameter" variability="fixed" initial="exact" description="largest internal RK4 step, > 0">
-      <Real unit="s" start="0.0001"/>
+      <Real unit="s" start="0.001"/>
     </ScalarVariable>
     <!-- index 30 -->
     <ScalarVariable name="x0" valueReference="29" causality="parameter" variability="fixed" initial="exact" description="initial x">

@@ -56,7 +56,7 @@ class PlantParams:
     d_v: float = 0.1
     d_w: float = 0.1
     u_max: float = 0.0  # supply-voltage limit [V]; 0 = off
-    h_max: float = 1e-4  # internal solver step [s]
+    h_max: float = 1e-3  # internal solver step [s] (benchmarks/plant_accuracy.py: 3.6e-11 m over 10 s)
 
     @property
     def k_u1(self) -> float:

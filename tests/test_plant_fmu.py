@@ -264,13 +264,16 @@ def fine_solution(p: PlantParams, u_of_t, dt: float, n: int) -> np.ndarray:
 def test_fmu_matches_fine_solution_to_integration_accuracy(fmu_path):
     """RK4 at h_max = 1e-4 vs DOP853 at 1e-12: the scheme's global error is ~C h^4
     (~1e-13 here, C measured in test_plant_reference's order test); 1e-10 of the
-    signal scale allows for the solver's own error and catches any wrong term."""
+    signal scale allows for the solver's own error and catches any wrong term. At the
+    default h_max = 1e-3 the error is ~1e-9 of the scale (5e-9 allowed)."""
     params = {"f_v": 0.0, "f_w": 0.0}
     dt, n = 8e-3, 625
     fine = fine_solution(PlantParams(**params), u_sines, dt, n)
-    got = run_fmu(fmu_path, params, dts=(dt,), n=n)[:, :5]
+    got = run_fmu(fmu_path, {**params, "h_max": 1e-4}, dts=(dt,), n=n)[:, :5]
     scale = np.abs(fine).max(axis=0)
     assert np.all(np.abs(got - fine).max(axis=0) <= 1e-10 * scale)
+    default = run_fmu(fmu_path, params, dts=(dt,), n=n)[:, :5]  # the FMU's own default h_max
+    assert np.all(np.abs(default - fine).max(axis=0) <= 5e-9 * scale)
     # and the coarse-step FMU is visibly worse, at the 4th-order rate
     e1 = np.abs(run_fmu(fmu_path, {**params, "h_max": 2e-3}, dts=(dt,), n=n)[:, :5] - fine).max()
     e2 = np.abs(run_fmu(fmu_path, {**params, "h_max": 1e-3}, dts=(dt,), n=n)[:, :5] - fine).max()

@@ -88,7 +88,7 @@ def test_defaults_are_the_papers_section_5():
     assert p.k_u1 == pytest.approx(1.649375, rel=1e-15)
     assert (p.m, p.J, p.R, p.r, p.r_a, p.k_b, p.k_tau, p.n_g) == (9, 5, 0.2, 0.05, 1.6, 0.019, 0.2639, 10)
     assert p.b_v == p.b_w == 30 * k_u1 and p.f_v == p.f_w == 4 * k_u1
-    assert (p.d_v, p.d_w, p.L_a, p.u_max, p.h_max) == (0.1, 0.1, 0.0, 0.0, 1e-4)
+    assert (p.d_v, p.d_w, p.L_a, p.u_max, p.h_max) == (0.1, 0.1, 0.0, 0.0, 1e-3)
 
 
 @pytest.mark.parametrize("name,value", [
@@ -127,14 +127,14 @@ def test_profile_crosses_zero(fine_L0):
 
 
 def test_reference_matches_fine_solution_at_default_step(fine_L0):
-    # RK4 at h = 1e-4 on dynamics with |lambda| <= ~35 1/s: global error ~ C h^4,
-    # with C from the order test below (~1e-9 at h = 1e-3) -> ~1e-13; the solver's
-    # own error is ~1e-12 relative.  1e-10 of the signal scale leaves room for both
-    # and still catches any wrong term (those are >= 1e-4).
+    # RK4 at the default h = 1e-3 on dynamics with |lambda| <= ~35 1/s: global error ~ C h^4,
+    # C from the order test below: ~1e-9 of the signal scale (measured 9.8e-10, in v);
+    # 5e-9 leaves room and still catches any wrong term (those are >= 1e-4).
+    assert PlantParams().h_max == 1e-3
     ref = run_reference(NO_COULOMB, u_sines, DT, N_FINE)
     scale = np.abs(fine_L0).max(axis=0)
     err = np.abs(ref - fine_L0).max(axis=0)
-    assert np.all(err <= 1e-10 * scale), err
+    assert np.all(err <= 5e-9 * scale), err
 
 
 def test_reference_is_fourth_order(fine_L0):

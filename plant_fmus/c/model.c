@@ -97,7 +97,7 @@ void setStartValues(ModelData *d) {
     d->d_v = 0.1;
     d->d_w = 0.1;
     d->u_max = 0.0;
-    d->h_max = 1e-4;
+    d->h_max = 1e-3;
     d->x0 = 0.0;
     d->y0 = 0.0;
     d->theta0 = 0.0;
