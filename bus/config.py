@@ -25,7 +25,7 @@ class BusConfig:
     data_bitrate: int = 5_000_000  # CAN FD data phase with bit-rate switch [bit/s]
     weight_period: float = 0.1  # NN-weight exchange period [s]
     weight_encoding: str = "delta"  # float32 | float16 | delta
-    log: str = "bus.log"  # candump log file name in the run directory ("" = no log)
+    log: str = "bus.log.gz"  # CAN log file name in the run directory, format by suffix ("" = no log)
     brs: bool = True  # CAN FD bit-rate switch (data phase at data_bitrate)
     weight_threshold: float = 1e-3  # delta: entries that changed less than this are not sent
     weight_keyframe_every: int = 10  # delta: a full float16 key-frame every N exchanges

@@ -76,15 +76,14 @@ class LockstepClock:
         s.sched.on_timer = self._on_timer
         fi = s.faults
         self.direct = s.master_bus is None  # assemble(transport="direct"): no python-can bus in the loop
-        if self.direct:
-            self._deliver = self._deliver_direct
-            self.quiesce = self._quiesce_direct
         if fi is not None:
             self._enqueue_master = lambda fid, nb, t, item: fi.send(ORIGIN_MASTER, item[1], t)
             self._on_deliver = self._on_delivery_faults
         else:
             self._enqueue_master = s.sched.enqueue
-            self._on_deliver = self._on_delivery_direct if self.direct else self._on_delivery
+            # the one-call path, unless a subclass intercepts deliveries (tests' attackers do)
+            inline = self.direct and type(self)._deliver is LockstepClock._deliver
+            self._on_deliver = self._on_delivery_direct if inline else self._on_delivery
 
     # -- the step -----------------------------------------------------------------------
     def begin_step(self, k: int) -> None:
@@ -134,6 +133,9 @@ class LockstepClock:
         self._deliver(d, origin, msg)
 
     def _deliver(self, d, origin: int, msg) -> None:
+        if self.direct:
+            self._deliver_direct(d, origin, msg)
+            return
         s = self.s
         msg.timestamp = d.t_done * 1e-9
         if s.logger is not None:
@@ -163,8 +165,11 @@ class LockstepClock:
         if origin >= 0:
             s.node_port.dispatch(msg, s.nodes[origin])
             s.bridge.accept(msg)
-        else:  # ORIGIN_MASTER (foreign origins come only from the fault manipulator)
+        elif origin == ORIGIN_MASTER:
             s.node_port.dispatch(msg)
+        else:  # a foreign node (babbling, injecting): every receiver gets it
+            s.node_port.dispatch(msg)
+            s.bridge.accept(msg)
 
     def _deliver_direct(self, d, origin: int, msg) -> None:
         """`_deliver` without the python-can buses: the same receivers in the same order, the same
@@ -184,11 +189,11 @@ class LockstepClock:
             s.node_port.dispatch(msg)
             s.bridge.accept(msg)
 
-    def _quiesce_direct(self) -> None:
-        """Nothing waits anywhere: the direct transport has delivered every frame already."""
-
     def quiesce(self) -> None:
-        """Hand over every frame still waiting on the python-can channels."""
+        """Hand over every frame still waiting on the python-can channels (none with the direct
+        transport: it has delivered every frame already)."""
+        if self.direct:
+            return
         s = self.s
         recv, accept = s.master_bus.recv, s.bridge.accept
         msg = recv(0)

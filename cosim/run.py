@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from wmr_cosim.bus.log import APPENDABLE, log_suffix
 from wmr_cosim.controller import Knowledge, load_knowledge
 
 from wmr_cosim.timebase import period_steps
@@ -160,8 +161,8 @@ def run_scenario(sc: Scenario, out_dir: str | Path, *, progress: bool = False, f
     if checkpoint_every is not None:
         if not (checkpoint_every > 0 and np.isfinite(checkpoint_every)):
             raise CheckpointError(f"--checkpoint-every: must be > 0 s, got {checkpoint_every!r}")
-        if sc.bus.log and not sc.bus.log.lower().endswith(".log"):
-            raise CheckpointError(f"bus.log: checkpoints need a candump .log (or no log), not {sc.bus.log!r}")
+        if sc.bus.log and log_suffix(sc.bus.log) not in APPENDABLE:
+            raise CheckpointError(f"bus.log: checkpoints need a candump .log or .log.gz (or no log), not {sc.bus.log!r}")
     check_output(out_dir, sc=sc, inputs=run_inputs(sc))  # before loading anything big
     if sc.run.learning == "static" and knowledge is None:
         knowledge = load_knowledge(sc.run.knowledge, expect_grid=sc.controller.rbf, expect_robots=sc.n_robots)

@@ -425,7 +425,7 @@ def test_the_key_never_reaches_the_run_directory(tmp_path, key_file, capsys):
     key = bytes.fromhex(KEY_HEX)
     needles = [KEY_HEX.encode(), KEY_HEX.upper().encode(), key, KEY_HEX[:16].encode()]
     files = [p for p in out.rglob("*") if p.is_file()]
-    assert {p.name for p in files} >= {"metrics.json", "bus.log", "scenario.resolved.toml"}
+    assert {p.name for p in files} >= {"metrics.json", "bus.log.gz", "scenario.resolved.toml"}
     for p in files:
         data = p.read_bytes()
         for s in needles:

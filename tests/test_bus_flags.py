@@ -38,7 +38,7 @@ def _kinds_and_brs(log: Path) -> dict[str, set[bool]]:
 def test_lockstep_log_has_the_scenarios_brs_on_every_kind(tmp_path, brs):
     sc = fit_window(load_scenario(COOP).replace_run(duration=0.3)).with_overrides({"bus.brs": brs, "bus.allow_overload": not brs})
     run_scenario(sc, tmp_path / "run")
-    seen = _kinds_and_brs(tmp_path / "run" / "bus.log")
+    seen = _kinds_and_brs(tmp_path / "run" / "bus.log.gz")
     # SYNC, sensors, commands and weights logged (without BRS the 64-byte weight frames take
     # 0.6 ms each at 1 Mbit/s: the bus runs at 100 % and the lowest-priority heartbeats starve)
     assert {"sync", "sensor", "command", "weight"} <= set(seen) <= set(KINDS)
@@ -108,7 +108,7 @@ def test_the_configured_log_name_reaches_the_run_directory(tmp_path, name):
     sc = fit_window(load_scenario(COOP).replace_run(duration=0.1)).with_overrides({"bus.log": name})
     run_scenario(sc, tmp_path / "run")
     files = {p.name for p in (tmp_path / "run").iterdir()}
-    assert name in files and "bus.log" not in files
+    assert name in files and "bus.log.gz" not in files
     n = sum(1 for _ in can.LogReader(str(tmp_path / "run" / name)))
     assert n >= 50 * (1 + 3 + 3)  # every SYNC, sensor frame and command of the 50 steps
 

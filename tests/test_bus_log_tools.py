@@ -137,7 +137,7 @@ def test_export_log_bad_input_is_one_line_exit_2(two_logs, tmp_path, capsys, cas
     assert not list((two_logs / "candump").glob(".bus*partial*"))
 
 
-@pytest.mark.parametrize("log", ["bus.mf4", "bus.log.gz"])
+@pytest.mark.parametrize("log", ["bus.mf4", "bus.blf"])
 def test_checkpoints_refuse_logs_that_cannot_be_truncated(tmp_path, capsys, log):
     scen = tmp_path / "s.toml"
     scen.write_text(f'[bus]\nlog = "{log}"\n')
@@ -157,7 +157,7 @@ def test_a_run_after_export_log_replaces_the_export_with_the_old_run(tmp_path):
     run_scenario(sc, d)
     assert main(["export-log", str(d), "--to", "mf4"]) == 0 and (d / "bus.mf4").is_file()
     assert main(["run", str(COOP), "--out", str(d), "--duration", "0.05", "--quiet"]) == 0
-    assert not (d / "bus.mf4").exists() and (d / "bus.log").is_file()
+    assert not (d / "bus.mf4").exists() and (d / "bus.log.gz").is_file()
     (d / "notes.mf4").write_bytes(b"mine")  # not an export of this run's log (another stem)
     assert main(["run", str(COOP), "--out", str(d), "--duration", "0.05", "--quiet"]) == 2
     assert (d / "notes.mf4").read_bytes() == b"mine"

@@ -7,6 +7,7 @@ wall time, bus.log) with an uninterrupted run of the same scenario.
 """
 from __future__ import annotations
 
+import gzip
 import json
 import os
 import shutil
@@ -42,7 +43,9 @@ def _scenario(duration, **over):
     return sc.with_overrides(over) if over else sc
 
 
-def assert_same_run(a: Path, b: Path) -> None:
+def assert_same_run(a: Path, b: Path, *, log_bytes: bool = False) -> None:
+    """Same results; the default bus.log.gz holds the same text (and, with `log_bytes`, for two
+    runs checkpointed at the same steps, the same bytes: checkpoints end gzip members)."""
     for name in NPZ_FILES:
         with np.load(a / name, allow_pickle=False) as za, np.load(b / name, allow_pickle=False) as zb:
             assert set(za.files) == set(zb.files), name
@@ -54,7 +57,9 @@ def assert_same_run(a: Path, b: Path) -> None:
         m.pop("wall_s")
         m.pop("rtf")
     assert ma == mb
-    assert (a / "bus.log").read_bytes() == (b / "bus.log").read_bytes()
+    la, lb = (a / "bus.log.gz").read_bytes(), (b / "bus.log.gz").read_bytes()
+    assert gzip.decompress(la) == gzip.decompress(lb)
+    assert la == lb or not log_bytes
     assert (a / "scenario.resolved.toml").read_text() == (b / "scenario.resolved.toml").read_text()
 
 
@@ -79,7 +84,7 @@ def _run_until_killed(monkeypatch, sc, out: Path, stop_step: int, every: float) 
 @pytest.mark.parametrize("over", [{}, FAULTS], ids=["fault-free", "every-fault"])
 def test_resume_is_bit_identical_in_process(tmp_path, monkeypatch, over):
     sc = _scenario(4.0, **over)
-    run_scenario(sc, tmp_path / "a")
+    run_scenario(sc, tmp_path / "a", checkpoint_every=0.5)  # uninterrupted, checkpointed at the same steps
     _run_until_killed(monkeypatch, sc, tmp_path / "b", stop_step=1117, every=0.5)
     ckdir, ptr = read_pointer(tmp_path / "b")
     assert ptr["step"] == 1000  # checkpoints at 250, 500, ... steps; the last before 1117
@@ -88,7 +93,7 @@ def test_resume_is_bit_identical_in_process(tmp_path, monkeypatch, over):
     sc2, m = resume_run(tmp_path / "b")
     assert sc2 == sc
     assert not (tmp_path / "b" / "checkpoint").exists()
-    assert_same_run(tmp_path / "a", tmp_path / "b")
+    assert_same_run(tmp_path / "a", tmp_path / "b", log_bytes=True)
     if over:  # the faults really were active across the checkpoint
         inj = m["faults"]["injected"]
         assert inj["lost"]["sensor"] > 0 and inj["babble_frames"]["0x100"] > 0 and inj["reordered"]
@@ -113,7 +118,7 @@ def test_checkpoint_writes_are_atomic(tmp_path, monkeypatch):
     monkeypatch.setattr(np, "savez", real_savez)
     ckdir, ptr = read_pointer(tmp_path / "run")
     assert ptr["step"] == 500
-    assert sorted(p.name for p in ckdir.iterdir()) == ["bus.log", "checkpoint.json", "lock", "scenario.resolved.toml",
+    assert sorted(p.name for p in ckdir.iterdir()) == ["bus.log.gz", "checkpoint.json", "lock", "scenario.resolved.toml",
                                                         "state-000000000500.npz"]
     resume_run(tmp_path / "run")
     run_scenario(sc, tmp_path / "ref")

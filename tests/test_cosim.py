@@ -1,4 +1,5 @@
 """Co-simulation master (lockstep): determinism, run directory, recording, agreement with the direct loop."""
+import gzip
 import json
 import math
 import subprocess
@@ -83,7 +84,7 @@ def test_run_directory_has_every_record(tmp_path, fmu_path):
     sc = _sc(2.0)
     out = tmp_path / "run"
     m = run_scenario(sc, out, fmu_path=fmu_path)
-    for name in ("trace.rrd", "metrics.json", "bus.log", "scenario.resolved.toml", "trace.npz",
+    for name in ("trace.rrd", "metrics.json", "bus.log.gz", "scenario.resolved.toml", "trace.npz",
                  "knowledge.npz", "knowledge.json"):
         assert (out / name).stat().st_size > 0, name
     assert not list(tmp_path.glob(".run.partial-*")), "staging directory left behind"
@@ -102,8 +103,8 @@ def test_run_directory_has_every_record(tmp_path, fmu_path):
     assert 0 < bus["load_pct"] < 50
     # the resolved scenario loads back to the same scenario
     assert load_scenario(out / "scenario.resolved.toml") == sc
-    # the candump log has every frame and cantools decodes it
-    lines = (out / "bus.log").read_text().splitlines()
+    # the candump log (gzip, the default) has every frame and cantools decodes it (zcat | cantools decode)
+    lines = gzip.decompress((out / "bus.log.gz").read_bytes()).decode().splitlines()
     assert len(lines) == bus["frames"]["total"]
     dec = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(ROOT / "bus" / "wmr.dbc")],
                          input="\n".join(lines[:200]) + "\n", capture_output=True, text=True, check=True)

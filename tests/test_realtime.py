@@ -109,7 +109,7 @@ def rt_run(tmp_path_factory):
 def test_realtime_run_writes_a_run_directory(rt_run):
     proc, out = rt_run["proc"], rt_run["out"]
     assert proc.returncode == 0, proc.stderr
-    for name in ("metrics.json", "bus.log", "trace.rrd", "trace.npz", "scenario.resolved.toml"):
+    for name in ("metrics.json", "bus.log.gz", "trace.rrd", "trace.npz", "scenario.resolved.toml"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     assert not list(rt_run["base"].glob(".run.partial-*"))  # staging directory moved in, none left behind
     m = json.loads((out / "metrics.json").read_text())
@@ -142,7 +142,7 @@ def test_realtime_run_writes_a_run_directory(rt_run):
 
     cat = Catalog()
     kinds: dict[str, int] = {}
-    for msg in open_reader(out / "bus.log"):
+    for msg in open_reader(out / "bus.log.gz"):
         fr = cat.decode(msg)
         assert fr is not None
         kinds[fr.kind] = kinds.get(fr.kind, 0) + 1
@@ -624,6 +624,6 @@ def test_a_controller_killed_mid_run_stops_its_robot_and_the_run_goes_on(tmp_pat
     assert misses["robot2"] >= remaining - 2  # nothing answers robot2's SYNCs after the death
     assert misses["robot1"] < 0.5 * n and misses["robot3"] < 0.5 * n  # the others go on
     assert m["bus"]["rejected_frames"].get("oversize") == 1 and m["complete"] is True
-    for name in ("trace.rrd", "trace.npz", "bus.log"):
+    for name in ("trace.rrd", "trace.npz", "bus.log.gz"):
         assert (out / name).is_file()
     _no_leftovers(tag)

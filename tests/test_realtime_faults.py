@@ -163,7 +163,7 @@ def test_relay_gone_mid_run_leaves_an_incomplete_run_directory_and_one_line_ever
     assert 0 < tr.n and tr.t[-1] <= m["steps"] * DT
     assert np.all(np.isfinite(tr.x[:, : tr.n]))
     kinds: dict[str, int] = {}
-    for msg in open_reader(out / "bus.log"):
+    for msg in open_reader(out / "bus.log.gz"):
         fr = CAT.decode(msg)
         assert fr is not None
         kinds[fr.kind] = kinds.get(fr.kind, 0) + 1

@@ -17,6 +17,7 @@ Hand-computed cases cover `verdicts()` and the real-time percentile helper.
 """
 from __future__ import annotations
 
+import gzip
 import json
 import math
 import re
@@ -132,7 +133,7 @@ def parse_bus_log(path: Path):
     """candump log lines `(t) iface ID##<flags><hex>` -> list of (t, id, data bytes)."""
     out = []
     pat = re.compile(r"^\((\d+\.\d+)\)\s+\S+\s+([0-9A-Fa-f]+)##([0-9A-Fa-f])([0-9A-Fa-f]*)")
-    for line in path.read_text().splitlines():
+    for line in gzip.decompress(path.read_bytes()).decode().splitlines():  # the default log: gzip
         m = pat.match(line)
         assert m, f"not a CAN FD candump line: {line!r}"
         out.append((float(m.group(1)), int(m.group(2), 16), bytes.fromhex(m.group(4))))
@@ -291,7 +292,7 @@ def test_outage_robot_stands_still_at_zero_volts(outage):
 @pytest.mark.parametrize("run", ["healthy", "outage"])
 def test_bus_frames_and_load_from_the_log(runs, run):
     d, m = runs[run]["dir"], runs[run]["m"]
-    frames = parse_bus_log(d / "bus.log")
+    frames = parse_bus_log(d / "bus.log.gz")
     counts: dict[str, int] = {}
     busy: dict[str, float] = {}
     for _, fid, data in frames:
@@ -329,7 +330,7 @@ def test_deadline_misses_and_applied_voltages_from_the_log(runs, run):
     """A robot's step k is served iff its controller's command for step k is on the wire within
     step k; the trace's voltage is that command (held, or 0 V after 20 ms, otherwise)."""
     d, m, tr = runs[run]["dir"], runs[run]["m"], runs[run]["trace"]
-    cmds = decode_commands(parse_bus_log(d / "bus.log"))
+    cmds = decode_commands(parse_bus_log(d / "bus.log.gz"))
     misses = 0
     for r in range(3):
         last = (0.0, 0.0)
@@ -349,7 +350,7 @@ def test_deadline_misses_and_applied_voltages_from_the_log(runs, run):
 
 
 def test_sync_latency_and_frame_contents(healthy):
-    frames = parse_bus_log(healthy["dir"] / "bus.log")
+    frames = parse_bus_log(healthy["dir"] / "bus.log.gz")
     syncs = [(t, int.from_bytes(data, "little")) for t, fid, data in frames if fid == 0x010]
     assert [k for _, k in syncs] == list(range(N_STEPS))  # SYNC(k) carries the step number
     # SYNC(k) is queued at k dt: its latency is its delivery time minus k dt (log stamps are in us)
@@ -360,7 +361,7 @@ def test_sync_latency_and_frame_contents(healthy):
 
 def test_weight_exchanges_counted_as_bursts_on_the_wire(healthy):
     """Each exchange is one burst of a robot's weight frames; bursts are 100 ms apart."""
-    frames = parse_bus_log(healthy["dir"] / "bus.log")
+    frames = parse_bus_log(healthy["dir"] / "bus.log.gz")
     bursts = 0
     for r in range(3):
         ts = [t for t, fid, _ in frames if fid == 0x400 + r]
@@ -378,7 +379,7 @@ def test_bus_load_table_against_own_formula_and_the_wire(healthy):
                          capture_output=True, text=True, check=True).stdout
     table = json.loads(out)
     rows = {r["kind"]: r for r in table["rows"]}
-    frames = parse_bus_log(healthy["dir"] / "bus.log")
+    frames = parse_bus_log(healthy["dir"] / "bus.log.gz")
     size = {}
     for _, fid, data in frames:
         size.setdefault(kind_of(fid), set()).add(len(data))
@@ -527,7 +528,7 @@ def test_bus_load_series_in_the_trace_from_the_log(healthy):
     stamps are rounded to 1 us, so a frame ending within 1 us of a step boundary may fall on either
     side: compare the running sums, which may differ by at most one frame (169.6 us) at a boundary."""
     tr = healthy["trace"]
-    frames = parse_bus_log(healthy["dir"] / "bus.log")
+    frames = parse_bus_log(healthy["dir"] / "bus.log.gz")
     per_step = np.zeros(N_STEPS)
     for t, _, data in frames:
         k = min(N_STEPS - 1, max(0, math.ceil(round(t * 1e6) / (DT * 1e6)) - 1))

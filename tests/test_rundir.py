@@ -260,7 +260,7 @@ def test_runs_into_another_file_system_land_where_the_user_sees_them(tmp_path, t
         assert (tmp_path / "link").is_symlink()  # the symlink stays; the results are behind it
         m = rd.read_manifest(mnt / "run")
         ids.append(m["run_id"])
-        assert set(m["files"]) >= {"metrics.json", "bus.log", "trace.npz", "trace.rrd"}
+        assert set(m["files"]) >= {"metrics.json", "bus.log.gz", "trace.npz", "trace.rrd"}
         assert sorted(p.name for p in mnt.iterdir()) == ["run"]  # no stage, no old run, no lock
         assert sorted(p.name for p in tmp_path.iterdir()) == ["link", "mnt", "plink"]
     assert len(set(ids)) == 4  # each run replaced the one before
@@ -480,7 +480,7 @@ def test_resume_follows_no_symlink_and_leaves_their_targets_alone(tmp_path, chec
     shutil.copytree(checkpointed, d)
     ck = d / "checkpoint"
     victim = tmp_path / "unrelated.txt"
-    for name in ("bus.log", "checkpoint.json", read_pointer(d)[1]["state"], "scenario.resolved.toml"):
+    for name in ("bus.log.gz", "checkpoint.json", read_pointer(d)[1]["state"], "scenario.resolved.toml"):
         keep = tmp_path / (name + ".keep")
         os.rename(ck / name, keep)
         shutil.copyfile(keep, victim)  # even the right bytes are not read through a symlink
@@ -510,7 +510,7 @@ def test_resume_refuses_a_log_whose_prefix_is_not_the_checkpointed_one(checkpoin
     ck = checkpointed / "checkpoint"
     pp = ck / "checkpoint.json"
     ptr = json.loads(pp.read_text())
-    log = ck / "bus.log"
+    log = ck / "bus.log.gz"
     good_log, good_ptr = log.read_bytes(), pp.read_text()
     n = ptr["log_bytes"]
     kind = data.draw(st.sampled_from(["flip", "shorter", "log_bytes"]))
@@ -548,8 +548,8 @@ def _start(out: Path, duration: str = "60") -> subprocess.Popen:
 def _wait_for_stage(real: Path, proc: subprocess.Popen, timeout: float = 60.0) -> Path:
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout and proc.poll() is None:
-        stages = [p for p in real.parent.glob(f".{real.name}.partial-*") if (p / "bus.log").exists()]
-        if stages and (stages[0] / "bus.log").stat().st_size > 10000:  # simulating
+        stages = [p for p in real.parent.glob(f".{real.name}.partial-*") if (p / "bus.log.gz").exists()]
+        if stages and (stages[0] / "bus.log.gz").stat().st_size > 10000:  # simulating
             return stages[0]
         time.sleep(0.05)
     raise AssertionError(f"no stage appeared (rc {proc.poll()})")

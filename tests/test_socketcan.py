@@ -14,6 +14,7 @@ analytic steady state of the DC-motor + friction model for constant voltages.
 """
 from __future__ import annotations
 
+import gzip
 import json
 import os
 import re
@@ -302,7 +303,8 @@ def _candump_line(m: can.Message) -> str:
 def _parse_dump(path: Path) -> list[tuple[float, str]]:
     """(timestamp, frame text) of every line of a `candump -L` file."""
     out = []
-    for line in path.read_text().splitlines():
+    text = gzip.decompress(path.read_bytes()).decode() if path.suffix == ".gz" else path.read_text()
+    for line in text.splitlines():
         m = re.match(r"\((\d+\.\d+)\)\s+\S+\s+(\S+)", line)
         if m:
             out.append((float(m.group(1)), m.group(2)))
@@ -422,7 +424,7 @@ def _c_stats(stack) -> dict:
 def test_the_stack_over_vcan0_ends_cleanly_with_a_complete_run_directory(stack):
     assert stack["rc"] == {"plant": 0, "robot1": 0, "robot2": 0, "robot3": 0, "candump": 0}, stack["logs"]
     assert stack["flood_rc"] == {"canplayer": 0, "cangen": 0, "cansend": [0, 0]}
-    for name in ("metrics.json", "bus.log", "trace.rrd", "trace.npz", "scenario.resolved.toml"):
+    for name in ("metrics.json", "bus.log.gz", "trace.rrd", "trace.npz", "scenario.resolved.toml"):
         assert (stack["out"] / name).is_file() and (stack["out"] / name).stat().st_size > 0, name
     assert not list(stack["base"].glob(".run.partial-*"))
     m = _metrics(stack)
@@ -522,8 +524,8 @@ def test_candump_of_the_run_decodes_with_cantools_and_matches_the_plant_counts(s
     for k in ("sync", "sensor", "command", "weight", "other"):
         assert window[k] <= frames.get(k, 0) <= everything[k], (k, frames, window, everything)
     assert frames["command"] >= 3 * (steps - 1) and frames["weight"] > 0
-    # and every frame of the plant's own candump log (bus.log) is one candump saw on vcan0
-    plant_log = Counter(_frame_key(t) for _, t in _parse_dump(stack["out"] / "bus.log"))
+    # and every frame of the plant's own candump log (bus.log.gz) is one candump saw on vcan0
+    plant_log = Counter(_frame_key(t) for _, t in _parse_dump(stack["out"] / "bus.log.gz"))
     assert not plant_log - seen
 
 

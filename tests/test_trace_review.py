@@ -5,6 +5,7 @@ directory's own files (scenario.resolved.toml, metrics.json, trace.npz), which a
 by other code paths (tomli-w, json, numpy)."""
 from __future__ import annotations
 
+import gzip
 import json
 import shutil
 from pathlib import Path
@@ -199,7 +200,7 @@ def _kind_bytes():
 def _candump_frames(path):
     """[(id, data bytes)] of a candump FD log, parsed here (not with python-can)."""
     out = []
-    for line in Path(path).read_text().splitlines():
+    for line in gzip.decompress(Path(path).read_bytes()).decode().splitlines():  # the default log: gzip
         _, _, frame = line.split()[:3]
         fid, data = frame.split("##")
         out.append((int(fid, 16), bytes.fromhex(data[1:])))
@@ -236,7 +237,7 @@ def test_bus_rates_add_up_to_the_frames_in_the_log(runs):
     sc = load_scenario(runs / "coop" / "scenario.resolved.toml")
     rrd = runs / "coop" / "trace.rrd"
     km = Catalog().kind_map()
-    frames = _candump_frames(runs / "coop" / "bus.log")
+    frames = _candump_frames(runs / "coop" / "bus.log.gz")
     for kind in ("sync", "command", "sensor", "weight"):
         t, rate = series_all(rrd, f"/bus/rate/{kind}")
         window = np.full(len(t), sc.run.record_period)
@@ -251,7 +252,7 @@ def test_weight_exchanges_match_the_complete_arrays_in_the_log(runs):
     from wmr_cosim.bus.timing import frame_time_ns
     sc = load_scenario(runs / "coop" / "scenario.resolved.toml")
     rrd = runs / "coop" / "trace.rrd"
-    frames = _candump_frames(runs / "coop" / "bus.log")
+    frames = _candump_frames(runs / "coop" / "bus.log.gz")
     ft_ms = frame_time_ns(64, sc.bus.nominal_bitrate, sc.bus.data_bitrate, brs=sc.bus.brs) / 1e6
     for r, name in enumerate(sc.names):
         last = []

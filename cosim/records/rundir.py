@@ -84,6 +84,7 @@ RUN_FILES = ("trace.rrd", "metrics.json", "bus.log", "scenario.resolved.toml", "
 MANIFEST = ".wmr-run.json"
 MANIFEST_FORMAT = "wmr-cosim/run"
 CHECKPOINT = "checkpoint"  # the name of cosim.checkpoint's directory inside DIR
+FULL_DISK_BYTES = 1 << 20  # a failed write with less free space than this was a full disk
 LOG_SUFFIXES = LOG_FORMATS  # every CAN log format a run writes or `wmr-cosim export-log` converts to
 STAGE = ".partial-"
 OLD = ".old-"
@@ -289,11 +290,13 @@ def _foreign(real: Path, allowed: set[str]) -> str | None:
 
 def estimate_bytes(sc) -> int:
     """A lower bound of what a run of `sc` writes: the candump lines of SYNC, the sensor frames
-    and the commands (about 40 bytes each), and the compressed trace (a quarter of its 30
-    float64 per robot and sample), twice (trace.npz and trace.rrd)."""
+    and the commands (about 40 bytes each; 10 gzip-compressed, measured 25-30 a frame), and the
+    compressed trace (a quarter of its 30 float64 per robot and sample), twice (trace.npz and
+    trace.rrd)."""
     steps = int(sc.run.n_steps)
     robots = int(sc.n_robots)
-    log = steps * (1 + 2 * robots) * 40 if sc.bus.log else 0
+    per_line = 10 if log_suffix(sc.bus.log or "x.log") == ".log.gz" else 40
+    log = steps * (1 + 2 * robots) * per_line if sc.bus.log else 0
     samples = steps // max(1, int(sc.run.record_every)) + 1
     return int(log + 2 * samples * robots * 30 * 8 // 4)
 
@@ -672,9 +675,14 @@ def write_run_files(stage: Path, *, sc, trace, metrics: dict, recording_id: str,
         from .recorder import write_rrd  # rerun (0.4 s of imports) only where a recording is written
 
         resolved = stage / "scenario.resolved.toml"
-        write_rrd(trace, stage / "trace.rrd", bounds=sc.controller.l_e, recording_id=recording_id,
-                  extra_scalars=extra_scalars or None, events=events or None, metrics=metrics,
-                  scenario_toml=resolved.read_text(encoding="utf-8") if resolved.exists() else sc.to_toml())
+        try:
+            write_rrd(trace, stage / "trace.rrd", bounds=sc.controller.l_e, recording_id=recording_id,
+                      extra_scalars=extra_scalars or None, events=events or None, metrics=metrics,
+                      scenario_toml=resolved.read_text(encoding="utf-8") if resolved.exists() else sc.to_toml())
+        except RuntimeError as exc:  # rerun's file-writer thread dies on a full disk ("shut down prematurely")
+            if shutil.disk_usage(stage).free < FULL_DISK_BYTES:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(stage / "trace.rrd")) from exc
+            raise
     if orbits is not None:
         atomic_write(stage / "orbits.npz", lambda fh: np.savez_compressed(fh, **orbits))
     if final is not None:
