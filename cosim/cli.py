@@ -407,7 +407,25 @@ def _one_line(exc: BaseException) -> str:
     return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
 
 
+def _import_can_lean() -> None:
+    """Import python-can without asammdf (and its pandas), unless already imported.
+
+    ``import can`` imports ``can.io.mf4``, which imports asammdf if it is installed: about half
+    of a short run's start-up, for a format only ``[bus] log = "*.mf4"`` and ``export-log --to
+    mf4`` use. Here asammdf is hidden while python-can loads; `bus.log.mf4_module` loads it (and
+    python-can's MF4 classes with it) when an MF4 file is written or read."""
+    if "can" in sys.modules or "asammdf" in sys.modules:
+        return
+    sys.modules["asammdf"] = None  # type: ignore[assignment] - makes `import asammdf` fail fast
+    try:
+        import can  # noqa: F401
+    finally:
+        if "asammdf" in sys.modules and sys.modules["asammdf"] is None:
+            del sys.modules["asammdf"]
+
+
 def main(argv: list[str] | None = None) -> int:
+    _import_can_lean()
     ap = build_parser()
     args = ap.parse_args(argv)
     old = None
