@@ -1,7 +1,7 @@
-"""Microseconds per WMRPlant doStep at a 1 ms communication step (default h_max = 1e-4,
-so 10 RK4 substeps inside the FMU), one step = set 2 inputs, doStep, get 9 outputs.
+"""Microseconds per WMRPlant doStep at a 1 ms communication step (h_max = 1e-4 unless --h-max:
+10 RK4 substeps inside the FMU; the FMU's default is 1e-3), one step = set 2 inputs, doStep, get 9 outputs.
 
-    .venv/bin/python benchmarks/bench_fmu.py [--steps 5000] [--repeat 7]
+    .venv/bin/python benchmarks/bench_fmu.py [--steps 5000] [--repeat 7] [--h-max 1e-4]
 
 (a) fmpy's FMU2Slave wrapper methods (setReal / doStep / getReal with Python lists)
 (b) PlantFMU.step: the typed fmi2SetReal / fmi2DoStep / fmi2GetReal of the loaded
@@ -36,11 +36,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=5000, help="steps per timed run")
     ap.add_argument("--repeat", type=int, default=7, help="timed runs; the best is reported")
+    ap.add_argument("--h-max", type=float, default=1e-4, help="the FMU's solver step h_max [s]")
     args = ap.parse_args(argv)
     dt = 1e-3
     fmu_path = default_fmu()
 
-    with PlantFMU(fmu_path, name="bench") as plant:
+    with PlantFMU(fmu_path, params={"h_max": args.h_max}, name="bench") as plant:
         slave = plant._slave  # the same instance through fmpy's wrapper methods
         vr_in = [plant._vr["u_R"], plant._vr["u_L"]]
         vr_out = [plant._vr[n] for n in OUTPUT_NAMES]
@@ -72,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
         c = best_of(args.repeat, args.steps, bare)
         assert all(math.isfinite(y) for y in plant.outputs())
 
-    print(f"WMRPlant doStep, dt = 1 ms, h_max = 1e-4 (10 substeps); best of {args.repeat} runs "
+    print(f"WMRPlant doStep, dt = 1 ms, h_max = {args.h_max:g} ({max(1, math.ceil(dt / args.h_max - 1e-9))} substeps); "
+          f"best of {args.repeat} runs "
           f"x {args.steps} steps")
     print(f"  (a) fmpy FMU2Slave wrapper (setReal, doStep, getReal): {a:7.2f} us/step")
     print(f"  (b) PlantFMU.step fast path (typed ctypes calls):      {b:7.2f} us/step")

@@ -154,22 +154,9 @@ class LockstepClock:
             s.bridge.accept(msg)
 
     def _on_delivery_direct(self, d) -> None:
-        """`_on_delivery` + `_deliver_direct` in one call (the usual path: no faults)."""
-        s = self.s
+        """`_on_delivery` without the `direct` test of `_deliver` (the usual path: no faults)."""
         origin, msg = d.item
-        t = d.t_done
-        msg.timestamp = t * 1e-9
-        if s.logger is not None:
-            s.logger.on_message_received(msg)
-        s.now = t
-        if origin >= 0:
-            s.node_port.dispatch(msg, s.nodes[origin])
-            s.bridge.accept(msg)
-        elif origin == ORIGIN_MASTER:
-            s.node_port.dispatch(msg)
-        else:  # a foreign node (babbling, injecting): every receiver gets it
-            s.node_port.dispatch(msg)
-            s.bridge.accept(msg)
+        self._deliver_direct(d, origin, msg)
 
     def _deliver_direct(self, d, origin: int, msg) -> None:
         """`_deliver` without the python-can buses: the same receivers in the same order, the same
