@@ -66,7 +66,7 @@ def log_channel(bus_url: str | None) -> str:
 
 
 def open_logger(path: str | Path, channel: str = DEFAULT_CHANNEL, *, append: bool = False,
-                python_can: bool = False) -> can.Listener:
+                python_can: bool = False, write_frames: int = 0) -> can.Listener:
     """A python-can log writer chosen by suffix (.log candump, .log.gz, .asc, .blf, .mf4).
 
     ``channel`` is the interface name written into candump lines (``cantools decode``
@@ -74,7 +74,9 @@ def open_logger(path: str | Path, channel: str = DEFAULT_CHANNEL, *, append: boo
     :func:`log_channel`). ``append`` continues an existing candump log, plain or gzip
     (resuming a checkpointed run); the other formats cannot be appended to. ``python_can``:
     candump logs through python-can's ``CanutilsLogWriter`` (one write per frame; the reference
-    the tests hold `CandumpWriter` to).
+    the tests hold `CandumpWriter` to). ``write_frames``: frames per write of a candump log
+    (default `WRITE_FRAMES`; the real-time plant side writes smaller blocks, so that no single
+    write, compression included, takes a step's slack).
     """
     suffix = check_log_name(str(path))
     Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -83,9 +85,10 @@ def open_logger(path: str | Path, channel: str = DEFAULT_CHANNEL, *, append: boo
             return can.CanutilsLogWriter(str(path), channel=channel, append=append)
         return can.CanutilsLogWriter(gzip.open(path, "at" if append else "wt"), channel=channel)
     if suffix == ".log":
-        return CandumpWriter(path, channel, append=append)
+        return CandumpWriter(path, channel, append=append, write_frames=write_frames or WRITE_FRAMES)
     if suffix == ".log.gz":
-        return CandumpWriter(path, channel, append=append, compresslevel=GZIP_LEVEL)
+        return CandumpWriter(path, channel, append=append, compresslevel=GZIP_LEVEL,
+                             write_frames=write_frames or WRITE_FRAMES)
     if append:
         raise ValueError(f"{Path(path).name}: only a candump .log or .log.gz can be appended to")
     if suffix == ".mf4":
@@ -131,8 +134,9 @@ class CandumpWriter(can.Listener):
     """
 
     def __init__(self, path: str | Path, channel: str = DEFAULT_CHANNEL, *, append: bool = False,
-                 compresslevel: int | None = None) -> None:
+                 compresslevel: int | None = None, write_frames: int = WRITE_FRAMES) -> None:
         self.raw = open(path, "ab" if append else "wb")  # noqa: SIM115 - closed by stop()
+        self.write_frames = max(1, int(write_frames))
         self.channel = channel
         self.level = compresslevel
         self.last_timestamp: float | None = None
@@ -158,7 +162,7 @@ class CandumpWriter(can.Listener):
             lines.append(f"({ts:f}){pre[0]}")
         else:
             lines.append(f"({ts:f}){pre[0]}{msg.data.hex().upper()}{pre[1]}")
-        if len(lines) >= WRITE_FRAMES:
+        if len(lines) >= self.write_frames:
             self.flush()
 
     def _line_parts(self, msg: can.Message) -> tuple[str, str | None]:

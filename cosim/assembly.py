@@ -53,6 +53,7 @@ from .records.sampler import FAULT_SERIES, Sampler
 from .scenario import Scenario
 
 TRANSPORTS = ("direct", "python-can")  # lockstep frame paths (`assemble`)
+REALTIME_WRITE_FRAMES = 256  # the real-time plant side's log writes: ~20 kB of text, well under 1 ms to compress
 
 __all__ = ["System", "assemble", "TRANSPORTS", "check_lockstep_url", "make_node", "make_catalog", "make_scheduler", "node_timing", "NodeTiming"]
 
@@ -277,7 +278,8 @@ def assemble(sc: Scenario, *, nodes: bool = True, bus_factory: Callable[[str], c
     logger = None
     try:
         if log_path is not None:
-            logger = open_logger(log_path, log_channel(url), append=log_append, python_can=transport == "python-can")
+            logger = open_logger(log_path, log_channel(url), append=log_append, python_can=transport == "python-can",
+                                 write_frames=0 if nodes else REALTIME_WRITE_FRAMES)
         if not nodes:
             sampler = Sampler(sc, trajectories=[rb.make_trajectory() for rb in sc.robots], sched=sched,
                               mode="realtime")
