@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass, fields
 
 from .log import check_log_name
+from .topology import TOPOLOGIES
 from .url import parse_bus_url
 
 WEIGHT_ENCODINGS = ("float32", "float16", "delta")
@@ -32,6 +33,7 @@ class BusConfig:
     weight_max_frames: int = 16  # delta: at most this many frames per delta exchange (0 = no cap)
     heartbeat_period: float = 0.1  # controller-node heartbeat period [s] (0 = none)
     allow_overload: bool = False  # run even if the worst-case load or a step's frames exceed the bus (cosim.feasibility)
+    topology: str = "shared"  # "shared": one bus for everything | "local": a bus per robot + a shared weight bus (bus.topology)
 
     def validate(self) -> None:
         """Raise ValueError("bus.<field>: ...") for values no bus could use."""
@@ -56,6 +58,8 @@ class BusConfig:
             raise ValueError("bus.weight_max_frames: must be >= 0")
         if not (math.isfinite(self.heartbeat_period) and self.heartbeat_period >= 0):
             raise ValueError("bus.heartbeat_period: must be >= 0")
+        if self.topology not in TOPOLOGIES:
+            raise ValueError(f"bus.topology: must be one of {', '.join(TOPOLOGIES)}, got {self.topology!r}")
         if self.log:
             try:
                 check_log_name(self.log)

@@ -93,6 +93,7 @@ class LoadTable(NamedTuple):
     rows: list[LoadRow]
     total_pct: float
     limit_pct: float
+    bus: str = ""  # the bus's name in a topology of several (bus.topology); "" for the one shared bus
 
     @property
     def fits(self) -> bool:
@@ -107,13 +108,17 @@ class LoadTable(NamedTuple):
             "total_pct": self.total_pct,
             "limit_pct": self.limit_pct,
             "fits": self.fits,
+            "name": self.bus or "bus",
         }
 
     def format(self) -> str:
         c = self.config
-        head = (f"worst-case bus load: {self.n_robots} robots, dt = {self.dt * 1e3:g} ms, "
+        weights = any(r.kind == "weight" for r in self.rows) or not self.bus  # the one shared bus: always said
+        head = (f"{'bus ' + self.bus + ': ' if self.bus else ''}worst-case bus load: {self.n_robots} "
+                f"robot{'' if self.n_robots == 1 else 's'}, dt = {self.dt * 1e3:g} ms, "
                 f"{c.nominal_bitrate / 1e6:g} Mbit/s / {c.data_bitrate / 1e6:g} Mbit/s"
-                f"{' BRS' if c.brs else ' (no BRS)'}, weights {c.weight_encoding} every {c.weight_period:g} s")
+                f"{' BRS' if c.brs else ' (no BRS)'}"
+                + (f", weights {c.weight_encoding} every {c.weight_period:g} s" if weights else ""))
         lines = [head, "",
                  f"{'kind':<10} {'frames/s':>10} {'bytes':>6} {'bits':>6} {'us/frame':>9} {'load %':>8}  note"]
         for r in self.rows:
@@ -128,11 +133,14 @@ class LoadTable(NamedTuple):
 
 
 def load_table(n_robots: int, dt: float, cfg: BusConfig | None = None, *, n_weights: int = PAPER_WEIGHTS,
-               limit_pct: float = LIMIT_PCT, catalog=None, parity: float = 0.0, mac_bytes: int = 0) -> LoadTable:
+               limit_pct: float = LIMIT_PCT, catalog=None, parity: float = 0.0, mac_bytes: int = 0,
+               kinds=None) -> LoadTable:
     """Worst-case load per frame kind (see module docstring). `n_weights` = 0: no weight exchange
     (decentralized or static runs); `parity`: erasure-code parity frames per data frame
     (`bus.fec.parity_count`: ceil(parity * n) more frames per exchange); `mac_bytes` > 0:
-    authenticated frames (bus.secoc) with a MAC of that many bytes."""
+    authenticated frames (bus.secoc) with a MAC of that many bytes; `kinds`: only these frame
+    kinds (one bus of a topology, bus.topology: a robot's local bus carries sync/command/sensor
+    of its one robot, the shared bus weight/heartbeat of all)."""
     cfg = BusConfig() if cfg is None else cfg
     if n_robots < 0 or not (dt > 0 and math.isfinite(dt)):
         raise ValueError("n_robots must be >= 0 and dt > 0")
@@ -173,6 +181,8 @@ def load_table(n_robots: int, dt: float, cfg: BusConfig | None = None, *, n_weig
     if n_robots and cfg.heartbeat_period > 0:
         rows.append(row("heartbeat", n_robots / cfg.heartbeat_period, catalog.length("heartbeat"),
                         f"every {cfg.heartbeat_period:g} s per robot"))
+    if kinds is not None:
+        rows = [r for r in rows if r.kind in kinds]
     return LoadTable(n_robots, dt, cfg, rows, sum(r.load_pct for r in rows), limit_pct)
 
 

@@ -34,8 +34,10 @@ import numpy as np
 from wmr_cosim.bus import open_bus
 from wmr_cosim.bus.catalog import Catalog
 from wmr_cosim.bus.log import log_channel, open_logger
+from wmr_cosim.bus.network import BusNetwork
 from wmr_cosim.bus.secoc import SecOC, SecurityConfig
 from wmr_cosim.bus.timing import BusScheduler
+from wmr_cosim.bus.topology import log_names, segment_index, segments
 from wmr_cosim.bus.weights import WeightSender
 from wmr_cosim.controller import AdaptiveController, Knowledge
 from wmr_cosim.plant_fmus.build import default_fmu
@@ -48,9 +50,10 @@ from .bridge import PlantBridge
 from .faults import FaultConfig, FaultInjector
 from .node import ControllerNode, NodePort
 from .records.sampler import FAULT_SERIES, Sampler
-from .scenario import Scenario
+from .scenario import Scenario, ScenarioError
 
-__all__ = ["System", "assemble", "check_lockstep_url", "make_node", "make_catalog", "make_scheduler", "node_timing", "NodeTiming"]
+__all__ = ["System", "assemble", "check_lockstep_url", "make_node", "make_catalog", "make_scheduler", "make_network", "node_timing",
+           "NodeTiming"]
 
 
 def check_lockstep_url(url: str) -> None:
@@ -86,6 +89,46 @@ def make_bridge(sc: Scenario, cat: Catalog) -> PlantBridge:
 def make_scheduler(sc: Scenario, cat: Catalog) -> BusScheduler:
     b = sc.bus
     return BusScheduler(to_ns(sc.run.dt), b.nominal_bitrate, b.data_bitrate, brs=b.brs, kinds=cat.kind_map())
+
+
+def make_network(sc: Scenario, cat: Catalog) -> BusNetwork:
+    """The buses of a multi-bus `bus.topology` (bus/topology.py), one BusScheduler each. A frame's
+    bus follows from its kind and robot; everything else (weights, heartbeats, HELLO, frames of
+    robots the scenario does not have, IDs outside the catalog from a babbling node) goes on
+    the first bus, the shared one."""
+    segs = segments(sc.n_robots, sc.bus.topology)
+    table: dict[int, int | None] = {}
+    for fid in cat.kind_map():
+        kind, robot = cat.kind_of(fid)
+        if kind == "sync":
+            table[fid] = None
+        elif kind in segs[1].kinds and robot is not None and robot < sc.n_robots:
+            table[fid] = segment_index(segs, kind, robot)  # a robot's own frames: its local bus
+    get = table.get
+    return BusNetwork([make_scheduler(sc, cat) for _ in segs], [s.name for s in segs], lambda fid: get(fid, 0),
+                      [i for i, s in enumerate(segs) if s.carries_steps],
+                      copy_item=lambda item: (item[0], _copy_frame(item[1])),
+                      wire_robot=[s.robots[0] if s.carries_steps else None for s in segs])
+
+
+def _copy_frame(msg: can.Message) -> can.Message:
+    return can.Message(timestamp=msg.timestamp, arbitration_id=msg.arbitration_id, data=bytes(msg.data),
+                       is_extended_id=msg.is_extended_id, is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch,
+                       channel=msg.channel)
+
+
+class LogGroup:
+    """The logs of a network's buses as one listener for `System.close` (each bus writes its own)."""
+
+    def __init__(self, loggers: list):
+        self.loggers = loggers
+
+    def on_message_received(self, msg: can.Message) -> None:  # pragma: no cover - the clock writes per bus
+        raise TypeError("a multi-bus log is written per bus")
+
+    def stop(self) -> None:
+        for lg in self.loggers:
+            lg.stop()
 
 
 def faults_of(sc: Scenario) -> FaultConfig:
@@ -261,12 +304,22 @@ def assemble(sc: Scenario, *, nodes: bool = True, bus_factory: Callable[[str], c
         plants.append(PlantFMU(fmu, params=asdict(rb.plant), x0=x, y0=y, theta0=th, v0=v, omega0=w, name=rb.name))
     ys = np.array([p.outputs() for p in plants])
     bridge = make_bridge(sc, cat)
-    sched = make_scheduler(sc, cat)
+    multi = sc.bus.topology != "shared"
+    if multi and not nodes:
+        raise ScenarioError("bus.topology", f"{sc.bus.topology!r} runs in lockstep only (real-time runs use one bus)")
+    sched = make_network(sc, cat) if multi else make_scheduler(sc, cat)
     url = sc.bus.url
     buses: list = []
     logger = None
     try:
-        if log_path is not None:
+        if log_path is not None and multi:
+            names = log_names(Path(log_path).name, sc.n_robots, sc.bus.topology)
+            sched.loggers = []
+            logger = LogGroup(sched.loggers)
+            for name, bus_name in zip(names, sched.names):
+                sched.loggers.append(open_logger(Path(log_path).parent / name, f"{log_channel(url)}-{bus_name}",
+                                                 append=log_append))
+        elif log_path is not None:
             logger = open_logger(log_path, log_channel(url), append=log_append)
         if not nodes:
             sampler = Sampler(sc, trajectories=[rb.make_trajectory() for rb in sc.robots], sched=sched,

@@ -142,22 +142,51 @@ def _cmd_build_fmu(args: argparse.Namespace) -> int:
 def _cmd_bus_load(args: argparse.Namespace) -> int:
     import json
 
-    from .feasibility import scenario_load_table, step_cycle
+    from .feasibility import bus_load_tables, step_cycles
     from .scenario import load_scenario
 
     sc = load_scenario(args.scenario, _keys(args.key_file))
-    table, cycle = scenario_load_table(sc), step_cycle(sc)
+    tables, cycles = bus_load_tables(sc), step_cycles(sc)
+    ok = all(t.fits for t in tables) and all(c.fits for c in cycles)
+
+    def cycle_dict(c) -> dict:
+        return {"bus": c.bus or "bus", "dt_ns": c.dt_ns, "commands_done_ns": c.commands_done_ns,
+                "sensor_wait_ns": c.sensor_wait_ns, "sensors_done_ns": c.sensors_done_ns, "fits": c.fits}
+
     if args.json:
-        d = table.to_dict()
+        d = max(tables, key=lambda t: t.total_pct).to_dict()  # the busiest bus at the top level, as before
         d["scenario"] = str(args.scenario)
-        d["step_cycle"] = {"dt_ns": cycle.dt_ns, "commands_done_ns": cycle.commands_done_ns,
-                           "sensor_wait_ns": cycle.sensor_wait_ns, "sensors_done_ns": cycle.sensors_done_ns,
-                           "fits": cycle.fits}
+        d["step_cycle"] = cycle_dict(max(cycles, key=lambda c: (not c.fits, c.commands_done_ns)))
+        d["buses"] = [dict(t.to_dict(), step_cycle=next((cycle_dict(c) for c in cycles if c.bus == t.bus), None))
+                      for t in tables]
+        d["fits_all"] = ok
         print(json.dumps(d, indent=2))
-    else:
-        print(table.format())
-        print(f"{cycle.format()}: {'fits' if cycle.fits else 'DOES NOT FIT'}")
-    return 0 if table.fits and cycle.fits else 1
+        return 0 if ok else 1
+    for group in _same_tables(tables):
+        t = group[0]
+        if len(group) > 1:  # identical buses (every robot's local bus): one table, every name
+            t = t._replace(bus=f"{group[0].bus} ... {group[-1].bus} ({len(group)} buses, each)")
+        print(t.format())
+        for c in cycles:
+            if c.bus == group[0].bus:
+                print(f"{c.format()}: {'fits' if c.fits else 'DOES NOT FIT'}")
+        print()
+    if len(tables) > 1:
+        worst = max(tables, key=lambda t: t.total_pct)
+        print(f"{len(tables)} buses; busiest: {worst.bus} at {worst.total_pct:.1f} %: "
+              f"{'every bus fits' if ok else 'NOT every bus fits'}")
+    return 0 if ok else 1
+
+
+def _same_tables(tables: list) -> list[list]:
+    """Consecutive tables with the same rows (the local buses of identical robots) grouped."""
+    groups: list[list] = []
+    for t in tables:
+        if groups and groups[-1][0].rows == t.rows:
+            groups[-1].append(t)
+        else:
+            groups.append([t])
+    return groups
 
 
 def _volts(r: dict) -> str:

@@ -29,11 +29,13 @@ import time
 from pathlib import Path
 
 from wmr_cosim.bus.frames import message_from_values, message_to_values
+from wmr_cosim.bus.network import BusNetwork
 from wmr_cosim.controller import Knowledge
 
 from .assembly import System, assemble
 from .feasibility import check_feasible
 from .clocks import LockstepClock
+from .network_clock import NetworkClock
 from .scenario import Scenario
 
 __all__ = ["Engine", "Cosimulation"]
@@ -156,7 +158,9 @@ class Cosimulation(Engine):
         check_feasible(scenario)  # before anything is built: bus load, step cycle, memory
         system = assemble(scenario, nodes=True, fmu_path=fmu_path, knowledge=knowledge, log_path=log_path,
                           log_append=log_append, backend=backend)
-        super().__init__(system, LockstepClock(system), progress=progress)
+        clock = LockstepClock(system) if system.sched.__class__ is not BusNetwork else NetworkClock(
+            system, system.sched.loggers, system.sched.wire_robot)  # bus.topology: several buses
+        super().__init__(system, clock, progress=progress)
 
     # the parts, for callers and tests
     @property

@@ -2,11 +2,12 @@
 
 `check_feasible(sc)` refuses, with one line naming the field (`ScenarioError`, exit 2):
 
-* **bus load**: the worst-case load of `scenario_load_table(sc)` (the table `wmr-cosim
-  bus-load` prints, built from the same resolved scenario the run uses) above its design
-  limit;
+* **bus load**: the worst-case load of any bus (`bus_load_tables(sc)`: one per bus of the
+  scenario's `bus.topology`, the tables `wmr-cosim bus-load` prints, built from the same
+  resolved scenario the run uses) above its design limit; the error names the bus when
+  there are several;
 * **the step cycle**: a step whose own frames cannot reach their receivers in time,
-  whatever the controllers do (`step_cycle(sc)`): every robot's sensor frame must arrive
+  whatever the controllers do (`step_cycles(sc)`, per bus that carries SYNC): every robot's sensor frame must arrive
   within the controller's sensor wait after SYNC, and every robot's command before the end
   of the step, on a bus that is busy with nothing else than one frame already on the wire;
 * **memory**: a trace (`records.sampler.Sampler.memory_bytes`) larger than what the machine
@@ -24,10 +25,11 @@ from dataclasses import dataclass
 
 from wmr_cosim.bus.load import LoadTable, load_table
 from wmr_cosim.bus.timing import frame_time_ns
+from wmr_cosim.bus.topology import segments
 
 from .assembly import make_catalog, node_timing
 
-__all__ = ["scenario_load_table", "StepCycle", "step_cycle", "check_feasible", "memory_limit", "weights_on_bus"]
+__all__ = ["scenario_load_table", "bus_load_tables", "StepCycle", "step_cycle", "step_cycles", "check_feasible", "memory_limit", "weights_on_bus"]
 
 
 def weights_on_bus(sc) -> int:
@@ -37,11 +39,20 @@ def weights_on_bus(sc) -> int:
     return 2 * math.prod(sc.controller.rbf.n)
 
 
+def bus_load_tables(sc) -> list[LoadTable]:
+    """The worst-case load table of every bus of the resolved scenario `sc`, in the order of
+    `bus.topology.segments` (`wmr-cosim bus-load`): one table for the shared topology; for
+    "local", the shared weight bus, then each robot's local bus (one robot's frames)."""
+    segs = segments(sc.n_robots, sc.bus.topology)
+    common = dict(n_weights=weights_on_bus(sc), catalog=make_catalog(sc), parity=sc.faults.weight_parity,
+                  mac_bytes=sc.security.mac_bytes if sc.security.auth else 0)  # authenticated frames
+    return [load_table(len(s.robots), sc.run.dt, sc.bus, kinds=s.kinds, **common)._replace(
+        bus=s.name if len(segs) > 1 else "") for s in segs]
+
+
 def scenario_load_table(sc) -> LoadTable:
-    """The worst-case bus-load table of the resolved scenario `sc` (`wmr-cosim bus-load`)."""
-    return load_table(sc.n_robots, sc.run.dt, sc.bus, n_weights=weights_on_bus(sc), catalog=make_catalog(sc),
-                      parity=sc.faults.weight_parity,
-                      mac_bytes=sc.security.mac_bytes if sc.security.auth else 0)  # authenticated frames
+    """The worst-case load table of the scenario's busiest bus (its only one by default)."""
+    return max(bus_load_tables(sc), key=lambda t: t.total_pct)
 
 
 @dataclass(frozen=True)
@@ -54,6 +65,7 @@ class StepCycle:
     sensor_ns: int  # one sensor frame
     command_ns: int  # one command frame
     n_robots: int
+    bus: str = ""  # the bus's name in a topology of several; "" for the one shared bus
 
     @property
     def sensors_done_ns(self) -> int:
@@ -74,27 +86,40 @@ class StepCycle:
 
     def format(self) -> str:
         ms = 1e-6
-        return (f"step cycle: SYNC + {self.n_robots} sensor frames + {self.n_robots} commands behind one "
+        return (f"{'bus ' + self.bus + ': ' if self.bus else ''}step cycle: SYNC + {self.n_robots} sensor frames + {self.n_robots} commands behind one "
                 f"{self.blocking_ns * 1e-3:.1f} us frame: last command {self.commands_done_ns * ms:.3f} ms of the "
                 f"{self.dt_ns * ms:g} ms step, last sensor frame {self.sensors_done_ns * ms:.3f} ms after SYNC "
                 f"(the controllers wait {self.sensor_wait_ns * ms:g} ms)")
 
 
-def step_cycle(sc) -> StepCycle:
+def step_cycles(sc) -> list[StepCycle]:
+    """The step cycle of every bus that carries SYNC (all but a topology's shared weight bus)."""
     cat = make_catalog(sc)
     b = sc.bus
+    segs = segments(sc.n_robots, b.topology)
 
     def t(kind: str) -> int:
         return frame_time_ns(cat.length(kind), b.nominal_bitrate, b.data_bitrate, True, b.brs)
 
-    kinds = ["sync", "sensor", "command"] + (["heartbeat"] if b.heartbeat_period > 0 else [])
-    longest = max(t(k) for k in kinds)
-    if weights_on_bus(sc):
-        longest = max(longest, frame_time_ns(cat.weight_layout.length, b.nominal_bitrate, b.data_bitrate, True,
-                                             b.brs))
-    return StepCycle(dt_ns=round(sc.run.dt * 1e9), sensor_wait_ns=node_timing(sc).sensor_wait_ns,
-                     blocking_ns=longest, sync_ns=t("sync"), sensor_ns=t("sensor"), command_ns=t("command"),
-                     n_robots=sc.n_robots)
+    out = []
+    for s in segs:
+        if not s.carries_steps:
+            continue
+        kinds = ["sync", "sensor", "command"] + (["heartbeat"] if b.heartbeat_period > 0 and "heartbeat" in s.kinds
+                                                 else [])
+        longest = max(t(k) for k in kinds)
+        if weights_on_bus(sc) and "weight" in s.kinds:
+            longest = max(longest, frame_time_ns(cat.weight_layout.length, b.nominal_bitrate, b.data_bitrate, True,
+                                                 b.brs))
+        out.append(StepCycle(dt_ns=round(sc.run.dt * 1e9), sensor_wait_ns=node_timing(sc).sensor_wait_ns,
+                             blocking_ns=longest, sync_ns=t("sync"), sensor_ns=t("sensor"), command_ns=t("command"),
+                             n_robots=len(s.robots), bus=s.name if len(segs) > 1 else ""))
+    return out
+
+
+def step_cycle(sc) -> StepCycle:
+    """The tightest step cycle of the scenario's buses (its only one by default)."""
+    return max(step_cycles(sc), key=lambda c: (not c.fits, c.commands_done_ns / c.dt_ns))
 
 
 def memory_limit() -> int:
@@ -137,6 +162,7 @@ def check_feasible(sc, *, limit_bytes: int | None = None) -> None:
                                       f"anyway)")
     table = scenario_load_table(sc)
     if not table.fits:
-        raise ScenarioError("bus", f"worst-case load {table.total_pct:.1f} % exceeds the {table.limit_pct:g} % design "
-                                   f"limit (wmr-cosim bus-load shows the table; bus.allow_overload = true runs it "
-                                   f"anyway)")
+        on = f"bus {table.bus}: " if table.bus else ""
+        raise ScenarioError("bus", f"{on}worst-case load {table.total_pct:.1f} % exceeds the {table.limit_pct:g} % "
+                                   f"design limit (wmr-cosim bus-load shows the table; bus.allow_overload = true runs "
+                                   f"it anyway)")

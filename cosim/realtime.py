@@ -531,6 +531,9 @@ class PlantLoop(Engine):
 
 def check_realtime_scenario(sc: Scenario) -> None:
     """Injected faults act on the modelled bus of lockstep mode; a real-time run refuses them (one line)."""
+    if sc.bus.topology != "shared":  # bus.topology: the buses of a topology are modelled in lockstep only
+        raise UserError(f"bus.topology: {sc.bus.topology!r} runs in lockstep only; a real-time run uses one bus "
+                        f"(bus.url)")
     fc = getattr(sc, "faults", None)
     if fc is not None and fc.injects:
         raise UserError("[faults]: injected faults (loss, delay, duplicate, reorder, bitflip, silent, babble, "

@@ -162,6 +162,8 @@ def run_scenario(sc: Scenario, out_dir: str | Path, *, progress: bool = False, f
             raise CheckpointError(f"--checkpoint-every: must be > 0 s, got {checkpoint_every!r}")
         if sc.bus.log and not sc.bus.log.lower().endswith(".log"):
             raise CheckpointError(f"bus.log: checkpoints need a candump .log (or no log), not {sc.bus.log!r}")
+        if sc.bus.topology != "shared":
+            raise CheckpointError(f"bus.topology: checkpoints need the one shared bus, not {sc.bus.topology!r}")
     check_output(out_dir, sc=sc, inputs=run_inputs(sc))  # before loading anything big
     if sc.run.learning == "static" and knowledge is None:
         knowledge = load_knowledge(sc.run.knowledge, expect_grid=sc.controller.rbf, expect_robots=sc.n_robots)

@@ -116,7 +116,19 @@ def bus_metrics(sched, bridge, rejected: dict, *, weight_exchanges: int, weight_
         "max_backlog_frames": int(sched.max_backlog),
         "deadline_misses": int(bridge.deadline_misses),
         "stale_commands": int(bridge.stale_commands),
-    }
+    } | _per_bus(sched)
+
+
+def _per_bus(sched) -> dict:
+    """Several buses (bus.topology): each bus's own figures, and `load_pct` is the busiest bus's
+    (the mean over the buses is `load_pct_mean`)."""
+    per_bus = getattr(sched, "per_bus", None)
+    if per_bus is None:
+        return {}
+    buses = per_bus()
+    total = sched.stats().get("total")
+    return {"buses": buses, "load_pct": max(b["load_pct"] for b in buses.values()),
+            "load_pct_mean": total.load_pct if total is not None else 0.0}
 
 
 def node_rejects(catalog_rejects: dict, nodes) -> dict:

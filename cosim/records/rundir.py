@@ -71,6 +71,7 @@ import numpy as np
 from wmr_cosim.controller import Knowledge, save_knowledge
 
 from wmr_cosim.bus.log import SUFFIXES as LOG_FORMATS, log_suffix
+from wmr_cosim.bus.topology import log_names
 from wmr_cosim.errors import StorageError, UserError
 
 from .metrics import clean_json
@@ -96,8 +97,7 @@ def run_files(sc) -> tuple[str, ...]:
     """The files a run of `sc` writes: RUN_FILES with the scenario's own `[bus] log` name
     (none if the log is off)."""
     names = [n for n in RUN_FILES if n != "bus.log"]
-    if sc.bus.log:
-        names.insert(2, sc.bus.log)
+    names[2:2] = log_names(sc.bus.log, sc.n_robots, sc.bus.topology)  # one log per bus (bus.topology)
     return tuple(names)
 
 
