@@ -51,6 +51,8 @@ class BusNetwork:
         self._busy: list[bool] = [False] * len(wires)  # a frame of this wire is on the wire
         self._deliveries: list = []  # heap (t_done, seqno, wire, Delivery-args)
         self._dseq = 0
+        self._arb: list = []  # heap (arbitration time, wire, version): idle wires with frames (lazy)
+        self._ver = [0] * len(wires)
         self._timers: list = []  # heap [t_ns, seqno, node mask, step]
         self._tseq = 0
         self.on_timer: Callable[[int, int, int], None] | None = None
@@ -89,8 +91,19 @@ class BusNetwork:
         if w is None:
             for j, i in enumerate(self.sync_wires):
                 self.wires[i].enqueue(arbitration_id, n_bytes, t_ns, item if j == 0 else self.copy_item(item))
+                self._mark(i)
         else:
             self.wires[w].enqueue(arbitration_id, n_bytes, t_ns, item)
+            self._mark(w)
+
+    def _mark(self, i: int) -> None:
+        """Wire i's next arbitration may have changed: (re)schedule it if the wire is idle."""
+        if self._busy[i]:
+            return
+        a = self._arbitration_time(self.wires[i], self.k * self.step_ns)
+        if a is not None:
+            self._ver[i] += 1
+            heapq.heappush(self._arb, (a, i, self._ver[i]))
 
     def add_timer(self, t_ns: int, node: int, step: int) -> None:
         """`on_timer(t_ns, 1 << node, step)` at bus time t_ns (between events, see the module docstring)."""
@@ -112,17 +125,19 @@ class BusNetwork:
         if backlog > self.max_backlog:
             self.max_backlog = backlog
         pop, push = heapq.heappop, heapq.heappush
+        arb, ver = self._arb, self._ver
+        arb.clear()
+        for i in range(len(wires)):
+            self._mark(i)
         while True:
             # the earliest event: (time, priority, wire)
             best = (deliveries[0][0], 0, deliveries[0][2]) if deliveries and deliveries[0][0] <= t_end else None
             if timers and timers[0][0] < t_end and (best is None or timers[0][0] < best[0]):
                 best = (timers[0][0], 1, -1)
-            for i, w in enumerate(wires):
-                if busy[i]:
-                    continue
-                a = self._arbitration_time(w, t0)
-                if a is not None and a < t_end and (best is None or (a, 2, i) < best):
-                    best = (a, 2, i)
+            while arb and (busy[arb[0][1]] or arb[0][2] != ver[arb[0][1]]):
+                pop(arb)  # stale: the wire started a frame or was rescheduled since
+            if arb and arb[0][0] < t_end and (best is None or (arb[0][0], 2, arb[0][1]) < best):
+                best = (arb[0][0], 2, arb[0][1])
             if best is None:
                 break
             t, prio, i = best
@@ -130,11 +145,13 @@ class BusNetwork:
                 _, _, i, args = pop(deliveries)
                 busy[i] = False
                 d = wires[i]._record(*args)
+                self._mark(i)
                 on_delivery(d, i)
             elif prio == 1:
                 _, _, mask, stp = pop(timers)
                 self.on_timer(t, mask, stp)
             else:
+                pop(arb)
                 w = wires[i]
                 ready, future = w._ready, w._future
                 while future and future[0][0] <= t:
@@ -145,6 +162,7 @@ class BusNetwork:
                 done = t + dur
                 w._bus_free = done
                 busy[i] = True
+                ver[i] += 1
                 self._dseq += 1
                 push(deliveries, (done, self._dseq, i, (item, fid, tq, t, done, bits, dur)))
         self.k += 1
