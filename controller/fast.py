@@ -13,7 +13,10 @@ import numpy as np
 from numba import njit
 
 from .telemetry import BarrierViolation
-from .trajectory import REF_SIZE, Ellipse
+from .trajectory import REF_SIZE, Circle, Curve, Ellipse, Lemniscate, Limacon
+
+KIND_CANONICAL = {"ellipse": Ellipse._canonical, "circle": Circle._canonical, "lemniscate": Lemniscate._canonical,
+                  "limacon": Limacon._canonical}
 
 # parameter vector layout
 (P_K1, P_K2, P_K3, P_L1, P_L2, P_L31, P_L32, P_K41, P_K42, P_KV1, P_KV2, P_KS, P_EPS, P_GAMMA, P_RHO,
@@ -61,6 +64,96 @@ def _ellipse_ref(a, b, ph, t, out):
     _chained_ref(a * c, b * s, -a * s, b * c, -a * c, -b * s, a * s, -b * c, a * c, b * s, out)
 
 
+# trajectory vector layout (Kernel.traj): the kind code and the curve's shape and placement, so
+# that the kernel evaluates every `trajectory.KINDS` curve itself (code 0: a trajectory the
+# kernel does not know, evaluated in Python and handed in as `ref`)
+T_CODE, T_A, T_B, T_PHASE, T_D, T_CR, T_SR, T_CX, T_CY, T_PLACED = range(10)
+T_SIZE = 10
+CODES = {"ellipse": 1.0, "circle": 1.0, "lemniscate": 2.0, "limacon": 3.0}
+
+
+@njit(cache=True)
+def _curve_ref(traj, t, out):
+    """The chained reference of a placed or unplaced ellipse, lemniscate or limacon at time t: the
+    operations of trajectory.Curve.derivatives and the kinds' _canonical, in the same order, so
+    the result equals trajectory.chained(t) bit for bit (tests/test_study.py)."""
+    code = traj[T_CODE]
+    a = traj[T_A]
+    b = traj[T_B]
+    placed = traj[T_PLACED] != 0.0
+    d = traj[T_D]
+    if placed:
+        s = d * t + traj[T_PHASE]
+    else:
+        s = t + traj[T_PHASE]
+    c = math.cos(s)
+    sn = math.sin(s)
+    if code == 1.0:  # ellipse (a circle is one): q = (a cos s, b sin s)
+        q0x, q0y = a * c, b * sn
+        q1x, q1y = -a * sn, b * c
+        q2x, q2y = -a * c, -b * sn
+        q3x, q3y = a * sn, -b * c
+        q4x, q4y = a * c, b * sn
+    elif code == 2.0:  # lemniscate of Gerono: q = (a cos s, b sin 2s)
+        c2 = math.cos(2.0 * s)
+        s2 = math.sin(2.0 * s)
+        q0x, q0y = a * c, b * s2
+        q1x, q1y = -a * sn, 2.0 * b * c2
+        q2x, q2y = -a * c, -4.0 * b * s2
+        q3x, q3y = a * sn, -8.0 * b * c2
+        q4x, q4y = a * c, 16.0 * b * s2
+    else:  # limacon r = b + a cos s
+        h = 0.5 * a
+        c2 = math.cos(2.0 * s)
+        s2 = math.sin(2.0 * s)
+        q0x, q0y = b * c + h * (1.0 + c2), b * sn + h * s2
+        q1x, q1y = -b * sn - 2.0 * h * s2, b * c + 2.0 * h * c2
+        q2x, q2y = -b * c - 4.0 * h * c2, -b * sn - 4.0 * h * s2
+        q3x, q3y = b * sn + 8.0 * h * s2, -b * c - 8.0 * h * c2
+        q4x, q4y = b * c + 16.0 * h * c2, b * sn + 16.0 * h * s2
+    if not placed:
+        _chained_ref(q0x, q0y, q1x, q1y, q2x, q2y, q3x, q3y, q4x, q4y, out)
+        return
+    cr = traj[T_CR]
+    sr = traj[T_SR]
+    f = 1.0
+    x0 = f * (cr * q0x - sr * q0y) + traj[T_CX]
+    y0 = f * (sr * q0x + cr * q0y) + traj[T_CY]
+    f *= d
+    x1 = f * (cr * q1x - sr * q1y)
+    y1 = f * (sr * q1x + cr * q1y)
+    f *= d
+    x2 = f * (cr * q2x - sr * q2y)
+    y2 = f * (sr * q2x + cr * q2y)
+    f *= d
+    x3 = f * (cr * q3x - sr * q3y)
+    y3 = f * (sr * q3x + cr * q3y)
+    f *= d
+    x4 = f * (cr * q4x - sr * q4y)
+    y4 = f * (sr * q4x + cr * q4y)
+    _chained_ref(x0, y0, x1, y1, x2, y2, x3, y3, x4, y4, out)
+
+
+@njit(cache=True)
+def reference(traj, t, out):
+    """`_curve_ref` on its own (the reference the kernel uses; for tests and benchmarks)."""
+    _curve_ref(traj, t, out)
+
+
+def trajectory_vector(tr) -> np.ndarray:
+    """The kernel's traj vector for a trajectory: code 0 if it is not one of the closed-form kinds."""
+    v = np.zeros(T_SIZE)
+    kind = getattr(tr, "kind", None)
+    # only the kinds' own curves (a subclass with another _canonical is evaluated in Python)
+    if not isinstance(tr, Curve) or kind not in CODES or type(tr)._canonical is not KIND_CANONICAL[kind]:
+        return v
+    v[T_CODE] = CODES[kind]
+    v[T_A], v[T_B], v[T_PHASE] = tr.a, tr.b, tr.phase
+    v[T_D], v[T_CR], v[T_SR], v[T_CX], v[T_CY] = tr._d, tr._cr, tr._sr, tr.cx, tr.cy
+    v[T_PLACED] = 1.0 if tr.placed else 0.0
+    return v
+
+
 @njit(cache=True)
 def _sgn(a):
     if a > 0.0:
@@ -77,9 +170,11 @@ _FAST = {'reassoc', 'contract', 'nsz', 'arcp'}  # no 'nnan'/'ninf': finiteness m
 def step_kernel(t, px, py, pth, pv, pw, traj, ref, P, W, nbr_sum, a_sum, beta, xi_prev, varrho,
                 k, learn, axes, axes_n, gbuf, tel):
     """Returns 0 on success, 1/2/3 if z1 / z2 / z3 reached its barrier (nothing updated then)."""
-    # reference
-    if traj[0] == 1.0:
-        _ellipse_ref(traj[1], traj[2], traj[3], t, ref)
+    # reference (code 0: handed in by the caller)
+    if traj[T_CODE] == 1.0 and traj[T_PLACED] == 0.0:
+        _ellipse_ref(traj[T_A], traj[T_B], traj[T_PHASE], t, ref)
+    elif traj[T_CODE] != 0.0:
+        _curve_ref(traj, t, ref)
     # measured chained state
     c = math.cos(pth)
     s = math.sin(pth)
@@ -296,17 +391,14 @@ class Kernel:
         if len(self.axes_n) != 6:
             raise ValueError("the numba backend needs a 6-dimensional RBF lattice")
         self.ref = np.zeros(REF_SIZE)
-        self.traj = np.zeros(4)
-        tr = ctrl.traj
-        # the kernel evaluates only the unplaced ellipse (rotation 0, centre 0, ccw); every other
+        # the kernel evaluates every closed-form kind, placed or not (`_curve_ref`); any other
         # trajectory is evaluated in Python (trajectory.chained) and handed in as `ref`
-        self.ellipse = isinstance(tr, Ellipse) and not tr.placed
-        if self.ellipse:
-            self.traj[:] = (1.0, tr.a, tr.b, tr.phase)
+        self.traj = trajectory_vector(ctrl.traj)
+        self.in_kernel = self.traj[T_CODE] != 0.0
 
     def step(self, t, pose, vel):
         c = self.ctrl
-        if not self.ellipse:
+        if not self.in_kernel:
             self.ref[:] = c.traj.chained(t)
         status = step_kernel(float(t), float(pose[0]), float(pose[1]), float(pose[2]), float(vel[0]),
                              float(vel[1]), self.traj, self.ref, self.P, c.W, c.nbr_sum, c.a_sum, c.beta,

@@ -134,10 +134,68 @@ def test_unplaced_ellipse_is_bit_identical_to_the_paper_formula():
                                      (0.8 * s, -1.0 * c), (0.8 * c, 1.0 * s))
 
 
+@settings(max_examples=examples(60))
+@given(trajectories(), st.floats(0.0, 600.0))
+def test_kernel_reference_is_bit_identical_to_the_python_one(traj, t):
+    """fast._curve_ref (the kernel's own evaluation of every kind, placed or not) = Trajectory.chained."""
+    from wmr_cosim.controller.fast import T_CODE, reference, trajectory_vector
+
+    v = trajectory_vector(traj)
+    assert v[T_CODE] != 0.0
+    out = np.empty(12)
+    reference(v, t, out)
+    assert np.array_equal(out, traj.chained(t)), (traj, t)
+
+
+def test_kernel_evaluates_the_kinds_and_hands_other_trajectories_to_python():
+    from wmr_cosim.controller.fast import trajectory_vector
+    from wmr_cosim.controller.trajectory import FunctionTrajectory
+
+    class Squashed(Ellipse):  # another curve under a known kind: must not take the kernel's ellipse code
+        def _canonical(self, s):
+            return super()._canonical(2.0 * s)
+
+    assert trajectory_vector(Circle(1.0, cx=0.5))[0] == 1.0 and trajectory_vector(Limacon(0.2, 0.5))[0] == 3.0
+    assert not trajectory_vector(Squashed(1.0, 0.5)).any()
+    assert not trajectory_vector(FunctionTrajectory(Ellipse(1.0, 0.5).derivatives)).any()
+
+
+TRAJS = [Ellipse(1.0, 0.8, rotation=0.5, cx=0.2), Circle(1.0, 0.78, cx=-0.6, cy=1.0, rate=0.8),
+         Lemniscate(1.2, 0.3, math.pi / 2, cx=1.0, rate=0.4), Limacon(0.15, 0.5, math.pi, cx=0.2, cy=0.3),
+         Limacon(0.15, 0.5, math.pi)]
+
+
+@pytest.mark.parametrize("traj", TRAJS, ids=["placed-ellipse", "circle", "lemniscate", "limacon", "unplaced-limacon"])
+def test_kernel_with_its_own_reference_equals_the_python_reference_run(traj):
+    """300 steps of the numba controller: the reference evaluated in the kernel gives the same weights and
+    voltages, bit for bit, as the reference evaluated in Python and handed in (the code before)."""
+    from wmr_cosim.controller import fast
+
+    p, dt = ControllerParams(), 0.002
+    x0 = traj.chained(0.0)[:3] + np.array([0.0, 0.0, 0.2])
+    out = []
+    for in_kernel in (True, False):
+        ctrl = AdaptiveController(p, traj, dt, backend="numba")
+        if not in_kernel:
+            ctrl._fast.traj[:] = 0.0
+            ctrl._fast.in_kernel = False
+        x, y, th = pose_from_chained(*x0)
+        plant = ReferencePlant.create(PlantParams(h_max=dt), x0=x, y0=y, theta0=th)
+        us = []
+        for k in range(300):
+            s = plant.s
+            u = ctrl.step(k * dt, (s.x, s.y, s.theta), (s.v, s.omega))
+            us.append(u)
+            plant.step(u[0], u[1], dt)
+        out.append((ctrl.W.copy(), np.array(us)))
+    assert isinstance(fast.Kernel, type) and np.abs(out[0][0]).max() > 1e-3
+    assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
+
+
 @pytest.mark.parametrize("traj", [Ellipse(1.0, 0.8, rotation=0.5, cx=0.2), Lemniscate(1.2, 0.3, math.pi / 2, cx=1.0, rate=0.4)],
                          ids=["placed-ellipse", "lemniscate"])
 def test_numba_kernel_uses_the_placed_reference(traj):
-    """The kernel's own ellipse code knows no placement: it must take the Python reference instead."""
+    """The numba kernel with a placed reference against the numpy controller (trajectory.chained)."""
     p, dt = ControllerParams(), 0.002
     x0 = traj.chained(0.0)[:3] + np.array([0.0, 0.0, 0.2])
     out = []
