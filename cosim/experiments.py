@@ -68,7 +68,12 @@ def check_knowledge_window(sc: Scenario) -> None:
                         f"use a longer --duration")
 
 
-def static_scenario(base: Scenario, knowledge: Path, name: str, perm: tuple[int, ...] | None = None) -> Scenario:
+def static_scenario(base: Scenario, knowledge: Path, name: str, perm: tuple[int, ...] | None = None,
+                    shift: tuple[int, ...] = (2,)) -> Scenario:
+    """The static controller (58) on `knowledge`; with `perm`, robot r tracks trajectory perm[r] and
+    starts at the same offset from it as from its own: x0_k - x_dk(0) + x_dk'(0) for the chained
+    components k in `shift`, the others kept. The paper's ellipses all start at theta_d = pi/2,
+    x2d = 0 (up to rounding): only x3 moves (z1(0) = -0.2); the study's trajectories need all three."""
     # a robot that crosses a barrier stays stopped (0 V) as in the paper's comparison, instead of
     # re-entering on a delayed reference (faults.reentry = "retime", meant for outages)
     ov: dict = {"run.learning": "static", "run.knowledge": str(knowledge), "run.name": name,
@@ -77,11 +82,12 @@ def static_scenario(base: Scenario, knowledge: Path, name: str, perm: tuple[int,
         for r, j in enumerate(perm):
             tr = dict(base.robots[j].trajectory)
             ov[f"robots[{r}].trajectory"] = tr
-            # same offset from the new trajectory as in the paper: z1(0) = -0.2, at rest
-            x1, x2, x3 = base.robots[r].x0
-            x3d0 = base.robots[r].make_trajectory().chained(0.0)[2]
-            x3d_new = base.robots[j].make_trajectory().chained(0.0)[2]
-            ov[f"robots[{r}].x0"] = [x1, x2, x3 - x3d0 + x3d_new]
+            x0 = list(base.robots[r].x0)
+            xd0 = base.robots[r].make_trajectory().chained(0.0)
+            xd_new = base.robots[j].make_trajectory().chained(0.0)
+            for k in shift:
+                x0[k] = x0[k] - xd0[k] + xd_new[k]
+            ov[f"robots[{r}].x0"] = [float(v) for v in x0]
     return base.with_overrides(ov)
 
 
@@ -138,20 +144,24 @@ def _finished(d: Path, sc: Scenario) -> dict | None:
     return m if m.get("scenario_sha256") == sc.sha256() else None
 
 
-def run_paper(out: str | Path, duration: float | None = None, *, progress: bool = True, log=print,
-              fresh: bool = False, workers: int | None = 1, scheduler: str | None = None) -> dict:
-    """Run every experiment (reusing finished runs of identical scenarios unless `fresh`).
+LEARNING = ("cooperative", "decentralized", "cooperative-frozen-beta", "decentralized-frozen-beta")
 
-    The four learning runs go to the executor together (`cosim.executor`: `workers` processes of
-    an embedded Dask cluster, or `scheduler`'s cluster; `workers=1`: here, one after the other),
-    then the six static and exchange runs that need their knowledge. Every run is deterministic,
-    so the metrics do not depend on the number of workers (only wall_s and rtf do)."""
-    out = Path(out).resolve()  # the static scenarios name knowledge files by absolute path
-    scs = paper_scenarios(duration)
+
+def run_experiments(out: Path, scs: dict[str, Scenario], exchanges: dict[str, tuple[int, ...]], *,
+                    shift: tuple[int, ...] = (2,), progress: bool = True, log=print, fresh: bool = False,
+                    workers: int | None = 1, scheduler: str | None = None) -> tuple[dict, dict[str, Path]]:
+    """The learning runs `scs` (keys `LEARNING`), then the static runs on their knowledge, then the
+    offline approximation errors; the machinery of `run_paper` and `cosim.study`.
+
+    Static runs, on the knowledge of "cooperative" and of "decentralized" (adaptive beta), with the
+    robots of `scs["cooperative"]`: static-{kind} on the robots' own trajectories, and
+    exchange-{name}-{kind} for every exchange, a permutation (robot r takes trajectory perm[r]),
+    starting at the same offset from it (`static_scenario`, `shift`).
+    A run directory out/<name> that holds a finished run of the same resolved scenario is reused
+    unless `fresh`. Returns ({"duration_s", "experiments", "offline_approximation"}, {name: run dir})."""
     for sc in scs.values():
         check_knowledge_window(sc)
     out.mkdir(parents=True, exist_ok=True)
-    t_all = time.perf_counter()
     metrics: dict = {"duration_s": scs["cooperative"].run.duration, "experiments": {}}
     runs: dict[str, Path] = {}
     order: list[str] = []
@@ -180,18 +190,25 @@ def run_paper(out: str | Path, duration: float | None = None, *, progress: bool 
                 log(f"    {name}: wall {m['wall_s']:.1f} s (rtf {m['rtf']:.1f}), worst pos_rms {worst * 1e3:.3f} mm, "
                     f"violations {viol}, spread {m['consensus_spread']:.4f}, bus {m['bus']['load_pct']:.1f} %")
 
-        phase({name: scs[name] for name in ("cooperative", "decentralized", "cooperative-frozen-beta",
-                                            "decentralized-frozen-beta")})
+        phase({name: scs[name] for name in LEARNING})
         base = scs["cooperative"]
         static = {}
         for kind in ("cooperative", "decentralized"):
             static[f"static-{kind}"] = static_scenario(base, runs[kind] / "knowledge.npz", f"static-{kind}")
-        for pname, perm in PERMUTATIONS.items():
+        for pname, perm in exchanges.items():
             for kind in ("cooperative", "decentralized"):
                 name = f"exchange-{pname}-{kind}"
-                static[name] = static_scenario(base, runs[kind] / "knowledge.npz", name, perm)
+                static[name] = static_scenario(base, runs[kind] / "knowledge.npz", name, perm, shift)
         phase(static)
     metrics["experiments"] = {name: metrics["experiments"][name] for name in order}
+    metrics["offline_approximation"] = offline_summary(runs, base)
+    return metrics, runs
+
+
+def offline_summary(runs: dict[str, Path], base: Scenario) -> dict:
+    """`offline_approximation` of the cooperative and decentralized knowledge, adaptive and frozen
+    beta, on the orbits of the cooperative run, with the foreign-orbit ratio decentralized /
+    cooperative per robot."""
     names = base.names
     spec = base.controller.rbf
     approx = {}
@@ -206,7 +223,22 @@ def run_paper(out: str | Path, duration: float | None = None, *, progress: bool 
                  for n in names}
         approx["frozen_beta" if suffix else "adaptive_beta"] = {"relative_rms_error": table, "summary": summ,
                                                                  "foreign_ratio_dec_over_coop": ratio}
-    metrics["offline_approximation"] = approx
+    return approx
+
+
+def run_paper(out: str | Path, duration: float | None = None, *, progress: bool = True, log=print,
+              fresh: bool = False, workers: int | None = 1, scheduler: str | None = None) -> dict:
+    """Run every experiment (reusing finished runs of identical scenarios unless `fresh`).
+
+    The four learning runs go to the executor together (`cosim.executor`: `workers` processes of
+    an embedded Dask cluster, or `scheduler`'s cluster; `workers=1`: here, one after the other),
+    then the six static and exchange runs that need their knowledge. Every run is deterministic,
+    so the metrics do not depend on the number of workers (only wall_s and rtf do)."""
+    out = Path(out).resolve()  # the static scenarios name knowledge files by absolute path
+    scs = paper_scenarios(duration)
+    t_all = time.perf_counter()
+    metrics, runs = run_experiments(out, scs, PERMUTATIONS, progress=progress, log=log, fresh=fresh,
+                                    workers=workers, scheduler=scheduler)
     metrics["verdicts"] = verdicts(metrics)
     from .compare import write_paper_recordings
     write_paper_recordings(out, runs, metrics["verdicts"])  # verdicts into each trace.rrd, compare-*.rrd
