@@ -8,6 +8,7 @@ Commands:
   controller real-time: one robot's controller node on a bus
   bus-load   worst-case CAN bus load of a scenario (no simulation)
   sweep      many runs over axes of scenario fields, on Dask (results table + report)
+  study      the paper's experiment design on a study's robots (studies/diverse-trajectories)
   compare    several run directories in one Rerun recording, the same quantities overlaid
   export-log convert a run's CAN log to another format (.mf4, .asc, .blf, .log, .log.gz)
   handshake  the scenario digest a real-time node announces (for a foreign ECU's HELLO frame)
@@ -245,6 +246,20 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 1 if c.get("failed", 0) or c.get("invalid", 0) else 0
 
 
+def _cmd_study(args: argparse.Namespace) -> int:
+    from .records.rundir import check_dir_name
+    from .study import run_study
+
+    check_dir_name(args.out)
+    m = run_study(args.study, Path(args.out), args.duration, progress=not args.quiet, fresh=args.fresh,
+                  log=(lambda *a, **k: None) if args.quiet else print, workers=args.workers,
+                  scheduler=args.scheduler, exchanges=args.exchanges)
+    print(f"{args.out}/report.md written ({m['wall_s']:.0f} s): {m['answer']}")
+    for k, ok in m["verdicts"].items():
+        print(f"  {'PASS' if ok else 'MISS'}: {k}")
+    return 0
+
+
 def _cmd_handshake(args: argparse.Namespace) -> int:
     from .handshake import handshake_digest
     from .scenario import load_scenario
@@ -300,6 +315,16 @@ def _cmd_export_log(args: argparse.Namespace) -> int:
     return 0
 
 
+def _experiment_options(p: argparse.ArgumentParser) -> None:
+    """--fresh, --workers, --scheduler, --quiet of `paper` and `study`."""
+    p.add_argument("--fresh", action="store_true",
+                   help="re-run every experiment (default: reuse finished runs of the identical scenario in DIR)")
+    p.add_argument("--workers", type=_workers, default=None,
+                   help="runs in parallel on an embedded Dask cluster (default: one per core; 1: one after the other)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="an existing Dask scheduler instead")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="wmr-cosim", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -307,12 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("paper", help="run the paper's experiments and write DIR/report.md")
     p.add_argument("--out", default="results/paper", help="output directory (default: results/paper)")
     p.add_argument("--duration", type=_positive, default=None, help="seconds per experiment (default: 500)")
-    p.add_argument("--fresh", action="store_true",
-                   help="re-run every experiment (default: reuse finished runs of the identical scenario in DIR)")
-    p.add_argument("--workers", type=_workers, default=None,
-                   help="runs in parallel on an embedded Dask cluster (default: one per core; 1: one after the other)")
-    p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="an existing Dask scheduler instead")
-    p.add_argument("--quiet", action="store_true", help="no progress output")
+    _experiment_options(p)
     p.set_defaults(func=_cmd_paper)
 
     p = sub.add_parser("run", help="run one scenario into a run directory")
@@ -376,6 +396,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=_cmd_sweep)
 
+    p = sub.add_parser("study", help="a study's learning, static and exchange runs, offline errors, report.md")
+    p.add_argument("study", help="study directory (with study.toml) or study file; see studies/README.md")
+    p.add_argument("--out", required=True, help="output directory (one run directory per experiment)")
+    p.add_argument("--duration", type=_positive, default=None,
+                   help="seconds per run (default: study.toml's duration, else the scenarios')")
+    p.add_argument("--exchanges", choices=("cyclic", "derangements"), default=None,
+                   help="the exchange runs (default: the study file's, cyclic)")
+    _experiment_options(p)
+    p.set_defaults(func=_cmd_study)
+
     p = sub.add_parser("compare", help="several runs in one Rerun recording (each under its run name)")
     p.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run directories (trace.npz, metrics.json, ...)")
     p.add_argument("--out", required=True, metavar="FILE.rrd", help="the recording to write")
@@ -411,7 +441,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
     old = None
-    if args.command in ("run", "resume", "paper", "plant") and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+    if args.command in ("run", "resume", "paper", "study", "plant") and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
         try:
             old = signal.signal(signal.SIGTERM, _on_sigterm)
         except ValueError:  # not the main thread

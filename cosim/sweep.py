@@ -106,17 +106,22 @@ def _short(v: Any) -> str:
 
 # -- the sweep file --------------------------------------------------------------------------
 
+def read_toml(path: Path, error: type[UserError] | None = None) -> dict:
+    """A TOML file's data; a missing, unreadable or malformed file is one line (`error`, default SweepError)."""
+    error = error or SweepError
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise error(f"{path}: file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise error(f"{path}: cannot read ({type(exc).__name__})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{path}: not TOML ({' '.join(str(exc).split())})") from None
+
+
 def load_sweep(path: str | Path) -> Sweep:
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SweepError(f"{path}: file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SweepError(f"{path}: cannot read ({type(exc).__name__})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise SweepError(f"{path}: not TOML ({' '.join(str(exc).split())})") from None
-    return parse_sweep(data, path.resolve().parent, source=path)
+    return parse_sweep(read_toml(path), path.resolve().parent, source=path)
 
 
 def parse_sweep(data: dict, base_dir: Path, *, source: Path | None = None) -> Sweep:
