@@ -201,6 +201,11 @@ def verdicts(mats: dict, approx: dict, names: list[str]) -> dict:
                  for i, j in off]
     fig["dec_worse_cells"] = sum(dec_worse)
     fig["cells"] = len(off)
+    fig["coop_own_violating_robots"] = sum(1 for i in range(n) if c["violations"][i][i] > 0)
+    fig["dec_own_violating_robots"] = sum(1 for i in range(n) if d["violations"][i][i] > 0)
+    fig["coop_foreign_violating_cells"] = sum(1 for i, j in off if c["violations"][i][j] > 0)
+    fig["dec_foreign_violating_cells"] = sum(1 for i, j in off if d["violations"][i][j] > 0)
+    fig["robots"] = n
     fr = approx["frozen_beta"]["foreign_ratio_dec_over_coop"]
     fig["offline_ratio_frozen_min"] = min(fr.values())
     co = approx["frozen_beta"]["summary"]["cooperative"]
@@ -219,23 +224,34 @@ def verdicts(mats: dict, approx: dict, names: list[str]) -> dict:
     return {"verdicts": v, "figures": fig}
 
 
-def answer(v: dict) -> str:
-    """The one-paragraph answer to "does cooperative knowledge generalise to distinct orbits?"."""
+def answer(v: dict, f: dict, approx: dict, duration: float) -> str:
+    """The answer to "does cooperative knowledge generalise to distinct orbits?", from the verdicts and
+    their figures (`verdicts`)."""
     ok = list(v.values())
-    gen = ok[0] and ok[1]
-    contrast = ok[3] and ok[4]
-    if gen and contrast:
-        return ("Yes: with cooperative knowledge every robot tracks every other robot's trajectory inside the "
-                "barriers and about as well as that trajectory's own knowledge, and decentralized knowledge "
-                "does not, as on the paper's trajectories.")
-    if gen:
-        return ("Cooperative knowledge generalises (no violation, tracking close to the own knowledge's), but the "
-                "paper's contrast with decentralized knowledge does not hold everywhere (see the verdicts): "
-                "on these orbits the static controller tracks foreign trajectories without sharing too.")
-    if ok[0]:
-        return ("Only partly: cooperative knowledge keeps every robot inside its barriers on foreign trajectories, "
-                "but it tracks some of them clearly worse than their own knowledge does (see the matrices).")
-    return ("No: with cooperative knowledge some robot crosses a barrier on another robot's trajectory.")
+    n, cells = f["robots"], f["cells"]
+    co = approx["frozen_beta"]["summary"]["cooperative"]
+    own = list(co["own_orbit"].values())
+    foreign = list(co["foreign_orbits_mean"].values())
+    ratio = list(approx["frozen_beta"]["foreign_ratio_dec_over_coop"].values())
+    offline = (f"Offline (β̂ frozen), cooperative W̄ approximates f with a relative error of {min(own):.3f}–"
+               f"{max(own):.3f} on its own orbit and {min(foreign):.3f}–{max(foreign):.3f} on the others' (mean); "
+               f"decentralized W̄ is {min(ratio):.2f}–{max(ratio):.2f} times worse there.")
+    closed = (f"Closed loop (static controller (58), {duration:g} s of learning): with cooperative knowledge "
+              f"{f['coop_own_violating_robots']} of {n} robots cross a barrier on their own trajectory and "
+              f"{f['coop_foreign_violating_cells']} of {cells} (knowledge, foreign trajectory) cells cross; with "
+              f"decentralized knowledge {f['dec_own_violating_robots']} of {n} and {f['dec_foreign_violating_cells']} "
+              f"of {cells}.")
+    if ok[0] and ok[1]:
+        head = "Yes." if ok[3] and ok[4] else "Yes, but not because of cooperation alone (see the verdicts)."
+    elif ok[0]:
+        head = ("Partly: no violation, but some foreign trajectories are tracked clearly worse than with their own "
+                "knowledge.")
+    elif f["coop_own_violating_robots"]:
+        head = ("No, not at this learning time: the cooperative W̄ does not even keep the static controller inside "
+                "the barriers on the robots' own trajectories.")
+    else:
+        head = "No: with cooperative knowledge some robot crosses a barrier on another robot's trajectory."
+    return f"{head} {closed} {offline}"
 
 
 def run_study(path: str | Path, out: str | Path, duration: float | None = None, *, progress: bool = True,
@@ -259,7 +275,8 @@ def run_study(path: str | Path, out: str | Path, duration: float | None = None, 
     mats = static_matrices(metrics["experiments"], names, ex)
     metrics["static_matrices"] = mats
     metrics.update(verdicts(mats, metrics["offline_approximation"], names))
-    metrics["answer"] = answer(metrics["verdicts"])
+    metrics["answer"] = answer(metrics["verdicts"], metrics["figures"], metrics["offline_approximation"],
+                               metrics["duration_s"])
     metrics["orbit_distances"] = _orbit_distances(base)
     metrics["wall_s"] = time.perf_counter() - t0
     write_json_atomic(out / "metrics.json", metrics)
