@@ -335,8 +335,8 @@ def write_report(out: Path, m: dict) -> Path:
     L += ["| verdict | |", "| --- | --- |"]
     L += [f"| {k} | {'PASS' if ok else 'MISS'} |" for k, ok in m["verdicts"].items()]
     f = m["figures"]
-    L += ["", f"Figures: violations on foreign trajectories {f['coop_foreign_violations']} (cooperative) and "
-          f"{f['dec_foreign_violations']} (decentralized) of {f['cells']} cells; worst foreign/own pos_rms "
+    L += ["", f"Figures: steps in violation, summed over the {f['cells']} foreign cells: {f['coop_foreign_violations']} "
+          f"(cooperative), {f['dec_foreign_violations']} (decentralized); worst foreign/own pos_rms "
           f"{f['coop_foreign_over_own']:.2f} (cooperative), {f['dec_foreign_over_own']:.2f} (decentralized); "
           f"cells where decentralized knowledge is >= {DEC_OVER_COOP_MIN:g}x worse or crosses: "
           f"{f['dec_worse_cells']} of {f['cells']}; offline foreign-orbit ratio decentralized / cooperative "
@@ -393,9 +393,14 @@ def _plots(out: Path, m: dict) -> list[Path]:
     d = out / "plots"
     d.mkdir(exist_ok=True)
 
-    def heat(ax, A, title, fmt, viol=None):
+    def lim(*mats):  # one log10 colour scale for the panels compared side by side
+        v = np.concatenate([np.asarray(M, dtype=float).ravel() for M in mats])
+        v = np.log10(v[np.isfinite(v) & (v > 0)])
+        return (float(v.min()), float(v.max())) if v.size else (None, None)
+
+    def heat(ax, A, title, fmt, viol=None, scale=(None, None)):
         A = np.asarray(A, dtype=float)
-        ax.imshow(np.log10(np.where(A > 0, A, np.nan)), cmap="viridis")
+        ax.imshow(np.log10(np.where(A > 0, A, np.nan)), cmap="viridis", vmin=scale[0], vmax=scale[1])
         for i in range(n):
             for j in range(n):
                 mark = " ✗" if viol is not None and viol[i][j] else ""
@@ -408,18 +413,21 @@ def _plots(out: Path, m: dict) -> list[Path]:
 
     files = []
     fig, axs = plt.subplots(1, 2, figsize=(9, 4.2), layout="constrained")
+    sc = lim(*(m["static_matrices"][k]["pos_rms_m"] for k in ("cooperative", "decentralized")))
+    sc = tuple(v + 3.0 for v in sc) if sc[0] is not None else sc  # m -> mm
     for ax, kind in zip(axs, ("cooperative", "decentralized")):
         M = m["static_matrices"][kind]
         heat(ax, np.asarray(M["pos_rms_m"]) * 1e3, f"static, {kind} knowledge: pos_rms (mm), ✗ violation",
-             lambda x: f"{x:.3g}", M["violations"])
+             lambda x: f"{x:.3g}", M["violations"], sc)
     files.append(d / "static-pos-rms.png")
     fig.savefig(files[-1], dpi=80)
     plt.close(fig)
     fig, axs = plt.subplots(1, 3, figsize=(13, 4.2), layout="constrained")
     a = m["offline_approximation"]["frozen_beta"]["relative_rms_error"]
+    tabs = {kind: [[a[kind][p][q] for q in names] for p in names] for kind in ("cooperative", "decentralized")}
+    sc = lim(*tabs.values())
     for ax, kind in zip(axs[:2], ("cooperative", "decentralized")):
-        heat(ax, [[a[kind][p][q] for q in names] for p in names], f"offline ‖f − f̂‖/‖f‖, {kind}, frozen β",
-             lambda x: f"{x:.2f}")
+        heat(ax, tabs[kind], f"offline ‖f − f̂‖/‖f‖, {kind}, frozen β", lambda x: f"{x:.2f}", scale=sc)
     x = np.arange(n)
     for k, (beta, lab) in enumerate((("adaptive_beta", "adaptive β"), ("frozen_beta", "frozen β"))):
         r = m["offline_approximation"][beta]["foreign_ratio_dec_over_coop"]
