@@ -5,6 +5,8 @@
 ``remote://HOST:PORT``                 python-can-remote client (``ws://HOST:PORT/``), for
                                        nodes in other processes; any host for the client
 ``socketcan://IFNAME``                 Linux SocketCAN (``vcan0``, ``can0``)
+``shm://NAME``                         shared-memory rings between the processes of this
+                                       machine (`bus.shm`; hosted by `bus.shm.ShmHost`)
 =====================================  ===================================================
 
 ``open_bus(url)`` raises :class:`BusURLError` (a ``ValueError``, one-line message) for
@@ -33,8 +35,8 @@ from wmr_cosim.errors import UserError
 _NAME = re.compile(r"[A-Za-z0-9_.\-]{1,64}\Z")
 _IFNAME = re.compile(r"[A-Za-z0-9_.\-]{1,15}\Z")  # Linux IFNAMSIZ - 1
 _HOST = re.compile(r"[A-Za-z0-9.\-]{1,253}\Z")
-SCHEMES = ("virtual", "remote", "socketcan")
-_USAGE = "expected virtual://NAME, remote://HOST:PORT or socketcan://IFNAME"
+SCHEMES = ("virtual", "remote", "socketcan", "shm")
+_USAGE = "expected virtual://NAME, remote://HOST:PORT, socketcan://IFNAME or shm://NAME"
 
 
 class BusURLError(UserError, ValueError):
@@ -65,6 +67,10 @@ def parse_bus_url(url: str) -> BusURL:
         if not _NAME.match(rest):
             raise BusURLError(f"malformed bus URL {url!r}: NAME must be 1-64 of A-Z a-z 0-9 _ . -")
         return BusURL("virtual", rest)
+    if scheme == "shm":
+        if not _NAME.match(rest):
+            raise BusURLError(f"malformed bus URL {url!r}: NAME must be 1-64 of A-Z a-z 0-9 _ . -")
+        return BusURL("shm", rest)
     if scheme == "socketcan":
         if not _IFNAME.match(rest):
             raise BusURLError(f"malformed bus URL {url!r}: IFNAME must be 1-15 of A-Z a-z 0-9 _ . -")
@@ -140,6 +146,16 @@ def open_bus(url: str = "virtual://wmr", *, receive_own_messages: bool = False, 
 
         return FastVirtualBus(channel=u.channel, fd=True, receive_own_messages=receive_own_messages,
                               can_filters=can_filters)
+    if u.scheme == "shm":
+        from .shm import ShmBus, shm_available
+
+        ok, why = shm_available()
+        if not ok:
+            raise BusUnavailableError(f"{url}: {why}")
+        try:
+            return ShmBus(u.channel, receive_own_messages=receive_own_messages, can_filters=can_filters)
+        except can.CanError as exc:
+            raise BusUnavailableError(f"{url}: {_one_line(exc)}") from None
     if u.scheme == "socketcan":
         ok, why = socketcan_available()
         if not ok:

@@ -203,7 +203,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
         if sc.faults.injects:
             raise UserError("--fault / [faults]: fault injection is a lockstep feature (not with --realtime)")
         from .realtime import run_realtime
-        m = run_realtime(sc, Path(args.out), progress=not args.quiet)
+        from .rtsetup import parse_rt_options
+        m = run_realtime(sc, Path(args.out), progress=not args.quiet, rt=parse_rt_options(args.rt))
+    elif args.rt:
+        raise UserError("--rt: real-time levers need --realtime")
     else:
         from .run import run_scenario
         m = run_scenario(sc, Path(args.out), progress=not args.quiet, checkpoint_every=args.checkpoint_every)
@@ -320,6 +323,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="run directory to write")
     p.add_argument("--duration", type=_positive, default=None, help="override run.duration [s]")
     p.add_argument("--realtime", action="store_true", help="pace the steps to the wall clock (HIL mode)")
+    p.add_argument("--rt", action="append", default=[], metavar="KEY=VALUE",
+                   help="real-time lever (repeatable): transport=shm|relay, sched=fifo|other, priority=N, "
+                        "pin=none|split, mlock=on|off, gc=quiet|auto, spin_us=N, bus_spin_us=N, nodelay=on|off "
+                        "(README, 'Real-time (HIL) mode')")
     p.add_argument("--fault", type=_fault, action="append", default=[], metavar="KEY=VALUE",
                    help="set a [faults] field, e.g. loss.sensor=0.05 (repeatable; see scenarios/README.md)")
     p.add_argument("--checkpoint-every", type=_positive, default=None, metavar="SECONDS",

@@ -53,12 +53,13 @@ from .assembly import System, make_scheduler
 from .faults import ORIGIN_MASTER
 from .handshake import VERSION as HELLO_VERSION, ScenarioMismatch, handshake_digest, mismatch_text
 
-__all__ = ["LockstepClock", "WallClock", "QuietGC", "deadline_margin", "percentiles", "selectable", "tcp_nodelay",
+__all__ = ["LockstepClock", "WallClock", "QuietGC", "AutoGC", "loop_gc", "deadline_margin", "percentiles", "selectable", "tcp_nodelay",
            "ControllersMissing", "BusLost", "SPIN_S", "SLIP_AFTER", "HELLO_EVERY_S"]
 
 SPIN_S = 3e-4  # the last 0.3 ms before a step start is busy-waited (sleep/select wake-up is coarser)
 SLIP_AFTER = 0.5  # a step starting later than this fraction of dt re-anchors the schedule
 POLL_S = 5e-5  # sleep between polls of a bus that cannot be waited on (see `selectable`)
+JITTER_EDGES_US = (0, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000, 10000, 20000)  # metrics.json jitter_histogram
 HELLO_EVERY_S = 0.25  # the plant side's HELLO while it waits for the controllers (and at once after each new one)
 _HB_STATE_NAMES = {v: k for k, v in HB_STATES.items()}
 _AUTHORITY_KEYS = ("conflicting_commands", "conflict_steps", "conflict_reaction", "implausible_commands",
@@ -253,6 +254,27 @@ class QuietGC:
         gc.unfreeze()
 
 
+class AutoGC:
+    """`QuietGC`'s interface with Python's automatic collector left as it is (``--rt gc=auto``)."""
+
+    collections = 0
+    max_s = 0.0
+
+    def __enter__(self) -> "AutoGC":
+        return self
+
+    def maybe_collect(self, now: float) -> None:
+        pass
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+
+def loop_gc(quiet: bool = True):
+    """The collector policy of a real-time loop, entered: `QuietGC` or `AutoGC`."""
+    return (QuietGC() if quiet else AutoGC()).__enter__()
+
+
 def tcp_nodelay(bus) -> None:
     """python-can-remote clients write small frames back to back: switch Nagle off (no-op otherwise)."""
     sock = getattr(bus, "socket", None)
@@ -275,6 +297,8 @@ def selectable(bus) -> bool:
     """
     if isinstance(bus, VirtualBus):
         return type(bus.queue) is queue.Queue
+    if getattr(bus, "timed_recv_ends", False):  # bus.shm.ShmBus: a futex wait with a timeout
+        return True
     try:
         return bus.fileno() >= 0
     except Exception:  # noqa: BLE001 - NotImplementedError for buses without a descriptor
@@ -290,8 +314,11 @@ class WallClock:
     label = " realtime"
 
     def __init__(self, system: System, bus: can.BusABC, *, bus_url: str = "",
-                 check: Callable[[], None] | None = None, check_every_s: float = 0.25):
+                 check: Callable[[], None] | None = None, check_every_s: float = 0.25,
+                 spin_s: float = SPIN_S, quiet_gc: bool = True):
         s = self.s = system
+        self.spin_s = float(spin_s)
+        self.quiet_gc = quiet_gc
         self.bus = bus
         self.bus_url = bus_url
         self.check = check
@@ -315,6 +342,7 @@ class WallClock:
         self._pending_log: list[can.Message] = []
         # statistics
         self.jitter = np.zeros(n)  # s, actual - scheduled step start
+        self.misses_at = np.zeros((R, n), dtype=np.int32)  # each robot's deadline misses after step k
         self.cmd_latency = np.full((R, n), np.nan)  # s, SYNC sent -> own command received
         self.overruns = 0
         self.max_lag_steps = 0
@@ -329,7 +357,7 @@ class WallClock:
         self.hb_state: list[str | None] = [None] * R
         self.seen = np.zeros(R, dtype=bool)
         self.loop_wall_s = 0.0
-        self.gc: QuietGC | None = None
+        self.gc: QuietGC | AutoGC | None = None
         self.t0 = 0.0
         self._t_begin = 0.0
         self._t_k = 0.0
@@ -441,8 +469,8 @@ class WallClock:
                 on(msg)
 
     def _wait_until(self, t_target: float) -> None:
-        """Serve received frames until t_target - SPIN_S, then busy-wait to t_target."""
-        self._serve_until(t_target - SPIN_S)
+        """Serve received frames until t_target - spin_s, then busy-wait to t_target."""
+        self._serve_until(t_target - self.spin_s)
         pc = time.perf_counter
         while pc() < t_target:
             pass
@@ -514,7 +542,7 @@ class WallClock:
 
     # -- the step -------------------------------------------------------------------------------
     def start(self, engine) -> None:
-        self.gc = QuietGC().__enter__()
+        self.gc = loop_gc(self.quiet_gc)
         self.t0 = time.perf_counter() + 0.01
         self._t_begin = self.t0  # t0 moves with slips; the wall time does not
 
@@ -570,6 +598,7 @@ class WallClock:
         if t_next - pc() > 2e-4:
             self._flush_log()  # else later: the frames wait in the list, in order
         self.s.sched.advance()
+        self.misses_at[:, k] = self.s.bridge.misses
         now = pc()
         if now > t_next:
             self.overruns += 1
@@ -620,7 +649,29 @@ class WallClock:
     def load_state(self, st: dict) -> None:
         raise NotImplementedError("real-time runs have no checkpoints")
 
-    # -- the "realtime" section of metrics.json ----------------------------------------------------
+    # -- the "realtime" section of metrics.json, the recording's /bus/realtime series ---------------
+    def jitter_histogram(self) -> dict:
+        """Step-start jitter counts per bin [us] (`JITTER_EDGES_US`; the last bin is open)."""
+        j = self.jitter[:self.steps_done] * 1e6
+        counts, _ = np.histogram(j, bins=np.asarray(JITTER_EDGES_US + (np.inf,)))
+        return {"edges_us": list(JITTER_EDGES_US), "counts": counts.astype(int).tolist()}
+
+    def transport(self) -> dict:
+        """The bus handle's own counters where it has them (bus.shm: frames lost, refused, peers lost)."""
+        return {key: int(getattr(self.bus, key)) for key in ("frames_lost", "refused", "peers_lost")
+                if isinstance(getattr(self.bus, key, None), int)}
+
+    def rrd_series(self) -> dict:
+        """`write_rrd` extra_scalars: jitter per step [us] and each robot's deadline misses so far
+        (/extra/realtime_jitter_us, /extra/realtime_deadline_misses: the "extra series" view)."""
+        k = self.steps_done
+        if not k:
+            return {}
+        t = np.arange(k) * self.dt
+        names = [rb.name for rb in self.s.sc.robots]
+        return {"realtime_jitter_us": (t, self.jitter[:k] * 1e6, "step start jitter [us]"),
+                "realtime_deadline_misses": (t, self.misses_at[:, :k].T.astype(float), names)}
+
     def report(self, controllers: dict[int, dict]) -> dict:
         s = self.s
         sc, k, R = s.sc, self.steps_done, s.sc.n_robots
@@ -638,11 +689,15 @@ class WallClock:
             "loop_wall_s": self.loop_wall_s,
             "rtf": k * self.dt / self.loop_wall_s if self.loop_wall_s > 0 else None,
             "jitter_us": percentiles(self.jitter[:k] * 1e6),
+            "jitter_histogram": self.jitter_histogram(),
             "deadline_margin_us": self.margin * 1e6,
-            "spin_us": SPIN_S * 1e6,
+            "spin_us": self.spin_s * 1e6,
+            "gc": "quiet" if self.quiet_gc else "auto",
             "deadline_misses": b.deadline_misses,
             "deadline_miss_fraction": b.deadline_misses / (steps * R),
             "deadline_misses_by_robot": {n: int(b.misses[r]) for r, n in enumerate(names)},
+            "deadline_miss_fraction_by_robot": {n: int(b.misses[r]) / steps for r, n in enumerate(names)},
+            "transport": self.transport(),
             "stale_commands": b.stale_commands,
             "duplicate_commands": b.duplicate_commands,
             "future_commands": b.future_commands,

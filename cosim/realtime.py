@@ -67,6 +67,7 @@ python-can-remote and SocketCAN hardware.
 """
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import json
 import math
@@ -96,7 +97,8 @@ from wmr_cosim.errors import UserError
 from wmr_cosim.timebase import period_steps
 
 from .assembly import assemble, make_catalog, make_node
-from .clocks import BusLost, ControllersMissing, QuietGC, WallClock, selectable, tcp_nodelay
+from . import rtsetup
+from .clocks import BusLost, ControllersMissing, WallClock, loop_gc, selectable, tcp_nodelay
 from .engine import Engine
 from .handshake import VERSION as HELLO_VERSION, ScenarioMismatch, handshake_digest, mismatch_text
 from .node import ControllerNode, NodePort
@@ -109,6 +111,7 @@ from .records.rundir import (
     write_json_atomic,
     write_run_files,
 )
+from .rtsetup import RtOptions
 from .scenario import Scenario
 
 __all__ = ["BusLost", "ControllersMissing", "NoPlant", "PacedTx", "PlantLoop", "ScenarioMismatch", "acceptance_filters",
@@ -140,6 +143,15 @@ def close_bus(bus) -> None:
             can.BusABC.shutdown(bus)
         except Exception:  # noqa: BLE001
             pass
+
+
+def _bus_options(bus, rt: RtOptions) -> None:
+    """The transport levers of `rt` on an open bus: TCP_NODELAY (python-can-remote clients) and
+    the receive spin of a shm:// bus."""
+    if rt.nodelay == "on":
+        tcp_nodelay(bus)
+    if hasattr(bus, "spin_s") and hasattr(bus, "timed_recv_ends"):
+        bus.spin_s = rt.bus_spin_us * 1e-6
 
 
 class _HelloTap:
@@ -322,8 +334,11 @@ def acceptance_filters(ids) -> list[dict]:
 
 def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_timeout: float = 5.0, *,
                            stats_path: str | Path | None = None, knowledge=None,
-                           stop: threading.Event | None = None) -> dict:
+                           stop: threading.Event | None = None, rt: RtOptions | None = None) -> dict:
     """One robot's controller node on the bus at `bus_url` until the plant stops sending SYNC.
+
+    `rt` (default: from the environment variable WMR_RT, `cosim.rtsetup`): scheduling class,
+    affinity, locked memory and the collector policy of this process (`_controller_setup`).
 
     The bus is opened with the node's IDs (SYNC, its sensor frame, its neighbours' weight
     segments) as acceptance filters, so other robots' traffic costs the node nothing.
@@ -339,6 +354,7 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
         raise UserError(f"robot index {r} outside 0..{sc.n_robots - 1}")
     check_realtime_scenario(sc)
     parse_bus_url(bus_url)  # one-line BusURLError before any heavy work
+    rt = rt if rt is not None else rtsetup.from_env()
     if sc.run.learning == "static" and knowledge is None:
         knowledge = load_knowledge(sc.run.knowledge, expect_grid=sc.controller.rbf, expect_robots=sc.n_robots)
     name = sc.robots[r].name
@@ -350,13 +366,14 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
     timers = _Timers()
     node = timers.node = make_node(sc, r, tx, knowledge=knowledge, timer=timers)
     bus = open_bus(bus_url, can_filters=acceptance_filters(set(node.interested()) | {cat.frame_id("hello", None)}))
-    tcp_nodelay(bus)
+    _bus_options(bus, rt)
     tap = _HelloTap(bus, cat, r, hello, name, bus_url)
     stop = stop if stop is not None else threading.Event()
     old_handler = None
     if threading.current_thread() is threading.main_thread():
         old_handler = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     quiet = None
+    setup: dict = {}
     outcome = "ended"
     syncs = 0
     t_first = t_last = None
@@ -365,7 +382,8 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
         port = NodePort(tap, [node])  # the tap until the plant side's HELLO has matched
         can_block = selectable(bus)
         hb_period = min(0.1, sc.bus.heartbeat_period) if sc.bus.heartbeat_period > 0 else 0.1
-        quiet = QuietGC().__enter__()
+        setup = rtsetup.apply(rt, "controller")  # after the warm-up: its pages are locked too
+        quiet = loop_gc(rt.quiet_gc)
         last_sync = node.sync_step
         t_hb = -math.inf
         t_start = time.monotonic()
@@ -430,6 +448,7 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
         stats = _controller_stats(node, name, outcome, syncs, t_first, t_last)
         stats["weight_frames_unsent"] = len(tx.queue)  # still queued when the run ended
         stats["weight_queue_max"] = tx.max_queued
+        stats["process_setup"] = setup
         if stats_path is not None:
             write_json_atomic(stats_path, stats)
     return {k: v for k, v in stats.items() if not isinstance(v, (list, dict))}
@@ -469,11 +488,13 @@ class PlantLoop(Engine):
     `WallClock` on `bus`; the controllers are elsewhere on that bus."""
 
     def __init__(self, sc: Scenario, bus: can.BusABC, *, fmu_path=None, log_path=None, progress: bool = False,
-                 bus_url: str = "", check: Callable[[], None] | None = None):
+                 bus_url: str = "", check: Callable[[], None] | None = None, rt: RtOptions | None = None):
         check_realtime_scenario(sc)
+        rt = rt or RtOptions()
         system = assemble(sc, nodes=False, fmu_path=fmu_path, log_path=log_path)
         self.clock: WallClock
-        super().__init__(system, WallClock(system, bus, bus_url=bus_url, check=check), progress=progress)
+        super().__init__(system, WallClock(system, bus, bus_url=bus_url, check=check, spin_s=rt.spin_s,
+                                           quiet_gc=rt.quiet_gc), progress=progress)
 
     @property
     def trace(self):
@@ -541,17 +562,23 @@ def check_realtime_scenario(sc: Scenario) -> None:
 def _run_plant(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bool, start_timeout: float,
                check: Callable[[], None] | None = None, collect: Callable[[], dict] | None = None,
                plant_bus: Callable[[], can.BusABC] | None = None,
-               started: Callable[[PlantLoop], None] | None = None) -> dict:
+               started: Callable[[PlantLoop], None] | None = None, rt: RtOptions | None = None,
+               setup: dict | None = None) -> dict:
     """The plant loop on `plant_bus()` (default `open_bus(bus_url)`: the URL the controllers use);
-    `started(loop)` is called once every controller is present, before the first step."""
+    `started(loop)` is called once every controller is present, before the first step. `rt`: the
+    real-time options (`cosim.rtsetup`); `setup`: what `rtsetup.apply` obtained for this process
+    (applied here when None)."""
     check_realtime_scenario(sc)
+    rt = rt or rtsetup.from_env()
+    if setup is None:
+        setup = rtsetup.apply(rt, "plant")
     t_wall = time.perf_counter()
     bus = plant_bus() if plant_bus is not None else open_bus(bus_url)
-    tcp_nodelay(bus)
+    _bus_options(bus, rt)
     loop = None
     try:
         log = stage / sc.bus.log if (stage is not None and sc.bus.log) else None
-        loop = PlantLoop(sc, bus, log_path=log, progress=progress, bus_url=bus_url, check=check)
+        loop = PlantLoop(sc, bus, log_path=log, progress=progress, bus_url=bus_url, check=check, rt=rt)
         waited = loop.wait_for_controllers(start_timeout)
         if started is not None:
             started(loop)
@@ -568,6 +595,8 @@ def _run_plant(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bool
         controllers = collect() if collect is not None else {}
         metrics = loop.metrics(controllers, wall_s=time.perf_counter() - t_wall)
         metrics["complete"] = lost is None
+        metrics["realtime"]["options"] = dataclasses.asdict(rt)
+        metrics["realtime"]["process_setup"] = {"plant": setup}
         if lost is not None:
             metrics["incomplete_reason"] = str(lost)
         events = loop.system.all_events()
@@ -575,7 +604,8 @@ def _run_plant(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bool
         loop.close()
         if stage is not None:
             write_run_files(stage, sc=sc, trace=trace, metrics=metrics,
-                            recording_id=f"{sc.run.name}-realtime-{sc.sha256()[:12]}", events=events)
+                            recording_id=f"{sc.run.name}-realtime-{sc.sha256()[:12]}", events=events,
+                            extra_scalars=loop.clock.rrd_series())
         if lost is not None:
             lost.written = stage is not None
             lost.metrics = json.loads(json.dumps(clean_json(metrics)))
@@ -626,8 +656,10 @@ def _incomplete(exc: BusLost, out_dir: Path) -> BusLost:
 class _Controllers:
     """One `wmr-cosim controller` OS process per robot; never outlives its owner."""
 
-    def __init__(self, sc: Scenario, scenario_file: Path, bus_url: str, workdir: Path, idle_timeout: float):
+    def __init__(self, sc: Scenario, scenario_file: Path, bus_url: str, workdir: Path, idle_timeout: float,
+                 rt: RtOptions | None = None):
         self.sc = sc
+        self.rt = rt or RtOptions()
         self.workdir = workdir
         self.procs: list[subprocess.Popen] = []
         self.stats_files = [workdir / f"controller{r + 1}.json" for r in range(sc.n_robots)]
@@ -641,6 +673,7 @@ class _Controllers:
     def start(self) -> None:
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
+        env[rtsetup.ENV] = self.rt.env()  # the same levers in every controller process
         for cmd, errf in zip(self.cmds, self.err_files):
             with open(errf, "wb") as err:
                 self.procs.append(subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
@@ -698,32 +731,48 @@ class _Controllers:
         return out
 
 
-def run_realtime(sc: Scenario, out_dir: str | Path, *, progress: bool = False, start_timeout: float = 60.0) -> dict:
+def run_realtime(sc: Scenario, out_dir: str | Path, *, progress: bool = False, start_timeout: float = 60.0,
+                 rt: RtOptions | None = None) -> dict:
     """`wmr-cosim run --realtime`: controllers in their own OS processes, the plant loop here.
 
-    virtual://NAME: a python-can-remote server on 127.0.0.1 (free port) carries the bus
-    between the processes. remote://... and socketcan://...: that bus (for real hardware
-    start the controllers where they run with `wmr-cosim controller` and this machine's
-    plant side with `wmr-cosim plant`).
+    virtual://NAME: shared-memory rings (`bus.shm`, hosted by this process; `rt.transport`
+    "shm", the default) or a python-can-remote server on 127.0.0.1 (free port; "relay") carry
+    the bus between the processes. remote://..., socketcan://... and shm://...: that bus (for
+    real hardware start the controllers where they run with `wmr-cosim controller` and this
+    machine's plant side with `wmr-cosim plant`). `rt`: the levers of `cosim.rtsetup`.
     """
     out_dir = Path(out_dir)
     check_realtime_scenario(sc)
     parse_bus_url(sc.bus.url)
     with run_lock(out_dir):
-        return _run_realtime(sc, out_dir, progress=progress, start_timeout=start_timeout)
+        return _run_realtime(sc, out_dir, progress=progress, start_timeout=start_timeout, rt=rt or RtOptions())
 
 
-def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout: float) -> dict:
+def _shm_host(sc: Scenario):
+    """A shm:// bus hosted by this process for the run's controllers and plant (`bus.shm`)."""
+    from wmr_cosim.bus.shm import ShmHost, shm_available
+
+    ok, why = shm_available()
+    if not ok:
+        raise UserError(f"--rt transport=shm: {why} (use --rt transport=relay)")
+    return ShmHost(f"{sc.run.name[:40]}-{uuid.uuid4().hex[:8]}".replace(" ", "_"))
+
+
+def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout: float, rt: RtOptions) -> dict:
     url = sc.bus.url
     scheme = parse_bus_url(url).scheme
     stage = stage_dir(out_dir)
     work = Path(tempfile.mkdtemp(prefix="wmr-rt-"))
     server = None
+    host = None
     ctrls: _Controllers | None = None
     try:
         scenario_file = sc.dump_resolved(stage / "scenario.resolved.toml")
         plant_bus = None
-        if scheme == "virtual":
+        if scheme == "virtual" and rt.transport == "shm":
+            host = _shm_host(sc)
+            bus_url = host.url
+        elif scheme == "virtual":
             # the relay runs in this process; the plant sits on its virtual channel (no websocket hop):
             # 25-30 % less command latency than a relay process with the plant as one more client.
             # python-can's own VirtualBus (queue.Queue): its timed recv ends at its timeout (`selectable`)
@@ -736,15 +785,16 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
         else:
             bus_url = url
         # children: idle timeout long enough for every one of them to start; they are stopped with SIGTERM
-        ctrls = _Controllers(sc, scenario_file, bus_url, work, idle_timeout=max(10.0, start_timeout))
+        ctrls = _Controllers(sc, scenario_file, bus_url, work, idle_timeout=max(10.0, start_timeout), rt=rt)
         ctrls.start()
+        setup = rtsetup.apply(rt, "plant", quiet=not progress)  # after the relay's threads and the children started
         swi = sys.getswitchinterval()
         if server is not None:
             sys.setswitchinterval(SWITCH_INTERVAL_S)
         lost: BusLost | None = None
         try:
             m = _run_plant(sc, bus_url, stage, progress=progress, start_timeout=start_timeout, check=ctrls.check,
-                           collect=ctrls.collect, plant_bus=plant_bus, started=ctrls.tolerate)
+                           collect=ctrls.collect, plant_bus=plant_bus, started=ctrls.tolerate, rt=rt, setup=setup)
         except BusLost as exc:  # a remote:// or socketcan:// bus that went away (the relay thread here cannot)
             if not exc.written:
                 raise
@@ -753,7 +803,9 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
             sys.setswitchinterval(swi)
         m["realtime"]["controller_processes_died"] = {sc.robots[r].name: why for r, why in sorted(ctrls.died.items())}
         m["realtime"]["relay"] = (f"python-can-remote on {server.url} (thread of the plant process)"
-                                  if server is not None else None)
+                                  if server is not None else
+                                  f"{host.url} (shared memory, hosted by the plant process)" if host is not None else None)
+        _controller_setups(m, ctrls, progress)
         write_json_atomic(stage / "metrics.json", m)
         commit(stage, out_dir, run_files(sc))
         if lost is not None:
@@ -767,4 +819,19 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
             ctrls.stop(timeout=3.0)
         if server is not None:
             server.stop()
+        if host is not None:
+            host.stop()
         shutil.rmtree(work, ignore_errors=True)
+
+
+def _controller_setups(m: dict, ctrls: _Controllers, progress: bool) -> None:
+    """The controllers' `rtsetup.apply` results into realtime.process_setup; what the OS refused them, one line."""
+    rt = m["realtime"]
+    ps = rt.setdefault("process_setup", {})
+    notes = set()
+    for name, cs in (rt.get("controllers") or {}).items():
+        if "process_setup" in cs:
+            ps[name] = cs["process_setup"]
+            notes.update(cs["process_setup"].get("notes") or ())
+    if notes and progress:
+        print("wmr-cosim: controllers' real-time set-up: " + "; ".join(sorted(notes)), file=sys.stderr)

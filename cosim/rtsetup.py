@@ -1,0 +1,162 @@
+"""Process set-up for real-time runs: scheduling class, CPU affinity, locked memory, GC, pacing.
+
+`RtOptions` holds the levers of `wmr-cosim run --realtime` (``--rt KEY=VALUE``, repeatable)
+and of `wmr-cosim plant` / `controller` (the environment variable ``WMR_RT``, the same
+``KEY=VALUE`` pairs separated by commas; `run --realtime` hands its options to its
+controller processes that way):
+
+    transport  shm | relay   virtual:// scenarios: shared-memory rings (`bus.shm`) or the
+                             python-can-remote relay on 127.0.0.1 (default shm)
+    sched      fifo | other  SCHED_FIFO (plant priority+1, controllers priority) or the
+                             normal time-sharing class (default fifo)
+    priority   1..98         SCHED_FIFO priority of the controllers (default 10)
+    pin        none | split  split: the plant on the last CPU, the controllers on the others
+                             (default none: the kernel places them)
+    mlock      on | off      mlockall(MCL_CURRENT | MCL_FUTURE) (default on)
+    gc         quiet | auto  quiet: setup objects frozen, no automatic collection in the
+                             loop (cosim.clocks.QuietGC); auto: Python's collector (default quiet)
+    spin_us    0..2000       busy-wait tail before each step start (default 300)
+    bus_spin_us 0..1000      shm:// receive spin before sleeping on the futex (default 20)
+    nodelay    on | off      TCP_NODELAY on the relay's client sockets (default on)
+
+What the OS refuses (no CAP_SYS_NICE, no RLIMIT_MEMLOCK, a CPU not in the set) is one line
+on stderr, the run goes on without it, and `apply()` returns what was obtained
+(metrics.json ``realtime.process_setup``).
+
+A SCHED_FIFO process that never blocks would starve everything else on its CPU: every
+wait in these loops blocks (select, futex, sleep) except the spin tails, which are bounded
+(``spin_us`` before a step start, ``bus_spin_us`` in a receive); the kernel's RT throttling
+(``kernel.sched_rt_runtime_us``, 95 % by default) is the last resort.
+"""
+from __future__ import annotations
+
+import ctypes
+import gc
+import os
+import sys
+from dataclasses import asdict, dataclass, fields, replace
+
+from wmr_cosim.errors import UserError
+
+__all__ = ["RtOptions", "parse_rt_options", "apply", "ENV"]
+
+ENV = "WMR_RT"
+_CHOICES = {"transport": ("shm", "relay"), "sched": ("fifo", "other"), "pin": ("none", "split"),
+            "mlock": ("on", "off"), "gc": ("quiet", "auto"), "nodelay": ("on", "off")}
+_RANGES = {"priority": (1, 98), "spin_us": (0, 2000), "bus_spin_us": (0, 1000)}
+MCL_CURRENT, MCL_FUTURE = 1, 2
+
+
+@dataclass(frozen=True)
+class RtOptions:
+    transport: str = "shm"
+    sched: str = "fifo"
+    priority: int = 10
+    pin: str = "none"
+    mlock: str = "on"
+    gc: str = "quiet"
+    spin_us: int = 300
+    bus_spin_us: int = 20
+    nodelay: str = "on"
+
+    def env(self) -> str:
+        return ",".join(f"{k}={v}" for k, v in asdict(self).items())
+
+    @property
+    def spin_s(self) -> float:
+        return self.spin_us * 1e-6
+
+    @property
+    def quiet_gc(self) -> bool:
+        return self.gc == "quiet"
+
+
+def parse_rt_options(items, base: RtOptions | None = None, where: str = "--rt") -> RtOptions:
+    """``["sched=other", "spin_us=100"]`` (or one comma-separated string) -> RtOptions; one-line
+    UserError naming the key for anything else."""
+    if isinstance(items, str):
+        items = [i for i in items.split(",") if i.strip()]
+    names = {f.name for f in fields(RtOptions)}
+    over = {}
+    for item in items or ():
+        key, sep, val = item.partition("=")
+        key, val = key.strip(), val.strip()
+        if not sep or key not in names:
+            raise UserError(f"{where} {item!r}: expected KEY=VALUE with KEY one of {', '.join(sorted(names))}")
+        if key in _CHOICES:
+            if val not in _CHOICES[key]:
+                raise UserError(f"{where} {key}={val!r}: expected one of {' | '.join(_CHOICES[key])}")
+            over[key] = val
+        else:
+            lo, hi = _RANGES[key]
+            try:
+                n = int(val)
+            except ValueError:
+                n = None
+            if n is None or not lo <= n <= hi:
+                raise UserError(f"{where} {key}={val!r}: expected an integer {lo}..{hi}")
+            over[key] = n
+    return replace(base or RtOptions(), **over)
+
+
+def from_env() -> RtOptions:
+    return parse_rt_options(os.environ.get(ENV, ""), where=ENV)
+
+
+def _mlockall() -> str | None:
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
+            return os.strerror(ctypes.get_errno())
+    except (OSError, AttributeError) as exc:
+        return str(exc)
+    return None
+
+
+def _threads() -> list[int]:
+    """Every thread of this process (scheduling class and affinity are per thread on Linux)."""
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return [0]
+
+
+def apply(opts: RtOptions, role: str, *, quiet: bool = False) -> dict:
+    """Set every thread of this process up for `role` ("plant" or "controller"); returns what
+    was obtained. Processes started later do not inherit SCHED_FIFO (SCHED_RESET_ON_FORK).
+
+    Refusals are one line each on stderr (unless `quiet`), never an error."""
+    got: dict = {"sched": "other", "cpus": None, "mlock": False}
+    notes = []
+    tids = _threads()
+    if opts.sched == "fifo":
+        prio = min(99, opts.priority + (1 if role == "plant" else 0))
+        try:
+            for tid in tids:
+                os.sched_setscheduler(tid, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0),
+                                      os.sched_param(prio))
+            got["sched"] = f"fifo:{prio}"
+        except (OSError, AttributeError) as exc:
+            notes.append(f"SCHED_FIFO not permitted ({getattr(exc, 'strerror', None) or exc}); normal priority")
+    if opts.pin == "split":
+        try:
+            cpus = sorted(os.sched_getaffinity(0))
+            want = {cpus[-1]} if role == "plant" or len(cpus) == 1 else set(cpus[:-1])
+            for tid in tids:
+                os.sched_setaffinity(tid, want)
+            got["cpus"] = sorted(want)
+        except (OSError, AttributeError) as exc:
+            notes.append(f"CPU affinity not set ({getattr(exc, 'strerror', None) or exc})")
+    if opts.mlock == "on":
+        why = _mlockall()
+        if why is None:
+            got["mlock"] = True
+        else:
+            notes.append(f"mlockall not permitted ({why}); pages may be swapped out")
+    got["gc"] = opts.gc
+    if not opts.quiet_gc:
+        gc.enable()
+    if notes and not quiet:
+        print(f"wmr-cosim {role} (pid {os.getpid()}): real-time set-up: " + "; ".join(notes), file=sys.stderr)
+    got["notes"] = notes
+    return got
