@@ -27,7 +27,11 @@ SYNC sent -> own command received per robot, the real-time factor, frames seen b
 and the modelled CAN FD load/latency of those frames (``bus.timing.BusScheduler`` used
 for statistics only: the frames seen in a step are enqueued and the step advanced).
 
-Keeping the loops on time in Python:
+Keeping the loops on time in Python (the levers of `cosim.rtsetup`, `--rt KEY=VALUE`):
+  * the bus between the processes of `run --realtime` is shared memory (`bus.shm`, a futex
+    wake-up) rather than the python-can-remote relay's two websocket hops;
+  * every process runs SCHED_FIFO (plant above controllers) with its memory locked, where the
+    OS permits (one line where it does not);
   * each controller process warms its node up (numba kernel, weight coder) before it
     announces itself with heartbeats;
   * automatic garbage collection is off inside the loops (setup objects frozen, a
@@ -51,10 +55,11 @@ Entry points (``cosim.cli``):
     ``wmr-cosim controller``: one ControllerNode on a NodePort; heartbeats until the first
     SYNC, then runs until SIGTERM or ``idle_timeout`` s without a SYNC.
 ``run_realtime(sc, out_dir)``
-    ``wmr-cosim run --realtime``: for ``virtual://`` scenarios a python-can-remote relay on
-    127.0.0.1 (free port) in a thread of this process, one controller OS process per robot
-    (``python -m wmr_cosim.cosim.cli controller``) on it, the plant loop here on the relay's virtual
-    channel. For ``remote://`` and ``socketcan://`` URLs the same processes on that bus.
+    ``wmr-cosim run --realtime``: for ``virtual://`` scenarios a ``shm://`` bus hosted by this
+    process (or, with ``--rt transport=relay``, a python-can-remote relay on 127.0.0.1 in a
+    thread of this process, the plant on the relay's virtual channel), one controller OS
+    process per robot (``python -m wmr_cosim.cosim.cli controller``) on it, the plant loop
+    here. For ``remote://``, ``socketcan://`` and ``shm://`` URLs the same processes on that bus.
 
 Injected faults (`[faults]` loss, delay, ...) act on lockstep's modelled bus and are
 refused here; the reactions (watchdog, sensor wait/hold, neighbour timeout, parity,
@@ -72,6 +77,7 @@ import heapq
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -748,14 +754,25 @@ def run_realtime(sc: Scenario, out_dir: str | Path, *, progress: bool = False, s
         return _run_realtime(sc, out_dir, progress=progress, start_timeout=start_timeout, rt=rt or RtOptions())
 
 
-def _shm_host(sc: Scenario):
+def _shm_host(sc: Scenario, name: str | None = None):
     """A shm:// bus hosted by this process for the run's controllers and plant (`bus.shm`)."""
     from wmr_cosim.bus.shm import ShmHost, shm_available
 
     ok, why = shm_available()
     if not ok:
         raise UserError(f"--rt transport=shm: {why} (use --rt transport=relay)")
-    return ShmHost(f"{sc.run.name[:40]}-{uuid.uuid4().hex[:8]}".replace(" ", "_"))
+    if name is None:
+        name = re.sub(r"[^A-Za-z0-9_.\-]", "_", sc.run.name[:40]) + f"-{uuid.uuid4().hex[:8]}"
+    try:
+        return ShmHost(name)
+    except can.CanError as exc:
+        raise UserError(f"bus.url shm://{name}: {exc}") from None
+
+
+def _shm_hosted(name: str) -> bool:
+    from wmr_cosim.bus.shm import shm_path
+
+    return os.path.exists(shm_path(name))
 
 
 def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout: float, rt: RtOptions) -> dict:
@@ -772,6 +789,9 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
         if scheme == "virtual" and rt.transport == "shm":
             host = _shm_host(sc)
             bus_url = host.url
+        elif scheme == "shm" and not _shm_hosted(parse_bus_url(url).channel):
+            host = _shm_host(sc, parse_bus_url(url).channel)  # nobody hosts shm://NAME: this run does
+            bus_url = url
         elif scheme == "virtual":
             # the relay runs in this process; the plant sits on its virtual channel (no websocket hop):
             # 25-30 % less command latency than a relay process with the plant as one more client.

@@ -116,9 +116,23 @@ def test_realtime_run_writes_a_run_directory(rt_run):
     rt = m["realtime"]
     sc = _rt_scenario(RT_DURATION)
     assert m["mode"] == "realtime" and m["steps"] == rt["steps"] == sc.run.n_steps == 600
-    assert rt["bus_url"].startswith("remote://127.0.0.1:")
+    # the default transport: shared-memory rings hosted by the plant process (bus/shm.py)
+    assert rt["bus_url"].startswith("shm://") and "shared memory" in rt["relay"]
+    assert rt["transport"] == {"frames_lost": 0, "refused": 0, "peers_lost": 0}
     j = rt["jitter_us"]
     assert 0 <= j["p50"] <= j["p90"] <= j["p99"] <= j["max"]
+    # the jitter histogram counts every step once, in the bin of its jitter
+    h = rt["jitter_histogram"]
+    assert sum(h["counts"]) == rt["steps"] and len(h["counts"]) == len(h["edges_us"])
+    assert h["counts"][0] >= 0.5 * rt["steps"] or j["p50"] >= h["edges_us"][1]
+    for name, n in rt["deadline_misses_by_robot"].items():
+        assert rt["deadline_miss_fraction_by_robot"][name] == pytest.approx(n / rt["steps"])
+    # every process got the levers this machine permits (as root: SCHED_FIFO and mlockall)
+    ps = rt["process_setup"]
+    assert set(ps) == {"plant", *sc.names}
+    assert rt["options"]["transport"] == "shm" and rt["options"]["sched"] == "fifo"
+    if os.geteuid() == 0:
+        assert ps["plant"]["sched"] == "fifo:11" and all(ps[n]["sched"] == "fifo:10" for n in sc.names)
     # the loop keeps the wall clock except for the time it slipped with host stalls (the slip itself,
     # 0.07-0.76 s measured, depends on the load: benchmarks/bench_realtime.py prints it)
     assert rt["loop_wall_s"] == pytest.approx(RT_DURATION + rt["slipped_s"], abs=0.1)
@@ -149,6 +163,20 @@ def test_realtime_run_writes_a_run_directory(rt_run):
     assert kinds["sync"] == 600 and kinds["sensor"] == 3 * 600
     assert kinds["command"] >= 0.95 * 3 * 600
     assert rt["deadline_misses"] == sum(rt["deadline_misses_by_robot"].values())
+    # the recording: jitter per step and each robot's misses so far, ending at metrics.json's counts
+    from rerun.chunk import RrdReader
+
+    rows = []
+    store = RrdReader(str(out / "trace.rrd")).stream().filter(content="/extra/realtime_deadline_misses",
+                                                               components="Scalars:scalars").collect()
+    for ch in store.stream().to_chunks():
+        rb = ch.to_record_batch()
+        col = next(rb.column(i) for i, n in enumerate(rb.schema.names) if n.endswith("scalars") or "Scalars" in n)
+        rows.extend(col.to_pylist())
+    assert len(rows) == rt["steps"]
+    assert np.max(np.array(rows, dtype=float), axis=0).tolist() == [rt["deadline_misses_by_robot"][n] for n in sc.names]
+    paths = {ch.entity_path for ch in RrdReader(str(out / "trace.rrd")).stream().collect().stream().to_chunks()}
+    assert "/extra/realtime_jitter_us" in paths
     _no_leftovers(str(rt_run["base"]))
 
 
@@ -576,7 +604,8 @@ def test_a_controller_killed_mid_run_stops_its_robot_and_the_run_goes_on(tmp_pat
     out = tmp_path / tag
     duration = 4.0
     scenario = _rt_scenario(duration, realtime=False).dump_resolved(tmp_path / "scenario.toml")
-    proc = subprocess.Popen(CLI + ["run", str(scenario), "--realtime", "--out", str(out)],
+    # over the python-can-remote relay (--rt transport=relay): shm:// refuses a 65-byte frame at send
+    proc = subprocess.Popen(CLI + ["run", str(scenario), "--realtime", "--out", str(out), "--rt", "transport=relay"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
     err_lines: list[str] = []
     reader = threading.Thread(target=lambda: err_lines.extend(iter(proc.stderr.readline, "")), daemon=True)

@@ -1,0 +1,79 @@
+"""The real-time levers (cosim/rtsetup.py): `--rt KEY=VALUE` / WMR_RT parsing, one-line errors with
+exit 2, and what `apply` obtains from the OS (read back with os.sched_getscheduler / getaffinity)."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from wmr_cosim.cosim.rtsetup import RtOptions, parse_rt_options
+from wmr_cosim.errors import UserError
+
+ROOT = Path(__file__).resolve().parents[1]
+CLI = [sys.executable, "-m", "wmr_cosim.cosim.cli"]
+
+
+def test_parse_round_trips_through_the_environment_form():
+    o = parse_rt_options(["transport=relay", "sched=other", "spin_us=0", "pin=split", "gc=auto"])
+    assert (o.transport, o.sched, o.spin_us, o.pin, o.gc) == ("relay", "other", 0, "split", "auto")
+    assert parse_rt_options(o.env()) == o  # WMR_RT, what `run --realtime` hands its controllers
+    assert parse_rt_options([]) == RtOptions()
+    assert RtOptions().spin_s == pytest.approx(3e-4)
+
+
+@pytest.mark.parametrize("item, fragment", [
+    ("bogus=1", "expected KEY=VALUE with KEY one of"),
+    ("sched", "expected KEY=VALUE"),
+    ("sched=rr", "sched='rr': expected one of fifo | other"),
+    ("spin_us=-1", "spin_us='-1': expected an integer 0..2000"),
+    ("priority=99", "priority='99': expected an integer 1..98"),
+    ("transport=tcp", "expected one of shm | relay"),
+])
+def test_bad_options_are_one_line_errors(item, fragment):
+    with pytest.raises(UserError, match="--rt") as ei:
+        parse_rt_options([item])
+    assert fragment in str(ei.value) and "\n" not in str(ei.value)
+
+
+def test_cli_refuses_bad_levers_with_exit_2(tmp_path):
+    scen = ROOT / "scenarios" / "paper-cooperative.toml"
+    for extra, fragment in ((["--realtime", "--rt", "sched=rr"], "--rt sched='rr'"),
+                            (["--rt", "sched=other"], "--rt: real-time levers need --realtime")):
+        p = subprocess.run(CLI + ["run", str(scen), "--out", str(tmp_path / "x"), "--duration", "0.1"] + extra,
+                           capture_output=True, text=True, timeout=120)
+        assert p.returncode == 2, p.stderr
+        lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+        assert len(lines) == 1 and fragment in lines[0], p.stderr
+        assert not (tmp_path / "x").exists()
+
+
+def test_apply_sets_every_thread_and_children_do_not_inherit_fifo():
+    """In a child process (this one's scheduling stays as it is): SCHED_FIFO on every thread where
+    permitted, else one line on stderr and SCHED_OTHER; a process it starts runs SCHED_OTHER."""
+    code = textwrap.dedent("""
+        import os, subprocess, sys, threading, time
+        from wmr_cosim.cosim.rtsetup import RtOptions, apply
+        ev = threading.Event()
+        th = threading.Thread(target=ev.wait, daemon=True); th.start()
+        got = apply(RtOptions(mlock="off", pin="split"), "plant")
+        pols = {os.sched_getscheduler(int(t)) & 0xFF for t in os.listdir("/proc/self/task")}
+        child = subprocess.run([sys.executable, "-c", "import os; print(os.sched_getscheduler(0) & 0xFF)"],
+                               capture_output=True, text=True).stdout.strip()
+        print(got["sched"], sorted(pols), child, got["cpus"], sorted(os.sched_getaffinity(0)))
+        ev.set()
+    """)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    sched, pols, child, cpus, aff = p.stdout.split(" ", 4)
+    cpu_list = sorted(os.sched_getaffinity(0))
+    if sched.startswith("fifo"):
+        assert sched == "fifo:11" and pols == f"[{os.SCHED_FIFO}]" and not p.stderr
+    else:
+        assert "SCHED_FIFO not permitted" in p.stderr and len(p.stderr.strip().splitlines()) == 1
+        assert pols == f"[{os.SCHED_OTHER}]"
+    assert int(child) == os.SCHED_OTHER
+    assert cpus.strip() == str([cpu_list[-1]]) and aff.strip() == str([cpu_list[-1]])  # the plant on the last CPU
