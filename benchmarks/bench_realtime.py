@@ -42,7 +42,7 @@ CLI = [sys.executable, "-m", "wmr_cosim.cosim.cli"]
 CONFIGS = {
     "relay-bare": ["transport=relay", "sched=other", "mlock=off", "gc=auto", "spin_us=0", "nodelay=off"],
     "relay-main": ["transport=relay", "sched=other", "mlock=off"],  # main's levers: quiet GC, 0.3 ms spin, NODELAY
-    "relay-fifo": ["transport=relay"],  # + SCHED_FIFO, mlockall
+    "relay-fifo": ["transport=relay", "sched=fifo"],  # + SCHED_FIFO, mlockall
     "shm-other": ["sched=other", "mlock=off"],  # the shared-memory bus at normal priority
     "default": [],  # shm + SCHED_FIFO + mlockall + quiet GC + 0.3 ms spin tail
     "pin-split": ["pin=split"],
@@ -114,13 +114,20 @@ def bench_run(name: str, opts: list[str], duration: float, dt: float, base: Path
     err = last_tenth_rms(tr.t, tr.x, tr.y, tr.xd, tr.yd, duration)
     held = max(rt["deadline_miss_fraction_by_robot"].values())
     lat = rt["command_latency_us"].values()
+
+    def worst(key: str) -> float:  # a robot that never got a command in time has no latency (None)
+        v = [x[key] for x in lat]
+        return float("nan") if any(x is None for x in v) else max(v)
+
     row = {"config": name, "dt_ms": dt * 1e3, "held_max_pct": 100 * held,
            "jitter_p99_us": rt["jitter_us"]["p99"], "jitter_max_us": rt["jitter_us"]["max"],
-           "rtt_p50_us": max(v["p50"] for v in lat), "rtt_p99_us": max(v["p99"] for v in lat),
+           "rtt_p50_us": worst("p50"), "rtt_p99_us": worst("p99"), "duration_s": duration,
+           "failures": m.get("failures"),
            "slips": rt["slips"], "overruns": rt["overruns"], "pos_ratio": float(np.max(err / lock)),
            "pos_rms_mm": [round(float(e) * 1e3, 2) for e in err], "lock_mm": [round(float(e) * 1e3, 2) for e in lock],
            "frames_lost": rt.get("transport", {}).get("frames_lost")}
-    print(f"{tag:18s} held max {row['held_max_pct']:6.2f} %  jitter p99 {row['jitter_p99_us']:7.0f} us "
+    tag = f"{tag} {duration:g}s"
+    print(f"{tag:22s} held max {row['held_max_pct']:6.2f} %  jitter p99 {row['jitter_p99_us']:7.0f} us "
           f"(max {row['jitter_max_us']:6.0f})  rtt p50/p99 {row['rtt_p50_us']:5.0f}/{row['rtt_p99_us']:5.0f} us  "
           f"slips {row['slips']:4d}  overruns {row['overruns']:4d}  pos ratio {row['pos_ratio']:.2f} "
           f"(rt {row['pos_rms_mm']} mm, lockstep {row['lock_mm']} mm)", flush=True)
@@ -129,7 +136,9 @@ def bench_run(name: str, opts: list[str], duration: float, dt: float, base: Path
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--duration", type=float, default=60.0, help="the default configuration's run [s]")
+    ap.add_argument("--lever-duration", type=float, default=None,
+                    help="the other configurations' runs [s] (default: --duration)")
     ap.add_argument("--dt", type=float, nargs="+", default=[0.002, 0.001])
     ap.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     ap.add_argument("--pacing-duration", type=float, default=2.0)
@@ -145,9 +154,12 @@ def main() -> int:
         lock = lockstep(args.duration, dt)
         print(f"lockstep {args.duration:g} s at dt {dt * 1e3:g} ms: pos_rms last 10 % {np.round(lock * 1e3, 2)} mm "
               f"({time.perf_counter() - t:.0f} s)", flush=True)
+        locks = {}
         with tempfile.TemporaryDirectory() as d:
             for name in args.configs:
-                row = bench_run(name, CONFIGS[name], args.duration, dt, Path(d), lock)
+                dur = args.duration if name == "default" or args.lever_duration is None else args.lever_duration
+                lk = lock if dur == args.duration else locks.setdefault(dur, lockstep(dur, dt))
+                row = bench_run(name, CONFIGS[name], dur, dt, Path(d), lk)
                 if row is not None:
                     rows.append(row)
     print(f"uptime: {os.popen('uptime').read().strip()}", flush=True)

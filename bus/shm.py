@@ -341,28 +341,37 @@ class ShmBus(can.BusABC):
                     self._dead.add(key)
                     self.peers_lost += 1
 
+    def _next(self) -> can.Message | None:
+        """The next frame passing the acceptance filters (applied here: python-can's recv(0)
+        would give up at the first frame they reject)."""
+        poll, match = self._poll, self._matches_filters
+        msg = poll()
+        while msg is not None and self._filters and not match(msg):
+            msg = poll()
+        return msg
+
     def _recv_internal(self, timeout: Optional[float]):
         self._open_or_raise()
-        msg = self._poll()
+        msg = self._next()
         if msg is not None or (timeout is not None and timeout <= 0):
             if msg is None:
                 self._check_peers()
-            return msg, False
+            return msg, True
         pc = time.perf_counter
         t = pc()
         end = t + timeout if timeout is not None else float("inf")
         spin_end = min(end, t + self.spin_s)
         while pc() < spin_end:
-            msg = self._poll()
+            msg = self._next()
             if msg is not None:
-                return msg, False
+                return msg, True
         seg = self.seg
         w = seg.words
         while True:
             seen = w[W_SEQ]
-            msg = self._poll()
+            msg = self._next()
             if msg is not None:
-                return msg, False
+                return msg, True
             self._check_peers()
             rem = end - pc()
             if rem <= 0:

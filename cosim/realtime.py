@@ -784,6 +784,9 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
     host = None
     ctrls: _Controllers | None = None
     try:
+        # before the relay's threads and the controllers start: with SCHED_RESET_ON_FORK they start
+        # SCHED_OTHER (the controllers set themselves up after their warm-up)
+        setup = rtsetup.apply(rt, "plant", quiet=not progress)
         scenario_file = sc.dump_resolved(stage / "scenario.resolved.toml")
         plant_bus = None
         if scheme == "virtual" and rt.transport == "shm":
@@ -807,7 +810,6 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
         # children: idle timeout long enough for every one of them to start; they are stopped with SIGTERM
         ctrls = _Controllers(sc, scenario_file, bus_url, work, idle_timeout=max(10.0, start_timeout), rt=rt)
         ctrls.start()
-        setup = rtsetup.apply(rt, "plant", quiet=not progress)  # after the relay's threads and the children started
         swi = sys.getswitchinterval()
         if server is not None:
             sys.setswitchinterval(SWITCH_INTERVAL_S)

@@ -7,8 +7,10 @@ controller processes that way):
 
     transport  shm | relay   virtual:// scenarios: shared-memory rings (`bus.shm`) or the
                              python-can-remote relay on 127.0.0.1 (default shm)
-    sched      fifo | other  SCHED_FIFO (plant priority+1, controllers priority) or the
-                             normal time-sharing class (default fifo)
+    sched      auto | fifo | other  SCHED_FIFO (plant priority+1, controllers priority) or
+                             the normal time-sharing class; auto (default): fifo on shm,
+                             other with the relay (measured: at FIFO every command came
+                             through the relay late, 100 % held)
     priority   1..98         SCHED_FIFO priority of the controllers (default 10)
     pin        none | split  split: the plant on the last CPU, the controllers on the others
                              (default none: the kernel places them)
@@ -41,7 +43,7 @@ from wmr_cosim.errors import UserError
 __all__ = ["RtOptions", "parse_rt_options", "apply", "ENV"]
 
 ENV = "WMR_RT"
-_CHOICES = {"transport": ("shm", "relay"), "sched": ("fifo", "other"), "pin": ("none", "split"),
+_CHOICES = {"transport": ("shm", "relay"), "sched": ("auto", "fifo", "other"), "pin": ("none", "split"),
             "mlock": ("on", "off"), "gc": ("quiet", "auto"), "nodelay": ("on", "off")}
 _RANGES = {"priority": (1, 98), "spin_us": (0, 2000), "bus_spin_us": (0, 1000)}
 MCL_CURRENT, MCL_FUTURE = 1, 2
@@ -50,7 +52,7 @@ MCL_CURRENT, MCL_FUTURE = 1, 2
 @dataclass(frozen=True)
 class RtOptions:
     transport: str = "shm"
-    sched: str = "fifo"
+    sched: str = "auto"
     priority: int = 10
     pin: str = "none"
     mlock: str = "on"
@@ -65,6 +67,10 @@ class RtOptions:
     @property
     def spin_s(self) -> float:
         return self.spin_us * 1e-6
+
+    @property
+    def fifo(self) -> bool:
+        return self.sched == "fifo" or (self.sched == "auto" and self.transport == "shm")
 
     @property
     def quiet_gc(self) -> bool:
@@ -129,7 +135,7 @@ def apply(opts: RtOptions, role: str, *, quiet: bool = False) -> dict:
     got: dict = {"sched": "other", "cpus": None, "mlock": False}
     notes = []
     tids = _threads()
-    if opts.sched == "fifo":
+    if opts.fifo:
         prio = min(99, opts.priority + (1 if role == "plant" else 0))
         try:
             for tid in tids:

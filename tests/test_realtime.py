@@ -130,7 +130,7 @@ def test_realtime_run_writes_a_run_directory(rt_run):
     # every process got the levers this machine permits (as root: SCHED_FIFO and mlockall)
     ps = rt["process_setup"]
     assert set(ps) == {"plant", *sc.names}
-    assert rt["options"]["transport"] == "shm" and rt["options"]["sched"] == "fifo"
+    assert rt["options"]["transport"] == "shm" and rt["options"]["sched"] == "auto"  # auto: fifo on shm
     if os.geteuid() == 0:
         assert ps["plant"]["sched"] == "fifo:11" and all(ps[n]["sched"] == "fifo:10" for n in sc.names)
     # the loop keeps the wall clock except for the time it slipped with host stalls (the slip itself,

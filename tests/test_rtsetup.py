@@ -23,12 +23,13 @@ def test_parse_round_trips_through_the_environment_form():
     assert parse_rt_options(o.env()) == o  # WMR_RT, what `run --realtime` hands its controllers
     assert parse_rt_options([]) == RtOptions()
     assert RtOptions().spin_s == pytest.approx(3e-4)
+    assert RtOptions().fifo and not RtOptions(transport="relay").fifo and RtOptions(transport="relay", sched="fifo").fifo
 
 
 @pytest.mark.parametrize("item, fragment", [
     ("bogus=1", "expected KEY=VALUE with KEY one of"),
     ("sched", "expected KEY=VALUE"),
-    ("sched=rr", "sched='rr': expected one of fifo | other"),
+    ("sched=rr", "sched='rr': expected one of auto | fifo | other"),
     ("spin_us=-1", "spin_us='-1': expected an integer 0..2000"),
     ("priority=99", "priority='99': expected an integer 1..98"),
     ("transport=tcp", "expected one of shm | relay"),
