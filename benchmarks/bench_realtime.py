@@ -56,7 +56,10 @@ CONFIGS = {
 def _load(duration: float, dt: float):
     from wmr_cosim.cosim.cli import _load as cli_load
 
-    return cli_load(str(SCENARIO), duration, False).with_overrides({"run.dt": dt})
+    over = {"run.dt": dt}
+    if dt < 0.002:  # the paper's traffic at 1 ms is 68.5 % worst-case load, over the 50 % design limit
+        over["bus.allow_overload"] = True
+    return cli_load(str(SCENARIO), duration, False).with_overrides(over)
 
 
 def last_tenth_rms(t, x, y, xd, yd, t_end: float) -> np.ndarray:
