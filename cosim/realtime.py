@@ -388,7 +388,7 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
         port = NodePort(tap, [node])  # the tap until the plant side's HELLO has matched
         can_block = selectable(bus)
         hb_period = min(0.1, sc.bus.heartbeat_period) if sc.bus.heartbeat_period > 0 else 0.1
-        setup = rtsetup.apply(rt, "controller")  # after the warm-up: its pages are locked too
+        setup = rtsetup.apply(rt, "controller", bus_url=bus_url)  # after the warm-up: its pages are locked too
         quiet = loop_gc(rt.quiet_gc)
         last_sync = node.sync_step
         t_hb = -math.inf
@@ -577,7 +577,7 @@ def _run_plant(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bool
     check_realtime_scenario(sc)
     rt = rt or rtsetup.from_env()
     if setup is None:
-        setup = rtsetup.apply(rt, "plant")
+        setup = rtsetup.apply(rt, "plant", bus_url=bus_url)
     t_wall = time.perf_counter()
     bus = plant_bus() if plant_bus is not None else open_bus(bus_url)
     _bus_options(bus, rt)
@@ -786,7 +786,7 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
     try:
         # before the relay's threads and the controllers start: with SCHED_RESET_ON_FORK they start
         # SCHED_OTHER (the controllers set themselves up after their warm-up)
-        setup = rtsetup.apply(rt, "plant", quiet=not progress)
+        setup = rtsetup.apply(rt, "plant", bus_url=url, quiet=not progress)
         scenario_file = sc.dump_resolved(stage / "scenario.resolved.toml")
         plant_bus = None
         if scheme == "virtual" and rt.transport == "shm":

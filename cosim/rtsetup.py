@@ -8,8 +8,8 @@ controller processes that way):
     transport  shm | relay   virtual:// scenarios: shared-memory rings (`bus.shm`) or the
                              python-can-remote relay on 127.0.0.1 (default shm)
     sched      auto | fifo | other  SCHED_FIFO (plant priority+1, controllers priority) or
-                             the normal time-sharing class; auto (default): fifo on shm,
-                             other with the relay (measured: at FIFO every command came
+                             the normal time-sharing class; auto (default): fifo on shm://,
+                             other on any other bus (measured: at FIFO every command came
                              through the relay late, 100 % held)
     priority   1..98         SCHED_FIFO priority of the controllers (default 10)
     pin        none | split  split: the plant on the last CPU, the controllers on the others
@@ -68,9 +68,12 @@ class RtOptions:
     def spin_s(self) -> float:
         return self.spin_us * 1e-6
 
-    @property
-    def fifo(self) -> bool:
-        return self.sched == "fifo" or (self.sched == "auto" and self.transport == "shm")
+    def fifo(self, bus_url: str = "") -> bool:
+        """SCHED_FIFO for a process on `bus_url`? auto: on shm:// only (a `virtual://` scenario's
+        all-in-one run is on shm:// unless transport=relay)."""
+        if self.sched != "auto":
+            return self.sched == "fifo"
+        return bus_url.startswith("shm://") or (bus_url.startswith("virtual://") and self.transport == "shm")
 
     @property
     def quiet_gc(self) -> bool:
@@ -127,7 +130,7 @@ def _threads() -> list[int]:
         return [0]
 
 
-def apply(opts: RtOptions, role: str, *, quiet: bool = False) -> dict:
+def apply(opts: RtOptions, role: str, *, bus_url: str = "", quiet: bool = False) -> dict:
     """Set every thread of this process up for `role` ("plant" or "controller"); returns what
     was obtained. Processes started later do not inherit SCHED_FIFO (SCHED_RESET_ON_FORK).
 
@@ -135,7 +138,7 @@ def apply(opts: RtOptions, role: str, *, quiet: bool = False) -> dict:
     got: dict = {"sched": "other", "cpus": None, "mlock": False}
     notes = []
     tids = _threads()
-    if opts.fifo:
+    if opts.fifo(bus_url):
         prio = min(99, opts.priority + (1 if role == "plant" else 0))
         try:
             for tid in tids:

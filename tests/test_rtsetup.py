@@ -23,7 +23,11 @@ def test_parse_round_trips_through_the_environment_form():
     assert parse_rt_options(o.env()) == o  # WMR_RT, what `run --realtime` hands its controllers
     assert parse_rt_options([]) == RtOptions()
     assert RtOptions().spin_s == pytest.approx(3e-4)
-    assert RtOptions().fifo and not RtOptions(transport="relay").fifo and RtOptions(transport="relay", sched="fifo").fifo
+    for opts, url, fifo in ((RtOptions(), "virtual://wmr", True), (RtOptions(transport="relay"), "virtual://wmr", False),
+                            (RtOptions(transport="relay", sched="fifo"), "virtual://wmr", True),
+                            (RtOptions(), "remote://127.0.0.1:1", False), (RtOptions(), "shm://x", True),
+                            (RtOptions(sched="other"), "shm://x", False), (RtOptions(), "socketcan://vcan0", False)):
+        assert opts.fifo(url) is fifo, (opts, url)
 
 
 @pytest.mark.parametrize("item, fragment", [
@@ -60,7 +64,7 @@ def test_apply_sets_every_thread_and_children_do_not_inherit_fifo():
         from wmr_cosim.cosim.rtsetup import RtOptions, apply
         ev = threading.Event()
         th = threading.Thread(target=ev.wait, daemon=True); th.start()
-        got = apply(RtOptions(mlock="off", pin="split"), "plant")
+        got = apply(RtOptions(mlock="off", pin="split"), "plant", bus_url="shm://x")
         pols = {os.sched_getscheduler(int(t)) & 0xFF for t in os.listdir("/proc/self/task")}
         child = subprocess.run([sys.executable, "-c", "import os; print(os.sched_getscheduler(0) & 0xFF)"],
                                capture_output=True, text=True).stdout.strip()
