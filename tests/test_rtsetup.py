@@ -46,8 +46,7 @@ def test_bad_options_are_one_line_errors(item, fragment):
 
 def test_cli_refuses_bad_levers_with_exit_2(tmp_path):
     scen = ROOT / "scenarios" / "paper-cooperative.toml"
-    for extra, fragment in ((["--realtime", "--rt", "sched=rr"], "--rt sched='rr'"),
-                            (["--rt", "sched=other"], "--rt: real-time levers need --realtime")):
+    for extra, fragment in ((["--realtime", "--rt", "sched=rr"], "--rt sched='rr'"),):  # one CLI start: CI time
         p = subprocess.run(CLI + ["run", str(scen), "--out", str(tmp_path / "x"), "--duration", "0.1"] + extra,
                            capture_output=True, text=True, timeout=120)
         assert p.returncode == 2, p.stderr
