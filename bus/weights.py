@@ -50,7 +50,9 @@ reassembly per sender; delivers only complete, CRC-verified, finite arrays, newe
 than anything seen from that sender; everything else is counted in
 ``receiver.rejects`` (reasons in ``WEIGHT_REJECT_REASONS``; frame-level reasons count
 frames, array-level ones count arrays). A frame that is not a weight frame at all is
-ignored (``feed`` returns False) and not counted.
+ignored (``feed`` returns False) and not counted. ``on_outcome(sender, seq, frames, outcome)``,
+if set, hears every array decision ("accepted" or the array-level reason) for the trace's
+weight-exchange events.
 
 Decoded arrays are new float64 arrays of the configured shape, owned by the caller.
 """
@@ -364,6 +366,10 @@ class WeightReceiver:
         for s in self._peers:
             self.catalog.frame_id("weight", s)  # validates the robot index
         self.on_array = on_array
+        # on_outcome(sender, seq, frames, outcome): once per array this receiver decides on, before
+        # on_array: "accepted" (verified), or its array-level reject reason ("incomplete" when a
+        # newer array of the sender starts first); the trace's weight-exchange events
+        self.on_outcome: Callable[[int, int, int, str], None] | None = None
         self.stale_window = int(stale_window)
         self.rejects = RejectCounter()
         self._pending: dict[int, Delivered] = {}
@@ -467,6 +473,8 @@ class WeightReceiver:
                     rej.add("stale")
                     return False
                 rej.add("incomplete")  # a newer array started before this one completed
+                if self.on_outcome is not None:
+                    self.on_outcome(sender, peer.asm_seq, peer.asm_count, "incomplete")
             peer.asm_seq, peer.asm_count, peer.segs, peer.have = seq, count, [None] * count, 0
         elif count != peer.asm_count:
             rej.add("inconsistent")
@@ -482,70 +490,64 @@ class WeightReceiver:
         peer.asm_seq, peer.segs = None, []
         peer.done_seq = seq
         arr = self._complete(peer, stream, count, sender, seq)
-        if arr is None:
+        if isinstance(arr, str):
+            rej.add(arr)
+            if self.on_outcome is not None:
+                self.on_outcome(sender, seq, count, arr)
             return True
         self.arrays_in += 1
+        if self.on_outcome is not None:
+            self.on_outcome(sender, seq, count, "accepted")
         d = Delivered(sender, seq, arr)
         peer.mirror, peer.mirror_seq, peer.latest = arr.copy(), seq, d  # private base for deltas
         self._pending[sender] = d
         return d
 
-    def _complete(self, peer: _Peer, stream: bytes, count: int, sender: int, seq: int) -> np.ndarray | None:
-        rej = self.rejects
+    def _complete(self, peer: _Peer, stream: bytes, count: int, sender: int, seq: int) -> np.ndarray | str:
+        """The verified array, or the reason it is rejected (a `WEIGHT_REJECT_REASONS` entry)."""
         P = self._prefix
         if P:
             fresh = self.secoc.verify_weights(self.catalog.frame_id("weight", sender), seq, count, stream)
             if fresh is None:
-                rej.add("bad_mac")
-                return None
+                return "bad_mac"
             if fresh <= peer.fresh:
-                rej.add("replay")
-                return None
+                return "replay"
             peer.fresh = fresh
             stream = stream[P:]
         fmt, cols, rows, base, n_entries, crc = _DESC.unpack_from(stream, 0)
         if (rows, cols) != self.shape:
-            rej.add("shape")
-            return None
+            return "shape"
         n = self.n_values
         try:
             blen = body_bytes(fmt, n, n_entries)
         except ValueError:
-            rej.add("malformed")
-            return None
+            return "malformed"
         if _frames_for(P + DESCRIPTOR_BYTES + blen, self._per_frame) != count or stream[DESCRIPTOR_BYTES + blen:].strip(b"\0"):
-            rej.add("malformed")  # wrong segment count for this body, or non-zero padding
-            return None
+            return "malformed"  # wrong segment count for this body, or non-zero padding
         o = DESCRIPTOR_BYTES
         if fmt in (FMT_FLOAT32, FMT_FLOAT16):
             cand = np.frombuffer(stream, "<f4" if fmt == FMT_FLOAT32 else "<f2", n, o).astype(np.float64)
         else:
             if peer.mirror is None or peer.mirror_seq != base:
-                rej.add("no_base")
-                return None
+                return "no_base"
             if fmt == FMT_PAIRS:
                 idx = np.frombuffer(stream, "<u2", n_entries, o).astype(np.intp)
                 vals = np.frombuffer(stream, "<f2", n_entries, o + 2 * n_entries)
                 if n_entries and (idx[-1] >= n or (n_entries > 1 and not (np.diff(idx) > 0).all())):
-                    rej.add("malformed")
-                    return None
+                    return "malformed"
             else:
                 bm = (n + 7) // 8
                 bits = np.unpackbits(np.frombuffer(stream, np.uint8, bm, o), bitorder="little")
                 if bits[n:].any():
-                    rej.add("malformed")
-                    return None
+                    return "malformed"
                 idx = np.flatnonzero(bits[:n])
                 if idx.size != n_entries:
-                    rej.add("malformed")
-                    return None
+                    return "malformed"
                 vals = np.frombuffer(stream, "<f2", n_entries, o + bm)
             cand = peer.mirror.ravel().copy()
             cand[idx] += vals.astype(np.float64)
         if not np.isfinite(cand).all():
-            rej.add("nonfinite")
-            return None
+            return "nonfinite"
         if _crc(stream[:8], cand) != crc:
-            rej.add("checksum")
-            return None
+            return "checksum"
         return cand.reshape(self.shape)

@@ -291,7 +291,7 @@ def assemble(sc: Scenario, *, nodes: bool = True, bus_factory: Callable[[str], c
                                           set_offline=system.set_offline)
         system.sampler = Sampler(sc, trajectories=[n.ctrl.traj for n in system.nodes], nodes=system.nodes,
                                  sched=sched, fault_totals=system.fault_totals if fc.injects else None,
-                                 n_weights=system.nodes[0].ctrl.W.shape[0])
+                                 n_weights=system.nodes[0].ctrl.W.shape[0], bridge=bridge)
         return system
     except BaseException:
         for p in plants:

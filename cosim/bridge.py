@@ -88,6 +88,7 @@ class PlantBridge:
         self.episode = {name: np.full(R, -2, dtype=np.int64) for name in _EPISODES}  # last step seen
         self.events: list[tuple[float, str, str]] = []  # (t [s], text, level)
         self.events_dropped = 0
+        self.on_miss = None  # on_miss(r, k, safe stop): every deadline miss (the trace's deadline events)
         for name in _SCALARS:
             setattr(self, name, 0)
         for name in _PER_ROBOT:
@@ -221,6 +222,8 @@ class PlantBridge:
                     self.conflict_steps[r] += 1
                 self.misses[r] += 1
                 self._watchdog(r, k)
+                if self.on_miss is not None:
+                    self.on_miss(r, k, self.safe[r])
 
     def _watchdog(self, r: int, k: int) -> None:
         """No command for step k: hold the last one, or 0 V once none came for the timeout."""

@@ -1,18 +1,23 @@
 """`wmr-cosim compare RUN_DIR... --out FILE.rrd`: several runs in one Rerun recording.
 
-Each run is read from its run directory (trace.npz, metrics.json, scenario.resolved.toml)
-and logged under its own entity prefix, its run name (`[run] name`; two runs of the same
-name get their directory names, and a number if those collide too):
+Each run is read from its run directory (trace.npz, metrics.json, scenario.resolved.toml,
+and the bus series and event logs of its trace.rrd) and logged under its own entity prefix,
+its run name (`[run] name`; two runs of the same name get their directory names, and a
+number if those collide too):
 
     /<run>/...                  the run's entities as in its trace.rrd (recorder module docstring)
+    /<run>/bus/..., /<run>/events   copied from its trace.rrd (`bus_chunks`): latency, arbitration
+                                delay, rates, backlog, weight arrays and exchange counts, the
+                                exchange and deadline logs, the events (not there: not shown)
     /<run>/about/{scenario,metrics}   its resolved scenario and metrics as text documents
     /about/runs                 which run directory each prefix came from
 
 The blueprint overlays the same quantity of every run in one view: xy paths, z errors
-with each run's barriers, |z|/l_e, |f - f_hat|, weight norms, voltages, bus load. Runs
-of different robot counts or durations work: a series one run lacks is simply absent,
-and the others are shown alone. Series names start with the run name; run k's robot
-colours are tinted (run 1 as in its own recording, run 2 darker, run 3 lighter, ...).
+with each run's barriers, |z|/l_e, |f - f_hat|, weight norms, voltages, bus load, and in
+the "Bus" tab each bus series. Runs of different robot counts or durations work: a series
+one run lacks is simply absent, and the others are shown alone. Series names start with
+the run name; run k's robot colours are tinted (run 1 as in its own recording, run 2
+darker, run 3 lighter, ...).
 """
 from __future__ import annotations
 
@@ -22,16 +27,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
+import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
 from wmr_cosim.errors import UserError
 
-from .records.recorder import (F_NAMES, Z_LABELS, Z_NAMES, RrdRecorder, _about_tab, _part, about_texts,
+from .records.recorder import (F_NAMES, Z_LABELS, Z_NAMES, RrdRecorder, _bus_tab, _part, about_texts, bus_layout,
                                replaced_atomically)
 from .records.trace import Trace, TraceError
 
-__all__ = ["CompareError", "RunData", "load_run", "compare_runs", "make_compare_blueprint", "SHADES"]
+__all__ = ["CompareError", "RunData", "load_run", "compare_runs", "make_compare_blueprint", "SHADES", "bus_chunks"]
 
 SHADES = (0.0, -0.45, 0.45, -0.7, 0.65, -0.25, 0.25)
 
@@ -74,6 +80,44 @@ def load_run(run_dir: str | Path) -> RunData:
     return RunData(d, name, tr, metrics, toml)
 
 
+BUS_CONTENT = ["+ /bus/**", "- /bus/load", "+ /events"]  # /bus/load comes from trace.npz (`log_trace`)
+
+
+def bus_chunks(run: RunData, prefix: str, label: str) -> list:
+    """The bus series and event logs of the run's trace.rrd, moved under `prefix`; series names
+    (static styling) start with `label`. Nothing without a trace.rrd (those views stay empty)."""
+    from rerun.chunk import Chunk, RrdReader
+
+    rrd = run.dir / "trace.rrd"
+    if not rrd.is_file():
+        return []
+    try:
+        chunks = list(RrdReader(rrd).stream().filter(content=BUS_CONTENT).to_chunks())
+    except Exception as exc:  # noqa: BLE001 - rerun raises several types for a damaged file
+        raise CompareError(f"{rrd}: not a readable Rerun recording ({str(exc).splitlines()[0] if str(exc) else exc})") from None
+    out = []
+    for ch in chunks:
+        path = prefix + ch.entity_path
+        if not ch.is_static:
+            out.append(ch.with_entity_path(path))
+            continue
+        rb = ch.to_record_batch()
+        cols = {}
+        for i, name in enumerate(rb.schema.names):
+            if name.endswith(":names"):
+                cols[name] = [[f"{label} {n}" for n in (v or [])] for v in rb.column(i).to_pylist()]
+        if not cols:
+            out.append(ch.with_entity_path(path))
+            continue
+        keep = [i for i, name in enumerate(rb.schema.names) if ":" in name]  # components, not the row ids
+        schema = pa.schema([rb.schema.field(i) for i in keep], metadata=rb.schema.metadata)
+        arrays = [pa.array(cols[rb.schema.names[i]], type=rb.schema.field(i).type) if rb.schema.names[i] in cols
+                  else rb.column(i) for i in keep]
+        relabelled = pa.RecordBatch.from_arrays(arrays, schema=schema)
+        out.extend(c.with_entity_path(path) for c in Chunk.from_record_batch(relabelled, index=None))
+    return out
+
+
 def unique_names(runs: Sequence[RunData]) -> list[str]:
     """Run names, made unique: a shared name becomes the directory name, then gets a number."""
     names = [r.name for r in runs]
@@ -87,8 +131,9 @@ def unique_names(runs: Sequence[RunData]) -> list[str]:
     return out
 
 
-def make_compare_blueprint(runs: Sequence[tuple[str, Sequence[str]]]) -> rrb.Blueprint:
-    """runs: (prefix, robot names) per run. One view per quantity, every run in it."""
+def make_compare_blueprint(runs: Sequence[tuple[str, Sequence[str]]], paths: Sequence[str] = ()) -> rrb.Blueprint:
+    """runs: (prefix, robot names) per run; `paths`: the bus entities logged (the "Bus" tab shows
+    what any run has). One view per quantity, every run in it."""
     P = [(prefix, [_part(s) for s in names]) for prefix, names in runs]
 
     def each(fmt: str) -> list[str]:
@@ -113,12 +158,20 @@ def make_compare_blueprint(runs: Sequence[tuple[str, Sequence[str]]]) -> rrb.Blu
     actuation = rrb.Grid(
         rrb.TimeSeriesView(name="voltages u_R, u_L [V], every run", origin="/", contents=each("{r}/u/**")),
         rrb.TimeSeriesView(name="currents i_R, i_L [A], every run", origin="/", contents=each("{r}/i/**")),
-        rrb.TimeSeriesView(name="bus load [%], every run", origin="/", contents=[f"+ {pre}/bus/**" for pre, _ in P]),
+        rrb.TimeSeriesView(name="bus load [%], every run", origin="/", contents=[f"+ {pre}/bus/load" for pre, _ in P]),
         grid_columns=2, name="Actuation & bus")
     about = rrb.Tabs(rrb.TextDocumentView(name="runs", origin="/about/runs"),
                      *[rrb.TextDocumentView(name=f"{pre.lstrip('/')}: {what}", origin=f"{pre}/about/{what}")
                        for pre, _ in P for what in ("scenario", "metrics")], name="About")
-    return rrb.Blueprint(rrb.Tabs(tracking, learning, actuation, about, active_tab=0), collapse_panels=True)
+    tabs = [tracking, learning, actuation]
+    layouts = [bus_layout(paths, pre) for pre, _ in P]
+    kinds = sorted({k for lay in layouts for k in lay["bus_kinds"]})
+    if kinds:
+        tabs.append(_bus_tab(kinds, with_exchanges=any(lay["with_exchanges"] for lay in layouts),
+                             with_events=any(f"{pre}/events" in paths for pre, _ in P), prefixes=[pre for pre, _ in P],
+                             logs=sorted({n for lay in layouts for n in lay["bus_logs"]}),
+                             with_counts=any(lay["with_counts"] for lay in layouts), suffix=", every run"))
+    return rrb.Blueprint(rrb.Tabs(*tabs, about, active_tab=0), collapse_panels=True)
 
 
 def check_out(out: str | Path) -> Path:
@@ -142,7 +195,9 @@ def compare_runs(run_dirs: Sequence[str | Path], out: str | Path, *, recording_i
     runs = [load_run(d) for d in run_dirs]
     names = unique_names(runs)
     prefixes = ["/" + _part(n) for n in names]
-    bp = make_compare_blueprint([(p, r.trace.names) for p, r in zip(prefixes, runs)])
+    bus = [bus_chunks(r, p, n) for r, p, n in zip(runs, prefixes, names)]
+    paths = {ch.entity_path for chs in bus for ch in chs}
+    bp = make_compare_blueprint([(p, r.trace.names) for p, r in zip(prefixes, runs)], sorted(paths))
     out.parent.mkdir(parents=True, exist_ok=True)
     with replaced_atomically(out) as tmp:
         rid = recording_id or uuid.uuid4().hex
@@ -153,6 +208,7 @@ def compare_runs(run_dirs: Sequence[str | Path], out: str | Path, *, recording_i
                 rec.log_trace(run.trace, prefix=pre, label=name, shade=SHADES[k % len(SHADES)], top_k=top_k,
                               properties=False)
                 rec.log_about(about_texts(run.scenario_toml, run.metrics), prefix=pre)
+                rec.rec.send_chunks(bus[k])
                 table.append(f"| `{pre}` | {run.name} | `{run.dir.name}` |")
             if verdicts:
                 table += ["", *about_texts(verdicts=verdicts)["verdicts"][0].splitlines()]

@@ -64,13 +64,14 @@ from wmr_cosim.timebase import period_steps, steps
 
 U_LIMIT = 65.5  # |u| the command frame can carry [V] (DBC range 65.534 V)
 MAX_EVENTS = 10_000  # per node; later events are counted, not kept
+MAX_WEIGHT_LOG = 100_000  # weight arrays sent / decided on kept per node (the trace's exchange events)
 
 COUNT_KEYS = ("commands_sent", "weight_exchanges", "weight_frames_sent", "weight_arrays_accepted",
               "barrier_violations", "saturated_commands", "ignored_frames",
               # fault handling
               "sensor_holds", "sensor_timeout_steps", "stale_sensor_frames", "implausible_sensor_frames",
               "filter_restarts", "neighbour_drops", "neighbour_rejoins", "weight_arrays_refused",
-              "weight_encode_errors", "parity_frames_sent", "events_dropped")
+              "weight_encode_errors", "parity_frames_sent", "events_dropped", "weight_log_dropped")
 
 
 class ControllerNode:
@@ -114,6 +115,7 @@ class ControllerNode:
         if self.neighbours and ctrl.learn:
             self.receiver = WeightReceiver(self.neighbours, ctrl.W.shape, catalog=catalog,
                                            on_array=self._on_array, secoc=secoc)
+            self.receiver.on_outcome = self._on_outcome
             if self.parity > 0:
                 self.fec = ErasureDecoder(catalog, self.neighbours, self.receiver.feed)
         self.acc = None
@@ -135,6 +137,9 @@ class ControllerNode:
         self.nbr_dropped: set[int] = set()
         self.nbr_check = 2**62  # next step at which a neighbour can have timed out
         self.events: list[tuple[int, str, str]] = []  # (step, text, level)
+        # weight-exchange events for the trace (records.sampler.ExchangeLog), up to MAX_WEIGHT_LOG each:
+        self.weight_sent: list[tuple] = []  # (step, seq, format, frames incl. parity, parity frames, truncated)
+        self.weight_recv: list[tuple] = []  # (step, sender, seq, frames, outcome: "accepted", "refused" or a reject reason)
 
     # -- receive --------------------------------------------------------------------
     def interested(self) -> set[int]:
@@ -200,11 +205,21 @@ class ControllerNode:
                 self._event(k, f"no sensor frame for {age} steps: commanding 0 V", "WARN")
             self._act(k, 0.0, 0.0)
 
+    def _on_outcome(self, sender: int, seq: int, frames: int, outcome: str) -> None:
+        """The receiver decided on an array (before `_on_array` for a verified one): log it."""
+        if len(self.weight_recv) < MAX_WEIGHT_LOG:
+            self.weight_recv.append((max(self.sync_step, self.done_step), sender, seq, frames, outcome))
+        else:
+            self.counts["weight_log_dropped"] += 1
+
     def _on_array(self, sender: int, seq: int, W: np.ndarray) -> None:
         try:
             self.ctrl.set_neighbour(sender, W)  # refuses non-neighbours, wrong shapes, non-finite values
         except (KeyError, ValueError):
             self.counts["weight_arrays_refused"] += 1
+            log = self.weight_recv
+            if log and log[-1][1:3] == (sender, seq):
+                log[-1] = (*log[-1][:4], "refused")
             return
         self.counts["weight_arrays_accepted"] += 1
         self.nbr_seen[sender] = self.done_step
@@ -347,6 +362,11 @@ class ControllerNode:
             if frames:
                 self.counts["weight_exchanges"] += 1
                 self.counts["weight_frames_sent"] += len(frames)
+                st = self.sender.last
+                if len(self.weight_sent) < MAX_WEIGHT_LOG:
+                    self.weight_sent.append((k, st.seq, st.fmt, len(frames), len(frames) - st.frames, st.truncated))
+                else:
+                    self.counts["weight_log_dropped"] += 1
         if self.hb_period > 0 and k % self.hb_period == self.offset % self.hb_period:
             rej = sum(self.cat.rejects.as_dict().values())
             state = "fault" if (self.violating or self.sensor_timeout) else "running"
@@ -394,6 +414,7 @@ class ControllerNode:
             "flags": [bool(self.violating), bool(self.sensor_timeout), int(self.viol_since)],
             "nbr_seen": {str(j): s for j, s in self.nbr_seen.items()}, "nbr_dropped": sorted(self.nbr_dropped),
             "events": [list(e) for e in self.events], "cat_rejects": dict(self.cat.rejects.counts),
+            "weight_sent": [list(e) for e in self.weight_sent], "weight_recv": [list(e) for e in self.weight_recv],
         }
         if c._fast is not None:
             st["kernel"] = {"ref": c._fast.ref.copy(), "gbuf": c._fast.gbuf.copy()}
@@ -426,6 +447,9 @@ class ControllerNode:
         self.nbr_seen = {int(j): int(s) for j, s in st["nbr_seen"].items()}
         self.nbr_dropped = {int(j) for j in st["nbr_dropped"]}
         self.events = [(int(k), str(t), str(lv)) for k, t, lv in st["events"]]
+        self.weight_sent = [(int(k), int(q), str(f), int(n), int(p), bool(tr))
+                            for k, q, f, n, p, tr in st.get("weight_sent", ())]
+        self.weight_recv = [(int(k), int(j), int(q), int(n), str(o)) for k, j, q, n, o in st.get("weight_recv", ())]
         self.cat.rejects.counts = {k: int(v) for k, v in st["cat_rejects"].items()}
         if "kernel" in st and c._fast is not None:
             c._fast.ref[:] = st["kernel"]["ref"]

@@ -39,6 +39,13 @@ Entity paths (``<r>`` is a robot name, e.g. ``robot1``):
     /bus/backlog                Scalars: frames queued at the sample
     /bus/weight_exchange/<r>    Scalars as points, 2 series: frames and ms queued -> delivered of each
                                 NN-weight array <r> sent (at its last frame's delivery)
+    /bus/exchange_log           TextLog: one row per NN-weight array (sender, seq, key-frame or delta,
+                                frames; each receiver: accepted / refused / rejected (reason) / no
+                                complete array), at the sender's step (`records.sampler.exchange_log`)
+    /bus/exchange_counts        Scalars, 4 series, cumulative: key-frames sent, deltas sent, arrays
+                                accepted and not accepted (summed over the receivers)
+    /bus/deadline_log           TextLog: the plant bridge's deadline misses per robot as episodes (steps,
+                                misses, safe stop from; `records.sampler.DeadlineLog`)
     /extra/<name>               Scalars: caller-supplied series (fault counters, ...), see `extra_scalars`
     /events                     TextLog: caller-supplied events, see `events`
     /about/scenario             TextDocument, static: the resolved scenario TOML (scenario.resolved.toml)
@@ -51,8 +58,9 @@ every ``trace.meta`` entry is a property (``wmr_cosim``: scenario, sha256, ...).
 Blueprint tabs: "Tracking" (xy map + one z view per error component with all robots and
 the +-l_e barriers), "Learning" (f vs f_hat per robot and channel, weight norms of all
 robots in one view, top individual weights), "Actuation & bus" (voltages, currents,
-beta_hat, bus load), "Bus" (latencies per kind, arbitration delays, rates, backlog,
-weight exchanges, events) when the bus series are given, "Faults & events" when extras or events are given, and "About" (scenario,
+beta_hat, bus load), "Bus" (latencies per kind, arbitration delays, rates, load and backlog,
+weight arrays and their counts; below, the text logs of weight exchanges, deadline misses and
+events) when the bus series are given, "Faults & events" when extras or events are given, and "About" (scenario,
 metrics, verdicts) when any of them is given: the .rrd alone says what run it is.
 """
 from __future__ import annotations
@@ -70,7 +78,7 @@ import rerun.blueprint as rrb
 
 from .trace import Trace, TraceError
 
-__all__ = ["write_rrd", "RrdRecorder", "robot_colors", "Z_NAMES", "TIMELINE", "about_texts", "add_about"]
+__all__ = ["write_rrd", "RrdRecorder", "robot_colors", "Z_NAMES", "TIMELINE", "about_texts", "add_about", "bus_layout"]
 
 TIMELINE = "sim_time"
 Z_NAMES = ("z1", "z2", "z31", "z32")
@@ -297,26 +305,45 @@ def _about_tab(names: Sequence[str], prefix: str = "", name: str = "About"):
     return rrb.Horizontal(*views, name=name)
 
 
-def _bus_tab(kinds: Sequence[str], *, with_exchanges: bool, with_events: bool, prefix: str = ""):
-    P = prefix
-    lat = [rrb.TimeSeriesView(name=f"{k}: latency queued → end of frame [µs] (p50, p90, max per window)",
-                              origin=f"{P}/bus/latency/{_part(k)}") for k in kinds]
-    left = rrb.Grid(*lat, grid_columns=2)
-    right = [rrb.TimeSeriesView(name="arbitration delay queued → start [µs] (p90, max)", origin=f"{P}/bus/arbitration"),
-             rrb.TimeSeriesView(name="frames per second per kind (ID range)", origin=f"{P}/bus/rate"),
-             rrb.TimeSeriesView(name="load [%] and backlog [frames queued]", origin="/",
-                                contents=[f"+ {P}/bus/load", f"+ {P}/bus/backlog"])]
+BUS_LOGS = {  # text logs of the Bus tab: /bus/<name> -> view title
+    "exchange_log": "weight exchanges: one row per array (sender, key-frame or delta, frames; each receiver's decision)",
+    "deadline_log": "deadline misses and safe stops (per robot, episodes: steps, misses, 0 V from)",
+}
+
+
+def _bus_tab(kinds: Sequence[str], *, with_exchanges: bool, with_events: bool, prefixes: Sequence[str] = ("",),
+             logs: Sequence[str] = (), with_counts: bool = False, suffix: str = ""):
+    """The "Bus" tab; `prefixes`: one per run (a comparison overlays every run in each view)."""
+    def each(*rel: str) -> list[str]:
+        return [f"+ {p}/bus/{x}" for p in prefixes for x in rel]
+
+    lat = [rrb.TimeSeriesView(name=f"{k}: latency queued → end of frame [µs] (p50, p90, max per window){suffix}",
+                              origin="/", contents=each(f"latency/{_part(k)}")) for k in kinds]
+    right = [rrb.TimeSeriesView(name=f"arbitration delay queued → start [µs] (p90, max){suffix}", origin="/",
+                                contents=each("arbitration/**")),
+             rrb.TimeSeriesView(name=f"frames per second per kind (ID range){suffix}", origin="/", contents=each("rate/**")),
+             rrb.TimeSeriesView(name=f"load [%] and backlog [frames queued]{suffix}", origin="/",
+                                contents=each("load", "backlog"))]
     if with_exchanges:
-        right.append(rrb.TimeSeriesView(name="weight arrays: frames, ms queued → delivered (one point each)",
-                                        origin=f"{P}/bus/weight_exchange"))
+        right.append(rrb.TimeSeriesView(name=f"weight arrays: frames, ms queued → delivered (one point each){suffix}",
+                                        origin="/", contents=each("weight_exchange/**")))
+    if with_counts:
+        right.append(rrb.TimeSeriesView(name=f"weight arrays: sent and accepted / not accepted, cumulative{suffix}",
+                                        origin="/", contents=each("exchange_counts")))
+    top = rrb.Horizontal(rrb.Grid(*lat, grid_columns=2), rrb.Vertical(*right), column_shares=[3, 2])
+    texts = [rrb.TextLogView(name=BUS_LOGS[n] + suffix, origin="/", contents=each(n)) for n in BUS_LOGS if n in logs]
     if with_events:
-        right.append(rrb.TextLogView(name="events (safe stops, deadline misses, node events)", origin=f"{P}/events"))
-    return rrb.Horizontal(left, rrb.Vertical(*right), column_shares=[3, 2], name="Bus")
+        texts.append(rrb.TextLogView(name=f"events (safe stops, sensor deadlines, node events){suffix}", origin="/",
+                                     contents=[f"+ {p}/events" for p in prefixes]))
+    if not texts:
+        return rrb.Vertical(top, name="Bus")
+    return rrb.Vertical(top, rrb.Horizontal(*texts), row_shares=[3, 2], name="Bus")
 
 
 def make_blueprint(names: Sequence[str], *, with_extras: bool = False, with_events: bool = False,
                    per_robot_f: bool | None = None, about: Sequence[str] = (),
-                   bus_kinds: Sequence[str] = (), with_exchanges: bool = False) -> rrb.Blueprint:
+                   bus_kinds: Sequence[str] = (), with_exchanges: bool = False, bus_logs: Sequence[str] = (),
+                   with_counts: bool = False) -> rrb.Blueprint:
     """The default layout (see the module docstring)."""
     parts = [_part(s) for s in names]
     if per_robot_f is None:
@@ -357,12 +384,13 @@ def make_blueprint(names: Sequence[str], *, with_extras: bool = False, with_even
         rrb.TimeSeriesView(name="voltages u_R, u_L [V]", origin="/", contents=[f"+ /{p}/u/**" for p in parts]),
         rrb.TimeSeriesView(name="currents i_R, i_L [A]", origin="/", contents=[f"+ /{p}/i/**" for p in parts]),
         rrb.TimeSeriesView(name="β̂", origin="/", contents=[f"+ /{p}/beta/**" for p in parts]),
-        rrb.TimeSeriesView(name="bus load [%]", origin="/bus"),
+        rrb.TimeSeriesView(name="bus load [%]", origin="/", contents=["+ /bus/load"]),
         grid_columns=2, name="Actuation & bus")
 
     tabs = [tracking, learning, actuation]
     if bus_kinds:
-        tabs.append(_bus_tab(bus_kinds, with_exchanges=with_exchanges, with_events=with_events))
+        tabs.append(_bus_tab(bus_kinds, with_exchanges=with_exchanges, with_events=with_events, logs=bus_logs,
+                             with_counts=with_counts))
     if with_extras or with_events:
         extra: list = []
         if with_extras:
@@ -385,7 +413,8 @@ def write_rrd(trace: Trace, path: str | Path, *, bounds: Sequence[float] | None 
     bounds:         l_e (4 numbers) for the barrier lines; default the trace's own `l_e`.
     extra_scalars:  {"name": (t, values) or (t, values, series_names)} -> /extra/<name>; names
                     "bus/<quantity>/<kind>" (`Sampler.fault_series`) -> /bus/<quantity>/<kind>
-                    and the "Bus" tab
+                    and the "Bus" tab, where a `records.sampler.TextLog` (t, texts, levels) is
+                    a text log (`BUS_LOGS`: /bus/exchange_log, /bus/deadline_log)
     events:         iterable of (t, text) or (t, text, level) -> /events
     scenario_toml, metrics, verdicts: the run's resolved scenario text, metrics dict and the
                     paper's verdicts -> /about/{scenario,metrics,verdicts} (text documents)
@@ -398,7 +427,8 @@ def write_rrd(trace: Trace, path: str | Path, *, bounds: Sequence[float] | None 
     about = about_texts(scenario_toml, metrics, verdicts)
     kinds = [k.split("/", 1)[1] for k in bus if k.startswith("latency/")]
     bp = make_blueprint(trace.names, with_extras=bool(extras), with_events=bool(ev), about=tuple(about),
-                        bus_kinds=kinds, with_exchanges=any(k.startswith("weight_exchange/") for k in bus))
+                        bus_kinds=kinds, with_exchanges=any(k.startswith("weight_exchange/") for k in bus),
+                        bus_logs=[k for k in bus if _is_text_log(bus[k])], with_counts="exchange_counts" in bus)
     with RrdRecorder(path, bp, application_id=application_id, recording_id=recording_id) as rec:
         rec.log_trace(trace, bounds=bounds, top_k=top_k)
         rec.log_about(about)
@@ -407,6 +437,9 @@ def write_rrd(trace: Trace, path: str | Path, *, bounds: Sequence[float] | None 
             series = spec[2] if len(spec) > 2 else name
             rec.log_scalar_columns(f"/extra/{_part(name)}", np.asarray(t), np.asarray(v), names=series)
         for name, spec in bus.items():
+            if _is_text_log(spec):
+                rec.log_events(f"/bus/{_part(name)}", spec.t, spec.texts, spec.levels)
+                continue
             series = spec[2] if len(spec) > 2 else name
             rec.log_scalar_columns("/bus/" + "/".join(_part(p) for p in name.split("/")), np.asarray(spec[0]),
                                    np.asarray(spec[1]), names=series, points=name.startswith("weight_exchange/"),
@@ -416,6 +449,20 @@ def write_rrd(trace: Trace, path: str | Path, *, bounds: Sequence[float] | None 
             rec.log_events("/events", [e[0] for e in ev], [str(e[1]) for e in ev],
                            [str(e[2]) if len(e) > 2 else "INFO" for e in ev])
     return Path(path)
+
+
+def bus_layout(paths: Iterable[str], prefix: str = "") -> dict:
+    """What the "Bus" tab shows (`make_blueprint`'s bus keywords) for a recording's entity paths
+    (those under `prefix`: one run of a comparison)."""
+    root = f"{prefix}/bus/"
+    rel = {p[len(root):] for p in paths if p.startswith(root)}
+    return {"bus_kinds": sorted({r.split("/")[1] for r in rel if r.startswith("latency/")}),
+            "with_exchanges": any(r.startswith("weight_exchange/") for r in rel),
+            "bus_logs": [n for n in BUS_LOGS if n in rel], "with_counts": "exchange_counts" in rel}
+
+
+def _is_text_log(spec) -> bool:
+    return hasattr(spec, "texts")  # records.sampler.TextLog (not imported: the sampler pulls in the controller)
 
 
 @contextmanager
@@ -449,7 +496,7 @@ def add_about(path: str | Path, about: Mapping[str, tuple[str, str]], names: Seq
     paths = {ch.entity_path for ch in chunks}
     have = [n for n in ("scenario", "metrics", "verdicts") if f"/about/{n}" in paths or n in about]
     bp = make_blueprint(names, with_extras=any(p.startswith("/extra/") for p in paths),
-                        with_events="/events" in paths, about=tuple(have))
+                        with_events="/events" in paths, about=tuple(have), **bus_layout(paths))
     with replaced_atomically(path) as tmp:
         rec = RrdRecorder(tmp, bp, application_id=recs[0].application_id, recording_id=recs[0].recording_id)
         replaced = {f"/about/{_part(n)}" for n in about}

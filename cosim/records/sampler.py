@@ -19,12 +19,19 @@ What a sample holds:
   arbitration delay (queued -> start of transmission) p90 / max, the backlog (frames
   queued at the sample), and every NN-weight array as an exchange (sender, frames, time
   on the bus, from its first segment queued to its last delivered); `BusSeries`, fed by
-  the scheduler's `observer` hook. The recording shows them in its "Bus" tab.
+  the scheduler's `observer` hook. The recording shows them in its "Bus" tab;
+* events as text logs (`TextLog`, built when the run ends): every NN-weight exchange with
+  what each receiver made of it (`exchange_log`, from the nodes' `weight_sent` /
+  `weight_recv` logs) and its cumulative counts, and the plant bridge's deadline misses as
+  episodes (`DeadlineLog`, fed by the bridge's `on_miss` hook: misses of one robot at most
+  `DEADLINE_MERGE_S` apart form one row, a row spans at most `DEADLINE_SPAN_S`, so a long
+  outage is one row a second, and at most `DEADLINE_MAX_ROWS` rows are kept).
 """
 from __future__ import annotations
 
 import functools
 import math
+from typing import NamedTuple
 
 import numpy as np
 from wmr_cosim.controller.oracle import true_f_scalar
@@ -48,7 +55,7 @@ from wmr_cosim.timebase import period_steps
 
 from .trace import Trace
 
-__all__ = ["Sampler", "FAULT_SERIES", "BusSeries"]
+__all__ = ["Sampler", "FAULT_SERIES", "BusSeries", "TextLog", "DeadlineLog", "exchange_log"]
 
 _X, _Y, _TH, _V, _W, _WR, _WL, _IR, _IL = range(9)
 assert OUTPUT_NAMES == ("x", "y", "theta", "v", "omega", "omega_R", "omega_L", "i_R", "i_L")
@@ -56,6 +63,18 @@ assert OUTPUT_NAMES == ("x", "y", "theta", "v", "omega", "omega_R", "omega_L", "
 FAULT_SERIES = ("lost", "corrupted", "delayed", "duplicated", "reordered", "silenced", "babble", "injected",
                 "deadline_misses", "zero_voltage_steps", "sensor_holds", "sensor_timeout_steps",
                 "weight_rejects", "neighbour_drops")
+
+
+DEADLINE_MERGE_S = 0.05  # misses of one robot at most this far apart: one deadline row
+DEADLINE_SPAN_S = 1.0  # a row covers at most this much simulated time (a long outage: a row a second)
+DEADLINE_MAX_ROWS = 10_000  # rows kept; later episodes are counted in the last row's text
+
+
+class TextLog(NamedTuple):
+    """Text events for the recording (a Rerun TextLog entity): times [s], texts, levels."""
+    t: np.ndarray
+    texts: list
+    levels: list
 
 
 @functools.cache
@@ -168,9 +187,157 @@ class BusSeries:
         self.exchanges = [[int(x) for x in e] for e in st["exchanges"]]
 
 
+class DeadlineLog:
+    """The plant bridge's deadline misses as episodes (`on_miss(r, k, safe)`, the bridge's hook):
+    [robot, first step, last step, misses, first step at 0 V (safe stop) or -1]."""
+
+    def __init__(self, names, dt: float):
+        self.names = list(names)
+        self.dt = dt
+        self.merge = max(1, period_steps(DEADLINE_MERGE_S, dt))
+        self.span = max(1, period_steps(DEADLINE_SPAN_S, dt))
+        self.open: dict[int, list[int]] = {}
+        self.rows: list[list[int]] = []
+        self.dropped = [0, 0]  # episodes, misses not kept (beyond DEADLINE_MAX_ROWS)
+
+    def on_miss(self, r: int, k: int, safe: bool) -> None:
+        ep = self.open.get(r)
+        if ep is not None and (k - ep[2] > self.merge or k - ep[1] >= self.span):
+            self._close(r)
+            ep = None
+        if ep is None:
+            self.open[r] = [r, k, k, 1, k if safe else -1]
+            return
+        ep[2] = k
+        ep[3] += 1
+        if safe and ep[4] < 0:
+            ep[4] = k
+
+    def _close(self, r: int) -> None:
+        ep = self.open.pop(r)
+        if len(self.rows) < DEADLINE_MAX_ROWS:
+            self.rows.append(ep)
+        else:
+            self.dropped[0] += 1
+            self.dropped[1] += ep[3]
+
+    def episodes(self) -> list[list[int]]:
+        """Every episode so far (the open ones included), by first step."""
+        return sorted(self.rows + [list(ep) for ep in self.open.values()], key=lambda e: (e[1], e[0]))
+
+    def text_log(self) -> TextLog:
+        dt, rows = self.dt, self.episodes()
+        texts, levels = [], []
+        for r, k0, k1, n, ks in rows:
+            name = self.names[r] if r < len(self.names) else f"robot {r + 1}"
+            what = "1 deadline miss" if n == 1 else f"{n} deadline misses"
+            span = f"step {k0} ({k0 * dt:.3f} s)" if k0 == k1 else f"steps {k0}-{k1} ({k0 * dt:.3f}-{k1 * dt:.3f} s)"
+            if ks < 0:
+                how = "last command held"
+            elif ks == k0:
+                how = "0 V (safe stop) throughout"
+            else:
+                how = f"last command held, then 0 V (safe stop) from step {ks}"
+            texts.append(f"{name}: {what} in {span}: {how}")
+            levels.append("WARN" if ks < 0 else "ERROR")
+        if self.dropped[0]:
+            texts.append(f"{self.dropped[0]} later deadline-miss episodes ({self.dropped[1]} misses) not listed "
+                         f"(more than {DEADLINE_MAX_ROWS} rows)")
+            levels.append("WARN")
+        t = [e[1] * dt for e in rows] + ([rows[-1][2] * dt] if self.dropped[0] else [])
+        return TextLog(np.asarray(t, dtype=float), texts, levels)
+
+    def state(self) -> dict:
+        return {"open": [list(ep) for ep in self.open.values()], "rows": [list(e) for e in self.rows],
+                "dropped": list(self.dropped)}
+
+    def load_state(self, st: dict) -> None:
+        self.open = {int(ep[0]): [int(v) for v in ep] for ep in st["open"]}
+        self.rows = [[int(v) for v in e] for e in st["rows"]]
+        self.dropped = [int(v) for v in st["dropped"]]
+
+
+def _format_label(fmt, encoding: str) -> str:
+    if fmt in ("float16", "float32"):
+        return f"key-frame ({fmt})" if encoding == "delta" else f"full array ({fmt})"
+    return f"delta ({fmt.split('-', 1)[-1]})" if fmt.startswith("delta") else str(fmt)
+
+
+def exchange_log(nodes, names, dt: float, t: np.ndarray) -> tuple[TextLog, tuple]:
+    """Every weight exchange as a text row, and cumulative counts at the sample times `t`.
+
+    A row is one array: the sender's exchange (at its step: key-frame or delta, frames, parity
+    frames) with each receiver's decision ("accepted", "refused" by the controller, or the
+    receiver's reject reason), or, for an array no node sent (injected, foreign, a replay
+    of another seq), what the receivers made of it, at the step they decided. Receivers that
+    decided nothing (frames lost, the run ended first) are listed as such."""
+    names = list(names)
+
+    def nm(r: int) -> str:
+        return names[r] if 0 <= r < len(names) else f"robot {r + 1}"
+
+    listeners = {r: [i for i, n in enumerate(nodes) if n.receiver is not None and r in n.receiver.senders]
+                 for r in range(len(nodes))}
+    ev = []
+    for r, n in enumerate(nodes):
+        ev.extend((e[0], 0, r, e) for e in n.weight_sent)
+        ev.extend((e[0], 1, r, e) for e in n.weight_recv)
+    ev.sort(key=lambda x: (x[0], x[1], x[2]))
+    rows: list[dict] = []
+    by_key: dict[tuple[int, int], dict] = {}
+    sent_t = ([], [])  # key-frame / full, delta: steps
+    dec_t = ([], [])  # accepted, not accepted: steps
+    for k, what, r, e in ev:
+        if what == 0:
+            _, seq, fmt, frames, parity, trunc = e
+            row = {"k": k, "sender": r, "seq": seq, "fmt": fmt, "frames": frames, "parity": parity, "trunc": trunc,
+                   "out": {}, "enc": nodes[r].sender.encoding if nodes[r].sender is not None else ""}
+            sent_t[0 if fmt in ("float16", "float32") else 1].append(k)
+            by_key[(r, seq)] = row
+            rows.append(row)
+            continue
+        _, sender, seq, frames, outcome = e
+        row = by_key.get((sender, seq))
+        if row is None or r in row["out"]:
+            row = {"k": k, "sender": sender, "seq": seq, "fmt": None, "frames": frames, "out": {}}
+            by_key[(sender, seq)] = row
+            rows.append(row)
+        row["out"][r] = outcome
+        dec_t[0 if outcome == "accepted" else 1].append(k)
+    rows.sort(key=lambda x: x["k"])
+    texts, levels, times = [], [], []
+    for row in rows:
+        s = row["sender"]
+        if row["fmt"] is not None:
+            head = f"{nm(s)} sends seq {row['seq']}: {_format_label(row['fmt'], row['enc'])}, {row['frames']} frames"
+            if row["parity"]:
+                head += f" ({row['parity']} parity)"
+            if row["trunc"]:
+                head += " (capped at max_frames)"
+            who = listeners.get(s, [])
+        else:
+            head = f"{nm(s)}'s ID, seq {row['seq']}, {row['frames']} frames, not sent by {nm(s)} (injected or foreign)"
+            who = []
+        who = who + [r for r in row["out"] if r not in who]
+        parts = []
+        for r in who:
+            o = row["out"].get(r)
+            parts.append(f"{nm(r)} {o}" if o in ("accepted", "refused") else
+                         f"{nm(r)} no complete array" if o is None else f"{nm(r)} rejected ({o})")
+        ok = bool(who) and all(row["out"].get(r) == "accepted" for r in who)
+        texts.append(head + (": " + ", ".join(parts) if parts else ": no receiver"))
+        levels.append("INFO" if ok or (not who and row["fmt"] is not None) else "WARN")
+        times.append(row["k"] * dt)
+    cum = np.stack([np.searchsorted(np.sort(np.asarray(x, dtype=float) * dt), t + 0.5 * dt, side="left")
+                    for x in (*sent_t, *dec_t)], axis=1).astype(float)
+    counts = (t, cum, ["key-frames (full arrays) sent", "deltas sent", "arrays accepted (all receivers)",
+                       "arrays not accepted (all receivers)"])
+    return TextLog(np.asarray(times, dtype=float), texts, levels), counts
+
+
 class Sampler:
     def __init__(self, sc, *, trajectories, nodes=(), sched=None, fault_totals=None, n_weights: int = 0,
-                 mode: str | None = None):
+                 mode: str | None = None, bridge=None):
         run = sc.run
         self.dt = run.dt
         self.R = R = sc.n_robots
@@ -198,6 +365,10 @@ class Sampler:
         if sched is not None and hasattr(sched, "observer"):
             self.bus = BusSeries(sched.kind_names, n_rec, sc.names)
             sched.observer = self.bus.on_frame
+        self.deadlines = None
+        if bridge is not None:
+            self.deadlines = DeadlineLog(sc.names, self.dt)
+            bridge.on_miss = self.deadlines.on_miss
 
     @staticmethod
     def _sizes(sc, with_nodes: bool) -> tuple[int, int, int]:
@@ -291,6 +462,10 @@ class Sampler:
         out = {} if self.fault_rec is None else {name: (t, self.fault_rec[:n, i]) for i, name in enumerate(FAULT_SERIES)}
         if self.bus is not None:
             out.update(self.bus.series(t, n))
+        if any(nd.weight_sent or nd.weight_recv for nd in self.nodes):
+            out["bus/exchange_log"], out["bus/exchange_counts"] = exchange_log(self.nodes, self.trace.names, self.dt, t)
+        if self.deadlines is not None and (self.deadlines.rows or self.deadlines.open):
+            out["bus/deadline_log"] = self.deadlines.text_log()
         return out
 
     def orbits(self, duration: float) -> dict:
@@ -307,7 +482,8 @@ class Sampler:
         return {"trace": d, "X": self.X[:, :n].copy(),
                 "fault_rec": None if self.fault_rec is None else self.fault_rec[:n].copy(),
                 "u_peak": self.u_peak.copy(), "u_applied_peak": self.u_applied_peak.copy(), "i_peak": self.i_peak.copy(), "busy_prev": self.busy_prev,
-                "bus": None if self.bus is None else self.bus.state(n)}
+                "bus": None if self.bus is None else self.bus.state(n),
+                "deadlines": None if self.deadlines is None else self.deadlines.state()}
 
     def load_state(self, st: dict) -> None:
         d = st["trace"]
@@ -324,3 +500,5 @@ class Sampler:
         self.busy_prev = float(st["busy_prev"])
         if self.bus is not None and st.get("bus") is not None:
             self.bus.load_state(st["bus"], n)
+        if self.deadlines is not None and st.get("deadlines") is not None:
+            self.deadlines.load_state(st["deadlines"])
