@@ -42,6 +42,21 @@ def _scenario(duration, **over):
     return sc.with_overrides(over) if over else sc
 
 
+def _text_logs(path: Path) -> dict:
+    """The recording's text logs (weight exchanges, deadline misses, events): entity -> [(t, text)]."""
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    out: dict = {}
+    for ch in RrdReader(path).stream().filter(content=["+ /bus/**", "+ /events"]).to_chunks():
+        rb = ch.to_record_batch()
+        if ch.is_static or "TextLog:text" not in rb.schema.names:
+            continue
+        t = rb.column(rb.schema.names.index("sim_time")).cast(pa.int64()).to_pylist()
+        out.setdefault(ch.entity_path, []).extend(zip(t, rb.column(rb.schema.names.index("TextLog:text")).to_pylist()))
+    return {k: sorted(v) for k, v in out.items()}
+
+
 def assert_same_run(a: Path, b: Path) -> None:
     for name in NPZ_FILES:
         with np.load(a / name, allow_pickle=False) as za, np.load(b / name, allow_pickle=False) as zb:
@@ -56,6 +71,7 @@ def assert_same_run(a: Path, b: Path) -> None:
     assert ma == mb
     assert (a / "bus.log").read_bytes() == (b / "bus.log").read_bytes()
     assert (a / "scenario.resolved.toml").read_text() == (b / "scenario.resolved.toml").read_text()
+    assert _text_logs(a / "trace.rrd") == _text_logs(b / "trace.rrd")  # events and their episodes too
 
 
 class Killed(Exception):

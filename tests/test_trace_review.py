@@ -34,8 +34,16 @@ duration = 0.8
 """
 
 
+_CHUNKS: dict = {}
+
+
 def chunks(path):
-    return list(RrdReader(path).stream().collect().stream().to_chunks())
+    """The chunks of a recording (read once per file version: the tests read the same files often)."""
+    st = Path(path).stat()
+    key = (str(path), st.st_mtime_ns, st.st_size)
+    if key not in _CHUNKS:
+        _CHUNKS[key] = list(RrdReader(path).stream().collect().stream().to_chunks())
+    return _CHUNKS[key]
 
 
 def text_of(path, entity):
@@ -120,8 +128,8 @@ def test_verdicts_are_added_to_a_finished_recording_without_losing_anything(runs
     assert text_of(rrd, "/about/scenario") == text_of(src, "/about/scenario")
 
 
-def test_compare_puts_each_run_under_its_name_with_its_own_values(runs, tmp_path):
-    out = compare_runs([runs / "coop", runs / "two"], tmp_path / "cmp.rrd")
+def test_compare_puts_each_run_under_its_name_with_its_own_values(runs, compared):
+    out = compared
     paths = {c.entity_path for c in chunks(out)}
     coop, two = Trace.load_npz(runs / "coop" / "trace.npz"), Trace.load_npz(runs / "two" / "trace.npz")
     assert coop.n != two.n  # different durations
@@ -308,3 +316,177 @@ def test_bus_series_state_round_trips_mid_window():
     np.testing.assert_array_equal(a.stats, b.stats)
     np.testing.assert_array_equal(a.backlog, b.backlog)
     assert a.exchanges == b.exchanges and len(a.exchanges) >= 3
+
+
+# ---------------------------------------------------------------------------------------------
+# events in the trace: weight exchanges, deadline misses (a faulted run), and the bus in compare
+
+SILENCE = (0.3, 0.5)  # controller 2 off the bus [s)
+INJECT = {"robot": 2, "kind": "corrupted", "period": 0.3, "start": 0.15}  # on robot 2's (a neighbour's) ID
+ARRAY_REASONS = ("incomplete", "malformed", "shape", "no_base", "checksum", "nonfinite", "bad_mac", "replay")
+
+
+@pytest.fixture(scope="module")
+def faulted(tmp_path_factory, fmu_path):
+    d = tmp_path_factory.mktemp("faulted") / "faulted"
+    sc = fit_window(load_scenario(COOP).replace_run(duration=1.0, name="faulted"))
+    sc = sc.with_overrides({"faults.silent": [{"node": "controller:2", "start": SILENCE[0], "stop": SILENCE[1]}],
+                            "faults.foreign_weights": [INJECT]})
+    run_scenario(sc, d, fmu_path=fmu_path)
+    return d
+
+
+def text_log(path, entity):
+    """[(time [ns], text, level)] of a TextLog entity, time-sorted."""
+    rows = []
+    for ch in chunks(path):
+        if ch.entity_path != entity or ch.is_static:
+            continue
+        rb = ch.to_record_batch()
+        names = rb.schema.names
+        t = rb.column(names.index("sim_time")).cast(pa.int64()).to_pylist()
+        rows.extend(zip(t, (v[0] for v in rb.column(names.index("TextLog:text")).to_pylist()),
+                        (v[0] for v in rb.column(names.index("TextLog:level")).to_pylist())))
+    assert rows, f"{entity} not in {path}"
+    return sorted(rows, key=lambda r: r[0])
+
+
+def _decisions(text):
+    """{receiver: outcome} of an exchange row ("robot1 accepted, robot3 rejected (checksum)")."""
+    import re
+    return {m[0]: m[2] or m[1] for m in re.findall(r"(robot\d) (accepted|refused|no complete array|rejected \((\w+)\))",
+                                                   text.split(": ", 1)[1])}
+
+
+def test_weight_exchange_events_match_the_nodes_counts_and_the_injected_arrays(faulted):
+    import re
+    sc = load_scenario(faulted / "scenario.resolved.toml")
+    m = json.loads((faulted / "metrics.json").read_text())
+    rows = text_log(faulted / "trace.rrd", "/bus/exchange_log")
+    sent = [(t, re.match(r"(robot\d) sends seq (\d+): (key-frame|delta)", x), x) for t, x, _ in rows if " sends seq " in x]
+    foreign = [(t, x) for t, x, _ in rows if "not sent by" in x]
+    assert len(sent) + len(foreign) == len(rows)
+    # every exchange a node made is a row; key-frames are the first and every keyframe_every-th
+    assert len(sent) == m["bus"]["weight_exchanges"]
+    for t, g, _ in sent:
+        assert (g[3] == "key-frame") == (int(g[2]) % sc.bus.weight_keyframe_every == 0)
+        assert not (g[1] == "robot2" and SILENCE[0] <= t * 1e-9 < SILENCE[1])  # silent: sends nothing
+    # the injected arrays (fault config): one row each, rejected by each of robot 2's graph neighbours
+    expect = len(np.arange(INJECT["start"], sc.run.duration, INJECT["period"]))
+    assert len(foreign) == expect == m["faults"]["injected"]["foreign_weight_arrays"]["corrupted"]
+    nbrs = {f"robot{j + 1}" for j in range(sc.n_robots) if sc.graph[1, j] and j != 1}
+    for _, x in foreign:
+        d = _decisions(x)
+        assert set(d) == nbrs and all(v in ("checksum", "malformed", "shape") for v in d.values()), x
+    # each receiver's decisions in the rows are the node's own counts
+    for r, name in enumerate(sc.names):
+        ctl = m["faults"]["controllers"][name]
+        got = [d[name] for _, x, _ in rows for d in [_decisions(x)] if name in d]
+        assert got.count("accepted") == ctl["weight_arrays_accepted"] > 0
+        assert got.count("refused") == ctl["weight_arrays_refused"]
+        for reason in ARRAY_REASONS:
+            assert got.count(reason) == ctl["weight_rejects"].get(reason, 0), (name, reason)
+    # robot 2 was off the bus: its neighbours' arrays of that time never reached it
+    missed = [t for t, x, _ in rows if _decisions(x).get("robot2") == "no complete array"]
+    assert missed and all(SILENCE[0] <= t * 1e-9 < SILENCE[1] for t in missed)
+    # the cumulative counts end at the totals
+    t, c = series_all(faulted / "trace.rrd", "/bus/exchange_counts")
+    keys = sum(1 for _, g, _ in sent if g[3] == "key-frame")
+    accepted = sum(v["weight_arrays_accepted"] for v in m["faults"]["controllers"].values())
+    assert (np.diff(c, axis=0) >= 0).all()
+    assert c[-1, 0] == keys and c[-1, 1] == len(sent) - keys and c[-1, 2] == accepted
+    assert c[-1, 3] == sum(len([o for o in _decisions(x).values() if o not in ("accepted", "no complete array")])
+                           for _, x, _ in rows)
+
+
+def test_deadline_miss_events_match_the_metrics_and_the_silence(faulted):
+    import re
+    sc = load_scenario(faulted / "scenario.resolved.toml")
+    m = json.loads((faulted / "metrics.json").read_text())
+    rows = text_log(faulted / "trace.rrd", "/bus/deadline_log")
+    per = {name: 0 for name in sc.names}
+    eps = []
+    for t, x, level in rows:
+        g = re.match(r"(\w+): (\d+) deadline miss(?:es)? in steps? (\d+)(?:-(\d+))?", x)
+        per[g[1]] += int(g[2])
+        eps.append((g[1], int(g[3]), int(g[4] or g[3]), int(g[2]), x, level))
+    assert sum(per.values()) == m["bus"]["deadline_misses"] > 0
+    for name, rb in m["robots"].items():
+        assert per[name] == m["steps"] - rb["commands_applied"]
+    # controller 2 was silent for [0.3, 0.5) s: its commands of those steps never came, one episode;
+    # the bridge's watchdog stops the robot once command_timeout_steps steps had none (docs/design.md)
+    k0, k1 = round(SILENCE[0] / sc.run.dt), round(SILENCE[1] / sc.run.dt)
+    (ep,) = [e for e in eps if e[0] == "robot2"]
+    assert ep[1:4] == (k0, k1 - 1, k1 - k0)
+    timeout = round(m["faults"]["plant"]["command_timeout_s"] / sc.run.dt)
+    assert f"then 0 V (safe stop) from step {k0 + timeout - 1}" in ep[4] and ep[5] == "ERROR"
+    assert m["faults"]["plant"]["safe_stops"] == 1
+
+
+def test_deadline_episodes_are_rate_limited():
+    """A long outage is one row per DEADLINE_SPAN_S, scattered misses merge within DEADLINE_MERGE_S,
+    and nothing is lost from the counts."""
+    from wmr_cosim.cosim.records.sampler import DEADLINE_MERGE_S, DEADLINE_SPAN_S, DeadlineLog
+
+    dt = 0.002
+    log = DeadlineLog(["a", "b"], dt)
+    span, merge = round(DEADLINE_SPAN_S / dt), round(DEADLINE_MERGE_S / dt)
+    for k in range(1000, 1000 + 100_000):  # a 200 s outage of robot a, safe stop after 10 steps
+        log.on_miss(0, k, k >= 1009)
+    flaps = list(range(0, 3 * span, merge))  # robot b: a miss every `merge` steps for 3 s: merged
+    flaps += [10 * span, 10 * span + merge + 1]  # two misses too far apart: two rows
+    for k in flaps:
+        log.on_miss(1, k, False)
+    eps = log.episodes()
+    a = [e for e in eps if e[0] == 0]
+    b = [e for e in eps if e[0] == 1]
+    assert len(a) == -(-100_000 // span) and sum(e[3] for e in a) == 100_000
+    assert a[0][4] == 1009 and all(e[4] == e[1] for e in a[1:])  # 0 V from step 1009, then throughout
+    assert len(b) == 3 + 2 and sum(e[3] for e in b) == len(flaps)
+    tl = log.text_log()
+    texts = [x for x in tl.texts if x.startswith("a: ")]
+    assert len(tl.texts) == len(eps) and len(texts) == len(a)
+    assert texts[0] == "a: 500 deadline misses in steps 1000-1499 (2.000-2.998 s): last command held, then 0 V (safe stop) from step 1009"
+    assert all(x.endswith("0 V (safe stop) throughout") for x in texts[1:])
+
+
+@pytest.fixture(scope="module")
+def compared(runs, faulted, tmp_path_factory):
+    return compare_runs([runs / "coop", runs / "two", faulted], tmp_path_factory.mktemp("cmp") / "cmp.rrd")
+
+
+def test_compare_has_each_runs_bus_series_and_logs_with_the_source_values(runs, faulted, compared):
+    out = compared
+    cmp_paths = {c.entity_path for c in chunks(out)}
+    for prefix, d in (("/paper-cooperative", runs / "coop"), ("/two-robots", runs / "two"), ("/faulted", faulted)):
+        src = d / "trace.rrd"
+        bus = sorted({c.entity_path for c in chunks(src) if c.entity_path.startswith("/bus/")} - {"/bus/load"})
+        assert any(p.startswith("/bus/latency/") for p in bus)
+        for e in bus:
+            assert prefix + e in cmp_paths, (prefix, e)
+            if e.endswith("_log"):
+                assert text_log(out, prefix + e) == text_log(src, e)
+            else:
+                a, b = series_all(src, e), series_all(out, prefix + e)
+                np.testing.assert_array_equal(a[0], b[0])
+                np.testing.assert_array_equal(a[1], b[1])
+    # the decentralized run exchanges no weights: absent there, present for the cooperative runs
+    assert "/faulted/bus/exchange_log" in cmp_paths and "/paper-cooperative/bus/exchange_log" in cmp_paths
+    assert not any(p.startswith("/two-robots/bus/weight_exchange") or p == "/two-robots/bus/exchange_log"
+                   for p in cmp_paths)
+    # series names start with the run name
+    for ch in chunks(out):
+        if ch.is_static and ch.entity_path == "/faulted/bus/latency/sensor":
+            rb = ch.to_record_batch()
+            names = rb.column(rb.schema.names.index("SeriesLines:names")).to_pylist()[0]
+            assert names and all(n.startswith("faulted sensor latency") for n in names)
+    # the Bus tab overlays every run
+    reader = RrdReader(out)
+    views = set()
+    for ch in reader.stream(store=reader.blueprints()[0]).collect().stream().to_chunks():
+        rb = ch.to_record_batch()
+        if "ViewBlueprint:display_name" in rb.schema.names:
+            views.add(rb.column(rb.schema.names.index("ViewBlueprint:display_name")).to_pylist()[0][0])
+    from wmr_cosim.cosim.records.recorder import BUS_LOGS
+    assert {f"{v}, every run" for v in BUS_LOGS.values()} <= views
+    assert "sensor: latency queued → end of frame [µs] (p50, p90, max per window), every run" in views
