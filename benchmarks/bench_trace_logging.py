@@ -1,12 +1,17 @@
 """What the trace-review records cost: the bus series in the step loop, and the recording.
 
-Runs the cooperative paper scenario (lockstep, candump log on) and prints, alternating runs
-with and without the bus series (best of N each, noise on this machine about +-10 %):
-  * the step loop's wall time with the bus series (scheduler observer + per-window
-    statistics) and without them (observer detached), and the difference as a share;
-  * the time to write trace.rrd with and without the bus series and the /about documents;
-  * everything the recording costs (step-loop share of the bus series + write_rrd with all
-    series) as a share of the run's wall time: the logging budget is 10 %.
+Runs the cooperative paper scenario (lockstep, the scenario's bus log on) and prints,
+alternating runs with and without the bus series (best of N each, noise on this machine
+about +-10 %):
+  * the step loop's wall time with the bus series and event hooks (scheduler observer +
+    per-window statistics, the weight receivers' and the bridge's event hooks) and without
+    them (detached), and the difference as a share;
+  * the time to build the bus series and event logs after the run (`Sampler.fault_series`:
+    weight-exchange rows, deadline episodes);
+  * the time to write trace.rrd with and without the bus series, logs and /about documents,
+    and the sizes of both recordings and of the bus log;
+  * everything the recording costs (step-loop difference + building + write_rrd with
+    everything) as a share of the run's wall time: the logging budget is 10 %.
 
 Usage: python benchmarks/bench_trace_logging.py [--duration 20] [--repeat 3]
 """
@@ -26,18 +31,27 @@ SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper-coopera
 
 
 def one_run(sc, bus_series: bool, d: Path):
-    with Cosimulation(sc, log_path=d / "bus.log") as sim:
+    log = d / (sc.bus.log or "bus.log")
+    with Cosimulation(sc, log_path=log) as sim:
+        s = sim.system
         if not bus_series:
-            sim.system.sched.observer = None
-            sim.system.sampler.bus = None
+            s.sched.observer = None
+            s.sampler.bus = None
+            s.bridge.on_miss = None
+            s.sampler.deadlines = None
+            for n in s.nodes:
+                if n.receiver is not None:
+                    n.receiver.on_outcome = None
         sim.run(until_step=1)  # JIT cache load, FMU warm-up
         t0 = time.perf_counter()
         sim.run()
         wall = time.perf_counter() - t0
-        extras = sim.system.sampler.fault_series()
-        trace = sim.system.sampler.trace.truncated()
-        events = sim.system.all_events()
-    return wall, trace, extras, events
+        t0 = time.perf_counter()
+        extras = s.sampler.fault_series()
+        build = time.perf_counter() - t0
+        trace = s.sampler.trace.truncated()
+        events = s.all_events()
+    return wall, build, trace, extras, events, log.stat().st_size
 
 
 def time_rrd(trace, path: Path, **kw) -> float:
@@ -53,29 +67,33 @@ def main() -> None:
     args = ap.parse_args()
     sc = fit_window(load_scenario(SCENARIO).replace_run(duration=args.duration))
     toml = sc.to_toml()
-    with_bus, without = [], []
+    with_bus, without, builds = [], [], []
     rrd_plain, rrd_all = [], []
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
         for _ in range(args.repeat):
-            w0, trace, _, events = one_run(sc, False, d)
+            w0, _, trace, _, events, _ = one_run(sc, False, d)
             without.append(w0)
-            w1, trace, extras, events = one_run(sc, True, d)
+            w1, b1, trace, extras, events, log_size = one_run(sc, True, d)
             with_bus.append(w1)
+            builds.append(b1)
             rrd_plain.append(time_rrd(trace, d / "plain.rrd", events=events or None))
             rrd_all.append(time_rrd(trace, d / "all.rrd", extra_scalars=extras, events=events or None,
                                     scenario_toml=toml, metrics={"placeholder": 1}))
         size_plain, size_all = (d / "plain.rrd").stat().st_size, (d / "all.rrd").stat().st_size
-    w0, w1 = min(without), min(with_bus)
+    w0, w1, b1 = min(without), min(with_bus), min(builds)
     r0, r1 = min(rrd_plain), min(rrd_all)
-    run_wall = w1 + r1
+    run_wall = w1 + b1 + r1
+    rows = {k: len(v.texts) for k, v in extras.items() if hasattr(v, "texts")}
     print(f"cooperative scenario, {args.duration:g} s simulated, best of {args.repeat}")
-    print(f"step loop without bus series {w0:.2f} s, with {w1:.2f} s: {100 * (w1 - w0) / w0:+.1f} %")
-    print(f"write_rrd without bus series/about {r0:.2f} s ({size_plain / 1e6:.1f} MB), "
-          f"with {r1:.2f} s ({size_all / 1e6:.1f} MB)")
-    print(f"recording cost, share of run wall time (step loop + write_rrd = {run_wall:.2f} s): "
-          f"bus series in the loop {100 * max(0.0, w1 - w0) / run_wall:.1f} %, write_rrd {100 * r1 / run_wall:.1f} %, "
-          f"total {100 * (max(0.0, w1 - w0) + r1) / run_wall:.1f} % (budget 10 %)")
+    print(f"step loop without bus series and event hooks {w0:.2f} s, with {w1:.2f} s: {100 * (w1 - w0) / w0:+.1f} %")
+    print(f"building the bus series and event logs {b1:.3f} s (rows: {rows})")
+    print(f"write_rrd without bus series/logs/about {r0:.2f} s ({size_plain / 1e6:.1f} MB), "
+          f"with {r1:.2f} s ({size_all / 1e6:.1f} MB); bus log {sc.bus.log or 'bus.log'} {log_size / 1e6:.1f} MB")
+    print(f"recording cost, share of run wall time (step loop + building + write_rrd = {run_wall:.2f} s): "
+          f"bus series and hooks in the loop {100 * max(0.0, w1 - w0) / run_wall:.1f} %, "
+          f"building {100 * b1 / run_wall:.1f} %, write_rrd {100 * r1 / run_wall:.1f} %, "
+          f"total {100 * (max(0.0, w1 - w0) + b1 + r1) / run_wall:.1f} % (budget 10 %)")
 
 
 if __name__ == "__main__":
