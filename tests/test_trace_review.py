@@ -423,9 +423,12 @@ def test_deadline_miss_events_match_the_metrics_and_the_silence(faulted):
     assert m["faults"]["plant"]["safe_stops"] == 1
 
 
-def test_deadline_episodes_are_rate_limited():
+def test_deadline_episodes_are_rate_limited(monkeypatch):
     """A long outage is one row per DEADLINE_SPAN_S, scattered misses merge within DEADLINE_MERGE_S,
-    and nothing is lost from the counts."""
+    beyond DEADLINE_MAX_ROWS the rest is one summary row, and nothing is lost from the counts."""
+    import re
+
+    from wmr_cosim.cosim.records import sampler
     from wmr_cosim.cosim.records.sampler import DEADLINE_MERGE_S, DEADLINE_SPAN_S, DeadlineLog
 
     dt = 0.002
@@ -448,6 +451,15 @@ def test_deadline_episodes_are_rate_limited():
     assert len(tl.texts) == len(eps) and len(texts) == len(a)
     assert texts[0] == "a: 500 deadline misses in steps 1000-1499 (2.000-2.998 s): last command held, then 0 V (safe stop) from step 1009"
     assert all(x.endswith("0 V (safe stop) throughout") for x in texts[1:])
+    monkeypatch.setattr(sampler, "DEADLINE_MAX_ROWS", 3)
+    capped = DeadlineLog(["a"], dt)
+    for k in range(0, 50 * 2 * merge, 2 * merge):  # 50 separate misses
+        capped.on_miss(0, k, False)
+    tl = capped.text_log()
+    assert len(tl.texts) == 3 + 1 + 1  # kept, the open one, the summary
+    (summary,) = [x for x in tl.texts if "not listed" in x]
+    assert summary.startswith("46 later deadline-miss episodes (46 misses)")
+    assert sum(int(re.match(r"a: (\d+)", x)[1]) for x in tl.texts if x.startswith("a: ")) + 46 == 50
 
 
 @pytest.fixture(scope="module")

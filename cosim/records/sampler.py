@@ -198,7 +198,7 @@ class DeadlineLog:
         self.span = max(1, period_steps(DEADLINE_SPAN_S, dt))
         self.open: dict[int, list[int]] = {}
         self.rows: list[list[int]] = []
-        self.dropped = [0, 0]  # episodes, misses not kept (beyond DEADLINE_MAX_ROWS)
+        self.dropped = [0, 0, 0]  # episodes, misses not kept (beyond DEADLINE_MAX_ROWS), their last step
 
     def on_miss(self, r: int, k: int, safe: bool) -> None:
         ep = self.open.get(r)
@@ -220,6 +220,7 @@ class DeadlineLog:
         else:
             self.dropped[0] += 1
             self.dropped[1] += ep[3]
+            self.dropped[2] = max(self.dropped[2], ep[2])
 
     def episodes(self) -> list[list[int]]:
         """Every episode so far (the open ones included), by first step."""
@@ -244,7 +245,7 @@ class DeadlineLog:
             texts.append(f"{self.dropped[0]} later deadline-miss episodes ({self.dropped[1]} misses) not listed "
                          f"(more than {DEADLINE_MAX_ROWS} rows)")
             levels.append("WARN")
-        t = [e[1] * dt for e in rows] + ([rows[-1][2] * dt] if self.dropped[0] else [])
+        t = [e[1] * dt for e in rows] + ([self.dropped[2] * dt] if self.dropped[0] else [])
         return TextLog(np.asarray(t, dtype=float), texts, levels)
 
     def state(self) -> dict:
