@@ -489,7 +489,10 @@ class WeightReceiver:
         stream = b"".join(peer.segs)
         peer.asm_seq, peer.segs = None, []
         peer.done_seq = seq
-        arr = self._complete(peer, stream, count, sender, seq)
+        try:
+            arr = self._complete(peer, stream, count, sender, seq)
+        except Exception:  # noqa: BLE001 - a stream whose fields do not fit its length
+            arr = "malformed"
         if isinstance(arr, str):
             rej.add(arr)
             if self.on_outcome is not None:

@@ -314,7 +314,7 @@ def exchange_log(nodes, names, dt: float, t: np.ndarray) -> tuple[TextLog, tuple
             if row["parity"]:
                 head += f" ({row['parity']} parity)"
             if row["trunc"]:
-                head += " (capped at max_frames)"
+                head += " (capped at weight_max_frames)"
             who = listeners.get(s, [])
         else:
             head = f"{nm(s)}'s ID, seq {row['seq']}, {row['frames']} frames, not sent by {nm(s)} (injected or foreign)"
