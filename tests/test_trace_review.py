@@ -46,6 +46,17 @@ def chunks(path):
     return _CHUNKS[key]
 
 
+def view_names(path):
+    """Display names of the views in the recording's blueprint."""
+    reader = RrdReader(path)
+    views = set()
+    for ch in reader.stream(store=reader.blueprints()[0]).collect().stream().to_chunks():
+        rb = ch.to_record_batch()
+        if "ViewBlueprint:display_name" in rb.schema.names:
+            views.add(rb.column(rb.schema.names.index("ViewBlueprint:display_name")).to_pylist()[0][0])
+    return views
+
+
 def text_of(path, entity):
     for ch in chunks(path):
         if ch.entity_path == entity:
@@ -126,6 +137,7 @@ def test_verdicts_are_added_to_a_finished_recording_without_losing_anything(runs
         np.testing.assert_array_equal(a[0], b[0])
         np.testing.assert_array_equal(a[1], b[1])
     assert text_of(rrd, "/about/scenario") == text_of(src, "/about/scenario")
+    assert view_names(rrd) == view_names(src) | {"verdicts"}  # the same tabs (Bus included), and the verdicts
 
 
 def test_compare_puts_each_run_under_its_name_with_its_own_values(runs, compared):
@@ -493,12 +505,7 @@ def test_compare_has_each_runs_bus_series_and_logs_with_the_source_values(runs, 
             names = rb.column(rb.schema.names.index("SeriesLines:names")).to_pylist()[0]
             assert names and all(n.startswith("faulted sensor latency") for n in names)
     # the Bus tab overlays every run
-    reader = RrdReader(out)
-    views = set()
-    for ch in reader.stream(store=reader.blueprints()[0]).collect().stream().to_chunks():
-        rb = ch.to_record_batch()
-        if "ViewBlueprint:display_name" in rb.schema.names:
-            views.add(rb.column(rb.schema.names.index("ViewBlueprint:display_name")).to_pylist()[0][0])
+    views = view_names(out)
     from wmr_cosim.cosim.records.recorder import BUS_LOGS
     assert {f"{v}, every run" for v in BUS_LOGS.values()} <= views
     assert "sensor: latency queued → end of frame [µs] (p50, p90, max per window), every run" in views
