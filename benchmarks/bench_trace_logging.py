@@ -3,7 +3,7 @@
 Runs the cooperative paper scenario (lockstep, the scenario's bus log on) and prints,
 alternating runs with and without the bus series (best of N each, noise on this machine
 about +-10 %):
-  * the step loop's wall time with the bus series and event hooks (scheduler observer +
+  * the step loop's wall time (and process CPU time) with the bus series and event hooks (scheduler observer +
     per-window statistics, the weight receivers' and the bridge's event hooks) and without
     them (detached), and the difference as a share;
   * the time to build the bus series and event logs after the run (`Sampler.fault_series`:
@@ -43,15 +43,15 @@ def one_run(sc, bus_series: bool, d: Path):
                 if n.receiver is not None:
                     n.receiver.on_outcome = None
         sim.run(until_step=1)  # JIT cache load, FMU warm-up
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         sim.run()
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         t0 = time.perf_counter()
         extras = s.sampler.fault_series()
         build = time.perf_counter() - t0
         trace = s.sampler.trace.truncated()
         events = s.all_events()
-    return wall, build, trace, extras, events, log.stat().st_size
+    return (wall, cpu), build, trace, extras, events, log.stat().st_size
 
 
 def time_rrd(trace, path: Path, **kw) -> float:
@@ -81,12 +81,13 @@ def main() -> None:
             rrd_all.append(time_rrd(trace, d / "all.rrd", extra_scalars=extras, events=events or None,
                                     scenario_toml=toml, metrics={"placeholder": 1}))
         size_plain, size_all = (d / "plain.rrd").stat().st_size, (d / "all.rrd").stat().st_size
-    w0, w1, b1 = min(without), min(with_bus), min(builds)
+    (w0, c0), (w1, c1), b1 = min(without), min(with_bus), min(builds)
     r0, r1 = min(rrd_plain), min(rrd_all)
     run_wall = w1 + b1 + r1
     rows = {k: len(v.texts) for k, v in extras.items() if hasattr(v, "texts")}
     print(f"cooperative scenario, {args.duration:g} s simulated, best of {args.repeat}")
-    print(f"step loop without bus series and event hooks {w0:.2f} s, with {w1:.2f} s: {100 * (w1 - w0) / w0:+.1f} %")
+    print(f"step loop without bus series and event hooks {w0:.2f} s, with {w1:.2f} s: {100 * (w1 - w0) / w0:+.1f} % "
+          f"(process CPU time {c0:.2f} s, {c1:.2f} s: {100 * (c1 - c0) / c0:+.1f} %; less disturbed by other load)")
     print(f"building the bus series and event logs {b1:.3f} s (rows: {rows})")
     print(f"write_rrd without bus series/logs/about {r0:.2f} s ({size_plain / 1e6:.1f} MB), "
           f"with {r1:.2f} s ({size_all / 1e6:.1f} MB); bus log {sc.bus.log or 'bus.log'} {log_size / 1e6:.1f} MB")
