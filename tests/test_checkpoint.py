@@ -43,6 +43,21 @@ def _scenario(duration, **over):
     return sc.with_overrides(over) if over else sc
 
 
+def _text_logs(path: Path) -> dict:
+    """The recording's text logs (weight exchanges, deadline misses, events): entity -> [(t, text)]."""
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    out: dict = {}
+    for ch in RrdReader(path).stream().filter(content=["+ /bus/**", "+ /events"]).to_chunks():
+        rb = ch.to_record_batch()
+        if ch.is_static or "TextLog:text" not in rb.schema.names:
+            continue
+        t = rb.column(rb.schema.names.index("sim_time")).cast(pa.int64()).to_pylist()
+        out.setdefault(ch.entity_path, []).extend(zip(t, rb.column(rb.schema.names.index("TextLog:text")).to_pylist()))
+    return {k: sorted(v) for k, v in out.items()}
+
+
 def assert_same_run(a: Path, b: Path, *, log_bytes: bool = False) -> None:
     """Same results; the default bus.log.gz holds the same text (and, with `log_bytes`, for two
     runs checkpointed at the same steps, the same bytes: checkpoints end gzip members)."""
@@ -61,6 +76,7 @@ def assert_same_run(a: Path, b: Path, *, log_bytes: bool = False) -> None:
     assert gzip.decompress(la) == gzip.decompress(lb)
     assert la == lb or not log_bytes
     assert (a / "scenario.resolved.toml").read_text() == (b / "scenario.resolved.toml").read_text()
+    assert _text_logs(a / "trace.rrd") == _text_logs(b / "trace.rrd")  # events and their episodes too
 
 
 class Killed(Exception):
