@@ -3,7 +3,7 @@
 Each configuration runs in its own process (lockstep, `Cosimulation.run()`, bus logs on, no run
 directory written), and prints:
   * us per robot-step of the stepping loop alone (wall time of `run()` / (steps x robots));
-  * the set-up time (FMUs, controllers, numba);
+  * the set-up time (FMUs, controllers, the first 5 steps, which load the compiled kernels);
   * the peak RSS of the process (os.wait4) and the trace's preallocated bytes
     (`Sampler.memory_bytes`) at this duration and at 500 s;
   * the busiest bus's measured load.
@@ -35,13 +35,14 @@ from wmr_cosim.cosim.scenario import load_scenario
 sc = load_scenario(sys.argv[1]).replace_run(duration=float(sys.argv[2]))
 t0 = time.perf_counter()
 with Cosimulation(sc, log_path=sys.argv[3]) as sim:
+    sim.run(until_step=5)  # the first steps load the compiled kernels (numba cache): set-up, not stepping
     t1 = time.perf_counter()
     sim.run()
     t2 = time.perf_counter()
     m = sim.sched.stats()["total"]
     per = getattr(sim.sched, "per_bus", None)
     busiest = max(b["load_pct"] for b in per().values()) if per else m.load_pct
-print(json.dumps({"setup_s": t1 - t0, "run_s": t2 - t1, "steps": sc.run.n_steps, "robots": sc.n_robots,
+print(json.dumps({"setup_s": t1 - t0, "run_s": t2 - t1, "steps": sc.run.n_steps - 5, "robots": sc.n_robots,
                   "trace_bytes": Sampler.memory_bytes(sc),
                   "trace_bytes_500s": Sampler.memory_bytes(sc.replace_run(duration=500.0)),
                   "busiest_load_pct": busiest}))
