@@ -222,6 +222,10 @@ def start_remote_server(port: int = 0, channel: str = "wmr", *, host: str = "127
 
         logging.getLogger("can_remote").setLevel(logging.WARNING)
         server = RemoteServer(host, int(port), interface="virtual", channel=channel, fd=True)
+        # a client whose connection breaks (a controller process killed mid-run) ends its handler thread;
+        # socketserver would print that thread's traceback into the run's stderr: the run reports the
+        # death itself (an ERROR event, one line)
+        server.handle_error = lambda request, client_address: None
         th = threading.Thread(target=server.serve_forever, name=f"can-remote:{server.server_port}", daemon=True)
         th.start()
 

@@ -45,7 +45,7 @@ from wmr_cosim.bus.url import BusURLError
 from wmr_cosim.timebase import period_steps, steps, to_ns
 
 from .bridge import PlantBridge
-from .faults import FaultConfig, FaultInjector
+from .faults import FaultConfig, FaultInjector, node_fault_counts
 from .node import ControllerNode, NodePort
 from .records.sampler import FAULT_SERIES, Sampler
 from .scenario import Scenario
@@ -203,18 +203,7 @@ class System:
     def fault_report(self) -> dict:
         """The `faults` section of metrics.json: what was injected, how the bridge and nodes reacted."""
         dt = self.sc.run.dt
-        keys = ("sensor_holds", "sensor_timeout_steps", "stale_sensor_frames", "implausible_sensor_frames",
-                "barrier_violations", "filter_restarts", "neighbour_drops", "neighbour_rejoins",
-                "weight_arrays_accepted", "weight_arrays_refused", "weight_encode_errors", "parity_frames_sent")
-        ctrls = {}
-        for n, rb in zip(self.nodes, self.sc.robots):
-            d = {k: n.counts[k] for k in keys}
-            d["weight_rejects"] = n.receiver.rejects.as_dict() if n.receiver is not None else {}
-            d["reference_delay_s"] = n.ref_delay_steps * dt
-            if n.fec is not None:
-                d["parity_rebuilt_arrays"] = n.fec.rebuilt_arrays
-                d["parity_rebuilt_frames"] = n.fec.rebuilt_frames
-            ctrls[rb.name] = d
+        ctrls = {rb.name: node_fault_counts(n, dt) for n, rb in zip(self.nodes, self.sc.robots)}
         events = self.all_events()
         return {
             "injected": self.faults.report() if self.faults is not None else {},

@@ -200,8 +200,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if sc.run.realtime:
         if args.checkpoint_every is not None:
             raise UserError("--checkpoint-every: not available in real-time mode")
-        if sc.faults.injects:
-            raise UserError("--fault / [faults]: fault injection is a lockstep feature (not with --realtime)")
         from .realtime import run_realtime
         m = run_realtime(sc, Path(args.out), progress=not args.quiet)
     else:
@@ -279,7 +277,7 @@ def _cmd_controller(args: argparse.Namespace) -> int:
     if not (1 <= args.robot <= sc.n_robots):
         raise UserError(f"--robot: {args.robot} is not a robot of this scenario (1..{sc.n_robots})")
     stats = run_controller_process(sc, args.robot - 1, args.bus, idle_timeout=args.idle_timeout,
-                                   stats_path=args.stats)
+                                   stats_path=args.stats, records_path=args.records)
     print(" ".join(f"{k}={v}" for k, v in stats.items()))
     return 0
 
@@ -353,6 +351,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--idle-timeout", type=_positive, default=5.0,
                    help="exit after this many seconds without a SYNC frame (default 5)")
     p.add_argument("--stats", default=None, metavar="FILE", help="also write the node's counters to FILE as JSON")
+    p.add_argument("--records", default=None, metavar="FILE",
+                   help="also write the node's telemetry (z, f^, beta^, weights, events) to FILE (.npz)")
     p.add_argument("--key-file", default=None, metavar="FILE",
                    help="authenticate command and weight frames with the key in FILE (hex, chmod 600; bus/secoc.py)")
     p.set_defaults(func=_cmd_controller)

@@ -24,7 +24,9 @@ are active in every run, faults injected or not.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import heapq
+import time
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import can
@@ -35,7 +37,7 @@ from wmr_cosim.timebase import period_steps, steps, to_ns
 
 __all__ = ["FaultConfig", "KindRates", "KindSteps", "Silence", "Babble", "ForeignWeights", "FaultInjector",
            "KINDS", "FOREIGN_KINDS", "BABBLE_PAYLOADS", "ORIGIN_MASTER", "ORIGIN_INJECT", "origin_babble",
-           "parse_node", "MAX_TIME"]
+           "parse_node", "MAX_TIME", "RealtimeFaults", "process_faults", "merge_reports", "node_fault_counts"]
 
 KINDS = ("sync", "command", "sensor", "weight", "heartbeat")
 FOREIGN_KINDS = ("valid", "stale", "incomplete", "corrupted", "nonfinite")
@@ -202,7 +204,8 @@ class FaultInjector:
     """
 
     def __init__(self, cfg: FaultConfig, *, seed: int, dt: float, names: list[str], catalog,
-                 enqueue: Callable, weight_shape: tuple[int, int], event: Callable, set_offline: Callable):
+                 enqueue: Callable, weight_shape: tuple[int, int], event: Callable, set_offline: Callable,
+                 stream: tuple[int, ...] = ()):
         self.cfg = cfg
         self.dt = dt
         self.dt_ns = to_ns(dt)
@@ -211,7 +214,8 @@ class FaultInjector:
         self.enqueue = enqueue  # enqueue(fid, n_bytes, t_ns, item)
         self.event = event  # event(t, text, level): the plant bridge's capped event list
         self.set_offline = set_offline  # set_offline(side, r, bool)
-        self.rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed), FAULT_STREAM])))
+        # `stream`: one more key per real-time process (`RealtimeFaults`), so processes draw apart
+        self.rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed), FAULT_STREAM, *stream])))
         self.u = _Uniform(self.rng)
         self.k_start = self._step(cfg.start)
         self.k_stop = self._step(cfg.stop)
@@ -357,6 +361,13 @@ class FaultInjector:
                     self.corrupted_weights.append((self.cat.kind_of(fid)[1], (h >> wl.seq[0]) & wl.seq[1]))
                 msg = _copy(msg, data)
         return msg
+
+    def observe(self, msg) -> None:
+        """A frame another process sent, as this one received it (real time: the weight frames a
+        stale replay repeats are captured where they arrive)."""
+        fid = msg.arbitration_id
+        if self._capture_ids and fid in self._capture_ids:
+            self._capture(self._capture_ids[fid], msg)
 
     # -- babbling node ----------------------------------------------------------------------
     def _babble(self, i: int, t_ns: int) -> None:
@@ -514,3 +525,136 @@ def _nonfinite_stream(cat, r: int, seq: int, W: np.ndarray, rng) -> list[bytes]:
     count = -(-len(stream) // per)
     stream = stream.ljust(count * per, b"\0")
     return [cat.segment_bytes(seq, i, count, stream[i * per:(i + 1) * per]) for i in range(count)]
+
+
+# ---------------------------------------------------------------------------------------
+# real time: the same manipulator in front of a real bus
+
+
+def process_faults(cfg: FaultConfig, side: str, r: int | None, names: list[str]) -> FaultConfig:
+    """The part of `cfg` one real-time process applies (`RealtimeFaults`): robot r's controller
+    process ("controller") its own silences; the plant process ("plant") the plant sides'
+    silences and the foreign nodes (babbling, injected weight arrays), which on a real bus are
+    one more node and here ride on the plant process. Loss, delay, duplication, reordering and
+    bit flips act per frame kind on what each process sends: SYNC and sensor frames in the
+    plant process, commands, weight segments and heartbeats in the controllers'."""
+    keep = []
+    for s in cfg.silent:
+        sd, rs = parse_node(s.node, names)
+        if sd == side and (side == "plant" or rs == r):
+            keep.append(s)
+    if side == "plant":
+        return replace(cfg, silent=tuple(keep))
+    return replace(cfg, silent=tuple(keep), babble=(), foreign_weights=())
+
+
+class RealtimeFaults:
+    """`FaultInjector` in front of one real-time process's bus: both of its points (enqueue and
+    delivery) sit at the sender, since a process applies the faults of its own transmissions.
+
+    `send(origin, msg)` replaces the bus's send: the enqueue side (delay, duplication,
+    reordering, silence) and, once the frame is due, the delivery side (loss: the frame is
+    never sent; a bit flip: a flipped copy is sent) before `transmit(msg)`. The injector's
+    bus time is the process's step k (`step`) plus the wall time since that step began, so a
+    delay of d steps holds a frame d * dt of wall time in a heap; `release()` lets out what
+    is due (the loop calls it whenever it wakes; `wait(now, longest)`: how long it may
+    sleep). `step(k)` when the process learns that step k has begun (the plant side at the
+    step's start, a controller at SYNC(k) or its own sensor frame), before the step's
+    frames: silences, babbling and injected arrays start and stop there, and a reordered
+    frame whose successor never came goes out after the step following its own, as in
+    lockstep. Same seed, same stream: the same decisions for the same frames in the same
+    order (the order itself follows the wall clock, so runs are not bit-identical)."""
+
+    def __init__(self, cfg: FaultConfig, *, seed: int, dt: float, names: list[str], catalog,
+                 weight_shape: tuple[int, int], event: Callable, set_offline: Callable,
+                 transmit: Callable, stream: tuple[int, ...] = (), clock: Callable[[], float] = time.monotonic):
+        self.transmit = transmit
+        self.clock = clock
+        self.dt_ns = to_ns(dt)
+        self.k = -1
+        self.wall_k = clock()
+        self.heap: list[tuple[int, int, tuple]] = []
+        self._seq = 0
+        self.inj = FaultInjector(cfg, seed=seed, dt=dt, names=names, catalog=catalog, enqueue=self._enqueue,
+                                 weight_shape=weight_shape, event=event, set_offline=set_offline, stream=stream)
+
+    def now_ns(self, wall: float | None = None) -> int:
+        wall = self.clock() if wall is None else wall
+        return max(0, self.k) * self.dt_ns + max(0, int((wall - self.wall_k) * 1e9))
+
+    def step(self, k: int) -> None:
+        if k <= self.k:
+            return
+        self.k, self.wall_k = k, self.clock()
+        if k > 0:
+            self.inj.end_step(k - 1)
+        self.inj.begin_step(k)
+        self.release()
+
+    def send(self, origin: int, msg) -> None:
+        self.inj.send(origin, msg, self.now_ns())
+        self.release()
+
+    def _enqueue(self, fid: int, n_bytes: int, t_ns: int, item: tuple) -> None:
+        self._seq += 1
+        heapq.heappush(self.heap, (int(t_ns), self._seq, item))
+
+    def release(self, wall: float | None = None) -> int:
+        """Send every frame that is due; returns how many went out."""
+        heap = self.heap
+        if not heap:
+            return 0
+        lim = self.now_ns(wall)
+        n = 0
+        while heap and heap[0][0] <= lim:
+            t_ns, _, (origin, msg) = heapq.heappop(heap)
+            out = self.inj.deliver(origin, msg, self.k, t_ns)  # (a babbler queues its next frame here)
+            if out is not None:
+                self.transmit(out)
+                n += 1
+        return n
+
+    def wait(self, now: float, longest: float) -> float:
+        """How long the loop may block before the next delayed frame is due."""
+        if not self.heap:
+            return longest
+        due = self.wall_k + (self.heap[0][0] - max(0, self.k) * self.dt_ns) * 1e-9
+        return min(longest, max(0.0, due - now))
+
+    @property
+    def pending(self) -> int:
+        return len(self.heap)
+
+    def report(self) -> dict:
+        return self.inj.report()
+
+    def totals(self) -> dict[str, int]:
+        return self.inj.totals()
+
+
+def merge_reports(reports: list[dict]) -> dict:
+    """`FaultInjector.report()`s of several processes as one (counts added key by key)."""
+    out: dict = {}
+    for rep in reports:
+        for key, v in rep.items():
+            if isinstance(v, dict):
+                d = out.setdefault(key, {})
+                for kk, n in v.items():
+                    d[kk] = d.get(kk, 0) + n
+            else:
+                out[key] = out.get(key, 0) + v
+    return out
+
+
+def node_fault_counts(node, dt: float) -> dict:
+    """One controller node's reactions, as the `faults.controllers` section of metrics.json has them."""
+    keys = ("sensor_holds", "sensor_timeout_steps", "stale_sensor_frames", "implausible_sensor_frames",
+            "barrier_violations", "filter_restarts", "neighbour_drops", "neighbour_rejoins",
+            "weight_arrays_accepted", "weight_arrays_refused", "weight_encode_errors", "parity_frames_sent")
+    d = {k: node.counts[k] for k in keys}
+    d["weight_rejects"] = node.receiver.rejects.as_dict() if node.receiver is not None else {}
+    d["reference_delay_s"] = node.ref_delay_steps * dt
+    if node.fec is not None:
+        d["parity_rebuilt_arrays"] = node.fec.rebuilt_arrays
+        d["parity_rebuilt_frames"] = node.fec.rebuilt_frames
+    return d

@@ -90,17 +90,20 @@ from can.interfaces.virtual import VirtualBus
 from wmr_cosim.bus.catalog import Catalog
 from wmr_cosim.bus.timing import frame_time
 from wmr_cosim.bus.url import open_bus, parse_bus_url, start_remote_server
-from wmr_cosim.controller import load_knowledge
+from wmr_cosim.controller import Knowledge, load_knowledge
 
 from wmr_cosim.errors import UserError
 from wmr_cosim.timebase import period_steps
 
-from .assembly import assemble, make_catalog, make_node
+from .assembly import assemble, faults_of, make_catalog, make_node
 from .clocks import BusLost, ControllersMissing, QuietGC, WallClock, selectable, tcp_nodelay
 from .engine import Engine
+from .faults import ORIGIN_MASTER, RealtimeFaults, merge_reports, node_fault_counts, process_faults
 from .handshake import VERSION as HELLO_VERSION, ScenarioMismatch, handshake_digest, mismatch_text
 from .node import ControllerNode, NodePort
-from .records.metrics import bus_metrics, clean_json, robot_metrics, run_metrics
+from .records.sampler import FAULT_SERIES
+from .records.controller_record import ControllerRecord, RecordError, load_record, merge_records
+from .records.metrics import bus_metrics, clean_json, consensus_spread, robot_metrics, run_metrics
 from .records.rundir import (
     commit,
     run_files,
@@ -116,6 +119,8 @@ __all__ = ["BusLost", "ControllersMissing", "NoPlant", "PacedTx", "PlantLoop", "
 
 TX_IDLE_S = 3e-4  # a node lets its queued weight segments out after this long without a frame
 AFTER_RUN_S = 1.0  # a controller whose bus closes this long after the last SYNC ends quietly (exit 0), else BusLost
+COLLECT_S = 30.0  # s the controllers get after the run to write their counters and records (then SIGKILL)
+STEP_JUMP = 50  # a controller process follows a step at most this far ahead of the last one at once (StepPort)
 SWITCH_INTERVAL_S = 5e-4  # GIL hand-over while the relay's threads share the plant's process (default 5 ms)
 
 
@@ -322,7 +327,7 @@ def acceptance_filters(ids) -> list[dict]:
 
 def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_timeout: float = 5.0, *,
                            stats_path: str | Path | None = None, knowledge=None,
-                           stop: threading.Event | None = None) -> dict:
+                           stop: threading.Event | None = None, records_path: str | Path | None = None) -> dict:
     """One robot's controller node on the bus at `bus_url` until the plant stops sending SYNC.
 
     The bus is opened with the node's IDs (SYNC, its sensor frame, its neighbours' weight
@@ -332,7 +337,10 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
     in the main thread), on `stop` being set, or `idle_timeout` s after the last SYNC;
     raises `NoPlant` if no SYNC arrives within `idle_timeout` s of the start. Returns
     the node's counters; `stats_path` also gets them as JSON (with z_max_ratio, w_norm,
-    rejects) whatever the outcome.
+    rejects, the fault counters and the node's events) whatever the outcome, and
+    `records_path` the node's telemetry (`records.controller_record`), both whole or absent.
+    The scenario's injected faults of this controller's transmissions act in front of its
+    bus (`controller_faults`).
     """
     r = int(robot_index0)
     if not 0 <= r < sc.n_robots:
@@ -345,10 +353,14 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
     port: NodePort | None = None
     cat = make_catalog(sc)
     hello = {"version": HELLO_VERSION, "n_robots": sc.n_robots, "dt": sc.run.dt, "hash": handshake_digest(sc)}
-    tx = PacedTx(lambda m: port.transmit(m, node), make_catalog(sc), period_steps(sc.bus.weight_period, sc.run.dt),
-                 bus_share(sc))
     timers = _Timers()
-    node = timers.node = make_node(sc, r, tx, knowledge=knowledge, timer=timers)
+    node = timers.node = make_node(sc, r, lambda m: None, knowledge=knowledge, timer=timers)
+    faults = controller_faults(sc, node, lambda m: port.transmit(m, node), lambda off: port.set_offline(node, off))
+    tx = PacedTx((lambda m: faults.send(r, m)) if faults is not None else (lambda m: port.transmit(m, node)), cat,
+                 period_steps(sc.bus.weight_period, sc.run.dt), bus_share(sc))
+    rec = ControllerRecord(sc, node, fault_totals=(lambda: _controller_totals(node, faults))
+                           if faults is not None else None) if records_path is not None else None
+    node.send = _recording(tx, rec, cat.frame_id("command", r)) if rec is not None else tx
     bus = open_bus(bus_url, can_filters=acceptance_filters(set(node.interested()) | {cat.frame_id("hello", None)}))
     tcp_nodelay(bus)
     tap = _HelloTap(bus, cat, r, hello, name, bus_url)
@@ -362,16 +374,18 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
     t_first = t_last = None
     try:
         warm_up(sc, r, knowledge)
-        port = NodePort(tap, [node])  # the tap until the plant side's HELLO has matched
+        port = StepPort(tap, [node], faults)  # the tap until the plant side's HELLO has matched
         can_block = selectable(bus)
         hb_period = min(0.1, sc.bus.heartbeat_period) if sc.bus.heartbeat_period > 0 else 0.1
         quiet = QuietGC().__enter__()
-        last_sync = node.sync_step
+        last_sync = port.step_seen
         t_hb = -math.inf
         t_start = time.monotonic()
         while not stop.is_set():
             try:
                 wait = timers.wait(time.monotonic(), TX_IDLE_S if tx.pending else 0.05)
+                if faults is not None:
+                    wait = faults.wait(time.monotonic(), wait)
                 if can_block:
                     got = port.drain(timeout=wait)
                 else:
@@ -379,6 +393,8 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
                     if not got:
                         time.sleep(min(wait, 2e-4))
                 timers.fire(time.monotonic())
+                if faults is not None and faults.pending:
+                    faults.release()  # delayed frames that are due
                 if not got and tx.pending:
                     tx.release()  # idle since the command: the bulk frames may go
             except ScenarioMismatch:
@@ -387,7 +403,7 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
             except Exception as exc:  # noqa: BLE001 - the bus went away (server stopped, interface down)
                 # after the run: no SYNC for a while, none in this very drain (a process held up by the
                 # host sees the SYNCs still queued before the close: the bus went away mid-run)
-                if t_first is not None and node.sync_step == last_sync and time.monotonic() - t_last > AFTER_RUN_S:
+                if t_first is not None and port.step_seen == last_sync and time.monotonic() - t_last > AFTER_RUN_S:
                     outcome = "bus closed after the run"
                     break
                 outcome = "bus lost"
@@ -396,8 +412,8 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
             if tap.ok and port.bus is tap:
                 port.bus = bus  # handshake done: frames straight from the bus
             now = time.monotonic()
-            if node.sync_step != last_sync:
-                last_sync = node.sync_step
+            if port.step_seen != last_sync:
+                last_sync = port.step_seen
                 syncs += 1
                 t_last = now
                 if t_first is None:
@@ -430,9 +446,102 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
         stats = _controller_stats(node, name, outcome, syncs, t_first, t_last)
         stats["weight_frames_unsent"] = len(tx.queue)  # still queued when the run ended
         stats["weight_queue_max"] = tx.max_queued
+        stats["fault_counts"] = node_fault_counts(node, sc.run.dt)
+        stats["faults_injected"] = faults.report() if faults is not None else {}
+        stats["weight_frames_not_neighbour"] = port.filtered["weight_not_neighbour"] if port is not None else 0
+        stats["events"] = [[int(k), text, level] for k, text, level in node.events]
+        stats["fault_events"] = faults.events if faults is not None else []
+        if rec is not None:
+            rec.save(records_path)  # before the stats: a parent that finds the stats finds the records
         if stats_path is not None:
             write_json_atomic(stats_path, stats)
     return {k: v for k, v in stats.items() if not isinstance(v, (list, dict))}
+
+
+class StepPort(NodePort):
+    """The controller process's `NodePort`: also follows the plant side's step (SYNC, and the
+    node's own sensor frame, which carries it too) before any node sees the frame, so that
+    injected faults (`RealtimeFaults.step`) act from the step's start, and so that the loop
+    sees the run going on while its node is silenced (`step_seen`)."""
+
+    def __init__(self, bus, nodes, faults=None):
+        super().__init__(bus, nodes)
+        self.faults = faults
+        self.step_seen = -1
+        self._ahead = -(1 << 40)
+        cat = self.catalog
+        self._step_len = {cat.frame_id("sync"): cat.length("sync")}
+        self._step_len.update((n.sensor_id, cat.length("sensor")) for n in nodes)
+        probe = [cat.encode_sync(0x1234567), *(cat.encode_sensor(n.index, 0x1234567, [0.0] * 9) for n in nodes)]
+        self._tail = all(int.from_bytes(bytes(m.data[-4:]), "little") == 0x1234567 for m in probe)
+
+    def _step(self, msg: can.Message) -> int | None:
+        """The step a SYNC or sensor frame carries (its last 4 bytes, checked against the catalog at
+        start-up), None for a frame of another length."""
+        if len(msg.data) != self._step_len[msg.arbitration_id]:
+            return None
+        if self._tail:
+            return int.from_bytes(bytes(msg.data[-4:]), "little")
+        fr = self.catalog.decode(msg)
+        return int(fr.fields["step"]) if fr is not None else None
+
+    def dispatch(self, msg: can.Message, origin=None) -> None:
+        if origin is not None and len(self.nodes) == 1:
+            return  # the local loopback has no other node to reach (its own weights are no foreign frames)
+        if origin is None and msg.arbitration_id in self._step_len:
+            k = self._step(msg)
+            if k is not None and k > self.step_seen:
+                # a step far ahead (a corrupted step number) counts once a second frame confirms it
+                if self.step_seen < 0 or k - self.step_seen <= STEP_JUMP or 0 < k - self._ahead <= STEP_JUMP:
+                    self.step_seen = k
+                    if self.faults is not None:
+                        self.faults.step(k)
+                else:
+                    self._ahead = k
+        super().dispatch(msg, origin)
+
+
+def controller_faults(sc: Scenario, node: ControllerNode, transmit, set_offline) -> RealtimeFaults | None:
+    """Robot `node.index`'s share of the scenario's injected faults (`faults.process_faults`), in
+    front of `transmit`; None if the scenario injects none. Seeded from run.seed, stream r + 1."""
+    fc = faults_of(sc)
+    if not fc.injects:
+        return None
+    r, dt = node.index, sc.run.dt
+    fault_events: list = []  # the manipulator's own events ("controller:NAME goes silent"), as lockstep's
+    faults = RealtimeFaults(process_faults(fc, "controller", r, sc.names), seed=sc.run.seed, dt=dt, names=sc.names,
+                          catalog=node.cat, weight_shape=node.ctrl.W.shape,
+                          event=lambda t, text, level: fault_events.append([round(t, 9), text, level]),
+                          set_offline=lambda side, rr, off: set_offline(off), transmit=transmit, stream=(r + 1,))
+    faults.events = fault_events
+    return faults
+
+
+def _controller_totals(node: ControllerNode, faults: RealtimeFaults | None) -> dict[str, int]:
+    """This controller process's cumulative counters of the recording's fault series."""
+    tot = dict(faults.totals()) if faults is not None else {}
+    for key in ("sensor_holds", "sensor_timeout_steps", "neighbour_drops"):
+        tot[key] = node.counts[key]
+    tot["weight_rejects"] = node.receiver.rejects.total if node.receiver is not None else 0
+    return tot
+
+
+def _recording(tx, rec: ControllerRecord, command_id: int):
+    """The node's send: `tx`, then the record's sample once the step's command is out."""
+    def send(msg: can.Message) -> None:
+        tx(msg)
+        if msg.arbitration_id == command_id:
+            rec.on_command(rec.node.done_step)
+    return send
+
+
+def _exit_text(rc: int) -> str:
+    if rc < 0:
+        try:
+            return f"killed by {signal.Signals(-rc).name}"
+        except ValueError:
+            return f"killed by signal {-rc}"
+    return f"exit code {rc}"
 
 
 def _first_line(exc: BaseException) -> str:
@@ -473,7 +582,8 @@ class PlantLoop(Engine):
         check_realtime_scenario(sc)
         system = assemble(sc, nodes=False, fmu_path=fmu_path, log_path=log_path)
         self.clock: WallClock
-        super().__init__(system, WallClock(system, bus, bus_url=bus_url, check=check), progress=progress)
+        clock = FaultWallClock if faults_of(sc).injects else WallClock
+        super().__init__(system, clock(system, bus, bus_url=bus_url, check=check), progress=progress)
 
     @property
     def trace(self):
@@ -529,21 +639,82 @@ class PlantLoop(Engine):
         self.system.close()
 
 
+class FaultWallClock(WallClock):
+    """The plant side's `WallClock` with the scenario's plant-side faults in front of its bus
+    (`faults.process_faults(..., "plant")`: SYNC and sensor frames, the plant sides' silences,
+    babbling nodes and injected weight arrays; `RealtimeFaults`, seeded from run.seed, stream 0).
+    Delayed and foreign frames due go out at the step's start, after its sensor frames and at
+    its end. The cumulative fault counters feed the trace's fault series, as in lockstep."""
+
+    def __init__(self, system, bus, **kw):
+        super().__init__(system, bus, **kw)
+        s = system
+        sc = s.sc
+        self._sensor_of = {s.cat.frame_id("sensor", r): r for r in range(sc.n_robots)}
+        self.faults = RealtimeFaults(process_faults(faults_of(sc), "plant", None, sc.names), seed=sc.run.seed,
+                                     dt=sc.run.dt, names=sc.names, catalog=s.cat,
+                                     weight_shape=(math.prod(sc.controller.rbf.n), 2), event=s.bridge.event,
+                                     set_offline=s.set_offline, transmit=super()._send, stream=(0,),
+                                     clock=time.perf_counter)
+        smp = s.sampler
+        smp.fault_totals = self.fault_totals
+        smp.fault_rec = np.zeros((smp.trace.capacity, len(FAULT_SERIES)))
+
+    def fault_totals(self) -> list[int]:
+        tot = self.faults.totals()
+        tot["deadline_misses"] = self.s.bridge.deadline_misses
+        tot["zero_voltage_steps"] = self.s.bridge.zero_voltage_steps
+        return [tot.get(name, 0) for name in FAULT_SERIES]
+
+    def _send(self, msg: can.Message) -> None:
+        r = self._sensor_of.get(msg.arbitration_id)
+        if r is not None and self.s.bridge.offline[r]:
+            return  # that robot's plant side is off the bus (as lockstep: no frame, not counted)
+        self.faults.send(ORIGIN_MASTER, msg)
+
+    def on_frame(self, msg: can.Message) -> None:
+        self.faults.inj.observe(msg)
+        super().on_frame(msg)
+
+    def begin_step(self, k: int) -> None:
+        super().begin_step(k)
+        self.faults.step(k)
+
+    def exchange(self, k: int) -> None:
+        super().exchange(k)
+        self.faults.release()
+
+    def end_step(self, k: int) -> None:
+        self.faults.release()
+        super().end_step(k)
+
+
 def check_realtime_scenario(sc: Scenario) -> None:
-    """Injected faults act on the modelled bus of lockstep mode; a real-time run refuses them (one line)."""
+    """The `[faults]` a real-time run can apply (`cosim.faults.RealtimeFaults`): all of them, each
+    process its own transmissions, except what only the modelled bus defines (one line naming
+    it): a babbling node faster than the wire carries its frames. In lockstep such a babbler
+    "takes every idle moment" of the modelled arbitration; a real-time bus (python-can-remote,
+    vcan) has no arbitration to take, so that fault cannot be reproduced there."""
     fc = getattr(sc, "faults", None)
-    if fc is not None and fc.injects:
-        raise UserError("[faults]: injected faults (loss, delay, duplicate, reorder, bitflip, silent, babble, "
-                        "foreign_weights) need the modelled bus of lockstep mode; real-time runs keep only the "
-                        "reactions (command_timeout, sensor_wait, sensor_hold_steps, neighbour_timeout, ...)")
+    if fc is None or not fc.injects:
+        return
+    b = sc.bus
+    for i, bb in enumerate(fc.babble):
+        cap = 1.0 / frame_time(bb.dlc, b.nominal_bitrate, b.data_bitrate, brs=b.brs)
+        if bb.rate_hz > cap:
+            raise UserError(f"[faults] babble[{i}].rate_hz: {bb.rate_hz:g} Hz is more {bb.dlc}-byte frames than the bus "
+                            f"carries ({cap:.0f}/s); such a babbler is defined by lockstep's modelled arbitration "
+                            "(it takes every idle moment), which a real-time bus does not have")
 
 
 def _run_plant(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bool, start_timeout: float,
                check: Callable[[], None] | None = None, collect: Callable[[], dict] | None = None,
                plant_bus: Callable[[], can.BusABC] | None = None,
-               started: Callable[[PlantLoop], None] | None = None) -> dict:
+               started: Callable[[PlantLoop], None] | None = None,
+               records: Callable[[], dict] | None = None) -> dict:
     """The plant loop on `plant_bus()` (default `open_bus(bus_url)`: the URL the controllers use);
-    `started(loop)` is called once every controller is present, before the first step."""
+    `started(loop)` is called once every controller is present, before the first step;
+    `records()` (after `collect()`) gives the controllers' records to merge (`_Controllers.records`)."""
     check_realtime_scenario(sc)
     t_wall = time.perf_counter()
     bus = plant_bus() if plant_bus is not None else open_bus(bus_url)
@@ -566,16 +737,27 @@ def _run_plant(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bool
             b = loop.system.bridge
             b.event(loop.clock.steps_done * loop.dt, str(exc), "ERROR")
         controllers = collect() if collect is not None else {}
-        metrics = loop.metrics(controllers, wall_s=time.perf_counter() - t_wall)
+        got = records() if records is not None else None
+        extras = merge_controller_records(loop, got["records"]) if got is not None else _plant_fault_series(loop)
+        lists = ("events", "fault_events")  # (the events go to the run's events, not into "realtime.controllers")
+        metrics = loop.metrics({r: {k: v for k, v in cs.items() if k not in lists} for r, cs in controllers.items()},
+                               wall_s=time.perf_counter() - t_wall)
         metrics["complete"] = lost is None
         if lost is not None:
             metrics["incomplete_reason"] = str(lost)
-        events = loop.system.all_events()
+        knowledge = None
+        if got is not None:
+            knowledge = learned_records(sc, got, metrics)
+        events = loop.system.all_events() + controller_events(sc, controllers)
+        events.sort(key=lambda e: e[0])
+        metrics["faults"] = realtime_fault_report(loop, controllers, events)
+        final = final_state(loop, got["records"]) if got is not None else None
         trace = loop.trace
         loop.close()
         if stage is not None:
             write_run_files(stage, sc=sc, trace=trace, metrics=metrics,
-                            recording_id=f"{sc.run.name}-realtime-{sc.sha256()[:12]}", events=events)
+                            recording_id=f"{sc.run.name}-realtime-{sc.sha256()[:12]}", events=events,
+                            extra_scalars=extras or None, knowledge=knowledge, final=final)
         if lost is not None:
             lost.written = stage is not None
             lost.metrics = json.loads(json.dumps(clean_json(metrics)))
@@ -585,6 +767,95 @@ def _run_plant(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bool
         if loop is not None:
             loop.close()
         close_bus(bus)
+
+
+# ---------------------------------------------------------------------------------------
+# the controllers' records in the plant side's run directory
+
+
+def _plant_fault_series(loop: PlantLoop) -> dict[str, tuple]:
+    """The plant side's own fault series (FaultWallClock), none without injected faults."""
+    smp = loop.system.sampler
+    if smp.fault_rec is None:
+        return {}
+    return {k: v for k, v in smp.fault_series().items() if k in FAULT_SERIES}
+
+
+def merge_controller_records(loop: PlantLoop, recs: dict[int, dict]) -> dict[str, tuple]:
+    """The controllers' series into the plant side's trace (`merge_records`); returns the fault
+    series of the recording: the plant side's plus every controller's, per sample."""
+    s = loop.system
+    plant = _plant_fault_series(loop)
+    if not recs:
+        return plant
+    merged, ctl = merge_records(s.sampler.trace, s.sc, recs)
+    s.sampler.trace = merged
+    if plant:
+        for name, v in ctl.items():
+            t, a = plant[name]
+            plant[name] = (t, a + v)
+    return plant
+
+
+def learned_records(sc: Scenario, got: dict, metrics: dict) -> Knowledge | None:
+    """From the controllers' records: `consensus_spread` (lockstep's definition, the final W^ of
+    every robot), the final weight norms, and W-bar over the knowledge window (the knowledge file
+    of learning runs); both only with every robot's record, else metrics.json says which are missing."""
+    recs = got["records"]
+    metrics["records"] = {"controllers": [sc.robots[r].name for r in sorted(recs)], "missing": got["missing"]}
+    if len(recs) != sc.n_robots:
+        return None
+    metrics["consensus_spread"] = consensus_spread([recs[r]["W"] for r in range(sc.n_robots)])
+    if sc.run.learning == "static" or any(int(recs[r]["acc_count"]) == 0 for r in recs):
+        return None
+    from .run import knowledge_from  # (the plant side only: the controller processes start lean)
+
+    W_bar = np.stack([recs[r]["acc_sum"] / int(recs[r]["acc_count"]) for r in range(sc.n_robots)])
+    return knowledge_from(sc, W_bar, int(recs[0]["acc_count"]))
+
+
+def final_state(loop: PlantLoop, recs: dict[int, dict]) -> dict | None:
+    """final_state.npz as lockstep writes it (FMU outputs and states, every robot's W^ and beta^, the
+    step count), with every robot's record; None otherwise."""
+    s = loop.system
+    R = s.sc.n_robots
+    if len(recs) != R:
+        return None
+    final = {"k": np.array(loop.clock.steps_done), "y": s.y.copy(), "W": np.stack([recs[r]["W"] for r in range(R)]),
+             "beta": np.stack([recs[r]["beta"] for r in range(R)])}
+    for r, p in enumerate(s.plants):
+        final[f"fmu_state_{r}"] = np.frombuffer(p.get_state_bytes(), dtype=np.uint8)
+    return final
+
+
+def controller_events(sc: Scenario, controllers: dict[int, dict]) -> list[tuple[float, str, str]]:
+    """The controllers' node events as lockstep lists them: (t, "controller:NAME: text", level)."""
+    dt = sc.run.dt
+    out = [(round(int(k) * dt, 9), f"controller:{sc.robots[r].name}: {text}", level)
+           for r, cs in sorted(controllers.items()) for k, text, level in cs.get("events", [])]
+    out += [(float(t), text, level) for cs in controllers.values() for t, text, level in cs.get("fault_events", [])]
+    return out
+
+
+def realtime_fault_report(loop: PlantLoop, controllers: dict[int, dict], events: list) -> dict:
+    """metrics.json "faults" with lockstep's keys (`System.fault_report`): what every process
+    injected (added up), the plant bridge's reactions, each controller's, the events."""
+    s = loop.system
+    sc = s.sc
+    injected: dict = {}
+    if faults_of(sc).injects:
+        reps = [loop.clock.faults.report()] if isinstance(loop.clock, FaultWallClock) else []
+        injected = merge_reports(reps + [cs.get("faults_injected", {}) for cs in controllers.values()])
+    return {
+        "injected": injected,
+        "plant": s.bridge.report(),
+        "controllers": {sc.robots[r].name: cs["fault_counts"] for r, cs in sorted(controllers.items())
+                        if "fault_counts" in cs},
+        "weight_frames_not_neighbour": sum(int(cs.get("weight_frames_not_neighbour", 0)) for cs in controllers.values()),
+        "neighbour_timeout_s": s.timing.neighbour_timeout_steps * sc.run.dt,
+        "events": [{"t": t, "level": lv, "text": text} for t, text, lv in events[:1000]],
+        "events_total": len(events) + s.bridge.events_dropped,
+    }
 
 
 def run_plant_process(sc: Scenario, bus_url: str, out_dir: str | Path | None = None, *, progress: bool = False,
@@ -631,12 +902,15 @@ class _Controllers:
         self.workdir = workdir
         self.procs: list[subprocess.Popen] = []
         self.stats_files = [workdir / f"controller{r + 1}.json" for r in range(sc.n_robots)]
+        self.record_files = [workdir / f"controller{r + 1}.npz" for r in range(sc.n_robots)]
         self.err_files = [workdir / f"controller{r + 1}.stderr" for r in range(sc.n_robots)]
         self.loop: PlantLoop | None = None  # set once the run has started (`tolerate`)
         self.died: dict[int, str] = {}  # robot -> why, for processes that died during the run
+        self.died_t: dict[int, float] = {}  # robot -> simulated time the death was noticed [s]
         self.cmds = [[sys.executable, "-m", "wmr_cosim.cosim.cli", "controller", "--scenario", str(scenario_file),
                       "--robot", str(r + 1), "--bus", bus_url, "--idle-timeout", f"{idle_timeout:g}",
-                      "--stats", str(self.stats_files[r])] for r in range(sc.n_robots)]
+                      "--stats", str(self.stats_files[r]), "--records", str(self.record_files[r])]
+                     for r in range(sc.n_robots)]
 
     def start(self) -> None:
         env = dict(os.environ)
@@ -665,13 +939,14 @@ class _Controllers:
             rc = p.poll()
             if rc is None or rc == 0 or r in self.died:
                 continue
-            why = self._last_error(r).removeprefix("wmr-cosim: error: ") or f"exit code {rc}"
+            why = self._last_error(r).removeprefix("wmr-cosim: error: ") or _exit_text(rc)
             name = self.sc.robots[r].name
             if self.loop is None:
                 err = UserError if rc == 2 else RuntimeError  # 2: the child reported a user error
                 raise err(f"controller process of {name} failed: {why}")
             self.died[r] = why
             b = self.loop.system.bridge
+            self.died_t[r] = b.k * b.dt
             b.event(b.k * b.dt, f"{name}: controller process died ({why}); the watchdog stops the robot", "ERROR")
 
     def stop(self, timeout: float = 5.0) -> None:
@@ -687,8 +962,25 @@ class _Controllers:
                 p.kill()
                 p.wait()
 
+    def failures(self) -> list[str]:
+        """One line per controller process that died during the run (metrics.json "failures")."""
+        return [f"{self.sc.robots[r].name}: controller process died at t = {self.died_t[r]:.3f} s ({why}); "
+                "the watchdog stopped the robot, the others ran on" for r, why in sorted(self.died.items())]
+
+    def records(self) -> dict:
+        """The controllers' records (`records.controller_record`), after `collect`: {"records": {r: arrays},
+        "missing": {name: why}}; a dead controller's record is missing (it writes it on its way out)."""
+        recs, missing = {}, {}
+        for r, f in enumerate(self.record_files):
+            name = self.sc.robots[r].name
+            try:
+                recs[r] = load_record(f, self.sc, r)
+            except RecordError as exc:
+                missing[name] = f"controller process died ({self.died[r]})" if r in self.died else str(exc)
+        return {"records": recs, "missing": missing}
+
     def collect(self) -> dict[int, dict]:
-        self.stop()
+        self.stop(timeout=COLLECT_S)
         out = {}
         for r, f in enumerate(self.stats_files):
             try:
@@ -713,6 +1005,24 @@ def run_realtime(sc: Scenario, out_dir: str | Path, *, progress: bool = False, s
         return _run_realtime(sc, out_dir, progress=progress, start_timeout=start_timeout)
 
 
+def _quiet_relay_threads() -> None:
+    """The relay thread that feeds a client whose connection broke (a controller process killed
+    mid-run) ends with an OSError, which Python would print as a traceback into the run's stderr;
+    the run reports that death itself (an ERROR event, one line). Other threads' exceptions print
+    as before."""
+    hook = threading.excepthook
+    if getattr(hook, "wmr_quiet_relay", False):
+        return
+
+    def quiet(args):
+        if (args.thread is not None and args.thread.name.endswith("(_send_to_client)")
+                and issubclass(args.exc_type, OSError)):
+            return
+        hook(args)
+    quiet.wmr_quiet_relay = True
+    threading.excepthook = quiet
+
+
 def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout: float) -> dict:
     url = sc.bus.url
     scheme = parse_bus_url(url).scheme
@@ -728,6 +1038,7 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
             # 25-30 % less command latency than a relay process with the plant as one more client.
             # python-can's own VirtualBus (queue.Queue): its timed recv ends at its timeout (`selectable`)
             channel = f"wmr-rt-{uuid.uuid4().hex[:8]}"
+            _quiet_relay_threads()
             server = start_remote_server(0, channel=channel, mode="thread")
             bus_url = server.url
 
@@ -744,7 +1055,7 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
         lost: BusLost | None = None
         try:
             m = _run_plant(sc, bus_url, stage, progress=progress, start_timeout=start_timeout, check=ctrls.check,
-                           collect=ctrls.collect, plant_bus=plant_bus, started=ctrls.tolerate)
+                           collect=ctrls.collect, plant_bus=plant_bus, started=ctrls.tolerate, records=ctrls.records)
         except BusLost as exc:  # a remote:// or socketcan:// bus that went away (the relay thread here cannot)
             if not exc.written:
                 raise
@@ -752,6 +1063,7 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
         finally:
             sys.setswitchinterval(swi)
         m["realtime"]["controller_processes_died"] = {sc.robots[r].name: why for r, why in sorted(ctrls.died.items())}
+        m["failures"] = list(m.get("failures", [])) + ctrls.failures()  # the run did not do what was asked: exit 1
         m["realtime"]["relay"] = (f"python-can-remote on {server.url} (thread of the plant process)"
                                   if server is not None else None)
         write_json_atomic(stage / "metrics.json", m)

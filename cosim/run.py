@@ -74,11 +74,14 @@ def knowledge_of(sim: Cosimulation) -> Knowledge | None:
     accs = [n.acc for n in sim.nodes]
     if any(a is None or a.count == 0 for a in accs):
         return None
-    sc = sim.sc
-    return Knowledge(W_bar=np.stack([a.mean() for a in accs]), robots=sc.names, grid=sc.controller.rbf,
-                     window=tuple(sc.run.knowledge_window), samples=int(accs[0].count),
-                     scenario={"name": sc.run.name, "sha256": sc.sha256()}, learning=sc.run.learning,
-                     freeze_beta=bool(sc.controller.freeze_beta))
+    return knowledge_from(sim.sc, np.stack([a.mean() for a in accs]), int(accs[0].count))
+
+
+def knowledge_from(sc: Scenario, W_bar: np.ndarray, samples: int) -> Knowledge:
+    """The knowledge file's contents: W_bar (robots, N, 2) of a run of `sc` over its knowledge window."""
+    return Knowledge(W_bar=W_bar, robots=sc.names, grid=sc.controller.rbf, window=tuple(sc.run.knowledge_window),
+                     samples=int(samples), scenario={"name": sc.run.name, "sha256": sc.sha256()},
+                     learning=sc.run.learning, freeze_beta=bool(sc.controller.freeze_beta))
 
 
 def lockstep_metrics(sim: Cosimulation) -> dict:

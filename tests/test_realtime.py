@@ -99,11 +99,15 @@ def rt_run(tmp_path_factory):
                           capture_output=True, text=True, timeout=120, cwd=base)
     wall = time.perf_counter() - t
     from wmr_cosim.cosim.engine import Cosimulation
+    from wmr_cosim.cosim.run import knowledge_of, lockstep_metrics
 
     with Cosimulation(_rt_scenario(RT_DURATION, realtime=False)) as sim:
         sim.run()
         lock = sim.trace.truncated()
-    return {"proc": proc, "out": out, "base": base, "wall": wall, "lockstep": lock}
+        lock_metrics = lockstep_metrics(sim)
+        lock_knowledge = knowledge_of(sim)
+    return {"proc": proc, "out": out, "base": base, "wall": wall, "lockstep": lock, "lockstep_metrics": lock_metrics,
+            "lockstep_knowledge": lock_knowledge}
 
 
 def test_realtime_run_writes_a_run_directory(rt_run):
@@ -209,7 +213,119 @@ def test_realtime_tracks_like_lockstep(rt_run):
     # a few held commands and weights paced to the bus's capacity cost little: within 6 mm of
     # lockstep (measured 0.2-0.65 mm at 5 ms, 3.1 mm in the run with 6.3 % misses; 0.1-4.1 mm at 2 ms)
     assert np.all(np.abs(rt_err - ls_err) < 6e-3), (rt_err, ls_err)
-    assert np.all(np.isnan(tr.z)) and np.all(np.isnan(tr.f))  # telemetry lives in the controllers
+
+
+def test_controller_records_are_merged_into_the_trace(rt_run):
+    """Each controller process records its own telemetry; the plant side merges it into the run's
+    trace at the same samples as lockstep's sampler (step k is sample k // record_every)."""
+    from wmr_cosim.cosim.records.trace import Trace
+
+    tr = Trace.load_npz(rt_run["out"] / "trace.npz")
+    lock = rt_run["lockstep"]
+    m = json.loads((rt_run["out"] / "metrics.json").read_text())
+    assert m["records"] == {"controllers": ["robot1", "robot2", "robot3"], "missing": {}}
+    at_start = 0
+    for r, name in enumerate(tr.names):
+        have = np.isfinite(tr.z[r, :, 0])
+        # a sample is missing only where the controller did not compute that step (0 V for want of a
+        # measurement: under load the first sensor frame can come after the node's sensor deadline); a late
+        # command still has its step recorded
+        assert have.mean() > 0.9, have.mean()
+        if have[0]:  # t = 0: the initial state, lockstep's (z1 = -0.2: docs/errata.md T3), and so are z and f
+            at_start += 1
+            assert tr.z[r, 0] == pytest.approx(lock.z[r, 0], abs=1e-6)
+            assert tr.f[r, 0] == pytest.approx(lock.f[r, 0], rel=1e-9)
+        # the ratio is |z| / l_e with the scenario's bounds, and z_max_ratio (every step) bounds the samples
+        np.testing.assert_allclose(tr.z_ratio[r, have], np.abs(tr.z[r, have]) / tr.l_e, rtol=1e-9)
+        zmax = np.asarray(m["robots"][name]["z_max_ratio"])
+        assert np.all(np.nanmax(tr.z_ratio[r], axis=0) <= zmax + 1e-12)
+        assert np.all(np.nanmax(tr.z_ratio[r], axis=0) >= 0.9 * zmax)  # samples every 2nd step: near the peak
+        # the true f (the evaluation oracle, from the telemetry and the measured velocities) wherever the
+        # controller recorded; f_err_rms (metrics) is the RMS of f - f^ over the last 10 % of the trace
+        assert np.isfinite(tr.f[r, have]).all()
+        sel = (tr.t >= tr.t[-1] - 0.1 * RT_DURATION) & have
+        f_err = np.sqrt(np.mean((tr.f[r, sel] - tr.fhat[r, sel]) ** 2, axis=0))
+        assert m["robots"][name]["f_err_rms"] == pytest.approx(f_err, rel=1e-9)
+        # the last weight norms recorded are the controller's final ones (metrics, from its last W^) within
+        # the learning of the last sample interval
+        w_last = tr.w_norm[r, np.flatnonzero(np.isfinite(tr.w_norm[r, :, 0]))[-1]]
+        assert w_last == pytest.approx(m["robots"][name]["w_norm"], rel=0.02)
+    assert at_start >= 1
+    assert tr.n_snap == rt_run["lockstep"].n_snap and tr.n_weights == rt_run["lockstep"].n_weights
+
+
+def test_knowledge_and_consensus_spread_like_lockstep(rt_run):
+    """knowledge.npz/.json from the controllers' W-bar (lockstep's format: load_knowledge checks it) and
+    consensus_spread by lockstep's definition, both near the lockstep run of the same scenario."""
+    from wmr_cosim.controller import load_knowledge
+
+    out = rt_run["out"]
+    m = json.loads((out / "metrics.json").read_text())
+    sc = _rt_scenario(RT_DURATION)
+    kn = load_knowledge(out / "knowledge.npz", expect_grid=sc.controller.rbf, expect_robots=sc.n_robots)
+    ls = rt_run["lockstep_knowledge"]
+    assert kn.window == ls.window and kn.W_bar.shape == ls.W_bar.shape
+    assert abs(kn.samples - ls.samples) <= 1  # one sample per control step in the window
+    assert m["knowledge"]["samples"] == kn.samples
+    # consensus_spread = max_ij |W_i - W_j| / mean_i |W_i| of the final weights (final_state.npz, lockstep's file)
+    with np.load(out / "final_state.npz", allow_pickle=False) as f:
+        W, k_end = f["W"], int(f["k"])
+    assert W.shape == (sc.n_robots, *ls.W_bar.shape[1:]) and k_end == sc.run.n_steps
+    pairs = [np.sqrt(((W[i] - W[j]) ** 2).sum()) for i in range(3) for j in range(i + 1, 3)]
+    spread = max(pairs) / np.mean([np.sqrt((w ** 2).sum()) for w in W])
+    assert m["consensus_spread"] == pytest.approx(spread, rel=1e-9)
+    # plausible against lockstep's after 3 s (still the transient; held commands and later weights widen it:
+    # measured 2.6x at load average 17, i.e. 25 % of the robot-steps held). The 60 s figure (within 2x) is
+    # measured by benchmarks/bench_realtime_learning.py, not asserted here
+    ls_spread = rt_run["lockstep_metrics"]["consensus_spread"]
+    assert 0.25 * ls_spread < spread < 4 * ls_spread, (spread, ls_spread)
+    # the same learning from the same start, some held commands apart: |W_bar - W_bar(lockstep)| / |W_bar(lockstep)|
+    # measured 0.32 at load average 14 (25 % of the robot-steps on a held command); W_bar = 0 would give 1
+    rel = np.linalg.norm(kn.W_bar - ls.W_bar) / np.linalg.norm(ls.W_bar)
+    assert rel < 0.6, rel
+
+
+def test_recording_has_the_controllers_entities(rt_run):
+    """One recording: the plant's and every controller's series under lockstep's entity paths, read back
+    with rerun's RrdReader; the values are the controllers' (trace.npz, metrics)."""
+    from rerun.chunk import RrdReader
+
+    from wmr_cosim.cosim.records.trace import Trace
+
+    out = rt_run["out"]
+    reader = RrdReader(str(out / "trace.rrd"))
+    assert len(reader.recordings()) == 1
+    tr = Trace.load_npz(out / "trace.npz")
+    m = json.loads((out / "metrics.json").read_text())
+    for entity, expect in [("/robot2/z/z31", tr.z[1, :, 2]), ("/robot1/fhat/f1", tr.fhat[0, :, 0]),
+                           ("/robot3/f/f2", tr.f[2, :, 1]), ("/robot1/beta/beta2", tr.beta[0, :, 1]),
+                           ("/weights/robot2/w_norm1", tr.w_norm[1, :, 0]), ("/robot3/u/u_L", tr.u[2, :, 1])]:
+        t, got = _rrd_scalars(out / "trace.rrd", entity)
+        assert np.isfinite(expect).sum() > 0.9 * len(expect), entity
+        np.testing.assert_allclose(got, expect, rtol=1e-6, atol=1e-9, equal_nan=True, err_msg=entity)
+        np.testing.assert_allclose(t, tr.t, atol=1e-9)
+    _, w = _rrd_scalars(out / "trace.rrd", "/weights/robot3/w_norm2")
+    assert w[np.isfinite(w)][-1] == pytest.approx(m["robots"]["robot3"]["w_norm"][1], rel=0.02)
+    paths = {ch.entity_path for ch in reader.stream().collect().stream().to_chunks()}
+    assert {"/weights_top/robot1/w1", "/robot2/z_ratio", "/robot3/f_err/f1", "/map/robot1/actual"} <= paths
+
+
+def _rrd_scalars(path, entity: str) -> tuple[np.ndarray, np.ndarray]:
+    """(sim_time [s], first scalar) of `entity` in a recording, in time order."""
+    from rerun.chunk import RrdReader
+
+    store = RrdReader(str(path)).stream().filter(content=entity, components="Scalars:scalars").collect()
+    ts, vals = [], []
+    for ch in store.stream().to_chunks():
+        rb = ch.to_record_batch()
+        cols = {n: rb.column(i) for i, n in enumerate(rb.schema.names)}
+        tcol = next(c for n, c in cols.items() if "sim_time" in n)
+        vcol = next(c for n, c in cols.items() if n.endswith("scalars") or "Scalars" in n)
+        ts.extend(round(t.total_seconds() * 1e9) if hasattr(t, "total_seconds") else int(getattr(t, "value", t))
+                  for t in tcol.to_pylist())
+        vals.extend(x[0] if isinstance(x, list) else x for x in vcol.to_pylist())
+    order = np.argsort(np.array(ts))
+    return np.array(ts, dtype=float)[order] * 1e-9, np.array(vals, dtype=float)[order]
 
 
 # ------------------------------------------------------------------------------------------
@@ -453,27 +569,31 @@ def test_controller_with_a_bad_bus_url_exits_2(tmp_path):
         assert words in _one_line_error(proc)
 
 
-def test_injected_faults_are_refused_in_real_time(tmp_path):
-    """Fault injection acts on lockstep's modelled bus: a real-time run says so at once (exit 2)."""
+def test_real_time_refuses_only_a_babbler_faster_than_the_wire(tmp_path):
+    """Every [faults] kind runs in real time (tests/test_realtime_faults.py) but a babbling node faster
+    than the wire carries its frames: that one is defined by lockstep's modelled arbitration. One line
+    naming the field, before anything is started or written."""
+    from wmr_cosim.bus.timing import frame_time
     from wmr_cosim.errors import UserError
-    from wmr_cosim.cosim.realtime import run_controller_process, run_plant_process, run_realtime
+    from wmr_cosim.cosim.realtime import check_realtime_scenario, run_controller_process, run_plant_process, run_realtime
 
-    sc = _load(1.0).with_overrides({"faults.loss.command": 0.05})
-    for call in (lambda: run_realtime(sc, tmp_path / "run"), lambda: run_plant_process(sc, "virtual://x"),
-                 lambda: run_controller_process(sc, 0, "virtual://x")):
-        with pytest.raises(UserError, match=r"^\[faults\]: injected faults"):
+    sc = _load(1.0)
+    cap = 1.0 / frame_time(64, sc.bus.nominal_bitrate, sc.bus.data_bitrate, brs=sc.bus.brs)
+    fast = sc.with_overrides({"faults.babble": [{"id": 0x100, "rate_hz": 1.01 * cap}]})
+    for call in (lambda: run_realtime(fast, tmp_path / "run"), lambda: run_plant_process(fast, "virtual://x"),
+                 lambda: run_controller_process(fast, 0, "virtual://x")):
+        with pytest.raises(UserError, match=r"^\[faults\] babble\[0\]\.rate_hz: .* than the bus carries"):
             call()
     assert list(tmp_path.iterdir()) == []
-    # the reactions alone are fine: a longer command timeout is honoured by the bridge
-    sc2 = _load(0.1).with_overrides({"faults.command_timeout": 0.05})
-    _, bus, loop = _loop(0.1, f"virtual://ct-{uuid.uuid4().hex[:8]}")
-    loop.close()
-    bus.shutdown()
+    check_realtime_scenario(sc.with_overrides({"faults.babble": [{"id": 0x100, "rate_hz": 0.99 * cap}],
+                                               "faults.loss.command": 0.05, "faults.reorder.weight": 0.1,
+                                               "faults.foreign_weights": [{"robot": 2, "kind": "stale"}]}))
+    # the reactions are honoured as before: a longer command timeout by the bridge
     from wmr_cosim.cosim.realtime import PlantLoop
 
     bus = open_bus(f"virtual://ct-{uuid.uuid4().hex[:8]}")
     try:
-        assert PlantLoop(sc2, bus).cmd_timeout_steps == 25
+        assert PlantLoop(_load(0.1).with_overrides({"faults.command_timeout": 0.05}), bus).cmd_timeout_steps == 25
     finally:
         bus.shutdown()
 
@@ -563,67 +683,3 @@ def test_paced_tx_lets_weights_out_after_commands_only():
         steps += 1
     assert sent == 30 and steps <= 10  # all out within one period, nothing lost
     assert tx.max_queued == 30
-
-
-def test_a_controller_killed_mid_run_stops_its_robot_and_the_run_goes_on(tmp_path):
-    """kill -9 of robot2's controller process during `wmr-cosim run --realtime`: the run finishes
-    (exit 0, a complete run directory), robot2's watchdog applies 0 V from command_timeout after
-    the death on, the death is an ERROR event, and the other robots keep getting commands. Before
-    that, a 65-byte frame sent through the relay is counted and changes nothing (issue 9 item 1)."""
-    import signal
-
-    tag = f"kill-{uuid.uuid4().hex[:8]}"
-    out = tmp_path / tag
-    duration = 4.0
-    scenario = _rt_scenario(duration, realtime=False).dump_resolved(tmp_path / "scenario.toml")
-    proc = subprocess.Popen(CLI + ["run", str(scenario), "--realtime", "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
-    err_lines: list[str] = []
-    reader = threading.Thread(target=lambda: err_lines.extend(iter(proc.stderr.readline, "")), daemon=True)
-    reader.start()
-    try:
-        deadline = time.monotonic() + 120
-        # the plant side says so once every controller is present and the steps begin
-        while not any("present after" in ln for ln in err_lines) and time.monotonic() < deadline:
-            assert proc.poll() is None, "".join(err_lines)[-2000:]
-            time.sleep(0.05)
-        hits = [h for h in _processes_mentioning(tag) if " controller " in h and "--robot 2 " in h]
-        assert hits, "robot2's controller process not found"
-        # a frame longer than any CAN FD frame, on robot1's command ID, through the relay (its URL is on
-        # the controllers' command lines): counted by the plant side, the run goes on (issue 9 item 1)
-        relay = hits[0].split(" --bus ")[1].split()[0]
-        assert relay.startswith("remote://127.0.0.1:")
-        inj = open_bus(relay)
-        try:
-            inj.send(can.Message(arbitration_id=Catalog().frame_id("command", 0), is_extended_id=False, is_fd=True,
-                                 data=bytes(range(65)), check=False))
-            time.sleep(1.0)
-        finally:
-            inj.shutdown()
-        os.kill(int(hits[0].split(":")[0]), signal.SIGKILL)
-        proc.wait(timeout=120)
-        reader.join(10)
-        stderr = "".join(err_lines)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 0, stderr[-2000:]
-    m = json.loads((out / "metrics.json").read_text())
-    rt = m["realtime"]
-    assert list(rt["controller_processes_died"]) == ["robot2"]
-    died = [e for e in rt["events"] if e["level"] == "ERROR" and "robot2: controller process died" in e["text"]]
-    assert len(died) == 1
-    stops = [e for e in rt["events"] if e["text"].startswith("robot2: no valid command")]
-    assert stops and stops[0]["t"] <= died[0]["t"] + 0.3  # safe stop at most command_timeout + a check period later
-    assert rt["safe_stops"] >= 1 and rt["zero_voltage_steps"] > 0
-    misses = rt["deadline_misses_by_robot"]
-    n = rt["steps"]
-    assert n == _rt_scenario(duration).run.n_steps
-    remaining = n - int(round(died[0]["t"] / m["dt_s"]))
-    assert misses["robot2"] >= remaining - 2  # nothing answers robot2's SYNCs after the death
-    assert misses["robot1"] < 0.5 * n and misses["robot3"] < 0.5 * n  # the others go on
-    assert m["bus"]["rejected_frames"].get("oversize") == 1 and m["complete"] is True
-    for name in ("trace.rrd", "trace.npz", "bus.log"):
-        assert (out / name).is_file()
-    _no_leftovers(tag)

@@ -222,3 +222,220 @@ def test_plant_and_controller_on_different_scenarios_both_refuse(tmp_path):
     assert syncs == 0  # not one step
     assert not out.exists() and not list(tmp_path.glob(f".{tag}.partial-*"))
     _no_leftovers(tag)
+
+
+# ------------------------------------------------------------------------------------------
+# injected faults in real time (issue 11 item 2) and a controller killed mid-run (issue 9 item 2,
+# issue 11 item 4): one `run --realtime` shared by the tests below
+
+FAULT_DURATION = 4.0
+FAULT_DT = 0.005
+P_LOSS, P_DUP = 0.1, 0.05
+SILENT = (1.0, 1.5)  # robot3's controller off the bus [s]
+
+
+@pytest.fixture(scope="module")
+def faulty_run(tmp_path_factory):
+    """`wmr-cosim run --realtime` at dt = 5 ms for 4 s with --fault: every command frame lost with p = 0.1
+    and duplicated with p = 0.05 (each controller process, its own frames), robot3's controller silent in
+    [1.0, 1.5) s; a 65-byte frame sent through the relay; robot2's controller killed (SIGKILL) ~2.5 s
+    into the steps."""
+    import os
+    import signal
+
+    from test_realtime import _processes_mentioning
+
+    base = tmp_path_factory.mktemp("rtf")
+    tag = f"kill-{uuid.uuid4().hex[:8]}"
+    out = base / tag
+    scenario = _scenario(base, "scenario.toml", dt=FAULT_DT, duration=FAULT_DURATION)
+    faults = [f"loss.command={P_LOSS}", f"duplicate.command={P_DUP}",
+              f'silent=[{{node="controller:3", start={SILENT[0]}, stop={SILENT[1]}}}]']
+    proc = subprocess.Popen(CLI + ["run", str(scenario), "--realtime", "--out", str(out)]
+                            + [a for f in faults for a in ("--fault", f)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=base)
+    err_lines: list[str] = []
+    reader = threading.Thread(target=lambda: err_lines.extend(iter(proc.stderr.readline, "")), daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 120
+        while not any("present after" in ln for ln in err_lines) and time.monotonic() < deadline:
+            assert proc.poll() is None, "".join(err_lines)[-2000:]
+            time.sleep(0.05)
+        t_start = time.monotonic()
+        hits = [h for h in _processes_mentioning(tag) if " controller " in h and "--robot 2 " in h]
+        assert hits, "robot2's controller process not found"
+        # a frame longer than any CAN FD frame, on robot1's command ID, through the relay (its URL is on
+        # the controllers' command lines): counted by the plant side, the run goes on (issue 9 item 1)
+        relay = hits[0].split(" --bus ")[1].split()[0]
+        assert relay.startswith("remote://127.0.0.1:")
+        inj = open_bus(relay)
+        try:
+            inj.send(can.Message(arbitration_id=CAT.frame_id("command", 0), is_extended_id=False, is_fd=True,
+                                 data=bytes(range(65)), check=False))
+        finally:
+            inj.shutdown()
+        time.sleep(max(0.0, 2.5 - (time.monotonic() - t_start)))
+        os.kill(int(hits[0].split(":")[0]), signal.SIGKILL)
+        stdout = proc.communicate(timeout=120)[0]
+        reader.join(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    m = json.loads((out / "metrics.json").read_text())
+    return {"rc": proc.returncode, "stdout": stdout, "stderr": "".join(err_lines), "out": out, "m": m, "tag": tag,
+            "base": base}
+
+
+def test_a_controller_killed_mid_run_stops_its_robot_the_run_goes_on_and_exits_1(faulty_run):
+    """kill -9 of robot2's controller: the run finishes with a complete run directory, robot2's watchdog
+    applies 0 V from command_timeout after the death on, the death is an ERROR event, the other robots
+    keep getting commands. The run did not do what was asked: exit 1 and one line naming the death
+    (metrics.json "failures"). Its records are absent, never half-written: no knowledge file, no
+    consensus spread (both need every robot), its series NaN, the others' merged."""
+    from wmr_cosim.cosim.records.trace import Trace
+
+    m, out = faulty_run["m"], faulty_run["out"]
+    rt = m["realtime"]
+    assert faulty_run["rc"] == 1, faulty_run["stderr"][-2000:]
+    assert "Traceback" not in faulty_run["stderr"] + faulty_run["stdout"]
+    named = [ln for ln in (faulty_run["stdout"] + faulty_run["stderr"]).splitlines() if "died" in ln]
+    assert len(named) == 1 and named[0].startswith("  FAILED: robot2: controller process died at t = "), named
+    assert "killed by SIGKILL" in named[0]
+    assert list(rt["controller_processes_died"]) == ["robot2"] and len(m["failures"]) == 1
+    died = [e for e in rt["events"] if e["level"] == "ERROR" and "robot2: controller process died" in e["text"]]
+    assert len(died) == 1
+    stops = [e for e in rt["events"] if e["text"].startswith("robot2: no valid command") and e["t"] >= died[0]["t"] - 0.3]
+    assert stops and stops[0]["t"] <= died[0]["t"] + 0.3  # safe stop at most command_timeout + a check period later
+    misses = rt["deadline_misses_by_robot"]
+    n = rt["steps"]
+    assert n == round(FAULT_DURATION / FAULT_DT) and m["complete"] is True
+    remaining = n - int(round(died[0]["t"] / m["dt_s"]))
+    assert misses["robot2"] >= remaining - 2  # nothing answers robot2's SYNCs after the death
+    assert misses["robot1"] < 0.5 * n and misses["robot3"] < 0.5 * n  # the others go on
+    assert m["bus"]["rejected_frames"].get("oversize") == 1
+    assert m["records"]["controllers"] == ["robot1", "robot3"]
+    assert m["records"]["missing"]["robot2"].startswith("controller process died")
+    assert m["consensus_spread"] is None and "knowledge" not in m
+    assert not (out / "knowledge.npz").exists() and not (out / "knowledge.json").exists()
+    tr = Trace.load_npz(out / "trace.npz")
+    assert np.all(np.isnan(tr.z[1])) and np.isfinite(tr.z[0]).mean() > 0.9
+    assert not list(faulty_run["base"].glob(f".{faulty_run['tag']}.*"))  # no stage, no lock left
+    _no_leftovers(faulty_run["tag"])
+
+
+def test_command_loss_in_real_time_is_counted_as_in_lockstep(faulty_run):
+    """Each controller process loses its own command frames with p = 0.1 (seeded from run.seed, a stream per
+    process): the count is binomial in the commands it sent, the run's total is the processes' sum, and
+    each loss the duplicate did not cover is a deadline miss at the plant side."""
+    m = faulty_run["m"]
+    rt, inj = m["realtime"], m["faults"]["injected"]
+    total_lost = total_dup = 0
+    for name in ("robot1", "robot3"):  # (robot2's counters died with it)
+        ctl = rt["controllers"][name]
+        n_sent = ctl["commands_sent"]
+        lost = ctl["faults_injected"]["lost"]["command"]
+        dup = ctl["faults_injected"]["duplicated"]["command"]
+        for k, p in ((lost, P_LOSS), (dup, P_DUP)):
+            assert abs(k - p * n_sent) <= 4 * np.sqrt(n_sent * p * (1 - p)), (name, k, n_sent, p)
+        assert rt["deadline_misses_by_robot"][name] >= lost - dup
+        total_lost += lost
+        total_dup += dup
+    assert inj["lost"]["command"] == total_lost and inj["duplicated"]["command"] == total_dup
+    assert rt["duplicate_commands"] > 0  # the relay itself duplicates nothing (the fault-free run: 0)
+    assert m["faults"]["plant"]["deadline_misses"] == rt["deadline_misses"]
+
+
+def test_a_silent_controller_in_real_time_gets_the_safe_stop(faulty_run):
+    """robot3's controller off the bus in [1.0, 1.5) s: it receives and sends nothing, the plant bridge
+    safe-stops the robot after command_timeout (20 ms), and the robot comes back afterwards."""
+    m = faulty_run["m"]
+    ev = m["faults"]["events"]
+    t0, t1 = SILENT
+    silent = [e for e in ev if e["text"] == "controller:robot3 goes silent"]
+    back = [e for e in ev if e["text"] == "controller:robot3 is back on the bus"]
+    assert len(silent) == 1 and silent[0]["t"] == pytest.approx(t0) and len(back) == 1 and back[0]["t"] == pytest.approx(t1)
+    stop = next(e for e in ev if e["text"].startswith("robot3: no valid command") and e["t"] >= t0)
+    assert stop["t"] <= t0 + 0.02 + 2 * FAULT_DT
+    again = next(e for e in ev if e["text"].startswith("robot3: valid command again") and e["t"] > stop["t"])
+    assert t1 <= again["t"] <= t1 + 0.2
+    ctl = m["realtime"]["controllers"]["robot3"]
+    n = m["steps"]
+    silent_steps = round((t1 - t0) / FAULT_DT)
+    assert n - silent_steps - 10 <= ctl["commands_sent"] <= n - silent_steps + 1  # nothing computed while silent
+    assert m["faults"]["controllers"]["robot3"]["filter_restarts"] >= 1  # the gap restarts its filter
+    assert any(e["text"].startswith("controller:robot3: controller restarts after") for e in ev)
+
+
+def test_realtime_faults_decide_as_the_lockstep_manipulator_and_delay_in_wall_time():
+    """`RealtimeFaults` is lockstep's `FaultInjector` in front of a real bus: fed the same frames, one per
+    step, it loses, duplicates and corrupts the same ones as the injector does in lockstep order (each
+    frame delivered before the next is sent); a delay of d steps holds a frame d * dt of (here a fake)
+    wall clock; a reordered frame goes out after the next of its ID."""
+    from wmr_cosim.cosim.faults import FaultConfig, FaultInjector, KindRates, KindSteps, RealtimeFaults
+
+    dt, names = 0.005, ["robot1", "robot2", "robot3"]
+    cfg = FaultConfig(loss=KindRates(command=0.2), duplicate=KindRates(command=0.2), bitflip=KindRates(command=0.2))
+    frames = [CAT.encode_command(0, k, 0.01 * k, -0.01 * k) for k in range(400)]
+    ref: list[bytes] = []
+    queued: list = []
+    inj = FaultInjector(cfg, seed=7, dt=dt, names=names, catalog=CAT, enqueue=lambda fid, nb, t, item: queued.append(item),
+                        weight_shape=(4, 2), event=lambda *a: None, set_offline=lambda *a: None, stream=(1,))
+    for k, msg in enumerate(frames):
+        inj.begin_step(k)
+        inj.send(0, msg, k * inj.dt_ns)
+        while queued:
+            out = inj.deliver(*queued.pop(0), k, k * inj.dt_ns)
+            if out is not None:
+                ref.append(bytes(out.data))
+    now = [0.0]
+    got: list[bytes] = []
+    rtf = RealtimeFaults(cfg, seed=7, dt=dt, names=names, catalog=CAT, weight_shape=(4, 2), event=lambda *a: None,
+                         set_offline=lambda *a: None, transmit=lambda m: got.append(bytes(m.data)), stream=(1,),
+                         clock=lambda: now[0])
+    for k, msg in enumerate(frames):
+        now[0] = k * dt
+        rtf.step(k)
+        rtf.send(0, msg)
+    assert got == ref
+    c = rtf.report()
+    assert c["lost"]["command"] > 40 and c["duplicated"]["command"] > 40 and c["corrupted"]["command"] > 40
+    assert len(got) == 400 + c["duplicated"]["command"] - c["lost"]["command"]
+    # another stream (another process) draws apart
+    other: list[bytes] = []
+    rt2 = RealtimeFaults(cfg, seed=7, dt=dt, names=names, catalog=CAT, weight_shape=(4, 2), event=lambda *a: None,
+                         set_offline=lambda *a: None, transmit=lambda m: other.append(bytes(m.data)), stream=(2,),
+                         clock=lambda: now[0])
+    for k, msg in enumerate(frames):
+        now[0] = k * dt
+        rt2.step(k)
+        rt2.send(0, msg)
+    assert other != got
+
+    # delays: a command 3 steps late, in wall time
+    out: list[tuple[float, int]] = []
+    rtd = RealtimeFaults(FaultConfig(delay_steps=KindSteps(command=3)), seed=0, dt=dt, names=names, catalog=CAT,
+                         weight_shape=(4, 2), event=lambda *a: None, set_offline=lambda *a: None,
+                         transmit=lambda m: out.append((now[0], CAT.decode(m).fields["step"])), clock=lambda: now[0])
+    now[0] = 1.0
+    rtd.step(0)
+    rtd.send(0, CAT.encode_command(0, 0, 0.0, 0.0))
+    for i in range(1, 80):
+        now[0] = 1.0 + i * dt / 10
+        if rtd.pending:
+            assert rtd.wait(now[0], 1.0) == pytest.approx(max(0.0, 1.0 + 3 * dt - now[0]), abs=1e-9)
+        rtd.release()
+    assert out == [(pytest.approx(1.0 + 3 * dt, abs=dt / 10 + 1e-12), 0)]
+    assert rtd.report()["delayed"] == {"command": 1}
+
+    # reordering: a held frame goes after the next of its ID
+    seq: list[int] = []
+    rto = RealtimeFaults(FaultConfig(reorder=KindRates(command=1.0)), seed=0, dt=dt, names=names, catalog=CAT,
+                         weight_shape=(4, 2), event=lambda *a: None, set_offline=lambda *a: None,
+                         transmit=lambda m: seq.append(CAT.decode(m).fields["step"]), clock=lambda: now[0])
+    for k in range(6):
+        now[0] = 2.0 + k * dt
+        rto.step(k)
+        rto.send(0, CAT.encode_command(0, k, 0.0, 0.0))
+    assert seq == [1, 0, 3, 2, 5, 4]
