@@ -114,7 +114,7 @@ from .records.rundir import (
 )
 from .scenario import Scenario
 
-__all__ = ["BusLost", "ControllersMissing", "NoPlant", "PacedTx", "PlantLoop", "ScenarioMismatch", "acceptance_filters",
+__all__ = ["BusLost", "ControllerDied", "ControllersMissing", "NoPlant", "PacedTx", "PlantLoop", "ScenarioMismatch", "acceptance_filters",
            "close_bus", "run_controller_process", "run_plant_process", "run_realtime", "warm_up"]
 
 TX_IDLE_S = 3e-4  # a node lets its queued weight segments out after this long without a frame
@@ -126,6 +126,14 @@ SWITCH_INTERVAL_S = 5e-4  # GIL hand-over while the relay's threads share the pl
 
 class NoPlant(UserError):
     """A controller process saw no SYNC frame within its idle timeout."""
+
+
+class ControllerDied(UserError):
+    """`run --realtime`: a controller process ended (killed, crashed) before the steps began. Not a
+    mistake in the input but the loss of part of the run's environment, like `BusLost`: one line,
+    exit 3, nothing written. (During the steps a death is an event and a failure of the run, exit 1.)"""
+
+    exit_code = 3
 
 
 def close_bus(bus) -> None:
@@ -942,8 +950,8 @@ class _Controllers:
             why = self._last_error(r).removeprefix("wmr-cosim: error: ") or _exit_text(rc)
             name = self.sc.robots[r].name
             if self.loop is None:
-                err = UserError if rc == 2 else RuntimeError  # 2: the child reported a user error
-                raise err(f"controller process of {name} failed: {why}")
+                err = UserError if rc == 2 else ControllerDied  # 2: the child reported a user error
+                raise err(f"controller process of {name} failed before the run: {why}; nothing written")
             self.died[r] = why
             b = self.loop.system.bridge
             self.died_t[r] = b.k * b.dt

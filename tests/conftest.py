@@ -96,6 +96,26 @@ def run_cli(args: list[str]) -> tuple[int, str, str]:
     return rc, out.getvalue(), err.getvalue()
 
 
+def rrd_scalars(path, entity: str):
+    """(sim_time [s], first scalar) of `entity` in a recording, in time order (NaN samples included),
+    read back with rerun's `RrdReader`."""
+    import numpy as np
+    from rerun.chunk import RrdReader
+
+    store = RrdReader(str(path)).stream().filter(content=entity, components="Scalars:scalars").collect()
+    ts, vals = [], []
+    for ch in store.stream().to_chunks():
+        rb = ch.to_record_batch()
+        cols = {n: rb.column(i) for i, n in enumerate(rb.schema.names)}
+        tcol = next(c for n, c in cols.items() if "sim_time" in n)
+        vcol = next(c for n, c in cols.items() if n.endswith("scalars") or "Scalars" in n)
+        ts.extend(round(t.total_seconds() * 1e9) if hasattr(t, "total_seconds") else int(getattr(t, "value", t))
+                  for t in tcol.to_pylist())
+        vals.extend(x[0] if isinstance(x, list) else x for x in vcol.to_pylist())
+    order = np.argsort(np.array(ts), kind="stable")
+    return np.array(ts, dtype=float)[order] * 1e-9, np.array(vals, dtype=float)[order]
+
+
 @pytest.fixture(scope="session")
 def fmu_path() -> Path:
     """The WMRPlant FMU, built (only if its sources changed) by plant_fmus.default_fmu()."""

@@ -111,7 +111,7 @@ def test_run_directory_has_every_record(tmp_path, fmu_path):
 
 
 def test_recording_reads_back_with_the_trace_values(tmp_path, fmu_path):
-    from rerun.chunk import RrdReader
+    from conftest import rrd_scalars
 
     sc = _sc(1.0)
     out = tmp_path / "run"
@@ -119,21 +119,9 @@ def test_recording_reads_back_with_the_trace_values(tmp_path, fmu_path):
     tr = Trace.load_npz(out / "trace.npz")
     for entity, expect in [("/robot2/z/z1", tr.z[1, :, 0]), ("/robot1/u/u_R", tr.u[0, :, 0]),
                            ("/robot3/fhat/f2", tr.fhat[2, :, 1]), ("/weights/robot2/w_norm1", tr.w_norm[1, :, 0])]:
-        store = RrdReader(str(out / "trace.rrd")).stream().filter(content=entity, components="Scalars:scalars").collect()
-        ts, vals = [], []
-        for ch in store.stream().to_chunks():
-            rb = ch.to_record_batch()
-            cols = {n: rb.column(i) for i, n in enumerate(rb.schema.names)}
-            tcol = next(c for n, c in cols.items() if "sim_time" in n)
-            vcol = next(c for n, c in cols.items() if n.endswith("scalars") or "Scalars" in n)
-            ts.extend(v.value if hasattr(v, "value") else v for v in tcol.to_pylist())
-            vals.extend(x[0] if isinstance(x, list) else x for x in vcol.to_pylist())
-        order = np.argsort(np.array([int(getattr(t, "value", t) if not hasattr(t, "total_seconds") else
-                                         round(t.total_seconds() * 1e9)) for t in ts]))
-        got = np.array(vals, dtype=float)[order]
-        ok = np.isfinite(expect)
-        assert len(got) == ok.sum(), entity
-        assert np.allclose(got, expect[ok], rtol=1e-6, atol=1e-9), entity
+        t, got = rrd_scalars(out / "trace.rrd", entity)
+        assert len(got) == len(expect) and np.allclose(t, tr.t, atol=1e-9), entity
+        assert np.allclose(got, expect, rtol=1e-6, atol=1e-9, equal_nan=True), entity
 
 
 def test_static_run_keeps_the_knowledge_and_exchanges_no_weights(tmp_path, fmu_path):

@@ -25,7 +25,7 @@ from test_hostile import _frames as _hostile_frames
 from test_hostile import _valid as _hostile_valid
 from test_hostile import _weights as _hostile_weights
 
-from conftest import examples
+from conftest import examples, rrd_scalars
 from wmr_cosim.bus.catalog import Catalog
 from wmr_cosim.bus.url import open_bus, start_remote_server
 
@@ -160,6 +160,8 @@ def test_every_robot_gets_its_commands_in_time(rt_run):
     m = json.loads((rt_run["out"] / "metrics.json").read_text())
     rt = m["realtime"]
     steps = rt["steps"]
+    assert rt["duplicate_commands"] == 0  # nothing duplicates a frame without an injected fault
+    assert m["faults"]["injected"] == {} and m["faults"]["plant"]["deadline_misses"] == rt["deadline_misses"]
     for name, ctl in rt["controllers"].items():
         assert ctl["outcome"] == "stopped"  # ended by the parent's SIGTERM, counters written
         assert ctl["commands_sent"] >= steps - 1  # the controller answered (about) every SYNC
@@ -300,32 +302,14 @@ def test_recording_has_the_controllers_entities(rt_run):
     for entity, expect in [("/robot2/z/z31", tr.z[1, :, 2]), ("/robot1/fhat/f1", tr.fhat[0, :, 0]),
                            ("/robot3/f/f2", tr.f[2, :, 1]), ("/robot1/beta/beta2", tr.beta[0, :, 1]),
                            ("/weights/robot2/w_norm1", tr.w_norm[1, :, 0]), ("/robot3/u/u_L", tr.u[2, :, 1])]:
-        t, got = _rrd_scalars(out / "trace.rrd", entity)
+        t, got = rrd_scalars(out / "trace.rrd", entity)
         assert np.isfinite(expect).sum() > 0.9 * len(expect), entity
         np.testing.assert_allclose(got, expect, rtol=1e-6, atol=1e-9, equal_nan=True, err_msg=entity)
         np.testing.assert_allclose(t, tr.t, atol=1e-9)
-    _, w = _rrd_scalars(out / "trace.rrd", "/weights/robot3/w_norm2")
+    _, w = rrd_scalars(out / "trace.rrd", "/weights/robot3/w_norm2")
     assert w[np.isfinite(w)][-1] == pytest.approx(m["robots"]["robot3"]["w_norm"][1], rel=0.02)
     paths = {ch.entity_path for ch in reader.stream().collect().stream().to_chunks()}
     assert {"/weights_top/robot1/w1", "/robot2/z_ratio", "/robot3/f_err/f1", "/map/robot1/actual"} <= paths
-
-
-def _rrd_scalars(path, entity: str) -> tuple[np.ndarray, np.ndarray]:
-    """(sim_time [s], first scalar) of `entity` in a recording, in time order."""
-    from rerun.chunk import RrdReader
-
-    store = RrdReader(str(path)).stream().filter(content=entity, components="Scalars:scalars").collect()
-    ts, vals = [], []
-    for ch in store.stream().to_chunks():
-        rb = ch.to_record_batch()
-        cols = {n: rb.column(i) for i, n in enumerate(rb.schema.names)}
-        tcol = next(c for n, c in cols.items() if "sim_time" in n)
-        vcol = next(c for n, c in cols.items() if n.endswith("scalars") or "Scalars" in n)
-        ts.extend(round(t.total_seconds() * 1e9) if hasattr(t, "total_seconds") else int(getattr(t, "value", t))
-                  for t in tcol.to_pylist())
-        vals.extend(x[0] if isinstance(x, list) else x for x in vcol.to_pylist())
-    order = np.argsort(np.array(ts))
-    return np.array(ts, dtype=float)[order] * 1e-9, np.array(vals, dtype=float)[order]
 
 
 # ------------------------------------------------------------------------------------------

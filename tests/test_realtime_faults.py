@@ -390,28 +390,23 @@ def test_realtime_faults_decide_as_the_lockstep_manipulator_and_delay_in_wall_ti
             if out is not None:
                 ref.append(bytes(out.data))
     now = [0.0]
-    got: list[bytes] = []
-    rtf = RealtimeFaults(cfg, seed=7, dt=dt, names=names, catalog=CAT, weight_shape=(4, 2), event=lambda *a: None,
-                         set_offline=lambda *a: None, transmit=lambda m: got.append(bytes(m.data)), stream=(1,),
-                         clock=lambda: now[0])
-    for k, msg in enumerate(frames):
-        now[0] = k * dt
-        rtf.step(k)
-        rtf.send(0, msg)
+
+    def realtime(stream: tuple[int, ...]) -> tuple[list[bytes], dict]:
+        sent: list[bytes] = []
+        rtf = RealtimeFaults(cfg, seed=7, dt=dt, names=names, catalog=CAT, weight_shape=(4, 2),
+                             event=lambda *a: None, set_offline=lambda *a: None,
+                             transmit=lambda m: sent.append(bytes(m.data)), stream=stream, clock=lambda: now[0])
+        for k, msg in enumerate(frames):
+            now[0] = k * dt
+            rtf.step(k)
+            rtf.send(0, msg)
+        return sent, rtf.report()
+
+    got, c = realtime((1,))
     assert got == ref
-    c = rtf.report()
     assert c["lost"]["command"] > 40 and c["duplicated"]["command"] > 40 and c["corrupted"]["command"] > 40
     assert len(got) == 400 + c["duplicated"]["command"] - c["lost"]["command"]
-    # another stream (another process) draws apart
-    other: list[bytes] = []
-    rt2 = RealtimeFaults(cfg, seed=7, dt=dt, names=names, catalog=CAT, weight_shape=(4, 2), event=lambda *a: None,
-                         set_offline=lambda *a: None, transmit=lambda m: other.append(bytes(m.data)), stream=(2,),
-                         clock=lambda: now[0])
-    for k, msg in enumerate(frames):
-        now[0] = k * dt
-        rt2.step(k)
-        rt2.send(0, msg)
-    assert other != got
+    assert realtime((2,))[0] != got  # another stream (another process) draws apart
 
     # delays: a command 3 steps late, in wall time
     out: list[tuple[float, int]] = []
@@ -439,3 +434,29 @@ def test_realtime_faults_decide_as_the_lockstep_manipulator_and_delay_in_wall_ti
         rto.step(k)
         rto.send(0, CAT.encode_command(0, k, 0.0, 0.0))
     assert seq == [1, 0, 3, 2, 5, 4]
+
+
+def test_a_controller_dying_before_the_steps_is_one_line_exit_3_and_nothing_written(tmp_path, monkeypatch):
+    """`run --realtime` whose robot2 controller process is killed (SIGKILL) before the steps begin: one line
+    naming the robot and the signal, exit 3 (the run's environment, as a lost bus), no run directory, no
+    stage, no controller process left."""
+    from wmr_cosim.cosim import realtime
+
+    start = realtime._Controllers.start
+
+    def start_with_a_dead_robot2(self):
+        self.cmds[1] = [sys.executable, "-c", "import os, signal; os.kill(os.getpid(), signal.SIGKILL)"]
+        start(self)
+
+    monkeypatch.setattr(realtime._Controllers, "start", start_with_a_dead_robot2)
+    scenario = _scenario(tmp_path, "scenario.toml", dt=FAULT_DT, duration=1.0)
+    out = tmp_path / "run"
+    from conftest import run_cli
+
+    rc, _, err = run_cli(["run", str(scenario), "--realtime", "--out", str(out), "--quiet"])
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 3 and len(lines) == 1, lines
+    assert lines[0] == ("wmr-cosim: error: controller process of robot2 failed before the run: killed by SIGKILL; "
+                        "nothing written")
+    assert not out.exists() and not list(tmp_path.glob(".run.*"))
+    _no_leftovers(str(tmp_path))  # (the controllers ran on the stage's resolved scenario, in tmp_path)
