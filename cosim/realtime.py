@@ -46,7 +46,8 @@ Entry points (``cosim.cli``):
 ``run_plant_process(sc, bus_url, out_dir)``
     ``wmr-cosim plant``: FMUs + bus bridge only; waits for a frame (heartbeat) from every
     robot's controller first. Writes metrics.json, bus.log, trace.rrd, trace.npz and
-    scenario.resolved.toml into ``out_dir`` (if given).
+    scenario.resolved.toml into ``out_dir`` (if given; the controllers' records stay with
+    them: `wmr-cosim controller --records FILE`).
 ``run_controller_process(sc, robot, bus_url)``
     ``wmr-cosim controller``: one ControllerNode on a NodePort; heartbeats until the first
     SYNC, then runs until SIGTERM or ``idle_timeout`` s without a SYNC.
@@ -56,10 +57,19 @@ Entry points (``cosim.cli``):
     (``python -m wmr_cosim.cosim.cli controller``) on it, the plant loop here on the relay's virtual
     channel. For ``remote://`` and ``socketcan://`` URLs the same processes on that bus.
 
-Injected faults (`[faults]` loss, delay, ...) act on lockstep's modelled bus and are
-refused here; the reactions (watchdog, sensor wait/hold, neighbour timeout, parity,
-re-entry) are the same as in lockstep. The node is built as every node is built
-(`cosim.assembly.make_node`).
+Injected faults (`[faults]` loss, delay, ...): the same manipulator as lockstep's, in front of
+each process's bus, on that process's own transmissions (`cosim.faults.RealtimeFaults`: the
+controllers' `controller_faults`, the plant side's `FaultWallClock`); only a babbler faster
+than the wire is refused (`check_realtime_scenario`). The reactions (watchdog, sensor
+wait/hold, neighbour timeout, parity, re-entry) are the same as in lockstep. The node is
+built as every node is built (`cosim.assembly.make_node`).
+
+Records: each controller process records its own telemetry (`records.controller_record`,
+`--records FILE`); `run_realtime` merges the records into the plant side's trace and writes
+one recording, knowledge.npz/.json, final_state.npz and consensus_spread
+(`merge_controller_records`, `learned_records`, `final_state`). A controller process that
+dies during the steps is an ERROR event and a failure of the run (exit 1); before them,
+`ControllerDied` (exit 3).
 
 The controller side never looks at the interface type: it gets its bus from
 ``bus.open_bus(url, can_filters=...)`` and nothing else differs between a virtual bus,
