@@ -26,21 +26,7 @@ from pathlib import Path
 
 import numpy as np
 from wmr_cosim.controller.oracle import true_f_scalar
-from wmr_cosim.controller.telemetry import (
-    TEL_BETA,
-    TEL_DXV1,
-    TEL_DXV2,
-    TEL_FHAT,
-    TEL_RATIO,
-    TEL_SIZE,
-    TEL_X4,
-    TEL_X5,
-    TEL_XI1,
-    TEL_XI2,
-    TEL_XV1,
-    TEL_XV2,
-    TEL_Z,
-)
+from wmr_cosim.controller import telemetry as tl
 
 from .rundir import atomic_write
 from .sampler import FAULT_SERIES, Sampler
@@ -102,7 +88,7 @@ class ControllerRecord:
         return {
             "format": np.array(FORMAT), "meta_json": np.array(json.dumps(self.meta, sort_keys=True)),
             "k": np.asarray(self.k, dtype=np.int64),
-            "tel": np.asarray(self.tel, dtype=float).reshape(n, TEL_SIZE),
+            "tel": np.asarray(self.tel, dtype=float).reshape(n, tl.TEL_SIZE),
             "vel": np.asarray(self.vel, dtype=float).reshape(n, 2),
             "w_norm": np.asarray(self.w_norm, dtype=float).reshape(n, 2),
             "faults": np.asarray(self.faults, dtype=np.int64).reshape(len(self.faults), len(CONTROLLER_SERIES)),
@@ -137,7 +123,7 @@ def load_record(path: str | Path, sc, r: int) -> dict:
     if meta.get("robot") != sc.robots[r].name:
         raise RecordError(f"{path}: a record of {meta.get('robot')!r}, not of {sc.robots[r].name}")
     n = len(d["k"])
-    if d["tel"].shape != (n, TEL_SIZE) or d["vel"].shape != (n, 2) or d["w_norm"].shape != (n, 2):
+    if d["tel"].shape != (n, tl.TEL_SIZE) or d["vel"].shape != (n, 2) or d["w_norm"].shape != (n, 2):
         raise RecordError(f"{path}: inconsistent array shapes")
     return d
 
@@ -161,16 +147,17 @@ def merge_records(trace: Trace, sc, records: dict[int, dict]) -> tuple[Trace, di
         j = k // re
         ok = (k % re == 0) & (j < n)
         j, tel, vel = j[ok], d["tel"][ok], d["vel"][ok]
-        out.z[r, j] = tel[:, TEL_Z]
-        out.z_ratio[r, j] = tel[:, TEL_RATIO]
-        out.fhat[r, j] = tel[:, TEL_FHAT]
-        out.beta[r, j] = tel[:, TEL_BETA]
+        out.z[r, j] = tel[:, tl.TEL_Z]
+        out.z_ratio[r, j] = tel[:, tl.TEL_RATIO]
+        out.fhat[r, j] = tel[:, tl.TEL_FHAT]
+        out.beta[r, j] = tel[:, tl.TEL_BETA]
         out.w_norm[r, j] = d["w_norm"][ok]
         plant = sc.robots[r].plant
         for i, jj in enumerate(j):
             t = tel[i]
-            out.f[r, jj] = true_f_scalar(plant, t[TEL_X5], t[TEL_X4], t[TEL_XI1], t[TEL_XI2], t[TEL_XV1],
-                                         t[TEL_XV2], t[TEL_DXV1], t[TEL_DXV2], vel[i, 0], vel[i, 1])
+            out.f[r, jj] = true_f_scalar(plant, t[tl.TEL_X5], t[tl.TEL_X4], t[tl.TEL_XI1], t[tl.TEL_XI2],
+                                         t[tl.TEL_XV1], t[tl.TEL_XV2], t[tl.TEL_DXV1], t[tl.TEL_DXV2],
+                                         vel[i, 0], vel[i, 1])
         fr = d["faults"]
         if len(fr) == len(k):
             any_faults = True
