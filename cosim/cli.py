@@ -15,7 +15,8 @@ Commands:
   build-fmu  build and validate the WMRPlant FMU
 
 Exit codes: 0 done; 1 bus-load over its limit, an invalid FMU (build-fmu), a run that
-finished but a robot never received a valid command (metrics.json "failures"), or a bug (a
+finished but a robot never received a valid command or (real time) lost its controller
+process during the steps (metrics.json "failures", one FAILED line each), or a bug (a
 traceback); 2 a user error (bad scenario, knowledge file, bus URL, arguments, --out, a
 directory without a usable checkpoint, a scenario the bus or the machine cannot carry), one
 line on stderr, checked before simulating; 3 the output could not be written (disk full, I/O
@@ -23,7 +24,8 @@ error), one line, the previous results untouched; 130 interrupted (SIGINT), 143 
 (SIGTERM): the staging directory and the lock are removed, the previous results untouched (a
 checkpoint is kept for resume). 3 is also a real-time process whose bus went away
 (the relay stopped): one line; the plant side's run directory then holds the steps done,
-marked incomplete (metrics.json "complete": false). Plant and controllers started on
+marked incomplete (metrics.json "complete": false), and `run --realtime` whose controller
+process died before the steps (one line, nothing written). Plant and controllers started on
 different scenarios: one line, exit 2 on both sides.
 
 Faults: `run --fault KEY=VALUE` (repeatable) sets a field of the scenario's [faults]
@@ -230,8 +232,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if sc.run.realtime:
         if args.checkpoint_every is not None:
             raise UserError("--checkpoint-every: not available in real-time mode")
-        if sc.faults.injects:
-            raise UserError("--fault / [faults]: fault injection is a lockstep feature (not with --realtime)")
         from .realtime import run_realtime
         from .rtsetup import parse_rt_options
         m = run_realtime(sc, Path(args.out), progress=not args.quiet, rt=parse_rt_options(args.rt))
@@ -326,7 +326,7 @@ def _cmd_controller(args: argparse.Namespace) -> int:
     if not (1 <= args.robot <= sc.n_robots):
         raise UserError(f"--robot: {args.robot} is not a robot of this scenario (1..{sc.n_robots})")
     stats = run_controller_process(sc, args.robot - 1, args.bus, idle_timeout=args.idle_timeout,
-                                   stats_path=args.stats)
+                                   stats_path=args.stats, records_path=args.records)
     print(" ".join(f"{k}={v}" for k, v in stats.items()))
     return 0
 
@@ -409,6 +409,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--idle-timeout", type=_positive, default=5.0,
                    help="exit after this many seconds without a SYNC frame (default 5)")
     p.add_argument("--stats", default=None, metavar="FILE", help="also write the node's counters to FILE as JSON")
+    p.add_argument("--records", default=None, metavar="FILE",
+                   help="also write the node's telemetry (z, f^, beta^, weights, events) to FILE (.npz)")
     p.add_argument("--key-file", default=None, metavar="FILE",
                    help="authenticate command and weight frames with the key in FILE (hex, chmod 600; bus/secoc.py)")
     p.set_defaults(func=_cmd_controller)
