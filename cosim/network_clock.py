@@ -14,64 +14,33 @@ from __future__ import annotations
 from wmr_cosim.bus.network import BusNetwork
 
 from .assembly import System
+from .clocks import LockstepClock
 from .faults import ORIGIN_MASTER
 
 __all__ = ["NetworkClock"]
 
 
-class NetworkClock:
-    """Steps as fast as they compute, over a network of modelled buses (module docstring)."""
-
-    label = ""
+class NetworkClock(LockstepClock):
+    """Steps as fast as they compute, over a network of modelled buses (module docstring): the
+    lockstep clock's step, timers and run hooks; deliveries per bus."""
 
     def __init__(self, system: System, loggers: list | None, wire_robot: list[int | None]):
         self.s = s = system
         net: BusNetwork = s.sched
         self.net = net
         net.on_timer = self._on_timer
+        self.direct = True
         self.loggers = loggers or [None] * len(net.wires)
         self.wire_robot = wire_robot  # robot index of a local wire, None for the shared bus
         self.sync_id = s.cat.encode_sync(0).arbitration_id
         fi = s.faults
-        if fi is not None:
+        if fi is not None:  # the manipulator queues onto the network, which puts each frame on its bus
             self._enqueue_master = lambda fid, nb, t, item: fi.send(ORIGIN_MASTER, item[1], t)
         else:
             self._enqueue_master = net.enqueue
+        self._on_deliver = self._on_wire_delivery  # LockstepClock.exchange: net.advance(on_delivery=...)
 
-    def begin_step(self, k: int) -> None:
-        if self.s.faults is not None:
-            self.s.faults.begin_step(k)
-
-    def exchange(self, k: int) -> None:
-        s = self.s
-        t_ns = k * self.net.step_ns
-        cat, y, enqueue = s.cat, s.y, self._enqueue_master
-        m = cat.encode_sync(k)
-        enqueue(m.arbitration_id, len(m.data), t_ns, (ORIGIN_MASTER, m))  # on every local bus (a copy each)
-        offline = s.bridge.offline
-        for r in range(len(s.plants)):
-            if not offline[r]:
-                m = cat.encode_sensor(r, k, y[r])
-                enqueue(m.arbitration_id, len(m.data), t_ns, (ORIGIN_MASTER, m))
-        self.net.advance(self._on_delivery)
-        if s.faults is not None:
-            s.faults.end_step(k)
-
-    def end_step(self, k: int) -> None:
-        pass
-
-    def _on_timer(self, t_ns: int, mask: int, step: int) -> None:
-        s = self.s
-        s.now = t_ns
-        nodes = s.nodes
-        r = 0
-        while mask:
-            if mask & 1 and nodes[r].done_step < step:
-                nodes[r].on_sensor_deadline(step)
-            mask >>= 1
-            r += 1
-
-    def _on_delivery(self, d, wire: int) -> None:
+    def _on_wire_delivery(self, d, wire: int) -> None:
         s = self.s
         origin, msg = d.item
         if s.faults is not None:
@@ -101,17 +70,8 @@ class NetworkClock:
     def quiesce(self) -> None:
         """Every frame is delivered by the network itself: nothing waits anywhere."""
 
-    def start(self, engine) -> None:
-        pass
-
-    def finish(self, engine) -> None:
-        pass
-
-    def status(self) -> str:
-        return ""
-
     def state(self) -> dict:
-        raise NotImplementedError("checkpoints of a multi-bus topology")
+        raise NotImplementedError("checkpoints of a multi-bus topology")  # refused before a run starts
 
     def load_state(self, st: dict) -> None:
         raise NotImplementedError("checkpoints of a multi-bus topology")
