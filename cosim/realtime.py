@@ -419,6 +419,7 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
         port = StepPort(tap, [node], faults)  # the tap until the plant side's HELLO has matched
         can_block = selectable(bus)
         hb_period = min(0.1, sc.bus.heartbeat_period) if sc.bus.heartbeat_period > 0 else 0.1
+        before = rtsetup.snapshot()
         setup = rtsetup.apply(rt, "controller", bus_url=bus_url)  # after the warm-up: its pages are locked too
         quiet = loop_gc(rt.quiet_gc)
         last_sync = port.step_seen
@@ -483,6 +484,8 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
     finally:
         if quiet is not None:
             quiet.__exit__()
+        if setup:
+            rtsetup.restore(before, setup)  # a controller run in a thread of a process that goes on
         if old_handler is not None:
             signal.signal(signal.SIGTERM, old_handler)
         close_bus(bus)
@@ -768,8 +771,22 @@ def _run_plant(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bool
     merge (`_Controllers.records`)."""
     check_realtime_scenario(sc)
     rt = rt or rtsetup.from_env()
+    before = None
     if setup is None:
+        before = rtsetup.snapshot()
         setup = rtsetup.apply(rt, "plant", bus_url=bus_url)
+    try:
+        return _plant_steps(sc, bus_url, stage, progress=progress, start_timeout=start_timeout, check=check,
+                            collect=collect, plant_bus=plant_bus, started=started, rt=rt, setup=setup,
+                            records=records)
+    finally:
+        if before is not None:
+            rtsetup.restore(before, setup)  # applied here: undone here (the caller may go on)
+
+
+def _plant_steps(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bool, start_timeout: float,
+                 check, collect, plant_bus, started, rt: RtOptions, setup: dict, records) -> dict:
+    """`_run_plant` once the process is set up."""
     t_wall = time.perf_counter()
     bus = plant_bus() if plant_bus is not None else open_bus(bus_url)
     _bus_options(bus, rt)
@@ -1114,9 +1131,11 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
     server = None
     host = None
     ctrls: _Controllers | None = None
+    setup = before = None
     try:
         # before the relay's threads and the controllers start: with SCHED_RESET_ON_FORK they start
         # SCHED_OTHER (the controllers set themselves up after their warm-up)
+        before = rtsetup.snapshot()
         setup = rtsetup.apply(rt, "plant", bus_url=url, quiet=not progress)
         scenario_file = sc.dump_resolved(stage / "scenario.resolved.toml")
         plant_bus = None
@@ -1173,6 +1192,8 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
     finally:
         if ctrls is not None:
             ctrls.stop(timeout=3.0)
+        if setup is not None:
+            rtsetup.restore(before, setup)  # this process goes on: no FIFO, no locked memory any more
         if server is not None:
             server.stop()
         if host is not None:

@@ -36,6 +36,7 @@ import ctypes
 import gc
 import os
 import sys
+import threading
 from dataclasses import asdict, dataclass, fields, replace
 
 from wmr_cosim.errors import UserError
@@ -128,6 +129,38 @@ def _threads() -> list[int]:
         return [int(t) for t in os.listdir("/proc/self/task")]
     except OSError:
         return [0]
+
+
+def snapshot() -> dict:
+    """Every thread's scheduling class, priority and CPU set now (for `restore`)."""
+    out = {}
+    for tid in _threads():
+        try:
+            out[tid] = (os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority, os.sched_getaffinity(tid))
+        except (OSError, AttributeError):
+            pass
+    return out
+
+
+def restore(before: dict, got: dict) -> None:
+    """Undo `apply` in a process that goes on after the real-time part (an in-process
+    `run_realtime`: tests, a notebook): the threads' scheduling class and CPU set of `before`
+    (threads started since then: the calling thread's), and no more locked memory. Without this
+    the caller would stay SCHED_FIFO with every later allocation locked and faulted in."""
+    if got.get("mlock"):
+        try:
+            ctypes.CDLL(None, use_errno=True).munlockall()
+        except (OSError, AttributeError):
+            pass
+    default = before.get(threading.get_native_id()) or next(iter(before.values()), None)
+    for tid in _threads():
+        pol, prio, cpus = before.get(tid, default) or (os.SCHED_OTHER, 0, None)
+        try:
+            os.sched_setscheduler(tid, pol, os.sched_param(prio))
+            if cpus:
+                os.sched_setaffinity(tid, cpus)
+        except (OSError, AttributeError):
+            pass  # a thread that ended meanwhile
 
 
 def apply(opts: RtOptions, role: str, *, bus_url: str = "", quiet: bool = False) -> dict:

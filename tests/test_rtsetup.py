@@ -81,3 +81,33 @@ def test_apply_sets_every_thread_and_children_do_not_inherit_fifo():
         assert pols == f"[{os.SCHED_OTHER}]"
     assert int(child) == os.SCHED_OTHER
     assert cpus.strip() == str([cpu_list[-1]]) and aff.strip() == str([cpu_list[-1]])  # the plant on the last CPU
+
+
+def test_restore_undoes_apply_for_a_process_that_goes_on():
+    """An in-process real-time run (tests, a notebook) must leave the caller as it was: after
+    `restore`, every thread is back to its class and CPU set and no memory is locked (VmLck 0 in
+    /proc/self/status; with MCL_FUTURE every later allocation would stay locked and faulted in)."""
+    code = textwrap.dedent("""
+        import os, threading
+        from wmr_cosim.cosim.rtsetup import RtOptions, apply, restore, snapshot
+        def state():
+            pols = sorted({os.sched_getscheduler(int(t)) & 0xFF for t in os.listdir("/proc/self/task")})
+            lck = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmLck:"))
+            return pols, sorted(os.sched_getaffinity(0)), lck
+        ev = threading.Event()
+        th = threading.Thread(target=ev.wait, daemon=True); th.start()
+        first = state()
+        before = snapshot()
+        got = apply(RtOptions(pin="split"), "plant", bus_url="shm://x", quiet=True)
+        during = state()
+        restore(before, got)
+        print(first, "|", during, "|", state(), "|", got["sched"], got["mlock"])
+        ev.set()
+    """)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    first, during, after, got = p.stdout.strip().split(" | ")
+    assert after == first
+    sched, mlock = got.split()
+    if sched.startswith("fifo") or mlock == "True":  # what this OS permits was applied, and undone
+        assert during != first
