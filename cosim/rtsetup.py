@@ -14,7 +14,9 @@ controller processes that way):
     priority   1..98         SCHED_FIFO priority of the controllers (default 10)
     pin        none | split  split: the plant on the last CPU, the controllers on the others
                              (default none: the kernel places them)
-    mlock      on | off      mlockall(MCL_CURRENT | MCL_FUTURE) (default on)
+    mlock      auto | on | off  mlockall(MCL_CURRENT | MCL_FUTURE); auto (default): on where the
+                             process runs SCHED_FIFO (shm://), off elsewhere (in the SocketCAN
+                             guest a locked plant faulted in every later mapping: too slow there)
     gc         quiet | auto  quiet: setup objects frozen, no automatic collection in the
                              loop (cosim.clocks.QuietGC); auto: Python's collector (default quiet)
     spin_us    0..2000       busy-wait tail before each step start (default 300)
@@ -45,7 +47,7 @@ __all__ = ["RtOptions", "parse_rt_options", "apply", "ENV"]
 
 ENV = "WMR_RT"
 _CHOICES = {"transport": ("shm", "relay"), "sched": ("auto", "fifo", "other"), "pin": ("none", "split"),
-            "mlock": ("on", "off"), "gc": ("quiet", "auto"), "nodelay": ("on", "off")}
+            "mlock": ("auto", "on", "off"), "gc": ("quiet", "auto"), "nodelay": ("on", "off")}
 _RANGES = {"priority": (1, 98), "spin_us": (0, 2000), "bus_spin_us": (0, 1000)}
 MCL_CURRENT, MCL_FUTURE = 1, 2
 
@@ -56,7 +58,7 @@ class RtOptions:
     sched: str = "auto"
     priority: int = 10
     pin: str = "none"
-    mlock: str = "on"
+    mlock: str = "auto"
     gc: str = "quiet"
     spin_us: int = 300
     bus_spin_us: int = 20
@@ -75,6 +77,12 @@ class RtOptions:
         if self.sched != "auto":
             return self.sched == "fifo"
         return bus_url.startswith("shm://") or (bus_url.startswith("virtual://") and self.transport == "shm")
+
+    def locks(self, bus_url: str = "") -> bool:
+        """mlockall for a process on `bus_url`? auto: with SCHED_FIFO (`fifo`)."""
+        if self.mlock != "auto":
+            return self.mlock == "on"
+        return self.fifo(bus_url)
 
     @property
     def quiet_gc(self) -> bool:
@@ -189,7 +197,7 @@ def apply(opts: RtOptions, role: str, *, bus_url: str = "", quiet: bool = False)
             got["cpus"] = sorted(want)
         except (OSError, AttributeError) as exc:
             notes.append(f"CPU affinity not set ({getattr(exc, 'strerror', None) or exc})")
-    if opts.mlock == "on":
+    if opts.locks(bus_url):
         why = _mlockall()
         if why is None:
             got["mlock"] = True
