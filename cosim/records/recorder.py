@@ -134,7 +134,12 @@ class RrdRecorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         rid = recording_id if recording_id is not None else uuid.uuid4().hex
         self.rec = rr.RecordingStream(application_id, recording_id=rid, send_properties=False)
-        self.rec.save(str(self.path), default_blueprint=blueprint)
+        # into memory, written to the file by Python at close(): a full disk is then an OSError
+        # (ENOSPC, one line and exit 3 in the CLI), where rerun's own file sink could block the
+        # final flush for ever once its writer thread had died
+        self._stream = self.rec.binary_stream()
+        if blueprint is not None:
+            self.rec.send_blueprint(blueprint, make_active=False, make_default=True)
         self._closed = False
 
     # -- generic hooks -------------------------------------------------------------
@@ -270,9 +275,12 @@ class RrdRecorder:
 
     def close(self) -> None:
         if not self._closed:
-            self.rec.flush()
-            self.rec.disconnect()
             self._closed = True
+            self.rec.flush()
+            data = self._stream.read(flush=True) or b""
+            self.rec.disconnect()
+            with open(self.path, "wb") as fh:
+                fh.write(data)
 
     def __enter__(self) -> "RrdRecorder":
         return self
