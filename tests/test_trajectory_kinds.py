@@ -136,15 +136,19 @@ def test_unplaced_ellipse_is_bit_identical_to_the_paper_formula():
 
 @settings(max_examples=examples(60))
 @given(trajectories(), st.floats(0.0, 600.0))
-def test_kernel_reference_is_bit_identical_to_the_python_one(traj, t):
-    """fast._curve_ref (the kernel's own evaluation of every kind, placed or not) = Trajectory.chained."""
+def test_kernel_reference_equals_the_python_one_to_the_last_bits(traj, t):
+    """fast._curve_ref (the kernel's own evaluation of every kind, placed or not) = Trajectory.chained,
+    to rounding: LLVM may fuse a multiply-add that Python rounds twice (seen here: a component that
+    cancels to ~0 came out -2.49e-18 against -2.17e-18), so bit identity depends on the compiled target."""
     from wmr_cosim.controller.fast import T_CODE, reference, trajectory_vector
 
     v = trajectory_vector(traj)
     assert v[T_CODE] != 0.0
     out = np.empty(12)
     reference(v, t, out)
-    assert np.array_equal(out, traj.chained(t)), (traj, t)
+    ref = traj.chained(t)
+    # a few ULP of the state's scale: terms that cancel to ~0 keep rounding noise of their O(1) parts
+    assert np.allclose(out, ref, rtol=1e-14, atol=1e-15 * max(1.0, float(np.abs(ref).max()))), (traj, t, out - ref)
 
 
 def test_kernel_evaluates_the_kinds_and_hands_other_trajectories_to_python():
@@ -168,7 +172,8 @@ TRAJS = [Ellipse(1.0, 0.8, rotation=0.5, cx=0.2), Circle(1.0, 0.78, cx=-0.6, cy=
 @pytest.mark.parametrize("traj", TRAJS, ids=["placed-ellipse", "circle", "lemniscate", "limacon", "unplaced-limacon"])
 def test_kernel_with_its_own_reference_equals_the_python_reference_run(traj):
     """300 steps of the numba controller: the reference evaluated in the kernel gives the same weights and
-    voltages, bit for bit, as the reference evaluated in Python and handed in (the code before)."""
+    voltages as the reference evaluated in Python and handed in (the code before), to 1e-12 relative
+    (the two references may differ in the last bit, see above)."""
     from wmr_cosim.controller import fast
 
     p, dt = ControllerParams(), 0.002
@@ -189,7 +194,8 @@ def test_kernel_with_its_own_reference_equals_the_python_reference_run(traj):
             plant.step(u[0], u[1], dt)
         out.append((ctrl.W.copy(), np.array(us)))
     assert isinstance(fast.Kernel, type) and np.abs(out[0][0]).max() > 1e-3
-    assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
+    assert np.allclose(out[0][0], out[1][0], rtol=1e-12, atol=1e-15)
+    assert np.allclose(out[0][1], out[1][1], rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("traj", [Ellipse(1.0, 0.8, rotation=0.5, cx=0.2), Lemniscate(1.2, 0.3, math.pi / 2, cx=1.0, rate=0.4)],
