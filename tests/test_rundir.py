@@ -581,7 +581,14 @@ def test_sigint_mid_run_is_130_and_leaves_the_old_run(tmp_path, monkeypatch, cap
         orig(self, until_step=until_step, checkpoint=checkpoint)
 
     monkeypatch.setattr(engine.Cosimulation, "run", run)
-    assert _run(out) == 130
+    # Ctrl-C as in a terminal: the default handler (an xdist worker or a background job may have
+    # inherited SIGINT ignored, and then an interrupt is, by convention, ignored too)
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        rc = _run(out)
+    finally:
+        signal.signal(signal.SIGINT, before)
+    assert rc == 130
     assert "interrupted" in capsys.readouterr().err
     assert _contents(out) == old and _siblings(out) == []
 
