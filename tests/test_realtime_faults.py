@@ -357,10 +357,20 @@ def test_a_silent_controller_in_real_time_gets_the_safe_stop(faulty_run):
     silent = [e for e in ev if e["text"] == "controller:robot3 goes silent"]
     back = [e for e in ev if e["text"] == "controller:robot3 is back on the bus"]
     assert len(silent) == 1 and silent[0]["t"] == pytest.approx(t0) and len(back) == 1 and back[0]["t"] == pytest.approx(t1)
-    stop = next(e for e in ev if e["text"].startswith("robot3: no valid command") and e["t"] >= t0)
-    assert stop["t"] <= t0 + 0.02 + 2 * FAULT_DT
-    again = next(e for e in ev if e["text"].startswith("robot3: valid command again") and e["t"] > stop["t"])
-    assert t1 <= again["t"] <= t1 + 0.2
+    # robot3's watchdog transitions; it may already be in a safe stop when the silence starts (lost
+    # commands or a late step just before t0 on a loaded machine), so the test asks for the state
+    trans = sorted((e["t"], e["text"].startswith("robot3: no valid command")) for e in ev
+                   if e["text"].startswith(("robot3: no valid command", "robot3: valid command again")))
+
+    def safe_at(t: float) -> bool:
+        before = [s for ts, s in trans if ts <= t + 1e-9]
+        return bool(before) and before[-1]
+
+    t_stop = t0 + 0.02 + 2 * FAULT_DT  # command_timeout after the last command, plus two steps of slack
+    assert safe_at(t_stop), trans
+    assert not any(not s and t_stop < ts < t1 for ts, s in trans), trans  # and stays stopped while silent
+    again = next(ts for ts, s in trans if not s and ts >= t1)
+    assert again <= t1 + 0.2
     ctl = m["realtime"]["controllers"]["robot3"]
     n = m["steps"]
     silent_steps = round((t1 - t0) / FAULT_DT)
