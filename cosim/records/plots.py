@@ -81,6 +81,22 @@ def _save(fig: Figure, path: str | Path) -> Path:
     return path
 
 
+def _margins(fig: Figure, *, left: float = 0.85, right: float = 0.2, top: float = 0.75, bottom: float = 0.6,
+             wspace: float = 0.75, hspace: float = 0.45) -> None:
+    """Fixed margins and gaps in inches (`subplots_adjust` takes fractions of the figure).
+
+    Instead of `tight_layout`, which measures every tick label and costs two thirds of a figure's
+    time (1.6 of 2.8 s for the 4x3 tracking figure): the labels here are short and of known size,
+    so margins of fixed width fit them. `wspace`/`hspace` are the gaps between axes [in]."""
+    w, h = fig.get_size_inches()
+    gs = fig.axes[0].get_subplotspec().get_gridspec() if fig.axes else None
+    nrows, ncols = gs.get_geometry() if gs is not None else (1, 1)
+    aw = (w - left - right - wspace * (ncols - 1)) / ncols  # one axes' width [in]
+    ah = (h - top - bottom - hspace * (nrows - 1)) / nrows
+    fig.subplots_adjust(left=left / w, right=1 - right / w, top=1 - top / h, bottom=bottom / h,
+                        wspace=wspace / aw if ncols > 1 else 0.2, hspace=hspace / ah if nrows > 1 else 0.2)
+
+
 def _title(trace: Trace, what: str) -> str:
     name = trace.meta.get("scenario") or trace.meta.get("name")
     return f"{what} — {name}" if name else what
@@ -114,7 +130,7 @@ def plot_tracking_errors(trace: Trace, path: str | Path, *, bounds: Sequence[flo
                 ax.set_xlabel("time [s]")
         axes[j, 0].legend(loc="upper right", fontsize=7, framealpha=0.8)
     fig.suptitle(_title(tr, "Tracking errors and barrier bounds"))
-    fig.tight_layout()
+    _margins(fig, left=0.8, wspace=0.55, hspace=0.3, top=0.65)
     return _save(fig, path)
 
 
@@ -150,7 +166,7 @@ def plot_approximation(trace: Trace, path: str | Path, *, zoom_seconds: float | 
                 ax_zoom.set_xlabel("time [s]")
             ax_full.legend(loc="lower right", fontsize=7, framealpha=0.8)
     fig.suptitle(_title(tr, "Unknown dynamics f and its NN approximation"))
-    fig.tight_layout()
+    _margins(fig, left=1.0, wspace=0.8, hspace=0.75, top=0.7)
     return _save(fig, path)
 
 
@@ -169,7 +185,7 @@ def plot_weight_norms(trace: Trace, path: str | Path) -> Path:
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)
     fig.suptitle(_title(tr, "Norms of the NN weights"))
-    fig.tight_layout()
+    _margins(fig, left=0.8, wspace=0.8, top=0.75)
     return _save(fig, path)
 
 
@@ -197,7 +213,7 @@ def plot_weights(trace: Trace, path: str | Path, robot: int | str = 1, k: int = 
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7, ncol=2)
     fig.suptitle(_title(tr, f"NN weights of {tr.names[r]}"))
-    fig.tight_layout()
+    _margins(fig, left=0.8, wspace=0.8, top=0.75)
     return _save(fig, path)
 
 
@@ -224,7 +240,7 @@ def plot_xy(trace: Trace, path: str | Path) -> Path:
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8, loc="upper right")
     ax.set_title(_title(tr, "Desired and actual paths"))
-    fig.tight_layout()
+    _margins(fig, left=0.8, top=0.45, bottom=0.6)
     return _save(fig, path)
 
 
