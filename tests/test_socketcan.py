@@ -494,17 +494,28 @@ def test_candump_of_the_run_decodes_with_cantools_and_matches_the_plant_counts(s
             left[key] -= 1
             continue
         run_lines.append((ts, text))
-    log = "".join(f"({ts:.6f}) vcan0 {t}\n" for ts, t in run_lines)
-    p = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(DBC)], input=log,
-                       capture_output=True, text=True, timeout=120)
-    assert p.returncode == 0, p.stderr[-2000:]
-    out = p.stdout.splitlines()
-    assert len(out) == len(run_lines)
+    # cantools decodes every frame with the DBC (its library, in this process: a second Python
+    # importing cantools costs a minute of the emulated CPU, and `cantools decode` on a candump
+    # log is tested on the host, test_bus_log.py)
+    import cantools
+
+    db = cantools.database.load_file(str(DBC), strict=True)
+    pat = re.compile(r"(SYNC|CMD_\d\d|SENS_\d\d|WSEG_\d\d|HB_\d\d|HELLO|HELLO_\d\d)")
+    out, bad = [], []
+    for _, text in run_lines:
+        fid, sep, rest = text.partition("##")
+        data = bytes.fromhex(rest[1:]) if sep else bytes.fromhex(text.partition("#")[2])
+        try:
+            msg = db.get_message_by_frame_id(int(fid, 16))
+            msg.decode(data)  # every signal in range for its length
+        except (KeyError, ValueError, cantools.database.DecodeError) as e:
+            bad.append((text, e))
+            continue
+        out.append(msg.name)
     # every frame is one of the catalog's, the start-up HELLOs of the handshake included
-    pat = re.compile(r" :: (SYNC|CMD_\d\d|SENS_\d\d|WSEG_\d\d|HB_\d\d|HELLO|HELLO_\d\d)\(")
-    bad = [ln for ln in out if not pat.search(ln)]
     assert not bad, bad[:5]
-    names = Counter(pat.search(ln).group(1).split("_")[0] for ln in out)
+    assert len(out) == len(run_lines) and all(pat.fullmatch(n) for n in out), [n for n in out if not pat.fullmatch(n)][:5]
+    names = Counter(n.split("_")[0] for n in out)
     m = _metrics(stack)
     steps = m["steps"]
     assert names["SYNC"] == steps and names["SENS"] == 3 * steps  # sent by the plant, every one on the wire
