@@ -39,6 +39,7 @@ class RunJob:
     out_dir: str  # absolute path of the run directory
     reuse: bool = True  # a finished run of the same resolved scenario in out_dir is returned as is
     progress: bool = False  # the run's own progress line (only for jobs run in this process)
+    priority: int = 0  # higher first, among the jobs waiting for a worker
 
 
 def default_workers() -> int:
@@ -156,20 +157,45 @@ class Executor:
             self.cluster.close()
         self.client = self.cluster = None
 
-    def run_all(self, jobs: dict) -> Iterator[tuple[object, dict]]:
-        """Yield (key, result) for every job, in the order they finish."""
+    def run_all(self, jobs: dict, more=None) -> Iterator[tuple[object, dict]]:
+        """Yield (key, result) for every job, in the order they finish.
+
+        `more(key, result)`, if given, is called after each result has been consumed and returns
+        further jobs ({key: RunJob}, possibly empty) that are queued at once: a job that needs an
+        earlier one's output (a static run on a learning run's knowledge) starts as soon as that
+        one ends, instead of after a whole phase. Waiting jobs start highest `priority` first,
+        then in the order they were queued."""
         if self.client is None:
-            for key, job in jobs.items():
-                yield key, run_job(job)
+            queue = list(jobs.items())
+            while queue:
+                i = max(range(len(queue)), key=lambda n: (queue[n][1].priority, -n))
+                key, job = queue.pop(i)
+                res = run_job(job)
+                yield key, res
+                if more is not None:
+                    queue.extend(more(key, res).items())
             return
         from distributed import as_completed
 
-        futures = {self.client.submit(run_job, job, key=f"wmr-run-{i}-{time.time_ns()}", pure=False): key
-                   for i, (key, job) in enumerate(jobs.items())}
-        for fut in as_completed(list(futures)):
+        futures: dict = {}
+
+        def submit(batch: dict) -> list:
+            new = []
+            for key, job in batch.items():
+                fut = self.client.submit(run_job, job, key=f"wmr-run-{len(futures)}-{time.time_ns()}", pure=False,
+                                         priority=job.priority)
+                futures[fut] = key
+                new.append(fut)
+            return new
+
+        done = as_completed(submit(jobs))
+        for fut in done:
             key = futures[fut]
             try:
                 res = fut.result()
             except Exception as exc:  # noqa: BLE001 - e.g. KilledWorker: the job failed, the others go on
                 res = {"status": "failed", "metrics": None, "error": _one_line(exc), "wall_s": None}
             yield key, res
+            if more is not None:
+                for f in submit(more(key, res)):
+                    done.add(f)

@@ -150,8 +150,11 @@ LEARNING = ("cooperative", "decentralized", "cooperative-frozen-beta", "decentra
 def run_experiments(out: Path, scs: dict[str, Scenario], exchanges: dict[str, tuple[int, ...]], *,
                     shift: tuple[int, ...] = (2,), progress: bool = True, log=print, fresh: bool = False,
                     workers: int | None = 1, scheduler: str | None = None) -> tuple[dict, dict[str, Path]]:
-    """The learning runs `scs` (keys `LEARNING`), then the static runs on their knowledge, then the
-    offline approximation errors; the machinery of `run_paper` and `cosim.study`.
+    """The learning runs `scs` (keys `LEARNING`), the static runs on their knowledge, then the
+    offline approximation errors; the machinery of `run_paper` and `cosim.study`. On several
+    workers a static run starts as soon as the learning run whose knowledge it uses has ended
+    (the frozen-beta learning runs, which no run needs, go last); the metrics come in a fixed
+    order whatever the order the runs end in.
 
     Static runs, on the knowledge of "cooperative" and of "decentralized" (adaptive beta), with the
     robots of `scs["cooperative"]`: static-{kind} on the robots' own trajectories, and
@@ -164,42 +167,52 @@ def run_experiments(out: Path, scs: dict[str, Scenario], exchanges: dict[str, tu
     out.mkdir(parents=True, exist_ok=True)
     metrics: dict = {"duration_s": scs["cooperative"].run.duration, "experiments": {}}
     runs: dict[str, Path] = {}
-    order: list[str] = []
+    base = scs["cooperative"]
+    order = list(LEARNING) + [f"static-{k}" for k in ("cooperative", "decentralized")] + \
+        [f"exchange-{p}-{k}" for p in exchanges for k in ("cooperative", "decentralized")]
+
+    def dependents(name: str) -> dict[str, Scenario]:
+        """The static runs on the knowledge of learning run `name` (built once its knowledge exists)."""
+        if name not in ("cooperative", "decentralized"):
+            return {}
+        know = runs[name] / "knowledge.npz"
+        out_ = {f"static-{name}": static_scenario(base, know, f"static-{name}")}
+        for pname, perm in exchanges.items():
+            out_[f"exchange-{pname}-{name}"] = static_scenario(base, know, f"exchange-{pname}-{name}", perm, shift)
+        return out_
+
+    def queue(todo: dict[str, Scenario], priority: int) -> dict[str, RunJob]:
+        """Jobs for the runs of `todo` that are not finished already; a reused learning run's
+        static runs are queued at once."""
+        jobs = {}
+        for name, sc in todo.items():
+            d = out / name
+            runs[name] = d
+            log(f"[{order.index(name) + 1}] {name}: {sc.run.duration:g} s, learning={sc.run.learning}, "
+                f"freeze_beta={sc.controller.freeze_beta}")
+            m = None if fresh else _finished(d, sc)
+            if m is not None:
+                log(f"    reusing {d} (finished run of the same resolved scenario, sha256 {sc.sha256()[:12]})")
+                metrics["experiments"][name] = m
+                jobs.update(queue(dependents(name), 1))
+            else:
+                jobs[name] = RunJob(sc.to_toml(), str(d), reuse=False, progress=progress and ex.local,
+                                    priority=priority)
+        return jobs
 
     with Executor(workers=workers, scheduler=scheduler) as ex:
-        def phase(todo: dict[str, Scenario]) -> None:
-            jobs = {}
-            for name, sc in todo.items():
-                d = out / name
-                order.append(name)
-                runs[name] = d
-                log(f"[{len(order)}] {name}: {sc.run.duration:g} s, learning={sc.run.learning}, "
-                    f"freeze_beta={sc.controller.freeze_beta}")
-                m = None if fresh else _finished(d, sc)
-                if m is not None:
-                    log(f"    reusing {d} (finished run of the same resolved scenario, sha256 {sc.sha256()[:12]})")
-                    metrics["experiments"][name] = m
-                else:
-                    jobs[name] = RunJob(sc.to_toml(), str(d), reuse=False, progress=progress and ex.local)
-            for name, res in ex.run_all(jobs):
-                if res["status"] == "failed":
-                    raise UserError(f"{name}: {res['error']}")
-                m = metrics["experiments"][name] = res["metrics"]
-                worst = max(r["pos_rms_m"] or math.inf for r in m["robots"].values())
-                viol = sum(r["constraint_violations"] for r in m["robots"].values())
-                log(f"    {name}: wall {m['wall_s']:.1f} s (rtf {m['rtf']:.1f}), worst pos_rms {worst * 1e3:.3f} mm, "
-                    f"violations {viol}, spread {m['consensus_spread']:.4f}, bus {m['bus']['load_pct']:.1f} %")
-
-        phase({name: scs[name] for name in LEARNING})
-        base = scs["cooperative"]
-        static = {}
-        for kind in ("cooperative", "decentralized"):
-            static[f"static-{kind}"] = static_scenario(base, runs[kind] / "knowledge.npz", f"static-{kind}")
-        for pname, perm in exchanges.items():
-            for kind in ("cooperative", "decentralized"):
-                name = f"exchange-{pname}-{kind}"
-                static[name] = static_scenario(base, runs[kind] / "knowledge.npz", name, perm, shift)
-        phase(static)
+        # the two learning runs whose knowledge the static runs need first (the cooperative one is
+        # the longest), then their static runs as soon as each ends, the frozen-beta runs last
+        first = queue({n: scs[n] for n in ("cooperative", "decentralized")}, 2)
+        first.update(queue({n: scs[n] for n in LEARNING[2:]}, 0))
+        for name, res in ex.run_all(first, more=lambda n, r: queue(dependents(n), 1)):
+            if res["status"] == "failed":
+                raise UserError(f"{name}: {res['error']}")
+            m = metrics["experiments"][name] = res["metrics"]
+            worst = max(r["pos_rms_m"] or math.inf for r in m["robots"].values())
+            viol = sum(r["constraint_violations"] for r in m["robots"].values())
+            log(f"    {name}: wall {m['wall_s']:.1f} s (rtf {m['rtf']:.1f}), worst pos_rms {worst * 1e3:.3f} mm, "
+                f"violations {viol}, spread {m['consensus_spread']:.4f}, bus {m['bus']['load_pct']:.1f} %")
     metrics["experiments"] = {name: metrics["experiments"][name] for name in order}
     metrics["offline_approximation"] = offline_summary(runs, base)
     return metrics, runs
