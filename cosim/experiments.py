@@ -243,9 +243,10 @@ def run_paper(out: str | Path, duration: float | None = None, *, progress: bool 
               fresh: bool = False, workers: int | None = 1, scheduler: str | None = None) -> dict:
     """Run every experiment (reusing finished runs of identical scenarios unless `fresh`).
 
-    The four learning runs go to the executor together (`cosim.executor`: `workers` processes of
-    an embedded Dask cluster, or `scheduler`'s cluster; `workers=1`: here, one after the other),
-    then the six static and exchange runs that need their knowledge. Every run is deterministic,
+    The runs go to the executor (`cosim.executor`: `workers` processes of an embedded Dask
+    cluster, or `scheduler`'s cluster; `workers=1`: here, one after the other): the cooperative
+    and decentralized learning runs first, each one's three static and exchange runs as soon as
+    its knowledge exists, the frozen-beta learning runs last. Every run is deterministic,
     so the metrics do not depend on the number of workers (only wall_s and rtf do)."""
     out = Path(out).resolve()  # the static scenarios name knowledge files by absolute path
     scs = paper_scenarios(duration)

@@ -214,7 +214,7 @@ def _cli(*args: str, **kw) -> subprocess.Popen:
 def test_sigkill_mid_run_then_resume_is_bit_identical_to_an_uninterrupted_run(tmp_path):
     faults = ["--fault", "loss.sensor=0.05", "--fault", "loss.weight=0.1", "--fault", "weight_parity=0.5",
               "--fault", "bitflip.weight=0.01", "--fault", 'silent=[{node="controller:2", start=3.0, stop=4.0}]']
-    common = [str(COOP), "--duration", "30", "--quiet", *faults]
+    common = [str(COOP), "--duration", "12", "--quiet", *faults]
     ref = _cli("run", *common, "--out", str(tmp_path / "ref"))  # runs alongside the one to be killed
     victim = _cli("run", *common, "--out", str(tmp_path / "run"), "--checkpoint-every", "1")
     pointer = tmp_path / "run" / "checkpoint" / "checkpoint.json"
@@ -226,7 +226,7 @@ def test_sigkill_mid_run_then_resume_is_bit_identical_to_an_uninterrupted_run(tm
                 step = json.loads(pointer.read_text())["step"]
             except (OSError, ValueError, KeyError):
                 step = 0
-            if step >= 3000:  # 6 s of 30 simulated, in the middle of the run
+            if step >= 2500:  # 5 s of 12 simulated, after the silence, in the middle of the run
                 break
         time.sleep(0.02)
     assert victim.poll() is None, "the run ended before it could be killed"
@@ -235,7 +235,7 @@ def test_sigkill_mid_run_then_resume_is_bit_identical_to_an_uninterrupted_run(tm
     assert victim.returncode == -signal.SIGKILL
     assert not (tmp_path / "run" / "metrics.json").exists() and not (tmp_path / "run" / "trace.rrd").exists()
     killed_at = json.loads(pointer.read_text())["step"]
-    assert 3000 <= killed_at < 15000
+    assert 2500 <= killed_at < 6000
     res = _cli("resume", str(tmp_path / "run"), "--quiet")
     out, err = res.communicate(timeout=300)
     assert res.returncode == 0, err

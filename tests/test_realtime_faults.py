@@ -314,7 +314,12 @@ def test_a_controller_killed_mid_run_stops_its_robot_the_run_goes_on_and_exits_1
     assert n == round(FAULT_DURATION / FAULT_DT) and m["complete"] is True
     remaining = n - int(round(died[0]["t"] / m["dt_s"]))
     assert misses["robot2"] >= remaining - 2  # nothing answers robot2's SYNCs after the death
-    assert misses["robot1"] < 0.5 * n and misses["robot3"] < 0.5 * n  # the others go on
+    # the others go on: their controllers answer (about) every SYNC they get, robot3 apart from its
+    # silence; how many answers come in time is latency (0-20 % missed here on a quiet machine, 39 % and
+    # 64 % in one CI run beside the SocketCAN guest), so only "not all of them" is asserted
+    sent = {k: rt["controllers"][k]["commands_sent"] for k in ("robot1", "robot3")}
+    assert sent["robot1"] >= 0.9 * n and sent["robot3"] >= 0.9 * (n - round((SILENT[1] - SILENT[0]) / FAULT_DT)), sent
+    assert misses["robot1"] < 0.9 * n and misses["robot3"] < 0.9 * n, misses
     assert m["bus"]["rejected_frames"].get("oversize") == 1
     assert m["records"]["controllers"] == ["robot1", "robot3"]
     assert m["records"]["missing"]["robot2"].startswith("controller process died")

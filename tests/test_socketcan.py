@@ -363,8 +363,13 @@ def stack(tmp_path_factory):
     flood_rc = {}
     try:
         # the C node is built while the Python processes start (the plant waits for its heartbeat)
+        # (or prebuilt: $WMR_C_NODE, the binary `examples/c_node/build.py --robot 3` made from this
+        # checkout, as .ci/run does on the host before the guest starts: gcc and the cantools code
+        # generator take about 47 s of the emulated CPU that the Python processes need meanwhile)
         t = time.monotonic()
-        node = build_c_node(3, base / "c_node")
+        prebuilt = os.environ.get("WMR_C_NODE")
+        node = Path(prebuilt).resolve() if prebuilt else build_c_node(3, base / "c_node")
+        assert node.is_file() and os.access(node, os.X_OK), node
         t_build = time.monotonic() - t
         # the node announces the scenario it was configured for (the start-up handshake), as
         # `wmr-cosim handshake scenario.toml` prints it: digest, robots, dt
