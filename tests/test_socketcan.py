@@ -358,7 +358,7 @@ def stack(tmp_path_factory):
     sc = ["--scenario", "scenario.toml", "--bus", "socketcan://vcan0"]
     procs["plant"] = _popen(WMR + ["plant", *sc, "--wait", f"{START_S:g}", "--out", "run"], base / "plant.log")
     for k in (1, 2):
-        procs[f"robot{k}"] = _popen(WMR + ["controller", *sc, "--robot", str(k), "--idle-timeout", f"{START_S:g}",
+        procs[f"robot{k}"] = _popen(WMR + ["controller", *sc, "--robot", str(k), "--idle-timeout", f"{2 * START_S:g}",
                                            "--stats", f"c{k}.json"], base / f"c{k}.log")
     flood_rc = {}
     try:
@@ -378,9 +378,11 @@ def stack(tmp_path_factory):
 
         scn = load_scenario(base / "scenario.toml")
         hello = [f"{handshake_digest(scn):016x}", str(scn.n_robots), f"{scn.run.dt:g}"]
-        procs["robot3"] = _popen([str(node), "vcan0", f"{U_R:g}", f"{U_L:g}", *hello, f"{START_S:g}"],
+        # idle allowance from its own start: the plant's start-up (up to START_S, 200 s measured in a slow
+        # CI run) and its wait for the Python controllers (up to START_S) come first
+        procs["robot3"] = _popen([str(node), "vcan0", f"{U_R:g}", f"{U_L:g}", *hello, f"{2 * START_S:g}"],
                                  base / "c3.log")
-        deadline = time.monotonic() + START_S + 120
+        deadline = time.monotonic() + 2 * START_S + 120  # the plant's start-up, then its wait for the controllers
         while "present after" not in (base / "plant.log").read_text() and time.monotonic() < deadline:
             assert procs["plant"].poll() is None, (base / "plant.log").read_text()[-2000:]
             time.sleep(0.1)
