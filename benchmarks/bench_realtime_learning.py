@@ -1,7 +1,8 @@
 """Cooperative learning in real time against lockstep (issue 11 item 3), printed (not asserted).
 
 Runs the paper's cooperative scenario for DURATION s at DT, once in lockstep and `--runs` times
-with `wmr-cosim run --realtime` (controllers in their own processes over python-can-remote), and
+with `wmr-cosim run --realtime` (controllers in their own processes, on the default transport and
+levers: `shm://` with SCHED_FIFO where permitted; see `--rt` in the README), and
 prints per run: consensus_spread (final W^, lockstep's definition) and its ratio to lockstep's,
 |W_bar - W_bar(lockstep)| / |W_bar(lockstep)| of the knowledge files, pos_rms (last 10 %) per
 robot, deadline misses (fraction of the robot-steps), slips, and the load average before and
