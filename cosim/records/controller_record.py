@@ -7,7 +7,8 @@ steps, where the controller itself was stepped for that step), the telemetry vec
 (`controller.telemetry`: z, |z|/l_e, f^, beta^, the NN input and filter states) with the
 measured v, omega, the weight norms and, every `snap_every` steps as in lockstep, a
 full W^ snapshot; per sample also the process's cumulative fault counters (the
-controller-side `FAULT_SERIES`). At the end it writes one npz (no pickle) with those,
+controller-side `FAULT_SERIES`) and the node's reference delay (`ref_delay_steps`, set by a
+re-entry after an outage). At the end it writes one npz (no pickle) with those,
 the final W^ and beta^, the knowledge accumulator (sum and count over the knowledge
 window), the node's events and counters, written to a temporary file and renamed
 (`records.rundir.atomic_write`): the file is whole or absent.
@@ -17,7 +18,10 @@ plant's trace at the same sample index (step k is sample k // record_every in bo
 with the true f computed here from the telemetry and the measured velocities (the
 evaluation oracle, as lockstep's sampler does from the same quantities), so the one
 recording (`trace.rrd`) and `trace.npz` show plant and controllers together under the
-default blueprint, with lockstep's entity paths.
+default blueprint, with lockstep's entity paths. The plant side samples each robot's desired
+position on the schedule; where a controller's reference runs behind it (a re-entry), the
+merge puts in the reference that controller tracked, as lockstep's sampler does, so the
+tracking errors and pos_rms are against the reference the robot was given.
 """
 from __future__ import annotations
 
@@ -59,6 +63,7 @@ class ControllerRecord:
         self.vel: list[tuple[float, float]] = []
         self.w_norm: list[np.ndarray] = []
         self.faults: list[list[int]] = []
+        self.ref_delay: list[int] = []
         self.snap_k: list[int] = []
         self.snaps: list[np.ndarray] = []
         self.meta = {"scenario": sc.run.name, "sha256": sc.sha256(), "robot": sc.robots[self.r].name}
@@ -72,6 +77,7 @@ class ControllerRecord:
             self.vel.append(node.vel)
             W = c.W
             self.w_norm.append(np.sqrt(np.einsum("ij,ij->j", W, W)))
+            self.ref_delay.append(int(node.ref_delay_steps))
             if self.fault_totals is not None:
                 tot = self.fault_totals()
                 self.faults.append([int(tot.get(name, 0)) for name in CONTROLLER_SERIES])
@@ -91,6 +97,7 @@ class ControllerRecord:
             "tel": np.asarray(self.tel, dtype=float).reshape(n, tl.TEL_SIZE),
             "vel": np.asarray(self.vel, dtype=float).reshape(n, 2),
             "w_norm": np.asarray(self.w_norm, dtype=float).reshape(n, 2),
+            "ref_delay": np.asarray(self.ref_delay, dtype=np.int64).reshape(n),
             "faults": np.asarray(self.faults, dtype=np.int64).reshape(len(self.faults), len(CONTROLLER_SERIES)),
             "snap_k": np.asarray(self.snap_k, dtype=np.int64),
             "snaps": np.asarray(self.snaps, dtype=np.float32).reshape(len(self.snaps), N, 2),
@@ -123,6 +130,8 @@ def load_record(path: str | Path, sc, r: int) -> dict:
     if meta.get("robot") != sc.robots[r].name:
         raise RecordError(f"{path}: a record of {meta.get('robot')!r}, not of {sc.robots[r].name}")
     n = len(d["k"])
+    if d.setdefault("ref_delay", np.zeros(n, dtype=np.int64)).shape != (n,):
+        raise RecordError(f"{path}: inconsistent array shapes")
     if d["tel"].shape != (n, tl.TEL_SIZE) or d["vel"].shape != (n, 2) or d["w_norm"].shape != (n, 2):
         raise RecordError(f"{path}: inconsistent array shapes")
     return d
@@ -130,8 +139,9 @@ def load_record(path: str | Path, sc, r: int) -> dict:
 
 def merge_records(trace: Trace, sc, records: dict[int, dict]) -> tuple[Trace, dict[str, tuple]]:
     """A copy of the plant side's `trace` with every recorded robot's controller series (z,
-    |z|/l_e, f^, true f, beta^, weight norms, W^ snapshots) at the sample index k // record_every;
-    and the controllers' fault series summed per sample ({name: values}, forward-filled
+    |z|/l_e, f^, true f, beta^, weight norms, W^ snapshots) at the sample index k // record_every,
+    the desired position of the reference the controller tracked (behind the schedule by its
+    `ref_delay` steps, which hold between its samples, after a re-entry); and the controllers' fault series summed per sample ({name: values}, forward-filled
     between a controller's samples), to add to the plant side's."""
     tr = trace.truncated()
     n = tr.n
@@ -158,6 +168,19 @@ def merge_records(trace: Trace, sc, records: dict[int, dict]) -> tuple[Trace, di
             out.f[r, jj] = true_f_scalar(plant, t[tl.TEL_X5], t[tl.TEL_X4], t[tl.TEL_XI1], t[tl.TEL_XI2],
                                          t[tl.TEL_XV1], t[tl.TEL_XV2], t[tl.TEL_DXV1], t[tl.TEL_DXV2],
                                          vel[i, 0], vel[i, 1])
+        delay = d.get("ref_delay")
+        if delay is not None and len(delay) == len(k) and np.any(delay[ok]):
+            held = np.zeros(n, dtype=np.int64)
+            have = np.zeros(n, dtype=bool)
+            held[j], have[j] = delay[ok], True
+            traj = sc.robots[r].make_trajectory()
+            dt = sc.run.dt
+            last = 0
+            for jj in range(n):  # the delay holds between the controller's samples
+                if have[jj]:
+                    last = int(held[jj])
+                if last:
+                    out.xd[r, jj], out.yd[r, jj] = traj.position((jj * re - last) * dt)
         fr = d["faults"]
         if len(fr) == len(k):
             any_faults = True
