@@ -825,13 +825,15 @@ def _plant_steps(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bo
         events.sort(key=lambda e: e[0])
         metrics["faults"] = realtime_fault_report(loop, controllers, events)
         final = final_state(loop, got["records"]) if got is not None else None
+        # the NN inputs and true f of the last 10 % (lockstep's orbits.npz), with the controllers' records
+        orbits = loop.system.sampler.orbits(loop.clock.steps_done * loop.dt) if got and got["records"] else None
         trace = loop.trace
         loop.close()
         if stage is not None:
             write_run_files(stage, sc=sc, trace=trace, metrics=metrics,
                             recording_id=f"{sc.run.name}-realtime-{sc.sha256()[:12]}", events=events,
                             extra_scalars={**(extras or {}), **(loop.clock.rrd_series() or {})} or None,
-                            knowledge=knowledge, final=final)
+                            knowledge=knowledge, final=final, orbits=orbits)
         if lost is not None:
             lost.written = stage is not None
             lost.metrics = json.loads(json.dumps(clean_json(metrics)))
@@ -862,7 +864,7 @@ def merge_controller_records(loop: PlantLoop, recs: dict[int, dict]) -> dict[str
     plant = _plant_fault_series(loop)
     if not recs:
         return plant
-    merged, ctl = merge_records(s.sampler.trace, s.sc, recs)
+    merged, ctl = merge_records(s.sampler.trace, s.sc, recs, X=s.sampler.X)
     s.sampler.trace = merged
     if plant:
         for name, v in ctl.items():

@@ -123,3 +123,17 @@ def test_a_controllers_record_carries_its_reference_delay_through_the_file_into_
         k = j * re
         want = traj.position((k - D) * dt) if k >= gap.stop else traj.position(k * dt)
         assert (merged.xd[2, j], merged.yd[2, j]) == pytest.approx(want, abs=1e-15), j
+
+
+def test_the_recorded_nn_inputs_go_into_the_samplers_array():
+    """`merge_records(..., X=)` fills lockstep's NN-input array (orbits.npz) at the recorded samples only."""
+    sc = _scenario()
+    n = 20
+    rec = _record(sc, [j for j in range(n) if j % 3], [0] * n)
+    rec["ref_delay"] = rec["ref_delay"][:len(rec["k"])]
+    rec["tel"] = np.random.default_rng(3).normal(size=rec["tel"].shape)
+    X = np.full((sc.n_robots, n, 6), np.nan)
+    merge_records(_plant_trace(sc, n), sc, {0: rec}, X=X)
+    j = rec["k"] // int(sc.run.record_every)
+    np.testing.assert_array_equal(X[0, j], rec["tel"][:, tl.TEL_X])
+    assert np.isnan(X[0, [j_ for j_ in range(n) if j_ % 3 == 0]]).all() and np.isnan(X[1:]).all()

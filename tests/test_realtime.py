@@ -282,6 +282,15 @@ def test_controller_records_are_merged_into_the_trace(rt_run):
         assert w_last == pytest.approx(m["robots"][name]["w_norm"], rel=0.02)
     assert at_start >= 1
     assert tr.n_snap == rt_run["lockstep"].n_snap and tr.n_weights == rt_run["lockstep"].n_weights
+    # orbits.npz, as lockstep writes it: the NN inputs and the true f over the last 10 % of the samples,
+    # recorded where the controller recorded
+    with np.load(rt_run["out"] / "orbits.npz", allow_pickle=False) as z:
+        X, f = z["X"], z["f"]
+    tail = tr.t >= tr.t[-1] - 0.1 * RT_DURATION
+    assert X.shape == (3, int(tail.sum()), 6) and f.shape == (3, int(tail.sum()), 2)
+    np.testing.assert_array_equal(f, tr.f[:, tail])
+    np.testing.assert_array_equal(np.isfinite(X).all(axis=2), np.isfinite(tr.z[:, tail]).all(axis=2))
+    assert np.isfinite(X).all(axis=2).mean() > 0.9
 
 
 def test_knowledge_and_consensus_spread_like_lockstep(rt_run):

@@ -137,12 +137,14 @@ def load_record(path: str | Path, sc, r: int) -> dict:
     return d
 
 
-def merge_records(trace: Trace, sc, records: dict[int, dict]) -> tuple[Trace, dict[str, tuple]]:
+def merge_records(trace: Trace, sc, records: dict[int, dict],
+                  X: np.ndarray | None = None) -> tuple[Trace, dict[str, tuple]]:
     """A copy of the plant side's `trace` with every recorded robot's controller series (z,
     |z|/l_e, f^, true f, beta^, weight norms, W^ snapshots) at the sample index k // record_every,
     the desired position of the reference the controller tracked (behind the schedule by its
     `ref_delay` steps, which hold between its samples, after a re-entry); and the controllers' fault series summed per sample ({name: values}, forward-filled
-    between a controller's samples), to add to the plant side's."""
+    between a controller's samples), to add to the plant side's. `X` (robots x samples x 6, the
+    sampler's NN-input array, as lockstep's sampler fills it): the recorded NN inputs go in too."""
     tr = trace.truncated()
     n = tr.n
     re = int(sc.run.record_every)
@@ -162,6 +164,8 @@ def merge_records(trace: Trace, sc, records: dict[int, dict]) -> tuple[Trace, di
         out.fhat[r, j] = tel[:, tl.TEL_FHAT]
         out.beta[r, j] = tel[:, tl.TEL_BETA]
         out.w_norm[r, j] = d["w_norm"][ok]
+        if X is not None:
+            X[r, j] = tel[:, tl.TEL_X]
         plant = sc.robots[r].plant
         for i, jj in enumerate(j):
             t = tel[i]
