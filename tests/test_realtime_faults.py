@@ -256,8 +256,12 @@ def faulty_run(tmp_path_factory):
                             + [a for f in faults for a in ("--fault", f)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=base)
     err_lines: list[str] = []
+    out_chunks: list[str] = []
     reader = threading.Thread(target=lambda: err_lines.extend(iter(proc.stderr.readline, "")), daemon=True)
     reader.start()
+    # stdout in its own thread too: communicate() would read (and close) stderr under the reader's feet
+    out_reader = threading.Thread(target=lambda: out_chunks.append(proc.stdout.read()), daemon=True)
+    out_reader.start()
     try:
         deadline = time.monotonic() + 120
         while not any("present after" in ln for ln in err_lines) and time.monotonic() < deadline:
@@ -278,8 +282,10 @@ def faulty_run(tmp_path_factory):
             inj.shutdown()
         time.sleep(max(0.0, 2.5 - (time.monotonic() - t_start)))
         os.kill(int(hits[0].split(":")[0]), signal.SIGKILL)
-        stdout = proc.communicate(timeout=120)[0]
+        proc.wait(timeout=120)
         reader.join(10)
+        out_reader.join(10)
+        stdout = "".join(out_chunks)
     finally:
         if proc.poll() is None:
             proc.kill()
