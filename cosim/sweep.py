@@ -378,25 +378,27 @@ def run_sweep(path: str | Path, out: str | Path, *, workers: int | None = None, 
     out = Path(out).resolve()
     if out.exists() and not out.is_dir():
         raise SweepError(f"--out: {out} exists and is not a directory")
-    out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out / "sweep.json", {"sweep": sw.to_dict(), "points": len(points)})
-    run_dirs: dict[int, Path] = {}
-    jobs: dict[str, RunJob] = {}
-    by_dir: dict[str, list[int]] = {}
-    for n, p in enumerate(points):
-        if p.scenario is None:
-            continue
-        sha = p.scenario.sha256()
-        d = out / "runs" / sha[:16]
-        run_dirs[n] = d
-        by_dir.setdefault(sha, []).append(n)
-        if sha not in jobs:
-            jobs[sha] = RunJob(p.scenario.to_toml(), str(d))
-    results: dict[int, dict] = {}
-    rows_of = lambda: [_row(sw, p, results.get(n), run_dirs.get(n), out) for n, p in enumerate(points)]  # noqa: E731
-    _write_tables(out, rows_of())
-    prog = _Progress(len(jobs), progress)
+    # the cluster first: a scheduler that cannot be reached (or a cluster that cannot start) is one line
+    # before anything is written, so the results of an earlier sweep into `out` stay as they were
     with Executor(workers=workers, scheduler=scheduler) as ex:
+        out.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(out / "sweep.json", {"sweep": sw.to_dict(), "points": len(points)})
+        run_dirs: dict[int, Path] = {}
+        jobs: dict[str, RunJob] = {}
+        by_dir: dict[str, list[int]] = {}
+        for n, p in enumerate(points):
+            if p.scenario is None:
+                continue
+            sha = p.scenario.sha256()
+            d = out / "runs" / sha[:16]
+            run_dirs[n] = d
+            by_dir.setdefault(sha, []).append(n)
+            if sha not in jobs:
+                jobs[sha] = RunJob(p.scenario.to_toml(), str(d))
+        results: dict[int, dict] = {}
+        rows_of = lambda: [_row(sw, p, results.get(n), run_dirs.get(n), out) for n, p in enumerate(points)]  # noqa: E731
+        _write_tables(out, rows_of())
+        prog = _Progress(len(jobs), progress)
         for sha, res in ex.run_all(jobs):
             for n in by_dir[sha]:
                 results[n] = res

@@ -94,6 +94,18 @@ def test_rerun_skips_finished_points_and_a_killed_sweep_resumes(tmp_path):
         assert (out / "runs" / name / "metrics.json").stat().st_mtime_ns == mtime
     rc, _, _ = run_cli(["sweep", str(f), "--out", str(out), "--workers", "1", "--quiet"])
     assert rc == 0 and {r["status"] for r in _rows(out)} == {"reused"}
+    # a scheduler that cannot be reached: one line, exit 2, before anything is written, so the finished
+    # sweep's tables stay byte for byte, and a new --out is not created
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        port = sk.getsockname()[1]  # free, and nothing listens on it once closed
+    before = {n: (out / n).read_bytes() for n in ("results.csv", "results.parquet", "sweep.json")}
+    for target in (out, tmp_path / "new"):
+        rc, _, err = run_cli(["sweep", str(f), "--out", str(target), "--scheduler", f"tcp://127.0.0.1:{port}"])
+        assert rc == 2 and err.strip().startswith("wmr-cosim: error: --scheduler: cannot connect") \
+            and len(err.strip().splitlines()) == 1, err
+    assert {n: (out / n).read_bytes() for n in before} == before
+    assert not (tmp_path / "new").exists()
 
 
 def test_bad_points_are_refused_up_front_or_recorded(tmp_path):
