@@ -92,8 +92,38 @@ def open_logger(path: str | Path, channel: str = DEFAULT_CHANNEL, *, append: boo
     if append:
         raise ValueError(f"{Path(path).name}: only a candump .log or .log.gz can be appended to")
     if suffix == ".mf4":
-        return _mf4_writer(path)
-    return can.Logger(str(path))
+        return _mf4_writer(path, channel_number(channel))
+    return _OnChannel(can.Logger(str(path)), channel_number(channel))
+
+
+def channel_number(channel: str | None) -> int:
+    """The channel index a binary or ASC log gives the frames of a log on interface `channel`
+    (python-can's rule, `can.util.channel2int`: ``vcan0`` -> 0, ``can1`` -> 1, ``vcan0-local-3``
+    -> 3); 0 where the name has no number or one beyond what the formats hold (MF4: 0-255).
+
+    Every frame of one log is on the log's channel, as in the candump logs: a received frame's own
+    ``msg.channel`` names the handle it came through (``shm://NAME``, a relay), whose trailing
+    digits are no channel number (an shm name ending in ``24934661`` overflowed MF4's 8-bit field).
+    """
+    n = can.util.channel2int(channel) if channel else None
+    return n if n is not None and 0 <= n <= 255 else 0
+
+
+class _OnChannel(can.Listener):
+    """python-can's ASC/BLF writer with every frame on one channel (`channel_number`)."""
+
+    def __init__(self, inner: can.Listener, index: int) -> None:
+        self.inner, self.index = inner, index
+
+    def on_message_received(self, msg: can.Message) -> None:
+        msg.channel = self.index  # (the frame has been handled: only the log reads its channel)
+        self.inner.on_message_received(msg)
+
+    def stop(self) -> None:
+        self.inner.stop()
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
 
 
 GZIP_LEVEL = 6  # .log.gz: see CandumpWriter
@@ -123,8 +153,13 @@ class CandumpWriter(can.Listener):
 
     The lines are byte for byte those of python-can's `can.CanutilsLogWriter` (the same
     time-stamp rule: a frame without a time stamp, or stamped before the first frame, gets the
-    first frame's; the same channel, flags and R/T suffix), but frames are collected and written
+    first frame's; the same flags and R/T suffix), but frames are collected and written
     every `WRITE_FRAMES` frames and at ``stop()``/``flush()`` instead of one ``write`` a frame.
+    One difference: every line names the log's interface (`channel`, `log_channel`), where
+    python-can's writer takes a frame's own ``msg.channel`` when it has one. That names the
+    handle a real-time plant received it through (``shm://NAME``, the relay's channel), so
+    python-can's rule gave one log two interface names, its sent frames on ``vcan0`` and its
+    received ones on the handle's name.
 
     ``compresslevel`` (``.log.gz``): every write is one complete gzip member (RFC 1952: mtime 0,
     no name, so equal frames give equal bytes). A gzip file may hold any number of members, and
@@ -153,7 +188,7 @@ class CandumpWriter(can.Listener):
         if ts is None or ts < first:
             ts = first
         key = (msg.arbitration_id, msg.is_extended_id, msg.is_error_frame, msg.is_remote_frame, msg.is_fd,
-               msg.bitrate_switch, msg.error_state_indicator, msg.is_rx, msg.channel)
+               msg.bitrate_switch, msg.error_state_indicator, msg.is_rx)
         pre = self._prefix.get(key)
         if pre is None:
             pre = self._prefix[key] = self._line_parts(msg)
@@ -168,7 +203,7 @@ class CandumpWriter(can.Listener):
     def _line_parts(self, msg: can.Message) -> tuple[str, str | None]:
         """(the line after the time stamp up to the data, the end after the data or None for a
         remote frame's complete line): python-can's layout, computed once per kind of frame."""
-        channel = msg.channel if msg.channel is not None else self.channel
+        channel = self.channel  # the log's interface for every frame (python-can's writer prefers msg.channel)
         if isinstance(channel, int) or (isinstance(channel, str) and channel.isdigit()):
             channel = f"can{channel}"
         s = f" {channel}"
@@ -206,7 +241,7 @@ class CandumpWriter(can.Listener):
                 self.raw.close()
 
 
-def _mf4_writer(path: str | Path) -> can.Listener:
+def _mf4_writer(path: str | Path, bus_channel: int = 0) -> can.Listener:
     """python-can's MF4Writer with the DBC attached, on the messages' own time axis, batched.
 
     MF4Writer measures time from its creation on the wall clock; a lockstep run stamps frames
@@ -249,6 +284,7 @@ def _mf4_writer(path: str | Path) -> can.Listener:
                     self._mdf.header.start_time = datetime.fromtimestamp(0, timezone.utc)
                     self._start_time = self.last_timestamp = 0.0
             if msg.is_remote_frame or msg.is_error_frame:
+                msg.channel = bus_channel  # (python-can's writer takes msg.channel's number)
                 super().on_message_received(msg)
                 return
             if ts is None:
@@ -267,8 +303,8 @@ def _mf4_writer(path: str | Path) -> can.Listener:
                 return
             n = len(rows)
             rec = np.zeros(n, dtype=STD_DTYPE)
-            ch, fid, ext, fd, brs, esi, dlc, data, rx = zip(*rows)
-            rec["CAN_DataFrame.BusChannel"] = [can.util.channel2int(c) or 0 for c in ch]
+            _, fid, ext, fd, brs, esi, dlc, data, rx = zip(*rows)
+            rec["CAN_DataFrame.BusChannel"] = bus_channel  # the log's channel (channel_number), not msg.channel
             rec["CAN_DataFrame.ID"] = fid
             rec["CAN_DataFrame.IDE"] = ext
             rec["CAN_DataFrame.Dir"] = [0 if r else 1 for r in rx]

@@ -70,3 +70,33 @@ def test_cantools_decodes_our_candump_log(tmp_path):
     assert "HB_02(state: running, rejects: 3, step: 41)" in lines[3]
     assert "WSEG_01(seq: 0, index: 0, count: 147," in lines[4]
     assert "WSEG_01(seq: 0, index: 2, count: 147," in lines[6]
+
+
+@pytest.mark.parametrize("suffix", SUFFIXES)
+def test_every_frame_is_on_the_logs_channel_whatever_handle_it_came_through(tmp_path, suffix):
+    """A real-time plant logs frames received through its bus handle, whose msg.channel names the
+    handle (``shm://NAME``): an shm name ending in 24934661 overflowed MF4's 8-bit channel field and
+    lost the run. Every format puts every frame on the log's own channel (`channel_number`), as the
+    candump log does: read back, the frames are the ones written, on that channel."""
+    from wmr_cosim.bus.log import channel_number
+
+    path = tmp_path / f"run{suffix}"
+    msgs = _frames()
+    for m, ch in zip(msgs, ["shm://paper-cooperative-24934661", "shm://x-7", "can0", None, "remote", "wmr", "vcan9"]):
+        m.channel = ch
+    log = open_logger(path, "vcan0-local-3")
+    for m in msgs:
+        log(m)
+    log.stop()
+    back = list(open_reader(path))
+    assert [(b.arbitration_id, bytes(b.data)) for b in back] == [(m.arbitration_id, bytes(m.data)) for m in msgs]
+    want = "vcan0-local-3" if suffix in (".log", ".log.gz") else channel_number("vcan0-local-3")
+    assert channel_number("vcan0-local-3") == 3 and {b.channel for b in back} == {want}
+
+
+@pytest.mark.parametrize("name, n", [("vcan0", 0), ("can1", 1), ("vcan0-local-32", 32), ("vcan0-shared", 0),
+                                     (None, 0), ("x-24934661", 0), ("can255", 255), ("can256", 0)])
+def test_channel_numbers_follow_python_can_within_the_formats_range(name, n):
+    from wmr_cosim.bus.log import channel_number
+
+    assert channel_number(name) == n

@@ -98,13 +98,20 @@ MESSAGES = [
 
 def test_candump_writer_writes_what_python_can_writes(tmp_path):
     """Every kind of frame python-can's writer distinguishes (FD flags, extended, remote, error,
-    rx/tx, channels, time stamps held at the first one), across buffer writes and gzip members."""
+    rx/tx, time stamps held at the first one), across buffer writes and gzip members. Frames with
+    a channel of their own are on the log's channel here (CandumpWriter's one difference: a
+    real-time plant's received frames name the handle they came through): python-can's writer is
+    given them without it."""
+    import copy
     msgs = MESSAGES * (WRITE_FRAMES // len(MESSAGES) + 2)  # more than one buffer
     ref = can.CanutilsLogWriter(str(tmp_path / "ref.log"), channel="vcan0")
     plain = CandumpWriter(tmp_path / "a.log", "vcan0")
     packed = CandumpWriter(tmp_path / "a.log.gz", "vcan0", compresslevel=6)
     for i, m in enumerate(msgs):
-        for w in (ref, plain, packed):
+        bare = copy.copy(m)
+        bare.channel = None
+        ref.on_message_received(bare)
+        for w in (plain, packed):
             w.on_message_received(m)
         if i == 5:
             packed.file.flush()  # a checkpoint: a complete gzip member ends here
@@ -112,6 +119,8 @@ def test_candump_writer_writes_what_python_can_writes(tmp_path):
         w.stop()
     want = (tmp_path / "ref.log").read_bytes()
     assert (tmp_path / "a.log").read_bytes() == want
+    assert any(m.channel is not None for m in MESSAGES)  # (the case is in the test)
+    assert {ln.split()[1] for ln in want.decode().splitlines()} == {"vcan0"}
     raw = (tmp_path / "a.log.gz").read_bytes()
     assert gzip.decompress(raw) == want and raw.count(b"\x1f\x8b\x08\x00\x00\x00\x00\x00") >= 3  # several members
     a = [(m.arbitration_id, bytes(m.data), m.is_fd, m.is_remote_frame) for m in can.LogReader(str(tmp_path / "a.log.gz"))]
