@@ -994,10 +994,14 @@ class _Controllers:
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
         env[rtsetup.ENV] = self.rt.env()  # the same levers in every controller process
-        for cmd, errf in zip(self.cmds, self.err_files):
+        for r, (cmd, errf) in enumerate(zip(self.cmds, self.err_files)):
             with open(errf, "wb") as err:
-                self.procs.append(subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                                   stderr=err, env=env))
+                try:
+                    self.procs.append(subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                                       stderr=err, env=env))
+                except OSError as exc:  # (the interpreter not executable for this user, no processes left, ...)
+                    raise ControllerDied(f"controller process of {self.sc.robots[r].name} cannot start: "
+                                         f"{cmd[0]}: {exc.strerror or exc}; nothing written") from None
 
     def _last_error(self, r: int) -> str:
         try:

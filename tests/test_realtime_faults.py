@@ -514,3 +514,32 @@ def test_a_controller_dying_before_the_steps_is_one_line_exit_3_and_nothing_writ
                         "nothing written")
     assert not out.exists() and not list(tmp_path.glob(".run.*"))
     _no_leftovers(str(tmp_path))  # (the controllers ran on the stage's resolved scenario, in tmp_path)
+
+
+def test_a_controller_process_that_cannot_start_is_one_line_exit_3_and_nothing_written(tmp_path, monkeypatch):
+    """robot2's controller cannot be started (its interpreter not executable for this user, as for a
+    user without access to the venv's Python): one line naming the robot and the OS's reason, exit 3,
+    no run directory, no stage, and robot1's controller, already started, is not left running."""
+    from wmr_cosim.cosim import realtime
+
+    noexec = tmp_path / "python-not-executable"
+    noexec.write_text("#!/bin/sh\n")
+    noexec.chmod(0o644)
+    start = realtime._Controllers.start
+
+    def start_with_robot2_unstartable(self):
+        self.cmds[1] = [str(noexec)] + self.cmds[1][1:]
+        start(self)
+
+    monkeypatch.setattr(realtime._Controllers, "start", start_with_robot2_unstartable)
+    scenario = _scenario(tmp_path, "scenario.toml", dt=FAULT_DT, duration=1.0)
+    out = tmp_path / "run"
+    from conftest import run_cli
+
+    rc, _, err = run_cli(["run", str(scenario), "--realtime", "--out", str(out), "--quiet"])
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 3 and len(lines) == 1, lines
+    assert lines[0] == (f"wmr-cosim: error: controller process of robot2 cannot start: {noexec}: Permission denied; "
+                        "nothing written")
+    assert not out.exists() and not list(tmp_path.glob(".run.*"))
+    _no_leftovers(str(tmp_path))
