@@ -490,56 +490,46 @@ def test_realtime_faults_decide_as_the_lockstep_manipulator_and_delay_in_wall_ti
     assert seq == [1, 0, 3, 2, 5, 4]
 
 
-def test_a_controller_dying_before_the_steps_is_one_line_exit_3_and_nothing_written(tmp_path, monkeypatch):
-    """`run --realtime` whose robot2 controller process is killed (SIGKILL) before the steps begin: one line
-    naming the robot and the signal, exit 3 (the run's environment, as a lost bus), no run directory, no
-    stage, no controller process left."""
+def _refused_before_the_steps(tmp_path, monkeypatch, robot2_cmd) -> str:
+    """`run --realtime` with robot2's controller command replaced by `robot2_cmd(cmd)`: exit 3 with one
+    line (returned), no run directory, no stage, no controller process left."""
+    from conftest import run_cli
     from wmr_cosim.cosim import realtime
 
     start = realtime._Controllers.start
 
-    def start_with_a_dead_robot2(self):
-        self.cmds[1] = [sys.executable, "-c", "import os, signal; os.kill(os.getpid(), signal.SIGKILL)"]
+    def start_with_robot2_replaced(self):
+        self.cmds[1] = robot2_cmd(self.cmds[1])
         start(self)
 
-    monkeypatch.setattr(realtime._Controllers, "start", start_with_a_dead_robot2)
+    monkeypatch.setattr(realtime._Controllers, "start", start_with_robot2_replaced)
     scenario = _scenario(tmp_path, "scenario.toml", dt=FAULT_DT, duration=1.0)
     out = tmp_path / "run"
-    from conftest import run_cli
-
     rc, _, err = run_cli(["run", str(scenario), "--realtime", "--out", str(out), "--quiet"])
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert rc == 3 and len(lines) == 1, lines
-    assert lines[0] == ("wmr-cosim: error: controller process of robot2 failed before the run: killed by SIGKILL; "
-                        "nothing written")
     assert not out.exists() and not list(tmp_path.glob(".run.*"))
     _no_leftovers(str(tmp_path))  # (the controllers ran on the stage's resolved scenario, in tmp_path)
+    return lines[0]
+
+
+def test_a_controller_dying_before_the_steps_is_one_line_exit_3_and_nothing_written(tmp_path, monkeypatch):
+    """`run --realtime` whose robot2 controller process is killed (SIGKILL) before the steps begin: one line
+    naming the robot and the signal, exit 3 (the run's environment, as a lost bus), no run directory, no
+    stage, no controller process left."""
+    line = _refused_before_the_steps(tmp_path, monkeypatch, lambda cmd: [
+        sys.executable, "-c", "import os, signal; os.kill(os.getpid(), signal.SIGKILL)"])
+    assert line == ("wmr-cosim: error: controller process of robot2 failed before the run: killed by SIGKILL; "
+                    "nothing written")
 
 
 def test_a_controller_process_that_cannot_start_is_one_line_exit_3_and_nothing_written(tmp_path, monkeypatch):
     """robot2's controller cannot be started (its interpreter not executable for this user, as for a
     user without access to the venv's Python): one line naming the robot and the OS's reason, exit 3,
     no run directory, no stage, and robot1's controller, already started, is not left running."""
-    from wmr_cosim.cosim import realtime
-
     noexec = tmp_path / "python-not-executable"
     noexec.write_text("#!/bin/sh\n")
     noexec.chmod(0o644)
-    start = realtime._Controllers.start
-
-    def start_with_robot2_unstartable(self):
-        self.cmds[1] = [str(noexec)] + self.cmds[1][1:]
-        start(self)
-
-    monkeypatch.setattr(realtime._Controllers, "start", start_with_robot2_unstartable)
-    scenario = _scenario(tmp_path, "scenario.toml", dt=FAULT_DT, duration=1.0)
-    out = tmp_path / "run"
-    from conftest import run_cli
-
-    rc, _, err = run_cli(["run", str(scenario), "--realtime", "--out", str(out), "--quiet"])
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert rc == 3 and len(lines) == 1, lines
-    assert lines[0] == (f"wmr-cosim: error: controller process of robot2 cannot start: {noexec}: Permission denied; "
-                        "nothing written")
-    assert not out.exists() and not list(tmp_path.glob(".run.*"))
-    _no_leftovers(str(tmp_path))
+    line = _refused_before_the_steps(tmp_path, monkeypatch, lambda cmd: [str(noexec)] + cmd[1:])
+    assert line == (f"wmr-cosim: error: controller process of robot2 cannot start: {noexec}: Permission denied; "
+                    "nothing written")
