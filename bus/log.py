@@ -122,9 +122,6 @@ class _OnChannel(can.Listener):
     def stop(self) -> None:
         self.inner.stop()
 
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
-
 
 GZIP_LEVEL = 6  # .log.gz: see CandumpWriter
 WRITE_FRAMES = 4096  # frames buffered between writes
@@ -292,7 +289,7 @@ def _mf4_writer(path: str | Path, bus_channel: int = 0) -> can.Listener:
             elif ts > self.last_timestamp:
                 self.last_timestamp = ts
             self._ts.append(ts - self._start_time)
-            self._rows.append((msg.channel, msg.arbitration_id, msg.is_extended_id, msg.is_fd, msg.bitrate_switch,
+            self._rows.append((msg.arbitration_id, msg.is_extended_id, msg.is_fd, msg.bitrate_switch,
                                msg.error_state_indicator, msg.dlc, bytes(msg.data), msg.is_rx))
             if len(self._rows) >= MF4_BLOCK:
                 self._flush_rows()
@@ -303,7 +300,7 @@ def _mf4_writer(path: str | Path, bus_channel: int = 0) -> can.Listener:
                 return
             n = len(rows)
             rec = np.zeros(n, dtype=STD_DTYPE)
-            _, fid, ext, fd, brs, esi, dlc, data, rx = zip(*rows)
+            fid, ext, fd, brs, esi, dlc, data, rx = zip(*rows)
             rec["CAN_DataFrame.BusChannel"] = bus_channel  # the log's channel (channel_number), not msg.channel
             rec["CAN_DataFrame.ID"] = fid
             rec["CAN_DataFrame.IDE"] = ext

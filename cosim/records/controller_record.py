@@ -130,9 +130,8 @@ def load_record(path: str | Path, sc, r: int) -> dict:
     if meta.get("robot") != sc.robots[r].name:
         raise RecordError(f"{path}: a record of {meta.get('robot')!r}, not of {sc.robots[r].name}")
     n = len(d["k"])
-    if d.setdefault("ref_delay", np.zeros(n, dtype=np.int64)).shape != (n,):
-        raise RecordError(f"{path}: inconsistent array shapes")
-    if d["tel"].shape != (n, tl.TEL_SIZE) or d["vel"].shape != (n, 2) or d["w_norm"].shape != (n, 2):
+    if (d["tel"].shape != (n, tl.TEL_SIZE) or d["vel"].shape != (n, 2) or d["w_norm"].shape != (n, 2)
+            or d.setdefault("ref_delay", np.zeros(n, dtype=np.int64)).shape != (n,)):
         raise RecordError(f"{path}: inconsistent array shapes")
     return d
 
@@ -142,8 +141,9 @@ def merge_records(trace: Trace, sc, records: dict[int, dict],
     """A copy of the plant side's `trace` with every recorded robot's controller series (z,
     |z|/l_e, f^, true f, beta^, weight norms, W^ snapshots) at the sample index k // record_every,
     the desired position of the reference the controller tracked (behind the schedule by its
-    `ref_delay` steps, which hold between its samples, after a re-entry); and the controllers' fault series summed per sample ({name: values}, forward-filled
-    between a controller's samples), to add to the plant side's. `X` (robots x samples x 6, the
+    `ref_delay` steps, which hold between its samples, after a re-entry); and the controllers'
+    fault series summed per sample ({name: values}, held between a controller's samples), to add
+    to the plant side's. `X` (robots x samples x 6, the
     sampler's NN-input array, as lockstep's sampler fills it): the recorded NN inputs go in too."""
     tr = trace.truncated()
     n = tr.n
@@ -172,33 +172,17 @@ def merge_records(trace: Trace, sc, records: dict[int, dict],
             out.f[r, jj] = true_f_scalar(plant, t[tl.TEL_X5], t[tl.TEL_X4], t[tl.TEL_XI1], t[tl.TEL_XI2],
                                          t[tl.TEL_XV1], t[tl.TEL_XV2], t[tl.TEL_DXV1], t[tl.TEL_DXV2],
                                          vel[i, 0], vel[i, 1])
-        delay = d.get("ref_delay")
-        if delay is not None and len(delay) == len(k) and np.any(delay[ok]):
-            held = np.zeros(n, dtype=np.int64)
-            have = np.zeros(n, dtype=bool)
-            held[j], have[j] = delay[ok], True
+        delay = d["ref_delay"][ok]
+        if np.any(delay):  # the delay holds between the controller's samples
             traj = sc.robots[r].make_trajectory()
             dt = sc.run.dt
-            last = 0
-            for jj in range(n):  # the delay holds between the controller's samples
-                if have[jj]:
-                    last = int(held[jj])
-                if last:
-                    out.xd[r, jj], out.yd[r, jj] = traj.position((jj * re - last) * dt)
+            for jj, dl in enumerate(_held(n, j, delay)):
+                if dl:
+                    out.xd[r, jj], out.yd[r, jj] = traj.position((jj * re - int(dl)) * dt)
         fr = d["faults"]
         if len(fr) == len(k):
             any_faults = True
-            fr = fr[ok]
-            col = np.zeros((n, len(CONTROLLER_SERIES)))
-            have = np.zeros(n, dtype=bool)
-            col[j], have[j] = fr, True
-            last = np.zeros(len(CONTROLLER_SERIES))
-            for jj in range(n):  # forward fill: a counter holds its value between samples
-                if have[jj]:
-                    last = col[jj]
-                else:
-                    col[jj] = last
-            faults += col
+            faults += _held(n, j, fr[ok])  # a counter holds its value between samples
     if N:
         idx = {k: m for m, k in enumerate(snap_k)}
         out.w_snap_t[:len(snap_k)] = np.asarray(snap_k, dtype=float) * sc.run.dt
@@ -208,6 +192,15 @@ def merge_records(trace: Trace, sc, records: dict[int, dict],
         out.n_snap = len(snap_k)
     series = {name: faults[:, i] for i, name in enumerate(CONTROLLER_SERIES)} if any_faults else {}
     return out, series
+
+
+def _held(n: int, j: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """`values` recorded at the increasing sample indices `j`, held over all `n` samples: each
+    sample gets the last value recorded at or before it, zero before the first."""
+    out = np.zeros((n, *values.shape[1:]), dtype=values.dtype)
+    pos = np.searchsorted(j, np.arange(n), side="right") - 1  # the last recorded sample at or before each
+    out[pos >= 0] = values[pos[pos >= 0]]
+    return out
 
 
 assert set(CONTROLLER_SERIES) <= set(FAULT_SERIES)
