@@ -5,12 +5,14 @@ load of a shared machine hits all of them alike):
   * the monolithic loop (`benchmarks/monolithic.py`: the same 3 robots, controller kernels,
     2 ms control step and plant equations, RK4 with the FMU's substep; no bus, no log), as one
     numba function ("njit", the cost floor) and as a Python loop over compiled kernels
-    ("python", what a hand-written script does);
+    ("python", what a hand-written script does), and that Python loop with the FMUs as plants
+    ("fmu": the floor of any Python master stepping these FMUs, the bus costing nothing);
   * the lockstep co-simulation (3 WMRPlant FMUs, 3 controller nodes, modelled CAN FD
     arbitration and latency, every frame delivered and written to the candump log, the trace)
     with the direct transport (the default) and with the python-can transport (the reference
     path through python-can's virtual bus);
-  * the ratios co-simulation / monolithic (target of issue 16: <= 1.0).
+  * the ratios co-simulation / monolithic (target of issue 16: <= 1.0), and "fmu" / "njit" and
+    "fmu" / "python": what stepping the FMUs through fmpy alone costs against those targets.
 With --process, also whole processes as a user runs them (start-up and run files included):
 `wmr-cosim run SCENARIO --duration D` against `python benchmarks/monolithic.py --duration D`.
 
@@ -72,11 +74,12 @@ def main() -> None:
     sc = with_h_max(fit_window(load_scenario(SCENARIO).replace_run(duration=args.duration)), args.h_max)
     T, n = sc.run.duration, sc.run.n_steps
     h = sc.robots[0].plant.h_max
-    names = ["monolithic njit", "monolithic python", "cosim direct"] + ([] if args.no_python_can else ["cosim python-can"])
+    names = ["monolithic njit", "monolithic python", "monolithic fmu", "cosim direct"] + ([] if args.no_python_can else ["cosim python-can"])
     best = {k: float("inf") for k in names}
     for _ in range(args.repeat):
         best["monolithic njit"] = min(best["monolithic njit"], monolithic.run(sc, "njit")[0])
         best["monolithic python"] = min(best["monolithic python"], monolithic.run(sc, "python")[0])
+        best["monolithic fmu"] = min(best["monolithic fmu"], monolithic.run(sc, "fmu")[0])
         best["cosim direct"] = min(best["cosim direct"], run_cosim(sc, "direct", args.log or None))
         if not args.no_python_can:
             best["cosim python-can"] = min(best["cosim python-can"], run_cosim(sc, "python-can", args.log or None))
@@ -85,7 +88,10 @@ def main() -> None:
           f"best of {args.repeat}; load {os.getloadavg()[0]:.1f}")
     for k in names:
         print(f"  {k:18s} wall {best[k]:7.3f} s  {best[k] / n * 1e6:7.1f} us/step  rtf {T / best[k]:7.1f}")
-    for c in names[2:]:
+    for m in names[:2]:
+        print(f"  monolithic fmu / {m}: {best['monolithic fmu'] / best[m]:5.2f}   (no transport can take a "
+              f"co-simulation of these FMUs below this)")
+    for c in names[3:]:
         for m in names[:2]:
             print(f"  {c} / {m}: {best[c] / best[m]:5.2f}   (target <= 1.0)")
     if not args.no_python_can:

@@ -14,9 +14,12 @@ Two forms, both kept here so the co-simulation is measured against them in one r
 * ``loop="python"``: a Python loop over steps and robots calling the compiled controller
   kernel and a compiled RK4 plant step per robot (what a hand-written script does);
 * ``loop="njit"``: the whole loop in one numba function (the cost floor: physics and
-  controllers only, no interpreter in the step).
+  controllers only, no interpreter in the step);
+* ``loop="fmu"``: the Python loop with the plants as the co-simulation's FMUs (`PlantFMU`,
+  fmi2SetReal / fmi2DoStep / fmi2GetReal through ctypes) instead of the compiled RK4 step:
+  the floor of any Python master stepping these FMUs, with a bus that costs nothing.
 
-Usage: python benchmarks/monolithic.py [--duration 60] [--loop python|njit]   (prints wall time)
+Usage: python benchmarks/monolithic.py [--duration 60] [--loop python|njit|fmu]   (prints wall time)
 """
 from __future__ import annotations
 
@@ -164,8 +167,10 @@ def run(sc, loop: str = "njit") -> tuple[float, np.ndarray, np.ndarray]:
         t0 = time.perf_counter()
         _loop(n, dt, nsub, period, A, pp, S, *args, held, out_pose, out_u)
         return time.perf_counter() - t0, out_pose, out_u
-    plant_step(pp[0], S[0].copy(), 0.0, 0.0, dt, nsub)  # compile / load the cache
     nbrs = [[j for j in range(R) if A[i, j] != 0] for i in range(R)]
+    if loop == "fmu":
+        return _fmu_loop(sc, ctrls, S, nbrs, period, out_pose, out_u)
+    plant_step(pp[0], S[0].copy(), 0.0, 0.0, dt, nsub)  # compile / load the cache
     t0 = time.perf_counter()
     for k in range(n):
         t = k * dt
@@ -183,10 +188,46 @@ def run(sc, loop: str = "njit") -> tuple[float, np.ndarray, np.ndarray]:
     return time.perf_counter() - t0, out_pose, out_u
 
 
+def _fmu_loop(sc, ctrls, S, nbrs, period, out_pose, out_u) -> tuple[float, np.ndarray, np.ndarray]:
+    """The Python loop of `run` with the FMUs as plants (the assembly's construction)."""
+    from dataclasses import asdict
+
+    from wmr_cosim.plant_fmus import OUTPUT_NAMES
+    from wmr_cosim.plant_fmus.fmu import PlantFMU
+
+    R, n, dt = sc.n_robots, sc.run.n_steps, sc.run.dt
+    plants = [PlantFMU(params=asdict(rb.plant), x0=S[r, 1], y0=S[r, 2], theta0=S[r, 3], v0=S[r, 4],
+                       omega0=S[r, 5], name=rb.name) for r, rb in enumerate(sc.robots)]
+    ix = [OUTPUT_NAMES.index(k) for k in ("x", "y", "theta", "v", "omega")]
+    pick = lambda y: [y[j] for j in ix]  # noqa: E731  (Python floats: the kernel's signature in a co-simulation)
+    try:
+        Y = [pick(p.outputs().tolist()) for p in plants]
+        spare, _ = build(sc)  # load the kernel's cache outside the timing (controllers of their own)
+        spare[0].step(0.0, tuple(Y[0][:3]), tuple(Y[0][3:]))
+        t0 = time.perf_counter()
+        for k in range(n):
+            t = k * dt
+            for i in range(R):
+                y = Y[i]
+                uR, uL = ctrls[i].step(t, (y[0], y[1], y[2]), (y[3], y[4]))
+                out_u[i, k] = uR, uL
+            if k % period == 0:
+                for i in range(R):
+                    for j in nbrs[i]:
+                        ctrls[i].set_neighbour(j, ctrls[j].W)
+            for i in range(R):
+                Y[i] = y = pick(plants[i].step(out_u[i, k, 0], out_u[i, k, 1], dt).tolist())
+                out_pose[i, k] = y[:3]
+        return time.perf_counter() - t0, out_pose, out_u
+    finally:
+        for p in plants:
+            p.close()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=60.0)
-    ap.add_argument("--loop", choices=("python", "njit"), default="njit")
+    ap.add_argument("--loop", choices=("python", "njit", "fmu"), default="njit")
     ap.add_argument("--scenario", default=str(SCENARIO))
     args = ap.parse_args()
     sc = load_scenario(args.scenario).replace_run(duration=args.duration)
