@@ -243,13 +243,13 @@ def test_empty_trace_is_refused(tmp_path):
 
 
 def test_write_3_robots_50k_samples_by_columns(tmp_path):
-    """3.5 M scalars, column logging: every sample of a series comes back, in time order. The write
-    time (0.4-0.55 s measured on a loaded 2-core machine) is printed by
-    `benchmarks/bench_recorder.py --test-size`; the bound here only catches per-sample logging
-    (minutes), 18x above the loaded figure."""
+    """3.5 M scalars, column logging: every sample of a series comes back, in time order, when the
+    row bound allows them all. The write time (0.4-0.55 s measured on a loaded 2-core machine) is
+    printed by `benchmarks/bench_recorder.py --test-size`; the bound here only catches per-sample
+    logging (minutes), 18x above the loaded figure."""
     tr = synthetic_trace(3, 50_000, n_weights=64, n_snap=50)
     t0 = time.perf_counter()
-    write_rrd(tr, tmp_path / "big0.rrd")
+    write_rrd(tr, tmp_path / "big0.rrd", max_rows=50_000)
     wall = time.perf_counter() - t0
     assert wall < 10.0, f"write_rrd took {wall:.2f} s"
     t_ns, vals = read_series(tmp_path / "big0.rrd", "/robot3/z/z2")
@@ -257,6 +257,42 @@ def test_write_3_robots_50k_samples_by_columns(tmp_path):
     np.testing.assert_array_equal(np.asarray(vals)[:, 0], tr.z[2, :50_000, 1])
     np.testing.assert_array_equal(np.asarray(t_ns), np.round(tr.t[:50_000] * 1e9).astype(np.int64))
 
+
+def test_long_series_are_drawn_from_their_envelope(tmp_path):
+    """At the default bound (20 000 rows) a 50 000-sample series keeps, of every bucket of 5
+    consecutive samples, the samples holding its minimum and maximum (computed here by reshaping),
+    real samples only, and the file shrinks accordingly; a 4-column entity keeps every column's
+    extremes; points (weight exchanges) are not decimated."""
+    from wmr_cosim.cosim.records.recorder import MAX_SERIES_ROWS
+
+    n = 50_000
+    tr = synthetic_trace(3, n, n_weights=64, n_snap=50)
+    tr.z[2, 31_337, 1] = 5.0  # a one-sample spike
+    write_rrd(tr, tmp_path / "full.rrd", max_rows=n)
+    tex = (np.arange(0, 3.0, 0.5), np.arange(6.0), ["frames"])
+    write_rrd(tr, tmp_path / "env.rrd", extra_scalars={"bus/weight_exchange/robot1": tex})
+    assert MAX_SERIES_ROWS == 20_000
+    t_ns, vals = read_series(tmp_path / "env.rrd", "/robot3/z/z2")
+    v = np.asarray(vals)[:, 0]
+    t_ns = np.asarray(t_ns)
+    assert len(v) <= MAX_SERIES_ROWS + 2 and np.all(np.diff(t_ns) > 0)
+    idx = np.searchsorted(np.round(tr.t[:n] * 1e9).astype(np.int64), t_ns)
+    np.testing.assert_array_equal(v, tr.z[2, idx, 1])  # real samples
+    buckets = tr.z[2, :n, 1].reshape(-1, 5)
+    shown = np.zeros(n, dtype=bool)
+    shown[idx] = True
+    assert {0, n - 1} <= set(idx.tolist())
+    lo = np.arange(0, n, 5) + buckets.argmin(axis=1)
+    hi = np.arange(0, n, 5) + buckets.argmax(axis=1)
+    assert shown[lo].all() and shown[hi].all() and 5.0 in v
+    _, zr = read_series(tmp_path / "env.rrd", "/robot1/z_ratio")
+    zr = np.asarray(zr)
+    for j in range(4):
+        assert zr[:, j].max() == tr.z_ratio[0, :n, j].max() and zr[:, j].min() == tr.z_ratio[0, :n, j].min()
+    _, pts = read_series(tmp_path / "env.rrd", "/bus/weight_exchange/robot1")
+    assert len(pts) == 6
+    full, env = (tmp_path / "full.rrd").stat().st_size, (tmp_path / "env.rrd").stat().st_size
+    assert env < 0.6 * full, (env, full)
 
 
 def test_recording_name_and_properties_from_meta(recorded):

@@ -22,6 +22,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+from .envelope import envelope_rows  # noqa: E402
 from .trace import Trace, TraceError  # noqa: E402
 
 __all__ = ["plot_tracking_errors", "plot_approximation", "plot_weight_norms", "plot_weights", "plot_xy",
@@ -42,29 +43,14 @@ def _color(r: int) -> str:
 
 
 def decimate(t: np.ndarray, y: np.ndarray, max_points: int = MAX_POINTS) -> tuple[np.ndarray, np.ndarray]:
-    """Min/max envelope decimation: at most ~max_points points, extremes of every bucket kept."""
+    """Min/max envelope decimation (`envelope.envelope_rows`): at most ~max_points points, the
+    extremes of every bucket kept."""
     t = np.asarray(t)
     y = np.asarray(y)
-    n = t.shape[0]
-    if n <= max_points:
+    if t.shape[0] <= max_points:
         return t, y
-    nb = max(1, max_points // 2)
-    size = int(np.ceil(n / nb))
-    pad = nb * size - n
-    tt = np.concatenate([t, np.full(pad, t[-1])]).reshape(nb, size)
-    yy = np.concatenate([y, np.full(pad, y[-1])]).reshape(nb, size)
-    with np.errstate(invalid="ignore"):
-        finite = np.isfinite(yy)
-        any_finite = finite.any(axis=1)
-        lo = np.where(finite, yy, np.inf).argmin(axis=1)
-        hi = np.where(finite, yy, -np.inf).argmax(axis=1)
-    first = np.minimum(lo, hi)
-    second = np.maximum(lo, hi)
-    rows = np.arange(nb)
-    t_out = np.stack([tt[rows, first], tt[rows, second]], axis=1).reshape(-1)
-    y_out = np.stack([yy[rows, first], yy[rows, second]], axis=1)
-    y_out[~any_finite] = np.nan
-    return t_out, y_out.reshape(-1)
+    idx = envelope_rows(y, max_points - 2)  # (room for the first and last sample)
+    return t[idx], y[idx]
 
 
 def _valid(trace: Trace, what: str) -> Trace:

@@ -5,7 +5,11 @@
 
 Everything is logged in columns from the numpy buffers (`send_columns`, one call per
 entity; ~10-100 ns per scalar), styling once as static data, the layout as a
-blueprint saved into the same file. Nothing opens a socket or starts a viewer.
+blueprint saved into the same file. A line series longer than `MAX_SERIES_ROWS` samples
+(20 000: 200 s at the default 10 ms record period) is drawn from its min/max envelope
+(`envelope.envelope_rows`: in each of 10 000 buckets the samples holding each column's extremes,
+real samples only), so the file stays bounded for long runs and many robots; every sample is in
+trace.npz. Points (weight exchanges) and text logs are never decimated. Nothing opens a socket or starts a viewer.
 Open the file with the Rerun viewer of the same version (0.41).
 
 Timeline: ``sim_time``, a duration (simulated seconds).
@@ -76,6 +80,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from .envelope import envelope_rows
 from .trace import Trace, TraceError
 
 __all__ = ["write_rrd", "RrdRecorder", "robot_colors", "Z_NAMES", "TIMELINE", "about_texts", "add_about", "bus_layout"]
@@ -91,6 +96,7 @@ POSE_NAMES = ("theta",)  # x, y, xd, yd are in /map
 BARRIER_COLOR = (220, 50, 50)
 MAX_MAP_POINTS = 100_000  # per line strip; longer paths are strided
 MAX_MARKER_ROWS = 10_000  # moving position markers: enough for scrubbing, small in the file
+MAX_SERIES_ROWS = 20_000  # line series: longer ones are drawn from their min/max envelope
 
 # matplotlib's tab10, so plots and recording agree on colours
 _TAB10 = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
@@ -129,8 +135,10 @@ class RrdRecorder:
     """
 
     def __init__(self, path: str | Path, blueprint: rrb.Blueprint | None, *,
-                 application_id: str = "wmr-cosim", recording_id: str | None = None):
+                 application_id: str = "wmr-cosim", recording_id: str | None = None,
+                 max_rows: int = MAX_SERIES_ROWS):
         self.path = Path(path)
+        self.max_rows = int(max_rows)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         rid = recording_id if recording_id is not None else uuid.uuid4().hex
         self.rec = rr.RecordingStream(application_id, recording_id=rid, send_properties=False)
@@ -148,11 +156,15 @@ class RrdRecorder:
                            colors: Sequence[Sequence[int]] | Sequence[int] | None = None,
                            widths: Sequence[float] | float | None = None, points: bool = False) -> None:
         """Send a (T,) or (T, k) array as one Scalars entity over sim_time; styling as static
-        (`points`: markers instead of lines, for events such as weight exchanges)."""
+        (`points`: markers instead of lines, for events such as weight exchanges). Lines of
+        more than `max_rows` samples: their min/max envelope (module docstring)."""
         t = np.ascontiguousarray(t, dtype=np.float64)
         v = np.ascontiguousarray(values, dtype=np.float64)
         if v.shape[0] != t.shape[0]:
             raise ValueError(f"{entity}: {v.shape[0]} values for {t.shape[0]} times")
+        if not points and t.shape[0] > self.max_rows:
+            idx = envelope_rows(v, self.max_rows)
+            t, v = t[idx], v[idx]
         if points:
             self.rec.log(entity, rr.SeriesPoints(colors=colors, names=names, marker_sizes=widths), static=True)
         elif names is not None or colors is not None or widths is not None:
@@ -415,7 +427,8 @@ def write_rrd(trace: Trace, path: str | Path, *, bounds: Sequence[float] | None 
               application_id: str = "wmr-cosim", recording_id: str | None = None,
               extra_scalars: Mapping[str, tuple] | None = None,
               events: Iterable[tuple] | None = None, top_k: int = 8, scenario_toml: str | None = None,
-              metrics: Mapping | None = None, verdicts: Mapping[str, bool] | None = None) -> Path:
+              metrics: Mapping | None = None, verdicts: Mapping[str, bool] | None = None,
+              max_rows: int = MAX_SERIES_ROWS) -> Path:
     """Write `trace` (valid part) to `path` with the default blueprint. Returns the path.
 
     bounds:         l_e (4 numbers) for the barrier lines; default the trace's own `l_e`.
@@ -426,6 +439,7 @@ def write_rrd(trace: Trace, path: str | Path, *, bounds: Sequence[float] | None 
     events:         iterable of (t, text) or (t, text, level) -> /events
     scenario_toml, metrics, verdicts: the run's resolved scenario text, metrics dict and the
                     paper's verdicts -> /about/{scenario,metrics,verdicts} (text documents)
+    max_rows:       line series longer than this are drawn from their min/max envelope
     """
     if trace.n < 1:
         raise TraceError("the trace is empty (no samples recorded): nothing to write to a recording")
@@ -437,7 +451,8 @@ def write_rrd(trace: Trace, path: str | Path, *, bounds: Sequence[float] | None 
     bp = make_blueprint(trace.names, with_extras=bool(extras), with_events=bool(ev), about=tuple(about),
                         bus_kinds=kinds, with_exchanges=any(k.startswith("weight_exchange/") for k in bus),
                         bus_logs=[k for k in bus if _is_text_log(bus[k])], with_counts="exchange_counts" in bus)
-    with RrdRecorder(path, bp, application_id=application_id, recording_id=recording_id) as rec:
+    with RrdRecorder(path, bp, application_id=application_id, recording_id=recording_id,
+                     max_rows=max_rows) as rec:
         rec.log_trace(trace, bounds=bounds, top_k=top_k)
         rec.log_about(about)
         for name, spec in extras.items():
