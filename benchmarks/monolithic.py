@@ -171,21 +171,37 @@ def run(sc, loop: str = "njit") -> tuple[float, np.ndarray, np.ndarray]:
     if loop == "fmu":
         return _fmu_loop(sc, ctrls, S, nbrs, period, out_pose, out_u)
     plant_step(pp[0], S[0].copy(), 0.0, 0.0, dt, nsub)  # compile / load the cache
+    Y = [S[i, 1:6] for i in range(R)]  # views: plant_step updates S in place
+
+    def advance(i, uR, uL):
+        plant_step(pp[i], S[i], uR, uL, dt, nsub)
+        return Y[i]
+
+    return _python_loop(sc, ctrls, nbrs, period, Y, advance, out_pose, out_u), out_pose, out_u
+
+
+def _python_loop(sc, ctrls, nbrs, period, Y, advance, out_pose, out_u) -> float:
+    """The hand-written loop of the "python" and "fmu" forms: Y[i] is robot i's (x, y, theta, v,
+    omega), ``advance(i, u_R, u_L)`` its plant over one step (returns the new Y[i]); the wall
+    time of the loop, the kernel's cache loaded before it."""
+    R, n, dt = sc.n_robots, sc.run.n_steps, sc.run.dt
+    spare, _ = build(sc)  # controllers of their own: load the kernel's cache outside the timing
+    spare[0].step(0.0, (Y[0][0], Y[0][1], Y[0][2]), (Y[0][3], Y[0][4]))
     t0 = time.perf_counter()
     for k in range(n):
         t = k * dt
         for i in range(R):
-            s = S[i]
-            uR, uL = ctrls[i].step(t, (s[1], s[2], s[3]), (s[4], s[5]))
+            y = Y[i]
+            uR, uL = ctrls[i].step(t, (y[0], y[1], y[2]), (y[3], y[4]))
             out_u[i, k] = uR, uL
         if k % period == 0:
             for i in range(R):
                 for j in nbrs[i]:
                     ctrls[i].set_neighbour(j, ctrls[j].W)
         for i in range(R):
-            plant_step(pp[i], S[i], out_u[i, k, 0], out_u[i, k, 1], dt, nsub)
-            out_pose[i, k] = S[i, 1:4]
-    return time.perf_counter() - t0, out_pose, out_u
+            Y[i] = y = advance(i, out_u[i, k, 0], out_u[i, k, 1])
+            out_pose[i, k] = y[:3]
+    return time.perf_counter() - t0
 
 
 def _fmu_loop(sc, ctrls, S, nbrs, period, out_pose, out_u) -> tuple[float, np.ndarray, np.ndarray]:
@@ -195,30 +211,18 @@ def _fmu_loop(sc, ctrls, S, nbrs, period, out_pose, out_u) -> tuple[float, np.nd
     from wmr_cosim.plant_fmus import OUTPUT_NAMES
     from wmr_cosim.plant_fmus.fmu import PlantFMU
 
-    R, n, dt = sc.n_robots, sc.run.n_steps, sc.run.dt
+    dt = sc.run.dt
     plants = [PlantFMU(params=asdict(rb.plant), x0=S[r, 1], y0=S[r, 2], theta0=S[r, 3], v0=S[r, 4],
                        omega0=S[r, 5], name=rb.name) for r, rb in enumerate(sc.robots)]
     ix = [OUTPUT_NAMES.index(k) for k in ("x", "y", "theta", "v", "omega")]
-    pick = lambda y: [y[j] for j in ix]  # noqa: E731  (Python floats: the kernel's signature in a co-simulation)
+
+    def advance(i, uR, uL):
+        y = plants[i].step(uR, uL, dt).tolist()  # Python floats: the kernel's signature in a co-simulation
+        return [y[j] for j in ix]
+
     try:
-        Y = [pick(p.outputs().tolist()) for p in plants]
-        spare, _ = build(sc)  # load the kernel's cache outside the timing (controllers of their own)
-        spare[0].step(0.0, tuple(Y[0][:3]), tuple(Y[0][3:]))
-        t0 = time.perf_counter()
-        for k in range(n):
-            t = k * dt
-            for i in range(R):
-                y = Y[i]
-                uR, uL = ctrls[i].step(t, (y[0], y[1], y[2]), (y[3], y[4]))
-                out_u[i, k] = uR, uL
-            if k % period == 0:
-                for i in range(R):
-                    for j in nbrs[i]:
-                        ctrls[i].set_neighbour(j, ctrls[j].W)
-            for i in range(R):
-                Y[i] = y = pick(plants[i].step(out_u[i, k, 0], out_u[i, k, 1], dt).tolist())
-                out_pose[i, k] = y[:3]
-        return time.perf_counter() - t0, out_pose, out_u
+        Y = [[y[j] for j in ix] for y in (p.outputs().tolist() for p in plants)]
+        return _python_loop(sc, ctrls, nbrs, period, Y, advance, out_pose, out_u), out_pose, out_u
     finally:
         for p in plants:
             p.close()

@@ -7,7 +7,8 @@ fmpy (an independent implementation of the same equations, in C).
 """
 from __future__ import annotations
 
-import importlib.util
+import importlib
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,10 +21,13 @@ ROOT = Path(__file__).resolve().parent.parent
 
 @pytest.fixture(scope="module")
 def monolithic():
-    spec = importlib.util.spec_from_file_location("monolithic", ROOT / "benchmarks" / "monolithic.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    # imported by name, as bench_cosim.py does: numba's on-disk cache records the module it
+    # compiled in, and a module loaded from a spec outside sys.modules poisons that cache
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        return importlib.import_module("monolithic")
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
 
 
 @pytest.fixture(scope="module")
