@@ -140,6 +140,9 @@ def load_knowledge(path: str | Path, expect_grid: RBFSpec | None = None,
                    expect_robots: int | None = None) -> Knowledge:
     npz, meta_path = _paths(path)
     where = str(meta_path)
+    for f in (meta_path, npz):
+        if f.exists() and not f.is_file():  # a directory, or a FIFO that reading would block on
+            raise KnowledgeError(f"{f}: not a regular file")
     try:
         meta = json.loads(meta_path.read_text())
     except FileNotFoundError:

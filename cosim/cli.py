@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import argparse
 import errno
+import math
 import os
 import signal
 import sys
@@ -119,13 +120,18 @@ def _workers(text: str) -> int:
     return n
 
 
+MAX_SECONDS = 1e6  # = scenario.MAX_DURATION (not imported: the parser stays light); tests check it
+
+
 def _positive(text: str) -> float:
     try:
         v = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
-    if not (v > 0 and v < 1e7):
-        raise argparse.ArgumentTypeError(f"must be > 0 s, got {text}")
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number of seconds, got {text}")
+    if not 0 < v <= MAX_SECONDS:
+        raise argparse.ArgumentTypeError(f"must be > 0 s and at most {MAX_SECONDS:g} s, got {text}")
     return v
 
 

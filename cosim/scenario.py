@@ -346,6 +346,8 @@ def load_scenario(path: str | Path, overrides: Mapping[str, Any] | None = None) 
     before it is validated (the CLI's ``--key-file``: a scenario with ``security.auth``
     and no key file of its own is valid with it)."""
     path = Path(path)
+    if path.exists() and not path.is_file() and not path.is_dir():  # reading a FIFO would block for ever
+        raise ScenarioError("", f"scenario path is not a regular file (a FIFO, socket or device): {path}")
     try:
         raw = path.read_bytes()
     except FileNotFoundError:
@@ -844,7 +846,31 @@ def _check_barriers(c: ControllerParams, robots: list[RobotConfig]) -> None:
                 fld = "x0" if j < 2 else "xi0"
                 shown = f"{q:.3g}" if math.isfinite(q) else str(q)
                 raise ScenarioError(f"robots[{k}].{fld}", f"initial state outside the barrier bounds "
-                                    f"(|{_Z_LABELS[j]}|/{_LE_LABELS[j]} = {shown})")
+                                    f"(|{_Z_LABELS[j]}|/{_LE_LABELS[j]} = {shown} with {fld} = "
+                                    f"{_fmt_vec(r.x0 if j < 2 else r.xi0)}); {_start_hint(c, r, j)}")
+
+
+def _fmt_vec(v) -> str:
+    return "[" + ", ".join(f"{float(x):.4g}" for x in v) + "]"
+
+
+def _start_hint(c: ControllerParams, r: RobotConfig, j: int) -> str:
+    """What initial state would start robot `r` on its trajectory: for z1, z2 (x0) the
+    trajectory's chained state at t = 0; for z3 (xi0, the default is at rest) the velocity the
+    kinematic law asks for there: xi1 = xi_v1 (independent of xi), then xi2 = xi_v2 at that xi1,
+    which makes z3 = 0 exactly."""
+    from wmr_cosim.controller.kinematics import kinematic_laws
+    from wmr_cosim.controller.trajectory import REF_X1, REF_X2, REF_X3
+
+    try:
+        ref = r.make_trajectory().chained(0.0)
+        if j < 2:
+            return f"the trajectory starts at x0 = {_fmt_vec((ref[REF_X1], ref[REF_X2], ref[REF_X3]))}"
+        xv1 = float(kinematic_laws(c, ref, r.x0, r.xi0, (0.0, 0.0)).xi_v[0])
+        xv2 = float(kinematic_laws(c, ref, r.x0, (xv1, 0.0), (0.0, 0.0)).xi_v[1])
+    except (ValueError, ArithmeticError):
+        return "set x0 and xi0 near the trajectory's start"
+    return f"xi0 = {_fmt_vec((xv1, xv2))} starts on the kinematic law (z3 = 0)"
 
 
 def _check_consensus(rho: float, graph: np.ndarray, period: float) -> None:

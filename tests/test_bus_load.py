@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import fields, replace
 
 import numpy as np
@@ -222,6 +223,11 @@ def test_cli_bus_load_bad_fields_exit_2(tmp_path, capsys, bus, msg):
 def test_cli_bus_load_missing_and_broken_files(tmp_path, capsys):
     assert main(["bus-load", str(tmp_path / "nope.toml")]) == 2
     assert "scenario file not found" in capsys.readouterr().err
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)  # opening it to read would block until a writer came: refused before that
+    assert main(["bus-load", str(fifo)]) == 2
+    err = capsys.readouterr().err
+    assert "not a regular file" in err and "fifo.toml" in err and err.count("\n") == 1
     bad = tmp_path / "bad.toml"
     bad.write_text("[bus\nurl = 3")
     assert main(["bus-load", str(bad)]) == 2

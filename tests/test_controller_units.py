@@ -1,6 +1,7 @@
 """Unit tests of controller/: each part against an independent expectation."""
 import json
 import math
+import os
 import pickle
 import zipfile
 
@@ -235,11 +236,16 @@ def _corrupt(tmp_path, how):
     elif how == "wrong-format":
         m["format"] = "something-else"
         meta.write_text(json.dumps(m))
+    elif how in ("fifo-json", "fifo-npz"):  # reading either would block until a writer came
+        f = meta if how == "fifo-json" else npz
+        f.unlink()
+        os.mkfifo(f)
     return npz
 
 
 @pytest.mark.parametrize("how", ["truncated", "tampered", "pickle", "pickle-in-npz", "wrong-grid", "nan",
-                                 "extra-array", "no-json", "bad-json", "missing-field", "wrong-format"])
+                                 "extra-array", "no-json", "bad-json", "missing-field", "wrong-format",
+                                 "fifo-json", "fifo-npz"])
 def test_knowledge_rejects_bad_files(tmp_path, how):
     npz = _corrupt(tmp_path, how)
     with pytest.raises(KnowledgeError) as exc:

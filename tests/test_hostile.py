@@ -306,10 +306,11 @@ def test_hostile_knowledge_files(tmp_path, knowledge_dir, case):
 
 BAD_ARGS = {
     "duration-word": (["--duration", "abc"], "argument --duration"),
-    "duration-negative": (["--duration", "-1"], "argument --duration"),
-    "duration-nan": (["--duration", "nan"], "argument --duration"),
-    "duration-inf": (["--duration", "inf"], "argument --duration"),
-    "duration-huge": (["--duration", "1e9"], "argument --duration"),
+    "duration-negative": (["--duration", "-1"], "argument --duration: must be > 0 s and at most 1e+06 s, got -1"),
+    "duration-nan": (["--duration", "nan"], "argument --duration: expected a finite number of seconds, got nan"),
+    "duration-inf": (["--duration", "inf"], "argument --duration: expected a finite number of seconds, got inf"),
+    "duration-huge": (["--duration", "1e9"], "argument --duration: must be > 0 s and at most 1e+06 s, got 1e9"),
+    "duration-just-over": (["--duration", "1.000001e6"], "at most 1e+06 s"),
     "duration-too-short": (["--duration", "1e-6"], "run.duration"),
     "fault-no-value": (["--fault", "loss"], "argument --fault: expected KEY=VALUE"),
     "fault-empty-key": (["--fault", "=1"], "argument --fault"),
@@ -324,6 +325,13 @@ BAD_ARGS = {
     "checkpoint-negative": (["--checkpoint-every", "-2"], "argument --checkpoint-every"),
     "unknown-option": (["--bogus"], "unrecognized arguments"),
 }
+
+
+def test_the_command_lines_duration_limit_is_the_scenarios():
+    from wmr_cosim.cosim import cli, scenario
+
+    assert cli.MAX_SECONDS == scenario.MAX_DURATION
+    assert cli._positive("1e6") == 1e6 and cli._positive("0.002") == 0.002
 
 
 @pytest.mark.parametrize("name", list(BAD_ARGS))

@@ -116,6 +116,23 @@ def test_load_npz_rejects_foreign_files(tmp_path):
         Trace.load_npz(tmp_path / "none.npz")
 
 
+@pytest.mark.parametrize("cut", [0.1, 0.5, 0.9, 0.99])
+def test_load_npz_refuses_a_truncated_or_damaged_trace_in_one_line(tmp_path, cut):
+    """A trace.npz cut short (a copy interrupted, a full disk) or with a damaged member is a
+    TraceError naming the file (one line in the CLI), never zipfile's or zlib's own exception."""
+    data = small_trace().save_npz(tmp_path / "trace.npz").read_bytes()
+    (tmp_path / "cut.npz").write_bytes(data[:int(len(data) * cut)])
+    with pytest.raises(TraceError, match="cut.npz: not a readable trace file") as ei:
+        Trace.load_npz(tmp_path / "cut.npz")
+    assert "\n" not in str(ei.value)
+    # one byte flipped in the middle of the compressed members: CRC or inflate error
+    bad = bytearray(data)
+    bad[len(bad) // 2] ^= 0xFF
+    (tmp_path / "flip.npz").write_bytes(bytes(bad))
+    with pytest.raises(TraceError, match="flip.npz"):
+        Trace.load_npz(tmp_path / "flip.npz")
+
+
 # ---------------------------------------------------------------------------------------------
 # recording
 

@@ -364,7 +364,36 @@ def test_initial_state_outside_the_barrier_names_x0():
     d["robots"][2]["x0"] = [math.pi / 2, 0.0, 1.2 + 0.43]  # z1 = 1.2 - 1.63 = -0.43, |z1|/0.35 = 1.23
     with pytest.raises(ScenarioError) as ei:
         parse_scenario(d)
-    assert str(ei.value) == "robots[2].x0: initial state outside the barrier bounds (|z1|/l_e1 = 1.23)"
+    msg = str(ei.value)
+    assert msg.startswith("robots[2].x0: initial state outside the barrier bounds (|z1|/l_e1 = 1.23 with "
+                          "x0 = [1.571, 0, 1.63]); the trajectory starts at x0 = [")
+    # the hint is the trajectory's chained state at t = 0: starting there, z1 = z2 = 0
+    hint = [float(v) for v in msg.rsplit("[", 1)[1].rstrip("]").split(",")]
+    sc = parse_scenario(paper_dict())
+    ref = sc.robots[2].make_trajectory().chained(0.0)
+    np.testing.assert_allclose(hint, ref[:3], rtol=1e-3, atol=1e-4)
+
+
+def test_the_default_rest_start_on_a_fast_trajectory_names_xi0_and_the_velocity_that_fits():
+    """A trajectory too fast to start from rest (the default xi0 = [0, 0]) is refused naming
+    xi0 and the velocity the kinematic law asks for; that velocity, as printed, is accepted
+    and starts with |z3|/l_e3 near 0 (`initial_error_ratios`, independent of the hint)."""
+    from wmr_cosim.controller.kinematics import initial_error_ratios
+
+    d = paper_dict()
+    d["robots"] = [{"trajectory": {"kind": "limacon", "a": 1.0, "b": 0.5}}]
+    d.pop("graph", None)
+    with pytest.raises(ScenarioError) as ei:
+        parse_scenario(d)
+    msg = str(ei.value)
+    assert msg.startswith("robots[0].xi0: initial state outside the barrier bounds (|z3,1|/l_e31 = ")
+    assert "with xi0 = [0, 0]); xi0 = [" in msg and msg.endswith("starts on the kinematic law (z3 = 0)")
+    xi = [float(v) for v in msg.split("); xi0 = [")[1].split("]")[0].split(",")]
+    d["robots"][0]["xi0"] = xi
+    sc = parse_scenario(d)
+    r = sc.robots[0]
+    ratios = initial_error_ratios(sc.controller, r.make_trajectory(), r.x0, r.xi0)
+    assert max(ratios[:2]) < 1.0 and max(ratios[2:4]) < 0.01, ratios
 
 
 def test_initial_velocity_outside_the_barrier_names_xi0():

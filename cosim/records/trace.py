@@ -34,6 +34,8 @@ from __future__ import annotations
 
 import json
 import math
+import zipfile
+import zlib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -234,8 +236,10 @@ class Trace:
                 data = {k: z[k] for k in z.files}
         except FileNotFoundError:
             raise TraceError(f"trace file not found: {path}") from None
-        except (OSError, ValueError, EOFError) as exc:
-            raise TraceError(f"{path}: not a trace file ({exc})") from None
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+            # (a truncated or damaged archive: BadZipFile, or zlib.error from a damaged member)
+            msg = str(exc).splitlines()[0][:80] if str(exc) else type(exc).__name__
+            raise TraceError(f"{path}: not a readable trace file ({msg})") from None
         need = {"format_version", "names", "l_e", "capacity", "meta_json", "t", "w_snap_t", "w_snap", *SERIES}
         missing = sorted(need - set(data))
         if missing:
