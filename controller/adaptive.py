@@ -114,7 +114,11 @@ class AdaptiveController:
         """One control step at time t from measured pose (x, y, theta) and velocity (v, omega).
 
         Returns the voltages (u_R, u_L); telemetry is in self.tel (TEL_* layout).
-        Raises BarrierViolation if an error has reached its barrier.
+        Raises BarrierViolation if an error has reached its barrier: W, beta^ and the step count
+        are then unchanged (the velocity filter has taken the measurement), and of tel only z and
+        |z|/l_e are this step's: the errors computed up to the one that reached its barrier (its
+        ratio >= 1), NaN beyond it (not computed: the laws are undefined past a barrier); the
+        rest of tel is the last completed step's.
         """
         if self._fast is not None:
             return self._fast.step(t, pose, vel)
@@ -134,13 +138,17 @@ class AdaptiveController:
         ref = self.traj.chained(t)
         l1, l2, l31, l32 = p.l_e
         z1 = ref[2] - xc[2]
+        nan = math.nan
         if abs(z1) >= l1:
+            self._barrier_tel(z1, nan, nan, nan)
             raise BarrierViolation(f"|z1| = {abs(z1):.4g} reached its barrier l_e1 = {l1}")
         kin = kinematic_laws(p, ref, xc, xi, self.varrho)
         if abs(kin.z2) >= l2:
+            self._barrier_tel(z1, kin.z2, nan, nan)
             raise BarrierViolation(f"|z2| = {abs(kin.z2):.4g} reached its barrier l_e2 = {l2}")
         z3 = kin.xi_v - xi
         if abs(z3[0]) >= l31 or abs(z3[1]) >= l32:
+            self._barrier_tel(z1, kin.z2, z3[0], z3[1])
             raise BarrierViolation(f"z3 = {z3} reached its barrier ({l31}, {l32})")
         x3 = xc[2]
         X = np.array([kin.xi_v[0], kin.xi_v[1], kin.dxi_v[0], kin.dxi_v[1], xc[1] * xi[0], x3])
@@ -180,6 +188,14 @@ class AdaptiveController:
         tel[TEL_BETA] = self.beta
         tel[TEL_X1E] = kin.x1e
         return uR, uL
+
+    def _barrier_tel(self, z1: float, z2: float, z31: float, z32: float) -> None:
+        """A step stopped at a barrier: its errors into tel's z and |z|/l_e (NaN: not computed), nothing else."""
+        tel = self.tel
+        l1, l2, l31, l32 = self.p.l_e
+        tel[TEL_Z1], tel[TEL_Z2], tel[TEL_Z31], tel[TEL_Z32] = z1, z2, z31, z32
+        tel[TEL_R1], tel[TEL_R2] = abs(z1) / l1, abs(z2) / l2
+        tel[TEL_R31], tel[TEL_R32] = abs(z31) / l31, abs(z32) / l32
 
     # -- helpers -------------------------------------------------------------------
     def w_norm(self) -> np.ndarray:

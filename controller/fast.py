@@ -163,13 +163,29 @@ def _sgn(a):
     return 0.0
 
 
+@njit(cache=True)
+def _barrier_tel(tel, z1, z2, z31, z32, l1, l2, l31, l32):
+    """A step stopped at a barrier: its errors into tel's z and |z|/l_e (NaN: not computed), nothing else."""
+    tel[0] = z1
+    tel[1] = z2
+    tel[2] = z31
+    tel[3] = z32
+    tel[4] = abs(z1) / l1
+    tel[5] = abs(z2) / l2
+    tel[6] = abs(z31) / l31
+    tel[7] = abs(z32) / l32
+
+
 _FAST = {'reassoc', 'contract', 'nsz', 'arcp'}  # no 'nnan'/'ninf': finiteness must stay observable
 
 
 @njit(cache=True, fastmath=_FAST)
 def step_kernel(t, px, py, pth, pv, pw, traj, ref, P, W, nbr_sum, a_sum, beta, xi_prev, varrho,
                 k, learn, axes, axes_n, gbuf, tel):
-    """Returns 0 on success, 1/2/3 if z1 / z2 / z3 reached its barrier (nothing updated then)."""
+    """Returns 0 on success, 1/2/3 if z1 / z2 / z3 reached its barrier. Then W, beta and tel's other
+    entries are left as they were (the velocity filter xi_prev, varrho has taken the measurement, as in
+    the numpy step) and only tel's z and |z|/l_e are the step's: the errors computed up to the one
+    that reached its barrier, NaN beyond it (`_barrier_tel`)."""
     # reference (code 0: handed in by the caller)
     if traj[T_CODE] == 1.0 and traj[T_PLACED] == 0.0:
         _ellipse_ref(traj[T_A], traj[T_B], traj[T_PHASE], t, ref)
@@ -217,6 +233,7 @@ def step_kernel(t, px, py, pth, pv, pw, traj, ref, P, W, nbr_sum, a_sum, beta, x
     x1e = e - 2.0 * math.pi * math.floor((e + math.pi) / (2.0 * math.pi))
     z1 = x3d - x3
     if abs(z1) >= l1:
+        _barrier_tel(tel, z1, math.nan, math.nan, math.nan, l1, l2, l31, l32)
         return 1
     B = l1 * l1 - z1 * z1
     Pq = l1 * l1 - 3.0 * z1 * z1
@@ -225,6 +242,7 @@ def step_kernel(t, px, py, pth, pv, pw, traj, ref, P, W, nbr_sum, a_sum, beta, x
     dalpha = xi2d + k1 * Pq * dz1 * w + k1 * B * z1 * dw
     z2 = alpha - x2
     if abs(z2) >= l2:
+        _barrier_tel(tel, z1, z2, math.nan, math.nan, l1, l2, l31, l32)
         return 2
     A = l2 * l2 - z2 * z2
     xv1 = w + k3 * x1e
@@ -241,6 +259,7 @@ def step_kernel(t, px, py, pth, pv, pw, traj, ref, P, W, nbr_sum, a_sum, beta, x
     z31 = xv1 - xi1
     z32 = xv2 - xi2
     if abs(z31) >= l31 or abs(z32) >= l32:
+        _barrier_tel(tel, z1, z2, z31, z32, l1, l2, l31, l32)
         return 3
     # NN input X, lattice RBF activations, f^ = W^T Phi and the weight law (39), fused in one
     # pass over the lattice: z3 is known before the network is evaluated, and each weight row

@@ -5,6 +5,11 @@ neither imports the other for it. `tel[TEL_Z]` = (z1, z2, z3,1, z3,2), `tel[TEL_
 |z|/l_e, `tel[TEL_FHAT]` = f^, `tel[TEL_U]` = (u_R, u_L), `tel[TEL_X]` = the NN input X of
 (32), `tel[TEL_XV]`/`tel[TEL_DXV]` = xi_v and its derivative, `tel[TEL_XI]` = the measured
 xi, `tel[TEL_VR1:TEL_VR2+1]` = varrho, `tel[TEL_BETA]` = beta^, `tel[TEL_X1E]` = x1 error.
+
+A step that raises `BarrierViolation` writes only `tel[TEL_Z]` and `tel[TEL_RATIO]`: the errors
+it computed up to the one that reached its barrier (ratio >= 1), NaN past it (z2 and z3 are not
+computed beyond the z1 barrier, z3 not beyond z2's: the laws are undefined there); the rest of
+tel stays the last completed step's.
 """
 from __future__ import annotations
 

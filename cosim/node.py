@@ -60,6 +60,7 @@ from wmr_cosim.bus.catalog import Catalog, RejectCounter
 from wmr_cosim.bus.fec import ErasureDecoder, parity_frames
 from wmr_cosim.bus.weights import WeightReceiver, WeightSender
 from wmr_cosim.controller import AdaptiveController, BarrierViolation, KnowledgeAccumulator
+from wmr_cosim.controller.telemetry import TEL_RATIO
 from wmr_cosim.timebase import period_steps, steps
 
 U_LIMIT = 65.5  # |u| the command frame can carry [V] (DBC range 65.534 V)
@@ -128,7 +129,7 @@ class ControllerNode:
         self.vel = (0.0, 0.0)
         self.u = (0.0, 0.0)
         self.counts = {k: 0 for k in COUNT_KEYS}
-        self.z_max = np.zeros(4)
+        self.z_max = np.zeros(4)  # max |z|/l_e over every controller step, the ones that reached a barrier included
         self.violating = False
         # fault handling state
         self.ctrl_step = -1  # last step the controller itself was stepped
@@ -240,10 +241,14 @@ class ControllerNode:
             uR, uL = c.step((k - d) * self.dt if d else k * self.dt, self.pose, self.vel)
         except BarrierViolation as exc:
             uR, uL = self._violation(k, exc)
+            # tel's ratios are this step's errors up to the one at its barrier (>= 1), NaN past it
+            # (not computed): fmax keeps the others' maxima
+            np.fmax(self.z_max, c.tel[TEL_RATIO], out=self.z_max)
         else:
             if self.violating:
                 self.violating = False
                 self._event(k, "errors back inside the barriers: control resumes", "INFO")
+            np.maximum(self.z_max, c.tel[TEL_RATIO], out=self.z_max)
         self.ctrl_step = k
         if not (math.isfinite(uR) and math.isfinite(uL)):
             uR, uL = 0.0, 0.0
@@ -252,7 +257,6 @@ class ControllerNode:
             self.counts["saturated_commands"] += 1
             uR = min(max(uR, -lim), lim)
             uL = min(max(uL, -lim), lim)
-        np.maximum(self.z_max, c.tel[4:8], out=self.z_max)
         self._act(k, uR, uL)
 
     def _irregular(self, k: int) -> None:

@@ -250,6 +250,37 @@ def test_a_barrier_violation_changes_nothing(backend):
         assert np.array_equal(after[k], v), k
 
 
+@pytest.mark.parametrize("which", ["z1", "z2", "z31", "z32"])
+def test_a_violating_step_reports_the_errors_that_reached_the_barrier(which):
+    """The step that raises puts its errors into tel's z and |z|/l_e (ratio exactly 1 at exactly l_e),
+    NaN past the first one at its barrier (not computed), and leaves the rest of tel as the last
+    completed step's; both backends alike."""
+    l_e = dict(zip(("z1", "z2", "z31", "z32"), DYADIC.l_e))
+    computed = {"z1": 1, "z2": 2, "z31": 4, "z32": 4}[which]  # z3's pair is checked together
+    tels = {}
+    for backend in BACKENDS:
+        c = AdaptiveController(DYADIC, LINE, DT, backend=backend)
+        c.step(0.5, *_line_state(z1=0.1, t=0.5))
+        before = c.tel.copy()
+        with pytest.raises(BarrierViolation):
+            c.step(0.502, *_line_state(t=0.502, **{which: -l_e[which]}))
+        tel = c.tel
+        z, ratio = tel[A.TEL_Z], tel[A.TEL_RATIO]
+        j = list(l_e).index(which)
+        assert z[j] == -l_e[which] and ratio[j] == 1.0
+        assert np.all(np.isfinite(z[:computed])) and np.all(np.isnan(z[computed:])), z
+        assert np.all(np.isnan(ratio[computed:]))
+        others = [i for i in range(computed) if i != j]
+        assert np.all(ratio[others] < 1.0) and np.allclose(z[others], 0.0, atol=1e-12)
+        np.testing.assert_array_equal(ratio[:computed], np.abs(z[:computed]) / np.array(DYADIC.l_e)[:computed])
+        rest = np.ones(A.TEL_SIZE, bool)
+        rest[A.TEL_Z] = rest[A.TEL_RATIO] = False
+        np.testing.assert_array_equal(tel[rest], before[rest])  # f^, u, X, beta: the last completed step's
+        assert c.k == 1
+        tels[backend] = tel.copy()
+    np.testing.assert_allclose(tels["numba"][:8], tels["numpy"][:8], rtol=0, atol=1e-12, equal_nan=True)
+
+
 def test_constructor_checks():
     p, tr = ControllerParams(), Ellipse(0.8, 1.0)
     for dt in (0.0, -0.002, math.nan, math.inf):

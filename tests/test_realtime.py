@@ -293,6 +293,34 @@ def test_controller_records_are_merged_into_the_trace(rt_run):
     assert np.isfinite(X).all(axis=2).mean() > 0.9
 
 
+def test_a_crossing_reaches_z_max_ratio_and_the_merged_trace(tmp_path):
+    """One robot on a lemniscate from rest crosses its z2 barrier (lockstep: at 0.924 s, 38 violating
+    steps of 500). The controller process records the violating steps' errors as lockstep does: its
+    z_max_ratio (every step) is >= 1 and equals the max of |z|/l_e of the merged trace, which holds
+    every step the controller computed (record_period = dt)."""
+    scenario = tmp_path / "crossing.toml"
+    scenario.write_text('[run]\nduration = 1.0\nrecord_period = 0.002\n'
+                        '[[robots]]\ntrajectory = { kind = "lemniscate", a = 1.0, b = 0.5 }\n')
+    out = tmp_path / "run"
+    proc = subprocess.run(CLI + ["run", str(scenario), "--realtime", "--out", str(out), "--quiet"],
+                          capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    from wmr_cosim.cosim.records.trace import Trace
+
+    m = json.loads((out / "metrics.json").read_text())["robots"]["robot1"]
+    tr = Trace.load_npz(out / "trace.npz")
+    z = tr.z[0]
+    ratio = np.abs(z) / tr.l_e
+    assert m["constraint_violations"] > 0
+    zmax = np.asarray(m["z_max_ratio"], dtype=float)
+    assert zmax.max() >= 1.0
+    np.testing.assert_array_equal(np.nanmax(ratio, axis=0), zmax)
+    np.testing.assert_allclose(tr.z_ratio[0], ratio, rtol=1e-12, equal_nan=True)
+    with np.errstate(invalid="ignore"):
+        crossed = np.isfinite(z[:, 0]) & np.any(ratio >= 1.0, axis=1)
+    assert crossed.sum() == m["constraint_violations"]  # every computed step is in the trace
+
+
 def test_knowledge_and_consensus_spread_like_lockstep(rt_run):
     """knowledge.npz/.json from the controllers' W-bar (lockstep's format: load_knowledge checks it) and
     consensus_spread by lockstep's definition, both near the lockstep run of the same scenario."""

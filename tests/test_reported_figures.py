@@ -32,6 +32,7 @@ from wmr_cosim.bus.load import load_table
 from wmr_cosim.cosim.experiments import paper_scenarios, verdicts
 from wmr_cosim.cosim.clocks import percentiles as jitter_percentiles
 from wmr_cosim.cosim.run import run_scenario
+from wmr_cosim.cosim.scenario import parse_scenario
 from wmr_cosim.cosim.records.trace import Trace
 
 REPO = Path(__file__).resolve().parent.parent
@@ -253,29 +254,55 @@ def test_knowledge_lies_near_the_final_weights(healthy):
 
 
 # ------------------------------------------------------------------ constraint violations
+def crossed_steps(z: np.ndarray, l_e) -> tuple[np.ndarray, np.ndarray]:
+    """(controller ran, an error at or beyond its barrier) per sample, from z alone: z1 is computed at
+    every step the controller runs (NaN: it did not), a violating step records its errors up to the
+    one at its barrier and NaN past it."""
+    ran = np.isfinite(z[:, 0])
+    ratio = np.abs(z) / np.asarray(l_e)
+    with np.errstate(invalid="ignore"):
+        crossed = ran & np.any(ratio >= 1.0, axis=1)  # NaN compares False
+    return ran, crossed
+
+
+def check_violating_samples(z: np.ndarray, l_e) -> None:
+    """Each violating sample: the errors before the first one at its barrier are inside, the ones the
+    laws never reached (past z1, past z2; z3's two are computed together) are NaN."""
+    ratio = np.abs(z) / np.asarray(l_e)
+    _, crossed = crossed_steps(z, l_e)
+    for j in np.flatnonzero(crossed):
+        with np.errstate(invalid="ignore"):
+            first = int(np.argmax(ratio[j] >= 1.0))
+        assert np.all(ratio[j, :first] < 1.0), (j, z[j])
+        upto = first + 1 if first < 2 else 4
+        assert np.all(np.isfinite(z[j, :upto])) and np.all(np.isnan(z[j, upto:])), (j, z[j])
+
+
 def test_violations_are_the_steps_that_raised(outage):
-    """A step whose laws raised (barrier reached) leaves the node's telemetry as it was, so the
-    trace repeats the z of the last step that computed, exactly; a silent controller records
-    nothing (NaN). Measured (seed 0): 500 violating steps, i.e. every step from 2.0 s to the end."""
+    """A step whose laws raised (an error reached its barrier) records that step's errors, so the
+    trace shows |z|/l_e >= 1 there; a silent controller records nothing (NaN). Measured (seed 0):
+    500 violating steps, i.e. every step from 2.0 s to the end."""
     tr, m = outage["trace"], outage["m"]
     r = 0
     z = tr.z[r]
-    ran = np.all(np.isfinite(z), axis=1)
-    stale = np.zeros(tr.n, bool)  # the same z as the last sample at which the controller ran
-    last = None
-    for j in np.flatnonzero(ran):
-        stale[j] = last is not None and bool(np.all(z[j] == last))
-        last = z[j]
+    ran, crossed = crossed_steps(z, L_E)
     silent = (tr.t >= SILENT[0] - 1e-9) & (tr.t < SILENT[1] - 1e-9)
     assert not ran[silent].any() and ran[~silent].all()
-    count = int(stale.sum())
+    count = int(crossed.sum())
     assert m["robots"]["robot1"]["constraint_violations"] == count
     assert count > 0
+    check_violating_samples(z, L_E)
     # independent of the telemetry: a node whose laws raised commands exactly 0 V (a running
     # controller never does otherwise), and lockstep applies the command of the same step
     zero_v = ran & np.all(tr.u[r] == 0.0, axis=1)
-    assert np.array_equal(zero_v, stale)
-    assert tr.t[stale].min() >= SILENT[1] - 1e-9  # only after the outage
+    assert np.array_equal(zero_v, crossed)
+    assert tr.t[crossed].min() >= SILENT[1] - 1e-9  # only after the outage
+    # z_max_ratio is the max over every step (record_period = dt), the crossings included
+    own = np.nanmax(np.abs(z), axis=0) / L_E
+    np.testing.assert_allclose(m["robots"]["robot1"]["z_max_ratio"], own, rtol=1e-9)
+    assert max(m["robots"]["robot1"]["z_max_ratio"]) >= 1.0
+    # the trace's ratio is |z| / l_e, at the violating samples too
+    np.testing.assert_allclose(tr.z_ratio[r], np.abs(z) / L_E, rtol=1e-12, equal_nan=True)
     # the other robots' controllers ran throughout and stayed inside
     for name in ("robot2", "robot3"):
         assert m["robots"][name]["constraint_violations"] == 0
@@ -286,6 +313,88 @@ def test_outage_robot_stands_still_at_zero_volts(outage):
     after = tr.t >= SILENT[0] + 0.03  # the plant's 20 ms command watchdog has fired
     quiet = after & (tr.t < SILENT[1])
     assert np.all(tr.u[0, quiet] == 0.0)
+
+
+# ---------------------------------------------- a robot crossing a barrier on its own
+# One robot on a lemniscate (a = 1, b = 0.5) from rest with the default gains: its z2 reaches the
+# barrier at t = 0.924 s and the robot stands at 0 V from there (measured: 38 violating steps of 500).
+CROSSING = {"run": {"name": "crossing", "duration": 1.0, "seed": 0},
+            "robots": [{"trajectory": {"kind": "lemniscate", "a": 1.0, "b": 0.5}}]}
+
+
+def _crossing_sc(record_period: float | None = None):
+    data = json.loads(json.dumps(CROSSING))
+    if record_period is not None:
+        data["run"]["record_period"] = record_period
+    return parse_scenario(data)
+
+
+@pytest.fixture(scope="module")
+def crossing(tmp_path_factory, fmu_path):
+    base = tmp_path_factory.mktemp("crossing")
+    out = {}
+    for name, rp in (("full", DT), ("decimated", None)):  # every step in the trace / the default period
+        sc = _crossing_sc(rp)
+        d = base / name
+        run_scenario(sc, d, fmu_path=fmu_path)
+        out[name] = {"sc": sc, "m": json.loads((d / "metrics.json").read_text())["robots"]["robot1"],
+                     "trace": Trace.load_npz(d / "trace.npz")}
+    return out
+
+
+def test_a_crossing_shows_in_z_max_ratio_and_the_trace(crossing):
+    full = crossing["full"]
+    tr, m, sc = full["trace"], full["m"], full["sc"]
+    assert sc.run.record_every == 1
+    l_e = np.asarray(tr.l_e, dtype=float)
+    np.testing.assert_array_equal(l_e, sc.controller.l_e)
+    z = tr.z[0]
+    ran, crossed = crossed_steps(z, l_e)
+    assert ran.all()
+    assert m["constraint_violations"] == int(crossed.sum()) > 0
+    check_violating_samples(z, l_e)
+    # |z| / l_e recomputed from the trace's z: z_max_ratio is its max over every step, >= 1 after a crossing
+    own = np.nanmax(np.abs(z) / l_e, axis=0)
+    np.testing.assert_allclose(m["z_max_ratio"], own, rtol=1e-12)
+    assert max(m["z_max_ratio"]) >= 1.0
+    np.testing.assert_allclose(tr.z_ratio[0], np.abs(z) / l_e, rtol=1e-12, equal_nan=True)
+    assert np.nanmax(tr.z_ratio[0]) >= 1.0  # the Tracking tab's |z|/l_e view shows it
+    # the crossing is the z2 barrier, from the first violating step on (the robot then stands at 0 V)
+    first = int(np.flatnonzero(crossed)[0])
+    assert abs(z[first, 1]) >= l_e[1] and abs(z[first, 0]) < l_e[0]
+    assert np.all(tr.u[0, crossed] == 0.0) and not np.any(np.all(tr.u[0, ~crossed] == 0.0, axis=1))
+    assert crossed[first:].all()
+
+
+def test_a_crossing_reaches_z_max_ratio_between_the_samples(crossing):
+    full, dec = crossing["full"], crossing["decimated"]
+    assert dec["sc"].run.record_every > 1
+    # the same simulation: z_max_ratio and the violations come from every step, not from the samples
+    np.testing.assert_array_equal(dec["m"]["z_max_ratio"], full["m"]["z_max_ratio"])
+    assert dec["m"]["constraint_violations"] == full["m"]["constraint_violations"]
+    td, tf = dec["trace"], full["trace"]
+    step = dec["sc"].run.record_every
+    np.testing.assert_array_equal(td.z[0], tf.z[0, ::step][:td.n])
+    assert np.nanmax(td.z_ratio[0]) >= 1.0
+    assert np.all(np.nanmax(td.z_ratio[0], axis=0) <= np.asarray(dec["m"]["z_max_ratio"]))
+
+
+def test_a_crossing_is_recorded_alike_by_both_controller_backends(fmu_path):
+    from wmr_cosim.cosim.engine import Cosimulation
+
+    sc = _crossing_sc(DT)
+    res = {}
+    for backend in ("numba", "numpy"):
+        with Cosimulation(sc, fmu_path=fmu_path, backend=backend) as sim:
+            sim.run()
+            node = sim.nodes[0]
+            res[backend] = (node.counts["barrier_violations"], node.z_max.copy(), sim.trace.truncated().z[0].copy())
+    (va, za, ta), (vb, zb, tb) = res["numba"], res["numpy"]
+    assert va == vb > 0
+    np.testing.assert_allclose(za, zb, rtol=1e-7)
+    assert np.array_equal(np.isnan(ta), np.isnan(tb))
+    np.testing.assert_allclose(ta, tb, rtol=0, atol=1e-7, equal_nan=True)
+    assert max(za) >= 1.0
 
 
 # ------------------------------------------------------------------------- bus figures

@@ -4,7 +4,8 @@ In lockstep the sampler reads every node's telemetry in the master's process. In
 time each controller runs in its own OS process (`cosim.realtime`), so each records
 its own: `ControllerRecord` keeps, at the trace's sample steps (every `record_every`
 steps, where the controller itself was stepped for that step), the telemetry vector
-(`controller.telemetry`: z, |z|/l_e, f^, beta^, the NN input and filter states) with the
+(`controller.telemetry`: z, |z|/l_e, f^, beta^, the NN input and filter states; at a step that
+reached a barrier its z and |z|/l_e, as lockstep's sampler records them) with the
 measured v, omega, the weight norms and, every `snap_every` steps as in lockstep, a
 full W^ snapshot; per sample also the process's cumulative fault counters (the
 controller-side `FAULT_SERIES`) and the node's reference delay (`ref_delay_steps`, set by a

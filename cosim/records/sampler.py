@@ -10,7 +10,11 @@ What a sample holds:
   offline approximation check, `X`), the true f (evaluation oracle, from the plant's
   parameters; never seen by a controller), the weight norms, and every `snap_every`
   steps a snapshot of all weights; without nodes (the real-time plant side: telemetry
-  stays in the controller processes) those series stay NaN;
+  stays in the controller processes) those series stay NaN. At a step whose laws raised
+  `BarrierViolation` (the node commands 0 V) z and |z|/l_e are that step's errors, so a
+  crossing shows (ratio >= 1; NaN for the errors past the one at its barrier, which the laws
+  did not reach), while f^, X and so the true f are those of the last step the laws completed
+  (beta^ and the weights a violation leaves unchanged);
 * the bus load of the window since the last sample (`sched.busy_ns`);
 * with injected faults: the cumulative fault counters (`fault_totals()`), for the
   recording's /extra/<name> series;
