@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import gzip
 import importlib
-import os
-import tempfile
 import tomllib
 from pathlib import Path
 
@@ -372,51 +370,30 @@ class LogError(UserError):
     """A run directory without a usable CAN log, or a bad export format or path."""
 
 
-def run_log(run_dir: str | Path) -> Path:
-    """The CAN log of a run directory: its scenario's `[bus] log`, else the one bus.* log there."""
+def run_logs(run_dir: str | Path) -> list[tuple[Path, str]]:
+    """The CAN logs of a run directory, one per bus, with each log's interface name (`log_channel`):
+    its scenario's `[bus] log` (with several buses `bus.topology.log_names`: bus-shared.log.gz,
+    bus-local-1.log.gz, ...), else the one bus.* log there."""
+    from .topology import log_names, segments
+
     d = Path(run_dir)
     if not d.is_dir():
         raise LogError(f"{d}: not a run directory")
-    name = None
     try:
-        name = tomllib.loads((d / "scenario.resolved.toml").read_text(encoding="utf-8"))["bus"]["log"]
-    except (OSError, ValueError, KeyError, TypeError):
-        pass
-    if isinstance(name, str) and name and (d / name).is_file():
-        return d / name
+        sc = tomllib.loads((d / "scenario.resolved.toml").read_text(encoding="utf-8"))
+        bus, n = sc["bus"], len(sc["robots"])
+        topology = bus.get("topology", "shared")
+        channel = log_channel(bus.get("url"))
+        segs = segments(n, topology)
+        names = log_names(bus["log"], n, topology)
+        logs = [(d / name, channel if len(segs) == 1 else f"{channel}-{seg.name}") for name, seg in zip(names, segs)]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        logs = []
+    if logs and all(p.is_file() for p, _ in logs):
+        return logs
     found = sorted(p for p in d.glob("bus.*") if p.is_file() and log_suffix(p.name) in SUFFIXES)
     if len(found) != 1:
         what = "no CAN log" if not found else f"several CAN logs ({', '.join(p.name for p in found)})"
         raise LogError(f"{d}: {what} and no [bus] log file in scenario.resolved.toml")
-    return found[0]
+    return [(found[0], DEFAULT_CHANNEL)]
 
-
-def export_log(run_dir: str | Path, fmt: str, out: str | Path | None = None, channel: str = DEFAULT_CHANNEL) -> Path:
-    """Convert a run's CAN log into format `fmt` (mf4, asc, blf, log, log.gz), written to `out`
-    (default: beside it, same stem) through a temporary file renamed at the end."""
-    src = run_log(run_dir)
-    suffix = "." + fmt.strip().lower().lstrip(".")
-    if suffix not in SUFFIXES:
-        raise LogError(f"--to {fmt}: unknown log format; use one of {', '.join(s[1:] for s in SUFFIXES)}")
-    stem = src.name[:-len(log_suffix(src.name))]
-    dst = Path(out) if out is not None else src.with_name(stem + suffix)
-    if log_suffix(dst.name) != suffix:
-        raise LogError(f"--out {dst}: the name must end in {suffix} (the format of --to)")
-    if dst.is_dir():
-        raise LogError(f"--out {dst}: is a directory")
-    if dst.resolve() == src.resolve():
-        raise LogError(f"{src}: is already {suffix}")
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{dst.name}.partial-", suffix=suffix, dir=dst.parent)
-    os.close(fd)
-    try:
-        try:
-            convert_log(src, tmp, channel)
-        except (OSError, ValueError, EOFError, gzip.BadGzipFile) as exc:
-            raise LogError(f"{src}: cannot be read as {log_suffix(src.name)} ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from None
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, dst)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return dst

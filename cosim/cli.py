@@ -346,10 +346,10 @@ def _cmd_compare(args: argparse.Namespace) -> int:
 
 
 def _cmd_export_log(args: argparse.Namespace) -> int:
-    from wmr_cosim.bus.log import export_log
+    from wmr_cosim.cosim.records.rundir import export_log
 
-    out = export_log(Path(args.dir), args.to, args.out)
-    print(f"{out}")
+    for out in export_log(Path(args.dir), args.to, args.out):  # one file per bus log
+        print(out)
     return 0
 
 
@@ -458,7 +458,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export-log", help="convert a run's CAN log (e.g. candump .log -> .mf4 for asammdf/CANape)")
     p.add_argument("dir", metavar="RUN_DIR", help="the run directory")
     p.add_argument("--to", required=True, metavar="FORMAT", help="mf4, asc, blf, log or log.gz")
-    p.add_argument("--out", default=None, metavar="FILE", help="output file (default: RUN_DIR/bus.FORMAT)")
+    p.add_argument("--out", default=None, metavar="FILE", help="output file (default: beside the run's log, RUN_DIR/bus.FORMAT; one file per bus log)")
     p.set_defaults(func=_cmd_export_log)
 
     p = sub.add_parser("handshake", help="the scenario digest, robot count and dt a node announces in its HELLO frame")

@@ -33,8 +33,8 @@ import rerun.blueprint as rrb
 
 from wmr_cosim.errors import UserError
 
-from .records.recorder import (F_NAMES, Z_LABELS, Z_NAMES, RrdRecorder, _bus_tab, _part, about_texts, bus_layout,
-                               replaced_atomically)
+from .records.recorder import F_NAMES, Z_LABELS, Z_NAMES, RrdRecorder, _bus_tab, _part, about_texts, bus_layout
+from .records.rundir import check_file_output, replaced_atomically
 from .records.trace import Trace, TraceError
 
 __all__ = ["CompareError", "RunData", "load_run", "compare_runs", "make_compare_blueprint", "SHADES", "bus_chunks"]
@@ -174,12 +174,15 @@ def make_compare_blueprint(runs: Sequence[tuple[str, Sequence[str]]], paths: Seq
     return rrb.Blueprint(rrb.Tabs(*tabs, about, active_tab=0), collapse_panels=True)
 
 
-def check_out(out: str | Path) -> Path:
+def check_out(out: str | Path, run_dirs: Sequence[str | Path] = ()) -> Path:
+    """`out` if the comparison of `run_dirs` may be written there, else one line (exit 2): a name not
+    ending in .rrd, and `rundir.check_file_output`'s refusals: a directory, a path that cannot be
+    written, a file in one of the runs compared or in any run directory (which holds only what its
+    run wrote; `wmr-cosim paper` writes its comparisons beside its run directories)."""
     out = Path(out)
     if out.suffix.lower() != ".rrd":
         raise CompareError(f"--out {out}: the comparison is a Rerun recording and must end in .rrd")
-    if out.is_dir():
-        raise CompareError(f"--out {out}: is a directory")
+    check_file_output(out, inputs=[("one of the runs compared", d) for d in run_dirs])
     return out
 
 
@@ -187,9 +190,10 @@ def compare_runs(run_dirs: Sequence[str | Path], out: str | Path, *, recording_i
                  verdicts: dict | None = None, top_k: int = 0) -> Path:
     """Write `out` (.rrd): every run of `run_dirs` under its own prefix (module docstring).
 
-    All inputs are read before anything is written; the file is written beside `out`
-    and renamed over it, so a failure leaves no half-written recording."""
-    out = check_out(out)
+    `out` is checked first (`check_out`), all inputs are read before anything is written; the
+    file is written beside `out` and renamed over it, so a failure leaves no half-written
+    recording (an OSError writing it: `rundir.storage_error`, exit 3)."""
+    out = check_out(out, run_dirs)
     if not run_dirs:
         raise CompareError("compare: give at least one run directory")
     runs = [load_run(d) for d in run_dirs]
@@ -198,7 +202,6 @@ def compare_runs(run_dirs: Sequence[str | Path], out: str | Path, *, recording_i
     bus = [bus_chunks(r, p, n) for r, p, n in zip(runs, prefixes, names)]
     paths = {ch.entity_path for chs in bus for ch in chs}
     bp = make_compare_blueprint([(p, r.trace.names) for p, r in zip(prefixes, runs)], sorted(paths))
-    out.parent.mkdir(parents=True, exist_ok=True)
     with replaced_atomically(out) as tmp:
         rid = recording_id or uuid.uuid4().hex
         with RrdRecorder(tmp, bp, recording_id=rid) as rec:

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
-__all__ = ["RunJob", "Executor", "run_job", "default_workers"]
+__all__ = ["RunJob", "Executor", "run_job", "default_workers", "finished_run", "finished_metrics"]
 
 
 @dataclass(frozen=True)
@@ -69,16 +69,30 @@ def _worker_fmu() -> Path:
     return _FMU
 
 
-def finished_metrics(out_dir: Path, sha256: str) -> dict | None:
-    """The metrics of a complete earlier run of the scenario with this hash in out_dir, else None."""
-    f = Path(out_dir) / "metrics.json"
-    if not (Path(out_dir) / "scenario.resolved.toml").is_file():
-        return None
+def finished_run(out_dir: Path, sc) -> tuple[dict | None, str | None]:
+    """(metrics, None) if out_dir holds a whole finished run of scenario `sc`; else (None, why it is not
+    reused): None if out_dir is not there, else one phrase (a file missing, cut or empty:
+    `rundir.incomplete_run`; metrics of another scenario). Cheap: sizes against the manifest, no hashing."""
+    from .records.rundir import incomplete_run
+
+    out_dir = Path(out_dir)
+    if not os.path.lexists(out_dir):
+        return None, None
+    why = incomplete_run(out_dir, sc)
+    if why is not None:
+        return None, why
     try:
-        m = json.loads(f.read_text())
+        m = json.loads((out_dir / "metrics.json").read_text())
     except (OSError, ValueError):
-        return None
-    return m if isinstance(m, dict) and m.get("scenario_sha256") == sha256 else None
+        return None, "metrics.json cannot be read"
+    if not isinstance(m, dict) or m.get("scenario_sha256") != sc.sha256():
+        return None, "it holds a run of another scenario"
+    return m, None
+
+
+def finished_metrics(out_dir: Path, sc) -> dict | None:
+    """The metrics of a whole finished run of scenario `sc` in out_dir, else None (`finished_run`)."""
+    return finished_run(out_dir, sc)[0]
 
 
 def _one_line(exc: BaseException) -> str:
@@ -93,7 +107,8 @@ def _user_error():
 
 
 def run_job(job: RunJob) -> dict:
-    """Run one job (in a worker or here): {"status": "ok"|"reused"|"failed", "metrics", "error", "wall_s"}."""
+    """Run one job (in a worker or here): {"status": "ok"|"reused"|"failed", "metrics", "error", "wall_s"},
+    and "rerun" (why) where out_dir held an earlier run that was not whole (`finished_run`) and was run again."""
     t0 = time.perf_counter()
     try:
         from .run import run_scenario
@@ -101,12 +116,16 @@ def run_job(job: RunJob) -> dict:
 
         sc = parse_scenario(tomllib.loads(job.scenario))
         out = Path(job.out_dir)
+        why = None
         if job.reuse:
-            m = finished_metrics(out, sc.sha256())
+            m, why = finished_run(out, sc)
             if m is not None:
                 return {"status": "reused", "metrics": m, "error": None, "wall_s": 0.0}
         m = run_scenario(sc, out, progress=job.progress, fmu_path=_worker_fmu())
-        return {"status": "ok", "metrics": m, "error": None, "wall_s": time.perf_counter() - t0}
+        res = {"status": "ok", "metrics": m, "error": None, "wall_s": time.perf_counter() - t0}
+        if why is not None:  # an earlier run there was not whole: it was run again
+            res["rerun"] = why
+        return res
     except Exception as exc:  # noqa: BLE001 - a failed job is a result, not the end of the sweep
         return {"status": "failed", "metrics": None, "error": _one_line(exc), "wall_s": time.perf_counter() - t0}
 

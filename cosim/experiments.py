@@ -18,7 +18,6 @@ for both kinds of knowledge, with the ratio decentralized / cooperative on forei
 """
 from __future__ import annotations
 
-import json
 import math
 import time
 from pathlib import Path
@@ -28,8 +27,8 @@ import numpy as np
 from wmr_cosim.controller import RBFNetwork, load_knowledge
 from wmr_cosim.errors import UserError
 
-from .executor import Executor, RunJob
-from .records.rundir import write_json_atomic
+from .executor import Executor, RunJob, finished_metrics
+from .records.rundir import check_results_dir, record_sizes, write_json_atomic
 from .run import fit_window, run_scenario
 from .scenario import Scenario, load_scenario
 
@@ -131,20 +130,20 @@ def _foreign_summary(table: dict, names: list[str]) -> dict:
 
 
 def _finished(d: Path, sc: Scenario) -> dict | None:
-    """The metrics of a complete earlier run of exactly this scenario in d, else None."""
-    need = ["metrics.json", "trace.npz", "orbits.npz", "scenario.resolved.toml"]
-    if sc.run.learning != "static":
-        need += ["knowledge.npz", "knowledge.json"]
-    if not all((d / f).is_file() for f in need):
-        return None
-    try:
-        m = json.loads((d / "metrics.json").read_text())
-    except (OSError, ValueError):
-        return None
-    return m if m.get("scenario_sha256") == sc.sha256() else None
+    """The metrics of a whole finished run of exactly this scenario in d, else None (`executor.finished_run`:
+    the one reuse rule of sweeps and the paper)."""
+    return finished_metrics(d, sc)
 
 
 LEARNING = ("cooperative", "decentralized", "cooperative-frozen-beta", "decentralized-frozen-beta")
+PAPER_FILES = ("metrics.json", "report.md", "compare-*.rrd")  # what `run_paper` writes beside its run directories
+PAPER_DIRS = ("figures",)
+
+
+def run_names(exchanges) -> list[str]:
+    """The run directories of `run_experiments`, in order: learning, static, exchanges."""
+    return list(LEARNING) + [f"static-{k}" for k in ("cooperative", "decentralized")] + \
+        [f"exchange-{p}-{k}" for p in exchanges for k in ("cooperative", "decentralized")]
 
 
 def run_experiments(out: Path, scs: dict[str, Scenario], exchanges: dict[str, tuple[int, ...]], *,
@@ -168,8 +167,7 @@ def run_experiments(out: Path, scs: dict[str, Scenario], exchanges: dict[str, tu
     metrics: dict = {"duration_s": scs["cooperative"].run.duration, "experiments": {}}
     runs: dict[str, Path] = {}
     base = scs["cooperative"]
-    order = list(LEARNING) + [f"static-{k}" for k in ("cooperative", "decentralized")] + \
-        [f"exchange-{p}-{k}" for p in exchanges for k in ("cooperative", "decentralized")]
+    order = run_names(exchanges)
 
     def dependents(name: str) -> dict[str, Scenario]:
         """The static runs on the knowledge of learning run `name` (built once its knowledge exists)."""
@@ -249,6 +247,8 @@ def run_paper(out: str | Path, duration: float | None = None, *, progress: bool 
     its knowledge exists, the frozen-beta learning runs last. Every run is deterministic,
     so the metrics do not depend on the number of workers (only wall_s and rtf do)."""
     out = Path(out).resolve()  # the static scenarios name knowledge files by absolute path
+    # a new or empty --out, or an earlier paper's: never a run directory or one holding the user's files
+    check_results_dir(out, PAPER_FILES, PAPER_DIRS + tuple(run_names(PERMUTATIONS)), "paper")
     scs = paper_scenarios(duration)
     t_all = time.perf_counter()
     metrics, runs = run_experiments(out, scs, PERMUTATIONS, progress=progress, log=log, fresh=fresh,
@@ -256,6 +256,8 @@ def run_paper(out: str | Path, duration: float | None = None, *, progress: bool 
     metrics["verdicts"] = verdicts(metrics)
     from .compare import write_paper_recordings
     write_paper_recordings(out, runs, metrics["verdicts"])  # verdicts into each trace.rrd, compare-*.rrd
+    for d in runs.values():
+        record_sizes(d, ("trace.rrd",))  # so that the next paper reuses these runs
     metrics["wall_s"] = time.perf_counter() - t_all
     write_json_atomic(out / "metrics.json", metrics)
     from .report import write_report

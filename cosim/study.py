@@ -47,8 +47,8 @@ import numpy as np
 
 from wmr_cosim.errors import UserError
 
-from .experiments import LEARNING, run_experiments
-from .records.rundir import atomic_write, write_json_atomic
+from .experiments import LEARNING, run_experiments, run_names
+from .records.rundir import atomic_write, check_results_dir, write_json_atomic
 from .run import fit_window
 from .scenario import Scenario, ScenarioError, load_scenario
 from .sweep import read_toml
@@ -254,6 +254,10 @@ def answer(v: dict, f: dict, approx: dict, duration: float) -> str:
     return f"{head} {closed} {offline}"
 
 
+STUDY_FILES = ("metrics.json", "table.csv", "report.md")  # what `run_study` writes beside its run directories
+STUDY_DIRS = ("plots",)
+
+
 def run_study(path: str | Path, out: str | Path, duration: float | None = None, *, progress: bool = True,
               log=print, fresh: bool = False, workers: int | None = 1, scheduler: str | None = None,
               exchanges: str | None = None) -> dict:
@@ -261,12 +265,11 @@ def run_study(path: str | Path, out: str | Path, duration: float | None = None, 
     study = load_study(path)
     kind = exchanges or study["exchanges"]
     out = Path(out).resolve()  # the static scenarios name knowledge files by absolute path
-    if out.exists() and not out.is_dir():
-        raise StudyError(f"--out: {out} exists and is not a directory")
     scs = study_scenarios(study, duration)
     base = scs["cooperative"]
     names = base.names
     ex = {exchange_name(p): p for p in exchange_set(base.n_robots, kind)}
+    check_results_dir(out, STUDY_FILES, STUDY_DIRS + tuple(run_names(ex)), "study")
     t0 = time.perf_counter()
     metrics, runs = run_experiments(out, scs, ex, shift=(0, 1, 2), progress=progress, log=log, fresh=fresh,
                                     workers=workers, scheduler=scheduler)

@@ -51,7 +51,7 @@ import numpy as np
 from wmr_cosim.errors import UserError
 
 from .executor import Executor, RunJob
-from .records.rundir import atomic_write, write_json_atomic
+from .records.rundir import atomic_write, check_results_dir, write_json_atomic
 
 __all__ = ["SweepError", "Sweep", "Point", "load_sweep", "resolve_points", "run_sweep", "flatten"]
 
@@ -59,6 +59,8 @@ MODES = ("grid", "zip", "random")
 RANDOM_KINDS = ("uniform", "log_uniform", "integers", "choice")
 MAX_POINTS = 100_000
 DEFAULT_METRICS = ("robots.*.pos_rms_m", "consensus_spread", "bus.load_pct")
+SWEEP_FILES = ("sweep.json", "results.csv", "results.parquet", "report.md")  # what a sweep writes into DIR
+SWEEP_DIRS = ("runs", "plots")
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 _PATH_RE = re.compile(r"^[A-Za-z_]\w*(\[\d+\])?(\.[A-Za-z_]\w*(\[\d+\])?)*$")
 
@@ -109,6 +111,8 @@ def _short(v: Any) -> str:
 def read_toml(path: Path, error: type[UserError] | None = None) -> dict:
     """A TOML file's data; a missing, unreadable or malformed file is one line (`error`, default SweepError)."""
     error = error or SweepError
+    if path.exists() and not path.is_file() and not path.is_dir():  # reading a FIFO would block for ever
+        raise error(f"{path}: not a regular file (a FIFO, socket or device)")
     try:
         return tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
@@ -180,6 +184,7 @@ def parse_sweep(data: dict, base_dir: Path, *, source: Path | None = None) -> Sw
         lens = {k: len(v) for k, v in axes.items()}
         if len(set(lens.values())) > 1:
             raise SweepError(f"axes: mode = \"zip\" needs lists of one length, got {lens}")
+    _check_duplicates(axes, mode)
     n = _count(mode, axes, samples) * repeat
     if n > MAX_POINTS:
         raise SweepError(f"axes: {n} runs is more than {MAX_POINTS}")
@@ -209,6 +214,38 @@ def _check_axis(key: str, v: Any, mode: str) -> None:
         return
     if not isinstance(v, list) or not v:
         raise SweepError(f"{p}: expected a non-empty list of values")
+
+
+def _value_key(v: Any):
+    """Equal scenario values, equal keys (150 and 150.0 are one value)."""
+    if isinstance(v, bool):
+        return ("bool", v)
+    if isinstance(v, (int, float)):
+        return ("num", float(v))
+    return ("json", json.dumps(v, sort_keys=True, default=str))
+
+
+def _check_duplicates(axes: dict, mode: str) -> None:
+    """A value listed twice would be one run counted as two rows: refused, naming the axis and the value
+    (grid: on one axis; zip: the same values at two positions)."""
+    if mode == "grid":
+        for k, vals in axes.items():
+            seen: set = set()
+            for v in vals:
+                key = _value_key(v)
+                if key in seen:
+                    raise SweepError(f"axes.{k}: the value {_short(v)} is listed twice (one run, not two; remove one)")
+                seen.add(key)
+    elif mode == "zip":
+        keys = list(axes)
+        first: dict = {}
+        for i, combo in enumerate(zip(*(axes[k] for k in keys))):
+            key = tuple(_value_key(v) for v in combo)
+            if key in first:
+                vals = ", ".join(f"{k}={_short(v)}" for k, v in zip(keys, combo))
+                raise SweepError(f"axes: positions {first[key]} and {i} of mode = \"zip\" are the same point ({vals}); "
+                                 "remove one")
+            first[key] = i
 
 
 def _count(mode: str, axes: dict, samples: int) -> int:
@@ -361,6 +398,8 @@ class _Progress:
         width = 24
         fill = round(width * self.n / max(self.total, 1))
         what = res["status"] if res["status"] != "failed" else f"FAILED: {res['error']}"
+        if res.get("rerun"):
+            what += f" (run again: {res['rerun']})"
         print(f"[{'#' * fill}{'.' * (width - fill)}] {self.n}/{self.total} {label}: {what} "
               f"(elapsed {el:.0f} s, eta {eta:.0f} s)", file=sys.stderr, flush=True)
 
@@ -375,9 +414,9 @@ def run_sweep(path: str | Path, out: str | Path, *, workers: int | None = None, 
         p = bad[0]
         more = f" (and {len(bad) - 1} more; --skip-invalid runs the others)" if len(bad) > 1 else ""
         raise SweepError(f"{p.label}: {p.error}{more}")
+    # a new or empty --out, or an earlier sweep's: never a run directory or one holding the user's files
+    check_results_dir(out, SWEEP_FILES, SWEEP_DIRS, "sweep")
     out = Path(out).resolve()
-    if out.exists() and not out.is_dir():
-        raise SweepError(f"--out: {out} exists and is not a directory")
     # the cluster first: a scheduler that cannot be reached (or a cluster that cannot start) is one line
     # before anything is written, so the results of an earlier sweep into `out` stay as they were
     with Executor(workers=workers, scheduler=scheduler) as ex:
@@ -399,18 +438,22 @@ def run_sweep(path: str | Path, out: str | Path, *, workers: int | None = None, 
         rows_of = lambda: [_row(sw, p, results.get(n), run_dirs.get(n), out) for n, p in enumerate(points)]  # noqa: E731
         _write_tables(out, rows_of())
         prog = _Progress(len(jobs), progress)
+        reruns: list[str] = []
         for sha, res in ex.run_all(jobs):
             for n in by_dir[sha]:
                 results[n] = res
             prog.done(points[by_dir[sha][0]].label, res)
+            if res.get("rerun"):
+                reruns.append(f"{run_dirs[by_dir[sha][0]].relative_to(out)}: {res['rerun']}")
             _write_tables(out, rows_of())
     rows = rows_of()
-    _write_report(out, sw, rows)
-    counts = dict(prog.counts, invalid=len(bad))
+    _write_report(out, sw, rows, reruns)
+    # one count per row, as report.md counts (points that resolve to one scenario share its run)
+    counts = {s: sum(1 for r in rows if r["status"] == s) for s in ("ok", "reused", "failed", "invalid")}
     return {"rows": rows, "counts": counts, "out": str(out)}
 
 
-def _write_report(out: Path, sw: Sweep, rows: list[dict]) -> None:
+def _write_report(out: Path, sw: Sweep, rows: list[dict], reruns: list[str] = ()) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -429,6 +472,9 @@ def _write_report(out: Path, sw: Sweep, rows: list[dict]) -> None:
     if failed:
         lines += ["## Failed or invalid points", ""] + [f"- point {r['point']} rep {r['rep']}: {r['error']}"
                                                           for r in failed] + [""]
+    if reruns:
+        lines += ["## Run again", "", "These run directories held an earlier run that was not whole, so they were "
+                  "run again:", ""] + [f"- {r}" for r in reruns] + [""]
     lines += ["## Metrics against each axis", ""]
     for axis in sw.axes:
         xs_all = [r.get(f"axis.{axis}") for r in ok]

@@ -4,10 +4,15 @@ converts a run's log; logs that cannot be appended to are refused with checkpoin
 from __future__ import annotations
 
 import gzip
+import hashlib
 import io
+import json
+import os
 import re
+import shutil
 from pathlib import Path
 
+import can
 import cantools
 import numpy as np
 import pytest
@@ -113,7 +118,8 @@ def test_export_log_from_mf4_back_to_candump_keeps_every_frame(two_logs, tmp_pat
     assert out.read_text() == a  # same frames, same simulated-time stamps, same channel name
 
 
-@pytest.mark.parametrize("case", ["not-a-dir", "no-log", "bad-format", "same-format", "out-suffix", "out-dir"])
+@pytest.mark.parametrize("case", ["not-a-dir", "no-log", "bad-format", "same-format", "out-suffix", "out-dir",
+                                  "out-under-a-file"])
 def test_export_log_bad_input_is_one_line_exit_2(two_logs, tmp_path, capsys, case):
     d, fmt, extra = two_logs / "candump", "mf4", []
     if case == "not-a-dir":
@@ -126,6 +132,9 @@ def test_export_log_bad_input_is_one_line_exit_2(two_logs, tmp_path, capsys, cas
         fmt = "log"
     elif case == "out-suffix":
         extra = ["--out", str(tmp_path / "x.asc")]
+    elif case == "out-under-a-file":
+        (tmp_path / "afile").write_bytes(b"")
+        extra = ["--out", str(tmp_path / "afile" / "x.mf4")]
     else:
         (tmp_path / "x.mf4").mkdir()
         extra = ["--out", str(tmp_path / "x.mf4")]
@@ -161,3 +170,91 @@ def test_a_run_after_export_log_replaces_the_export_with_the_old_run(tmp_path):
     (d / "notes.mf4").write_bytes(b"mine")  # not an export of this run's log (another stem)
     assert main(["run", str(COOP), "--out", str(d), "--duration", "0.05", "--quiet"]) == 2
     assert (d / "notes.mf4").read_bytes() == b"mine"
+
+
+def _tree(d: Path) -> dict[str, str]:
+    """Every entry of directory `d` (hidden ones included) -> sha256 of its bytes."""
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(d.iterdir())}
+
+
+@pytest.mark.parametrize("case", ["its-primary-log", "an-export-name", "a-new-name", "own-dir-not-an-export"])
+def test_export_log_never_writes_into_another_runs_directory(two_logs, tmp_path, capsys, case):
+    """--out on a finished run's own CAN log (listed in its .wmr-run.json) would replace it; any other
+    file in another run's directory, or one in the run's own directory not named after its log,
+    would stop the next run into it: one line, exit 2, the directory byte for byte as before. The
+    run's own export beside its log stays allowed."""
+    pl = tmp_path / "pl"
+    shutil.copytree(two_logs / "candump", pl)
+    assert "bus.log" in json.loads((pl / ".wmr-run.json").read_text())["files"]
+    src, fmt, out = two_logs / "mf4", "log", pl / "bus.log"
+    if case == "an-export-name":  # named like an export of pl's log, but another run's frames
+        fmt, out = "asc", pl / "bus.asc"
+    elif case == "a-new-name":
+        fmt, out = "asc", pl / "other.asc"
+    elif case == "own-dir-not-an-export":
+        src, fmt, out = pl, "asc", pl / "notes.asc"
+    before = _tree(pl)
+    assert main(["export-log", str(src), "--to", fmt, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("wmr-cosim: error: --out ") and str(out) in err
+    assert _tree(pl) == before
+    assert main(["export-log", str(pl), "--to", "asc", "--out", str(pl / "bus.asc")]) == 0  # its own export
+    assert _tree(pl).keys() == before.keys() | {"bus.asc"}
+
+
+def test_export_log_to_a_path_that_cannot_be_written_is_one_line(two_logs, capsys):
+    if not Path("/proc").is_dir():
+        pytest.skip("no /proc")
+    out = Path("/proc/wmr-cosim-export.asc")
+    code = 3 if os.access("/proc", os.W_OK | os.X_OK) else 2  # root may write there as far as access(2) says
+    assert main(["export-log", str(two_logs / "candump"), "--to", "asc", "--out", str(out)]) == code
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("wmr-cosim: error: ") and str(out) in err
+    assert not os.path.lexists(out)
+
+
+@pytest.fixture(scope="module")
+def multi_bus(tmp_path_factory, fmu_path):
+    """A 0.3 s run on a local bus per robot and a shared weight bus: bus-shared.log.gz, bus-local-k.log.gz."""
+    sc = fit_window(load_scenario(COOP).replace_run(duration=0.3).with_overrides({"bus.topology": "local"}))
+    d = tmp_path_factory.mktemp("multi") / "run"
+    run_scenario(sc, d, fmu_path=fmu_path)
+    return d
+
+
+MULTI_LOGS = ["bus-shared", "bus-local-1", "bus-local-2", "bus-local-3"]
+READERS = {"asc": lambda p: can.ASCReader(str(p), relative_timestamp=False), "blf": lambda p: can.BLFReader(str(p)),
+           "log": lambda p: can.LogReader(str(p))}
+
+
+def _frames(reader, fmt: str):
+    """(time since the first frame, id, data, FD, BRS, rx, channel) of every frame, by python-can alone.
+    The channel as each format keeps it: the candump interface name, else its number (can.util.channel2int)."""
+    msgs = list(reader)
+    t0 = msgs[0].timestamp
+    return [(round(m.timestamp - t0, 6), m.arbitration_id, bytes(m.data), m.is_fd, m.bitrate_switch, m.is_rx,
+             m.channel if fmt == "log" else int(m.channel)) for m in msgs]
+
+
+@pytest.mark.parametrize("fmt", ["asc", "blf", "log"])
+def test_export_log_of_a_multi_bus_run_exports_every_bus_log(multi_bus, capsys, fmt):
+    """One output per bus log, beside it and named after it, with the frames of its source log."""
+    assert sorted(p.name for p in multi_bus.glob("bus*.log.gz")) == sorted(f"{n}.log.gz" for n in MULTI_LOGS)
+    assert main(["export-log", str(multi_bus), "--to", fmt]) == 0
+    assert capsys.readouterr().out.split() == [str(multi_bus / f"{n}.{fmt}") for n in MULTI_LOGS]
+    for n in MULTI_LOGS:
+        src = list(can.LogReader(str(multi_bus / f"{n}.log.gz")))
+        assert len(src) > 100 and {m.channel for m in src} == {f"vcan0-{n[4:]}"}
+        want = _frames(src, "log")
+        if fmt != "log":  # ASC, BLF: the bus's channel number, as a run logging that format writes it
+            want = [w[:-1] + (can.util.channel2int(w[-1]) or 0,) for w in want]
+        assert _frames(READERS[fmt](multi_bus / f"{n}.{fmt}"), fmt) == want, n
+
+
+def test_export_log_of_a_multi_bus_run_to_one_file_is_refused(multi_bus, tmp_path, capsys):
+    out = tmp_path / "bus.asc"
+    before = _tree(multi_bus)
+    assert main(["export-log", str(multi_bus), "--to", "asc", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "4 CAN logs, one per bus" in err and str(out) in err
+    assert not out.exists() and _tree(multi_bus) == before

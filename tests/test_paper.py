@@ -66,3 +66,31 @@ def test_paper_short_run_writes_report_figures_and_metrics(tmp_path, fmu_path, m
     lines.clear()
     run_paper(tmp_path.name, 2.0, progress=False, log=lines.append)
     assert sum("reusing" in s for s in lines) == len(names)
+
+
+def test_paper_out_is_never_a_run_directory_or_one_holding_user_files(tmp_path, capsys, monkeypatch):
+    """`paper --out` obeys `run`'s rule: one line, exit 2, nothing written, before any run starts."""
+    import os
+    from pathlib import Path
+
+    import wmr_cosim.cosim.experiments as ex
+    from wmr_cosim.cosim.cli import main
+    from wmr_cosim.cosim.run import run_scenario
+
+    run_scenario(paper_scenarios(0.1)["cooperative"], tmp_path / "r1")
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "notes.txt").write_text("mine")
+    (tmp_path / "mixed" / "cooperative").mkdir(parents=True)  # an earlier paper's run ... and a user's file
+    (tmp_path / "mixed" / "todo.md").write_text("mine")
+    monkeypatch.setattr(ex, "run_experiments", lambda *a, **k: 1 / 0)  # nothing may run
+    snap = lambda: {os.path.relpath(os.path.join(r, n), tmp_path): (Path(r, n).read_bytes() if n in fs else None)  # noqa: E731
+                    for r, ds, fs in os.walk(tmp_path) for n in ds + fs}
+    before = snap()
+    for out, fragment in ((tmp_path / "r1", "a run directory (.wmr-run.json)"),
+                          (tmp_path / "r1" / "paper", f"inside the run directory {tmp_path / 'r1'}"),
+                          (tmp_path / "foreign", "holds 'notes.txt', which no paper wrote"),
+                          (tmp_path / "mixed", "holds 'todo.md', which no paper wrote")):
+        assert main(["paper", "--out", str(out), "--duration", "0.5", "--workers", "1", "--quiet"]) == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("wmr-cosim: error: ") and fragment in lines[0], lines
+    assert snap() == before

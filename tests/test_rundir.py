@@ -607,3 +607,47 @@ def test_a_stage_left_by_sigkill_goes_with_the_next_run_but_not_under_a_live_loc
         assert stage.is_dir()
     assert _run(out) == 0
     assert not stage.exists() and _siblings(out) == [] and rd.read_manifest(out) is not None
+
+
+# ------------------------------------------------------------------------------------------
+# a run inside a run, and what a finished run must hold to be reused
+
+
+def test_a_run_inside_a_finished_run_is_refused_and_the_outer_run_stays_usable(tmp_path, capsys):
+    outer = tmp_path / "P"
+    assert _run(outer) == 0
+    capsys.readouterr()
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    for inner in (outer / "inner", outer / "a" / "b"):
+        assert _run(inner) == 2
+        assert f"inside the run directory {outer}" in _one_line(capsys.readouterr().err)
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["P"]
+    assert _run(outer) == 0  # the outer run can still be replaced
+    # a directory of runs that is no run itself (a sweep's DIR/runs/, a paper's DIR) may hold runs
+    assert _run(tmp_path / "sweep" / "runs" / "x") == 0
+
+
+def test_incomplete_run_checks_every_file_against_the_manifest(tmp_path):
+    sc = _sc(0.1)
+    d = tmp_path / "r"
+    run_scenario(sc, d)
+    assert rd.incomplete_run(d, sc) is None
+    m = rd.read_manifest(d)
+    assert set(m["sizes"]) == set(m["files"]) and set(rd.run_files(sc)) <= set(m["files"])
+    trace = d / "trace.npz"
+    whole = trace.read_bytes()
+    trace.write_bytes(whole[: len(whole) // 2])
+    assert rd.incomplete_run(d, sc) == f"trace.npz is {len(whole) // 2} bytes, the run wrote {len(whole)}"
+    # a manifest of an older version records no sizes: the cut trace has lost its zip directory
+    legacy = {k: v for k, v in m.items() if k != "sizes"}
+    (d / rd.MANIFEST).write_text(json.dumps(legacy))
+    assert rd.incomplete_run(d, sc) == "trace.npz cannot be read"
+    trace.write_bytes(whole)
+    assert rd.incomplete_run(d, sc) is None
+    (d / "bus.log.gz").write_bytes(b"")
+    assert rd.incomplete_run(d, sc) == "bus.log.gz is empty"
+    (d / "bus.log.gz").unlink()
+    assert rd.incomplete_run(d, sc) == "bus.log.gz is missing"
+    (d / rd.MANIFEST).unlink()
+    assert rd.incomplete_run(d, sc).startswith("no .wmr-run.json")

@@ -171,3 +171,26 @@ def test_bad_study_file_is_one_line_exit_2(tmp_path, capsys, text, fragment):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and fragment in err and "Traceback" not in err
     assert not (tmp_path / "out").exists()
+
+
+def test_study_out_is_never_a_run_directory_or_one_holding_user_files(tmp_path, capsys, monkeypatch):
+    """`study --out` obeys the rule of `run`, `sweep` and `paper`: a run directory, one inside a
+    run, or one holding a file no study wrote is one line, exit 2, nothing written, nothing run."""
+    import os
+
+    import wmr_cosim.cosim.study as study
+    from wmr_cosim.cosim.cli import main
+
+    r1 = tmp_path / "r1"
+    r1.mkdir()
+    (r1 / ".wmr-run.json").write_text('{"format": "wmr-cosim/run"}')
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "notes.txt").write_text("mine")
+    monkeypatch.setattr(study, "run_experiments", lambda *a, **k: 1 / 0)  # nothing may run
+    before = sorted(os.walk(tmp_path))
+    for out, fragment in ((r1, "a run directory (.wmr-run.json)"), (r1 / "st", f"inside the run directory {r1}"),
+                          (tmp_path / "foreign", "holds 'notes.txt', which no study wrote")):
+        assert main(["study", str(STUDY), "--out", str(out), "--duration", "0.5", "--quiet"]) == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and fragment in lines[0], lines
+    assert sorted(os.walk(tmp_path)) == before

@@ -185,6 +185,14 @@ def test_sweep_file_errors_are_one_line_naming_the_field(tmp_path, text, field):
     assert not (tmp_path / "o").exists()
 
 
+def test_a_sweep_file_that_is_a_fifo_is_one_line_not_a_hang(tmp_path):
+    f = tmp_path / "fifo.toml"
+    os.mkfifo(f)  # opening it to read would wait for a writer for ever
+    rc, _, err = run_cli(["sweep", str(f), "--out", str(tmp_path / "o")])
+    assert rc == 2 and err.count("\n") == 1 and "fifo.toml: not a regular file" in err, err
+    assert not (tmp_path / "o").exists()
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -251,3 +259,99 @@ def test_paper_on_two_workers_gives_the_metrics_of_one(tmp_path):
     assert one["verdicts"] == two["verdicts"]
     assert one["offline_approximation"] == two["offline_approximation"]
     assert sum("wall" in ln for ln in lines) == 10
+
+
+def _tree(d: Path) -> dict[str, bytes | None]:
+    """Every entry under `d` (hidden ones too): relative path -> bytes (files) or None (directories)."""
+    out: dict[str, bytes | None] = {}
+    for root, dirs, files in os.walk(d):
+        for n in dirs:
+            out[os.path.relpath(os.path.join(root, n), d)] = None
+        for n in files:
+            out[os.path.relpath(os.path.join(root, n), d)] = Path(root, n).read_bytes()
+    return out
+
+
+def test_sweep_out_is_never_a_run_directory_one_inside_it_or_one_holding_user_files(tmp_path):
+    """`sweep --out` obeys `run`'s rule: a finished run directory, a directory inside one, or one
+    holding a file no sweep wrote is one line, exit 2, before anything is written; a new one and the
+    sweep's own earlier output are accepted, and a run cannot then be written into the sweep."""
+    run_scenario(load_scenario(COOP).with_overrides({"run.duration": SHORT, "run.knowledge_window": [0.9 * SHORT, SHORT]}),
+                 tmp_path / "r1")
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "notes.txt").write_text("mine")
+    f = _sweep(tmp_path, '"controller.gamma_w" = [150.0, 300.0]\n')
+    before = _tree(tmp_path)
+    for out, fragment in ((tmp_path / "r1", "r1: a run directory (.wmr-run.json)"),
+                          (tmp_path / "r1" / "sub", f"inside the run directory {tmp_path / 'r1'}"),
+                          (tmp_path / "foreign", "holds 'notes.txt', which no sweep wrote")):
+        rc, _, err = run_cli(["sweep", str(f), "--out", str(out), "--workers", "1", "--quiet"])
+        lines = err.strip().splitlines()
+        assert rc == 2 and len(lines) == 1 and lines[0].startswith("wmr-cosim: error: ") and fragment in lines[0], err
+    assert _tree(tmp_path) == before  # nothing written, nothing removed
+    out = tmp_path / "o"
+    rc, text, err = run_cli(["sweep", str(f), "--out", str(out), "--workers", "1", "--quiet"])
+    assert rc == 0, err
+    rc, text, err = run_cli(["sweep", str(f), "--out", str(out), "--workers", "1", "--quiet"])
+    assert rc == 0 and "reused 2" in text and {r["status"] for r in _rows(out)} == {"reused"}, err
+    rc, _, err = run_cli(["run", str(COOP), "--duration", "0.1", "--out", str(out), "--quiet"])
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "which no run wrote" in err, err
+
+
+@pytest.mark.parametrize("axes,extra,fragment", [
+    ('"controller.gamma_w" = [150.0, 150.0]\n', "", "axes.controller.gamma_w: the value 150 is listed twice"),
+    ('"controller.gamma_w" = [150.0, 300.0, 150]\n', "", "axes.controller.gamma_w: the value 150 is listed twice"),
+    ('"controller.k1" = [1.0, 1.2, 1.0]\n"controller.k2" = [1.5, 1.6, 1.5]\n', 'mode = "zip"\n',
+     "positions 0 and 2"),
+])
+def test_a_value_listed_twice_on_an_axis_is_refused(tmp_path, axes, extra, fragment):
+    f = _sweep(tmp_path, axes, extra=extra)
+    rc, _, err = run_cli(["sweep", str(f), "--out", str(tmp_path / "o"), "--workers", "1"])
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and fragment in lines[0] and "Traceback" not in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_zip_axes_may_repeat_a_value_at_distinct_points(tmp_path):
+    f = _sweep(tmp_path, '"controller.k1" = [1.0, 1.0]\n"controller.k2" = [1.5, 1.6]\n', extra='mode = "zip"\n')
+    assert [p.values for p in resolve_points(load_sweep(f))] == [{"controller.k1": 1.0, "controller.k2": 1.5},
+                                                                 {"controller.k1": 1.0, "controller.k2": 1.6}]
+
+
+def test_points_that_share_a_run_are_counted_alike_by_the_command_and_the_report(tmp_path):
+    """Random draws may repeat a point: one run, two rows; the summary line and report.md count rows."""
+    f = _sweep(tmp_path, '"controller.gamma_w" = [150.0]\n', extra='mode = "random"\nsamples = 2\n')
+    rc, text, err = run_cli(["sweep", str(f), "--out", str(tmp_path / "o"), "--workers", "1", "--quiet"])
+    rows = _rows(tmp_path / "o")
+    assert rc == 0 and len(rows) == 2 and rows[0]["run_dir"] == rows[1]["run_dir"], err
+    assert "2 runs: ok 2, reused 0" in text
+    assert "2 runs: ok 2." in (tmp_path / "o" / "report.md").read_text()
+
+
+def test_a_finished_run_whose_files_were_cut_or_removed_is_run_again(tmp_path):
+    """Reuse needs every file the manifest lists, of the size it records: a trace.npz cut in half and
+    a deleted bus.log.gz are run again (the report says which); the whole run is reused."""
+    import numpy as np
+
+    import wmr_cosim.cosim.records.rundir as rd
+
+    f = _sweep(tmp_path, '"controller.gamma_w" = [150.0, 300.0]\n')
+    out = tmp_path / "o"
+    assert run_cli(["sweep", str(f), "--out", str(out), "--workers", "1", "--quiet"])[0] == 0
+    runs = sorted((out / "runs").iterdir())
+    cut, whole = runs
+    trace = cut / "trace.npz"
+    trace.write_bytes(trace.read_bytes()[: trace.stat().st_size // 2])
+    (cut / "bus.log.gz").unlink()
+    whole_before = _tree(whole)
+    rc, text, err = run_cli(["sweep", str(f), "--out", str(out), "--workers", "1", "--quiet"])
+    assert rc == 0, err
+    status = {r["run_dir"]: r["status"] for r in _rows(out)}
+    assert status == {f"runs/{cut.name}": "ok", f"runs/{whole.name}": "reused"}
+    assert "ok 1, reused 1" in text
+    assert _tree(whole) == whole_before
+    m = rd.read_manifest(cut)
+    assert {n: (cut / n).stat().st_size for n in m["files"]} == m["sizes"] and "bus.log.gz" in m["files"]
+    with np.load(cut / "trace.npz") as z:
+        assert len(z.files) > 0
+    assert f"runs/{cut.name}: " in (out / "report.md").read_text()

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -16,7 +17,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from wmr_cosim.cosim.cli import main
-from wmr_cosim.cosim.compare import compare_runs, paper_pairs
+from wmr_cosim.cosim.compare import compare_runs, paper_pairs, write_paper_recordings
 from wmr_cosim.cosim.records.recorder import about_texts, add_about
 from wmr_cosim.cosim.records.trace import Trace
 from wmr_cosim.cosim.run import fit_window, run_scenario
@@ -179,7 +180,7 @@ def test_paper_pairs_cover_the_kinds_and_each_exchange():
                      "compare-exchange-B.rrd": [Path("exchange-B-cooperative"), Path("exchange-B-decentralized")]}
 
 
-@pytest.mark.parametrize("case", ["not-a-dir", "no-trace", "bad-suffix", "out-is-dir", "bad-npz"])
+@pytest.mark.parametrize("case", ["not-a-dir", "no-trace", "bad-suffix", "out-is-dir", "bad-npz", "out-under-a-file"])
 def test_compare_bad_input_is_one_line_exit_2_and_writes_nothing(runs, tmp_path, capsys, case):
     args = [str(runs / "coop")]
     out = tmp_path / "x.rrd"
@@ -192,6 +193,9 @@ def test_compare_bad_input_is_one_line_exit_2_and_writes_nothing(runs, tmp_path,
         out = tmp_path / "x.txt"
     elif case == "out-is-dir":
         out.mkdir()
+    elif case == "out-under-a-file":
+        (tmp_path / "afile").write_bytes(b"")
+        out = tmp_path / "afile" / "x.rrd"
     else:
         (tmp_path / "bad").mkdir()
         (tmp_path / "bad" / "trace.npz").write_bytes(b"not a zip")
@@ -200,6 +204,68 @@ def test_compare_bad_input_is_one_line_exit_2_and_writes_nothing(runs, tmp_path,
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("wmr-cosim: error: ") and "Traceback" not in err
     assert sorted(p.name for p in tmp_path.iterdir() if p.suffix in (".rrd", ".txt") and p.is_file()) == []
+
+
+def _tree(d: Path) -> dict[str, str]:
+    """Every entry of directory `d` (hidden ones included) -> sha256 of its bytes."""
+    import hashlib
+
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(d.iterdir())}
+
+
+@pytest.mark.parametrize("case", ["a-run-file", "an-input-file", "a-new-name-in-a-run", "inside-an-input"])
+def test_compare_out_never_writes_into_a_run_directory(runs, tmp_path, capsys, case):
+    """A run directory holds only what its run wrote: --out on one of its files (listed in its
+    .wmr-run.json) would replace it, a new name would stop the next run into it; one line, exit 2,
+    before anything is written, every file of the run byte for byte as before."""
+    run = tmp_path / "r1copy"
+    shutil.copytree(runs / "coop", run)  # a finished run: its manifest lists trace.rrd
+    assert "trace.rrd" in json.loads((run / ".wmr-run.json").read_text())["files"]
+    inputs, out = [runs / "coop"], run / "trace.rrd"
+    if case == "an-input-file":
+        inputs = [run]
+    elif case == "a-new-name-in-a-run":
+        out = run / "compare.rrd"
+    elif case == "inside-an-input":  # an input without a manifest (a run of an older version, a copy)
+        (run / ".wmr-run.json").unlink()
+        inputs, out = [run], run / "compare.rrd"
+    before = _tree(run)
+    assert main(["compare", *map(str, inputs), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("wmr-cosim: error: --out ") and str(out) in err
+    assert _tree(run) == before
+
+
+@pytest.mark.parametrize("case", ["under-a-file", "proc"])
+def test_compare_out_that_cannot_be_written_is_one_line(runs, tmp_path, capsys, case):
+    """A parent that is a file: exit 2 before anything is read. A directory that takes no file
+    (/proc, where root may write as far as access(2) says): the write fails, exit 3, no traceback."""
+    if case == "under-a-file":
+        (tmp_path / "afile").write_bytes(b"mine")
+        out, code = tmp_path / "afile" / "x.rrd", 2
+    else:
+        if not Path("/proc").is_dir():
+            pytest.skip("no /proc")
+        out = Path("/proc/wmr-cosim-compare.rrd")
+        code = 3 if os.access("/proc", os.W_OK | os.X_OK) else 2
+    assert main(["compare", str(runs / "coop"), "--out", str(out)]) == code
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("wmr-cosim: error: ") and str(out) in err
+    assert not os.path.lexists(out)
+    if case == "under-a-file":
+        assert (tmp_path / "afile").read_bytes() == b"mine" and sorted(os.listdir(tmp_path)) == ["afile"]
+
+
+def test_paper_writes_its_comparisons_beside_its_run_directories(runs, tmp_path):
+    """`wmr-cosim paper`'s directory holds run directories but is none: compare-*.rrd go there."""
+    paper = tmp_path / "paper"
+    shutil.copytree(runs / "coop", paper / "cooperative")
+    shutil.copytree(runs / "two", paper / "decentralized")
+    dirs = {n: paper / n for n in ("cooperative", "decentralized")}
+    outs = write_paper_recordings(paper, dirs, {"cooperative: pos_rms <= 1e-3 m": True})
+    assert outs == [paper / "compare-cooperative-vs-decentralized.rrd"]
+    prefixes = {c.entity_path.split("/")[1] for c in chunks(outs[0])} - {"about", "__properties"}
+    assert prefixes == {"paper-cooperative", "two-robots"}
 
 
 # ---------------------------------------------------------------------------------------------

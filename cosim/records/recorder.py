@@ -69,12 +69,9 @@ metrics, verdicts) when any of them is given: the .rrd alone says what run it is
 """
 from __future__ import annotations
 
-import os
-import tempfile
 import uuid
-from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterable, Iterator, Mapping, Sequence
+from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 import rerun as rr
@@ -488,27 +485,14 @@ def _is_text_log(spec) -> bool:
     return hasattr(spec, "texts")  # records.sampler.TextLog (not imported: the sampler pulls in the controller)
 
 
-@contextmanager
-def replaced_atomically(path: Path) -> Iterator[str]:
-    """A temporary .rrd beside `path` (rerun writes recordings to a path, not a file object):
-    renamed onto `path` when the block succeeds, removed when it does not."""
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp.rrd", dir=path.parent)
-    os.close(fd)
-    try:
-        yield tmp
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 def add_about(path: str | Path, about: Mapping[str, tuple[str, str]], names: Sequence[str]) -> Path:
     """Add /about documents (`about_texts`) to an existing recording written by `write_rrd`
     (the paper's verdicts, known only after every run): the file is rewritten with the same
     recording id, every chunk it had, the new documents and its blueprint with them in the
     "About" tab; written beside `path` and renamed over it. `names`: the trace's robot names."""
     from rerun.chunk import RrdReader
+
+    from .atomic import replaced_atomically
 
     path = Path(path)
     reader = RrdReader(path)

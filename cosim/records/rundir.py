@@ -11,6 +11,7 @@ DIR/
     final_state.npz          the state at the end: FMU outputs y (R, 9) and serialized FMU
                              states, weights W (R, N, 2), beta (R, 2), step k
     .wmr-run.json            the manifest, written last: run id, finish time, the files the run wrote
+                             and their sizes
     checkpoint/              only while a checkpointed run is unfinished (`cosim.checkpoint`)
 
 Where. `resolve_out(DIR)` is the directory the user sees: a symlinked DIR (or a symlinked
@@ -63,22 +64,24 @@ import sys
 import tempfile
 import time
 import uuid
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import IO, Callable, Iterable
 
 import numpy as np
 from wmr_cosim.controller import Knowledge, save_knowledge
 
-from wmr_cosim.bus.log import SUFFIXES as LOG_FORMATS, log_suffix
+from wmr_cosim.bus.log import SUFFIXES as LOG_FORMATS, LogError, convert_log, log_suffix, run_logs
 from wmr_cosim.bus.topology import log_names
-from wmr_cosim.errors import StorageError, UserError
+from wmr_cosim.errors import UserError
 
+from .atomic import STORAGE_ERRNOS, replaced_atomically, storage_error
 from .metrics import clean_json
 
 __all__ = ["RUN_FILES", "MANIFEST", "run_files", "run_lock", "atomic_write", "write_json_atomic", "stage_dir",
            "commit", "lock_dir", "write_run_files", "DirectoryLocked", "OutputError", "resolve_out",
-           "check_output", "recover", "run_inputs", "check_dir_name", "read_manifest", "estimate_bytes", "storage_error", "STORAGE_ERRNOS"]
+           "check_output", "check_results_dir", "enclosing_run", "incomplete_run", "record_sizes", "recover", "run_inputs",
+           "check_dir_name", "check_file_output", "replaced_atomically", "read_manifest", "estimate_bytes", "storage_error", "STORAGE_ERRNOS"]
 
 RUN_FILES = ("trace.rrd", "metrics.json", "bus.log", "scenario.resolved.toml", "trace.npz", "orbits.npz",
              "knowledge.npz", "knowledge.json", "final_state.npz")
@@ -91,7 +94,6 @@ STAGE = ".partial-"
 OLD = ".old-"
 SUFFIX_LEN = 8  # tempfile.mkdtemp's random part
 EXTRA = 1 + len(STAGE) + SUFFIX_LEN  # ".NAME.partial-XXXXXXXX" is the longest name derived from NAME
-STORAGE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EIO, errno.EROFS, errno.EFBIG, errno.EXDEV})
 
 
 def run_files(sc) -> tuple[str, ...]:
@@ -108,16 +110,6 @@ class DirectoryLocked(UserError):
 
 class OutputError(UserError):
     """--out cannot take this run (checked before anything is simulated): one line, exit 2."""
-
-
-def storage_error(exc: OSError, out_dir, *, checkpoint: bool = False) -> StorageError:
-    """The one-line `StorageError` for an OSError met while writing the run of `out_dir`."""
-    why = (os.strerror(exc.errno) if exc.errno else str(exc)).lower()
-    if checkpoint:
-        return StorageError(f"{out_dir}: {why} while writing the run; the previous results are untouched and the "
-                            f"last checkpoint is kept (make room, then: wmr-cosim resume {out_dir})")
-    return StorageError(f"{out_dir}: {why} while writing the run; the previous results are untouched "
-                        "and nothing partial is left")
 
 
 def run_inputs(sc) -> list[tuple[str, Path]]:
@@ -213,14 +205,21 @@ def check_dir_name(out_dir: str | Path, what: str = "--out") -> Path:
                 kind = "a symlink to a file" if out.is_symlink() else "exists and is not a directory"
                 raise OutputError(f"{out}: {kind}; {what} must name a directory")
         else:
-            real = Path(os.path.realpath(out.parent)) / out.name
-            for a in (real.parent, *real.parent.parents):  # the first existing ancestor must be a directory
-                if os.path.lexists(a):
-                    if not a.is_dir():
-                        raise OutputError(f"{out}: {a} exists and is not a directory")
-                    break
+            real = _landing(out)
     except OSError as exc:  # ELOOP, ENAMETOOLONG, EACCES while resolving
         raise OutputError(f"{what} {out}: {os.strerror(exc.errno).lower() if exc.errno else exc}") from None
+    return real
+
+
+def _landing(out: Path) -> Path:
+    """Where a write to `out` lands: its parent resolved (symlinks followed), its own name kept.
+    OutputError if the first existing ancestor is not a directory (OSError is the caller's)."""
+    real = Path(os.path.realpath(out.parent)) / out.name
+    for a in (real.parent, *real.parent.parents):  # the first existing ancestor must be a directory
+        if os.path.lexists(a):
+            if not a.is_dir():
+                raise OutputError(f"{out}: {a} exists and is not a directory")
+            break
     return real
 
 
@@ -288,6 +287,130 @@ def _foreign(real: Path, allowed: set[str]) -> str | None:
     return None
 
 
+def enclosing_run(real: Path) -> Path | None:
+    """The nearest ancestor of `real` that is a run directory (holds a manifest), or None. A run
+    directory holds only what its run wrote, so nothing may be written inside one (the collections
+    of `wmr-cosim sweep` and `paper` hold run directories, but are none themselves)."""
+    for a in Path(real).parents:
+        if os.path.lexists(a / MANIFEST):
+            return a
+    return None
+
+
+def _not_inside_a_run(out_dir, real: Path) -> None:
+    """OutputError (one line) if `real` lies inside a run directory (`enclosing_run`)."""
+    outer = enclosing_run(real)
+    if outer is not None:
+        raise OutputError(f"{out_dir}: inside the run directory {outer}, which would then hold a directory no run "
+                          "wrote; choose an --out outside it")
+
+
+def check_results_dir(out_dir: str | Path, files: Iterable[str], dirs: Iterable[str], kind: str) -> Path:
+    """Check, before anything runs, that `out_dir` can take the results of a `kind` ("sweep",
+    "paper"): a directory of run directories and tables; returns it resolved (`check_dir_name`).
+
+    OutputError (one line, exit 2) for a run directory, a directory inside one, a symlink in it,
+    and an entry that is none of `files` (regular files) or `dirs` (directories; fnmatch patterns
+    both), nor a temporary file of `atomic_write` or the hidden stage, old run or lock of one of
+    `dirs` (the same rule as `_foreign` for a run). An empty or missing DIR, or the output of an
+    earlier `kind` into it, is accepted (its finished runs are reused)."""
+    import fnmatch
+
+    real = check_dir_name(out_dir)
+    if real.name in ("", ".", ".."):
+        raise OutputError(f"{out_dir}: the file-system root cannot hold a {kind}")
+    files, dirs = tuple(files), tuple(dirs)
+    if os.path.lexists(real / MANIFEST):
+        raise OutputError(f"{out_dir}: a run directory ({MANIFEST}); a {kind} does not mix its results into a run "
+                          "(choose a new or empty --out)")
+    _not_inside_a_run(out_dir, real)
+    if not real.is_dir():
+        return real
+    try:
+        entries = sorted(os.scandir(real), key=lambda e: e.name)
+    except OSError as exc:
+        raise OutputError(f"{out_dir}: cannot be read ({os.strerror(exc.errno).lower()})") from None
+
+    def match(name: str, pats: tuple[str, ...]) -> bool:
+        return any(fnmatch.fnmatchcase(name, p) for p in pats)
+
+    def hidden_of_dir(name: str) -> bool:  # .NAME.partial-X, .NAME.old-X, .NAME.lock of a run directory
+        if not name.startswith("."):
+            return False
+        for infix in (STAGE, OLD):
+            head, sep, tail = name[1:].rpartition(infix)
+            if sep and len(tail) == SUFFIX_LEN and match(head, dirs):
+                return True
+        return name.endswith(".lock") and match(name[1:-len(".lock")], dirs)
+
+    for e in entries:
+        if e.is_symlink():
+            raise OutputError(f"{out_dir}: {e.name} is a symlink; a {kind} directory holds none (remove it)")
+        if e.is_dir(follow_symlinks=False):
+            ok = match(e.name, dirs) or hidden_of_dir(e.name)
+        elif e.is_file(follow_symlinks=False):
+            ok = (match(e.name, files) or hidden_of_dir(e.name)  # or a temporary file of one of `files`:
+                  or match(e.name, tuple(f + ".*tmp*" for f in files)))  # report.md.tmp, results.csv.X.tmp
+        else:
+            ok = False
+        if not ok:
+            raise OutputError(f"{out_dir}: holds {e.name!r}, which no {kind} wrote; a {kind} writes its runs and "
+                              "tables there (choose a new or empty --out, or move it)")
+    return real
+
+
+def record_sizes(d: Path, names: Iterable[str]) -> None:
+    """After a tool rewrote files of finished run `d` in place (the paper's verdicts into each
+    trace.rrd), its manifest records their new sizes (`incomplete_run` compares them)."""
+    d = Path(d)
+    m = read_manifest(d)
+    if m is None or not isinstance(m.get("sizes"), dict):
+        return
+    sizes = dict(m["sizes"])
+    for n in names:
+        if n in m["files"] and os.path.isfile(d / n):
+            sizes[n] = os.lstat(d / n).st_size
+    if sizes != m["sizes"]:
+        write_json_atomic(d / MANIFEST, dict(m, sizes=sizes), durable=True)
+        os.chmod(d / MANIFEST, 0o644)
+
+
+def incomplete_run(d: Path, sc) -> str | None:
+    """Why run directory `d` does not hold a whole finished run of `sc` (one phrase), or None.
+
+    Cheap (no file is read but the manifest and a trace's zip directory): the manifest must be
+    there, every file a run of `sc` writes (`run_files`; a static run no knowledge) and every file
+    the manifest lists must be a non-empty regular file of the size the manifest records (runs of
+    an older version recorded no sizes: their trace.npz must then have its zip directory, which a
+    cut file has lost)."""
+    d = Path(d)
+    m = read_manifest(d)
+    if m is None:
+        return f"no {MANIFEST} (an unfinished run)"
+    need = [n for n in run_files(sc) if not (sc.run.learning == "static" and n.startswith("knowledge."))]
+    sizes = m.get("sizes") if isinstance(m.get("sizes"), dict) else {}
+    for name in dict.fromkeys(need + [f for f in m["files"] if isinstance(f, str)]):
+        try:
+            st = os.lstat(d / name)
+        except OSError:
+            return f"{name} is missing"
+        if not (st.st_mode & 0o170000 == 0o100000):  # S_ISREG
+            return f"{name} is not a regular file"
+        if st.st_size == 0:
+            return f"{name} is empty"
+        if name in sizes and sizes[name] != st.st_size:
+            return f"{name} is {st.st_size} bytes, the run wrote {sizes[name]}"
+    if not sizes:
+        import zipfile
+
+        try:
+            with zipfile.ZipFile(d / "trace.npz"):
+                pass
+        except (OSError, zipfile.BadZipFile):
+            return "trace.npz cannot be read"
+    return None
+
+
 def estimate_bytes(sc) -> int:
     """A lower bound of what a run of `sc` writes: the candump lines of SYNC, the sensor frames
     and the commands (about 40 bytes each; 10 gzip-compressed, measured 25-30 a frame), and the
@@ -336,6 +459,7 @@ def check_output(out_dir: str | Path, *, sc=None, inputs: Iterable[tuple[str, st
         if rp == real or real in rp.parents:
             raise OutputError(f"{what} {out_dir}: holds this run's input {p} ({label}); a run replaces its whole "
                               "directory, so choose another --out")
+    _not_inside_a_run(out_dir, real)
     if real.is_dir():
         names = set(run_files(sc)) if sc is not None else set()
         bad = _foreign(real, names)
@@ -359,6 +483,48 @@ def _read_only(d: Path) -> bool:
         return bool(os.statvfs(d).f_flag & os.ST_RDONLY)
     except OSError:
         return False
+
+
+def check_file_output(out: str | Path, *, inputs: Iterable[tuple[str, str | Path]] = (),
+                      exports_of: str | Path | None = None, what: str = "--out") -> Path:
+    """Check, before anything is written, that a command can write the one file `out` (`compare`'s
+    recording, an `export-log` log); returns where it lands (`_landing`).
+
+    OutputError (one line, exit 2) for: no file name, a directory, an ancestor that is a file, a
+    parent that cannot be written, a file that is or lies inside one of the command's `inputs`
+    ((label, path)), and a file inside a run directory (`enclosing_run`). A run directory holds
+    only what its run wrote: a file of the run would be lost, anything else would stop the next
+    run into it. The one exception is an export of a CAN log of run `exports_of` beside the log
+    and named after it (`_export_of`: bus.asc of bus.log.gz), which goes with the run."""
+    out = Path(out)
+    if str(out) == "" or "\x00" in str(out) or out.name in ("", ".", ".."):
+        raise OutputError(f"{what} {str(out)!r}: not a file name")
+    try:
+        real = _landing(out)
+        if os.path.isdir(real):
+            raise OutputError(f"{what} {out}: is a directory")
+    except OSError as exc:  # ELOOP, ENAMETOOLONG, EACCES while resolving
+        raise OutputError(f"{what} {out}: {os.strerror(exc.errno).lower() if exc.errno else exc}") from None
+    anc = _existing_ancestor(real.parent)
+    if not os.access(anc, os.W_OK | os.X_OK):
+        raise OutputError(f"{what}: cannot write in {anc} ({'read-only file system' if _read_only(anc) else 'permission denied'})")
+    for label, p in inputs:
+        rp = Path(os.path.realpath(p))
+        if rp == real or rp in real.parents:
+            raise OutputError(f"{what} {out}: {'is' if rp == real else 'inside'} {p}, {label}; choose another {what}")
+    run = enclosing_run(real)
+    if run is None:
+        return real
+    m = read_manifest(run)
+    files = m["files"] if m else []
+    if real.parent == run and (real.name in files or real.name in (MANIFEST, CHECKPOINT)):
+        raise OutputError(f"{what} {out}: a file of the run in {run} (its {MANIFEST} lists it); choose another {what}")
+    own = exports_of is not None and run == Path(os.path.realpath(exports_of))
+    if own and real.parent == run and _export_of(real.name, files):
+        return real
+    where = "another run's directory" if exports_of is not None and not own else "the run directory"
+    raise OutputError(f"{what} {out}: inside {where} {run}, which holds only the files its run wrote"
+                      f"{' and exports named after its CAN logs' if own else ''}; choose another {what}")
 
 
 # ---------------------------------------------------------------------------------------
@@ -543,7 +709,8 @@ def commit(stage: Path, out_dir: str | Path, names: tuple[str, ...] = RUN_FILES)
         else:
             os.unlink(e.path)
     manifest = {"format": MANIFEST_FORMAT, "version": 1, "run_id": uuid.uuid4().hex,
-                "finished_unix": time.time(), "files": files}
+                "finished_unix": time.time(), "files": files,
+                "sizes": {n: os.lstat(stage / n).st_size for n in files}}  # `incomplete_run` checks them
     with _signals_deferred():
         write_json_atomic(stage / MANIFEST, manifest, durable=True)  # from here on the stage is complete
         os.chmod(stage / MANIFEST, 0o644)
@@ -694,3 +861,48 @@ def write_run_files(stage: Path, *, sc, trace, metrics: dict, recording_id: str,
         metrics["knowledge"] = {"file": "knowledge.npz", "window": list(knowledge.window),
                                 "samples": knowledge.samples}
     write_json_atomic(stage / "metrics.json", metrics)
+
+
+# -- exporting a run's CAN logs ------------------------------------------------------------
+
+def export_log(run_dir: str | Path, fmt: str, out: str | Path | None = None) -> list[Path]:
+    """Convert a run's CAN logs into format `fmt` (mf4, asc, blf, log, log.gz); returns the files.
+
+    Each log is written beside itself with its stem (bus-local-1.log.gz -> bus-local-1.asc: an
+    export goes with its run, `rundir._export_of`), or the one log of a single-bus run to `out`,
+    which must not be a file of a run or lie in another run's directory (`rundir.check_file_output`).
+    Every output is checked before anything is written and converted into a temporary file beside
+    it; the files are renamed into place only when every log has converted."""
+    suffix = "." + fmt.strip().lower().lstrip(".")
+    if suffix not in LOG_FORMATS:
+        raise LogError(f"--to {fmt}: unknown log format; use one of {', '.join(s[1:] for s in LOG_FORMATS)}")
+    logs = run_logs(run_dir)
+    if out is not None and len(logs) > 1:
+        raise LogError(f"--out {out}: {run_dir} holds {len(logs)} CAN logs, one per bus ({logs[0][0].name} ... "
+                       f"{logs[-1][0].name}); leave out --out to export each beside its log")
+    jobs = []
+    for src, channel in logs:
+        dst = Path(out) if out is not None else src.with_name(src.name[:-len(log_suffix(src.name))] + suffix)
+        if log_suffix(dst.name) != suffix:
+            raise LogError(f"--out {dst}: the name must end in {suffix} (the format of --to)")
+        if dst.resolve() == src.resolve():
+            raise LogError(f"{src}: is already {suffix}")
+        check_file_output(dst, exports_of=run_dir)
+        jobs.append((src, channel, dst))
+    with ExitStack() as stack:
+        for src, channel, dst in jobs:
+            tmp = stack.enter_context(replaced_atomically(dst, suffix=".tmp" + suffix))
+            try:
+                convert_log(src, tmp, channel)
+            except OSError as exc:
+                if exc.errno in STORAGE_ERRNOS:
+                    raise  # writing the export: exit 3 (replaced_atomically)
+                raise _unreadable(src, exc) from None
+            except (ValueError, EOFError) as exc:
+                raise _unreadable(src, exc) from None
+    return [dst for _, _, dst in jobs]
+
+
+def _unreadable(src: Path, exc: BaseException) -> LogError:
+    why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    return LogError(f"{src}: cannot be read as {log_suffix(src.name)} ({why})")
