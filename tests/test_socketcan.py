@@ -353,7 +353,11 @@ def stack(tmp_path_factory):
     (base / "flood.log").write_text("".join(f"({1000.0 + 0.004 * i:.6f}) vcan0 {_candump_line(m)}\n"
                                             for i, m in enumerate(flood)))
     procs = {}
-    procs["candump"] = _popen(["candump", "-L", "vcan0"], base / "dump.log")
+    # candump with the plant's receive buffer: with the default one (a few hundred frames) it
+    # dropped weight segments in the slow emulated guest (it saw 880 where the plant counted 904)
+    from wmr_cosim.bus.url import SOCKETCAN_RCVBUF
+
+    procs["candump"] = _popen(["candump", "-L", "-r", str(SOCKETCAN_RCVBUF), "vcan0"], base / "dump.log")
     time.sleep(0.5)
     sc = ["--scenario", "scenario.toml", "--bus", "socketcan://vcan0"]
     procs["plant"] = _popen(WMR + ["plant", *sc, "--wait", f"{START_S:g}", "--out", "run"], base / "plant.log")
