@@ -175,13 +175,19 @@ def _compile(cc: str, sources_dir: Path, names: list[str], target: Path) -> None
 def build_fmu(out_dir: Path, force: bool = False) -> Path:
     """Build ``out_dir/WMRPlant.fmu`` if its inputs changed (or if forced); return its path.
 
-    BuildOutputError (one line) if ``out_dir`` is a file, a dangling symlink or not writable."""
+    An up-to-date FMU is returned as it is, so a user who may read but not write ``out_dir``
+    (an installation built by its owner) can use it. BuildOutputError (one line) if ``out_dir``
+    is a file, a dangling symlink, or not writable when a build is needed."""
+    cc = _compiler()
+    digest = build_hash(cc)
+    if not force and os.path.isdir(out_dir):
+        fmu = Path(out_dir).resolve() / f"{MODEL_IDENTIFIER}.fmu"
+        if _up_to_date(fmu, digest):
+            return fmu
     _check_out_dir(out_dir)
     out_dir = Path(out_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     fmu = out_dir / f"{MODEL_IDENTIFIER}.fmu"
-    cc = _compiler()
-    digest = build_hash(cc)
     if not force and _up_to_date(fmu, digest):
         return fmu
     with _locked(out_dir):
@@ -227,4 +233,9 @@ def validate(path: Path) -> list[str]:
 
 def default_fmu() -> Path:
     """The FMU built (if needed) into plant_fmus/_build/ (git-ignored)."""
-    return build_fmu(DEFAULT_BUILD_DIR)
+    try:
+        return build_fmu(DEFAULT_BUILD_DIR)
+    except BuildOutputError as exc:  # not the user's --out: say which file and what to do
+        raise BuildOutputError(f"the plant FMU in {DEFAULT_BUILD_DIR} needs building (its sources changed or it "
+                               f"is missing) and this user cannot ({str(exc).split(': ', 1)[-1]}); run "
+                               "`wmr-cosim build-fmu` once as the owner of the installation") from None

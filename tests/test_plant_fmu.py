@@ -156,6 +156,52 @@ def test_build_is_cached_and_rebuilt_on_change(tmp_path, monkeypatch):
     assert zipfile.is_zipfile(build_fmu(out))
 
 
+def test_an_up_to_date_fmu_is_used_by_a_user_who_cannot_write_its_directory(tmp_path, monkeypatch):
+    """An installation built by its owner serves other users: an up-to-date FMU in a directory
+    this user cannot write is returned as it is (`os.access` says "not writable" here, as it
+    does for `nobody`); a build that is needed there is one line naming the FMU cache and what
+    to do, not the user's --out."""
+    src = tmp_path / "src"
+    shutil.copytree(PKG / "c", src / "c")
+    shutil.copy2(PKG / "modelDescription.xml", src / "modelDescription.xml")
+    monkeypatch.setattr(build_mod, "SOURCE_DIR", src / "c")
+    monkeypatch.setattr(build_mod, "MODEL_DESCRIPTION", src / "modelDescription.xml")
+    out = tmp_path / "out"
+    fmu = build_fmu(out)
+    before = fmu.read_bytes()
+    real_access = build_mod.os.access
+    monkeypatch.setattr(build_mod.os, "access", lambda p, mode: False if Path(p) == out else real_access(p, mode))
+    assert build_fmu(out) == fmu and fmu.read_bytes() == before
+    with pytest.raises(build_mod.BuildOutputError, match="cannot write in"):
+        build_fmu(out, force=True)
+    monkeypatch.setattr(build_mod, "DEFAULT_BUILD_DIR", out)
+    with open(src / "c" / "model.c", "a") as f:
+        f.write("\n/* a change: a build is needed */\n")
+    with pytest.raises(build_mod.BuildOutputError) as ei:
+        build_mod.default_fmu()
+    msg = str(ei.value)
+    assert msg.startswith(f"the plant FMU in {out} needs building") and "wmr-cosim build-fmu" in msg
+    assert "--out" not in msg and "\n" not in msg and fmu.read_bytes() == before
+
+
+def test_the_kernel_cache_goes_to_a_private_directory_where_the_package_is_read_only(tmp_path, monkeypatch):
+    """numba caches beside controller/fast.py; a user who may not write there gets a private
+    cache directory under TMPDIR instead of "cannot cache function" at import."""
+    import numba
+
+    from wmr_cosim.controller import fast
+
+    monkeypatch.setattr(numba.config, "CACHE_DIR", "")
+    monkeypatch.setattr(fast.os, "access", lambda p, mode: False)
+    monkeypatch.setattr(fast.tempfile, "gettempdir", lambda: str(tmp_path))
+    fast._cache_where_writable()
+    d = tmp_path / f"wmr-cosim-numba-{fast.os.getuid()}"
+    assert numba.config.CACHE_DIR == str(d) and d.is_dir() and (d.stat().st_mode & 0o777) == 0o700
+    monkeypatch.setattr(numba.config, "CACHE_DIR", "/chosen")  # NUMBA_CACHE_DIR wins
+    fast._cache_where_writable()
+    assert numba.config.CACHE_DIR == "/chosen"
+
+
 def test_cli_build_fmu(tmp_path, capsys):
     from wmr_cosim.cosim.cli import main
 
