@@ -472,6 +472,18 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+# commands whose SIGTERM unwinds like Ctrl-C (Terminated), so that their staging directories,
+# locks and temporary files are removed (the controller process keeps the default: its parent,
+# `run --realtime`, stops it)
+_SIGTERM_UNWINDS = ("run", "resume", "paper", "study", "plant", "sweep", "compare", "export-log", "build-fmu")
+
+
+def _left_behind(command: str) -> str:
+    if command in ("compare", "export-log", "build-fmu"):
+        return "nothing partial is left, earlier files are untouched"
+    return "unfinished run removed (a checkpoint stays for resume), earlier results are untouched"
+
+
 def _on_sigterm(signum, frame):
     signal.signal(signal.SIGTERM, signal.SIG_IGN)  # one unwinding; a second SIGTERM does not cut the cleanup
     raise Terminated
@@ -503,7 +515,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
     old = None
-    if args.command in ("run", "resume", "paper", "study", "plant") and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+    if args.command in _SIGTERM_UNWINDS and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
         try:
             old = signal.signal(signal.SIGTERM, _on_sigterm)
         except ValueError:  # not the main thread
@@ -524,12 +536,10 @@ def main(argv: list[str] | None = None) -> int:
               "the previous results are untouched", file=sys.stderr)
         return 3
     except KeyboardInterrupt:
-        print("wmr-cosim: interrupted: unfinished run removed (a checkpoint stays for resume), earlier results "
-              "are untouched", file=sys.stderr)
+        print(f"wmr-cosim: interrupted: {_left_behind(args.command)}", file=sys.stderr)
         return 130
     except Terminated:
-        print("wmr-cosim: terminated (SIGTERM): unfinished run removed (a checkpoint stays for resume), earlier "
-              "results are untouched", file=sys.stderr)
+        print(f"wmr-cosim: terminated (SIGTERM): {_left_behind(args.command)}", file=sys.stderr)
         return 143
     finally:
         if old is not None:

@@ -258,3 +258,30 @@ def test_export_log_of_a_multi_bus_run_to_one_file_is_refused(multi_bus, tmp_pat
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "4 CAN logs, one per bus" in err and str(out) in err
     assert not out.exists() and _tree(multi_bus) == before
+
+
+@pytest.mark.parametrize("sig, rc, word", [("SIGTERM", 143, "terminated (SIGTERM)"), ("SIGINT", 130, "interrupted")])
+def test_a_signal_during_export_log_leaves_nothing_partial(two_logs, tmp_path, capsys, monkeypatch, sig, rc, word):
+    """SIGTERM (a service manager, `kill`) unwinds export-log like Ctrl-C: the temporary file
+    beside the target is removed, one line, exit 143 (130), the run directory byte for byte as
+    before. The signal is real: sent to this process while the conversion is writing."""
+    import signal as signal_mod
+
+    import wmr_cosim.cosim.records.rundir as rd
+
+    if signal_mod.getsignal(signal_mod.SIGTERM) is not signal_mod.SIG_DFL:
+        pytest.skip("the test runner handles SIGTERM itself: main() leaves such a handler alone")
+    d = tmp_path / "run"
+    shutil.copytree(two_logs / "candump", d)
+    before = {p.name: p.read_bytes() for p in d.iterdir()}
+
+    def convert_then_signal(src, dst, channel):
+        Path(dst).write_bytes(b"half an export")  # the converter has begun writing
+        os.kill(os.getpid(), getattr(signal_mod, sig))
+
+    monkeypatch.setattr(rd, "convert_log", convert_then_signal)
+    assert main(["export-log", str(d), "--to", "asc"]) == rc
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and word in err[0] and "nothing partial is left" in err[0], err
+    assert {p.name: p.read_bytes() for p in d.iterdir()} == before
+    assert signal_mod.getsignal(signal_mod.SIGTERM) is signal_mod.SIG_DFL  # restored for the caller
