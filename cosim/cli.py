@@ -331,6 +331,11 @@ def _cmd_controller(args: argparse.Namespace) -> int:
     sc = _load(args.scenario, None, True, key_file=args.key_file)
     if not (1 <= args.robot <= sc.n_robots):
         raise UserError(f"--robot: {args.robot} is not a robot of this scenario (1..{sc.n_robots})")
+    from .records.rundir import check_file_output
+
+    for opt, path in (("--stats", args.stats), ("--records", args.records)):
+        if path is not None:  # checked before the node starts, not found unwritable at its end
+            check_file_output(path, what=opt)
     stats = run_controller_process(sc, args.robot - 1, args.bus, idle_timeout=args.idle_timeout,
                                    stats_path=args.stats, records_path=args.records)
     print(" ".join(f"{k}={v}" for k, v in stats.items()))

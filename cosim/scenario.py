@@ -346,6 +346,11 @@ def load_scenario(path: str | Path, overrides: Mapping[str, Any] | None = None) 
     before it is validated (the CLI's ``--key-file``: a scenario with ``security.auth``
     and no key file of its own is valid with it)."""
     path = Path(path)
+    try:  # the resolved scenario names its source and resolves knowledge paths beside it, in UTF-8 text
+        str(path.resolve()).encode("utf-8")
+    except UnicodeEncodeError:
+        raise ScenarioError("", f"scenario path {str(path)!r} is not valid UTF-8 (its resolved copy, "
+                                "UTF-8 text, names it): rename it") from None
     if path.exists() and not path.is_file() and not path.is_dir():  # reading a FIFO would block for ever
         raise ScenarioError("", f"scenario path is not a regular file (a FIFO, socket or device): {path}")
     try:

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import fields, replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -228,6 +229,14 @@ def test_cli_bus_load_missing_and_broken_files(tmp_path, capsys):
     assert main(["bus-load", str(fifo)]) == 2
     err = capsys.readouterr().err
     assert "not a regular file" in err and "fifo.toml" in err and err.count("\n") == 1
+    # a directory name that is not UTF-8 (bytes from another locale): one line before any run,
+    # not a UnicodeEncodeError when the resolved scenario is written at the end
+    odd = Path(os.fsdecode(bytes(tmp_path) + b"/bad\xffdir"))
+    odd.mkdir()
+    (odd / "s.toml").write_text("")
+    assert main(["bus-load", str(odd / "s.toml")]) == 2
+    err = capsys.readouterr().err
+    assert "is not valid UTF-8" in err and err.count("\n") == 1
     bad = tmp_path / "bad.toml"
     bad.write_text("[bus\nurl = 3")
     assert main(["bus-load", str(bad)]) == 2

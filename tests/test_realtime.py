@@ -623,6 +623,24 @@ def test_controller_with_a_bad_bus_url_exits_2(tmp_path):
         assert words in _one_line_error(proc)
 
 
+@pytest.mark.parametrize("opt", ["--stats", "--records"])
+def test_controller_output_files_are_checked_before_the_node_starts(tmp_path, capsys, opt):
+    """--stats DIR (a directory) or a path under a regular file: one line, exit 2, at once (the
+    node would have run and then failed writing it at its end); nothing is created."""
+    from wmr_cosim.cosim.cli import main
+
+    (tmp_path / "afile").write_text("mine")
+    for bad, words in ((tmp_path, f"{opt} {tmp_path}: is a directory"),
+                       (tmp_path / "afile" / "x", "exists and is not a directory")):
+        t0 = time.monotonic()
+        rc = main(["controller", "--scenario", str(SCENARIO), "--robot", "1", "--bus", "virtual://never",
+                   "--idle-timeout", "30", opt, str(bad)])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2 and len(err) == 1 and words in err[0], err
+        assert time.monotonic() - t0 < 10.0  # refused, not after waiting for a plant
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"] and (tmp_path / "afile").read_text() == "mine"
+
+
 def test_real_time_refuses_only_a_babbler_faster_than_the_wire(tmp_path):
     """Every [faults] kind runs in real time (tests/test_realtime_faults.py) but a babbling node faster
     than the wire carries its frames: that one is defined by lockstep's modelled arbitration. One line
