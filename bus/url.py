@@ -175,11 +175,28 @@ def open_bus(url: str = "virtual://wmr", *, receive_own_messages: bool = False, 
         raise BusUnavailableError(
             f"{url}: cannot connect to a python-can-remote server at {u.host}:{u.port} ({_one_line(exc)})"
         ) from None
-    try:
-        extra = {"can_filters": can_filters} if can_filters else {}
-        return can.Bus(interface="remote", channel=u.channel, fd=True, **extra)
-    except Exception as exc:  # noqa: BLE001 - the remote client raises assorted types
-        raise BusUnavailableError(f"{url}: python-can-remote handshake failed: {_one_line(exc)}") from None
+    extra = {"can_filters": can_filters} if can_filters else {}
+    # python-can-remote's client waits for the server's HTTP upgrade answer without a timeout: a
+    # port that accepts and never answers (not a relay, a hung one) would hold this process for
+    # ever. The handshake runs in a helper thread, given `timeout` (the answer to its bus request
+    # has 5 s of its own); past that the helper is left blocked (a daemon) and this is one line.
+    box: dict = {}
+
+    def connect() -> None:
+        try:
+            box["bus"] = can.Bus(interface="remote", channel=u.channel, fd=True, **extra)
+        except Exception as exc:  # noqa: BLE001 - the remote client raises assorted types
+            box["error"] = exc
+
+    th = threading.Thread(target=connect, name=f"remote-handshake:{u.port}", daemon=True)
+    th.start()
+    th.join(timeout + 5.0)
+    if th.is_alive():
+        raise BusUnavailableError(f"{url}: python-can-remote handshake failed: no answer from {u.host}:{u.port} "
+                                  f"within {timeout + 5.0:g} s (is it a python-can-remote server?)")
+    if "error" in box:
+        raise BusUnavailableError(f"{url}: python-can-remote handshake failed: {_one_line(box['error'])}")
+    return box["bus"]
 
 
 def _one_line(exc: BaseException) -> str:

@@ -106,6 +106,29 @@ def test_remote_without_server_is_a_clear_error():
     assert "\n" not in str(ei.value)
 
 
+def test_a_port_that_accepts_and_never_answers_is_a_clear_error_not_a_hang():
+    """A TCP listener on 127.0.0.1 that is not a relay (or a hung one): python-can-remote's
+    client would wait for its HTTP answer for ever; open_bus gives up after timeout + 5 s."""
+    import threading
+
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(4)
+    port = srv.getsockname()[1]
+    held = []
+    th = threading.Thread(target=lambda: held.append(srv.accept()[0]), daemon=True)
+    th.start()
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(BusUnavailableError, match=f"no answer from 127.0.0.1:{port} within 5.5 s") as ei:
+            open_bus(f"remote://127.0.0.1:{port}", timeout=0.5)
+        assert 5.5 <= time.monotonic() - t0 < 30.0 and "\n" not in str(ei.value)
+    finally:
+        for c in held:
+            c.close()
+        srv.close()
+
+
 def test_server_refuses_non_loopback_addresses():
     with pytest.raises(BusURLError, match="only loopback"):
         start_remote_server(0, host="0.0.0.0")
