@@ -651,3 +651,20 @@ def test_incomplete_run_checks_every_file_against_the_manifest(tmp_path):
     assert rd.incomplete_run(d, sc) == "bus.log.gz is missing"
     (d / rd.MANIFEST).unlink()
     assert rd.incomplete_run(d, sc).startswith("no .wmr-run.json")
+
+
+@pytest.mark.parametrize("umask, dmode, fmode", [(0o077, 0o700, 0o600), (0o022, 0o755, 0o644), (0o002, 0o775, 0o664)])
+def test_run_directories_and_files_follow_the_umask(tmp_path, fmu_path, umask, dmode, fmode):
+    """The run directory and every file in it get the modes open()/mkdir() would give under the
+    user's umask (temporary files are made 0600 and the stage 0700 by tempfile, then set): a
+    private umask keeps results private, and the usual one leaves them readable."""
+    old = os.umask(umask)
+    try:
+        run_scenario(_sc(0.05), tmp_path / "r", fmu_path=fmu_path)
+    finally:
+        os.umask(old)
+    d = tmp_path / "r"
+    assert d.stat().st_mode & 0o777 == dmode
+    modes = {p.name: p.stat().st_mode & 0o777 for p in d.iterdir() if p.is_file()}
+    assert {"metrics.json", "trace.npz", "trace.rrd", rd.MANIFEST} <= set(modes)
+    assert set(modes.values()) == {fmode}, modes

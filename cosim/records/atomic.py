@@ -14,7 +14,32 @@ from typing import Iterator
 
 from wmr_cosim.errors import StorageError
 
-__all__ = ["STORAGE_ERRNOS", "storage_error", "replaced_atomically"]
+__all__ = ["STORAGE_ERRNOS", "storage_error", "replaced_atomically", "file_mode", "dir_mode"]
+
+
+def _umask() -> int:
+    """The process's umask, read without changing it where Linux says it (/proc), else set and reset."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    old = os.umask(0o022)
+    os.umask(old)
+    return old
+
+
+def file_mode() -> int:
+    """The mode a file created by open() gets here (0o666 less the umask): the mode our
+    temporary files (created 0600 by mkstemp) are given before they are renamed into place."""
+    return 0o666 & ~_umask()
+
+
+def dir_mode() -> int:
+    """The same for a directory (0o777 less the umask; mkdtemp creates 0700)."""
+    return 0o777 & ~_umask()
 
 STORAGE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EIO, errno.EROFS, errno.EFBIG, errno.EXDEV})
 
@@ -44,7 +69,7 @@ def replaced_atomically(path: str | Path, suffix: str | None = None) -> Iterator
         fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=suffix or ".tmp" + path.suffix, dir=path.parent)
         os.close(fd)
         yield tmp
-        os.chmod(tmp, 0o644)
+        os.chmod(tmp, file_mode())
         os.replace(tmp, path)
     except OSError as exc:
         raise storage_error(exc, path, what="it") from None

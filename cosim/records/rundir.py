@@ -75,7 +75,7 @@ from wmr_cosim.bus.log import SUFFIXES as LOG_FORMATS, LogError, convert_log, lo
 from wmr_cosim.bus.topology import log_names
 from wmr_cosim.errors import UserError
 
-from .atomic import STORAGE_ERRNOS, replaced_atomically, storage_error
+from .atomic import STORAGE_ERRNOS, dir_mode, file_mode, replaced_atomically, storage_error
 from .metrics import clean_json
 
 __all__ = ["RUN_FILES", "MANIFEST", "run_files", "run_lock", "atomic_write", "write_json_atomic", "stage_dir",
@@ -372,7 +372,7 @@ def record_sizes(d: Path, names: Iterable[str]) -> None:
             sizes[n] = os.lstat(d / n).st_size
     if sizes != m["sizes"]:
         write_json_atomic(d / MANIFEST, dict(m, sizes=sizes), durable=True)
-        os.chmod(d / MANIFEST, 0o644)
+        os.chmod(d / MANIFEST, file_mode())
 
 
 def incomplete_run(d: Path, sc) -> str | None:
@@ -701,7 +701,7 @@ def commit(stage: Path, out_dir: str | Path, names: tuple[str, ...] = RUN_FILES)
     files = []
     for e in sorted(os.scandir(stage), key=lambda e: e.name):
         if e.name in names and e.is_file(follow_symlinks=False):
-            os.chmod(e.path, 0o644)  # temp files are created 0600
+            os.chmod(e.path, file_mode())  # temp files are created 0600
             _fsync_file(Path(e.path))
             files.append(e.name)
         elif e.is_dir(follow_symlinks=False):
@@ -713,8 +713,8 @@ def commit(stage: Path, out_dir: str | Path, names: tuple[str, ...] = RUN_FILES)
                 "sizes": {n: os.lstat(stage / n).st_size for n in files}}  # `incomplete_run` checks them
     with _signals_deferred():
         write_json_atomic(stage / MANIFEST, manifest, durable=True)  # from here on the stage is complete
-        os.chmod(stage / MANIFEST, 0o644)
-        os.chmod(stage, 0o755)  # mkdtemp made it 0700
+        os.chmod(stage / MANIFEST, file_mode())
+        os.chmod(stage, dir_mode())  # mkdtemp made it 0700
         fsync_dir(stage)
         old = real.parent / f".{real.name}{OLD}{stage.name[-SUFFIX_LEN:]}"
         if not os.path.lexists(real):
