@@ -515,7 +515,16 @@ def _import_can_lean() -> None:
             del sys.modules["asammdf"]
 
 
-def main(argv: list[str] | None = None) -> int:
+def entry() -> None:
+    """The `wmr-cosim` command: `main`, then the exit with its code."""
+    sys.exit(main(exiting=True))
+
+
+def main(argv: list[str] | None = None, *, exiting: bool = False) -> int:
+    """Run one command; its exit code. `exiting` (the command line, `entry`): once the command is
+    done, SIGINT and SIGTERM are ignored until the process exits, so that a signal in the last
+    moments (the interpreter's shutdown takes 0.1-0.3 s) cannot turn a finished, committed run
+    into exit 130/143, whose meaning is "the unfinished run was removed"."""
     _import_can_lean()
     ap = build_parser()
     args = ap.parse_args(argv)
@@ -526,7 +535,12 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError:  # not the main thread
             old = None
     try:
-        return int(args.func(args) or 0)
+        rc = int(args.func(args) or 0)
+        if exiting:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, signal.SIG_IGN)
+            old = None
+        return rc
     except UserError as exc:  # the one user-error root (wmr_cosim.errors): one line, exit 2
         print(f"wmr-cosim: error: {_one_line(exc)}", file=sys.stderr)
         return int(getattr(exc, "exit_code", 2))  # 3: the bus went away during a real-time run (BusLost)
@@ -552,4 +566,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

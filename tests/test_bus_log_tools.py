@@ -285,3 +285,24 @@ def test_a_signal_during_export_log_leaves_nothing_partial(two_logs, tmp_path, c
     assert len(err) == 1 and word in err[0] and "nothing partial is left" in err[0], err
     assert {p.name: p.read_bytes() for p in d.iterdir()} == before
     assert signal_mod.getsignal(signal_mod.SIGTERM) is signal_mod.SIG_DFL  # restored for the caller
+
+
+def test_the_command_line_ignores_signals_once_its_command_is_done(two_logs, tmp_path, capsys):
+    """`wmr-cosim` (cli.entry: main(exiting=True)) ignores SIGINT and SIGTERM from the moment its
+    command has finished until the process exits, so that exit 130/143 keeps its meaning (the
+    unfinished output removed) and a finished run is never reported as interrupted; in-process
+    callers (exiting=False) get their handlers back."""
+    import signal as signal_mod
+
+    d = tmp_path / "run"
+    shutil.copytree(two_logs / "candump", d)
+    before = [signal_mod.getsignal(s) for s in (signal_mod.SIGINT, signal_mod.SIGTERM)]
+    assert main(["export-log", str(d), "--to", "asc"]) == 0
+    assert [signal_mod.getsignal(s) for s in (signal_mod.SIGINT, signal_mod.SIGTERM)] == before
+    try:
+        assert main(["export-log", str(d), "--to", "blf"], exiting=True) == 0
+        assert [signal_mod.getsignal(s) for s in (signal_mod.SIGINT, signal_mod.SIGTERM)] == [signal_mod.SIG_IGN] * 2
+    finally:
+        signal_mod.signal(signal_mod.SIGINT, before[0])
+        signal_mod.signal(signal_mod.SIGTERM, before[1])
+    assert (d / "bus.asc").is_file() and (d / "bus.blf").is_file()

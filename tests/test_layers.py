@@ -182,4 +182,4 @@ def test_only_wmr_cosim_is_installed(tmp_path):
         assert data in names
     dist_info = whl.name.split("-py")[0] + ".dist-info"
     ep = zipfile.ZipFile(whl).read(f"{dist_info}/entry_points.txt").decode()
-    assert "[console_scripts]" in ep and "wmr-cosim = wmr_cosim.cosim.cli:main" in ep
+    assert "[console_scripts]" in ep and "wmr-cosim = wmr_cosim.cosim.cli:entry" in ep
