@@ -217,8 +217,11 @@ def _summary(m: dict) -> str:
                     f"violations {num(r['constraint_violations'], 'd')}, {_volts(r)}"
                     if pos is not None else f"  {name}: no samples")
     rtf = m.get("rtf")
+    # real time: wall_s is the whole run, start-up included, and rtf the step loop's (metrics.json)
+    rt_mode = m.get("realtime") is not None
     rows.append(f"  consensus_spread {num(m['consensus_spread'], '.4f')}, bus load {m['bus']['load_pct']:.1f} %, "
-                f"wall {m['wall_s']:.1f} s" + (f", rtf {rtf:.1f}" if rtf else ""))
+                f"wall {m['wall_s']:.1f} s" + (" (start-up included)" if rt_mode else "")
+                + (f", rtf {rtf:.1f}" + (" (step loop)" if rt_mode else "") if rtf else ""))
     for line in m.get("failures", []):
         rows.append(f"  FAILED: {line}")
     rt = m.get("realtime")

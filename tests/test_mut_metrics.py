@@ -235,3 +235,18 @@ def test_bus_and_run_metrics_take_their_figures_by_keyword_only():
         bus_metrics(_Sched(), bridge, {}, 0, 0)
     with pytest.raises(TypeError):
         run_metrics(_sc(), 10, 0.002, {}, None, {}, 1.0)
+
+
+def test_the_summary_says_which_time_a_real_time_runs_wall_and_rtf_are():
+    """Real time: wall_s counts the start-up (processes, handshake), rtf only the step loop; the
+    summary line says so, so that "wall 7.2 s, rtf 1.0" for a 2 s run does not read as a
+    contradiction. Lockstep lines are as before (rtf = duration / wall)."""
+    from wmr_cosim.cosim.cli import _summary
+
+    base = {"robots": {}, "consensus_spread": None, "bus": {"load_pct": 10.0}, "wall_s": 7.2, "rtf": 1.0}
+    assert _summary(base).splitlines()[-1].endswith("wall 7.2 s, rtf 1.0")
+    rt = {"jitter_us": {"p50": 10.0, "p99": 80.0, "max": 200.0}, "deadline_misses": 0,
+          "deadline_miss_fraction": 0.0, "overruns": 0}
+    lines = _summary({**base, "realtime": rt}).splitlines()
+    assert lines[-2].endswith("wall 7.2 s (start-up included), rtf 1.0 (step loop)")
+    assert lines[-1].startswith("  realtime: deadline misses 0 (0.00 %)")
