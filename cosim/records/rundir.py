@@ -324,6 +324,10 @@ def check_results_dir(out_dir: str | Path, files: Iterable[str], dirs: Iterable[
         raise OutputError(f"{out_dir}: a run directory ({MANIFEST}); a {kind} does not mix its results into a run "
                           "(choose a new or empty --out)")
     _not_inside_a_run(out_dir, real)
+    anc = _existing_ancestor(real)  # where the results (or the directories above them) are created
+    if not os.access(anc, os.W_OK | os.X_OK):
+        raise OutputError(f"{out_dir}: cannot write in {anc} "
+                          f"({'read-only file system' if _read_only(anc) else 'permission denied'})")
     if not real.is_dir():
         return real
     try:
