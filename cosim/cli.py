@@ -410,7 +410,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bus", required=True, help="bus URL: virtual://NAME, remote://127.0.0.1:PORT, socketcan://IF")
     p.add_argument("--duration", type=_positive, default=None)
     p.add_argument("--out", default=None, help="run directory for metrics.json and bus.log")
-    p.add_argument("--wait", type=_positive, default=10.0, help="seconds to wait for the controllers' heartbeats")
+    p.add_argument("--wait", type=_positive, default=10.0, help="seconds to wait for the controllers' heartbeats (default: 10)")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--key-file", default=None, metavar="FILE",
                    help="authenticate command and weight frames with the key in FILE (hex, chmod 600; bus/secoc.py)")
