@@ -280,7 +280,13 @@ def test_a_signal_during_export_log_leaves_nothing_partial(two_logs, tmp_path, c
         os.kill(os.getpid(), getattr(signal_mod, sig))
 
     monkeypatch.setattr(rd, "convert_log", convert_then_signal)
-    assert main(["export-log", str(d), "--to", "asc"]) == rc
+    # Ctrl-C's handler as in a terminal (a shell's background job, CI's, inherits SIGINT ignored)
+    old_int = signal_mod.signal(signal_mod.SIGINT, signal_mod.default_int_handler)
+    try:
+        got = main(["export-log", str(d), "--to", "asc"])
+    finally:
+        signal_mod.signal(signal_mod.SIGINT, old_int)
+    assert got == rc
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and word in err[0] and "nothing partial is left" in err[0], err
     assert {p.name: p.read_bytes() for p in d.iterdir()} == before
