@@ -189,7 +189,10 @@ def _sgn(a):
 
 @njit(cache=True)
 def _barrier_tel(tel, z1, z2, z31, z32, l1, l2, l31, l32):
-    """A step stopped at a barrier: its errors into tel's z and |z|/l_e (NaN: not computed), nothing else."""
+    """A step stopped at a barrier: its errors into tel's z and |z|/l_e (NaN: not computed), nothing else.
+    (The completed step writes the same eight entries inline: it is compiled with `_FAST`, whose
+    'arcp' may turn x / l into x * (1 / l), and calling this function there would change its bits;
+    here, without fastmath, an error exactly at its barrier gives exactly 1.)"""
     tel[0] = z1
     tel[1] = z2
     tel[2] = z31

@@ -125,12 +125,18 @@ def test_output_dependencies_match_model_structure(fmu_path):
         assert changed_l == ({"i_L"} if La == 0 else set())
 
 
-def test_build_is_cached_and_rebuilt_on_change(tmp_path, monkeypatch):
+def _own_sources(tmp_path, monkeypatch) -> Path:
+    """A copy of the FMU's sources that the build reads instead of the package's (to change them)."""
     src = tmp_path / "src"
     shutil.copytree(PKG / "c", src / "c")
     shutil.copy2(PKG / "modelDescription.xml", src / "modelDescription.xml")
     monkeypatch.setattr(build_mod, "SOURCE_DIR", src / "c")
     monkeypatch.setattr(build_mod, "MODEL_DESCRIPTION", src / "modelDescription.xml")
+    return src
+
+
+def test_build_is_cached_and_rebuilt_on_change(tmp_path, monkeypatch):
+    src = _own_sources(tmp_path, monkeypatch)
     out = tmp_path / "out"
 
     fmu = build_fmu(out)
@@ -161,11 +167,7 @@ def test_an_up_to_date_fmu_is_used_by_a_user_who_cannot_write_its_directory(tmp_
     this user cannot write is returned as it is (`os.access` says "not writable" here, as it
     does for `nobody`); a build that is needed there is one line naming the FMU cache and what
     to do, not the user's --out."""
-    src = tmp_path / "src"
-    shutil.copytree(PKG / "c", src / "c")
-    shutil.copy2(PKG / "modelDescription.xml", src / "modelDescription.xml")
-    monkeypatch.setattr(build_mod, "SOURCE_DIR", src / "c")
-    monkeypatch.setattr(build_mod, "MODEL_DESCRIPTION", src / "modelDescription.xml")
+    src = _own_sources(tmp_path, monkeypatch)
     out = tmp_path / "out"
     fmu = build_fmu(out)
     before = fmu.read_bytes()
