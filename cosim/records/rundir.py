@@ -60,6 +60,7 @@ import math
 import os
 import shutil
 import signal
+import stat
 import sys
 import tempfile
 import time
@@ -147,6 +148,7 @@ def atomic_write(path: str | Path, write: Callable[[IO[bytes]], object], *, dura
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, file_mode())  # mkstemp makes it 0600: the mode open() would give, as for any file
         with os.fdopen(fd, "wb") as fh:
             write(fh)
             if durable:
@@ -376,7 +378,6 @@ def record_sizes(d: Path, names: Iterable[str]) -> None:
             sizes[n] = os.lstat(d / n).st_size
     if sizes != m["sizes"]:
         write_json_atomic(d / MANIFEST, dict(m, sizes=sizes), durable=True)
-        os.chmod(d / MANIFEST, file_mode())
 
 
 def incomplete_run(d: Path, sc) -> str | None:
@@ -398,7 +399,7 @@ def incomplete_run(d: Path, sc) -> str | None:
             st = os.lstat(d / name)
         except OSError:
             return f"{name} is missing"
-        if not (st.st_mode & 0o170000 == 0o100000):  # S_ISREG
+        if not stat.S_ISREG(st.st_mode):
             return f"{name} is not a regular file"
         if st.st_size == 0:
             return f"{name} is empty"
@@ -705,7 +706,7 @@ def commit(stage: Path, out_dir: str | Path, names: tuple[str, ...] = RUN_FILES)
     files = []
     for e in sorted(os.scandir(stage), key=lambda e: e.name):
         if e.name in names and e.is_file(follow_symlinks=False):
-            os.chmod(e.path, file_mode())  # temp files are created 0600
+            os.chmod(e.path, file_mode())  # writers outside this module (knowledge.npz) leave mkstemp's 0600
             _fsync_file(Path(e.path))
             files.append(e.name)
         elif e.is_dir(follow_symlinks=False):
@@ -717,7 +718,6 @@ def commit(stage: Path, out_dir: str | Path, names: tuple[str, ...] = RUN_FILES)
                 "sizes": {n: os.lstat(stage / n).st_size for n in files}}  # `incomplete_run` checks them
     with _signals_deferred():
         write_json_atomic(stage / MANIFEST, manifest, durable=True)  # from here on the stage is complete
-        os.chmod(stage / MANIFEST, file_mode())
         os.chmod(stage, dir_mode())  # mkdtemp made it 0700
         fsync_dir(stage)
         old = real.parent / f".{real.name}{OLD}{stage.name[-SUFFIX_LEN:]}"
