@@ -13,8 +13,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from wmr_cosim.cosim.experiments import run_paper
-from wmr_cosim.cosim.sweep import flatten
+from wmr_cosim.cosim.studies.experiments import run_paper
+from wmr_cosim.cosim.studies.sweep import flatten
 
 
 def main() -> None:

@@ -1,6 +1,6 @@
 """Real-time (HIL) mode figures, per lever configuration, at 2 ms and 1 ms (printed, not asserted).
 
-For each configuration of `wmr-cosim run --realtime --rt KEY=VALUE ...` (cosim/rtsetup.py)
+For each configuration of `wmr-cosim run --realtime --rt KEY=VALUE ...` (cosim/hil/rtsetup.py)
 and each step size, one run of the paper scenario (3 robots, controllers in their own OS
 processes) as a subprocess, and one lockstep run of the same scenario per step size:
 
@@ -70,7 +70,7 @@ def last_tenth_rms(t, x, y, xd, yd, t_end: float) -> np.ndarray:
 
 def bench_pacing(duration: float, dt: float) -> None:
     from wmr_cosim.bus.url import open_bus
-    from wmr_cosim.cosim.realtime import PlantLoop
+    from wmr_cosim.cosim.hil.realtime import PlantLoop
 
     sc = _load(duration, dt).with_overrides({"run.realtime": True})
     url = f"virtual://bench-pace-{uuid.uuid4().hex[:8]}"

@@ -475,7 +475,7 @@ class Catalog:
     def encode_hello(self, robot: int | None, n_robots: int, dt: float, digest: int, version: int = 1,
                      timestamp: float = 0.0) -> can.Message:
         """The start-up HELLO of robot `robot`'s controller (None: the master): the sender's
-        scenario hash `digest` (64-bit unsigned), its robot count and dt (cosim/handshake.py)."""
+        scenario hash `digest` (64-bit unsigned), its robot count and dt (cosim/hil/handshake.py)."""
         lay = self._layout("hello", robot)
         return self._msg(lay, lay.codec.encode(version, n_robots, dt, digest), timestamp)
 

@@ -21,7 +21,7 @@ ID map (11-bit, lower ID wins arbitration; robot k = 0..31 is the k-th ``[[robot
 
 so SYNC and commands win over sensor frames, bulk weights come last and
 heartbeats (CANopen-style 0x700 + node) after them. HELLO frames are sent only
-before the first SYNC of a real-time run (cosim/handshake.py), never during the steps.
+before the first SYNC of a real-time run (cosim/hil/handshake.py), never during the steps.
 
 ``--secoc`` writes the catalog of authenticated runs (``[security] auth = true``,
 :mod:`bus.secoc`): the same IDs and layouts, except that CMD_kk is 16 bytes, the 8-byte
@@ -92,7 +92,7 @@ COMMENTS = {
     "HB": "Heartbeat of robot {k}'s controller node.",
 }
 
-# HELLO: the start-up handshake of real-time mode (cosim/handshake.py): every node announces the
+# HELLO: the start-up handshake of real-time mode (cosim/hil/handshake.py): every node announces the
 # hash of the scenario it runs before the first SYNC; the master's HELLO at 0x740, robot k's at
 # 0x741 + k (one ID per sender, as CAN requires). Sent only before the steps begin.
 ID_HELLO = 0x740

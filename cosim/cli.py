@@ -241,8 +241,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if sc.run.realtime:
         if args.checkpoint_every is not None:
             raise UserError("--checkpoint-every: not available in real-time mode")
-        from .realtime import run_realtime
-        from .rtsetup import parse_rt_options
+        from .hil.realtime import run_realtime
+        from .hil.rtsetup import parse_rt_options
         m = run_realtime(sc, Path(args.out), progress=not args.quiet, rt=parse_rt_options(args.rt))
     elif args.rt:
         raise UserError("--rt: real-time levers need --realtime")
@@ -264,7 +264,7 @@ def _cmd_resume(args: argparse.Namespace) -> int:
 
 
 def _cmd_paper(args: argparse.Namespace) -> int:
-    from .experiments import run_paper
+    from .studies.experiments import run_paper
     from .records.rundir import check_dir_name
 
     check_dir_name(args.out)
@@ -277,7 +277,7 @@ def _cmd_paper(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from .sweep import run_sweep
+    from .studies.sweep import run_sweep
 
     res = run_sweep(args.sweep, Path(args.out), workers=args.workers, scheduler=args.scheduler,
                     progress=not args.quiet, skip_invalid=args.skip_invalid)
@@ -289,7 +289,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 def _cmd_study(args: argparse.Namespace) -> int:
     from .records.rundir import check_dir_name
-    from .study import run_study
+    from .studies.study import run_study
 
     check_dir_name(args.out)
     m = run_study(args.study, Path(args.out), args.duration, progress=not args.quiet, fresh=args.fresh,
@@ -302,7 +302,7 @@ def _cmd_study(args: argparse.Namespace) -> int:
 
 
 def _cmd_handshake(args: argparse.Namespace) -> int:
-    from .handshake import handshake_digest
+    from .hil.handshake import handshake_digest
     from .scenario import load_scenario
 
     sc = load_scenario(args.scenario)
@@ -311,7 +311,7 @@ def _cmd_handshake(args: argparse.Namespace) -> int:
 
 
 def _cmd_plant(args: argparse.Namespace) -> int:
-    from .realtime import run_plant_process
+    from .hil.realtime import run_plant_process
 
     sc = _load(args.scenario, args.duration, True, key_file=args.key_file)
     if args.out:
@@ -329,7 +329,7 @@ def _cmd_controller(args: argparse.Namespace) -> int:
     # its MF4 writer at `import can`, 0.45 s of the node's start-up here and ~10x that in the
     # emulated SocketCAN guest (tools/vcan-guest)
     sys.modules.setdefault("asammdf", None)
-    from .realtime import run_controller_process
+    from .hil.realtime import run_controller_process
 
     sc = _load(args.scenario, None, True, key_file=args.key_file)
     if not (1 <= args.robot <= sc.n_robots):

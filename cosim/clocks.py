@@ -52,7 +52,7 @@ from wmr_cosim.timebase import period_steps
 
 from .assembly import System, make_scheduler
 from .faults import ORIGIN_MASTER
-from .handshake import VERSION as HELLO_VERSION, ScenarioMismatch, handshake_digest, mismatch_text
+from .hil.handshake import VERSION as HELLO_VERSION, ScenarioMismatch, handshake_digest, mismatch_text
 
 __all__ = ["LockstepClock", "WallClock", "QuietGC", "AutoGC", "loop_gc", "deadline_margin", "percentiles", "selectable", "tcp_nodelay",
            "ControllersMissing", "BusLost", "SPIN_S", "SLIP_AFTER", "HELLO_EVERY_S"]
@@ -367,7 +367,7 @@ class WallClock:
             for kind in ("command", "weight", "heartbeat"):
                 self.own_ids[cat.frame_id(kind, r)] = r
         self._kind_of = cat.kind_of
-        # the start-up handshake (cosim/handshake.py): robot -> HELLO ID, and this side's HELLO fields
+        # the start-up handshake (cosim/hil/handshake.py): robot -> HELLO ID, and this side's HELLO fields
         self._hello_ids = {cat.frame_id("hello", r): r for r in range(R)}
         self.hello = {"version": HELLO_VERSION, "n_robots": R, "dt": dt, "hash": handshake_digest(s.sc)}
         self.hello_ok = np.zeros(R, dtype=bool)
@@ -514,7 +514,7 @@ class WallClock:
         self._send(self.s.cat.encode_hello(None, h["n_robots"], h["dt"], h["hash"], version=h["version"]))
 
     def on_hello(self, msg: can.Message) -> None:
-        """A controller's HELLO (start-up handshake, cosim/handshake.py): the same scenario digest, or
+        """A controller's HELLO (start-up handshake, cosim/hil/handshake.py): the same scenario digest, or
         `ScenarioMismatch` after this side's HELLO has gone out once more (the controller stops too)."""
         r = self._hello_ids[msg.arbitration_id]
         self._pending_log.append(msg)

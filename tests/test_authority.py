@@ -494,7 +494,7 @@ class _SecuredScriptedBus:
 
 def test_the_real_time_plant_side_authenticates_commands(key_file):
     from wmr_cosim.cosim.cli import _load as cli_load
-    from wmr_cosim.cosim.realtime import PlantLoop
+    from wmr_cosim.cosim.hil.realtime import PlantLoop
 
     sc = cli_load(str(ROOT / "scenarios" / "paper-cooperative.toml"), 0.25, True, key_file=str(key_file))
     sc = sc.with_overrides({"run.dt": 0.005, "run.record_period": 0.005})

@@ -15,7 +15,7 @@ import pytest
 from wmr_cosim.bus.catalog import Catalog
 from wmr_cosim.bus.url import open_bus
 from wmr_cosim.cosim.cli import main
-from wmr_cosim.cosim.realtime import PlantLoop, run_controller_process
+from wmr_cosim.cosim.hil.realtime import PlantLoop, run_controller_process
 from wmr_cosim.cosim.run import fit_window, run_scenario
 from wmr_cosim.cosim.scenario import ScenarioError, load_scenario
 

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from wmr_cosim.cosim.experiments import PERMUTATIONS, offline_approximation, paper_scenarios, run_paper, static_scenario
+from wmr_cosim.cosim.studies.experiments import PERMUTATIONS, offline_approximation, paper_scenarios, run_paper, static_scenario
 from wmr_cosim.cosim.run import run_scenario
 
 LEARN_S = 60.0

@@ -6,7 +6,7 @@ test_paper.py run real ones).
 """
 from __future__ import annotations
 
-from wmr_cosim.cosim.executor import Executor, RunJob
+from wmr_cosim.cosim.studies.executor import Executor, RunJob
 
 
 def _job(tmp_path, name: str, priority: int = 0) -> RunJob:

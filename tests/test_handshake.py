@@ -1,4 +1,4 @@
-"""The real-time start-up handshake (cosim/handshake.py, issue 9 item 12), without processes.
+"""The real-time start-up handshake (cosim/hil/handshake.py, issue 9 item 12), without processes.
 
 Expectations: the digest as docs/design.md defines it, recomputed here from the resolved TOML
 file (tomllib, not `Scenario.to_dict`); scenario files rewritten in a random key order; a
@@ -23,7 +23,7 @@ from hypothesis import strategies as st
 
 from conftest import examples
 from wmr_cosim.bus.catalog import DBC_PATH, Catalog
-from wmr_cosim.cosim.handshake import EXCLUDED, ScenarioMismatch, handshake_digest
+from wmr_cosim.cosim.hil.handshake import EXCLUDED, ScenarioMismatch, handshake_digest
 from wmr_cosim.cosim.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -147,7 +147,7 @@ class _Bus:
 
 
 def _plant(sc, bus):
-    from wmr_cosim.cosim.realtime import PlantLoop
+    from wmr_cosim.cosim.hil.realtime import PlantLoop
 
     return PlantLoop(sc, bus)
 
@@ -192,7 +192,7 @@ def test_plant_side_refuses_a_controller_on_another_scenario():
 
 
 def test_controller_refuses_a_plant_on_another_scenario_and_a_sync_before_hello():
-    from wmr_cosim.cosim.realtime import _HelloTap
+    from wmr_cosim.cosim.hil.realtime import _HelloTap
 
     sc = _rt(load_scenario(SCENARIO).replace_run(duration=0.1))
     mine = {"version": 1, "n_robots": 3, "dt": sc.run.dt, "hash": handshake_digest(sc)}

@@ -8,6 +8,8 @@ functions (a deferred import is still a dependency). The rules (docs/design.md):
   (only themselves and the leaves);
 * `cosim.records` (trace, sampler, metrics, recorder, plots, run directory) never imports
   an engine, a clock, the assembly, or the orchestration above them;
+* `cosim.step` (the compiled step) never imports the real-time processes (`cosim.hil`) or the
+  studies (`cosim.studies`), and `cosim.hil` never imports the studies;
 * nothing imports the CLI;
 * the module graph has no cycles.
 """
@@ -23,8 +25,8 @@ FOLDERS = {"wmr_cosim": ROOT / "wmr_cosim", "wmr_cosim.plant_fmus": ROOT / "plan
            "wmr_cosim.controller": ROOT / "controller", "wmr_cosim.bus": ROOT / "bus",
            "wmr_cosim.cosim": ROOT / "cosim"}
 LEAVES = {"wmr_cosim.errors", "wmr_cosim.timebase"}
-ABOVE_RECORDS = {"engine", "clocks", "assembly", "realtime", "run", "experiments", "report", "checkpoint", "cli",
-                 "bridge", "node", "faults", "scenario"}
+ABOVE_RECORDS = {"engine", "clocks", "assembly", "run", "checkpoint", "cli", "bridge", "node", "faults", "scenario",
+                 "step", "hil", "studies"}  # the compiled step, the real-time processes, the studies: packages
 
 
 def _modules() -> dict[str, Path]:
@@ -90,7 +92,8 @@ def _layer(mod: str) -> str:
 def test_the_modules_are_found():
     assert {"wmr_cosim.cosim.engine", "wmr_cosim.cosim.assembly", "wmr_cosim.cosim.bridge",
             "wmr_cosim.cosim.records.rundir", "wmr_cosim.bus.fec", "wmr_cosim.controller.telemetry",
-            "wmr_cosim.errors", "wmr_cosim.timebase"} <= set(MODULES)
+            "wmr_cosim.errors", "wmr_cosim.timebase", "wmr_cosim.cosim.hil.realtime",
+            "wmr_cosim.cosim.studies.sweep", "wmr_cosim.bus.compiled.frames"} <= set(MODULES)
     # the parser sees relative, absolute and deferred imports
     assert "wmr_cosim.cosim.clocks" in GRAPH["wmr_cosim.cosim.engine"]
     assert "wmr_cosim.errors" in GRAPH["wmr_cosim.cosim.scenario"]
@@ -112,6 +115,13 @@ def test_records_never_import_an_engine_or_what_sits_above():
     bad = {(m, d) for m, deps in GRAPH.items() if m.startswith("wmr_cosim.cosim.records") for d in deps
            if d.startswith("wmr_cosim.cosim.") and not d.startswith("wmr_cosim.cosim.records")
            and d.split(".")[2] in ABOVE_RECORDS}
+    assert not bad, sorted(bad)
+
+
+@pytest.mark.parametrize("pkg, above", [("step", ("hil", "studies")), ("hil", ("studies",))])
+def test_the_step_and_the_hil_processes_do_not_import_what_sits_above(pkg, above):
+    bad = {(m, d) for m, deps in GRAPH.items() if m.startswith(f"wmr_cosim.cosim.{pkg}") for d in deps
+           if any(d.startswith(f"wmr_cosim.cosim.{a}") for a in above)}
     assert not bad, sorted(bad)
 
 

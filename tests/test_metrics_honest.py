@@ -11,7 +11,7 @@ import pytest
 
 from conftest import run_cli
 from wmr_cosim.cosim.engine import Cosimulation
-from wmr_cosim.cosim.experiments import paper_scenarios, window_steps
+from wmr_cosim.cosim.studies.experiments import paper_scenarios, window_steps
 from wmr_cosim.cosim.records.metrics import robot_metrics
 from wmr_cosim.cosim.records.trace import Trace
 from wmr_cosim.cosim.run import lockstep_metrics
@@ -72,7 +72,7 @@ def test_paper_quiet_prints_only_the_result_and_refuses_an_empty_knowledge_windo
     assert window_steps(paper_scenarios(0.02)["cooperative"]) == 1  # [0.018, 0.02]: k = 9 only (k < 10)
     assert window_steps(paper_scenarios(1.0)["cooperative"]) == 50  # [0.9, 1.0]: k = 450 ... 499
     # --quiet: the CLI hands run_paper no progress and a silent log (the run itself: test_paper.py)
-    from wmr_cosim.cosim import experiments
+    from wmr_cosim.cosim.studies import experiments
 
     seen = {}
 

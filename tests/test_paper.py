@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 
-from wmr_cosim.cosim.experiments import PERMUTATIONS, paper_scenarios, run_paper
+from wmr_cosim.cosim.studies.experiments import PERMUTATIONS, paper_scenarios, run_paper
 
 
 def test_paper_scenarios_start_every_robot_at_the_paper_offset():
@@ -73,7 +73,7 @@ def test_paper_out_is_never_a_run_directory_or_one_holding_user_files(tmp_path, 
     import os
     from pathlib import Path
 
-    import wmr_cosim.cosim.experiments as ex
+    import wmr_cosim.cosim.studies.experiments as ex
     from wmr_cosim.cosim.cli import main
     from wmr_cosim.cosim.run import run_scenario
 

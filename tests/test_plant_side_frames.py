@@ -17,7 +17,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from wmr_cosim.bus.catalog import Catalog
-from wmr_cosim.cosim.realtime import PlantLoop
+from wmr_cosim.cosim.hil.realtime import PlantLoop
 from wmr_cosim.cosim.run import fit_window
 from wmr_cosim.cosim.scenario import load_scenario
 

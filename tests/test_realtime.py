@@ -387,7 +387,7 @@ def test_recording_has_the_controllers_entities(rt_run):
 
 
 def _loop(duration: float, url: str):
-    from wmr_cosim.cosim.realtime import PlantLoop
+    from wmr_cosim.cosim.hil.realtime import PlantLoop
 
     sc = _load(duration)
     bus = open_bus(url)
@@ -467,7 +467,7 @@ class _ScriptedBus:
 
 
 def test_bridge_holds_the_last_command_and_rejects_stale_and_foreign():
-    from wmr_cosim.cosim.realtime import PlantLoop
+    from wmr_cosim.cosim.hil.realtime import PlantLoop
 
     sc = _load(0.5)
     bus = _ScriptedBus()
@@ -519,7 +519,7 @@ class _StrangerBus(_ScriptedBus):
 
 @pytest.mark.parametrize("kind", ["weight", "heartbeat"])
 def test_plant_loop_ignores_frames_of_a_robot_the_scenario_does_not_have(kind):
-    from wmr_cosim.cosim.realtime import PlantLoop
+    from wmr_cosim.cosim.hil.realtime import PlantLoop
 
     sc = _load(0.1)
     bus = _StrangerBus(kind)
@@ -543,7 +543,7 @@ def test_plant_loop_ignores_frames_of_a_robot_the_scenario_does_not_have(kind):
 def test_random_frames_into_the_real_time_bridge_never_raise(frames):
     """Random, malformed and valid-looking frames arrive at the plant loop (15 steps): it never raises,
     runs every step and applies only finite voltages within the command range."""
-    from wmr_cosim.cosim.realtime import PlantLoop
+    from wmr_cosim.cosim.hil.realtime import PlantLoop
 
     class Bus(_ScriptedBus):
         def send(self, msg, timeout=None) -> None:  # the frames arrive whatever the loop sends
@@ -576,7 +576,7 @@ def _one_line_error(proc) -> str:
 
 def test_plant_without_controllers_names_the_missing_robots(tmp_path):
     """robot2's controller is on the bus, robot1's and robot3's are not."""
-    from wmr_cosim.cosim.realtime import run_controller_process
+    from wmr_cosim.cosim.hil.realtime import run_controller_process
 
     sc = _load(2.0)
     wait = 2.0
@@ -647,7 +647,7 @@ def test_real_time_refuses_only_a_babbler_faster_than_the_wire(tmp_path):
     naming the field, before anything is started or written."""
     from wmr_cosim.bus.timing import frame_time
     from wmr_cosim.errors import UserError
-    from wmr_cosim.cosim.realtime import check_realtime_scenario, run_controller_process, run_plant_process, run_realtime
+    from wmr_cosim.cosim.hil.realtime import check_realtime_scenario, run_controller_process, run_plant_process, run_realtime
 
     sc = _load(1.0)
     cap = 1.0 / frame_time(64, sc.bus.nominal_bitrate, sc.bus.data_bitrate, brs=sc.bus.brs)
@@ -661,7 +661,7 @@ def test_real_time_refuses_only_a_babbler_faster_than_the_wire(tmp_path):
                                                "faults.loss.command": 0.05, "faults.reorder.weight": 0.1,
                                                "faults.foreign_weights": [{"robot": 2, "kind": "stale"}]}))
     # the reactions are honoured as before: a longer command timeout by the bridge
-    from wmr_cosim.cosim.realtime import PlantLoop
+    from wmr_cosim.cosim.hil.realtime import PlantLoop
 
     bus = open_bus(f"virtual://ct-{uuid.uuid4().hex[:8]}")
     try:
@@ -671,7 +671,7 @@ def test_real_time_refuses_only_a_babbler_faster_than_the_wire(tmp_path):
 
 
 def test_controller_without_a_plant_gives_up_after_its_idle_timeout():
-    from wmr_cosim.cosim.realtime import NoPlant, run_controller_process
+    from wmr_cosim.cosim.hil.realtime import NoPlant, run_controller_process
 
     sc = _load(1.0)
     url = f"virtual://noplant-{uuid.uuid4().hex[:8]}"
@@ -699,7 +699,7 @@ def test_controller_without_a_plant_gives_up_after_its_idle_timeout():
 
 def test_acceptance_filters_on_virtual_and_remote_buses():
     """open_bus(url, can_filters=...): the relay drops what a python-can-remote client did not ask for."""
-    from wmr_cosim.cosim.realtime import acceptance_filters
+    from wmr_cosim.cosim.hil.realtime import acceptance_filters
 
     cat = Catalog()
     want = {cat.frame_id("sync"), cat.frame_id("sensor", 1)}
@@ -729,7 +729,7 @@ def test_acceptance_filters_on_virtual_and_remote_buses():
 
 
 def test_paced_tx_lets_weights_out_after_commands_only():
-    from wmr_cosim.cosim.realtime import PacedTx
+    from wmr_cosim.cosim.hil.realtime import PacedTx
 
     cat = Catalog()
     out = []

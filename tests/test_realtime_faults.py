@@ -180,7 +180,7 @@ def test_plant_and_controller_on_different_scenarios_both_refuse(tmp_path):
     tag = f"hello-{uuid.uuid4().hex[:8]}"
     plant_sc = _scenario(tmp_path, "plant.toml", dt=0.005)
     ctl_sc = _scenario(tmp_path, "controller.toml", dt=0.002)
-    from wmr_cosim.cosim.handshake import handshake_digest
+    from wmr_cosim.cosim.hil.handshake import handshake_digest
     from wmr_cosim.cosim.scenario import load_scenario
 
     d_plant, d_ctl = (f"{handshake_digest(load_scenario(p)):016x}" for p in (plant_sc, ctl_sc))
@@ -494,7 +494,7 @@ def _refused_before_the_steps(tmp_path, monkeypatch, robot2_cmd) -> str:
     """`run --realtime` with robot2's controller command replaced by `robot2_cmd(cmd)`: exit 3 with one
     line (returned), no run directory, no stage, no controller process left."""
     from conftest import run_cli
-    from wmr_cosim.cosim import realtime
+    from wmr_cosim.cosim.hil import realtime
 
     start = realtime._Controllers.start
 

@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 
 from wmr_cosim.bus.load import load_table
-from wmr_cosim.cosim.experiments import paper_scenarios, verdicts
+from wmr_cosim.cosim.studies.experiments import paper_scenarios, verdicts
 from wmr_cosim.cosim.clocks import percentiles as jitter_percentiles
 from wmr_cosim.cosim.run import run_scenario
 from wmr_cosim.cosim.scenario import parse_scenario

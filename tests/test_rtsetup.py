@@ -1,4 +1,4 @@
-"""The real-time levers (cosim/rtsetup.py): `--rt KEY=VALUE` / WMR_RT parsing, one-line errors with
+"""The real-time levers (cosim/hil/rtsetup.py): `--rt KEY=VALUE` / WMR_RT parsing, one-line errors with
 exit 2, and what `apply` obtains from the OS (read back with os.sched_getscheduler / getaffinity)."""
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from wmr_cosim.cosim.rtsetup import RtOptions, parse_rt_options
+from wmr_cosim.cosim.hil.rtsetup import RtOptions, parse_rt_options
 from wmr_cosim.errors import UserError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -60,7 +60,7 @@ def test_apply_sets_every_thread_and_children_do_not_inherit_fifo():
     permitted, else one line on stderr and SCHED_OTHER; a process it starts runs SCHED_OTHER."""
     code = textwrap.dedent("""
         import os, subprocess, sys, threading, time
-        from wmr_cosim.cosim.rtsetup import RtOptions, apply
+        from wmr_cosim.cosim.hil.rtsetup import RtOptions, apply
         ev = threading.Event()
         th = threading.Thread(target=ev.wait, daemon=True); th.start()
         got = apply(RtOptions(mlock="off", pin="split"), "plant", bus_url="shm://x")
@@ -89,7 +89,7 @@ def test_restore_undoes_apply_for_a_process_that_goes_on():
     /proc/self/status; with MCL_FUTURE every later allocation would stay locked and faulted in)."""
     code = textwrap.dedent("""
         import os, threading
-        from wmr_cosim.cosim.rtsetup import RtOptions, apply, restore, snapshot
+        from wmr_cosim.cosim.hil.rtsetup import RtOptions, apply, restore, snapshot
         def state():
             pols = sorted({os.sched_getscheduler(int(t)) & 0xFF for t in os.listdir("/proc/self/task")})
             lck = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmLck:"))

@@ -377,7 +377,7 @@ def stack(tmp_path_factory):
         t_build = time.monotonic() - t
         # the node announces the scenario it was configured for (the start-up handshake), as
         # `wmr-cosim handshake scenario.toml` prints it: digest, robots, dt
-        from wmr_cosim.cosim.handshake import handshake_digest
+        from wmr_cosim.cosim.hil.handshake import handshake_digest
         from wmr_cosim.cosim.scenario import load_scenario
 
         scn = load_scenario(base / "scenario.toml")

@@ -1,4 +1,4 @@
-"""`wmr-cosim study` (cosim/study.py): the exchange sets, and a 2-robot study end to end at 0.3 s.
+"""`wmr-cosim study` (cosim/studies/study.py): the exchange sets, and a 2-robot study end to end at 0.3 s.
 
 Expectations: the definition of a derangement and its count (the recurrence D(n) = (n - 1)
 (D(n - 1) + D(n - 2))), the Latin-square property of the cyclic shifts, the paper's two
@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 import tomli_w
 
-from wmr_cosim.cosim.experiments import PERMUTATIONS, static_scenario
-from wmr_cosim.cosim.study import exchange_name, exchange_set, load_study, run_study, study_scenarios
+from wmr_cosim.cosim.studies.experiments import PERMUTATIONS, static_scenario
+from wmr_cosim.cosim.studies.study import exchange_name, exchange_set, load_study, run_study, study_scenarios
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDY = ROOT / "studies" / "diverse-trajectories"
@@ -178,7 +178,7 @@ def test_study_out_is_never_a_run_directory_or_one_holding_user_files(tmp_path, 
     run, or one holding a file no study wrote is one line, exit 2, nothing written, nothing run."""
     import os
 
-    import wmr_cosim.cosim.study as study
+    import wmr_cosim.cosim.studies.study as study
     from wmr_cosim.cosim.cli import main
 
     r1 = tmp_path / "r1"

@@ -1,4 +1,4 @@
-"""Sweeps (`wmr-cosim sweep`, cosim/sweep.py) on the executor (cosim/executor.py, Dask distributed)."""
+"""Sweeps (`wmr-cosim sweep`, cosim/studies/sweep.py) on the executor (cosim/studies/executor.py, Dask distributed)."""
 from __future__ import annotations
 
 import json
@@ -17,7 +17,7 @@ import pytest
 from conftest import run_cli
 from wmr_cosim.cosim.run import run_scenario
 from wmr_cosim.cosim.scenario import load_scenario
-from wmr_cosim.cosim.sweep import SweepError, flatten, load_sweep, resolve_points, run_sweep
+from wmr_cosim.cosim.studies.sweep import SweepError, flatten, load_sweep, resolve_points, run_sweep
 
 ROOT = Path(__file__).resolve().parent.parent
 COOP = ROOT / "scenarios" / "paper-cooperative.toml"
@@ -245,7 +245,7 @@ def test_the_scheduler_path_runs_on_a_cluster_started_by_hand(tmp_path):
 def test_paper_on_two_workers_gives_the_metrics_of_one(tmp_path):
     """The learning runs in parallel, then the static and exchange runs: every metric but the wall
     time is the same as one after the other (each run is deterministic)."""
-    from wmr_cosim.cosim.experiments import run_paper
+    from wmr_cosim.cosim.studies.experiments import run_paper
 
     lines: list[str] = []
     one = run_paper(tmp_path / "one", 0.3, progress=False, log=lambda *a: None, workers=1)

@@ -1,7 +1,7 @@
 """A real-time controller process's own records, and their merge into the run's one trace.
 
 In lockstep the sampler reads every node's telemetry in the master's process. In real
-time each controller runs in its own OS process (`cosim.realtime`), so each records
+time each controller runs in its own OS process (`cosim.hil.realtime`), so each records
 its own: `ControllerRecord` keeps, at the trace's sample steps (every `record_every`
 steps, where the controller itself was stepped for that step), the telemetry vector
 (`controller.telemetry`: z, |z|/l_e, f^, beta^, the NN input and filter states; at a step that

@@ -27,7 +27,7 @@ SYNC sent -> own command received per robot, the real-time factor, frames seen b
 and the modelled CAN FD load/latency of those frames (``bus.timing.BusScheduler`` used
 for statistics only: the frames seen in a step are enqueued and the step advanced).
 
-Keeping the loops on time in Python (the levers of `cosim.rtsetup`, `--rt KEY=VALUE`):
+Keeping the loops on time in Python (the levers of `cosim.hil.rtsetup`, `--rt KEY=VALUE`):
   * the bus between the processes of `run --realtime` is shared memory (`bus.shm`, a futex
     wake-up) rather than the python-can-remote relay's two websocket hops;
   * every process runs SCHED_FIFO (plant above controllers) with its memory locked, where the
@@ -112,17 +112,17 @@ from wmr_cosim.controller import Knowledge, load_knowledge
 from wmr_cosim.errors import UserError
 from wmr_cosim.timebase import period_steps
 
-from .assembly import assemble, faults_of, make_catalog, make_node
+from ..assembly import assemble, faults_of, make_catalog, make_node
 from . import rtsetup
-from .clocks import BusLost, ControllersMissing, WallClock, loop_gc, selectable, tcp_nodelay
-from .engine import Engine
-from .faults import ORIGIN_MASTER, RealtimeFaults, merge_reports, node_fault_counts, process_faults
+from ..clocks import BusLost, ControllersMissing, WallClock, loop_gc, selectable, tcp_nodelay
+from ..engine import Engine
+from ..faults import ORIGIN_MASTER, RealtimeFaults, merge_reports, node_fault_counts, process_faults
 from .handshake import VERSION as HELLO_VERSION, ScenarioMismatch, handshake_digest, mismatch_text
-from .node import ControllerNode, NodePort
-from .records.sampler import FAULT_SERIES
-from .records.controller_record import ControllerRecord, RecordError, load_record, merge_records
-from .records.metrics import bus_metrics, clean_json, consensus_spread, robot_metrics, run_metrics
-from .records.rundir import (
+from ..node import ControllerNode, NodePort
+from ..records.sampler import FAULT_SERIES
+from ..records.controller_record import ControllerRecord, RecordError, load_record, merge_records
+from ..records.metrics import bus_metrics, clean_json, consensus_spread, robot_metrics, run_metrics
+from ..records.rundir import (
     commit,
     run_files,
     run_lock,
@@ -131,7 +131,7 @@ from .records.rundir import (
     write_run_files,
 )
 from .rtsetup import RtOptions
-from .scenario import Scenario
+from ..scenario import Scenario
 
 __all__ = ["BusLost", "ControllerDied", "ControllersMissing", "NoPlant", "PacedTx", "PlantLoop", "ScenarioMismatch", "acceptance_filters",
            "close_bus", "run_controller_process", "run_plant_process", "run_realtime", "warm_up"]
@@ -184,7 +184,7 @@ def _bus_options(bus, rt: RtOptions) -> None:
 
 
 class _HelloTap:
-    """A controller's bus until the start-up handshake is done (cosim/handshake.py): it checks the
+    """A controller's bus until the start-up handshake is done (cosim/hil/handshake.py): it checks the
     plant side's HELLO (another scenario digest: this side's HELLO once more, then
     `ScenarioMismatch`) and refuses a SYNC that comes before it. `send` is the bus's own."""
 
@@ -367,7 +367,7 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
                            records_path: str | Path | None = None) -> dict:
     """One robot's controller node on the bus at `bus_url` until the plant stops sending SYNC.
 
-    `rt` (default: from the environment variable WMR_RT, `cosim.rtsetup`): scheduling class,
+    `rt` (default: from the environment variable WMR_RT, `cosim.hil.rtsetup`): scheduling class,
     affinity, locked memory and the collector policy of this process (`_controller_setup`).
 
     The bus is opened with the node's IDs (SYNC, its sensor frame, its neighbours' weight
@@ -766,7 +766,7 @@ def _run_plant(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bool
                setup: dict | None = None, records: Callable[[], dict] | None = None) -> dict:
     """The plant loop on `plant_bus()` (default `open_bus(bus_url)`: the URL the controllers use);
     `started(loop)` is called once every controller is present, before the first step. `rt`: the
-    real-time options (`cosim.rtsetup`); `setup`: what `rtsetup.apply` obtained for this process
+    real-time options (`cosim.hil.rtsetup`); `setup`: what `rtsetup.apply` obtained for this process
     (applied here when None); `records()` (after `collect()`) gives the controllers' records to
     merge (`_Controllers.records`)."""
     check_realtime_scenario(sc)
@@ -884,7 +884,7 @@ def learned_records(sc: Scenario, got: dict, metrics: dict) -> Knowledge | None:
     metrics["consensus_spread"] = consensus_spread([recs[r]["W"] for r in range(sc.n_robots)])
     if sc.run.learning == "static" or any(int(recs[r]["acc_count"]) == 0 for r in recs):
         return None
-    from .run import knowledge_from  # (the plant side only: the controller processes start lean)
+    from ..run import knowledge_from  # (the plant side only: the controller processes start lean)
 
     W_bar = np.stack([recs[r]["acc_sum"] / int(recs[r]["acc_count"]) for r in range(sc.n_robots)])
     return knowledge_from(sc, W_bar, int(recs[0]["acc_count"]))
@@ -1081,7 +1081,7 @@ def run_realtime(sc: Scenario, out_dir: str | Path, *, progress: bool = False, s
     "shm", the default) or a python-can-remote server on 127.0.0.1 (free port; "relay") carry
     the bus between the processes. remote://..., socketcan://... and shm://...: that bus (for
     real hardware start the controllers where they run with `wmr-cosim controller` and this
-    machine's plant side with `wmr-cosim plant`). `rt`: the levers of `cosim.rtsetup`.
+    machine's plant side with `wmr-cosim plant`). `rt`: the levers of `cosim.hil.rtsetup`.
     """
     out_dir = Path(out_dir)
     check_realtime_scenario(sc)

@@ -48,9 +48,9 @@ import numpy as np
 from wmr_cosim.errors import UserError
 
 from .experiments import LEARNING, run_experiments, run_names
-from .records.rundir import atomic_write, check_results_dir, write_json_atomic
-from .run import fit_window
-from .scenario import Scenario, ScenarioError, load_scenario
+from ..records.rundir import atomic_write, check_results_dir, write_json_atomic
+from ..run import fit_window
+from ..scenario import Scenario, ScenarioError, load_scenario
 from .sweep import read_toml
 
 __all__ = ["StudyError", "load_study", "study_scenarios", "exchange_set", "exchange_name", "run_study"]

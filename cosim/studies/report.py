@@ -4,8 +4,8 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from .records import plots
-from .records.trace import Trace
+from ..records import plots
+from ..records.trace import Trace
 
 # experiment -> the paper figures its plots correspond to
 FIGURES = {

@@ -73,7 +73,7 @@ def finished_run(out_dir: Path, sc) -> tuple[dict | None, str | None]:
     """(metrics, None) if out_dir holds a whole finished run of scenario `sc`; else (None, why it is not
     reused): None if out_dir is not there, else one phrase (a file missing, cut or empty:
     `rundir.incomplete_run`; metrics of another scenario). Cheap: sizes against the manifest, no hashing."""
-    from .records.rundir import incomplete_run
+    from ..records.rundir import incomplete_run
 
     out_dir = Path(out_dir)
     if not os.path.lexists(out_dir):
@@ -111,8 +111,8 @@ def run_job(job: RunJob) -> dict:
     and "rerun" (why) where out_dir held an earlier run that was not whole (`finished_run`) and was run again."""
     t0 = time.perf_counter()
     try:
-        from .run import run_scenario
-        from .scenario import parse_scenario
+        from ..run import run_scenario
+        from ..scenario import parse_scenario
 
         sc = parse_scenario(tomllib.loads(job.scenario))
         out = Path(job.out_dir)

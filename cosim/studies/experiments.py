@@ -28,11 +28,11 @@ from wmr_cosim.controller import RBFNetwork, load_knowledge
 from wmr_cosim.errors import UserError
 
 from .executor import Executor, RunJob, finished_metrics
-from .records.rundir import check_results_dir, record_sizes, write_json_atomic
-from .run import fit_window, run_scenario
-from .scenario import Scenario, load_scenario
+from ..records.rundir import check_results_dir, record_sizes, write_json_atomic
+from ..run import fit_window, run_scenario
+from ..scenario import Scenario, load_scenario
 
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+SCENARIO_DIR = Path(__file__).resolve().parents[2] / "scenarios"
 PERMUTATIONS = {"A": (1, 2, 0), "B": (2, 0, 1)}  # robot r takes trajectory PERM[r] (0-based)
 
 
@@ -150,7 +150,7 @@ def run_experiments(out: Path, scs: dict[str, Scenario], exchanges: dict[str, tu
                     shift: tuple[int, ...] = (2,), progress: bool = True, log=print, fresh: bool = False,
                     workers: int | None = 1, scheduler: str | None = None) -> tuple[dict, dict[str, Path]]:
     """The learning runs `scs` (keys `LEARNING`), the static runs on their knowledge, then the
-    offline approximation errors; the machinery of `run_paper` and `cosim.study`. On several
+    offline approximation errors; the machinery of `run_paper` and `cosim.studies.study`. On several
     workers a static run starts as soon as the learning run whose knowledge it uses has ended
     (the frozen-beta learning runs, which no run needs, go last); the metrics come in a fixed
     order whatever the order the runs end in.
@@ -241,7 +241,7 @@ def run_paper(out: str | Path, duration: float | None = None, *, progress: bool 
               fresh: bool = False, workers: int | None = 1, scheduler: str | None = None) -> dict:
     """Run every experiment (reusing finished runs of identical scenarios unless `fresh`).
 
-    The runs go to the executor (`cosim.executor`: `workers` processes of an embedded Dask
+    The runs go to the executor (`cosim.studies.executor`: `workers` processes of an embedded Dask
     cluster, or `scheduler`'s cluster; `workers=1`: here, one after the other): the cooperative
     and decentralized learning runs first, each one's three static and exchange runs as soon as
     its knowledge exists, the frozen-beta learning runs last. Every run is deterministic,
@@ -254,7 +254,7 @@ def run_paper(out: str | Path, duration: float | None = None, *, progress: bool 
     metrics, runs = run_experiments(out, scs, PERMUTATIONS, progress=progress, log=log, fresh=fresh,
                                     workers=workers, scheduler=scheduler)
     metrics["verdicts"] = verdicts(metrics)
-    from .compare import write_paper_recordings
+    from ..compare import write_paper_recordings
     write_paper_recordings(out, runs, metrics["verdicts"])  # verdicts into each trace.rrd, compare-*.rrd
     for d in runs.values():
         record_sizes(d, ("trace.rrd",))  # so that the next paper reuses these runs

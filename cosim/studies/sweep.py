@@ -51,7 +51,7 @@ import numpy as np
 from wmr_cosim.errors import UserError
 
 from .executor import Executor, RunJob
-from .records.rundir import atomic_write, check_results_dir, write_json_atomic
+from ..records.rundir import atomic_write, check_results_dir, write_json_atomic
 
 __all__ = ["SweepError", "Sweep", "Point", "load_sweep", "resolve_points", "run_sweep", "flatten"]
 
@@ -283,9 +283,9 @@ def _values(sw: Sweep) -> list[dict[str, Any]]:
 
 def resolve_points(sw: Sweep) -> list[Point]:
     """Every point (and repetition), resolved and checked; invalid ones carry their one-line error."""
-    from .feasibility import check_feasible
-    from .run import fit_window
-    from .scenario import ScenarioError, load_scenario
+    from ..feasibility import check_feasible
+    from ..run import fit_window
+    from ..scenario import ScenarioError, load_scenario
 
     try:
         base = load_scenario(sw.base)
