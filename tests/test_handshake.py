@@ -192,7 +192,7 @@ def test_plant_side_refuses_a_controller_on_another_scenario():
 
 
 def test_controller_refuses_a_plant_on_another_scenario_and_a_sync_before_hello():
-    from wmr_cosim.cosim.hil.realtime import _HelloTap
+    from wmr_cosim.cosim.hil.controller import _HelloTap
 
     sc = _rt(load_scenario(SCENARIO).replace_run(duration=0.1))
     mine = {"version": 1, "n_robots": 3, "dt": sc.run.dt, "hash": handshake_digest(sc)}
