@@ -10,6 +10,12 @@ arrays and checks the returned status itself.  Any fmi2Error raises
 
 The FMU is unzipped once per (path, mtime, size) and the directory shared by
 every instance in the process; the directories are removed at exit.
+
+``compiled_log=True`` gives the FMU the compiled logger of plant_fmus/compiled.py (a numba
+cfunc writing into a `LogRing`, no GIL needed) instead of a ctypes callback, so that the
+instance can be stepped from nogil code by address (``comp_address``,
+``function_addresses``); ``drain_log()`` moves the ring's messages into ``log``. Every other
+method works as before (the errors they raise quote the drained messages).
 """
 from __future__ import annotations
 
@@ -116,7 +122,8 @@ class PlantFMU:
     def __init__(self, path: str | Path | None = None, params: dict[str, float] | None = None, *,
                  x0: float = 0.0, y0: float = 0.0, theta0: float = 0.0, v0: float = 0.0,
                  omega0: float = 0.0, name: str = "WMRPlant", start_time: float = 0.0,
-                 logging_on: bool = False, log_size: int = 200):
+                 logging_on: bool = False, log_size: int = 200, compiled_log: bool = False,
+                 log_bytes: int = 1 << 16):
         from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE,
                                fmi2CallbackFreeMemoryTYPE, fmi2CallbackFunctions,
                                fmi2CallbackLoggerTYPE)
@@ -151,8 +158,16 @@ class PlantFMU:
 
         # Callbacks with a logger of our own.  (fmpy's addLoggerProxy is not used:
         # it keeps ONE global Python logger for all FMUs in the process.)
-        self._log_cb = fmi2CallbackLoggerTYPE(self._sink)
+        self._ring = None
         cb = fmi2CallbackFunctions()
+        if compiled_log:  # a numba cfunc writing into a ring (plant_fmus/compiled.py)
+            from .compiled import LogRing
+
+            self._ring = LogRing(log_bytes)
+            self._log_cb = fmi2CallbackLoggerTYPE(LogRing.logger_address())
+            cb.componentEnvironment = self._ring.env_address
+        else:
+            self._log_cb = fmi2CallbackLoggerTYPE(self._sink)
         cb.logger = self._log_cb
         cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
         cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
@@ -168,13 +183,13 @@ class PlantFMU:
         try:
             self._slave.instantiate(callbacks=cb, loggingOn=logging_on)
         except Exception:
-            msgs = self._sink.recent()
+            msgs = self._recent()
             self._slave.freeLibrary()
             raise PlantFMUError(self.name, "fmi2Instantiate", 3, msgs) from None
         self._c = self._slave.component
         self._alive = [True]
         self._finalizer = weakref.finalize(self, _free, self._slave, self._alive,
-                                           self._callbacks, self._log_cb)
+                                           self._callbacks, self._log_cb, self._ring)
 
         # preallocated buffers for the hot path
         self._vr_in = (c_uint * 2)(*(self._vr[n] for n in INPUT_NAMES))
@@ -199,8 +214,35 @@ class PlantFMU:
     # -- status ----------------------------------------------------------------
     def _check(self, function: str, status: int) -> None:
         if status > _FMI2_WARNING:
-            raise PlantFMUError(self.name, function, status, self._sink.recent())
+            raise PlantFMUError(self.name, function, status, self._recent())
+        self.drain_log()
         self._sink.since = 0
+
+    def _recent(self) -> list[str]:
+        self.drain_log()
+        return self._sink.recent()
+
+    def drain_log(self) -> list[tuple[int, str, str]]:
+        """compiled_log: the messages logged since the last drain, appended to ``log`` (as the
+        ctypes logger appends them) and returned as (status, category, message); else []."""
+        if self._ring is None:
+            return []
+        new = self._ring.drain()
+        self._sink.messages.extend(new)
+        self._sink.since += len(new)
+        return new
+
+    @property
+    def comp_address(self) -> int:
+        """The fmi2Component pointer, for plant_fmus.compiled.step_plants."""
+        return int(self._c)
+
+    @property
+    def function_addresses(self) -> tuple[int, int, int]:
+        """The addresses of fmi2SetReal, fmi2DoStep, fmi2GetReal of the loaded library."""
+        from ctypes import cast
+
+        return tuple(int(cast(f, c_void_p).value) for f in (self._setReal, self._doStep, self._getReal))
 
     def _set_many(self, function: str, values: dict[str, float]) -> None:
         if not values:
