@@ -67,10 +67,18 @@ def _data_at(context, builder, arrty, arr, offset):
     return builder.gep(a.data, [offset])
 
 
+def _arrays_ok(vr, value) -> bool:
+    """Typing: C-contiguous uint32 value references and float64 values (else no signature)."""
+    return (isinstance(vr, types.Array) and isinstance(value, types.Array) and vr.dtype == types.uint32
+            and value.dtype == types.float64 and vr.layout == "C" and value.layout == "C")
+
+
 # -- fmi2 calls by run-time address (signatures of fmi2FunctionTypes.h, LP64) -----------------
 @intrinsic
 def fmi2_set_real(typingctx, fn, comp, vr, nvr, value, offset):
     """fmi2SetReal(comp, &vr[0], nvr, &value.flat[offset]) at address fn -> int32 status."""
+    if not _arrays_ok(vr, value):
+        return None
     sig = types.int32(types.int64, types.int64, vr, types.int64, value, types.int64)
 
     def codegen(context, builder, signature, args):
@@ -88,6 +96,8 @@ def fmi2_set_real(typingctx, fn, comp, vr, nvr, value, offset):
 @intrinsic
 def fmi2_get_real(typingctx, fn, comp, vr, nvr, value, offset):
     """fmi2GetReal(comp, &vr[0], nvr, &value.flat[offset]) at address fn -> int32 status."""
+    if not _arrays_ok(vr, value):
+        return None
     sig = types.int32(types.int64, types.int64, vr, types.int64, value, types.int64)
 
     def codegen(context, builder, signature, args):
@@ -120,7 +130,7 @@ def fmi2_do_step(typingctx, fn, comp, t, dt, no_set_prior):
 def step_plants(fn, comps, u, y, t, dt, vr_in, vr_out, status):
     """Step every robot as PlantFMU.step does; -1, or 4 * r + call of the first failing call.
 
-    fn int64[3] (SetReal, DoStep, GetReal), comps int64[R], u float64[R, 2] (u_R, u_L),
+    fn int64[3] (SetReal, DoStep, GetReal), comps int64[R], u float64[R, 2] (u_R, u_L; C-contiguous),
     y float64[R, 9] (out), t float64[R] (in/out), vr_in uint32[2], vr_out uint32[9],
     status int32[R] (out)."""
     n_in = vr_in.shape[0]

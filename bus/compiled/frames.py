@@ -13,9 +13,10 @@ import numpy as np
 from numba import njit
 
 __all__ = ["Frames", "make_frames", "frames_append", "frames_clear", "to_messages", "from_messages",
-           "FL_FD", "FL_BRS", "FL_ESI", "FL_EXT", "FL_RTR", "FL_ERR", "flags_of", "MAX_DATA"]
+           "FL_FD", "FL_BRS", "FL_ESI", "FL_EXT", "FL_RTR", "FL_ERR", "FL_TX", "flags_of", "MAX_DATA"]
 
 FL_FD, FL_BRS, FL_ESI, FL_EXT, FL_RTR, FL_ERR = 1, 2, 4, 8, 16, 32
+FL_TX = 64  # a frame this node sent (python-can ``is_rx`` False; candump's " T"): logs only
 MAX_DATA = 64
 
 
@@ -68,7 +69,8 @@ def frames_clear(F):
 def flags_of(msg: can.Message) -> int:
     return ((FL_FD if msg.is_fd else 0) | (FL_BRS if msg.bitrate_switch else 0)
             | (FL_ESI if msg.error_state_indicator else 0) | (FL_EXT if msg.is_extended_id else 0)
-            | (FL_RTR if msg.is_remote_frame else 0) | (FL_ERR if msg.is_error_frame else 0))
+            | (FL_RTR if msg.is_remote_frame else 0) | (FL_ERR if msg.is_error_frame else 0)
+            | (0 if msg.is_rx else FL_TX))
 
 
 def to_messages(F: Frames, start: int = 0, stop: int | None = None, *, time_scale: float = 1e-9) -> list[can.Message]:
@@ -82,7 +84,7 @@ def to_messages(F: Frames, start: int = 0, stop: int | None = None, *, time_scal
                                is_extended_id=bool(fl & FL_EXT), is_remote_frame=bool(fl & FL_RTR),
                                is_error_frame=bool(fl & FL_ERR), is_fd=bool(fl & FL_FD),
                                bitrate_switch=bool(fl & FL_BRS), error_state_indicator=bool(fl & FL_ESI),
-                               dlc=n, data=bytearray(F.data[i, :n].tobytes())))
+                               is_rx=not fl & FL_TX, dlc=n, data=bytearray(F.data[i, :n].tobytes())))
     return out
 
 
