@@ -125,6 +125,15 @@ class SecOC:
     def __repr__(self) -> str:
         return f"SecOC(mac_bytes={self.mac_bytes})"
 
+    # the per-kind derived keys, for the compiled MACs (bus.compiled.sha256); never logged
+    @property
+    def command_key(self) -> bytes:
+        return self._kc
+
+    @property
+    def weight_key(self) -> bytes:
+        return self._kw
+
     # -- command frames -----------------------------------------------------------------------
     def _cmd_mac(self, fid: int, pdu) -> bytes:
         return hmac.digest(self._kc, fid.to_bytes(2, "little") + bytes(pdu), "sha256")[:self.mac_bytes] + self._pad

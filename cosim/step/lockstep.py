@@ -1,0 +1,257 @@
+"""The compiled lockstep co-simulation: the chunks of steps and the Python around them.
+
+`Cosimulation(scenario, ...)` builds the system (`cosim.step.system.LockstepSystem`) and runs it
+with `run()`: chunks of `chunk_steps` steps of the compiled step (`cosim.step.chunk.run_chunk`,
+without the GIL), and between chunks what needs Python: the log buffer handed to the writer
+threads, buffers grown, progress, checkpoints, FMU errors turned into `PlantFMUError`.
+Steps are bit-identical whatever the chunk length (a chunk ends only at a step boundary).
+"""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from wmr_cosim.bus.compiled import sched as cs
+from wmr_cosim.controller import Knowledge
+from wmr_cosim.plant_fmus.compiled import failure, store_times
+from wmr_cosim.plant_fmus.fmu import PlantFMUError
+
+from ..feasibility import check_feasible
+from ..records.metrics import node_rejects
+from ..scenario import Scenario
+from .chunk import STOP_DONE, STOP_FMU, STOP_POOL, STOP_ROOM, X_FILTERED, X_FMU_CODE, X_NOW, run_chunk
+from .events import events_state, load_events_state
+from .system import LockstepSystem
+
+__all__ = ["Cosimulation"]
+
+
+class Cosimulation:
+    """A lockstep co-simulation of a scenario, compiled (module docstring)."""
+
+    def __init__(self, scenario: Scenario, *, fmu_path: str | Path | None = None,
+                 knowledge: Knowledge | None = None, log_path: str | Path | None = None,
+                 progress: bool = False, backend: str = "numba", log_append: bool = False,
+                 transport: str = "direct", chunk_steps: int = 500):
+        if backend != "numba":
+            raise ValueError("the compiled co-simulation runs the numba controller kernel (backend='numba')")
+        if transport != "direct":
+            raise ValueError("the compiled co-simulation has one transport: the modelled bus (transport='direct')")
+        check_feasible(scenario)  # before anything is built: bus load, step cycle, memory
+        self.sc = scenario
+        self.system = LockstepSystem(scenario, fmu_path=fmu_path, knowledge=knowledge, log_path=log_path,
+                                     log_append=log_append, chunk_steps=chunk_steps)
+        self.progress = progress
+        self.dt = scenario.run.dt
+        self.n_steps = scenario.run.n_steps
+        self.k = 0
+        self.wall_s = 0.0
+        self.chunk_steps = max(1, int(chunk_steps))
+
+    # -- running ----------------------------------------------------------------------------------
+    def _chunk(self, k1: int) -> None:
+        s = self.system
+        while self.k < k1:
+            status, k = run_chunk(s.X, self.k, min(k1, self.k + self.chunk_steps))
+            self.k = int(k)
+            s.drain_log()
+            if status == STOP_DONE:
+                continue
+            if status == STOP_ROOM:
+                s.grow()
+                continue
+            store_times(s.plants, s.X.ft)
+            if status == STOP_FMU:
+                r, call = failure(int(s.X.iv[X_FMU_CODE]))
+                p = s.plants[r]
+                msgs = [text for st, _, text in p.drain_log() if st > 1] or [text for _, _, text in p.log[-5:]]
+                raise PlantFMUError(p.name, call, int(s.X.fstatus[r]), msgs)
+            if status == STOP_POOL:
+                raise RuntimeError("the bus model's frame pool overflowed (more frames queued than it holds)")
+        store_times(s.plants, s.X.ft)
+
+    def run(self, until_step: int | None = None, *, checkpoint=None) -> None:
+        """Step to `until_step` (default: the end). `checkpoint(sim)` is called after every step
+        whose index is a multiple of `checkpoint.every_steps` (if given)."""
+        n = self.n_steps if until_step is None else min(until_step, self.n_steps)
+        every = checkpoint.every_steps if checkpoint is not None else 0
+        start_k = self.k
+        report_every = max(1, (n - start_k) // 20)
+        t0 = time.perf_counter()
+        t_start = t0
+        next_show = start_k + report_every
+        try:
+            while self.k < n:
+                target = n
+                if every:
+                    target = min(n, (self.k // every + 1) * every)
+                if self.progress:
+                    target = min(target, next_show)
+                self._chunk(target)
+                if every and self.k % every == 0 and self.k < n:
+                    self.wall_s += time.perf_counter() - t0
+                    checkpoint(self)
+                    t0 = time.perf_counter()
+                if self.progress and self.k >= next_show:
+                    self._show(self.k, start_k, n, time.perf_counter() - t_start)
+                    next_show = self.k + report_every
+        finally:
+            self.wall_s += time.perf_counter() - t0
+            if self.progress:
+                print(file=sys.stderr)
+
+    def _show(self, k: int, start_k: int, n: int, elapsed: float) -> None:
+        frac = (k - start_k) / max(1, n - start_k)
+        eta = elapsed / frac * (1 - frac) if frac > 0 else 0.0
+        print(f"\r  [{self.sc.run.name}] {100 * frac:5.1f} %  t = {k * self.dt:7.1f} s  "
+              f"wall {elapsed:6.1f} s  eta {eta:5.0f} s", end="", file=sys.stderr, flush=True)
+
+    # -- checkpoints ------------------------------------------------------------------------------
+    def state(self) -> dict:
+        """Everything that evolves, as arrays and plain values (no pickle). Valid between steps."""
+        s = self.system
+        SR = s.SR
+        n = int(SR.iv[0 + 2])  # S_N
+        return {
+            "k": self.k, "wall_s": self.wall_s, "y": s.y.copy(), "ft": s.X.ft.copy(),
+            "x_iv": s.X.iv.copy(),
+            "fmu": [p.get_state_bytes() for p in s.plants],
+            "bridge": s.bridge.state(),
+            "nodes": [nd.state() for nd in s.nodes],
+            "sched": cs.state(s.S),
+            "sampler": {"iv": SR.iv.copy(), "fv": SR.fv.copy(), "trace": {"n": n, "n_snap": int(SR.iv[3]),
+                                                                          **s.sampler.trace.arrays()},
+                        "X": SR.X[:, :n].copy(), "peaks": np.stack([SR.u_peak, SR.u_applied_peak, SR.i_peak]),
+                        "stats": SR.stats[:n].copy(), "backlog": SR.backlog[:n].copy(), "w_first": SR.w_first.copy(),
+                        "exch": SR.exch[:int(SR.iv[6])].copy(), "fault_rec": SR.fault_rec[:n].copy()},
+        }
+
+    def load_state(self, st: dict) -> None:
+        s = self.system
+        if len(st["fmu"]) != len(s.plants) or len(st["nodes"]) != len(s.nodes):
+            raise ValueError("checkpoint is for a different number of robots")
+        self.k = int(st["k"])
+        self.wall_s = float(st["wall_s"])
+        s.y[:] = st["y"]
+        for p, b in zip(s.plants, st["fmu"]):
+            p.set_state_bytes(bytes(b))
+        s.X.ft[:] = st["ft"]
+        store_times(s.plants, s.X.ft)
+        s.bridge.load_state(st["bridge"])
+        for nd, d in zip(s.nodes, st["nodes"]):
+            nd.load_state(d)
+        cs.load_state(s.S, st["sched"])
+        sp = st["sampler"]
+        SR = s.SR
+        n = int(sp["trace"]["n"])
+        s.sampler.trace.put(sp["trace"], n, int(sp["trace"]["n_snap"]))
+        SR.iv[:] = sp["iv"]
+        SR.fv[:] = sp["fv"]
+        SR.X[:, :n] = sp["X"]
+        SR.u_peak[:], SR.u_applied_peak[:], SR.i_peak[:] = sp["peaks"]
+        SR.stats[:n] = sp["stats"]
+        SR.backlog[:n] = sp["backlog"]
+        SR.w_first[:] = sp["w_first"]
+        ex = np.asarray(sp["exch"], np.int64).reshape(-1, 5)
+        if ex.shape[0] > SR.exch.shape[0]:
+            s.SR = SR = SR._replace(exch=np.zeros((ex.shape[0] + 64, 5), np.int64))
+        SR.exch[:ex.shape[0]] = ex
+        SR.fault_rec[:n] = sp["fault_rec"]
+        s.relock()
+        s.X.iv[:] = st["x_iv"]
+
+    # -- the parts, for callers and tests ----------------------------------------------------------
+    @property
+    def nodes(self):
+        return self.system.nodes
+
+    @property
+    def plants(self):
+        return self.system.plants
+
+    @property
+    def trace(self):
+        return self.system.sampler.trace
+
+    @property
+    def y(self):
+        return self.system.y
+
+    @property
+    def sched(self):
+        return self.system.sched
+
+    @property
+    def bridge(self):
+        return self.system.bridge
+
+    @property
+    def u(self):
+        return self.system.bridge.u
+
+    @property
+    def cat(self):
+        return self.system.cat
+
+    @property
+    def logger(self):
+        return self.system.logger
+
+    @property
+    def faults(self):
+        return self.system.faults
+
+    @property
+    def R(self) -> int:
+        return self.sc.n_robots
+
+    def filtered_weight_frames(self) -> int:
+        """Weight frames of robots no node listens to (the former NodePort's "weight_not_neighbour")."""
+        return int(self.system.X.iv[X_FILTERED])
+
+    def plant_rejects(self) -> dict[str, int]:
+        return self.system.bridge.rejects()
+
+    def all_events(self) -> list[tuple[float, str, str]]:
+        """Bridge, manipulator and node events, by time: (t [s], text, level)."""
+        s = self.system
+        dt = self.dt
+        ev = [(round(t, 9), text, level) for t, text, level in s.bridge.events]
+        for n, rb in zip(s.nodes, self.sc.robots):
+            ev.extend((round(k * dt, 9), f"controller:{rb.name}: {text}", level) for k, text, level in n.events)
+        ev.sort(key=lambda e: e[0])
+        return ev
+
+    def fault_report(self) -> dict:
+        """The `faults` section of metrics.json: what was injected, how the bridge and nodes reacted."""
+        from ..faults import node_fault_counts
+
+        s = self.system
+        dt = self.dt
+        ctrls = {rb.name: node_fault_counts(n, dt) for n, rb in zip(s.nodes, self.sc.robots)}
+        events = self.all_events()
+        return {
+            "injected": s.faults.report() if s.faults is not None else {},
+            "plant": s.bridge.report(),
+            "controllers": ctrls,
+            "weight_frames_not_neighbour": self.filtered_weight_frames(),
+            "neighbour_timeout_s": s.timing.neighbour_timeout_steps * dt,
+            "events": [{"t": t, "level": lv, "text": text} for t, text, lv in events[:1000]],
+            "events_total": len(events) + s.bridge.events_dropped + sum(n.counts["events_dropped"] for n in s.nodes),
+        }
+
+    def rejected_frames(self) -> dict[str, int]:
+        """Frames rejected by the plant side's catalog plus every node's (metrics.json bus.rejected)."""
+        return node_rejects(self.plant_rejects(), self.nodes)
+
+    def close(self) -> None:
+        self.system.close()
+
+    def __enter__(self) -> "Cosimulation":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

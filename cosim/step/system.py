@@ -1,0 +1,275 @@
+"""Scenario -> the compiled lockstep system: every array the chunk works on (`chunk.Lock`) and the
+Python views the records read.
+
+The one place that builds a compiled co-simulation: the catalog's layout tables, the plant
+FMUs (called by address), the plant bridge, the controller nodes, the bus model (one wire, or a
+network for `bus.topology = "local"`), the sampler rows over the trace, the log writers, the
+fault manipulator when the scenario injects faults.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from wmr_cosim.bus.compiled.codec import compile_layouts
+from wmr_cosim.bus.compiled.frames import make_frames
+from wmr_cosim.bus.compiled import sched as cs
+from wmr_cosim.bus.log import log_channel
+from wmr_cosim.bus.logwriter import LogWriter
+from wmr_cosim.bus.topology import log_names, segment_index, segments
+from wmr_cosim.controller.fast import trajectory_vector
+from wmr_cosim.controller.trajectory import REF_SIZE
+from wmr_cosim.plant_fmus.build import default_fmu
+from wmr_cosim.plant_fmus.compiled import comp_addresses, function_addresses, plant_times, value_references
+from wmr_cosim.plant_fmus.fmu import PlantFMU
+from wmr_cosim.timebase import period_steps, to_ns
+
+from ..assembly import check_lockstep_url, faults_of, make_catalog, make_secoc, node_timing, security_of
+from ..records.sampler import DEADLINE_MERGE_S, DEADLINE_SPAN_S, FAULT_SERIES, BusSeries, DeadlineLog, Sampler
+from ..scenario import Scenario
+from .bridge import PlantBridge
+from .chunk import N_XIV, X_NETWORK, X_NODES, X_PER_STEP, X_R, X_STEP_NS, X_SYNC_ID, X_WLOG_ROOM, Lock
+from .events import make_events
+from .nodeview import ControllerNode, make_node
+from .sampler import N_SIV, PLANT_COLS, S_BUS, S_NODES, S_NWIRES, S_RECORD_EVERY, S_SNAP_EVERY, S_WEIGHT_KIND, SamplerRows
+
+__all__ = ["LockstepSystem", "SchedView"]
+
+
+class SchedView:
+    """What the records read of the compiled bus model (`BusScheduler`'s / `BusNetwork`'s attributes)."""
+
+    def __init__(self, S, kind_names: list[str], names: list[str]):
+        self.S = S
+        self.kind_names = list(kind_names)
+        self.names = list(names)
+        self.step_ns = int(S.cfg[cs.CF_STEP])
+
+    @property
+    def busy_ns(self) -> int:
+        return cs.busy_ns(self.S)
+
+    def pending(self) -> int:
+        return cs.pending(self.S)
+
+    @property
+    def max_backlog(self) -> int:
+        return int(self.S.ctr[cs.C_MAX_BACKLOG])
+
+    def stats(self) -> dict:
+        return cs.stats_dict(self.S, self.kind_names)
+
+    @property
+    def per_bus(self):
+        if len(self.names) == 1:
+            return None
+        return cs.per_bus_dict(self.S, self.names, self.kind_names)
+
+
+class _Group:
+    """Several log writers, one per bus of a network (each bus's own log)."""
+
+    def __init__(self, writers: list[LogWriter]):
+        self.writers = writers
+
+    def stop(self) -> None:
+        for w in self.writers:
+            w.stop()
+
+
+class LockstepSystem:
+    """Everything one compiled lockstep co-simulation is made of (module docstring)."""
+
+    def __init__(self, sc: Scenario, *, fmu_path=None, knowledge=None, log_path=None, log_append: bool = False,
+                 chunk_steps: int = 500):
+        check_lockstep_url(sc.bus.url)
+        self.sc = sc
+        run, R = sc.run, sc.n_robots
+        self.cat = cat = make_catalog(sc)
+        self.L = compile_layouts(cat)
+        self.timing = tm = node_timing(sc)
+        fmu = Path(fmu_path) if fmu_path is not None else default_fmu()
+        self.plants: list[PlantFMU] = []
+        self.writers: list[LogWriter] = []
+        try:
+            for rb in sc.robots:
+                x, y, th, v, w = rb.initial_pose()
+                self.plants.append(PlantFMU(fmu, params=asdict(rb.plant), x0=x, y0=y, theta0=th, v0=v, omega0=w,
+                                            name=rb.name, compiled_log=True))
+            self.y = np.array([p.outputs() for p in self.plants])
+            sec = security_of(sc)
+            dt = run.dt
+            self.bridge = PlantBridge(sc.names, cat, dt, tm.command_timeout_steps, conflict=sec.conflict,
+                                      u_max=sec.command_u_max, secoc=make_secoc(sc),
+                                      deadline_merge=max(1, period_steps(DEADLINE_MERGE_S, dt)),
+                                      deadline_span=max(1, period_steps(DEADLINE_SPAN_S, dt)))
+            self.nodes: list[ControllerNode] = [make_node(sc, r, knowledge=knowledge) for r in range(R)]
+            self._build_sched()
+            self._build_sampler()
+            self._open_logs(log_path, log_append)
+            self.faults = None
+            if faults_of(sc).injects:
+                raise NotImplementedError("injected faults in the compiled step")  # (the next commit)
+            self.chunk_steps = int(chunk_steps)
+            self.X = self._lock()
+        except BaseException:
+            self.close()
+            raise
+
+    # -- construction ---------------------------------------------------------------------------
+    def _build_sched(self) -> None:
+        sc, cat = self.sc, self.cat
+        b = sc.bus
+        kind_of_id, kind_names = cs.kind_table(cat.kind_map())
+        self.kind_names = kind_names
+        segs = segments(sc.n_robots, b.topology)
+        self.bus_names = [s.name for s in segs]
+        step_ns = to_ns(sc.run.dt)
+        W = len(segs)
+        route = None
+        self.wire_robot = np.full(W, -1, np.int64)
+        if W > 1:
+            table: dict[int, int] = {}
+            for fid in cat.kind_map():
+                kind, robot = cat.kind_of(fid)
+                if kind == "sync":
+                    table[fid] = -1
+                elif kind in segs[1].kinds and robot is not None and robot < sc.n_robots:
+                    table[fid] = segment_index(segs, kind, robot)
+            route = np.zeros(2048, np.int16)
+            for fid, w in table.items():
+                route[fid] = w
+            for i, s in enumerate(segs):
+                if s.carries_steps:
+                    self.wire_robot[i] = s.robots[0]
+        self.per_step = cs.max_deliveries_per_step(step_ns, b.nominal_bitrate, b.data_bitrate, b.brs, True, W)
+        record_every = sc.run.record_every
+        self.S = cs.make_sched(W, step_ns, b.nominal_bitrate, b.data_bitrate, b.brs, True, kind_of_id, len(kind_names),
+                               route, [i for i, s in enumerate(segs) if s.carries_steps],
+                               pool_capacity=max(4096, 64 * self.per_step), timer_capacity=max(256, 8 * sc.n_robots),
+                               obs_capacity=self.per_step * (record_every + 1) + 64)
+        self.sched = SchedView(self.S, kind_names, self.bus_names)
+
+    def _build_sampler(self) -> None:
+        sc = self.sc
+        R = sc.n_robots
+        N = self.nodes[0].ctrl.W.shape[0]
+        fc = faults_of(sc)
+        sp = Sampler(sc, trajectories=[n.ctrl.traj for n in self.nodes], nodes=self.nodes, sched=None,
+                     fault_totals=(lambda: [0] * len(FAULT_SERIES)) if fc.injects else None, n_weights=N)
+        n_rec = sp.trace.capacity
+        sp.bus = BusSeries(self.kind_names, n_rec, sc.names)
+        sp.deadlines = DeadlineLog(sc.names, sc.run.dt)
+        self.sampler = sp
+        tr = sp.trace
+        iv = np.zeros(N_SIV, np.int64)
+        iv[S_RECORD_EVERY] = sc.run.record_every
+        iv[S_SNAP_EVERY] = sp.snap_every
+        iv[S_NODES] = 1
+        iv[S_WEIGHT_KIND] = self.kind_names.index("weight") if "weight" in self.kind_names else -1
+        iv[S_BUS] = 1
+        iv[S_NWIRES] = len(self.bus_names)
+        K = len(self.kind_names)
+        window = self.per_step * (sc.run.record_every + 1) + 64
+        plant = np.array([[getattr(rb.plant, c) for c in PLANT_COLS] for rb in sc.robots], np.float64)
+        trajs = np.stack([trajectory_vector(n.ctrl.traj) for n in self.nodes])
+        fault_rec = sp.fault_rec if sp.fault_rec is not None else np.zeros((n_rec, 0))
+        n_ex = max(64, 4 * sc.run.n_steps // max(1, self.timing.weight_period_steps) * max(1, R) // max(1, R) + 64)
+        self.SR = SamplerRows(iv, np.array([sc.run.dt, 0.0]), tr.t, tr.x, tr.y, tr.theta, tr.xd, tr.yd, tr.z,
+                              tr.z_ratio, tr.f, tr.fhat, tr.w_norm, tr.u, tr.i, tr.beta, tr.bus_load, tr.w_snap_t,
+                              tr.w_snap, sp.X, sp.u_peak, sp.u_applied_peak, sp.u_limit, sp.i_peak, plant, trajs,
+                              np.zeros(REF_SIZE), sp.bus.stats, sp.bus.backlog, np.zeros((K, window), np.int64),
+                              np.zeros((K, window), np.int64), np.zeros(K, np.int64), np.full(32, -1, np.int64),
+                              np.zeros((n_ex, 5), np.int64), fault_rec)
+
+    def _open_logs(self, log_path, append: bool) -> None:
+        self.log_buf = make_frames(max(16384, 64 * self.per_step))
+        self.logger = None
+        if log_path is None:
+            return
+        sc = self.sc
+        url = sc.bus.url
+        if len(self.bus_names) > 1:
+            names = log_names(Path(log_path).name, sc.n_robots, sc.bus.topology)
+            for name, bus_name in zip(names, self.bus_names):
+                self.writers.append(LogWriter(Path(log_path).parent / name, f"{log_channel(url)}-{bus_name}",
+                                              append=append))
+            self.logger = _Group(self.writers)
+        else:
+            self.writers.append(LogWriter(log_path, log_channel(url), append=append))
+            self.logger = self.writers[0]
+
+    def _lock(self) -> Lock:
+        sc = self.sc
+        R = sc.n_robots
+        iv = np.zeros(N_XIV, np.int64)
+        iv[X_R] = R
+        iv[X_NODES] = len(self.nodes)
+        iv[X_STEP_NS] = to_ns(sc.run.dt)
+        iv[X_SYNC_ID] = self.cat.frame_id("sync")
+        iv[X_NETWORK] = 1 if len(self.bus_names) > 1 else 0
+        iv[X_PER_STEP] = self.per_step
+        iv[X_WLOG_ROOM] = 0 if all(n.log_room() for n in self.nodes) else 2 * self.per_step
+        interest = np.zeros(2048, np.int64)
+        for r, n in enumerate(self.nodes):
+            for fid in n.interested():
+                interest[fid] |= 1 << r
+        known = (interest != 0).astype(np.uint8)
+        vr_in, vr_out = value_references(self.plants)
+        return Lock(iv, np.array([sc.run.dt]), self.L, self.bridge.S, self.bridge.E, self.S,
+                    tuple(n.N for n in self.nodes), self.y, function_addresses(self.plants),
+                    comp_addresses(self.plants), plant_times(self.plants), vr_in, vr_out,
+                    np.zeros(R, np.int32), self.SR, self.log_buf, interest, known, self.wire_robot,
+                    np.zeros(64, np.uint8), np.zeros(4, np.int64), np.zeros(len(FAULT_SERIES)))
+
+    def relock(self) -> None:
+        """Rebuild the chunk's tuple after a view replaced an array (grown logs)."""
+        self.X = self._lock()._replace(iv=self.X.iv)
+
+    # -- between chunks -------------------------------------------------------------------------
+    def drain_log(self) -> None:
+        """Hand the chunk's delivered frames to the log writers (they copy; the buffer is reused)."""
+        F = self.log_buf
+        n = int(F.n[0])
+        if n and self.writers:
+            if len(self.writers) == 1:
+                self.writers[0].submit(F, 0, n)
+            else:
+                wires = F.wire[:n]
+                for w, wr in enumerate(self.writers):
+                    idx = np.flatnonzero(wires == w)
+                    if idx.size:
+                        sub = make_frames(idx.size)
+                        for name in ("fid", "flags", "dlen", "origin", "wire", "t", "t2", "data"):
+                            getattr(sub, name)[:idx.size] = getattr(F, name)[idx]
+                        sub.n[0] = idx.size
+                        wr.submit(sub, 0, idx.size)
+        F.n[0] = 0
+
+    def grow(self) -> None:
+        """Room for the next chunk: longer weight logs and exchange rows where they run short."""
+        for n in self.nodes:
+            n.grow_logs()
+        SR = self.SR
+        if SR.exch.shape[0] - int(SR.iv[6]) < 4 * self.per_step:
+            ex = np.zeros((2 * SR.exch.shape[0] + 4 * self.per_step, 5), np.int64)
+            ex[:SR.exch.shape[0]] = SR.exch
+            self.SR = SR._replace(exch=ex)
+        self.relock()
+        self.X.iv[X_WLOG_ROOM] = 0 if all(n.log_room() for n in self.nodes) else 2 * self.per_step
+
+    def close(self) -> None:
+        for p in self.plants:
+            try:
+                p.close()
+            except Exception:  # noqa: BLE001 - closing must not mask the run's own outcome
+                pass
+        self.plants = []
+        for w in self.writers:
+            try:
+                w.stop()
+            except Exception:  # noqa: BLE001
+                pass
+        self.writers = []
