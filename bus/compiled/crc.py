@@ -1,0 +1,62 @@
+"""zlib's CRC-32 (IEEE 802.3, reflected polynomial 0xEDB88320) for compiled code.
+
+``crc32_update(crc, buf, start, n)`` continues a CRC over ``buf[start:start + n]`` exactly as
+``zlib.crc32(bytes(buf[start:start + n]), crc)`` does: start with ``crc = 0``, chain calls to
+CRC a message in pieces. Values are unsigned 32-bit numbers held in int64.
+
+``crc32_f64(crc, a)`` continues it over the little-endian bytes of a C-contiguous float64
+array (1-D or 2-D), i.e. ``zlib.crc32(a.astype('<f8').tobytes(), crc)``, through a uint8 view
+of the array (no copy, no allocation; the machine is little-endian, as numba's targets are).
+
+Table-driven, eight bytes per step ("slicing-by-8": eight 256-entry tables, table 0 the
+classic byte-wise one); the tail and short messages go byte by byte through table 0.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = ["crc32_update", "crc32_f64", "CRC_TABLES"]
+
+
+def _tables() -> np.ndarray:
+    t = np.zeros((8, 256), dtype=np.int64)
+    for i in range(256):
+        c = i
+        for _ in range(8):
+            c = (c >> 1) ^ 0xEDB88320 if c & 1 else c >> 1
+        t[0, i] = c
+    for k in range(1, 8):
+        for i in range(256):
+            p = t[k - 1, i]
+            t[k, i] = (p >> 8) ^ t[0, p & 0xFF]
+    return t
+
+
+CRC_TABLES = _tables()
+
+
+@njit(cache=True, nogil=True)
+def crc32_update(crc, buf, start, n):
+    """zlib.crc32(buf[start:start + n], crc) for a uint8 array `buf`; int64 result in 0..2^32-1."""
+    T = CRC_TABLES
+    c = (np.int64(crc) ^ 0xFFFFFFFF) & 0xFFFFFFFF
+    i = np.int64(start)
+    end = i + np.int64(n)
+    while i + 8 <= end:
+        one = c ^ (np.int64(buf[i]) | (np.int64(buf[i + 1]) << 8) | (np.int64(buf[i + 2]) << 16)
+                   | (np.int64(buf[i + 3]) << 24))
+        c = (T[7, one & 0xFF] ^ T[6, (one >> 8) & 0xFF] ^ T[5, (one >> 16) & 0xFF] ^ T[4, (one >> 24) & 0xFF]
+             ^ T[3, buf[i + 4]] ^ T[2, buf[i + 5]] ^ T[1, buf[i + 6]] ^ T[0, buf[i + 7]])
+        i += 8
+    while i < end:
+        c = T[0, (c ^ np.int64(buf[i])) & 0xFF] ^ (c >> 8)
+        i += 1
+    return c ^ 0xFFFFFFFF
+
+
+@njit(cache=True, nogil=True)
+def crc32_f64(crc, a):
+    """zlib.crc32 of the little-endian float64 bytes of the C-contiguous array `a`, continuing `crc`."""
+    b = a.reshape(a.size).view(np.uint8)
+    return crc32_update(crc, b, 0, b.size)
