@@ -5,8 +5,8 @@
 CRC a message in pieces. Values are unsigned 32-bit numbers held in int64.
 
 ``crc32_f64(crc, a)`` continues it over the little-endian bytes of a C-contiguous float64
-array (1-D or 2-D), i.e. ``zlib.crc32(a.astype('<f8').tobytes(), crc)``, through a uint8 view
-of the array (no copy, no allocation; the machine is little-endian, as numba's targets are).
+array (1-D or 2-D), i.e. ``zlib.crc32(a.astype('<f8').tobytes(), crc)``, from the IEEE bits
+of each value (no copy, no allocation).
 
 Table-driven, eight bytes per step ("slicing-by-8": eight 256-entry tables, table 0 the
 classic byte-wise one); the tail and short messages go byte by byte through table 0.
@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit
+
+from .half import f64_bits
 
 __all__ = ["crc32_update", "crc32_f64", "CRC_TABLES"]
 
@@ -58,5 +60,13 @@ def crc32_update(crc, buf, start, n):
 @njit(cache=True, nogil=True)
 def crc32_f64(crc, a):
     """zlib.crc32 of the little-endian float64 bytes of the C-contiguous array `a`, continuing `crc`."""
-    b = a.reshape(a.size).view(np.uint8)
-    return crc32_update(crc, b, 0, b.size)
+    T = CRC_TABLES
+    x = a.reshape(a.size)
+    c = (np.int64(crc) ^ 0xFFFFFFFF) & 0xFFFFFFFF
+    for i in range(x.size):
+        b = f64_bits(x[i])  # the eight bytes, little-endian: one slicing-by-8 step
+        one = c ^ (b & 0xFFFFFFFF)
+        two = (b >> 32) & 0xFFFFFFFF
+        c = (T[7, one & 0xFF] ^ T[6, (one >> 8) & 0xFF] ^ T[5, (one >> 16) & 0xFF] ^ T[4, (one >> 24) & 0xFF]
+             ^ T[3, two & 0xFF] ^ T[2, (two >> 8) & 0xFF] ^ T[1, (two >> 16) & 0xFF] ^ T[0, (two >> 24) & 0xFF])
+    return c ^ 0xFFFFFFFF

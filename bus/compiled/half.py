@@ -11,8 +11,8 @@ payload (a payload that would vanish becomes 1, so it stays a NaN): numpy's
 ``f16_bits_to_f64(h)`` is the exact inverse direction (every half is a double): numpy's
 ``npy_halfbits_to_doublebits`` (NaN payloads shifted into the top of the double's).
 
-Bit casts between floats and integers (`f64_bits`, `f64_from_bits`, `f32_bits`) are numba
-intrinsics (an LLVM bitcast, nothing allocated).
+Bit casts between floats and integers (`f64_bits`, `f64_from_bits`, `f32_bits`,
+`f32_from_bits`) are numba intrinsics (an LLVM bitcast, nothing allocated).
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ from llvmlite import ir
 from numba import njit, types
 from numba.extending import intrinsic
 
-__all__ = ["f64_to_f16_bits", "f16_bits_to_f64", "f64_bits", "f64_from_bits", "f32_bits"]
+__all__ = ["f64_to_f16_bits", "f16_bits_to_f64", "f64_bits", "f64_from_bits", "f32_bits", "f32_from_bits"]
 
 
 @intrinsic
@@ -58,6 +58,18 @@ def f32_bits(typingctx, x):
         return builder.bitcast(args[0], ir.IntType(32))
 
     return types.int32(types.float32), codegen
+
+
+@intrinsic
+def f32_from_bits(typingctx, i):
+    """The float32 whose IEEE bits are the int32 `i`."""
+    if i != types.int32:
+        return None
+
+    def codegen(context, builder, sig, args):
+        return builder.bitcast(args[0], ir.FloatType())
+
+    return types.float32(types.int32), codegen
 
 
 @njit(cache=True, nogil=True)

@@ -11,19 +11,20 @@ message schedule, the byte counts and a digest buffer), so hashing allocates not
     hmac_begin(K); hmac_update(K, buf, start, n); ...; hmac_final(K, out, o)
 
 The key form keeps the inner and outer midstates (the compressions of key XOR ipad and
-key XOR opad, computed once in `hmac_key_init`), so each MAC costs the message's blocks
+key XOR opad, computed once by `make_hmac_key`), so each MAC costs the message's blocks
 plus two compressions (inner padding block, outer block). A key longer than the 64-byte
 block is first hashed, as RFC 2104 says. Words are int64 holding 32-bit values.
 """
 from __future__ import annotations
 
+import hashlib
 from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
 __all__ = ["Sha256", "make_sha256", "make_hmac_key", "sha256_init", "sha256_update", "sha256_final",
-           "sha256", "hmac_key_init", "hmac_begin", "hmac_update", "hmac_final", "hmac_sha256"]
+           "sha256", "hmac_begin", "hmac_update", "hmac_final", "hmac_sha256"]
 
 _K = np.array([
     0x428a2f98, 0x71374491, 0xb5c0fbcf, 0xe9b5dba5, 0x3956c25b, 0x59f111f1, 0x923f82a4, 0xab1c5ed5,
@@ -39,6 +40,7 @@ _IV = np.array([0x6a09e667, 0xbb67ae85, 0x3c6ef372, 0xa54ff53a, 0x510e527f, 0x9b
                dtype=np.int64)
 _M = 0xFFFFFFFF
 N_BUF, N_TOTAL = 0, 1  # indices into Sha256.n
+_0 = np.int64(0)  # (calls with literal ints would compile one specialisation per literal)
 
 
 class Sha256(NamedTuple):
@@ -57,16 +59,18 @@ def make_sha256() -> Sha256:
 
 
 def make_hmac_key(key: bytes) -> Sha256:
-    """An HMAC-SHA256 context for `key` (midstates computed once)."""
+    """An HMAC-SHA256 context for `key`: the midstates of key ^ ipad and key ^ opad, computed
+    once here (a key longer than the 64-byte block is hashed first, RFC 2104)."""
+    key = bytes(key)
+    if len(key) > 64:
+        key = hashlib.sha256(key).digest()
+    k0 = np.zeros(64, np.uint8)
+    k0[:len(key)] = np.frombuffer(key, np.uint8)
     C = make_sha256()
-    k = np.frombuffer(bytes(key), np.uint8).copy() if len(key) else np.zeros(1, np.uint8)
-    hmac_key_init(C, k, len(key))
+    for pad, mid in ((0x36, C.inner), (0x5C, C.outer)):
+        mid[:] = _IV
+        _compress(mid, C.w, k0 ^ np.uint8(pad), 0)
     return C
-
-
-@njit(cache=True, nogil=True)
-def _rotr(x, n):
-    return ((x >> n) | (x << (32 - n))) & 0xFFFFFFFF
 
 
 @njit(cache=True, nogil=True)
@@ -78,15 +82,15 @@ def _compress(h, w, src, o):
     for t in range(16, 64):
         x = w[t - 15]
         y = w[t - 2]
-        s0 = _rotr(x, 7) ^ _rotr(x, 18) ^ (x >> 3)
-        s1 = _rotr(y, 17) ^ _rotr(y, 19) ^ (y >> 10)
+        s0 = (((x >> 7) | (x << 25)) ^ ((x >> 18) | (x << 14)) ^ (x >> 3)) & _M  # rotations of 32-bit words
+        s1 = (((y >> 17) | (y << 15)) ^ ((y >> 19) | (y << 13)) ^ (y >> 10)) & _M
         w[t] = (w[t - 16] + s0 + w[t - 7] + s1) & _M
     a, b, c, d, e, f, g, hh = h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7]
     for t in range(64):
-        S1 = _rotr(e, 6) ^ _rotr(e, 11) ^ _rotr(e, 25)
+        S1 = (((e >> 6) | (e << 26)) ^ ((e >> 11) | (e << 21)) ^ ((e >> 25) | (e << 7))) & _M
         ch = (e & f) ^ ((e ^ _M) & g)
         t1 = hh + S1 + ch + _K[t] + w[t]
-        S0 = _rotr(a, 2) ^ _rotr(a, 13) ^ _rotr(a, 22)
+        S0 = (((a >> 2) | (a << 30)) ^ ((a >> 13) | (a << 19)) ^ ((a >> 22) | (a << 10))) & _M
         maj = (a & b) ^ (a & c) ^ (b & c)
         hh = g
         g = f
@@ -129,7 +133,7 @@ def sha256_update(C, src, start, n):
         if k < 64:
             C.n[N_BUF] = k
             return
-        _compress(C.h, C.w, C.buf, 0)
+        _compress(C.h, C.w, C.buf, _0)
         k = 0
     while i + 64 <= end:
         _compress(C.h, C.w, src, i)
@@ -151,13 +155,13 @@ def sha256_final(C, out, o):
     if k > 56:
         for j in range(k, 64):
             C.buf[j] = 0
-        _compress(C.h, C.w, C.buf, 0)
+        _compress(C.h, C.w, C.buf, _0)
         k = 0
     for j in range(k, 56):
         C.buf[j] = 0
     for j in range(8):
         C.buf[56 + j] = (bits >> (56 - 8 * j)) & 0xFF
-    _compress(C.h, C.w, C.buf, 0)
+    _compress(C.h, C.w, C.buf, _0)
     for i in range(8):
         v = C.h[i]
         out[o + 4 * i] = (v >> 24) & 0xFF
@@ -176,30 +180,6 @@ def sha256(C, src, start, n, out, o):
 
 
 @njit(cache=True, nogil=True)
-def _key_midstate(C, src, klen, pad, mid):
-    """mid = the compression of (src[:klen] zero-padded to 64 bytes) XOR pad."""
-    for j in range(64):
-        C.buf[j] = (src[j] if j < klen else 0) ^ pad
-    for i in range(8):
-        mid[i] = _IV[i]
-    _compress(mid, C.w, C.buf, 0)
-
-
-@njit(cache=True, nogil=True)
-def hmac_key_init(C, key, klen):
-    """Set C's HMAC midstates for key[:klen] (hashed first if longer than 64 bytes)."""
-    if klen > 64:
-        sha256(C, key, 0, klen, C.digest, 0)
-        _key_midstate(C, C.digest, 32, 0x36, C.inner)
-        _key_midstate(C, C.digest, 32, 0x5C, C.outer)
-    else:
-        _key_midstate(C, key, klen, 0x36, C.inner)
-        _key_midstate(C, key, klen, 0x5C, C.outer)
-    C.n[N_BUF] = 0
-    C.n[N_TOTAL] = 0
-
-
-@njit(cache=True, nogil=True)
 def hmac_begin(C):
     for i in range(8):
         C.h[i] = C.inner[i]
@@ -215,12 +195,12 @@ def hmac_update(C, src, start, n):
 @njit(cache=True, nogil=True)
 def hmac_final(C, out, o):
     """Finish the MAC begun with hmac_begin: 32 bytes at out[o:o + 32]."""
-    sha256_final(C, C.digest, 0)
+    sha256_final(C, C.digest, _0)
     for i in range(8):
         C.h[i] = C.outer[i]
     C.n[N_BUF] = 0
     C.n[N_TOTAL] = 64
-    sha256_update(C, C.digest, 0, 32)
+    sha256_update(C, C.digest, _0, np.int64(32))
     sha256_final(C, out, o)
 
 
