@@ -23,6 +23,7 @@ from conftest import examples
 from hypothesis import given, settings, strategies as st
 
 from wmr_cosim.bus.compiled import sched as cs
+from wmr_cosim.bus.compiled.sched_stats import per_bus_dict, stats_dict
 from wmr_cosim.bus.network import BusNetwork
 from wmr_cosim.bus.timing import BusScheduler, frame_time_ns
 
@@ -221,15 +222,15 @@ def _stats_key(d):
 
 def _check_stats(py: PyModel, c: CModel):
     if py.network:
-        assert _stats_key(cs.stats_dict(c.S, KIND_NAMES)) == _stats_key(py.m.stats())
+        assert _stats_key(stats_dict(c.S, KIND_NAMES)) == _stats_key(py.m.stats())
         for w, wire in enumerate(py.m.wires):
-            assert _stats_key(cs.stats_dict(c.S, KIND_NAMES, wire=w)) == _stats_key(wire.stats())
+            assert _stats_key(stats_dict(c.S, KIND_NAMES, wire=w)) == _stats_key(wire.stats())
         names = [f"w{i}" for i in range(c.n_wires)]
-        a, b = cs.per_bus_dict(c.S, names, KIND_NAMES), py.m.per_bus()
+        a, b = per_bus_dict(c.S, names, KIND_NAMES), py.m.per_bus()
         assert {n: {**v, "load_pct": repr(v["load_pct"])} for n, v in a.items()} == \
             {n: {**v, "load_pct": repr(v["load_pct"])} for n, v in b.items()}
     else:
-        assert _stats_key(cs.stats_dict(c.S, KIND_NAMES)) == _stats_key(py.m.stats())
+        assert _stats_key(stats_dict(c.S, KIND_NAMES)) == _stats_key(py.m.stats())
 
 
 def _run(py, c, script, k0=0):
@@ -360,7 +361,7 @@ def test_pool_and_timer_table_full_and_observation_overflow():
     assert evs == [cs.EV_TIMER, cs.EV_TIMER] + [cs.EV_DELIVERY] * 3
     o = cs.obs_rows(S)
     assert len(o["fid"]) == 2 and o["lost"] == 1  # two rows kept, the third counted
-    assert cs.stats_dict(S, KIND_NAMES)["total"].frames == 3
+    assert stats_dict(S, KIND_NAMES)["total"].frames == 3
     assert cs.sched_enqueue(S, 0x100, 0, 8, BUF, 0, 0) >= 0  # released slots are reused
 
 

@@ -50,47 +50,35 @@ nothing is dropped. `obs_capacity=0` switches observation off (nothing counted a
 """
 from __future__ import annotations
 
-import math
 from typing import Callable, Mapping, NamedTuple, Sequence
 
 import numpy as np
-from numba import njit
+from numba import njit, typeof, types
+from numba.core.types import int64, none
 
-from ..timing import BusScheduler, KindStats, frame_bits, frame_time_ns
+from ..timing import frame_bits, frame_time_ns
 
 __all__ = ["Sched", "make_sched", "kind_table", "route_table", "max_deliveries_per_step",
            "sched_enqueue", "sched_add_timer", "sched_begin_step", "sched_next", "sched_release", "sched_end_step",
            "sched_pending", "sched_busy_ns", "sched_wire_busy_ns", "obs_clear",
-           "pending", "busy_ns", "obs_rows", "stats_dict", "per_bus_dict", "state", "load_state",
+           "pending", "busy_ns", "obs_rows", "state", "load_state",
            "EV_END", "EV_DELIVERY", "EV_TIMER"]
 
 EV_END, EV_DELIVERY, EV_TIMER = 0, 1, 2
 N_IDS = 2048
 MAX_DATA = 64
 
-# cfg: int64[N_CFG], fixed by make_sched
-CF_STEP, CF_NWIRES, CF_NETWORK, CF_NKINDS, CF_NOMINAL, CF_DATA, CF_BRS, CF_FD, CF_POOL, CF_TIMERS, CF_OBS = range(11)
-N_CFG = 11
-# ctr: int64[N_CTR], the changing scalars
-C_K, C_SEQ, C_DSEQ, C_TSEQ, C_TLAST, C_PHASE, C_NOW, C_FREE_N, C_TFREE_N, C_MAX_BACKLOG, C_OBS_N, C_OBS_LOST = range(12)
-N_CTR = 12
-PH_IDLE, PH_START, PH_LOOP, PH_END = 0, 1, 2, 3  # ctr[C_PHASE]
-# pool: int64[P, N_POOL]
-P_FID, P_FLAGS, P_DLEN, P_ORIGIN, P_WIRE, P_STATE, P_T_ENQ, P_SEQ, P_T_START, P_T_DONE, P_DSEQ = range(11)
-N_POOL = 11
-PS_FREE, PS_QUEUED, PS_WIRE, PS_DONE = 0, 1, 2, 3  # pool[:, P_STATE]; PS_DONE: delivered, not released
-# wires: int64[W, N_WIRE]
-W_BUS_FREE, W_ON_WIRE, W_ARB, W_MAX_BACKLOG = range(4)
-N_WIRE = 4
-# stats: int64[W, K, N_STAT]
-ST_FRAMES, ST_BITS, ST_BUSY, ST_LAT_SUM, ST_LAT_MAX, ST_LAT_STEPS = range(6)
-N_STAT = 6
-# timers: int64[T, N_TIMER]
-TM_T, TM_SEQ, TM_MASK, TM_STEP = range(4)
-N_TIMER = 4
-# obs: int64[O, N_OBS]
-OB_KIND, OB_FID, OB_WIRE, OB_ORIGIN, OB_T_ENQ, OB_T_START, OB_T_DONE, OB_DATA8 = range(8)
-N_OBS = 8
+# column and index names; the last name of each group is the group's size
+CF_STEP, CF_NWIRES, CF_NETWORK, CF_NKINDS, CF_NOMINAL, CF_DATA, CF_BRS, CF_FD, CF_POOL, CF_TIMERS, CF_OBS, N_CFG = range(12)
+(C_K, C_SEQ, C_DSEQ, C_TSEQ, C_TLAST, C_PHASE, C_NOW, C_FREE_N, C_TFREE_N, C_MAX_BACKLOG, C_OBS_N, C_OBS_LOST,
+ N_CTR) = range(13)
+PH_IDLE, PH_START, PH_LOOP, PH_END = range(4)  # ctr[C_PHASE]
+P_FID, P_FLAGS, P_DLEN, P_ORIGIN, P_WIRE, P_STATE, P_T_ENQ, P_SEQ, P_T_START, P_T_DONE, P_DSEQ, N_POOL = range(12)
+PS_FREE, PS_QUEUED, PS_WIRE, PS_DONE = range(4)  # pool[:, P_STATE]; PS_DONE: delivered, not yet released
+W_BUS_FREE, W_ON_WIRE, W_ARB, W_MAX_BACKLOG, N_WIRE = range(5)
+ST_FRAMES, ST_BITS, ST_BUSY, ST_LAT_SUM, ST_LAT_MAX, ST_LAT_STEPS, N_STAT = range(7)
+TM_T, TM_SEQ, TM_MASK, TM_STEP, N_TIMER = range(5)
+OB_KIND, OB_FID, OB_WIRE, OB_ORIGIN, OB_T_ENQ, OB_T_START, OB_T_DONE, OB_DATA8, N_OBS = range(9)
 OBS_NAMES = ("kind", "fid", "wire", "origin", "t_enq", "t_start", "t_done", "data8")
 
 
@@ -181,9 +169,31 @@ def make_sched(n_wires: int, step_ns: int, nominal_bitrate: int, data_bitrate: i
                  np.arange(T - 1, -1, -1, dtype=np.int32), np.zeros((O, N_OBS), np.int64))
 
 
+# -- compilation ------------------------------------------------------------------------------------
+# No function here allocates, so none needs numba's reference counting: `_nrt=False` saves an
+# incref and a decref of each of the 15 arrays of `S` at every call that is not inlined (atomic
+# operations through a function pointer; measured with benchmarks/bench_sched.py: about 3x fewer
+# ns per frame). The public functions have explicit signatures: numba otherwise compiles one
+# specialization per distinct integer literal a caller passes (sched_enqueue(S, 0x10, 0, 4, ...)
+# and sched_enqueue(S, 0x20, 0, 8, ...) would be two compilations of a second each); with them,
+# literals are cast to int64 and everything compiles (or loads from the cache) once, at import.
+# Inside, helpers get no literal arguments for the same reason (np.int64(0), not 0).
+# (inline="always" for the helpers measured ~1.5x faster per frame but ~40 % longer compiles.)
+_JIT = dict(cache=True, nogil=True, _nrt=False)
+_ST = typeof(make_sched(1, 1, 1, 1, True, True, np.zeros(N_IDS, np.int16), 1, None, [0], 1, 1, 1))
+
+
+def _sig(ret, *args):
+    return ret(_ST, *args)
+
+
+_sig_enqueue = int64(_ST, int64, int64, int64, types.Array(types.uint8, 1, "A"), int64, int64)  # data: writable
+_sig_out = int64(_ST, types.Array(types.int64, 1, "A"))
+
+
 # -- binary heaps: h[row, :cnt[row]] of (key, seqno, slot), least (key, seqno) first -------------------
 
-@njit(cache=True, nogil=True)
+@njit(**_JIT)
 def _hpush(h, cnt, row, k1, k2, x):
     i = cnt[row]
     cnt[row] = i + 1
@@ -201,7 +211,7 @@ def _hpush(h, cnt, row, k1, k2, x):
     h[row, i, 2] = x
 
 
-@njit(cache=True, nogil=True)
+@njit(**_JIT)
 def _hpop(h, cnt, row):
     """Remove the least entry; its slot."""
     top = h[row, 0, 2]
@@ -232,7 +242,7 @@ def _hpop(h, cnt, row):
 
 # -- frames and timers in --------------------------------------------------------------------------
 
-@njit(cache=True, nogil=True)
+@njit(**_JIT)
 def _mark(S, w):
     """BusNetwork._mark: an idle wire's next arbitration (once it is free and a frame is queued)."""
     wr = S.wires[w]
@@ -246,7 +256,7 @@ def _mark(S, w):
         wr[W_ARB] = max(a, S.heap[W + w, 0, 0])
 
 
-@njit(cache=True, nogil=True)
+@njit(_sig_enqueue, **_JIT)
 def sched_enqueue(S, fid, flags, dlen, data, origin, t_ns):
     """Queue a frame (the first dlen bytes of data) sent at t_ns: its pool index (SYNC on several
     wires: the first copy's), -1 pool full, -2 a data length the bus cannot carry."""
@@ -288,7 +298,7 @@ def sched_enqueue(S, fid, flags, dlen, data, origin, t_ns):
     return first
 
 
-@njit(cache=True, nogil=True)
+@njit(_sig(int64, int64, int64, int64), **_JIT)
 def sched_add_timer(S, t_ns, node, step):
     """A timer: EV_TIMER (1 << node, step, t_ns) at bus time t_ns. 0, -1 table full, -2 bad node.
     Scheduler mode merges it into the last added entry if that is pending with the same (t, step)."""
@@ -313,7 +323,7 @@ def sched_add_timer(S, t_ns, node, step):
 
 # -- events out ------------------------------------------------------------------------------------
 
-@njit(cache=True, nogil=True)
+@njit(**_JIT)
 def _pop_timer(S, out):
     x = _hpop(S.heap, S.heap_n, 2 * S.cfg[CF_NWIRES])
     c = S.ctr
@@ -326,7 +336,7 @@ def _pop_timer(S, out):
     return EV_TIMER
 
 
-@njit(cache=True, nogil=True)
+@njit(**_JIT)
 def _deliver(S, x, w, out):
     """BusScheduler._record and the observer row; out for EV_DELIVERY."""
     p = S.pool[x]
@@ -366,7 +376,7 @@ def _deliver(S, x, w, out):
     return EV_DELIVERY
 
 
-@njit(cache=True, nogil=True)
+@njit(_sig(int64, int64), **_JIT)
 def sched_release(S, idx):
     """Free the pool slot of a delivery the caller has handled: 0, or -1 if idx is not one."""
     if idx < 0 or idx >= S.pool.shape[0] or S.pool[idx, P_STATE] != PS_DONE:
@@ -377,7 +387,7 @@ def sched_release(S, idx):
     return 0
 
 
-@njit(cache=True, nogil=True)
+@njit(**_JIT)
 def _start(S, w, now):
     """Future frames of wire w sent by `now` become ready; the least (ID, seqno) starts: its slot."""
     W = S.cfg[CF_NWIRES]
@@ -397,7 +407,7 @@ def _start(S, w, now):
     return x
 
 
-@njit(cache=True, nogil=True)
+@njit(_sig(none), **_JIT)
 def sched_begin_step(S):
     """Step k: backlog statistics (and the network marks its idle wires)."""
     c = S.ctr
@@ -422,18 +432,19 @@ def sched_begin_step(S):
         c[C_PHASE] = PH_START
 
 
-@njit(cache=True, nogil=True)
+@njit(_sig(none), **_JIT)
 def sched_end_step(S):
     S.ctr[C_K] += 1
     S.ctr[C_PHASE] = PH_IDLE
 
 
-@njit(cache=True, nogil=True)
+@njit(**_JIT)
 def _next_single(S, out):
     c = S.ctr
     step = S.cfg[CF_STEP]
     t0 = c[C_K] * step
     t_end = t0 + step
+    ZERO = np.int64(0)  # not a literal: no specialization of the helpers per constant
     wr = S.wires[0]
     tr = 2 * S.cfg[CF_NWIRES]
     if c[C_PHASE] == PH_START:
@@ -443,7 +454,7 @@ def _next_single(S, out):
         if x >= 0:
             if S.pool[x, P_T_DONE] <= t_end:
                 wr[W_ON_WIRE] = -1
-                return _deliver(S, x, 0, out)
+                return _deliver(S, x, ZERO, out)
             c[C_PHASE] = PH_END  # longer than a whole step: still on the wire
             return EV_END
     if c[C_PHASE] != PH_LOOP:
@@ -453,7 +464,7 @@ def _next_single(S, out):
         if S.heap_n[tr] > 0 and S.heap[tr, 0, 0] <= now:
             c[C_NOW] = now
             return _pop_timer(S, out)
-        x = _start(S, 0, now)
+        x = _start(S, ZERO, now)
         if x < 0:  # idle: until the next frame or timer
             nxt = S.heap[1, 0, 0] if S.heap_n[1] > 0 else t_end
             if S.heap_n[tr] > 0 and S.heap[tr, 0, 0] < nxt:
@@ -465,14 +476,14 @@ def _next_single(S, out):
         done = S.pool[x, P_T_DONE]
         if done <= t_end:
             c[C_NOW] = done
-            return _deliver(S, x, 0, out)
+            return _deliver(S, x, ZERO, out)
         wr[W_ON_WIRE] = x  # crosses the step end
         break
     c[C_PHASE] = PH_END
     return EV_END
 
 
-@njit(cache=True, nogil=True)
+@njit(**_JIT)
 def _next_network(S, out):
     c = S.ctr
     if c[C_PHASE] != PH_LOOP:
@@ -482,7 +493,7 @@ def _next_network(S, out):
     W = S.cfg[CF_NWIRES]
     wires, pool = S.wires, S.pool
     while True:
-        bw = -1  # the earliest delivery by (t_done, dseq)
+        bw = np.int64(-1)  # the earliest delivery by (t_done, dseq); np.int64: not a literal (see _JIT)
         best_t = np.int64(0)
         for w in range(W):
             x = wires[w, W_ON_WIRE]
@@ -496,7 +507,7 @@ def _next_network(S, out):
             tt = S.heap[2 * W, 0, 0]
             if tt < t_end and (prio < 0 or tt < best_t):
                 best_t, prio = tt, 1
-        aw = -1
+        aw = np.int64(-1)
         for w in range(W):
             if wires[w, W_ON_WIRE] < 0 and wires[w, W_ARB] >= 0 and (aw < 0 or wires[w, W_ARB] < wires[aw, W_ARB]):
                 aw = w
@@ -517,7 +528,7 @@ def _next_network(S, out):
         wires[aw, W_ON_WIRE] = _start(S, aw, best_t)
 
 
-@njit(cache=True, nogil=True)
+@njit(_sig_out, **_JIT)
 def sched_next(S, out):
     """The step's next event: EV_DELIVERY (out = pool index, wire, t_start, t_done), EV_TIMER
     (out = node mask, step, t_ns) or EV_END (the step's bus time is played)."""
@@ -526,7 +537,7 @@ def sched_next(S, out):
     return _next_single(S, out)
 
 
-@njit(cache=True, nogil=True)
+@njit(_sig(int64), **_JIT)
 def sched_pending(S):
     """Queued frames and frames on a wire (BusScheduler.pending / BusNetwork.pending)."""
     W = S.cfg[CF_NWIRES]
@@ -536,7 +547,7 @@ def sched_pending(S):
     return n
 
 
-@njit(cache=True, nogil=True)
+@njit(_sig(int64, int64), **_JIT)
 def sched_wire_busy_ns(S, w):
     tot = 0
     for i in range(S.stats.shape[1]):
@@ -544,7 +555,7 @@ def sched_wire_busy_ns(S, w):
     return tot
 
 
-@njit(cache=True, nogil=True)
+@njit(_sig(int64), **_JIT)
 def sched_busy_ns(S):
     """Bus time of the frames delivered so far; a network's: the mean over its wires (BusNetwork.busy_ns)."""
     W = S.cfg[CF_NWIRES]
@@ -554,7 +565,7 @@ def sched_busy_ns(S):
     return tot // W if S.cfg[CF_NETWORK] != 0 else tot
 
 
-@njit(cache=True, nogil=True)
+@njit(_sig(none), **_JIT)
 def obs_clear(S):
     S.ctr[C_OBS_N] = 0
     S.ctr[C_OBS_LOST] = 0
@@ -578,58 +589,6 @@ def obs_rows(S: Sched, clear: bool = True) -> dict:
     out["lost"] = int(S.ctr[C_OBS_LOST])
     if clear:
         obs_clear(S)
-    return out
-
-
-def _wire_stats(S: Sched, kind_names: Sequence[str], w: int) -> dict[str, KindStats]:
-    """BusScheduler.stats() of wire w, by its own expressions."""
-    elapsed = int(S.ctr[C_K]) * int(S.cfg[CF_STEP]) * 1e-9
-    res: dict[str, KindStats] = {}
-    tot = [0, 0, 0, 0, 0, 0]
-    for i, name in enumerate(kind_names):
-        f, b, busy, ls, lm, lst = (int(v) for v in S.stats[w, i])
-        if f == 0:
-            continue
-        res[name] = BusScheduler._ks(f, b, busy, ls, lm, lst, elapsed)
-        tot = [tot[0] + f, tot[1] + b, tot[2] + busy, tot[3] + ls, max(tot[4], lm), max(tot[5], lst)]
-    res["total"] = BusScheduler._ks(*tot, elapsed)
-    return res
-
-
-def stats_dict(S: Sched, kind_names: Sequence[str], wire: int | None = None) -> dict[str, KindStats]:
-    """The KindStats of `BusScheduler.stats()` (scheduler mode, or one wire's with `wire`) or of
-    `BusNetwork.stats()` (network mode)."""
-    if wire is not None or not S.cfg[CF_NETWORK]:
-        return _wire_stats(S, kind_names, 0 if wire is None else wire)
-    per = [_wire_stats(S, kind_names, w) for w in range(int(S.cfg[CF_NWIRES]))]
-    out: dict[str, KindStats] = {}
-    n_w = len(per)
-    elapsed = int(S.ctr[C_K]) * int(S.cfg[CF_STEP]) * 1e-9
-    for name in list(kind_names) + ["total"]:
-        rows = [p[name] for p in per if name in p]
-        if not rows:
-            continue
-        frames = sum(r.frames for r in rows)
-        busy = sum(r.busy_s for r in rows)
-        out[name] = KindStats(
-            frames=frames, bits=sum(r.bits for r in rows), busy_s=busy,
-            frames_per_s=frames / elapsed if elapsed else math.nan,
-            load_pct=100.0 * busy / elapsed / n_w if elapsed else math.nan,
-            mean_latency_us=(sum(r.mean_latency_us * r.frames for r in rows) / frames) if frames else math.nan,
-            worst_latency_us=max(r.worst_latency_us for r in rows),
-            worst_latency_steps=max(r.worst_latency_steps for r in rows))
-    return out
-
-
-def per_bus_dict(S: Sched, names: Sequence[str], kind_names: Sequence[str]) -> dict[str, dict]:
-    """`BusNetwork.per_bus()`: each wire's load, frames, worst latencies and backlog."""
-    out = {}
-    for w, name in enumerate(names):
-        st = _wire_stats(S, kind_names, w)
-        tot = st["total"]
-        out[name] = {"load_pct": tot.load_pct, "frames": {k: s.frames for k, s in st.items()},
-                     "worst_latency_us": {k: s.worst_latency_us for k, s in st.items()},
-                     "max_backlog_frames": int(S.wires[w, W_MAX_BACKLOG])}
     return out
 
 
