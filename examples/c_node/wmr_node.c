@@ -17,6 +17,10 @@
  * Frames the DBC does not allow (classic CAN for these CAN FD messages, a length other than the
  * DBC's, extended or remote frames, which the kernel filter already keeps out) are counted in
  * "rejected" and never used.
+ *
+ * The frames it sends are built in wmr_frames.h: range-checked, and rounded as the Python codecs
+ * round (half to even), so its bytes are theirs. U_R, U_L, N_ROBOTS or DT_S outside the DBC's
+ * ranges are refused at start (exit 2), where the Python encoders would raise.
  */
 #include <errno.h>
 #include <math.h>
@@ -36,24 +40,8 @@
 #include <linux/can/raw.h>
 
 #include "wmr.h"
+#include "wmr_frames.h"
 
-#ifndef WMR_ROBOT
-#error "compile with -DWMR_ROBOT=NN (the robot's two-digit DBC index)"
-#endif
-
-#define PASTE3_(a, b, c) a##b##c
-#define PASTE3(a, b, c) PASTE3_(a, b, c)
-#define MSG(prefix, suffix) PASTE3(prefix, WMR_ROBOT, suffix)
-
-#define CMD_ID MSG(WMR_CMD_, _FRAME_ID)
-#define CMD_LEN MSG(WMR_CMD_, _LENGTH)
-#define SENS_ID MSG(WMR_SENS_, _FRAME_ID)
-#define SENS_LEN MSG(WMR_SENS_, _LENGTH)
-#define HB_ID MSG(WMR_HB_, _FRAME_ID)
-#define HB_LEN MSG(WMR_HB_, _LENGTH)
-#define HB_READY MSG(WMR_HB_, _STATE_READY_CHOICE)
-#define HELLO_ID MSG(WMR_HELLO_, _FRAME_ID)
-#define HELLO_LEN MSG(WMR_HELLO_, _LENGTH)
 #define INDEX_(n) (1##n - 100)
 #define INDEX(n) INDEX_(n)
 
@@ -93,6 +81,17 @@ int main(int argc, char **argv) {
     const int n_robots = atoi(argv[5]);
     const double dt_s = atof(argv[6]);
     const double idle_s = argc > 7 ? atof(argv[7]) : 30.0;
+    {
+        uint8_t probe[64];
+        if (wmr_frame_command(probe, u_r, u_l, 0.0) < 0) {
+            fprintf(stderr, "wmr_node: U_R, U_L: outside the DBC range of CMD u_R, u_L\n");
+            return 2;
+        }
+        if (wmr_frame_hello(probe, 1.0, (double)n_robots, dt_s, (uint64_t)scenario_hash) < 0) {
+            fprintf(stderr, "wmr_node: N_ROBOTS, DT_S: outside the DBC range of HELLO n_robots, dt\n");
+            return 2;
+        }
+    }
 
     int s = socket(PF_CAN, SOCK_RAW, CAN_RAW);
     if (s < 0) { perror("wmr_node: socket(PF_CAN)"); return 1; }
@@ -132,19 +131,10 @@ int main(int argc, char **argv) {
     while (!stop_flag) {
         double t = now_s();
         if (!started && t - t_hb >= 0.1) {
-            struct MSG(wmr_hb_, _t) hb;
             uint8_t buf[64];
-            MSG(wmr_hb_, _init)(&hb);
-            hb.state = MSG(wmr_hb_, _state_encode)((double)HB_READY);
-            int n = MSG(wmr_hb_, _pack)(buf, &hb, sizeof buf);
+            int n = wmr_frame_heartbeat(buf, (double)HB_READY, 0.0, 0.0);
             if (n == HB_LEN && send_fd(s, HB_ID, buf, n) == 0) heartbeats++;
-            struct MSG(wmr_hello_, _t) h;
-            MSG(wmr_hello_, _init)(&h);
-            h.version = 1;
-            h.n_robots = (uint8_t)n_robots;
-            h.dt = MSG(wmr_hello_, _dt_encode)(dt_s);
-            h.hash = (uint64_t)scenario_hash; /* factor 1, offset 0: the raw value (a double would round it) */
-            n = MSG(wmr_hello_, _pack)(buf, &h, sizeof buf);
+            n = wmr_frame_hello(buf, 1.0, (double)n_robots, dt_s, (uint64_t)scenario_hash);
             if (n == HELLO_LEN) send_fd(s, HELLO_ID, buf, n);
             t_hb = t;
         }
@@ -180,13 +170,8 @@ int main(int argc, char **argv) {
             continue;
         }
         if (sync_step >= 0 && sens_step == sync_step && answered != sync_step) {
-            struct MSG(wmr_cmd_, _t) c;
             uint8_t buf[64];
-            MSG(wmr_cmd_, _init)(&c);
-            c.u_r = MSG(wmr_cmd_, _u_r_encode)(u_r);
-            c.u_l = MSG(wmr_cmd_, _u_l_encode)(u_l);
-            c.step = MSG(wmr_cmd_, _step_encode)((double)sync_step);
-            int n = MSG(wmr_cmd_, _pack)(buf, &c, sizeof buf);
+            int n = wmr_frame_command(buf, u_r, u_l, (double)sync_step);
             if (n == CMD_LEN && send_fd(s, CMD_ID, buf, n) == 0) commands++;
             answered = sync_step;
         }
