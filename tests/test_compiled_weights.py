@@ -208,7 +208,7 @@ def test_hostile_frames_and_crafted_arrays():
     rng = np.random.default_rng(7)
     rnd = random.Random(7)
     n = SHAPE[0] * SHAPE[1]
-    rx = RxTwin((0, 1, 3))
+    rx = RxTwin((0, 1, 3), batch=True)  # and a third receiver fed through receiver_feed_frames
     s1 = SenderTwin(1, "delta", keyframe_every=5, max_frames=20)
     s3 = SenderTwin(3, "float16")
     W1, W3 = smooth(rng), smooth(rng)

@@ -10,13 +10,14 @@ import numpy as np
 
 from wmr_cosim.bus.catalog import Catalog
 from wmr_cosim.bus.compiled.fec import (
-    F_PARITY_IN, F_REBUILT_ARRAYS, F_REBUILT_FRAMES, F_UNUSED_PARITY, G_COUNT, G_DONE, G_SEQ, fec_feed, fec_parity,
-    make_fec, parity_count,
+    F_PARITY_IN, F_REBUILT_ARRAYS, F_REBUILT_FRAMES, F_UNUSED_PARITY, FT_FORWARD, FT_PARITY, G_COUNT, G_DONE, G_SEQ,
+    fec_parity, fec_take, make_fec, parity_count,
 )
-from wmr_cosim.bus.compiled.frames import FL_BRS, FL_EXT, FL_FD, make_frames
+from wmr_cosim.bus.compiled.frames import FL_BRS, FL_EXT, FL_FD, flags_of, frames_append, make_frames
 from wmr_cosim.bus.compiled.weights import (
     E_OK, S_EXCHANGES, S_FORCE_KEY, S_FRESH, S_HAS_MIRROR, S_SEQ, last_stats, make_outcomes, make_receiver,
-    make_sender, make_weight_mac, outcome_rows, peer_slots, receiver_feed, rejects_dict, sender_encode,
+    make_sender, make_weight_mac, outcome_rows, peer_slots, receiver_feed, receiver_feed_frames, rejects_dict,
+    sender_encode,
 )
 from wmr_cosim.bus.compiled.weights_rx import (
     C_ARRAYS_IN, C_FRAMES_IN, PV_ASM_COUNT, PV_ASM_SEQ, PV_DONE_SEQ, PV_FRESH, PV_HAVE, PV_LATEST_SEQ,
@@ -99,7 +100,8 @@ def assert_frames_equal(F, msgs, *, origin=None, t_ns=None) -> None:
 class RxTwin:
     """WeightReceiver (behind an ErasureDecoder if fec) and the compiled receiver (and decoder)."""
 
-    def __init__(self, senders, shape=SHAPE, *, sec=None, stale_window: int = 16, fec: bool = False) -> None:
+    def __init__(self, senders, shape=SHAPE, *, sec=None, stale_window: int = 16, fec: bool = False,
+                 batch: bool = False) -> None:
         self.senders = tuple(senders)
         self.py = WeightReceiver(senders, shape, catalog=CAT, stale_window=stale_window, secoc=sec)
         self.outs: list = []
@@ -113,6 +115,10 @@ class RxTwin:
         self.buf = np.zeros(64, np.uint8)
         self.results: list = []  # (Python result, compiled code) per WSEG frame
         self.accepted = 0
+        # batch: a second compiled receiver fed whole lists through receiver_feed_frames (feed_all only)
+        self.batch = make_receiver(senders, shape, catalog=CAT, stale_window=stale_window, secoc=sec)[1] \
+            if batch else None
+        self.O2 = make_outcomes(4096)
 
     def feed(self, msg: can.Message) -> None:
         kind = CAT.kind_of(msg.arbitration_id)
@@ -135,15 +141,32 @@ class RxTwin:
         if self.D is None:
             code = receiver_feed(self.R, self.cfg, slot, self.buf, len(data), self.O, self.K)
             assert (code > 0) == r_py, (code, r_py)
-        else:
-            code = fec_feed(self.D, self.R, self.cfg, slot, self.buf, len(data), self.O, self.K)
-            assert code == int(r_py), (code, r_py)
+        else:  # the caller's loop of bus.compiled.fec's docstring
+            code = fec_take(self.D, self.cfg, slot, self.buf, len(data))
+            assert (code != FT_FORWARD) == r_py, (code, r_py)
+            if code != FT_PARITY:
+                receiver_feed(self.R, self.cfg, slot, self.buf, len(data), self.O, self.K)
+            for i in range(int(self.D.nout[0])):
+                receiver_feed(self.R, self.cfg, slot, self.D.out[i], self.cfg.length, self.O, self.K)
         self.results.append((r_py, code))
         assert outcome_rows(self.O) == self.outs
 
     def feed_all(self, msgs) -> None:
+        before = sum(1 for r, _ in self.results if r)
         for m in msgs:
             self.feed(m)
+        if self.batch is not None and msgs:
+            F = make_frames(len(msgs))
+            for m in msgs:  # all flags kept (from_messages would cut nothing: no frame exceeds 64 bytes)
+                frames_append(F, m.arbitration_id, flags_of(m), len(m.data), np.frombuffer(bytes(m.data), np.uint8)
+                              if len(m.data) else np.zeros(1, np.uint8), 0, 0, 0)
+            taken = receiver_feed_frames(self.batch, self.cfg, F, 0, len(msgs), self.O2, self.K)
+            assert taken == sum(1 for r, _ in self.results if r) - before
+            for k in self.R._fields:
+                if k not in ("cand", "head", "mac"):
+                    assert np.array_equal(getattr(self.batch, k), getattr(self.R, k)), k
+            assert np.array_equal(self.O2.rows[:self.O2.n[0]], self.O.rows[:self.O.n[0]])
+            self.batch.pv[:, PV_PENDING] = 0  # (check() takes R's)
         self.check()
 
     def check(self) -> None:

@@ -15,15 +15,20 @@ Parity frames copy the first data frame's ID, BRS flag (FD always), origin, wire
 as `parity_frames` copies its ID, bit-rate switch and timestamp.
 
 Receiving side: one `FecState` in front of one compiled receiver (`bus.compiled.weights`),
-with the receiver's peer slots::
+with the receiver's peer slots (-1: a WSEG frame of a robot that is not a sender). The
+decoder does not call the receiver itself; the caller forwards, in this order, which is
+the order in which `ErasureDecoder` calls ``forward``::
 
     D = make_fec(rcfg)
-    r = fec_feed(D, R, rcfg, peer_slot, data, dlen, O, K)   # 1 / 0: ErasureDecoder.feed's True / False
+    kind = fec_take(D, rcfg, p, data, dlen)       # FT_FORWARD / FT_DATA / FT_PARITY
+    if kind != FT_PARITY:                         # the frame itself goes on (at once)
+        receiver_feed(R, rcfg, p, data, dlen, O, K)
+    for i in range(D.nout[0]):                    # segments rebuilt by this frame, index order
+        receiver_feed(R, rcfg, p, D.out[i], rcfg.length, O, K)
 
-Data frames go to `receiver_feed` at once; when parity makes n segments of an exchange
-available the missing ones are rebuilt and fed (in index order), exactly when and in
-the order `ErasureDecoder` forwards them. Arrays accepted on the way show in the receiver
-(``R.pv[p, PV_PENDING]``, the outcomes buffer), as with direct feeding.
+``kind`` FT_FORWARD is ErasureDecoder.feed's False (not a WSEG frame of a sender, a wrong
+length, an out-of-range header: forwarded for the receiver to count), FT_DATA and FT_PARITY
+its True. Rebuilt frames are complete 64-byte WSEG data (header + payload) in ``D.out``.
 ``D.counts`` = (parity_in, rebuilt_frames, rebuilt_arrays, unused_parity); per peer
 ``D.gv[p]`` = (seq (-1 none), count, done, data segments held, parity segments held),
 ``D.dmask`` / ``D.pmask`` which data / parity segments are held, ``D.dpay`` / ``D.ppay``
@@ -39,11 +44,12 @@ from numba import njit
 
 from ..fec import INV, MAX_SEGMENTS, MUL
 from .frames import FL_BRS, FL_FD
-from .weights_rx import receiver_feed
 
-__all__ = ["FecState", "make_fec", "fec_feed", "fec_parity", "parity_count", "G_SEQ", "G_COUNT", "G_DONE",
-           "G_NDATA", "G_NPARITY", "F_PARITY_IN", "F_REBUILT_FRAMES", "F_REBUILT_ARRAYS", "F_UNUSED_PARITY"]
+__all__ = ["FecState", "make_fec", "fec_take", "fec_parity", "parity_count", "FT_FORWARD", "FT_DATA", "FT_PARITY",
+           "G_SEQ", "G_COUNT", "G_DONE", "G_NDATA", "G_NPARITY", "F_PARITY_IN", "F_REBUILT_FRAMES", "F_REBUILT_ARRAYS",
+           "F_UNUSED_PARITY"]
 
+FT_FORWARD, FT_DATA, FT_PARITY = 0, 1, 2
 G_SEQ, G_COUNT, G_DONE, G_NDATA, G_NPARITY = range(5)
 F_PARITY_IN, F_REBUILT_FRAMES, F_REBUILT_ARRAYS, F_UNUSED_PARITY = range(4)
 _M = MAX_SEGMENTS  # 256
@@ -58,9 +64,10 @@ class FecState(NamedTuple):
     counts: np.ndarray  # int64[4]: F_* above
     A: np.ndarray  # uint8[256, 256] scratch: the system of a rebuild
     B: np.ndarray  # uint8[256, per] scratch: its right-hand sides, then the rebuilt payloads
-    frame: np.ndarray  # uint8[64] scratch: a rebuilt frame
     missing: np.ndarray  # int64[256] scratch
     prow: np.ndarray  # int64[256] scratch: the parity rows used
+    out: np.ndarray  # uint8[255, 64]: the frames rebuilt by the last fec_take
+    nout: np.ndarray  # int64[1]: how many
 
 
 def make_fec(rcfg) -> FecState:
@@ -70,8 +77,9 @@ def make_fec(rcfg) -> FecState:
     gv[:, G_SEQ] = -1
     return FecState(gv, np.zeros((P, rcfg.max_count), np.uint8), np.zeros((P, _M - 1, per), np.uint8),
                     np.zeros((P, _M), np.uint8), np.zeros((P, _M, per), np.uint8), np.zeros(4, np.int64),
-                    np.zeros((_M, _M), np.uint8), np.zeros((_M, per), np.uint8), np.zeros(64, np.uint8),
-                    np.zeros(_M, np.int64), np.zeros(_M, np.int64))
+                    np.zeros((_M, _M), np.uint8), np.zeros((_M, per), np.uint8),
+                    np.zeros(_M, np.int64), np.zeros(_M, np.int64), np.zeros((_M - 1, rcfg.length), np.uint8),
+                    np.zeros(1, np.int64))
 
 
 @njit(cache=True, nogil=True)
@@ -120,7 +128,7 @@ def fec_parity(F, start, n, p, cfg):
     return p
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")  # one call site: no library of its own
 def _solve(D, m, per):
     """D.A[:m, :m] X = D.B[:m] over GF(2^8), Gauss-Jordan; X in D.B. False if singular (never for Cauchy)."""
     A, B = D.A, D.B
@@ -157,8 +165,8 @@ def _solve(D, m, per):
 
 
 @njit(cache=True, nogil=True)
-def _rebuild(D, R, cfg, p, O, K):
-    """ErasureDecoder._rebuild: solve for the missing data segments and feed them."""
+def _rebuild(D, cfg, p):
+    """ErasureDecoder._rebuild: solve for the missing data segments, into D.out."""
     g = D.gv[p]
     g[G_DONE] = 1
     n = g[G_COUNT]
@@ -192,26 +200,27 @@ def _rebuild(D, R, cfg, p, O, K):
         return
     D.counts[F_REBUILT_ARRAYS] += 1
     D.counts[F_REBUILT_FRAMES] += m
-    fr = D.frame
     for c in range(m):
         i = D.missing[c]
         D.dmask[p, i] = 1
         g[G_NDATA] += 1
+        fr = D.out[c]
         for k in range(per):
             D.dpay[p, i, k] = D.B[c, k]
             fr[hb + k] = D.B[c, k]
         h = (seq << cfg.seq_shift) | (np.int64(i) << cfg.index_shift) | (np.int64(n) << cfg.count_shift)
         for k in range(hb):
             fr[k] = (h >> (8 * k)) & 0xFF
-        receiver_feed(R, cfg, p, fr, hb + per, O, K)
+    D.nout[0] = m
 
 
 @njit(cache=True, nogil=True)
-def fec_feed(D, R, cfg, p, data, dlen, O, K):
-    """ErasureDecoder.feed for peer slot p (-1: not a configured sender): 1 or 0 (module docstring)."""
+def fec_take(D, cfg, p, data, dlen):
+    """ErasureDecoder.feed for peer slot p (-1: not a configured sender), without the forwarding:
+    FT_FORWARD, FT_DATA or FT_PARITY, and the rebuilt frames in D.out[:D.nout[0]] (module docstring)."""
+    D.nout[0] = 0
     if p < 0 or p >= cfg.n_peers or dlen != cfg.length:
-        receiver_feed(R, cfg, p, data, dlen, O, K)
-        return 0
+        return FT_FORWARD
     hb = cfg.header_bytes
     h = np.int64(0)
     for k in range(hb):
@@ -220,8 +229,7 @@ def fec_feed(D, R, cfg, p, data, dlen, O, K):
     index = (h >> cfg.index_shift) & cfg.index_mask
     count = (h >> cfg.count_shift) & cfg.count_mask
     if not (1 <= count <= cfg.max_count and index < cfg.max_count):
-        receiver_feed(R, cfg, p, data, dlen, O, K)
-        return 0
+        return FT_FORWARD
     g = D.gv[p]
     if g[G_SEQ] != seq or g[G_COUNT] != count:
         g[G_SEQ] = seq
@@ -241,22 +249,21 @@ def fec_feed(D, R, cfg, p, data, dlen, O, K):
             if index < _M - 1:
                 for k in range(per):
                     D.dpay[p, index, k] = data[hb + k]
-        receiver_feed(R, cfg, p, data, dlen, O, K)
         if g[G_NPARITY] > 0 and g[G_DONE] == 0 and g[G_NDATA] < count <= g[G_NDATA] + g[G_NPARITY]:
-            _rebuild(D, R, cfg, p, O, K)  # parity came first (reordered frames)
-        return 1
+            _rebuild(D, cfg, p)  # parity came first (reordered frames): after this frame
+        return FT_DATA
     D.counts[F_PARITY_IN] += 1
     j = index - count
     if count + j >= _M:
-        return 1  # not a parity index this code produces
+        return FT_PARITY  # not a parity index this code produces
     if g[G_DONE] != 0 or g[G_NDATA] >= count:
         D.counts[F_UNUSED_PARITY] += 1
-        return 1
+        return FT_PARITY
     if D.pmask[p, j] == 0:
         D.pmask[p, j] = 1
         g[G_NPARITY] += 1
         for k in range(per):
             D.ppay[p, j, k] = data[hb + k]
     if g[G_NDATA] + g[G_NPARITY] >= count:
-        _rebuild(D, R, cfg, p, O, K)
-    return 1
+        _rebuild(D, cfg, p)
+    return FT_PARITY

@@ -78,7 +78,8 @@ def _compress(h, w, src, o):
     """One 64-byte block src[o:o + 64] into the state h."""
     for t in range(16):
         j = o + 4 * t
-        w[t] = (np.int64(src[j]) << 24) | (np.int64(src[j + 1]) << 16) | (np.int64(src[j + 2]) << 8) | np.int64(src[j + 3])
+        w[t] = ((np.int64(src[j]) << 24) | (np.int64(src[j + 1]) << 16) | (np.int64(src[j + 2]) << 8)
+                | np.int64(src[j + 3]))
     for t in range(16, 64):
         x = w[t - 15]
         y = w[t - 2]

@@ -116,7 +116,7 @@ class SenderState(NamedTuple):
 # fields of each state type that are scratch (not saved by `state`)
 _SCRATCH = {"SenderState": ("recon", "diff", "absd", "idx", "hist", "stream", "head", "mac"),
             "ReceiverState": ("cand", "head", "mac"),
-            "FecState": ("A", "B", "frame", "missing", "prow")}
+            "FecState": ("A", "B", "missing", "prow", "out", "nout")}
 
 
 def _layout_numbers(cat: Catalog) -> dict:
@@ -138,7 +138,8 @@ def make_sender(robot: int, shape: tuple[int, int] = (2160, 2), encoding: str = 
     cfg = SenderConfig(
         robot=int(robot), fid=int(cat.frame_id("weight", robot)), flags=FL_FD | (FL_BRS if cat.brs else 0),
         encoding=ENCODINGS.index(encoding), rows=rows, cols=cols, n=n, threshold=float(threshold),
-        keyframe_every=int(keyframe_every), max_frames=int(max_frames), seq_shift=int(wl.seq[0]), seq_mask=int(wl.seq[1]),
+        keyframe_every=int(keyframe_every), max_frames=int(max_frames), seq_shift=int(wl.seq[0]),
+        seq_mask=int(wl.seq[1]),
         index_shift=int(wl.index[0]), count_shift=int(wl.count[0]), prefix=int(prefix),
         mac_bytes=int(secoc.mac_bytes) if secoc is not None else 0, frame_bits=int(frame_bits(64)),
         **_layout_numbers(cat))
@@ -220,7 +221,7 @@ def _f16_body(w, recon, stream, o, n):
     return E_OK
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")  # one call site: no library of its own
 def _select_largest(S, n, m_max):
     """S.idx[:m_max] = the m_max largest S.absd, ties at the boundary to the lower indices, ascending."""
     absd, hist = S.absd, S.hist
@@ -255,7 +256,7 @@ def _select_largest(S, n, m_max):
     return j
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")  # one call site: no library of its own
 def _delta_body(S, cfg, w, o):
     """`WeightSender._delta`: (status, fmt, body bytes, entries, truncated)."""
     n = cfg.n

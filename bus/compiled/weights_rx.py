@@ -6,7 +6,11 @@ slots: it calls `receiver_feed` only for WSEG frames (ID 0x400 + robot, 11-bit, 
 remote, not error: what `WeightReceiver.feed` ignores without counting it is the caller's
 to skip), with ``peer_slot = slot_of(robot)``, or -1 for the WSEG frame of a robot that is
 not among the senders (counted as "unexpected_sender", as Python does).
-``peer_slots(cfg)`` gives ``{frame_id: slot}``.
+``peer_slots(cfg)`` gives ``{frame_id: slot}``; in compiled code ``cfg.id_slot[fid]`` (11-bit
+IDs) is the slot, -1 for the WSEG ID of another robot, -2 for an ID that is not a WSEG ID.
+``receiver_feed_frames(R, cfg, F, start, stop, O, K)`` is `WeightReceiver.feed_many` over the
+frames F[start:stop] of a `bus.compiled.frames.Frames` buffer, that filter included (frames
+that are not WSEG frames, extended, remote or error frames are skipped, not counted).
 
     cfg, R = make_receiver(senders, shape, catalog=, stale_window=16, secoc=)
     O = make_outcomes(capacity)
@@ -40,12 +44,14 @@ from numba import njit
 from ..catalog import Catalog
 from ..weights import DESCRIPTOR_BYTES, FMT_BITMAP, FMT_FLOAT16, FMT_FLOAT32, FMT_PAIRS, WEIGHT_REJECT_REASONS
 from .crc import crc32_f64, crc32_update
+from .frames import FL_ERR, FL_EXT, FL_RTR
 from .half import f16_bits_to_f64, f32_from_bits
 from .le import get16, get32
 from .sha256 import hmac_begin, hmac_final, hmac_update
 
 __all__ = ["ReceiverConfig", "ReceiverState", "Outcomes", "make_receiver", "make_outcomes", "receiver_feed",
-           "peer_slots", "rejects_dict", "outcome_rows", "FEED_TAKEN", "FEED_ACCEPTED", "FEED_REFUSED",
+           "receiver_feed_frames", "peer_slots", "rejects_dict", "outcome_rows", "FEED_TAKEN", "FEED_ACCEPTED",
+           "FEED_REFUSED",
            "OUTCOMES", "PV_ASM_SEQ", "PV_ASM_COUNT", "PV_HAVE", "PV_DONE_SEQ", "PV_MIRROR_SEQ", "PV_LATEST_SEQ",
            "PV_PENDING", "PV_FRESH", "C_FRAMES_IN", "C_ARRAYS_IN"] + [f"R_{r.upper()}" for r in WEIGHT_REJECT_REASONS]
 
@@ -83,6 +89,7 @@ class ReceiverConfig(NamedTuple):
     n_peers: int
     senders: np.ndarray  # int64[P]: robot of each peer slot
     fids: np.ndarray  # int64[P]: its WSEG ID
+    id_slot: np.ndarray  # int64[2048]: peer slot of each 11-bit ID (-1 WSEG of another robot, -2 not WSEG)
 
 
 class ReceiverState(NamedTuple):
@@ -115,14 +122,20 @@ def make_receiver(senders: Sequence[int], shape: tuple[int, int] = (2160, 2), *,
     rows, cols = int(shape[0]), int(shape[1])
     n = rows * cols
     P = len(senders)
+    id_slot = np.full(2048, -2, np.int64)
+    for fid in cat.kind_map():
+        if cat.kind_of(fid)[0] == "weight" and fid < 2048:
+            id_slot[fid] = -1
+    id_slot[fids] = np.arange(P)
     cfg = ReceiverConfig(rows, cols, n, wl.payload_bytes, wl.header_bytes, wl.length, wl.seq[0], wl.seq[1],
                          wl.index[0], wl.index[1], wl.count[0], wl.count[1], wl.max_count, int(stale_window),
                          secoc.weight_prefix_bytes if secoc is not None else 0,
                          int(secoc.mac_bytes) if secoc is not None else 0, P,
-                         np.array(senders, np.int64).reshape(P), np.array(fids, np.int64).reshape(P))
+                         np.array(senders, np.int64).reshape(P), np.array(fids, np.int64).reshape(P), id_slot)
     pv = np.zeros((P, _PV_SIZE), np.int64)
     pv[:, [PV_ASM_SEQ, PV_DONE_SEQ, PV_MIRROR_SEQ, PV_LATEST_SEQ, PV_FRESH]] = -1
-    R = ReceiverState(pv, np.zeros((P, wl.max_count, wl.payload_bytes), np.uint8), np.zeros((P, wl.max_count), np.uint8),
+    R = ReceiverState(pv, np.zeros((P, wl.max_count, wl.payload_bytes), np.uint8),
+                      np.zeros((P, wl.max_count), np.uint8),
                       np.zeros((P, n)), np.zeros((P, n)), np.zeros(len(WEIGHT_REJECT_REASONS), np.int64),
                       np.zeros(2, np.int64), np.zeros(n), np.zeros(16, np.uint8), np.zeros(32, np.uint8))
     return cfg, R
@@ -160,7 +173,7 @@ def _outcome(O, sender, seq, frames, code):
     O.n[0] = i + 1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")  # one call site: no library of its own
 def _complete(R, cfg, p, seq, count, K):
     """`WeightReceiver._complete` on the stream R.segs[p, :count]: 0 or the reject code."""
     per = cfg.per_frame
@@ -340,3 +353,19 @@ def receiver_feed(R, cfg, p, data, dlen, O, K):
     pv[PV_LATEST_SEQ] = seq
     pv[PV_PENDING] = 1
     return FEED_ACCEPTED
+
+
+@njit(cache=True, nogil=True)
+def receiver_feed_frames(R, cfg, F, start, stop, O, K):
+    """`WeightReceiver.feed_many` over F[start:stop]: the number of frames taken (Python's True)."""
+    taken = 0
+    for i in range(start, stop):
+        fid = F.fid[i]
+        if (F.flags[i] & (FL_EXT | FL_RTR | FL_ERR)) != 0 or fid < 0 or fid >= cfg.id_slot.shape[0]:
+            continue
+        p = cfg.id_slot[fid]
+        if p == -2:
+            continue
+        if receiver_feed(R, cfg, p, F.data[i], np.int64(F.dlen[i]), O, K) > 0:
+            taken += 1
+    return taken
