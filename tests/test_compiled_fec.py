@@ -14,18 +14,37 @@ import numpy as np
 from conftest import examples
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from weights_twins import CAT, SHAPE, RxTwin, SenderTwin, frame, secoc
+from weights_twins import CAT, SHAPE, RxTwin, assert_frames_equal, frame, secoc
 
 from wmr_cosim.bus.compiled.fec import fec_parity, make_fec, parity_count
 from wmr_cosim.bus.compiled.frames import from_messages
 from wmr_cosim.bus.compiled.weights import load_state, make_sender, state
 from wmr_cosim.bus.fec import parity_count as py_parity_count
 from wmr_cosim.bus.fec import parity_frames
+from wmr_cosim.bus.weights import WeightSender
+
+
+class ParitySender:
+    """A Python WeightSender whose exchanges get parity frames from both implementations (compared).
+    (The compiled sender is `test_compiled_weights.py`'s; the data frames here are Python's.)"""
+
+    def __init__(self, robot, encoding, shape=SHAPE, *, sec=None, **kw) -> None:
+        self.py = WeightSender(robot, shape, encoding, catalog=CAT, secoc=sec, **kw)
+        self.cfg, _ = make_sender(robot, shape, encoding, catalog=CAT, secoc=sec, **kw)
+
+    def encode(self, W, t: float = 0.0, parity: float = 0.0):
+        msgs = self.py.encode(W, t)
+        par = parity_frames(msgs, parity, CAT.weight_layout)
+        n, p = len(msgs), parity_count(len(msgs), parity)
+        F = from_messages(msgs, capacity=n + p, origin=self.py.robot)
+        assert fec_parity(F, 0, n, p, self.cfg) == p == len(par)
+        assert_frames_equal(F, msgs + par)
+        return msgs + par
 
 
 def test_parity_count_and_parity_bytes_match_bus_fec():
     for n in range(0, 258):
-        for ratio in (0.0, -1.0, 0.01, 0.1, 0.2, 0.25, 1 / 3, 0.5, 1.0, 3.0):
+        for ratio in (0.0, -1.0, 0.01, 0.1, 0.2, 0.25, 1 / 3, 0.5, 1.0, 3.0, 1e30):
             assert parity_count(n, ratio) == py_parity_count(n, ratio), (n, ratio)
     rng = random.Random(1)
     cfg, _ = make_sender(3, SHAPE, "float16", catalog=CAT)
@@ -68,7 +87,7 @@ def test_decoder_under_loss_reordering_and_parity_first():
     for encoding, auth, ratio, shape in (("delta", False, 0.25, SHAPE), ("float16", True, 0.2, SHAPE),
                                          ("float32", False, 0.4, (1000, 2))):
         sec = secoc(auth)
-        tw = SenderTwin(1, encoding, shape, sec=sec, keyframe_every=4, max_frames=30)
+        tw = ParitySender(1, encoding, shape, sec=sec, keyframe_every=4, max_frames=30)
         rx = RxTwin((1, 2), shape, sec=sec, fec=True)
         W = rng.normal(size=shape)
         old = []
@@ -94,7 +113,7 @@ def test_decoder_under_loss_reordering_and_parity_first():
 def test_decoder_hostile_frames():
     rng = np.random.default_rng(3)
     rnd = random.Random(3)
-    tw = SenderTwin(0, "float16", SHAPE)
+    tw = ParitySender(0, "float16", SHAPE)
     rx = RxTwin((0, 4), fec=True)
     for ex in range(8):
         msgs = tw.encode(rng.normal(size=SHAPE), parity=0.3)
@@ -123,7 +142,7 @@ def test_decoder_hostile_frames():
 
 def test_decoder_state_round_trip_mid_exchange():
     rng = np.random.default_rng(4)
-    tw = SenderTwin(1, "delta", keyframe_every=3)
+    tw = ParitySender(1, "delta", keyframe_every=3)
     rx = RxTwin((1,), fec=True)
     W = rng.normal(size=SHAPE)
     for ex in range(3):
@@ -146,7 +165,7 @@ SMALL = (30, 2)
 
 def _pool():
     rng = np.random.default_rng(5)
-    tw = SenderTwin(0, "delta", SMALL, keyframe_every=3)
+    tw = ParitySender(0, "delta", SMALL, keyframe_every=3)
     W = rng.normal(size=SMALL)
     out = []
     for _ in range(6):

@@ -84,15 +84,19 @@ def make_fec(rcfg) -> FecState:
 
 @njit(cache=True, nogil=True)
 def parity_count(n_data, ratio):
-    """bus.fec.parity_count."""
-    if ratio <= 0 or n_data < 1:
+    """bus.fec.parity_count (a NaN ratio, which Python refuses with ValueError, gives 0)."""
+    if not ratio > 0 or n_data < 1:
         return 0
-    return max(0, min(_M - n_data, np.int64(math.ceil(ratio * n_data - 1e-9))))
+    f = ratio * n_data - 1e-9
+    c = _M if f > _M else np.int64(math.ceil(f))  # (no integer overflow for huge ratios)
+    return max(0, min(_M - n_data, c))
 
 
 @njit(cache=True, nogil=True)
 def fec_parity(F, start, n, p, cfg):
-    """Append the p parity frames of the n data frames F[start:start + n]; p, or -1 if F is full."""
+    """Append the p parity frames of the n data frames F[start:start + n]; p, or -1 if F is full.
+    (p is cut to 256 - n, the most the code has.)"""
+    p = min(p, _M - n)
     if p <= 0 or n < 1:
         return 0
     j0 = F.n[0]

@@ -17,8 +17,8 @@ Sender::
 `sender_encode` appends the exchange's frames to the `bus.compiled.frames.Frames` buffer
 ``out`` (fid = WSEG ID of the robot, flags FL_FD (| FL_BRS), dlen 64, origin = robot, wire 0,
 t = t_ns), exactly the frames of `WeightSender.encode`, and updates S as it does. Status
-codes (`ENCODE_STATUS`): 0 ok; E_SHAPE, E_NONFINITE, E_F16_RANGE, E_F16_INF where Python
-raises ValueError: nothing sent and nothing changed, except that a key-frame that was due
+codes (`ENCODE_STATUS`): 0 ok; E_SHAPE, E_NONFINITE, E_F16_RANGE, E_F16_INF (Python's check
+that nothing rounds to inf; unreachable after the range check) where Python raises ValueError: nothing sent and nothing changed, except that a key-frame that was due
 stays "taken" (Python clears its force-key flag before the float16 range check raises);
 E_FULL (``out`` lacks room for the exchange: nothing sent, nothing changed); E_ENTRIES (a
 delta of more than 65535 entries, possible only beyond 65536 values, where Python's
@@ -28,6 +28,14 @@ Sender state ``S.v`` (int64, index constants): S_SEQ, S_EXCHANGES, S_FORCE_KEY, 
 (SecOC freshness counter), S_HAS_MIRROR, and the last exchange (`WeightSender.last`):
 S_HAS_LAST, L_SEQ, L_FMT (FMT_* code), L_FRAMES, L_STREAM_BYTES, L_ENTRIES, L_BITS,
 L_TRUNCATED; ``S.mirror`` float64[n] (what the receivers hold). The rest is scratch.
+``last_stats(S)`` is `WeightSender.last`; ``state(X)`` / ``load_state(X, d)`` turn any of
+the compiled states (sender, receiver, erasure decoder, outcomes) into a dict of arrays
+(scratch left out) and back, for checkpoints.
+
+These functions are meant to be called from compiled code (the node's step); a call from
+Python pays numba's unboxing of the named tuples (about 5-10 us), more than Python's own
+`WeightReceiver.feed` of one frame: from Python, feed frames in batches
+(`receiver_feed_frames`).
 
 The ``max_frames`` cap. Python takes the m_max largest |diff| with ``np.argpartition``
 (introselect), whose choice among entries of equal |diff| at the boundary is an accident
