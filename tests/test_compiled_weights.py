@@ -21,7 +21,7 @@ from weights_twins import CAT, SHAPE, RxTwin, SenderTwin, frame, secoc
 
 from wmr_cosim.bus.compiled.frames import make_frames, to_messages
 from wmr_cosim.bus.compiled.weights import (
-    E_F16_RANGE, E_FULL, E_NONFINITE, E_OK, E_SHAPE, S_FORCE_KEY, load_state, make_receiver, make_sender,
+    E_ENTRIES, E_F16_RANGE, E_FULL, E_NONFINITE, E_OK, E_SHAPE, S_FORCE_KEY, load_state, make_receiver, make_sender,
     make_weight_mac, sender_encode, sender_force_keyframe, state,
 )
 from wmr_cosim.bus.weights import WeightReceiver, WeightSender, float16_stream
@@ -180,6 +180,37 @@ def test_encode_errors_send_nothing_and_change_what_python_changes():
         b.F.n[0] = 0
         assert sender_encode(b.S, b.cfg, (W + k * 0.01).reshape(-1), b.F, 0, b.K) == E_OK
         assert np.array_equal(a.F.data[:a.F.n[0]], b.F.data[:b.F.n[0]])
+
+
+def test_beyond_65536_values_only_bitmaps_and_a_delta_too_big_for_its_entry_count():
+    big = (40000, 2)  # 80000 values: no pairs (16-bit indices), key-frames of 2713 frames
+    rng = np.random.default_rng(12)
+    for max_frames in (0, 200):
+        tw = SenderTwin(4, "delta", big, capacity=3000, keyframe_every=100, max_frames=max_frames)
+        rx = RxTwin((4,), big)
+        W = rng.normal(size=big)
+        rx.feed_all(tw.encode(W))
+        for k in range(3):
+            W = W.copy()
+            W[rng.random(big) < 0.05] += 0.01
+            rx.feed_all(tw.encode(W))
+            assert tw.py.last.fmt == "delta-bitmap"
+        assert rx.accepted == 4 and (tw.py.last.truncated == (max_frames > 0))
+    # 70000 entries change: the bitmap delta (150012 B) is shorter than a key-frame, but its entry
+    # count does not fit the descriptor's 16 bits: Python's struct.pack raises, the compiled sender
+    # returns E_ENTRIES and changes nothing
+    tw = SenderTwin(4, "delta", big, capacity=3000, keyframe_every=100)
+    W = rng.normal(size=big)
+    tw.encode(W)
+    W2 = W.copy()
+    W2.reshape(-1)[:70000] += 0.5
+    with pytest.raises(struct.error):
+        tw.py.encode(W2)
+    before = state(tw.S)
+    tw.F.n[0] = 0
+    assert sender_encode(tw.S, tw.cfg, W2, tw.F, 0, tw.K) == E_ENTRIES and tw.F.n[0] == 0
+    assert all(np.array_equal(before[k], v) for k, v in state(tw.S).items())
+    tw.encode(W + 1e-2)  # and both go on alike
 
 
 def test_a_full_frame_buffer_sends_nothing_and_changes_nothing():
