@@ -17,8 +17,8 @@ Sender::
 `sender_encode` appends the exchange's frames to the `bus.compiled.frames.Frames` buffer
 ``out`` (fid = WSEG ID of the robot, flags FL_FD (| FL_BRS), dlen 64, origin = robot, wire 0,
 t = t_ns), exactly the frames of `WeightSender.encode`, and updates S as it does. Status
-codes (`ENCODE_STATUS`): 0 ok; E_SHAPE, E_NONFINITE, E_F16_RANGE, E_F16_INF where Python
-raises ValueError: nothing sent and nothing changed, except that a key-frame that was due
+codes (`ENCODE_STATUS`): 0 ok; E_SHAPE, E_NONFINITE, E_F16_RANGE, E_F16_INF (Python's check
+that nothing rounds to inf; unreachable after the range check) where Python raises ValueError: nothing sent and nothing changed, except that a key-frame that was due
 stays "taken" (Python clears its force-key flag before the float16 range check raises);
 E_FULL (``out`` lacks room for the exchange: nothing sent, nothing changed); E_ENTRIES (a
 delta of more than 65535 entries, possible only beyond 65536 values, where Python's
@@ -28,6 +28,14 @@ Sender state ``S.v`` (int64, index constants): S_SEQ, S_EXCHANGES, S_FORCE_KEY, 
 (SecOC freshness counter), S_HAS_MIRROR, and the last exchange (`WeightSender.last`):
 S_HAS_LAST, L_SEQ, L_FMT (FMT_* code), L_FRAMES, L_STREAM_BYTES, L_ENTRIES, L_BITS,
 L_TRUNCATED; ``S.mirror`` float64[n] (what the receivers hold). The rest is scratch.
+``last_stats(S)`` is `WeightSender.last`; ``state(X)`` / ``load_state(X, d)`` turn any of
+the compiled states (sender, receiver, erasure decoder, outcomes) into a dict of arrays
+(scratch left out) and back, for checkpoints.
+
+These functions are meant to be called from compiled code (the node's step); a call from
+Python pays numba's unboxing of the named tuples (about 5-10 us), more than Python's own
+`WeightReceiver.feed` of one frame: from Python, feed frames in batches
+(`receiver_feed_frames`).
 
 The ``max_frames`` cap. Python takes the m_max largest |diff| with ``np.argpartition``
 (introselect), whose choice among entries of equal |diff| at the boundary is an accident
@@ -116,7 +124,7 @@ class SenderState(NamedTuple):
 # fields of each state type that are scratch (not saved by `state`)
 _SCRATCH = {"SenderState": ("recon", "diff", "absd", "idx", "hist", "stream", "head", "mac"),
             "ReceiverState": ("cand", "head", "mac"),
-            "FecState": ("A", "B", "frame", "missing", "prow")}
+            "FecState": ("A", "B", "missing", "prow", "out", "nout")}
 
 
 def _layout_numbers(cat: Catalog) -> dict:
@@ -138,7 +146,8 @@ def make_sender(robot: int, shape: tuple[int, int] = (2160, 2), encoding: str = 
     cfg = SenderConfig(
         robot=int(robot), fid=int(cat.frame_id("weight", robot)), flags=FL_FD | (FL_BRS if cat.brs else 0),
         encoding=ENCODINGS.index(encoding), rows=rows, cols=cols, n=n, threshold=float(threshold),
-        keyframe_every=int(keyframe_every), max_frames=int(max_frames), seq_shift=int(wl.seq[0]), seq_mask=int(wl.seq[1]),
+        keyframe_every=int(keyframe_every), max_frames=int(max_frames), seq_shift=int(wl.seq[0]),
+        seq_mask=int(wl.seq[1]),
         index_shift=int(wl.index[0]), count_shift=int(wl.count[0]), prefix=int(prefix),
         mac_bytes=int(secoc.mac_bytes) if secoc is not None else 0, frame_bits=int(frame_bits(64)),
         **_layout_numbers(cat))
@@ -220,7 +229,7 @@ def _f16_body(w, recon, stream, o, n):
     return E_OK
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")  # one call site: no library of its own
 def _select_largest(S, n, m_max):
     """S.idx[:m_max] = the m_max largest S.absd, ties at the boundary to the lower indices, ascending."""
     absd, hist = S.absd, S.hist
@@ -255,7 +264,7 @@ def _select_largest(S, n, m_max):
     return j
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")  # one call site: no library of its own
 def _delta_body(S, cfg, w, o):
     """`WeightSender._delta`: (status, fmt, body bytes, entries, truncated)."""
     n = cfg.n
