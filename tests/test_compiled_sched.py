@@ -363,6 +363,9 @@ def test_pool_and_timer_table_full_and_observation_overflow():
     assert len(o["fid"]) == 2 and o["lost"] == 1  # two rows kept, the third counted
     assert stats_dict(S, KIND_NAMES)["total"].frames == 3
     assert cs.sched_enqueue(S, 0x100, 0, 8, BUF, 0, 0) >= 0  # released slots are reused
+    off = CModel(RATES[0], 200_000, 1, (0,), False, obs_capacity=0)  # observation off: nothing is lost
+    off.apply([("F", 0x100, b"x", 0, 0)])
+    assert [e[0] for e in off.step(0)] == ["D"] and cs.obs_rows(off.S)["lost"] == 0
 
 
 def test_bound_of_deliveries_per_step():
