@@ -58,7 +58,7 @@ from numba.core.types import int64, none
 
 from ..timing import frame_bits, frame_time_ns
 
-__all__ = ["Sched", "make_sched", "kind_table", "route_table", "max_deliveries_per_step",
+__all__ = ["Sched", "make_sched", "grow_pool", "kind_table", "route_table", "max_deliveries_per_step",
            "sched_enqueue", "sched_add_timer", "sched_begin_step", "sched_next", "sched_release", "sched_end_step",
            "sched_pending", "sched_busy_ns", "sched_wire_busy_ns", "obs_clear",
            "pending", "busy_ns", "obs_rows", "state", "load_state",
@@ -78,8 +78,8 @@ PS_FREE, PS_QUEUED, PS_WIRE, PS_DONE = range(4)  # pool[:, P_STATE]; PS_DONE: de
 W_BUS_FREE, W_ON_WIRE, W_ARB, W_MAX_BACKLOG, N_WIRE = range(5)
 ST_FRAMES, ST_BITS, ST_BUSY, ST_LAT_SUM, ST_LAT_MAX, ST_LAT_STEPS, N_STAT = range(7)
 TM_T, TM_SEQ, TM_MASK, TM_STEP, N_TIMER = range(5)
-OB_KIND, OB_FID, OB_WIRE, OB_ORIGIN, OB_T_ENQ, OB_T_START, OB_T_DONE, OB_DATA8, N_OBS = range(9)
-OBS_NAMES = ("kind", "fid", "wire", "origin", "t_enq", "t_start", "t_done", "data8")
+OB_KIND, OB_FID, OB_WIRE, OB_ORIGIN, OB_T_ENQ, OB_T_START, OB_T_DONE, OB_DATA8, OB_DLEN, N_OBS = range(10)
+OBS_NAMES = ("kind", "fid", "wire", "origin", "t_enq", "t_start", "t_done", "data8", "dlen")
 
 
 class Sched(NamedTuple):
@@ -369,6 +369,7 @@ def _deliver(S, x, w, out):
             o = S.obs[j]
             o[OB_KIND], o[OB_FID], o[OB_WIRE], o[OB_ORIGIN] = i, fid, w, p[P_ORIGIN]
             o[OB_T_ENQ], o[OB_T_START], o[OB_T_DONE], o[OB_DATA8] = t, start, done, v
+            o[OB_DLEN] = dl
             c[C_OBS_N] = j + 1
         else:
             c[C_OBS_LOST] += 1
@@ -572,6 +573,32 @@ def obs_clear(S):
 
 
 # -- Python edges ----------------------------------------------------------------------------------
+
+def grow_pool(S: Sched, capacity: int) -> Sched:
+    """The model with a larger frame pool (between steps; nothing queued moves): a new `Sched`
+    whose pool, data, free list and heaps hold `capacity` frames. Pool slots are never seen
+    outside the model, so growing it changes no result."""
+    P = S.pool.shape[0]
+    P2 = int(capacity)
+    if P2 <= P:
+        return S
+    pool = np.zeros((P2, N_POOL), np.int64)
+    pool[:P] = S.pool
+    data = np.zeros((P2, MAX_DATA), np.uint8)
+    data[:P] = S.data
+    nfree = int(S.ctr[C_FREE_N])
+    free = np.zeros(P2, np.int32)
+    free[:P2 - P] = np.arange(P2 - 1, P - 1, -1, dtype=np.int32)  # the new slots at the bottom of the stack
+    free[P2 - P:P2 - P + nfree] = S.free[:nfree]
+    width = max(P2, S.timers.shape[0], 1)
+    heap = np.zeros((S.heap.shape[0], width, 3), np.int64)
+    heap[:, :S.heap.shape[1]] = S.heap
+    cfg = S.cfg.copy()
+    cfg[CF_POOL] = P2
+    ctr = S.ctr.copy()
+    ctr[C_FREE_N] = nfree + P2 - P
+    return S._replace(cfg=cfg, ctr=ctr, pool=pool, data=data, free=free, heap=heap)
+
 
 def pending(S: Sched) -> int:
     return int(sched_pending(S))

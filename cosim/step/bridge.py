@@ -134,7 +134,7 @@ def make_bridge_state(n_robots: int, cmd_ids: dict[int, int], command_timeout_st
                        np.zeros((R, 5), np.int64), np.zeros((max(0, int(dl_rows)), 5), np.int64), dl_iv)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False, inline='always')
 def _episode(B, E, which, r, code, a, b, x, y):
     """An event when refusal `which` starts for robot r (not seen in this step or the one before)."""
     k = B.iv[I_K]
@@ -143,7 +143,7 @@ def _episode(B, E, which, r, code, a, b, x, y):
     B.episode[which, r] = k
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False, inline='always')
 def _mac_ok(B, fid, dlen, data):
     """The secured command frame's MAC field equals HMAC(K_cmd, ID (2 bytes LE) + PDU (8 bytes))
     truncated to mac_bytes and zero-padded to the field (bus.secoc)."""
@@ -163,12 +163,12 @@ def _mac_ok(B, fid, dlen, data):
     return diff == 0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def bridge_begin(B, k):
     B.iv[I_K] = k
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def bridge_accept(B, L, E, fid, flags, dlen, data):
     """Take one received frame; returns the robot whose command was applied, `ACC_REFUSED`, or
     `ACC_REJECT - reason` when the catalog refused it (the reason is counted in B.rejects)."""
@@ -255,7 +255,7 @@ def bridge_accept(B, L, E, fid, flags, dlen, data):
     return r
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False, inline='always')
 def _deadline(B, r, k, safe):
     """One deadline miss of robot r at step k into the episodes (the trace's deadline log)."""
     ep = B.dl_open[r]
@@ -274,7 +274,7 @@ def _deadline(B, r, k, safe):
         ep[DL_KS] = k
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False, inline='always')
 def _dl_close(B, r):
     ep = B.dl_open[r]
     n = B.dl_iv[0]
@@ -290,7 +290,7 @@ def _dl_close(B, r):
     ep[DL_N] = 0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def bridge_settle(B, E, k):
     """Step k's deadline: count applied commands and misses; the watchdog acts on misses."""
     R = B.iv[I_R]
@@ -371,6 +371,7 @@ class PlantBridge:
                                    dl_span=deadline_span)
         self.E = events if events is not None else make_events(self.max_events)
         self.extra_events: list[tuple[float, str, str]] = []  # events of Python parts (real time)
+        self.fault_events: dict = {}  # the fault manipulator's event texts (it writes into the same buffer)
         self._table = bridge_events(self.names, dt, self.timeout_steps, self.u_max)
         self._reasons = REJECT_REASONS
 
@@ -433,7 +434,7 @@ class PlantBridge:
 
     @property
     def events(self) -> list[tuple[float, str, str]]:
-        return format_events(self.E, self._table, self.dt) + self.extra_events
+        return format_events(self.E, {**self._table, **self.fault_events}, self.dt) + self.extra_events
 
     @property
     def events_dropped(self) -> int:

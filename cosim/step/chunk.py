@@ -3,50 +3,60 @@
 One communication step k, everything inside one nopython function (`lock_step`):
 
     bridge_begin(k)                     the acceptance window is step k
-    faults: step start                  silences, babbling nodes, injected arrays
+    faults: step start                  silences, babbling nodes (then the injected arrays)
     SYNC(k), every robot's sensor frame into the bus model at t_k (through the fault manipulator)
     the bus model plays [t_k, t_k + dt):
         a delivery: the manipulator (loss, bit flips), the log buffer, the receivers at t_done:
-            the controller nodes interested in the ID (all but the sender, none that is off the
-            bus), the plant bridge for frames of a node or a foreign node; what a node sends is
-            queued at that bus time and competes in the same step
-        a timer: the sensor deadline of the nodes in its mask
+            the controller nodes listening to the ID (all but the sender, none that is off the
+            bus; a local bus's SYNC: its one robot), then the plant bridge for frames of a node
+            or a foreign node; what a node sends is queued at that bus time and competes in
+            the same step
+        a timer: the sensor deadline of the nodes in its mask that have not answered
     faults: step end                    reordered frames whose successor never came
     bridge_settle(k)                    deadline misses, the watchdog
     sampler rows                        the trace, the bus series, the peaks
     the plants' doStep                  fmi2SetReal / fmi2DoStep / fmi2GetReal by address
 
-`run_chunk(X, k0, k1)` runs steps k0..k1-1 and stops early (at a step boundary) when a buffer
-the Python shell drains or grows is short of room for one more step, or when an FMU call
-fails; it returns (status, next step). Nothing in it allocates or raises.
+`run_chunk(X, k0, k1)` runs steps k0..k1-1 and stops early (at a step boundary, or after the
+first phase of a step) when a buffer the Python shell drains or grows is short of room for one
+more step, when the fault manipulator needs Python (injected arrays), or when an FMU call or
+the bus model fails; it returns (status, next step). Nothing in it allocates or raises.
+
+Compile time: numba compiles a function per call site with all of its arguments, so no helper
+here takes the whole system (`Lock`): `lock_step` unpacks it and every call passes the arrays
+it needs; each part (node, bridge, bus model, sampler) is called from one place.
 """
 from __future__ import annotations
 
 from typing import NamedTuple
 
 import numpy as np
-from numba import literal_unroll, njit
+from numba import njit
 
 from wmr_cosim.bus.compiled.codec import K_WEIGHT, M_KIND, encode_sensor, encode_sync
 from wmr_cosim.bus.compiled.frames import frames_append, frames_clear
-from wmr_cosim.bus.compiled.sched import (EV_DELIVERY, EV_END, P_DLEN, P_FID, P_FLAGS, P_ORIGIN, sched_add_timer,
-                                          sched_begin_step, sched_busy_ns, sched_end_step, sched_enqueue, sched_next,
-                                          sched_pending, sched_release)
+from wmr_cosim.bus.compiled.sched import (C_FREE_N, C_OBS_N, EV_DELIVERY, EV_END, P_DLEN, P_FID, P_FLAGS, P_ORIGIN,
+                                          sched_add_timer, sched_begin_step, sched_busy_ns, sched_end_step,
+                                          sched_enqueue, sched_next, sched_pending, sched_release)
 from wmr_cosim.plant_fmus.compiled import step_plants
 
 from .bridge import FL_OFFLINE, bridge_accept, bridge_begin, bridge_settle
-from .node import I_DONE_STEP, I_TMR_DELAY, I_TMR_PENDING, I_TMR_STEP, node_on_frame, node_on_timer
-from .sampler import sample_step, track_currents, track_voltages
+from .faults import F_OFF_CHANGED, SIDE_CONTROLLER, SIDE_PLANT, fault_begin_step, fault_deliver, fault_end_step, \
+    fault_send, fault_totals
+from .node import (I_DONE_STEP, I_TMR_DELAY, I_TMR_PENDING, I_TMR_STEP, I_WRECV_N, I_WSENT_N, N_DROPS, N_HOLDS,
+                   N_TIMEOUT_STEPS, node_handle)
+from .sampler import S_EXCH_N, S_OBS_MARK, S_RECORD_EVERY, sample_step, track_currents, track_voltages
 
-__all__ = ["Lock", "run_chunk", "lock_step", "STOP_DONE", "STOP_ROOM", "STOP_FMU", "STOP_POOL",
-           "X_R", "X_NODES", "X_STEP_NS", "X_SYNC_ID", "X_NETWORK", "X_PER_STEP", "X_FMU_CODE", "X_NOW",
-           "X_FILTERED", "X_K"]
+__all__ = ["Lock", "run_chunk", "STOP_DONE", "STOP_ROOM", "STOP_FMU", "STOP_POOL", "STOP_INJECT", "STOP_RANGE",
+           "N_XIV", "X_R", "X_NODES", "X_STEP_NS", "X_SYNC_ID", "X_NETWORK", "X_PER_STEP", "X_CODE", "X_NOW",
+           "X_FILTERED", "X_K", "X_WLOG_ROOM", "X_OFFLINE_MASK", "X_FAULTS", "X_INJECT_K", "X_PHASE"]
 
-STOP_DONE, STOP_ROOM, STOP_FMU, STOP_POOL = 0, 1, 2, 3
+_JIT = dict(cache=True, nogil=True, _nrt=False)
+STOP_DONE, STOP_ROOM, STOP_FMU, STOP_POOL, STOP_INJECT, STOP_RANGE = range(6)
 # Lock.iv
-(X_R, X_NODES, X_STEP_NS, X_SYNC_ID, X_NETWORK, X_PER_STEP, X_FMU_CODE, X_NOW, X_FILTERED, X_K, X_WLOG_ROOM,
- X_OFFLINE_MASK) = range(12)
-N_XIV = 12
+(X_R, X_NODES, X_STEP_NS, X_SYNC_ID, X_NETWORK, X_PER_STEP, X_CODE, X_NOW, X_FILTERED, X_K, X_WLOG_ROOM,
+ X_OFFLINE_MASK, X_FAULTS, X_INJECT_K, X_PHASE, X_POOL_ROOM) = range(16)
+N_XIV = 16
 
 
 class Lock(NamedTuple):
@@ -56,7 +66,15 @@ class Lock(NamedTuple):
     B: tuple  # cosim.step.bridge.BridgeState
     BE: tuple  # Events of the plant side (bridge, manipulator)
     S: tuple  # bus.compiled.sched.Sched
-    nodes: tuple  # UniTuple of cosim.step.node.Node (length n_nodes; one dummy when 0)
+    Nd: tuple  # cosim.step.node.Nodes
+    Ct: tuple  # cosim.step.node.Ctls
+    WS: tuple  # cosim.step.node.Senders
+    WR: tuple  # cosim.step.node.Receivers
+    KW: tuple  # HMAC context of the weight key (or a dummy)
+    KC: tuple  # HMAC context of the command key (or a dummy)
+    OUT: tuple  # Frames: what a node sent in its last call
+    F: tuple  # cosim.step.faults.FaultState (a dummy without injected faults)
+    Q: tuple  # Frames: what the manipulator lets through, for the bus model
     y: np.ndarray  # float64[R, 9]: the FMU outputs
     fn: np.ndarray  # int64[3]: fmi2SetReal, fmi2DoStep, fmi2GetReal
     comps: np.ndarray  # int64[R]
@@ -72,160 +90,253 @@ class Lock(NamedTuple):
     buf: np.ndarray  # uint8[64] scratch
     ev: np.ndarray  # int64[4] scratch of sched_next
     ftot: np.ndarray  # float64[n] the fault counters (FAULT_SERIES) for the sampler
+    itot: np.ndarray  # int64[8] scratch of fault_totals
 
 
-@njit(cache=True, nogil=True)
-def _flush(X, r, now):
-    """Node r's frames into the bus model at `now`, in the order it sent them; its timer request."""
-    N = X.nodes[r]
-    out = N.out
-    S = X.S
-    for i in range(out.n[0]):
-        if sched_enqueue(S, out.fid[i], out.flags[i], out.dlen[i], out.data[i], r, now) == -1:
-            X.iv[X_FMU_CODE] = -2  # the pool is full: the chunk stops
-    frames_clear(out)
-    iv = N.st.iv
-    if iv[I_TMR_PENDING]:
-        iv[I_TMR_PENDING] = 0
-        sched_add_timer(S, now + iv[I_TMR_DELAY], r, iv[I_TMR_STEP])
-
-
-@njit(cache=True, nogil=True)
-def _dispatch(X, fid, flags, dlen, data, exclude, now):
-    """NodePort.dispatch: the online nodes that listen to the ID, in robot order, but the sender."""
-    mask = X.interest[fid] if 0 <= fid < 2048 else 0
-    mask &= ~X.iv[X_OFFLINE_MASK]
-    if mask == 0:
-        L = X.L
-        m = L.id_msg[fid] if 0 <= fid < 2048 else -1
-        if m < 0:
-            if X.iv[X_NODES] > 0:
-                X.nodes[0].st.rejects[0] += 1  # unknown_id, in the first node's catalog (the port's)
-        elif L.msg[m, M_KIND] == K_WEIGHT and not X.known[fid]:
-            X.iv[X_FILTERED] += 1  # weight_not_neighbour
+@njit(**_JIT)
+def _enqueue(S, F, Q, faults, iv, origin, fid, flags, dlen, data, t_ns):
+    """A frame handed to the bus model (through the manipulator when faults are injected)."""
+    if not faults:
+        if sched_enqueue(S, fid, flags, dlen, data, origin, t_ns) == -1:
+            iv[X_CODE] = -2
         return
-    for r in range(X.iv[X_NODES]):
-        if (mask >> r) & 1 and r != exclude:
-            node_on_frame(X.nodes[r], X.L, fid, flags, dlen, data)
-            _flush(X, r, now)
+    frames_clear(Q)
+    fault_send(F, origin, fid, flags, dlen, data, t_ns, Q)
+    _drain_q(S, Q, iv)
 
 
-@njit(cache=True, nogil=True)
-def _deliver(X, idx, wire, t_done):
-    S = X.S
-    p = S.pool[idx]
-    fid = p[P_FID]
-    flags = p[P_FLAGS]
-    dlen = p[P_DLEN]
-    origin = p[P_ORIGIN]
-    data = S.data[idx]
-    frames_append(X.log, fid, flags, dlen, data, origin, wire, t_done)
-    X.iv[X_NOW] = t_done
-    if X.iv[X_NETWORK] and fid == X.iv[X_SYNC_ID] and X.wire_robot[wire] >= 0:
-        r = X.wire_robot[wire]  # a local bus's SYNC: its one controller
-        if not (X.iv[X_OFFLINE_MASK] >> r) & 1:
-            node_on_frame(X.nodes[r], X.L, fid, flags, dlen, data)
-            _flush(X, r, t_done)
-        return
-    if origin == -1:
-        _dispatch(X, fid, flags, dlen, data, -1, t_done)
-        return
-    _dispatch(X, fid, flags, dlen, data, origin, t_done)
-    bridge_accept(X.B, X.L, X.BE, fid, flags, dlen, data)
+@njit(**_JIT)
+def _drain_q(S, Q, iv):
+    for i in range(Q.n[0]):
+        if sched_enqueue(S, Q.fid[i], Q.flags[i], Q.dlen[i], Q.data[i], Q.origin[i], Q.t[i]) == -1:
+            iv[X_CODE] = -2
+    frames_clear(Q)
 
 
-@njit(cache=True, nogil=True)
-def lock_step(X, k):
-    """One communication step (module docstring); False if an FMU call failed."""
-    iv = X.iv
-    L, B, S = X.L, X.B, X.S
+@njit(**_JIT)
+def _apply_offline(F, B, iv, R, n_nodes):
+    """The manipulator's silences into the bridge (plant side) and the dispatch mask (controllers)."""
+    mask = np.int64(0)
+    for r in range(n_nodes):
+        if F.offline[SIDE_CONTROLLER, r]:
+            mask |= np.int64(1) << r
+    iv[X_OFFLINE_MASK] = mask
+    for r in range(R):
+        B.flags[r, FL_OFFLINE] = F.offline[SIDE_PLANT, r]
+    F.iv[F_OFF_CHANGED] = 0
+
+
+@njit(**_JIT)
+def _phase_a(iv, B, BE, F, S, Q, k):
+    """The step's start up to the injected arrays (which Python builds when they are due)."""
     bridge_begin(B, k)
+    if iv[X_FAULTS]:
+        frames_clear(Q)
+        fault_begin_step(F, BE, k, Q)
+        _drain_q(S, Q, iv)
+        if F.iv[F_OFF_CHANGED]:
+            _apply_offline(F, B, iv, iv[X_R], iv[X_NODES])
+
+
+@njit(**_JIT)
+def lock_step(X, k):
+    """One communication step after its first phase (module docstring): STOP_DONE, or STOP_RANGE /
+    STOP_FMU (iv[X_CODE] says which robot)."""
+    iv = X.iv
+    L, B, BE, S, F, Q = X.L, X.B, X.BE, X.S, X.F, X.Q
+    Nd, Ct, WS, WR, KW, KC, OUT = X.Nd, X.Ct, X.WS, X.WR, X.KW, X.KC, X.OUT
+    faults = iv[X_FAULTS] != 0
     t_ns = k * iv[X_STEP_NS]
     buf = X.buf
-    n = encode_sync(L, k, buf)
-    if sched_enqueue(S, iv[X_SYNC_ID], L.scal[10], n, buf, -1, t_ns) == -1:
-        iv[X_FMU_CODE] = -2
+    flags = L.scal[10]
     R = iv[X_R]
-    for r in range(R):
-        if B.flags[r, FL_OFFLINE]:
-            continue
-        n = encode_sensor(L, r, k, X.y[r], buf)
-        if n > 0:
-            m = L.kind_msg[2, r + 1]
-            if sched_enqueue(S, L.msg[m, 0], L.scal[10], n, buf, -1, t_ns) == -1:
-                iv[X_FMU_CODE] = -2
+    n_nodes = iv[X_NODES]
+    # SYNC(k) and the sensor frames
+    for r in range(-1, R):
+        if r < 0:
+            n = encode_sync(L, k, buf)
+            fid = iv[X_SYNC_ID]
+        else:
+            if B.flags[r, FL_OFFLINE]:
+                continue
+            n = encode_sensor(L, r, k, X.y[r], buf)
+            fid = L.msg[L.kind_msg[2, r + 1], 0]
+            if n < 0:
+                iv[X_CODE] = r  # the plant's outputs are beyond its sensor frame's range
+                return STOP_RANGE
+        _enqueue(S, F, Q, faults, iv, -1, fid, flags, n, buf, t_ns)
+    # the bus time of the step
     sched_begin_step(S)
     ev = X.ev
-    nodes = X.nodes
+    log = X.log
     while True:
         e = sched_next(S, ev)
         if e == EV_END:
             break
+        timer_step = -1
+        targets = np.int64(0)
+        to_bridge = False
+        fid = -1
+        fl = 0
+        dlen = 0
+        origin = -1
+        idx = -1
+        data = buf
         if e == EV_DELIVERY:
-            _deliver(X, ev[0], ev[1], ev[3])
-            sched_release(S, ev[0])
-        else:  # a timer: the sensor deadline of the nodes in its mask
+            idx = ev[0]
+            wire = ev[1]
+            now = ev[3]
+            p = S.pool[idx]
+            fid = p[P_FID]
+            fl = p[P_FLAGS]
+            dlen = p[P_DLEN]
+            origin = p[P_ORIGIN]
+            data = S.data[idx]
+            keep = 1
+            if faults:
+                frames_clear(Q)
+                keep = fault_deliver(F, BE, origin, fid, dlen, data, k, now, Q)
+                _drain_q(S, Q, iv)
+                if keep == 2:
+                    data = F.flip
+            if keep:
+                frames_append(log, fid, fl, dlen, data, origin, wire, now)
+                if iv[X_NETWORK] and fid == iv[X_SYNC_ID] and X.wire_robot[wire] >= 0:
+                    r = X.wire_robot[wire]  # a local bus's SYNC: its one controller
+                    if not (iv[X_OFFLINE_MASK] >> r) & 1:
+                        targets = np.int64(1) << r
+                else:
+                    mask = X.interest[fid] if 0 <= fid < 2048 else np.int64(0)
+                    mask &= ~iv[X_OFFLINE_MASK]
+                    if mask == 0:
+                        m = L.id_msg[fid] if 0 <= fid < 2048 else -1
+                        if m < 0:
+                            if n_nodes > 0:
+                                Nd.rej[0, 0] += 1  # unknown_id, in the first node's catalog (the port's)
+                        elif L.msg[m, M_KIND] == K_WEIGHT and not X.known[fid]:
+                            iv[X_FILTERED] += 1  # weight frames of robots no node listens to
+                    elif origin >= 0:
+                        targets = mask & ~(np.int64(1) << origin)
+                    else:
+                        targets = mask
+                    to_bridge = origin != -1
+        else:  # a timer: the sensor deadline of the nodes in its mask that have not answered
             now = ev[2]
-            iv[X_NOW] = now
+            timer_step = ev[1]
             mask = ev[0]
-            step = ev[1]
-            r = 0
-            while mask:
-                if mask & 1 and nodes[r].st.iv[I_DONE_STEP] < step:
-                    node_on_timer(nodes[r], L, step)
-                    _flush(X, r, now)
-                mask >>= 1
-                r += 1
+            for r in range(n_nodes):
+                if (mask >> r) & 1 and Nd.iv[r, I_DONE_STEP] < timer_step:
+                    targets |= np.int64(1) << r
+        iv[X_NOW] = now
+        for r in range(n_nodes):
+            if not (targets >> r) & 1:
+                continue
+            node_handle(Nd, Ct, WS, WR, KW, KC, OUT, L, r, timer_step, fid, fl, dlen, data)
+            for i in range(OUT.n[0]):  # what the node sent, at this bus time, in its order
+                _enqueue(S, F, Q, faults, iv, r, OUT.fid[i], OUT.flags[i], OUT.dlen[i], OUT.data[i], now)
+            frames_clear(OUT)
+            if Nd.iv[r, I_TMR_PENDING]:
+                Nd.iv[r, I_TMR_PENDING] = 0
+                sched_add_timer(S, now + Nd.iv[r, I_TMR_DELAY], r, Nd.iv[r, I_TMR_STEP])
+        if to_bridge:
+            bridge_accept(B, L, BE, fid, fl, dlen, data)
+        if idx >= 0:
+            sched_release(S, idx)
     sched_end_step(S)
-    bridge_settle(B, X.BE, k)
+    if faults:
+        frames_clear(Q)
+        fault_end_step(F, k, Q)
+        _drain_q(S, Q, iv)
+    bridge_settle(B, BE, k)
     SR = X.SR
-    obs = S.obs
-    sample_step(SR, k, X.y, B.u, nodes, iv[X_NODES], sched_busy_ns(S), obs, S.ctr[10], sched_pending(S), X.ftot)
-    if SR.iv[4] == S.ctr[10]:  # every observation row is in the trace: start the next window empty
-        S.ctr[10] = 0
-        SR.iv[4] = 0
+    if faults and k % SR.iv[S_RECORD_EVERY] == 0:
+        _fault_series(X.ftot, X.itot, F, B, Nd.iv, WR.rejects, n_nodes)
+    sample_step(SR, k, X.y, B.u, Ct, Nd.iv, n_nodes, sched_busy_ns(S), S.obs, S.ctr[C_OBS_N], sched_pending(S),
+                X.ftot)
+    if SR.iv[S_OBS_MARK] == S.ctr[C_OBS_N]:  # every observation row is in the trace: the next window starts empty
+        S.ctr[C_OBS_N] = 0
+        SR.iv[S_OBS_MARK] = 0
     track_voltages(SR, B.u)
     code = step_plants(X.fn, X.comps, B.u, X.y, X.ft, X.fv[0], X.vr_in, X.vr_out, X.fstatus)
     track_currents(SR, X.y)
     if code >= 0:
-        iv[X_FMU_CODE] = code
-        return False
-    return True
+        iv[X_CODE] = code
+        return STOP_FMU
+    return STOP_DONE
 
 
-@njit(cache=True, nogil=True)
-def _room(X):
-    """Room for one more step in the buffers the shell drains (the log) or grows (weight logs)."""
-    per = X.iv[X_PER_STEP]
-    if X.log.fid.shape[0] - X.log.n[0] < per:
+@njit(**_JIT)
+def _fault_series(ftot, itot, F, B, niv, rej, n_nodes):
+    """The cumulative fault counters in FAULT_SERIES order (the recording's /extra series)."""
+    fault_totals(F, itot)
+    for i in range(8):  # lost, corrupted, delayed, duplicated, reordered, silenced, babble, injected
+        ftot[i] = itot[i]
+    misses = 0
+    for r in range(B.cnt.shape[1]):
+        misses += B.cnt[0, r]
+    ftot[8] = misses
+    ftot[9] = B.iv[5]  # zero_voltage_steps
+    holds = 0
+    tout = 0
+    wrej = 0
+    drops = 0
+    for r in range(n_nodes):
+        holds += niv[r, N_HOLDS]
+        tout += niv[r, N_TIMEOUT_STEPS]
+        drops += niv[r, N_DROPS]
+        for j in range(rej.shape[1]):
+            wrej += rej[r, j]
+    ftot[10] = holds
+    ftot[11] = tout
+    ftot[12] = wrej
+    ftot[13] = drops
+
+
+@njit(**_JIT)
+def _room(iv, log, Nd, SR, S, n_nodes):
+    """Room for one more step in the buffers the shell drains (the log) or grows (weight logs, the
+    bus model's frame pool: an overloaded bus queues more frames every step)."""
+    per = iv[X_PER_STEP]
+    if log.fid.shape[0] - log.n[0] < per:
         return False
-    room = X.iv[X_WLOG_ROOM]
+    if S.ctr[C_FREE_N] < iv[X_POOL_ROOM]:
+        return False
+    room = iv[X_WLOG_ROOM]
     if room > 0:
-        for r in range(X.iv[X_NODES]):
-            st = X.nodes[r].st
-            if st.wsent.shape[0] - st.iv[39] < 1 or st.wrecv.shape[0] - st.iv[40] < room:  # I_WSENT_N, I_WRECV_N
+        for r in range(n_nodes):
+            if Nd.wsent.shape[1] - Nd.iv[r, I_WSENT_N] < 1 or Nd.wrecv.shape[1] - Nd.iv[r, I_WRECV_N] < room:
                 return False
-    SR = X.SR
-    if SR.exch.shape[0] - SR.iv[6] < per:  # S_EXCH_N
+    if SR.exch.shape[0] - SR.iv[S_EXCH_N] < per:
         return False
     return True
 
 
-@njit(cache=True, nogil=True)
+@njit(**_JIT)
 def run_chunk(X, k0, k1):
     """Steps k0..k1-1; (status, next step). STOP_ROOM: drain the log / grow the buffers and call
-    again; STOP_FMU: iv[X_FMU_CODE] says which robot's which call failed; STOP_POOL: the bus
-    model's frame pool or timer table overflowed."""
+    again; STOP_INJECT: build the injected arrays of step k (its first phase is done) and call
+    again; STOP_FMU: iv[X_CODE] says which robot's which call failed; STOP_RANGE: robot iv[X_CODE]'s
+    plant left its sensor frame's range; STOP_POOL: the bus model's pool or timer table is full."""
+    iv = X.iv
     k = k0
     while k < k1:
-        if not _room(X):
-            X.iv[X_K] = k
-            return STOP_ROOM, k
-        ok = lock_step(X, k)
+        if iv[X_PHASE] != k:  # the step's first phase (not yet done for k)
+            if not _room(iv, X.log, X.Nd, X.SR, X.S, iv[X_NODES]):
+                iv[X_K] = k
+                return STOP_ROOM, k
+            _phase_a(iv, X.B, X.BE, X.F, X.S, X.Q, k)
+            iv[X_PHASE] = k
+            if iv[X_FAULTS] and iv[X_INJECT_K] == k:
+                iv[X_K] = k
+                return STOP_INJECT, k
+        status = lock_step(X, k)
+        if status == STOP_RANGE:  # nothing of the step beyond its first phase has happened
+            iv[X_K] = k
+            return STOP_RANGE, k
         k += 1
-        X.iv[X_K] = k
-        if X.iv[X_FMU_CODE] == -2:
+        iv[X_K] = k
+        if iv[X_CODE] == -2:
             return STOP_POOL, k
-        if not ok:
-            return STOP_FMU, k
+        if status != STOP_DONE:
+            return status, k
     return STOP_DONE, k

@@ -36,7 +36,7 @@ def make_events(capacity: int) -> Events:
                   np.zeros((cap, 3), np.float64))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def ev_add(E, time, code, a, b, c, d, x, y, z):
     """Append one event row (or count it as dropped when the buffer is full)."""
     i = E.n[0]

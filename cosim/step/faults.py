@@ -78,7 +78,7 @@ class FaultState(NamedTuple):
     #                 count shift, count mask, max count
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _u(F):
     """The next uniform [0, 1) from the block (a new block of 4096 when it is used up)."""
     pos = F.iv[F_UPOS]
@@ -90,12 +90,12 @@ def _u(F):
     return F.ubuf[pos]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _kind(F, fid):
     return F.kind[fid] if 0 <= fid < 2048 else -1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _held_find(F, fid):
     for h in range(F.held.shape[0]):
         if F.held[h, H_USED] and F.held[h, H_FID] == fid:
@@ -103,7 +103,7 @@ def _held_find(F, fid):
     return -1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _release_held(F, fid, t_ns, q):
     if F.iv[F_N_HELD] == 0:
         return
@@ -117,7 +117,7 @@ def _release_held(F, fid, t_ns, q):
     F.iv[F_N_HELD] -= 1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def fault_send(F, origin, fid, flags, dlen, data, t_ns, q):
     """A frame handed to the bus by a node (origin r >= 0) or the plant side (-1): what the bus
     gets goes into q (nothing, the frame, the frame later, a held frame, a duplicate)."""
@@ -158,7 +158,7 @@ def fault_send(F, origin, fid, flags, dlen, data, t_ns, q):
         frames_append(q, fid, flags, dlen, data, origin, 0, t_ns)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _babble(F, i, t_ns, q):
     b = F.bab[i]
     n = b[B_DLC]
@@ -175,7 +175,7 @@ def _babble(F, i, t_ns, q):
     frames_append(q, b[B_ID], F.iv[F_BRS_FLAGS], n, buf, -3 - i, 0, t_ns)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _capture(F, c, dlen, data):
     """Keep the frames of the robot's last complete exchange (for stale replays)."""
     wl = F.wl
@@ -206,7 +206,7 @@ def _capture(F, c, dlen, data):
         iv[2] = iv[1]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def fault_deliver(F, E, origin, fid, dlen, data, k, t_ns, q):
     """A frame whose transmission ended at t_ns in step k: 0 lost, 1 delivered as it is,
     2 delivered with one bit flipped (the copy in F.flip). A babbler queues its next frame."""
@@ -253,7 +253,7 @@ def fault_deliver(F, E, origin, fid, dlen, data, k, t_ns, q):
     return 1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def fault_begin_step(F, E, k, q):
     """Step k begins: silences start and end (F.offline; iv[F_OFF_CHANGED] set), babblers start."""
     dt_ns = F.iv[F_DT_NS]
@@ -273,7 +273,7 @@ def fault_begin_step(F, E, k, q):
             _babble(F, i, b[B_NEXT] if b[B_NEXT] > t0 else t0, q)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def fault_end_step(F, k, q):
     """Reordered frames whose successor never came: out at the end of the next step, in the order
     they were held."""
@@ -293,7 +293,7 @@ def fault_end_step(F, k, q):
         F.iv[F_N_HELD] -= 1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def fault_totals(F, out):
     """lost, corrupted, delayed, duplicated, reordered, silenced, babble frames, injected frames."""
     for c in range(6):

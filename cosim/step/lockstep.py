@@ -17,16 +17,23 @@ import numpy as np
 from wmr_cosim.bus.compiled import sched as cs
 from wmr_cosim.controller import Knowledge
 from wmr_cosim.plant_fmus.compiled import failure, store_times
+from wmr_cosim.errors import UserError
 from wmr_cosim.plant_fmus.fmu import PlantFMUError
 
 from ..feasibility import check_feasible
 from ..records.metrics import node_rejects
 from ..scenario import Scenario
-from .chunk import STOP_DONE, STOP_FMU, STOP_POOL, STOP_ROOM, X_FILTERED, X_FMU_CODE, X_NOW, run_chunk
-from .events import events_state, load_events_state
+from .chunk import STOP_DONE, STOP_FMU, STOP_INJECT, STOP_POOL, STOP_RANGE, STOP_ROOM, X_CODE, X_FILTERED, run_chunk
+from .sampler import S_EXCH_N, S_N, S_NSNAP
 from .system import LockstepSystem
 
-__all__ = ["Cosimulation"]
+__all__ = ["Cosimulation", "PlantOutOfRange"]
+
+
+class PlantOutOfRange(UserError):
+    """A robot's plant state left what its sensor frame can carry (parameters that validate, such
+    as an enormous friction or disturbance amplitude, that drive the plant beyond any sensor):
+    the run ends with one line naming the robot, exit 2, nothing written."""
 
 
 class Cosimulation:
@@ -63,9 +70,17 @@ class Cosimulation:
             if status == STOP_ROOM:
                 s.grow()
                 continue
+            if status == STOP_INJECT:
+                s.inject(self.k)
+                continue
             store_times(s.plants, s.X.ft)
+            if status == STOP_RANGE:
+                r = int(s.X.iv[X_CODE])
+                raise PlantOutOfRange(f"{self.sc.robots[r].name}: its plant state left what its sensor frame carries "
+                                      f"at t = {self.k * self.dt:.3f} s; the parameters of robots[{r}].plant "
+                                      "(friction, disturbance, motor constants) drive it beyond any sensor")
             if status == STOP_FMU:
-                r, call = failure(int(s.X.iv[X_FMU_CODE]))
+                r, call = failure(int(s.X.iv[X_CODE]))
                 p = s.plants[r]
                 msgs = [text for st, _, text in p.drain_log() if st > 1] or [text for _, _, text in p.log[-5:]]
                 raise PlantFMUError(p.name, call, int(s.X.fstatus[r]), msgs)
@@ -114,25 +129,28 @@ class Cosimulation:
         """Everything that evolves, as arrays and plain values (no pickle). Valid between steps."""
         s = self.system
         SR = s.SR
-        n = int(SR.iv[0 + 2])  # S_N
+        n = int(SR.iv[S_N])
         return {
             "k": self.k, "wall_s": self.wall_s, "y": s.y.copy(), "ft": s.X.ft.copy(),
             "x_iv": s.X.iv.copy(),
             "fmu": [p.get_state_bytes() for p in s.plants],
             "bridge": s.bridge.state(),
-            "nodes": [nd.state() for nd in s.nodes],
+            "nodes": s.ns.state(),
+            "faults": s.faults.state() if s.faults is not None else None,
             "sched": cs.state(s.S),
-            "sampler": {"iv": SR.iv.copy(), "fv": SR.fv.copy(), "trace": {"n": n, "n_snap": int(SR.iv[3]),
+            "sampler": {"iv": SR.iv.copy(), "fv": SR.fv.copy(), "trace": {"n": n, "n_snap": int(SR.iv[S_NSNAP]),
                                                                           **s.sampler.trace.arrays()},
                         "X": SR.X[:, :n].copy(), "peaks": np.stack([SR.u_peak, SR.u_applied_peak, SR.i_peak]),
                         "stats": SR.stats[:n].copy(), "backlog": SR.backlog[:n].copy(), "w_first": SR.w_first.copy(),
-                        "exch": SR.exch[:int(SR.iv[6])].copy(), "fault_rec": SR.fault_rec[:n].copy()},
+                        "exch": SR.exch[:int(SR.iv[S_EXCH_N])].copy(), "fault_rec": SR.fault_rec[:n].copy()},
         }
 
     def load_state(self, st: dict) -> None:
         s = self.system
-        if len(st["fmu"]) != len(s.plants) or len(st["nodes"]) != len(s.nodes):
+        if len(st["fmu"]) != len(s.plants):
             raise ValueError("checkpoint is for a different number of robots")
+        if (st.get("faults") is None) != (s.faults is None):
+            raise ValueError("checkpoint and scenario disagree about injected faults")
         self.k = int(st["k"])
         self.wall_s = float(st["wall_s"])
         s.y[:] = st["y"]
@@ -141,8 +159,13 @@ class Cosimulation:
         s.X.ft[:] = st["ft"]
         store_times(s.plants, s.X.ft)
         s.bridge.load_state(st["bridge"])
-        for nd, d in zip(s.nodes, st["nodes"]):
-            nd.load_state(d)
+        s.ns.load_state(st["nodes"])
+        if s.faults is not None:
+            s.faults.load_state(st["faults"])
+        P = np.asarray(st["sched"]["pool"]).shape[0]
+        if P > s.S.pool.shape[0]:  # the run had grown its frame pool (an overloaded bus)
+            s.S = cs.grow_pool(s.S, P)
+            s.sched.S = s.S
         cs.load_state(s.S, st["sched"])
         sp = st["sampler"]
         SR = s.SR

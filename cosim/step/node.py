@@ -1,4 +1,4 @@
-"""The controller node, compiled: one robot's controller wrapped in bus I/O.
+"""The controller nodes, compiled: each robot's controller wrapped in bus I/O.
 
 A node sees only what the bus carries. It acts on SYNC(k) plus its own sensor frame of step
 k: it runs the controller kernel (`controller.fast.step_kernel`), sends its command frame for
@@ -7,11 +7,15 @@ step k and, every `period` steps (staggered by robot), the segment frames of its
 (`bus.compiled.weights_rx`, with erasure parity `bus.compiled.fec`); every complete array is
 folded into the consensus term.
 
-One implementation for both clocks: the lockstep chunk calls `node_on_frame` and
-`node_on_timer` on the frames of its bus model; a real-time controller process calls them
-through `cosim.step.nodeview.ControllerNode` on the frames python-can delivers. Frames the
-node sends are appended to `Node.out` (the caller puts them on the bus, in order); a sensor
-deadline is requested in `st.iv[I_TMR_*]` (the caller arms a timer).
+One implementation for both clocks: the lockstep chunk calls `node_handle` for every frame
+routed to a node and every sensor deadline; a real-time controller process calls it through
+`cosim.step.nodeview.ControllerNode` on the frames python-can delivers. What a node sends is
+appended to the `out` frame buffer (the caller puts it on the bus, in order); a sensor
+deadline it wants is left in its `iv[I_TMR_*]` (the caller arms a timer).
+
+Every node's state is stacked in a few arrays with the robot first (`Nodes`, `Ctls`,
+`Senders`, `Receivers`): the compiled code takes a fixed number of arrays whatever the
+number of robots, and each helper takes only the arrays it works on.
 
 Surviving faults (the behaviour of the former Python node, rule for rule):
 
@@ -41,20 +45,22 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from wmr_cosim.bus.compiled.codec import (K_WEIGHT, M_KIND, SENS_OMEGA, SENS_STEP, SENS_THETA, SENS_V, SENS_X,
-                                          SENS_Y, decode, encode_command, encode_heartbeat)
-from wmr_cosim.bus.compiled.fec import fec_feed, fec_parity, parity_count
+from wmr_cosim.bus.compiled.codec import (SENS_OMEGA, SENS_STEP, SENS_THETA, SENS_V, SENS_X, SENS_Y, decode,
+                                          encode_command, encode_heartbeat)
+from wmr_cosim.bus.compiled.fec import FT_PARITY, FecState, fec_parity, fec_take, parity_count
 from wmr_cosim.bus.compiled.frames import FL_ERR, FL_EXT, FL_RTR, frames_append
 from wmr_cosim.bus.compiled.sha256 import hmac_sha256
-from wmr_cosim.bus.compiled.weights import (E_OK, L_FRAMES, L_FMT, L_SEQ, L_TRUNCATED, sender_encode,
-                                            sender_force_keyframe)
-from wmr_cosim.bus.compiled.weights_rx import FEED_ACCEPTED, PV_PENDING, receiver_feed
+from wmr_cosim.bus.compiled.weights import (E_OK, L_FMT, L_FRAMES, L_SEQ, L_TRUNCATED, S_FORCE_KEY, SenderConfig,
+                                            SenderState, sender_encode)
+from wmr_cosim.bus.compiled.weights_rx import PV_PENDING, ReceiverConfig, ReceiverState, receiver_feed
 from wmr_cosim.controller.fast import step_kernel
 
-from .events import ev_add
 from .reentry import retime_search
 
-__all__ = ["Node", "NodeState", "node_on_frame", "node_on_timer", "COUNT_KEYS", "NODE_EVENTS"]
+__all__ = ["Nodes", "Ctls", "Senders", "Receivers", "node_handle", "COUNT_KEYS", "node_events"]
+
+_JIT = dict(cache=True, nogil=True, _nrt=False)
+_INLINE = dict(_JIT, inline="always")
 
 COUNT_KEYS = ("commands_sent", "weight_exchanges", "weight_frames_sent", "weight_arrays_accepted",
               "barrier_violations", "saturated_commands", "ignored_frames",
@@ -62,514 +68,548 @@ COUNT_KEYS = ("commands_sent", "weight_exchanges", "weight_frames_sent", "weight
               "sensor_holds", "sensor_timeout_steps", "stale_sensor_frames", "implausible_sensor_frames",
               "filter_restarts", "neighbour_drops", "neighbour_rejoins", "weight_arrays_refused",
               "weight_encode_errors", "parity_frames_sent", "events_dropped", "weight_log_dropped")
+
+# Nodes.iv columns: configuration, state, then the counters (COUNT_KEYS) from C0 on
+(I_INDEX, I_SYNC_ID, I_SENSOR_ID, I_CMD_ID, I_HB_ID, I_PERIOD, I_OFFSET, I_HB_PERIOD, I_WAIT_NS, I_HOLD, I_WINDOW,
+ I_MAX_GAP, I_NBR_TIMEOUT, I_RETIME, I_LEARN, I_HAS_SENDER, I_HAS_RX, I_HAS_FEC, I_HAS_ACC, I_AUTH, I_MAC_BYTES,
+ I_STRIDE_01, I_STRIDE_001, I_STEPS_10, I_STEPS_2, I_N_NBR,
+ I_SYNC_STEP, I_MEAS_STEP, I_DONE_STEP, I_CTRL_STEP, I_NBR_CHECK, I_REF_DELAY, I_VIOL_SINCE, I_VIOLATING,
+ I_SENSOR_TIMEOUT, I_CTRL_K, I_ACC_COUNT, I_N_ORDER, I_TMR_PENDING, I_TMR_DELAY, I_TMR_STEP, I_WSENT_N, I_WRECV_N,
+ I_EV_N, C0) = range(45)
 (N_CMDS, N_WEX, N_WFRAMES, N_WACC, N_VIOL, N_SAT, N_IGNORED, N_HOLDS, N_TIMEOUT_STEPS, N_STALE_SENS,
  N_IMPL_SENS, N_RESTARTS, N_DROPS, N_REJOINS, N_WREFUSED, N_WENC_ERR, N_PARITY, N_EV_DROPPED,
- N_WLOG_DROPPED) = range(19)
-
-# int64 scalars of NodeState.iv: configuration first, then the state
-(I_INDEX, I_SYNC_ID, I_SENSOR_ID, I_PERIOD, I_OFFSET, I_HB_PERIOD, I_WAIT_NS, I_HOLD, I_WINDOW, I_MAX_GAP,
- I_NBR_TIMEOUT, I_RETIME, I_LEARN, I_HAS_SENDER, I_HAS_RX, I_HAS_FEC, I_HAS_ACC, I_AUTH, I_MAC_BYTES, I_STRIDE_01,
- I_STRIDE_001, I_STEPS_10, I_STEPS_2, I_N_NBR,
- # state
- I_SYNC_STEP, I_MEAS_STEP, I_DONE_STEP, I_CTRL_STEP, I_NBR_CHECK, I_REF_DELAY, I_VIOL_SINCE, I_VIOLATING,
- I_SENSOR_TIMEOUT, I_CTRL_K, I_ACC_COUNT, I_N_ORDER, I_TMR_PENDING, I_TMR_DELAY, I_TMR_STEP, I_WSENT_N,
- I_WRECV_N, I_OUT_SEQ) = range(42)
-N_IV = 42
-# float64 scalars of NodeState.fv
-(F_DT, F_U_LIMIT, F_PARITY, F_ACC_T1, F_ACC_T2, F_X, F_Y, F_TH, F_V, F_W, F_UR, F_UL, F_A_SUM) = range(13)
-N_FV = 13
+ N_WLOG_DROPPED) = (C0 + i for i in range(19))
+N_IV = C0 + len(COUNT_KEYS)
+# Nodes.fv columns
+(F_DT, F_U_LIMIT, F_PARITY, F_ACC_T1, F_ACC_T2, F_X, F_Y, F_TH, F_V, F_W, F_UR, F_UL, F_A_SUM, F_ZMAX) = range(14)
+N_FV = F_ZMAX + 4
+# Nodes.nbr columns (per neighbour slot p); NB_ORDER is a list: column p of row o = the o-th slot in join order
+NB_ROBOT, NB_PRESENT, NB_SEEN, NB_DROPPED, NB_ORDER = range(5)
 NEVER = 2**62
 _NOT_DATA = FL_EXT | FL_RTR | FL_ERR
-
-# node event codes (texts: NODE_EVENTS)
+# node event codes (texts: node_events)
 (EV_NO_SENSOR, EV_RESUME_BARRIER, EV_VIOLATION, EV_SENSOR_BACK, EV_RESTART, EV_RETIME, EV_RETIME_WAIT,
  EV_WEIGHTS_NOT_SENT, EV_REJOIN, EV_DROP) = range(1, 11)
-# outcome codes beyond the receiver's (its OUTCOMES): refused by the controller
-OUT_REFUSED = 100
+OUT_REFUSED = 100  # weight-log outcome beyond the receiver's OUTCOMES: refused by the controller
 MAX_WEIGHT_LOG = 100_000
+# Senders.cfg columns: SenderConfig's fields in order (threshold in cfgf)
+N_SCFG = 20
+# Receivers.cfg columns: ReceiverConfig's scalar fields in order
+N_RCFG = 17
 
 
-class NodeState(NamedTuple):
-    iv: np.ndarray  # int64[N_IV]
-    fv: np.ndarray  # float64[N_FV]
-    counts: np.ndarray  # int64[len(COUNT_KEYS)]
-    z_max: np.ndarray  # float64[4]: max |z|/l_e over every controller step
-    rejects: np.ndarray  # int64[len(REJECT_REASONS)]: the node's catalog rejects
-    nbr_robot: np.ndarray  # int64[P]: neighbour robots, in receiver slot order
-    nbr_a: np.ndarray  # float64[P]: a_ij
-    nbr_present: np.ndarray  # uint8[P]: in the consensus sum (an array accepted and not dropped)
-    nbr_order: np.ndarray  # int64[P]: slots in the order they joined the sum (first iv[I_N_ORDER])
-    nbr_seen: np.ndarray  # int64[P]: step of the last accepted array, -1 none
-    nbr_dropped: np.ndarray  # uint8[P]
-    nbr_W: np.ndarray  # float64[P, N, 2]: the latest accepted array of each neighbour
-    slot_of_fid: np.ndarray  # int16[2048]: WSEG ID of a neighbour -> its slot, else -1
-    raw: np.ndarray  # int64[16] decode scratch
-    val: np.ndarray  # float64[16]
-    buf: np.ndarray  # uint8[128] encode / MAC scratch
-    rt: np.ndarray  # float64[4] re-entry search result
-    wsent: np.ndarray  # int64[cap, 6]: step, seq, format code, frames incl. parity, parity frames, truncated
-    wrecv: np.ndarray  # int64[cap, 5]: step, sender, seq, frames, outcome code (OUTCOMES, OUT_REFUSED)
+class Nodes(NamedTuple):
+    iv: np.ndarray  # int64[R, N_IV]
+    fv: np.ndarray  # float64[R, N_FV]
+    rej: np.ndarray  # int64[R, len(REJECT_REASONS)]: each node's catalog rejects
+    nbr: np.ndarray  # int64[R, P, 5]: NB_* columns
+    nbr_a: np.ndarray  # float64[R, P]: a_ij of each neighbour slot
+    nbr_W: np.ndarray  # float64[R, P, N, 2]: the latest accepted array of each neighbour
+    slot: np.ndarray  # int16[R, 2048]: WSEG ID of a neighbour -> its slot, else -1
+    wsent: np.ndarray  # int64[R, cap, 6]: step, seq, format code, frames incl. parity, parity, truncated
+    wrecv: np.ndarray  # int64[R, cap, 5]: step, sender, seq, frames, outcome (OUTCOMES code or OUT_REFUSED)
+    ev: np.ndarray  # int64[R, cap, 6]: step, code, a, b, 0, 0
+    evf: np.ndarray  # float64[R, cap, 3]
+    si: np.ndarray  # int64[32] scratch
+    sf: np.ndarray  # float64[32] scratch
+    sb: np.ndarray  # uint8[128] scratch
 
 
-class Ctl(NamedTuple):
-    """The controller kernel's arrays (controller.fast.Kernel), shared with the AdaptiveController."""
-    W: np.ndarray
-    nbr_sum: np.ndarray
-    beta: np.ndarray
-    xi_prev: np.ndarray
-    varrho: np.ndarray
-    tel: np.ndarray
-    traj: np.ndarray
-    ref: np.ndarray
-    ref2: np.ndarray  # scratch of the re-entry search
-    P: np.ndarray
-    axes: np.ndarray
-    axes_n: np.ndarray
-    gbuf: np.ndarray
-    acc_sum: np.ndarray  # (N, 2): the knowledge window's sum of W
+class Ctls(NamedTuple):
+    """The controller kernels' arrays (controller.fast.Kernel), shared with the AdaptiveControllers."""
+    W: np.ndarray  # float64[R, N, 2]
+    nbr_sum: np.ndarray  # float64[R, N, 2]
+    acc_sum: np.ndarray  # float64[R, N, 2]: the knowledge window's sum of W
+    beta: np.ndarray  # float64[R, 2]
+    xi_prev: np.ndarray  # float64[R, 2]
+    varrho: np.ndarray  # float64[R, 2]
+    tel: np.ndarray  # float64[R, TEL_SIZE]
+    traj: np.ndarray  # float64[R, T_SIZE]
+    ref: np.ndarray  # float64[R, REF_SIZE]
+    ref2: np.ndarray  # float64[REF_SIZE] scratch of the re-entry search
+    P: np.ndarray  # float64[R, P_SIZE]
+    gbuf: np.ndarray  # float64[R, G]
+    axes: np.ndarray  # float64[G]: the RBF lattice (one spec for every robot)
+    axes_n: np.ndarray  # int64[6]
 
 
-class Node(NamedTuple):
-    st: NodeState
-    ctl: Ctl
-    wcfg: tuple  # bus.compiled.weights.SenderConfig
-    ws: tuple  # SenderState
-    rcfg: tuple  # ReceiverConfig
-    wr: tuple  # ReceiverState
-    fec: tuple  # FecState
-    outc: tuple  # Outcomes of the receiver (drained by the node itself)
-    kw: tuple  # HMAC context of the weight key (SecOC) or a dummy
-    kc: tuple  # HMAC context of the command key (SecOC) or a dummy
-    ev: tuple  # Events
-    out: tuple  # Frames: what the node sends, in order
+class Senders(NamedTuple):
+    cfg: np.ndarray  # int64[R, N_SCFG]: SenderConfig's fields (threshold: cfgf)
+    cfgf: np.ndarray  # float64[R, 1]
+    v: np.ndarray  # int64[R, 13]
+    mirror: np.ndarray  # float64[R, n]
+    recon: np.ndarray  # scratch (SenderState's)
+    diff: np.ndarray
+    absd: np.ndarray
+    idx: np.ndarray
+    hist: np.ndarray
+    stream: np.ndarray
+    head: np.ndarray
+    mac: np.ndarray
 
 
-# ------------------------------------------------------------------------------------ sending
+class Receivers(NamedTuple):
+    cfg: np.ndarray  # int64[R, N_RCFG]: ReceiverConfig's scalar fields
+    senders: np.ndarray  # int64[R, P]
+    fids: np.ndarray  # int64[R, P]
+    id_slot: np.ndarray  # int64[R, 2048]
+    pv: np.ndarray  # int64[R, P, 8]
+    segs: np.ndarray  # uint8[R, P, max_count, per]
+    have: np.ndarray  # uint8[R, P, max_count]
+    mirror: np.ndarray  # float64[R, P, n]
+    latest: np.ndarray  # float64[R, P, n]
+    rejects: np.ndarray  # int64[R, 14]
+    counts: np.ndarray  # int64[R, 2]
+    cand: np.ndarray  # scratch (ReceiverState's)
+    head: np.ndarray
+    mac: np.ndarray
+    gv: np.ndarray  # int64[R, P, 5]: the erasure decoders (FecState's)
+    dmask: np.ndarray
+    dpay: np.ndarray
+    pmask: np.ndarray
+    ppay: np.ndarray
+    fcounts: np.ndarray  # int64[R, 4]
+    A: np.ndarray  # scratch (FecState's)
+    B: np.ndarray
+    missing: np.ndarray
+    prow: np.ndarray
+    fout: np.ndarray
+    nout: np.ndarray
+    on: np.ndarray  # int64[2]: the outcome buffer's rows used, dropped (Outcomes.n)
+    orows: np.ndarray  # int64[cap, 4]: Outcomes.rows (each node call takes its rows at once)
 
-@njit(cache=True, nogil=True)
-def _send(N, L, fid, dlen, data):
-    """Append one frame to the node's out buffer (the catalog's flags, origin = the robot)."""
-    st = N.st
-    frames_append(N.out, fid, L.scal[10], dlen, data, st.iv[I_INDEX], 0, 0)
 
+# ------------------------------------------------------------------------------------- helpers
 
-@njit(cache=True, nogil=True)
-def _event(N, k, code, a, b, x, y):
-    E = N.ev
-    if E.n[0] >= E.rows.shape[0]:
-        N.st.counts[N_EV_DROPPED] += 1
+@njit(**_JIT)
+def _event(iv, ev, evf, r, k, code, a, b, x, y):
+    """One event of node r (kept up to the buffer's rows, else counted as dropped)."""
+    i = iv[r, I_EV_N]
+    if i >= ev.shape[1]:
+        iv[r, N_EV_DROPPED] += 1
         return
-    ev_add(E, k, code, a, b, 0, 0, x, y, 0.0)
+    row = ev[r, i]
+    row[0] = k
+    row[1] = code
+    row[2] = a
+    row[3] = b
+    evf[r, i, 0] = x
+    evf[r, i, 1] = y
+    iv[r, I_EV_N] = i + 1
 
 
-# ------------------------------------------------------------------------------------ receive
-
-@njit(cache=True, nogil=True)
-def node_on_frame(N, L, fid, flags, dlen, data):
-    """Handle one frame routed to this node (its SYNC, its sensor frame, a neighbour's weights)."""
-    st = N.st
-    iv = st.iv
-    if fid == iv[I_SYNC_ID]:
-        code = decode(L, fid, flags, dlen, data, st.raw, st.val)
-        if code != 0:
-            st.rejects[code - 1] += 1
-            return
-        k = st.raw[0]
-        iv[I_SYNC_STEP] = k
-        if k > iv[I_DONE_STEP]:
-            if iv[I_MEAS_STEP] == k:  # the sensor frame came first
-                _compute(N, L, k)
-            elif k - iv[I_DONE_STEP] <= iv[I_WINDOW]:
-                iv[I_TMR_PENDING] = 1
-                iv[I_TMR_DELAY] = iv[I_WAIT_NS]
-                iv[I_TMR_STEP] = k
-        return
-    if fid == iv[I_SENSOR_ID]:
-        code = decode(L, fid, flags, dlen, data, st.raw, st.val)
-        if code != 0:
-            st.rejects[code - 1] += 1
-            return
-        s = st.raw[SENS_STEP]
-        if s <= iv[I_MEAS_STEP]:
-            st.counts[N_STALE_SENS] += 1
-            return
-        if s != iv[I_SYNC_STEP] and s - iv[I_MEAS_STEP] > iv[I_WINDOW]:
-            st.counts[N_IMPL_SENS] += 1
-            return
-        fv = st.fv
-        fv[F_X] = st.val[SENS_X]
-        fv[F_Y] = st.val[SENS_Y]
-        fv[F_TH] = st.val[SENS_THETA]
-        fv[F_V] = st.val[SENS_V]
-        fv[F_W] = st.val[SENS_OMEGA]
-        iv[I_MEAS_STEP] = s
-        if s > iv[I_DONE_STEP]:
-            if s > iv[I_SYNC_STEP]:  # SYNC(s) lost or late: the sensor frame carries the step
-                iv[I_SYNC_STEP] = s
-            _compute(N, L, s)
-        return
-    p = st.slot_of_fid[fid] if 0 <= fid < 2048 else -1
-    if p >= 0:
-        if iv[I_HAS_RX] and not (flags & _NOT_DATA):  # extended, remote, error frames: not weight frames
-            n0 = N.outc.n[0]
-            if iv[I_HAS_FEC]:
-                fec_feed(N.fec, N.wr, N.rcfg, p, data, dlen, N.outc, N.kw)
-            else:
-                receiver_feed(N.wr, N.rcfg, p, data, dlen, N.outc, N.kw)
-            _take_outcomes(N, n0)
-        return
-    m = L.id_msg[fid] if 0 <= fid < 2048 else -1
-    if m < 0:
-        st.rejects[0] += 1  # unknown_id
-    else:
-        st.counts[N_IGNORED] += 1
+@njit(**_JIT)
+def _sender(WS, r):
+    c = WS.cfg[r]
+    cfg = SenderConfig(c[0], c[1], c[2], c[3], c[4], c[5], c[6], WS.cfgf[r, 0], c[8], c[9], c[10], c[11], c[12],
+                       c[13], c[14], c[15], c[16], c[17], c[18], c[19])
+    S = SenderState(WS.v[r], WS.mirror[r], WS.recon, WS.diff, WS.absd, WS.idx, WS.hist, WS.stream, WS.head, WS.mac)
+    return cfg, S
 
 
-@njit(cache=True, nogil=True)
-def node_on_timer(N, L, k):
-    """The sensor frame of step k has not come in time: hold the last measurement or stop."""
-    iv = N.st.iv
-    if iv[I_DONE_STEP] >= k or iv[I_SYNC_STEP] != k:
-        return  # answered already, or a newer SYNC superseded it
-    age = k - iv[I_MEAS_STEP]
-    if iv[I_MEAS_STEP] >= 0 and age <= iv[I_HOLD]:
-        N.st.counts[N_HOLDS] += 1
-        _compute(N, L, k)
-    else:
-        N.st.counts[N_TIMEOUT_STEPS] += 1
-        if not iv[I_SENSOR_TIMEOUT]:
-            iv[I_SENSOR_TIMEOUT] = 1
-            _event(N, k, EV_NO_SENSOR, age, 0, 0.0, 0.0)
-        _act(N, L, k, 0.0, 0.0)
+@njit(**_JIT)
+def _receiver(WR, r):
+    c = WR.cfg[r]
+    cfg = ReceiverConfig(c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8], c[9], c[10], c[11], c[12], c[13],
+                         c[14], c[15], c[16], WR.senders[r], WR.fids[r], WR.id_slot[r])
+    R = ReceiverState(WR.pv[r], WR.segs[r], WR.have[r], WR.mirror[r], WR.latest[r], WR.rejects[r], WR.counts[r],
+                      WR.cand, WR.head, WR.mac)
+    D = FecState(WR.gv[r], WR.dmask[r], WR.dpay[r], WR.pmask[r], WR.ppay[r], WR.fcounts[r], WR.A, WR.B, WR.missing,
+                 WR.prow, WR.fout, WR.nout)
+    return cfg, R, D
 
 
-@njit(cache=True, nogil=True)
-def _take_outcomes(N, n0):
-    """The receiver's array decisions since row n0: into the weight log; accepted arrays into the
-    consensus term (the former on_outcome / on_array hooks, in their order)."""
-    st = N.st
-    iv = st.iv
-    O = N.outc
-    n1 = O.n[0]
-    for i in range(n0, n1):
-        sender = O.rows[i, 0]
-        seq = O.rows[i, 1]
-        frames = O.rows[i, 2]
-        code = O.rows[i, 3]
-        step = iv[I_SYNC_STEP] if iv[I_SYNC_STEP] > iv[I_DONE_STEP] else iv[I_DONE_STEP]
-        j = iv[I_WRECV_N]
-        logged = j < st.wrecv.shape[0]
-        if logged:
-            st.wrecv[j, 0] = step
-            st.wrecv[j, 1] = sender
-            st.wrecv[j, 2] = seq
-            st.wrecv[j, 3] = frames
-            st.wrecv[j, 4] = code
-            iv[I_WRECV_N] = j + 1
-        else:
-            st.counts[N_WLOG_DROPPED] += 1
-        if code == 0:
-            p = -1
-            for q in range(iv[I_N_NBR]):
-                if st.nbr_robot[q] == sender:
-                    p = q
-            if p >= 0 and N.wr.pv[p, PV_PENDING]:
-                N.wr.pv[p, PV_PENDING] = 0
-                if not _set_neighbour(N, p):
-                    st.counts[N_WREFUSED] += 1
-                    if logged:
-                        st.wrecv[j, 4] = OUT_REFUSED
-                    continue
-                _on_array(N, p)
-    O.n[0] = n0  # the rows are in the node's weight log now
+class _Outcomes(NamedTuple):  # bus.compiled.weights_rx.Outcomes over the Receivers' buffer
+    n: np.ndarray
+    rows: np.ndarray
 
 
-@njit(cache=True, nogil=True)
-def _set_neighbour(N, p):
-    """The latest array of neighbour slot p into the consensus sum; False if not finite."""
-    st = N.st
-    src = N.wr.latest[p]
-    n = src.shape[0]
-    for i in range(n):
-        if not math.isfinite(src[i]):
-            return False
-    W = st.nbr_W[p]
-    cols = W.shape[1]
-    for i in range(n):
-        W[i // cols, i % cols] = src[i]
-    if not st.nbr_present[p]:
-        st.nbr_present[p] = 1
-        st.nbr_order[st.iv[I_N_ORDER]] = p
-        st.iv[I_N_ORDER] += 1
-    _recompute_sum(N)
-    return True
-
-
-@njit(cache=True, nogil=True)
-def _recompute_sum(N):
-    """nbr_sum = sum_j a_ij W_j and a_sum = sum_j a_ij over present neighbours, in join order."""
-    st = N.st
-    S = N.ctl.nbr_sum
+@njit(**_JIT)
+def _recompute_sum(nbr, nbr_a, nbr_W, n_order, S):
+    """nbr_sum = sum_j a_ij W_j over present neighbours, in join order; returns a_sum."""
     S[:, :] = 0.0
     a_sum = 0.0
-    for o in range(st.iv[I_N_ORDER]):
-        p = st.nbr_order[o]
-        a = st.nbr_a[p]
-        Wj = st.nbr_W[p]
+    for o in range(n_order):
+        p = nbr[o, NB_ORDER]
+        a = nbr_a[p]
+        Wj = nbr_W[p]
         for i in range(S.shape[0]):
             for c in range(S.shape[1]):
                 S[i, c] += a * Wj[i, c]
         a_sum += a
-    st.fv[F_A_SUM] = a_sum
+    return a_sum
 
 
-@njit(cache=True, nogil=True)
-def _drop_neighbour(N, p):
-    st = N.st
-    if not st.nbr_present[p]:
-        return
-    st.nbr_present[p] = 0
-    n = st.iv[I_N_ORDER]
-    w = 0
-    for o in range(n):
-        q = st.nbr_order[o]
-        if q != p:
-            st.nbr_order[w] = q
-            w += 1
-    st.iv[I_N_ORDER] = w
-    _recompute_sum(N)
+@njit(**_JIT)
+def _take_outcomes(Nd, Ct, WR, r):
+    """The receiver's array decisions of this call: into the weight log; accepted arrays into the
+    consensus term (the former on_outcome / on_array hooks, in their order)."""
+    iv = Nd.iv
+    nbr = Nd.nbr[r]
+    for i in range(WR.on[0]):
+        sender = WR.orows[i, 0]
+        code = WR.orows[i, 3]
+        step = iv[r, I_SYNC_STEP] if iv[r, I_SYNC_STEP] > iv[r, I_DONE_STEP] else iv[r, I_DONE_STEP]
+        j = iv[r, I_WRECV_N]
+        logged = j < Nd.wrecv.shape[1]
+        if logged:
+            w = Nd.wrecv[r, j]
+            w[0] = step
+            w[1] = sender
+            w[2] = WR.orows[i, 1]
+            w[3] = WR.orows[i, 2]
+            w[4] = code
+            iv[r, I_WRECV_N] = j + 1
+        else:
+            iv[r, N_WLOG_DROPPED] += 1
+        if code != 0:
+            continue
+        p = -1
+        for q in range(iv[r, I_N_NBR]):
+            if nbr[q, NB_ROBOT] == sender:
+                p = q
+        if p < 0 or not WR.pv[r, p, PV_PENDING]:
+            continue
+        WR.pv[r, p, PV_PENDING] = 0
+        src = WR.latest[r, p]
+        ok = True
+        for x in range(src.shape[0]):
+            if not math.isfinite(src[x]):
+                ok = False
+                break
+        if not ok:  # (the receiver refuses non-finite arrays first: kept for the rule's sake)
+            iv[r, N_WREFUSED] += 1
+            if logged:
+                Nd.wrecv[r, j, 4] = OUT_REFUSED
+            continue
+        W = Nd.nbr_W[r, p]
+        cols = W.shape[1]
+        for x in range(src.shape[0]):
+            W[x // cols, x % cols] = src[x]
+        if not nbr[p, NB_PRESENT]:
+            nbr[p, NB_PRESENT] = 1
+            nbr[iv[r, I_N_ORDER], NB_ORDER] = p
+            iv[r, I_N_ORDER] += 1
+        Nd.fv[r, F_A_SUM] = _recompute_sum(nbr, Nd.nbr_a[r], Nd.nbr_W[r], iv[r, I_N_ORDER], Ct.nbr_sum[r])
+        # on_array: counted, seen, the neighbour timeout check, a rejoin
+        iv[r, N_WACC] += 1
+        done = iv[r, I_DONE_STEP]
+        nbr[p, NB_SEEN] = done
+        T = iv[r, I_NBR_TIMEOUT]
+        if T and done + T + 1 < iv[r, I_NBR_CHECK]:
+            iv[r, I_NBR_CHECK] = done + T + 1
+        if nbr[p, NB_DROPPED]:
+            nbr[p, NB_DROPPED] = 0
+            iv[r, N_REJOINS] += 1
+            _event(iv, Nd.ev, Nd.evf, r, done, EV_REJOIN, sender, 0, 0.0, 0.0)
+    WR.on[0] = 0
 
 
-@njit(cache=True, nogil=True)
-def _on_array(N, p):
-    st = N.st
-    iv = st.iv
-    st.counts[N_WACC] += 1
-    done = iv[I_DONE_STEP]
-    st.nbr_seen[p] = done
-    T = iv[I_NBR_TIMEOUT]
-    if T and done + T + 1 < iv[I_NBR_CHECK]:
-        iv[I_NBR_CHECK] = done + T + 1
-    if st.nbr_dropped[p]:
-        st.nbr_dropped[p] = 0
-        st.counts[N_REJOINS] += 1
-        _event(N, done, EV_REJOIN, st.nbr_robot[p], 0, 0.0, 0.0)
+@njit(**_JIT)
+def _check_neighbours(Nd, Ct, r, k):
+    iv = Nd.iv
+    nbr = Nd.nbr[r]
+    T = iv[r, I_NBR_TIMEOUT]
+    nxt = NEVER
+    o = 0
+    while o < iv[r, I_N_ORDER]:  # the present neighbours in join order (the former dict order)
+        p = nbr[o, NB_ORDER]
+        seen = nbr[p, NB_SEEN] if nbr[p, NB_SEEN] >= 0 else k
+        if k - seen > T:
+            nbr[p, NB_PRESENT] = 0  # drop: out of the order list and the sum
+            n = iv[r, I_N_ORDER]
+            for q in range(o, n - 1):
+                nbr[q, NB_ORDER] = nbr[q + 1, NB_ORDER]
+            iv[r, I_N_ORDER] = n - 1
+            Nd.fv[r, F_A_SUM] = _recompute_sum(nbr, Nd.nbr_a[r], Nd.nbr_W[r], n - 1, Ct.nbr_sum[r])
+            nbr[p, NB_DROPPED] = 1
+            iv[r, N_DROPS] += 1
+            _event(iv, Nd.ev, Nd.evf, r, k, EV_DROP, nbr[p, NB_ROBOT], k - seen, 0.0, 0.0)
+            continue
+        if seen + T + 1 < nxt:
+            nxt = seen + T + 1
+        o += 1
+    iv[r, I_NBR_CHECK] = nxt
 
 
-# ------------------------------------------------------------------------------------ act
-
-@njit(cache=True, nogil=True)
-def _chained(N):
-    fv = N.st.fv
-    x, y, th, v, w = fv[F_X], fv[F_Y], fv[F_TH], fv[F_V], fv[F_W]
+@njit(**_JIT)
+def _chained(fv, r):
+    x, y, th, v, w = fv[r, F_X], fv[r, F_Y], fv[r, F_TH], fv[r, F_V], fv[r, F_W]
     c = math.cos(th)
     s = math.sin(th)
     x3 = x * s - y * c
     return th, x * c + y * s, x3, w, v - x3 * w
 
 
-@njit(cache=True, nogil=True)
-def _reset_filter(N):
-    _, _, _, xi1, xi2 = _chained(N)
-    c = N.ctl
-    c.xi_prev[0] = xi1
-    c.xi_prev[1] = xi2
-    c.varrho[0] = 0.0
-    c.varrho[1] = 0.0
+@njit(**_JIT)
+def _reset_filter(fv, Ct, r):
+    _, _, _, xi1, xi2 = _chained(fv, r)
+    Ct.xi_prev[r, 0] = xi1
+    Ct.xi_prev[r, 1] = xi2
+    Ct.varrho[r, 0] = 0.0
+    Ct.varrho[r, 1] = 0.0
 
 
-@njit(cache=True, nogil=True)
-def _retime(N, k, gap):
+@njit(**_JIT)
+def _retime(Nd, Ct, r, k, gap):
     """Delay the reference so that the (stopped) robot starts as deep inside its barriers as it can."""
-    st = N.st
-    iv = st.iv
-    x1, x2, x3, xi1, xi2 = _chained(N)
-    now = iv[I_REF_DELAY]
-    g = gap if gap < iv[I_STEPS_10] else iv[I_STEPS_10]
-    c = N.ctl
-    took = retime_search(c.P, c.traj, c.ref2, x1, x2, x3, xi1, xi2, k, now, st.fv[F_DT], iv[I_STRIDE_001],
-                         g + iv[I_STEPS_2], st.rt)
-    best_d = np.int64(st.rt[0])
+    iv = Nd.iv
+    x1, x2, x3, xi1, xi2 = _chained(Nd.fv, r)
+    now = iv[r, I_REF_DELAY]
+    g = gap if gap < iv[r, I_STEPS_10] else iv[r, I_STEPS_10]
+    out = Nd.sf
+    took = retime_search(Ct.P[r], Ct.traj[r], Ct.ref2, x1, x2, x3, xi1, xi2, k, now, Nd.fv[r, F_DT],
+                         iv[r, I_STRIDE_001], g + iv[r, I_STEPS_2], out)
+    best_d = np.int64(out[0])
     if took:
-        iv[I_REF_DELAY] = best_d
-        _event(N, k, EV_RETIME, best_d, 0, st.rt[1], st.rt[2])
+        iv[r, I_REF_DELAY] = best_d
+        _event(iv, Nd.ev, Nd.evf, r, k, EV_RETIME, best_d, 0, out[1], out[2])
         return True
-    if st.rt[2] >= 1.0 and st.rt[1] >= 0.9:
-        _event(N, k, EV_RETIME_WAIT, 0, 0, 0.0, 0.0)
+    if out[2] >= 1.0 and out[1] >= 0.9:
+        _event(iv, Nd.ev, Nd.evf, r, k, EV_RETIME_WAIT, 0, 0, 0.0, 0.0)
     return False
 
 
-@njit(cache=True, nogil=True)
-def _restart(N, k):
-    """The controller missed steps: restart the velocity difference, make the next exchange a key-frame."""
-    st = N.st
-    iv = st.iv
-    _reset_filter(N)
-    st.counts[N_RESTARTS] += 1
-    gap = k - iv[I_CTRL_STEP] - 1
-    lim = iv[I_NBR_TIMEOUT] if iv[I_NBR_TIMEOUT] > iv[I_PERIOD] else iv[I_PERIOD]
-    if iv[I_HAS_SENDER] and gap > lim:
-        sender_force_keyframe(N.ws)  # a long outage: whatever the receivers hold, start afresh
-    _event(N, k, EV_RESTART, gap, 0, 0.0, 0.0)
-    if iv[I_RETIME]:
-        _retime(N, k, gap)
-
-
-@njit(cache=True, nogil=True)
-def _compute(N, L, k):
-    st = N.st
-    iv = st.iv
-    fv = st.fv
-    c = N.ctl
-    if k - iv[I_CTRL_STEP] > iv[I_MAX_GAP] + 1 or iv[I_SENSOR_TIMEOUT]:  # (rare)
-        if iv[I_CTRL_STEP] >= 0 and k - iv[I_CTRL_STEP] - 1 > iv[I_MAX_GAP]:
-            _restart(N, k)
-        if iv[I_SENSOR_TIMEOUT] and iv[I_MEAS_STEP] == k:
-            iv[I_SENSOR_TIMEOUT] = 0
-            _event(N, k, EV_SENSOR_BACK, 0, 0, 0.0, 0.0)
-    d = iv[I_REF_DELAY]
-    t = (k - d) * fv[F_DT] if d else k * fv[F_DT]
-    status = step_kernel(t, fv[F_X], fv[F_Y], fv[F_TH], fv[F_V], fv[F_W], c.traj, c.ref, c.P, c.W, c.nbr_sum,
-                         fv[F_A_SUM], c.beta, c.xi_prev, c.varrho, iv[I_CTRL_K], iv[I_LEARN] != 0, c.axes,
-                         c.axes_n, c.gbuf, c.tel)
+@njit(**_JIT)
+def _control(Nd, Ct, WS, r, k):
+    """The controller step of step k on the node's measurement: (u_R, u_L), saturated, 0 V at a barrier."""
+    iv = Nd.iv
+    fv = Nd.fv
+    if k - iv[r, I_CTRL_STEP] > iv[r, I_MAX_GAP] + 1 or iv[r, I_SENSOR_TIMEOUT]:  # (rare)
+        if iv[r, I_CTRL_STEP] >= 0 and k - iv[r, I_CTRL_STEP] - 1 > iv[r, I_MAX_GAP]:
+            # the controller missed steps: restart the filter, a key-frame after a long outage, re-entry
+            _reset_filter(fv, Ct, r)
+            iv[r, N_RESTARTS] += 1
+            gap = k - iv[r, I_CTRL_STEP] - 1
+            lim = iv[r, I_NBR_TIMEOUT] if iv[r, I_NBR_TIMEOUT] > iv[r, I_PERIOD] else iv[r, I_PERIOD]
+            if iv[r, I_HAS_SENDER] and gap > lim:
+                WS.v[r, S_FORCE_KEY] = 1
+            _event(iv, Nd.ev, Nd.evf, r, k, EV_RESTART, gap, 0, 0.0, 0.0)
+            if iv[r, I_RETIME]:
+                _retime(Nd, Ct, r, k, gap)
+        if iv[r, I_SENSOR_TIMEOUT] and iv[r, I_MEAS_STEP] == k:
+            iv[r, I_SENSOR_TIMEOUT] = 0
+            _event(iv, Nd.ev, Nd.evf, r, k, EV_SENSOR_BACK, 0, 0, 0.0, 0.0)
+    d = iv[r, I_REF_DELAY]
+    t = (k - d) * fv[r, F_DT] if d else k * fv[r, F_DT]
+    tel = Ct.tel[r]
+    status = step_kernel(t, fv[r, F_X], fv[r, F_Y], fv[r, F_TH], fv[r, F_V], fv[r, F_W], Ct.traj[r], Ct.ref[r],
+                         Ct.P[r], Ct.W[r], Ct.nbr_sum[r], fv[r, F_A_SUM], Ct.beta[r], Ct.xi_prev[r], Ct.varrho[r],
+                         iv[r, I_CTRL_K], iv[r, I_LEARN] != 0, Ct.axes, Ct.axes_n, Ct.gbuf[r], tel)
+    zm = F_ZMAX
     if status:
-        st.counts[N_VIOL] += 1
-        if not iv[I_VIOLATING]:
-            _event(N, k, EV_VIOLATION, status, 0, t, 0.0)
-            iv[I_VIOL_SINCE] = k
-        iv[I_VIOLATING] = 1
-        if iv[I_RETIME]:
-            stride = iv[I_STRIDE_01]
-            if (k - iv[I_VIOL_SINCE]) % stride == stride - 1 and _retime(N, k, k - iv[I_VIOL_SINCE]):
-                _reset_filter(N)
+        iv[r, N_VIOL] += 1
+        if not iv[r, I_VIOLATING]:
+            _event(iv, Nd.ev, Nd.evf, r, k, EV_VIOLATION, status, 0, t, 0.0)
+            iv[r, I_VIOL_SINCE] = k
+        iv[r, I_VIOLATING] = 1
+        if iv[r, I_RETIME]:
+            stride = iv[r, I_STRIDE_01]
+            if (k - iv[r, I_VIOL_SINCE]) % stride == stride - 1 and _retime(Nd, Ct, r, k, k - iv[r, I_VIOL_SINCE]):
+                _reset_filter(fv, Ct, r)
         uR = 0.0
         uL = 0.0
         for i in range(4):  # fmax: NaN (not computed) keeps the other maximum
-            v = c.tel[4 + i]
-            if v == v and (v > st.z_max[i] or st.z_max[i] != st.z_max[i]):
-                st.z_max[i] = v
+            v = tel[4 + i]
+            z = fv[r, zm + i]
+            if v == v and (v > z or z != z):
+                fv[r, zm + i] = v
     else:
-        iv[I_CTRL_K] += 1
-        if iv[I_VIOLATING]:
-            iv[I_VIOLATING] = 0
-            _event(N, k, EV_RESUME_BARRIER, 0, 0, 0.0, 0.0)
+        iv[r, I_CTRL_K] += 1
+        if iv[r, I_VIOLATING]:
+            iv[r, I_VIOLATING] = 0
+            _event(iv, Nd.ev, Nd.evf, r, k, EV_RESUME_BARRIER, 0, 0, 0.0, 0.0)
         for i in range(4):  # maximum: NaN propagates
-            v = c.tel[4 + i]
-            if v > st.z_max[i] or v != v:
-                st.z_max[i] = v
-        uR = c.tel[10]
-        uL = c.tel[11]
-    iv[I_CTRL_STEP] = k
+            v = tel[4 + i]
+            if v > fv[r, zm + i] or v != v:
+                fv[r, zm + i] = v
+        uR = tel[10]
+        uL = tel[11]
+    iv[r, I_CTRL_STEP] = k
     if not (math.isfinite(uR) and math.isfinite(uL)):
         uR = 0.0
         uL = 0.0
-    lim = fv[F_U_LIMIT]
+    lim = fv[r, F_U_LIMIT]
     if abs(uR) > lim or abs(uL) > lim:
-        st.counts[N_SAT] += 1
+        iv[r, N_SAT] += 1
         uR = min(max(uR, -lim), lim)
         uL = min(max(uL, -lim), lim)
-    _act(N, L, k, uR, uL)
+    return uR, uL
 
 
-@njit(cache=True, nogil=True)
-def _act(N, L, k, uR, uL):
+@njit(**_JIT)
+def _act(Nd, Ct, WS, KW, KC, OUT, L, r, k, uR, uL):
     """Send the command of step k and do the step's periodic work (weights, heartbeat, timeouts)."""
-    st = N.st
-    iv = st.iv
-    fv = st.fv
-    r = iv[I_INDEX]
-    fv[F_UR] = uR
-    fv[F_UL] = uL
-    iv[I_DONE_STEP] = k
-    buf = st.buf
-    n = encode_command(L, r, k, uR, uL, buf)
+    iv = Nd.iv
+    fv = Nd.fv
+    fv[r, F_UR] = uR
+    fv[r, F_UL] = uL
+    iv[r, I_DONE_STEP] = k
+    buf = Nd.sb
+    flags = L.scal[10]
+    rob = iv[r, I_INDEX]  # the robot (row r of the arrays is this process's r-th node)
+    n = encode_command(L, rob, k, uR, uL, buf)
     if n > 0:
-        if iv[I_AUTH]:  # MAC over ID (2 bytes LE) + the 8-byte PDU, truncated, zero-padded (bus.secoc)
-            fid = L.msg[L.kind_msg[1, r + 1], 0]
+        if iv[r, I_AUTH]:  # MAC over ID (2 bytes LE) + the 8-byte PDU, truncated, zero-padded (bus.secoc)
+            fid = iv[r, I_CMD_ID]
             m = buf[64:]
             m[0] = fid & 0xFF
             m[1] = (fid >> 8) & 0xFF
             for j in range(8):
                 m[2 + j] = buf[j]
-            hmac_sha256(N.kc, m, 0, 10, m, 16)
-            mb = iv[I_MAC_BYTES]
+            hmac_sha256(KC, m, 0, 10, m, 16)
+            mb = iv[r, I_MAC_BYTES]
             for j in range(8):
                 buf[8 + j] = m[16 + j] if j < mb else 0
-        _send(N, L, L.msg[L.kind_msg[1, r + 1], 0], n, buf)
-        st.counts[N_CMDS] += 1
-    t = k * fv[F_DT]
-    if iv[I_HAS_ACC] and fv[F_ACC_T1] <= t <= fv[F_ACC_T2]:
-        A = N.ctl.acc_sum
-        W = N.ctl.W
+        frames_append(OUT, iv[r, I_CMD_ID], flags, n, buf, rob, 0, 0)
+        iv[r, N_CMDS] += 1
+    t = k * fv[r, F_DT]
+    if iv[r, I_HAS_ACC] and fv[r, F_ACC_T1] <= t <= fv[r, F_ACC_T2]:
+        A = Ct.acc_sum[r]
+        W = Ct.W[r]
         for i in range(A.shape[0]):
             for c in range(A.shape[1]):
                 A[i, c] += W[i, c]
-        iv[I_ACC_COUNT] += 1
-    if k >= iv[I_NBR_CHECK]:
-        _check_neighbours(N, k)
-    if iv[I_HAS_SENDER] and iv[I_PERIOD] > 0 and k % iv[I_PERIOD] == iv[I_OFFSET]:
-        out = N.out
-        n0 = out.n[0]
-        status = sender_encode(N.ws, N.wcfg, N.ctl.W, out, 0, N.kw)
+        iv[r, I_ACC_COUNT] += 1
+    if k >= iv[r, I_NBR_CHECK]:
+        _check_neighbours(Nd, Ct, r, k)
+    if iv[r, I_HAS_SENDER] and iv[r, I_PERIOD] > 0 and k % iv[r, I_PERIOD] == iv[r, I_OFFSET]:
+        n0 = OUT.n[0]
+        cfg, S = _sender(WS, r)
+        status = sender_encode(S, cfg, Ct.W[r], OUT, 0, KW)
         if status != E_OK:
-            st.counts[N_WENC_ERR] += 1
-            if st.counts[N_WENC_ERR] == 1:
-                _event(N, k, EV_WEIGHTS_NOT_SENT, status, 0, 0.0, 0.0)
+            iv[r, N_WENC_ERR] += 1
+            if iv[r, N_WENC_ERR] == 1:
+                _event(iv, Nd.ev, Nd.evf, r, k, EV_WEIGHTS_NOT_SENT, status, 0, 0.0, 0.0)
         else:
-            nd = out.n[0] - n0
-            np_ = 0
-            if nd > 0 and fv[F_PARITY] > 0:
-                np_ = parity_count(nd, fv[F_PARITY])
-                if np_ > 0 and fec_parity(out, n0, nd, np_, N.wcfg) < 0:
-                    np_ = 0
-                st.counts[N_PARITY] += np_
-            total = nd + np_
+            nd = OUT.n[0] - n0
+            npar = 0
+            if nd > 0 and fv[r, F_PARITY] > 0:
+                npar = parity_count(nd, fv[r, F_PARITY])
+                if npar > 0 and fec_parity(OUT, n0, nd, npar, cfg) < 0:
+                    npar = 0
+                iv[r, N_PARITY] += npar
+            total = nd + npar
             if total:
-                st.counts[N_WEX] += 1
-                st.counts[N_WFRAMES] += total
-                v = N.ws.v
-                j = iv[I_WSENT_N]
-                if j < st.wsent.shape[0]:
-                    st.wsent[j, 0] = k
-                    st.wsent[j, 1] = v[L_SEQ]
-                    st.wsent[j, 2] = v[L_FMT]
-                    st.wsent[j, 3] = total
-                    st.wsent[j, 4] = total - v[L_FRAMES]
-                    st.wsent[j, 5] = v[L_TRUNCATED]
-                    iv[I_WSENT_N] = j + 1
+                iv[r, N_WEX] += 1
+                iv[r, N_WFRAMES] += total
+                v = WS.v[r]
+                j = iv[r, I_WSENT_N]
+                if j < Nd.wsent.shape[1]:
+                    w = Nd.wsent[r, j]
+                    w[0] = k
+                    w[1] = v[L_SEQ]
+                    w[2] = v[L_FMT]
+                    w[3] = total
+                    w[4] = total - v[L_FRAMES]
+                    w[5] = v[L_TRUNCATED]
+                    iv[r, I_WSENT_N] = j + 1
                 else:
-                    st.counts[N_WLOG_DROPPED] += 1
-    hb = iv[I_HB_PERIOD]
-    if hb > 0 and k % hb == iv[I_OFFSET] % hb:
+                    iv[r, N_WLOG_DROPPED] += 1
+    hb = iv[r, I_HB_PERIOD]
+    if hb > 0 and k % hb == iv[r, I_OFFSET] % hb:
         rej = 0
-        for i in range(st.rejects.shape[0]):
-            rej += st.rejects[i]
-        state = 3 if (iv[I_VIOLATING] or iv[I_SENSOR_TIMEOUT]) else 2  # HB_STATES fault / running
-        n = encode_heartbeat(L, r, k, state, rej if rej < 0xFFFF else 0xFFFF, buf)
+        for i in range(Nd.rej.shape[1]):
+            rej += Nd.rej[r, i]
+        state = 3 if (iv[r, I_VIOLATING] or iv[r, I_SENSOR_TIMEOUT]) else 2  # HB_STATES fault / running
+        n = encode_heartbeat(L, rob, k, state, rej if rej < 0xFFFF else 0xFFFF, buf)
         if n > 0:
-            _send(N, L, L.msg[L.kind_msg[4, r + 1], 0], n, buf)
+            frames_append(OUT, iv[r, I_HB_ID], flags, n, buf, rob, 0, 0)
 
 
-@njit(cache=True, nogil=True)
-def _check_neighbours(N, k):
-    st = N.st
-    iv = st.iv
-    T = iv[I_NBR_TIMEOUT]
-    nxt = NEVER
-    o = 0
-    while o < iv[I_N_ORDER]:  # the present neighbours in join order (the former dict order)
-        p = st.nbr_order[o]
-        seen = st.nbr_seen[p] if st.nbr_seen[p] >= 0 else k
-        if k - seen > T:
-            _drop_neighbour(N, p)  # removes slot o: the next one moves up
-            st.nbr_dropped[p] = 1
-            st.counts[N_DROPS] += 1
-            _event(N, k, EV_DROP, st.nbr_robot[p], k - seen, 0.0, 0.0)
-            continue
-        if seen + T + 1 < nxt:
-            nxt = seen + T + 1
-        o += 1
-    iv[I_NBR_CHECK] = nxt
+@njit(**_JIT)
+def _weights_in(Nd, Ct, WR, KW, r, p, dlen, data):
+    """A neighbour's weight frame into the node's receiver (through its erasure decoder)."""
+    cfg, R, D = _receiver(WR, r)
+    O = _Outcomes(WR.on, WR.orows)
+    if Nd.iv[r, I_HAS_FEC]:  # the erasure decoder in front of the receiver (bus.fec.ErasureDecoder's order)
+        if fec_take(D, cfg, p, data, dlen) != FT_PARITY:
+            receiver_feed(R, cfg, p, data, dlen, O, KW)
+        for i in range(D.nout[0]):
+            receiver_feed(R, cfg, p, D.out[i], cfg.length, O, KW)
+    else:
+        receiver_feed(R, cfg, p, data, dlen, O, KW)
+    _take_outcomes(Nd, Ct, WR, r)
+
+
+# ------------------------------------------------------------------------------------- the entry
+
+@njit(**_JIT)
+def node_handle(Nd, Ct, WS, WR, KW, KC, OUT, L, r, timer_step, fid, flags, dlen, data):
+    """Node r takes one frame (timer_step < 0) or the sensor deadline of step `timer_step`."""
+    iv = Nd.iv
+    k = -1  # the step the node answers now (-1: none)
+    zero = False  # answer it with 0 V without a controller step (no measurement)
+    if timer_step >= 0:
+        s = timer_step
+        if iv[r, I_DONE_STEP] >= s or iv[r, I_SYNC_STEP] != s:
+            return  # answered already, or a newer SYNC superseded it
+        age = s - iv[r, I_MEAS_STEP]
+        if iv[r, I_MEAS_STEP] >= 0 and age <= iv[r, I_HOLD]:
+            iv[r, N_HOLDS] += 1
+        else:
+            iv[r, N_TIMEOUT_STEPS] += 1
+            if not iv[r, I_SENSOR_TIMEOUT]:
+                iv[r, I_SENSOR_TIMEOUT] = 1
+                _event(iv, Nd.ev, Nd.evf, r, s, EV_NO_SENSOR, age, 0, 0.0, 0.0)
+            zero = True
+        k = s
+    elif fid == iv[r, I_SYNC_ID]:
+        code = decode(L, fid, flags, dlen, data, Nd.si, Nd.sf)
+        if code != 0:
+            Nd.rej[r, code - 1] += 1
+            return
+        s = Nd.si[0]
+        iv[r, I_SYNC_STEP] = s
+        if s > iv[r, I_DONE_STEP]:
+            if iv[r, I_MEAS_STEP] == s:  # the sensor frame came first
+                k = s
+            elif s - iv[r, I_DONE_STEP] <= iv[r, I_WINDOW]:
+                iv[r, I_TMR_PENDING] = 1
+                iv[r, I_TMR_DELAY] = iv[r, I_WAIT_NS]
+                iv[r, I_TMR_STEP] = s
+    elif fid == iv[r, I_SENSOR_ID]:
+        code = decode(L, fid, flags, dlen, data, Nd.si, Nd.sf)
+        if code != 0:
+            Nd.rej[r, code - 1] += 1
+            return
+        s = Nd.si[SENS_STEP]
+        if s <= iv[r, I_MEAS_STEP]:
+            iv[r, N_STALE_SENS] += 1
+            return
+        if s != iv[r, I_SYNC_STEP] and s - iv[r, I_MEAS_STEP] > iv[r, I_WINDOW]:
+            iv[r, N_IMPL_SENS] += 1
+            return
+        fv = Nd.fv
+        fv[r, F_X] = Nd.sf[SENS_X]
+        fv[r, F_Y] = Nd.sf[SENS_Y]
+        fv[r, F_TH] = Nd.sf[SENS_THETA]
+        fv[r, F_V] = Nd.sf[SENS_V]
+        fv[r, F_W] = Nd.sf[SENS_OMEGA]
+        iv[r, I_MEAS_STEP] = s
+        if s > iv[r, I_DONE_STEP]:
+            if s > iv[r, I_SYNC_STEP]:  # SYNC(s) lost or late: the sensor frame carries the step
+                iv[r, I_SYNC_STEP] = s
+            k = s
+    else:
+        p = Nd.slot[r, fid] if 0 <= fid < 2048 else -1
+        if p >= 0:
+            if iv[r, I_HAS_RX] and not (flags & _NOT_DATA):  # extended, remote, error frames: not weights
+                _weights_in(Nd, Ct, WR, KW, r, p, dlen, data)
+            return
+        m = L.id_msg[fid] if 0 <= fid < 2048 else -1
+        if m < 0:
+            Nd.rej[r, 0] += 1  # unknown_id
+        else:
+            iv[r, N_IGNORED] += 1
+        return
+    if k < 0:
+        return
+    uR = 0.0
+    uL = 0.0
+    if not zero:
+        uR, uL = _control(Nd, Ct, WS, r, k)
+    _act(Nd, Ct, WS, KW, KC, OUT, L, r, k, uR, uL)
 
 
 _BARRIER = ("z1", "z2", "z3")
@@ -581,26 +621,19 @@ _NOT_SENT = {1: "weights must have the configured shape", 2: "weights contain Na
 
 
 def node_events(dt: float) -> dict:
-    """The texts of the node's event codes (`cosim.step.events.format_events`)."""
-    from .events import TIME_STEP
-
+    """The texts of the node's event codes: code -> (row, vals) -> (text, level)."""
     return {
-        EV_NO_SENSOR: (TIME_STEP, lambda r, v: (f"no sensor frame for {int(r[2])} steps: commanding 0 V", "WARN")),
-        EV_RESUME_BARRIER: (TIME_STEP, lambda r, v: ("errors back inside the barriers: control resumes", "INFO")),
-        EV_VIOLATION: (TIME_STEP, lambda r, v: (f"barrier violation ({_BARRIER[int(r[2]) - 1]} reached its barrier at "
-                                                f"t = {v[0]:.4f} s): commanding 0 V", "ERROR")),
-        EV_SENSOR_BACK: (TIME_STEP, lambda r, v: ("sensor frames back: control resumes", "INFO")),
-        EV_RESTART: (TIME_STEP, lambda r, v: (f"controller restarts after {int(r[2])} missed steps", "WARN")),
-        EV_RETIME: (TIME_STEP, lambda r, v: (f"re-entry: reference delayed by {int(r[2]) * dt:.3f} s "
-                                             f"(max |z|/l_e {v[0]:.2f} instead of {v[1]:.2f})", "INFO")),
-        EV_RETIME_WAIT: (TIME_STEP, lambda r, v: ("re-entry: no reference delay puts the robot inside its barriers: "
-                                                  "waiting", "WARN")),
-        EV_WEIGHTS_NOT_SENT: (TIME_STEP, lambda r, v: (f"weights not sent: {_NOT_SENT.get(int(r[2]), 'error')}",
-                                                       "ERROR")),
-        EV_REJOIN: (TIME_STEP, lambda r, v: (f"neighbour robot {int(r[2]) + 1} rejoins the consensus", "INFO")),
-        EV_DROP: (TIME_STEP, lambda r, v: (f"neighbour robot {int(r[2]) + 1} dropped from the consensus "
-                                           f"(no verified weights for {int(r[3]) * dt:.2f} s)", "WARN")),
+        EV_NO_SENSOR: lambda r, v: (f"no sensor frame for {int(r[2])} steps: commanding 0 V", "WARN"),
+        EV_RESUME_BARRIER: lambda r, v: ("errors back inside the barriers: control resumes", "INFO"),
+        EV_VIOLATION: lambda r, v: (f"barrier violation ({_BARRIER[int(r[2]) - 1]} reached its barrier at "
+                                    f"t = {v[0]:.4f} s): commanding 0 V", "ERROR"),
+        EV_SENSOR_BACK: lambda r, v: ("sensor frames back: control resumes", "INFO"),
+        EV_RESTART: lambda r, v: (f"controller restarts after {int(r[2])} missed steps", "WARN"),
+        EV_RETIME: lambda r, v: (f"re-entry: reference delayed by {int(r[2]) * dt:.3f} s "
+                                 f"(max |z|/l_e {v[0]:.2f} instead of {v[1]:.2f})", "INFO"),
+        EV_RETIME_WAIT: lambda r, v: ("re-entry: no reference delay puts the robot inside its barriers: waiting", "WARN"),
+        EV_WEIGHTS_NOT_SENT: lambda r, v: (f"weights not sent: {_NOT_SENT.get(int(r[2]), 'error')}", "ERROR"),
+        EV_REJOIN: lambda r, v: (f"neighbour robot {int(r[2]) + 1} rejoins the consensus", "INFO"),
+        EV_DROP: lambda r, v: (f"neighbour robot {int(r[2]) + 1} dropped from the consensus "
+                               f"(no verified weights for {int(r[3]) * dt:.2f} s)", "WARN"),
     }
-
-
-NODE_EVENTS = node_events

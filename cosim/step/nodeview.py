@@ -1,60 +1,60 @@
-"""The compiled controller node as an object: construction from a scenario, the real-time entry
+"""The compiled controller nodes as objects: construction from a scenario, the real-time entry
 (`on_message`), the counters, events and weight logs for the records, checkpoints.
 
-`make_node(sc, r, send, timer=..., knowledge=...)` builds robot r's node (`cosim.step.node.Node`:
-its arrays) and returns `ControllerNode`, which the lockstep chunk uses through `.N` and a
-real-time controller process through `on_message(msg)`: the frame goes to the compiled
-`node_on_frame`, and what the node sends comes back through `send(msg)` (python-can
-messages), in order, before `on_message` returns; a sensor deadline through
-`timer(delay_ns, step)`, which calls `on_sensor_deadline(step)` when due.
+`NodeSet(sc, robots, ...)` builds the stacked arrays of the nodes of `robots` (every robot in
+lockstep; one in a real-time controller process); `nodes[i]` is a `ControllerNode`, the view
+of row i. A real-time process calls `on_message(msg)`: the frame goes to the compiled
+`node_handle`, and what the node sends comes back through `send(msg)` (python-can messages),
+in order, before `on_message` returns; a sensor deadline through `timer(delay_ns, step)`,
+which calls `on_sensor_deadline(step)` when due.
 """
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
-from wmr_cosim.bus.catalog import REJECT_REASONS, Catalog
+from wmr_cosim.bus.catalog import REJECT_REASONS
 from wmr_cosim.bus.compiled import weights as cw
 from wmr_cosim.bus.compiled.codec import compile_layouts
 from wmr_cosim.bus.compiled.fec import F_REBUILT_ARRAYS, F_REBUILT_FRAMES, make_fec
 from wmr_cosim.bus.compiled.frames import flags_of, make_frames, to_messages
 from wmr_cosim.bus.compiled.sha256 import make_hmac_key, make_sha256
-from wmr_cosim.bus.compiled.weights_rx import OUTCOMES, make_outcomes, make_receiver, rejects_dict
+from wmr_cosim.bus.compiled.weights_rx import OUTCOMES, WEIGHT_REJECT_REASONS, make_receiver
 from wmr_cosim.bus.weights import FMT_NAMES, ExchangeStats
-from wmr_cosim.controller import AdaptiveController, KnowledgeAccumulator
+from wmr_cosim.controller import AdaptiveController
 from wmr_cosim.controller.fast import T_CODE
+from wmr_cosim.controller.trajectory import REF_SIZE
 from wmr_cosim.timebase import period_steps, steps
 
 from . import node as kn
-from .events import events_state, format_events, load_events_state, make_events
 
-__all__ = ["ControllerNode", "make_node", "U_LIMIT", "MAX_EVENTS", "OUT_REFUSED"]
+__all__ = ["NodeSet", "ControllerNode", "U_LIMIT", "MAX_EVENTS", "OUT_REFUSED"]
 
 U_LIMIT = 65.5  # |u| the command frame can carry [V] (DBC range 65.534 V)
 MAX_EVENTS = 10_000  # per node; later events are counted, not kept
 OUT_BUFFER = 640  # frames one node call can send: a command, a float32 array with parity, a heartbeat
 OUT_REFUSED = kn.OUT_REFUSED
-
-
-class _Counts(dict):
-    """`node.counts` of the former Python node: a dict view of the compiled counters (read-only copy)."""
+_SENDER_FIELDS = cw.SenderConfig._fields
+_RECEIVER_SCALARS = tuple(f for f in cw.ReceiverConfig._fields if f not in ("senders", "fids", "id_slot"))
+assert len(_SENDER_FIELDS) == kn.N_SCFG and len(_RECEIVER_SCALARS) == kn.N_RCFG
 
 
 class _Sender:
-    """What the records read of the weight sender (`WeightSender`'s attributes)."""
+    """What the records read of a node's weight sender (`WeightSender`'s attributes)."""
 
-    def __init__(self, node: "ControllerNode", encoding: str):
-        self._n = node
+    def __init__(self, ns: "NodeSet", i: int, encoding: str):
+        self._ns, self._i = ns, i
         self.encoding = encoding
 
     @property
     def last(self) -> ExchangeStats | None:
-        return cw.last_stats(self._n.N.ws)
+        ns, i = self._ns, self._i
+        return cw.last_stats(cw.SenderState(ns.WS.v[i], *([None] * 9)))
 
     def force_keyframe(self) -> None:
-        self._n.N.ws.v[cw.S_FORCE_KEY] = 1
+        self._ns.WS.v[self._i, cw.S_FORCE_KEY] = 1
 
 
 class _Rejects:
@@ -62,7 +62,7 @@ class _Rejects:
         self._d = d
 
     def as_dict(self) -> dict:
-        return dict(sorted(self._d.items()))
+        return dict(sorted((k, v) for k, v in self._d.items() if v))
 
     @property
     def total(self) -> int:
@@ -73,40 +73,41 @@ class _Rejects:
 
 
 class _Receiver:
-    def __init__(self, node: "ControllerNode", senders: tuple[int, ...]):
-        self._n = node
+    def __init__(self, ns: "NodeSet", i: int, senders: tuple[int, ...]):
+        self._ns, self._i = ns, i
         self.senders = senders
 
     @property
     def rejects(self) -> _Rejects:
-        return _Rejects(rejects_dict(self._n.N.wr))
+        a = self._ns.WR.rejects[self._i]
+        return _Rejects({name: int(a[j]) for j, name in enumerate(WEIGHT_REJECT_REASONS)})
 
 
 class _Fec:
-    def __init__(self, node: "ControllerNode"):
-        self._n = node
+    def __init__(self, ns: "NodeSet", i: int):
+        self._ns, self._i = ns, i
 
     @property
     def rebuilt_arrays(self) -> int:
-        return int(self._n.N.fec.counts[F_REBUILT_ARRAYS])
+        return int(self._ns.WR.fcounts[self._i, F_REBUILT_ARRAYS])
 
     @property
     def rebuilt_frames(self) -> int:
-        return int(self._n.N.fec.counts[F_REBUILT_FRAMES])
+        return int(self._ns.WR.fcounts[self._i, F_REBUILT_FRAMES])
 
 
 class _Acc:
-    def __init__(self, node: "ControllerNode", t1: float, t2: float):
-        self._n = node
+    def __init__(self, ns: "NodeSet", i: int, t1: float, t2: float):
+        self._ns, self._i = ns, i
         self.t1, self.t2 = t1, t2
 
     @property
     def count(self) -> int:
-        return int(self._n.N.st.iv[kn.I_ACC_COUNT])
+        return int(self._ns.Nd.iv[self._i, kn.I_ACC_COUNT])
 
     @property
     def sum(self) -> np.ndarray:
-        return self._n.N.ctl.acc_sum
+        return self._ns.Ct.acc_sum[self._i]
 
     def mean(self) -> np.ndarray:
         if self.count == 0:
@@ -114,282 +115,318 @@ class _Acc:
         return self.sum / self.count
 
 
-def _weight_log_size(sc, r: int, neighbours) -> tuple[int, int]:
-    """Initial rows of the weight logs (they grow between chunks, up to MAX_WEIGHT_LOG)."""
-    ex = sc.run.n_steps // max(1, period_steps(sc.bus.weight_period, sc.run.dt)) + 2
-    return min(kn.MAX_WEIGHT_LOG, ex + 16), min(kn.MAX_WEIGHT_LOG, ex * max(1, len(neighbours)) * 2 + 64)
-
-
 class ControllerNode:
-    """One robot's compiled node (module docstring)."""
+    """Row i of a `NodeSet`: one robot's compiled node (module docstring)."""
 
-    def __init__(self, index: int, ctrl: AdaptiveController, catalog: Catalog, dt: float, *,
-                 neighbours: tuple[int, ...] = (), sender_cfg=None, encoding: str = "float16",
-                 weight_period_steps: int = 0, weight_offset: int = 0,
-                 knowledge_window: tuple[float, float] | None = None, heartbeat_period_steps: int = 0,
-                 send: Callable | None = None, timer: Callable | None = None, sensor_wait_ns: int = 0,
-                 sensor_hold_steps: int = 0, neighbour_timeout_steps: int = 0, weight_parity: float = 0.0,
-                 reentry: str = "wait", secoc=None, u_limit: float = U_LIMIT, log_rows: tuple[int, int] = (64, 256)):
-        if reentry not in ("wait", "retime"):
-            raise ValueError(f"reentry must be 'wait' or 'retime', got {reentry!r}")
-        if ctrl._fast is None:
-            raise ValueError("the compiled node needs the numba controller kernel (backend='numba')")
-        if ctrl._fast.traj[T_CODE] == 0.0:
-            raise ValueError("the compiled node needs a trajectory the kernel evaluates (a scenario kind)")
-        self.index = r = int(index)
+    def __init__(self, ns: "NodeSet", i: int, ctrl: AdaptiveController, robot: int, neighbours: tuple[int, ...],
+                 encoding: str, period: int):
+        self.ns, self.i = ns, i
+        self.index = robot
         self.ctrl = ctrl
-        self.cat = catalog
-        self.L = compile_layouts(catalog)
-        self.dt = dt
-        self.neighbours = tuple(neighbours)
-        self.send = send
-        self.timer = timer
-        self.secoc = secoc
-        self.period = int(weight_period_steps)
-        self.reentry = reentry
-        self.parity = float(weight_parity)
-        learn = ctrl.learn
-        N, cols = ctrl.W.shape
-        P = len(self.neighbours)
-        iv = np.zeros(kn.N_IV, np.int64)
-        iv[kn.I_INDEX] = r
-        iv[kn.I_SYNC_ID] = catalog.frame_id("sync")
-        iv[kn.I_SENSOR_ID] = catalog.frame_id("sensor", r)
-        iv[kn.I_PERIOD] = self.period
-        iv[kn.I_OFFSET] = int(weight_offset)
-        iv[kn.I_HB_PERIOD] = int(heartbeat_period_steps)
-        iv[kn.I_WAIT_NS] = int(sensor_wait_ns)
-        hold = int(sensor_hold_steps)
-        iv[kn.I_HOLD] = hold
-        iv[kn.I_WINDOW] = hold + 2
-        iv[kn.I_MAX_GAP] = max(1, hold)
-        iv[kn.I_NBR_TIMEOUT] = int(neighbour_timeout_steps)
-        iv[kn.I_RETIME] = 1 if reentry == "retime" else 0
-        iv[kn.I_LEARN] = 1 if learn else 0
-        iv[kn.I_HAS_SENDER] = 1 if sender_cfg is not None else 0
-        iv[kn.I_HAS_RX] = 1 if (P and learn) else 0
-        iv[kn.I_HAS_FEC] = 1 if (P and learn and self.parity > 0) else 0
-        iv[kn.I_HAS_ACC] = 1 if (knowledge_window is not None and learn) else 0
-        iv[kn.I_AUTH] = 1 if secoc is not None else 0
-        iv[kn.I_MAC_BYTES] = secoc.mac_bytes if secoc is not None else 8
-        iv[kn.I_STRIDE_01] = period_steps(0.1, dt)
-        iv[kn.I_STRIDE_001] = period_steps(0.01, dt)
-        iv[kn.I_STEPS_10] = steps(10.0, dt)
-        iv[kn.I_STEPS_2] = steps(2.0, dt)
-        iv[kn.I_N_NBR] = P
-        iv[[kn.I_SYNC_STEP, kn.I_MEAS_STEP, kn.I_DONE_STEP, kn.I_CTRL_STEP]] = -1
-        iv[kn.I_NBR_CHECK] = kn.NEVER
-        iv[kn.I_VIOL_SINCE] = -1
-        fv = np.zeros(kn.N_FV)
-        fv[kn.F_DT] = dt
-        fv[kn.F_U_LIMIT] = min(float(u_limit), U_LIMIT)
-        fv[kn.F_PARITY] = self.parity
-        if knowledge_window is not None:
-            fv[kn.F_ACC_T1], fv[kn.F_ACC_T2] = knowledge_window
-        slot = np.full(2048, -1, np.int16)
-        for p, j in enumerate(self.neighbours):
-            slot[catalog.frame_id("weight", j)] = p
-        ws_rows, wr_rows = log_rows
-        st = kn.NodeState(iv, fv, np.zeros(len(kn.COUNT_KEYS), np.int64), np.zeros(4),
-                          np.zeros(len(REJECT_REASONS), np.int64), np.array(self.neighbours, np.int64).reshape(P),
-                          np.array([ctrl.a.get(j, 0.0) for j in self.neighbours], np.float64).reshape(P),
-                          np.zeros(P, np.uint8), np.zeros(P, np.int64), np.full(P, -1, np.int64),
-                          np.zeros(P, np.uint8), np.zeros((P, N, cols)), slot, np.zeros(16, np.int64), np.zeros(16),
-                          np.zeros(128, np.uint8), np.zeros(4), np.zeros((ws_rows, 6), np.int64),
-                          np.zeros((wr_rows, 5), np.int64))
-        k = ctrl._fast
-        from wmr_cosim.controller.trajectory import REF_SIZE
-
-        ctl = kn.Ctl(ctrl.W, ctrl.nbr_sum, ctrl.beta, ctrl.xi_prev, ctrl.varrho, ctrl.tel, k.traj, k.ref,
-                     np.zeros(REF_SIZE), k.P, k.axes, k.axes_n, k.gbuf, np.zeros((N, cols)))
-        if sender_cfg is not None:
-            wcfg, ws = sender_cfg
-        else:
-            wcfg, ws = cw.make_sender(r, (1, 1), "float16", catalog=catalog)
-        senders = self.neighbours if (P and learn) else ()
-        rcfg, wr = make_receiver(senders, (N, cols), catalog=catalog, secoc=secoc)
-        fec = make_fec(rcfg)
-        kw = cw.make_weight_mac(secoc)
-        kc = make_hmac_key(secoc.command_key) if secoc is not None else make_sha256()
-        self.N = kn.Node(st, ctl, wcfg, ws, rcfg, wr, fec, make_outcomes(64), kw, kc, make_events(MAX_EVENTS),
-                         make_frames(OUT_BUFFER))
-        self.sender = _Sender(self, encoding) if sender_cfg is not None else None
-        self.receiver = _Receiver(self, senders) if (P and learn) else None
-        self.fec = _Fec(self) if iv[kn.I_HAS_FEC] else None
-        self.acc = _Acc(self, *knowledge_window) if iv[kn.I_HAS_ACC] else None
-        self._event_table = kn.node_events(dt)
-        self._buf = np.zeros(64, np.uint8)
+        self.cat = ns.cat
+        self.dt = ns.dt
+        self.neighbours = neighbours
+        self.period = period
+        self.send: Callable | None = None
+        self.timer: Callable | None = None
+        iv = ns.Nd.iv[i]
+        self.sender = _Sender(ns, i, encoding) if iv[kn.I_HAS_SENDER] else None
+        self.receiver = _Receiver(ns, i, neighbours) if iv[kn.I_HAS_RX] else None
+        self.fec = _Fec(ns, i) if iv[kn.I_HAS_FEC] else None
+        fv = ns.Nd.fv[i]
+        self.acc = _Acc(ns, i, float(fv[kn.F_ACC_T1]), float(fv[kn.F_ACC_T2])) if iv[kn.I_HAS_ACC] else None
 
     # -- the real-time entry ------------------------------------------------------------------
     def interested(self) -> set[int]:
-        st = self.N.st
-        return {int(st.iv[kn.I_SYNC_ID]), int(st.iv[kn.I_SENSOR_ID]),
-                *(self.cat.frame_id("weight", j) for j in self.neighbours)}
+        iv = self.ns.Nd.iv[self.i]
+        return {int(iv[kn.I_SYNC_ID]), int(iv[kn.I_SENSOR_ID]), *(self.cat.frame_id("weight", j) for j in self.neighbours)}
 
     def on_message(self, msg) -> None:
         """Handle one received frame (never raises for bad frames: they are counted)."""
-        data = msg.data
-        n = len(data)
-        buf = self._buf
-        if n > 64:
-            buf[:] = np.frombuffer(bytes(data[:64]), np.uint8)
-        else:
-            buf[:n] = np.frombuffer(bytes(data), np.uint8)
-        kn.node_on_frame(self.N, self.L, int(msg.arbitration_id), flags_of(msg), n, buf)
-        self._emit()
+        self.ns.handle(self.i, -1, msg)
 
     def on_sensor_deadline(self, k: int) -> None:
-        kn.node_on_timer(self.N, self.L, int(k))
-        self._emit()
-
-    def _emit(self) -> None:
-        N = self.N
-        out = N.out
-        if out.n[0]:
-            msgs = to_messages(out, time_scale=0.0)
-            out.n[0] = 0
-            if self.send is not None:
-                for m in msgs:
-                    self.send(m)
-        iv = N.st.iv
-        if iv[kn.I_TMR_PENDING]:
-            iv[kn.I_TMR_PENDING] = 0
-            if self.timer is not None:
-                self.timer(int(iv[kn.I_TMR_DELAY]), int(iv[kn.I_TMR_STEP]))
+        self.ns.handle(self.i, int(k), None)
 
     # -- what the records read ------------------------------------------------------------------
-    def _i(self, i: int) -> int:
-        return int(self.N.st.iv[i])
+    def _v(self, col: int) -> int:
+        return int(self.ns.Nd.iv[self.i, col])
 
-    sync_step = property(lambda self: self._i(kn.I_SYNC_STEP))
-    meas_step = property(lambda self: self._i(kn.I_MEAS_STEP))
-    done_step = property(lambda self: self._i(kn.I_DONE_STEP))
-    ctrl_step = property(lambda self: self._i(kn.I_CTRL_STEP))
-    ref_delay_steps = property(lambda self: self._i(kn.I_REF_DELAY))
-    violating = property(lambda self: bool(self._i(kn.I_VIOLATING)))
-    sensor_timeout = property(lambda self: bool(self._i(kn.I_SENSOR_TIMEOUT)))
+    sync_step = property(lambda self: self._v(kn.I_SYNC_STEP))
+    meas_step = property(lambda self: self._v(kn.I_MEAS_STEP))
+    done_step = property(lambda self: self._v(kn.I_DONE_STEP))
+    ctrl_step = property(lambda self: self._v(kn.I_CTRL_STEP))
+    ref_delay_steps = property(lambda self: self._v(kn.I_REF_DELAY))
+    violating = property(lambda self: bool(self._v(kn.I_VIOLATING)))
+    sensor_timeout = property(lambda self: bool(self._v(kn.I_SENSOR_TIMEOUT)))
 
     @property
     def z_max(self) -> np.ndarray:
-        return self.N.st.z_max
+        return self.ns.Nd.fv[self.i, kn.F_ZMAX:kn.F_ZMAX + 4]
 
     @property
     def u(self) -> tuple[float, float]:
-        fv = self.N.st.fv
+        fv = self.ns.Nd.fv[self.i]
         return float(fv[kn.F_UR]), float(fv[kn.F_UL])
 
     @property
     def counts(self) -> dict:
-        return _Counts(zip(kn.COUNT_KEYS, (int(v) for v in self.N.st.counts)))
+        a = self.ns.Nd.iv[self.i, kn.C0:]
+        return dict(zip(kn.COUNT_KEYS, (int(v) for v in a)))
 
     @property
     def events(self) -> list[tuple[int, str, str]]:
         """(step, text, level) of every event kept."""
-        E = self.N.ev
-        steps = [int(k) for k in E.rows[:int(E.n[0]), 0]]
-        return [(k, text, level) for k, (_, text, level) in zip(steps, format_events(E, self._event_table, self.dt))]
+        Nd, i = self.ns.Nd, self.i
+        table = self.ns.event_table
+        out = []
+        for row, vals in zip(Nd.ev[i, :int(Nd.iv[i, kn.I_EV_N])], Nd.evf[i]):
+            text, level = table[int(row[1])](row, vals)
+            out.append((int(row[0]), text, level))
+        return out
 
     @property
     def weight_sent(self) -> list[tuple]:
-        st = self.N.st
+        Nd, i = self.ns.Nd, self.i
         return [(int(k), int(q), FMT_NAMES[int(f)], int(n), int(p), bool(tr))
-                for k, q, f, n, p, tr in st.wsent[:int(st.iv[kn.I_WSENT_N])]]
+                for k, q, f, n, p, tr in Nd.wsent[i, :int(Nd.iv[i, kn.I_WSENT_N])]]
 
     @property
     def weight_recv(self) -> list[tuple]:
-        st = self.N.st
+        Nd, i = self.ns.Nd, self.i
         return [(int(k), int(j), int(q), int(n), "refused" if o == OUT_REFUSED else OUTCOMES[int(o)])
-                for k, j, q, n, o in st.wrecv[:int(st.iv[kn.I_WRECV_N])]]
+                for k, j, q, n, o in Nd.wrecv[i, :int(Nd.iv[i, kn.I_WRECV_N])]]
 
     def rejects(self) -> dict[str, int]:
-        out = {REJECT_REASONS[i]: int(n) for i, n in enumerate(self.N.st.rejects) if n}
+        out = {REJECT_REASONS[j]: int(n) for j, n in enumerate(self.ns.Nd.rej[self.i]) if n}
         if self.receiver is not None:
             for key, n in self.receiver.rejects.as_dict().items():
                 out[f"weight_{key}"] = n
         return {k: v for k, v in out.items() if v}
 
-    def grow_logs(self) -> "ControllerNode":
-        """Double the weight logs that are short of room (between chunks; at most MAX_WEIGHT_LOG rows)."""
-        st = self.N.st
+
+def _log_rows(sc, neighbours) -> tuple[int, int]:
+    """Initial rows of the weight logs (they grow between chunks, up to MAX_WEIGHT_LOG)."""
+    ex = sc.run.n_steps // max(1, period_steps(sc.bus.weight_period, sc.run.dt)) + 2
+    return min(kn.MAX_WEIGHT_LOG, ex + 16), min(kn.MAX_WEIGHT_LOG, ex * max(1, len(neighbours)) * 2 + 64)
+
+
+class NodeSet:
+    """The compiled nodes of some robots of a scenario, their arrays stacked (module docstring)."""
+
+    def __init__(self, sc, robots: Sequence[int] | None = None, *, knowledge=None, send: Callable | None = None,
+                 timer: Callable | None = None):
+        from wmr_cosim.cosim.assembly import faults_of, make_catalog, make_secoc, node_timing, security_of
+
+        robots = list(range(sc.n_robots)) if robots is None else [int(r) for r in robots]
+        self.robots = robots
+        n_nodes = len(robots)
+        run, R, A = sc.run, sc.n_robots, sc.graph
+        self.dt = dt = run.dt
+        fc = faults_of(sc)
+        tm = node_timing(sc)
+        learning = run.learning
+        learn = learning != "static"
+        self.cat = cat = make_catalog(sc)
+        self.L = compile_layouts(cat)
+        self.secoc = secoc = make_secoc(sc)
+        cparams = replace(sc.controller, rho=sc.controller.rho if learning == "cooperative" else 0.0)
+        nbrs = [tuple(j for j in range(R) if A[r, j] != 0) if learning == "cooperative" else () for r in robots]
+        P = max([len(x) for x in nbrs] + [1])
+        ctrls = []
+        for r, nb in zip(robots, nbrs):
+            W0 = knowledge.for_robot(r) if (knowledge is not None and learning == "static") else None
+            c = AdaptiveController(cparams, sc.robots[r].make_trajectory(), dt, neighbours={j: A[r, j] for j in nb},
+                                   W0=W0, learn=learn, backend="numba")
+            if c._fast.traj[T_CODE] == 0.0:
+                raise ValueError(f"robots[{r}].trajectory: the compiled node evaluates the scenario kinds only")
+            ctrls.append(c)
+        N, cols = ctrls[0].W.shape
+        k0 = ctrls[0]._fast
+        G = k0.gbuf.shape[0]
+        Ct = kn.Ctls(np.zeros((n_nodes, N, cols)), np.zeros((n_nodes, N, cols)), np.zeros((n_nodes, N, cols)),
+                     np.zeros((n_nodes, 2)), np.zeros((n_nodes, 2)), np.zeros((n_nodes, 2)),
+                     np.zeros((n_nodes, ctrls[0].tel.shape[0])), np.zeros((n_nodes, k0.traj.shape[0])),
+                     np.zeros((n_nodes, REF_SIZE)), np.zeros(REF_SIZE), np.zeros((n_nodes, k0.P.shape[0])),
+                     np.zeros((n_nodes, G)), k0.axes.copy(), k0.axes_n.copy())
+        for i, c in enumerate(ctrls):  # the controllers' arrays become rows of the stacked ones
+            for name in ("W", "nbr_sum", "beta", "xi_prev", "varrho", "tel"):
+                getattr(Ct, name)[i] = getattr(c, name)
+                setattr(c, name, getattr(Ct, name)[i])
+            Ct.traj[i] = c._fast.traj
+            Ct.P[i] = c._fast.P
+            c._fast.ref = Ct.ref[i]
+            c._fast.gbuf = Ct.gbuf[i]
+        self.Ct = Ct
+        ws_rows = max(_log_rows(sc, nb)[0] for nb in nbrs)
+        wr_rows = max(_log_rows(sc, nb)[1] for nb in nbrs)
+        Nd = kn.Nodes(np.zeros((n_nodes, kn.N_IV), np.int64), np.zeros((n_nodes, kn.N_FV)),
+                      np.zeros((n_nodes, len(REJECT_REASONS)), np.int64), np.zeros((n_nodes, P, 5), np.int64),
+                      np.zeros((n_nodes, P)), np.zeros((n_nodes, P, N, cols)), np.full((n_nodes, 2048), -1, np.int16),
+                      np.zeros((n_nodes, ws_rows, 6), np.int64), np.zeros((n_nodes, wr_rows, 5), np.int64),
+                      np.zeros((n_nodes, MAX_EVENTS, 6), np.int64), np.zeros((n_nodes, MAX_EVENTS, 3)),
+                      np.zeros(32, np.int64), np.zeros(32), np.zeros(128, np.uint8))
+        self.Nd = Nd
+        period = tm.weight_period_steps
+        hold = int(fc.sensor_hold_steps)
+        for i, (r, nb, c) in enumerate(zip(robots, nbrs, ctrls)):
+            iv, fv = Nd.iv[i], Nd.fv[i]
+            iv[kn.I_INDEX] = r
+            iv[kn.I_SYNC_ID] = cat.frame_id("sync")
+            iv[kn.I_SENSOR_ID] = cat.frame_id("sensor", r)
+            iv[kn.I_CMD_ID] = cat.frame_id("command", r)
+            iv[kn.I_HB_ID] = cat.frame_id("heartbeat", r)
+            iv[kn.I_PERIOD] = period
+            iv[kn.I_OFFSET] = (r * period) // R
+            iv[kn.I_HB_PERIOD] = tm.heartbeat_period_steps
+            iv[kn.I_WAIT_NS] = tm.sensor_wait_ns
+            iv[kn.I_HOLD] = hold
+            iv[kn.I_WINDOW] = hold + 2
+            iv[kn.I_MAX_GAP] = max(1, hold)
+            iv[kn.I_NBR_TIMEOUT] = tm.neighbour_timeout_steps
+            iv[kn.I_RETIME] = 1 if fc.reentry == "retime" else 0
+            iv[kn.I_LEARN] = 1 if learn else 0
+            iv[kn.I_HAS_SENDER] = 1 if (learning == "cooperative" and R > 1) else 0
+            iv[kn.I_HAS_RX] = 1 if (nb and learn) else 0
+            iv[kn.I_HAS_FEC] = 1 if (nb and learn and fc.weight_parity > 0) else 0
+            iv[kn.I_HAS_ACC] = 1 if learn else 0
+            iv[kn.I_AUTH] = 1 if secoc is not None else 0
+            iv[kn.I_MAC_BYTES] = secoc.mac_bytes if secoc is not None else 8
+            iv[kn.I_STRIDE_01] = period_steps(0.1, dt)
+            iv[kn.I_STRIDE_001] = period_steps(0.01, dt)
+            iv[kn.I_STEPS_10] = steps(10.0, dt)
+            iv[kn.I_STEPS_2] = steps(2.0, dt)
+            iv[kn.I_N_NBR] = len(nb)
+            for col in (kn.I_SYNC_STEP, kn.I_MEAS_STEP, kn.I_DONE_STEP, kn.I_CTRL_STEP, kn.I_VIOL_SINCE):
+                iv[col] = -1
+            iv[kn.I_NBR_CHECK] = kn.NEVER
+            fv[kn.F_DT] = dt
+            fv[kn.F_U_LIMIT] = min(float(security_of(sc).command_u_max), U_LIMIT)
+            fv[kn.F_PARITY] = float(fc.weight_parity)
+            fv[kn.F_ACC_T1], fv[kn.F_ACC_T2] = run.knowledge_window
+            for p, j in enumerate(nb):
+                Nd.nbr[i, p, kn.NB_ROBOT] = j
+                Nd.nbr[i, p, kn.NB_SEEN] = -1
+                Nd.nbr_a[i, p] = c.a.get(j, 0.0)
+                Nd.slot[i, cat.frame_id("weight", j)] = p
+        # weight senders and receivers, stacked
+        scfgs = [cw.sender_from_config(r, (N, cols), sc.bus, catalog=cat, secoc=secoc) for r in robots]
+        S0 = scfgs[0][1]
+        self.WS = kn.Senders(np.array([[getattr(cfg, f) if f != "threshold" else 0 for f in _SENDER_FIELDS]
+                                       for cfg, _ in scfgs], np.int64),
+                             np.array([[cfg.threshold] for cfg, _ in scfgs], np.float64),
+                             np.zeros((n_nodes, S0.v.shape[0]), np.int64), np.zeros((n_nodes, N * cols)),
+                             S0.recon, S0.diff, S0.absd, S0.idx, S0.hist, S0.stream, S0.head, S0.mac)
+        rxs = [make_receiver(nb if (nb and learn) else (), (N, cols), catalog=cat, secoc=secoc) for nb in nbrs]
+        fecs = [make_fec(rc) for rc, _ in rxs]
+        pad = [make_receiver(tuple(range(P)), (N, cols), catalog=cat, secoc=secoc)]  # the P-slot shapes
+        rc0, R0 = pad[0]
+        D0 = make_fec(rc0)
+
+        def stack(get, like):
+            out = np.zeros((n_nodes,) + like.shape, like.dtype)
+            for i, (rc, Rs) in enumerate(rxs):
+                a = get(rc, Rs, fecs[i])
+                out[i, :a.shape[0]] = a
+            return out
+
+        ids = np.stack([rc.id_slot for rc, _ in rxs]) if n_nodes else np.zeros((0, 2048), np.int64)
+        self.WR = kn.Receivers(
+            np.array([[getattr(rc, f) for f in _RECEIVER_SCALARS] for rc, _ in rxs], np.int64),
+            stack(lambda rc, Rs, D: rc.senders, rc0.senders), stack(lambda rc, Rs, D: rc.fids, rc0.fids), ids,
+            stack(lambda rc, Rs, D: Rs.pv, R0.pv), stack(lambda rc, Rs, D: Rs.segs, R0.segs),
+            stack(lambda rc, Rs, D: Rs.have, R0.have), stack(lambda rc, Rs, D: Rs.mirror, R0.mirror),
+            stack(lambda rc, Rs, D: Rs.latest, R0.latest), stack(lambda rc, Rs, D: Rs.rejects, R0.rejects),
+            stack(lambda rc, Rs, D: Rs.counts, R0.counts), R0.cand, R0.head, R0.mac,
+            stack(lambda rc, Rs, D: D.gv, D0.gv), stack(lambda rc, Rs, D: D.dmask, D0.dmask),
+            stack(lambda rc, Rs, D: D.dpay, D0.dpay), stack(lambda rc, Rs, D: D.pmask, D0.pmask),
+            stack(lambda rc, Rs, D: D.ppay, D0.ppay), stack(lambda rc, Rs, D: D.counts, D0.counts),
+            D0.A, D0.B, D0.missing, D0.prow, D0.out, D0.nout, np.zeros(2, np.int64), np.zeros((64, 4), np.int64))
+        self.KW = cw.make_weight_mac(secoc)
+        self.KC = make_hmac_key(secoc.command_key) if secoc is not None else make_sha256()
+        self.OUT = make_frames(OUT_BUFFER)
+        self.event_table = kn.node_events(dt)
+        self.nodes = [ControllerNode(self, i, c, r, nb, sc.bus.weight_encoding, period)
+                      for i, (r, nb, c) in enumerate(zip(robots, nbrs, ctrls))]
+        for n in self.nodes:
+            n.send, n.timer = send, timer
+        self._buf = np.zeros(64, np.uint8)
+
+    def args(self) -> tuple:
+        """The arrays `node_handle` takes, in its order (before L)."""
+        return (self.Nd, self.Ct, self.WS, self.WR, self.KW, self.KC, self.OUT)
+
+    def handle(self, i: int, timer_step: int, msg) -> None:
+        """Node i takes `msg` (or its sensor deadline of `timer_step`); then its frames and timer."""
+        if msg is not None:
+            data = msg.data
+            n = len(data)
+            buf = self._buf
+            m = min(n, 64)
+            buf[:m] = np.frombuffer(bytes(data[:m]), np.uint8)
+            kn.node_handle(self.Nd, self.Ct, self.WS, self.WR, self.KW, self.KC, self.OUT, self.L, i, -1,
+                           int(msg.arbitration_id), flags_of(msg), n, buf)
+        else:
+            kn.node_handle(self.Nd, self.Ct, self.WS, self.WR, self.KW, self.KC, self.OUT, self.L, i, timer_step,
+                           -1, 0, 0, self._buf)
+        node = self.nodes[i]
+        out = self.OUT
+        if out.n[0]:
+            msgs = to_messages(out, time_scale=0.0)
+            out.n[0] = 0
+            if node.send is not None:
+                for m in msgs:
+                    node.send(m)
+        iv = self.Nd.iv[i]
+        if iv[kn.I_TMR_PENDING]:
+            iv[kn.I_TMR_PENDING] = 0
+            if node.timer is not None:
+                node.timer(int(iv[kn.I_TMR_DELAY]), int(iv[kn.I_TMR_STEP]))
+
+    def grow_logs(self, need: int) -> bool:
+        """Grow the weight logs short of `need` free rows (between chunks; doubling, at most
+        MAX_WEIGHT_LOG rows, where the compiled node counts what it cannot keep); True if grown."""
+        Nd = self.Nd
         new = {}
         for name, used in (("wsent", kn.I_WSENT_N), ("wrecv", kn.I_WRECV_N)):
-            a = getattr(st, name)
-            cap = a.shape[0]
-            if cap < kn.MAX_WEIGHT_LOG and cap - int(st.iv[used]) < max(64, cap // 4):
-                b = np.zeros((min(kn.MAX_WEIGHT_LOG, 2 * cap), a.shape[1]), a.dtype)
-                b[:cap] = a
+            a = getattr(Nd, name)
+            cap = a.shape[1]
+            free = cap - int(Nd.iv[:, used].max(initial=0))
+            if cap < kn.MAX_WEIGHT_LOG and free < max(need, 64):
+                b = np.zeros((a.shape[0], min(kn.MAX_WEIGHT_LOG, max(2 * cap, cap - free + 2 * need)), a.shape[2]),
+                             a.dtype)
+                b[:, :cap] = a
                 new[name] = b
         if new:
-            self.N = self.N._replace(st=st._replace(**new))
-        return self
+            self.Nd = Nd._replace(**new)
+        return bool(new)
 
-    def log_room(self) -> bool:
-        """True if both weight logs are at their final size (no growth needed any more)."""
-        st = self.N.st
-        return st.wsent.shape[0] >= kn.MAX_WEIGHT_LOG and st.wrecv.shape[0] >= kn.MAX_WEIGHT_LOG
+    def logs_final(self) -> bool:
+        return self.Nd.wsent.shape[1] >= kn.MAX_WEIGHT_LOG and self.Nd.wrecv.shape[1] >= kn.MAX_WEIGHT_LOG
 
     # -- checkpoints ------------------------------------------------------------------------
+    _SCRATCH = {"Nodes": ("si", "sf", "sb"), "Ctls": ("ref2", "axes", "axes_n"),
+                "Senders": ("recon", "diff", "absd", "idx", "hist", "stream", "head", "mac"),
+                "Receivers": ("cand", "head", "mac", "A", "B", "missing", "prow", "fout", "nout", "on", "orows")}
+
     def state(self) -> dict:
-        N = self.N
-        c = self.ctrl
-        st = {name: np.array(getattr(N.st, name), copy=True) for name in kn.NodeState._fields}
-        return {"st": st, "ctl": {"W": c.W.copy(), "nbr_sum": c.nbr_sum.copy(), "beta": c.beta.copy(),
-                                  "xi_prev": c.xi_prev.copy(), "varrho": c.varrho.copy(), "tel": c.tel.copy(),
-                                  "ref": N.ctl.ref.copy(), "gbuf": N.ctl.gbuf.copy(), "acc_sum": N.ctl.acc_sum.copy()},
-                "ws": cw.state(N.ws), "wr": cw.state(N.wr), "fec": cw.state(N.fec), "ev": events_state(N.ev)}
+        out = {}
+        for name in ("Nd", "Ct", "WS", "WR"):
+            X = getattr(self, name)
+            skip = self._SCRATCH[type(X).__name__]
+            out[name] = {f: np.array(getattr(X, f), copy=True) for f in X._fields if f not in skip}
+        return out
 
-    def load_state(self, d: dict) -> None:
-        N = self.N
-        for name in kn.NodeState._fields:
-            a = np.asarray(d["st"][name])
-            cur = getattr(N.st, name)
-            if a.shape != cur.shape:  # a grown log
-                N = N._replace(st=N.st._replace(**{name: a.astype(cur.dtype).copy()}))
-            else:
-                cur[...] = a
-        self.N = N
-        c = self.ctrl
-        for name in ("W", "nbr_sum", "beta", "xi_prev", "varrho", "tel"):
-            getattr(c, name)[...] = d["ctl"][name]
-        N.ctl.ref[...] = d["ctl"]["ref"]
-        N.ctl.gbuf[...] = d["ctl"]["gbuf"]
-        N.ctl.acc_sum[...] = d["ctl"]["acc_sum"]
-        cw.load_state(N.ws, d["ws"])
-        cw.load_state(N.wr, d["wr"])
-        cw.load_state(N.fec, d["fec"])
-        load_events_state(N.ev, d["ev"])
-
-
-def make_node(sc, r: int, send: Callable | None = None, *, timer: Callable | None = None, knowledge=None,
-              backend: str = "numba") -> ControllerNode:
-    """Robot r's controller node: the one construction for every clock and process.
-
-    `send(msg)` takes the node's frames (real time); `timer(delay_ns, step)` schedules
-    `node.on_sensor_deadline(step)`; `knowledge` is W-bar for static runs."""
-    from wmr_cosim.cosim.assembly import faults_of, make_catalog, make_secoc, node_timing, security_of
-
-    if backend != "numba":
-        raise ValueError("the compiled node runs the numba controller kernel only (backend='numba')")
-    run, R, A = sc.run, sc.n_robots, sc.graph
-    fc = faults_of(sc)
-    tm = node_timing(sc)
-    learning = run.learning
-    cparams = replace(sc.controller, rho=sc.controller.rho if learning == "cooperative" else 0.0)
-    neighbours = tuple(j for j in range(R) if A[r, j] != 0) if learning == "cooperative" else ()
-    learn = learning != "static"
-    W0 = knowledge.for_robot(r) if (knowledge is not None and learning == "static") else None
-    ctrl = AdaptiveController(cparams, sc.robots[r].make_trajectory(), run.dt,
-                              neighbours={j: A[r, j] for j in neighbours}, W0=W0, learn=learn, backend="numba")
-    secoc = make_secoc(sc)
-    cat = make_catalog(sc)
-    sender = (cw.sender_from_config(r, ctrl.W.shape, sc.bus, catalog=cat, secoc=secoc)
-              if (learning == "cooperative" and R > 1) else None)
-    period = tm.weight_period_steps
-    return ControllerNode(r, ctrl, cat, run.dt, neighbours=neighbours, sender_cfg=sender,
-                          encoding=sc.bus.weight_encoding, weight_period_steps=period,
-                          weight_offset=(r * period) // R, knowledge_window=run.knowledge_window if learn else None,
-                          heartbeat_period_steps=tm.heartbeat_period_steps, send=send, timer=timer,
-                          sensor_wait_ns=tm.sensor_wait_ns, sensor_hold_steps=fc.sensor_hold_steps,
-                          neighbour_timeout_steps=tm.neighbour_timeout_steps, weight_parity=fc.weight_parity,
-                          reentry=fc.reentry, secoc=secoc, u_limit=security_of(sc).command_u_max,
-                          log_rows=_weight_log_size(sc, r, neighbours))
+    def load_state(self, st: dict) -> None:
+        for name in ("Nd", "Ct", "WS", "WR"):
+            X = getattr(self, name)
+            new = {}
+            for f, a in st[name].items():
+                a = np.asarray(a)
+                cur = getattr(X, f)
+                if a.shape != cur.shape:  # a grown log
+                    new[f] = a.astype(cur.dtype).copy()
+                else:
+                    cur[...] = a
+            if new:
+                setattr(self, name, X._replace(**new))

@@ -47,7 +47,7 @@ def to_numpy(s: np.ndarray, gen: np.random.Generator) -> None:
                                "has_uint32": int(s[4]), "uinteger": int(s[5])}
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _mul64(a, b):
     """(high, low) 64-bit halves of the 128-bit product of two uint64."""
     a_lo = a & _M32
@@ -64,7 +64,7 @@ def _mul64(a, b):
     return hi, lo
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def next_uint64(s):
     """Advance the LCG and return the XSL-RR output of the new state (numpy's pcg64_next64)."""
     hi, lo = s[0], s[1]
@@ -81,7 +81,7 @@ def next_uint64(s):
     return (x >> rot) | (x << ((uint64(64) - rot) & uint64(63)))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def next_uint32(s):
     if s[4] != 0:
         s[4] = uint64(0)
@@ -92,12 +92,12 @@ def next_uint32(s):
     return v & _M32
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def next_double(s):
     return np.float64(next_uint64(s) >> uint64(11)) * (1.0 / 9007199254740992.0)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def uint8_full(s, out, n):
     """out[:n] = Generator.integers(0, 256, n, dtype=np.uint8): 32-bit draws used a byte at a time."""
     buf = uint64(0)

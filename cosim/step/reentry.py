@@ -22,7 +22,7 @@ from wmr_cosim.controller.fast import P_K1, P_K2, P_K3, P_L1, P_L2, P_L31, P_L32
 __all__ = ["error_ratio_max", "retime_search"]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def error_ratio_max(P, traj, ref, x1, x2, x3, xi1, xi2, t0):
     """max(initial_error_ratios(...)) at t0 (inf if a ratio is not finite)."""
     _curve_ref(traj, t0, ref)
@@ -68,7 +68,7 @@ def error_ratio_max(P, traj, ref, x1, x2, x3, xi1, xi2, t0):
     return m
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def retime_search(P, traj, ref, x1, x2, x3, xi1, xi2, k, now, dt, stride, horizon, out):
     """The node's re-entry search at step k from the current delay `now` (steps): out[0] = the
     best delay, out[1] = its ratio, out[2] = the current delay's ratio. Returns 1 if the best

@@ -28,6 +28,8 @@ from numba import njit
 
 from wmr_cosim.controller.fast import _curve_ref
 
+from .node import I_CTRL_STEP, I_DONE_STEP, I_REF_DELAY
+
 __all__ = ["SamplerRows", "sample_step", "track_voltages", "track_currents", "true_f", "PLANT_COLS"]
 
 # the plant parameters true_f needs (SamplerRows.plant columns)
@@ -79,7 +81,7 @@ class SamplerRows(NamedTuple):
     fault_rec: np.ndarray  # float64[n_rec, n_series] (0 columns without injected faults)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def true_f(P, r, x3, dx3, xi1, xi2, xv1, xv2, dxv1, dxv2, v, omega, out):
     """`controller.oracle.true_f_scalar`, operation for operation."""
     ku1 = P[r, _NG] * P[r, _KT] / P[r, _RA]
@@ -97,7 +99,7 @@ def true_f(P, r, x3, dx3, xi1, xi2, xv1, xv2, dxv1, dxv2, v, omega, out):
     out[1] = (m * x3 * dxv1 + m * dxv2 + m * dx3 * xv1) / ku1 + c * (x3 * xi1 + xi2) + Fv
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _nmax(a, b):
     """numpy's maximum: NaN if either is NaN."""
     if a != a or b != b:
@@ -105,14 +107,14 @@ def _nmax(a, b):
     return a if a >= b else b
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _nmin(a, b):
     if a != a or b != b:
         return math.nan
     return a if a <= b else b
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def track_voltages(S, u):
     """Every step before doStep: the peaks of |u|, commanded and within each plant's supply limit."""
     for r in range(u.shape[0]):
@@ -121,14 +123,14 @@ def track_voltages(S, u):
         S.u_applied_peak[r] = _nmax(S.u_applied_peak[r], _nmin(m, S.u_limit[r]))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def track_currents(S, y):
     """Every step after doStep: the peak of |i_R|, |i_L|."""
     for r in range(y.shape[0]):
         S.i_peak[r] = _nmax(S.i_peak[r], _nmax(abs(y[r, 7]), abs(y[r, 8])))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _sort(a, n):
     """Insertion sort of a[:n] (the window's few latencies per kind; a few hundred at most)."""
     for i in range(1, n):
@@ -140,7 +142,7 @@ def _sort(a, n):
         a[j + 1] = v
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False, inline='always')
 def _bus_window(S, obs, n_obs, j, window):
     """BusSeries.close_window: the rows [mark, n_obs) of the bus model's observations."""
     K = S.stats.shape[1]
@@ -158,7 +160,7 @@ def _bus_window(S, obs, n_obs, j, window):
             S.lat[kind, c] = t_done - t_enq
             S.arb[kind, c] = t_start - t_enq
         cnt[kind] = c + 1
-        if kind == wk and obs[o, 8] >= 5:
+        if kind == wk and obs[o, 8] >= 5:  # OB_DLEN
             h = obs[o, 7] & 0xFFFFFFFFFF  # seq:16 | index:12 | count:12 (bus.weights)
             index = (h >> 16) & 0xFFF
             count = (h >> 28) & 0xFFF
@@ -199,13 +201,14 @@ def _bus_window(S, obs, n_obs, j, window):
         row[kind, ST_ARBMAX] = np.float32(S.arb[kind, n - 1])
 
 
-@njit(cache=True, nogil=True)
-def sample_step(S, k, y, u, nodes, n_nodes, busy_ns, obs, n_obs, pending, fault_totals):
+@njit(cache=True, nogil=True, _nrt=False)
+def sample_step(S, k, y, u, Ct, niv, n_nodes, busy_ns, obs, n_obs, pending, fault_totals):
     """`Sampler.sample(k, y, u)`: a trace row at every record step, a W snapshot every snap step.
 
-    `nodes` is the tuple of compiled nodes (`cosim.step.node.Node`; n_nodes = 0 without them),
-    `busy_ns` the bus model's busy time so far, `obs[:n_obs]` its observation rows, `pending`
-    its queued frames, `fault_totals` the cumulative fault counters (FAULT_SERIES order)."""
+    `Ct` and `niv` are the compiled nodes' controller arrays and scalars (`cosim.step.node`;
+    n_nodes = 0 without them), `busy_ns` the bus model's busy time so far, `obs[:n_obs]` its
+    observation rows, `pending` its queued frames, `fault_totals` the cumulative fault counters
+    (FAULT_SERIES order)."""
     dt = S.fv[0]
     if k % S.iv[S_RECORD_EVERY] == 0:
         j = S.iv[S_N]
@@ -219,14 +222,12 @@ def sample_step(S, k, y, u, nodes, n_nodes, busy_ns, obs, n_obs, pending, fault_
                 S.theta[r, j] = y[r, 2]
             if n_nodes:
                 for r in range(n_nodes):
-                    N = nodes[r]
-                    iv = N.st.iv
-                    d = iv[29]  # I_REF_DELAY
+                    d = niv[r, I_REF_DELAY]
                     _curve_ref(S.trajs[r], (k - d) * dt if d else t, S.ref)
                     S.xd[r, j] = S.ref[8]
                     S.yd[r, j] = S.ref[9]
-                    if iv[26] == k and iv[27] == k:  # I_DONE_STEP, I_CTRL_STEP
-                        tel = N.ctl.tel
+                    if niv[r, I_DONE_STEP] == k and niv[r, I_CTRL_STEP] == k:
+                        tel = Ct.tel[r]
                         for q in range(4):
                             S.z[r, j, q] = tel[q]
                             S.z_ratio[r, j, q] = tel[4 + q]
@@ -240,7 +241,7 @@ def sample_step(S, k, y, u, nodes, n_nodes, busy_ns, obs, n_obs, pending, fault_
                                y[r, 3], y[r, 4], S.ref[10:12])
                         S.f[r, j, 0] = S.ref[10]
                         S.f[r, j, 1] = S.ref[11]
-                    W = N.ctl.W
+                    W = Ct.W[r]
                     a = 0.0
                     b = 0.0
                     for i in range(W.shape[0]):
@@ -269,7 +270,7 @@ def sample_step(S, k, y, u, nodes, n_nodes, busy_ns, obs, n_obs, pending, fault_
         if m < S.w_snap_t.shape[0]:
             S.w_snap_t[m] = k * dt
             for r in range(n_nodes):
-                W = nodes[r].ctl.W
+                W = Ct.W[r]
                 for i in range(W.shape[0]):
                     S.w_snap[r, m, i, 0] = np.float32(W[i, 0])
                     S.w_snap[r, m, i, 1] = np.float32(W[i, 1])

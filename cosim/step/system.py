@@ -16,6 +16,7 @@ import numpy as np
 from wmr_cosim.bus.compiled.codec import compile_layouts
 from wmr_cosim.bus.compiled.frames import make_frames
 from wmr_cosim.bus.compiled import sched as cs
+from wmr_cosim.bus.compiled import sched_stats
 from wmr_cosim.bus.log import log_channel
 from wmr_cosim.bus.logwriter import LogWriter
 from wmr_cosim.bus.topology import log_names, segment_index, segments
@@ -30,10 +31,12 @@ from ..assembly import check_lockstep_url, faults_of, make_catalog, make_secoc, 
 from ..records.sampler import DEADLINE_MERGE_S, DEADLINE_SPAN_S, FAULT_SERIES, BusSeries, DeadlineLog, Sampler
 from ..scenario import Scenario
 from .bridge import PlantBridge
-from .chunk import N_XIV, X_NETWORK, X_NODES, X_PER_STEP, X_R, X_STEP_NS, X_SYNC_ID, X_WLOG_ROOM, Lock
-from .events import make_events
-from .nodeview import ControllerNode, make_node
-from .sampler import N_SIV, PLANT_COLS, S_BUS, S_NODES, S_NWIRES, S_RECORD_EVERY, S_SNAP_EVERY, S_WEIGHT_KIND, SamplerRows
+from .chunk import (N_XIV, X_FAULTS, X_INJECT_K, X_NETWORK, X_NODES, X_PER_STEP, X_PHASE, X_POOL_ROOM, X_R,
+                    X_STEP_NS, X_SYNC_ID, X_WLOG_ROOM, Lock)
+from .faultview import FaultManipulator, dummy_faults
+from .nodeview import NodeSet
+from .sampler import (N_SIV, PLANT_COLS, S_BUS, S_EXCH_N, S_NODES, S_NWIRES, S_RECORD_EVERY, S_SNAP_EVERY,
+                      S_WEIGHT_KIND, SamplerRows)
 
 __all__ = ["LockstepSystem", "SchedView"]
 
@@ -59,13 +62,13 @@ class SchedView:
         return int(self.S.ctr[cs.C_MAX_BACKLOG])
 
     def stats(self) -> dict:
-        return cs.stats_dict(self.S, self.kind_names)
+        return sched_stats.stats_dict(self.S, self.kind_names)
 
     @property
     def per_bus(self):
         if len(self.names) == 1:
             return None
-        return cs.per_bus_dict(self.S, self.names, self.kind_names)
+        return sched_stats.per_bus_dict(self.S, self.names, self.kind_names)
 
 
 class _Group:
@@ -105,15 +108,23 @@ class LockstepSystem:
                                       u_max=sec.command_u_max, secoc=make_secoc(sc),
                                       deadline_merge=max(1, period_steps(DEADLINE_MERGE_S, dt)),
                                       deadline_span=max(1, period_steps(DEADLINE_SPAN_S, dt)))
-            self.nodes: list[ControllerNode] = [make_node(sc, r, knowledge=knowledge) for r in range(R)]
+            self.ns = NodeSet(sc, knowledge=knowledge)
+            self.nodes = self.ns.nodes
             self._build_sched()
             self._build_sampler()
             self._open_logs(log_path, log_append)
+            fc = faults_of(sc)
             self.faults = None
-            if faults_of(sc).injects:
-                raise NotImplementedError("injected faults in the compiled step")  # (the next commit)
+            if fc.injects:
+                self.faults = FaultManipulator(fc, seed=run.seed, dt=dt, names=sc.names, catalog=cat,
+                                               weight_shape=self.nodes[0].ctrl.W.shape)
+                self.bridge.fault_events = self.faults.event_table
             self.chunk_steps = int(chunk_steps)
             self.X = self._lock()
+            self.X.iv[X_PHASE] = -1
+            if self.faults is not None:
+                self.X.iv[X_FAULTS] = 1
+                self.X.iv[X_INJECT_K] = self.faults.next_injection(0)
         except BaseException:
             self.close()
             raise
@@ -145,10 +156,13 @@ class LockstepSystem:
                 if s.carries_steps:
                     self.wire_robot[i] = s.robots[0]
         self.per_step = cs.max_deliveries_per_step(step_ns, b.nominal_bitrate, b.data_bitrate, b.brs, True, W)
+        # frames one step can queue: SYNC on every wire, the sensor frames, every node's command,
+        # heartbeat and a whole weight exchange with parity (a babbler queues one at a time)
+        self.pool_room = W + sc.n_robots * 600 + 64 + 2 * len(faults_of(sc).babble)
         record_every = sc.run.record_every
         self.S = cs.make_sched(W, step_ns, b.nominal_bitrate, b.data_bitrate, b.brs, True, kind_of_id, len(kind_names),
                                route, [i for i, s in enumerate(segs) if s.carries_steps],
-                               pool_capacity=max(4096, 64 * self.per_step), timer_capacity=max(256, 8 * sc.n_robots),
+                               pool_capacity=max(4096, 2 * self.pool_room), timer_capacity=max(256, 8 * sc.n_robots),
                                obs_capacity=self.per_step * (record_every + 1) + 64)
         self.sched = SchedView(self.S, kind_names, self.bus_names)
 
@@ -176,6 +190,7 @@ class LockstepSystem:
         plant = np.array([[getattr(rb.plant, c) for c in PLANT_COLS] for rb in sc.robots], np.float64)
         trajs = np.stack([trajectory_vector(n.ctrl.traj) for n in self.nodes])
         fault_rec = sp.fault_rec if sp.fault_rec is not None else np.zeros((n_rec, 0))
+        self.bus_exchanges = None
         n_ex = max(64, 4 * sc.run.n_steps // max(1, self.timing.weight_period_steps) * max(1, R) // max(1, R) + 64)
         self.SR = SamplerRows(iv, np.array([sc.run.dt, 0.0]), tr.t, tr.x, tr.y, tr.theta, tr.xd, tr.yd, tr.z,
                               tr.z_ratio, tr.f, tr.fhat, tr.w_norm, tr.u, tr.i, tr.beta, tr.bus_load, tr.w_snap_t,
@@ -211,22 +226,26 @@ class LockstepSystem:
         iv[X_SYNC_ID] = self.cat.frame_id("sync")
         iv[X_NETWORK] = 1 if len(self.bus_names) > 1 else 0
         iv[X_PER_STEP] = self.per_step
-        iv[X_WLOG_ROOM] = 0 if all(n.log_room() for n in self.nodes) else 2 * self.per_step
+        iv[X_WLOG_ROOM] = 0 if self.ns.logs_final() else 2 * self.per_step
+        iv[X_POOL_ROOM] = self.pool_room
         interest = np.zeros(2048, np.int64)
         for r, n in enumerate(self.nodes):
             for fid in n.interested():
                 interest[fid] |= 1 << r
         known = (interest != 0).astype(np.uint8)
         vr_in, vr_out = value_references(self.plants)
-        return Lock(iv, np.array([sc.run.dt]), self.L, self.bridge.S, self.bridge.E, self.S,
-                    tuple(n.N for n in self.nodes), self.y, function_addresses(self.plants),
+        ns = self.ns
+        F = self.faults.F if self.faults is not None else (self.X.F if hasattr(self, "X") else dummy_faults(R))
+        return Lock(iv, np.array([sc.run.dt]), self.L, self.bridge.S, self.bridge.E, self.S, ns.Nd, ns.Ct, ns.WS,
+                    ns.WR, ns.KW, ns.KC, ns.OUT, F, make_frames(8), self.y, function_addresses(self.plants),
                     comp_addresses(self.plants), plant_times(self.plants), vr_in, vr_out,
                     np.zeros(R, np.int32), self.SR, self.log_buf, interest, known, self.wire_robot,
-                    np.zeros(64, np.uint8), np.zeros(4, np.int64), np.zeros(len(FAULT_SERIES)))
+                    np.zeros(64, np.uint8), np.zeros(4, np.int64), np.zeros(len(FAULT_SERIES)), np.zeros(8, np.int64))
 
     def relock(self) -> None:
-        """Rebuild the chunk's tuple after a view replaced an array (grown logs)."""
-        self.X = self._lock()._replace(iv=self.X.iv)
+        """Rebuild the chunk's tuple after a view replaced an array (grown logs); the FMU times stay."""
+        old = self.X
+        self.X = self._lock()._replace(iv=old.iv, ft=old.ft, Q=old.Q)
 
     # -- between chunks -------------------------------------------------------------------------
     def drain_log(self) -> None:
@@ -250,15 +269,33 @@ class LockstepSystem:
 
     def grow(self) -> None:
         """Room for the next chunk: longer weight logs and exchange rows where they run short."""
-        for n in self.nodes:
-            n.grow_logs()
+        self.ns.grow_logs(2 * self.per_step)
+        if int(self.S.ctr[cs.C_FREE_N]) < self.pool_room:
+            self.S = cs.grow_pool(self.S, 2 * self.S.pool.shape[0])
+            self.sched.S = self.S
         SR = self.SR
-        if SR.exch.shape[0] - int(SR.iv[6]) < 4 * self.per_step:
+        if SR.exch.shape[0] - int(SR.iv[S_EXCH_N]) < 4 * self.per_step:
             ex = np.zeros((2 * SR.exch.shape[0] + 4 * self.per_step, 5), np.int64)
             ex[:SR.exch.shape[0]] = SR.exch
             self.SR = SR._replace(exch=ex)
         self.relock()
-        self.X.iv[X_WLOG_ROOM] = 0 if all(n.log_room() for n in self.nodes) else 2 * self.per_step
+        self.X.iv[X_WLOG_ROOM] = 0 if self.ns.logs_final() else 2 * self.per_step
+
+    def inject(self, k: int) -> None:
+        """The injected weight arrays of step k (Python: they draw from numpy's normal distribution)."""
+        X = self.X
+        from wmr_cosim.bus.compiled.sched import sched_enqueue
+        from .chunk import X_CODE
+
+        def enqueue(fid, flags, data, origin, t_ns):
+            d = np.zeros(64, np.uint8)
+            d[:len(data)] = np.frombuffer(data, np.uint8)
+            if sched_enqueue(self.S, np.int64(fid), np.int64(flags), np.int64(len(data)), d, np.int64(origin),
+                             np.int64(t_ns)) == -1:
+                X.iv[X_CODE] = -2
+
+        self.faults.inject(k, enqueue)
+        X.iv[X_INJECT_K] = self.faults.next_injection(k + 1)
 
     def close(self) -> None:
         for p in self.plants:
