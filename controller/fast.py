@@ -8,35 +8,11 @@ the projected beta law. `cache=True` keeps the compiled code across processes.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
-from pathlib import Path
 
-import numba
 import numpy as np
 from numba import njit
 
 from .telemetry import BarrierViolation
-
-
-def _cache_where_writable() -> None:
-    """numba caches compiled kernels beside this file (__pycache__); a user who may not write
-    there (an installation owned by someone else) would get "cannot cache function" at import.
-    Then the cache goes to a private directory in the temporary directory instead (unless
-    NUMBA_CACHE_DIR chose one)."""
-    here = Path(__file__).resolve().parent
-    pyc = here / "__pycache__"
-    if numba.config.CACHE_DIR or os.access(pyc if pyc.is_dir() else here, os.W_OK | os.X_OK):
-        return
-    d = Path(tempfile.gettempdir()) / f"wmr-cosim-numba-{os.getuid()}"
-    try:
-        d.mkdir(mode=0o700, exist_ok=True)
-    except OSError:
-        return  # (numba then says itself that it cannot cache)
-    numba.config.CACHE_DIR = str(d)
-
-
-_cache_where_writable()
 from .trajectory import REF_SIZE, Circle, Curve, Ellipse, Lemniscate, Limacon
 
 KIND_CANONICAL = {"ellipse": Ellipse._canonical, "circle": Circle._canonical, "lemniscate": Lemniscate._canonical,

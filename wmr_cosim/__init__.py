@@ -12,3 +12,7 @@ and the two leaves every layer may import: `wmr_cosim.errors` (the one user-erro
 and `wmr_cosim.timebase` (integer nanoseconds, the seconds -> steps rule).
 """
 __version__ = "0.2.0"
+
+from . import jitcache as _jitcache
+
+_jitcache.configure()  # before any compiled module: numba's cache named after the compiled sources

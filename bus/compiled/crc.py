@@ -18,7 +18,7 @@ from numba import njit
 
 from .half import f64_bits
 
-__all__ = ["crc32_update", "crc32_f64", "CRC_TABLES"]
+__all__ = ["crc32_update", "crc32_f64", "crc32_array", "simd_crc32", "CRC_TABLES"]
 
 
 def _tables() -> np.ndarray:
@@ -70,3 +70,66 @@ def crc32_f64(crc, a):
         c = (T[7, one & 0xFF] ^ T[6, (one >> 8) & 0xFF] ^ T[5, (one >> 16) & 0xFF] ^ T[4, (one >> 24) & 0xFF]
              ^ T[3, two & 0xFF] ^ T[2, (two >> 8) & 0xFF] ^ T[1, (two >> 16) & 0xFF] ^ T[0, (two >> 24) & 0xFF])
     return c ^ 0xFFFFFFFF
+
+
+# -- a SIMD CRC-32 by address (ISA-L's crc32_gzip_refl, the same polynomial and conventions) ---------
+from llvmlite import ir as _ir  # noqa: E402
+from numba import types as _types  # noqa: E402
+from numba.extending import intrinsic as _intrinsic  # noqa: E402
+
+
+@_intrinsic
+def _crc_call(typingctx, fn, crc, a):
+    """uint32 fn(uint32 crc, const uint8 *buf, uint64 n) over the bytes of the C-contiguous array a."""
+    if not (isinstance(a, _types.Array) and a.layout == "C"):
+        return None
+    sig = _types.int64(_types.int64, _types.int64, a)
+
+    def codegen(context, builder, signature, args):
+        fn_, crc_, a_ = args
+        i8p = _ir.IntType(8).as_pointer()
+        i32, i64 = _ir.IntType(32), _ir.IntType(64)
+        arr = context.make_array(signature.args[2])(context, builder, a_)
+        nbytes = builder.mul(arr.nitems, arr.itemsize)
+        fnty = _ir.FunctionType(i32, [i32, i8p, i64])
+        f = builder.inttoptr(fn_, fnty.as_pointer())
+        r = builder.call(f, [builder.trunc(crc_, i32), builder.bitcast(arr.data, i8p), nbytes])
+        return builder.zext(r, i64)
+
+    return sig, codegen
+
+
+@njit(cache=True, nogil=True)
+def crc32_array(fn, crc, a):
+    """`crc32_f64(crc, a)`, through the library CRC at address fn when fn != 0 (`simd_crc32`)."""
+    if fn != 0:
+        return _crc_call(fn, crc, a)
+    return crc32_f64(crc, a)
+
+
+def simd_crc32() -> int:
+    """The address of ISA-L's crc32_gzip_refl (the `isal` package, a dependency: 5-7x faster than the
+    table CRC on the weight arrays), checked against zlib; 0 where it is missing (the table CRC then)."""
+    import ctypes
+    import sys
+    import zlib
+
+    if sys.byteorder != "little":
+        return 0
+    try:
+        import isal.isal_zlib as z
+
+        lib = ctypes.CDLL(z.__file__)
+        f = lib.crc32_gzip_refl
+    except (ImportError, OSError, AttributeError):
+        return 0
+    f.restype = ctypes.c_uint32
+    f.argtypes = [ctypes.c_uint32, ctypes.c_char_p, ctypes.c_uint64]
+    probe = bytes(range(256)) * 3
+    if f(0, probe, len(probe)) != zlib.crc32(probe) or f(zlib.crc32(b"x"), probe, 7) != zlib.crc32(probe[:7], zlib.crc32(b"x")):
+        return 0
+    _keep.append(lib)
+    return ctypes.cast(f, ctypes.c_void_p).value or 0
+
+
+_keep: list = []  # the library stays loaded while its address is in use

@@ -59,7 +59,7 @@ from ..weights import (
     DESCRIPTOR_BYTES, ENCODINGS, F16_MAX, F16_REL, FMT_BITMAP, FMT_FLOAT16, FMT_FLOAT32, FMT_NAMES, FMT_PAIRS,
     ExchangeStats, WeightSender, full_frames,
 )
-from .crc import crc32_f64, crc32_update
+from .crc import crc32_array, crc32_update, simd_crc32
 from .frames import FL_BRS, FL_FD
 from .half import f16_bits_to_f64, f32_bits, f64_bits, f64_to_f16_bits
 from .le import put16, put32
@@ -106,6 +106,7 @@ class SenderConfig(NamedTuple):
     prefix: int  # SecOC prefix bytes (4 + mac_bytes), 0 without SecOC
     mac_bytes: int
     frame_bits: int  # worst-case bits of one 64-byte FD frame (ExchangeStats.bits)
+    crc_fn: int  # address of a library CRC-32 (bus.compiled.crc.simd_crc32), 0: the table CRC
 
 
 class SenderState(NamedTuple):
@@ -150,7 +151,7 @@ def make_sender(robot: int, shape: tuple[int, int] = (2160, 2), encoding: str = 
         seq_mask=int(wl.seq[1]),
         index_shift=int(wl.index[0]), count_shift=int(wl.count[0]), prefix=int(prefix),
         mac_bytes=int(secoc.mac_bytes) if secoc is not None else 0, frame_bits=int(frame_bits(64)),
-        **_layout_numbers(cat))
+        crc_fn=simd_crc32(), **_layout_numbers(cat))
     frames = full_frames(n, "float32" if encoding == "float32" else "float16", wl.payload_bytes, prefix)
     S = SenderState(np.zeros(_S_SIZE, np.int64), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n),
                     np.zeros(n, np.int64), np.zeros(256, np.int64), np.zeros(frames * wl.payload_bytes, np.uint8),
@@ -231,25 +232,50 @@ def _f16_body(w, recon, stream, o, n):
 
 @njit(cache=True, nogil=True, inline="always")  # one call site: no library of its own
 def _select_largest(S, n, m_max):
-    """S.idx[:m_max] = the m_max largest S.absd, ties at the boundary to the lower indices, ascending."""
-    absd, hist = S.absd, S.hist
-    prefix = np.int64(0)
-    mask = np.int64(0)
-    k = np.int64(m_max)  # rank (1-based, from the top) of the boundary value among those matching prefix
-    for p in range(8):
+    """S.idx[:m_max] = the m_max largest S.absd, ties at the boundary to the lower indices, ascending.
+
+    Non-negative doubles order as their bits: a radix select over the bits, the first pass over
+    the top 16 bits (sign, exponent, 4 mantissa bits: 65536 bins would be too many; 2048 bins of
+    the top 11), then over the candidates left in the boundary bin only (kept in S.diff's scratch
+    twin S.recon as indices), 8 bits at a time."""
+    absd, hist, cand = S.absd, S.hist, S.recon
+    # pass 1: the top byte (bits 56..63)
+    for d in range(256):
+        hist[d] = 0
+    for i in range(n):
+        hist[(f64_bits(absd[i]) >> 56) & 0xFF] += 1
+    k = np.int64(m_max)
+    top = 255
+    while top > 0 and k > hist[top]:
+        k -= hist[top]
+        top -= 1
+    prefix = np.int64(top) << 56
+    mask = np.int64(0xFF) << 56
+    # the candidates of the boundary bin, as indices (float64 scratch holds them exactly)
+    nc = 0
+    for i in range(n):
+        if (f64_bits(absd[i]) & mask) == prefix:
+            cand[nc] = i
+            nc += 1
+    for p in range(1, 8):
         shift = 56 - 8 * p
         for d in range(256):
             hist[d] = 0
-        for i in range(n):
-            b = f64_bits(absd[i])
-            if (b & mask) == prefix:
-                hist[(b >> shift) & 0xFF] += 1
+        for c in range(nc):
+            hist[(f64_bits(absd[np.int64(cand[c])]) >> shift) & 0xFF] += 1
         for d in range(255, -1, -1):
             if k <= hist[d]:
                 prefix |= np.int64(d) << shift
                 break
             k -= hist[d]
         mask |= np.int64(0xFF) << shift
+        w = 0
+        for c in range(nc):
+            i = np.int64(cand[c])
+            if (f64_bits(absd[i]) & mask) == prefix:
+                cand[w] = i
+                w += 1
+        nc = w
     # prefix: the bits of the m_max-th largest |diff|; k: how many entries equal to it to take
     j = 0
     for i in range(n):
@@ -371,7 +397,7 @@ def sender_encode(S, cfg, W, out, t_ns, K):
     put16(stream, P + 2, cfg.rows)
     put16(stream, P + 4, base)
     put16(stream, P + 6, entries if fmt >= FMT_PAIRS else 0)
-    crc = crc32_f64(crc32_update(_0, stream, P, _8), recon)
+    crc = crc32_array(cfg.crc_fn, crc32_update(_0, stream, P, _8), recon)
     put32(stream, P + 8, crc)
     slen = _DESC + blen
     per = cfg.per_frame

@@ -43,7 +43,7 @@ from numba import njit
 
 from ..catalog import Catalog
 from ..weights import DESCRIPTOR_BYTES, FMT_BITMAP, FMT_FLOAT16, FMT_FLOAT32, FMT_PAIRS, WEIGHT_REJECT_REASONS
-from .crc import crc32_f64, crc32_update
+from .crc import crc32_array, crc32_update, simd_crc32
 from .frames import FL_ERR, FL_EXT, FL_RTR
 from .half import f16_bits_to_f64, f32_from_bits
 from .le import get16, get32
@@ -87,6 +87,7 @@ class ReceiverConfig(NamedTuple):
     prefix: int  # SecOC prefix bytes, 0 without SecOC
     mac_bytes: int
     n_peers: int
+    crc_fn: int  # address of a library CRC-32 (bus.compiled.crc.simd_crc32), 0: the table CRC
     senders: np.ndarray  # int64[P]: robot of each peer slot
     fids: np.ndarray  # int64[P]: its WSEG ID
     id_slot: np.ndarray  # int64[2048]: peer slot of each 11-bit ID (-1 WSEG of another robot, -2 not WSEG)
@@ -130,7 +131,7 @@ def make_receiver(senders: Sequence[int], shape: tuple[int, int] = (2160, 2), *,
     cfg = ReceiverConfig(rows, cols, n, wl.payload_bytes, wl.header_bytes, wl.length, wl.seq[0], wl.seq[1],
                          wl.index[0], wl.index[1], wl.count[0], wl.count[1], wl.max_count, int(stale_window),
                          secoc.weight_prefix_bytes if secoc is not None else 0,
-                         int(secoc.mac_bytes) if secoc is not None else 0, P,
+                         int(secoc.mac_bytes) if secoc is not None else 0, P, simd_crc32(),
                          np.array(senders, np.int64).reshape(P), np.array(fids, np.int64).reshape(P), id_slot)
     pv = np.zeros((P, _PV_SIZE), np.int64)
     pv[:, [PV_ASM_SEQ, PV_DONE_SEQ, PV_MIRROR_SEQ, PV_LATEST_SEQ, PV_FRESH]] = -1
@@ -274,7 +275,7 @@ def _complete(R, cfg, p, seq, count, K):
     for i in range(n):
         if not np.isfinite(cand[i]):
             return R_NONFINITE
-    if crc32_f64(crc32_update(_0, stream, P, _8), cand) != crc:
+    if crc32_array(cfg.crc_fn, crc32_update(_0, stream, P, _8), cand) != crc:
         return R_CHECKSUM
     return 0
 

@@ -93,9 +93,9 @@ _NOT_DATA = FL_EXT | FL_RTR | FL_ERR
 OUT_REFUSED = 100  # weight-log outcome beyond the receiver's OUTCOMES: refused by the controller
 MAX_WEIGHT_LOG = 100_000
 # Senders.cfg columns: SenderConfig's fields in order (threshold in cfgf)
-N_SCFG = 20
+N_SCFG = 21
 # Receivers.cfg columns: ReceiverConfig's scalar fields in order
-N_RCFG = 17
+N_RCFG = 18
 
 
 class Nodes(NamedTuple):
@@ -104,7 +104,8 @@ class Nodes(NamedTuple):
     rej: np.ndarray  # int64[R, len(REJECT_REASONS)]: each node's catalog rejects
     nbr: np.ndarray  # int64[R, P, 5]: NB_* columns
     nbr_a: np.ndarray  # float64[R, P]: a_ij of each neighbour slot
-    nbr_W: np.ndarray  # float64[R, P, N, 2]: the latest accepted array of each neighbour
+    nbr_W: np.ndarray  # float64[R, P, N, 2]: the latest accepted array of each neighbour (a view of
+    #                    Receivers.latest: the receiver's last verified array is what the node holds)
     slot: np.ndarray  # int16[R, 2048]: WSEG ID of a neighbour -> its slot, else -1
     wsent: np.ndarray  # int64[R, cap, 6]: step, seq, format code, frames incl. parity, parity, truncated
     wrecv: np.ndarray  # int64[R, cap, 5]: step, sender, seq, frames, outcome (OUTCOMES code or OUT_REFUSED)
@@ -202,7 +203,7 @@ def _event(iv, ev, evf, r, k, code, a, b, x, y):
 def _sender(WS, r):
     c = WS.cfg[r]
     cfg = SenderConfig(c[0], c[1], c[2], c[3], c[4], c[5], c[6], WS.cfgf[r, 0], c[8], c[9], c[10], c[11], c[12],
-                       c[13], c[14], c[15], c[16], c[17], c[18], c[19])
+                       c[13], c[14], c[15], c[16], c[17], c[18], c[19], c[20])
     S = SenderState(WS.v[r], WS.mirror[r], WS.recon, WS.diff, WS.absd, WS.idx, WS.hist, WS.stream, WS.head, WS.mac)
     return cfg, S
 
@@ -211,7 +212,7 @@ def _sender(WS, r):
 def _receiver(WR, r):
     c = WR.cfg[r]
     cfg = ReceiverConfig(c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8], c[9], c[10], c[11], c[12], c[13],
-                         c[14], c[15], c[16], WR.senders[r], WR.fids[r], WR.id_slot[r])
+                         c[14], c[15], c[16], c[17], WR.senders[r], WR.fids[r], WR.id_slot[r])
     R = ReceiverState(WR.pv[r], WR.segs[r], WR.have[r], WR.mirror[r], WR.latest[r], WR.rejects[r], WR.counts[r],
                       WR.cand, WR.head, WR.mac)
     D = FecState(WR.gv[r], WR.dmask[r], WR.dpay[r], WR.pmask[r], WR.ppay[r], WR.fcounts[r], WR.A, WR.B, WR.missing,
@@ -271,21 +272,8 @@ def _take_outcomes(Nd, Ct, WR, r):
         if p < 0 or not WR.pv[r, p, PV_PENDING]:
             continue
         WR.pv[r, p, PV_PENDING] = 0
-        src = WR.latest[r, p]
-        ok = True
-        for x in range(src.shape[0]):
-            if not math.isfinite(src[x]):
-                ok = False
-                break
-        if not ok:  # (the receiver refuses non-finite arrays first: kept for the rule's sake)
-            iv[r, N_WREFUSED] += 1
-            if logged:
-                Nd.wrecv[r, j, 4] = OUT_REFUSED
-            continue
-        W = Nd.nbr_W[r, p]
-        cols = W.shape[1]
-        for x in range(src.shape[0]):
-            W[x // cols, x % cols] = src[x]
+        # Nd.nbr_W[r, p] is a view of the receiver's latest array of slot p (no copy): finite and
+        # of the right shape, as the receiver accepts nothing else (the former set_neighbour's checks)
         if not nbr[p, NB_PRESENT]:
             nbr[p, NB_PRESENT] = 1
             nbr[iv[r, I_N_ORDER], NB_ORDER] = p
@@ -534,7 +522,7 @@ def _weights_in(Nd, Ct, WR, KW, r, p, dlen, data):
 
 # ------------------------------------------------------------------------------------- the entry
 
-@njit(**_JIT)
+@njit(**_INLINE)  # one call site in the lockstep step (and Python's for real time)
 def node_handle(Nd, Ct, WS, WR, KW, KC, OUT, L, r, timer_step, fid, flags, dlen, data):
     """Node r takes one frame (timer_step < 0) or the sensor deadline of step `timer_step`."""
     iv = Nd.iv

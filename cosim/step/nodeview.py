@@ -342,6 +342,7 @@ class NodeSet:
             stack(lambda rc, Rs, D: D.dpay, D0.dpay), stack(lambda rc, Rs, D: D.pmask, D0.pmask),
             stack(lambda rc, Rs, D: D.ppay, D0.ppay), stack(lambda rc, Rs, D: D.counts, D0.counts),
             D0.A, D0.B, D0.missing, D0.prow, D0.out, D0.nout, np.zeros(2, np.int64), np.zeros((64, 4), np.int64))
+        self.Nd = Nd = Nd._replace(nbr_W=self.WR.latest.reshape(n_nodes, P, N, cols))  # (a view: node.py)
         self.KW = cw.make_weight_mac(secoc)
         self.KC = make_hmac_key(secoc.command_key) if secoc is not None else make_sha256()
         self.OUT = make_frames(OUT_BUFFER)
@@ -405,7 +406,7 @@ class NodeSet:
         return self.Nd.wsent.shape[1] >= kn.MAX_WEIGHT_LOG and self.Nd.wrecv.shape[1] >= kn.MAX_WEIGHT_LOG
 
     # -- checkpoints ------------------------------------------------------------------------
-    _SCRATCH = {"Nodes": ("si", "sf", "sb"), "Ctls": ("ref2", "axes", "axes_n"),
+    _SCRATCH = {"Nodes": ("si", "sf", "sb", "nbr_W"), "Ctls": ("ref2", "axes", "axes_n"),
                 "Senders": ("recon", "diff", "absd", "idx", "hist", "stream", "head", "mac"),
                 "Receivers": ("cand", "head", "mac", "A", "B", "missing", "prow", "fout", "nout", "on", "orows")}
 

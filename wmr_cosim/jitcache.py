@@ -1,0 +1,76 @@
+"""Where numba keeps the project's compiled code: a per-user cache named after the sources.
+
+numba's on-disk cache (``cache=True``) checks a function against its own source file only: a
+cached caller keeps the machine code of the functions it calls in other files even after
+those files change (an update that touches only the callee would run the old code). So the
+project's compiled code is cached in a directory named after a hash of every file that
+holds compiled code (`COMPILED`): any change to any of them starts a fresh cache, and the
+old one is never read again.
+
+The directory is ``$XDG_CACHE_HOME/wmr-cosim/numba/<hash>`` (``~/.cache`` by default), so a
+read-only installation works; if it cannot be created, a private directory in the temporary
+directory. ``NUMBA_CACHE_DIR`` set by the user wins (the SocketCAN guest shares a cache
+compiled for a generic CPU that way). `configure()` runs when `wmr_cosim` is imported, before
+any compiled module is, and imports nothing heavy (numba itself only if it is already loaded).
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+__all__ = ["configure", "cache_dir", "COMPILED"]
+
+# every file with compiled (numba) code, relative to the folder that holds the subpackages
+COMPILED = ("bus/compiled/*.py", "cosim/step/*.py", "controller/fast.py", "plant_fmus/compiled.py")
+
+
+def _root() -> Path:
+    """The folder of the subpackages: the repository (editable install) or site-packages/wmr_cosim."""
+    here = Path(__file__).resolve().parent
+    for cand in (here, here.parent):
+        if (cand / "bus" / "compiled").is_dir():
+            return cand
+    return here
+
+
+def source_hash(root: Path | None = None) -> str:
+    root = _root() if root is None else root
+    h = hashlib.sha256()
+    for pattern in COMPILED:
+        for f in sorted(root.glob(pattern)):
+            h.update(f.relative_to(root).as_posix().encode() + b"\0")
+            try:
+                h.update(f.read_bytes())
+            except OSError:
+                pass
+    return h.hexdigest()[:16]
+
+
+def cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    d = Path(base) / "wmr-cosim" / "numba" / source_hash()
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        if os.access(d, os.W_OK | os.X_OK):
+            return d
+    except OSError:
+        pass
+    d = Path(tempfile.gettempdir()) / f"wmr-cosim-numba-{os.getuid()}" / source_hash()
+    d.mkdir(parents=True, exist_ok=True, mode=0o700)
+    return d
+
+
+def configure() -> None:
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return
+    try:
+        d = str(cache_dir())
+    except OSError:
+        return  # (numba then caches beside the sources, or says itself that it cannot)
+    os.environ["NUMBA_CACHE_DIR"] = d
+    numba = sys.modules.get("numba")
+    if numba is not None:  # imported already (a user's script): its config was read at import
+        numba.config.CACHE_DIR = d
