@@ -59,7 +59,7 @@ def test_digest_is_the_documented_sha256_of_the_canonical_json(tmp_path):
     data, path = _base(tmp_path)
     for dotted in EXCLUDED:
         section, key = dotted.split(".")
-        data[section].pop(key, None)
+        data.get(section, {}).pop(key, None)
     blob = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False, ensure_ascii=False)
     expect = int.from_bytes(hashlib.sha256(b"wmr-cosim handshake 1\n" + blob.encode()).digest()[:8], "little")
     assert handshake_digest(load_scenario(path)) == expect
@@ -211,3 +211,47 @@ def test_controller_refuses_a_plant_on_another_scenario_and_a_sync_before_hello(
     tap = _HelloTap(_Bus([CAT.encode_hello(None, 3, sc.run.dt, mine["hash"]), CAT.encode_sync(0)]), CAT, 2, mine,
                     "robot3", "x")
     assert tap.recv(0) is not None and tap.ok and tap.recv(0).arbitration_id == CAT.frame_id("sync")
+
+
+# -- issue 23 item 4: no path of this machine in the digest ---------------------------------------
+
+def _keyed(tmp_path: Path, where: str, key: str = "00112233445566778899aabbccddeeff") -> Path:
+    d = tmp_path / where
+    d.mkdir(parents=True)
+    p = d / "wmr.key"
+    p.write_text(key + "\n")
+    p.chmod(0o600)
+    return p
+
+
+def test_the_same_key_at_two_paths_gives_one_digest_and_no_path_is_hashed(tmp_path):
+    """Plant and controller on two machines have the key file at different paths: the same digest.
+    The digest's input holds no path at all (every string of it checked), whatever the scenario
+    names (a knowledge file, a key file)."""
+    from wmr_cosim.cosim.hil.handshake import handshake_dict
+
+    data, _ = _base(tmp_path)
+    a, b = _keyed(tmp_path, "machine-a/keys"), _keyed(tmp_path, "machine-b/etc/wmr")
+    sa = load_scenario(_write(tmp_path, "a.toml", {**data, "security": {"auth": True, "key_file": str(a)}}))
+    sb = load_scenario(_write(tmp_path, "b.toml", {**data, "security": {"auth": True, "key_file": str(b)}}))
+    assert sa.security.key_file != sb.security.key_file  # two paths, resolved
+    assert handshake_digest(sa) == handshake_digest(sb)
+    plain = load_scenario(_write(tmp_path, "plain.toml", data))
+    assert handshake_digest(plain) != handshake_digest(sa)  # authentication itself is part of the scenario
+    mac4 = load_scenario(_write(tmp_path, "mac4.toml", {**data, "security": {"auth": True, "key_file": str(a),
+                                                                              "mac_bytes": 4}}))
+    assert handshake_digest(mac4) != handshake_digest(sa)
+
+    def strings(obj):
+        if isinstance(obj, dict):
+            for v in obj.values():
+                yield from strings(v)
+        elif isinstance(obj, list):
+            for v in obj:
+                yield from strings(v)
+        elif isinstance(obj, str):
+            yield obj
+
+    for sc in (sa, sb, plain):
+        leaked = [s for s in strings(handshake_dict(sc)) if str(tmp_path) in s or s.startswith("/")]
+        assert leaked == [], leaked

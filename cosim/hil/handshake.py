@@ -24,6 +24,11 @@ may legitimately differ between the processes of one run (`EXCLUDED`):
     bus.url               each process's way onto the bus (the relay's virtual channel,
                           remote://HOST:PORT, socketcan://IF on each machine)
     bus.log               the plant side's log file name
+    security.key_file     a path on each machine (the same key may sit anywhere; whether
+                          authentication is on, and the MAC length, are hashed; a wrong
+                          key shows as frames with bad MACs, never as a path)
+
+No path of a machine is hashed: the digest's input is the same wherever the files are.
 
 Everything else is in: dt, seed, learning mode, graph, every controller gain and the RBF
 grid, every robot's name, plant parameters, trajectory and initial state, the bus bit rates,
@@ -42,7 +47,7 @@ __all__ = ["EXCLUDED", "VERSION", "ScenarioMismatch", "handshake_digest", "hands
 
 VERSION = 1
 EXCLUDED = ("run.name", "run.duration", "run.knowledge_window", "run.record_period", "run.realtime",
-            "run.knowledge", "bus.url", "bus.log")
+            "run.knowledge", "bus.url", "bus.log", "security.key_file")
 _PREFIX = b"wmr-cosim handshake 1\n"
 
 
