@@ -24,11 +24,14 @@ one object, the form most callers use.
 """
 from __future__ import annotations
 
+import re
 import sys
 import time
 from pathlib import Path
 
+from wmr_cosim.bus.catalog import EncodeRangeError
 from wmr_cosim.bus.frames import message_from_values, message_to_values
+from wmr_cosim.errors import UserError
 from wmr_cosim.bus.network import BusNetwork
 from wmr_cosim.controller import Knowledge
 
@@ -39,6 +42,22 @@ from .network_clock import NetworkClock
 from .scenario import Scenario
 
 __all__ = ["Engine", "Cosimulation"]
+
+
+class PlantOutOfRange(UserError):
+    """A robot's plant state left what its sensor frame can carry (parameters that validate, such
+    as an enormous friction or disturbance amplitude, that drive the plant beyond any sensor):
+    the run ends with one line naming the robot, exit 2, nothing written."""
+
+
+def _out_of_range(sc: Scenario, k: int, exc: EncodeRangeError) -> UserError:
+    m = re.match(r"SENS_(\d+)\.", str(exc))
+    if m is None or int(m.group(1)) >= sc.n_robots:
+        return exc  # not a sensor frame: a bug, the traceback stays
+    r = int(m.group(1))
+    return PlantOutOfRange(f"{sc.robots[r].name}: its plant state left what its sensor frame carries at t = "
+                           f"{k * sc.run.dt:.3f} s ({exc}); the parameters of robots[{r}].plant (friction, "
+                           f"disturbance, ...) drive it out of any sensor's range")
 
 
 class Engine:
@@ -86,7 +105,10 @@ class Engine:
         self.clock.start(self)
         try:
             while self.k < n:
-                self.step()
+                try:
+                    self.step()
+                except EncodeRangeError as exc:
+                    raise _out_of_range(self.sc, self.k, exc) from None
                 k = self.k
                 if every and k % every == 0 and k < n:
                     self.wall_s += time.perf_counter() - t0

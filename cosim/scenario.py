@@ -55,7 +55,7 @@ from wmr_cosim.bus.secoc import MAC_MAX, MAC_MIN, KeyFileError, SecurityConfig, 
 from wmr_cosim.controller.params import ControllerParams, RBFSpec
 from wmr_cosim.controller.trajectory import KINDS as TRAJECTORY_CLASSES, PLACEMENT as TRAJECTORY_PLACEMENT, \
     make_trajectory as _make_trajectory, placement_fields as _placement_fields
-from wmr_cosim.plant_fmus.reference import PlantParams
+from wmr_cosim.plant_fmus.reference import MAX_SUBSTEPS, PlantParams
 
 from .faults import BABBLE_PAYLOADS, FOREIGN_KINDS, KINDS as FRAME_KINDS, Babble, FaultConfig, ForeignWeights, \
     Silence, parse_node
@@ -404,6 +404,7 @@ def _parse(data: Mapping, base_dir: Path, source: Path | None) -> Scenario:
     bus = _build_dataclass(BusConfig, top.get("bus", {}), "bus")
     _check_bus(bus, run)
     robots = _parse_robots(top.get("robots", None))
+    _check_substeps(robots, run)
     graph = _parse_graph(top.get("graph", {}), len(robots), run)
 
     _check_barriers(controller, robots)
@@ -417,6 +418,17 @@ def _parse(data: Mapping, base_dir: Path, source: Path | None) -> Scenario:
     graph.setflags(write=False)
     return Scenario(run=run, graph=graph, controller=controller, bus=bus, robots=tuple(robots), source=source,
                     faults=faults, security=security)
+
+
+def _check_substeps(robots: list[RobotConfig], run: RunConfig) -> None:
+    """The FMU cuts each step into ceil(dt / h_max) RK4 substeps and refuses more than
+    `MAX_SUBSTEPS` (plant_fmus/c/config.h) in its first doStep: refused here instead."""
+    for k, rb in enumerate(robots):
+        n = math.ceil(run.dt / rb.plant.h_max - 1e-9)
+        if not n <= MAX_SUBSTEPS:
+            raise ScenarioError(f"robots[{k}].plant.h_max", f"{rb.plant.h_max:g} s cuts each step of run.dt = "
+                                f"{run.dt:g} s into {n:.3g} substeps, more than the FMU's limit of "
+                                f"{MAX_SUBSTEPS:.0e}; raise h_max to at least {run.dt / MAX_SUBSTEPS:.3g} s")
 
 
 def _parse_security(raw: Any, base_dir: Path) -> SecurityConfig:

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field, fields, replace
 K_U1_DEFAULT = 10 * 0.2639 / 1.6  # n_g k_tau / r_a of the paper
 # classical RK4 is stable for h * lambda in [-2.785, 0] on the real axis; keep a margin
 RK4_STABLE_HLAMBDA = 2.5
+MAX_SUBSTEPS = 100_000_000  # substeps per communication step the FMU takes (WMR_MAX_SUBSTEPS, c/config.h)
 
 
 @dataclass(frozen=True)

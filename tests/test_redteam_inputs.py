@@ -1,0 +1,76 @@
+"""Issue 23 (the second red-team pass), items 9-16: careless and hostile inputs to the tools.
+
+Every case is a user error or a damaged file: ONE line on stderr, exit 2 (3 where the machine,
+not the input, failed), no traceback, no hang, nothing lost or half-written. Expectations are
+the stated error contract, limits read from their source (the FMU's C header), files damaged
+in the test itself (gzip members cut and bit-flipped, zlib's own view of them), and the
+permutation count of the derangements computed here (the subfactorial recurrence).
+"""
+from __future__ import annotations
+
+import gzip
+import math
+import os
+import re
+import socket
+import threading
+import zlib
+from pathlib import Path
+
+import pytest
+
+from conftest import run_cli
+from wmr_cosim.cosim.scenario import ScenarioError, load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+COOP = ROOT / "scenarios" / "paper-cooperative.toml"
+
+
+def one_line(rc: int, err: str, *fragments: str, code: int = 2) -> str:
+    assert rc == code, (rc, err)
+    assert err.count("\n") == 1 and err.endswith("\n"), repr(err)
+    assert "Traceback" not in err and "error" in err, err
+    for f in fragments:
+        assert f in err, (f, err)
+    return err.strip()
+
+
+def _plant(tmp_path: Path, **plant) -> Path:
+    f = tmp_path / "s.toml"
+    body = "".join(f"{k} = {v!r}\n" for k, v in plant.items())
+    f.write_text(f'[run]\nname = "p"\nduration = 0.01\n[[robots]]\n[robots.plant]\n{body}')
+    return f
+
+
+# -- item 14: what validates must run: the FMU's substep limit, plants that leave the sensor range ----
+
+def _max_substeps() -> float:
+    text = (ROOT / "plant_fmus" / "c" / "config.h").read_text()
+    return float(re.search(r"#define\s+WMR_MAX_SUBSTEPS\s+([0-9.eE+]+)", text).group(1))
+
+
+def test_a_solver_step_the_fmu_cannot_take_is_refused_at_load(tmp_path):
+    out = tmp_path / "o"
+    rc, _, err = run_cli(["run", str(_plant(tmp_path, h_max=1e-12)), "--out", str(out), "--quiet"])
+    one_line(rc, err, "robots[0].plant.h_max", "substeps")
+    assert not out.exists()
+    # the boundary is the FMU's own limit (plant_fmus/c/config.h), ceil(dt / h_max - 1e-9) substeps
+    n = _max_substeps()
+    dt = 0.002
+    load_scenario(_plant(tmp_path, h_max=dt / n))  # exactly the limit: accepted (not run: 1e8 substeps)
+    with pytest.raises(ScenarioError, match=r"robots\[0\]\.plant\.h_max"):
+        load_scenario(_plant(tmp_path, h_max=dt / (n + 2)))
+    # the limit follows run.dt (a sweep axis changes it)
+    sc = load_scenario(_plant(tmp_path, h_max=1e-10))
+    with pytest.raises(ScenarioError, match=r"robots\[0\]\.plant\.h_max"):
+        sc.with_overrides({"run.dt": 0.05, "run.record_period": 0.05, "run.duration": 0.1})
+
+
+@pytest.mark.parametrize("field,value", [("f_v", 1e12), ("d_v", 1e12), ("d_w", 1e6)])
+def test_a_plant_driven_beyond_its_sensor_frame_ends_the_run_in_one_line(tmp_path, field, value):
+    """Absurd friction or disturbance amplitudes validate (they are physics), but the state leaves
+    what the sensor frame can carry: one line naming the robot, nothing written."""
+    out = tmp_path / "o"
+    rc, _, err = run_cli(["run", str(_plant(tmp_path, **{field: value})), "--out", str(out), "--quiet"])
+    one_line(rc, err, "robot1", "sensor frame", "robots[0].plant")
+    assert not out.exists()
