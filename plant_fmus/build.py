@@ -17,6 +17,7 @@ concurrent test runs in one checkout do not trip over each other.
 """
 from __future__ import annotations
 
+import errno
 import fcntl
 import hashlib
 import json
@@ -185,11 +186,38 @@ def build_fmu(out_dir: Path, force: bool = False) -> Path:
         if _up_to_date(fmu, digest):
             return fmu
     _check_out_dir(out_dir)
-    out_dir = Path(out_dir).resolve()
-    out_dir.mkdir(parents=True, exist_ok=True)
+    raw = out_dir
+    try:
+        out_dir = Path(out_dir).resolve()
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:  # /proc/x, /sys/x, a name longer than NAME_MAX, ...: the kernel says no
+        if exc.errno in _STORAGE_ERRNOS:
+            raise
+        raise BuildOutputError(f"--out {raw}: cannot create the directory "
+                               f"({exc.strerror or exc})") from None
     fmu = out_dir / f"{MODEL_IDENTIFIER}.fmu"
     if not force and _up_to_date(fmu, digest):
         return fmu
+    try:
+        return _build(out_dir, fmu, cc, digest, force)
+    except OSError as exc:
+        if exc.errno in _STORAGE_ERRNOS or exc.filename is None or not _inside(exc.filename, out_dir):
+            raise  # a full disk: exit 3 (the CLI); a compiler or source problem: not --out's
+        raise BuildOutputError(f"--out {raw}: cannot write {exc.filename} ({exc.strerror or exc})") from None
+
+
+_STORAGE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG})
+
+
+def _inside(path, d: Path) -> bool:
+    try:
+        return Path(os.path.abspath(path)).is_relative_to(d)
+    except (TypeError, ValueError):
+        return False
+
+
+def _build(out_dir: Path, fmu: Path, cc: str, digest: str, force: bool) -> Path:
+    """`build_fmu` once `out_dir` exists: compile and zip under its lock."""
     with _locked(out_dir):
         if not force and _up_to_date(fmu, digest):  # built meanwhile by someone else
             return fmu

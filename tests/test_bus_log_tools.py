@@ -206,8 +206,8 @@ def test_export_log_to_a_path_that_cannot_be_written_is_one_line(two_logs, capsy
     if not Path("/proc").is_dir():
         pytest.skip("no /proc")
     out = Path("/proc/wmr-cosim-export.asc")
-    code = 3 if os.access("/proc", os.W_OK | os.X_OK) else 2  # root may write there as far as access(2) says
-    assert main(["export-log", str(two_logs / "candump"), "--to", "asc", "--out", str(out)]) == code
+    # root may write there as far as access(2) says: a file really created decides, before converting (issue 23)
+    assert main(["export-log", str(two_logs / "candump"), "--to", "asc", "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("wmr-cosim: error: ") and str(out) in err
     assert not os.path.lexists(out)

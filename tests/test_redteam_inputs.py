@@ -74,3 +74,76 @@ def test_a_plant_driven_beyond_its_sensor_frame_ends_the_run_in_one_line(tmp_pat
     rc, _, err = run_cli(["run", str(_plant(tmp_path, **{field: value})), "--out", str(out), "--quiet"])
     one_line(rc, err, "robot1", "sensor frame", "robots[0].plant")
     assert not out.exists()
+
+
+# -- item 15: an output the kernel refuses: one line before anything is done ------------------------
+
+LONG = "a" * 300
+# root "may write" in /proc and /sys (os.access says yes); the kernel refuses the file or directory
+KERNEL_REFUSES = ["/proc/wmr-x", "/sys/wmr-x", "/proc/self/wmr-x"]
+
+
+@pytest.mark.parametrize("out", [*KERNEL_REFUSES, "LONG", "LONG/sub", "/sys/kernel"])
+def test_build_fmu_out_that_cannot_be_created_is_one_line(tmp_path, out):
+    out = str(tmp_path / LONG) + out[4:] if out.startswith("LONG") else out
+    existed = os.path.lexists(out)
+    rc, _, err = run_cli(["build-fmu", "--out", out])
+    one_line(rc, err, "--out")
+    assert not os.path.lexists(Path(out) / "WMRPlant.fmu") if existed else not os.path.lexists(out)
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("run") / "r"
+    rc, _, err = run_cli(["run", str(COOP), "--duration", "0.02", "--quiet", "--out", str(d)])
+    assert rc == 0, err
+    return d
+
+
+def _not_regular(tmp_path: Path, kind: str) -> Path:
+    p = tmp_path / f"target-{kind}.asc"
+    if kind == "fifo":
+        os.mkfifo(p)
+    else:
+        s = socket.socket(socket.AF_UNIX)
+        s.bind(str(p))
+        s.close()
+    return p
+
+
+@pytest.mark.parametrize("cmd", ["compare", "export-log", "controller-stats", "controller-records"])
+@pytest.mark.parametrize("where", [*KERNEL_REFUSES, "LONG", "fifo", "socket"])
+def test_file_outputs_the_kernel_refuses_or_that_are_no_files_are_one_line(tmp_path, small_run, cmd, where):
+    """A file output in /proc or /sys, a name longer than NAME_MAX, or an existing FIFO or socket
+    (never replaced: as root, a rename onto /dev/full replaces the device): one line, exit 2,
+    before anything runs; the FIFO or socket is still there."""
+    if where == "LONG":
+        target = tmp_path / (LONG + ".asc")
+    elif where in ("fifo", "socket"):
+        target = _not_regular(tmp_path, where)
+    else:
+        target = Path(where + ".asc")
+    args = {"compare": ["compare", str(small_run), "--out", str(target)],
+            "export-log": ["export-log", str(small_run), "--to", "asc", "--out", str(target)],
+            "controller-stats": ["controller", "--scenario", str(COOP), "--robot", "1", "--bus", "virtual://x",
+                                 "--idle-timeout", "0.5", "--stats", str(target)],
+            "controller-records": ["controller", "--scenario", str(COOP), "--robot", "1", "--bus", "virtual://x",
+                                   "--idle-timeout", "0.5", "--records", str(target)]}[cmd]
+    rc, _, err = run_cli(args)
+    one_line(rc, err, "--out" if not cmd.startswith("controller") else "--" + cmd.split("-")[1])
+    if where in ("fifo", "socket"):
+        assert not target.is_file() and os.path.lexists(target)
+    else:
+        assert not os.path.lexists(target)
+
+
+@pytest.mark.parametrize("cmd", ["paper", "study", "sweep"])
+@pytest.mark.parametrize("where", [*KERNEL_REFUSES, "LONG"])
+def test_results_directories_the_kernel_refuses_are_one_line(tmp_path, cmd, where):
+    out = str(tmp_path / LONG) if where == "LONG" else where
+    args = {"paper": ["paper", "--duration", "0.03"],
+            "study": ["study", str(ROOT / "studies" / "diverse-trajectories"), "--duration", "0.03"],
+            "sweep": ["sweep", str(ROOT / "studies" / "gamma-period.toml")]}[cmd]
+    rc, _, err = run_cli([*args, "--out", out, "--workers", "1", "--quiet"])
+    one_line(rc, err, Path(out).name[:20])
+    assert not os.path.lexists(out)

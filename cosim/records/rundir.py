@@ -330,6 +330,7 @@ def check_results_dir(out_dir: str | Path, files: Iterable[str], dirs: Iterable[
     if not os.access(anc, os.W_OK | os.X_OK):
         raise OutputError(f"{out_dir}: cannot write in {anc} "
                           f"({'read-only file system' if _read_only(anc) else 'permission denied'})")
+    _probe_writable(anc, real.name, "--out", out_dir)  # /proc, /sys, a name longer than NAME_MAX
     if not real.is_dir():
         return real
     try:
@@ -490,6 +491,35 @@ def _read_only(d: Path) -> bool:
         return False
 
 
+TMP_EXTRA = 1 + 8 + 4  # the temporary ".XXXXXXXX.tmp" after the name (atomic_write), then the name's suffix
+
+
+def _probe_writable(anc: Path, name: str, what: str, out) -> None:
+    """What `os.access` cannot tell (root "may write" in /proc and /sys; a name longer than the
+    file system takes): the name's length against NAME_MAX, and a file really created (and
+    removed at once) in `anc`, the directory the output's parents will be made in."""
+    try:
+        name_max = os.pathconf(anc, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        name_max = 255
+    n = len(os.fsencode(name))
+    extra = TMP_EXTRA + len(os.fsencode("".join(Path(name).suffixes[-2:])))  # replaced_atomically: .tmp.log.gz
+    if n + extra > name_max:
+        shown = str(out) if len(str(out)) <= 80 else f".../{name[:40]}..."
+        raise OutputError(f"{what} {shown}: the name is {n} bytes; "
+                          f"at most {name_max - extra} (NAME_MAX {name_max} less {extra} for the temporary "
+                          "file beside it)")
+    try:
+        fd, probe = tempfile.mkstemp(dir=anc, prefix=".wmr-probe-")
+    except OSError as exc:
+        if exc.errno in STORAGE_ERRNOS and exc.errno != errno.EROFS:
+            raise  # a full disk: exit 3
+        raise OutputError(f"{what} {out}: cannot write in {anc} "
+                          f"({os.strerror(exc.errno).lower() if exc.errno else exc})") from None
+    os.close(fd)
+    os.unlink(probe)
+
+
 def check_file_output(out: str | Path, *, inputs: Iterable[tuple[str, str | Path]] = (),
                       exports_of: str | Path | None = None, what: str = "--out") -> Path:
     """Check, before anything is written, that a command can write the one file `out` (`compare`'s
@@ -508,11 +538,15 @@ def check_file_output(out: str | Path, *, inputs: Iterable[tuple[str, str | Path
         real = _landing(out)
         if os.path.isdir(real):
             raise OutputError(f"{what} {out}: is a directory")
+        if os.path.exists(real) and not stat.S_ISREG(os.stat(real).st_mode):  # /dev/full, a FIFO, a socket
+            raise OutputError(f"{what} {out}: exists and is not a regular file (a device, FIFO or socket is never "
+                              "replaced)")
     except OSError as exc:  # ELOOP, ENAMETOOLONG, EACCES while resolving
         raise OutputError(f"{what} {out}: {os.strerror(exc.errno).lower() if exc.errno else exc}") from None
     anc = _existing_ancestor(real.parent)
     if not os.access(anc, os.W_OK | os.X_OK):
         raise OutputError(f"{what}: cannot write in {anc} ({'read-only file system' if _read_only(anc) else 'permission denied'})")
+    _probe_writable(anc, real.name, what, out)
     for label, p in inputs:
         rp = Path(os.path.realpath(p))
         if rp == real or rp in real.parents:
