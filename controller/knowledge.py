@@ -24,12 +24,13 @@ from pathlib import Path
 
 import numpy as np
 
-from wmr_cosim.errors import UserError
+from wmr_cosim.errors import ARCHIVE_ERRORS, UserError
 
 from .params import RBFSpec
 
 FORMAT = "wmr-cosim/knowledge"
 VERSION = 1
+META_MAX_BYTES = 1 << 20  # a knowledge .json is a few hundred bytes (a 64-robot one some kB)
 
 
 class KnowledgeError(UserError, ValueError):
@@ -144,7 +145,12 @@ def load_knowledge(path: str | Path, expect_grid: RBFSpec | None = None,
         if f.exists() and not f.is_file():  # a directory, or a FIFO that reading would block on
             raise KnowledgeError(f"{f}: not a regular file")
     try:
+        if meta_path.is_file() and meta_path.stat().st_size > META_MAX_BYTES:
+            raise KnowledgeError(f"{meta_path}: {meta_path.stat().st_size} bytes, not a knowledge metadata file "
+                                 f"(at most {META_MAX_BYTES})")
         meta = json.loads(meta_path.read_text())
+    except KnowledgeError:
+        raise
     except FileNotFoundError:
         raise KnowledgeError(f"{meta_path}: metadata file not found") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -193,7 +199,7 @@ def load_knowledge(path: str | Path, expect_grid: RBFSpec | None = None,
         raise
     except FileNotFoundError:
         raise KnowledgeError(f"{npz}: weights file not found") from None
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
+    except ARCHIVE_ERRORS as exc:
         raise KnowledgeError(f"{npz}: unreadable weights ({type(exc).__name__}: {str(exc).splitlines()[0][:80]})") from None
     if W.dtype != np.float64 or list(W.shape) != shape:
         raise KnowledgeError(f"{npz}: W_bar is {W.dtype} {list(W.shape)}, metadata says float64 {shape}")

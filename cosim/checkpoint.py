@@ -53,7 +53,7 @@ from typing import Any
 
 import numpy as np
 
-from wmr_cosim.errors import UserError
+from wmr_cosim.errors import ARCHIVE_ERRORS, UserError
 
 from .records.rundir import atomic_write
 
@@ -336,5 +336,5 @@ def load_state_file(ckdir: Path, ptr: dict) -> dict:
         return _join(doc, arrays)
     except CheckpointError:
         raise
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError, UnicodeDecodeError) as exc:
+    except (*ARCHIVE_ERRORS, UnicodeDecodeError) as exc:
         raise CheckpointError(f"{path}: unreadable checkpoint state ({type(exc).__name__})") from None

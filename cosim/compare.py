@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import uuid
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -92,7 +93,9 @@ def bus_chunks(run: RunData, prefix: str, label: str) -> list:
     if not rrd.is_file():
         return []
     try:
-        chunks = list(RrdReader(rrd).stream().filter(content=BUS_CONTENT).to_chunks())
+        with warnings.catch_warnings():  # (a cut file: a RerunWarning before the error; the error is the line)
+            warnings.simplefilter("ignore")
+            chunks = list(RrdReader(rrd).stream().filter(content=BUS_CONTENT).to_chunks())
     except Exception as exc:  # noqa: BLE001 - rerun raises several types for a damaged file
         raise CompareError(f"{rrd}: not a readable Rerun recording ({str(exc).splitlines()[0] if str(exc) else exc})") from None
     out = []
@@ -116,6 +119,61 @@ def bus_chunks(run: RunData, prefix: str, label: str) -> list:
         relabelled = pa.RecordBatch.from_arrays(arrays, schema=schema)
         out.extend(c.with_entity_path(path) for c in Chunk.from_record_batch(relabelled, index=None))
     return out
+
+
+_PROBE = """
+import sys, warnings
+warnings.simplefilter("ignore")
+from rerun.chunk import RrdReader
+for p in sys.argv[2:]:
+    try:
+        list(RrdReader(p).stream().filter(content=sys.argv[1].split(",")).to_chunks())
+    except Exception:
+        pass  # the parent reads it again and reports the error in one line
+    print(p, flush=True)
+"""
+PROBE_TIMEOUT_S = 300.0
+
+
+def probe_recordings(paths: Sequence[Path]) -> None:
+    """Read each recording once in a child process before this process does.
+
+    Rerun's reader (Rust) aborts the whole process on some damaged recordings (a panic in one
+    of its threads: SIGABRT, no Python exception; one byte flipped in a trace.rrd suffices), so a
+    recording from a run directory is first read where a crash costs nothing. CompareError
+    (one line) names the recording the child died on, or one whose reading hangs."""
+    paths = [str(p) for p in paths]
+    if not paths:
+        return
+    import subprocess
+    import sys
+
+    try:
+        res = subprocess.run([sys.executable, "-c", _PROBE, ",".join(BUS_CONTENT), *paths], capture_output=True,
+                             text=True, timeout=PROBE_TIMEOUT_S, stdin=subprocess.DEVNULL)
+    except subprocess.TimeoutExpired as exc:
+        done = (exc.stdout or b"").decode(errors="replace").splitlines() if isinstance(exc.stdout, bytes) \
+            else (exc.stdout or "").splitlines()
+        bad = paths[min(len(done), len(paths) - 1)]
+        raise CompareError(f"{bad}: not a readable Rerun recording (reading it took more than "
+                           f"{PROBE_TIMEOUT_S:g} s)") from None
+    if res.returncode == 0:
+        return
+    done = res.stdout.splitlines()
+    bad = paths[min(len(done), len(paths) - 1)]
+    how = _exit_text(res.returncode)
+    raise CompareError(f"{bad}: a damaged Rerun recording (Rerun's reader crashed on it: {how})")
+
+
+def _exit_text(rc: int) -> str:
+    import signal
+
+    if rc < 0:
+        try:
+            return f"killed by {signal.Signals(-rc).name}"
+        except ValueError:
+            return f"killed by signal {-rc}"
+    return f"exit code {rc}"
 
 
 def unique_names(runs: Sequence[RunData]) -> list[str]:
@@ -187,8 +245,11 @@ def check_out(out: str | Path, run_dirs: Sequence[str | Path] = ()) -> Path:
 
 
 def compare_runs(run_dirs: Sequence[str | Path], out: str | Path, *, recording_id: str | None = None,
-                 verdicts: dict | None = None, top_k: int = 0) -> Path:
+                 verdicts: dict | None = None, top_k: int = 0, probe: bool = True) -> Path:
     """Write `out` (.rrd): every run of `run_dirs` under its own prefix (module docstring).
+
+    `probe`: read the runs' recordings in a child process first (`probe_recordings`); `paper`
+    leaves it out for the recordings its own runs just wrote.
 
     `out` is checked first (`check_out`), all inputs are read before anything is written; the
     file is written beside `out` and renamed over it, so a failure leaves no half-written
@@ -197,6 +258,8 @@ def compare_runs(run_dirs: Sequence[str | Path], out: str | Path, *, recording_i
     if not run_dirs:
         raise CompareError("compare: give at least one run directory")
     runs = [load_run(d) for d in run_dirs]
+    if probe:
+        probe_recordings([r.dir / "trace.rrd" for r in runs if (r.dir / "trace.rrd").is_file()])
     names = unique_names(runs)
     prefixes = ["/" + _part(n) for n in names]
     bus = [bus_chunks(r, p, n) for r, p, n in zip(runs, prefixes, names)]
@@ -238,4 +301,5 @@ def write_paper_recordings(out: Path, runs: dict[str, Path], verdicts: dict) -> 
     for d in runs.values():
         if (d / "trace.rrd").is_file() and (d / "trace.npz").is_file():
             add_about(d / "trace.rrd", about_texts(verdicts=verdicts), Trace.load_npz(d / "trace.npz").names)
-    return [compare_runs(dirs, Path(out) / fname, verdicts=verdicts) for fname, dirs in paper_pairs(runs).items()]
+    return [compare_runs(dirs, Path(out) / fname, verdicts=verdicts, probe=False)
+            for fname, dirs in paper_pairs(runs).items()]

@@ -575,11 +575,12 @@ def _parse_run(tbl: dict, base_dir: Path) -> RunConfig:
             p = base_dir / p
         try:
             p = p.resolve()
-            exists = p.is_file()
+            exists, regular = p.exists(), p.is_file()
         except (OSError, RuntimeError, ValueError):
-            exists = False
-        if r.learning == "static" and not exists:
-            raise ScenarioError("run.knowledge", f"file not found: {p}")
+            exists = regular = False
+        if r.learning == "static" and not regular:
+            raise ScenarioError("run.knowledge", f"{p} is not a regular file (a directory, device, FIFO or socket)"
+                                if exists else f"file not found: {p}")
         knowledge = str(p)
     elif r.learning == "static":
         raise ScenarioError("run.knowledge", 'required when run.learning = "static" (path to a learned-knowledge .npz)')

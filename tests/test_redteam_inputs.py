@@ -147,3 +147,131 @@ def test_results_directories_the_kernel_refuses_are_one_line(tmp_path, cmd, wher
     rc, _, err = run_cli([*args, "--out", out, "--workers", "1", "--quiet"])
     one_line(rc, err, Path(out).name[:20])
     assert not os.path.lexists(out)
+
+
+# -- item 16: compare on damaged run directories; knowledge paths that are no files ------------------
+
+def _damaged_copy(src: Path, dst: Path, name: str, damage) -> Path:
+    import shutil
+
+    shutil.copytree(src, dst)
+    p = dst / name
+    data = bytearray(p.read_bytes())
+    p.write_bytes(bytes(damage(data)))
+    return dst
+
+
+def test_compare_on_a_truncated_recording_is_one_line_and_nothing_else(tmp_path, small_run):
+    """Rerun warns (RerunWarning on stderr) before it fails on a cut file: only the one line
+    (a process of its own: pytest would catch the warning)."""
+    import subprocess
+    import sys
+
+    d = _damaged_copy(small_run, tmp_path / "cut", "trace.rrd", lambda b: b[:1000])
+    res = subprocess.run([sys.executable, "-m", "wmr_cosim.cosim.cli", "compare", str(d), "--out",
+                          str(tmp_path / "c.rrd")], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    one_line(res.returncode, res.stderr, "trace.rrd")
+    assert not (tmp_path / "c.rrd").exists()
+
+
+_SCAN = """
+import random, sys, warnings
+warnings.simplefilter("ignore")
+from rerun.chunk import RrdReader
+src = open(sys.argv[1], "rb").read()
+rng = random.Random(23)
+for _ in range(int(sys.argv[3])):
+    off = rng.randrange(len(src))
+    b = bytearray(src)
+    b[off] ^= 0xFF
+    open(sys.argv[2], "wb").write(b)
+    print(off, flush=True)
+    try:
+        list(RrdReader(sys.argv[2]).stream().filter(content=["+ /bus/**", "- /bus/load", "+ /events"]).to_chunks())
+    except Exception:
+        pass
+"""
+
+
+def test_compare_survives_a_recording_that_crashes_rerun(tmp_path, small_run):
+    """Rerun's reader (Rust) aborts the whole process (a panic in one of its threads, SIGABRT) on
+    some single flipped bytes of a recording (1 in 20-50 here). A child process finds such a
+    flip (seeded offsets, the first whose reading kills it); `compare` on that run directory is
+    one line naming the file, exit 2, no recording written."""
+    import shutil
+    import subprocess
+    import sys
+
+    d = tmp_path / "flipped"
+    shutil.copytree(small_run, d)
+    res = subprocess.run([sys.executable, "-c", _SCAN, str(small_run / "trace.rrd"), str(d / "trace.rrd"), "400"],
+                         capture_output=True, text=True, timeout=300)
+    if res.returncode == 0:
+        pytest.skip("no flipped byte of 400 crashes Rerun's reader any more (the reader was hardened)")
+    assert res.returncode < 0, res.stderr[-500:]  # killed by a signal (SIGABRT)
+    out = tmp_path / "c.rrd"
+    cmp = subprocess.run([sys.executable, "-m", "wmr_cosim.cosim.cli", "compare", str(d), "--out", str(out)],
+                         capture_output=True, text=True, timeout=300, cwd=ROOT)
+    one_line(cmp.returncode, cmp.stderr, "trace.rrd", "crashed")
+    assert not out.exists()
+
+
+def _trace_npz(src: Path, dst: Path, **change) -> Path:
+    import shutil
+
+    import numpy as np
+
+    shutil.copytree(src, dst)
+    with np.load(dst / "trace.npz", allow_pickle=False) as z:
+        data = {k: z[k] for k in z.files}
+    data.update(change)
+    np.savez(dst / "trace.npz", **data)
+    return dst
+
+
+def test_compare_on_inconsistent_trace_arrays_is_one_line(tmp_path, small_run):
+    """Archives that are whole (their CRCs hold) but whose arrays lie: a capacity of 10^13 samples,
+    metadata that is not JSON, no robot names, a string where sizes belong."""
+    import numpy as np
+
+    cases = {"huge": {"capacity": np.array([10 ** 13, 10, 4], dtype=np.int64)},
+             "negative": {"capacity": np.array([-5, 10, 4], dtype=np.int64)},
+             "meta": {"meta_json": np.array("{not json")},
+             "names": {"names": np.array([], dtype=np.str_)},
+             "sizes": {"capacity": np.array(["a", "b", "c"])}}
+    for name, change in cases.items():
+        d = _trace_npz(small_run, tmp_path / name, **change)
+        rc, _, err = run_cli(["compare", str(d), "--out", str(tmp_path / "c.rrd")])
+        one_line(rc, err, "trace.npz")
+
+
+def test_compare_on_a_zip_member_python_cannot_read_is_one_line(tmp_path, small_run):
+    """Flag bits of a zip member that Python's zipfile does not implement (NotImplementedError),
+    and an encrypted member (RuntimeError): one line."""
+    def flag(bit: int):
+        def damage(b):
+            i = bytes(b).find(b"PK\x03\x04")  # the first local file header: general purpose flags at +6
+            b[i + 6] |= bit
+            j = bytes(b).find(b"PK\x01\x02")  # and in the central directory (+8)
+            b[j + 8] |= bit
+            return b
+        return damage
+
+    for name, bit in (("patched", 0x20), ("encrypted", 0x01)):
+        d = _damaged_copy(small_run, tmp_path / name, "trace.npz", flag(bit))
+        rc, _, err = run_cli(["compare", str(d), "--out", str(tmp_path / "c.rrd")])
+        one_line(rc, err, "trace.npz")
+
+
+@pytest.mark.parametrize("target", ["/dev/zero", "dir", "fifo"])
+def test_a_knowledge_path_that_is_no_file_is_named_as_such(tmp_path, target):
+    if target == "dir":
+        target = str(tmp_path)
+    elif target == "fifo":
+        target = str(tmp_path / "k.fifo")
+        os.mkfifo(target)
+    f = tmp_path / "s.toml"
+    f.write_text(f'[run]\nlearning = "static"\nknowledge = "{target}"\nduration = 0.01\n')
+    rc, _, err = run_cli(["run", str(f), "--out", str(tmp_path / "o"), "--quiet"])
+    msg = one_line(rc, err, "run.knowledge", "not a regular file")
+    assert "not found" not in msg

@@ -16,7 +16,18 @@ directory is left behind.
 """
 from __future__ import annotations
 
-__all__ = ["UserError", "StorageError"]
+import zipfile
+import zlib
+
+__all__ = ["UserError", "StorageError", "ARCHIVE_ERRORS"]
+
+# What reading a damaged or hostile .npz (a zip of .npy members, np.load) can raise besides
+# FileNotFoundError: a cut or bit-flipped archive (BadZipFile, zlib.error, EOFError, ValueError,
+# OSError), zip features Python does not implement (NotImplementedError: compressed patched
+# data, a compression method), an encrypted member (RuntimeError), a member whose header names
+# an impossible array (MemoryError, ValueError), a missing member (KeyError).
+ARCHIVE_ERRORS = (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error, NotImplementedError,
+                  RuntimeError, MemoryError)
 
 
 class UserError(Exception):

@@ -27,13 +27,12 @@ tracking errors and pos_rms are against the reference the robot was given.
 from __future__ import annotations
 
 import json
-import zipfile
-import zlib
 from pathlib import Path
 
 import numpy as np
 from wmr_cosim.controller.oracle import true_f_scalar
 from wmr_cosim.controller import telemetry as tl
+from wmr_cosim.errors import ARCHIVE_ERRORS
 
 from .rundir import atomic_write
 from .sampler import FAULT_SERIES, Sampler
@@ -128,7 +127,7 @@ def load_record(path: str | Path, sc, r: int) -> dict:
         d["events"] = [tuple(e) for e in json.loads(str(d["events_json"]))]
     except FileNotFoundError:
         raise RecordError(f"{path}: missing") from None
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+    except (*ARCHIVE_ERRORS, TypeError) as exc:
         raise RecordError(f"{path}: unreadable ({type(exc).__name__})") from None
     if meta.get("robot") != sc.robots[r].name:
         raise RecordError(f"{path}: a record of {meta.get('robot')!r}, not of {sc.robots[r].name}")

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from wmr_cosim.errors import UserError
+from wmr_cosim.errors import ARCHIVE_ERRORS, UserError
 
 __all__ = ["Trace", "TraceError", "SERIES", "DEFAULT_L_E"]
 
@@ -60,6 +60,18 @@ SERIES: dict[str, tuple[int, ...] | None] = {
 
 class TraceError(UserError, ValueError):
     """An empty, inconsistent or unreadable trace."""
+
+
+def _spare_bytes() -> int:
+    """Half the memory the kernel reports available (`feasibility.memory_limit`'s rule)."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024 // 2
+    except (OSError, ValueError, IndexError):
+        pass
+    return 4 << 30
 
 
 @dataclass(eq=False)
@@ -236,22 +248,43 @@ class Trace:
                 data = {k: z[k] for k in z.files}
         except FileNotFoundError:
             raise TraceError(f"trace file not found: {path}") from None
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
-            # (a truncated or damaged archive: BadZipFile, or zlib.error from a damaged member)
+        except ARCHIVE_ERRORS as exc:
+            # (a truncated or damaged archive: BadZipFile, zlib.error from a damaged member, zip
+            # features Python does not read: NotImplementedError, an encrypted member: RuntimeError)
             msg = str(exc).splitlines()[0][:80] if str(exc) else type(exc).__name__
             raise TraceError(f"{path}: not a readable trace file ({msg})") from None
         need = {"format_version", "names", "l_e", "capacity", "meta_json", "t", "w_snap_t", "w_snap", *SERIES}
         missing = sorted(need - set(data))
         if missing:
             raise TraceError(f"{path}: not a trace file (missing {', '.join(missing)})")
+        try:  # whole archives whose arrays lie (sizes, types, metadata): one line, never an allocation of them
+            return cls._from_arrays(path, data)
+        except TraceError:
+            raise
+        except (ValueError, TypeError, KeyError, IndexError, OverflowError, MemoryError, AttributeError) as exc:
+            msg = str(exc).splitlines()[0][:80] if str(exc) else type(exc).__name__
+            raise TraceError(f"{path}: not a consistent trace file ({msg})") from None
+
+    @classmethod
+    def _from_arrays(cls, path: Path, data: dict) -> "Trace":
         if int(data["format_version"]) != FORMAT_VERSION:
             raise TraceError(f"{path}: trace format {int(data['format_version'])}, expected {FORMAT_VERSION}")
         names = [str(s) for s in data["names"].reshape(-1)]
         T, K, N = (int(v) for v in data["capacity"])
         n, m = int(data["t"].shape[0]), int(data["w_snap_t"].shape[0])
-        if n > T or m > K:
+        if n > T or m > K or N < 0:
             raise TraceError(f"{path}: inconsistent sizes")
-        tr = cls.allocate(names, T, N, K, l_e=data["l_e"], meta=json.loads(str(data["meta_json"])))
+        if tuple(data["w_snap"].shape[2:]) != (N, 2):
+            raise TraceError(f"{path}: inconsistent sizes (weight snapshots of {N} weights)")
+        # the free capacity is kept (a checkpoint's trace is filled further) unless it is more than
+        # this machine could hold: then the trace holds its samples only
+        per_sample = 8 * (1 + sum(1 if tail is None else len(names) * math.prod(tail) for tail in SERIES.values()))
+        if (T - n) * per_sample + (K - m) * 8 * (1 + len(names) * N * 2) > _spare_bytes():
+            T, K = n, m
+        meta = json.loads(str(data["meta_json"]))
+        if not isinstance(meta, dict):
+            raise TraceError(f"{path}: trace metadata is not a JSON object")
+        tr = cls.allocate(names, T, N, K, l_e=data["l_e"], meta=meta)
         try:
             tr.put(data, n, m)
         except ValueError as exc:
