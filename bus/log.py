@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import gzip
 import importlib
+import math
+import sys
 import tomllib
 from pathlib import Path
 
@@ -349,21 +351,112 @@ def open_reader(path: str | Path):
     return can.LogReader(str(path))
 
 
+MAX_TIMESTAMP = 1e10  # s: |time stamp| of a frame any format holds (year 2286; BLF's SYSTEMTIME, MF4, ASC text)
+
+
 def convert_log(src: str | Path, dst: str | Path, channel: str = DEFAULT_CHANNEL) -> int:
-    """Write every frame of log `src` into a new log `dst` (formats by suffix); returns the count."""
+    """Write every frame of log `src` into a new log `dst` (formats by suffix); returns the count.
+
+    A damaged `src` (whatever its reader raises: a cut or bit-flipped gzip member or BLF
+    container, an MF4 block that is no block) and a frame no format can hold (a time stamp that
+    is not finite or beyond `MAX_TIMESTAMP`, anything the writer refuses) are a `LogError` (one
+    line naming the file and the frame); OSError writing `dst` stays an OSError (a full disk)."""
     check_log_name(str(src))
-    check_log_name(str(dst))
+    suffix = check_log_name(str(dst))
     n = 0
-    writer = open_logger(dst, channel)
-    try:
-        for msg in open_reader(src):
-            if not isinstance(msg.channel, str):
-                msg.channel = None  # MF4/BLF bus numbers: candump lines get `channel`
-            writer.on_message_received(msg)
-            n += 1
-    finally:
-        writer.stop()
+    failed = True
+    with _quiet_reader_finalizers():
+        writer = open_logger(dst, channel)
+        try:
+            for msg in _frames_of(src):
+                ts = msg.timestamp
+                if ts is not None and not (math.isfinite(ts) and abs(ts) < MAX_TIMESTAMP):
+                    raise LogError(f"{src}: frame {n + 1} has the time stamp {_short(ts)}, which no log format holds "
+                                   f"(finite, |t| < {MAX_TIMESTAMP:g} s)")
+                if not isinstance(msg.channel, str):
+                    msg.channel = None  # MF4/BLF bus numbers: candump lines get `channel`
+                try:
+                    writer.on_message_received(msg)
+                except OSError:
+                    raise
+                except Exception as exc:  # noqa: BLE001 - python-can's writers raise several types
+                    raise LogError(f"{src}: frame {n + 1} cannot be written as {suffix} ({_why(exc)})") from None
+                n += 1
+            failed = False
+        finally:
+            try:
+                writer.stop()
+            except Exception:  # noqa: BLE001 - a writer left half-way by the error above
+                if not failed:
+                    raise
     return n
+
+
+def _short(v) -> str:
+    text = repr(v)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _why(exc: BaseException) -> str:
+    text = str(exc).splitlines()[0][:120] if str(exc) else ""
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def _frames_of(src: str | Path):
+    """The frames of log `src`; anything its reader raises (other than FileNotFoundError) is a LogError."""
+    suffix = log_suffix(str(src))
+    try:
+        reader = open_reader(src)
+    except FileNotFoundError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - a damaged file: python-can, asammdf, gzip, zlib, isal, struct
+        raise LogError(f"{src}: cannot be read as {suffix} ({_why(exc)})") from None
+    it = iter(reader)
+    try:
+        while True:
+            try:
+                msg = next(it)
+            except StopIteration:
+                return
+            except Exception as exc:  # noqa: BLE001
+                raise LogError(f"{src}: cannot be read as {suffix} ({_why(exc)})") from None
+            yield msg
+    finally:
+        stop = getattr(reader, "stop", None)
+        if stop is not None:
+            try:
+                stop()
+            except Exception:  # noqa: BLE001 - closing a damaged file
+                pass
+
+
+class _quiet_reader_finalizers:
+    """asammdf's MDF objects that failed half-way through opening a damaged file raise in their
+    ``__del__`` (an AttributeError printed as "Exception ignored in ..."), and asammdf logs a
+    damaged block with its traceback on the "asammdf" logger: those, and only those, are dropped
+    while a log converts (the conversion reports the damage in its one line)."""
+
+    def __enter__(self):
+        import logging
+
+        self.logger = logging.getLogger("asammdf")
+        self.was_disabled = self.logger.disabled
+        self.logger.disabled = True
+        self.old = sys.unraisablehook
+
+        def hook(u):
+            mod = getattr(getattr(u, "object", None), "__module__", "") or ""
+            if not mod.startswith("asammdf"):
+                self.old(u)
+        sys.unraisablehook = hook
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import gc
+
+        gc.collect()  # the half-opened readers' finalizers run now, under the hook
+        sys.unraisablehook = self.old
+        self.logger.disabled = self.was_disabled
 
 
 class LogError(UserError):

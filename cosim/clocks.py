@@ -401,11 +401,14 @@ class WallClock:
     def on_frame(self, msg: can.Message) -> None:
         """Every frame the plant side receives (commands, weights, heartbeats, anything).
 
-        Anything a bus can carry is counted before use; nothing raises."""
+        Anything a bus can carry is counted before use; nothing raises. The log gets the time
+        this side received the frame (its own clock, as a CAN interface stamps what it receives),
+        never the sender's: a node may put any value there (inf, nan, 1e300)."""
         fid = msg.arbitration_id
         if len(msg.data) > 64:
             self.s.cat.rejects.add("oversize")  # longer than any CAN FD frame: counted, never used
             return
+        msg.timestamp = time.time()
         self._pending_log.append(msg)
         kind = self._kind_of(fid)
         kname = kind[0] if kind is not None else "other"
@@ -517,6 +520,7 @@ class WallClock:
         """A controller's HELLO (start-up handshake, cosim/hil/handshake.py): the same scenario digest, or
         `ScenarioMismatch` after this side's HELLO has gone out once more (the controller stops too)."""
         r = self._hello_ids[msg.arbitration_id]
+        msg.timestamp = time.time()  # (this side's clock: `on_frame`)
         self._pending_log.append(msg)
         self.seen[r] = True
         fr = self.s.cat.decode(msg)

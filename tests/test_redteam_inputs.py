@@ -275,3 +275,161 @@ def test_a_knowledge_path_that_is_no_file_is_named_as_such(tmp_path, target):
     rc, _, err = run_cli(["run", str(f), "--out", str(tmp_path / "o"), "--quiet"])
     msg = one_line(rc, err, "run.knowledge", "not a regular file")
     assert "not found" not in msg
+
+
+# -- items 9 and 10: the real-time log's time stamps; export-log on damaged logs ---------------------
+
+class _NullBus:
+    def send(self, msg, timeout=None):
+        pass
+
+    def recv(self, timeout=None):
+        return None
+
+    def fileno(self):
+        raise NotImplementedError
+
+    def shutdown(self):
+        pass
+
+
+def test_the_plant_side_stamps_received_frames_with_its_own_clock(tmp_path):
+    """A node can put any time stamp into its frames (shm:// carries the sender's f64; the relay
+    preserves it): inf, nan, 1e300, a negative time. The plant side's log gets the time the plant
+    side received each frame, and the log exports to BLF."""
+    import time
+
+    import can
+
+    from wmr_cosim.bus.catalog import Catalog
+    from wmr_cosim.bus.log import convert_log
+    from wmr_cosim.cosim.hil.realtime import PlantLoop
+    from wmr_cosim.cosim.run import fit_window
+
+    cat = Catalog()
+    sc = fit_window(load_scenario(COOP).replace_run(duration=0.1)).with_overrides({"run.realtime": True})
+    log = tmp_path / "bus.log.gz"
+    loop = PlantLoop(sc, _NullBus(), log_path=log)
+    hostile = [math.inf, math.nan, -math.inf, 1e300, -5.0, None]
+    t0 = time.time()
+    try:
+        clock = loop.clock
+        clock.s.bridge.begin(0)
+        for i, ts in enumerate(hostile):
+            m = cat.encode_command(i % 3, 0, 1.0, -1.0)
+            m.timestamp = ts
+            clock.on_frame(m)
+            hb = cat.encode_heartbeat(i % 3, 0, "ready")
+            hb.timestamp = ts
+            clock.on_frame(hb)
+            other = can.Message(arbitration_id=0x7AB, data=b"\x01", is_fd=True, timestamp=ts)  # no kind
+            clock.on_frame(other)
+        h = cat.encode_hello(0, sc.n_robots, sc.run.dt, clock.hello["hash"])
+        h.timestamp = math.nan
+        clock.on_hello(h)
+        clock._flush_log()
+    finally:
+        loop.close()
+    t1 = time.time()
+    got = [m.timestamp for m in can.LogReader(str(log))]
+    assert len(got) >= 3 * len(hostile) + 1
+    assert all(math.isfinite(t) and t0 - 1 <= t <= t1 + 1 for t in got), got
+    assert convert_log(log, tmp_path / "bus.blf") == len(got)
+
+
+@pytest.fixture(scope="module")
+def format_runs(tmp_path_factory) -> dict[str, Path]:
+    """One 0.02 s lockstep run per log format (the lockstep logs are deterministic: mtime 0 in gzip)."""
+    out = {}
+    base = tmp_path_factory.mktemp("formats")
+    for fmt in ("log.gz", "log", "asc", "blf", "mf4"):
+        f = base / f"{fmt}.toml"
+        f.write_text(f'[run]\nname = "f"\nduration = 0.02\n[bus]\nlog = "bus.{fmt}"\n')
+        rc, _, err = run_cli(["run", str(f), "--out", str(base / fmt.replace(".", "-")), "--quiet"])
+        assert rc == 0, err
+        out[fmt] = base / fmt.replace(".", "-")
+    return out
+
+
+def test_export_log_of_a_corrupt_deflate_block_is_one_line(tmp_path, format_runs):
+    """One byte flipped in the middle of bus.log.gz's compressed data: zlib.error in the reader."""
+    import shutil
+
+    d = tmp_path / "run"
+    shutil.copytree(format_runs["log.gz"], d)
+    good = (d / "bus.log.gz").read_bytes()
+    for off in range(len(good) // 2, len(good)):  # the first flip from the middle on that zlib calls a bad block
+        raw = bytearray(good)
+        raw[off] ^= 0xFF
+        try:
+            gzip.decompress(bytes(raw))
+        except zlib.error:
+            break
+        except (gzip.BadGzipFile, EOFError):  # a block that decodes, with the wrong CRC: not this case
+            continue
+    else:
+        pytest.fail("no single flipped byte gives a zlib.error")
+    (d / "bus.log.gz").write_bytes(bytes(raw))
+    for to in ("blf", "asc", "mf4"):
+        rc, _, err = run_cli(["export-log", str(d), "--to", to])
+        one_line(rc, err, "bus.log.gz")
+        assert not (d / f"bus.{to}").exists()
+
+
+@pytest.mark.parametrize("fmt", ["log.gz", "log", "asc", "blf", "mf4"])
+def test_export_log_of_damaged_logs_of_every_format_is_one_line_or_a_log(tmp_path, format_runs, fmt):
+    """Cuts and seeded bit flips of every format the runs write: exit 0 with nothing on stderr
+    (the damage is in a frame's data bytes) or one line, exit 2; never a traceback, never
+    "Exception ignored in" (asammdf's half-opened objects)."""
+    import random
+    import shutil
+    import subprocess
+    import sys
+
+    src = format_runs[fmt] / f"bus.{fmt}"
+    size = src.stat().st_size
+    rng = random.Random(10)
+    cases = [("cut", 0), ("cut", 11), ("cut", size // 3), ("cut", size - 1)]
+    cases += [("flip", rng.randrange(size)) for _ in range(6)] + [("junk", 0)]
+    dirs = []
+    for i, (kind, at) in enumerate(cases):
+        d = tmp_path / f"c{i}"
+        shutil.copytree(format_runs[fmt], d)
+        p = d / src.name
+        b = bytearray(p.read_bytes())
+        if kind == "cut":
+            b = b[:at]
+        elif kind == "flip":
+            b[at] ^= 0xFF
+        else:
+            b = bytearray(random.Random(i).randbytes(5000))
+        p.write_bytes(bytes(b))
+        dirs.append(d)
+    to = "log" if fmt in ("blf", "mf4") else "blf"
+    # one interpreter for every case (stderr as the process writes it: warnings and finalizers too)
+    code = ("import sys, io, contextlib\nfrom wmr_cosim.cosim import cli\n"
+            "for d in sys.argv[2:]:\n"
+            "    rc = cli.main(['export-log', d, '--to', sys.argv[1]])\n"
+            "    sys.stdout.write(f'@@ {rc}\\n'); sys.stdout.flush(); sys.stderr.write('@@\\n'); sys.stderr.flush()\n")
+    res = subprocess.run([sys.executable, "-c", code, to, *map(str, dirs)], capture_output=True, text=True,
+                         timeout=600, cwd=ROOT)
+    assert res.returncode == 0, res.stderr[-2000:]
+    rcs = [int(line.split()[1]) for line in res.stdout.splitlines() if line.startswith("@@ ")]
+    errs = res.stderr.split("@@\n")[:-1]
+    assert len(rcs) == len(errs) == len(dirs), (rcs, res.stderr[-2000:])
+    for (kind, at), rc, err in zip(cases, rcs, errs):
+        assert (rc == 0 and err == "") or (rc == 2 and err.count("\n") == 1 and "Traceback" not in err
+                                           and "Exception ignored" not in err), (kind, at, rc, err)
+
+
+@pytest.mark.parametrize("stamp", ["inf", "nan", "-inf", "9" * 300 + ".0", "1e20"])
+def test_export_log_refuses_a_time_stamp_no_format_holds(tmp_path, format_runs, stamp):
+    import shutil
+
+    d = tmp_path / "run"
+    shutil.copytree(format_runs["log"], d)
+    (d / "bus.log").write_text(f"(1.000000) vcan0 010##10000000A R\n({stamp}) vcan0 010##10000000B R\n")
+    for to in ("blf", "asc", "mf4", "log.gz"):
+        rc, _, err = run_cli(["export-log", str(d), "--to", to])
+        one_line(rc, err, "frame 2", "time stamp")
+        assert not (d / f"bus.{to}").exists()
