@@ -56,6 +56,7 @@ from .sweep import read_toml
 __all__ = ["StudyError", "load_study", "study_scenarios", "exchange_set", "exchange_name", "run_study"]
 
 EXCHANGE_SETS = ("cyclic", "derangements")
+MAX_EXCHANGE_RUNS = 100_000  # = sweep.MAX_POINTS: runs a study may plan
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
@@ -63,11 +64,30 @@ class StudyError(UserError, ValueError):
     """A bad study directory or file: one line naming the field."""
 
 
+def derangement_count(n: int) -> int:
+    """!n, the permutations of n without a fixed point (!n = (n - 1) (!(n-1) + !(n-2)))."""
+    a, b = 1, 0  # !0, !1
+    if n == 0:
+        return a
+    for k in range(2, n + 1):
+        a, b = b, (k - 1) * (a + b)
+    return b
+
+
 def exchange_set(n: int, kind: str = "cyclic") -> list[tuple[int, ...]]:
-    """The permutations of the exchange runs for n robots (robot r takes trajectory perm[r])."""
+    """The permutations of the exchange runs for n robots (robot r takes trajectory perm[r]).
+
+    The derangements are counted before they are listed (there are !n of them, e.g. 9.7e34 for
+    32 robots): more than `MAX_EXCHANGE_RUNS` runs (two per permutation) is a StudyError, as a
+    sweep refuses more than its `MAX_POINTS` runs."""
     if kind == "cyclic":
         return [tuple((r + s) % n for r in range(n)) for s in range(1, n)]
     if kind == "derangements":
+        count = derangement_count(n)
+        if 2 * count > MAX_EXCHANGE_RUNS:
+            raise StudyError(f"study.exchanges: \"derangements\" of {n} robots are {count:.3g} permutations, "
+                             f"{2 * count:.3g} exchange runs (at most {MAX_EXCHANGE_RUNS}); use \"cyclic\" "
+                             f"({n - 1} permutations put every robot's knowledge on every other trajectory once)")
         return [p for p in itertools.permutations(range(n)) if all(p[r] != r for r in range(n))]
     raise StudyError(f"study.exchanges: expected one of {', '.join(EXCHANGE_SETS)}, got {kind!r}")
 

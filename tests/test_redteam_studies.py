@@ -1,0 +1,82 @@
+"""Issue 23 (the second red-team pass), items 11-13: sweeps and studies against careless use.
+
+Expectations: the stated error contract (one line, exit 2, nothing written); the number of
+derangements from the subfactorial recurrence written here; what a fake "scheduler" (an SSH
+banner, an HTTP server, silence) sends, written in the test; the rows of two sweeps into one
+directory against the runs each was given.
+"""
+from __future__ import annotations
+
+import math
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import run_cli
+
+ROOT = Path(__file__).resolve().parents[1]
+RING = ROOT / "scenarios" / "ring-32-local.toml"
+
+
+def one_line(rc: int, err: str, *fragments: str, code: int = 2) -> str:
+    assert rc == code, (rc, err)
+    assert err.count("\n") == 1 and err.endswith("\n"), repr(err)
+    assert "Traceback" not in err and "error" in err, err
+    for f in fragments:
+        assert f in err, (f, err)
+    return err.strip()
+
+
+def wmr(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "wmr_cosim.cosim.cli", *args], capture_output=True, text=True,
+                          cwd=ROOT, timeout=timeout)
+
+
+# -- item 13: derangements are counted before they are listed ---------------------------------------
+
+def _subfactorial(n: int) -> int:
+    a, b = 1, 0  # !0, !1
+    if n == 0:
+        return a
+    for k in range(2, n + 1):
+        a, b = b, (k - 1) * (a + b)
+    return b
+
+
+def _ring_study(tmp_path: Path, exchanges: str) -> Path:
+    d = tmp_path / "study32"
+    d.mkdir(parents=True)
+    text = RING.read_text()
+    (d / "cooperative.toml").write_text(text.replace('[run]\n', '[run]\nlearning = "cooperative"\n', 1))
+    dec = text.replace('[run]\n', '[run]\nlearning = "decentralized"\n', 1).replace("rho = 0.5\n", "rho = 0.0\n", 1)
+    (d / "decentralized.toml").write_text(dec)
+    (d / "study.toml").write_text(f'[study]\nname = "ring32"\ncooperative = "cooperative.toml"\n'
+                                  f'decentralized = "decentralized.toml"\nexchanges = "{exchanges}"\n')
+    return d
+
+
+def test_derangements_of_32_robots_are_refused_at_once(tmp_path):
+    """!32 = 9.6e34 permutations: one line naming the count, within seconds (it hung before), from
+    the study file and from --exchanges alike; the cyclic exchanges of the same study are accepted."""
+    from wmr_cosim.cosim.studies.study import StudyError, exchange_set
+
+    assert _subfactorial(4) == 9 and _subfactorial(8) == 14833  # the recurrence itself
+    d = _ring_study(tmp_path, "derangements")
+    out = tmp_path / "out"
+    t = time.monotonic()
+    res = wmr("study", str(d), "--out", str(out), "--workers", "1", "--quiet", timeout=30)
+    one_line(res.returncode, res.stderr, "derangements", f"{_subfactorial(32):.3g}")
+    assert time.monotonic() - t < 30 and not out.exists()
+    res = wmr("study", str(_ring_study(tmp_path / "c", "cyclic")), "--out", str(out), "--exchanges",
+              "derangements", "--workers", "1", "--quiet", timeout=30)
+    one_line(res.returncode, res.stderr, "derangements")
+    assert len(exchange_set(32, "cyclic")) == 31
+    for n in range(2, 8):
+        assert len(exchange_set(n, "derangements")) == _subfactorial(n)
+    with pytest.raises(StudyError, match="derangements"):
+        exchange_set(9, "derangements")  # !9 = 133496 exchange pairs: 266 992 runs
