@@ -80,3 +80,66 @@ def test_derangements_of_32_robots_are_refused_at_once(tmp_path):
         assert len(exchange_set(n, "derangements")) == _subfactorial(n)
     with pytest.raises(StudyError, match="derangements"):
         exchange_set(9, "derangements")  # !9 = 133496 exchange pairs: 266 992 runs
+
+
+# -- item 11: --scheduler at something that is no Dask scheduler ------------------------------------
+
+class _FakeServer:
+    """A TCP server on 127.0.0.1 that greets every connection as `kind` says (written here)."""
+
+    GREETINGS = {"ssh": b"SSH-2.0-OpenSSH_8.9p1 Ubuntu-3ubuntu0.6\r\n",  # read as a 2.8 EiB frame length
+                 "garbage": b"\x08\x00\x00\x00\x00\x00\x00\x00" + b"\xff" * 64,  # a frame of 8 bytes: no message
+                 "close": b"", "silent": b""}
+
+    def __init__(self, kind: str):
+        self.kind = kind
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen(8)
+        self.port = self.sock.getsockname()[1]
+        self.conns: list[socket.socket] = []
+        self.stop = False
+        threading.Thread(target=self._serve, daemon=True).start()
+
+    def _serve(self):
+        while not self.stop:
+            try:
+                c, _ = self.sock.accept()
+            except OSError:
+                return
+            self.conns.append(c)
+            if self.kind == "close":
+                c.close()
+            elif self.GREETINGS[self.kind]:
+                c.sendall(self.GREETINGS[self.kind])
+
+    def close(self):
+        self.stop = True
+        self.sock.close()
+        for c in self.conns:
+            c.close()
+
+
+@pytest.mark.parametrize("kind", ["ssh", "garbage", "close", "silent"])
+def test_a_scheduler_address_that_is_no_dask_scheduler_is_one_line(tmp_path, kind):
+    """An SSH server, a server sending junk, one closing at once, one that never answers (this
+    hung for ever): one line, exit 2, within the connect timeout, nothing written."""
+    srv = _FakeServer(kind)
+    try:
+        out = tmp_path / "out"
+        t = time.monotonic()
+        res = wmr("sweep", str(ROOT / "studies" / "gamma-period.toml"), "--out", str(out), "--scheduler",
+                  f"tcp://127.0.0.1:{srv.port}", "--quiet", timeout=60)
+        one_line(res.returncode, res.stderr, "--scheduler", f"127.0.0.1:{srv.port}")
+        assert time.monotonic() - t < 45 and not out.exists()
+    finally:
+        srv.close()
+
+
+@pytest.mark.parametrize("address", ["tls://127.0.0.1:8786", "ucx://127.0.0.1:8786", "inproc://x", "ws://127.0.0.1:1",
+                                     "127.0.0.1", "tcp://127.0.0.1:99999", "tcp://:8786"])
+def test_scheduler_addresses_of_other_transports_or_malformed_are_one_line(tmp_path, address):
+    rc, _, err = run_cli(["sweep", str(ROOT / "studies" / "gamma-period.toml"), "--out", str(tmp_path / "o"),
+                          "--scheduler", address, "--quiet"])
+    one_line(rc, err, "--scheduler")
+    assert not (tmp_path / "o").exists()

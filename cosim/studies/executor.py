@@ -130,6 +130,103 @@ def run_job(job: RunJob) -> dict:
         return {"status": "failed", "metrics": None, "error": _one_line(exc), "wall_s": time.perf_counter() - t0}
 
 
+CONNECT_S = 5.0  # s to connect to a --scheduler and to read its greeting
+CLIENT_DEADLINE_S = 30.0  # s distributed's Client may take to start once the greeting was a Dask one
+GREETING_MAX = 1 << 20  # bytes: a Dask handshake is a few hundred
+
+
+class _ClientDeadline(Exception):
+    pass
+
+
+class _deadline:
+    """SIGALRM after `seconds` raises in the waiting main thread (distributed's Client waits for a
+    handshake read that has no timeout); elsewhere (not the main thread) no deadline."""
+
+    def __init__(self, seconds: float):
+        self.seconds = seconds
+        self.old = None
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            def expired(signum, frame):
+                raise _ClientDeadline(f"no answer within {self.seconds:g} s")
+            self.old = signal.signal(signal.SIGALRM, expired)
+            signal.setitimer(signal.ITIMER_REAL, self.seconds)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import signal
+
+        if self.old is not None:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+            signal.signal(signal.SIGALRM, self.old)
+
+
+def check_scheduler(address: str) -> None:
+    """Before distributed sees `address`: UserError (one line) unless it is tcp://HOST:PORT (or
+    HOST:PORT) and a server there greets as a Dask scheduler does.
+
+    distributed itself reads an SSH server's banner as the length of a 2.8 EiB frame (and tries
+    to allocate it), waits for ever on a server that says nothing, and raises TypeError for
+    tls:// without a security configuration and for ucx:// without UCX. A Dask server writes its
+    handshake first: an 8-byte little-endian length, then that many bytes (a few hundred); this
+    is read here, with a timeout, on a connection of its own."""
+    import socket
+
+    from wmr_cosim.errors import UserError
+
+    scheme, sep, rest = address.partition("://")
+    if not sep:
+        scheme, rest = "tcp", address
+    if scheme != "tcp":
+        why = {"tls": "tls:// needs a TLS security configuration, which --scheduler does not take",
+               "ucx": "ucx:// needs UCX"}.get(scheme, f"{scheme}:// is not a transport --scheduler takes")
+        raise UserError(f"--scheduler {address}: {why}; give tcp://HOST:PORT (through an SSH tunnel if the "
+                        "scheduler is remote)")
+    host, colon, port_text = rest.rstrip("/").rpartition(":")
+    host = host.strip("[]")
+    if not colon or not host or not port_text.isdigit() or not 0 < int(port_text) < 65536:
+        raise UserError(f"--scheduler {address}: expected tcp://HOST:PORT")
+    port = int(port_text)
+    try:
+        sock = socket.create_connection((host, port), timeout=CONNECT_S)
+    except OSError as exc:
+        raise UserError(f"--scheduler: cannot connect to {address} ({exc.strerror or exc})") from None
+    try:
+        sock.settimeout(CONNECT_S)
+        head = _read_exactly(sock, 8)
+        n = int.from_bytes(head, "little") if len(head) == 8 else 0
+        if len(head) < 8:
+            raise UserError(f"--scheduler: {address} is not a Dask scheduler (it closed the connection without "
+                            "a Dask handshake)")
+        if not 0 < n <= GREETING_MAX:
+            raise UserError(f"--scheduler: {address} is not a Dask scheduler (its first bytes {head!r} are no "
+                            "Dask handshake)")
+        if len(_read_exactly(sock, n)) < n:
+            raise UserError(f"--scheduler: {address} is not a Dask scheduler (a handshake cut short)")
+    except socket.timeout:
+        raise UserError(f"--scheduler: {address} is not a Dask scheduler (no Dask handshake within "
+                        f"{CONNECT_S:g} s)") from None
+    except OSError as exc:
+        raise UserError(f"--scheduler: cannot connect to {address} ({exc.strerror or exc})") from None
+    finally:
+        sock.close()
+
+
+def _read_exactly(sock, n: int) -> bytes:
+    buf = bytearray()
+    while len(buf) < n:
+        chunk = sock.recv(min(n - len(buf), 65536))
+        if not chunk:
+            break
+        buf += chunk
+    return bytes(buf)
+
+
 class Executor:
     """Runs `RunJob`s here (workers=1), on an embedded LocalCluster, or on a scheduler's cluster."""
 
@@ -157,11 +254,13 @@ class Executor:
         except ImportError:  # pragma: no cover - a dependency of the project
             raise UserError("--workers/--scheduler need dask distributed (pip install distributed)") from None
         if self.scheduler is not None:
+            check_scheduler(self.scheduler)
             try:
-                self.client = Client(self.scheduler, timeout="5s")
-            except (OSError, TimeoutError, ValueError) as exc:
-                raise UserError(f"--scheduler: cannot connect to {self.scheduler} ({' '.join(str(exc).split())[:120]})") \
-                    from None
+                with _deadline(CLIENT_DEADLINE_S):
+                    self.client = Client(self.scheduler, timeout=f"{CONNECT_S:g}s")
+            except Exception as exc:  # noqa: BLE001 - distributed raises many types for a peer that is no scheduler
+                raise UserError(f"--scheduler: cannot connect to {self.scheduler} "
+                                f"({type(exc).__name__}: {' '.join(str(exc).split())[:120]})") from None
         else:
             self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
                                         host="127.0.0.1", dashboard_address=None, silence_logs=logging.ERROR,
