@@ -143,3 +143,35 @@ def test_scheduler_addresses_of_other_transports_or_malformed_are_one_line(tmp_p
                           "--scheduler", address, "--quiet"])
     one_line(rc, err, "--scheduler")
     assert not (tmp_path / "o").exists()
+
+
+# -- item 12: one sweep, paper or study at a time in a directory -----------------------------------
+
+@pytest.mark.parametrize("cmd", ["sweep", "paper", "study"])
+def test_a_second_sweep_paper_or_study_into_a_busy_directory_is_one_line(tmp_path, cmd):
+    """The first holds the directory while it waits on a --scheduler that never answers (a server
+    of this test: it sees the connection, so the first has begun); a second into the same --out
+    at that moment is one line, exit 2 (two sweeps at once rewrote each other's results.csv)."""
+    args = {"sweep": ["sweep", str(ROOT / "studies" / "gamma-period.toml")],
+            "paper": ["paper", "--duration", "0.05"],
+            "study": ["study", str(ROOT / "studies" / "diverse-trajectories"), "--duration", "0.05"]}[cmd]
+    out = tmp_path / "out"
+    srv = _FakeServer("silent")
+    first = subprocess.Popen([sys.executable, "-m", "wmr_cosim.cosim.cli", *args, "--out", str(out), "--scheduler",
+                              f"tcp://127.0.0.1:{srv.port}", "--quiet"], cwd=ROOT, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not srv.conns and time.monotonic() < deadline and first.poll() is None:
+            time.sleep(0.02)
+        assert srv.conns, first.communicate()
+        rc, _, err = run_cli([*args, "--out", str(out), "--workers", "1", "--quiet"])
+        one_line(rc, err, str(out), "another")
+        _, err1 = first.communicate(timeout=60)
+        one_line(first.returncode, err1, "--scheduler")  # the first ends on its scheduler, not on the second
+        assert not out.exists()
+        assert not list(tmp_path.glob(".*lock"))  # both locks gone
+    finally:
+        if first.poll() is None:
+            first.kill()
+        srv.close()

@@ -80,7 +80,7 @@ from .atomic import STORAGE_ERRNOS, dir_mode, file_mode, replaced_atomically, st
 from .metrics import clean_json
 
 __all__ = ["RUN_FILES", "MANIFEST", "run_files", "run_lock", "atomic_write", "write_json_atomic", "stage_dir",
-           "commit", "lock_dir", "write_run_files", "DirectoryLocked", "OutputError", "resolve_out",
+           "commit", "lock_dir", "results_lock", "write_run_files", "DirectoryLocked", "OutputError", "resolve_out",
            "check_output", "check_results_dir", "enclosing_run", "incomplete_run", "record_sizes", "recover", "run_inputs",
            "check_dir_name", "check_file_output", "replaced_atomically", "read_manifest", "estimate_bytes", "storage_error", "STORAGE_ERRNOS"]
 
@@ -618,6 +618,18 @@ class _Lock:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def results_lock(out_dir: str | Path, kind: str) -> _Lock:
+    """Hold the lock of a results directory (a sweep's, `paper`'s, `study`'s) for this process:
+    a hidden file beside it, as `run_lock`'s, removed at the end. Two sweeps into one directory
+    at once rewrote each other's results.csv (a finished point listed as failed); the second
+    gets one line (DirectoryLocked, exit 2). Call after `check_results_dir`."""
+    real = check_dir_name(out_dir)
+    real.parent.mkdir(parents=True, exist_ok=True)
+    return _Lock(real.parent / f".{real.name}.lock",
+                 DirectoryLocked(f"{out_dir}: another {kind} (or paper, study, sweep) is writing this directory"),
+                 unlink=True)
 
 
 def lock_dir(d: Path, what: str, error: type[UserError] = DirectoryLocked) -> _Lock:

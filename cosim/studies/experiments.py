@@ -28,7 +28,7 @@ from wmr_cosim.controller import RBFNetwork, load_knowledge
 from wmr_cosim.errors import UserError
 
 from .executor import Executor, RunJob, finished_metrics
-from ..records.rundir import check_results_dir, record_sizes, write_json_atomic
+from ..records.rundir import check_results_dir, record_sizes, results_lock, write_json_atomic
 from ..run import fit_window, run_scenario
 from ..scenario import Scenario, load_scenario
 
@@ -163,7 +163,6 @@ def run_experiments(out: Path, scs: dict[str, Scenario], exchanges: dict[str, tu
     unless `fresh`. Returns ({"duration_s", "experiments", "offline_approximation"}, {name: run dir})."""
     for sc in scs.values():
         check_knowledge_window(sc)
-    out.mkdir(parents=True, exist_ok=True)
     metrics: dict = {"duration_s": scs["cooperative"].run.duration, "experiments": {}}
     runs: dict[str, Path] = {}
     base = scs["cooperative"]
@@ -199,6 +198,7 @@ def run_experiments(out: Path, scs: dict[str, Scenario], exchanges: dict[str, tu
         return jobs
 
     with Executor(workers=workers, scheduler=scheduler) as ex:
+        out.mkdir(parents=True, exist_ok=True)  # (once the cluster is there: a --scheduler refused writes nothing)
         # the two learning runs whose knowledge the static runs need first (the cooperative one is
         # the longest), then their static runs as soon as each ends, the frozen-beta runs last
         first = queue({n: scs[n] for n in ("cooperative", "decentralized")}, 2)
@@ -249,20 +249,21 @@ def run_paper(out: str | Path, duration: float | None = None, *, progress: bool 
     out = Path(out).resolve()  # the static scenarios name knowledge files by absolute path
     # a new or empty --out, or an earlier paper's: never a run directory or one holding the user's files
     check_results_dir(out, PAPER_FILES, PAPER_DIRS + tuple(run_names(PERMUTATIONS)), "paper")
-    scs = paper_scenarios(duration)
-    t_all = time.perf_counter()
-    metrics, runs = run_experiments(out, scs, PERMUTATIONS, progress=progress, log=log, fresh=fresh,
-                                    workers=workers, scheduler=scheduler)
-    metrics["verdicts"] = verdicts(metrics)
-    from ..compare import write_paper_recordings
-    write_paper_recordings(out, runs, metrics["verdicts"])  # verdicts into each trace.rrd, compare-*.rrd
-    for d in runs.values():
-        record_sizes(d, ("trace.rrd",))  # so that the next paper reuses these runs
-    metrics["wall_s"] = time.perf_counter() - t_all
-    write_json_atomic(out / "metrics.json", metrics)
-    from .report import write_report
-    write_report(out, metrics, runs)
-    return metrics
+    with results_lock(out, "paper"):
+        scs = paper_scenarios(duration)
+        t_all = time.perf_counter()
+        metrics, runs = run_experiments(out, scs, PERMUTATIONS, progress=progress, log=log, fresh=fresh,
+                                        workers=workers, scheduler=scheduler)
+        metrics["verdicts"] = verdicts(metrics)
+        from ..compare import write_paper_recordings
+        write_paper_recordings(out, runs, metrics["verdicts"])  # verdicts into each trace.rrd, compare-*.rrd
+        for d in runs.values():
+            record_sizes(d, ("trace.rrd",))  # so that the next paper reuses these runs
+        metrics["wall_s"] = time.perf_counter() - t_all
+        write_json_atomic(out / "metrics.json", metrics)
+        from .report import write_report
+        write_report(out, metrics, runs)
+        return metrics
 
 
 def verdicts(m: dict) -> dict:

@@ -48,7 +48,7 @@ import numpy as np
 from wmr_cosim.errors import UserError
 
 from .experiments import LEARNING, run_experiments, run_names
-from ..records.rundir import atomic_write, check_results_dir, write_json_atomic
+from ..records.rundir import atomic_write, check_results_dir, results_lock, write_json_atomic
 from ..run import fit_window
 from ..scenario import Scenario, ScenarioError, load_scenario
 from .sweep import read_toml
@@ -290,22 +290,23 @@ def run_study(path: str | Path, out: str | Path, duration: float | None = None, 
     names = base.names
     ex = {exchange_name(p): p for p in exchange_set(base.n_robots, kind)}
     check_results_dir(out, STUDY_FILES, STUDY_DIRS + tuple(run_names(ex)), "study")
-    t0 = time.perf_counter()
-    metrics, runs = run_experiments(out, scs, ex, shift=(0, 1, 2), progress=progress, log=log, fresh=fresh,
-                                    workers=workers, scheduler=scheduler)
-    metrics = {"study": study["name"], "exchange_set": kind,
-               "exchanges": {k: list(p) for k, p in ex.items()}, "robots": names, **metrics}
-    mats = static_matrices(metrics["experiments"], names, ex)
-    metrics["static_matrices"] = mats
-    metrics.update(verdicts(mats, metrics["offline_approximation"], names))
-    metrics["answer"] = answer(metrics["verdicts"], metrics["figures"], metrics["offline_approximation"],
-                               metrics["duration_s"])
-    metrics["orbit_distances"] = _orbit_distances(base)
-    metrics["wall_s"] = time.perf_counter() - t0
-    write_json_atomic(out / "metrics.json", metrics)
-    _write_table(out, mats, names)
-    write_report(out, metrics)
-    return metrics
+    with results_lock(out, "study"):
+        t0 = time.perf_counter()
+        metrics, runs = run_experiments(out, scs, ex, shift=(0, 1, 2), progress=progress, log=log, fresh=fresh,
+                                        workers=workers, scheduler=scheduler)
+        metrics = {"study": study["name"], "exchange_set": kind,
+                   "exchanges": {k: list(p) for k, p in ex.items()}, "robots": names, **metrics}
+        mats = static_matrices(metrics["experiments"], names, ex)
+        metrics["static_matrices"] = mats
+        metrics.update(verdicts(mats, metrics["offline_approximation"], names))
+        metrics["answer"] = answer(metrics["verdicts"], metrics["figures"], metrics["offline_approximation"],
+                                   metrics["duration_s"])
+        metrics["orbit_distances"] = _orbit_distances(base)
+        metrics["wall_s"] = time.perf_counter() - t0
+        write_json_atomic(out / "metrics.json", metrics)
+        _write_table(out, mats, names)
+        write_report(out, metrics)
+        return metrics
 
 
 def _orbit_distances(sc: Scenario) -> dict:

@@ -51,7 +51,7 @@ import numpy as np
 from wmr_cosim.errors import UserError
 
 from .executor import Executor, RunJob
-from ..records.rundir import atomic_write, check_results_dir, write_json_atomic
+from ..records.rundir import atomic_write, check_results_dir, results_lock, write_json_atomic
 
 __all__ = ["SweepError", "Sweep", "Point", "load_sweep", "resolve_points", "run_sweep", "flatten"]
 
@@ -417,6 +417,12 @@ def run_sweep(path: str | Path, out: str | Path, *, workers: int | None = None, 
     # a new or empty --out, or an earlier sweep's: never a run directory or one holding the user's files
     check_results_dir(out, SWEEP_FILES, SWEEP_DIRS, "sweep")
     out = Path(out).resolve()
+    with results_lock(out, "sweep"):
+        return _run_sweep(sw, points, out, workers=workers, scheduler=scheduler, progress=progress)
+
+
+def _run_sweep(sw: Sweep, points: list, out: Path, *, workers, scheduler, progress: bool) -> dict:
+    """`run_sweep` once the points are resolved and `out` is checked and locked."""
     # the cluster first: a scheduler that cannot be reached (or a cluster that cannot start) is one line
     # before anything is written, so the results of an earlier sweep into `out` stay as they were
     with Executor(workers=workers, scheduler=scheduler) as ex:
