@@ -4,20 +4,43 @@ The python-can-remote relay carries each frame through a websocket, a relay thre
 second websocket: 1.0-1.2 ms command round trip on these 2 cores, half a 2 ms step. Here a
 frame costs a copy into shared memory and a ``futex`` wake-up.
 
-Layout of ``/dev/shm/wmr-can-NAME`` (all words little-endian uint32; x86-64 only, whose
-total store order the lock-free rings rely on):
+The ring is a sealed ``memfd`` of the hosting process (``ShmHost``), named on the machine by the
+symlink ``/dev/shm/wmr-can-NAME -> /proc/<host pid>/fd/<fd>``:
 
-    header   magic, version, slots, capacity, seq (the futex word), closed, host pid
+  * its pages are reserved when it is created (``posix_fallocate``: no room is one line then,
+    never a SIGBUS later) and it is sealed against shrinking and growing (``F_SEAL_SHRINK``,
+    ``F_SEAL_GROW``, ``F_SEAL_SEAL``): nobody can truncate it under a mapping (a truncated ring
+    file killed every process on it with SIGBUS). A handle opens only a sealed ring;
+  * it lives exactly as long as its host and the handles on it: a host killed with SIGKILL
+    leaves no memory behind, only its dangling symlink, which the next host on the machine
+    removes (``reclaim_stale``), whatever its name; a ring whose host has died never blocks
+    its name;
+  * liveness is by open-file-description locks on bytes of the ring (``F_OFD_SETLK``; the
+    kernel drops them with the last descriptor, so a dead process never looks alive and a
+    reused pid never does either): byte 0 the host, byte 1 the plant side (``claim_plant``:
+    one plant per bus; a second ``run --realtime`` or ``wmr-cosim plant`` on a bus that has one
+    is refused in one line before anything runs), byte 16 + s the owner of slot s.
+
+Layout (all words little-endian uint32; x86-64 only, whose total store order the lock-free
+rings rely on):
+
+    header   magic, version, slots, capacity, seq (the futex word), closed, host pid, plant pid
     slots    per participant: head, pid, generation, base   (one sending ring each)
     rings    slots x capacity records of 80 bytes: id u32, flags u16, length u8, -, time f64, data[64]
 
-Every bus handle owns one *single-producer* ring (a slot, claimed under ``flock``) and
-reads every other ring with its own cursor: broadcast with no lock on the data path. A
-sender writes the record, then advances its head, then changes ``seq`` and wakes the
-futex; a receiver finding nothing new spins for ``spin_s`` and then sleeps in
-``FUTEX_WAIT`` on the value of ``seq`` it read before it looked (the kernel compares:
-no lost wake-up). Frames from one sender arrive in the order sent; frames of different
-senders in the order the receiver finds them (as on a bus, no global order is promised).
+A handle checks every header field before it maps anything (magic, version, slots 1..64,
+capacity 1..65536, the size they give against the file's, the seals): anything else is "not a
+wmr-cosim bus", one line (``can.CanInitializationError``; exit 2 from the command line).
+
+Every bus handle owns one *single-producer* ring (a slot, claimed by its lock) and reads every
+other ring with its own cursor: broadcast with no lock on the data path. A sender writes the
+record, then advances its head, then changes ``seq`` and wakes the futex; a receiver finding
+nothing new spins for ``spin_s`` and then sleeps in ``FUTEX_WAIT`` on the value of ``seq`` it
+read before it looked (the kernel compares: no lost wake-up). Frames from one sender arrive in
+the order sent; frames of different senders in the order the receiver finds them (as on a bus,
+no global order is promised). A received frame carries the receiver's clock as its time stamp
+(as a CAN interface stamps what it receives), never the sender's; its ID is masked to 11 or 29
+bits and its length to 64.
 
 Error handling, as for the other buses (`bus.url`):
   * a frame longer than 64 bytes (8 for classic CAN) is refused on send
@@ -36,10 +59,10 @@ started by hand, as ``python -m can_remote`` is for ``remote://``).
 from __future__ import annotations
 
 import ctypes
+import errno
 import fcntl
 import mmap
 import os
-import platform
 import signal
 import struct
 import sys
@@ -48,22 +71,15 @@ from typing import Optional
 
 import can
 
-__all__ = ["ShmBus", "ShmHost", "shm_path", "shm_available", "CAPACITY", "SLOTS", "CHECK_S", "SPIN_S"]
+from .shm_ring import (CAPACITY, HDR_WORDS, LOCK_HOST, LOCK_SLOT0, MAGIC, MAX_CAPACITY, MAX_DATA,
+                       MAX_SLOTS, PREFIX, REC, S_BASE, S_GEN, S_HEAD, S_PID, SEALS, SHM_DIR, SLOT_WORDS, SLOTS,
+                       VERSION, W_CAP, W_CLOSED, W_HOST, W_MAGIC, W_SEQ, W_SLOTS, W_VERSION, _M32, F_BRS,
+                       F_ERR, F_ESI, F_EXT, F_FD, F_RTR, CHECK_S, SPIN_S, PlantClaim, ShmNoRoom, _DirLock,
+                       _check_ring, _held, _inspect, _lock, _open_ring, _size, claim_plant, hosted, reclaim_stale,
+                       shm_available, shm_path)
 
-MAGIC = 0x4D485357  # "WSHM"
-VERSION = 1
-SLOTS = 16  # participants per bus
-CAPACITY = 1024  # frames per sender ring (a paper key-frame is 147 segments)
-REC = struct.Struct("<IHBxd64s")  # 80 bytes
-HDR_WORDS = 16  # 64-byte header
-SLOT_WORDS = 16  # 64 bytes per slot header
-W_MAGIC, W_VERSION, W_SLOTS, W_CAP, W_SEQ, W_CLOSED, W_HOST = range(7)
-S_HEAD, S_PID, S_GEN, S_BASE = range(4)
-CHECK_S = 0.1  # host/peer liveness check period
-SPIN_S = 2e-5  # default spin before sleeping in FUTEX_WAIT
-MAX_DATA = 64
-_M32 = 0xFFFFFFFF
-F_EXT, F_FD, F_BRS, F_ESI, F_RTR, F_ERR = 1, 2, 4, 8, 16, 32
+__all__ = ["ShmBus", "ShmHost", "ShmNoRoom", "PlantClaim", "claim_plant", "hosted", "reclaim_stale", "shm_path",
+           "shm_available", "CAPACITY", "SLOTS", "CHECK_S", "SPIN_S", "SHM_DIR", "PREFIX"]
 
 _FUTEX_WAIT, _FUTEX_WAKE = 0, 1  # not FUTEX_PRIVATE: the word is shared between processes
 _SYS_FUTEX = 202  # x86-64
@@ -84,38 +100,8 @@ def _syscall():
     return _libc.syscall
 
 
-def shm_available() -> tuple[bool, str]:
-    if not sys.platform.startswith("linux"):
-        return False, "shm:// needs Linux (futex)"
-    if platform.machine() not in ("x86_64", "AMD64"):
-        return False, f"shm:// needs x86-64 (its lock-free rings rely on its store order), not {platform.machine()}"
-    if not os.path.isdir("/dev/shm"):
-        return False, "no /dev/shm"
-    return True, ""
-
-
-def shm_path(name: str) -> str:
-    return f"/dev/shm/wmr-can-{name}"
-
-
-def _size(slots: int, capacity: int) -> int:
-    return 4 * HDR_WORDS + 4 * SLOT_WORDS * slots + REC.size * slots * capacity
-
-
-def _alive(pid: int) -> bool:
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 class _Segment:
-    """The mapped file, its uint32 view and the futex address."""
+    """The mapped ring, its uint32 view and the futex address."""
 
     def __init__(self, fd: int, size: int):
         self.fd = fd
@@ -143,35 +129,59 @@ class _Segment:
 
 
 class ShmHost:
-    """Creates ``shm://NAME`` and removes it at ``stop()``; every handle sees the stop."""
+    """Creates ``shm://NAME`` (a sealed memfd named by a link in /dev/shm) and removes it at ``stop()``;
+    every handle sees the stop. ShmNoRoom if the machine has no room for it; CanInitializationError
+    if NAME is hosted by a live process or taken by a file that is not a ring."""
 
     def __init__(self, name: str, *, slots: int = SLOTS, capacity: int = CAPACITY):
         ok, why = shm_available()
         if not ok:
             raise can.CanInitializationError(why)
+        if not (1 <= slots <= MAX_SLOTS and 1 <= capacity <= MAX_CAPACITY):
+            raise ValueError(f"slots 1..{MAX_SLOTS}, capacity 1..{MAX_CAPACITY}")
         self.name, self.path = name, shm_path(name)
-        size = _size(slots, capacity)
+        self.size = size = _size(slots, capacity)
+        self._stopped = True
+        reclaim_stale()
+        fd = os.memfd_create(PREFIX + name, os.MFD_CLOEXEC | os.MFD_ALLOW_SEALING)
         try:
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
-        except FileExistsError:
-            fd = os.open(self.path, os.O_RDWR)
+            os.fchmod(fd, 0o600)
+            os.ftruncate(fd, size)
             try:
-                fcntl.flock(fd, fcntl.LOCK_EX)
-                st = os.fstat(fd)
-                if st.st_size >= 4 * HDR_WORDS:
-                    with mmap.mmap(fd, 4 * HDR_WORDS) as mm:
-                        magic, _, _, _, _, closed, host = struct.unpack_from("<7I", mm, 0)
-                    if magic == MAGIC and not closed and _alive(host):
-                        raise can.CanInitializationError(f"shm://{name} is already hosted by process {host}")
-                os.unlink(self.path)  # a stale bus left by a process that died
-            finally:
+                os.posix_fallocate(fd, 0, size)  # every page now: no SIGBUS when memory runs out later
+            except OSError as exc:
+                raise ShmNoRoom(f"shm://{name}: no room for its {size / 1e6:.1f} MB ring "
+                                f"({exc.strerror or exc})") from None
+            fcntl.fcntl(fd, fcntl.F_ADD_SEALS, SEALS)
+            if not _lock(fd, LOCK_HOST):  # (a fresh file: nobody else has it)
+                raise can.CanInitializationError(f"shm://{name}: cannot lock its own ring")
+            self.seg = _Segment(fd, size)
+        except BaseException:
+            if getattr(self, "seg", None) is None:
                 os.close(fd)
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
-        os.ftruncate(fd, size)
-        self.seg = _Segment(fd, size)
+            raise
         w = self.seg.words
         w[W_VERSION], w[W_SLOTS], w[W_CAP], w[W_CLOSED], w[W_HOST] = VERSION, slots, capacity, 0, os.getpid()
         w[W_MAGIC] = MAGIC  # last: a handle opening now sees a complete header or none
+        try:
+            with _DirLock():
+                state, why = _inspect(self.path)
+                if state in ("live", "foreign"):
+                    raise can.CanInitializationError(f"shm://{name}: {self.path} {why}" if state == "foreign"
+                                                     else f"shm://{name} is already {why}")
+                if state == "stale":
+                    os.unlink(self.path)
+                try:
+                    os.symlink(f"/proc/{os.getpid()}/fd/{fd}", self.path)
+                except OSError as exc:
+                    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+                        raise ShmNoRoom(f"shm://{name}: no room in {SHM_DIR} for its name "
+                                        f"({exc.strerror})") from None
+                    raise can.CanInitializationError(f"shm://{name}: cannot name it in {SHM_DIR} "
+                                                     f"({exc.strerror or exc})") from None
+        except BaseException:
+            self.seg.close()
+            raise
         self._stopped = False
 
     @property
@@ -185,8 +195,9 @@ class ShmHost:
         self.seg.words[W_CLOSED] = 1
         self.seg.wake()
         try:
-            os.unlink(self.path)
-        except FileNotFoundError:
+            if os.readlink(self.path) == f"/proc/{os.getpid()}/fd/{self.seg.fd}":
+                os.unlink(self.path)  # (only our own link: a later host's stays)
+        except OSError:
             pass
         self.seg.close()
 
@@ -215,29 +226,27 @@ class ShmBus(can.BusABC):
         self.frames_lost = 0
         self.peers_lost = 0
         self._dead: set[tuple[int, int]] = set()
+        what = f"shm://{channel}"
+        path = shm_path(channel)
         try:
-            fd = os.open(shm_path(channel), os.O_RDWR)
+            fd = _open_ring(path)
         except FileNotFoundError:
-            raise can.CanInitializationError(f"no bus shm://{channel} on this machine (nothing hosts it)") from None
+            why = "its host is gone" if os.path.islink(path) else "nothing hosts it"
+            raise can.CanInitializationError(f"no bus {what} on this machine ({why})") from None
+        except OSError as exc:
+            raise can.CanInitializationError(f"{what}: cannot be opened ({exc.strerror or exc})") from None
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX)
-            if os.fstat(fd).st_size < 4 * HDR_WORDS:
-                raise can.CanInitializationError(f"shm://{channel} is not a wmr-cosim bus")
-            magic, version, slots, cap = struct.unpack_from("<4I", os.pread(fd, 16, 0))
-            if magic != MAGIC or version != VERSION:
-                raise can.CanInitializationError(f"shm://{channel} is not a wmr-cosim bus of version {VERSION}")
+            slots, cap = _check_ring(fd, what)
+            if not _held(fd, LOCK_HOST):
+                host = struct.unpack("<I", os.pread(fd, 4, 4 * W_HOST))[0]
+                raise can.CanInitializationError(f"{what}: its host (process {host}) is gone")
             self.seg = seg = _Segment(fd, _size(slots, cap))
             w = seg.words
             if w[W_CLOSED]:
-                raise can.CanInitializationError(f"shm://{channel} has been closed")
-            mine = None
-            for s in range(slots):
-                pid = w[HDR_WORDS + s * SLOT_WORDS + S_PID]
-                if pid == 0 or not _alive(pid):
-                    mine = s
-                    break
+                raise can.CanInitializationError(f"{what} has been closed")
+            mine = next((s for s in range(slots) if _lock(fd, LOCK_SLOT0 + s)), None)  # the kernel arbitrates
             if mine is None:
-                raise can.CanInitializationError(f"shm://{channel}: all {slots} slots in use")
+                raise can.CanInitializationError(f"{what}: all {slots} slots in use")
             b = HDR_WORDS + mine * SLOT_WORDS
             w[b + S_GEN] = (w[b + S_GEN] + 1) & _M32
             w[b + S_BASE] = w[b + S_HEAD]
@@ -248,11 +257,6 @@ class ShmBus(can.BusABC):
             else:
                 os.close(fd)
             raise
-        finally:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_UN)
-            except OSError:
-                pass
         self.slots, self.cap, self.slot = slots, cap, mine
         self._rings = 4 * HDR_WORDS + 4 * SLOT_WORDS * slots
         self._own = b
@@ -315,7 +319,9 @@ class ShmBus(can.BusABC):
                 p[2] = (cur + 1) & _M32
                 return self._poll()
             p[2] = (cur + 1) & _M32
-            return can.Message(timestamp=ts, arbitration_id=fid, is_extended_id=bool(flags & F_EXT),
+            ext = bool(flags & F_EXT)
+            return can.Message(timestamp=time.time(), arbitration_id=fid & (0x1FFFFFFF if ext else 0x7FF),
+                               is_extended_id=ext,
                                is_remote_frame=bool(flags & F_RTR), is_error_frame=bool(flags & F_ERR),
                                channel=self.channel_info, data=bytearray(data[:min(n, MAX_DATA)]),
                                is_fd=bool(flags & F_FD), is_rx=True, bitrate_switch=bool(flags & F_BRS),
@@ -330,12 +336,12 @@ class ShmBus(can.BusABC):
         w = self.seg.words
         if w[W_CLOSED]:
             raise can.CanOperationError(f"{self.channel_info} was closed by its host")
-        host = w[W_HOST]
-        if not _alive(host):
-            raise can.CanOperationError(f"{self.channel_info}: its host (process {host}) is gone")
+        fd = self.seg.fd
+        if not _held(fd, LOCK_HOST):
+            raise can.CanOperationError(f"{self.channel_info}: its host (process {w[W_HOST]}) is gone")
         for p in self._peers:
             pid = w[p[0] + S_PID]
-            if pid and not _alive(pid):
+            if pid and p[4] != self.slot and not _held(fd, LOCK_SLOT0 + p[4]):
                 key = (p[4], w[p[0] + S_GEN])
                 if key not in self._dead:  # counted once per owner of the slot
                     self._dead.add(key)
@@ -384,12 +390,11 @@ class ShmBus(can.BusABC):
         seg = getattr(self, "seg", None)
         if seg is not None:
             try:
-                fcntl.flock(seg.fd, fcntl.LOCK_EX)
                 if seg.words[self._own + S_PID] == os.getpid():
                     seg.words[self._own + S_PID] = 0
             except (OSError, ValueError):
                 pass
-            seg.close()
+            seg.close()  # (closing the descriptor drops the slot's lock)
             self.seg = None
         super().shutdown()
 
@@ -407,7 +412,7 @@ def main(argv: list[str] | None = None) -> int:
         host = ShmHost(argv[0])
     except can.CanInitializationError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return 3 if isinstance(exc, ShmNoRoom) else 2
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     print(f"hosting {host.url} ({host.path}); stop with Ctrl-C", file=sys.stderr)
     try:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import signal
 
 import can
+from wmr_cosim.bus.url import parse_bus_url
 from wmr_cosim.bus.timing import frame_time
 
 from wmr_cosim.errors import UserError
@@ -70,3 +71,39 @@ def check_realtime_scenario(sc: Scenario) -> None:
             raise UserError(f"[faults] babble[{i}].rate_hz: {bb.rate_hz:g} Hz is more {bb.dlc}-byte frames than the bus "
                             f"carries ({cap:.0f}/s); such a babbler is defined by lockstep's modelled arbitration "
                             "(it takes every idle moment), which a real-time bus does not have")
+
+
+def plant_claim(bus_url: str):
+    """On shm://NAME, this process's claim to be the bus's one plant side (`bus.shm.claim_plant`),
+    taken before anything runs: a second `run --realtime` or `wmr-cosim plant` on a bus that has a
+    plant side is one line (UserError), exit 2. None for the other transports."""
+    if not bus_url.startswith("shm://"):
+        return None
+    from wmr_cosim.bus.shm import claim_plant
+
+    name = parse_bus_url(bus_url).channel
+    try:
+        return claim_plant(name)
+    except can.CanError as exc:
+        text = str(exc)
+        raise UserError((text if bus_url in text else f"{bus_url}: {text}") + "; nothing written") from None
+
+
+HELD_FAIL_FRACTION = 0.5  # a robot whose steps ran mostly on held commands: the run failed (exit 1)
+
+
+def held_failures(metrics: dict, dead: set[str] = frozenset()) -> list[str]:
+    """metrics.json "failures" lines for robots that ran more than `HELD_FAIL_FRACTION` of their
+    steps on held commands (deadline misses: the bridge held the last command, or 0 V after the
+    watchdog), i.e. the real-time loop did not carry the scenario; `dead`: robots whose controller
+    process died (their own failure line says so)."""
+    rt = metrics.get("realtime") or {}
+    steps = int(rt.get("steps") or 0)
+    failed = {line.split(":", 1)[0] for line in metrics.get("failures", [])}  # (never commanded: said already)
+    out = []
+    for name, frac in (rt.get("deadline_miss_fraction_by_robot") or {}).items():
+        if steps and name not in dead and name not in failed and frac > HELD_FAIL_FRACTION:
+            out.append(f"{name}: {100 * frac:.1f} % of its {steps} steps ran on held commands (deadline misses): "
+                       f"the real-time loop did not carry dt = {1e3 * float(rt.get('dt_s') or 0):g} ms on "
+                       f"{rt.get('bus_url') or 'this bus'}")
+    return out

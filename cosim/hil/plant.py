@@ -38,7 +38,7 @@ from ..records.rundir import (
 from .rtsetup import RtOptions
 from ..scenario import Scenario
 
-from .common import check_realtime_scenario, close_bus
+from .common import check_realtime_scenario, close_bus, held_failures, plant_claim
 from .controller import _bus_options
 
 
@@ -167,29 +167,34 @@ def _run_plant(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bool
                check: Callable[[], None] | None = None, collect: Callable[[], dict] | None = None,
                plant_bus: Callable[[], can.BusABC] | None = None,
                started: Callable[[PlantLoop], None] | None = None, rt: RtOptions | None = None,
-               setup: dict | None = None, records: Callable[[], dict] | None = None) -> dict:
+               setup: dict | None = None, records: Callable[[], dict] | None = None,
+               dead: Callable[[], set[int]] | None = None) -> dict:
     """The plant loop on `plant_bus()` (default `open_bus(bus_url)`: the URL the controllers use);
     `started(loop)` is called once every controller is present, before the first step. `rt`: the
     real-time options (`cosim.hil.rtsetup`); `setup`: what `rtsetup.apply` obtained for this process
     (applied here when None); `records()` (after `collect()`) gives the controllers' records to
-    merge (`_Controllers.records`)."""
+    merge (`_Controllers.records`); `dead()` the robots whose controller process died (no
+    held-commands failure for them: their death is one)."""
     check_realtime_scenario(sc)
     rt = rt or rtsetup.from_env()
+    claim = plant_claim(bus_url)  # (shm://: one plant side per bus; `run --realtime` holds it already)
     before = None
-    if setup is None:
-        before = rtsetup.snapshot()
-        setup = rtsetup.apply(rt, "plant", bus_url=bus_url)
     try:
+        if setup is None:
+            before = rtsetup.snapshot()
+            setup = rtsetup.apply(rt, "plant", bus_url=bus_url)
         return _plant_steps(sc, bus_url, stage, progress=progress, start_timeout=start_timeout, check=check,
                             collect=collect, plant_bus=plant_bus, started=started, rt=rt, setup=setup,
-                            records=records)
+                            records=records, dead=dead)
     finally:
         if before is not None:
             rtsetup.restore(before, setup)  # applied here: undone here (the caller may go on)
+        if claim is not None:
+            claim.release()
 
 
 def _plant_steps(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bool, start_timeout: float,
-                 check, collect, plant_bus, started, rt: RtOptions, setup: dict, records) -> dict:
+                 check, collect, plant_bus, started, rt: RtOptions, setup: dict, records, dead=None) -> dict:
     """`_run_plant` once the process is set up."""
     t_wall = time.perf_counter()
     bus = plant_bus() if plant_bus is not None else open_bus(bus_url)
@@ -217,6 +222,8 @@ def _plant_steps(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bo
         lists = ("events", "fault_events")  # (the events go to the run's events, not into "realtime.controllers")
         metrics = loop.metrics({r: {k: v for k, v in cs.items() if k not in lists} for r, cs in controllers.items()},
                                wall_s=time.perf_counter() - t_wall)
+        metrics["failures"] = list(metrics.get("failures", [])) + held_failures(
+            metrics, {sc.robots[r].name for r in (dead() if dead is not None else ())})
         metrics["complete"] = lost is None
         metrics["realtime"]["options"] = dataclasses.asdict(rt)
         metrics["realtime"]["process_setup"] = {"plant": setup}

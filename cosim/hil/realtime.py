@@ -88,7 +88,6 @@ import re
 import shutil
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 import uuid
@@ -98,13 +97,14 @@ import can
 from can.interfaces.virtual import VirtualBus
 from wmr_cosim.bus.url import parse_bus_url, start_remote_server
 
-from wmr_cosim.errors import UserError
+from wmr_cosim.errors import StorageError, UserError
 
 from . import rtsetup
 from ..clocks import BusLost, ControllersMissing
 from .handshake import ScenarioMismatch
 from ..records.controller_record import RecordError, load_record
 from ..records.rundir import (
+    SCRATCH,
     commit,
     run_files,
     run_lock,
@@ -114,7 +114,7 @@ from ..records.rundir import (
 from .rtsetup import RtOptions
 from ..scenario import Scenario
 
-from .common import ControllerDied, NoPlant, _exit_text, check_realtime_scenario, close_bus
+from .common import ControllerDied, NoPlant, _exit_text, check_realtime_scenario, close_bus, plant_claim
 from .controller import PacedTx, acceptance_filters, run_controller_process, warm_up
 from .plant import (PlantLoop, run_plant_process, _incomplete, _run_plant)
 
@@ -264,8 +264,9 @@ def _quiet_relay_threads() -> None:
 
 
 def _shm_host(sc: Scenario, name: str | None = None):
-    """A shm:// bus hosted by this process for the run's controllers and plant (`bus.shm`)."""
-    from wmr_cosim.bus.shm import ShmHost, shm_available
+    """A shm:// bus hosted by this process for the run's controllers and plant (`bus.shm`).
+    ShmNoRoom (no memory for the ring, no inode left in /dev/shm): StorageError, exit 3."""
+    from wmr_cosim.bus.shm import ShmHost, ShmNoRoom, shm_available
 
     ok, why = shm_available()
     if not ok:
@@ -274,23 +275,30 @@ def _shm_host(sc: Scenario, name: str | None = None):
         name = re.sub(r"[^A-Za-z0-9_.\-]", "_", sc.run.name[:40]) + f"-{uuid.uuid4().hex[:8]}"
     try:
         return ShmHost(name)
+    except ShmNoRoom as exc:
+        raise StorageError(f"bus.url shm://{name}: {exc}; nothing written") from None
     except can.CanError as exc:
         raise UserError(f"bus.url shm://{name}: {exc}") from None
 
 
 def _shm_hosted(name: str) -> bool:
-    from wmr_cosim.bus.shm import shm_path
+    """A live host has shm://NAME (a ring whose host died is not: the next host reclaims it)."""
+    from wmr_cosim.bus.shm import hosted
 
-    return os.path.exists(shm_path(name))
+    return hosted(name)
 
 
 def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout: float, rt: RtOptions) -> dict:
     url = sc.bus.url
     scheme = parse_bus_url(url).scheme
     stage = stage_dir(out_dir)
-    work = Path(tempfile.mkdtemp(prefix="wmr-rt-"))
+    # the controllers' files: scratch of the stage (a SIGKILL leaves them where the next run into
+    # DIR removes the stage, never in /tmp for ever; `commit` drops them)
+    work = stage / SCRATCH
+    work.mkdir()
     server = None
     host = None
+    claim = None
     ctrls: _Controllers | None = None
     setup = before = None
     try:
@@ -319,6 +327,7 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
                 return VirtualBus(channel=channel, fd=True, preserve_timestamps=True)
         else:
             bus_url = url
+        claim = plant_claim(bus_url)  # one plant side per shm:// bus, before any controller starts
         # children: idle timeout long enough for every one of them to start; they are stopped with SIGTERM
         ctrls = _Controllers(sc, scenario_file, bus_url, work, idle_timeout=max(10.0, start_timeout), rt=rt)
         ctrls.start()
@@ -329,7 +338,7 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
         try:
             m = _run_plant(sc, bus_url, stage, progress=progress, start_timeout=start_timeout, check=ctrls.check,
                            collect=ctrls.collect, plant_bus=plant_bus, started=ctrls.tolerate, rt=rt, setup=setup,
-                           records=ctrls.records)
+                           records=ctrls.records, dead=lambda: set(ctrls.died))
         except BusLost as exc:  # a remote:// or socketcan:// bus that went away (the relay thread here cannot)
             if not exc.written:
                 raise
@@ -357,6 +366,8 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
             rtsetup.restore(before, setup)  # this process goes on: no FIFO, no locked memory any more
         if server is not None:
             server.stop()
+        if claim is not None:
+            claim.release()
         if host is not None:
             host.stop()
         shutil.rmtree(work, ignore_errors=True)

@@ -79,7 +79,7 @@ from wmr_cosim.errors import UserError
 from .atomic import STORAGE_ERRNOS, dir_mode, file_mode, replaced_atomically, storage_error
 from .metrics import clean_json
 
-__all__ = ["RUN_FILES", "MANIFEST", "run_files", "run_lock", "atomic_write", "write_json_atomic", "stage_dir",
+__all__ = ["RUN_FILES", "MANIFEST", "SCRATCH", "run_files", "run_lock", "atomic_write", "write_json_atomic", "stage_dir",
            "commit", "lock_dir", "results_lock", "write_run_files", "DirectoryLocked", "OutputError", "resolve_out",
            "check_output", "check_results_dir", "enclosing_run", "incomplete_run", "record_sizes", "recover", "run_inputs",
            "check_dir_name", "check_file_output", "replaced_atomically", "read_manifest", "estimate_bytes", "storage_error", "STORAGE_ERRNOS"]
@@ -91,6 +91,7 @@ MANIFEST_FORMAT = "wmr-cosim/run"
 CHECKPOINT = "checkpoint"  # the name of cosim.checkpoint's directory inside DIR
 FULL_DISK_BYTES = 1 << 20  # a failed write with less free space than this was a full disk
 LOG_SUFFIXES = LOG_FORMATS  # every CAN log format a run writes or `wmr-cosim export-log` converts to
+SCRATCH = ".scratch"  # a run's own scratch directory in its stage (real-time controllers' files): never committed
 STAGE = ".partial-"
 OLD = ".old-"
 SUFFIX_LEN = 8  # tempfile.mkdtemp's random part
@@ -800,7 +801,7 @@ def _warn(text: str) -> None:
 def _owned(name: str, manifest: dict | None) -> bool:
     """A file a run (or a stage of one) wrote, by name: the manifest's files where there is one,
     else (a stage, or a run directory of an older version) the run files and logs."""
-    if name in (MANIFEST, CHECKPOINT) or name.endswith(".tmp"):
+    if name in (MANIFEST, CHECKPOINT, SCRATCH) or name.endswith(".tmp"):
         return True
     if manifest is not None:
         # the run's files, and exports of its CAN log (`export-log`: bus.log -> bus.mf4 beside it),
