@@ -310,7 +310,11 @@ def test_a_controller_killed_mid_run_stops_its_robot_the_run_goes_on_and_exits_1
     named = [ln for ln in (faulty_run["stdout"] + faulty_run["stderr"]).splitlines() if "died" in ln]
     assert len(named) == 1 and named[0].startswith("  FAILED: robot2: controller process died at t = "), named
     assert "killed by SIGKILL" in named[0]
-    assert list(rt["controller_processes_died"]) == ["robot2"] and len(m["failures"]) == 1
+    # robots that mostly ran on held commands (> 50 %: a loaded machine) are failures too (issue 23 item 5);
+    # the relay's own 5 % rule does not apply to a run with injected faults
+    mostly_held = {n for n, f in rt["deadline_miss_fraction_by_robot"].items() if f > 0.5 and n != "robot2"}
+    assert list(rt["controller_processes_died"]) == ["robot2"] and len(m["failures"]) == 1 + len(mostly_held)
+    assert {f.split(":")[0] for f in m["failures"] if "held commands" in f} == mostly_held
     died = [e for e in rt["events"] if e["level"] == "ERROR" and "robot2: controller process died" in e["text"]]
     assert len(died) == 1
     stops = [e for e in rt["events"] if e["text"].startswith("robot2: no valid command") and e["t"] >= died[0]["t"] - 0.3]

@@ -324,14 +324,15 @@ def test_two_realtime_runs_on_one_shm_name(tmp_path):
     assert not os.path.lexists(shm_path(name))
 
 
-def _fake_controllers(name: str, sc, answer_every: int, stop: threading.Event, ready: threading.Event) -> None:
-    """Every robot's controller on shm://NAME, scripted: HELLO with the scenario's digest, then a
-    (zero-voltage) command for step k only when k % answer_every == 0."""
+def _fake_controllers(url: str, sc, answer, stop: threading.Event, ready: threading.Event) -> None:
+    """Every robot's controller on `url`, scripted: HELLO with the scenario's digest, then a
+    (zero-voltage) command for step k only when answer(k)."""
+    from wmr_cosim.bus.url import open_bus
     from wmr_cosim.cosim.assembly import make_catalog
     from wmr_cosim.cosim.hil.handshake import handshake_digest
 
     cat = make_catalog(sc)
-    bus = ShmBus(name)
+    bus = open_bus(url)
     ready.set()
     digest = handshake_digest(sc)
     sync_id, hello_master = cat.frame_id("sync"), cat.frame_id("hello", None)
@@ -345,46 +346,85 @@ def _fake_controllers(name: str, sc, answer_every: int, stop: threading.Event, r
                     bus.send(cat.encode_hello(r, sc.n_robots, sc.run.dt, digest))
             try:
                 m = bus.recv(0.01)
-            except can.CanOperationError:
+            except Exception:  # noqa: BLE001 - the bus went away: the plant side is done
                 return
             if m is None or m.arbitration_id == hello_master:
                 continue
             if m.arbitration_id == sync_id:
                 k = int(cat.decode(m).fields["step"])
-                if k % answer_every == 0:
+                if answer(k):
                     for r in range(sc.n_robots):
                         bus.send(cat.encode_command(r, k, 0.0, 0.0))
     finally:
         bus.shutdown()
 
 
+def _plant_with_fake_controllers(tmp_path: Path, url: str, answer, dt: float, duration: float = 1.0):
+    """`wmr-cosim plant --bus URL` (a process) against `_fake_controllers` (a thread here)."""
+    from wmr_cosim.cosim.scenario import load_scenario
+
+    path = _scenario(tmp_path, url, duration=duration, dt=dt)
+    sc = load_scenario(path).with_overrides({"run.realtime": True})
+    stop, ready = threading.Event(), threading.Event()
+    th = threading.Thread(target=_fake_controllers, args=(url, sc, answer, stop, ready), daemon=True)
+    th.start()
+    assert ready.wait(30)
+    out = tmp_path / f"p-{uuid.uuid4().hex[:6]}"
+    try:
+        res = subprocess.run(CLI + ["plant", "--scenario", str(path), "--bus", url, "--out", str(out), "--wait", "30",
+                                    "--quiet"], capture_output=True, text=True, timeout=120, cwd=ROOT, env=QUIET_RT)
+    finally:
+        stop.set()
+        th.join(10)
+    m = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").is_file() else None
+    return res, m, sc
+
+
 def test_a_run_that_mostly_ran_on_held_commands_is_marked_failed(tmp_path):
     """`wmr-cosim plant` with controllers that answer one step in four: 75 % of every robot's
     steps on held commands. Not a success: one FAILED line per robot, metrics.json "failures",
-    exit 1 (it was exit 0)."""
-    from wmr_cosim.cosim.scenario import load_scenario
-
+    exit 1 (it was exit 0). The same with nine steps in ten answered (10 % held) on shm://: exit 0."""
     with ShmHost(_name()) as host:
-        path = _scenario(tmp_path, host.url, duration=1.0, dt=0.01)
-        sc = load_scenario(path).with_overrides({"run.realtime": True})
-        stop, ready = threading.Event(), threading.Event()
-        th = threading.Thread(target=_fake_controllers, args=(host.name, sc, 4, stop, ready), daemon=True)
-        th.start()
-        ready.wait(10)
-        try:
-            res = subprocess.run(CLI + ["plant", "--scenario", str(path), "--bus", host.url, "--out",
-                                        str(tmp_path / "p"), "--wait", "30", "--quiet"], capture_output=True,
-                                 text=True, timeout=120, cwd=ROOT, env=QUIET_RT)
-        finally:
-            stop.set()
-            th.join(10)
+        res, m, sc = _plant_with_fake_controllers(tmp_path, host.url, lambda k: k % 4 == 0, dt=0.01)
+        assert res.returncode == 1, res.stderr
+        frac = m["realtime"]["deadline_miss_fraction_by_robot"]
+        assert all(f >= 0.74 for f in frac.values()), frac  # 3 steps in 4 were never answered
+        held = [f for f in m["failures"] if "held commands" in f]
+        assert len(held) == sc.n_robots and all(rb in " ".join(held) for rb in sc.names)
+        assert res.stdout.count("FAILED:") == sc.n_robots
+        res, m, sc = _plant_with_fake_controllers(tmp_path, host.url, lambda k: k % 10 != 0, dt=0.01)
+        assert res.returncode == 0 and m["failures"] == [], (res.stderr, m["failures"])
+        assert all(0.09 <= f < 0.5 for f in m["realtime"]["deadline_miss_fraction_by_robot"].values())
+        assert "warning" not in res.stderr
+
+
+# -- item 17: the relay below the step it carries ------------------------------------------------
+
+@pytest.mark.parametrize("dt", [0.005, 0.01])
+def test_over_the_relay_a_step_it_cannot_carry_is_said_and_held_steps_fail_the_run(tmp_path, dt):
+    """`wmr-cosim plant` over python-can-remote (a relay of this test) with controllers answering nine
+    steps in ten: at 5 ms one warning line with the measured figures before the steps (the relay
+    does not carry 5 ms: benchmarks/bench_realtime.py --relay-two-terminal), none at 10 ms; at
+    both, more than 5 % of a robot's steps held over the relay (10 % never answered) fails the
+    run, exit 1, one FAILED line per robot naming the relay (it was exit 0)."""
+    from wmr_cosim.bus.url import start_remote_server
+    from wmr_cosim.cosim.hil.common import RELAY_HELD_LIMIT
+
+    with start_remote_server(0, channel=f"t-{uuid.uuid4().hex[:8]}", mode="thread") as server:
+        res, m, sc = _plant_with_fake_controllers(tmp_path, server.url, lambda k: k % 10 != 0, dt=dt)
     assert res.returncode == 1, res.stderr
-    m = json.loads((tmp_path / "p" / "metrics.json").read_text())
+    warnings = [ln for ln in res.stderr.splitlines() if ln.startswith("wmr-cosim: warning:")]
+    if dt < 0.01:
+        assert len(warnings) == 1 and "does not carry dt = 5 ms" in warnings[0] and "held" in warnings[0]
+        assert "error" not in warnings[0].lower()
+        assert m["realtime"]["transport_warning"] in warnings[0]
+    else:
+        assert warnings == [] and "transport_warning" not in m["realtime"]
     frac = m["realtime"]["deadline_miss_fraction_by_robot"]
-    assert all(f >= 0.74 for f in frac.values()), frac  # 3 steps in 4 were never answered
-    held = [f for f in m["failures"] if "held commands" in f]
-    assert len(held) == sc.n_robots and all(rb in " ".join(held) for rb in sc.names)
-    assert res.stdout.count("FAILED:") == sc.n_robots
+    assert all(f >= 0.09 for f in frac.values()), frac
+    held = [f for f in m["failures"] if "python-can-remote relay" in f]
+    assert len(held) == sc.n_robots, m["failures"]
+    assert RELAY_HELD_LIMIT == 0.05 and all(f"more than {100 * RELAY_HELD_LIMIT:g} %" in h for h in held)
 
 
 # -- item 8: what a SIGKILL leaves, and what the next host makes of it -----------------------------

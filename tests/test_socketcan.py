@@ -433,7 +433,11 @@ def _c_stats(stack) -> dict:
 
 
 def test_the_stack_over_vcan0_ends_cleanly_with_a_complete_run_directory(stack):
-    assert stack["rc"] == {"plant": 0, "robot1": 0, "robot2": 0, "robot3": 0, "candump": 0}, stack["logs"]
+    # the plant side exits 1 when a robot ran mostly (> 50 %) on held commands (issue 23 item 5): the
+    # Python controllers under the emulated CPU of a loaded machine (up to 65 % measured)
+    fr = _metrics(stack)["realtime"]["deadline_miss_fraction_by_robot"]
+    plant_rc = 1 if any(f > 0.5 for f in fr.values()) else 0
+    assert stack["rc"] == {"plant": plant_rc, "robot1": 0, "robot2": 0, "robot3": 0, "candump": 0}, stack["logs"]
     assert stack["flood_rc"] == {"canplayer": 0, "cangen": 0, "cansend": [0, 0]}
     for name in ("metrics.json", "bus.log.gz", "trace.rrd", "trace.npz", "scenario.resolved.toml"):
         assert (stack["out"] / name).is_file() and (stack["out"] / name).stat().st_size > 0, name

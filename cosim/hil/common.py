@@ -91,19 +91,55 @@ def plant_claim(bus_url: str):
 
 HELD_FAIL_FRACTION = 0.5  # a robot whose steps ran mostly on held commands: the run failed (exit 1)
 
+# The python-can-remote relay (remote://, `--rt transport=relay`), measured in two-terminal mode
+# (relay, plant and 3 controllers as processes, one controller SIGKILLed half-way, 20 s runs at
+# load average 2-5 on 2 cores: benchmarks/bench_realtime.py --relay-two-terminal; README, "Real
+# time over the relay"): at 10 ms the living robots held 0.4-1.8 % of their steps and tracked
+# within 1.2x of lockstep (4 of 4 runs); at 5 ms 1-83 % held (3-6 % without the kill), command
+# round trip p50 1.4-3.4 ms, and the living robots lost tracking (0.6-2.2 m against 6-26 mm in
+# lockstep) in 4 of 8 runs with the kill.
+RELAY_MIN_DT = 0.01  # s: the smallest step the relay carries here
+RELAY_HELD_LIMIT = 0.05  # a fault-free run over the relay with a robot above this fraction held: failed
+RELAY_MEASURED = ("measured in two-terminal mode on 2 cores: at 5 ms 1-83 % of robot-steps on held commands, "
+                  "command round trip p50 1.4-3.4 ms, robots losing tracking in 4 of 8 runs with a controller "
+                  "killed half-way; at 10 ms 0.4-1.8 % held")
 
-def held_failures(metrics: dict, dead: set[str] = frozenset()) -> list[str]:
+
+def on_relay(bus_url: str) -> bool:
+    return bus_url.startswith("remote://")
+
+
+def relay_warning(bus_url: str, dt: float) -> str | None:
+    """One line when `bus_url` is the python-can-remote relay and dt is below what it carries."""
+    if not on_relay(bus_url) or dt >= RELAY_MIN_DT - 1e-12:
+        return None
+    return (f"{bus_url}: the python-can-remote relay does not carry dt = {dt * 1e3:g} ms ({RELAY_MEASURED}); use "
+            f"shm:// (one machine), socketcan://, or dt >= {RELAY_MIN_DT * 1e3:g} ms. A robot with more than "
+            f"{100 * RELAY_HELD_LIMIT:g} % of its steps held fails the run")
+
+
+def held_failures(metrics: dict, dead: set[str] = frozenset(), faults: bool = False) -> list[str]:
     """metrics.json "failures" lines for robots that ran more than `HELD_FAIL_FRACTION` of their
     steps on held commands (deadline misses: the bridge held the last command, or 0 V after the
-    watchdog), i.e. the real-time loop did not carry the scenario; `dead`: robots whose controller
-    process died (their own failure line says so)."""
+    watchdog), i.e. the real-time loop did not carry the scenario; over the relay, without injected
+    `faults` (which make held steps what was asked for), more than `RELAY_HELD_LIMIT` (module
+    constants: what the relay carries). `dead`: robots whose controller process died (their own
+    failure line says so); robots never commanded have theirs already."""
     rt = metrics.get("realtime") or {}
     steps = int(rt.get("steps") or 0)
+    url = rt.get("bus_url") or ""
+    dt_ms = 1e3 * float(rt.get("dt_s") or 0)
+    limit = RELAY_HELD_LIMIT if on_relay(url) and not faults else HELD_FAIL_FRACTION
     failed = {line.split(":", 1)[0] for line in metrics.get("failures", [])}  # (never commanded: said already)
     out = []
     for name, frac in (rt.get("deadline_miss_fraction_by_robot") or {}).items():
-        if steps and name not in dead and name not in failed and frac > HELD_FAIL_FRACTION:
+        if not steps or name in dead or name in failed or frac <= limit:
+            continue
+        if limit == HELD_FAIL_FRACTION:
             out.append(f"{name}: {100 * frac:.1f} % of its {steps} steps ran on held commands (deadline misses): "
-                       f"the real-time loop did not carry dt = {1e3 * float(rt.get('dt_s') or 0):g} ms on "
-                       f"{rt.get('bus_url') or 'this bus'}")
+                       f"the real-time loop did not carry dt = {dt_ms:g} ms on {url or 'this bus'}")
+        else:
+            out.append(f"{name}: {100 * frac:.1f} % of its {steps} steps ran on held commands over the "
+                       f"python-can-remote relay (more than {100 * limit:g} %): the relay did not carry dt = "
+                       f"{dt_ms:g} ms ({RELAY_MEASURED})")
     return out

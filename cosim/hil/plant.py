@@ -38,7 +38,7 @@ from ..records.rundir import (
 from .rtsetup import RtOptions
 from ..scenario import Scenario
 
-from .common import check_realtime_scenario, close_bus, held_failures, plant_claim
+from .common import check_realtime_scenario, close_bus, held_failures, plant_claim, relay_warning
 from .controller import _bus_options
 
 
@@ -197,6 +197,7 @@ def _plant_steps(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bo
                  check, collect, plant_bus, started, rt: RtOptions, setup: dict, records, dead=None) -> dict:
     """`_run_plant` once the process is set up."""
     t_wall = time.perf_counter()
+    warning = relay_warning(bus_url, sc.run.dt)
     bus = plant_bus() if plant_bus is not None else open_bus(bus_url)
     _bus_options(bus, rt)
     loop = None
@@ -204,6 +205,8 @@ def _plant_steps(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bo
         log = stage / sc.bus.log if (stage is not None and sc.bus.log) else None
         loop = PlantLoop(sc, bus, log_path=log, progress=progress, bus_url=bus_url, check=check, rt=rt)
         waited = loop.wait_for_controllers(start_timeout)
+        if warning is not None:  # once the steps begin (an error before them stays the one line); --quiet too
+            print(f"wmr-cosim: warning: {warning}", file=sys.stderr)
         if started is not None:
             started(loop)
         if progress:
@@ -223,7 +226,9 @@ def _plant_steps(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bo
         metrics = loop.metrics({r: {k: v for k, v in cs.items() if k not in lists} for r, cs in controllers.items()},
                                wall_s=time.perf_counter() - t_wall)
         metrics["failures"] = list(metrics.get("failures", [])) + held_failures(
-            metrics, {sc.robots[r].name for r in (dead() if dead is not None else ())})
+            metrics, {sc.robots[r].name for r in (dead() if dead is not None else ())}, faults=faults_of(sc).injects)
+        if warning is not None:
+            metrics["realtime"]["transport_warning"] = warning
         metrics["complete"] = lost is None
         metrics["realtime"]["options"] = dataclasses.asdict(rt)
         metrics["realtime"]["process_setup"] = {"plant": setup}
