@@ -517,3 +517,31 @@ def test_a_host_killed_does_not_block_its_name_for_a_run(tmp_path):
     finally:
         again.stop()
     assert not os.path.lexists(shm_path(name))
+
+
+@settings(max_examples=examples(30), deadline=None)
+@given(head=st.integers(0, 2**32 - 1), gen=st.integers(0, 2**32 - 1), base=st.integers(0, 2**32 - 1),
+       junk=st.binary(min_size=80 * 8, max_size=80 * 8))
+def test_a_participant_writing_garbage_into_its_ring_never_breaks_a_reader(head, gen, base, junk):
+    """A process on the bus (same user, no key) scribbles over its own slot header (head, generation,
+    base) and its records: every reader's receive returns frames a bus can carry (an 11- or 29-bit
+    ID, at most 64 bytes, the reader's clock as time stamp) or nothing, counts what it skipped, and
+    never raises."""
+    with ShmHost(_name(), slots=2, capacity=8) as host:
+        rx, rogue = ShmBus(host.name), ShmBus(host.name)
+        try:
+            w, mm = rogue.seg.words, rogue.seg.mm
+            b = rogue._own
+            w[b + shm.S_GEN], w[b + shm.S_BASE], w[b + shm.S_HEAD] = gen, base, head
+            off = rogue._rings + shm.REC.size * rogue.slot * rogue.cap
+            mm[off:off + len(junk)] = junk
+            t0 = time.time()
+            for _ in range(20):
+                m = rx.recv(0)
+                if m is None:
+                    continue
+                assert m.arbitration_id <= (0x1FFFFFFF if m.is_extended_id else 0x7FF)
+                assert len(m.data) <= 64 and t0 - 1 <= m.timestamp <= time.time() + 1
+        finally:
+            rx.shutdown()
+            rogue.shutdown()
