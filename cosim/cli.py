@@ -16,14 +16,15 @@ Commands:
 
 Exit codes: 0 done; 1 bus-load over its limit, an invalid FMU (build-fmu), a run that
 finished but a robot never received a valid command or (real time) lost its controller
-process during the steps (metrics.json "failures", one FAILED line each), or a bug (a
-traceback); 2 a user error (bad scenario, knowledge file, bus URL, arguments, --out, a
+process during the steps or ran more than half its steps on held commands (over the
+python-can-remote relay, without injected faults: more than 5 %) (metrics.json "failures",
+one FAILED line each), or a bug (a traceback); 2 a user error (bad scenario, knowledge file, bus URL, arguments, --out, a
 directory without a usable checkpoint, a scenario the bus or the machine cannot carry), one
 line on stderr, checked before simulating; 3 the output could not be written (disk full, I/O
 error), one line, the previous results untouched; 130 interrupted (SIGINT), 143 terminated
 (SIGTERM): the staging directory and the lock are removed, the previous results untouched (a
 checkpoint is kept for resume). 3 is also a real-time process whose bus went away
-(the relay stopped): one line; the plant side's run directory then holds the steps done,
+(the relay stopped), or no room for a shm:// ring: one line; the plant side's run directory then holds the steps done,
 marked incomplete (metrics.json "complete": false), and `run --realtime` whose controller
 process died before the steps (one line, nothing written). Plant and controllers started on
 different scenarios: one line, exit 2 on both sides.
