@@ -239,15 +239,15 @@ def test_compare_out_never_writes_into_a_run_directory(runs, tmp_path, capsys, c
 @pytest.mark.parametrize("case", ["under-a-file", "proc"])
 def test_compare_out_that_cannot_be_written_is_one_line(runs, tmp_path, capsys, case):
     """A parent that is a file: exit 2 before anything is read. A directory that takes no file
-    (/proc, where root may write as far as access(2) says): the write fails, exit 3, no traceback."""
+    (/proc, where root may write as far as access(2) says): a file really created there decides,
+    before anything is read (issue 23 item 15): exit 2, no traceback."""
     if case == "under-a-file":
         (tmp_path / "afile").write_bytes(b"mine")
         out, code = tmp_path / "afile" / "x.rrd", 2
     else:
         if not Path("/proc").is_dir():
             pytest.skip("no /proc")
-        out = Path("/proc/wmr-cosim-compare.rrd")
-        code = 3 if os.access("/proc", os.W_OK | os.X_OK) else 2
+        out, code = Path("/proc/wmr-cosim-compare.rrd"), 2
     assert main(["compare", str(runs / "coop"), "--out", str(out)]) == code
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("wmr-cosim: error: ") and str(out) in err
