@@ -129,7 +129,14 @@ def test_file_outputs_the_kernel_refuses_or_that_are_no_files_are_one_line(tmp_p
                                  "--idle-timeout", "0.5", "--stats", str(target)],
             "controller-records": ["controller", "--scenario", str(COOP), "--robot", "1", "--bus", "virtual://x",
                                    "--idle-timeout", "0.5", "--records", str(target)]}[cmd]
-    rc, _, err = run_cli(args)
+    import sys
+
+    had = "asammdf" in sys.modules
+    try:
+        rc, _, err = run_cli(args)
+    finally:  # (`wmr-cosim controller` hides asammdf for its process: not for the tests after this one)
+        if not had and sys.modules.get("asammdf", 0) is None:
+            del sys.modules["asammdf"]
     one_line(rc, err, "--out" if not cmd.startswith("controller") else "--" + cmd.split("-")[1])
     if where in ("fifo", "socket"):
         assert not target.is_file() and os.path.lexists(target)
