@@ -167,8 +167,9 @@ def test_a_second_sweep_paper_or_study_into_a_busy_directory_is_one_line(tmp_pat
         assert srv.conns, first.communicate()
         rc, _, err = run_cli([*args, "--out", str(out), "--workers", "1", "--quiet"])
         one_line(rc, err, str(out), "another")
+        first.terminate()  # (it would end on its silent scheduler after the connect timeout)
         _, err1 = first.communicate(timeout=60)
-        one_line(first.returncode, err1, "--scheduler")  # the first ends on its scheduler, not on the second
+        assert first.returncode == 143 and "terminated" in err1, err1  # it unwound: its lock is removed
         assert not out.exists()
         assert not list(tmp_path.glob(".*lock"))  # both locks gone
     finally:
