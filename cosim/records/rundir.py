@@ -79,8 +79,8 @@ from wmr_cosim.errors import UserError
 from .atomic import STORAGE_ERRNOS, dir_mode, file_mode, replaced_atomically, storage_error
 from .metrics import clean_json
 
-__all__ = ["RUN_FILES", "MANIFEST", "run_files", "run_lock", "atomic_write", "write_json_atomic", "stage_dir",
-           "commit", "lock_dir", "write_run_files", "DirectoryLocked", "OutputError", "resolve_out",
+__all__ = ["RUN_FILES", "MANIFEST", "SCRATCH", "run_files", "run_lock", "atomic_write", "write_json_atomic", "stage_dir",
+           "commit", "lock_dir", "results_lock", "write_run_files", "DirectoryLocked", "OutputError", "resolve_out",
            "check_output", "check_results_dir", "enclosing_run", "incomplete_run", "record_sizes", "recover", "run_inputs",
            "check_dir_name", "check_file_output", "replaced_atomically", "read_manifest", "estimate_bytes", "storage_error", "STORAGE_ERRNOS"]
 
@@ -91,6 +91,7 @@ MANIFEST_FORMAT = "wmr-cosim/run"
 CHECKPOINT = "checkpoint"  # the name of cosim.checkpoint's directory inside DIR
 FULL_DISK_BYTES = 1 << 20  # a failed write with less free space than this was a full disk
 LOG_SUFFIXES = LOG_FORMATS  # every CAN log format a run writes or `wmr-cosim export-log` converts to
+SCRATCH = ".scratch"  # a run's own scratch directory in its stage (real-time controllers' files): never committed
 STAGE = ".partial-"
 OLD = ".old-"
 SUFFIX_LEN = 8  # tempfile.mkdtemp's random part
@@ -330,6 +331,7 @@ def check_results_dir(out_dir: str | Path, files: Iterable[str], dirs: Iterable[
     if not os.access(anc, os.W_OK | os.X_OK):
         raise OutputError(f"{out_dir}: cannot write in {anc} "
                           f"({'read-only file system' if _read_only(anc) else 'permission denied'})")
+    _probe_writable(anc, real.name, "--out", out_dir)  # /proc, /sys, a name longer than NAME_MAX
     if not real.is_dir():
         return real
     try:
@@ -490,6 +492,35 @@ def _read_only(d: Path) -> bool:
         return False
 
 
+TMP_EXTRA = 1 + 8 + 4  # the temporary ".XXXXXXXX.tmp" after the name (atomic_write), then the name's suffix
+
+
+def _probe_writable(anc: Path, name: str, what: str, out) -> None:
+    """What `os.access` cannot tell (root "may write" in /proc and /sys; a name longer than the
+    file system takes): the name's length against NAME_MAX, and a file really created (and
+    removed at once) in `anc`, the directory the output's parents will be made in."""
+    try:
+        name_max = os.pathconf(anc, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        name_max = 255
+    n = len(os.fsencode(name))
+    extra = TMP_EXTRA + len(os.fsencode("".join(Path(name).suffixes[-2:])))  # replaced_atomically: .tmp.log.gz
+    if n + extra > name_max:
+        shown = str(out) if len(str(out)) <= 80 else f".../{name[:40]}..."
+        raise OutputError(f"{what} {shown}: the name is {n} bytes; "
+                          f"at most {name_max - extra} (NAME_MAX {name_max} less {extra} for the temporary "
+                          "file beside it)")
+    try:
+        fd, probe = tempfile.mkstemp(dir=anc, prefix=".wmr-probe-")
+    except OSError as exc:
+        if exc.errno in STORAGE_ERRNOS and exc.errno != errno.EROFS:
+            raise  # a full disk: exit 3
+        raise OutputError(f"{what} {out}: cannot write in {anc} "
+                          f"({os.strerror(exc.errno).lower() if exc.errno else exc})") from None
+    os.close(fd)
+    os.unlink(probe)
+
+
 def check_file_output(out: str | Path, *, inputs: Iterable[tuple[str, str | Path]] = (),
                       exports_of: str | Path | None = None, what: str = "--out") -> Path:
     """Check, before anything is written, that a command can write the one file `out` (`compare`'s
@@ -508,11 +539,15 @@ def check_file_output(out: str | Path, *, inputs: Iterable[tuple[str, str | Path
         real = _landing(out)
         if os.path.isdir(real):
             raise OutputError(f"{what} {out}: is a directory")
+        if os.path.exists(real) and not stat.S_ISREG(os.stat(real).st_mode):  # /dev/full, a FIFO, a socket
+            raise OutputError(f"{what} {out}: exists and is not a regular file (a device, FIFO or socket is never "
+                              "replaced)")
     except OSError as exc:  # ELOOP, ENAMETOOLONG, EACCES while resolving
         raise OutputError(f"{what} {out}: {os.strerror(exc.errno).lower() if exc.errno else exc}") from None
     anc = _existing_ancestor(real.parent)
     if not os.access(anc, os.W_OK | os.X_OK):
         raise OutputError(f"{what}: cannot write in {anc} ({'read-only file system' if _read_only(anc) else 'permission denied'})")
+    _probe_writable(anc, real.name, what, out)
     for label, p in inputs:
         rp = Path(os.path.realpath(p))
         if rp == real or rp in real.parents:
@@ -584,6 +619,18 @@ class _Lock:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def results_lock(out_dir: str | Path, kind: str) -> _Lock:
+    """Hold the lock of a results directory (a sweep's, `paper`'s, `study`'s) for this process:
+    a hidden file beside it, as `run_lock`'s, removed at the end. Two sweeps into one directory
+    at once rewrote each other's results.csv (a finished point listed as failed); the second
+    gets one line (DirectoryLocked, exit 2). Call after `check_results_dir`."""
+    real = check_dir_name(out_dir)
+    real.parent.mkdir(parents=True, exist_ok=True)
+    return _Lock(real.parent / f".{real.name}.lock",
+                 DirectoryLocked(f"{out_dir}: another {kind} (or paper, study, sweep) is writing this directory"),
+                 unlink=True)
 
 
 def lock_dir(d: Path, what: str, error: type[UserError] = DirectoryLocked) -> _Lock:
@@ -754,7 +801,7 @@ def _warn(text: str) -> None:
 def _owned(name: str, manifest: dict | None) -> bool:
     """A file a run (or a stage of one) wrote, by name: the manifest's files where there is one,
     else (a stage, or a run directory of an older version) the run files and logs."""
-    if name in (MANIFEST, CHECKPOINT) or name.endswith(".tmp"):
+    if name in (MANIFEST, CHECKPOINT, SCRATCH) or name.endswith(".tmp"):
         return True
     if manifest is not None:
         # the run's files, and exports of its CAN log (`export-log`: bus.log -> bus.mf4 beside it),

@@ -48,7 +48,7 @@ import numpy as np
 from wmr_cosim.errors import UserError
 
 from .experiments import LEARNING, run_experiments, run_names
-from ..records.rundir import atomic_write, check_results_dir, write_json_atomic
+from ..records.rundir import atomic_write, check_results_dir, results_lock, write_json_atomic
 from ..run import fit_window
 from ..scenario import Scenario, ScenarioError, load_scenario
 from .sweep import read_toml
@@ -56,6 +56,7 @@ from .sweep import read_toml
 __all__ = ["StudyError", "load_study", "study_scenarios", "exchange_set", "exchange_name", "run_study"]
 
 EXCHANGE_SETS = ("cyclic", "derangements")
+MAX_EXCHANGE_RUNS = 100_000  # = sweep.MAX_POINTS: runs a study may plan
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
@@ -63,11 +64,30 @@ class StudyError(UserError, ValueError):
     """A bad study directory or file: one line naming the field."""
 
 
+def derangement_count(n: int) -> int:
+    """!n, the permutations of n without a fixed point (!n = (n - 1) (!(n-1) + !(n-2)))."""
+    a, b = 1, 0  # !0, !1
+    if n == 0:
+        return a
+    for k in range(2, n + 1):
+        a, b = b, (k - 1) * (a + b)
+    return b
+
+
 def exchange_set(n: int, kind: str = "cyclic") -> list[tuple[int, ...]]:
-    """The permutations of the exchange runs for n robots (robot r takes trajectory perm[r])."""
+    """The permutations of the exchange runs for n robots (robot r takes trajectory perm[r]).
+
+    The derangements are counted before they are listed (there are !n of them, e.g. 9.7e34 for
+    32 robots): more than `MAX_EXCHANGE_RUNS` runs (two per permutation) is a StudyError, as a
+    sweep refuses more than its `MAX_POINTS` runs."""
     if kind == "cyclic":
         return [tuple((r + s) % n for r in range(n)) for s in range(1, n)]
     if kind == "derangements":
+        count = derangement_count(n)
+        if 2 * count > MAX_EXCHANGE_RUNS:
+            raise StudyError(f"study.exchanges: \"derangements\" of {n} robots are {count:.3g} permutations, "
+                             f"{2 * count:.3g} exchange runs (at most {MAX_EXCHANGE_RUNS}); use \"cyclic\" "
+                             f"({n - 1} permutations put every robot's knowledge on every other trajectory once)")
         return [p for p in itertools.permutations(range(n)) if all(p[r] != r for r in range(n))]
     raise StudyError(f"study.exchanges: expected one of {', '.join(EXCHANGE_SETS)}, got {kind!r}")
 
@@ -270,22 +290,23 @@ def run_study(path: str | Path, out: str | Path, duration: float | None = None, 
     names = base.names
     ex = {exchange_name(p): p for p in exchange_set(base.n_robots, kind)}
     check_results_dir(out, STUDY_FILES, STUDY_DIRS + tuple(run_names(ex)), "study")
-    t0 = time.perf_counter()
-    metrics, runs = run_experiments(out, scs, ex, shift=(0, 1, 2), progress=progress, log=log, fresh=fresh,
-                                    workers=workers, scheduler=scheduler)
-    metrics = {"study": study["name"], "exchange_set": kind,
-               "exchanges": {k: list(p) for k, p in ex.items()}, "robots": names, **metrics}
-    mats = static_matrices(metrics["experiments"], names, ex)
-    metrics["static_matrices"] = mats
-    metrics.update(verdicts(mats, metrics["offline_approximation"], names))
-    metrics["answer"] = answer(metrics["verdicts"], metrics["figures"], metrics["offline_approximation"],
-                               metrics["duration_s"])
-    metrics["orbit_distances"] = _orbit_distances(base)
-    metrics["wall_s"] = time.perf_counter() - t0
-    write_json_atomic(out / "metrics.json", metrics)
-    _write_table(out, mats, names)
-    write_report(out, metrics)
-    return metrics
+    with results_lock(out, "study"):
+        t0 = time.perf_counter()
+        metrics, runs = run_experiments(out, scs, ex, shift=(0, 1, 2), progress=progress, log=log, fresh=fresh,
+                                        workers=workers, scheduler=scheduler)
+        metrics = {"study": study["name"], "exchange_set": kind,
+                   "exchanges": {k: list(p) for k, p in ex.items()}, "robots": names, **metrics}
+        mats = static_matrices(metrics["experiments"], names, ex)
+        metrics["static_matrices"] = mats
+        metrics.update(verdicts(mats, metrics["offline_approximation"], names))
+        metrics["answer"] = answer(metrics["verdicts"], metrics["figures"], metrics["offline_approximation"],
+                                   metrics["duration_s"])
+        metrics["orbit_distances"] = _orbit_distances(base)
+        metrics["wall_s"] = time.perf_counter() - t0
+        write_json_atomic(out / "metrics.json", metrics)
+        _write_table(out, mats, names)
+        write_report(out, metrics)
+        return metrics
 
 
 def _orbit_distances(sc: Scenario) -> dict:
