@@ -24,7 +24,6 @@ one object, the form most callers use.
 """
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
@@ -75,14 +74,16 @@ class Engine:
 
     def run(self, until_step: int | None = None, *, checkpoint=None) -> None:
         """Step to `until_step` (default: the end). `checkpoint(engine)` is called after every
-        step whose index is a multiple of `checkpoint.every_steps` (if given)."""
+        step whose index is a multiple of `checkpoint.every_steps` (if given). With `progress`:
+        `cosim.progress.Progress` on stderr (a bar on a terminal, a few plain lines otherwise)."""
+        from .progress import Progress
+
         n = self.n_steps if until_step is None else min(until_step, self.n_steps)
         every = checkpoint.every_steps if checkpoint is not None else 0
-        show = self.progress
         start_k = self.k
-        report_every = max(1, (n - start_k) // 20)
+        prog = Progress(f"{self.sc.run.name}{self.clock.label}", n, start=start_k, quiet=not self.progress)
+        report_every = max(1, min(256, (n - start_k) // 200))  # Progress throttles its own output
         t0 = time.perf_counter()
-        t_start = t0
         self.clock.start(self)
         try:
             while self.k < n:
@@ -92,21 +93,23 @@ class Engine:
                     self.wall_s += time.perf_counter() - t0
                     checkpoint(self)
                     t0 = time.perf_counter()
-                if show and (k - start_k) % report_every == 0:
-                    self._show(k, start_k, n, time.perf_counter() - t_start)
+                if (k - start_k) % report_every == 0:
+                    self._show(prog, k)
         finally:
             self.clock.finish(self)
             self.wall_s += time.perf_counter() - t0
-            if show:
-                print(file=sys.stderr)
+            self._show(prog, self.k)
+            prog.close()
 
-    def _show(self, k: int, start_k: int, n: int, elapsed: float) -> None:
-        frac = (k - start_k) / max(1, n - start_k)
-        eta = elapsed / frac * (1 - frac) if frac > 0 else 0.0
-        extra = self.clock.status()
-        print(f"\r  [{self.sc.run.name}{self.clock.label}] {100 * frac:5.1f} %  t = {k * self.dt:7.1f} s  "
-              f"wall {elapsed:6.1f} s  eta {eta:5.0f} s{'  ' + extra if extra else ''}",
-              end="", file=sys.stderr, flush=True)
+    def _show(self, prog, k: int) -> None:
+        if prog.quiet:
+            return
+
+        def extra() -> str:  # called only when it is shown (the wall clock's status sorts its jitter)
+            status = self.clock.status()
+            return f"t = {k * self.dt:.1f} s" + (f", {status}" if status else "")
+
+        prog.update(k, extra=extra)
 
     # -- checkpoints ------------------------------------------------------------------------
     def state(self) -> dict:

@@ -56,7 +56,7 @@ def test_grid_sweep_on_two_workers_gives_one_row_per_point_with_the_runs_metrics
     assert len(rows) == 4 and {r["status"] for r in rows} == {"ok"}
     assert sorted((r["axis.controller.gamma_w"], r["axis.controller.k1"]) for r in rows) == \
         [(150.0, 1.0), (150.0, 1.3), (600.0, 1.0), (600.0, 1.3)]
-    assert err.count("/4 point") == 4  # progress: one line per finished point
+    assert err.count("/4 runs)") == 4 and "\r" not in err  # progress (not a terminal): a line per finished point
     # each row's metrics are those of its run directory, and those of the same scenario run directly
     sc = load_scenario(COOP).with_overrides({"run.duration": SHORT, "run.knowledge_window": [0.9 * SHORT, SHORT],
                                              "controller.gamma_w": 600.0, "controller.k1": 1.0})

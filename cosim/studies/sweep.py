@@ -39,8 +39,6 @@ import itertools
 import json
 import math
 import re
-import sys
-import time
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -384,24 +382,28 @@ def _row(sw: Sweep, pt: Point, res: dict | None, run_dir: Path | None, out: Path
 # -- the sweep --------------------------------------------------------------------------------
 
 class _Progress:
+    """The sweep's progress over its runs (`cosim.progress.Progress`: a bar on a terminal, a few
+    plain lines otherwise); a failed run is always one line of its own."""
+
     def __init__(self, total: int, enabled: bool):
-        self.total, self.enabled, self.t0, self.n = total, enabled, time.perf_counter(), 0
+        from ..progress import Progress
+
+        self.total, self.n = total, 0
         self.counts = {"ok": 0, "reused": 0, "failed": 0}
+        self.bar = Progress("sweep", total, quiet=not enabled, unit="run", line_every=(0.0, 0.0))
 
     def done(self, label: str, res: dict) -> None:
         self.n += 1
         self.counts[res["status"]] = self.counts.get(res["status"], 0) + 1
-        if not self.enabled:
-            return
-        el = time.perf_counter() - self.t0
-        eta = el / self.n * (self.total - self.n)
-        width = 24
-        fill = round(width * self.n / max(self.total, 1))
         what = res["status"] if res["status"] != "failed" else f"FAILED: {res['error']}"
         if res.get("rerun"):
             what += f" (run again: {res['rerun']})"
-        print(f"[{'#' * fill}{'.' * (width - fill)}] {self.n}/{self.total} {label}: {what} "
-              f"(elapsed {el:.0f} s, eta {eta:.0f} s)", file=sys.stderr, flush=True)
+        if res["status"] == "failed" or res.get("rerun"):
+            self.bar.write(f"  {label}: {what}")
+        self.bar.update(self.n, extra=f"{label}: {res['status']}")
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 def run_sweep(path: str | Path, out: str | Path, *, workers: int | None = None, scheduler: str | None = None,
@@ -439,13 +441,16 @@ def run_sweep(path: str | Path, out: str | Path, *, workers: int | None = None, 
         _write_tables(out, rows_of())
         prog = _Progress(len(jobs), progress)
         reruns: list[str] = []
-        for sha, res in ex.run_all(jobs):
-            for n in by_dir[sha]:
-                results[n] = res
-            prog.done(points[by_dir[sha][0]].label, res)
-            if res.get("rerun"):
-                reruns.append(f"{run_dirs[by_dir[sha][0]].relative_to(out)}: {res['rerun']}")
-            _write_tables(out, rows_of())
+        try:
+            for sha, res in ex.run_all(jobs):
+                for n in by_dir[sha]:
+                    results[n] = res
+                prog.done(points[by_dir[sha][0]].label, res)
+                if res.get("rerun"):
+                    reruns.append(f"{run_dirs[by_dir[sha][0]].relative_to(out)}: {res['rerun']}")
+                _write_tables(out, rows_of())
+        finally:
+            prog.close()
     rows = rows_of()
     _write_report(out, sw, rows, reruns)
     # one count per row, as report.md counts (points that resolve to one scenario share its run)
