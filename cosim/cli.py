@@ -306,7 +306,18 @@ def _cmd_handshake(args: argparse.Namespace) -> int:
     from .scenario import load_scenario
 
     sc = load_scenario(args.scenario)
-    print(f"{handshake_digest(sc):016x} {sc.n_robots} {sc.run.dt:g}")
+    digest = f"{handshake_digest(sc):016x}"
+    if args.json:
+        import json
+
+        from .hil.handshake import VERSION
+
+        print(json.dumps({"scenario": str(args.scenario), "digest": digest, "robots": sc.n_robots,
+                          "dt_s": sc.run.dt, "version": VERSION}))
+    elif args.args:  # a foreign node's command-line arguments (examples/c_node: $(wmr-cosim handshake --args S))
+        print(f"{digest} {sc.n_robots} {sc.run.dt:g}")
+    else:
+        print(f"scenario digest {digest}  robots {sc.n_robots}  dt {sc.run.dt:g} s")
     return 0
 
 
@@ -471,6 +482,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("handshake", help="the scenario digest, robot count and dt a node announces in its HELLO frame")
     p.add_argument("scenario", help="scenario TOML file")
+    how = p.add_mutually_exclusive_group()
+    how.add_argument("--json", action="store_true",
+                     help='machine-readable: {"scenario", "digest" (16 hex digits), "robots", "dt_s", "version"}')
+    how.add_argument("--args", action="store_true",
+                     help="the three values alone, DIGEST ROBOTS DT, as a foreign node's arguments (examples/c_node)")
     p.set_defaults(func=_cmd_handshake)
 
     p = sub.add_parser("build-fmu", help="build and validate DIR/WMRPlant.fmu")

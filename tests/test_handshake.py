@@ -211,3 +211,34 @@ def test_controller_refuses_a_plant_on_another_scenario_and_a_sync_before_hello(
     tap = _HelloTap(_Bus([CAT.encode_hello(None, 3, sc.run.dt, mine["hash"]), CAT.encode_sync(0)]), CAT, 2, mine,
                     "robot3", "x")
     assert tap.recv(0) is not None and tap.ok and tap.recv(0).arbitration_id == CAT.frame_id("sync")
+
+
+def test_the_handshake_command_prints_labelled_values_json_and_bare_arguments(tmp_path, capsys):
+    """`wmr-cosim handshake S`: labelled for people, `--json` for programs, `--args` for a foreign
+    node's command line (examples/c_node); the digest each time the documented one, recomputed here
+    from the resolved TOML (as in the first test); bad combinations and files: one line, exit 2."""
+    from wmr_cosim.cosim.cli import main
+
+    data, path = _base(tmp_path)
+    for dotted in EXCLUDED:
+        section, key = dotted.split(".")
+        data[section].pop(key, None)
+    blob = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False, ensure_ascii=False)
+    digest = hashlib.sha256(b"wmr-cosim handshake 1\n" + blob.encode()).digest()[:8][::-1].hex()  # little endian
+    n, dt = len(data["robots"]), data["run"]["dt"]
+    assert (n, dt) == (3, 0.002)
+
+    assert main(["handshake", str(path)]) == 0
+    assert capsys.readouterr().out == f"scenario digest {digest}  robots 3  dt 0.002 s\n"
+    assert main(["handshake", str(path), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == {"scenario": str(path), "digest": digest, "robots": 3,
+                                                    "dt_s": 0.002, "version": 1}
+    assert main(["handshake", "--args", str(path)]) == 0
+    assert capsys.readouterr().out.split() == [digest, "3", "0.002"]  # what wmr_node takes after U_R U_L
+
+    with pytest.raises(SystemExit) as exc:
+        main(["handshake", str(path), "--json", "--args"])
+    assert exc.value.code == 2
+    assert main(["handshake", str(tmp_path / "missing.toml"), "--json"]) == 2
+    err = capsys.readouterr()
+    assert err.out == "" and err.err.count("\n") == 2 and "missing.toml" in err.err.splitlines()[-1]
