@@ -271,9 +271,12 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     m = run_paper(Path(args.out), args.duration, progress=not args.quiet, fresh=args.fresh,
                   log=(lambda *a, **k: None) if args.quiet else print, workers=args.workers, scheduler=args.scheduler)
     print(f"{args.out}/report.md written ({m['wall_s']:.0f} s)")
-    for k, ok in m["verdicts"].items():
-        print(f"  {'PASS' if ok else 'MISS'}: {k}")
-    return 0
+    scope = m["verdict_scope"]
+    if not scope["applies"]:  # below the paper's 500 s: its thresholds judge nothing (not a failure)
+        print(f"  verdicts {scope['reason']}")
+    for k, status in m["verdict_status"].items():
+        print(f"  {status}: {k}")
+    return 0  # a MISS is reported, not an exit code (as before): the paper's claims are findings
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:

@@ -187,7 +187,7 @@ def check_out(out: str | Path, run_dirs: Sequence[str | Path] = ()) -> Path:
 
 
 def compare_runs(run_dirs: Sequence[str | Path], out: str | Path, *, recording_id: str | None = None,
-                 verdicts: dict | None = None, top_k: int = 0) -> Path:
+                 verdicts: dict | None = None, top_k: int = 0, verdict_note: str | None = None) -> Path:
     """Write `out` (.rrd): every run of `run_dirs` under its own prefix (module docstring).
 
     `out` is checked first (`check_out`), all inputs are read before anything is written; the
@@ -214,7 +214,7 @@ def compare_runs(run_dirs: Sequence[str | Path], out: str | Path, *, recording_i
                 rec.rec.send_chunks(bus[k])
                 table.append(f"| `{pre}` | {run.name} | `{run.dir.name}` |")
             if verdicts:
-                table += ["", *about_texts(verdicts=verdicts)["verdicts"][0].splitlines()]
+                table += ["", *about_texts(verdicts=verdicts, verdict_note=verdict_note)["verdicts"][0].splitlines()]
             rec.rec.log("/about/runs", rr.TextDocument("\n".join(table) + "\n", media_type=rr.MediaType.MARKDOWN),
                         static=True)
     return out
@@ -231,11 +231,14 @@ def paper_pairs(runs: dict[str, Path]) -> dict[str, list[Path]]:
     return {f: [runs[n] for n in names] for f, names in pairs.items() if all(n in runs for n in names)}
 
 
-def write_paper_recordings(out: Path, runs: dict[str, Path], verdicts: dict) -> list[Path]:
-    """After `paper`: the verdicts into every run's trace.rrd, and the comparison recordings."""
+def write_paper_recordings(out: Path, runs: dict[str, Path], verdicts: dict, note: str | None = None) -> list[Path]:
+    """After `paper`: the verdicts (PASS / MISS / N/A, `note` why N/A) into every run's trace.rrd,
+    and the comparison recordings."""
     from .records.recorder import add_about
 
     for d in runs.values():
         if (d / "trace.rrd").is_file() and (d / "trace.npz").is_file():
-            add_about(d / "trace.rrd", about_texts(verdicts=verdicts), Trace.load_npz(d / "trace.npz").names)
-    return [compare_runs(dirs, Path(out) / fname, verdicts=verdicts) for fname, dirs in paper_pairs(runs).items()]
+            add_about(d / "trace.rrd", about_texts(verdicts=verdicts, verdict_note=note),
+                      Trace.load_npz(d / "trace.npz").names)
+    return [compare_runs(dirs, Path(out) / fname, verdicts=verdicts, verdict_note=note)
+            for fname, dirs in paper_pairs(runs).items()]

@@ -231,3 +231,4 @@ def test_paper_every_verdict_holds(paper):
     v = paper["verdicts"]
     assert len(v) == 7
     assert [k for k, ok in v.items() if not ok] == []
+    assert paper["verdict_scope"]["applies"] and set(paper["verdict_status"].values()) == {"PASS"}

@@ -299,8 +299,10 @@ class RrdRecorder:
 
 
 def about_texts(scenario_toml: str | None = None, metrics: Mapping | None = None,
-                verdicts: Mapping[str, bool] | None = None) -> dict[str, tuple[str, str]]:
-    """The /about documents: {name: (text, media type)} for those given."""
+                verdicts: Mapping[str, bool | str] | None = None,
+                verdict_note: str | None = None) -> dict[str, tuple[str, str]]:
+    """The /about documents: {name: (text, media type)} for those given. A verdict is True / False
+    (PASS / MISS) or its label ("N/A": `verdict_note` says why)."""
     import json
 
     out: dict[str, tuple[str, str]] = {}
@@ -312,7 +314,9 @@ def about_texts(scenario_toml: str | None = None, metrics: Mapping | None = None
         out["metrics"] = (json.dumps(clean_json(dict(metrics)), indent=2) + "\n", rr.MediaType.TEXT)
     if verdicts is not None:
         lines = ["# Verdicts of `wmr-cosim paper`", ""]
-        lines += [f"- **{'PASS' if ok else 'MISS'}**: {k}" for k, ok in verdicts.items()]
+        if verdict_note:
+            lines += [verdict_note[:1].upper() + verdict_note[1:] + ".", ""]
+        lines += [f"- **{ok if isinstance(ok, str) else 'PASS' if ok else 'MISS'}**: {k}" for k, ok in verdicts.items()]
         out["verdicts"] = ("\n".join(lines) + "\n", rr.MediaType.MARKDOWN)
     return out
 

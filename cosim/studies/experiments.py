@@ -254,8 +254,11 @@ def run_paper(out: str | Path, duration: float | None = None, *, progress: bool 
     metrics, runs = run_experiments(out, scs, PERMUTATIONS, progress=progress, log=log, fresh=fresh,
                                     workers=workers, scheduler=scheduler)
     metrics["verdicts"] = verdicts(metrics)
+    metrics["verdict_scope"] = scope = verdict_scope(metrics["duration_s"])
+    metrics["verdict_status"] = verdict_status(metrics["verdicts"], scope)
     from ..compare import write_paper_recordings
-    write_paper_recordings(out, runs, metrics["verdicts"])  # verdicts into each trace.rrd, compare-*.rrd
+    # the verdicts into each trace.rrd, and the compare-*.rrd
+    write_paper_recordings(out, runs, metrics["verdict_status"], note=scope["reason"])
     for d in runs.values():
         record_sizes(d, ("trace.rrd",))  # so that the next paper reuses these runs
     metrics["wall_s"] = time.perf_counter() - t_all
@@ -265,7 +268,35 @@ def run_paper(out: str | Path, duration: float | None = None, *, progress: bool 
     return metrics
 
 
+def paper_duration() -> float:
+    """The length of the paper's runs (scenarios/paper-cooperative.toml's run.duration: 500 s), the
+    length the thresholds of `verdicts` are the paper's for."""
+    return float(load_scenario(SCENARIO_DIR / "paper-cooperative.toml").run.duration)
+
+
+def verdict_scope(duration_s: float) -> dict:
+    """Whether the paper's thresholds judge runs of `duration_s` seconds.
+
+    They are the paper's figures after 500 s of learning (pos_rms <= 1 mm, consensus spread <= 0.01,
+    ...): shorter runs have not learned that far, so a MISS there says nothing about the claim (and a
+    PASS little). Below the paper's length every verdict is "N/A" with this reason; the figures are
+    still in the report. `tests/test_claims.py` holds thresholds measured for 60 s / 12 s runs."""
+    need = paper_duration()
+    applies = float(duration_s) >= need - 1e-9
+    reason = None if applies else (
+        f"not applicable: the thresholds are the paper's, for runs of {need:g} s, and these ran {float(duration_s):g} s "
+        f"(run `wmr-cosim paper` without --duration, or with --duration {need:g} or more, to judge them)")
+    return {"applies": applies, "paper_duration_s": need, "duration_s": float(duration_s), "reason": reason}
+
+
+def verdict_status(v: dict[str, bool], scope: dict) -> dict[str, str]:
+    """Each verdict as reported: "PASS" or "MISS" where the thresholds apply (`verdict_scope`), else "N/A"."""
+    return {k: ("PASS" if ok else "MISS") if scope["applies"] else "N/A" for k, ok in v.items()}
+
+
 def verdicts(m: dict) -> dict:
+    """The paper's claims judged by its thresholds on the figures of `m` (True: met). Meaningful for
+    runs of the paper's length only (`verdict_scope`, `verdict_status`)."""
     ex = m["experiments"]
 
     def worst(name, key="pos_rms_m"):

@@ -24,6 +24,19 @@ def _fmt(x, scale=1.0, digits=3):
     return f"{x * scale:.{digits}g}"
 
 
+def _log_names(runs: dict[str, Path]) -> str:
+    """The CAN log file names of the runs (`bus.log.run_logs`: `[bus] log`, bus.log.gz by default)."""
+    from wmr_cosim.bus.log import LogError, run_logs
+
+    names: list[str] = []
+    for d in runs.values():
+        try:
+            names += [p.name for p, _ in run_logs(d) if p.name not in names]
+        except LogError:  # a run without a log ([bus] log = "")
+            continue
+    return ", ".join(f"`{n}`" for n in names) or "(none: `[bus] log` is empty)"
+
+
 def make_figures(run_dir: Path, fig_dir: Path, name: str) -> list[Path]:
     tr = Trace.load_npz(run_dir / "trace.npz")
     fig_dir.mkdir(parents=True, exist_ok=True)
@@ -42,7 +55,7 @@ def write_report(out: Path, metrics: dict, runs: dict[str, Path]) -> Path:
     lines = ["# wmr-cosim: the paper's experiments", ""]
     lines.append(f"Duration {metrics['duration_s']:g} s per experiment; every experiment is a full co-simulation "
                  "(WMRPlant FMUs, controller nodes, NN weights over the modelled CAN FD bus). "
-                 "Run directories (Rerun `trace.rrd`, `metrics.json`, `bus.log`, resolved scenario, knowledge) "
+                 f"Run directories (Rerun `trace.rrd`, `metrics.json`, the CAN log {_log_names(runs)}, resolved scenario, knowledge) "
                  "are beside this file; `metrics.json` here holds every experiment's metrics.")
     recs = sorted(out.glob("compare-*.rrd"))
     if recs:
@@ -51,8 +64,17 @@ def write_report(out: Path, metrics: dict, runs: dict[str, Path]) -> Path:
                   "Runs side by side, the same quantities of both in one view (open with `rerun FILE`):", ""]
         lines += [f"- [{p.name}]({p.name})" for p in recs]
     lines += ["", "## Verdicts", ""]
-    for k, ok in metrics["verdicts"].items():
-        lines.append(f"- {'PASS' if ok else 'MISS'}: {k}")
+    scope = metrics.get("verdict_scope") or {"applies": True}
+    if scope["applies"]:
+        for k, ok in metrics["verdicts"].items():
+            lines.append(f"- {'PASS' if ok else 'MISS'}: {k}")
+    else:
+        lines += [f"Every verdict is N/A, {scope['reason'].removeprefix('not applicable: ')}. Shorter runs have not "
+                  f"learned for as long as the paper's, so its thresholds would judge nothing; the metrics below are "
+                  f"the {scope['duration_s']:g} s figures. For information, whether the {scope['duration_s']:g} s "
+                  "figures meet the paper's thresholds:", ""]
+        for k, ok in metrics["verdicts"].items():
+            lines.append(f"- N/A: {k} (at {scope['duration_s']:g} s: {'met' if ok else 'not met'})")
     lines += ["", "## Metrics", "",
               "| experiment | robot | pos_rms [mm] | max z/l_e | violations | f_err_rms / f_rms (1, 2) | "
               "u_cmd / u_applied peak [V] | i_peak [A] | spread | bus load % | wall [s] | rtf |",
