@@ -2,7 +2,7 @@
 
 Commands:
   paper      run the paper's experiments (500 s each) and write DIR/report.md with figures
-  run        run one scenario into a run directory (trace.rrd, metrics.json, bus.log, ...)
+  run        run one scenario into a run directory (trace.rrd, metrics.json, bus.log.gz, ...)
   resume     continue a run started with --checkpoint-every after a crash or kill
   plant      real-time: only the plant FMUs and the bus bridge (controllers elsewhere)
   controller real-time: one robot's controller node on a bus
@@ -385,6 +385,10 @@ def _experiment_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 
+BUS_HELP = ("bus URL: virtual://NAME, remote://127.0.0.1:PORT (python-can-remote), socketcan://IF (vcan0, can0), "
+            "shm://NAME (shared memory on this machine, hosted by `python -m wmr_cosim.bus.shm NAME`)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="wmr-cosim", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -421,9 +425,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("plant", help="real-time plant side only: FMUs + bus bridge")
     p.add_argument("--scenario", required=True)
-    p.add_argument("--bus", required=True, help="bus URL: virtual://NAME, remote://127.0.0.1:PORT, socketcan://IF")
+    p.add_argument("--bus", required=True, help=BUS_HELP)
     p.add_argument("--duration", type=_positive, default=None)
-    p.add_argument("--out", default=None, help="run directory for metrics.json and bus.log")
+    p.add_argument("--out", default=None, help="run directory for metrics.json, trace.rrd and the CAN log (bus.log.gz)")
     p.add_argument("--wait", type=_positive, default=10.0, help="seconds to wait for the controllers' heartbeats (default: 10)")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--key-file", default=None, metavar="FILE",
@@ -432,8 +436,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("controller", help="real-time: one robot's controller node")
     p.add_argument("--scenario", required=True)
-    p.add_argument("--robot", type=int, required=True, help="robot number, 1-based")
-    p.add_argument("--bus", required=True, help="bus URL")
+    p.add_argument("--robot", type=int, required=True,
+                   help="robot number, 1-based as in the scenario (robot1 ...); the DBC counts from 0: "
+                        "--robot 1 sends CMD_00 (0x020) and reads SENS_00 (0x080)")
+    p.add_argument("--bus", required=True, help=BUS_HELP)
     p.add_argument("--idle-timeout", type=_positive, default=5.0,
                    help="exit after this many seconds without a SYNC frame (default 5)")
     p.add_argument("--stats", default=None, metavar="FILE", help="also write the node's counters to FILE as JSON")
