@@ -11,6 +11,7 @@ Commands:
   study      the paper's experiment design on a study's robots (studies/diverse-trajectories)
   compare    several run directories in one Rerun recording, the same quantities overlaid
   export-log convert a run's CAN log to another format (.mf4, .asc, .blf, .log, .log.gz)
+  review     a CAN capture (candump .log/.log.gz, .asc, .blf, .mf4: can0, vcan0, a run's log) as a Rerun recording
   handshake  the scenario digest a real-time node announces (for a foreign ECU's HELLO frame)
   build-fmu  build and validate the WMRPlant FMU
 
@@ -367,6 +368,18 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_review(args: argparse.Namespace) -> int:
+    from .review import review_capture, summary_line
+
+    sc = None
+    if args.scenario is not None:
+        from .scenario import load_scenario
+
+        sc = load_scenario(args.scenario, _keys(args.key_file))
+    print(summary_line(review_capture(args.capture, args.out, scenario=sc, window=args.window)))
+    return 0
+
+
 def _cmd_export_log(args: argparse.Namespace) -> int:
     from wmr_cosim.cosim.records.rundir import export_log
 
@@ -483,6 +496,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="FILE.rrd", help="the recording to write")
     p.set_defaults(func=_cmd_compare)
 
+    p = sub.add_parser("review", help="a CAN capture of the robots' bus (can0, vcan0, a run's log) as a Rerun "
+                                      "recording: decoded through the DBC, per robot, with the Bus tab")
+    p.add_argument("capture", metavar="CAPTURE",
+                   help="candump .log or .log.gz (candump -L can0), .asc, .blf or .mf4; or a run directory (its log)")
+    p.add_argument("--out", required=True, metavar="FILE.rrd", help="the recording to write")
+    p.add_argument("--scenario", default=None, metavar="S",
+                   help="the scenario the robots ran: their names (else robot1.. for the DBC's robot 0..), the bus "
+                        "bit rates for the load, the HELLO digest to expect")
+    p.add_argument("--window", type=_positive, default=0.1, metavar="SECONDS",
+                   help="window of the frame rates and the bus load (default 0.1 s)")
+    p.add_argument("--key-file", default=None, metavar="FILE",
+                   help="with --scenario: its key (authenticated commands and weight arrays, bus/secoc.py)")
+    p.set_defaults(func=_cmd_review)
+
     p = sub.add_parser("export-log", help="convert a run's CAN log (e.g. candump .log -> .mf4 for asammdf/CANape)")
     p.add_argument("dir", metavar="RUN_DIR", help="the run directory")
     p.add_argument("--to", required=True, metavar="FORMAT", help="mf4, asc, blf, log or log.gz")
@@ -508,11 +535,12 @@ def build_parser() -> argparse.ArgumentParser:
 # commands whose SIGTERM unwinds like Ctrl-C (Terminated), so that their staging directories,
 # locks and temporary files are removed (the controller process keeps the default: its parent,
 # `run --realtime`, stops it)
-_SIGTERM_UNWINDS = ("run", "resume", "paper", "study", "plant", "sweep", "compare", "export-log", "build-fmu")
+_SIGTERM_UNWINDS = ("run", "resume", "paper", "study", "plant", "sweep", "compare", "export-log", "build-fmu",
+                    "review")
 
 
 def _left_behind(command: str) -> str:
-    if command in ("compare", "export-log", "build-fmu"):
+    if command in ("compare", "export-log", "build-fmu", "review"):
         return "nothing partial is left, earlier files are untouched"
     return "unfinished run removed (a checkpoint stays for resume), earlier results are untouched"
 
