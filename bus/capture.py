@@ -132,7 +132,7 @@ class Capture:
         if self.frames_read == 0:
             if self.bad_lines:
                 raise CaptureError(f"{self.path}: not a CAN capture ({self.bad_lines} line(s), none of them a "
-                                   "candump frame)")
+                                   "candump -L frame; record with candump -L or -l)")
             if self.suffix in (".log", ".log.gz"):
                 raise CaptureError(f"{self.path}: the capture is empty (no frame)")
             raise CaptureError(f"{self.path}: no frame in it (an empty {self.suffix[1:].upper()} file, or not one)")

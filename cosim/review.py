@@ -71,6 +71,7 @@ __all__ = ["ReviewError", "review_capture", "summary_line", "STEP_TIMELINE", "CA
 STEP_TIMELINE = "step"
 CAPTURE_TIMELINE = "capture_time"
 MAX_LISTED = 10_000  # rows of /bus/unknown_log; the rest is counted
+MAX_WINDOWS = 1_000_000  # rate and load windows of one capture
 EPOCH_2001 = 978_307_200.0  # time stamps from here on are wall-clock (Unix) time
 SENS_GROUPS = (("pose", ("x", "y", "theta")), ("velocity", ("v", "omega")), ("wheels", ("omega_R", "omega_L")),
                ("i", ("i_R", "i_L")))
@@ -142,6 +143,10 @@ def review_capture(capture: str | Path, out: str | Path, *, scenario=None, windo
         kinds = ", ".join(f"{k} {n}" for k, n in sorted(d["kinds"].items())) or "none"
         raise ReviewError(f"{path}: no frame of a robot in {d['frames']} frames (frames by kind: {kinds}); the robots "
                           "send CMD 0x020+k, SENS 0x080+k, WSEG 0x400+k, HB 0x700+k (bus/wmr.dbc)")
+    span = float(d["t"].max() - d["t"].min())
+    if span / window > MAX_WINDOWS:
+        raise ReviewError(f"--window {window:g}: {span / window:.3g} windows for a capture of {span:.3f} s; "
+                          f"at most {MAX_WINDOWS:,} (use a longer --window)")
     names = _names(d["robots"], scenario)
     summary = _summary(path, d, names, cap)
     with replaced_atomically(out) as tmp:
@@ -329,7 +334,7 @@ def _write(path, d: dict, names: dict[int, str], summary: dict, scenario, cat: C
     exchanges, counts, weight_points = _weights(d["robots"], names, cat, secoc)
     events = _events(d, names, scenario)
     bp = review_blueprint([parts[k] for k in sorted(parts)], with_weights=bool(weight_points),
-                          with_events=bool(events))
+                          with_events=bool(events), with_scenario=scenario is not None)
     with RrdRecorder(path, bp, recording_id=rid) as rec:
         rec.rec.send_recording_name(f"review: {Path(summary['capture']).name}")
         o = _Out(rec, t0, wall)
@@ -503,7 +508,7 @@ def _about(s: dict, d: dict, window: float, scenario) -> str:
     return "\n".join(L) + "\n"
 
 
-def review_blueprint(parts: Sequence[str], *, with_weights: bool, with_events: bool):
+def review_blueprint(parts: Sequence[str], *, with_weights: bool, with_events: bool, with_scenario: bool = False):
     """Tabs "Robots" (the map and each decoded quantity, every robot in one view), "Bus" (rates, load,
     weight arrays, the text logs), "About"."""
     def each(rel: str) -> list[str]:
@@ -532,6 +537,6 @@ def review_blueprint(parts: Sequence[str], *, with_weights: bool, with_events: b
     if with_events:
         texts.append(rrb.TextLogView(name="HELLO announcements, heartbeat states", origin="/", contents=["+ /events"]))
     bus = rrb.Vertical(rrb.Grid(*right, grid_columns=2), rrb.Horizontal(*texts), row_shares=[3, 2], name="Bus")
-    about = rrb.Horizontal(rrb.TextDocumentView(name="capture", origin="/about/capture"),
-                           rrb.TextDocumentView(name="scenario", origin="/about/scenario"), name="About")
+    docs = ["capture"] + (["scenario"] if with_scenario else [])
+    about = rrb.Horizontal(*[rrb.TextDocumentView(name=n, origin=f"/about/{n}") for n in docs], name="About")
     return rrb.Blueprint(rrb.Tabs(robots, bus, about, active_tab=0), collapse_panels=True)

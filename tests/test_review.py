@@ -163,6 +163,11 @@ def test_bus_rates_load_and_weight_arrays(run):
     assert s["robots"] == ["robot1", "robot2", "robot3"]
     assert {"/robot3/heartbeat/state", "/map/robot1/actual", "/bus/weight_exchange/robot2", "/about/capture",
             "/events"} <= entities(run["rrd"])
+    # the quantities a run's recording has too are under its entity paths (its blueprint shows them)
+    shared = {"/robot1/u/u_R", "/robot2/i/i_L", "/robot3/pose/theta", "/map/robot1/actual", "/map/robot2/position",
+              "/bus/load", "/bus/rate/sensor", "/bus/rate/weight", "/bus/weight_exchange/robot3", "/bus/exchange_log",
+              "/bus/exchange_counts"}
+    assert shared <= entities(run["rrd"]) & entities(run["dir"] / "run" / "trace.rrd")
 
 
 def test_asc_blf_mf4_conversions_give_the_same_recording(run, tmp_path):
@@ -280,5 +285,7 @@ def test_bad_captures_are_one_line_exit_2_and_write_nothing(run, tmp_path, capsy
     # a run directory as CAPTURE is its log; its recording may not go inside the run
     assert main(["review", str(run["dir"] / "run"), "--out", str(run["dir"] / "run" / "r.rrd")]) == 2
     assert "run directory" in capsys.readouterr().err
+    assert main(["review", str(run["dir"] / "run"), "--out", str(tmp_path / "w.rrd"), "--window", "1e-7"]) == 2
+    assert "windows for a capture of" in capsys.readouterr().err and not (tmp_path / "w.rrd").exists()
     assert main(["review", str(run["dir"] / "run"), "--out", str(tmp_path / "dir.rrd")]) == 0
     assert summary_line(json.loads(json.dumps(dict(run["summary"], out="x.rrd")))).startswith("x.rrd: 8806 frames")
