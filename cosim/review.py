@@ -172,21 +172,23 @@ def _decode(cap, cat: Catalog) -> dict:
     for msg in cap.frames():
         t = float(msg.timestamp)
         data = bytes(msg.data) if msg.data is not None else b""
+        fr = None
         if msg.is_error_frame:
-            kind, fr = "error", None
+            kind = "error"
             rejected["error_frame"] += 1
         else:
             fr = decode(msg)
-            known = None if msg.is_extended_id else kind_of(msg.arbitration_id)
-            if fr is None:
-                reason = next((r for r in rej if rej[r] != seen_rej.get(r, 0)), "malformed")
+            if fr is not None:
+                kind, k = fr.kind, fr.robot
+            else:
+                known = None if msg.is_extended_id else kind_of(msg.arbitration_id)
+                kind, k = ("unknown", None) if known is None else known
+                reason = next((x for x in rej if rej[x] != seen_rej.get(x, 0)), "malformed")
                 seen_rej[reason] = rej.get(reason, 0)
-                kind = "unknown" if known is None else known[0]
                 if known is None:
-                    key = (msg.arbitration_id, bool(msg.is_extended_id))
-                    u = unknown.get(key)
+                    u = unknown.get((msg.arbitration_id, bool(msg.is_extended_id)))
                     if u is None:
-                        unknown[key] = [1, t, t]
+                        unknown[(msg.arbitration_id, bool(msg.is_extended_id))] = [1, t, t]
                     else:
                         u[0] += 1
                         u[2] = t
@@ -195,12 +197,11 @@ def _decode(cap, cat: Catalog) -> dict:
                 if len(listed) < MAX_LISTED:
                     ident = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
                     what = "not in the DBC" if known is None else f"rejected ({reason})"
-                    listed.append((t, f"{ident}#{'#' if msg.is_fd else ''}{data.hex().upper()}: {what}",
-                                   "WARN"))
-            else:
-                kind = fr.kind
-            if known is not None and known[1] is not None:
-                robots.setdefault(known[1], _Robot())
+                    listed.append((t, f"{ident}#{'#' if msg.is_fd else ''}{data.hex().upper()}: {what}", "WARN"))
+            if k is not None:  # a robot's ID, decoded or not
+                r = robots.get(k)
+                if r is None:
+                    r = robots[k] = _Robot()
         kinds[kind] += 1
         t_all.append(t)
         key_all.append(min(len(data), 64) * 8 + 4 * bool(msg.is_fd) + 2 * bool(msg.bitrate_switch)
@@ -212,26 +213,22 @@ def _decode(cap, cat: Catalog) -> dict:
         if fr is None:
             continue
         f = fr.fields
-        if fr.kind == "sensor":
-            r = robots[fr.robot]
+        if kind == "sensor":
             r.sens_t.append(t)
             r.sens_step.append(f["step"])
             r.sens.extend([f[n] for n in SENSOR_FIELDS])
-        elif fr.kind == "command":
-            r = robots[fr.robot]
+        elif kind == "command":
             r.cmd_t.append(t)
             r.cmd_step.append(f["step"])
             r.cmd.extend((f["u_R"], f["u_L"]))
-        elif fr.kind == "heartbeat":
-            r = robots[fr.robot]
+        elif kind == "heartbeat":
             r.hb_t.append(t)
             r.hb_step.append(f["step"])
             r.hb.extend((f["state"], f["rejects"]))
-        elif fr.kind == "weight":
-            r = robots[fr.robot]
+        elif kind == "weight":
             r.wseg_t.append(t)
             r.wseg_data.append(data)
-        elif fr.kind == "hello":
+        elif kind == "hello":
             hello.append((t, fr.robot, f))
     return {"robots": robots, "kinds": kinds, "unknown": unknown, "rejected": rejected, "listed": listed,
             "hello": hello, "t": np.frombuffer(t_all, dtype=np.float64), "key": np.frombuffer(key_all, dtype=np.int64),
