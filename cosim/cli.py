@@ -2,7 +2,7 @@
 
 Commands:
   paper      run the paper's experiments (500 s each) and write DIR/report.md with figures
-  run        run one scenario into a run directory (trace.rrd, metrics.json, bus.log, ...)
+  run        run one scenario into a run directory (trace.rrd, metrics.json, bus.log.gz, ...)
   resume     continue a run started with --checkpoint-every after a crash or kill
   plant      real-time: only the plant FMUs and the bus bridge (controllers elsewhere)
   controller real-time: one robot's controller node on a bus
@@ -11,6 +11,7 @@ Commands:
   study      the paper's experiment design on a study's robots (studies/diverse-trajectories)
   compare    several run directories in one Rerun recording, the same quantities overlaid
   export-log convert a run's CAN log to another format (.mf4, .asc, .blf, .log, .log.gz)
+  review     a CAN capture (candump .log/.log.gz, .asc, .blf, .mf4: can0, vcan0, a run's log) as a Rerun recording
   handshake  the scenario digest a real-time node announces (for a foreign ECU's HELLO frame)
   build-fmu  build and validate the WMRPlant FMU
 
@@ -272,9 +273,12 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     m = run_paper(Path(args.out), args.duration, progress=not args.quiet, fresh=args.fresh,
                   log=(lambda *a, **k: None) if args.quiet else print, workers=args.workers, scheduler=args.scheduler)
     print(f"{args.out}/report.md written ({m['wall_s']:.0f} s)")
-    for k, ok in m["verdicts"].items():
-        print(f"  {'PASS' if ok else 'MISS'}: {k}")
-    return 0
+    scope = m["verdict_scope"]
+    if not scope["applies"]:  # below the paper's 500 s: its thresholds judge nothing (not a failure)
+        print(f"  verdicts {scope['reason']}")
+    for k, status in m["verdict_status"].items():
+        print(f"  {status}: {k}")
+    return 0  # a MISS is reported, not an exit code (as before): the paper's claims are findings
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
@@ -307,7 +311,18 @@ def _cmd_handshake(args: argparse.Namespace) -> int:
     from .scenario import load_scenario
 
     sc = load_scenario(args.scenario)
-    print(f"{handshake_digest(sc):016x} {sc.n_robots} {sc.run.dt:g}")
+    digest = f"{handshake_digest(sc):016x}"
+    if args.json:
+        import json
+
+        from .hil.handshake import VERSION
+
+        print(json.dumps({"scenario": str(args.scenario), "digest": digest, "robots": sc.n_robots,
+                          "dt_s": sc.run.dt, "version": VERSION}))
+    elif args.args:  # a foreign node's command-line arguments (examples/c_node: $(wmr-cosim handshake --args S))
+        print(f"{digest} {sc.n_robots} {sc.run.dt:g}")
+    else:
+        print(f"scenario digest {digest}  robots {sc.n_robots}  dt {sc.run.dt:g} s")
     return 0
 
 
@@ -354,6 +369,18 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_review(args: argparse.Namespace) -> int:
+    from .review import review_capture, summary_line
+
+    sc = None
+    if args.scenario is not None:
+        from .scenario import load_scenario
+
+        sc = load_scenario(args.scenario, _keys(args.key_file))
+    print(summary_line(review_capture(args.capture, args.out, scenario=sc, window=args.window)))
+    return 0
+
+
 def _cmd_export_log(args: argparse.Namespace) -> int:
     from wmr_cosim.cosim.records.rundir import export_log
 
@@ -370,6 +397,10 @@ def _experiment_options(p: argparse.ArgumentParser) -> None:
                    help="runs in parallel on an embedded Dask cluster (default: one per core; 1: one after the other)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="an existing Dask scheduler instead")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+BUS_HELP = ("bus URL: virtual://NAME, remote://127.0.0.1:PORT (python-can-remote), socketcan://IF (vcan0, can0), "
+            "shm://NAME (shared memory on this machine, hosted by `python -m wmr_cosim.bus.shm NAME`)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -408,9 +439,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("plant", help="real-time plant side only: FMUs + bus bridge")
     p.add_argument("--scenario", required=True)
-    p.add_argument("--bus", required=True, help="bus URL: virtual://NAME, remote://127.0.0.1:PORT, socketcan://IF")
+    p.add_argument("--bus", required=True, help=BUS_HELP)
     p.add_argument("--duration", type=_positive, default=None)
-    p.add_argument("--out", default=None, help="run directory for metrics.json and bus.log")
+    p.add_argument("--out", default=None, help="run directory for metrics.json, trace.rrd and the CAN log (bus.log.gz)")
     p.add_argument("--wait", type=_positive, default=10.0, help="seconds to wait for the controllers' heartbeats (default: 10)")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--key-file", default=None, metavar="FILE",
@@ -419,8 +450,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("controller", help="real-time: one robot's controller node")
     p.add_argument("--scenario", required=True)
-    p.add_argument("--robot", type=int, required=True, help="robot number, 1-based")
-    p.add_argument("--bus", required=True, help="bus URL")
+    p.add_argument("--robot", type=int, required=True,
+                   help="robot number, 1-based as in the scenario (robot1 ...); the DBC counts from 0: "
+                        "--robot 1 sends CMD_00 (0x020) and reads SENS_00 (0x080)")
+    p.add_argument("--bus", required=True, help=BUS_HELP)
     p.add_argument("--idle-timeout", type=_positive, default=5.0,
                    help="exit after this many seconds without a SYNC frame (default 5)")
     p.add_argument("--stats", default=None, metavar="FILE", help="also write the node's counters to FILE as JSON")
@@ -464,6 +497,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="FILE.rrd", help="the recording to write")
     p.set_defaults(func=_cmd_compare)
 
+    p = sub.add_parser("review", help="a CAN capture of the robots' bus (can0, vcan0, a run's log) as a Rerun "
+                                      "recording: decoded through the DBC, per robot, with the Bus tab")
+    p.add_argument("capture", metavar="CAPTURE",
+                   help="candump .log or .log.gz (candump -L can0), .asc, .blf or .mf4; or a run directory (its log)")
+    p.add_argument("--out", required=True, metavar="FILE.rrd", help="the recording to write")
+    p.add_argument("--scenario", default=None, metavar="S",
+                   help="the scenario the robots ran: their names (else robot1.. for the DBC's robot 0..), the bus "
+                        "bit rates for the load, the HELLO digest to expect")
+    p.add_argument("--window", type=_positive, default=0.1, metavar="SECONDS",
+                   help="window of the frame rates and the bus load (default 0.1 s)")
+    p.add_argument("--key-file", default=None, metavar="FILE",
+                   help="with --scenario: its key (authenticated commands and weight arrays, bus/secoc.py)")
+    p.set_defaults(func=_cmd_review)
+
     p = sub.add_parser("export-log", help="convert a run's CAN log (e.g. candump .log -> .mf4 for asammdf/CANape)")
     p.add_argument("dir", metavar="RUN_DIR", help="the run directory")
     p.add_argument("--to", required=True, metavar="FORMAT", help="mf4, asc, blf, log or log.gz")
@@ -472,6 +519,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("handshake", help="the scenario digest, robot count and dt a node announces in its HELLO frame")
     p.add_argument("scenario", help="scenario TOML file")
+    how = p.add_mutually_exclusive_group()
+    how.add_argument("--json", action="store_true",
+                     help='machine-readable: {"scenario", "digest" (16 hex digits), "robots", "dt_s", "version"}')
+    how.add_argument("--args", action="store_true",
+                     help="the three values alone, DIGEST ROBOTS DT, as a foreign node's arguments (examples/c_node)")
     p.set_defaults(func=_cmd_handshake)
 
     p = sub.add_parser("build-fmu", help="build and validate DIR/WMRPlant.fmu")
@@ -484,11 +536,12 @@ def build_parser() -> argparse.ArgumentParser:
 # commands whose SIGTERM unwinds like Ctrl-C (Terminated), so that their staging directories,
 # locks and temporary files are removed (the controller process keeps the default: its parent,
 # `run --realtime`, stops it)
-_SIGTERM_UNWINDS = ("run", "resume", "paper", "study", "plant", "sweep", "compare", "export-log", "build-fmu")
+_SIGTERM_UNWINDS = ("run", "resume", "paper", "study", "plant", "sweep", "compare", "export-log", "build-fmu",
+                    "review")
 
 
 def _left_behind(command: str) -> str:
-    if command in ("compare", "export-log", "build-fmu"):
+    if command in ("compare", "export-log", "build-fmu", "review"):
         return "nothing partial is left, earlier files are untouched"
     return "unfinished run removed (a checkpoint stays for resume), earlier results are untouched"
 
