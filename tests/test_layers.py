@@ -5,7 +5,8 @@ functions (a deferred import is still a dependency). The rules (docs/design.md):
 
 * the leaves `wmr_cosim.errors` and `wmr_cosim.timebase` import nothing of the project;
 * `plant_fmus`, `controller` and `bus` import none of each other and nothing of `cosim`
-  (only themselves and the leaves);
+  (only themselves and the leaves); `lsbus_fmus` (the LS-BUS FMUs) only itself,
+  `plant_fmus.build` (the FMU build helpers) and the leaves;
 * `cosim.records` (trace, sampler, metrics, recorder, plots, run directory) never imports
   an engine, a clock, the assembly, or the orchestration above them;
 * `cosim.step` (the compiled step) never imports the real-time processes (`cosim.hil`) or the
@@ -23,7 +24,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = {"wmr_cosim": ROOT / "wmr_cosim", "wmr_cosim.plant_fmus": ROOT / "plant_fmus",
            "wmr_cosim.controller": ROOT / "controller", "wmr_cosim.bus": ROOT / "bus",
-           "wmr_cosim.cosim": ROOT / "cosim"}
+           "wmr_cosim.cosim": ROOT / "cosim", "wmr_cosim.lsbus_fmus": ROOT / "lsbus_fmus"}
 LEAVES = {"wmr_cosim.errors", "wmr_cosim.timebase"}
 ABOVE_RECORDS = {"engine", "clocks", "assembly", "run", "checkpoint", "cli", "bridge", "node", "faults", "scenario",
                  "step", "hil", "studies"}  # the compiled step, the real-time processes, the studies: packages
@@ -107,6 +108,14 @@ def test_lower_packages_import_only_themselves_and_the_leaves(lower):
     assert not bad, sorted(bad)
 
 
+def test_the_lsbus_fmus_import_only_themselves_the_plant_build_and_the_leaves():
+    """lsbus_fmus (the LS-BUS FMUs in C) reuse plant_fmus.build's helpers and nothing else."""
+    bad = {(m, d) for m, deps in GRAPH.items() if _layer(m) == "lsbus_fmus" for d in deps
+           if _layer(d) not in ("lsbus_fmus", "leaf") and d != "wmr_cosim.plant_fmus.build"}
+    assert not bad, sorted(bad)
+    assert "wmr_cosim.plant_fmus.build" in GRAPH["wmr_cosim.lsbus_fmus.build"]
+
+
 def test_leaves_import_nothing_of_the_project():
     assert {m: GRAPH[m] for m in LEAVES} == {m: set() for m in LEAVES}
 
@@ -188,7 +197,8 @@ def test_only_wmr_cosim_is_installed(tmp_path):
     names = zipfile.ZipFile(whl).namelist()
     assert {n.split("/")[0] for n in names} == {"wmr_cosim", whl.name.split("-py")[0] + ".dist-info"}
     for data in ("wmr_cosim/bus/wmr.dbc", "wmr_cosim/plant_fmus/modelDescription.xml",
-                 "wmr_cosim/plant_fmus/c/model.c", "wmr_cosim/plant_fmus/c/fmi2.c"):
+                 "wmr_cosim/plant_fmus/c/model.c", "wmr_cosim/plant_fmus/c/fmi2.c",
+                 "wmr_cosim/lsbus_fmus/c/canbus.c", "wmr_cosim/lsbus_fmus/c/lsbus_can.h"):
         assert data in names
     dist_info = whl.name.split("-py")[0] + ".dist-info"
     ep = zipfile.ZipFile(whl).read(f"{dist_info}/entry_points.txt").decode()
