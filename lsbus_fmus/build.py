@@ -28,12 +28,13 @@ from xml.sax.saxutils import escape
 from wmr_cosim.plant_fmus.build import (BuildOutputError, _check_out_dir, _compiler, _compiler_id,
                                          _file_sha256, _fmi_headers_dir, _zip_dir)
 
-__all__ = ["BUS_IDENTIFIER", "NODE_IDENTIFIER", "BUS_VR", "NODE_VR", "bus_terminal_vrs", "NodeFrame", "MIME_TYPE",
+__all__ = ["DEFAULT_BUILD_DIR", "BUS_IDENTIFIER", "NODE_IDENTIFIER", "BUS_VR", "NODE_VR", "bus_terminal_vrs", "NodeFrame", "MIME_TYPE",
            "build_bus", "build_node", "write_example", "validate", "MAX_NODES"]
 
 BUS_IDENTIFIER = "WMRCanBus"
 NODE_IDENTIFIER = "WMRCanNode"
 SOURCE_DIR = Path(__file__).resolve().parent / "c"
+DEFAULT_BUILD_DIR = Path(__file__).resolve().parent / "_build"  # git-ignored cache (tests, examples)
 MIME_TYPE = 'application/org.fmi-standard.fmi-ls-bus.can; version="1.0.0"'
 LS_VERSION = "1.0.0"
 MAX_NODES = 64

@@ -268,8 +268,7 @@ fmi3Status model_do_step(Instance *in, double t_end, int *event) {
             fmu_log(in, fmi3Warning, "logStatusWarning", "fmi3DoStep to %" PRId64 " ns passed the bus event at %" PRId64
                     " ns (the importer did not tick the Tx clocks): deliveries are late", end, due);
     }
-    if (end > b->now) b->now = end;
-    if (due != INT64_MAX && due > b->now && due - b->now <= SNAP_NS) b->now = due;  /* the event we announced */
+    if (end > b->now) b->now = end;  /* (a countdown tick snaps to the announced time: model_set_clock) */
     /* triggered build: a pending event asks for event mode at every communication point, so that an
        importer that reads nextEventTime only then (fmu-manipulation-toolbox 2.0) learns it in time */
     *event = due != INT64_MAX && (CANBUS_TX_TRIGGERED || due <= b->now);
