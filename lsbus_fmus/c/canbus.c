@@ -62,12 +62,14 @@ static int64_t frame_bits(int64_t n, int fd, int ext) {
     return stuff((ext ? 39 : 19) + 8 * n + 16) + 12;
 }
 
-/* ceil((nom/nominal + dat/data) s) in ns, exact in 128-bit integers */
+/* ceil((nom/nominal + dat/data) s) in ns, exactly (bus/timing.py frame_time_ns), in 64-bit integers:
+   nom e9 / nominal = q1 + r1/nominal, dat e9 / data = q2 + r2/data, and the fractions add to 0, <= 1 or > 1 */
 static int64_t bits_ns(int64_t nom, int64_t dat, int64_t nominal, int64_t data) {
-    unsigned __int128 num = (unsigned __int128)nom * 1000000000u * (uint64_t)data +
-                            (unsigned __int128)dat * 1000000000u * (uint64_t)nominal;
-    unsigned __int128 den = (unsigned __int128)nominal * (uint64_t)data;
-    return (int64_t)((num + den - 1) / den);
+    uint64_t a = (uint64_t)nom * 1000000000u, b = (uint64_t)dat * 1000000000u, n = (uint64_t)nominal,
+             d = (uint64_t)data;
+    uint64_t q1 = a / n, r1 = a % n, q2 = b / d, r2 = b % d;  /* rates <= 2^32 - 1: the products fit */
+    uint64_t extra = (r1 == 0 && r2 == 0) ? 0 : (r1 * d <= n * (d - r2) ? 1 : 2);
+    return (int64_t)(q1 + q2 + extra);
 }
 
 static int64_t frame_ns(const Bus *b, const PFrame *f, int extra_nominal_bits) {
