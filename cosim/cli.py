@@ -12,7 +12,8 @@ Commands:
   compare    several run directories in one Rerun recording, the same quantities overlaid
   export-log convert a run's CAN log to another format (.mf4, .asc, .blf, .log, .log.gz)
   handshake  the scenario digest a real-time node announces (for a foreign ECU's HELLO frame)
-  build-fmu  build and validate the WMRPlant FMU
+  build-fmu  build and validate the WMRPlant FMU (--can-bus N: the WMRCanBus LS-BUS Bus
+             Simulation FMU; --can-example: it with two example Network FMUs, docs/lsbus.md)
 
 Exit codes: 0 done; 1 bus-load over its limit, an invalid FMU (build-fmu), a run that
 finished but a robot never received a valid command or (real time) lost its controller
@@ -136,6 +137,8 @@ def _positive(text: str) -> float:
 
 
 def _cmd_build_fmu(args: argparse.Namespace) -> int:
+    if args.can_bus is not None or args.can_example:
+        return _cmd_build_lsbus(args)
     from wmr_cosim.plant_fmus.build import build_fmu, validate
 
     path = build_fmu(Path(args.out), force=args.force)  # one line (BuildOutputError) for a file as --out
@@ -146,6 +149,24 @@ def _cmd_build_fmu(args: argparse.Namespace) -> int:
         return 1
     print(f"{path}  (valid FMI 2.0 co-simulation FMU)")
     return 0
+
+
+def _cmd_build_lsbus(args: argparse.Namespace) -> int:
+    from wmr_cosim.lsbus_fmus.build import build_bus, validate, write_example
+
+    if args.can_example:
+        paths = write_example(Path(args.out), force=args.force)
+    else:
+        paths = [build_bus(Path(args.out), args.can_bus, args.can_bus_clock, force=args.force)]
+    bad = 0
+    for path in paths:
+        problems = validate(path) if path.suffix == ".fmu" else []
+        for p in problems:
+            print(f"validation: {path.name}: {p}", file=sys.stderr)
+        bad += bool(problems)
+        print(f"{path}" + ("  (valid FMI 3.0 co-simulation FMU, FMI-LS-BUS CAN)" if path.suffix == ".fmu" and not
+                           problems else ""))
+    return 1 if bad else 0
 
 
 def _cmd_bus_load(args: argparse.Namespace) -> int:
@@ -473,9 +494,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", help="scenario TOML file")
     p.set_defaults(func=_cmd_handshake)
 
-    p = sub.add_parser("build-fmu", help="build and validate DIR/WMRPlant.fmu")
+    p = sub.add_parser("build-fmu", help="build and validate DIR/WMRPlant.fmu (or the LS-BUS FMUs)")
     p.add_argument("--out", default="build", help="output directory (default: build)")
     p.add_argument("--force", action="store_true", help="rebuild even if sources are unchanged")
+    p.add_argument("--can-bus", type=int, metavar="N", help="build DIR/WMRCanBus.fmu, the FMI-LS-BUS CAN FD Bus "
+                   "Simulation FMU with terminals Node1..NodeN, instead of the plant")
+    p.add_argument("--can-bus-clock", choices=("countdown", "triggered"), default="countdown",
+                   help="Tx clocks of the bus's terminals (triggered: for fmu-manipulation-toolbox containers; "
+                   "file WMRCanBus-triggered.fmu)")
+    p.add_argument("--can-example", action="store_true", help="the bus (triggered, 2 terminals), two example Network "
+                   "FMUs and bus+nodes.json for `fmucontainer -container bus+nodes.json -fmi 3` (docs/lsbus.md)")
     p.set_defaults(func=_cmd_build_fmu)
     return ap
 

@@ -344,3 +344,35 @@ def test_example_nodes_receive_every_frame_at_its_delivery_time(fmus, kind):
 def test_a_terminal_that_does_not_fit_is_a_one_line_error(fmus):
     with pytest.raises(LsBusError, match="has no Bus Terminal CanBus"):
         LsBusSystem([("bus", fmus["countdown"])], [("bus", "CanBus", "bus", "Node1")], 100_000)
+
+
+def test_cli_builds_the_bus_and_the_example(tmp_path, capsys):
+    from wmr_cosim.cosim.cli import main
+
+    assert main(["build-fmu", "--can-bus", "5", "--out", str(tmp_path)]) == 0
+    assert "valid FMI 3.0" in capsys.readouterr().out
+    from fmpy import read_model_description
+
+    md = read_model_description(str(tmp_path / "WMRCanBus.fmu"))
+    assert {v.name for v in md.modelVariables if v.name.endswith(".Tx_Clock")} == {f"Node{k}.Tx_Clock" for k in
+                                                                                    range(1, 6)}
+    assert main(["build-fmu", "--can-example", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "WMRCanBus-triggered.fmu" in out and "node2.fmu" in out and (tmp_path / "bus+nodes.json").is_file()
+    assert main(["build-fmu", "--can-bus", "0", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["wmr-cosim: error: --can-bus: the bus has 1 .. 64 terminals, not 0"]
+
+
+@pytest.mark.skipif(__import__("shutil").which("cmake") is None, reason="cmake not installed")
+def test_the_bus_is_a_source_code_fmu_fmpys_builder_compiles(fmus, tmp_path):
+    import shutil
+
+    from fmpy import extract
+    from fmpy.build import build_platform_binary
+
+    u = tmp_path / "u"
+    extract(str(fmus["countdown"]), str(u))
+    shutil.rmtree(u / "binaries")
+    build_platform_binary(str(u.resolve()))  # from sources/buildDescription.xml
+    assert [p.name for p in (u / "binaries").rglob("*.so")] == ["WMRCanBus.so"]
