@@ -17,7 +17,8 @@ Rx_Data. Both follow FMI 3.0 CS with event mode and the "Variables" rules of FMI
   ``org.fmi-ls-bus.network-terminal``, members Rx_Data, Rx_Clock, Tx_Data, Tx_Clock); a terminal
   that lacks a member, or whose variables are not Binary / Clock, is a one-line `LsBusError`.
 
-Log messages are collected as (FMU name, status, category, text); `records` parses the
+Log messages are collected as (FMU name, status, category, text), every value passed as
+`LsBusSystem.passed`; `records` parses the
 ``key=value`` lines of the WMRCanBus / WMRCanNode "Frames" log.
 """
 from __future__ import annotations
@@ -175,6 +176,8 @@ class LsBusSystem:
                            if t.tx_kind == "countdown"]
         self.now = 0
         self.next_event: int | None = None
+        # every value passed: (t_ns, source FMU, source terminal, destination FMU, destination terminal, bytes)
+        self.passed: list[tuple[int, str, str, str, str, bytes]] = []
 
     def _event(self, due: list[tuple[int, int]]) -> None:
         fmus = self.fmus
@@ -196,6 +199,7 @@ class LsBusSystem:
                 data = fmus[si].fmu.getBinary([st.tx_data])[0] or b""
                 fmus[di].fmu.setClock([dt.rx_clock], [True])
                 fmus[di].fmu.setBinary([dt.rx_data], [data])
+                self.passed.append((self.now, fmus[si].name, st.name, fmus[di].name, dt.name, data))
                 moved = True
             more = False
             for f in fmus:
