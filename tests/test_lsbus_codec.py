@@ -12,6 +12,7 @@ import random
 
 import numpy as np
 import pytest
+from numba import njit
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from conftest import examples
@@ -296,3 +297,27 @@ def test_python_can_conversion_round_trips():
         else:
             op = L.CanTransmit(ident, ext, False, data)
         assert L.op_of_message(L.message_of_op(op)) == op
+
+
+@njit(cache=True, nogil=True)
+def _confirm_and_forward(buf, n, F, R, out):
+    """What a compiled step does per Network FMU: decode its Tx_Data into frames, answer every frame
+    with a Confirm and re-encode the frame for the other nodes, without leaving nopython mode."""
+    F.n[0] = 0
+    R.n[0] = 0
+    if C.lsbus_decode(buf, 0, n, F, R, 5, 0, 1234) != n:
+        return -1
+    pos = 0
+    for i in range(F.n[0]):
+        pos = C.lsbus_put_confirm(out, pos, F.fid[i])
+        pos = C.lsbus_put_frame(out, pos, F, i)
+    return pos
+
+
+def test_the_compiled_codec_is_callable_from_nopython_code():
+    ops = [L.CanFdTransmit(0x101, False, True, False, bytes(range(16))), L.Status(2),
+           L.CanTransmit(0x7FF, False, False, b"\x01")]
+    buf = np.frombuffer(L.encode(ops), np.uint8).copy()
+    out = np.zeros(512, np.uint8)
+    end = _confirm_and_forward(buf, len(buf), make_frames(8), C.make_op_rows(8), out)
+    assert L.decode(out[:end].tobytes()).ops == [L.Confirm(0x101), ops[0], L.Confirm(0x7FF), ops[2]]
