@@ -23,7 +23,7 @@ Log messages are collected as (FMU name, status, category, text), every value pa
 """
 from __future__ import annotations
 
-import ctypes
+import shutil
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
@@ -131,6 +131,7 @@ class _Fmu:
         except Exception:  # noqa: BLE001 - an FMU already in an error state: free it anyway
             pass
         self.fmu.freeInstance()
+        shutil.rmtree(self.unzipdir, ignore_errors=True)  # fmpy's extraction
 
 
 class _Clocked:

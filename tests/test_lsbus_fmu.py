@@ -301,6 +301,7 @@ def test_bad_parameters_are_one_line_errors(fmus):
             assert any(words in m for _, s, _, m in h.log if s == 3), h.log
         finally:
             h.bus.fmu.freeInstance()
+            __import__("shutil").rmtree(h.bus.unzipdir, ignore_errors=True)
 
 
 # --- example Network FMUs on the bus, through the Python importer ---------------------------
