@@ -12,8 +12,16 @@ Physics (paper (7)-(9) in physical units, see docs/errata.md M2-M3):
 Dividing the two force equations by k_u1 = n_g k_tau / r_a gives (8)-(9) exactly,
 with F = [30 v + 4 sign v, 30 omega + 4 sign omega] when b = 30 k_u1, f = 4 k_u1.
 
+At v = 0 (stick-slip; the same for omega): with F = (tau_R + tau_L)/r - d_v sin t the force
+at rest, |F| <= f_v sticks (v stays 0, static friction takes up F), F > f_v slides forward,
+F < -f_v backward.
+
 Integration: the communication step is cut into n = ceil(dt / h_max) equal substeps;
-each substep is one classical RK4 step of the mechanical state (x, y, theta, v, omega).
+each substep is one classical RK4 step of the mechanical state (x, y, theta, v, omega) in the
+friction modes of its start. Where a speed reaches 0, or a stuck speed's force leaves the
+band, inside a substep, the substep is cut there (Illinois root finding on the RK4 step map,
+to 1e-12 of the substep), the speed set to exactly 0 and the rest integrated in the new mode;
+so reversals do not cost the scheme its fourth order.
 With L_a > 0 the current is written i = i_qs(u, v, omega) + e, i_qs the quasi-static
 (L_a = 0) current; the fast deviation e obeys de/dt = -e/tau_e - di_qs/dt with
 tau_e = L_a / r_a, which is integrated exactly (exponentially) over the substep with
@@ -34,6 +42,10 @@ from dataclasses import dataclass, field, fields, replace
 K_U1_DEFAULT = 10 * 0.2639 / 1.6  # n_g k_tau / r_a of the paper
 # classical RK4 is stable for h * lambda in [-2.785, 0] on the real axis; keep a margin
 RK4_STABLE_HLAMBDA = 2.5
+# friction events per substep and their location (c/config.h: WMR_MAX_EVENTS, ...)
+MAX_EVENTS = 8
+EVENT_ITERATIONS = 100
+EVENT_TOLERANCE = 1e-12
 
 
 @dataclass(frozen=True)
@@ -161,13 +173,42 @@ class ReferencePlant:
         g = p.k_b * p.n_g
         return (uR - g * wR) / p.r_a, (uL - g * wL) / p.r_a
 
-    def accelerations(self, t: float, v: float, omega: float, iR: float, iL: float) -> tuple[float, float]:
+    def accelerations(self, t: float, v: float, omega: float, iR: float, iL: float,
+                      modes: tuple[float, float, bool, bool] | None = None) -> tuple[float, float]:
+        """(v', omega') at time t; `modes` = (sv, sw, stuck_v, stuck_w) as `_modes` decides them
+        (default: the modes at the state (v, omega) itself)."""
+        sin_t, cos_t = math.sin(t), math.cos(t)
+        if modes is None:
+            modes = self._modes(sin_t, cos_t, v, omega, iR, iL)
+        return self._accel(modes, sin_t, cos_t, v, omega, iR, iL)
+
+    def forces_at_rest(self, sin_t: float, cos_t: float, iR: float, iL: float) -> tuple[float, float]:
+        """Force and moment without friction at v = 0 / omega = 0 (what static friction must hold)."""
         p = self.p
         tR = p.n_g * p.k_tau * iR
         tL = p.n_g * p.k_tau * iL
-        vdot = ((tR + tL) / p.r - p.b_v * v - p.f_v * _sign(v) - p.d_v * math.sin(t)) / p.m
-        wdot = (p.R * (tR - tL) / p.r - p.b_w * omega - p.f_w * _sign(omega) - p.d_w * math.cos(t)) / p.J
-        return vdot, wdot
+        return (tR + tL) / p.r - p.d_v * sin_t, p.R * (tR - tL) / p.r - p.d_w * cos_t
+
+    @staticmethod
+    def _mode(speed: float, f: float, F: float) -> tuple[float, bool]:
+        """(direction of the Coulomb force, stuck) of one speed at a segment start."""
+        if not f > 0:
+            return 0.0, False
+        if speed > 0:
+            return 1.0, False
+        if speed < 0:
+            return -1.0, False
+        if F > f:
+            return 1.0, False
+        if F < -f:
+            return -1.0, False
+        return 0.0, True
+
+    def _modes(self, sin_t, cos_t, v, omega, iR, iL):
+        Fv, Mw = self.forces_at_rest(sin_t, cos_t, iR, iL)
+        sv, stuck_v = self._mode(v, self.p.f_v, Fv)
+        sw, stuck_w = self._mode(omega, self.p.f_w, Mw)
+        return sv, sw, stuck_v, stuck_w
 
     # -- integration --------------------------------------------------------
     def step(self, u_R: float, u_L: float, dt: float) -> None:
@@ -183,19 +224,43 @@ class ReferencePlant:
             self._substep(t0 + k * h, h)
         self.s.t = t0 + dt
 
-    def _substep(self, t: float, h: float) -> None:
+    def _begin_segment(self, t: float):
+        """Modes and (L_a > 0) the current deviation e0 and its quasi-steady value ess at t."""
         p, s = self.p, self.s
-        La = p.L_a
-        if La > 0:
-            tau_e = La / p.r_a
-            qR, qL = self.quasi_static_currents(s.v, s.omega)
+        s_t, c_t = math.sin(t), math.cos(t)
+        qR, qL = self.quasi_static_currents(s.v, s.omega)
+        inductive = p.L_a > 0
+        iR, iL = (s.i_R, s.i_L) if inductive else (qR, qL)
+        modes = self._modes(s_t, c_t, s.v, s.omega, iR, iL)
+        e = None
+        if inductive:
+            tau_e = p.L_a / p.r_a
             eR0, eL0 = s.i_R - qR, s.i_L - qL
-            # d i_qs / dt at the substep start, from the accelerations with the actual current
-            vd, wd = self.accelerations(t, s.v, s.omega, s.i_R, s.i_L)
+            # d i_qs / dt at the segment start, from the accelerations with the actual current
+            vd, wd = self._accel(modes, s_t, c_t, s.v, s.omega, s.i_R, s.i_L)
             g = p.k_b * p.n_g / p.r_a
             dqR = -g * (vd + p.R * wd) / p.r
             dqL = -g * (vd - p.R * wd) / p.r
-            essR, essL = -tau_e * dqR, -tau_e * dqL
+            e = (eR0, eL0, -tau_e * dqR, -tau_e * dqL)
+        return (t, (s.x, s.y, s.theta, s.v, s.omega), modes, e)
+
+    def _accel(self, modes, sin_t, cos_t, v, w, iR, iL):
+        p = self.p
+        sv, sw, stuck_v, stuck_w = modes
+        tR = p.n_g * p.k_tau * iR
+        tL = p.n_g * p.k_tau * iL
+        vd = 0.0 if stuck_v else ((tR + tL) / p.r - p.b_v * v - p.f_v * sv - p.d_v * sin_t) / p.m
+        wd = 0.0 if stuck_w else (p.R * (tR - tL) / p.r - p.b_w * w - p.f_w * sw - p.d_w * cos_t) / p.J
+        return vd, wd
+
+    def _rk4(self, seg, h: float):
+        """One RK4 step of length h over the segment (its modes held): the end state, e(h), the
+        currents and the forces at rest at the end (as model.c's rk4)."""
+        p = self.p
+        t, s0, modes, e = seg
+        if e is not None:
+            tau_e = p.L_a / p.r_a
+            eR0, eL0, essR, essL = e
             # e(s) = ess + (e0 - ess) exp(-s / tau_e); its mean over [0, h] and its end value
             mean = -math.expm1(-h / tau_e) * tau_e / h
             decay = math.exp(-h / tau_e)
@@ -203,25 +268,110 @@ class ReferencePlant:
             ehR, ehL = essR + (eR0 - essR) * decay, essL + (eL0 - essL) * decay
         else:
             ebR = ebL = ehR = ehL = 0.0
+        t_mid, t_end = t + h / 2, t + h
+        sn0, cs0 = math.sin(t), math.cos(t)
+        snm, csm = math.sin(t_mid), math.cos(t_mid)
+        sn1, cs1 = math.sin(t_end), math.cos(t_end)
 
-        def deriv(sub: float, th: float, v: float, w: float):
+        def deriv(sn, cs, th, v, w):
             qR, qL = self.quasi_static_currents(v, w)
-            vd, wd = self.accelerations(t + sub, v, w, qR + ebR, qL + ebL)
+            vd, wd = self._accel(modes, sn, cs, v, w, qR + ebR, qL + ebL)
             return v * math.cos(th), v * math.sin(th), w, vd, wd
 
-        th, v, w = s.theta, s.v, s.omega
-        k1 = deriv(0.0, th, v, w)
-        k2 = deriv(h / 2, th + h / 2 * k1[2], v + h / 2 * k1[3], w + h / 2 * k1[4])
-        k3 = deriv(h / 2, th + h / 2 * k2[2], v + h / 2 * k2[3], w + h / 2 * k2[4])
-        k4 = deriv(h, th + h * k3[2], v + h * k3[3], w + h * k3[4])
-        s.x += h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
-        s.y += h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
-        s.theta += h / 6 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
-        s.v += h / 6 * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3])
-        s.omega += h / 6 * (k1[4] + 2 * k2[4] + 2 * k3[4] + k4[4])
-        if La > 0:
-            qR, qL = self.quasi_static_currents(s.v, s.omega)
-            s.i_R, s.i_L = qR + ehR, qL + ehL
+        th, v, w = s0[2], s0[3], s0[4]
+        k1 = deriv(sn0, cs0, th, v, w)
+        k2 = deriv(snm, csm, th + h / 2 * k1[2], v + h / 2 * k1[3], w + h / 2 * k1[4])
+        k3 = deriv(snm, csm, th + h / 2 * k2[2], v + h / 2 * k2[3], w + h / 2 * k2[4])
+        k4 = deriv(sn1, cs1, th + h * k3[2], v + h * k3[3], w + h * k3[4])
+        s1 = [s0[j] + h / 6 * (k1[j] + 2 * k2[j] + 2 * k3[j] + k4[j]) for j in range(5)]
+        iR, iL = self._end_currents(s1, ehR, ehL)
+        Fv, Mw = self.forces_at_rest(sn1, cs1, iR, iL)
+        return s1, (ehR, ehL), (iR, iL), (Fv, Mw)
+
+    def _end_currents(self, s1, ehR, ehL):
+        qR, qL = self.quasi_static_currents(s1[3], s1[4])
+        return (qR + ehR, qL + ehL) if self.p.L_a > 0 else (qR, qL)
+
+    def _phi(self, seg, end, j: int) -> float:
+        """Event function of speed j (3: v, 4: omega), > 0 while the segment's mode holds."""
+        sv, sw, stuck_v, stuck_w = seg[2]
+        if j == 3:
+            return self.p.f_v - abs(end[3][0]) if stuck_v else sv * end[0][3]
+        return self.p.f_w - abs(end[3][1]) if stuck_w else sw * end[0][4]
+
+    @staticmethod
+    def _happened(seg, j: int, phi: float) -> bool:
+        stuck = seg[2][2] if j == 3 else seg[2][3]
+        return phi < 0 if stuck else phi <= 0
+
+    def _locate(self, seg, h: float, j: int, phi_h: float) -> float:
+        """First time in (0, h] of event j (Illinois on the RK4 step map; model.c's locate_event)."""
+        sv, sw, stuck_v, stuck_w = seg[2]
+        s0 = seg[1]
+        if j == 3:
+            fa = self.p.f_v if stuck_v else sv * s0[3]
+        else:
+            fa = self.p.f_w if stuck_w else sw * s0[4]
+        a, b, fb, side = 0.0, h, phi_h, 0
+        it = 0
+        while it < EVENT_ITERATIONS and b - a > EVENT_TOLERANCE * h and fb != 0.0:
+            x = (a * fb - b * fa) / (fb - fa) if fb != fa else a
+            if not (a < x < b):
+                x = 0.5 * (a + b)
+            fx = self._phi(seg, self._rk4(seg, x), j)
+            if self._happened(seg, j, fx):
+                b, fb = x, fx
+                if side == -1:
+                    fa *= 0.5
+                side = -1
+            else:
+                a, fa = x, fx
+                if side == 1:
+                    fb *= 0.5
+                side = 1
+            it += 1
+        return b
+
+    def _commit(self, s1, currents) -> None:
+        s = self.s
+        s.x, s.y, s.theta, s.v, s.omega = s1
+        if self.p.L_a > 0:
+            s.i_R, s.i_L = currents
+
+    def _substep(self, t: float, h: float) -> None:
+        """[t, t + h]: RK4 in the friction modes of its start, cut where a speed reaches 0 or a
+        stuck speed breaks away (that speed set to exactly 0, the rest in the new modes)."""
+        fv, fw = self.p.f_v > 0, self.p.f_w > 0
+        events = 0
+        while h > 0:
+            seg = self._begin_segment(t)
+            end = self._rk4(seg, h)
+            tau, hit = h, False
+            if events < MAX_EVENTS:
+                for j, on in ((3, fv), (4, fw)):
+                    if not on:
+                        continue
+                    phi = self._phi(seg, end, j)
+                    if not self._happened(seg, j, phi):
+                        continue
+                    tj = self._locate(seg, h, j, phi)
+                    if not hit or tj < tau:
+                        tau = tj
+                    hit = True
+            if not hit:
+                self._commit(end[0], end[2])
+                return
+            if tau < h:
+                end = self._rk4(seg, tau)
+            s1 = end[0]
+            for j, on in ((3, fv), (4, fw)):
+                stuck = seg[2][2] if j == 3 else seg[2][3]
+                if on and not stuck and self._happened(seg, j, self._phi(seg, end, j)):
+                    s1[j] = 0.0
+            self._commit(s1, self._end_currents(s1, *end[1]))
+            events += 1
+            t += tau
+            h -= tau
 
     # -- outputs --------------------------------------------------------------
     def currents(self) -> tuple[float, float]:

@@ -399,8 +399,10 @@ def energy_terms(fmu_path, params, T=3.0, dt=1e-4) -> dict[str, float]:
 
 @pytest.mark.parametrize("params,tol", [
     pytest.param({"k_b": 0.2639, "f_v": 0.0, "f_w": 0.0}, 1e-6, id="viscous"),  # trapezoid O(dt^2): ~1e-7
-    pytest.param({"k_b": 0.2639}, 1e-4, id="coulomb"),  # kinks, sign chattering: ~1e-5
-    pytest.param({"k_b": 0.2639, "L_a": 1e-3}, 5e-4, id="coulomb+L_a"),  # + first-order current update: ~1e-4
+    # reversals and sticking located inside the substeps: the trapezoid's O(dt^2) again, ~6e-9
+    # (1.6e-5 when sign(v) switched inside a substep)
+    pytest.param({"k_b": 0.2639}, 1e-7, id="coulomb"),
+    pytest.param({"k_b": 0.2639, "L_a": 1e-3}, 1e-5, id="coulomb+L_a"),  # + first-order current update: ~7e-7
 ])
 def test_energy_balance(fmu_path, params, tol):
     """u i = r_a i^2 + friction + disturbance + d/dt(KE + L_a i^2/2), integrated over a
@@ -419,29 +421,24 @@ def test_energy_balance_with_the_papers_motor_constants(fmu_path):
     electric = E["electric"] - E["copper"] - E["back_emf"]
     mechanical = E["shaft"] - E["friction"] - E["disturbance"] - E["d_kinetic"]
     assert abs(electric) <= 1e-12 * E["electric_abs"]  # L_a = 0: algebraic, exact per sample
-    assert abs(mechanical) <= 1e-4 * E["shaft"]
+    assert abs(mechanical) <= 1e-6 * E["shaft"]  # measured 2.6e-8
     assert E["shaft"] / E["back_emf"] == pytest.approx(0.2639 / 0.019, rel=1e-9)
 
 
 def test_inductance_to_zero_converges(fmu_path):
-    """Max difference to the L_a = 0 run (same 1 ms steps, default h_max).  Without
-    Coulomb friction it falls like L_a; with it, down to the sign-chattering floor
-    O(h_max f_v / m) that even a 1e-13 perturbation of the L_a = 0 run reaches."""
+    """Max difference to the L_a = 0 run (same 1 ms steps, default h_max): it falls like L_a,
+    with Coulomb friction too (its reversals and sticking are located inside the substeps; with
+    sign(v) switching inside them the difference stopped at a floor of one substep's Coulomb
+    deceleration, h_max f_v / m = 1.3e-3). Measured 5.4e-6 (5.3e-6 with Coulomb) at 1e-6 H."""
     for coulomb in (False, True):
         params = {} if coulomb else {"f_v": 0.0, "f_w": 0.0}
         base = run_fmu(fmu_path, {**params, "L_a": 0.0}, n=3000)
         errs = np.array([np.abs(run_fmu(fmu_path, {**params, "L_a": La}, n=3000) - base)[:, :5].max()
                          for La in (1e-2, 1e-3, 1e-4, 1e-5, 1e-6)])
-        if not coulomb:
-            assert np.all(np.diff(errs) < 0)
-            ratios = errs[1:] / errs[:-1]
-            assert np.all(ratios[2:] < 0.12), errs   # proportional to L_a once tau_e << h_max
-            assert errs[-1] < 1e-5
-        else:
-            assert np.all(np.diff(errs[:3]) < 0) and errs[3] < errs[1]
-            p = PlantParams()
-            floor = p.h_max * max(p.f_v / p.m, p.f_w / p.J)  # one substep of Coulomb deceleration
-            assert errs[-1] < 2 * floor, errs
+        assert np.all(np.diff(errs) < 0), errs
+        ratios = errs[1:] / errs[:-1]
+        assert np.all(ratios[2:] < 0.12), errs   # proportional to L_a once tau_e << h_max
+        assert errs[-1] < 1e-5, errs
 
 
 @pytest.mark.parametrize("h_max", [1e-4, 1e-2])

@@ -22,6 +22,13 @@
  * on an absurd communicationStepSize / h_max ratio). */
 #define WMR_MAX_SUBSTEPS 100000000.0
 
+/* Friction events inside a substep (a speed reaching 0, a stuck speed breaking away): at most
+ * WMR_MAX_EVENTS cuts per substep, each located by at most WMR_EVENT_ITERATIONS RK4 trials to
+ * WMR_EVENT_TOLERANCE of the substep. */
+#define WMR_MAX_EVENTS 8
+#define WMR_EVENT_ITERATIONS 100
+#define WMR_EVENT_TOLERANCE 1e-12
+
 typedef enum {
     vr_time = 0,
 

@@ -10,8 +10,18 @@
  *   J omega'  = R (tau_R - tau_L)/r - b_w omega - f_w sign omega - d_w cos t
  *   x' = v cos theta,  y' = v sin theta,  theta' = omega
  *
+ * Coulomb friction at v = 0 (stick-slip; the same for omega with M, f_w):
+ * with F = (tau_R + tau_L)/r - d_v sin t the force on the robot at v = 0,
+ * |F| <= f_v: it sticks (v' = 0, static friction -F); F > f_v: it slides
+ * forward (friction -f_v), F < -f_v: backward (+f_v).
+ *
  * Integration: a communication step dt is cut into n = ceil(dt/h_max - 1e-9)
- * equal substeps, each one classical RK4 step of (x, y, theta, v, omega).
+ * equal substeps, each one classical RK4 step of (x, y, theta, v, omega) in
+ * the friction modes of its start (smooth right-hand side).  Where v or omega
+ * reaches 0, or a stuck speed's |F| exceeds f, inside a substep, the substep
+ * is cut at that instant (Illinois root finding on the RK4 step map), the
+ * speed set to exactly 0, and the rest integrated in the new mode: the
+ * scheme stays fourth order through reversals.
  * With L_a > 0, i = i_qs(u, v, omega) + e, where e' = -e/tau_e - di_qs/dt
  * (tau_e = L_a/r_a) is integrated exactly with di_qs/dt frozen at the
  * substep start; the RK4 stages see e through its exact mean over the
@@ -132,15 +142,6 @@ static void quasi_static_currents(const ModelData *d, double uR, double uL,
     *qL = (uL - g * wL) / d->r_a;
 }
 
-/* accelerations given the (sin t, cos t) of the disturbance */
-static void accelerations(const ModelData *d, double sin_t, double cos_t, double v,
-                          double w, double iR, double iL, double *vd, double *wd) {
-    const double tR = d->n_g * d->k_tau * iR;
-    const double tL = d->n_g * d->k_tau * iL;
-    *vd = ((tR + tL) / d->r - d->b_v * v - d->f_v * sign_of(v) - d->d_v * sin_t) / d->m;
-    *wd = (d->R * (tR - tL) / d->r - d->b_w * w - d->f_w * sign_of(w) - d->d_w * cos_t) / d->J;
-}
-
 void calculateValues(ModelData *d) {
     d->x = d->x0;
     d->y = d->y0;
@@ -257,75 +258,260 @@ Status getReal(const ModelData *d, double time, unsigned int vr, double *value,
 
 /* ---- integration --------------------------------------------------------- */
 
+/* Friction modes over a segment of a substep (decided at its start, fixed inside it, so that
+ * each RK4 step integrates a smooth right-hand side):
+ *   slide: Coulomb force -f sv with sv = +1 or -1 (the sign of the speed, or at speed 0 the
+ *          sign of the force that breaks away);
+ *   stuck: the speed is 0 and stays 0; static friction takes up the force (|F| <= f).
+ * With f = 0 there is no mode (sv = 0, never stuck) and no event. */
+typedef struct {
+    double sv, sw;          /* direction of the Coulomb force (+1, -1; 0: none) */
+    int stuck_v, stuck_w;   /* the speed is held at 0 */
+} Modes;
+
 typedef struct {
     double uR, uL;          /* clipped inputs, held over the step */
     int inductive;          /* L_a > 0 */
     double tau_e;
-    double ebR, ebL;        /* mean of e over the substep (seen by the RK4 stages) */
-    double ehR, ehL;        /* e at the substep end */
-} SubstepCtx;
+} StepCtx;
 
-/* derivative of (x, y, theta, v, omega) at stage state (th, v, w); s_t, c_t =
- * sin, cos of the stage time */
-static void deriv(const ModelData *d, const SubstepCtx *c, double s_t, double c_t,
-                  double th, double v, double w, double k[5]) {
-    double qR, qL, vd, wd;
-    quasi_static_currents(d, c->uR, c->uL, v, w, &qR, &qL);
-    accelerations(d, s_t, c_t, v, w, qR + c->ebR, qL + c->ebL, &vd, &wd);
-    k[0] = v * cos(th);
-    k[1] = v * sin(th);
-    k[2] = w;
-    k[3] = vd;
-    k[4] = wd;
+/* a segment: start time and state, its modes, and (L_a > 0) the current deviation e at its start
+ * and its quasi-steady value ess (e(s) = ess + (e0 - ess) exp(-s / tau_e)) */
+typedef struct {
+    double t;
+    double s[5];            /* x, y, theta, v, omega */
+    Modes m;
+    double e0R, e0L, essR, essL;
+} Segment;
+
+/* the end of a segment of length h: state, currents, and the forces without Coulomb friction at
+ * speed 0 (the quantities the stick condition |F| <= f compares) */
+typedef struct {
+    double s[5];
+    double iR, iL;          /* armature currents (L_a > 0: i_qs + e(h)) */
+    double ehR, ehL;        /* e(h) (0 when L_a = 0) */
+    double Fv, Mw;
+} SegmentEnd;
+
+/* force and moment of the motors and the disturbance (no friction) at speed v = 0 / omega = 0:
+ * (tau_R + tau_L)/r - d_v sin t and R (tau_R - tau_L)/r - d_w cos t.  The viscous terms are 0
+ * there; the sum and the difference of the currents depend only on v and on omega. */
+static void forces_at_rest(const ModelData *d, double sin_t, double cos_t, double iR, double iL,
+                           double *Fv, double *Mw) {
+    const double tR = d->n_g * d->k_tau * iR;
+    const double tL = d->n_g * d->k_tau * iL;
+    *Fv = (tR + tL) / d->r - d->d_v * sin_t;
+    *Mw = d->R * (tR - tL) / d->r - d->d_w * cos_t;
 }
 
-static void substep(ModelData *d, SubstepCtx *c, double t, double h) {
-    double k1[5], k2[5], k3[5], k4[5];
-    double qR, qL;
+/* accelerations given the (sin t, cos t) of the disturbance, in the friction modes m */
+static void accelerations(const ModelData *d, const Modes *m, double sin_t, double cos_t,
+                          double v, double w, double iR, double iL, double *vd, double *wd) {
+    const double tR = d->n_g * d->k_tau * iR;
+    const double tL = d->n_g * d->k_tau * iL;
+    *vd = m->stuck_v ? 0.0 : ((tR + tL) / d->r - d->b_v * v - d->f_v * m->sv - d->d_v * sin_t) / d->m;
+    *wd = m->stuck_w ? 0.0 : (d->R * (tR - tL) / d->r - d->b_w * w - d->f_w * m->sw - d->d_w * cos_t) / d->J;
+}
 
+/* the mode of one speed at a segment start, F the force without Coulomb friction at speed 0 */
+static void decide_mode(double speed, double f, double F, double *sgn, int *stuck) {
+    *stuck = 0;
+    if (!(f > 0)) *sgn = 0.0;
+    else if (speed > 0) *sgn = 1.0;
+    else if (speed < 0) *sgn = -1.0;
+    else if (F > f) *sgn = 1.0;
+    else if (F < -f) *sgn = -1.0;
+    else {
+        *sgn = 0.0;
+        *stuck = 1;
+    }
+}
+
+/* start a segment at time t from the model's state: modes, and the current deviation */
+static void begin_segment(const ModelData *d, const StepCtx *c, double t, Segment *g) {
+    double iR, iL, qR, qL, Fv, Mw;
+    const double s_t = sin(t), c_t = cos(t);
+    g->t = t;
+    g->s[0] = d->x;
+    g->s[1] = d->y;
+    g->s[2] = d->theta;
+    g->s[3] = d->v;
+    g->s[4] = d->omega;
+    quasi_static_currents(d, c->uR, c->uL, d->v, d->omega, &qR, &qL);
+    iR = c->inductive ? d->i_R : qR;
+    iL = c->inductive ? d->i_L : qL;
+    forces_at_rest(d, s_t, c_t, iR, iL, &Fv, &Mw);
+    decide_mode(d->v, d->f_v, Fv, &g->m.sv, &g->m.stuck_v);
+    decide_mode(d->omega, d->f_w, Mw, &g->m.sw, &g->m.stuck_w);
     if (c->inductive) {
         double vd, wd;
-        quasi_static_currents(d, c->uR, c->uL, d->v, d->omega, &qR, &qL);
-        const double e0R = d->i_R - qR;
-        const double e0L = d->i_L - qL;
-        /* d i_qs / dt at the substep start, from the accelerations with the actual current */
-        accelerations(d, sin(t), cos(t), d->v, d->omega, d->i_R, d->i_L, &vd, &wd);
-        const double g = d->k_b * d->n_g / d->r_a;
-        const double dqR = -g * (vd + d->R * wd) / d->r;
-        const double dqL = -g * (vd - d->R * wd) / d->r;
-        const double essR = -c->tau_e * dqR;
-        const double essL = -c->tau_e * dqL;
-        /* e(s) = ess + (e0 - ess) exp(-s / tau_e): its mean over [0, h] and its end value */
+        g->e0R = d->i_R - qR;
+        g->e0L = d->i_L - qL;
+        /* d i_qs / dt at the segment start, from the accelerations with the actual current */
+        accelerations(d, &g->m, s_t, c_t, d->v, d->omega, d->i_R, d->i_L, &vd, &wd);
+        const double gg = d->k_b * d->n_g / d->r_a;
+        const double dqR = -gg * (vd + d->R * wd) / d->r;
+        const double dqL = -gg * (vd - d->R * wd) / d->r;
+        g->essR = -c->tau_e * dqR;
+        g->essL = -c->tau_e * dqL;
+    }
+}
+
+/* the currents at a segment end from its state (and e(h)) */
+static void end_currents(const ModelData *d, const StepCtx *c, SegmentEnd *e) {
+    double qR, qL;
+    quasi_static_currents(d, c->uR, c->uL, e->s[3], e->s[4], &qR, &qL);
+    e->iR = c->inductive ? qR + e->ehR : qR;
+    e->iL = c->inductive ? qL + e->ehL : qL;
+}
+
+/* one RK4 step of length h over the segment g (its modes held); the state and the current at its end */
+static void rk4(const ModelData *d, const StepCtx *c, const Segment *g, double h, SegmentEnd *out) {
+    double k1[5], k2[5], k3[5], k4[5], s[5];
+    double ebR = 0.0, ebL = 0.0, ehR = 0.0, ehL = 0.0;
+    double qR, qL;
+    int j;
+    if (c->inductive) {
+        /* e(s): its mean over [0, h] (seen by the stages) and its end value */
         const double mean = -expm1(-h / c->tau_e) * c->tau_e / h;
         const double decay = exp(-h / c->tau_e);
-        c->ebR = essR + (e0R - essR) * mean;
-        c->ebL = essL + (e0L - essL) * mean;
-        c->ehR = essR + (e0R - essR) * decay;
-        c->ehL = essL + (e0L - essL) * decay;
+        ebR = g->essR + (g->e0R - g->essR) * mean;
+        ebL = g->essL + (g->e0L - g->essL) * mean;
+        ehR = g->essR + (g->e0R - g->essR) * decay;
+        ehL = g->essL + (g->e0L - g->essL) * decay;
     }
-
+    const double t = g->t;
     const double t_mid = t + h / 2;
     const double t_end = t + h;
     const double s0 = sin(t), c0 = cos(t);
     const double sm = sin(t_mid), cm = cos(t_mid);
     const double s1 = sin(t_end), c1 = cos(t_end);
-    const double th = d->theta, v = d->v, w = d->omega;
+    const double th = g->s[2], v = g->s[3], w = g->s[4];
 
-    deriv(d, c, s0, c0, th, v, w, k1);
-    deriv(d, c, sm, cm, th + h / 2 * k1[2], v + h / 2 * k1[3], w + h / 2 * k1[4], k2);
-    deriv(d, c, sm, cm, th + h / 2 * k2[2], v + h / 2 * k2[3], w + h / 2 * k2[4], k3);
-    deriv(d, c, s1, c1, th + h * k3[2], v + h * k3[3], w + h * k3[4], k4);
+#define DERIV(S_T, C_T, TH, V, W, K) do {                                           \
+        double vd_, wd_;                                                            \
+        quasi_static_currents(d, c->uR, c->uL, (V), (W), &qR, &qL);                 \
+        accelerations(d, &g->m, (S_T), (C_T), (V), (W), qR + ebR, qL + ebL, &vd_, &wd_); \
+        (K)[0] = (V) * cos(TH);                                                     \
+        (K)[1] = (V) * sin(TH);                                                     \
+        (K)[2] = (W);                                                               \
+        (K)[3] = vd_;                                                               \
+        (K)[4] = wd_;                                                               \
+    } while (0)
 
-    d->x += h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]);
-    d->y += h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]);
-    d->theta += h / 6 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2]);
-    d->v += h / 6 * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3]);
-    d->omega += h / 6 * (k1[4] + 2 * k2[4] + 2 * k3[4] + k4[4]);
+    DERIV(s0, c0, th, v, w, k1);
+    DERIV(sm, cm, th + h / 2 * k1[2], v + h / 2 * k1[3], w + h / 2 * k1[4], k2);
+    DERIV(sm, cm, th + h / 2 * k2[2], v + h / 2 * k2[3], w + h / 2 * k2[4], k3);
+    DERIV(s1, c1, th + h * k3[2], v + h * k3[3], w + h * k3[4], k4);
+#undef DERIV
 
+    for (j = 0; j < 5; j++) s[j] = g->s[j] + h / 6 * (k1[j] + 2 * k2[j] + 2 * k3[j] + k4[j]);
+    for (j = 0; j < 5; j++) out->s[j] = s[j];
+    out->ehR = ehR;
+    out->ehL = ehL;
+    end_currents(d, c, out);
+    forces_at_rest(d, s1, c1, out->iR, out->iL, &out->Fv, &out->Mw);
+}
+
+/* Event function of speed j (3: v, 4: omega) at a segment end: > 0 while the mode holds.
+ * Sliding: sgn * speed (the event is speed = 0, phi <= 0); stuck: f - |F| (the event is
+ * breaking away, phi < 0). */
+static double event_phi(const ModelData *d, const Segment *g, const SegmentEnd *e, int j) {
+    if (j == 3) return g->m.stuck_v ? d->f_v - fabs(e->Fv) : g->m.sv * e->s[3];
+    return g->m.stuck_w ? d->f_w - fabs(e->Mw) : g->m.sw * e->s[4];
+}
+
+static int has_events(const ModelData *d, int j) {
+    return j == 3 ? d->f_v > 0 : d->f_w > 0;
+}
+
+static int event_happened(const Segment *g, int j, double phi) {
+    const int stuck = j == 3 ? g->m.stuck_v : g->m.stuck_w;
+    return stuck ? phi < 0 : phi <= 0;
+}
+
+/* The first time in (0, h] at which event j happens, given that it has happened at h: Illinois
+ * (regula falsi that halves the value at an end kept twice), bisection where the secant leaves
+ * the bracket; the bracket [a, b] always has the event not yet at a and already at b, and b is
+ * returned (so the mode change it causes is already due there). */
+static double locate_event(const ModelData *d, const StepCtx *c, const Segment *g, double h, int j,
+                           double phi_h) {
+    SegmentEnd e;
+    double a = 0.0, b = h, fb = phi_h, x, fx;
+    double fa = j == 3 ? (g->m.stuck_v ? d->f_v : g->m.sv * g->s[3])
+                       : (g->m.stuck_w ? d->f_w : g->m.sw * g->s[4]);
+    int side = 0, it;
+    for (it = 0; it < WMR_EVENT_ITERATIONS && b - a > WMR_EVENT_TOLERANCE * h && fb != 0.0; it++) {
+        x = fb != fa ? (a * fb - b * fa) / (fb - fa) : a;
+        if (!(x > a && x < b)) x = 0.5 * (a + b);
+        rk4(d, c, g, x, &e);
+        fx = event_phi(d, g, &e, j);
+        if (event_happened(g, j, fx)) {
+            b = x;
+            fb = fx;
+            if (side == -1) fa *= 0.5;
+            side = -1;
+        } else {
+            a = x;
+            fa = fx;
+            if (side == 1) fb *= 0.5;
+            side = 1;
+        }
+    }
+    return b;
+}
+
+static void commit(ModelData *d, const StepCtx *c, const SegmentEnd *e) {
+    d->x = e->s[0];
+    d->y = e->s[1];
+    d->theta = e->s[2];
+    d->v = e->s[3];
+    d->omega = e->s[4];
     if (c->inductive) {
-        quasi_static_currents(d, c->uR, c->uL, d->v, d->omega, &qR, &qL);
-        d->i_R = qR + c->ehR;
-        d->i_L = qL + c->ehL;
+        d->i_R = e->iR;
+        d->i_L = e->iL;
+    }
+}
+
+/* One substep [t, t + h]: an RK4 step in the friction modes of its start; where a speed reaches 0
+ * or a stuck speed breaks away inside it, the step is cut at that time (located to
+ * WMR_EVENT_TOLERANCE of h), the speed set to exactly 0 and the rest integrated in the new modes
+ * (at most WMR_MAX_EVENTS cuts per substep). */
+static void substep(ModelData *d, const StepCtx *c, double t, double h) {
+    Segment g;
+    SegmentEnd e;
+    int events = 0, j;
+    while (h > 0) {
+        begin_segment(d, c, t, &g);
+        rk4(d, c, &g, h, &e);
+        double tau = h;
+        int hit = 0;
+        if (events < WMR_MAX_EVENTS) {
+            for (j = 3; j <= 4; j++) {
+                if (!has_events(d, j)) continue;
+                const double phi = event_phi(d, &g, &e, j);
+                if (!event_happened(&g, j, phi)) continue;
+                const double tj = locate_event(d, c, &g, h, j, phi);
+                if (!hit || tj < tau) tau = tj;
+                hit = 1;
+            }
+        }
+        if (!hit) {
+            commit(d, c, &e);
+            return;
+        }
+        if (tau < h) rk4(d, c, &g, tau, &e);
+        /* a sliding speed that has reached 0 is 0 (and the currents follow it) */
+        for (j = 3; j <= 4; j++) {
+            const int stuck = j == 3 ? g.m.stuck_v : g.m.stuck_w;
+            if (has_events(d, j) && !stuck && event_happened(&g, j, event_phi(d, &g, &e, j)))
+                e.s[j] = 0.0;
+        }
+        end_currents(d, c, &e);
+        commit(d, c, &e);
+        events++;
+        t += tau;
+        h -= tau;
     }
 }
 
@@ -344,7 +530,7 @@ Status doStep(ModelData *d, double t, double h, char *msg, size_t len) {
     const double hs = h / (double)n;
 
     ModelData before = *d;
-    SubstepCtx c;
+    StepCtx c;
     memset(&c, 0, sizeof(c));
     clipped_inputs(d, &c.uR, &c.uL);
     c.inductive = d->L_a > 0;
