@@ -3,9 +3,12 @@
   fmiVersion="2.0"
   modelName="WMRPlant"
   guid="{7afb0e38-15c4-4c11-9564-3ef1593ae733}"
-  description="Differential-drive wheeled mobile robot: kinematics, rigid-body dynamics, two DC motors (armature resistance, optional inductance, back-EMF, torque constant, gear), viscous + Coulomb friction, disturbance. One robot per instance."
+  description="Differential-drive wheeled mobile robot: kinematics, rigid-body dynamics, two DC motors (armature resistance, optional inductance, back-EMF, torque constant, gear), viscous + Coulomb friction with sticking at v = 0 and omega = 0 (stick-slip: |F| &lt;= f holds the speed at 0), disturbance. Fixed-step RK4 substeps of at most h_max that locate every reversal and breakaway inside the step. One robot per instance. Documentation: documentation/index.html."
+  author="the wmr-cosim authors"
+  version="1.1"
+  copyright="Copyright (c) the wmr-cosim authors"
+  license="MIT (documentation/licenses/license.txt)"
   generationTool="wmr-cosim plant_fmus (hand-written C)"
-  version="1.0"
   variableNamingConvention="flat"
   numberOfEventIndicators="0">
 
@@ -49,6 +52,7 @@
   <LogCategories>
     <Category name="logEvents" description="instantiation and mode changes (only with loggingOn)"/>
     <Category name="logStatusWarning" description="warnings (always reported)"/>
+    <Category name="logStatusDiscard" description="status queries that are not available (fmi2GetStatus and the like; only with loggingOn)"/>
     <Category name="logStatusError" description="errors (always reported)"/>
   </LogCategories>
 
@@ -105,55 +109,55 @@
     </ScalarVariable>
     <!-- index 13 -->
     <ScalarVariable name="m" valueReference="12" causality="parameter" variability="fixed" initial="exact" description="mass, > 0">
-      <Real unit="kg" start="9"/>
+      <Real min="0" unit="kg" start="9"/>
     </ScalarVariable>
     <!-- index 14 -->
     <ScalarVariable name="J" valueReference="13" causality="parameter" variability="fixed" initial="exact" description="yaw moment of inertia, > 0">
-      <Real unit="kg.m2" start="5"/>
+      <Real min="0" unit="kg.m2" start="5"/>
     </ScalarVariable>
     <!-- index 15 -->
     <ScalarVariable name="R" valueReference="14" causality="parameter" variability="fixed" initial="exact" description="half wheel track, > 0">
-      <Real unit="m" start="0.2"/>
+      <Real min="0" unit="m" start="0.2"/>
     </ScalarVariable>
     <!-- index 16 -->
     <ScalarVariable name="r" valueReference="15" causality="parameter" variability="fixed" initial="exact" description="wheel radius, > 0">
-      <Real unit="m" start="0.05"/>
+      <Real min="0" unit="m" start="0.05"/>
     </ScalarVariable>
     <!-- index 17 -->
     <ScalarVariable name="r_a" valueReference="16" causality="parameter" variability="fixed" initial="exact" description="armature resistance, > 0">
-      <Real unit="Ohm" start="1.6"/>
+      <Real min="0" unit="Ohm" start="1.6"/>
     </ScalarVariable>
     <!-- index 18 -->
     <ScalarVariable name="L_a" valueReference="17" causality="parameter" variability="fixed" initial="exact" description="armature inductance, >= 0 (0: algebraic currents)">
-      <Real unit="H" start="0"/>
+      <Real min="0" unit="H" start="0"/>
     </ScalarVariable>
     <!-- index 19 -->
     <ScalarVariable name="k_b" valueReference="18" causality="parameter" variability="fixed" initial="exact" description="back-EMF constant, >= 0">
-      <Real unit="V.s/rad" start="0.019"/>
+      <Real min="0" unit="V.s/rad" start="0.019"/>
     </ScalarVariable>
     <!-- index 20 -->
     <ScalarVariable name="k_tau" valueReference="19" causality="parameter" variability="fixed" initial="exact" description="torque constant, > 0">
-      <Real unit="N.m/A" start="0.2639"/>
+      <Real min="0" unit="N.m/A" start="0.2639"/>
     </ScalarVariable>
     <!-- index 21 -->
     <ScalarVariable name="n_g" valueReference="20" causality="parameter" variability="fixed" initial="exact" description="gear ratio, > 0">
-      <Real start="10"/>
+      <Real min="0" start="10"/>
     </ScalarVariable>
     <!-- index 22 -->
     <ScalarVariable name="b_v" valueReference="21" causality="parameter" variability="tunable" initial="exact" description="viscous friction, translation (30 k_u1, k_u1 = n_g k_tau/r_a = 1.649375), >= 0">
-      <Real unit="N.s/m" start="49.48125"/>
+      <Real min="0" unit="N.s/m" start="49.48125"/>
     </ScalarVariable>
     <!-- index 23 -->
     <ScalarVariable name="b_w" valueReference="22" causality="parameter" variability="tunable" initial="exact" description="viscous friction, rotation (30 k_u1), >= 0">
-      <Real unit="N.m.s/rad" start="49.48125"/>
+      <Real min="0" unit="N.m.s/rad" start="49.48125"/>
     </ScalarVariable>
     <!-- index 24 -->
-    <ScalarVariable name="f_v" valueReference="23" causality="parameter" variability="tunable" initial="exact" description="Coulomb friction, translation (4 k_u1), >= 0">
-      <Real unit="N" start="6.5975"/>
+    <ScalarVariable name="f_v" valueReference="23" causality="parameter" variability="tunable" initial="exact" description="Coulomb friction, translation (4 k_u1), >= 0; at v = 0 the robot sticks while |F| &lt;= f_v, F = (tau_R + tau_L)/r - d_v sin t">
+      <Real min="0" unit="N" start="6.5975"/>
     </ScalarVariable>
     <!-- index 25 -->
-    <ScalarVariable name="f_w" valueReference="24" causality="parameter" variability="tunable" initial="exact" description="Coulomb friction, rotation (4 k_u1), >= 0">
-      <Real unit="N.m" start="6.5975"/>
+    <ScalarVariable name="f_w" valueReference="24" causality="parameter" variability="tunable" initial="exact" description="Coulomb friction, rotation (4 k_u1), >= 0; at omega = 0 the robot sticks while |M| &lt;= f_w, M = R (tau_R - tau_L)/r - d_w cos t">
+      <Real min="0" unit="N.m" start="6.5975"/>
     </ScalarVariable>
     <!-- index 26 -->
     <ScalarVariable name="d_v" valueReference="25" causality="parameter" variability="tunable" initial="exact" description="disturbance force d_v sin(t)">
@@ -165,11 +169,11 @@
     </ScalarVariable>
     <!-- index 28 -->
     <ScalarVariable name="u_max" valueReference="27" causality="parameter" variability="tunable" initial="exact" description="supply limit: inputs clipped to +-u_max when > 0 (0 = off)">
-      <Real unit="V" start="0"/>
+      <Real min="0" unit="V" start="0"/>
     </ScalarVariable>
     <!-- index 29 -->
-    <ScalarVariable name="h_max" valueReference="28" causality="parameter" variability="fixed" initial="exact" description="largest internal RK4 step, > 0">
-      <Real unit="s" start="0.001"/>
+    <ScalarVariable name="h_max" valueReference="28" causality="parameter" variability="fixed" initial="exact" description="largest internal RK4 substep, > 0 (reversals and breakaway are located inside a substep)">
+      <Real min="0" unit="s" start="0.001"/>
     </ScalarVariable>
     <!-- index 30 -->
     <ScalarVariable name="x0" valueReference="29" causality="parameter" variability="fixed" initial="exact" description="initial x">

@@ -59,7 +59,10 @@ def test_fmu_is_a_source_code_fmu_with_a_binary(fmu_path):
     listed = re.findall(r'<File name="([^"]+)"', xml)
     assert sorted(listed) == ["fmi2.c", "model.c"]
     assert all(f"sources/{f}" in names for f in listed)
-    assert xml == (PKG / "modelDescription.xml").read_text()
+    # the shipped description is the source one with the build's generationDateAndTime
+    stamped = re.findall(r'\n\s*generationDateAndTime="(\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ)"', xml)
+    assert len(stamped) == 1
+    assert re.sub(r'\n\s*generationDateAndTime="[^"]*"', "", xml) == (PKG / "modelDescription.xml").read_text()
 
 
 def test_fmpy_validation_reports_no_problem(fmu_path):

@@ -113,7 +113,7 @@ static void vlog(ModelInstance *comp, int status, const char *category, const ch
     comp->logger(comp->componentEnvironment, comp->instanceName, status, category, escaped);
 }
 
-void logEvent(ModelInstance *comp, const char *fmt, ...) {
+static void logEvent(ModelInstance *comp, const char *fmt, ...) {
     va_list ap;
     if (!comp || !comp->loggingOn) return;
     va_start(ap, fmt);
@@ -121,7 +121,14 @@ void logEvent(ModelInstance *comp, const char *fmt, ...) {
     va_end(ap);
 }
 
-void logError(ModelInstance *comp, const char *fmt, ...) {
+static void logAt(ModelInstance *comp, int status, const char *category, const char *fmt, ...) {
+    va_list ap;
+    va_start(ap, fmt);
+    vlog(comp, status, category, fmt, ap);
+    va_end(ap);
+}
+
+static void logError(ModelInstance *comp, const char *fmt, ...) {
     va_list ap;
     va_start(ap, fmt);
     vlog(comp, fmi2Error, "logStatusError", fmt, ap);
@@ -229,17 +236,18 @@ fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nC
     for (i = 0; i < nCategories; i++) {
         const char *cat = categories[i];
         if (!cat || (strcmp(cat, "logEvents") && strcmp(cat, "logStatusError") &&
-                     strcmp(cat, "logStatusWarning"))) {
+                     strcmp(cat, "logStatusWarning") && strcmp(cat, "logStatusDiscard"))) {
             logError(S, "fmi2SetDebugLogging: unknown log category \"%s\"", cat ? cat : "(null)");
             return fmi2Error;
         }
     }
-    /* errors and warnings are always reported; loggingOn switches logEvents */
+    /* errors and warnings are always reported; loggingOn switches logEvents and logStatusDiscard */
     if (nCategories == 0) {
         S->loggingOn = loggingOn ? 1 : 0;
     } else {
         for (i = 0; i < nCategories; i++)
-            if (!strcmp(categories[i], "logEvents")) S->loggingOn = loggingOn ? 1 : 0;
+            if (!strcmp(categories[i], "logEvents") || !strcmp(categories[i], "logStatusDiscard"))
+                S->loggingOn = loggingOn ? 1 : 0;
     }
     return fmi2OK;
 }
@@ -629,9 +637,13 @@ fmi2Status fmi2CancelStep(fmi2Component c) {
     return fmi2Error; /* unreachable: doStep never returns fmi2Pending */
 }
 
+/* FMI 2.0 (4.2.3): a status that is not available gives fmi2Discard, which is no error: it is
+ * logged at that level in the category logStatusDiscard, and only with logging on. */
 static fmi2Status statusNotAvailable(ModelInstance *comp, const char *fname, int kind) {
-    logError(comp, "%s: status kind %d is not available (doStep is synchronous "
-             "and never returns fmi2Pending or fmi2Discard)", fname, kind);
+    if (comp->loggingOn) {
+        logAt(comp, fmi2Discard, "logStatusDiscard", "%s: status kind %d is not available (doStep is "
+              "synchronous and never returns fmi2Pending or fmi2Discard)", fname, kind);
+    }
     return fmi2Discard;
 }
 

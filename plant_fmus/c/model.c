@@ -34,6 +34,15 @@
 
 #include "model.h"
 
+/* WMR_GLIBC_COMPAT (Linux x86-64, linked with -lm): glibc 2.29 gave exp a new symbol version, the
+ * same function without the old SVID error hooks.  Binding the first version keeps the binary
+ * loadable on older glibc (plant_fmus/build.py defines it and checks that no symbol newer than
+ * GLIBC_2.17 is needed); the results are the same doubles.  Without it (e.g. an importer's build
+ * that does not link libm) exp binds to the current version. */
+#if defined(WMR_GLIBC_COMPAT) && defined(__GLIBC__) && defined(__x86_64__)
+__asm__(".symver exp,exp@GLIBC_2.2.5");
+#endif
+
 typedef enum { K_INDEPENDENT, K_INPUT, K_OUTPUT, K_FIXED, K_TUNABLE } Kind;
 typedef enum { R_NONE, R_FINITE, R_POSITIVE, R_NONNEGATIVE } Range;
 
@@ -117,10 +126,6 @@ void setStartValues(ModelData *d) {
 }
 
 /* ---- algebra (mirrors ReferencePlant) ------------------------------------ */
-
-static double sign_of(double a) {
-    return a > 0.0 ? 1.0 : (a < 0.0 ? -1.0 : 0.0);
-}
 
 static void clipped_inputs(const ModelData *d, double *uR, double *uL) {
     double a = d->u_R, b = d->u_L;

@@ -19,6 +19,17 @@
 #define WMR_INTERNAL
 #endif
 
+/* The model API between model.c and the FMI layers is the only extern code outside the fmi2/fmi3
+ * functions; its names carry the model identifier, so that this source-code FMU links statically
+ * beside another one (whose model may well have a setStartValues or a doStep of its own). */
+#define setStartValues    WMRPlant_setStartValues
+#define calculateValues   WMRPlant_calculateValues
+#define validateModelData WMRPlant_validateModelData
+#define checkReal         WMRPlant_checkReal
+#define setReal           WMRPlant_setReal
+#define getReal           WMRPlant_getReal
+#define doStep            WMRPlant_doStep
+
 /* Same numbering as fmi2Status. */
 typedef enum { OK = 0, Warning = 1, Discard = 2, Error = 3, Fatal = 4 } Status;
 
@@ -55,10 +66,6 @@ typedef struct {
     double time;
     ModelData data;
 } ModelInstance;
-
-/* logging, implemented in fmi2.c; errors and warnings are always reported */
-WMR_INTERNAL void logEvent(ModelInstance *comp, const char *fmt, ...);
-WMR_INTERNAL void logError(ModelInstance *comp, const char *fmt, ...);
 
 /* ---- model API, implemented in model.c ---------------------------------- */
 
