@@ -12,7 +12,7 @@ Commands:
   compare    several run directories in one Rerun recording, the same quantities overlaid
   export-log convert a run's CAN log to another format (.mf4, .asc, .blf, .log, .log.gz)
   handshake  the scenario digest a real-time node announces (for a foreign ECU's HELLO frame)
-  build-fmu  build and validate the WMRPlant FMU
+  build-fmu  build and validate the WMRPlant FMUs (FMI 2.0 and 3.0)
 
 Exit codes: 0 done; 1 bus-load over its limit, an invalid FMU (build-fmu), a run that
 finished but a robot never received a valid command or (real time) lost its controller
@@ -136,16 +136,24 @@ def _positive(text: str) -> float:
 
 
 def _cmd_build_fmu(args: argparse.Namespace) -> int:
-    from wmr_cosim.plant_fmus.build import build_fmu, validate
+    import time
 
-    path = build_fmu(Path(args.out), force=args.force)  # one line (BuildOutputError) for a file as --out
-    problems = validate(path)
-    if problems:
+    from wmr_cosim.plant_fmus.build import build_all, describe_build, validate
+
+    t0 = time.monotonic()
+    # one line (BuildOutputError, PlatformError) for a file as --out or a platform that cannot be built here
+    paths = build_all(Path(args.out), force=args.force, platforms=args.platforms)
+    rc = 0
+    for path in paths:
+        problems = validate(path)
         for p in problems:
-            print(f"validation: {p}", file=sys.stderr)
-        return 1
-    print(f"{path}  (valid FMI 2.0 co-simulation FMU)")
-    return 0
+            print(f"validation: {path.name}: {p}", file=sys.stderr)
+        if problems:
+            rc = 1
+            continue
+        print(f"{path}  (valid {describe_build(path)})")
+    print(f"built in {time.monotonic() - t0:.1f} s")
+    return rc
 
 
 def _cmd_bus_load(args: argparse.Namespace) -> int:
@@ -473,9 +481,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", help="scenario TOML file")
     p.set_defaults(func=_cmd_handshake)
 
-    p = sub.add_parser("build-fmu", help="build and validate DIR/WMRPlant.fmu")
+    p = sub.add_parser("build-fmu", help="build and validate DIR/WMRPlant.fmu (FMI 2.0) and DIR/WMRPlant-fmi3.fmu (FMI 3.0)")
     p.add_argument("--out", default="build", help="output directory (default: build)")
     p.add_argument("--force", action="store_true", help="rebuild even if sources are unchanged")
+    p.add_argument("--platforms", default=None, metavar="LIST",
+                   help="binaries to build, comma-separated: this machine's platform (e.g. linux64) and win64 "
+                        "(mingw-w64); default: this machine's")
     p.set_defaults(func=_cmd_build_fmu)
     return ap
 
