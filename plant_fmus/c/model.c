@@ -212,7 +212,7 @@ Status checkReal(ModelState state, unsigned int vr, double value, char *msg, siz
     case K_FIXED:
         if (!(state & (Instantiated | InitializationMode))) {
             snprintf(msg, len, "parameter %s has variability fixed and can only be set "
-                     "before fmi2ExitInitializationMode", vi->name);
+                     "until the end of initialization mode", vi->name);
             return Error;
         }
         break;
