@@ -215,9 +215,11 @@ def test_cli_build_fmu(tmp_path, capsys):
     assert (tmp_path / "WMRPlant.fmu").is_file()
 
 
-@pytest.mark.skipif(shutil.which("cmake") is None, reason="cmake not installed")
+@pytest.mark.skipif(shutil.which("cmake") is None, reason="cmake not installed (fmpy compile builds with CMake)")
 def test_sources_compile_with_fmpys_own_builder(fmu_path, tmp_path):
-    """A real source-code FMU: fmpy's CMake builder compiles sources/ from <SourceFiles>."""
+    """A real source-code FMU: fmpy's CMake builder (`fmpy compile`) compiles sources/ from
+    <SourceFiles>; the rebuilt binary steps bit for bit as the shipped one (through reversals:
+    u_sines reverses v and omega in 5 s)."""
     from fmpy import extract
     from fmpy.build import build_platform_binary
 
@@ -228,9 +230,9 @@ def test_sources_compile_with_fmpys_own_builder(fmu_path, tmp_path):
     assert (unzipped / "binaries" / "linux64" / "WMRPlant.so").is_file()
     rebuilt = Path(shutil.make_archive(str(tmp_path / "rebuilt"), "zip", unzipped))
     rebuilt = rebuilt.rename(rebuilt.with_suffix(".fmu"))
-    a = run_fmu(fmu_path, {"L_a": 1e-3}, n=500)
-    b = run_fmu(rebuilt, {"L_a": 1e-3}, n=500)
-    assert np.allclose(a, b, rtol=1e-12, atol=0)
+    a = run_fmu(fmu_path, {"L_a": 1e-3}, n=5000)
+    b = run_fmu(rebuilt, {"L_a": 1e-3}, n=5000)
+    assert np.array_equal(a, b) and np.count_nonzero(np.diff(np.sign(a[:, IDX["v"]]))) >= 2
 
 
 # =============================================================================
