@@ -13,6 +13,7 @@ Commands:
   export-log convert a run's CAN log to another format (.mf4, .asc, .blf, .log, .log.gz)
   handshake  the scenario digest a real-time node announces (for a foreign ECU's HELLO frame)
   build-fmu  build and validate the WMRPlant FMUs (FMI 2.0 and 3.0)
+  export-ssp the scenario's plants as an SSP 1.0 package (FMUs, parameter sets, connections)
 
 Exit codes: 0 done; 1 bus-load over its limit, an invalid FMU (build-fmu), a run that
 finished but a robot never received a valid command or (real time) lost its controller
@@ -309,6 +310,20 @@ def _cmd_study(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export_ssp(args: argparse.Namespace) -> int:
+    from .scenario import load_scenario
+    from .ssp import NOT_IN_SSP, export_ssp
+
+    sc = load_scenario(args.scenario)
+    path = export_ssp(sc, Path(args.out))
+    names = ", ".join(rb.name for rb in sc.robots)
+    print(f"{path}  (SSP 1.0: {len(sc.robots)} WMRPlant FMI 2.0 components ({names}) with their parameter sets, "
+          f"{len(sc.robots) * 11} system connectors (u_R, u_L in; x ... i_L out), default experiment 0 to "
+          f"{sc.run.duration:g} s, communication step {sc.run.dt:g} s)")
+    print(NOT_IN_SSP)
+    return 0
+
+
 def _cmd_handshake(args: argparse.Namespace) -> int:
     from .handshake import handshake_digest
     from .scenario import load_scenario
@@ -481,6 +496,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", help="scenario TOML file")
     p.set_defaults(func=_cmd_handshake)
 
+    p = sub.add_parser("export-ssp", help="the scenario's plants as an SSP 1.0 package (FMUs, parameter sets, connections)")
+    p.add_argument("scenario", help="scenario TOML file")
+    p.add_argument("--out", required=True, metavar="FILE.ssp", help="the SSP to write (replaced atomically)")
+    p.set_defaults(func=_cmd_export_ssp)
+
     p = sub.add_parser("build-fmu", help="build and validate DIR/WMRPlant.fmu (FMI 2.0) and DIR/WMRPlant-fmi3.fmu (FMI 3.0)")
     p.add_argument("--out", default="build", help="output directory (default: build)")
     p.add_argument("--force", action="store_true", help="rebuild even if sources are unchanged")
@@ -494,11 +514,12 @@ def build_parser() -> argparse.ArgumentParser:
 # commands whose SIGTERM unwinds like Ctrl-C (Terminated), so that their staging directories,
 # locks and temporary files are removed (the controller process keeps the default: its parent,
 # `run --realtime`, stops it)
-_SIGTERM_UNWINDS = ("run", "resume", "paper", "study", "plant", "sweep", "compare", "export-log", "build-fmu")
+_SIGTERM_UNWINDS = ("run", "resume", "paper", "study", "plant", "sweep", "compare", "export-log", "build-fmu",
+                    "export-ssp")
 
 
 def _left_behind(command: str) -> str:
-    if command in ("compare", "export-log", "build-fmu"):
+    if command in ("compare", "export-log", "build-fmu", "export-ssp"):
         return "nothing partial is left, earlier files are untouched"
     return "unfinished run removed (a checkpoint stays for resume), earlier results are untouched"
 
