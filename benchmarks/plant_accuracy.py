@@ -8,7 +8,14 @@ h_max = 1e-4 ... 2e-3, against scipy's DOP853 at rtol = atol = 1e-12. Prints the
 position error [m] and the largest relative error of (x, y, theta, v, omega) over the run,
 and the relative cost (substeps per step).
 
-Usage: python benchmarks/plant_accuracy.py [--duration 10]
+With --reversals: Coulomb friction on (the default plant), inputs that reverse v and omega
+several times, 1 ms steps, against DOP853 with events at v = 0, omega = 0 and the breakaway
+thresholds (tests/stick_slip_reference.py); prints the largest error of each state over the run,
+normalised by its range. (Measured at h_max = 1e-3 / 2.5e-4 / 1e-4 over 5 s: 9.6e-10 / 3.7e-12 /
+3.4e-13 with the reversals located inside the substep; 1.2e-3 / 3.0e-4 / 1.1e-4 with sign(v)
+switching inside it, the FMU before that change.)
+
+Usage: python benchmarks/plant_accuracy.py [--duration 10] [--reversals]
 """
 from __future__ import annotations
 
@@ -45,10 +52,40 @@ def dop853(p: PlantParams, dt: float, n: int) -> np.ndarray:
     return out
 
 
+def reversals(duration: float) -> None:
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from stick_slip_reference import run_stick_slip
+
+    dt = 1e-3
+    n = int(round(duration / dt))
+    p0 = PlantParams()
+    ref, events = run_stick_slip(p0, u_of_t, dt, n)
+    scale = np.max(np.abs(ref), axis=0)
+    print(f"plant (Coulomb friction) vs DOP853 with events (rtol 1e-12), {duration:g} s at dt = 1 ms, "
+          f"{events} reversals / stick or breakaway events")
+    print("  h_max [s]  normalised error  x         y         theta     v         omega")
+    for h in (1e-4, 2.5e-4, 5e-4, 1e-3):
+        pl = ReferencePlant.create(replace(p0, h_max=h))
+        got = np.empty((n, 5))
+        for k in range(n):
+            pl.step(*u_of_t(k * dt), dt)
+            s = pl.s
+            got[k] = (s.x, s.y, s.theta, s.v, s.omega)
+        err = np.max(np.abs(got - ref), axis=0) / scale
+        print(f"  {h:9.1e}  {err.max():16.2e}  " + "  ".join(f"{e:.2e}" for e in err))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=10.0)
+    ap.add_argument("--reversals", action="store_true", help="Coulomb friction on, against DOP853 with events")
     args = ap.parse_args()
+    if args.reversals:
+        reversals(args.duration)
+        return
     dt = 0.002
     n = int(round(args.duration / dt))
     p0 = replace(PlantParams(), f_v=0.0, f_w=0.0)
