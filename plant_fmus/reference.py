@@ -227,11 +227,15 @@ class ReferencePlant:
     def _begin_segment(self, t: float):
         """Modes and (L_a > 0) the current deviation e0 and its quasi-steady value ess at t."""
         p, s = self.p, self.s
-        s_t, c_t = math.sin(t), math.cos(t)
         qR, qL = self.quasi_static_currents(s.v, s.omega)
         inductive = p.L_a > 0
-        iR, iL = (s.i_R, s.i_L) if inductive else (qR, qL)
-        modes = self._modes(s_t, c_t, s.v, s.omega, iR, iL)
+        if (p.f_v > 0 and s.v == 0.0) or (p.f_w > 0 and s.omega == 0.0) or inductive:
+            s_t, c_t = math.sin(t), math.cos(t)  # the force at rest matters only at speed 0
+            iR, iL = (s.i_R, s.i_L) if inductive else (qR, qL)
+            modes = self._modes(s_t, c_t, s.v, s.omega, iR, iL)
+        else:
+            modes = (0.0 if not p.f_v > 0 else math.copysign(1.0, s.v),
+                     0.0 if not p.f_w > 0 else math.copysign(1.0, s.omega), False, False)
         e = None
         if inductive:
             tau_e = p.L_a / p.r_a

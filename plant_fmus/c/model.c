@@ -334,8 +334,13 @@ static void decide_mode(double speed, double f, double F, double *sgn, int *stuc
 
 /* start a segment at time t from the model's state: modes, and the current deviation */
 static void begin_segment(const ModelData *d, const StepCtx *c, double t, Segment *g) {
-    double iR, iL, qR, qL, Fv, Mw;
-    const double s_t = sin(t), c_t = cos(t);
+    double iR, iL, qR, qL, Fv = 0.0, Mw = 0.0, s_t = 0.0, c_t = 0.0;
+    /* the force at rest matters only for a speed that is exactly 0 (and has friction) */
+    const int at_rest = (d->f_v > 0 && d->v == 0.0) || (d->f_w > 0 && d->omega == 0.0);
+    if (at_rest || c->inductive) {
+        s_t = sin(t);
+        c_t = cos(t);
+    }
     g->t = t;
     g->s[0] = d->x;
     g->s[1] = d->y;
@@ -345,7 +350,7 @@ static void begin_segment(const ModelData *d, const StepCtx *c, double t, Segmen
     quasi_static_currents(d, c->uR, c->uL, d->v, d->omega, &qR, &qL);
     iR = c->inductive ? d->i_R : qR;
     iL = c->inductive ? d->i_L : qL;
-    forces_at_rest(d, s_t, c_t, iR, iL, &Fv, &Mw);
+    if (at_rest) forces_at_rest(d, s_t, c_t, iR, iL, &Fv, &Mw);
     decide_mode(d->v, d->f_v, Fv, &g->m.sv, &g->m.stuck_v);
     decide_mode(d->omega, d->f_w, Mw, &g->m.sw, &g->m.stuck_w);
     if (c->inductive) {
