@@ -419,8 +419,11 @@ static void rk4(const ModelData *d, const StepCtx *c, const Segment *g, double h
     for (j = 0; j < 5; j++) out->s[j] = s[j];
     out->ehR = ehR;
     out->ehL = ehL;
-    end_currents(d, c, out);
-    forces_at_rest(d, s1, c1, out->iR, out->iL, &out->Fv, &out->Mw);
+    /* the currents and the forces at rest at the end: for the state (L_a > 0) and the stick test */
+    if (c->inductive || g->m.stuck_v || g->m.stuck_w) {
+        end_currents(d, c, out);
+        forces_at_rest(d, s1, c1, out->iR, out->iL, &out->Fv, &out->Mw);
+    }
 }
 
 /* Event function of speed j (3: v, 4: omega) at a segment end: > 0 while the mode holds.
