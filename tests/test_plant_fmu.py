@@ -208,11 +208,17 @@ def test_the_kernel_cache_goes_to_a_private_directory_where_the_package_is_read_
 
 
 def test_cli_build_fmu(tmp_path, capsys):
+    """It builds both FMUs and says what it built: FMI version, model version, each platform."""
     from wmr_cosim.cosim.cli import main
 
     assert main(["build-fmu", "--out", str(tmp_path)]) == 0
-    assert "valid FMI 2.0" in capsys.readouterr().out
-    assert (tmp_path / "WMRPlant.fmu").is_file()
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith(f"{tmp_path / 'WMRPlant.fmu'}  (valid FMI 2.0 co-simulation, WMRPlant 1.1, binaries: linux64 (")
+    assert lines[1].startswith(f"{tmp_path / 'WMRPlant-fmi3.fmu'}  (valid FMI 3.0 co-simulation, WMRPlant 1.1")
+    assert "glibc >= 2.17" in lines[0] and re.fullmatch(r"built in \d+\.\d s", lines[2])
+    assert (tmp_path / "WMRPlant.fmu").is_file() and (tmp_path / "WMRPlant-fmi3.fmu").is_file()
+    assert main(["build-fmu", "--out", str(tmp_path), "--platforms", "linux64,beos"]) == 2  # one line, nothing built
+    assert "cannot build 'beos' here" in capsys.readouterr().err
 
 
 @pytest.mark.skipif(shutil.which("cmake") is None, reason="cmake not installed (fmpy compile builds with CMake)")
@@ -675,6 +681,20 @@ def test_null_pointers_do_not_crash(raw):
     assert d.fmi2GetFMUstate(raw.c, None) == ERROR
     assert d.fmi2SetFMUstate(raw.c, None) == ERROR
     assert d.fmi2DoStep(None, 0.0, 1e-3, 1) == ERROR
+
+
+def test_unavailable_status_is_a_discard_not_an_error(raw):
+    """fmi2GetStatus of a kind that is not available: fmi2Discard, logged (only with logging on)
+    at that level in logStatusDiscard, never as an error."""
+    d = raw.dll
+    for f in (d.fmi2SetupExperiment(raw.c, 0, 0.0, 0.0, 0, 0.0), d.fmi2EnterInitializationMode(raw.c),
+              d.fmi2ExitInitializationMode(raw.c)):
+        assert f == OK
+    value = c_int(-1)
+    assert d.fmi2GetStatus(raw.c, 0, byref(value)) == 2 and raw.messages == []  # fmi2DoStepStatus
+    assert d.fmi2SetDebugLogging(raw.c, 1, 0, None) == OK
+    assert d.fmi2GetStatus(raw.c, 0, byref(value)) == 2
+    assert [st for st, _ in raw.messages] == [2] and "not available" in raw.last()
 
 
 def test_wrong_guid_or_model_exchange_is_refused(fmu_path):
