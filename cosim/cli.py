@@ -13,8 +13,9 @@ Commands:
   export-log convert a run's CAN log to another format (.mf4, .asc, .blf, .log, .log.gz)
   review     a CAN capture (candump .log/.log.gz, .asc, .blf, .mf4: can0, vcan0, a run's log) as a Rerun recording
   handshake  the scenario digest a real-time node announces (for a foreign ECU's HELLO frame)
-  build-fmu  build and validate the WMRPlant FMU (--can-bus N: the WMRCanBus LS-BUS Bus
-             Simulation FMU; --can-example: it with two example Network FMUs, docs/lsbus.md)
+  build-fmu  build and validate the WMRPlant FMUs (FMI 2.0 and 3.0; --can-bus N: the WMRCanBus
+             LS-BUS Bus Simulation FMU; --can-example: it with two example Network FMUs)
+  export-ssp the scenario's plants as an SSP 1.0 package (FMUs, parameter sets, connections)
 
 Exit codes: 0 done; 1 bus-load over its limit, an invalid FMU (build-fmu), a run that
 finished but a robot never received a valid command or (real time) lost its controller
@@ -141,16 +142,24 @@ def _positive(text: str) -> float:
 def _cmd_build_fmu(args: argparse.Namespace) -> int:
     if args.can_bus is not None or args.can_example:
         return _cmd_build_lsbus(args)
-    from wmr_cosim.plant_fmus.build import build_fmu, validate
+    import time
 
-    path = build_fmu(Path(args.out), force=args.force)  # one line (BuildOutputError) for a file as --out
-    problems = validate(path)
-    if problems:
+    from wmr_cosim.plant_fmus.build import build_all, describe_build, validate
+
+    t0 = time.monotonic()
+    # one line (BuildOutputError, PlatformError) for a file as --out or a platform that cannot be built here
+    paths = build_all(Path(args.out), force=args.force, platforms=args.platforms)
+    rc = 0
+    for path in paths:
+        problems = validate(path)
         for p in problems:
-            print(f"validation: {p}", file=sys.stderr)
-        return 1
-    print(f"{path}  (valid FMI 2.0 co-simulation FMU)")
-    return 0
+            print(f"validation: {path.name}: {p}", file=sys.stderr)
+        if problems:
+            rc = 1
+            continue
+        print(f"{path}  (valid {describe_build(path)})")
+    print(f"built in {time.monotonic() - t0:.1f} s")
+    return rc
 
 
 def _cmd_build_lsbus(args: argparse.Namespace) -> int:
@@ -324,6 +333,20 @@ def _cmd_study(args: argparse.Namespace) -> int:
     print(f"{args.out}/report.md written ({m['wall_s']:.0f} s): {m['answer']}")
     for k, ok in m["verdicts"].items():
         print(f"  {'PASS' if ok else 'MISS'}: {k}")
+    return 0
+
+
+def _cmd_export_ssp(args: argparse.Namespace) -> int:
+    from .scenario import load_scenario
+    from .ssp import NOT_IN_SSP, export_ssp
+
+    sc = load_scenario(args.scenario)
+    path = export_ssp(sc, Path(args.out))
+    names = ", ".join(rb.name for rb in sc.robots)
+    print(f"{path}  (SSP 1.0: {len(sc.robots)} WMRPlant FMI 2.0 components ({names}) with their parameter sets, "
+          f"{len(sc.robots) * 11} system connectors (u_R, u_L in; x ... i_L out), default experiment 0 to "
+          f"{sc.run.duration:g} s, communication step {sc.run.dt:g} s)")
+    print(NOT_IN_SSP)
     return 0
 
 
@@ -547,9 +570,18 @@ def build_parser() -> argparse.ArgumentParser:
                      help="the three values alone, DIGEST ROBOTS DT, as a foreign node's arguments (examples/c_node)")
     p.set_defaults(func=_cmd_handshake)
 
-    p = sub.add_parser("build-fmu", help="build and validate DIR/WMRPlant.fmu (or the LS-BUS FMUs)")
+    p = sub.add_parser("export-ssp", help="the scenario's plants as an SSP 1.0 package (FMUs, parameter sets, connections)")
+    p.add_argument("scenario", help="scenario TOML file")
+    p.add_argument("--out", required=True, metavar="FILE.ssp", help="the SSP to write (replaced atomically)")
+    p.set_defaults(func=_cmd_export_ssp)
+
+    p = sub.add_parser("build-fmu", help="build and validate DIR/WMRPlant.fmu (FMI 2.0) and DIR/WMRPlant-fmi3.fmu "
+                       "(FMI 3.0), or the LS-BUS FMUs")
     p.add_argument("--out", default="build", help="output directory (default: build)")
     p.add_argument("--force", action="store_true", help="rebuild even if sources are unchanged")
+    p.add_argument("--platforms", default=None, metavar="LIST",
+                   help="binaries to build, comma-separated: this machine's platform (e.g. linux64) and win64 "
+                        "(mingw-w64); default: this machine's")
     p.add_argument("--can-bus", type=int, metavar="N", help="build DIR/WMRCanBus.fmu, the FMI-LS-BUS CAN FD Bus "
                    "Simulation FMU with terminals Node1..NodeN, instead of the plant")
     p.add_argument("--can-bus-clock", choices=("countdown", "triggered"), default="countdown",
@@ -565,11 +597,11 @@ def build_parser() -> argparse.ArgumentParser:
 # locks and temporary files are removed (the controller process keeps the default: its parent,
 # `run --realtime`, stops it)
 _SIGTERM_UNWINDS = ("run", "resume", "paper", "study", "plant", "sweep", "compare", "export-log", "build-fmu",
-                    "review")
+                    "review", "export-ssp")
 
 
 def _left_behind(command: str) -> str:
-    if command in ("compare", "export-log", "build-fmu", "review"):
+    if command in ("compare", "export-log", "build-fmu", "review", "export-ssp"):
         return "nothing partial is left, earlier files are untouched"
     return "unfinished run removed (a checkpoint stays for resume), earlier results are untouched"
 

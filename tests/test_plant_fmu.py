@@ -59,7 +59,10 @@ def test_fmu_is_a_source_code_fmu_with_a_binary(fmu_path):
     listed = re.findall(r'<File name="([^"]+)"', xml)
     assert sorted(listed) == ["fmi2.c", "model.c"]
     assert all(f"sources/{f}" in names for f in listed)
-    assert xml == (PKG / "modelDescription.xml").read_text()
+    # the shipped description is the source one with the build's generationDateAndTime
+    stamped = re.findall(r'\n\s*generationDateAndTime="(\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ)"', xml)
+    assert len(stamped) == 1
+    assert re.sub(r'\n\s*generationDateAndTime="[^"]*"', "", xml) == (PKG / "modelDescription.xml").read_text()
 
 
 def test_fmpy_validation_reports_no_problem(fmu_path):
@@ -205,16 +208,24 @@ def test_the_kernel_cache_goes_to_a_private_directory_where_the_package_is_read_
 
 
 def test_cli_build_fmu(tmp_path, capsys):
+    """It builds both FMUs and says what it built: FMI version, model version, each platform."""
     from wmr_cosim.cosim.cli import main
 
     assert main(["build-fmu", "--out", str(tmp_path)]) == 0
-    assert "valid FMI 2.0" in capsys.readouterr().out
-    assert (tmp_path / "WMRPlant.fmu").is_file()
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith(f"{tmp_path / 'WMRPlant.fmu'}  (valid FMI 2.0 co-simulation, WMRPlant 1.1, binaries: linux64 (")
+    assert lines[1].startswith(f"{tmp_path / 'WMRPlant-fmi3.fmu'}  (valid FMI 3.0 co-simulation, WMRPlant 1.1")
+    assert "glibc >= 2.17" in lines[0] and re.fullmatch(r"built in \d+\.\d s", lines[2])
+    assert (tmp_path / "WMRPlant.fmu").is_file() and (tmp_path / "WMRPlant-fmi3.fmu").is_file()
+    assert main(["build-fmu", "--out", str(tmp_path), "--platforms", "linux64,beos"]) == 2  # one line, nothing built
+    assert "cannot build 'beos' here" in capsys.readouterr().err
 
 
-@pytest.mark.skipif(shutil.which("cmake") is None, reason="cmake not installed")
+@pytest.mark.skipif(shutil.which("cmake") is None, reason="cmake not installed (fmpy compile builds with CMake)")
 def test_sources_compile_with_fmpys_own_builder(fmu_path, tmp_path):
-    """A real source-code FMU: fmpy's CMake builder compiles sources/ from <SourceFiles>."""
+    """A real source-code FMU: fmpy's CMake builder (`fmpy compile`) compiles sources/ from
+    <SourceFiles>; the rebuilt binary steps bit for bit as the shipped one (through reversals:
+    u_sines reverses v and omega in 5 s)."""
     from fmpy import extract
     from fmpy.build import build_platform_binary
 
@@ -225,9 +236,9 @@ def test_sources_compile_with_fmpys_own_builder(fmu_path, tmp_path):
     assert (unzipped / "binaries" / "linux64" / "WMRPlant.so").is_file()
     rebuilt = Path(shutil.make_archive(str(tmp_path / "rebuilt"), "zip", unzipped))
     rebuilt = rebuilt.rename(rebuilt.with_suffix(".fmu"))
-    a = run_fmu(fmu_path, {"L_a": 1e-3}, n=500)
-    b = run_fmu(rebuilt, {"L_a": 1e-3}, n=500)
-    assert np.allclose(a, b, rtol=1e-12, atol=0)
+    a = run_fmu(fmu_path, {"L_a": 1e-3}, n=5000)
+    b = run_fmu(rebuilt, {"L_a": 1e-3}, n=5000)
+    assert np.array_equal(a, b) and np.count_nonzero(np.diff(np.sign(a[:, IDX["v"]]))) >= 2
 
 
 # =============================================================================
@@ -399,8 +410,10 @@ def energy_terms(fmu_path, params, T=3.0, dt=1e-4) -> dict[str, float]:
 
 @pytest.mark.parametrize("params,tol", [
     pytest.param({"k_b": 0.2639, "f_v": 0.0, "f_w": 0.0}, 1e-6, id="viscous"),  # trapezoid O(dt^2): ~1e-7
-    pytest.param({"k_b": 0.2639}, 1e-4, id="coulomb"),  # kinks, sign chattering: ~1e-5
-    pytest.param({"k_b": 0.2639, "L_a": 1e-3}, 5e-4, id="coulomb+L_a"),  # + first-order current update: ~1e-4
+    # reversals and sticking located inside the substeps: the trapezoid's O(dt^2) again, ~6e-9
+    # (1.6e-5 when sign(v) switched inside a substep)
+    pytest.param({"k_b": 0.2639}, 1e-7, id="coulomb"),
+    pytest.param({"k_b": 0.2639, "L_a": 1e-3}, 1e-5, id="coulomb+L_a"),  # + first-order current update: ~7e-7
 ])
 def test_energy_balance(fmu_path, params, tol):
     """u i = r_a i^2 + friction + disturbance + d/dt(KE + L_a i^2/2), integrated over a
@@ -419,29 +432,24 @@ def test_energy_balance_with_the_papers_motor_constants(fmu_path):
     electric = E["electric"] - E["copper"] - E["back_emf"]
     mechanical = E["shaft"] - E["friction"] - E["disturbance"] - E["d_kinetic"]
     assert abs(electric) <= 1e-12 * E["electric_abs"]  # L_a = 0: algebraic, exact per sample
-    assert abs(mechanical) <= 1e-4 * E["shaft"]
+    assert abs(mechanical) <= 1e-6 * E["shaft"]  # measured 2.6e-8
     assert E["shaft"] / E["back_emf"] == pytest.approx(0.2639 / 0.019, rel=1e-9)
 
 
 def test_inductance_to_zero_converges(fmu_path):
-    """Max difference to the L_a = 0 run (same 1 ms steps, default h_max).  Without
-    Coulomb friction it falls like L_a; with it, down to the sign-chattering floor
-    O(h_max f_v / m) that even a 1e-13 perturbation of the L_a = 0 run reaches."""
+    """Max difference to the L_a = 0 run (same 1 ms steps, default h_max): it falls like L_a,
+    with Coulomb friction too (its reversals and sticking are located inside the substeps; with
+    sign(v) switching inside them the difference stopped at a floor of one substep's Coulomb
+    deceleration, h_max f_v / m = 1.3e-3). Measured 5.4e-6 (5.3e-6 with Coulomb) at 1e-6 H."""
     for coulomb in (False, True):
         params = {} if coulomb else {"f_v": 0.0, "f_w": 0.0}
         base = run_fmu(fmu_path, {**params, "L_a": 0.0}, n=3000)
         errs = np.array([np.abs(run_fmu(fmu_path, {**params, "L_a": La}, n=3000) - base)[:, :5].max()
                          for La in (1e-2, 1e-3, 1e-4, 1e-5, 1e-6)])
-        if not coulomb:
-            assert np.all(np.diff(errs) < 0)
-            ratios = errs[1:] / errs[:-1]
-            assert np.all(ratios[2:] < 0.12), errs   # proportional to L_a once tau_e << h_max
-            assert errs[-1] < 1e-5
-        else:
-            assert np.all(np.diff(errs[:3]) < 0) and errs[3] < errs[1]
-            p = PlantParams()
-            floor = p.h_max * max(p.f_v / p.m, p.f_w / p.J)  # one substep of Coulomb deceleration
-            assert errs[-1] < 2 * floor, errs
+        assert np.all(np.diff(errs) < 0), errs
+        ratios = errs[1:] / errs[:-1]
+        assert np.all(ratios[2:] < 0.12), errs   # proportional to L_a once tau_e << h_max
+        assert errs[-1] < 1e-5, errs
 
 
 @pytest.mark.parametrize("h_max", [1e-4, 1e-2])
@@ -673,6 +681,20 @@ def test_null_pointers_do_not_crash(raw):
     assert d.fmi2GetFMUstate(raw.c, None) == ERROR
     assert d.fmi2SetFMUstate(raw.c, None) == ERROR
     assert d.fmi2DoStep(None, 0.0, 1e-3, 1) == ERROR
+
+
+def test_unavailable_status_is_a_discard_not_an_error(raw):
+    """fmi2GetStatus of a kind that is not available: fmi2Discard, logged (only with logging on)
+    at that level in logStatusDiscard, never as an error."""
+    d = raw.dll
+    for f in (d.fmi2SetupExperiment(raw.c, 0, 0.0, 0.0, 0, 0.0), d.fmi2EnterInitializationMode(raw.c),
+              d.fmi2ExitInitializationMode(raw.c)):
+        assert f == OK
+    value = c_int(-1)
+    assert d.fmi2GetStatus(raw.c, 0, byref(value)) == 2 and raw.messages == []  # fmi2DoStepStatus
+    assert d.fmi2SetDebugLogging(raw.c, 1, 0, None) == OK
+    assert d.fmi2GetStatus(raw.c, 0, byref(value)) == 2
+    assert [st for st, _ in raw.messages] == [2] and "not available" in raw.last()
 
 
 def test_wrong_guid_or_model_exchange_is_refused(fmu_path):
