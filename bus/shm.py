@@ -211,7 +211,7 @@ class ShmHost:
 class ShmBus(can.BusABC):
     """A python-can bus on ``shm://NAME`` (module docstring). CAN FD, 11- and 29-bit IDs."""
 
-    timed_recv_ends = True  # recv(timeout) returns at its timeout (cosim.clocks.selectable)
+    timed_recv_ends = True  # recv(timeout) returns at its timeout (cosim.hil.wallclock.selectable)
 
     def __init__(self, channel: str, receive_own_messages: bool = False, spin_s: float = SPIN_S,
                  can_filters=None, **kwargs):

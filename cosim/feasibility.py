@@ -27,7 +27,7 @@ from wmr_cosim.bus.load import LoadTable, load_table
 from wmr_cosim.bus.timing import frame_time_ns
 from wmr_cosim.bus.topology import segments
 
-from .assembly import make_catalog, node_timing
+from .parts import make_catalog, node_timing
 
 __all__ = ["scenario_load_table", "bus_load_tables", "StepCycle", "step_cycle", "step_cycles", "check_feasible", "memory_limit", "weights_on_bus"]
 

@@ -31,7 +31,7 @@ its blueprint shows them too; ``<r>`` is the robot's name):
     /bus/weight_exchange/<r>    Scalars as points, 2 series: frames, and ms from first to last frame, of each
                                 NN-weight array (at its last frame)
     /bus/exchange_log           TextLog: one row per weight array: sender, seq, format, frames, and whether it
-                                reassembles and verifies (`bus.weights.WeightReceiver`: CRC, delta base)
+                                reassembles and verifies (the nodes' compiled receiver, `bus.compiled.weights_rx`: CRC, delta base)
     /bus/exchange_counts        Scalars, 4 series, cumulative: key-frames, deltas, arrays verified, not verified
     /bus/unknown_log            TextLog: every frame the DBC does not know or rejects (the first 10 000)
     /events                     TextLog: HELLO announcements (digest, robots, dt; checked against --scenario's),
@@ -56,7 +56,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from wmr_cosim.bus.capture import CaptureFrame, read_capture
+from wmr_cosim.bus.capture import read_capture
 from wmr_cosim.bus.catalog import HB_STATES, SENSOR_FIELDS, Catalog
 from wmr_cosim.bus.timing import frame_time
 from wmr_cosim.errors import UserError
@@ -399,17 +399,20 @@ def _bus_series(o: _Out, d: dict, window: float, scenario, colors) -> None:
 
 
 def _weights(robots: dict, names: dict, cat: Catalog, secoc=None):
-    """Each sender's weight arrays through a `WeightReceiver` of that sender: rows for the exchange
+    """Each sender's weight arrays through a receiver of that sender (the nodes' compiled one): rows for the exchange
     log, cumulative counts, and (frames, ms first -> last frame) per array. `secoc`: authenticated
     arrays (a scenario with [security] auth, its key file): MAC and freshness checked first."""
-    from wmr_cosim.bus.weights import DESCRIPTOR_BYTES, FMT_NAMES, WeightReceiver
+    from wmr_cosim.bus.compiled.weights import make_weight_mac
+    from wmr_cosim.bus.compiled.weights_rx import make_outcomes, make_receiver, outcome_rows, receiver_feed
+    from wmr_cosim.bus.weights import DESCRIPTOR_BYTES, FMT_NAMES
+
+    K = make_weight_mac(secoc)
 
     rows, points, decisions = [], {}, []
     P = secoc.weight_prefix_bytes if secoc is not None else 0  # the descriptor follows the MAC prefix
     for k, r in sorted(robots.items()):
         if not r.wseg_data:
             continue
-        fid = cat.frame_id("weight", k)
         shape, fmt_of, first_t = None, {}, {}
         for t, data in zip(r.wseg_t, r.wseg_data):
             h = cat.decode_segment_header(data)
@@ -422,14 +425,16 @@ def _weights(robots: dict, names: dict, cat: Catalog, secoc=None):
                 fmt_of.setdefault(h["seq"], fmt)
                 if shape is None and fmt in FMT_NAMES and cols and rows_:
                     shape = (rows_, cols)
-        rx = WeightReceiver([k], shape or (1, 1), catalog=cat, secoc=secoc)
-        seen: list = []
-        rx.on_outcome = lambda s, seq, n, outcome: seen.append((seq, n, outcome))
+        rcfg, R = make_receiver([k], shape or (1, 1), catalog=cat, secoc=secoc)
+        O = make_outcomes(4)
         pts = []
         for t, data in zip(r.wseg_t, r.wseg_data):
-            before = len(seen)
-            rx.feed(CaptureFrame(t, fid, False, True, True, False, False, False, data))
-            for seq, n, outcome in seen[before:]:
+            buf = np.zeros(64, np.uint8)
+            n_b = min(len(data), 64)
+            buf[:n_b] = np.frombuffer(bytes(data[:n_b]), np.uint8)
+            O.n[:] = 0
+            receiver_feed(R, rcfg, 0, buf, np.int64(n_b), O, K)
+            for _sender, seq, n, outcome in outcome_rows(O):
                 fmt = FMT_NAMES.get(fmt_of.get(seq), "format unknown")
                 kind = "key-frame" if fmt in ("float16", "float32") else "delta" if fmt.startswith("delta") else fmt
                 ms = (t - first_t.get(seq, t)) * 1e3

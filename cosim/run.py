@@ -37,11 +37,10 @@ from .checkpoint import (
     read_pointer,
     verify_log_prefix,
 )
-from .engine import Cosimulation
+from .step.lockstep import Cosimulation
 from .records.metrics import (
     bus_metrics,
     consensus_spread,
-    node_rejects,
     robot_metrics,
     run_metrics,
 )
@@ -96,11 +95,11 @@ def lockstep_metrics(sim: Cosimulation) -> dict:
             sampler.trace, r, z_max=node.z_max, violations=node.counts["barrier_violations"], W=node.ctrl.W,
             u_peak=sampler.u_peak[r], i_peak=sampler.i_peak[r], duration=duration,
             u_applied_peak=sampler.u_applied_peak[r], commands_applied=sim.k - int(s.bridge.misses[r]))
-    bus = bus_metrics(s.sched, s.bridge, node_rejects(s.cat.rejects.as_dict(), nodes),
+    bus = bus_metrics(s.sched, s.bridge, sim.rejected_frames(),
                       weight_exchanges=sum(n.counts["weight_exchanges"] for n in nodes),
                       weight_arrays_accepted=int(sum(n.counts["weight_arrays_accepted"] for n in nodes)))
     return run_metrics(sc, steps=sim.k, dt=sim.dt, robots=robots, consensus=consensus_spread([n.ctrl.W for n in nodes]),
-                       bus=bus, wall_s=sim.wall_s, faults=s.fault_report())
+                       bus=bus, wall_s=sim.wall_s, faults=sim.fault_report())
 
 
 def _link_or_copy(src: Path, dst: Path) -> None:
@@ -126,6 +125,7 @@ def _finish(sim: Cosimulation, sc: Scenario, stage: Path | None, out_dir: Path, 
     None; `carry`: the checkpoint directory whose bus log and scenario are the run's), then swap
     it in as `out_dir`."""
     s = sim.system
+    s.sync_records()
     metrics = lockstep_metrics(sim)
     kn = knowledge_of(sim) if sc.run.learning != "static" else None
     final = {"k": np.array(sim.k), "y": s.y.copy(), "W": np.stack([nd.ctrl.W for nd in s.nodes]),
@@ -134,7 +134,7 @@ def _finish(sim: Cosimulation, sc: Scenario, stage: Path | None, out_dir: Path, 
         final[f"fmu_state_{r}"] = np.frombuffer(p.get_state_bytes(), dtype=np.uint8)
     orbits = s.sampler.orbits(sc.run.duration)
     extras = s.sampler.fault_series()
-    events = s.all_events()
+    events = sim.all_events()
     trace = s.sampler.trace
     sim.close()
     if stage is None:

@@ -626,10 +626,10 @@ def _check_controller(c: ControllerParams, given: Any, run: RunConfig) -> Contro
 
 def _check_weight_stream(c: ControllerParams, b: BusConfig) -> None:
     """Cooperative runs send each robot's (neurons, 2) weight array: the stream must carry that shape."""
-    from wmr_cosim.bus.weights import WeightSender
+    from wmr_cosim.bus.weights import check_sender
 
     try:
-        WeightSender(0, (c.rbf.size, 2), "float16" if b.weight_encoding == "delta" else b.weight_encoding)
+        check_sender(0, (c.rbf.size, 2), "float16" if b.weight_encoding == "delta" else b.weight_encoding)
     except ValueError as exc:
         raise ScenarioError("controller.rbf.n", f"{c.rbf.size} centres cannot be exchanged over the bus "
                                                 f"({exc}); use fewer centres or run.learning = \"decentralized\"")

@@ -25,11 +25,11 @@ from wmr_cosim.bus import gen_dbc
 from wmr_cosim.bus.catalog import DBC_PATH, SECURED_DBC_PATH, Catalog
 from wmr_cosim.bus.load import load_table
 from wmr_cosim.bus.secoc import KeyFileError, SecOC, load_key
-from wmr_cosim.bus.weights import WeightReceiver, WeightSender
+from oracles.weights import WeightReceiver, WeightSender
 from wmr_cosim.cosim import cli
-from wmr_cosim.cosim.bridge import PlantBridge
-from wmr_cosim.cosim.clocks import LockstepClock
-from wmr_cosim.cosim.engine import Cosimulation
+from oracles.bridge import PlantBridge
+from oracles.clocks import LockstepClock
+from wmr_cosim.cosim.step.lockstep import Cosimulation
 from wmr_cosim.cosim.faults import ORIGIN_INJECT
 from wmr_cosim.cosim.run import fit_window
 from wmr_cosim.cosim.scenario import ScenarioError, load_scenario

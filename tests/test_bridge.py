@@ -17,7 +17,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from wmr_cosim.bus.catalog import Catalog
-from wmr_cosim.cosim.bridge import PlantBridge
+from oracles.bridge import PlantBridge
 
 DT = 0.002
 NAMES = ["robot1", "robot2", "robot3"]

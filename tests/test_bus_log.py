@@ -11,7 +11,7 @@ import pytest
 
 from wmr_cosim.bus.catalog import DBC_PATH, Catalog
 from wmr_cosim.bus.log import SUFFIXES, open_logger, open_reader
-from wmr_cosim.bus.weights import WeightSender
+from oracles.weights import WeightSender
 
 ROOT = Path(__file__).resolve().parents[1]
 CAT = Catalog()

@@ -11,8 +11,8 @@ import random
 
 from hypothesis import given, strategies as st
 
-from wmr_cosim.bus.network import BusNetwork
-from wmr_cosim.bus.timing import BusScheduler
+from oracles.network import BusNetwork
+from oracles.timing import BusScheduler
 
 STEP = 2_000_000
 

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from wmr_cosim.bus.timing import BusScheduler, fd_length, frame_bits, frame_bits_split, frame_time, frame_time_ns
+from wmr_cosim.bus.timing import fd_length, frame_bits, frame_bits_split, frame_time, frame_time_ns
+
+from oracles.timing import BusScheduler
 
 US = 1e-6
 

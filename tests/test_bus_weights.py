@@ -13,10 +13,8 @@ import numpy as np
 import pytest
 
 from wmr_cosim.bus.catalog import DBC_PATH, Catalog
-from wmr_cosim.bus.weights import (
-    DESCRIPTOR_BYTES, ENCODINGS, WEIGHT_REJECT_REASONS, WeightReceiver, WeightSender, delta_frames, full_frames,
-    worst_case_frames,
-)
+from wmr_cosim.bus.weights import DESCRIPTOR_BYTES, ENCODINGS, WEIGHT_REJECT_REASONS, delta_frames, full_frames, worst_case_frames
+from oracles.weights import WeightReceiver, WeightSender
 
 SHAPE = (2160, 2)
 CAT = Catalog()

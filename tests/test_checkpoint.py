@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import wmr_cosim.cosim.engine as master
+import wmr_cosim.cosim.step.lockstep as master
 from wmr_cosim.cosim.checkpoint import CheckpointError, read_pointer
 from wmr_cosim.cosim.run import fit_window, resume_run, run_scenario
 from wmr_cosim.cosim.scenario import load_scenario

@@ -20,8 +20,8 @@ from wmr_cosim.bus.compiled.fec import fec_parity, make_fec, parity_count
 from wmr_cosim.bus.compiled.frames import from_messages
 from wmr_cosim.bus.compiled.weights import load_state, make_sender, state
 from wmr_cosim.bus.fec import parity_count as py_parity_count
-from wmr_cosim.bus.fec import parity_frames
-from wmr_cosim.bus.weights import WeightSender
+from oracles.fec import parity_frames
+from oracles.weights import WeightSender
 
 
 class ParitySender:

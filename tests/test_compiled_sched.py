@@ -24,8 +24,9 @@ from hypothesis import given, settings, strategies as st
 
 from wmr_cosim.bus.compiled import sched as cs
 from wmr_cosim.bus.compiled.sched_stats import per_bus_dict, stats_dict
-from wmr_cosim.bus.network import BusNetwork
-from wmr_cosim.bus.timing import BusScheduler, frame_time_ns
+from oracles.network import BusNetwork
+from wmr_cosim.bus.timing import frame_time_ns
+from oracles.timing import BusScheduler
 
 SYNC = 0x010
 KINDS = {SYNC: "sync", **{0x020 + r: "command" for r in range(4)}, **{0x080 + r: "sensor" for r in range(4)},

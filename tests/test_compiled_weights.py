@@ -24,7 +24,8 @@ from wmr_cosim.bus.compiled.weights import (
     E_ENTRIES, E_F16_RANGE, E_FULL, E_NONFINITE, E_OK, E_SHAPE, S_FORCE_KEY, load_state, make_receiver, make_sender,
     make_weight_mac, sender_encode, sender_force_keyframe, state,
 )
-from wmr_cosim.bus.weights import WeightReceiver, WeightSender, float16_stream
+from wmr_cosim.bus.weights import float16_stream
+from oracles.weights import WeightReceiver, WeightSender
 
 
 def smooth(rng: np.random.Generator, shape=SHAPE, scale=3.0) -> np.ndarray:

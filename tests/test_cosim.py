@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from wmr_cosim.cosim.direct import direct_closed_loop
-from wmr_cosim.cosim.engine import Cosimulation
+from wmr_cosim.cosim.step.lockstep import Cosimulation
 from wmr_cosim.cosim.run import fit_window, run_scenario
 from wmr_cosim.cosim.scenario import load_scenario
 from wmr_cosim.cosim.records.trace import Trace

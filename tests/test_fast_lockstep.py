@@ -20,7 +20,7 @@ from cantools.logreader import Parser
 
 from wmr_cosim.bus.catalog import DBC_PATH
 from wmr_cosim.bus.log import WRITE_FRAMES, CandumpWriter, open_reader
-from wmr_cosim.cosim.engine import Cosimulation
+from wmr_cosim.cosim.step.lockstep import Cosimulation
 from wmr_cosim.cosim.run import fit_window, lockstep_metrics
 from wmr_cosim.cosim.scenario import load_scenario
 

@@ -15,11 +15,12 @@ import numpy as np
 import pytest
 
 from wmr_cosim.bus.catalog import Catalog
-from wmr_cosim.bus.timing import BusScheduler
-from wmr_cosim.bus.weights import WeightReceiver, WeightSender
-from wmr_cosim.bus.fec import ErasureDecoder, parity_count, parity_frames
+from oracles.timing import BusScheduler
+from oracles.weights import WeightReceiver, WeightSender
+from wmr_cosim.bus.fec import parity_count
+from oracles.fec import ErasureDecoder, parity_frames
 from wmr_cosim.cosim.faults import Babble, FaultConfig, ForeignWeights, KindRates, KindSteps, Silence
-from wmr_cosim.cosim.engine import Cosimulation
+from wmr_cosim.cosim.step.lockstep import Cosimulation
 from wmr_cosim.cosim.records.metrics import consensus_spread
 from wmr_cosim.cosim.run import lockstep_metrics
 from wmr_cosim.cosim.run import fit_window

@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 from conftest import examples, run_cli
 from wmr_cosim.bus.timing import frame_time_ns
 from wmr_cosim.bus.url import BusURLError
-from wmr_cosim.cosim.engine import Cosimulation
+from wmr_cosim.cosim.step.lockstep import Cosimulation
 from wmr_cosim.cosim.feasibility import check_feasible, memory_limit, scenario_load_table, step_cycle
 from wmr_cosim.cosim.records.sampler import Sampler
 from wmr_cosim.cosim.scenario import ScenarioError, load_scenario, parse_scenario

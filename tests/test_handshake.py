@@ -266,7 +266,7 @@ def test_the_handshake_command_prints_labelled_values_json_and_bare_arguments(tm
     data, path = _base(tmp_path)
     for dotted in EXCLUDED:
         section, key = dotted.split(".")
-        data[section].pop(key, None)
+        data.get(section, {}).pop(key, None)
     blob = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False, ensure_ascii=False)
     digest = hashlib.sha256(b"wmr-cosim handshake 1\n" + blob.encode()).digest()[:8][::-1].hex()  # little endian
     n, dt = len(data["robots"]), data["run"]["dt"]

@@ -31,7 +31,7 @@ from wmr_cosim.bus.catalog import Catalog
 from wmr_cosim.controller import Knowledge, save_knowledge
 from wmr_cosim.controller.params import RBFSpec
 from wmr_cosim.cosim import cli
-from wmr_cosim.cosim.engine import Cosimulation
+from wmr_cosim.cosim.step.lockstep import Cosimulation
 from wmr_cosim.cosim.run import fit_window
 from wmr_cosim.cosim.scenario import load_scenario
 

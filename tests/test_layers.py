@@ -9,6 +9,8 @@ functions (a deferred import is still a dependency). The rules (docs/design.md):
   `plant_fmus.build` (the FMU build helpers) and the leaves;
 * `cosim.records` (trace, sampler, metrics, recorder, plots, run directory) never imports
   an engine, a clock, the assembly, or the orchestration above them;
+* `cosim.parts` (scenario -> numbers) imports only `bus`, the leaves, the scenario and its faults;
+* no module imports the tests' Python oracles (tests/oracles);
 * `cosim.step` (the compiled step) never imports the real-time processes (`cosim.hil`) or the
   studies (`cosim.studies`), and `cosim.hil` never imports the studies;
 * nothing imports the CLI;
@@ -26,7 +28,7 @@ FOLDERS = {"wmr_cosim": ROOT / "wmr_cosim", "wmr_cosim.plant_fmus": ROOT / "plan
            "wmr_cosim.controller": ROOT / "controller", "wmr_cosim.bus": ROOT / "bus",
            "wmr_cosim.cosim": ROOT / "cosim", "wmr_cosim.lsbus_fmus": ROOT / "lsbus_fmus"}
 LEAVES = {"wmr_cosim.errors", "wmr_cosim.timebase"}
-ABOVE_RECORDS = {"engine", "clocks", "assembly", "run", "checkpoint", "cli", "bridge", "node", "faults", "scenario",
+ABOVE_RECORDS = {"assembly", "parts", "run", "checkpoint", "cli", "faults", "scenario",
                  "step", "hil", "studies"}  # the compiled step, the real-time processes, the studies: packages
 
 
@@ -91,14 +93,38 @@ def _layer(mod: str) -> str:
 
 
 def test_the_modules_are_found():
-    assert {"wmr_cosim.cosim.engine", "wmr_cosim.cosim.assembly", "wmr_cosim.cosim.bridge",
-            "wmr_cosim.cosim.records.rundir", "wmr_cosim.bus.fec", "wmr_cosim.controller.telemetry",
-            "wmr_cosim.errors", "wmr_cosim.timebase", "wmr_cosim.cosim.hil.realtime",
-            "wmr_cosim.cosim.studies.sweep", "wmr_cosim.bus.compiled.frames"} <= set(MODULES)
+    assert {"wmr_cosim.cosim.step.lockstep", "wmr_cosim.cosim.step.node", "wmr_cosim.cosim.step.bridge",
+            "wmr_cosim.cosim.assembly", "wmr_cosim.cosim.parts", "wmr_cosim.cosim.hil.engine",
+            "wmr_cosim.cosim.hil.wallclock", "wmr_cosim.cosim.records.rundir", "wmr_cosim.bus.fec",
+            "wmr_cosim.controller.telemetry", "wmr_cosim.errors", "wmr_cosim.timebase",
+            "wmr_cosim.cosim.hil.realtime", "wmr_cosim.cosim.studies.sweep",
+            "wmr_cosim.bus.compiled.frames"} <= set(MODULES)
+    # the Python twins of the compiled code live in tests/oracles only
+    assert not {"wmr_cosim.cosim.engine", "wmr_cosim.cosim.clocks", "wmr_cosim.cosim.node",
+                "wmr_cosim.cosim.bridge", "wmr_cosim.bus.network"} & set(MODULES)
     # the parser sees relative, absolute and deferred imports
-    assert "wmr_cosim.cosim.clocks" in GRAPH["wmr_cosim.cosim.engine"]
+    assert "wmr_cosim.cosim.hil.wallclock" in GRAPH["wmr_cosim.cosim.hil.plant"]
     assert "wmr_cosim.errors" in GRAPH["wmr_cosim.cosim.scenario"]
     assert "wmr_cosim.controller.fast" in GRAPH["wmr_cosim.controller.adaptive"]  # deferred (numba)
+
+
+def test_nothing_of_the_project_imports_the_test_oracles():
+    """tests/oracles (the Python twins of the compiled code) are for the tests: no module of the
+    package imports them (they are not installed)."""
+    bad = []
+    for name, path in MODULES.items():
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            mods = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                    else [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else [])
+            bad += [(name, m) for m in mods if m.split(".")[0] in ("oracles", "tests", "conftest")]
+    assert bad == []
+
+
+def test_the_parts_import_nothing_that_runs():
+    """cosim.parts (scenario -> numbers) is below the compiled step, the assembly and the processes."""
+    allowed = {"wmr_cosim.cosim.faults", "wmr_cosim.cosim.scenario"}
+    bad = {d for d in GRAPH["wmr_cosim.cosim.parts"] if _layer(d) not in ("bus", "leaf") and d not in allowed}
+    assert not bad, sorted(bad)
 
 
 @pytest.mark.parametrize("lower", ["plant_fmus", "controller", "bus"])

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import pytest
 
-from wmr_cosim.bus.timing import BusScheduler
+from oracles.timing import BusScheduler
 from wmr_cosim.lsbus_fmus.build import DEFAULT_BUILD_DIR, NodeFrame, build_bus, build_node, container_json
 
 pytest.importorskip("fmu_manipulation_toolbox")

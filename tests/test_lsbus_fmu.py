@@ -18,7 +18,8 @@ from conftest import examples
 from test_lsbus_codec import BAD, SPEC
 
 from wmr_cosim.bus import lsbus as L
-from wmr_cosim.bus.timing import BusScheduler, frame_time_ns
+from wmr_cosim.bus.timing import frame_time_ns
+from oracles.timing import BusScheduler
 from wmr_cosim.lsbus_fmus.build import DEFAULT_BUILD_DIR, SOURCE_DIR, NodeFrame, build_bus, build_node, validate
 from wmr_cosim.lsbus_fmus.master import BusHarness, LsBusError, LsBusSystem, records
 

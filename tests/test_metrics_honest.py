@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import run_cli
-from wmr_cosim.cosim.engine import Cosimulation
+from wmr_cosim.cosim.step.lockstep import Cosimulation
 from wmr_cosim.cosim.studies.experiments import paper_scenarios, window_steps
 from wmr_cosim.cosim.records.metrics import robot_metrics
 from wmr_cosim.cosim.records.trace import Trace
@@ -79,7 +79,8 @@ def test_paper_quiet_prints_only_the_result_and_refuses_an_empty_knowledge_windo
     def fake_run_paper(out, duration, *, progress=True, log=print, fresh=False, **executor):
         seen.update(progress=progress)
         log("[1] cooperative: ...")
-        return {"wall_s": 1.0, "verdicts": {"a": True, "b": False}}
+        return {"wall_s": 1.0, "verdicts": {"a": True, "b": False}, "verdict_scope": {"applies": True},
+                "verdict_status": {"a": "PASS", "b": "MISS"}}
     monkeypatch.setattr(experiments, "run_paper", fake_run_paper)
     for quiet in (True, False):
         rc, out, err = run_cli(["paper", "--duration", "1", "--out", "p"] + (["--quiet"] if quiet else []))

@@ -11,7 +11,7 @@ import can
 import numpy as np
 import pytest
 from wmr_cosim.bus.catalog import Catalog
-from wmr_cosim.cosim.bridge import PlantBridge
+from oracles.bridge import PlantBridge
 
 DT = 0.002
 NAMES = ["robot1", "robot2", "robot3"]

@@ -2,7 +2,7 @@
 coalescing by instant and step, firing on an idle wire at exactly their time, and between frames."""
 from __future__ import annotations
 
-from wmr_cosim.bus.timing import BusScheduler
+from oracles.timing import BusScheduler
 
 KINDS = {0x010: "sync", 0x020: "command", 0x400: "weight"}
 

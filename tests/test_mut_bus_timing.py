@@ -13,7 +13,9 @@ from fractions import Fraction
 
 import pytest
 
-from wmr_cosim.bus.timing import BusScheduler, fd_length, frame_bits, frame_bits_split, frame_time, frame_time_ns
+from wmr_cosim.bus.timing import fd_length, frame_bits, frame_bits_split, frame_time, frame_time_ns
+
+from oracles.timing import BusScheduler
 
 KINDS = {0x010: "sync", 0x020: "command", 0x021: "command", 0x080: "sensor", 0x400: "weight", 0x401: "weight"}
 LENGTHS = {0x010: 4, 0x020: 8, 0x021: 8, 0x080: 32, 0x400: 64, 0x401: 64, 0x123: 12}  # 0x123: not in KINDS

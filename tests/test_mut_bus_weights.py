@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from wmr_cosim.bus.catalog import Catalog
-from wmr_cosim.bus.weights import ExchangeStats, WeightReceiver, WeightSender, body_bytes, worst_case_frames
+from wmr_cosim.bus.weights import ExchangeStats, body_bytes, worst_case_frames
+from oracles.weights import WeightReceiver, WeightSender
 
 SHAPE = (2160, 2)
 N = SHAPE[0] * SHAPE[1]

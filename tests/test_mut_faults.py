@@ -15,9 +15,10 @@ import can
 import numpy as np
 import pytest
 from wmr_cosim.bus.catalog import Catalog
-from wmr_cosim.bus.weights import WeightReceiver, WeightSender
-from wmr_cosim.cosim.faults import (MAX_TIME, Babble, FaultConfig, FaultInjector, ForeignWeights, KindRates,
-                                    KindSteps, Silence, _Uniform, origin_babble, parse_node)
+from oracles.weights import WeightReceiver, WeightSender
+from wmr_cosim.cosim.faults import MAX_TIME, Babble, FaultConfig, ForeignWeights, KindRates, KindSteps, Silence, origin_babble, parse_node
+from oracles.faults import _Uniform
+from oracles.faults import FaultInjector
 
 DT = 0.002
 DT_NS = 2_000_000

@@ -189,24 +189,6 @@ def test_an_up_to_date_fmu_is_used_by_a_user_who_cannot_write_its_directory(tmp_
     assert "--out" not in msg and "\n" not in msg and fmu.read_bytes() == before
 
 
-def test_the_kernel_cache_goes_to_a_private_directory_where_the_package_is_read_only(tmp_path, monkeypatch):
-    """numba caches beside controller/fast.py; a user who may not write there gets a private
-    cache directory under TMPDIR instead of "cannot cache function" at import."""
-    import numba
-
-    from wmr_cosim.controller import fast
-
-    monkeypatch.setattr(numba.config, "CACHE_DIR", "")
-    monkeypatch.setattr(fast.os, "access", lambda p, mode: False)
-    monkeypatch.setattr(fast.tempfile, "gettempdir", lambda: str(tmp_path))
-    fast._cache_where_writable()
-    d = tmp_path / f"wmr-cosim-numba-{fast.os.getuid()}"
-    assert numba.config.CACHE_DIR == str(d) and d.is_dir() and (d.stat().st_mode & 0o777) == 0o700
-    monkeypatch.setattr(numba.config, "CACHE_DIR", "/chosen")  # NUMBA_CACHE_DIR wins
-    fast._cache_where_writable()
-    assert numba.config.CACHE_DIR == "/chosen"
-
-
 def test_cli_build_fmu(tmp_path, capsys):
     """It builds both FMUs and says what it built: FMI version, model version, each platform."""
     from wmr_cosim.cosim.cli import main

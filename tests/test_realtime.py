@@ -98,7 +98,7 @@ def rt_run(tmp_path_factory):
     proc = subprocess.run(CLI + ["run", str(scenario), "--realtime", "--out", str(out), "--quiet"],
                           capture_output=True, text=True, timeout=120, cwd=base)
     wall = time.perf_counter() - t
-    from wmr_cosim.cosim.engine import Cosimulation
+    from wmr_cosim.cosim.step.lockstep import Cosimulation
     from wmr_cosim.cosim.run import knowledge_of, lockstep_metrics
 
     with Cosimulation(_rt_scenario(RT_DURATION, realtime=False)) as sim:

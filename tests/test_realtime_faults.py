@@ -431,7 +431,9 @@ def test_realtime_faults_decide_as_the_lockstep_manipulator_and_delay_in_wall_ti
     step, it loses, duplicates and corrupts the same ones as the injector does in lockstep order (each
     frame delivered before the next is sent); a delay of d steps holds a frame d * dt of (here a fake)
     wall clock; a reordered frame goes out after the next of its ID."""
-    from wmr_cosim.cosim.faults import FaultConfig, FaultInjector, KindRates, KindSteps, RealtimeFaults
+    from wmr_cosim.cosim.faults import FaultConfig, KindRates, KindSteps
+    from oracles.faults import FaultInjector
+    from wmr_cosim.cosim.hil.faults import RealtimeFaults
 
     dt, names = 0.005, ["robot1", "robot2", "robot3"]
     cfg = FaultConfig(loss=KindRates(command=0.2), duplicate=KindRates(command=0.2), bitflip=KindRates(command=0.2))

@@ -17,6 +17,7 @@ import threading
 import zlib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from conftest import run_cli
@@ -66,14 +67,35 @@ def test_a_solver_step_the_fmu_cannot_take_is_refused_at_load(tmp_path):
         sc.with_overrides({"run.dt": 0.05, "run.record_period": 0.05, "run.duration": 0.1})
 
 
-@pytest.mark.parametrize("field,value", [("f_v", 1e12), ("d_v", 1e12), ("d_w", 1e6)])
+@pytest.mark.parametrize("field,value", [("d_v", 1e12), ("d_w", 1e6), ("d_w", 1e12)])
 def test_a_plant_driven_beyond_its_sensor_frame_ends_the_run_in_one_line(tmp_path, field, value):
-    """Absurd friction or disturbance amplitudes validate (they are physics), but the state leaves
-    what the sensor frame can carry: one line naming the robot, nothing written."""
+    """Absurd disturbance amplitudes validate (they are physics), but the state leaves what the
+    sensor frame can carry: one line naming the robot, nothing written. (An absurd Coulomb
+    friction does not: with stick-slip the robot sticks, `test_an_enormous_friction_sticks`.)"""
     out = tmp_path / "o"
     rc, _, err = run_cli(["run", str(_plant(tmp_path, **{field: value})), "--out", str(out), "--quiet"])
     one_line(rc, err, "robot1", "sensor frame", "robots[0].plant")
     assert not out.exists()
+
+
+def test_an_enormous_friction_sticks_the_robot_where_it_stands(tmp_path, fmu_path):
+    """f_v = 1e12 N: static friction takes up any force the motors make (|F| <= f_v), so the
+    robot starts at rest and never moves (the stick rule of the plant, docs/fmu.md)."""
+    from wmr_cosim.cosim.step.lockstep import Cosimulation
+
+    def poses(**plant):
+        sc = load_scenario(_plant(tmp_path, **plant)).replace_run(duration=0.2)
+        with Cosimulation(sc, fmu_path=fmu_path) as sim:
+            sim.run()
+            tr = sim.trace
+            n = tr.n
+            return sc.robots[0].initial_pose(), tr.x[0, :n].copy(), tr.y[0, :n].copy(), tr.u[0, :n].copy()
+
+    pose0, x, y, u = poses(f_v=1e12)
+    assert len(x) > 10 and (x == pose0[0]).all() and (y == pose0[1]).all()
+    assert np.abs(u).max() > 1.0  # the controller does push (it sees the error grow)
+    _, x, y, _ = poses()
+    assert np.ptp(x) + np.ptp(y) > 1e-3  # the same robot with its default friction moves
 
 
 # -- item 15: an output the kernel refuses: one line before anything is done ------------------------

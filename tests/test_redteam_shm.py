@@ -328,7 +328,7 @@ def _fake_controllers(url: str, sc, answer, stop: threading.Event, ready: thread
     """Every robot's controller on `url`, scripted: HELLO with the scenario's digest, then a
     (zero-voltage) command for step k only when answer(k)."""
     from wmr_cosim.bus.url import open_bus
-    from wmr_cosim.cosim.assembly import make_catalog
+    from wmr_cosim.cosim.parts import make_catalog
     from wmr_cosim.cosim.hil.handshake import handshake_digest
 
     cat = make_catalog(sc)

@@ -30,7 +30,7 @@ import pytest
 
 from wmr_cosim.bus.load import load_table
 from wmr_cosim.cosim.studies.experiments import paper_scenarios, verdicts
-from wmr_cosim.cosim.clocks import percentiles as jitter_percentiles
+from wmr_cosim.cosim.hil.wallclock import percentiles as jitter_percentiles
 from wmr_cosim.cosim.run import run_scenario
 from wmr_cosim.cosim.scenario import parse_scenario
 from wmr_cosim.cosim.records.trace import Trace
@@ -380,12 +380,15 @@ def test_a_crossing_reaches_z_max_ratio_between_the_samples(crossing):
 
 
 def test_a_crossing_is_recorded_alike_by_both_controller_backends(fmu_path):
-    from wmr_cosim.cosim.engine import Cosimulation
+    """The compiled co-simulation (numba kernel) against the Python oracle with the numpy
+    controller (tests/oracles): the same crossing, counted and recorded alike."""
+    from oracles.engine import Cosimulation as PythonCosimulation
+    from wmr_cosim.cosim.step.lockstep import Cosimulation
 
     sc = _crossing_sc(DT)
     res = {}
-    for backend in ("numba", "numpy"):
-        with Cosimulation(sc, fmu_path=fmu_path, backend=backend) as sim:
+    for backend, cls, kw in (("numba", Cosimulation, {}), ("numpy", PythonCosimulation, {"backend": "numpy"})):
+        with cls(sc, fmu_path=fmu_path, **kw) as sim:
             sim.run()
             node = sim.nodes[0]
             res[backend] = (node.counts["barrier_violations"], node.z_max.copy(), sim.trace.truncated().z[0].copy())

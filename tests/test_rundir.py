@@ -31,7 +31,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import wmr_cosim.cosim.engine as engine
+import wmr_cosim.cosim.step.lockstep as engine
 import wmr_cosim.cosim.records.rundir as rd
 from conftest import examples
 from wmr_cosim.cosim.checkpoint import CheckpointError, read_pointer

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from lxml import etree
 
-from wmr_cosim.cosim.assembly import assemble
+from wmr_cosim.cosim.assembly import assemble_plant
 from wmr_cosim.cosim.cli import main
 from wmr_cosim.cosim.run import run_scenario
 from wmr_cosim.cosim.scenario import load_scenario
@@ -73,7 +73,7 @@ def test_it_holds_the_plants_their_parameters_and_the_connections(ssp, scenario,
     comps = ssd.findall("ssd:System/ssd:Elements/ssd:Component", NS)
     assert [c.get("name") for c in comps] == [rb.name for rb in scenario.robots]
     assert {c.get("source") for c in comps} == {"resources/WMRPlant.fmu"}
-    system = assemble(scenario, fmu_path=fmu_path)
+    system = assemble_plant(scenario, fmu_path=fmu_path)
     try:
         for comp, plant in zip(comps, system.plants):
             (binding,) = comp.findall("ssd:ParameterBindings/ssd:ParameterBinding", NS)

@@ -23,9 +23,9 @@ from wmr_cosim.bus.compiled.weights_rx import (
     C_ARRAYS_IN, C_FRAMES_IN, PV_ASM_COUNT, PV_ASM_SEQ, PV_DONE_SEQ, PV_FRESH, PV_HAVE, PV_LATEST_SEQ,
     PV_MIRROR_SEQ, PV_PENDING,
 )
-from wmr_cosim.bus.fec import ErasureDecoder, parity_frames
+from oracles.fec import ErasureDecoder, parity_frames
 from wmr_cosim.bus.secoc import SecOC
-from wmr_cosim.bus.weights import WeightReceiver, WeightSender
+from oracles.weights import WeightReceiver, WeightSender
 
 CAT = Catalog()
 SHAPE = (2160, 2)

@@ -24,7 +24,8 @@ from pathlib import Path
 __all__ = ["configure", "cache_dir", "COMPILED"]
 
 # every file with compiled (numba) code, relative to the folder that holds the subpackages
-COMPILED = ("bus/compiled/*.py", "cosim/step/*.py", "controller/fast.py", "plant_fmus/compiled.py")
+COMPILED = ("bus/compiled/*.py", "controller/fast.py", "plant_fmus/compiled.py",
+            *(f"cosim/step/{m}.py" for m in ("bridge", "chunk", "events", "faults", "node", "pcg", "reentry", "sampler")))
 
 
 def _root() -> Path:
@@ -58,8 +59,13 @@ def cache_dir() -> Path:
             return d
     except OSError:
         pass
-    d = Path(tempfile.gettempdir()) / f"wmr-cosim-numba-{os.getuid()}" / source_hash()
-    d.mkdir(parents=True, exist_ok=True, mode=0o700)
+    private = Path(tempfile.gettempdir()) / f"wmr-cosim-numba-{os.getuid()}"
+    private.mkdir(exist_ok=True, mode=0o700)
+    st = private.lstat()
+    if st.st_uid != os.getuid() or (st.st_mode & 0o077) or not private.is_dir() or private.is_symlink():
+        raise OSError(f"{private} is not a private directory of this user")  # (somebody else made it)
+    d = private / source_hash()
+    d.mkdir(exist_ok=True, mode=0o700)
     return d
 
 

@@ -1,22 +1,21 @@
 """Statistics of the compiled bus model (bus/compiled/sched.py) as the Python models report them.
 
-`stats_dict` gives the `KindStats` of `BusScheduler.stats()` (scheduler mode, or one wire's) or of
-`BusNetwork.stats()` (network mode), computed from `S.stats` by the same expressions in the same
-order, so the floats are the same; `per_bus_dict` is `BusNetwork.per_bus()`.
+`stats_dict` gives the `KindStats` of the one-wire scheduler's statistics (scheduler mode, or one wire's) or of
+`BusNetwork.stats()` (network mode), computed from `S.stats` (`bus.timing.kind_stats`); `per_bus_dict` is the per-wire table.
 """
 from __future__ import annotations
 
 import math
 from typing import Sequence
 
-from ..timing import BusScheduler, KindStats
+from ..timing import KindStats, kind_stats
 from .sched import C_K, CF_NETWORK, CF_NWIRES, CF_STEP, W_MAX_BACKLOG, Sched
 
 __all__ = ["stats_dict", "per_bus_dict"]
 
 
 def _wire_stats(S: Sched, kind_names: Sequence[str], w: int) -> dict[str, KindStats]:
-    """BusScheduler.stats() of wire w, by its own expressions."""
+    """The statistics of wire w (`bus.timing.kind_stats`)."""
     elapsed = int(S.ctr[C_K]) * int(S.cfg[CF_STEP]) * 1e-9
     res: dict[str, KindStats] = {}
     tot = [0, 0, 0, 0, 0, 0]
@@ -24,9 +23,9 @@ def _wire_stats(S: Sched, kind_names: Sequence[str], w: int) -> dict[str, KindSt
         f, b, busy, ls, lm, lst = (int(v) for v in S.stats[w, i])
         if f == 0:
             continue
-        res[name] = BusScheduler._ks(f, b, busy, ls, lm, lst, elapsed)
+        res[name] = kind_stats(f, b, busy, ls, lm, lst, elapsed)
         tot = [tot[0] + f, tot[1] + b, tot[2] + busy, tot[3] + ls, max(tot[4], lm), max(tot[5], lst)]
-    res["total"] = BusScheduler._ks(*tot, elapsed)
+    res["total"] = kind_stats(*tot, elapsed)
     return res
 
 

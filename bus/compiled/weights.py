@@ -57,7 +57,7 @@ from ..catalog import Catalog
 from ..timing import frame_bits
 from ..weights import (
     DESCRIPTOR_BYTES, ENCODINGS, F16_MAX, F16_REL, FMT_BITMAP, FMT_FLOAT16, FMT_FLOAT32, FMT_NAMES, FMT_PAIRS,
-    ExchangeStats, WeightSender, full_frames,
+    ExchangeStats, check_sender, full_frames,
 )
 from .crc import crc32_array, crc32_update, simd_crc32
 from .frames import FL_BRS, FL_FD
@@ -136,10 +136,10 @@ def _layout_numbers(cat: Catalog) -> dict:
 def make_sender(robot: int, shape: tuple[int, int] = (2160, 2), encoding: str = "float16", *,
                 threshold: float = 1e-3, keyframe_every: int = 10, max_frames: int = 0,
                 catalog: Catalog | None = None, secoc=None) -> tuple[SenderConfig, SenderState]:
-    """Config and state of one robot's sender; the arguments and checks of `WeightSender`."""
+    """Config and state of one robot's sender (ValueError for bad arguments: `bus.weights.check_sender`)."""
     cat = catalog if catalog is not None else Catalog()
-    WeightSender(robot, shape, encoding, threshold=threshold, keyframe_every=keyframe_every,
-                 max_frames=max_frames, catalog=cat, secoc=secoc)  # the same ValueErrors for bad arguments
+    check_sender(robot, shape, encoding, threshold=threshold, keyframe_every=keyframe_every,
+                 max_frames=max_frames, catalog=cat, secoc=secoc)
     wl = cat.weight_layout
     rows, cols = int(shape[0]), int(shape[1])
     n = rows * cols

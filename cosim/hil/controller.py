@@ -23,12 +23,15 @@ from wmr_cosim.controller import load_knowledge
 from wmr_cosim.errors import UserError
 from wmr_cosim.timebase import period_steps
 
-from ..assembly import faults_of, make_catalog, make_node
+from wmr_cosim.bus.catalog import RejectCounter
+
+from ..parts import faults_of, make_catalog
 from . import rtsetup
-from ..clocks import BusLost, loop_gc, selectable, tcp_nodelay
-from ..faults import RealtimeFaults, node_fault_counts, process_faults
+from .wallclock import BusLost, loop_gc, selectable, tcp_nodelay
+from ..faults import node_fault_counts, process_faults
+from ..step.nodeview import ControllerNode, make_node
+from .faults import RealtimeFaults
 from .handshake import VERSION as HELLO_VERSION, ScenarioMismatch, handshake_digest, mismatch_text
-from ..node import ControllerNode, NodePort
 from ..records.controller_record import ControllerRecord
 from ..records.rundir import (
     write_json_atomic,
@@ -206,27 +209,26 @@ def bus_share(sc: Scenario) -> int:
 def warm_up(sc: Scenario, r: int, knowledge=None) -> float:
     """Run every path of a throwaway copy of robot r's node once; returns the seconds it took.
 
-    The first control step of a fresh process loads (or compiles) the numba kernel, and the
-    first weight encoding allocates its buffers: together far more than one step period.
-    Paid here, before the node announces itself, they cannot cost the real node its first
-    deadlines (the robots start 0.2 m behind a moving reference: 100 ms without commands
-    push the tracking error into its barrier).
-    """
+    The first control step of a fresh process loads (or compiles) the node's compiled code:
+    far more than one step period. Paid here, before the node announces itself, it cannot
+    cost the real node its first deadlines (the robots start 0.2 m behind a moving reference:
+    100 ms without commands push the tracking error into its barrier). The copy answers a few
+    steps, one of them with a weight exchange, and takes its own weight frames as a
+    neighbour's."""
     t = time.perf_counter()
     frames: list[can.Message] = []
     tmp = make_node(sc, r, frames.append, knowledge=knowledge, timer=lambda delay_ns, step: None)
+    cat = tmp.cat
     x, y, th, v, w = sc.robots[r].initial_pose()
-    for k in range(3):
-        tmp.on_message(tmp.cat.encode_sync(k))
-        tmp.on_message(tmp.cat.encode_sensor(r, k, [x, y, th, v, w, 0.0, 0.0, 0.0, 0.0]))
-        if tmp.sender is not None and tmp.period > 0:
-            for m in tmp.sender.encode(tmp.ctrl.W):
-                frames.append(m)
+    offset = int(tmp.ns.Nd.iv[0, 6])  # I_OFFSET: the step of the node's first weight exchange
+    for k in sorted({0, 1, 2, offset}):
+        tmp.on_message(cat.encode_sync(k))
+        tmp.on_message(cat.encode_sensor(r, k, [x, y, th, v, w, 0.0, 0.0, 0.0, 0.0]))
+    tmp.on_sensor_deadline(offset + 1)
     if tmp.receiver is not None:
-        j = tmp.neighbours[0]
-        wid = tmp.cat.frame_id("weight", j)
+        wid = cat.frame_id("weight", tmp.neighbours[0])
         for m in frames:
-            if m.arbitration_id == tmp.cat.frame_id("weight", r):
+            if m.arbitration_id == cat.frame_id("weight", r):
                 tmp.on_message(can.Message(arbitration_id=wid, is_extended_id=False, is_fd=True,
                                            bitrate_switch=m.bitrate_switch, data=m.data))
     return time.perf_counter() - t
@@ -381,6 +383,89 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
     return {k: v for k, v in stats.items() if not isinstance(v, (list, dict))}
 
 
+class NodePort:
+    """One python-can bus shared by the nodes of this process; dispatches frames by ID.
+
+    A frame one local node sends is handed to the other local nodes directly (local
+    loopback, as SocketCAN echoes a frame to the other sockets of the host) and goes out
+    on the bus once; the bus itself does not echo it back.
+
+    Weight frames of robots none of the local nodes listens to (not a graph neighbour of
+    any of them) are counted in ``filtered`` ("weight_not_neighbour"). `set_offline`
+    takes a local node off the bus (it receives nothing) and puts it back.
+
+    ``bus=None`` is the port of the lockstep clock's direct transport: the bus model in this
+    process delivers every frame itself (`dispatch`), so nothing goes out and nothing waits.
+    """
+
+    def __init__(self, bus: can.BusABC | None, nodes: list[ControllerNode]):
+        self.bus = bus
+        self.nodes = nodes
+        self.offline: set[int] = set()
+        self.filtered = RejectCounter()
+        self.routes: dict[int, list[ControllerNode]] = {}
+        self._known = {fid for n in nodes for fid in n.interested()}
+        self._route()
+        self.catalog = nodes[0].cat if nodes else Catalog()
+
+    def _route(self) -> None:
+        self.routes = {}
+        for n in self.nodes:
+            if id(n) in self.offline:
+                continue
+            for fid in n.interested():
+                self.routes.setdefault(fid, []).append(n)
+
+    def set_offline(self, node: ControllerNode, offline: bool) -> None:
+        if offline:
+            self.offline.add(id(node))
+        else:
+            self.offline.discard(id(node))
+        self._route()
+
+    def dispatch(self, msg: can.Message, origin: ControllerNode | None = None) -> None:
+        targets = self.routes.get(msg.arbitration_id)
+        if targets is None:
+            kind = self.catalog.kind_of(msg.arbitration_id)
+            if kind is None:
+                self.catalog.rejects.add("unknown_id")
+            elif kind[0] == "weight" and msg.arbitration_id not in self._known:
+                self.filtered.add("weight_not_neighbour")
+            return
+        for node in targets:
+            if node is not origin:
+                node.on_message(msg)
+
+    def recv_one(self) -> bool:
+        """Handle one frame if one is waiting (non-blocking)."""
+        if self.bus is None:
+            return False
+        msg = self.bus.recv(0)
+        if msg is None:
+            return False
+        self.dispatch(msg)
+        return True
+
+    def drain(self, timeout: float = 0.0) -> int:
+        """Handle every frame waiting on the bus (the first wait up to `timeout`); returns how many."""
+        if self.bus is None:
+            return 0
+        recv = self.bus.recv
+        n = 0
+        msg = recv(timeout)
+        while msg is not None:
+            n += 1
+            self.dispatch(msg)
+            msg = recv(0)
+        return n
+
+    def transmit(self, msg: can.Message, origin: ControllerNode | None = None) -> None:
+        """Send on the bus and loop back to the other local nodes."""
+        if self.bus is not None:
+            self.bus.send(msg)
+        self.dispatch(msg, origin)
+
+
 class StepPort(NodePort):
     """The controller process's `NodePort`: also follows the plant side's step (SYNC, and the
     node's own sensor frame, which carries it too) before any node sees the frame, so that
@@ -433,7 +518,7 @@ def controller_faults(sc: Scenario, node: ControllerNode, transmit, set_offline)
     r, dt = node.index, sc.run.dt
     fault_events: list = []  # the manipulator's own events ("controller:NAME goes silent"), as lockstep's
     faults = RealtimeFaults(process_faults(fc, "controller", r, sc.names), seed=sc.run.seed, dt=dt, names=sc.names,
-                          catalog=node.cat, weight_shape=node.ctrl.W.shape,
+                            catalog=node.cat, weight_shape=node.ctrl.W.shape,
                           event=lambda t, text, level: fault_events.append([round(t, 9), text, level]),
                           set_offline=lambda side, rr, off: set_offline(off), transmit=transmit, stream=(r + 1,))
     faults.events = fault_events
@@ -485,5 +570,6 @@ def _controller_stats(node: ControllerNode, name: str, outcome: str, syncs: int,
 
 # ---------------------------------------------------------------------------------------
 # plant side
+
 
 

@@ -20,11 +20,13 @@ from wmr_cosim.bus.url import open_bus, parse_bus_url
 from wmr_cosim.controller import Knowledge
 
 
-from ..assembly import assemble, faults_of
+from ..assembly import assemble_plant
+from ..parts import faults_of
 from . import rtsetup
-from ..clocks import BusLost, WallClock
-from ..engine import Engine
-from ..faults import ORIGIN_MASTER, RealtimeFaults, merge_reports, process_faults
+from .wallclock import BusLost, WallClock
+from .engine import Engine
+from ..faults import ORIGIN_MASTER, merge_reports, process_faults
+from .faults import RealtimeFaults
 from ..records.sampler import FAULT_SERIES
 from ..records.controller_record import merge_records
 from ..records.metrics import bus_metrics, clean_json, consensus_spread, robot_metrics, run_metrics
@@ -44,14 +46,14 @@ from .controller import _bus_options
 
 
 class PlantLoop(Engine):
-    """The real-time plant side: plants, bridge and sampler (`assemble(nodes=False)`) under the
+    """The real-time plant side: plants, bridge and sampler (`assembly.assemble_plant`) under the
     `WallClock` on `bus`; the controllers are elsewhere on that bus."""
 
     def __init__(self, sc: Scenario, bus: can.BusABC, *, fmu_path=None, log_path=None, progress: bool = False,
                  bus_url: str = "", check: Callable[[], None] | None = None, rt: RtOptions | None = None):
         check_realtime_scenario(sc)
         rt = rt or RtOptions()
-        system = assemble(sc, nodes=False, fmu_path=fmu_path, log_path=log_path)
+        system = assemble_plant(sc, fmu_path=fmu_path, log_path=log_path)
         self.clock: WallClock
         clock = FaultWallClock if faults_of(sc).injects else WallClock
         super().__init__(system, clock(system, bus, bus_url=bus_url, check=check, spin_s=rt.spin_s,
@@ -102,7 +104,7 @@ class PlantLoop(Engine):
             weight_arrays_accepted=(sum(c["weight_arrays_accepted"] for c in controllers.values())
                                     if have_all else None),
             frames=dict(sorted(clock.frames_seen.items())))
-        bus["modelled"] = "load and latency of the frames seen, modelled by bus.timing.BusScheduler"
+        bus["modelled"] = "load and latency of the frames seen, modelled by the compiled bus model (bus.compiled.sched)"
         return run_metrics(sc, steps=k, dt=self.dt, robots=robots, consensus=None, bus=bus,
                            wall_s=clock.loop_wall_s if wall_s is None else wall_s,
                            realtime=clock.report(controllers))
@@ -145,7 +147,7 @@ class FaultWallClock(WallClock):
         self.faults.send(ORIGIN_MASTER, msg)
 
     def on_frame(self, msg: can.Message) -> None:
-        self.faults.inj.observe(msg)
+        self.faults.observe(msg)
         super().on_frame(msg)
 
     def begin_step(self, k: int) -> None:

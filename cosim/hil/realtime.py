@@ -14,17 +14,17 @@ real python-can bus instead of the modelled one and the controllers anywhere on 
       after [faults] command_timeout)               deadline and hold as in lockstep
     doStep every FMU, record, write bus.log
 
-The plant side is the one step loop (`cosim.engine.Engine`) under the wall clock
-(`cosim.clocks.WallClock`: pacing, slips, the deadline, GC in slack time); its system is
-assembled like lockstep's without the in-process nodes (`cosim.assembly.assemble`), and
-its bridge is the same `cosim.bridge.PlantBridge`.
+The plant side is a step loop (`cosim.hil.engine.Engine`) under the wall clock
+(`cosim.hil.wallclock.WallClock`: pacing, slips, the deadline, GC in slack time); its plants,
+bridge and sampler are assembled by `cosim.assembly.assemble_plant`, and its bridge and the
+controllers' nodes are the compiled ones of lockstep (`cosim.step.bridge`, `cosim.step.node`).
 
 Measured per run (metrics.json "realtime"): step start jitter (actual - scheduled)
 p50/p90/p99/max in us, deadline misses per robot, stale commands (for an older step: late),
 duplicates, commands more than a step ahead, IDs outside the scenario, safe stops,
 overruns (a step's work ended after the next step's start), slips, the command latency
 SYNC sent -> own command received per robot, the real-time factor, frames seen by kind,
-and the modelled CAN FD load/latency of those frames (``bus.timing.BusScheduler`` used
+and the modelled CAN FD load/latency of those frames (the compiled bus model, used
 for statistics only: the frames seen in a step are enqueued and the step advanced).
 
 Keeping the loops on time in Python (the levers of `cosim.hil.rtsetup`, `--rt KEY=VALUE`):
@@ -67,7 +67,7 @@ each process's bus, on that process's own transmissions (`cosim.faults.RealtimeF
 controllers' `controller_faults`, the plant side's `FaultWallClock`); only a babbler faster
 than the wire is refused (`check_realtime_scenario`). The reactions (watchdog, sensor
 wait/hold, neighbour timeout, parity, re-entry) are the same as in lockstep. The node is
-built as every node is built (`cosim.assembly.make_node`).
+built as every node is built (`cosim.step.nodeview.make_node`).
 
 Records: each controller process records its own telemetry (`records.controller_record`,
 `--records FILE`); `run_realtime` merges the records into the plant side's trace and writes
@@ -100,7 +100,7 @@ from wmr_cosim.bus.url import parse_bus_url, start_remote_server
 from wmr_cosim.errors import StorageError, UserError
 
 from . import rtsetup
-from ..clocks import BusLost, ControllersMissing
+from .wallclock import BusLost, ControllersMissing
 from .handshake import ScenarioMismatch
 from ..records.controller_record import RecordError, load_record
 from ..records.rundir import (

@@ -18,7 +18,7 @@ controller processes that way):
                              process runs SCHED_FIFO (shm://), off elsewhere (in the SocketCAN
                              guest a locked plant faulted in every later mapping: too slow there)
     gc         quiet | auto  quiet: setup objects frozen, no automatic collection in the
-                             loop (cosim.clocks.QuietGC); auto: Python's collector (default quiet)
+                             loop (cosim.hil.wallclock.QuietGC); auto: Python's collector (default quiet)
     spin_us    0..2000       busy-wait tail before each step start (default 300)
     bus_spin_us 0..1000      shm:// receive spin before sleeping on the futex (default 20)
     nodelay    on | off      TCP_NODELAY on the relay's client sockets (default on)

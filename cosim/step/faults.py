@@ -32,7 +32,7 @@ from wmr_cosim.bus.compiled.frames import frames_append
 from .events import ev_add
 from .pcg import next_double, uint8_full
 
-__all__ = ["FaultState", "fault_send", "fault_deliver", "fault_begin_step", "fault_end_step", "fault_totals",
+__all__ = ["FaultState", "fault_send", "fault_deliver", "fault_begin_step", "fault_end_step", "fault_totals", "fault_observe",
            "INJECTED", "F_OFF_CHANGED"]
 
 INJECTED = ("lost", "corrupted", "delayed", "duplicated", "reordered", "silenced")
@@ -306,3 +306,11 @@ def fault_totals(F, out):
         b += F.bab[i, B_DELIVERED]
     out[6] = b
     out[7] = F.iv[F_INJECTED_FRAMES]
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def fault_observe(F, fid, dlen, data):
+    """A frame another process sent, as this one received it (real time: the weight frames a stale
+    replay repeats are captured where they arrive)."""
+    if 0 <= fid < 2048 and F.cap_robot[fid] >= 0:
+        _capture(F, F.cap_robot[fid], dlen, data)

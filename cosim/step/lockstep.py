@@ -8,7 +8,6 @@ Steps are bit-identical whatever the chunk length (a chunk ends only at a step b
 """
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
@@ -20,6 +19,9 @@ from wmr_cosim.plant_fmus.compiled import failure, store_times
 from wmr_cosim.errors import UserError
 from wmr_cosim.plant_fmus.fmu import PlantFMUError
 
+from wmr_cosim.bus.compiled.frames import from_messages
+
+from ..faults import ORIGIN_INJECT
 from ..feasibility import check_feasible
 from ..records.metrics import node_rejects
 from ..scenario import Scenario
@@ -87,42 +89,35 @@ class Cosimulation:
             if status == STOP_POOL:
                 raise RuntimeError("the bus model's frame pool overflowed (more frames queued than it holds)")
         store_times(s.plants, s.X.ft)
+        s.sync_records()
 
     def run(self, until_step: int | None = None, *, checkpoint=None) -> None:
         """Step to `until_step` (default: the end). `checkpoint(sim)` is called after every step
-        whose index is a multiple of `checkpoint.every_steps` (if given)."""
+        whose index is a multiple of `checkpoint.every_steps` (if given). With `progress`:
+        `cosim.progress.Progress` on stderr (a bar on a terminal, a few plain lines otherwise)."""
+        from ..progress import Progress
+
         n = self.n_steps if until_step is None else min(until_step, self.n_steps)
         every = checkpoint.every_steps if checkpoint is not None else 0
-        start_k = self.k
-        report_every = max(1, (n - start_k) // 20)
+        prog = Progress(self.sc.run.name, n, start=self.k, quiet=not self.progress)
+        show = max(1, min(self.chunk_steps, (n - self.k) // 200))
         t0 = time.perf_counter()
-        t_start = t0
-        next_show = start_k + report_every
         try:
             while self.k < n:
                 target = n
                 if every:
                     target = min(n, (self.k // every + 1) * every)
                 if self.progress:
-                    target = min(target, next_show)
+                    target = min(target, self.k + show)
                 self._chunk(target)
                 if every and self.k % every == 0 and self.k < n:
                     self.wall_s += time.perf_counter() - t0
                     checkpoint(self)
                     t0 = time.perf_counter()
-                if self.progress and self.k >= next_show:
-                    self._show(self.k, start_k, n, time.perf_counter() - t_start)
-                    next_show = self.k + report_every
+                prog.update(self.k, extra=f"t = {self.k * self.dt:.1f} s")
         finally:
             self.wall_s += time.perf_counter() - t0
-            if self.progress:
-                print(file=sys.stderr)
-
-    def _show(self, k: int, start_k: int, n: int, elapsed: float) -> None:
-        frac = (k - start_k) / max(1, n - start_k)
-        eta = elapsed / frac * (1 - frac) if frac > 0 else 0.0
-        print(f"\r  [{self.sc.run.name}] {100 * frac:5.1f} %  t = {k * self.dt:7.1f} s  "
-              f"wall {elapsed:6.1f} s  eta {eta:5.0f} s", end="", file=sys.stderr, flush=True)
+            prog.close()
 
     # -- checkpoints ------------------------------------------------------------------------------
     def state(self) -> dict:
@@ -265,6 +260,24 @@ class Cosimulation:
             "events": [{"t": t, "level": lv, "text": text} for t, text, lv in events[:1000]],
             "events_total": len(events) + s.bridge.events_dropped + sum(n.counts["events_dropped"] for n in s.nodes),
         }
+
+    def inject(self, msgs, *, origin: int = ORIGIN_INJECT) -> int:
+        """Frames of a foreign node (an attacker, a fuzzer, a replay): they enter the modelled bus at
+        the start of the next step (t = k dt, queued before its SYNC and sensor frames; arbitration
+        then orders them by ID, equal IDs first come first), and are delivered, manipulated by the
+        scenario's faults and logged as any frame. Call it between `run(until_step=...)` calls.
+        ValueError for a frame no CAN FD bus carries (more than 64 data bytes). Returns the count."""
+        msgs = list(msgs)
+        for m in msgs:
+            if len(m.data) > 64:
+                raise ValueError(f"frame 0x{m.arbitration_id:X}: {len(m.data)} data bytes (CAN FD carries at most 64)")
+        return self.system.enqueue_frames(from_messages(msgs, origin=origin), self.k)
+
+    def tap(self, fn) -> None:
+        """`fn(origin, msg)` for every frame the modelled bus delivers from now on (what bus.log
+        holds; origin: the robot whose node sent it, ORIGIN_MASTER for the plant side, negative
+        for foreign frames), called between chunks in delivery order."""
+        self.system.taps.append(fn)
 
     def rejected_frames(self) -> dict[str, int]:
         """Frames rejected by the plant side's catalog plus every node's (metrics.json bus.rejected)."""

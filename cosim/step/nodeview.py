@@ -30,7 +30,7 @@ from wmr_cosim.timebase import period_steps, steps
 
 from . import node as kn
 
-__all__ = ["NodeSet", "ControllerNode", "U_LIMIT", "MAX_EVENTS", "OUT_REFUSED"]
+__all__ = ["NodeSet", "ControllerNode", "make_node", "U_LIMIT", "MAX_EVENTS", "OUT_REFUSED"]
 
 U_LIMIT = 65.5  # |u| the command frame can carry [V] (DBC range 65.534 V)
 MAX_EVENTS = 10_000  # per node; later events are counted, not kept
@@ -152,6 +152,7 @@ class ControllerNode:
     def _v(self, col: int) -> int:
         return int(self.ns.Nd.iv[self.i, col])
 
+    sensor_id = property(lambda self: self._v(kn.I_SENSOR_ID))
     sync_step = property(lambda self: self._v(kn.I_SYNC_STEP))
     meas_step = property(lambda self: self._v(kn.I_MEAS_STEP))
     done_step = property(lambda self: self._v(kn.I_DONE_STEP))
@@ -168,6 +169,11 @@ class ControllerNode:
     def u(self) -> tuple[float, float]:
         fv = self.ns.Nd.fv[self.i]
         return float(fv[kn.F_UR]), float(fv[kn.F_UL])
+
+    @property
+    def vel(self) -> tuple[float, float]:
+        fv = self.ns.Nd.fv[self.i]
+        return float(fv[kn.F_V]), float(fv[kn.F_W])
 
     @property
     def counts(self) -> dict:
@@ -216,7 +222,7 @@ class NodeSet:
 
     def __init__(self, sc, robots: Sequence[int] | None = None, *, knowledge=None, send: Callable | None = None,
                  timer: Callable | None = None):
-        from wmr_cosim.cosim.assembly import faults_of, make_catalog, make_secoc, node_timing, security_of
+        from wmr_cosim.cosim.parts import faults_of, make_catalog, make_secoc, node_timing, security_of
 
         robots = list(range(sc.n_robots)) if robots is None else [int(r) for r in robots]
         self.robots = robots
@@ -310,12 +316,14 @@ class NodeSet:
                 Nd.nbr_a[i, p] = c.a.get(j, 0.0)
                 Nd.slot[i, cat.frame_id("weight", j)] = p
         # weight senders and receivers, stacked
-        scfgs = [cw.sender_from_config(r, (N, cols), sc.bus, catalog=cat, secoc=secoc) for r in robots]
+        # (no node sends without cooperative learning: a one-row placeholder, whatever the network's size)
+        NS = N if (learning == "cooperative" and R > 1) else 1
+        scfgs = [cw.sender_from_config(r, (NS, cols), sc.bus, catalog=cat, secoc=secoc) for r in robots]
         S0 = scfgs[0][1]
         self.WS = kn.Senders(np.array([[getattr(cfg, f) if f != "threshold" else 0 for f in _SENDER_FIELDS]
                                        for cfg, _ in scfgs], np.int64),
                              np.array([[cfg.threshold] for cfg, _ in scfgs], np.float64),
-                             np.zeros((n_nodes, S0.v.shape[0]), np.int64), np.zeros((n_nodes, N * cols)),
+                             np.zeros((n_nodes, S0.v.shape[0]), np.int64), np.zeros((n_nodes, NS * cols)),
                              S0.recon, S0.diff, S0.absd, S0.idx, S0.hist, S0.stream, S0.head, S0.mac)
         rxs = [make_receiver(nb if (nb and learn) else (), (N, cols), catalog=cat, secoc=secoc) for nb in nbrs]
         fecs = [make_fec(rc) for rc, _ in rxs]
@@ -431,3 +439,11 @@ class NodeSet:
                     cur[...] = a
             if new:
                 setattr(self, name, X._replace(**new))
+
+
+def make_node(sc, r: int, send: Callable | None = None, *, timer: Callable | None = None,
+              knowledge=None) -> ControllerNode:
+    """Robot r's node alone (a real-time controller process): `send(msg)` takes its frames,
+    `timer(delay_ns, step)` schedules `node.on_sensor_deadline(step)`; `knowledge` is W-bar for
+    static runs."""
+    return NodeSet(sc, [r], knowledge=knowledge, send=send, timer=timer).nodes[0]

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from wmr_cosim.bus.compiled.codec import compile_layouts
-from wmr_cosim.bus.compiled.frames import make_frames
+from wmr_cosim.bus.compiled.frames import make_frames, to_messages
 from wmr_cosim.bus.compiled import sched as cs
 from wmr_cosim.bus.compiled import sched_stats
 from wmr_cosim.bus.log import log_channel
@@ -27,7 +27,7 @@ from wmr_cosim.plant_fmus.compiled import comp_addresses, function_addresses, pl
 from wmr_cosim.plant_fmus.fmu import PlantFMU
 from wmr_cosim.timebase import period_steps, to_ns
 
-from ..assembly import check_lockstep_url, faults_of, make_catalog, make_secoc, node_timing, security_of
+from ..parts import check_lockstep_url, faults_of, make_catalog, make_secoc, node_timing, security_of
 from ..records.sampler import DEADLINE_MERGE_S, DEADLINE_SPAN_S, FAULT_SERIES, BusSeries, DeadlineLog, Sampler
 from ..scenario import Scenario
 from .bridge import PlantBridge
@@ -35,8 +35,8 @@ from .chunk import (N_XIV, X_FAULTS, X_INJECT_K, X_NETWORK, X_NODES, X_PER_STEP,
                     X_STEP_NS, X_SYNC_ID, X_WLOG_ROOM, Lock)
 from .faultview import FaultManipulator, dummy_faults
 from .nodeview import NodeSet
-from .sampler import (N_SIV, PLANT_COLS, S_BUS, S_EXCH_N, S_NODES, S_NWIRES, S_RECORD_EVERY, S_SNAP_EVERY,
-                      S_WEIGHT_KIND, SamplerRows)
+from .sampler import (N_SIV, PLANT_COLS, S_BUS, S_EXCH_N, S_N, S_NODES, S_NSNAP, S_NWIRES, S_RECORD_EVERY,
+                      S_SNAP_EVERY, S_WEIGHT_KIND, SamplerRows)
 
 __all__ = ["LockstepSystem", "SchedView"]
 
@@ -49,6 +49,8 @@ class SchedView:
         self.kind_names = list(kind_names)
         self.names = list(names)
         self.step_ns = int(S.cfg[cs.CF_STEP])
+        if len(self.names) > 1:
+            self.per_bus = self._per_bus  # several buses: each one's figures (records.metrics)
 
     @property
     def busy_ns(self) -> int:
@@ -64,10 +66,7 @@ class SchedView:
     def stats(self) -> dict:
         return sched_stats.stats_dict(self.S, self.kind_names)
 
-    @property
-    def per_bus(self):
-        if len(self.names) == 1:
-            return None
+    def _per_bus(self) -> dict:
         return sched_stats.per_bus_dict(self.S, self.names, self.kind_names)
 
 
@@ -96,6 +95,7 @@ class LockstepSystem:
         fmu = Path(fmu_path) if fmu_path is not None else default_fmu()
         self.plants: list[PlantFMU] = []
         self.writers: list[LogWriter] = []
+        self.taps: list = []  # Cosimulation.tap
         try:
             for rb in sc.robots:
                 x, y, th, v, w = rb.initial_pose()
@@ -248,10 +248,31 @@ class LockstepSystem:
         self.X = self._lock()._replace(iv=old.iv, ft=old.ft, Q=old.Q)
 
     # -- between chunks -------------------------------------------------------------------------
+    def enqueue_frames(self, F, k: int) -> int:
+        """Frames of a foreign node into the bus model at t = k dt (`Cosimulation.inject`)."""
+        from wmr_cosim.bus.compiled.sched import sched_enqueue
+
+        t_ns = np.int64(k * int(self.X.iv[X_STEP_NS]))
+        n = int(F.n[0])
+        for i in range(n):
+            args = (self.S, np.int64(F.fid[i]), np.int64(F.flags[i]), np.int64(F.dlen[i]), F.data[i],
+                    np.int64(F.origin[i]), t_ns)
+            if sched_enqueue(*args) == -1:  # the pool is full: a larger one (as between chunks)
+                self.S = cs.grow_pool(self.S, 2 * self.S.pool.shape[0])
+                self.sched.S = self.S
+                self.relock()
+                sched_enqueue(self.S, *args[1:])
+        return n
+
     def drain_log(self) -> None:
-        """Hand the chunk's delivered frames to the log writers (they copy; the buffer is reused)."""
+        """Hand the chunk's delivered frames to the log writers (they copy; the buffer is reused)
+        and to the taps (`Cosimulation.tap`)."""
         F = self.log_buf
         n = int(F.n[0])
+        if n and self.taps:
+            for i, m in enumerate(to_messages(F, 0, n)):
+                for fn in self.taps:
+                    fn(int(F.origin[i]), m)
         if n and self.writers:
             if len(self.writers) == 1:
                 self.writers[0].submit(F, 0, n)
@@ -296,6 +317,23 @@ class LockstepSystem:
 
         self.faults.inject(k, enqueue)
         X.iv[X_INJECT_K] = self.faults.next_injection(k + 1)
+
+    def sync_records(self) -> None:
+        """The Python records' view of the compiled ones: the trace's fill counters, the weight
+        exchanges of the bus series, the deadline episodes (before metrics, recording, plots)."""
+        SR, sp = self.SR, self.sampler
+        sp.trace.n = int(SR.iv[S_N])
+        sp.trace.n_snap = int(SR.iv[S_NSNAP])
+        sp.bus.exchanges = [[int(v) for v in row] for row in SR.exch[:int(SR.iv[S_EXCH_N])]]
+        dl = sp.deadlines
+        dl.open = {}
+        dl.rows = []
+        B = self.bridge.S
+        dl.rows = [[int(v) for v in row] for row in B.dl_rows[:int(B.dl_iv[0])]]
+        dl.open = {int(ep[0]): [int(v) for v in ep] for ep in B.dl_open if ep[3] > 0}
+        dl.dropped = self.bridge.deadline_dropped()
+        if sp.fault_rec is not None and self.faults is not None:
+            pass  # (the compiled step fills the sampler's fault_rec rows in place)
 
     def close(self) -> None:
         for p in self.plants:

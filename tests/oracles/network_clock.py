@@ -11,11 +11,11 @@ through the same manipulator: what it queues goes onto the frame's own bus.
 """
 from __future__ import annotations
 
-from wmr_cosim.bus.network import BusNetwork
+from .network import BusNetwork
 
 from .assembly import System
 from .clocks import LockstepClock
-from .faults import ORIGIN_MASTER
+from wmr_cosim.cosim.faults import ORIGIN_MASTER
 
 __all__ = ["NetworkClock"]
 

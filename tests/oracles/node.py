@@ -57,8 +57,8 @@ import can
 import numpy as np
 
 from wmr_cosim.bus.catalog import Catalog, RejectCounter
-from wmr_cosim.bus.fec import ErasureDecoder, parity_frames
-from wmr_cosim.bus.weights import WeightReceiver, WeightSender
+from .fec import ErasureDecoder, parity_frames
+from .weights import WeightReceiver, WeightSender
 from wmr_cosim.controller import AdaptiveController, BarrierViolation, KnowledgeAccumulator
 from wmr_cosim.controller.telemetry import TEL_RATIO
 from wmr_cosim.timebase import period_steps, steps

@@ -27,7 +27,9 @@ import heapq
 import math
 from typing import Any, Callable
 
-from .timing import BusScheduler, Delivery, KindStats
+from wmr_cosim.bus.timing import Delivery, KindStats
+
+from .timing import BusScheduler
 
 __all__ = ["BusNetwork"]
 

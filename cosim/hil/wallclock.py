@@ -1,25 +1,14 @@
-"""The two clocks of `cosim.engine.Engine`: lockstep over the modelled bus, and the wall clock.
+"""The wall clock of the real-time plant side (`cosim.hil.engine.Engine`), and what real-time loops share.
 
 A clock does the part of a step that depends on time and transport:
 
     begin_step(k)   before the step's frames go out
     exchange(k)     SYNC(k) + sensor frames out; frames carried until the step's commands
-                    are in (every frame for the plant side into `PlantBridge.accept`)
+                    are in (every frame for the plant side into the compiled bridge, `PlantBridge.accept`)
     end_step(k)     after the plants' doStep
     start(engine) / finish(engine)   around a run; status() for the progress line;
-    quiesce(), state(), load_state() for checkpoints
 
-**LockstepClock** (the default; bit-identical runs). The step's 2 ms of bus time are
-played by `bus.timing.BusScheduler`: whenever the wire is idle the lowest queued 11-bit
-ID wins, and each frame is handed to its receivers (the bridge and the nodes, directly; or
-through two python-can virtual buses with `transport="python-can"`, the reference path)
-when its worst-case transmission ends. The in-process nodes react at once: on SYNC(k) +
-their sensor frame they compute and queue their command (and at their exchange period
-their weight segments) at that bus time, so a command competes in the same step; frames
-that do not fit wait for the next. Sensor deadlines are the scheduler's timers. The
-fault manipulator (`cosim.faults.FaultInjector`), if the scenario injects faults, sits
-where frames enter the model (delay, duplication, reordering, silence, babbling and
-injected nodes) and where they leave it (loss, bit flips on a copy).
+(The lockstep clock is compiled into the step itself: `cosim.step.chunk`.)
 
 **WallClock** (real time, HIL). Steps start on the grid t0 + k dt (`time.perf_counter`;
 nothing drifts). The plant side sends SYNC(k) and the sensor frames on a real python-can
@@ -31,8 +20,8 @@ simulated plant pauses with the host, the control loop sees no gap. Such slips a
 counted and their time reported; the jitter of the late step is still measured against
 the grid it missed. Waits serve received frames until 0.3 ms before the step start,
 then busy-wait. Garbage collection is off in the loop (setup objects frozen; a young
-collection in slack time at most every 0.5 s). Frames seen are also fed to a
-`BusScheduler` for the modelled load and latency of the traffic.
+collection in slack time at most every 0.5 s). Frames seen are also fed to the
+compiled bus model (`cosim.step.busmodel.ModelledBus`) for the modelled load and latency.
 """
 from __future__ import annotations
 
@@ -50,11 +39,10 @@ from wmr_cosim.bus.catalog import HB_STATES
 from wmr_cosim.errors import UserError
 from wmr_cosim.timebase import period_steps
 
-from .assembly import System, make_scheduler
-from .faults import ORIGIN_MASTER
-from .hil.handshake import VERSION as HELLO_VERSION, ScenarioMismatch, handshake_digest, mismatch_text
+from ..assembly import System, make_scheduler
+from .handshake import VERSION as HELLO_VERSION, ScenarioMismatch, handshake_digest, mismatch_text
 
-__all__ = ["LockstepClock", "WallClock", "QuietGC", "AutoGC", "loop_gc", "deadline_margin", "percentiles", "selectable", "tcp_nodelay",
+__all__ = ["WallClock", "QuietGC", "AutoGC", "loop_gc", "deadline_margin", "percentiles", "selectable", "tcp_nodelay",
            "ControllersMissing", "BusLost", "SPIN_S", "SLIP_AFTER", "HELLO_EVERY_S"]
 
 SPIN_S = 3e-4  # the last 0.3 ms before a step start is busy-waited (sleep/select wake-up is coarser)
@@ -65,146 +53,6 @@ HELLO_EVERY_S = 0.25  # the plant side's HELLO while it waits for the controller
 _HB_STATE_NAMES = {v: k for k, v in HB_STATES.items()}
 _AUTHORITY_KEYS = ("conflicting_commands", "conflict_steps", "conflict_reaction", "implausible_commands",
                    "command_u_max_V", "auth")  # PlantBridge.report(): command authority, authenticated frames
-
-
-class LockstepClock:
-    """Steps as fast as they compute, over the modelled CAN FD bus (module docstring)."""
-
-    label = ""
-
-    def __init__(self, system: System):
-        self.s = s = system
-        s.sched.on_timer = self._on_timer
-        fi = s.faults
-        self.direct = s.master_bus is None  # assemble(transport="direct"): no python-can bus in the loop
-        if fi is not None:
-            self._enqueue_master = lambda fid, nb, t, item: fi.send(ORIGIN_MASTER, item[1], t)
-            self._on_deliver = self._on_delivery_faults
-        else:
-            self._enqueue_master = s.sched.enqueue
-            # the one-call path, unless a subclass intercepts deliveries (tests' attackers do)
-            inline = self.direct and type(self)._deliver is LockstepClock._deliver
-            self._on_deliver = self._on_delivery_direct if inline else self._on_delivery
-
-    # -- the step -----------------------------------------------------------------------
-    def begin_step(self, k: int) -> None:
-        if self.s.faults is not None:
-            self.s.faults.begin_step(k)
-
-    def exchange(self, k: int) -> None:
-        s = self.s
-        t_ns = k * s.sched.step_ns
-        cat, y, enqueue = s.cat, s.y, self._enqueue_master
-        m = cat.encode_sync(k)
-        enqueue(m.arbitration_id, len(m.data), t_ns, (ORIGIN_MASTER, m))
-        offline = s.bridge.offline
-        for r in range(len(s.plants)):
-            if offline[r]:
-                continue
-            m = cat.encode_sensor(r, k, y[r])
-            enqueue(m.arbitration_id, len(m.data), t_ns, (ORIGIN_MASTER, m))
-        s.sched.advance(on_delivery=self._on_deliver)
-        self.quiesce()  # anything else on the channels
-        if s.faults is not None:
-            s.faults.end_step(k)
-
-    def end_step(self, k: int) -> None:
-        pass
-
-    # -- deliveries --------------------------------------------------------------------------
-    def _on_timer(self, t_ns: int, mask: int, step: int) -> None:
-        s = self.s
-        s.now = t_ns
-        nodes = s.nodes
-        r = 0
-        while mask:
-            if mask & 1 and nodes[r].done_step < step:  # (the usual case: answered already)
-                nodes[r].on_sensor_deadline(step)
-            mask >>= 1
-            r += 1
-
-    def _on_delivery_faults(self, d) -> None:
-        """Delivery through the manipulator (loss, bit flips): the receivers get its frame, if any."""
-        msg = self.s.faults.deliver(d.item[0], d.item[1], self.s.bridge.k, d.t_done)
-        if msg is not None:
-            self._deliver(d, d.item[0], msg)
-
-    def _on_delivery(self, d) -> None:
-        origin, msg = d.item
-        self._deliver(d, origin, msg)
-
-    def _deliver(self, d, origin: int, msg) -> None:
-        if self.direct:
-            self._deliver_direct(d, origin, msg)
-            return
-        s = self.s
-        msg.timestamp = d.t_done * 1e-9
-        if s.logger is not None:
-            s.logger.on_message_received(msg)
-        s.now = d.t_done
-        if origin >= 0:  # a node's frame: the other nodes (local loopback) and the bridge's bus
-            s.node_port.transmit(msg, s.nodes[origin])
-            m = s.master_bus.recv(0)
-            if m is not None:
-                s.bridge.accept(m)
-        elif origin == ORIGIN_MASTER:
-            s.master_bus.send(msg)
-            s.node_port.recv_one()
-        else:  # a foreign node (babbling, injecting): every receiver gets it
-            s.node_port.dispatch(msg)
-            s.bridge.accept(msg)
-
-    def _on_delivery_direct(self, d) -> None:
-        """`_on_delivery` without the `direct` test of `_deliver` (the usual path: no faults)."""
-        origin, msg = d.item
-        self._deliver_direct(d, origin, msg)
-
-    def _deliver_direct(self, d, origin: int, msg) -> None:
-        """`_deliver` without the python-can buses: the same receivers in the same order, the same
-        frame object (the bus copies only made each receiver its own `can.Message`; no receiver
-        changes a frame it gets)."""
-        s = self.s
-        msg.timestamp = d.t_done * 1e-9
-        if s.logger is not None:
-            s.logger.on_message_received(msg)
-        s.now = d.t_done
-        if origin >= 0:  # a node's frame: the other nodes (local loopback), then the plant side
-            s.node_port.dispatch(msg, s.nodes[origin])
-            s.bridge.accept(msg)
-        elif origin == ORIGIN_MASTER:
-            s.node_port.dispatch(msg)
-        else:  # a foreign node (babbling, injecting): every receiver gets it
-            s.node_port.dispatch(msg)
-            s.bridge.accept(msg)
-
-    def quiesce(self) -> None:
-        """Hand over every frame still waiting on the python-can channels (none with the direct
-        transport: it has delivered every frame already)."""
-        if self.direct:
-            return
-        s = self.s
-        recv, accept = s.master_bus.recv, s.bridge.accept
-        msg = recv(0)
-        while msg is not None:
-            accept(msg)
-            msg = recv(0)
-        s.node_port.drain()
-
-    # -- run, checkpoints ------------------------------------------------------------------
-    def start(self, engine) -> None:
-        pass
-
-    def finish(self, engine) -> None:
-        pass
-
-    def status(self) -> str:
-        return ""
-
-    def state(self) -> dict:
-        return {"now": self.s.now}
-
-    def load_state(self, st: dict) -> None:
-        self.s.now = int(st["now"])
 
 
 # ---------------------------------------------------------------------------------------
@@ -573,6 +421,8 @@ class WallClock:
         self._flush_log()
         s.sched = make_scheduler(s.sc, s.cat)
         s.sampler.sched = s.sched
+        if s.sampler.bus is not None:
+            s.sched.observer = s.sampler.bus.on_frame
         self.frames_seen.clear()
         s.bridge.reset_counts()
         return time.monotonic() - t_start

@@ -1,4 +1,5 @@
-"""The step loop, once, and the two clocks that drive it.
+"""The former Python co-simulation: its step loop under the Python lockstep clock (the oracle of
+`cosim.step.lockstep`). The step loop, once, and the two clocks that drive it.
 
 One communication step k, whatever the clock (docs/design.md, "One communication step"):
 
@@ -31,14 +32,15 @@ from pathlib import Path
 from wmr_cosim.bus.catalog import EncodeRangeError
 from wmr_cosim.bus.frames import message_from_values, message_to_values
 from wmr_cosim.errors import UserError
-from wmr_cosim.bus.network import BusNetwork
 from wmr_cosim.controller import Knowledge
 
+from wmr_cosim.cosim.feasibility import check_feasible
+from wmr_cosim.cosim.scenario import Scenario
+
 from .assembly import System, assemble
-from .feasibility import check_feasible
 from .clocks import LockstepClock
+from .network import BusNetwork
 from .network_clock import NetworkClock
-from .scenario import Scenario
 
 __all__ = ["Engine", "Cosimulation"]
 
@@ -95,7 +97,7 @@ class Engine:
         """Step to `until_step` (default: the end). `checkpoint(engine)` is called after every
         step whose index is a multiple of `checkpoint.every_steps` (if given). With `progress`:
         `cosim.progress.Progress` on stderr (a bar on a terminal, a few plain lines otherwise)."""
-        from .progress import Progress
+        from wmr_cosim.cosim.progress import Progress
 
         n = self.n_steps if until_step is None else min(until_step, self.n_steps)
         every = checkpoint.every_steps if checkpoint is not None else 0

@@ -1,0 +1,74 @@
+"""Scenario -> the numbers every part of a co-simulation takes: the catalog (`Catalog.for_bus`:
+every `[bus]` field honoured, BRS included), the frame authentication (`make_secoc`), the node
+timing in steps (`node_timing`), the scenario's `[faults]` and `[security]` with their defaults,
+and the lockstep bus URL check. Imports nothing that runs (the compiled step, the real-time
+processes and the assembly all take from here)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from wmr_cosim.bus.catalog import Catalog
+from wmr_cosim.bus.secoc import SecOC, SecurityConfig
+from wmr_cosim.bus.url import BusURLError
+from wmr_cosim.timebase import period_steps, steps, to_ns
+
+from .faults import FaultConfig
+from .scenario import Scenario
+
+__all__ = ["check_lockstep_url", "make_catalog", "make_secoc", "node_timing", "NodeTiming", "faults_of",
+           "security_of"]
+
+
+def check_lockstep_url(url: str) -> None:
+    """Lockstep delivers every frame through the bus model inside this process, so it needs a
+    bus that hands a sent frame to the other in-process endpoint at once: python-can's virtual
+    bus. A relay or a kernel bus delivers later, on its own schedule, and the results would
+    depend on it (issue 9, item 11): refused, with the modes that do support those URLs."""
+    if not url.startswith("virtual://"):
+        scheme = url.split("://", 1)[0] if "://" in url else url
+        raise BusURLError(f"bus.url: {scheme}:// is not supported by lockstep runs (they model the bus "
+                          f"over virtual://); use run --realtime, or wmr-cosim plant + wmr-cosim controller")
+
+
+def security_of(sc: Scenario) -> SecurityConfig:
+    return getattr(sc, "security", None) or SecurityConfig()
+
+
+def make_catalog(sc: Scenario) -> Catalog:
+    return Catalog.for_bus(sc.bus, secured=security_of(sc).auth)
+
+
+def make_secoc(sc: Scenario) -> SecOC | None:
+    """The scenario's frame authentication (reads the key file), or None."""
+    return SecOC.from_config(security_of(sc))
+
+
+def faults_of(sc: Scenario) -> FaultConfig:
+    return getattr(sc, "faults", None) or FaultConfig()
+
+
+@dataclass(frozen=True)
+class NodeTiming:
+    """A scenario's node timing in steps / ns (the `wmr_cosim.timebase` rule)."""
+    weight_period_steps: int
+    heartbeat_period_steps: int  # 0: no heartbeats
+    sensor_wait_ns: int
+    neighbour_timeout_steps: int
+    command_timeout_steps: int
+
+
+def node_timing(sc: Scenario) -> NodeTiming:
+    run, b, fc = sc.run, sc.bus, faults_of(sc)
+    period = period_steps(b.weight_period, run.dt)
+    if fc.neighbour_timeout > 0:
+        nbr = steps(fc.neighbour_timeout, run.dt)
+    else:  # three exchanges lost, plus the wait for the next key-frame after a broken delta chain
+        key = b.weight_keyframe_every if b.weight_encoding == "delta" else 0
+        nbr = (3 + key) * period
+    return NodeTiming(
+        weight_period_steps=period,
+        heartbeat_period_steps=steps(b.heartbeat_period, run.dt),
+        sensor_wait_ns=to_ns(fc.sensor_wait) if fc.sensor_wait > 0 else to_ns(run.dt) // 2,
+        neighbour_timeout_steps=nbr,
+        command_timeout_steps=steps(fc.command_timeout, run.dt),
+    )
