@@ -113,6 +113,43 @@ class PlantLoop(Engine):
         self.system.close()
 
 
+def warm_up_plant(sc: Scenario, fmu_path=None) -> float:
+    """Run every compiled path of a throwaway plant side of `sc` once; returns the seconds it took.
+
+    The plant side's bridge, bus model and fault manipulator are compiled code: their first call
+    in a fresh process loads (or, without a cache, compiles) it, far longer than a step period.
+    Paid here, before the plant waits for the controllers, it cannot cost the first steps their
+    deadlines. The copy takes one command per robot, settles a step with them and one without
+    (the deadline and watchdog paths), models a step's frames, steps every plant once and, with
+    injected faults, passes a frame through the manipulator."""
+    t = time.perf_counter()
+    s = assemble_plant(sc, fmu_path=fmu_path)
+    try:
+        cat, b = s.cat, s.bridge
+        b.begin(0)
+        for r in range(sc.n_robots):
+            b.accept(cat.encode_command(r, 0, 0.0, 0.0))
+            s.sched.enqueue(cat.frame_id("command", r), 8)
+        b.settle(0)
+        b.begin(1)
+        b.settle(1)
+        s.sched.advance()
+        s.sampler.sample(0, s.y, b.u)
+        for r, p in enumerate(s.plants):
+            s.y[r] = p.step(0.0, 0.0, sc.run.dt)
+        if faults_of(sc).injects:
+            fw = RealtimeFaults(process_faults(faults_of(sc), "plant", None, sc.names), seed=sc.run.seed,
+                                dt=sc.run.dt, names=sc.names, catalog=cat,
+                                weight_shape=(math.prod(sc.controller.rbf.n), 2), event=lambda *a: None,
+                                set_offline=lambda *a: None, transmit=lambda m: None, stream=(0,))
+            fw.step(0)
+            fw.send(ORIGIN_MASTER, cat.encode_sync(0))
+            fw.release()
+    finally:
+        s.close()
+    return time.perf_counter() - t
+
+
 class FaultWallClock(WallClock):
     """The plant side's `WallClock` with the scenario's plant-side faults in front of its bus
     (`faults.process_faults(..., "plant")`: SYNC and sensor frames, the plant sides' silences,
@@ -205,6 +242,7 @@ def _plant_steps(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bo
     loop = None
     try:
         log = stage / sc.bus.log if (stage is not None and sc.bus.log) else None
+        warm_up_plant(sc)  # the compiled bridge, bus model and fault manipulator, before any deadline
         loop = PlantLoop(sc, bus, log_path=log, progress=progress, bus_url=bus_url, check=check, rt=rt)
         waited = loop.wait_for_controllers(start_timeout)
         if warning is not None:  # once the steps begin (an error before them stays the one line); --quiet too
