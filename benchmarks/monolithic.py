@@ -3,20 +3,22 @@
 Same closed loop as `wmr-cosim run scenarios/paper-cooperative.toml`: the scenario's robots
 (3), controllers (the project's numba step kernel, `controller.fast.step_kernel`, 2160 x 2
 neurons, the same gains, trajectories and initial states), the same control step dt (2 ms),
-the plant with the same equations as the FMU (`plant_fmus/c/model.c`, L_a = 0) integrated by
-classical RK4 with the FMU's substep (ceil(dt / h_max) equal substeps, h_max of the scenario),
-and NN-weight consensus with held neighbour weights refreshed every `bus.weight_period` (all
-robots at once, exact float64 weights: no bus, no frames, no log, no trace beyond the pose and
-the voltages).
+the plant integrated as the FMU integrates it (`plant_fmus/c/model.c`, L_a = 0, ported to numba
+operation for operation: ceil(dt / h_max) equal substeps, each one classical RK4 step in the
+Coulomb-friction modes decided at its start, cut where a speed reaches 0 or a stuck speed breaks
+away, the instant located by the same Illinois iteration to the same tolerance; the same doubles
+as the FMU, `tests/test_monolithic_baseline.py`), and NN-weight consensus with held neighbour
+weights refreshed every `bus.weight_period` (all robots at once, exact float64 weights: no bus,
+no frames, no log, no trace beyond the pose and the voltages).
 
-Two forms, both kept here so the co-simulation is measured against them in one run:
+Three forms, all kept here so the co-simulation is measured against them in one run:
 
 * ``loop="python"``: a Python loop over steps and robots calling the compiled controller
-  kernel and a compiled RK4 plant step per robot (what a hand-written script does);
+  kernel and the compiled plant step per robot (what a hand-written script does);
 * ``loop="njit"``: the whole loop in one numba function (the cost floor: physics and
   controllers only, no interpreter in the step);
 * ``loop="fmu"``: the Python loop with the plants as the co-simulation's FMUs (`PlantFMU`,
-  fmi2SetReal / fmi2DoStep / fmi2GetReal through ctypes) instead of the compiled RK4 step:
+  fmi2SetReal / fmi2DoStep / fmi2GetReal through ctypes) instead of the compiled plant step:
   the floor of any Python master stepping these FMUs, with a bus that costs nothing.
 
 Usage: python benchmarks/monolithic.py [--duration 60] [--loop python|njit|fmu]   (prints wall time)
@@ -35,6 +37,7 @@ from numba import njit
 from wmr_cosim.controller import AdaptiveController
 from wmr_cosim.controller.fast import step_kernel
 from wmr_cosim.cosim.scenario import load_scenario
+from wmr_cosim.plant_fmus.reference import EVENT_ITERATIONS, EVENT_TOLERANCE, MAX_EVENTS
 
 SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper-cooperative.toml"
 
@@ -47,27 +50,193 @@ def plant_vector(p) -> np.ndarray:
                      p.u_max])
 
 
-@njit(cache=True)
-def _sgn(a):
-    return 1.0 if a > 0.0 else (-1.0 if a < 0.0 else 0.0)
+# ---- the plant: plant_fmus/c/model.c (L_a = 0), operation for operation -----------------------
+# pp = plant_vector(p): 0 m, 1 J, 2 R, 3 r, 4 r_a, 5 k_b, 6 n_g, 7 k_tau, 8 b_v, 9 b_w, 10 f_v,
+# 11 f_w, 12 d_v, 13 d_w, 14 u_max.  A segment is (t, x, y, theta, v, omega) at its start and its
+# friction modes (sv, sw, stuck_v, stuck_w), passed as scalars (no allocation in the step).
 
 
-@njit(cache=True)
-def _acc(pp, t, v, w, uR, uL):
-    m, J, R, r, r_a, k_b, n_g, k_tau = pp[0], pp[1], pp[2], pp[3], pp[4], pp[5], pp[6], pp[7]
-    g = k_b * n_g
-    iR = (uR - g * (v + R * w) / r) / r_a
-    iL = (uL - g * (v - R * w) / r) / r_a
-    tR = n_g * k_tau * iR
-    tL = n_g * k_tau * iL
-    vd = ((tR + tL) / r - pp[8] * v - pp[10] * _sgn(v) - pp[12] * math.sin(t)) / m
-    wd = (R * (tR - tL) / r - pp[9] * w - pp[11] * _sgn(w) - pp[13] * math.cos(t)) / J
+@njit(cache=True, nogil=True)
+def _qs_currents(pp, uR, uL, v, w):
+    """model.c quasi_static_currents."""
+    wR = (v + pp[2] * w) / pp[3]
+    wL = (v - pp[2] * w) / pp[3]
+    g = pp[5] * pp[6]
+    return (uR - g * wR) / pp[4], (uL - g * wL) / pp[4]
+
+
+@njit(cache=True, nogil=True)
+def _forces_at_rest(pp, sin_t, cos_t, iR, iL):
+    """model.c forces_at_rest: force and moment without friction at v = 0 / omega = 0."""
+    tR = pp[6] * pp[7] * iR
+    tL = pp[6] * pp[7] * iL
+    return (tR + tL) / pp[3] - pp[12] * sin_t, pp[2] * (tR - tL) / pp[3] - pp[13] * cos_t
+
+
+@njit(cache=True, nogil=True)
+def _accelerations(pp, sv, sw, stuck_v, stuck_w, sin_t, cos_t, v, w, iR, iL):
+    """model.c accelerations in the friction modes (sv, sw, stuck_v, stuck_w)."""
+    tR = pp[6] * pp[7] * iR
+    tL = pp[6] * pp[7] * iL
+    vd = 0.0 if stuck_v else ((tR + tL) / pp[3] - pp[8] * v - pp[10] * sv - pp[12] * sin_t) / pp[0]
+    wd = 0.0 if stuck_w else (pp[2] * (tR - tL) / pp[3] - pp[9] * w - pp[11] * sw - pp[13] * cos_t) / pp[1]
     return vd, wd
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
+def _decide_mode(speed, f, F):
+    """model.c decide_mode: (direction of the Coulomb force, stuck) of one speed at a segment start."""
+    if not f > 0:
+        return 0.0, False
+    if speed > 0:
+        return 1.0, False
+    if speed < 0:
+        return -1.0, False
+    if F > f:
+        return 1.0, False
+    if F < -f:
+        return -1.0, False
+    return 0.0, True
+
+
+@njit(cache=True, nogil=True)
+def _deriv(pp, uR, uL, sv, sw, stuck_v, stuck_w, sn, cs, th, v, w):
+    """model.c rk4's DERIV (e = 0: the stages see i_qs + 0.0, as the C code adds ebR = 0)."""
+    qR, qL = _qs_currents(pp, uR, uL, v, w)
+    vd, wd = _accelerations(pp, sv, sw, stuck_v, stuck_w, sn, cs, v, w, qR + 0.0, qL + 0.0)
+    return v * math.cos(th), v * math.sin(th), w, vd, wd
+
+
+@njit(cache=True, nogil=True)
+def _rk4(pp, uR, uL, t, x, y, th, v, w, sv, sw, stuck_v, stuck_w, h):
+    """model.c rk4: one RK4 step of length h over the segment (modes held): the end state and,
+    where a speed is stuck, the forces at rest at the end (else 0, unused)."""
+    t_mid = t + h / 2
+    t_end = t + h
+    s0, c0 = math.sin(t), math.cos(t)
+    sm, cm = math.sin(t_mid), math.cos(t_mid)
+    s1, c1 = math.sin(t_end), math.cos(t_end)
+    a0, a1, a2, a3, a4 = _deriv(pp, uR, uL, sv, sw, stuck_v, stuck_w, s0, c0, th, v, w)
+    b0, b1, b2, b3, b4 = _deriv(pp, uR, uL, sv, sw, stuck_v, stuck_w, sm, cm,
+                                th + h / 2 * a2, v + h / 2 * a3, w + h / 2 * a4)
+    c0_, c1_, c2_, c3_, c4_ = _deriv(pp, uR, uL, sv, sw, stuck_v, stuck_w, sm, cm,
+                                     th + h / 2 * b2, v + h / 2 * b3, w + h / 2 * b4)
+    d0, d1, d2, d3, d4 = _deriv(pp, uR, uL, sv, sw, stuck_v, stuck_w, s1, c1,
+                                th + h * c2_, v + h * c3_, w + h * c4_)
+    x1 = x + h / 6 * (a0 + 2 * b0 + 2 * c0_ + d0)
+    y1 = y + h / 6 * (a1 + 2 * b1 + 2 * c1_ + d1)
+    th1 = th + h / 6 * (a2 + 2 * b2 + 2 * c2_ + d2)
+    v1 = v + h / 6 * (a3 + 2 * b3 + 2 * c3_ + d3)
+    w1 = w + h / 6 * (a4 + 2 * b4 + 2 * c4_ + d4)
+    Fv = Mw = 0.0
+    if stuck_v or stuck_w:
+        iR, iL = _qs_currents(pp, uR, uL, v1, w1)
+        Fv, Mw = _forces_at_rest(pp, s1, c1, iR, iL)
+    return x1, y1, th1, v1, w1, Fv, Mw
+
+
+@njit(cache=True, nogil=True)
+def _phi(f, sgn, stuck, speed, F):
+    """model.c event_phi of one speed at a segment end: > 0 while the mode holds."""
+    return f - abs(F) if stuck else sgn * speed
+
+
+@njit(cache=True, nogil=True)
+def _happened(stuck, phi):
+    """model.c event_happened."""
+    return phi < 0 if stuck else phi <= 0
+
+
+@njit(cache=True, nogil=True)
+def _locate(pp, uR, uL, t, x, y, th, v, w, sv, sw, stuck_v, stuck_w, h, j, phi_h):
+    """model.c locate_event: the first time in (0, h] of event j (3: v, 4: omega), Illinois on
+    the RK4 step map, bisection where the secant leaves the bracket; returns the bracket's end b."""
+    if j == 3:
+        f, sgn, stuck, speed0 = pp[10], sv, stuck_v, v
+    else:
+        f, sgn, stuck, speed0 = pp[11], sw, stuck_w, w
+    a = 0.0
+    b = h
+    fb = phi_h
+    fa = f if stuck else sgn * speed0
+    side = 0
+    it = 0
+    while it < EVENT_ITERATIONS and b - a > EVENT_TOLERANCE * h and fb != 0.0:
+        xx = (a * fb - b * fa) / (fb - fa) if fb != fa else a
+        if not (xx > a and xx < b):
+            xx = 0.5 * (a + b)
+        e = _rk4(pp, uR, uL, t, x, y, th, v, w, sv, sw, stuck_v, stuck_w, xx)
+        fx = _phi(f, sgn, stuck, e[3], e[5]) if j == 3 else _phi(f, sgn, stuck, e[4], e[6])
+        if _happened(stuck, fx):
+            b = xx
+            fb = fx
+            if side == -1:
+                fa *= 0.5
+            side = -1
+        else:
+            a = xx
+            fa = fx
+            if side == 1:
+                fb *= 0.5
+            side = 1
+        it += 1
+    return b
+
+
+@njit(cache=True, nogil=True)
+def _substep(pp, s, uR, uL, t, h):
+    """model.c substep on s = [t, x, y, theta, v, omega] (s[0] untouched): RK4 in the modes of
+    the segment start; where a speed reaches 0 or a stuck speed breaks away, the step is cut at
+    the located instant, that speed set to exactly 0 and the rest integrated in the new modes."""
+    fv_on = pp[10] > 0
+    fw_on = pp[11] > 0
+    events = 0
+    while h > 0:
+        # begin_segment (L_a = 0: the currents are the quasi-static ones)
+        x, y, th, v, w = s[1], s[2], s[3], s[4], s[5]
+        Fv0 = Mw0 = 0.0
+        if (fv_on and v == 0.0) or (fw_on and w == 0.0):
+            qR, qL = _qs_currents(pp, uR, uL, v, w)
+            Fv0, Mw0 = _forces_at_rest(pp, math.sin(t), math.cos(t), qR, qL)
+        sv, stuck_v = _decide_mode(v, pp[10], Fv0)
+        sw, stuck_w = _decide_mode(w, pp[11], Mw0)
+        e = _rk4(pp, uR, uL, t, x, y, th, v, w, sv, sw, stuck_v, stuck_w, h)
+        tau = h
+        hit = False
+        if events < MAX_EVENTS:
+            if fv_on:
+                phi = _phi(pp[10], sv, stuck_v, e[3], e[5])
+                if _happened(stuck_v, phi):
+                    tj = _locate(pp, uR, uL, t, x, y, th, v, w, sv, sw, stuck_v, stuck_w, h, 3, phi)
+                    if not hit or tj < tau:
+                        tau = tj
+                    hit = True
+            if fw_on:
+                phi = _phi(pp[11], sw, stuck_w, e[4], e[6])
+                if _happened(stuck_w, phi):
+                    tj = _locate(pp, uR, uL, t, x, y, th, v, w, sv, sw, stuck_v, stuck_w, h, 4, phi)
+                    if not hit or tj < tau:
+                        tau = tj
+                    hit = True
+        if tau < h:
+            e = _rk4(pp, uR, uL, t, x, y, th, v, w, sv, sw, stuck_v, stuck_w, tau)
+        s[1], s[2], s[3], s[4], s[5] = e[0], e[1], e[2], e[3], e[4]
+        if not hit:
+            return
+        # a sliding speed that has reached 0 is 0
+        if fv_on and not stuck_v and _happened(stuck_v, _phi(pp[10], sv, stuck_v, e[3], e[5])):
+            s[4] = 0.0
+        if fw_on and not stuck_w and _happened(stuck_w, _phi(pp[11], sw, stuck_w, e[4], e[6])):
+            s[5] = 0.0
+        events += 1
+        t += tau
+        h -= tau
+
+
+@njit(cache=True, nogil=True)
 def plant_step(pp, s, uR, uL, dt, n):
-    """One communication step of state s = [t, x, y, theta, v, omega], n RK4 substeps."""
+    """One communication step of state s = [t, x, y, theta, v, omega]: n substeps of model.c's
+    doStep (inputs clipped to u_max, held), t advanced by dt."""
     lim = pp[14]
     if lim > 0.0:
         uR = min(max(uR, -lim), lim)
@@ -75,24 +244,7 @@ def plant_step(pp, s, uR, uL, dt, n):
     h = dt / n
     t0 = s[0]
     for k in range(n):
-        t = t0 + k * h
-        th, v, w = s[3], s[4], s[5]
-        a1, b1 = _acc(pp, t, v, w, uR, uL)
-        c1x, c1y = v * math.cos(th), v * math.sin(th)
-        th2, v2, w2 = th + h / 2 * w, v + h / 2 * a1, w + h / 2 * b1
-        a2, b2 = _acc(pp, t + h / 2, v2, w2, uR, uL)
-        c2x, c2y = v2 * math.cos(th2), v2 * math.sin(th2)
-        th3, v3, w3 = th + h / 2 * w2, v + h / 2 * a2, w + h / 2 * b2
-        a3, b3 = _acc(pp, t + h / 2, v3, w3, uR, uL)
-        c3x, c3y = v3 * math.cos(th3), v3 * math.sin(th3)
-        th4, v4, w4 = th + h * w3, v + h * a3, w + h * b3
-        a4, b4 = _acc(pp, t + h, v4, w4, uR, uL)
-        c4x, c4y = v4 * math.cos(th4), v4 * math.sin(th4)
-        s[1] += h / 6 * (c1x + 2 * c2x + 2 * c3x + c4x)
-        s[2] += h / 6 * (c1y + 2 * c2y + 2 * c3y + c4y)
-        s[3] += h / 6 * (w + 2 * w2 + 2 * w3 + w4)
-        s[4] += h / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
-        s[5] += h / 6 * (b1 + 2 * b2 + 2 * b3 + b4)
+        _substep(pp, s, uR, uL, t0 + k * h, h)
     s[0] = t0 + dt
 
 
