@@ -99,7 +99,7 @@ def bench_pacing(duration: float, dt: float) -> None:
 
 
 def lockstep(duration: float, dt: float) -> np.ndarray:
-    from wmr_cosim.cosim.engine import Cosimulation
+    from wmr_cosim.cosim.step.lockstep import Cosimulation
 
     with Cosimulation(_load(duration, dt)) as sim:
         sim.run()

@@ -29,7 +29,7 @@ RING = ROOT / "scenarios" / "ring-32-local.toml"
 
 CHILD = r"""
 import json, sys, time
-from wmr_cosim.cosim.engine import Cosimulation
+from wmr_cosim.cosim.step.lockstep import Cosimulation
 from wmr_cosim.cosim.records.sampler import Sampler
 from wmr_cosim.cosim.scenario import load_scenario
 sc = load_scenario(sys.argv[1]).replace_run(duration=float(sys.argv[2]))
