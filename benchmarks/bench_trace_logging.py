@@ -3,9 +3,14 @@
 Runs the cooperative paper scenario (lockstep, the scenario's bus log on) and prints,
 alternating runs with and without the bus series (best of N each, noise on this machine
 about +-10 %):
-  * the step loop's wall time (and process CPU time) with the bus series and event hooks (scheduler observer +
-    per-window statistics, the weight receivers' and the bridge's event hooks) and without
-    them (detached), and the difference as a share;
+  * the step loop's wall time (and process CPU time) of the compiled co-simulation
+    (`cosim.step.lockstep`) with the bus series (the bus model's observation row per delivery,
+    each record window's latency/arbitration percentiles, bus load, backlog and weight-exchange
+    rows) and without them (the sampler's bus switch off before the run: no windows, no
+    exchange rows, and the observation rows stop once their buffer is full, dropped and
+    counted), and the difference as a share. The compiled step keeps its other records (the
+    bridge's deadline episodes, the nodes' weight logs and events) in both: they are rows of
+    its arrays, written where they happen, with no hook to detach;
   * the time to build the bus series and event logs after the run (`Sampler.fault_series`:
     weight-exchange rows, deadline episodes);
   * the time to write trace.rrd with and without the bus series, logs and /about documents,
@@ -22,10 +27,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from wmr_cosim.cosim.engine import Cosimulation
 from wmr_cosim.cosim.records.recorder import write_rrd
 from wmr_cosim.cosim.run import fit_window
 from wmr_cosim.cosim.scenario import load_scenario
+from wmr_cosim.cosim.step.lockstep import Cosimulation
+from wmr_cosim.cosim.step.sampler import S_BUS
 
 SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "paper-cooperative.toml"
 
@@ -35,13 +41,7 @@ def one_run(sc, bus_series: bool, d: Path):
     with Cosimulation(sc, log_path=log) as sim:
         s = sim.system
         if not bus_series:
-            s.sched.observer = None
-            s.sampler.bus = None
-            s.bridge.on_miss = None
-            s.sampler.deadlines = None
-            for n in s.nodes:
-                if n.receiver is not None:
-                    n.receiver.on_outcome = None
+            s.SR.iv[S_BUS] = 0  # the compiled sampler's bus series off (the chunk reads this array)
         sim.run(until_step=1)  # JIT cache load, FMU warm-up
         t0, c0 = time.perf_counter(), time.process_time()
         sim.run()
@@ -50,7 +50,7 @@ def one_run(sc, bus_series: bool, d: Path):
         extras = s.sampler.fault_series()
         build = time.perf_counter() - t0
         trace = s.sampler.trace.truncated()
-        events = s.all_events()
+        events = sim.all_events()
     return (wall, cpu), build, trace, extras, events, log.stat().st_size
 
 
@@ -86,13 +86,13 @@ def main() -> None:
     run_wall = w1 + b1 + r1
     rows = {k: len(v.texts) for k, v in extras.items() if hasattr(v, "texts")}
     print(f"cooperative scenario, {args.duration:g} s simulated, best of {args.repeat}")
-    print(f"step loop without bus series and event hooks {w0:.2f} s, with {w1:.2f} s: {100 * (w1 - w0) / w0:+.1f} % "
+    print(f"step loop without bus series {w0:.2f} s, with {w1:.2f} s: {100 * (w1 - w0) / w0:+.1f} % "
           f"(process CPU time {c0:.2f} s, {c1:.2f} s: {100 * (c1 - c0) / c0:+.1f} %; less disturbed by other load)")
     print(f"building the bus series and event logs {b1:.3f} s (rows: {rows})")
     print(f"write_rrd without bus series/logs/about {r0:.2f} s ({size_plain / 1e6:.1f} MB), "
           f"with {r1:.2f} s ({size_all / 1e6:.1f} MB); bus log {sc.bus.log or 'bus.log'} {log_size / 1e6:.1f} MB")
     print(f"recording cost, share of run wall time (step loop + building + write_rrd = {run_wall:.2f} s): "
-          f"bus series and hooks in the loop {100 * max(0.0, w1 - w0) / run_wall:.1f} %, "
+          f"bus series in the loop {100 * max(0.0, w1 - w0) / run_wall:.1f} %, "
           f"building {100 * b1 / run_wall:.1f} %, write_rrd {100 * r1 / run_wall:.1f} %, "
           f"total {100 * (max(0.0, w1 - w0) + b1 + r1) / run_wall:.1f} % (budget 10 %)")
 
