@@ -1,5 +1,8 @@
 """The compiled bus model (bus/compiled/sched.py) against the Python scheduler on a paper-like load.
 
+The Python models are the ones the compiled model replaced, kept as the tests' oracles
+(`tests/oracles/timing.py` BusScheduler, `tests/oracles/network.py` BusNetwork).
+
     .venv/bin/python benchmarks/bench_sched.py [--steps N]
 
 Per 2 ms step: SYNC and 3 sensor frames from the plant side at the step start, each robot's
@@ -20,12 +23,14 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# the Python scheduler and network the compiled bus model replaced live on as the tests' oracles
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from oracles.network import BusNetwork  # noqa: E402
+from oracles.timing import BusScheduler  # noqa: E402
 
 from wmr_cosim.bus.catalog import Catalog  # noqa: E402
 from wmr_cosim.bus.compiled import sched as cs  # noqa: E402
-from wmr_cosim.bus.network import BusNetwork  # noqa: E402
-from wmr_cosim.bus.timing import BusScheduler  # noqa: E402
 
 STEP = 2_000_000
 R = 3
