@@ -1,5 +1,8 @@
 """Bus-layer benchmark: codecs (cantools vs the DBC-compiled fast path), the virtual bus,
-the scheduler, and the weight transport (frames/bits per exchange per encoding).
+the scheduler, and the weight transport (frames/bits per exchange per encoding). The scheduler
+and the weight transport timed here are the Python ones (`tests/oracles/timing.py`,
+`tests/oracles/weights.py`); benchmarks/bench_sched.py and bench_weights.py time the compiled
+ones against them.
 
     .venv/bin/python benchmarks/bench_bus.py [--quick]
 
@@ -16,13 +19,16 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# the Python scheduler and weight transport (replaced by bus/compiled) are the tests' oracles now
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from oracles.timing import BusScheduler  # noqa: E402
+from oracles.weights import WeightReceiver, WeightSender  # noqa: E402
 
 from wmr_cosim.bus.catalog import SENSOR_FIELDS, Catalog  # noqa: E402
 from wmr_cosim.bus.config import BusConfig  # noqa: E402
-from wmr_cosim.bus.timing import BusScheduler, frame_time  # noqa: E402
+from wmr_cosim.bus.timing import frame_time  # noqa: E402
 from wmr_cosim.bus.url import open_bus  # noqa: E402
-from wmr_cosim.bus.weights import WeightReceiver, WeightSender  # noqa: E402
 
 
 def best_us(fn, n: int, repeat: int = 5) -> float:

@@ -1,5 +1,6 @@
 """Weight transport: the compiled sender/receiver (`bus.compiled.weights`, `bus.compiled.fec`)
-against the Python classes (`bus.weights`, `bus.fec`), in one run.
+against the Python classes they replaced (`tests/oracles/weights.py`, `tests/oracles/fec.py`),
+in one run.
 
     .venv/bin/python benchmarks/bench_weights.py [--quick]
 
@@ -21,7 +22,11 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# the Python classes (replaced by bus/compiled) are the tests' oracles now
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from oracles.fec import ErasureDecoder, parity_frames  # noqa: E402
+from oracles.weights import WeightReceiver, WeightSender  # noqa: E402
 
 from wmr_cosim.bus.catalog import Catalog  # noqa: E402
 from wmr_cosim.bus.compiled.fec import FT_PARITY, fec_parity, fec_take, make_fec, parity_count  # noqa: E402
@@ -29,9 +34,7 @@ from wmr_cosim.bus.compiled.frames import frames_clear, make_frames, to_messages
 from wmr_cosim.bus.compiled.weights import (  # noqa: E402
     make_outcomes, make_receiver, make_sender, make_weight_mac, receiver_feed, receiver_feed_frames, sender_encode,
 )
-from wmr_cosim.bus.fec import ErasureDecoder, parity_frames  # noqa: E402
 from wmr_cosim.bus.secoc import SecOC  # noqa: E402
-from wmr_cosim.bus.weights import WeightReceiver, WeightSender  # noqa: E402
 
 SHAPE = (2160, 2)
 CAT = Catalog()
