@@ -11,6 +11,12 @@ counts computed from the attack itself (one forged frame per step); and, with
 authentication, frames forged without the key, replays of recorded genuine frames and
 spoofed neighbour weight arrays, each refused and counted under its reason while the
 genuine traffic tracks as well as without authentication.
+
+Everything runs the compiled production code: the attacker is a foreign node on the compiled
+step's modelled bus (`Cosimulation.inject` before each step, `Cosimulation.tap` to record the
+genuine frames it replays), the bridge and the nodes are the compiled ones (`cosim.step`), and
+the weight transport of the replay test is the compiled sender and receiver
+(`bus.compiled.weights`), each call checked against the former Python one (`weights_twins`).
 """
 from __future__ import annotations
 
@@ -25,10 +31,9 @@ from wmr_cosim.bus import gen_dbc
 from wmr_cosim.bus.catalog import DBC_PATH, SECURED_DBC_PATH, Catalog
 from wmr_cosim.bus.load import load_table
 from wmr_cosim.bus.secoc import KeyFileError, SecOC, load_key
-from oracles.weights import WeightReceiver, WeightSender
+from wmr_cosim.bus.compiled.weights import outcome_rows, rejects_dict
 from wmr_cosim.cosim import cli
-from oracles.bridge import PlantBridge
-from oracles.clocks import LockstepClock
+from wmr_cosim.cosim.step.bridge import PlantBridge
 from wmr_cosim.cosim.step.lockstep import Cosimulation
 from wmr_cosim.cosim.faults import ORIGIN_INJECT
 from wmr_cosim.cosim.run import fit_window
@@ -53,39 +58,46 @@ def scenario(duration: float, **over):
     return sc.with_overrides(over) if over else sc
 
 
-class Attacker(LockstepClock):
-    """The lockstep clock plus a foreign node: `forge(k, captured)` frames go on the bus at t_k
-    (right after SYNC(k), ahead of the genuine command); genuine frames of robot 1 are recorded."""
+class Attacker:
+    """A foreign node on the compiled step's bus: before step k its `forge(k, captured)` frames are
+    injected (they enter the bus at t_k, queued ahead of SYNC(k) and the step's sensor frames; the
+    genuine command answers SYNC(k) later in the step); robot 1's genuine command frames, as
+    delivered, are recorded by step (`captured`) from a tap on the bus."""
 
-    def __init__(self, system, forge, decoy: bool = False):
-        super().__init__(system)
+    def __init__(self, sim: Cosimulation, forge, decoy: bool = False):
+        self.sim = sim
         self.forge = forge
-        self.decoy_id = system.cat.frame_id("command", 3) if decoy else None  # robot 4: not in the scenario
+        self.decoy_id = sim.cat.frame_id("command", 3) if decoy else None  # robot 4: not in the scenario
         self.captured: dict[int, can.Message] = {}  # step -> robot 1's genuine command frame
-        self.cmd_id = system.cat.frame_id("command", 0)
+        self.cmd_id = sim.cat.frame_id("command", 0)
+        self.injected = 0
+        sim.tap(self._tap)
 
-    def exchange(self, k: int) -> None:
-        t = k * self.s.sched.step_ns
-        for m in self.forge(k, self.captured):
-            if self.decoy_id is not None:
-                m = can.Message(arbitration_id=self.decoy_id, is_extended_id=False, is_fd=True,
-                                bitrate_switch=m.bitrate_switch, data=bytes(m.data))
-            self.s.sched.enqueue(m.arbitration_id, len(m.data), t, (ORIGIN_INJECT, m))
-        super().exchange(k)
-
-    def _deliver(self, d, origin, msg) -> None:
+    def _tap(self, origin: int, msg: can.Message) -> None:
         if origin == 0 and msg.arbitration_id == self.cmd_id:
-            self.captured[int(self.s.cat.decode(msg).fields["step"])] = msg
-        super()._deliver(d, origin, msg)
+            self.captured[int(self.sim.cat.decode(msg).fields["step"])] = msg
+
+    def run(self, until_step: int | None = None) -> None:
+        sim = self.sim
+        n = sim.n_steps if until_step is None else until_step
+        while sim.k < n:
+            k = sim.k
+            msgs = list(self.forge(k, self.captured))
+            if self.decoy_id is not None:
+                msgs = [can.Message(arbitration_id=self.decoy_id, is_extended_id=False, is_fd=True,
+                                    bitrate_switch=m.bitrate_switch, data=bytes(m.data)) for m in msgs]
+            if msgs:
+                self.injected += sim.inject(msgs, origin=ORIGIN_INJECT)
+            sim.run(until_step=k + 1)  # one step: the tap has its frames before the next forge
 
 
-def run(sc, forge=None, decoy: bool = False, hook=None):
+def run(sc, forge=None, decoy: bool = False):
     with Cosimulation(sc) as sim:
         if forge is not None:
-            sim.clock = Attacker(sim.system, forge, decoy)
-        if hook is not None:
-            hook(sim)
-        sim.run()
+            Attacker(sim, forge, decoy).run()
+        else:
+            sim.run()
+        assert sim.k == sc.run.n_steps
         return {"trace": sim.trace.truncated(), "bridge": sim.bridge, "events": sim.all_events(),
                 "nodes": sim.nodes, "report": sim.fault_report()}
 
@@ -278,23 +290,19 @@ def test_spoofed_neighbour_weights_are_accepted_without_and_rejected_with_authen
     spoof = {"faults.foreign_weights": [{"robot": 1, "kind": "valid", "period": 0.1, "start": 0.05}]}
     acc = lambda r, name: r["report"]["controllers"][name]["weight_arrays_accepted"]  # noqa: E731
 
-    def taken(seqs):  # the (sender, seq) of every array robot 2 folds into its consensus term
-        def hook(sim):
-            node = sim.nodes[1]
-            inner = node._on_array
-            node._on_array = lambda j, q, W: (seqs.append((j, q)), inner(j, q, W))
-            node.receiver.on_array = node._on_array
-        return hook
+    def taken(r):  # the (sender, seq) of every array robot 2's receiver verified (its weight-exchange log)
+        return [(j, q) for _, j, q, _, out in r["nodes"][1].weight_recv if out in ("accepted", "refused")]
 
-    seqs_plain, seqs_auth = [], []
-    plain = run(scenario(0.5, **spoof), hook=taken(seqs_plain))
+    plain = run(scenario(0.5, **spoof))
+    seqs_plain = taken(plain)
     n_inj = plain["report"]["injected"]["foreign_weight_arrays"]["valid"]
     assert n_inj == 5
     spoofed = [q for j, q in seqs_plain if j == 0 and q >= 0x8000]  # the injector numbers its arrays from 0x8000
     assert spoofed  # without authentication the spoof gets in (and breaks robot 1's delta chain)
-    auth = run(scenario(0.5, **spoof, **{"security.auth": True, "security.key_file": str(key_file)}),
-               hook=taken(seqs_auth))
+    auth = run(scenario(0.5, **spoof, **{"security.auth": True, "security.key_file": str(key_file)}))
+    seqs_auth = taken(auth)
     assert not [q for j, q in seqs_auth if q >= 0x8000]
+    assert len(seqs_auth) == acc(auth, "robot2")  # (the log holds every verified array)
     assert auth["report"]["controllers"]["robot2"]["weight_rejects"] == {"bad_mac": n_inj}
     assert acc(auth, "robot2") == acc(clean_auth, "robot2")  # every genuine array still accepted
     for name in ("robot1", "robot3"):
@@ -303,31 +311,36 @@ def test_spoofed_neighbour_weights_are_accepted_without_and_rejected_with_authen
 
 def test_replayed_weight_arrays_are_refused_only_with_authentication(key_file):
     """A recorded genuine exchange sent again after more exchanges than the seq window (16) remembers:
-    without authentication it is taken as a new array; with it, its freshness value is old."""
+    without authentication it is taken as a new array; with it, its freshness value is old. The
+    compiled sender and receiver (what the nodes run), each call compared with the Python ones."""
+    from weights_twins import RxTwin, SenderTwin
+
     rng = np.random.default_rng(5)
     shape = (30, 2)
     arrays = [rng.normal(size=shape) for _ in range(20)]
     for secoc in (None, SecOC(load_key(key_file), 6)):
-        cat = Catalog()
-        tx = WeightSender(0, shape, "float16", catalog=cat, secoc=secoc)
-        got = []
-        rx = WeightReceiver([0], shape, catalog=cat, secoc=secoc, on_array=lambda s, q, W: got.append(W))
+        tx = SenderTwin(0, "float16", shape, sec=secoc)
+        rx = RxTwin([0], shape, sec=secoc)
+        accepted = lambda: [row for row in outcome_rows(rx.O) if row[3] == "accepted"]  # noqa: E731
         frames = [tx.encode(W) for W in arrays]
         for fr in frames:
-            rx.feed_many(fr)
-        assert len(got) == 20
-        rx.feed_many(frames[0])  # the replay: seq 0 after seq 19
+            rx.feed_all(fr)
+        assert len(accepted()) == 20 and [row[1] for row in accepted()] == list(range(20))
+        rx.feed_all(frames[0])  # the replay: seq 0 after seq 19
+        latest = rx.R.latest[0].reshape(shape)
         if secoc is None:
-            assert len(got) == 21 and np.array_equal(got[-1], arrays[0].astype(np.float16).astype(float))
+            assert len(accepted()) == 21 and accepted()[-1][1] == 0
+            assert np.array_equal(latest, arrays[0].astype(np.float16).astype(float))
         else:
-            assert len(got) == 20 and rx.rejects.as_dict() == {"replay": 1}
+            assert len(accepted()) == 20 and rejects_dict(rx.R) == {"replay": 1}
+            assert np.array_equal(latest, arrays[19].astype(np.float16).astype(float))  # still the newest
             # and a frame of a genuine array altered in transit breaks the array's MAC
             fr = tx.encode(arrays[1])
             bad = bytearray(fr[1].data)
             bad[30] ^= 0x10
             fr[1].data = bad
-            rx.feed_many(fr)
-            assert len(got) == 20 and rx.rejects["bad_mac"] == 1
+            rx.feed_all(fr)
+            assert len(accepted()) == 20 and rejects_dict(rx.R) == {"replay": 1, "bad_mac": 1}
 
 
 def test_secoc_macs_bind_id_freshness_and_every_bit(key_file):
@@ -445,14 +458,12 @@ def test_a_checkpoint_carries_the_conflict_state(clean):
     sc = scenario(0.5)
     whole = run(sc, forge)
     with Cosimulation(sc) as a:
-        a.clock = Attacker(a.system, forge)
-        a.run(until_step=102)
+        Attacker(a, forge).run(until_step=102)
         st = a.state()
         assert a.bridge.conflicted[0] and a.bridge.cand_step[0] == 101
     with Cosimulation(sc) as b:
-        b.clock = Attacker(b.system, forge)
         b.load_state(st)
-        b.run()
+        Attacker(b, forge).run()
         tr = b.trace.truncated()
         for name in ("x", "y", "u"):
             np.testing.assert_array_equal(getattr(tr, name), getattr(whole["trace"], name))

@@ -415,6 +415,16 @@ class PlantBridge:
     def safe(self) -> np.ndarray:
         return self.S.flags[:, FL_SAFE]
 
+    @property
+    def conflicted(self) -> np.ndarray:
+        """Per robot: two different commands came for `cand_step` (the conflict reaction holds)."""
+        return self.S.flags[:, FL_CONFLICTED]
+
+    @property
+    def cand_step(self) -> np.ndarray:
+        """Per robot: the step of the first command seen for it (-1: none yet)."""
+        return self.S.cand_step
+
     def __getattr__(self, name: str):
         if name in COUNTERS:
             return self.S.cnt[COUNTERS.index(name)]
