@@ -31,6 +31,7 @@ from wmr_cosim.bus.catalog import Catalog
 from wmr_cosim.controller import Knowledge, save_knowledge
 from wmr_cosim.controller.params import RBFSpec
 from wmr_cosim.cosim import cli
+from wmr_cosim.cosim.faults import ORIGIN_INJECT
 from wmr_cosim.cosim.step.lockstep import Cosimulation
 from wmr_cosim.cosim.run import fit_window
 from wmr_cosim.cosim.scenario import load_scenario
@@ -356,17 +357,26 @@ def test_missing_arguments_and_resume_of_a_non_run_directory(tmp_path):
 
 # ---------------------------------------------------------------------------------------
 # CAN frames: random frames into the nodes and the bridge never raise, and are counted
+#
+# The compiled co-simulation: each frame goes to robot 2's node through its real-time entry
+# (`on_message`) and to the plant bridge (`accept`), and all of them onto the modelled bus as a
+# foreign node's (`Cosimulation.inject`), where the compiled step routes them to every node that
+# reads the ID and to the bridge (the former NodePort.dispatch); the steps run until the bus has
+# delivered every one of them (a tap counts the injected deliveries).
 
 
 @pytest.fixture(scope="module")
 def frames_sim():
-    """A co-simulation at step 60 and its state there (Cosimulation.state(), the checkpoint state): every
-    example of the frame fuzz restores that state first, so no example sees another's frames (building a
-    fresh Cosimulation per example costs 0.05-0.2 s, 15-50 s per run)."""
+    """A co-simulation at step 60, its state there (Cosimulation.state(), the checkpoint state) and the
+    origins of the frames delivered since the last clear (a tap): every example of the frame fuzz
+    restores that state first, so no example sees another's frames (building a fresh Cosimulation
+    per example costs 0.05-0.2 s, 15-50 s per run)."""
     sc = fit_window(load_scenario(COOP).replace_run(duration=2.0)).with_overrides({"faults.weight_parity": 0.3})
     with Cosimulation(sc) as s:
         s.run(until_step=60)  # nodes mid-run: measurements, neighbours, reassemblies in flight
-        yield s, s.state()
+        seen: list[int] = []
+        s.tap(lambda origin, msg: seen.append(origin))
+        yield s, s.state(), seen
 
 
 CAT = Catalog()
@@ -399,9 +409,9 @@ _valid = st.one_of(
 
 def _sane(s: Cosimulation) -> None:
     for n in s.nodes:
-        c = n.ctrl
+        c = n.ctrl  # (its arrays are rows of the compiled node's)
         assert np.all(np.isfinite(c.W)) and np.all(np.isfinite(c.nbr_sum)) and np.all(np.isfinite(c.beta))
-        assert all(np.all(np.isfinite(W)) for W in c.nbr.values())
+        assert all(np.all(np.isfinite(W)) for W in n.neighbour_weights().values())
         assert all(math.isfinite(v) for v in n.u)
     assert np.all(np.isfinite(s.u))
 
@@ -409,9 +419,9 @@ def _sane(s: Cosimulation) -> None:
 @settings(max_examples=examples(300), deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(frames=st.lists(st.one_of(_frames, _weights, _valid), min_size=1, max_size=40))
 def test_random_frames_never_raise_and_are_counted(frames_sim, frames):
-    sim, start = frames_sim
+    sim, start, seen = frames_sim
     sim.load_state(copy.deepcopy(start))  # the same starting state for every example
-    _feed_random_frames(sim, frames)
+    _feed_random_frames(sim, seen, frames)
 
 
 def _same(a, b) -> bool:
@@ -426,63 +436,91 @@ def _same(a, b) -> bool:
 
 def test_restoring_the_frame_fuzz_state_undoes_an_example(frames_sim):
     """What the fuzz relies on: after random frames, load_state(start) gives back exactly `start`."""
-    sim, start = frames_sim
+    sim, start, seen = frames_sim
     sim.load_state(copy.deepcopy(start))
+    assert _same(sim.state(), start)
     frames = [_weight_frame(CAT.frame_id("weight", 0), 7, i, 3, bytes(range(59))) for i in range(2)]
     frames += [CAT.encode_sensor(1, 61, [0.5] * 9), CAT.encode_sync(61)]
-    _feed_random_frames(sim, frames)
+    _feed_random_frames(sim, seen, frames)
     assert not _same(sim.state(), start)  # the frames changed something
     sim.load_state(copy.deepcopy(start))
     assert _same(sim.state(), start)
 
 
-def _feed_random_frames(sim: Cosimulation, frames) -> None:
+def _catalog_rejects(node) -> int:
+    """Frames the node's catalog refused (its rejects without the weight receiver's)."""
+    return sum(n for key, n in node.rejects().items() if not key.startswith("weight_"))
+
+
+def _feed_random_frames(sim: Cosimulation, seen: list[int], frames) -> None:
     node = sim.nodes[1]  # robot 2: two neighbours, parity decoder
-    before = (sim.cat.rejects.total, node.cat.rejects.total)
+    plant = lambda: sum(sim.bridge.rejects().values())  # noqa: E731 - the compiled state's count (metrics.json)
+    before = (plant(), sim.cat.rejects.total, _catalog_rejects(node))
     bad_for_node = bad_for_bridge = 0
     fresh = Catalog()
     for m in frames:
         kind = fresh.kind_of(m.arbitration_id)
         undecodable = kind is not None and kind[0] != "weight" and fresh.decode(m) is None
-        if m.arbitration_id in (node.sync_id, node.sensor_id) and undecodable:
+        if m.arbitration_id in (fresh.frame_id("sync"), fresh.frame_id("sensor", 1)) and undecodable:
             bad_for_node += 1
         if kind is not None and kind[0] == "command" and kind[1] < sim.R and undecodable:
             bad_for_bridge += 1
         node.on_message(m)
-        sim.node_port.dispatch(m)
         sim.bridge.accept(m)
+    k0 = sim.k
+    seen.clear()
+    assert sim.inject(frames) == len(frames)
+    while seen.count(ORIGIN_INJECT) < len(frames):  # (spill-over: a long list takes a few steps)
+        assert sim.k < k0 + 20, (seen.count(ORIGIN_INJECT), len(frames))
+        sim.run(until_step=sim.k + 1)
     _sane(sim)
-    # every undecodable frame on an ID they read was counted once by that receiver's catalog
-    assert node.cat.rejects.total - before[1] >= 2 * bad_for_node  # via on_message and via the port
-    assert sim.cat.rejects.total - before[0] >= bad_for_bridge
+    # every undecodable frame on an ID they read was counted once by that receiver's catalog, each time
+    assert _catalog_rejects(node) - before[2] >= 2 * bad_for_node  # via on_message and via the bus
+    assert plant() - before[0] >= 2 * bad_for_bridge  # via accept and via the bus
+    assert sim.cat.rejects.total - before[1] >= bad_for_bridge  # (accept also counts in the catalog it was given)
 
 
 def test_random_payloads_at_high_rate_on_the_bus():
-    """Babbling nodes with random payloads on robot 2's own sensor, command and weight IDs."""
+    """Babbling nodes with random payloads on robot 2's own sensor, command and weight IDs. Step by
+    step, what each sender sent under each seq (its mirror: what a receiver must reconstruct) and,
+    for every array a receiver accepted, what its node then holds of that neighbour."""
     sc = fit_window(load_scenario(COOP).replace_run(duration=2.0)).with_overrides({"faults.babble": [
         {"id": CAT.frame_id("sensor", 1), "rate_hz": 2000, "start": 0.5, "stop": 1.5, "dlc": 32},
         {"id": CAT.frame_id("command", 1), "rate_hz": 2000, "start": 0.5, "stop": 1.5, "dlc": 8},
         {"id": CAT.frame_id("weight", 1), "rate_hz": 2000, "start": 0.5, "stop": 1.5, "dlc": 64},
         {"id": 0x3FF, "rate_hz": 1000, "start": 0.5, "stop": 1.5, "dlc": 12}]})
     with Cosimulation(sc) as s:
-        sent, accepted = {}, []
-        for nd in s.nodes:  # what each sender sent under each seq, what each receiver accepted
-            enc = nd.sender.encode
-
-            def encode(W, _enc=enc, _nd=nd):
-                msgs = _enc(W)
-                sent[(_nd.index, _nd.sender.last.seq)] = _nd.sender.mirror
-                return msgs
-            nd.sender.encode = encode
-            prev = nd.receiver.on_array
-            nd.receiver.on_array = lambda j, q, W, _prev=prev: (accepted.append((j, q, W.copy())), _prev(j, q, W))
-        s.run()
+        sent: dict[tuple[int, int], np.ndarray] = {}
+        accepted: list[tuple[int, int, int]] = []  # (receiver, sender, seq)
+        n_sent = [0] * s.R
+        n_recv = [0] * s.R
+        while s.k < s.n_steps:
+            s.run(until_step=s.k + 1)
+            for nd in s.nodes:
+                last = nd.sender.last
+                if last is not None and (nd.index, last.seq) not in sent:
+                    assert len(nd.weight_sent) == n_sent[nd.index] + 1  # one exchange this step: its mirror
+                    n_sent[nd.index] += 1
+                    sent[(nd.index, last.seq)] = nd.sender.mirror
+            for nd in s.nodes:
+                if nd.counts["weight_arrays_accepted"] == len([a for a in accepted if a[0] == nd.index]):
+                    continue
+                rows = nd.weight_recv[n_recv[nd.index]:]
+                n_recv[nd.index] += len(rows)
+                new = [(j, q) for _, j, q, _, out in rows if out == "accepted"]
+                assert len({j for j, _ in new}) == len(new)  # at most one array of each neighbour this step
+                held = nd.neighbour_weights()
+                for j, q in new:
+                    assert np.array_equal(held[j], sent[(j, q)]), (nd.index, j, q)  # never a garbage array
+                    accepted.append((nd.index, j, q))
+        assert s.k == s.n_steps
         _sane(s)
+        assert sum(nd.counts["weight_arrays_accepted"] for nd in s.nodes) == len(accepted) > 0
+        assert [nd.counts["weight_arrays_refused"] for nd in s.nodes] == [0, 0, 0]
         n2 = s.nodes[1]
-        assert n2.counts["implausible_sensor_frames"] + n2.cat.rejects.total > 500
+        assert n2.counts["implausible_sensor_frames"] + _catalog_rejects(n2) > 500
         c = s.bridge
-        assert c.future_commands + c.stale_commands + s.cat.rejects.total > 500
+        assert c.future_commands + c.stale_commands + sum(c.rejects().values()) > 500
         assert sum(s.nodes[r].receiver.rejects.total for r in (0, 2)) > 100
-        assert accepted and all(np.array_equal(sent[(j, q)], W) for j, q, W in accepted)  # never a garbage array
-        assert s.cat.rejects["unknown_id"] > 0  # 0x3FF
+        assert c.rejects()["unknown_id"] > 0  # 0x3FF
         assert [n.counts["barrier_violations"] for n in s.nodes] == [0, 0, 0]

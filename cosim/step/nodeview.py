@@ -53,6 +53,14 @@ class _Sender:
         ns, i = self._ns, self._i
         return cw.last_stats(cw.SenderState(ns.WS.v[i], *([None] * 9)))
 
+    @property
+    def mirror(self) -> np.ndarray | None:
+        """What the receivers hold after the last exchange (`WeightSender.mirror`; a copy), None before the first."""
+        WS, i = self._ns.WS, self._i
+        if not WS.v[i, cw.S_HAS_MIRROR]:
+            return None
+        return WS.mirror[i].reshape(self._ns.Ct.W.shape[1:]).copy()
+
     def force_keyframe(self) -> None:
         self._ns.WS.v[self._i, cw.S_FORCE_KEY] = 1
 
@@ -202,6 +210,13 @@ class ControllerNode:
         Nd, i = self.ns.Nd, self.i
         return [(int(k), int(j), int(q), int(n), "refused" if o == OUT_REFUSED else OUTCOMES[int(o)])
                 for k, j, q, n, o in Nd.wrecv[i, :int(Nd.iv[i, kn.I_WRECV_N])]]
+
+    def neighbour_weights(self) -> dict[int, np.ndarray]:
+        """robot -> the latest accepted array of each neighbour in the consensus term (the former
+        `ctrl.nbr`; copies)."""
+        Nd, i = self.ns.Nd, self.i
+        return {int(Nd.nbr[i, p, kn.NB_ROBOT]): Nd.nbr_W[i, p].copy() for p in range(len(self.neighbours))
+                if Nd.nbr[i, p, kn.NB_PRESENT]}
 
     def rejects(self) -> dict[str, int]:
         out = {REJECT_REASONS[j]: int(n) for j, n in enumerate(self.ns.Nd.rej[self.i]) if n}
