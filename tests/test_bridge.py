@@ -8,16 +8,19 @@ before it; a second, different command for step k is a conflict and the robot ge
 voltages it had before step k's first command ("hold") or 0 V ("zero"); the watchdog
 switches robot r to 0 V in the first step k with no command for k and
 k - last_applied >= command_timeout_steps, and keeps it there until a valid command.
-Both clocks use this one class (the engine calls begin/accept/settle); test_faults.py and
-test_realtime.py pin the same timing end to end in each clock.
+The bridge under test is the compiled one (`cosim.step.bridge`) through its Python view
+`PlantBridge`, which the real-time plant side calls frame by frame; the lockstep chunk calls the
+same compiled `bridge_accept` / `bridge_settle`. test_faults.py and test_realtime.py pin the same
+timing end to end in each clock. (The view's `safe` and `offline` are the state's uint8 columns.)
 """
 from __future__ import annotations
 
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from conftest import examples
 from wmr_cosim.bus.catalog import Catalog
-from oracles.bridge import PlantBridge
+from wmr_cosim.cosim.step.bridge import PlantBridge
 
 DT = 0.002
 NAMES = ["robot1", "robot2", "robot3"]
@@ -66,7 +69,7 @@ _cmd = st.tuples(st.integers(0, 4), st.integers(-3, 3), st.sampled_from([0, 1, -
     lambda i: i * 0.002), st.booleans())
 
 
-@settings(deadline=None)
+@settings(max_examples=examples(100), deadline=None)
 @given(steps=st.lists(st.lists(_cmd, max_size=5), min_size=1, max_size=60), timeout=st.integers(0, 6),
        reaction=st.sampled_from(["hold", "zero"]))
 def test_bridge_matches_the_reference_rules_step_by_step(steps, timeout, reaction):
@@ -86,7 +89,7 @@ def test_bridge_matches_the_reference_rules_step_by_step(steps, timeout, reactio
         ref.deadline(k)
         np.testing.assert_allclose(b.u, ref.u, atol=1e-3)  # the DBC carries 1 mV... 2 mV steps
         assert list(b.last_cmd_step) == ref.last
-        assert b.safe == ref.safe
+        assert [bool(v) for v in b.safe] == ref.safe
     assert b.zero_voltage_steps == ref.zero_steps and b.safe_stops == ref.safe_stops
     assert b.conflict_steps.sum() == len(ref.conflicts)
 
@@ -138,3 +141,60 @@ def test_events_are_capped_and_counted():
         b.settle(k)
     assert len(b.events) == 4 and b.events_dropped > 0
     assert len(b.events) + b.events_dropped == 2 * b.safe_stops  # each stop, and each return (k odd)
+
+
+_signed = st.tuples(st.integers(0, 4), st.integers(-3, 3), st.sampled_from([0, 1, -1, 2500, -9999, 10001]).map(
+    lambda i: i * 0.002), st.sampled_from(["genuine", "forged", "short"]))
+
+
+@settings(max_examples=examples(60), deadline=None)
+@given(steps=st.lists(st.tuples(st.lists(_signed, max_size=5), st.integers(-1, 2)), min_size=1, max_size=40),
+       timeout=st.integers(0, 4), reaction=st.sampled_from(["hold", "zero"]), auth=st.booleans(),
+       replay=st.integers(0, 3), max_events=st.sampled_from([3, 10_000]), reset=st.booleans())
+def test_the_compiled_bridge_equals_the_oracle_frame_by_frame(steps, timeout, reaction, auth, replay, max_events,
+                                                               reset):
+    """The compiled bridge and the former Python one (tests/oracles/bridge.py) given the same frames,
+    with and without authentication (signed, forged and truncated frames, replays of signed frames
+    `replay` steps old), a robot's plant side going off / on the bus (`toggle`), a small event cap,
+    the refusals of step 0 forgotten (`reset_counts`, as before the first step): the same return
+    value for every frame, voltages, watchdog, conflict state, every counter, the report and the
+    event texts."""
+    from oracles.bridge import PlantBridge as OracleBridge
+    from wmr_cosim.bus.secoc import SecOC
+
+    sec = SecOC(bytes(range(32)), 6) if auth else None
+    cat = Catalog(secured=auth)
+    kw = dict(conflict=reaction, u_max=20.0, secoc=sec, max_events=max_events)
+    b = PlantBridge(NAMES, Catalog(secured=auth), DT, timeout, **kw)
+    o = OracleBridge(NAMES, Catalog(secured=auth), DT, timeout, **kw)
+    sent: dict[int, list] = {}
+    for k, (offers, toggle) in enumerate(steps):
+        frames = list(sent.get(k - replay, [])) if (auth and replay) else []
+        for r, ds, v, how in offers:
+            msg = cat.encode_command(r, max(0, k + ds), v, -v)
+            if sec is not None and how == "genuine":
+                msg = sec.sign_command(msg)
+                sent.setdefault(k, []).append(msg)
+            elif how == "short":
+                msg.data = msg.data[:-1]
+            frames.append(msg)
+        if toggle >= 0:
+            b.offline[toggle] = not b.offline[toggle]
+            o.offline[toggle] = not o.offline[toggle]
+        for x in (b, o):
+            x.begin(k)
+        for m in frames:
+            assert b.accept(m) == o.accept(m), (k, m)
+        for x in (b, o):
+            x.settle(k)
+            if reset and k == 0:
+                x.reset_counts()
+        np.testing.assert_array_equal(b.u, o.u)
+        assert list(b.last_cmd_step) == list(o.last_cmd_step) and [bool(v) for v in b.safe] == o.safe
+        assert [bool(v) for v in b.offline] == o.offline
+        assert [bool(v) for v in b.conflicted] == o.conflicted and list(b.cand_step) == list(o.cand_step)
+    assert b.report() == o.report() and b.by_robot() == o.by_robot()
+    assert b.commands_applied == o.commands_applied and b.foreign_commands == o.foreign_commands
+    assert b.offline_commands == o.offline_commands
+    assert b.events == o.events and b.events_dropped == o.events_dropped
+    assert b.rejects() == b.cat.rejects.as_dict() == o.cat.rejects.as_dict()

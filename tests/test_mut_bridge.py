@@ -4,6 +4,13 @@ Every expectation is stated from docs/design.md ("The acceptance window and the 
 the bridge's docstring, and computed by hand here: which counter a refused frame lands in, the
 reset before the first step, the plant-side report (metrics.json faults.plant), the event texts
 and times, the default event cap, and a checkpoint round trip of every counter.
+
+The bridge is the compiled one (`cosim.step.bridge`) through its Python view `PlantBridge` (what
+the real-time plant side calls; the lockstep chunk calls the same compiled functions). Its
+`safe` / `offline` are uint8 columns of the compiled state (`_flags` below reads them as
+booleans), its catalog rejects are counted in the state (`rejects()`, what metrics.json reads)
+as well as in the catalog it was given, and its events live in a compiled buffer (`E`) that the
+fault manipulator writes into too.
 """
 from __future__ import annotations
 
@@ -11,10 +18,14 @@ import can
 import numpy as np
 import pytest
 from wmr_cosim.bus.catalog import Catalog
-from oracles.bridge import PlantBridge
+from wmr_cosim.cosim.step.bridge import PlantBridge
 
 DT = 0.002
 NAMES = ["robot1", "robot2", "robot3"]
+
+
+def _flags(a) -> list[bool]:
+    return [bool(v) for v in a]
 
 
 def _bridge(timeout: int = 10, **kw) -> tuple[PlantBridge, Catalog]:
@@ -149,7 +160,7 @@ def test_event_texts_name_the_robot_the_timeout_and_the_return():
                         (pytest.approx(9 * DT), "robot2: no valid command for 20 ms: 0 V (safe stop)", "WARN"),
                         (pytest.approx(10 * DT), "robot3: no valid command for 20 ms: 0 V (safe stop)", "WARN"),
                         (pytest.approx(12 * DT), "robot3: valid command again: leaving the safe stop", "INFO")]
-    assert b.safe == [True, True, False]
+    assert _flags(b.safe) == [True, True, False]
     assert b.zero_voltage_steps == 5 + 5 + 2  # steps 9..13 twice, 10..11
 
 
@@ -195,30 +206,35 @@ def test_state_round_trip_restores_every_counter_and_the_watchdog():
     assert c.k == 6
     np.testing.assert_array_equal(c.u, b.u)
     assert list(c.last_cmd_step) == list(b.last_cmd_step) == [5, -1, 0]
-    assert c.safe == b.safe and c.offline == [False, True, False]
+    assert _flags(c.safe) == _flags(b.safe) and _flags(c.offline) == [False, True, False]
     assert c.events == b.events and len(c.events) > 0 and c.events_dropped == b.events_dropped
+    at_checkpoint = c.events
     for name in ("commands_applied", "foreign_commands", "offline_commands", "safe_stops", "zero_voltage_steps"):
         assert getattr(c, name) == getattr(b, name) > 0, name
     for name in ("misses", "stale", "future"):
         assert list(getattr(c, name)) == list(getattr(b, name)) and getattr(c, name).sum() > 0, name
-    assert c.cat.rejects.counts == {"unknown_id": 7}
+    assert b.cat.rejects.counts == {"unknown_id": 7} == b.rejects()  # the catalog's counter and the state's
+    assert c.rejects() == {"unknown_id": 7}  # restored from the state (metrics.json's plant rejects)
     assert c.report() == b.report()
     # the restored bridge goes on like the original: both get the same frames
     for x in (b, c):
         x.begin(7)
         x.accept(x.cat.encode_command(1, 7, 1.0, 1.0))
         x.settle(7)
-    assert c.report() == b.report() and c.safe == b.safe
-    # load_state keeps the event list object (the fault manipulator shares it)
-    ev = c.events
+    assert c.report() == b.report() and _flags(c.safe) == _flags(b.safe)
+    # load_state restores the event buffer in place (the fault manipulator writes into the same one)
+    E = c.E
     c.load_state(st)
-    assert c.events is ev and len(ev) == len(st["events"])
+    assert c.E is E and c.events == at_checkpoint and int(E.n[0]) == st["events"]["n"] == len(at_checkpoint)
 
 
 def test_a_new_bridge_is_at_step_zero():
     """Before the first begin(k) the current step is 0: only commands for step 0 are accepted."""
     b, cat = _bridge()
-    assert b.k == 0 and b.state()["k"] == 0
+    c = PlantBridge(NAMES, Catalog(), DT, 10)
+    c.begin(9)
+    c.load_state(b.state())  # the step is part of the state
+    assert b.k == 0 and c.k == 0
     assert b.accept(cat.encode_command(0, 1, 1.0, 1.0)) == -1 and b.future_commands == 1  # k + 1
     assert b.accept(cat.encode_command(1, 0, 1.0, 1.0)) == 1  # k
     assert b.accept(cat.encode_command(2, 2, 1.0, 1.0)) == -1 and b.future_commands == 2  # k + 2
