@@ -17,6 +17,8 @@ step's modelled bus (`Cosimulation.inject` before each step, `Cosimulation.tap` 
 genuine frames it replays), the bridge and the nodes are the compiled ones (`cosim.step`), and
 the weight transport of the replay test is the compiled sender and receiver
 (`bus.compiled.weights`), each call checked against the former Python one (`weights_twins`).
+Three of the attacks also run on the former Python engine (tests/oracles, the attacker a subclassed
+lockstep clock as before): bit-identical runs, so what was shown there carries over.
 """
 from __future__ import annotations
 
@@ -470,6 +472,58 @@ def test_a_checkpoint_carries_the_conflict_state(clean):
         assert b.bridge.report() == whole["bridge"].report()
         assert list(b.bridge.conflict_steps) == [4, 0, 0]
 
+
+
+def _oracle_attacker(system, forge):
+    """The same foreign node on the former Python engine (tests/oracles): its lockstep clock with the
+    forged frames enqueued at t_k before SYNC(k), robot 1's delivered commands recorded."""
+    from oracles.clocks import LockstepClock
+
+    class Attacked(LockstepClock):
+        def __init__(self, system):
+            super().__init__(system)
+            self.captured: dict[int, can.Message] = {}
+            self.cmd_id = system.cat.frame_id("command", 0)
+
+        def exchange(self, k: int) -> None:
+            for m in forge(k, self.captured):
+                self.s.sched.enqueue(m.arbitration_id, len(m.data), k * self.s.sched.step_ns, (ORIGIN_INJECT, m))
+            super().exchange(k)
+
+        def _deliver(self, d, origin, msg) -> None:
+            if origin == 0 and msg.arbitration_id == self.cmd_id:
+                self.captured[int(self.s.cat.decode(msg).fields["step"])] = msg
+            super()._deliver(d, origin, msg)
+
+    return Attacked(system)
+
+
+@pytest.mark.parametrize("attack", ["next_step", "conflict_zero", "replay_auth"])
+def test_the_attacks_give_the_oracle_engines_run_bit_for_bit(attack, key_file):
+    """What the tests above assert of the compiled step carries over from the former Python engine:
+    the same attacks there (frames enqueued by a subclassed lockstep clock) give the same trace,
+    plant-side report, per-robot refusals, events and fault report, bit for bit."""
+    from oracles.engine import Cosimulation as OracleCosimulation
+
+    cat = Catalog()
+    auth = {"security.auth": True, "security.key_file": str(key_file)}
+    sc, forge = {
+        "next_step": (scenario(0.3), forged_next_step(cat)),
+        "conflict_zero": (scenario(0.3, **{"security.conflict": "zero"}),
+                          lambda k, _: [cat.encode_command(0, k, 40.0, -40.0)] if 100 <= k < 105 else []),
+        "replay_auth": (scenario(0.3, **auth), lambda k, cap: [cap[k - 3]] if k - 3 in cap else []),
+    }[attack]
+    new = run(sc, forge)
+    with OracleCosimulation(sc) as sim:
+        sim.clock = _oracle_attacker(sim.system, forge)
+        sim.run()
+        old = {"trace": sim.trace.truncated(), "bridge": sim.bridge, "events": sim.all_events(),
+               "report": sim.fault_report()}
+    same_motion(new, old)
+    assert new["bridge"].report() == old["bridge"].report() and new["bridge"].by_robot() == old["bridge"].by_robot()
+    assert new["events"] == old["events"] and new["report"] == old["report"]
+    b = new["bridge"]
+    assert b.future.sum() + b.conflict.sum() + b.replay.sum() > 0  # (the attack was refused: not a quiet run)
 
 class _SecuredScriptedBus:
     """The controllers' side of a real-time run, scripted: on every SYNC(k) robot 1's genuine signed
