@@ -1,9 +1,16 @@
-"""Fault injection (cosim.faults) and the nodes' and bridge's reactions, end to end in lockstep.
+"""Fault injection (cosim.step.faults) and the nodes' and bridge's reactions, end to end in the
+compiled lockstep co-simulation.
 
 The issue's figures, each against a fault-free run of the same scenario and seed:
 5 % sensor + command loss on a 60 s cooperative run, 20 % weight-frame loss, one
 controller silent for 1 s, bit-flipped and foreign weight frames; plus a babbling node,
 delays, duplicates, reordering, a silent plant side and determinism.
+
+`ArrayAudit` holds the weight arrays the compiled receivers accept to two independent
+expectations: what the sending node's compiled sender says the receivers must hold after that
+exchange (its mirror, read after the step of the send), and what the Python weight receiver
+(`oracles.weights.WeightReceiver`, behind `oracles.fec.ErasureDecoder` with parity) makes of
+the same delivered frames, taken from the bus with `Cosimulation.tap`.
 """
 from __future__ import annotations
 
@@ -46,7 +53,7 @@ class Result:
         self.events = sim.all_events()
         self.spread = consensus_spread([n.ctrl.W for n in sim.nodes])
         self.faults = sim.faults
-        self.port = sim.node_port
+        self.filtered = sim.filtered_weight_frames()
         self.sched = sim.sched
         self.hooks = hooks
         self.dt = sim.dt
@@ -61,45 +68,123 @@ class Result:
         return [n.counts["barrier_violations"] for n in self.nodes]
 
 
+def sha(a: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(a, dtype="<f8").tobytes()).hexdigest()
+
+
 class ArrayAudit:
-    """Records what every sender sent (sha256 of the array per seq) and what every receiver accepted."""
+    """What every sender sent (sha256 of the array per seq), what every receiver accepted, and what
+    an independent receiver accepts from the same frames (module docstring).
+
+    The run goes one step per chunk, so the tap is called after every step that delivered a frame;
+    its first call after a step reads the nodes' new weight-log rows: a sent row, the sender's
+    mirror then (at most one exchange per node between two reads, or the audit fails); an accepted
+    row, the array the compiled receiver now holds from that sender (`receiver.latest`; when one
+    sender had two arrays accepted between two reads, only the second is observed). The delivered
+    WSEG frames are fed, in delivery order, to one Python receiver per node (its neighbours); the
+    controller side (silence) is not modelled, so the audit refuses silent controllers."""
 
     def __init__(self, sim: Cosimulation):
+        if any(s.node.startswith("controller:") for s in sim.sc.faults.silent):
+            raise ValueError("ArrayAudit does not model silent controllers")
+        if sim.chunk_steps != 1:
+            raise ValueError("ArrayAudit needs Cosimulation(..., chunk_steps=1)")
+        self.sim = sim
         self.sent: dict[tuple[int, int], str] = {}
-        self.accepted: list[tuple[int, int, int, str]] = []  # (receiver, sender, seq, sha)
-        for node in sim.nodes:
-            if node.sender is not None:
-                node.sender.encode = self._wrap_encode(node.index, node.sender, node.sender.encode)
-            if node.receiver is not None:
-                node.receiver.on_array = self._wrap_accept(node.index, node.receiver.on_array)
+        self.accepted: list[tuple[int, int, int, str | None]] = []  # (receiver, sender, seq, sha or None: unobserved)
+        self.n_sent = [0] * len(sim.nodes)
+        self.n_recv = [0] * len(sim.nodes)
+        self.read_k = 0
+        cat = sim.cat
+        self.oracle_log: list[list[tuple]] = [[] for _ in sim.nodes]  # (sender, seq, frames, outcome)
+        self.oracle_accepted: list[list[tuple[int, int, str]]] = [[] for _ in sim.nodes]
+        self.oracle_rx: list = []
+        self.feed: dict[int, list] = {}  # WSEG ID -> [(feed(sender, msg), sender)]
+        parity = sim.sc.faults.weight_parity > 0
+        for i, node in enumerate(sim.nodes):
+            self.oracle_rx.append(None)
+            if node.receiver is None:
+                continue
+            W = node.ctrl.W
+            rx = WeightReceiver(node.neighbours, W.shape, catalog=cat,
+                                on_array=lambda s, q, A, i=i: self.oracle_accepted[i].append((s, q, sha(A))))
+            rx.on_outcome = lambda s, q, n, o, i=i: self.oracle_log[i].append((s, q, n, o))
+            self.oracle_rx[i] = rx
+            dec = ErasureDecoder(cat, list(node.neighbours), rx.feed) if parity else None
+            for j in node.neighbours:
+                fn = dec.feed if dec is not None else (lambda s, m, rx=rx: rx.feed(m))
+                self.feed.setdefault(cat.frame_id("weight", j), []).append((fn, j))
+        sim.tap(self._tap)
 
-    @staticmethod
-    def sha(a: np.ndarray) -> str:
-        return hashlib.sha256(np.ascontiguousarray(a, dtype="<f8").tobytes()).hexdigest()
+    def _tap(self, origin: int, msg) -> None:
+        if self.sim.k != self.read_k:
+            self.read()
+        for fn, j in self.feed.get(msg.arbitration_id, ()):
+            fn(j, msg)
 
-    def _wrap_encode(self, r, sender, encode):
-        def wrapped(W, *a, **kw):
-            msgs = encode(W, *a, **kw)
-            self.sent[(r, sender.last.seq)] = self.sha(sender.mirror)
-            return msgs
-        return wrapped
+    def read(self) -> None:
+        """The nodes' weight-log rows since the last read."""
+        self.read_k = self.sim.k
+        for i, node in enumerate(self.sim.nodes):
+            rows = node.weight_sent_from(self.n_sent[i])
+            self.n_sent[i] += len(rows)
+            assert len(rows) <= 1, ("two exchanges of one node between two reads", i, rows)
+            if rows:
+                self.sent[(node.index, rows[0][1])] = sha(node.sender.mirror)
+            rows = node.weight_recv_from(self.n_recv[i])
+            self.n_recv[i] += len(rows)
+            last = {}  # sender -> index of its last row that changed what the receiver holds
+            for t, row in enumerate(rows):
+                if row[4] in ("accepted", "refused"):
+                    last[row[1]] = t
+            for t, (_, j, q, _, outcome) in enumerate(rows):
+                if outcome != "accepted":
+                    continue
+                h = None
+                if last[j] == t:
+                    held = node.receiver.latest(j)
+                    assert held is not None and held.seq == q, (i, j, q, held)
+                    h = sha(held.array)
+                self.accepted.append((node.index, j, q, h))
 
-    def _wrap_accept(self, r, on_array):
-        def wrapped(sender, seq, W):
-            self.accepted.append((r, sender, seq, self.sha(W)))
-            return on_array(sender, seq, W)
-        return wrapped
+    def finish(self) -> "ArrayAudit":
+        self.read()
+        for i, node in enumerate(self.sim.nodes):
+            assert node.counts["weight_log_dropped"] == 0, "the weight logs are complete"
+        return self
 
     def all_genuine(self) -> bool:
-        """Every accepted array is exactly what its sender sent under that seq."""
-        return all(self.sent.get((s, q)) == h for _, s, q, h in self.accepted)
+        """Every accepted array is exactly what its sender sent under that seq (where observed), and the
+        compiled receivers accepted exactly what the independent receivers accepted, in order, with the
+        same arrays; every other outcome is the independent receiver's too."""
+        for r, s, q, h in self.accepted:
+            if (s, q) not in self.sent or (h is not None and self.sent[(s, q)] != h):
+                return False
+        for i, node in enumerate(self.sim.nodes):
+            if self.oracle_rx[i] is None:
+                if node.weight_recv:
+                    return False
+                continue
+            mine = [(j, q) for r, j, q, _ in self.accepted if r == node.index]
+            theirs = self.oracle_accepted[i]
+            if mine != [(j, q) for j, q, _ in theirs]:
+                return False
+            if any(self.sent.get((j, q)) != h for j, q, h in theirs):
+                return False
+            if [row[1:] for row in node.weight_recv] != self.oracle_log[i]:
+                return False
+        return True
+
+    @property
+    def observed(self) -> int:
+        return sum(h is not None for *_, h in self.accepted)
 
 
 def run(sc, audit: bool = False) -> Result:
-    with Cosimulation(sc) as sim:
+    with Cosimulation(sc, chunk_steps=1 if audit else 500) as sim:
         hooks = ArrayAudit(sim) if audit else None
         sim.run()
-        return Result(sim, hooks)
+        return Result(sim, hooks.finish() if hooks else None)
 
 
 # ---------------------------------------------------------------------------------------
@@ -162,7 +247,8 @@ def test_twenty_percent_weight_frame_loss(ref60, wloss20):
 def test_without_parity_twenty_percent_loss_leaves_no_complete_array():
     """Why weight_parity exists: 0.8^16 = 2.8 % for a capped delta, 0.8^147 ~ 6e-15 for a key-frame."""
     res = run(scenario(6.0, **{"faults.loss.weight": 0.2}), audit=True)
-    assert res.hooks.accepted == []
+    assert res.hooks.accepted == [] and res.hooks.all_genuine()  # the independent receivers: none either
+    assert res.hooks.sent  # (the senders did send)
     assert all(nd.receiver.rejects["incomplete"] > 0 for nd in res.nodes)
 
 
@@ -292,7 +378,7 @@ def test_foreign_and_bad_weight_arrays_are_rejected_and_counted():
     n = fi.injected_arrays
     assert n == {"valid": 6, "corrupted": 3, "incomplete": 3, "nonfinite": 3, "stale": 3}
     # robot 5: filtered (no local node listens to it), all frames counted, nothing accepted
-    assert res.port.filtered["weight_not_neighbour"] == 6 * 147
+    assert res.filtered == 6 * 147
     assert not any(s == 4 for _, s, _, _ in res.hooks.accepted)
     # on robot 2's ID: nothing injected is accepted (injected seqs start at 0x8000; replays are not re-accepted)
     assert res.hooks.all_genuine()
@@ -310,7 +396,7 @@ def test_foreign_and_bad_weight_arrays_are_rejected_and_counted():
     assert m["weight_frames_not_neighbour"] == 6 * 147
     assert m["injected"]["foreign_weight_arrays"] == n
     print("foreign weights: injected", n, "| robot 1 rejects", res.nodes[0].receiver.rejects.as_dict(),
-          "| filtered frames", res.port.filtered["weight_not_neighbour"])
+          "| filtered frames", res.filtered)
 
 
 # ---------------------------------------------------------------------------------------
@@ -329,7 +415,7 @@ def test_babbling_node_starves_low_priority_traffic_but_not_commands():
     texts = [text for _, text, _ in res.events]
     assert sum("dropped from the consensus" in t for t in texts) == 4
     assert sum("rejoins the consensus" in t for t in texts) == 4
-    assert res.nodes[0].cat.rejects["unknown_id"] > 5000  # the babble frames, counted by the receivers
+    assert res.nodes[0].rejects()["unknown_id"] > 5000  # the babble frames, counted by the receivers
     print("babble 0x100 @ 20 kHz for 1.5 s: worst latency [steps] command", st["command"].worst_latency_steps,
           "sensor", st["sensor"].worst_latency_steps, "weight", st["weight"].worst_latency_steps,
           "heartbeat", st["heartbeat"].worst_latency_steps)

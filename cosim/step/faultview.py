@@ -238,6 +238,29 @@ class FaultManipulator:
         out["corrupted_weight_arrays"] = len({(int(a), int(b)) for a, b in F.corrupted[:n]})
         return out
 
+    @property
+    def counts(self) -> dict[str, list[int]]:
+        """Frames manipulated, per kind of fault (`INJECTED`) and frame kind (`KINDS` order)."""
+        return {name: [int(n) for n in self.F.counts[c]] for c, name in enumerate(kf.INJECTED)}
+
+    @property
+    def corrupted_weights(self) -> list[tuple[int, int]]:
+        """(sender, seq) of every weight frame delivered with a flipped bit, in delivery order."""
+        F = self.F
+        return [(int(a), int(b)) for a, b in F.corrupted[:int(F.iv[kf.F_CORR_N])]]
+
+    @property
+    def babble_frames(self) -> list[int]:
+        """Frames each babbling node got onto the bus (delivered)."""
+        return [int(n) for n in self.F.bab[:int(self.F.iv[kf.F_N_BAB]), kf.B_DELIVERED]]
+
+    @property
+    def injected_frames(self) -> int:
+        return int(self.F.iv[kf.F_INJECTED_FRAMES])
+
+    def is_silent(self, side: str, r: int) -> bool:
+        return bool(self.F.offline[("controller", "plant").index(side), r])
+
     def totals(self) -> dict[str, int]:
         F = self.F
         tot = {name: int(F.counts[c].sum()) for c, name in enumerate(kf.INJECTED)}

@@ -21,8 +21,8 @@ from wmr_cosim.bus.compiled.codec import compile_layouts
 from wmr_cosim.bus.compiled.fec import F_REBUILT_ARRAYS, F_REBUILT_FRAMES, make_fec
 from wmr_cosim.bus.compiled.frames import flags_of, make_frames, to_messages
 from wmr_cosim.bus.compiled.sha256 import make_hmac_key, make_sha256
-from wmr_cosim.bus.compiled.weights_rx import OUTCOMES, WEIGHT_REJECT_REASONS, make_receiver
-from wmr_cosim.bus.weights import FMT_NAMES, ExchangeStats
+from wmr_cosim.bus.compiled.weights_rx import OUTCOMES, PV_LATEST_SEQ, WEIGHT_REJECT_REASONS, make_receiver
+from wmr_cosim.bus.weights import FMT_NAMES, Delivered, ExchangeStats
 from wmr_cosim.controller import AdaptiveController
 from wmr_cosim.controller.fast import T_CODE
 from wmr_cosim.controller.trajectory import REF_SIZE
@@ -56,6 +56,12 @@ class _Sender:
     def force_keyframe(self) -> None:
         self._ns.WS.v[self._i, cw.S_FORCE_KEY] = 1
 
+    @property
+    def mirror(self) -> np.ndarray:
+        """What the receivers hold after the last exchange (a copy, in the array's shape)."""
+        ns, i = self._ns, self._i
+        return ns.WS.mirror[i].reshape(-1, ns.Ct.W.shape[2]).copy()
+
 
 class _Rejects:
     def __init__(self, d: dict):
@@ -76,6 +82,15 @@ class _Receiver:
     def __init__(self, ns: "NodeSet", i: int, senders: tuple[int, ...]):
         self._ns, self._i = ns, i
         self.senders = senders
+
+    def latest(self, sender: int) -> Delivered | None:
+        """The last array accepted from `sender` (a copy), None before the first."""
+        ns, i = self._ns, self._i
+        p = self.senders.index(sender)
+        seq = int(ns.WR.pv[i, p, PV_LATEST_SEQ])
+        if seq < 0:
+            return None
+        return Delivered(sender, seq, ns.WR.latest[i, p].reshape(ns.Ct.W.shape[1:]).copy())
 
     @property
     def rejects(self) -> _Rejects:
@@ -193,15 +208,23 @@ class ControllerNode:
 
     @property
     def weight_sent(self) -> list[tuple]:
-        Nd, i = self.ns.Nd, self.i
-        return [(int(k), int(q), FMT_NAMES[int(f)], int(n), int(p), bool(tr))
-                for k, q, f, n, p, tr in Nd.wsent[i, :int(Nd.iv[i, kn.I_WSENT_N])]]
+        return self.weight_sent_from(0)
 
     @property
     def weight_recv(self) -> list[tuple]:
+        return self.weight_recv_from(0)
+
+    def weight_sent_from(self, start: int) -> list[tuple]:
+        """Rows [start:] of `weight_sent` (a reader that follows the log as a run goes on)."""
+        Nd, i = self.ns.Nd, self.i
+        return [(int(k), int(q), FMT_NAMES[int(f)], int(n), int(p), bool(tr))
+                for k, q, f, n, p, tr in Nd.wsent[i, start:int(Nd.iv[i, kn.I_WSENT_N])]]
+
+    def weight_recv_from(self, start: int) -> list[tuple]:
+        """Rows [start:] of `weight_recv`."""
         Nd, i = self.ns.Nd, self.i
         return [(int(k), int(j), int(q), int(n), "refused" if o == OUT_REFUSED else OUTCOMES[int(o)])
-                for k, j, q, n, o in Nd.wrecv[i, :int(Nd.iv[i, kn.I_WRECV_N])]]
+                for k, j, q, n, o in Nd.wrecv[i, start:int(Nd.iv[i, kn.I_WRECV_N])]]
 
     def rejects(self) -> dict[str, int]:
         out = {REJECT_REASONS[j]: int(n) for j, n in enumerate(self.ns.Nd.rej[self.i]) if n}
