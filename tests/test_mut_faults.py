@@ -1,23 +1,30 @@
-"""FaultInjector at unit level: each fault on frames handed to it, against hand-computed outcomes
-(from mutation testing).
+"""The compiled fault manipulator (cosim.step.faults) at unit level: each fault on frames handed
+to it, against hand-computed outcomes (from mutation testing).
 
-The manipulator is driven directly (no co-simulation): `send` / `deliver` / `begin_step` /
-`end_step` with a recording `enqueue`, so every delay, copy, hold, loss, bit flip, silence,
-babble frame and injected array is checked against the rules of cosim/faults.py's docstring
-and scenarios/README.md ([faults]); the random decisions against probabilities 0 and 1 (no
-draw needed to know the outcome) and the fault stream's seed against its own statement
-(SeedSequence([run.seed, "fault" as an integer])). test_faults.py covers the same faults end
-to end.
+The manipulator is driven directly (no co-simulation), through `compiled_faults.CompiledFaults`
+(the compiled `fault_send` / `fault_deliver` / `fault_begin_step` / `fault_end_step` on the
+arrays of `cosim.step.faultview.FaultManipulator`, with the Python twin's call interface) and a
+recording `enqueue`, so every delay, copy, hold, loss, bit flip, silence, babble frame and
+injected array is checked against the rules of cosim/step/faults.py's docstring and
+scenarios/README.md ([faults]); the random decisions against probabilities 0 and 1 or draws
+fixed in the compiled state (no draw needed to know the outcome), and the fault stream against
+its own statement (SeedSequence([run.seed, "fault" as an integer]), uniforms in blocks of 4096
+as numpy's `Generator.random`). The last test holds the compiled manipulator to the Python twin
+(`oracles.faults.FaultInjector`) on one stream of frames with every fault on. test_faults.py
+covers the same faults end to end.
 """
 from __future__ import annotations
 
 import can
 import numpy as np
 import pytest
+from compiled_faults import CompiledFaults, key
 from wmr_cosim.bus.catalog import Catalog
 from oracles.weights import WeightReceiver, WeightSender
 from wmr_cosim.cosim.faults import MAX_TIME, Babble, FaultConfig, ForeignWeights, KindRates, KindSteps, Silence, origin_babble, parse_node
-from oracles.faults import _Uniform
+from wmr_cosim.cosim.step import faults as kf
+from wmr_cosim.cosim.step.faultview import FaultManipulator
+from wmr_cosim.cosim.step.pcg import to_numpy
 from oracles.faults import FaultInjector
 
 DT = 0.002
@@ -27,20 +34,24 @@ SHAPE = (60, 2)  # 12 + 240 bytes of float16 stream: 5 weight frames
 
 
 class Rig:
-    def __init__(self, cfg: FaultConfig, seed: int = 15):
+    def __init__(self, cfg: FaultConfig, seed: int = 15, impl=CompiledFaults):
         self.cat = Catalog()
         self.queued: list[tuple[int, int, int, tuple]] = []  # (fid, n_bytes, t_ns, (origin, msg))
         self.events: list[tuple[float, str, str]] = []
         self.offline_calls: list[tuple[str, int, bool]] = []
-        self.fi = FaultInjector(cfg, seed=seed, dt=DT, names=NAMES, catalog=self.cat, enqueue=self._enqueue,
-                                weight_shape=SHAPE, event=lambda t, text, lv: self.events.append((t, text, lv)),
-                                set_offline=lambda side, r, v: self.offline_calls.append((side, r, v)))
+        self.fi = impl(cfg, seed=seed, dt=DT, names=NAMES, catalog=self.cat, enqueue=self._enqueue,
+                       weight_shape=SHAPE, event=lambda t, text, lv: self.events.append((t, text, lv)),
+                       set_offline=lambda side, r, v: self.offline_calls.append((side, r, v)))
 
     def _enqueue(self, fid, n, t, item):
         self.queued.append((fid, n, t, item))
 
     def cmd(self, r=0, step=0):
         return self.cat.encode_command(r, step, 1.0, -1.0)
+
+    def out(self) -> list[tuple]:
+        """The queue with frames as (ID, flags, bytes)."""
+        return [(fid, n, t, (origin, key(m))) for fid, n, t, (origin, m) in self.queued]
 
 
 def _ids(rig):
@@ -82,18 +93,32 @@ def test_parse_node():
 
 
 def test_uniform_draws_are_the_generators_stream_across_blocks():
-    u = _Uniform(np.random.Generator(np.random.PCG64(7)))
-    got = np.array([u() for _ in range(4096 * 2 + 5)])
-    want = np.random.Generator(np.random.PCG64(7)).random(4096 * 2 + 5)
-    np.testing.assert_array_equal(got, want)
-    assert type(u()) is float
+    """Loss of p = 0.5 on sensor frames takes one uniform per frame: the losses are exactly the draws
+    of the fault stream below 0.5, across blocks of 4096 (the block in use is the stream's third)."""
+    word = int.from_bytes(b"fault", "big")
+    n = 4096 * 2 + 5
+    want = np.random.Generator(np.random.PCG64(np.random.SeedSequence([7, word]))).random(4096 * 3)
+    rig = Rig(FaultConfig(loss=KindRates(sensor=0.5)), seed=7)
+    s = rig.cat.encode_sensor(0, 0, [0.0] * 9)
+    lost = np.array([rig.fi.deliver(-1, s, 0, 100) is None for _ in range(n)])
+    np.testing.assert_array_equal(lost, want[:n] < 0.5)
+    np.testing.assert_array_equal(rig.fi.F.ubuf, want[8192:])  # the values themselves, not only their side
+    assert rig.fi.counts["lost"][2] == int(lost.sum())
 
 
 def test_the_fault_stream_is_seeded_from_run_seed_and_the_word_fault():
-    rig = Rig(FaultConfig(loss=KindRates(sensor=0.5)), seed=42)
     word = int.from_bytes(b"fault", "big")
+    for seed, stream in ((42, ()), (42, (3,)), (0, ())):  # stream: one more key per real-time process
+        fm = FaultManipulator(FaultConfig(loss=KindRates(sensor=0.5)), seed=seed, dt=DT, names=NAMES,
+                              catalog=Catalog(), weight_shape=SHAPE, stream=stream)
+        ref = np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, word, *stream])))
+        gen = np.random.Generator(np.random.PCG64())
+        to_numpy(fm.F.pcg, gen)  # the compiled stream's state, as a numpy Generator
+        assert gen.bit_generator.state == ref.bit_generator.state, (seed, stream)
+    rig = Rig(FaultConfig(loss=KindRates(sensor=0.5)), seed=42)
+    rig.fi.deliver(-1, rig.cat.encode_sensor(0, 0, [0.0] * 9), 0, 100)  # the first draw fetches a block
     ref = np.random.Generator(np.random.PCG64(np.random.SeedSequence([42, word])))
-    assert rig.fi.rng.random() == ref.random()
+    np.testing.assert_array_equal(rig.fi.F.ubuf, ref.random(4096))
 
 
 # -- send: silence, delay, reorder, duplicate ------------------------------------------------
@@ -102,11 +127,11 @@ def test_untouched_frames_pass_through_at_their_time():
     rig = Rig(FaultConfig(delay_steps=KindSteps(sensor=3)))
     m = rig.cmd(0, 0)
     rig.fi.send(0, m, 123)
-    assert rig.queued == [(m.arbitration_id, 8, 123, (0, m))] and rig.fi.counts["delayed"] == [0] * 5
+    assert rig.out() == [(m.arbitration_id, 8, 123, (0, key(m)))] and rig.fi.counts["delayed"] == [0] * 5
     # an ID outside the catalog (no kind): through, untouched, even with every fault on
     odd = can.Message(arbitration_id=0x123, is_extended_id=False, is_fd=True, data=bytes(3))
     rig.fi.send(-1, odd, 5)
-    assert rig.queued[-1] == (0x123, 3, 5, (-1, odd))
+    assert rig.out()[-1] == (0x123, 3, 5, (-1, key(odd)))
 
 
 def test_a_silent_controller_sends_nothing_and_it_is_counted_by_kind():
@@ -182,7 +207,7 @@ def test_reordered_frame_goes_out_after_the_next_frame_of_its_id():
     fi.send(1, c, 12)  # another ID: does not release the held frame; held itself
     assert rig.queued == [] and fi.counts["reordered"][1] == 2
     fi.send(0, b, 20)  # the next frame of a's ID: b goes out, then a, at b's time
-    assert [(q[3][1], q[2]) for q in rig.queued] == [(b, 20), (a, 20)]
+    assert [(q[3][1], q[2]) for q in rig.out()] == [(key(b), 20), (key(a), 20)]
     assert fi.counts["reordered"][1] == 2  # b itself was not held (a was held for its ID)
 
 
@@ -191,10 +216,10 @@ def test_a_held_frame_keeps_its_own_time_if_that_is_later():
     fi = rig.fi
     a = rig.cmd(0, 1)
     fi.send(0, a, 0)  # delayed to 3 dt, then held
-    rig.fi.p_reo = (0.0,) * 5  # the next frame is not held
+    rig.fi.set_probability("reorder", (0.0,) * 5)  # the next frame is not held
     b = rig.cmd(0, 2)
     fi.send(0, b, 1 * DT_NS)  # b at 1 dt + 3 dt = 4 dt; a released at max(4 dt, 3 dt)
-    assert [(q[3][1], q[2]) for q in rig.queued] == [(b, 4 * DT_NS), (a, 4 * DT_NS)]
+    assert [(q[3][1], q[2]) for q in rig.out()] == [(key(b), 4 * DT_NS), (key(a), 4 * DT_NS)]
 
 
 def test_held_frames_without_a_successor_leave_at_the_end_of_the_next_step():
@@ -205,7 +230,7 @@ def test_held_frames_without_a_successor_leave_at_the_end_of_the_next_step():
     fi.end_step(3)  # held in step 3: not yet
     assert rig.queued == []
     fi.end_step(4)
-    assert rig.queued == [(seg.arbitration_id, len(seg.data), 5 * DT_NS, (0, seg))] and fi.held == {}
+    assert rig.out() == [(seg.arbitration_id, len(seg.data), 5 * DT_NS, (0, key(seg)))] and fi.n_held == 0
 
 
 def test_passing_frames_release_a_held_frame_of_their_id():
@@ -215,7 +240,7 @@ def test_passing_frames_release_a_held_frame_of_their_id():
     fi.send(0, a, DT_NS)
     b = rig.cmd(0, 2)
     fi.send(0, b, 2 * DT_NS + 1)  # outside the window: passes, and lets a out right before it
-    assert [(q[3][1], q[2]) for q in rig.queued] == [(a, 2 * DT_NS + 1), (b, 2 * DT_NS + 1)]
+    assert [(q[3][1], q[2]) for q in rig.out()] == [(key(a), 2 * DT_NS + 1), (key(b), 2 * DT_NS + 1)]
 
 
 def test_duplicates_are_copies_queued_right_after():
@@ -224,8 +249,8 @@ def test_duplicates_are_copies_queued_right_after():
     rig.fi.send(2, m, 77)
     (f1, n1, t1, (o1, m1)), (f2, n2, t2, (o2, m2)) = rig.queued
     assert (f1, n1, t1, o1) == (f2, n2, t2, o2) == (m.arbitration_id, 8, 77, 2)
-    assert m1 is m and m2 is not m and bytes(m2.data) == bytes(m.data) and m2.is_fd and m2.dlc == 8
-    assert m2.arbitration_id == m.arbitration_id and m2.bitrate_switch == m.bitrate_switch
+    assert key(m1) == key(m2) == key(m) and m2.is_fd and m2.dlc == 8  # ID, flags (FD, BRS), bytes
+    assert m.bitrate_switch and m2.bitrate_switch  # (the catalog's default: BRS on)
     assert rig.fi.counts["duplicated"] == [0, 1, 0, 0, 0] and rig.fi.totals()["duplicated"] == 1
 
 
@@ -236,7 +261,7 @@ def test_loss_returns_nothing_and_counts_by_kind():
     s = rig.cat.encode_sensor(1, 0, [0.0] * 9)
     assert rig.fi.deliver(-1, s, 0, 100) is None
     c = rig.cmd(1, 0)
-    assert rig.fi.deliver(1, c, 0, 100) is c  # another kind: untouched, the same object
+    assert rig.fi.deliver(1, c, 0, 100) is c  # another kind: untouched (delivered as it is, not a copy)
     assert rig.fi.counts["lost"] == [0, 0, 1, 0, 0] and rig.fi.totals()["lost"] == 1
 
 
@@ -410,20 +435,20 @@ def test_state_round_trip_continues_identically():
 
     a = Rig(cfg)
     drive(a, 0, 7)
-    enc = lambda m: {"id": m.arbitration_id, "data": bytes(m.data).hex()}  # noqa: E731
-    dec = lambda d: can.Message(arbitration_id=d["id"], is_extended_id=False, is_fd=True,  # noqa: E731
-                                data=bytes.fromhex(d["data"]))
-    st = a.fi.state(enc)
+    assert a.fi.n_held and a.fi.injected_log  # mid-run: a reordered frame waits, arrays were injected
+    st = a.fi.state()
     b = Rig(cfg)
-    b.fi.load_state(st, dec)
-    assert b.offline_calls == [("plant", 1, True)]
+    b.fi.load_state(st)
+    assert b.offline_calls == [("plant", 1, True)] and b.fi.is_silent("plant", 1)
     a.queued.clear()
     ta, tb = drive(a, 7, 15), drive(b, 7, 15)
     assert ta == tb and len(ta) > 20
     assert a.offline_calls[-1] == b.offline_calls[-1] == ("plant", 1, False)  # back at 20 ms = step 10
     assert a.fi.report() == b.fi.report() and a.fi.totals() == b.fi.totals()
     assert a.fi.injected_log == b.fi.injected_log and a.fi.corrupted_weights == b.fi.corrupted_weights
-    assert [x["n"] for x in a.fi.babblers] == [x["n"] for x in b.fi.babblers]
+    sa, sb = a.fi.state(), b.fi.state()
+    assert all(np.array_equal(sa["F"][f], sb["F"][f]) for f in sa["F"])  # every array of the manipulator
+    assert {k: v for k, v in sa.items() if k != "F"} == {k: v for k, v in sb.items() if k != "F"}
 
 
 def test_max_time_means_never():
@@ -435,8 +460,7 @@ def test_max_time_means_never():
 
 def test_the_manipulator_takes_its_settings_by_keyword_only():
     with pytest.raises(TypeError):
-        FaultInjector(FaultConfig(), 15, DT, NAMES, Catalog(), lambda *a: None, SHAPE, lambda *a: None,
-                      lambda *a: None)
+        FaultManipulator(FaultConfig(), 15, DT, NAMES, Catalog(), SHAPE)
 
 
 def test_fault_config_defaults_are_the_documented_ones():
@@ -450,16 +474,6 @@ def test_fault_config_defaults_are_the_documented_ones():
     assert (f.kind, f.period, f.start, f.stop) == ("valid", 1.0, 0.0, 1e6)
 
 
-class _Fixed:
-    """A stand-in for the uniform draws: always the same value."""
-
-    def __init__(self, v):
-        self.v = v
-
-    def __call__(self):
-        return self.v
-
-
 @pytest.mark.parametrize("name, where", [("loss", "deliver"), ("bitflip", "deliver"), ("duplicate", "send"),
                                          ("reorder", "send")])
 def test_a_fault_of_probability_p_happens_iff_the_draw_is_below_p(name, where):
@@ -467,7 +481,7 @@ def test_a_fault_of_probability_p_happens_iff_the_draw_is_below_p(name, where):
     counter = {"loss": "lost", "bitflip": "corrupted", "duplicate": "duplicated", "reorder": "reordered"}[name]
     for u, hit in [(0.25, False), (0.2499999, True), (0.0, True), (0.9, False)]:
         rig = Rig(FaultConfig(**{name: KindRates(command=0.25)}))
-        rig.fi.u = _Fixed(u)
+        rig.fi.fix_draws(u)
         m = rig.cmd(0, 0)
         if where == "deliver":
             rig.fi.deliver(0, m, 0, 100)
@@ -516,12 +530,12 @@ def test_a_corrupted_array_differs_from_the_valid_one_in_the_drawn_bit():
     """Draws fixed at 0.99: the last frame, the last payload byte, bit int(0.99 * 8) = 7."""
     rig = Rig(FaultConfig(foreign_weights=(ForeignWeights(robot=2, kind="corrupted", period=0.002),)))
     twin = np.random.Generator(np.random.PCG64())
-    twin.bit_generator.state = rig.fi.rng.bit_generator.state
+    to_numpy(rig.fi.F.pcg, twin)  # the compiled stream's state
     W = twin.normal(0.0, 0.5, SHAPE)  # the array the injector draws first
     snd = WeightSender(1, SHAPE, "float16", catalog=rig.cat)
     snd._seq = 0x8000
     valid = [bytes(m.data) for m in snd.encode(W)]
-    rig.fi.u = _Fixed(0.99)
+    rig.fi.fix_draws(0.99)
     rig.fi.begin_step(0)
     got = [bytes(q[3][1].data) for q in rig.queued]
     assert got[:-1] == valid[:-1]
@@ -530,3 +544,80 @@ def test_a_corrupted_array_differs_from_the_valid_one_in_the_drawn_bit():
     want = bytearray(valid[-1])
     want[i] ^= 0x80
     assert got[-1] == bytes(want)
+
+
+def _drive_twin(rig, frames_of_step, n_steps: int) -> list[tuple]:
+    """A one-wire bus in front of the manipulator: each step's frames are sent at their times, then
+    what is due in the step is delivered in (time, queue order), 100 us per frame; returns
+    (t_done, origin, frame or None) of every delivery."""
+    import heapq
+
+    heap, seq, got = [], [0], []
+
+    def take():
+        for fid, n, t, (origin, msg) in rig.queued:
+            seq[0] += 1
+            heapq.heappush(heap, (t, seq[0], origin, msg))
+        rig.queued.clear()
+
+    now = 0
+    for k in range(n_steps):
+        rig.fi.begin_step(k)
+        for origin, msg, t in frames_of_step(k):
+            rig.fi.send(origin, msg, t)
+        take()
+        end = (k + 1) * DT_NS
+        while heap and heap[0][0] < end:
+            t, _, origin, msg = heapq.heappop(heap)
+            now = max(now, t) + 100_000
+            out = rig.fi.deliver(origin, msg, k, now)
+            got.append((now, origin, key(out)))
+            take()
+        rig.fi.end_step(k)
+        take()
+    return got
+
+
+def test_the_compiled_manipulator_decides_as_the_python_twin():
+    """One stream of frames (SYNC, sensor frames, commands, heartbeats, robot 2's weight arrays) for 300
+    steps with every fault on: loss, bit flips, duplicates, reordering, fixed and random delays, a silent
+    controller and a silent plant side, two babblers, every kind of injected array. The compiled
+    manipulator queues and delivers exactly the frames the Python twin (`oracles.faults.FaultInjector`)
+    does, at the same times, and reports the same counts, corrupted arrays, injected arrays and events."""
+    kinds = ("valid", "stale", "incomplete", "corrupted", "nonfinite")
+    cfg = FaultConfig(loss=KindRates(sensor=0.1, command=0.05, weight=0.1),
+                      bitflip=KindRates(command=0.05, weight=0.05, heartbeat=0.2),
+                      duplicate=KindRates(command=0.1, weight=0.05), reorder=KindRates(sync=0.05, command=0.1, weight=0.1),
+                      delay_steps=KindSteps(heartbeat=1), delay_random_steps=KindSteps(sensor=2, weight=1),
+                      silent=(Silence("controller:1", 0.1, 0.2), Silence("plant:3", 0.3, 0.35)),
+                      babble=(Babble(id=0x100, rate_hz=2000.0, start=0.05, stop=0.25, dlc=16),
+                              Babble(id=0x7F0, rate_hz=700.0, payload="zeros")),
+                      foreign_weights=tuple(ForeignWeights(robot=2, kind=kd, period=0.05, start=0.01 * (i + 1))
+                                            for i, kd in enumerate(kinds)), stop=0.55)
+    cat = Catalog()
+    snd = WeightSender(1, SHAPE, "float16", catalog=cat)
+    rng = np.random.default_rng(11)
+    steps = {}
+    for k in range(300):
+        t0 = k * DT_NS
+        fr = [(-1, cat.encode_sync(k), t0)] + [(-1, cat.encode_sensor(r, k, [0.01 * k] * 9), t0 + 1000 * r)
+                                               for r in range(3)]
+        fr += [(r, cat.encode_command(r, k, 0.1 * r, -0.1 * r), t0 + 300_000 + 1000 * r) for r in range(3)]
+        if k % 25 == 0:
+            fr += [(r, cat.encode_heartbeat(r, k, 0), t0 + 400_000) for r in range(3)]
+        if k % 10 == 3:
+            fr += [(1, m, t0 + 500_000) for m in snd.encode(rng.normal(size=SHAPE))]
+        steps[k] = fr
+    a, b = Rig(cfg, seed=5), Rig(cfg, seed=5, impl=FaultInjector)
+    ga, gb = _drive_twin(a, steps.__getitem__, 300), _drive_twin(b, steps.__getitem__, 300)
+    assert ga == gb
+    fa, fb = a.fi, b.fi
+    assert fa.counts == fb.counts and fa.report() == fb.report() and fa.totals() == fb.totals()
+    assert fa.corrupted_weights == fb.corrupted_weights and fa.injected_log == fb.injected_log
+    assert [(round(t, 9), text, lv) for t, text, lv in a.events] == [(round(t, 9), text, lv) for t, text, lv in b.events]
+    assert a.offline_calls == b.offline_calls
+    # every fault happened (the comparison is not of two idle manipulators)
+    rep = fa.report()
+    assert all(rep[c] for c in ("lost", "corrupted", "delayed", "duplicated", "reordered", "silenced"))
+    assert all(rep["babble_frames"].values()) and set(rep["foreign_weight_arrays"]) == set(kinds)
+    assert rep["corrupted_weight_arrays"] > 0 and sum(o is None for *_, o in ga) > 50
