@@ -11,6 +11,10 @@ expectations: what the sending node's compiled sender says the receivers must ho
 exchange (its mirror, read after the step of the send), and what the Python weight receiver
 (`oracles.weights.WeightReceiver`, behind `oracles.fec.ErasureDecoder` with parity) makes of
 the same delivered frames, taken from the bus with `Cosimulation.tap`.
+
+Units: the erasure code on the Python twins (`oracles.fec`, `oracles.weights`; test_compiled_fec.py
+holds the compiled decoder to them bit for bit), the compiled bus model (bus/compiled/sched.py)
+against a continuous-time model of one wire written here, and the `[faults]` configuration.
 """
 from __future__ import annotations
 
@@ -22,7 +26,8 @@ import numpy as np
 import pytest
 
 from wmr_cosim.bus.catalog import Catalog
-from oracles.timing import BusScheduler
+from wmr_cosim.bus.compiled import sched as cs
+from wmr_cosim.bus.timing import frame_time_ns
 from oracles.weights import WeightReceiver, WeightSender
 from wmr_cosim.bus.fec import parity_count
 from oracles.fec import ErasureDecoder, parity_frames
@@ -538,8 +543,6 @@ def _reference_arbitration(frames, step_ns: int, n_steps: int):
     lowest ID among those enqueued by then starts (equal IDs: the one sent first); a frame is delivered
     in the step in which its transmission ends (ending exactly on a step boundary: the
     earlier step). Returns {step: [(tag, t_start, t_done), ...]}."""
-    from wmr_cosim.bus.timing import frame_time_ns
-
     pending = sorted((t, i, fid, nb, tag) for i, (t, fid, nb, tag) in enumerate(frames))
     out: dict[int, list] = {}
     now, ready = 0, []
@@ -560,10 +563,37 @@ def _reference_arbitration(frames, step_ns: int, n_steps: int):
     return out
 
 
+def _compiled_bus(step_ns: int):
+    """The compiled bus model of the lockstep step (bus/compiled/sched.py): one wire at the default
+    rates (1 Mbit/s arbitration, 5 Mbit/s data, FD with BRS), the catalog's kinds."""
+    kind_of, names = cs.kind_table(Catalog().kind_map())
+    return cs.make_sched(1, step_ns, 1_000_000, 5_000_000, True, True, kind_of, len(names), None, [0], 8192, 64, 8192)
+
+
+def _play_step(S, on_delivery, on_timer=None) -> None:
+    """One step of the compiled bus model: every delivery (pool index, t_start, t_done) and timer
+    (t, node mask, step) to the callbacks, in order."""
+    out = np.zeros(4, np.int64)
+    cs.sched_begin_step(S)
+    while (ev := cs.sched_next(S, out)) != cs.EV_END:
+        if ev == cs.EV_TIMER:
+            on_timer(int(out[2]), int(out[0]), int(out[1]))
+            continue
+        x = int(out[0])
+        on_delivery(x, int(out[2]), int(out[3]))
+        assert cs.sched_release(S, x) == 0
+    cs.sched_end_step(S)
+    cs.obs_clear(S)
+
+
+def _tag(S, x: int) -> int:
+    return int.from_bytes(S.data[x, :4].tobytes(), "little")
+
+
 def test_bus_scheduler_matches_an_independent_arbitration_model():
-    """The per-step scheduler (spill-over, in-flight frames across step ends, idle waits for
-    later frames, timers absent) delivers exactly what a continuous-time model of one wire
-    with ID arbitration delivers, frame for frame and nanosecond for nanosecond."""
+    """The compiled per-step bus model (spill-over, in-flight frames across step ends, idle waits for
+    later frames, timers absent) delivers exactly what a continuous-time model of one wire with ID
+    arbitration delivers, frame for frame and nanosecond for nanosecond."""
     rng = np.random.default_rng(5)
     kinds = Catalog().kind_map()
     step, n_steps = 2_000_000, 400
@@ -574,32 +604,41 @@ def test_bus_scheduler_matches_an_independent_arbitration_model():
             frames.append((k * step + int(rng.integers(0, 2_500_000)), int(rng.choice(ids)),
                            int(rng.choice([4, 8, 32, 64])), len(frames)))
     ref = _reference_arbitration(frames, step, n_steps)
-    sched = BusScheduler(step, kinds=kinds)
+    S = _compiled_bus(step)
     by_step: dict[int, list] = {}
     for t, fid, nb, tag in frames:
         by_step.setdefault(t // step, []).append((t, fid, nb, tag))
-    got = {}
+    got: dict[int, list] = {}
+    buf = np.zeros(64, np.uint8)
     for k in range(n_steps):
         for t, fid, nb, tag in sorted(by_step.get(k, [])):  # senders hand frames over in time order
-            sched.enqueue(fid, nb, t, tag)
-        d = sched.advance()
-        if d:
-            got[k] = [(x.item, x.t_start, x.t_done) for x in d]
+            buf[:4] = np.frombuffer(tag.to_bytes(4, "little"), np.uint8)  # the frame's tag in its bytes
+            assert cs.sched_enqueue(S, fid, 0, nb, buf, -1, t) >= 0
+        _play_step(S, lambda x, t0, t1, k=k: got.setdefault(k, []).append((_tag(S, x), t0, t1)))
     assert got == ref
     assert sum(len(v) for v in ref.values()) > 3000  # a busy bus: spill-over happens
 
 
 def test_timers_fire_between_frames_at_their_bus_time():
-    s = BusScheduler(2_000_000, kinds=Catalog().kind_map())
-    fired = []
-    s.on_timer = lambda t, node, step: (fired.append((t, node, step)), s.enqueue(0x20, 8, t, "cmd"))
-    s.enqueue(0x400, 64, 0, "w1")
-    s.enqueue(0x401, 64, 0, "w2")
-    s.add_timer(100_000, 7, 0)  # during w1 (0..169.6 us): fires when the wire is free again
-    s.add_timer(100_000, 2, 0)  # same time and step: one entry, node mask 0b10000100
-    out = s.advance()
+    S = _compiled_bus(2_000_000)
+    buf = np.zeros(64, np.uint8)
+    fired, out = [], []
+
+    def timer(t, mask, step):
+        fired.append((t, mask, step))
+        buf[:4] = np.frombuffer((99).to_bytes(4, "little"), np.uint8)
+        cs.sched_enqueue(S, 0x20, 0, 8, buf, 7, t)  # a command, sent by the timer at its time
+
+    for fid, tag in ((0x400, 1), (0x401, 2)):
+        buf[:4] = np.frombuffer(tag.to_bytes(4, "little"), np.uint8)
+        cs.sched_enqueue(S, fid, 0, 64, buf, -1, 0)
+    assert cs.sched_add_timer(S, 100_000, 7, 0) == 0  # during w1 (0..169.6 us): fires when the wire is free again
+    assert cs.sched_add_timer(S, 100_000, 2, 0) == 0  # same time and step: one entry, node mask 0b10000100
+    _play_step(S, lambda x, t0, t1: out.append((_tag(S, x), t0, t1)), timer)
     assert fired == [(100_000, (1 << 7) | (1 << 2), 0)]
-    assert [d.item for d in out][:2] == ["w1", "cmd"]  # the command wins arbitration over w2
+    w1_done = frame_time_ns(64, 1_000_000, 5_000_000, True, True)
+    assert [o[0] for o in out] == [1, 99, 2]  # the command wins arbitration over w2
+    assert out[0][1:] == (0, w1_done) and out[1][1] == w1_done  # the timer's frame starts when w1 is done
 
 
 def test_fault_config_errors_name_the_field():
