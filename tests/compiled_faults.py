@@ -21,6 +21,8 @@ from __future__ import annotations
 
 from typing import Callable
 
+import heapq
+
 import can
 import numpy as np
 
@@ -29,7 +31,7 @@ from wmr_cosim.cosim.step import faults as kf
 from wmr_cosim.cosim.step.events import format_events, make_events
 from wmr_cosim.cosim.step.faultview import FaultManipulator
 
-__all__ = ["CompiledFaults", "flags", "message", "key"]
+__all__ = ["CompiledFaults", "drive_one_wire", "flags", "message", "key"]
 
 SIDES = ("controller", "plant")
 
@@ -163,3 +165,34 @@ class CompiledFaults:
     def set_probability(self, row: str, values) -> None:
         """Per-kind probabilities of "loss", "bitflip", "duplicate" or "reorder" (KINDS order)."""
         self.F.p[("loss", "bitflip", "duplicate", "reorder").index(row)] = values
+
+
+def drive_one_wire(rig, frames_of_step, n_steps: int, dt_ns: int) -> list[tuple]:
+    """A one-wire bus in front of a manipulator (`rig.fi`, its queue `rig.queued`): the frames of
+    step k (`frames_of_step(k)`: (origin, msg, t_ns)) are sent, then what is due in the step is
+    delivered in (time, queue order), 100 us per frame; returns (t_done, origin, key of the frame
+    or None) of every delivery."""
+    heap, seq, got = [], [0], []
+
+    def take():
+        for fid, n, t, (origin, msg) in rig.queued:
+            seq[0] += 1
+            heapq.heappush(heap, (t, seq[0], origin, msg))
+        rig.queued.clear()
+
+    now = 0
+    for k in range(n_steps):
+        rig.fi.begin_step(k)
+        for origin, msg, t in frames_of_step(k):
+            rig.fi.send(origin, msg, t)
+        take()
+        end = (k + 1) * dt_ns
+        while heap and heap[0][0] < end:
+            t, _, origin, msg = heapq.heappop(heap)
+            now = max(now, t) + 100_000
+            out = rig.fi.deliver(origin, msg, k, now)
+            got.append((now, origin, key(out)))
+            take()
+        rig.fi.end_step(k)
+        take()
+    return got

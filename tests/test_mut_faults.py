@@ -18,11 +18,10 @@ from __future__ import annotations
 import can
 import numpy as np
 import pytest
-from compiled_faults import CompiledFaults, key
+from compiled_faults import CompiledFaults, drive_one_wire, key
 from wmr_cosim.bus.catalog import Catalog
 from oracles.weights import WeightReceiver, WeightSender
 from wmr_cosim.cosim.faults import MAX_TIME, Babble, FaultConfig, ForeignWeights, KindRates, KindSteps, Silence, origin_babble, parse_node
-from wmr_cosim.cosim.step import faults as kf
 from wmr_cosim.cosim.step.faultview import FaultManipulator
 from wmr_cosim.cosim.step.pcg import to_numpy
 from oracles.faults import FaultInjector
@@ -546,38 +545,6 @@ def test_a_corrupted_array_differs_from_the_valid_one_in_the_drawn_bit():
     assert got[-1] == bytes(want)
 
 
-def _drive_twin(rig, frames_of_step, n_steps: int) -> list[tuple]:
-    """A one-wire bus in front of the manipulator: each step's frames are sent at their times, then
-    what is due in the step is delivered in (time, queue order), 100 us per frame; returns
-    (t_done, origin, frame or None) of every delivery."""
-    import heapq
-
-    heap, seq, got = [], [0], []
-
-    def take():
-        for fid, n, t, (origin, msg) in rig.queued:
-            seq[0] += 1
-            heapq.heappush(heap, (t, seq[0], origin, msg))
-        rig.queued.clear()
-
-    now = 0
-    for k in range(n_steps):
-        rig.fi.begin_step(k)
-        for origin, msg, t in frames_of_step(k):
-            rig.fi.send(origin, msg, t)
-        take()
-        end = (k + 1) * DT_NS
-        while heap and heap[0][0] < end:
-            t, _, origin, msg = heapq.heappop(heap)
-            now = max(now, t) + 100_000
-            out = rig.fi.deliver(origin, msg, k, now)
-            got.append((now, origin, key(out)))
-            take()
-        rig.fi.end_step(k)
-        take()
-    return got
-
-
 def test_the_compiled_manipulator_decides_as_the_python_twin():
     """One stream of frames (SYNC, sensor frames, commands, heartbeats, robot 2's weight arrays) for 300
     steps with every fault on: loss, bit flips, duplicates, reordering, fixed and random delays, a silent
@@ -609,7 +576,7 @@ def test_the_compiled_manipulator_decides_as_the_python_twin():
             fr += [(1, m, t0 + 500_000) for m in snd.encode(rng.normal(size=SHAPE))]
         steps[k] = fr
     a, b = Rig(cfg, seed=5), Rig(cfg, seed=5, impl=FaultInjector)
-    ga, gb = _drive_twin(a, steps.__getitem__, 300), _drive_twin(b, steps.__getitem__, 300)
+    ga, gb = drive_one_wire(a, steps.__getitem__, 300, DT_NS), drive_one_wire(b, steps.__getitem__, 300, DT_NS)
     assert ga == gb
     fa, fb = a.fi, b.fi
     assert fa.counts == fb.counts and fa.report() == fb.report() and fa.totals() == fb.totals()
