@@ -64,12 +64,6 @@ class _Sender:
     def force_keyframe(self) -> None:
         self._ns.WS.v[self._i, cw.S_FORCE_KEY] = 1
 
-    @property
-    def mirror(self) -> np.ndarray:
-        """What the receivers hold after the last exchange (a copy, in the array's shape)."""
-        ns, i = self._ns, self._i
-        return ns.WS.mirror[i].reshape(-1, ns.Ct.W.shape[2]).copy()
-
 
 class _Rejects:
     def __init__(self, d: dict):
