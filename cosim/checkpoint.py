@@ -58,7 +58,7 @@ from wmr_cosim.errors import ARCHIVE_ERRORS, UserError
 from .records.rundir import atomic_write
 
 FORMAT = "wmr-cosim/checkpoint"
-VERSION = 2  # 2: log_sha256 and results
+VERSION = 3  # 2: log_sha256 and results; 3: no weight sender/receiver configuration (a process's CRC address)
 CHECKPOINT_DIR = "checkpoint"
 POINTER = "checkpoint.json"
 _JSON_KEY = "__state_json__"

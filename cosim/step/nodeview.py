@@ -417,12 +417,16 @@ class NodeSet:
     _SCRATCH = {"Nodes": ("si", "sf", "sb", "nbr_W"), "Ctls": ("ref2", "axes", "axes_n"),
                 "Senders": ("recon", "diff", "absd", "idx", "hist", "stream", "head", "mac"),
                 "Receivers": ("cand", "head", "mac", "A", "B", "missing", "prow", "fout", "nout", "on", "orows")}
+    # the weight senders' and receivers' configuration: built from the scenario, never taken from a
+    # checkpoint (its crc_fn column is the address of the library CRC-32 in THIS process: a
+    # checkpoint's address, from another process, would be called by the compiled CRC)
+    _CONFIG = {"Nodes": (), "Ctls": (), "Senders": ("cfg", "cfgf"), "Receivers": ("cfg", "senders", "fids", "id_slot")}
 
     def state(self) -> dict:
         out = {}
         for name in ("Nd", "Ct", "WS", "WR"):
             X = getattr(self, name)
-            skip = self._SCRATCH[type(X).__name__]
+            skip = self._SCRATCH[type(X).__name__] + self._CONFIG[type(X).__name__]
             out[name] = {f: np.array(getattr(X, f), copy=True) for f in X._fields if f not in skip}
         return out
 
@@ -430,7 +434,10 @@ class NodeSet:
         for name in ("Nd", "Ct", "WS", "WR"):
             X = getattr(self, name)
             new = {}
+            config = self._CONFIG[type(X).__name__]
             for f, a in st[name].items():
+                if f in config:
+                    continue
                 a = np.asarray(a)
                 cur = getattr(X, f)
                 if a.shape != cur.shape:  # a grown log
