@@ -58,7 +58,8 @@ from wmr_cosim.errors import ARCHIVE_ERRORS, UserError
 from .records.rundir import atomic_write
 
 FORMAT = "wmr-cosim/checkpoint"
-VERSION = 3  # 2: log_sha256 and results; 3: no weight sender/receiver configuration (a process's CRC address)
+VERSION = 3  # 2: log_sha256 and results; 3: the compiled step's state, without the weight senders' and
+#   receivers' configuration (its crc_fn is an address in the process that wrote it)
 CHECKPOINT_DIR = "checkpoint"
 POINTER = "checkpoint.json"
 _JSON_KEY = "__state_json__"

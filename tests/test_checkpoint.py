@@ -247,6 +247,63 @@ def test_sigkill_mid_run_then_resume_is_bit_identical_to_an_uninterrupted_run(tm
     print(f"killed after the checkpoint at step {killed_at} (t = {killed_at * 0.002:g} s); resumed run identical")
 
 
+def _read_state(ckdir: Path) -> dict:
+    from wmr_cosim.cosim.checkpoint import load_state_file
+
+    return load_state_file(ckdir, json.loads((ckdir / "checkpoint.json").read_text()))
+
+
+def _state_at(scenario_toml: str, k: int, ckdir: str) -> dict:
+    """The checkpoint a run of the scenario file writes at step k, as resume reads it back."""
+    from wmr_cosim.cosim.checkpoint import Checkpointer
+
+    Path(ckdir).mkdir(exist_ok=True)
+    cp = Checkpointer(Path(ckdir), k, "-", None)
+    with master.Cosimulation(load_scenario(scenario_toml)) as sim:
+        sim.run(until_step=k + 1, checkpoint=cp)
+    return _read_state(Path(ckdir))
+
+
+def _leaves(obj, path=""):
+    if isinstance(obj, dict):
+        for key, v in obj.items():
+            yield from _leaves(v, f"{path}.{key}")
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            yield from _leaves(v, f"{path}[{i}]")
+    else:
+        yield path, obj
+
+
+def test_a_checkpoint_holds_nothing_of_the_process_that_wrote_it(tmp_path):
+    """The state another process saves at step k is, value for value, the state this process
+    computes for step k: nothing process-local (an address, a handle) is in a checkpoint, where
+    the resuming process would use it (the library CRC-32's address in the weight senders' and
+    receivers' configuration was: a segfault or wrong CRCs after `resume` in a new process)."""
+    sc = _scenario(1.0, **{**FAULTS, "faults.silent": [{"node": "controller:2", "start": 0.3, "stop": 0.6}]})
+    toml = tmp_path / "scenario.toml"
+    sc.dump_resolved(toml)
+    code = (f"import sys; sys.path.insert(0, {str(ROOT / 'tests')!r}); from test_checkpoint import _state_at; "
+            f"_state_at({str(toml)!r}, 400, {str(tmp_path / 'other')!r})")
+    p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    other = dict(_leaves(_read_state(tmp_path / "other")))
+    here = dict(_leaves(_state_at(str(toml), 400, str(tmp_path / "here"))))
+    assert other.keys() == here.keys()
+    assert len(here) > 100 and here[".k"] == 400
+    differ = []
+    for key, a in here.items():
+        b = other[key]
+        if isinstance(a, np.ndarray):
+            same = a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+        else:
+            same = a == b
+        if not same and key != ".wall_s":
+            differ.append(key)
+    assert differ == []
+    assert here[".nodes.WR.fcounts"].any()  # (parity rebuilt lost frames: the CRC of rebuilt arrays was used)
+
+
 def test_cli_checkpoint_errors_are_one_line(tmp_path):
     cases = [
         (["resume", str(tmp_path)], "no checkpoint to resume"),
@@ -277,10 +334,11 @@ BOUNDARY = {"run.knowledge_window": [2.0, 3.0], "faults.loss.weight": 0.05, "fau
 
 
 def _weights_queued(sim) -> int:
-    s = sim.sched
-    items = [it for *_, it in s._ready] + [it for *_, it in s._future] + ([s._inflight[1][0]] if s._inflight else [])
+    """Weight frames queued in the bus model or on the wire."""
+    ids = sim.sched.queued_ids()
+    assert len(ids) == sim.sched.pending()
     wids = {sim.cat.frame_id("weight", r) for r in range(sim.R)}
-    return sum(1 for it in items if it[1].arbitration_id in wids)
+    return sum(1 for fid in ids if fid in wids)
 
 
 @pytest.fixture(scope="module")

@@ -227,6 +227,23 @@ class FaultManipulator:
         stream = stream.ljust(count * per, b"\0")
         return [self.cat.segment_bytes(seq, i, count, stream[i * per:(i + 1) * per]) for i in range(count)]
 
+    # -- what tests read (read-only views of the compiled arrays) ---------------------------------
+    @property
+    def offline(self) -> dict[tuple[str, int], bool]:
+        """(side, robot 0-based) -> off the bus now, side "controller" or "plant" (the Python
+        manipulator's `offline`)."""
+        off = self.F.offline
+        return {(side, r): bool(off[s, r]) for s, side in enumerate(("controller", "plant"))
+                for r in range(len(self.names))}
+
+    @property
+    def babblers(self) -> list[dict]:
+        """Each babbling node: its ID, next send time [ns], whether its frame is pending in the bus
+        model, frames sent and delivered (the Python manipulator's `babblers`)."""
+        F = self.F
+        return [{"id": int(b[kf.B_ID]), "next": int(b[kf.B_NEXT]), "pending": bool(b[kf.B_PENDING]),
+                 "n": int(b[kf.B_N]), "delivered": int(b[kf.B_DELIVERED])} for b in F.bab[:int(F.iv[kf.F_N_BAB])]]
+
     # -- reports ----------------------------------------------------------------------------------
     def report(self) -> dict:
         F = self.F

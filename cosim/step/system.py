@@ -66,6 +66,13 @@ class SchedView:
     def stats(self) -> dict:
         return sched_stats.stats_dict(self.S, self.kind_names)
 
+    def queued_ids(self) -> list[int]:
+        """IDs of the frames queued or on a wire, in pool order (`BusScheduler`'s ready, future and
+        in-flight frames; as many as `pending()` on one wire)."""
+        pool = self.S.pool
+        st = pool[:, cs.P_STATE]
+        return [int(f) for f in pool[(st == cs.PS_QUEUED) | (st == cs.PS_WIRE), cs.P_FID]]
+
     def _per_bus(self) -> dict:
         return sched_stats.per_bus_dict(self.S, self.names, self.kind_names)
 
