@@ -1,8 +1,8 @@
 """The compiled lockstep co-simulation (`cosim.step.lockstep.Cosimulation`) against the Python
 one it replaced (`oracles.engine.Cosimulation`, kept under tests/oracles as the readable twin).
 
-Same scenario, same seed: the two give, bit for bit, the same bus log text (every bus's, for
-`bus.topology = "local"`), trace arrays, weights, FMU outputs, node counters, weight-exchange
+Same scenario, same seed: the two give, bit for bit, the same bus log (text and gzip bytes,
+every bus's for `bus.topology = "local"`), trace arrays, weights, FMU outputs, node counters, weight-exchange
 logs, rejects, bridge report, events, fault report and bus statistics. The runs are short
 (0.3-0.6 s) but cover what takes a different path through the step: the paper's cooperative
 and decentralized learning, beta frozen, reused knowledge (static learning), the 32-robot ring
@@ -43,7 +43,8 @@ EVERY_FAULT = {
     "faults.delay_random_steps.command": 1, "faults.duplicate.weight": 0.05, "faults.duplicate.command": 0.05,
     "faults.reorder.weight": 0.05, "faults.reorder.sensor": 0.02, "faults.bitflip.weight": 0.01,
     "faults.bitflip.command": 0.01, "faults.bitflip.sensor": 0.01, "faults.weight_parity": 0.5,
-    "faults.silent": [{"node": "controller:2", "start": 0.2, "stop": 0.35}, {"node": "plant:3", "start": 0.3, "stop": 0.4}],
+    "faults.silent": [{"node": "controller:2", "start": 0.2, "stop": 0.35},
+                      {"node": "plant:3", "start": 0.3, "stop": 0.4}],
     "faults.babble": [{"id": 0x100, "rate_hz": 3000, "start": 0.4, "stop": 0.45},
                       {"id": 0x050, "rate_hz": 700, "start": 0.1, "stop": 0.5, "payload": "ones", "dlc": 8},
                       {"id": 0x060, "rate_hz": 300, "start": 0.15, "stop": 0.3, "payload": "zeros", "dlc": 12}],
@@ -81,7 +82,8 @@ def _results(sim, sc, log: Path) -> dict:
         "rebuilt": [(n.fec.rebuilt_frames, n.fec.rebuilt_arrays) if n.fec is not None else None for n in sim.nodes],
     }
     sim.close()
-    out["logs"] = [gzip.decompress(p.read_bytes()) for p in _logs(sc, log)]
+    out["logs_gz"] = [p.read_bytes() for p in _logs(sc, log)]
+    out["logs"] = [gzip.decompress(raw) for raw in out["logs_gz"]]
     return out
 
 
@@ -120,6 +122,7 @@ def assert_identical(a: dict, b: dict) -> None:
             xl, yl = x.splitlines(), y.splitlines()
             j = next((j for j, (p, q) in enumerate(zip(xl, yl)) if p != q), min(len(xl), len(yl)))
             pytest.fail(f"log {i}: {len(xl)} vs {len(yl)} lines, first difference at line {j}")
+    assert a["logs_gz"] == b["logs_gz"]  # the same gzip members too (4096 frames each, the same compression)
 
 
 def _compare(tmp_path, sc, knowledge=None, tap=None) -> tuple[dict, dict]:
