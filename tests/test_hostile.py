@@ -31,6 +31,7 @@ from wmr_cosim.bus.catalog import Catalog
 from wmr_cosim.controller import Knowledge, save_knowledge
 from wmr_cosim.controller.params import RBFSpec
 from wmr_cosim.cosim import cli
+from wmr_cosim.cosim.checkpoint import VERSION
 from wmr_cosim.cosim.faults import ORIGIN_INJECT
 from wmr_cosim.cosim.step.lockstep import Cosimulation
 from wmr_cosim.cosim.run import fit_window
@@ -350,7 +351,7 @@ def test_missing_arguments_and_resume_of_a_non_run_directory(tmp_path):
     assert_user_error(wmr("resume", str(tmp_path)), None, "no checkpoint to resume")
     assert_user_error(wmr("resume", str(tmp_path / "some.txt")), None, "no such run directory")
     (tmp_path / "checkpoint").mkdir()
-    (tmp_path / "checkpoint" / "checkpoint.json").write_text('{"format": "wmr-cosim/checkpoint", "version": 2}')
+    (tmp_path / "checkpoint" / "checkpoint.json").write_text('{"format": "wmr-cosim/checkpoint", "version": %d}' % VERSION)
     assert_user_error(wmr("resume", str(tmp_path)), None, "missing or of the wrong type")
     assert not (tmp_path / "metrics.json").exists()
 

@@ -16,7 +16,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from wmr_cosim.cosim import checkpoint as ck
-from wmr_cosim.cosim.checkpoint import (CheckpointError, Checkpointer, load_state_file, read_pointer,
+from wmr_cosim.cosim.checkpoint import (VERSION, CheckpointError, Checkpointer, load_state_file, read_pointer,
                                         save_checkpoint)
 from wmr_cosim.errors import UserError
 
@@ -111,7 +111,7 @@ def test_save_checkpoint_writes_the_state_and_a_pointer(tmp_path):
     path = save_checkpoint(sim, ckdir, every_steps=250, scenario_sha256="ab" * 32, log_name="bus.log", source="s.toml")
     assert path == ckdir / "state-000000000250.npz"
     ptr = json.loads((ckdir / "checkpoint.json").read_text())
-    assert ptr == {"format": "wmr-cosim/checkpoint", "version": 2, "step": 250, "steps_total": 1000,
+    assert ptr == {"format": "wmr-cosim/checkpoint", "version": VERSION, "step": 250, "steps_total": 1000,
                    "t": pytest.approx(0.5), "state": "state-000000000250.npz", "state_sha256": _sha(path),
                    "scenario": "scenario.resolved.toml", "scenario_sha256": "ab" * 32, "source": "s.toml",
                    "every_steps": 250, "log": "bus.log", "log_bytes": 29,
@@ -198,7 +198,7 @@ def test_checkpoint_errors_are_user_errors():
 
 # -- read_pointer: every rule -------------------------------------------------------------
 
-GOOD = {"format": "wmr-cosim/checkpoint", "version": 2, "step": 1, "steps_total": 2, "t": 0.002,
+GOOD = {"format": "wmr-cosim/checkpoint", "version": VERSION, "step": 1, "steps_total": 2, "t": 0.002,
         "state": "state-000000000001.npz", "state_sha256": "0" * 64, "scenario": "scenario.resolved.toml",
         "scenario_sha256": "0" * 64, "source": None, "every_steps": 1, "log": None, "log_bytes": None,
         "log_sha256": None, "log_last_timestamp": None, "results": None}
@@ -236,8 +236,8 @@ def _without(key):
     ("[1, 2]", "not a wmr-cosim checkpoint"),
     ({**GOOD, "format": "x"}, "not a wmr-cosim checkpoint"),
     (_without("format"), "not a wmr-cosim checkpoint"),
-    ({**GOOD, "version": 1}, "unsupported checkpoint version 1"),
-    ({**GOOD, "version": 3}, "unsupported checkpoint version 3"),
+    ({**GOOD, "version": VERSION - 1}, f"unsupported checkpoint version {VERSION - 1}"),
+    ({**GOOD, "version": VERSION + 1}, f"unsupported checkpoint version {VERSION + 1}"),
     (_without("version"), "unsupported checkpoint version None"),
     *[(_without(k), f"field '{k}' missing or of the wrong type")
       for k in ("step", "steps_total", "state", "state_sha256", "scenario", "scenario_sha256", "every_steps")],

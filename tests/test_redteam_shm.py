@@ -434,11 +434,13 @@ def test_sigkill_of_run_realtime_leaves_nothing_that_lasts(tmp_path):
     name in /dev/shm is a dangling link that the next host on the machine removes; its controller
     processes end on their own (the host is gone); its controllers' files were in its stage
     (none in the temporary directory), which the next run into the same DIR removes."""
-    tmp_before = {p.name for p in Path(tempfile.gettempdir()).glob("wmr-rt-*")}
+    tmpdir = tmp_path / "tmp"  # its own temporary directory: other tests' runs may use the machine's meanwhile
+    tmpdir.mkdir()
     shm_before = set(os.listdir("/dev/shm"))
     sc = _scenario(tmp_path, "virtual://wmr", duration=30.0)
     out = tmp_path / "run"
-    proc = subprocess.Popen(CLI + ["run", str(sc), "--realtime", "--out", str(out)], cwd=ROOT, env=QUIET_RT,
+    proc = subprocess.Popen(CLI + ["run", str(sc), "--realtime", "--out", str(out)], cwd=ROOT,
+                            env={**QUIET_RT, "TMPDIR": str(tmpdir)},
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 90
@@ -447,7 +449,9 @@ def test_sigkill_of_run_realtime_leaves_nothing_that_lasts(tmp_path):
             if "present after" in line or not line:
                 break
         assert proc.poll() is None
-        ours = [n for n in set(os.listdir("/dev/shm")) - shm_before if n.startswith("wmr-can-")]
+        # (the rings of other tests' runs, if any run meanwhile, point into other processes)
+        ours = [n for n in set(os.listdir("/dev/shm")) - shm_before if n.startswith("wmr-can-")
+                and os.readlink(f"/dev/shm/{n}").startswith(f"/proc/{proc.pid}/fd/")]
         assert len(ours) == 1
         link = f"/dev/shm/{ours[0]}"
         target = os.readlink(link)
@@ -464,7 +468,7 @@ def test_sigkill_of_run_realtime_leaves_nothing_that_lasts(tmp_path):
         time.sleep(0.1)
     assert _controllers_of(sc) == []  # they saw the host go and ended
     assert os.path.islink(link) and not os.path.exists(link)  # only a name, no memory
-    assert {p.name for p in Path(tempfile.gettempdir()).glob("wmr-rt-*")} == tmp_before
+    assert not list(tmpdir.glob("wmr-rt-*"))
     stages = list(tmp_path.glob(".run.partial-*"))
     assert len(stages) == 1 and (stages[0] / ".scratch").is_dir()
     with ShmHost(_name()):
