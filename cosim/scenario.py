@@ -30,6 +30,9 @@ voltage plausibility limit, authenticated frames and the key file's path) likewi
 resolves and hashes as before when absent or all defaults; the key file is checked here
 (exists, owner-only, a usable key) and its path resolved like run.knowledge.
 
+The optional [plant] section (`PlantConfig`: which WMRPlant FMU every robot's plant runs,
+``fmi = 2`` or ``3``) likewise resolves and hashes as before when absent or at its default (2).
+
 The schema, with units and defaults, is documented in scenarios/README.md.
 """
 from __future__ import annotations
@@ -61,14 +64,15 @@ from .faults import BABBLE_PAYLOADS, FOREIGN_KINDS, KINDS as FRAME_KINDS, Babble
     Silence, parse_node
 
 __all__ = [
-    "ScenarioError", "RunConfig", "RobotConfig", "Scenario",
-    "load_scenario", "parse_scenario", "PAPER_ROBOTS", "LEARNING_MODES",
+    "ScenarioError", "RunConfig", "RobotConfig", "PlantConfig", "Scenario",
+    "load_scenario", "parse_scenario", "PAPER_ROBOTS", "LEARNING_MODES", "FMI_VERSIONS",
 ]
 
 MAX_ROBOTS = 32
 MAX_DURATION = 1e6  # s
 MAX_STEPS = 2_000_000_000  # duration / dt
 LEARNING_MODES = ("cooperative", "decentralized", "static")
+FMI_VERSIONS = (2, 3)  # [plant] fmi: WMRPlant.fmu (FMI 2.0), WMRPlant-fmi3.fmu (FMI 3.0)
 TRAJECTORY_KINDS = tuple(TRAJECTORY_CLASSES)  # ellipse, circle, lemniscate, limacon (controller/trajectory.py)
 MIN_TRAJECTORY_SPEED = 1e-3  # m/s: the heading atan2(y', x') of the reference needs it moving
 # z1 offset of the default initial state from the trajectory (docs/errata.md: z1(0) = -0.2 for every robot)
@@ -229,6 +233,15 @@ class RobotConfig:
         return _make_trajectory(self.trajectory)  # ValueError for an unknown kind: unreachable after validation
 
 
+@dataclass(frozen=True)
+class PlantConfig:
+    """[plant]: the plant FMU of the whole run (every robot's instance is one of it)."""
+    fmi: int = 2  # FMI version: 2 = WMRPlant.fmu (FMI 2.0), 3 = WMRPlant-fmi3.fmu (FMI 3.0); the same model.c
+
+    def is_default(self) -> bool:
+        return self == PlantConfig()
+
+
 @dataclass(frozen=True, eq=False)
 class Scenario:
     run: RunConfig
@@ -239,6 +252,7 @@ class Scenario:
     source: Path | None = None  # the file it came from (not part of equality or the hash)
     faults: FaultConfig = field(default_factory=FaultConfig)  # [faults]; all defaults = no faults
     security: SecurityConfig = field(default_factory=SecurityConfig)  # [security]; all defaults = none
+    plant: PlantConfig = field(default_factory=PlantConfig)  # [plant]; the default = the FMI 2.0 FMU
 
     # -- derived ------------------------------------------------------------
     def input_files(self) -> list[tuple[str, str]]:
@@ -284,6 +298,8 @@ class Scenario:
             out["faults"] = _plain(self.faults)
         if not self.security.is_default():  # likewise: the key file's path only, never the key
             out["security"] = _plain(self.security)
+        if not self.plant.is_default():  # likewise: fmi = 2 resolves and hashes as before [plant] existed
+            out["plant"] = _plain(self.plant)
         return out
 
     def to_toml(self) -> str:
@@ -396,7 +412,7 @@ def parse_scenario(data: Mapping, base_dir: str | Path | None = None, *, source:
 
 def _parse(data: Mapping, base_dir: Path, source: Path | None) -> Scenario:
     top = _table(data, "")
-    _no_unknown(top, ("run", "graph", "controller", "bus", "robots", "faults", "security"), "")
+    _no_unknown(top, ("run", "graph", "controller", "bus", "robots", "faults", "security", "plant"), "")
 
     run = _parse_run(_table(top.get("run", {}), "run"), base_dir)
     controller = _build_dataclass(ControllerParams, top.get("controller", {}), "controller")
@@ -414,10 +430,24 @@ def _parse(data: Mapping, base_dir: Path, source: Path | None) -> Scenario:
 
     faults = _parse_faults(top.get("faults", {}), run, robots, bus, controller)
     security = _parse_security(top.get("security", {}), base_dir)
+    plant = _parse_plant(top.get("plant", {}))
 
     graph.setflags(write=False)
     return Scenario(run=run, graph=graph, controller=controller, bus=bus, robots=tuple(robots), source=source,
-                    faults=faults, security=security)
+                    faults=faults, security=security, plant=plant)
+
+
+def _parse_plant(raw: Any) -> PlantConfig:
+    """[plant]: only `fmi`; a robot's plant parameters are robots[i].plant (said when one is given here)."""
+    tbl = _table(raw, "plant")
+    for k in tbl:
+        if k != "fmi" and k in {f.name for f in fields(PlantParams)}:
+            raise ScenarioError(f"plant.{k}", f"unknown field ([plant] selects the FMU: fmi; a robot's plant "
+                                f"parameters go in robots[i].plant.{k})")
+    pc = _build_dataclass(PlantConfig, tbl, "plant")
+    if pc.fmi not in FMI_VERSIONS:
+        raise ScenarioError("plant.fmi", f"expected 2 (the FMI 2.0 plant FMU) or 3 (the FMI 3.0 one), got {pc.fmi}")
+    return pc
 
 
 def _check_substeps(robots: list[RobotConfig], run: RunConfig) -> None:
