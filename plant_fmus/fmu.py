@@ -119,6 +119,8 @@ class PlantFMU:
     point.  Between steps only ``tunable_parameters`` may change.
     """
 
+    fmi_version = 2
+
     def __init__(self, path: str | Path | None = None, params: dict[str, float] | None = None, *,
                  x0: float = 0.0, y0: float = 0.0, theta0: float = 0.0, v0: float = 0.0,
                  omega0: float = 0.0, name: str = "WMRPlant", start_time: float = 0.0,
@@ -139,6 +141,8 @@ class PlantFMU:
         self.log = self._sink.messages  # (status, category, message), newest last
 
         unzipdir, md = _unzipped(self.path)
+        if not md.fmiVersion.startswith("2."):
+            raise ValueError(f"{self.path} is an FMI {md.fmiVersion} FMU; PlantFMU runs FMI 2.0 (PlantFMU3: 3.0)")
         self.model_description = md
         self._vr = {v.name: v.valueReference for v in md.modelVariables}
         self.parameter_names = tuple(v.name for v in md.modelVariables if v.causality == "parameter")

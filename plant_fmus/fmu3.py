@@ -27,6 +27,13 @@ currentCommunicationPoint is not its time, and ``PlantFMU3.time`` is only the wr
 const char *message)`` (e.g. a numba ``@cfunc``), with ``instance_environment`` as its first
 argument: the FMU calls it only for errors (and, with logging_on, for its events), so a compiled
 caller that runs without the GIL must pass one.
+
+``compiled_log=True`` passes the compiled logger of plant_fmus/compiled.py (``fmu3_logger``, a
+numba cfunc writing into a `LogRing`) with the ring as the instance environment, as
+``PlantFMU(..., compiled_log=True)`` does for FMI 2.0: the instance can then be stepped by
+``plant_fmus.compiled.step_plants`` (``comp_address``, ``function_addresses``, ``fmi_version``),
+``drain_log()`` moves the ring's messages into ``log``, and the errors of every method quote
+the drained messages.
 """
 from __future__ import annotations
 
@@ -73,11 +80,13 @@ class PlantFMU3:
     ``start_time`` is the first communication point. Between steps only ``tunable_parameters``
     may change. ``path`` defaults to the cached FMI 3.0 build (``default_fmu3``)."""
 
+    fmi_version = 3
+
     def __init__(self, path: str | Path | None = None, params: dict[str, float] | None = None, *,
                  x0: float = 0.0, y0: float = 0.0, theta0: float = 0.0, v0: float = 0.0,
                  omega0: float = 0.0, name: str = "WMRPlant", start_time: float = 0.0,
                  logging_on: bool = False, log_size: int = 200, logger_address: int | None = None,
-                 instance_environment: int | None = None):
+                 instance_environment: int | None = None, compiled_log: bool = False, log_bytes: int = 1 << 16):
         from fmpy.fmi3 import FMU3Slave, fmi3IntermediateUpdateCallback, fmi3LogMessageCallback
 
         if path is None:
@@ -107,6 +116,16 @@ class PlantFMU3:
                 raise ValueError(f"{self.name}: give {key} as keyword argument, not in params")
             overrides[key] = val
 
+        self._ring = None
+        if compiled_log:  # a numba cfunc writing into a ring (plant_fmus/compiled.py)
+            if logger_address is not None or instance_environment is not None:
+                raise ValueError("compiled_log brings its own logger and instance environment")
+            from .compiled import LogRing
+
+            self._ring = LogRing(log_bytes, fmi=3)
+            logger_address = LogRing.logger_address(3)
+            instance_environment = self._ring.env_address
+
         self._slave = FMU3Slave(guid=md.guid, unzipDirectory=unzipdir,
                                 modelIdentifier=md.coSimulation.modelIdentifier, instanceName=self.name)
         dll = self._slave.dll
@@ -121,12 +140,13 @@ class PlantFMU3:
             self.name.encode(), md.guid.encode(), resources.encode(), False, bool(logging_on), False, False,
             (c_uint32 * 0)(), 0, self._env, self._log_cb, self._no_update)
         if not self._c:
-            msgs = self._sink.recent()
+            msgs = self._recent()
             self._slave.freeLibrary()
             raise PlantFMUError(self.name, "fmi3InstantiateCoSimulation", 3, msgs)
         self._slave.component = self._c
         self._alive = [True]
-        self._finalizer = weakref.finalize(self, _free, self._slave, self._alive, self._log_cb, self._no_update)
+        self._finalizer = weakref.finalize(self, _free, self._slave, self._alive, self._log_cb, self._no_update,
+                                           self._ring)
 
         # preallocated buffers for the hot path (also handed out by c_api())
         self._vr_in_np = np.array([self._vr[n] for n in INPUT_NAMES], dtype=np.uint32)
@@ -153,8 +173,33 @@ class PlantFMU3:
     # -- status ----------------------------------------------------------------
     def _check(self, function: str, status: int) -> None:
         if status > _WARNING:
-            raise PlantFMUError(self.name, function, status, self._sink.recent())
+            raise PlantFMUError(self.name, function, status, self._recent())
+        self.drain_log()
         self._sink.since = 0
+
+    def _recent(self) -> list[str]:
+        self.drain_log()
+        return self._sink.recent()
+
+    def drain_log(self) -> list[tuple[int, str, str]]:
+        """compiled_log: the messages logged since the last drain, appended to ``log`` (as the
+        Python logger appends them) and returned as (status, category, message); else []."""
+        if self._ring is None:
+            return []
+        new = self._ring.drain()
+        self._sink.messages.extend(new)
+        self._sink.since += len(new)
+        return new
+
+    @property
+    def comp_address(self) -> int:
+        """The fmi3Instance pointer, for plant_fmus.compiled.step_plants."""
+        return int(self._c)
+
+    @property
+    def function_addresses(self) -> tuple[int, int, int]:
+        """The addresses of fmi3SetFloat64, fmi3DoStep, fmi3GetFloat64 of the loaded library."""
+        return tuple(int(cast(f, c_void_p).value) for f in (self._setF64, self._doStep, self._getF64))
 
     def _set_many(self, function: str, values: dict[str, float]) -> None:
         if not values:
