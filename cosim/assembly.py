@@ -4,22 +4,22 @@ real-time run.
 The compiled lockstep system is built in one place (`cosim.step.system.LockstepSystem`), the
 real-time controller's node in another (`cosim.step.nodeview.make_node`); both, and this
 module, take their numbers from `cosim.parts`. `assemble_plant(sc, ...)` builds the
-plant side of a real-time run: the plant FMUs, the plant bridge (the compiled one), the
-modelled bus for the load statistics (`cosim.step.busmodel`), the sampler and the CAN logger.
+plant side of a real-time run: the plant FMUs (`PlantFMU`, or `PlantFMU3` for ``[plant] fmi = 3``:
+`cosim.parts.open_plants`), the plant bridge (the compiled one), the modelled bus for the load
+statistics (`cosim.step.busmodel`), the sampler and the CAN logger.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import can
 import numpy as np
 from wmr_cosim.bus.catalog import Catalog
 from wmr_cosim.bus.log import log_channel, open_logger
-from wmr_cosim.plant_fmus.build import default_fmu
 from wmr_cosim.plant_fmus.fmu import PlantFMU
 
-from .parts import NodeTiming, make_catalog, make_secoc, node_timing, security_of
+from .parts import NodeTiming, make_catalog, make_secoc, node_timing, open_plants, security_of
 from .records.sampler import Sampler
 from .scenario import Scenario, ScenarioError
 
@@ -49,7 +49,7 @@ class System:
     """The plant side of a real-time run (`assemble_plant`)."""
     sc: Scenario
     cat: Catalog
-    plants: list[PlantFMU]
+    plants: list[PlantFMU]  # (PlantFMU3 instances for [plant] fmi = 3: the same methods)
     y: np.ndarray  # (R, 9) latest FMU outputs
     bridge: object  # cosim.step.bridge.PlantBridge
     sched: object  # cosim.step.busmodel.ModelledBus
@@ -92,13 +92,10 @@ def assemble_plant(sc: Scenario, *, fmu_path: str | Path | None = None, log_path
         raise ScenarioError("bus.topology", f"{sc.bus.topology!r} runs in lockstep only (real-time runs use one bus)")
     cat = make_catalog(sc)
     tm = node_timing(sc)
-    fmu = Path(fmu_path) if fmu_path is not None else default_fmu()
     plants = []
     logger = None
     try:
-        for rb in sc.robots:
-            x, y, th, v, w = rb.initial_pose()
-            plants.append(PlantFMU(fmu, params=asdict(rb.plant), x0=x, y0=y, theta0=th, v0=v, omega0=w, name=rb.name))
+        plants = open_plants(sc, fmu_path)
         ys = np.array([p.outputs() for p in plants])
         bridge = make_bridge(sc, cat)
         sched = make_scheduler(sc, cat)

@@ -1,11 +1,13 @@
 """Scenario -> the numbers every part of a co-simulation takes: the catalog (`Catalog.for_bus`:
 every `[bus]` field honoured, BRS included), the frame authentication (`make_secoc`), the node
-timing in steps (`node_timing`), the scenario's `[faults]` and `[security]` with their defaults,
-and the lockstep bus URL check. Imports nothing that runs (the compiled step, the real-time
-processes and the assembly all take from here)."""
+timing in steps (`node_timing`), the scenario's `[faults]`, `[security]` and `[plant]` with their
+defaults, the robots' plant FMUs of the scenario's FMI version (`open_plants`), and the lockstep
+bus URL check. Imports nothing that runs at import (the compiled step, the real-time processes
+and the assembly all take from here; `open_plants` loads fmpy when called)."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from pathlib import Path
 
 from wmr_cosim.bus.catalog import Catalog
 from wmr_cosim.bus.secoc import SecOC, SecurityConfig
@@ -13,10 +15,10 @@ from wmr_cosim.bus.url import BusURLError
 from wmr_cosim.timebase import period_steps, steps, to_ns
 
 from .faults import FaultConfig
-from .scenario import Scenario
+from .scenario import PlantConfig, Scenario
 
 __all__ = ["check_lockstep_url", "make_catalog", "make_secoc", "node_timing", "NodeTiming", "faults_of",
-           "security_of"]
+           "security_of", "plant_of", "plant_fmu_path", "open_plants"]
 
 
 def check_lockstep_url(url: str) -> None:
@@ -45,6 +47,42 @@ def make_secoc(sc: Scenario) -> SecOC | None:
 
 def faults_of(sc: Scenario) -> FaultConfig:
     return getattr(sc, "faults", None) or FaultConfig()
+
+
+def plant_of(sc: Scenario) -> PlantConfig:
+    return getattr(sc, "plant", None) or PlantConfig()
+
+
+def plant_fmu_path(sc: Scenario, fmu_path: str | Path | None = None) -> Path:
+    """`fmu_path` (an FMU of the scenario's plant.fmi), or the cached build of that version."""
+    if fmu_path is not None:
+        return Path(fmu_path)
+    from wmr_cosim.plant_fmus.build import default_fmu, default_fmu3
+
+    return default_fmu3() if plant_of(sc).fmi == 3 else default_fmu()
+
+
+def open_plants(sc: Scenario, fmu_path: str | Path | None = None, **kw) -> list:
+    """One instance per robot, at its parameters and initial pose, of the scenario's plant FMU:
+    `PlantFMU` (plant.fmi = 2) or `PlantFMU3` (3), both with the same methods; `kw` goes to the
+    constructor (``compiled_log=True`` for stepping them from compiled code). On an error the
+    instances opened so far are closed."""
+    if plant_of(sc).fmi == 3:
+        from wmr_cosim.plant_fmus.fmu3 import PlantFMU3 as cls
+    else:
+        from wmr_cosim.plant_fmus.fmu import PlantFMU as cls
+    path = plant_fmu_path(sc, fmu_path)
+    plants = []
+    try:
+        for rb in sc.robots:
+            x, y, th, v, w = rb.initial_pose()
+            plants.append(cls(path, params=asdict(rb.plant), x0=x, y0=y, theta0=th, v0=v, omega0=w, name=rb.name,
+                              **kw))
+    except BaseException:
+        for p in plants:
+            p.close()
+        raise
+    return plants
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,8 @@ One communication step k, everything inside one nopython function (`lock_step`):
     faults: step end                    reordered frames whose successor never came
     bridge_settle(k)                    deadline misses, the watchdog
     sampler rows                        the trace, the bus series, the peaks
-    the plants' doStep                  fmi2SetReal / fmi2DoStep / fmi2GetReal by address
+    the plants' doStep                  by address: fmi2SetReal / fmi2DoStep / fmi2GetReal, or the
+                                        fmi3 calls ([plant] fmi = 3; plant_fmus.compiled.step_plants)
 
 `run_chunk(X, k0, k1)` runs steps k0..k1-1 and stops early (at a step boundary, or after the
 first phase of a step) when a buffer the Python shell drains or grows is short of room for one
@@ -76,7 +77,7 @@ class Lock(NamedTuple):
     F: tuple  # cosim.step.faults.FaultState (a dummy without injected faults)
     Q: tuple  # Frames: what the manipulator lets through, for the bus model
     y: np.ndarray  # float64[R, 9]: the FMU outputs
-    fn: np.ndarray  # int64[3]: fmi2SetReal, fmi2DoStep, fmi2GetReal
+    fn: np.ndarray  # int64[4]: SetReal/SetFloat64, DoStep, GetReal/GetFloat64, FMI version
     comps: np.ndarray  # int64[R]
     ft: np.ndarray  # float64[R]: each FMU's time
     vr_in: np.ndarray  # uint32[2]

@@ -82,9 +82,9 @@ class Cosimulation:
                                       f"at t = {self.k * self.dt:.3f} s; the parameters of robots[{r}].plant "
                                       "(friction, disturbance, motor constants) drive it beyond any sensor")
             if status == STOP_FMU:
-                r, call = failure(int(s.X.iv[X_CODE]))
+                r, call = failure(int(s.X.iv[X_CODE]), s.fmi)
                 p = s.plants[r]
-                msgs = [text for st, _, text in p.drain_log() if st > 1] or [text for _, _, text in p.log[-5:]]
+                msgs = [text for st, _, text in p.drain_log() if st > 1] or [text for _, _, text in list(p.log)[-5:]]
                 raise PlantFMUError(p.name, call, int(s.X.fstatus[r]), msgs)
             if status == STOP_POOL:
                 raise RuntimeError("the bus model's frame pool overflowed (more frames queued than it holds)")

@@ -8,7 +8,6 @@ fault manipulator when the scenario injects faults.
 """
 from __future__ import annotations
 
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -22,12 +21,11 @@ from wmr_cosim.bus.logwriter import LogWriter
 from wmr_cosim.bus.topology import log_names, segment_index, segments
 from wmr_cosim.controller.fast import trajectory_vector
 from wmr_cosim.controller.trajectory import REF_SIZE
-from wmr_cosim.plant_fmus.build import default_fmu
 from wmr_cosim.plant_fmus.compiled import comp_addresses, function_addresses, plant_times, value_references
-from wmr_cosim.plant_fmus.fmu import PlantFMU
 from wmr_cosim.timebase import period_steps, to_ns
 
-from ..parts import check_lockstep_url, faults_of, make_catalog, make_secoc, node_timing, security_of
+from ..parts import check_lockstep_url, faults_of, make_catalog, make_secoc, node_timing, open_plants, plant_of, \
+    security_of
 from ..records.sampler import DEADLINE_MERGE_S, DEADLINE_SPAN_S, FAULT_SERIES, BusSeries, DeadlineLog, Sampler
 from ..scenario import Scenario
 from .bridge import PlantBridge
@@ -99,15 +97,12 @@ class LockstepSystem:
         self.cat = cat = make_catalog(sc)
         self.L = compile_layouts(cat)
         self.timing = tm = node_timing(sc)
-        fmu = Path(fmu_path) if fmu_path is not None else default_fmu()
-        self.plants: list[PlantFMU] = []
+        self.fmi = plant_of(sc).fmi  # the plants' FMI version: PlantFMU (2) or PlantFMU3 (3) instances
+        self.plants: list = []
         self.writers: list[LogWriter] = []
         self.taps: list = []  # Cosimulation.tap
         try:
-            for rb in sc.robots:
-                x, y, th, v, w = rb.initial_pose()
-                self.plants.append(PlantFMU(fmu, params=asdict(rb.plant), x0=x, y0=y, theta0=th, v0=v, omega0=w,
-                                            name=rb.name, compiled_log=True))
+            self.plants = open_plants(sc, fmu_path, compiled_log=True)
             self.y = np.array([p.outputs() for p in self.plants])
             sec = security_of(sc)
             dt = run.dt

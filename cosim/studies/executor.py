@@ -9,9 +9,9 @@
 127.0.0.1 only and has no dashboard.
 
 What a worker gets is small and plain: the resolved scenario as TOML text (`RunJob.scenario`),
-the run directory to write, and flags. It builds the WMRPlant FMU once, in its own folder
-(`_worker_fmu`: the worker's local directory; here: the project's build folder), and reuses it
-for every job; FMU handles never cross a process boundary. What comes back is a small dict
+the run directory to write, and flags. It builds the WMRPlant FMU once per FMI version its jobs'
+scenarios name (`[plant] fmi`), in its own folder (`_worker_fmu`: the worker's local directory;
+here: the project's build folder), and reuses it for every job; FMU handles never cross a process boundary. What comes back is a small dict
 (`run_job`'s result: status, the metrics, the one-line error); traces, recordings and logs
 stay in the run directories, which must be on a filesystem every worker and the caller see
 (one machine: any folder; a cluster: a shared mount).
@@ -50,14 +50,15 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-_FMU: Path | None = None
+_FMU: dict[int, Path] = {}
 
 
-def _worker_fmu() -> Path:
-    """The FMU of this worker process: built once into its own folder, then reused."""
-    global _FMU
-    if _FMU is None or not _FMU.is_file():
-        from wmr_cosim.plant_fmus.build import build_fmu, default_fmu
+def _worker_fmu(fmi: int = 2) -> Path:
+    """The FMU (FMI version `fmi`: 2 or 3) of this worker process: built once into its own folder,
+    then reused."""
+    fmu = _FMU.get(fmi)
+    if fmu is None or not fmu.is_file():
+        from wmr_cosim.plant_fmus.build import build_fmu, default_fmu, default_fmu3
 
         try:
             from distributed import get_worker
@@ -65,8 +66,12 @@ def _worker_fmu() -> Path:
             folder = Path(get_worker().local_directory) / "wmr-fmu"
         except (ImportError, ValueError):
             folder = None
-        _FMU = build_fmu(folder) if folder is not None else default_fmu()
-    return _FMU
+        if folder is not None:
+            fmu = build_fmu(folder, fmi_version=f"{fmi}.0")
+        else:
+            fmu = default_fmu3() if fmi == 3 else default_fmu()
+        _FMU[fmi] = fmu
+    return fmu
 
 
 def finished_run(out_dir: Path, sc) -> tuple[dict | None, str | None]:
@@ -121,7 +126,7 @@ def run_job(job: RunJob) -> dict:
             m, why = finished_run(out, sc)
             if m is not None:
                 return {"status": "reused", "metrics": m, "error": None, "wall_s": 0.0}
-        m = run_scenario(sc, out, progress=job.progress, fmu_path=_worker_fmu())
+        m = run_scenario(sc, out, progress=job.progress, fmu_path=_worker_fmu(sc.plant.fmi))
         res = {"status": "ok", "metrics": m, "error": None, "wall_s": time.perf_counter() - t0}
         if why is not None:  # an earlier run there was not whole: it was run again
             res["rerun"] = why
