@@ -32,8 +32,10 @@ No path of a machine is hashed: the digest's input is the same wherever the file
 
 Everything else is in: dt, seed, learning mode, graph, every controller gain and the RBF
 grid, every robot's name, plant parameters, trajectory and initial state, the bus bit rates,
-weight-exchange and heartbeat settings, and the [faults] reactions. Two files that differ
-only in key order, comments or the excluded fields give the same digest.
+weight-exchange and heartbeat settings, the [faults] reactions, and the plant FMU's FMI version
+(``[plant] fmi = 3``: the plant side and every controller must name the same; the default 2 is
+left out of `Scenario.to_dict`, so the digests of scenarios without [plant] stand). Two files
+that differ only in key order, comments or the excluded fields give the same digest.
 """
 from __future__ import annotations
 
