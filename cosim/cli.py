@@ -75,7 +75,7 @@ class _Parser(argparse.ArgumentParser):
 def _load(path: str, duration: float | None = None, realtime: bool = False, faults: list | None = None,
           key_file: str | None = None):
     from .feasibility import check_feasible
-    from .run import fit_window
+    from .parts import fit_window
     from .scenario import load_scenario
 
     sc = load_scenario(path, _keys(key_file))

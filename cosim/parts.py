@@ -18,7 +18,7 @@ from .faults import FaultConfig
 from .scenario import PlantConfig, Scenario
 
 __all__ = ["check_lockstep_url", "make_catalog", "make_secoc", "node_timing", "NodeTiming", "faults_of",
-           "security_of", "plant_of", "plant_fmu_path", "open_plants"]
+           "security_of", "plant_of", "plant_fmu_path", "open_plants", "fit_window"]
 
 
 def check_lockstep_url(url: str) -> None:
@@ -110,3 +110,12 @@ def node_timing(sc: Scenario) -> NodeTiming:
         neighbour_timeout_steps=nbr,
         command_timeout_steps=steps(fc.command_timeout, run.dt),
     )
+
+
+def fit_window(sc: Scenario) -> Scenario:
+    """If the knowledge window does not fit the duration, use the last 10 % of the run."""
+    t1, t2 = sc.run.knowledge_window
+    if t2 > sc.run.duration + 1e-9:
+        d = sc.run.duration
+        return sc.with_overrides({"run.knowledge_window": [0.9 * d, d]})
+    return sc

@@ -59,15 +59,7 @@ from .records.rundir import (
     write_run_files,
 )
 from .scenario import Scenario, load_scenario
-
-
-def fit_window(sc: Scenario) -> Scenario:
-    """If the knowledge window does not fit the duration, use the last 10 % of the run."""
-    t1, t2 = sc.run.knowledge_window
-    if t2 > sc.run.duration + 1e-9:
-        d = sc.run.duration
-        return sc.with_overrides({"run.knowledge_window": [0.9 * d, d]})
-    return sc
+from .parts import fit_window  # (re-exported: the studies and tests import it from here)
 
 
 def knowledge_of(sim: Cosimulation) -> Knowledge | None:
