@@ -30,7 +30,10 @@ starts before the old one completed, as in Python.
 Per-peer numbers ``R.pv[p]`` (int64, -1 for Python's None): PV_ASM_SEQ, PV_ASM_COUNT,
 PV_HAVE, PV_DONE_SEQ, PV_MIRROR_SEQ, PV_LATEST_SEQ, PV_PENDING (set on acceptance: the
 caller clears it when it takes the array, as `poll`), PV_FRESH (SecOC freshness of the
-last authentic array, -1 at start). ``R.segs[p, i]`` segment payloads, ``R.have[p, i]``
+last accepted array, -1 at start). PV_DONE_SEQ (duplicates, the stale window) and PV_FRESH
+(replays) move only when an array is accepted (MAC, freshness, CRC and every other check
+good): an array that is refused (a forged one with a higher seq or freshness, a broken one)
+locks no genuine array out. ``R.segs[p, i]`` segment payloads, ``R.have[p, i]``
 which are there, ``R.mirror[p]`` the delta base, ``R.latest[p]`` the last accepted array;
 ``R.counts`` = (frames_in, arrays_in).
 """
@@ -202,7 +205,6 @@ def _complete(R, cfg, p, seq, count, K):
                 return R_BAD_MAC
         if fresh <= pv[PV_FRESH]:
             return R_REPLAY
-        pv[PV_FRESH] = fresh
     n = cfg.n
     fmt = np.int64(stream[P])
     cols = np.int64(stream[P + 1])
@@ -338,12 +340,19 @@ def receiver_feed(R, cfg, p, data, dlen, O, K):
     if pv[PV_HAVE] < count:
         return FEED_TAKEN
     pv[PV_ASM_SEQ] = -1
-    pv[PV_DONE_SEQ] = seq
     r = _complete(R, cfg, p, seq, count, K)
-    if r != 0:
+    if r != 0:  # the marks stay: a forged or broken array locks nothing out
         R.rejects[r - 1] += 1
         _outcome(O, cfg.senders[p], seq, count, r)
         return FEED_REFUSED
+    # accepted (MAC, freshness, CRC and all): only now do the duplicate and replay marks move
+    pv[PV_DONE_SEQ] = seq
+    if cfg.prefix:
+        fresh = np.int64(0)
+        stream = R.segs[p].reshape(R.segs.shape[1] * cfg.per_frame)
+        for k in range(FRESHNESS_BYTES):
+            fresh |= np.int64(stream[k]) << (8 * k)
+        pv[PV_FRESH] = fresh
     R.counts[C_ARRAYS_IN] += 1
     _outcome(O, cfg.senders[p], seq, count, _0)
     n = cfg.n

@@ -183,7 +183,7 @@ class _Peer:
         self.asm_count = 0
         self.segs: list = []
         self.have = 0
-        self.done_seq = None  # seq of the last completed (accepted or rejected) array
+        self.done_seq = None  # seq of the last accepted array
         self.mirror = None  # last delivered array (base for deltas)
         self.mirror_seq = None
         self.latest = None  # Delivered
@@ -325,7 +325,6 @@ class WeightReceiver:
             return True
         stream = b"".join(peer.segs)
         peer.asm_seq, peer.segs = None, []
-        peer.done_seq = seq
         try:
             arr = self._complete(peer, stream, count, sender, seq)
         except Exception:  # noqa: BLE001 - a stream whose fields do not fit its length
@@ -335,6 +334,9 @@ class WeightReceiver:
             if self.on_outcome is not None:
                 self.on_outcome(sender, seq, count, arr)
             return True
+        peer.done_seq = seq  # the marks move only for an accepted array
+        if self._prefix:
+            peer.fresh = int.from_bytes(stream[:4], "little")
         self.arrays_in += 1
         if self.on_outcome is not None:
             self.on_outcome(sender, seq, count, "accepted")
@@ -352,7 +354,6 @@ class WeightReceiver:
                 return "bad_mac"
             if fresh <= peer.fresh:
                 return "replay"
-            peer.fresh = fresh
             stream = stream[P:]
         fmt, cols, rows, base, n_entries, crc = _DESC.unpack_from(stream, 0)
         if (rows, cols) != self.shape:
