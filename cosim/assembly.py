@@ -9,6 +9,7 @@ modelled bus for the load statistics (`cosim.step.busmodel`), the sampler and th
 """
 from __future__ import annotations
 
+import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -16,6 +17,7 @@ import can
 import numpy as np
 from wmr_cosim.bus.catalog import Catalog
 from wmr_cosim.bus.log import log_channel, open_logger
+from wmr_cosim.bus.secoc import NONCE_BYTES
 from wmr_cosim.plant_fmus.build import default_fmu
 from wmr_cosim.plant_fmus.fmu import PlantFMU
 
@@ -33,8 +35,9 @@ def make_bridge(sc: Scenario, cat: Catalog):
     from .step.bridge import PlantBridge
 
     sec = security_of(sc)
+    # real time: a random session nonce per run, announced in the plant side's authenticated HELLO
     return PlantBridge(sc.names, cat, sc.run.dt, node_timing(sc).command_timeout_steps, conflict=sec.conflict,
-                       u_max=sec.command_u_max, secoc=make_secoc(sc))
+                       u_max=sec.command_u_max, secoc=make_secoc(sc, nonce=os.urandom(NONCE_BYTES)))
 
 
 def make_scheduler(sc: Scenario, cat: Catalog):

@@ -5,10 +5,12 @@ and the lockstep bus URL check. Imports nothing that runs (the compiled step, th
 processes and the assembly all take from here)."""
 from __future__ import annotations
 
+import hashlib
+import json
 from dataclasses import dataclass
 
 from wmr_cosim.bus.catalog import Catalog
-from wmr_cosim.bus.secoc import SecOC, SecurityConfig
+from wmr_cosim.bus.secoc import SecOC, SecurityConfig, lockstep_nonce
 from wmr_cosim.bus.url import BusURLError
 from wmr_cosim.timebase import period_steps, steps, to_ns
 
@@ -16,7 +18,7 @@ from .faults import FaultConfig
 from .scenario import Scenario
 
 __all__ = ["check_lockstep_url", "make_catalog", "make_secoc", "node_timing", "NodeTiming", "faults_of",
-           "security_of"]
+           "security_of", "scenario_digest", "digest_dict", "DIGEST_EXCLUDED"]
 
 
 def check_lockstep_url(url: str) -> None:
@@ -38,9 +40,38 @@ def make_catalog(sc: Scenario) -> Catalog:
     return Catalog.for_bus(sc.bus, secured=security_of(sc).auth)
 
 
-def make_secoc(sc: Scenario) -> SecOC | None:
-    """The scenario's frame authentication (reads the key file), or None."""
-    return SecOC.from_config(security_of(sc))
+# the scenario digest (the real-time handshake's, cosim/hil/handshake.py, and the lockstep session's)
+DIGEST_EXCLUDED = ("run.name", "run.duration", "run.knowledge_window", "run.record_period", "run.realtime",
+                   "run.knowledge", "bus.url", "bus.log", "security.key_file")
+_DIGEST_PREFIX = b"wmr-cosim handshake 1\n"
+
+
+def digest_dict(sc: Scenario) -> dict:
+    """The resolved scenario without the `DIGEST_EXCLUDED` fields (what `scenario_digest` hashes)."""
+    d = sc.to_dict()
+    for path in DIGEST_EXCLUDED:
+        section, key = path.split(".")
+        d.get(section, {}).pop(key, None)
+    return d
+
+
+def scenario_digest(sc: Scenario) -> int:
+    """64-bit digest of `digest_dict(sc)` as canonical JSON (cosim/hil/handshake.py's docstring)."""
+    blob = json.dumps(digest_dict(sc), sort_keys=True, separators=(",", ":"), allow_nan=False,
+                      ensure_ascii=False).encode("utf-8")
+    return int.from_bytes(hashlib.sha256(_DIGEST_PREFIX + blob).digest()[:8], "little")
+
+
+def make_secoc(sc: Scenario, nonce: bytes | None = None) -> SecOC | None:
+    """The scenario's frame authentication (reads the key file), or None. The session is that of
+    `nonce` (a real-time plant side's random one), by default the lockstep session of the
+    scenario and seed (`bus.secoc.lockstep_nonce`)."""
+    cfg = security_of(sc)
+    if not cfg.auth:
+        return None
+    if nonce is None:
+        nonce = lockstep_nonce(scenario_digest(sc), sc.run.seed)
+    return SecOC.from_config(cfg, nonce)
 
 
 def faults_of(sc: Scenario) -> FaultConfig:

@@ -37,38 +37,21 @@ only in key order, comments or the excluded fields give the same digest.
 """
 from __future__ import annotations
 
-import hashlib
-import json
-
 from wmr_cosim.errors import UserError
+
+from ..parts import DIGEST_EXCLUDED, digest_dict, scenario_digest
 
 __all__ = ["EXCLUDED", "VERSION", "ScenarioMismatch", "handshake_digest", "handshake_dict", "describe",
            "mismatch_text"]
 
 VERSION = 1
-EXCLUDED = ("run.name", "run.duration", "run.knowledge_window", "run.record_period", "run.realtime",
-            "run.knowledge", "bus.url", "bus.log", "security.key_file")
-_PREFIX = b"wmr-cosim handshake 1\n"
+EXCLUDED = DIGEST_EXCLUDED
+handshake_dict = digest_dict  # the digest is cosim.parts' (the lockstep session nonce takes it too)
+handshake_digest = scenario_digest
 
 
 class ScenarioMismatch(UserError):
     """The other side of a real-time run announced another scenario (one line, exit 2)."""
-
-
-def handshake_dict(sc) -> dict:
-    """The resolved scenario without the `EXCLUDED` fields (what `handshake_digest` hashes)."""
-    d = sc.to_dict()
-    for path in EXCLUDED:
-        section, key = path.split(".")
-        d.get(section, {}).pop(key, None)
-    return d
-
-
-def handshake_digest(sc) -> int:
-    """64-bit digest of `handshake_dict(sc)` as canonical JSON (module docstring)."""
-    blob = json.dumps(handshake_dict(sc), sort_keys=True, separators=(",", ":"), allow_nan=False,
-                      ensure_ascii=False).encode("utf-8")
-    return int.from_bytes(hashlib.sha256(_PREFIX + blob).digest()[:8], "little")
 
 
 def describe(digest: int, dt: float, n_robots: int) -> str:

@@ -48,17 +48,18 @@ from numba import njit
 from wmr_cosim.bus.catalog import REJECT_REASONS
 from wmr_cosim.bus.compiled.codec import CMD_UL, CMD_UR, K_COMMAND, M_KIND, M_STEP, Layouts, compile_layouts, decode
 from wmr_cosim.bus.compiled.frames import flags_of
-from wmr_cosim.bus.compiled.sha256 import Sha256, hmac_sha256, make_hmac_key
+from wmr_cosim.bus.compiled.secoc import MAC_FIELD, PDU_COMMAND, frame_mac_ok, frame_sign
+from wmr_cosim.bus.compiled.sha256 import Sha256, make_hmac_key
 
 from .events import Events, ev_add, events_state, format_events, load_events_state, make_events, TIME_STEP
 
 __all__ = ["PlantBridge", "BridgeState", "make_bridge_state", "bridge_accept", "bridge_begin", "bridge_settle",
+           "bridge_sign", "bridge_frame_ok",
            "MAX_EVENTS", "CONFLICT_REACTIONS", "U_MAX_DEFAULT", "BRIDGE_EVENTS"]
 
 MAX_EVENTS = 10_000
 CONFLICT_REACTIONS = ("hold", "zero")
 U_MAX_DEFAULT = 65.5  # V: the largest |u| a controller node sends (the node's U_LIMIT)
-MAC_FIELD = 8  # bytes of the secured command frame's MAC field (bus.secoc)
 
 # int64 scalars (BridgeState.iv)
 (I_K, I_APPLIED, I_FOREIGN, I_OFFLINE, I_SAFE_STOPS, I_ZERO_STEPS, I_TIMEOUT, I_REACTION, I_AUTH, I_MAC_BYTES,
@@ -146,21 +147,27 @@ def _episode(B, E, which, r, code, a, b, x, y):
 @njit(cache=True, nogil=True, _nrt=False, inline='always')
 def _mac_ok(B, fid, dlen, data):
     """The secured command frame's MAC field equals HMAC(K_cmd, ID (2 bytes LE) + PDU (8 bytes))
-    truncated to mac_bytes and zero-padded to the field (bus.secoc)."""
-    if dlen != 8 + MAC_FIELD:
+    truncated to mac_bytes and zero-padded to the field (bus.secoc, bus.compiled.secoc)."""
+    if dlen != PDU_COMMAND + MAC_FIELD:
         return False
-    s = B.scratch
-    s[0] = fid & 0xFF
-    s[1] = (fid >> 8) & 0xFF
-    for j in range(8):
-        s[2 + j] = data[j]
-    hmac_sha256(B.key, s, 0, 10, s, 64)
-    mb = B.iv[I_MAC_BYTES]
-    diff = 0
-    for j in range(MAC_FIELD):
-        want = s[64 + j] if j < mb else 0
-        diff |= data[8 + j] ^ want
-    return diff == 0
+    return frame_mac_ok(B.key, fid, data, PDU_COMMAND, dlen, B.iv[I_MAC_BYTES], B.scratch)
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def bridge_sign(B, fid, buf, pdu, dlen):
+    """The plant side's MAC on its own secured frame buf[:dlen] (SYNC, sensor frames) when
+    authentication is on; returns dlen (or -1: no room for the MAC field)."""
+    if B.iv[I_AUTH] == 0:
+        return dlen
+    return frame_sign(B.key, fid, buf, pdu, dlen, B.iv[I_MAC_BYTES], B.scratch)
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def bridge_frame_ok(B, fid, data, pdu, dlen):
+    """A received secured frame (a heartbeat) carries a valid MAC; True without authentication."""
+    if B.iv[I_AUTH] == 0:
+        return True
+    return frame_mac_ok(B.key, fid, data, pdu, dlen, B.iv[I_MAC_BYTES], B.scratch)
 
 
 @njit(cache=True, nogil=True, _nrt=False)
@@ -397,6 +404,28 @@ class PlantBridge:
 
     def settle(self, k: int) -> None:
         bridge_settle(self.S, self.E, k)
+
+    def sign(self, msg, pdu: int):
+        """The plant side's MAC on its own secured frame (SYNC, sensor; bus.secoc) in place; returns msg."""
+        if self.secoc is None:
+            return msg
+        data = np.zeros(64, np.uint8)
+        n = len(msg.data)
+        data[:n] = np.frombuffer(bytes(msg.data), np.uint8)
+        if bridge_sign(self.S, int(msg.arbitration_id), data, pdu, n) == n:
+            msg.data = bytearray(data[:n].tobytes())
+        return msg
+
+    def frame_ok(self, msg, pdu: int) -> bool:
+        """A received secured frame (a heartbeat) carries a valid MAC (True without authentication)."""
+        if self.secoc is None:
+            return True
+        n = len(msg.data)
+        if n > 64:
+            return False
+        data = np.zeros(64, np.uint8)
+        data[:n] = np.frombuffer(bytes(msg.data), np.uint8)
+        return bool(bridge_frame_ok(self.S, int(msg.arbitration_id), data, pdu, n))
 
     # -- attributes of the former Python bridge ----------------------------------------------
     @property

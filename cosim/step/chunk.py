@@ -4,7 +4,8 @@ One communication step k, everything inside one nopython function (`lock_step`):
 
     bridge_begin(k)                     the acceptance window is step k
     faults: step start                  silences, babbling nodes (then the injected arrays)
-    SYNC(k), every robot's sensor frame into the bus model at t_k (through the fault manipulator)
+    SYNC(k), every robot's sensor frame into the bus model at t_k (through the fault manipulator;
+                                        with authentication they carry the plant side's MAC)
     the bus model plays [t_k, t_k + dt):
         a delivery: the manipulator (loss, bit flips), the log buffer, the receivers at t_done:
             the controller nodes listening to the ID (all but the sender, none that is off the
@@ -35,12 +36,13 @@ from numba import njit
 
 from wmr_cosim.bus.compiled.codec import K_WEIGHT, M_KIND, encode_sensor, encode_sync
 from wmr_cosim.bus.compiled.frames import frames_append, frames_clear
+from wmr_cosim.bus.compiled.secoc import PDU_SENSOR, PDU_SYNC
 from wmr_cosim.bus.compiled.sched import (C_FREE_N, C_OBS_N, EV_DELIVERY, EV_END, P_DLEN, P_FID, P_FLAGS, P_ORIGIN,
                                           sched_add_timer, sched_begin_step, sched_busy_ns, sched_end_step,
                                           sched_enqueue, sched_next, sched_pending, sched_release)
 from wmr_cosim.plant_fmus.compiled import step_plants
 
-from .bridge import FL_OFFLINE, bridge_accept, bridge_begin, bridge_settle
+from .bridge import FL_OFFLINE, bridge_accept, bridge_begin, bridge_settle, bridge_sign
 from .faults import F_OFF_CHANGED, SIDE_CONTROLLER, SIDE_PLANT, fault_begin_step, fault_deliver, fault_end_step, \
     fault_send, fault_totals
 from .node import (I_DONE_STEP, I_TMR_DELAY, I_TMR_PENDING, I_TMR_STEP, I_WRECV_N, I_WSENT_N, N_DROPS, N_HOLDS,
@@ -156,6 +158,7 @@ def lock_step(X, k):
         if r < 0:
             n = encode_sync(L, k, buf)
             fid = iv[X_SYNC_ID]
+            n = bridge_sign(B, fid, buf, PDU_SYNC, n)  # with authentication: the MAC field (bus.secoc)
         else:
             if B.flags[r, FL_OFFLINE]:
                 continue
@@ -164,6 +167,7 @@ def lock_step(X, k):
             if n < 0:
                 iv[X_CODE] = r  # the plant's outputs are beyond its sensor frame's range
                 return STOP_RANGE
+            n = bridge_sign(B, fid, buf, PDU_SENSOR, n)
         _enqueue(S, F, Q, faults, iv, -1, fid, flags, n, buf, t_ns)
     # the bus time of the step
     sched_begin_step(S)

@@ -34,8 +34,11 @@ Surviving faults (the behaviour of the former Python node, rule for rule):
 * **Neighbours**: arrays are accepted only from graph neighbours, complete, CRC-verified and
   finite; a neighbour without an accepted array for `neighbour_timeout_steps` is dropped from
   the consensus sum and rejoins with its next array.
-* **Authenticated frames**: command frames carry a truncated MAC; weight arrays a freshness
-  value and a MAC (`bus.secoc`).
+* **Authenticated frames**: command, heartbeat, SYNC and sensor frames carry a truncated MAC
+  (`bus.compiled.secoc`), weight arrays a freshness value and a MAC (`bus.secoc`). A SYNC or
+  sensor frame is checked before anything else: a bad MAC is counted (`bad_mac`, the last
+  column of `Nodes.rej`) and the frame dropped, so a forged frame changes no state and the
+  genuine frame of its step is still taken.
 """
 from __future__ import annotations
 
@@ -49,7 +52,8 @@ from wmr_cosim.bus.compiled.codec import (SENS_OMEGA, SENS_STEP, SENS_THETA, SEN
                                           encode_command, encode_heartbeat)
 from wmr_cosim.bus.compiled.fec import FT_PARITY, FecState, fec_parity, fec_take, parity_count
 from wmr_cosim.bus.compiled.frames import FL_ERR, FL_EXT, FL_RTR, frames_append
-from wmr_cosim.bus.compiled.sha256 import hmac_sha256
+from wmr_cosim.bus.catalog import REJECT_REASONS
+from wmr_cosim.bus.compiled.secoc import PDU_COMMAND, PDU_HEARTBEAT, PDU_SENSOR, PDU_SYNC, frame_mac_ok, frame_sign
 from wmr_cosim.bus.compiled.weights import (E_OK, L_FMT, L_FRAMES, L_SEQ, L_TRUNCATED, S_FORCE_KEY, SenderConfig,
                                             SenderState, sender_encode)
 from wmr_cosim.bus.compiled.weights_rx import PV_PENDING, ReceiverConfig, ReceiverState, receiver_feed
@@ -57,7 +61,7 @@ from wmr_cosim.controller.fast import step_kernel
 
 from .reentry import retime_search
 
-__all__ = ["Nodes", "Ctls", "Senders", "Receivers", "node_handle", "COUNT_KEYS", "node_events"]
+__all__ = ["Nodes", "Ctls", "Senders", "Receivers", "node_handle", "COUNT_KEYS", "node_events", "NODE_REJECTS"]
 
 _JIT = dict(cache=True, nogil=True, _nrt=False)
 _INLINE = dict(_JIT, inline="always")
@@ -69,6 +73,9 @@ COUNT_KEYS = ("commands_sent", "weight_exchanges", "weight_frames_sent", "weight
               "filter_restarts", "neighbour_drops", "neighbour_rejoins", "weight_arrays_refused",
               "weight_encode_errors", "parity_frames_sent", "events_dropped", "weight_log_dropped")
 
+# Nodes.rej columns: the catalog's reject reasons, then frames with a bad MAC (SYNC, own sensor frame)
+NODE_REJECTS = REJECT_REASONS + ("bad_mac",)
+REJ_BAD_MAC = len(REJECT_REASONS)
 # Nodes.iv columns: configuration, state, then the counters (COUNT_KEYS) from C0 on
 (I_INDEX, I_SYNC_ID, I_SENSOR_ID, I_CMD_ID, I_HB_ID, I_PERIOD, I_OFFSET, I_HB_PERIOD, I_WAIT_NS, I_HOLD, I_WINDOW,
  I_MAX_GAP, I_NBR_TIMEOUT, I_RETIME, I_LEARN, I_HAS_SENDER, I_HAS_RX, I_HAS_FEC, I_HAS_ACC, I_AUTH, I_MAC_BYTES,
@@ -101,7 +108,7 @@ N_RCFG = 18
 class Nodes(NamedTuple):
     iv: np.ndarray  # int64[R, N_IV]
     fv: np.ndarray  # float64[R, N_FV]
-    rej: np.ndarray  # int64[R, len(REJECT_REASONS)]: each node's catalog rejects
+    rej: np.ndarray  # int64[R, len(NODE_REJECTS)]: each node's catalog rejects and bad MACs
     nbr: np.ndarray  # int64[R, P, 5]: NB_* columns
     nbr_a: np.ndarray  # float64[R, P]: a_ij of each neighbour slot
     nbr_W: np.ndarray  # float64[R, P, N, 2]: the latest accepted array of each neighbour (a view of
@@ -439,16 +446,7 @@ def _act(Nd, Ct, WS, KW, KC, OUT, L, r, k, uR, uL):
     n = encode_command(L, rob, k, uR, uL, buf)
     if n > 0:
         if iv[r, I_AUTH]:  # MAC over ID (2 bytes LE) + the 8-byte PDU, truncated, zero-padded (bus.secoc)
-            fid = iv[r, I_CMD_ID]
-            m = buf[64:]
-            m[0] = fid & 0xFF
-            m[1] = (fid >> 8) & 0xFF
-            for j in range(8):
-                m[2 + j] = buf[j]
-            hmac_sha256(KC, m, 0, 10, m, 16)
-            mb = iv[r, I_MAC_BYTES]
-            for j in range(8):
-                buf[8 + j] = m[16 + j] if j < mb else 0
+            n = frame_sign(KC, iv[r, I_CMD_ID], buf, PDU_COMMAND, n, iv[r, I_MAC_BYTES], buf[64:])
         frames_append(OUT, iv[r, I_CMD_ID], flags, n, buf, rob, 0, 0)
         iv[r, N_CMDS] += 1
     t = k * fv[r, F_DT]
@@ -501,6 +499,8 @@ def _act(Nd, Ct, WS, KW, KC, OUT, L, r, k, uR, uL):
             rej += Nd.rej[r, i]
         state = 3 if (iv[r, I_VIOLATING] or iv[r, I_SENSOR_TIMEOUT]) else 2  # HB_STATES fault / running
         n = encode_heartbeat(L, rob, k, state, rej if rej < 0xFFFF else 0xFFFF, buf)
+        if n > 0 and iv[r, I_AUTH]:
+            n = frame_sign(KC, iv[r, I_HB_ID], buf, PDU_HEARTBEAT, n, iv[r, I_MAC_BYTES], buf[64:])
         if n > 0:
             frames_append(OUT, iv[r, I_HB_ID], flags, n, buf, rob, 0, 0)
 
@@ -547,6 +547,9 @@ def node_handle(Nd, Ct, WS, WR, KW, KC, OUT, L, r, timer_step, fid, flags, dlen,
         if code != 0:
             Nd.rej[r, code - 1] += 1
             return
+        if iv[r, I_AUTH] and not frame_mac_ok(KC, fid, data, PDU_SYNC, dlen, iv[r, I_MAC_BYTES], Nd.sb):
+            Nd.rej[r, REJ_BAD_MAC] += 1  # forged: dropped before it counts for anything
+            return
         s = Nd.si[0]
         iv[r, I_SYNC_STEP] = s
         if s > iv[r, I_DONE_STEP]:
@@ -560,6 +563,9 @@ def node_handle(Nd, Ct, WS, WR, KW, KC, OUT, L, r, timer_step, fid, flags, dlen,
         code = decode(L, fid, flags, dlen, data, Nd.si, Nd.sf)
         if code != 0:
             Nd.rej[r, code - 1] += 1
+            return
+        if iv[r, I_AUTH] and not frame_mac_ok(KC, fid, data, PDU_SENSOR, dlen, iv[r, I_MAC_BYTES], Nd.sb):
+            Nd.rej[r, REJ_BAD_MAC] += 1  # forged: the genuine frame of its step is still taken
             return
         s = Nd.si[SENS_STEP]
         if s <= iv[r, I_MEAS_STEP]:

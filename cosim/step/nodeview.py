@@ -15,11 +15,11 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from wmr_cosim.bus.catalog import REJECT_REASONS
 from wmr_cosim.bus.compiled import weights as cw
 from wmr_cosim.bus.compiled.codec import compile_layouts
 from wmr_cosim.bus.compiled.fec import F_REBUILT_ARRAYS, F_REBUILT_FRAMES, make_fec
 from wmr_cosim.bus.compiled.frames import flags_of, make_frames, to_messages
+from wmr_cosim.bus.compiled.secoc import frame_sign
 from wmr_cosim.bus.compiled.sha256 import make_hmac_key, make_sha256
 from wmr_cosim.bus.compiled.weights_rx import OUTCOMES, PV_LATEST_SEQ, WEIGHT_REJECT_REASONS, make_receiver
 from wmr_cosim.bus.weights import FMT_NAMES, Delivered, ExchangeStats
@@ -236,7 +236,7 @@ class ControllerNode:
                 if Nd.nbr[i, p, kn.NB_PRESENT]}
 
     def rejects(self) -> dict[str, int]:
-        out = {REJECT_REASONS[j]: int(n) for j, n in enumerate(self.ns.Nd.rej[self.i]) if n}
+        out = {kn.NODE_REJECTS[j]: int(n) for j, n in enumerate(self.ns.Nd.rej[self.i]) if n}
         if self.receiver is not None:
             for key, n in self.receiver.rejects.as_dict().items():
                 out[f"weight_{key}"] = n
@@ -299,7 +299,7 @@ class NodeSet:
         ws_rows = max(_log_rows(sc, nb)[0] for nb in nbrs)
         wr_rows = max(_log_rows(sc, nb)[1] for nb in nbrs)
         Nd = kn.Nodes(np.zeros((n_nodes, kn.N_IV), np.int64), np.zeros((n_nodes, kn.N_FV)),
-                      np.zeros((n_nodes, len(REJECT_REASONS)), np.int64), np.zeros((n_nodes, P, 5), np.int64),
+                      np.zeros((n_nodes, len(kn.NODE_REJECTS)), np.int64), np.zeros((n_nodes, P, 5), np.int64),
                       np.zeros((n_nodes, P)), np.zeros((n_nodes, P, N, cols)), np.full((n_nodes, 2048), -1, np.int16),
                       np.zeros((n_nodes, ws_rows, 6), np.int64), np.zeros((n_nodes, wr_rows, 5), np.int64),
                       np.zeros((n_nodes, MAX_EVENTS, 6), np.int64), np.zeros((n_nodes, MAX_EVENTS, 3)),
@@ -392,6 +392,28 @@ class NodeSet:
         for n in self.nodes:
             n.send, n.timer = send, timer
         self._buf = np.zeros(64, np.uint8)
+
+    def set_session(self, nonce: bytes) -> None:
+        """Switch every MAC key to the session of `nonce` (bus.secoc; a real-time controller, at the
+        plant side's authenticated HELLO). The compiled contexts are rewritten in place."""
+        if self.secoc is None:
+            return
+        self.secoc = self.secoc.session(nonce)
+        for old, new in ((self.KW, cw.make_weight_mac(self.secoc)), (self.KC, make_hmac_key(self.secoc.command_key))):
+            for a, b in zip(old, new):
+                a[...] = b
+
+    def sign(self, msg, pdu: int):
+        """This process's MAC on a secured frame it builds in Python (a "ready" heartbeat) in place,
+        the compiled rule of the node (`bus.compiled.secoc`); returns msg."""
+        if self.secoc is None:
+            return msg
+        n = len(msg.data)
+        buf = np.zeros(64 + 64, np.uint8)
+        buf[:n] = np.frombuffer(bytes(msg.data), np.uint8)
+        if frame_sign(self.KC, int(msg.arbitration_id), buf, pdu, n, self.secoc.mac_bytes, buf[64:]) == n:
+            msg.data = bytearray(buf[:n].tobytes())
+        return msg
 
     def args(self) -> tuple:
         """The arrays `node_handle` takes, in its order (before L)."""

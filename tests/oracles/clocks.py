@@ -37,13 +37,18 @@ class LockstepClock:
         s = self.s
         t_ns = k * s.sched.step_ns
         cat, y, enqueue = s.cat, s.y, self._enqueue_master
+        sec = s.bridge.secoc  # authentication: the plant side's MACs on SYNC and sensor frames
         m = cat.encode_sync(k)
+        if sec is not None:
+            sec.sign_frame(m, 4)
         enqueue(m.arbitration_id, len(m.data), t_ns, (ORIGIN_MASTER, m))
         offline = s.bridge.offline
         for r in range(len(s.plants)):
             if offline[r]:
                 continue
             m = cat.encode_sensor(r, k, y[r])
+            if sec is not None:
+                sec.sign_frame(m, 32)
             enqueue(m.arbitration_id, len(m.data), t_ns, (ORIGIN_MASTER, m))
         s.sched.advance(on_delivery=self._on_deliver)
         self.quiesce()  # anything else on the channels

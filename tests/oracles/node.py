@@ -153,6 +153,9 @@ class ControllerNode:
             fr = self.cat.decode(msg)
             if fr is None:
                 return
+            if self.secoc is not None and not self.secoc.verify_frame(fid, msg.data, 4, len(msg.data)):
+                self.cat.rejects.add("bad_mac")  # a forged SYNC: dropped before it counts for anything
+                return
             k = int(fr.fields["step"])
             self.sync_step = k
             if k > self.done_step:
@@ -163,6 +166,9 @@ class ControllerNode:
         elif fid == self.sensor_id:
             fr = self.cat.decode(msg)
             if fr is None:
+                return
+            if self.secoc is not None and not self.secoc.verify_frame(fid, msg.data, 32, len(msg.data)):
+                self.cat.rejects.add("bad_mac")  # a forged sensor frame: the genuine one is still taken
                 return
             f = fr.fields
             s = int(f["step"])
@@ -374,7 +380,8 @@ class ControllerNode:
         if self.hb_period > 0 and k % self.hb_period == self.offset % self.hb_period:
             rej = sum(self.cat.rejects.as_dict().values())
             state = "fault" if (self.violating or self.sensor_timeout) else "running"
-            self.send(self.cat.encode_heartbeat(self.index, k, state, rejects=min(rej, 0xFFFF)))
+            msg = self.cat.encode_heartbeat(self.index, k, state, rejects=min(rej, 0xFFFF))
+            self.send(self.secoc.sign_frame(msg, 8) if self.secoc is not None else msg)
 
     def _check_neighbours(self, k: int) -> None:
         T = self.nbr_timeout
