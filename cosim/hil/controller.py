@@ -16,6 +16,7 @@ from typing import Callable
 import can
 import numpy as np
 from wmr_cosim.bus.catalog import Catalog
+from wmr_cosim.bus.secoc import NONCE_BYTES, PDU_BYTES
 from wmr_cosim.bus.timing import frame_time
 from wmr_cosim.bus.url import open_bus, parse_bus_url
 from wmr_cosim.controller import load_knowledge
@@ -65,19 +66,30 @@ def _bus_options(bus, rt: RtOptions) -> None:
 class _HelloTap:
     """A controller's bus until the start-up handshake is done (cosim/hil/handshake.py): it checks the
     plant side's HELLO (another scenario digest: this side's HELLO once more, then
-    `ScenarioMismatch`) and refuses a SYNC that comes before it. `send` is the bus's own."""
+    `ScenarioMismatch`) and refuses a SYNC that comes before it. `send` is the bus's own.
 
-    def __init__(self, bus, cat: Catalog, r: int, hello: dict, name: str, bus_url: str):
+    With authentication (`node.ns.secoc`) a HELLO counts only with a valid MAC (under the long-term
+    key): one without is counted (`bad_hello`) and ignored, never fatal, since any process on the
+    bus can send one; the plant side's authentic HELLO carries the run's session nonce, which the
+    node switches to. A SYNC before it cannot be checked yet: it goes to the node (whose MAC check
+    refuses it), not to a mismatch."""
+
+    def __init__(self, bus, cat: Catalog, r: int, hello: dict, name: str, bus_url: str, node=None):
         self.bus = bus
         self.send = bus.send
         self.cat, self.r, self.hello, self.name, self.bus_url = cat, r, hello, name, bus_url
         self.master_id = cat.frame_id("hello", None)
         self.sync_id = cat.frame_id("sync")
         self.ok = False
+        self.node = node
+        self.secoc = node.ns.secoc if node is not None else None
+        self.nonce = bytes(NONCE_BYTES)  # the plant side's session nonce, once its HELLO came
+        self.bad_hello = 0
 
     def my_hello(self) -> can.Message:
         h = self.hello
-        return self.cat.encode_hello(self.r, h["n_robots"], h["dt"], h["hash"], version=h["version"])
+        msg = self.cat.encode_hello(self.r, h["n_robots"], h["dt"], h["hash"], version=h["version"])
+        return self.secoc.sign_hello(msg, self.nonce) if self.secoc is not None else msg
 
     def recv(self, timeout=None):
         msg = self.bus.recv(timeout)
@@ -86,13 +98,22 @@ class _HelloTap:
             if fid == self.master_id:
                 fr = self.cat.decode(msg)
                 if fr is not None:
+                    nonce = None
+                    if self.secoc is not None:
+                        nonce = self.secoc.verify_hello(fid, msg.data)
+                        if nonce is None:
+                            self.bad_hello += 1  # not from a key holder: ignored
+                            return msg
                     f = fr.fields
                     if int(f["version"]) != self.hello["version"] or int(f["hash"]) != self.hello["hash"]:
                         self.bus.send(self.my_hello())  # the plant side stops too
                         raise ScenarioMismatch(f"{self.name}: " + mismatch_text(
                             f"the plant side on {self.bus_url}", f, "this controller", self.hello))
+                    if nonce is not None:
+                        self.nonce = nonce
+                        self.node.ns.set_session(nonce)  # every MAC of the run from now on
                     self.ok = True
-            elif fid == self.sync_id:
+            elif fid == self.sync_id and self.secoc is None:
                 raise ScenarioMismatch(f"{self.name}: SYNC on {self.bus_url} before the plant side's HELLO "
                                        "(the plant side runs another version of wmr-cosim?)")
         return msg
@@ -282,7 +303,7 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
     node.send = _recording(tx, rec, cat.frame_id("command", r)) if rec is not None else tx
     bus = open_bus(bus_url, can_filters=acceptance_filters(set(node.interested()) | {cat.frame_id("hello", None)}))
     _bus_options(bus, rt)
-    tap = _HelloTap(bus, cat, r, hello, name, bus_url)
+    tap = _HelloTap(bus, cat, r, hello, name, bus_url, node)
     stop = stop if stop is not None else threading.Event()
     old_handler = None
     if threading.current_thread() is threading.main_thread():
@@ -349,7 +370,9 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
                 if now - t_hb >= hb_period:
                     t_hb = now
                     try:
-                        port.transmit(node.cat.encode_heartbeat(r, 0, "ready"), node)
+                        if tap.secoc is None or tap.ok:  # with authentication: once it has the run's session
+                            port.transmit(node.ns.sign(node.cat.encode_heartbeat(r, 0, "ready"),
+                                                       PDU_BYTES["heartbeat"]), node)
                         port.transmit(tap.my_hello(), node)  # the start-up handshake, until the first SYNC
                     except Exception as exc:  # noqa: BLE001 - the bus went away before the run
                         outcome = "bus lost"

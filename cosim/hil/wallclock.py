@@ -35,6 +35,7 @@ import can
 import numpy as np
 from can.interfaces.virtual import VirtualBus
 from wmr_cosim.bus.catalog import HB_STATES
+from wmr_cosim.bus.secoc import PDU_BYTES
 
 from wmr_cosim.errors import UserError
 from wmr_cosim.timebase import period_steps
@@ -219,6 +220,9 @@ class WallClock:
         self._hello_ids = {cat.frame_id("hello", r): r for r in range(R)}
         self.hello = {"version": HELLO_VERSION, "n_robots": R, "dt": dt, "hash": handshake_digest(s.sc)}
         self.hello_ok = np.zeros(R, dtype=bool)
+        self._secoc = s.bridge.secoc  # authentication: this run's session (a random nonce; bus.secoc)
+        self.hello_bad_mac = 0  # HELLOs without a valid MAC (ignored)
+        self.hb_bad_mac = np.zeros(R, dtype=np.int64)  # heartbeats with a bad MAC (ignored)
         self._can_block = selectable(bus)
         self._pending_log: list[can.Message] = []
         # statistics
@@ -279,6 +283,9 @@ class WallClock:
             return
         if kname == "heartbeat":
             fr = self.s.cat.decode(msg)
+            if fr is not None and not self.s.bridge.frame_ok(msg, PDU_BYTES["heartbeat"]):
+                self.hb_bad_mac[r] += 1  # forged: counted, not used
+                return
             if fr is not None:
                 self.hb_seen[r] += 1
                 st = _HB_STATE_NAMES.get(int(fr.fields["state"]), "?")
@@ -362,7 +369,8 @@ class WallClock:
     # -- start -------------------------------------------------------------------------------
     def send_hello(self) -> None:
         h = self.hello
-        self._send(self.s.cat.encode_hello(None, h["n_robots"], h["dt"], h["hash"], version=h["version"]))
+        msg = self.s.cat.encode_hello(None, h["n_robots"], h["dt"], h["hash"], version=h["version"])
+        self._send(self._secoc.sign_hello(msg) if self._secoc is not None else msg)  # with this run's nonce
 
     def on_hello(self, msg: can.Message) -> None:
         """A controller's HELLO (start-up handshake, cosim/hil/handshake.py): the same scenario digest, or
@@ -374,6 +382,12 @@ class WallClock:
         fr = self.s.cat.decode(msg)
         if fr is None:
             return  # counted as a reject; the controller's next HELLO may do
+        if self._secoc is not None and self._secoc.verify_hello(msg.arbitration_id, msg.data) is None:
+            self.hello_bad_mac += 1  # not from a key holder: counted, ignored (never a mismatch)
+            if self.hello_bad_mac == 1:
+                self.s.bridge.event(0.0, f"HELLO of {self.s.sc.robots[r].name}'s controller with a bad MAC: "
+                                         "ignored", "WARN")
+            return
         f = fr.fields
         if int(f["version"]) != self.hello["version"] or int(f["hash"]) != self.hello["hash"]:
             self.send_hello()
@@ -425,6 +439,7 @@ class WallClock:
             s.sched.observer = s.sampler.bus.on_frame
         self.frames_seen.clear()
         s.bridge.reset_counts()
+        self.hb_bad_mac[:] = 0  # "ready" heartbeats a controller signed before it had this run's session
         return time.monotonic() - t_start
 
     # -- the step -------------------------------------------------------------------------------
@@ -456,9 +471,15 @@ class WallClock:
     def exchange(self, k: int) -> None:
         s = self.s
         cat, y, send = s.cat, s.y, self._send
-        send(cat.encode_sync(k))
-        for r in range(len(s.plants)):
-            send(cat.encode_sensor(r, k, y[r]))
+        if self._secoc is None:
+            send(cat.encode_sync(k))
+            for r in range(len(s.plants)):
+                send(cat.encode_sensor(r, k, y[r]))
+        else:  # the plant side's MACs: the compiled bridge's rule (bus.compiled.secoc)
+            sign = s.bridge.sign
+            send(sign(cat.encode_sync(k), PDU_BYTES["sync"]))
+            for r in range(len(s.plants)):
+                send(sign(cat.encode_sensor(r, k, y[r]), PDU_BYTES["sensor"]))
         # collect the commands of step k until the deadline
         deadline = self._t_k + self.dt - self.margin
         last_cmd = s.bridge.last_cmd_step
@@ -602,6 +623,8 @@ class WallClock:
             "weight_exchanges_seen_by_robot": {n: int(self.weight_exchanges[r]) for r, n in enumerate(names)},
             "heartbeats_by_robot": {n: int(self.hb_seen[r]) for r, n in enumerate(names)},
             "heartbeat_faults_by_robot": {n: int(self.hb_faults[r]) for r, n in enumerate(names)},
+            **({"heartbeat_bad_mac_by_robot": {n: int(self.hb_bad_mac[r]) for r, n in enumerate(names)},
+                "hello_bad_mac": int(self.hello_bad_mac)} if self._secoc is not None else {}),
             "heartbeat_last_state_by_robot": {n: self.hb_state[r] for r, n in enumerate(names)},
             "gc_collections": self.gc.collections if self.gc is not None else 0,
             "events": [{"t": round(t, 9), "level": lv, "text": text} for t, text, lv in b.events[:1000]],
