@@ -251,7 +251,9 @@ def test_authentication_passes_genuine_traffic_and_tracks_as_without(clean_auth,
     # the same tracking: the MAC bytes shift bus timing and the delta cap, not the control
     ta, tp = a["trace"], p["trace"]
     err = lambda t: np.hypot(t.x - t.xd, t.y - t.yd)  # noqa: E731
-    np.testing.assert_allclose(err(ta), err(tp), atol=2e-4)  # measured 0.94e-4 m
+    # measured 2.65e-4 m with MACs on SYNC, sensor and heartbeat frames too (48-byte sensor frames
+    # delay the weight segments more); 0.94e-4 m with MACs on commands only
+    np.testing.assert_allclose(err(ta), err(tp), atol=4e-4)
     assert np.abs(err(tp)).max() > 0.1  # (the errors are not trivially equal: robots start 0.2 m off)
 
 
@@ -366,9 +368,12 @@ def test_secoc_macs_bind_id_freshness_and_every_bit(key_file):
 # -- the secured catalog, the bus load, the key file ------------------------------------------------
 
 def test_the_secured_dbc_is_the_plain_one_with_16_byte_commands_and_a_mac_signal():
+    """CMD_kk 16 B with a `mac` signal; SYNC 12, SENS_kk 48, HB_kk 16 and HELLO 32 B with the plain
+    signals (the MAC, and HELLO's nonce, in bytes after them: bus.secoc); WSEG as in the plain DBC."""
     plain = cantools.database.load_file(str(DBC_PATH))
     sec = cantools.database.load_file(str(SECURED_DBC_PATH))
     assert SECURED_DBC_PATH.read_text() == gen_dbc.dbc_text(secured=True)
+    longer = {"SYNC": 12, "SENS": 48, "HB": 16, "HELLO": 32}
     for m in plain.messages:
         s = sec.get_message_by_frame_id(m.frame_id)
         if m.name.startswith("CMD_"):
@@ -376,7 +381,9 @@ def test_the_secured_dbc_is_the_plain_one_with_16_byte_commands_and_a_mac_signal
             mac = s.get_signal_by_name("mac")
             assert (mac.start, mac.length, mac.is_signed) == (64, 64, False)
         else:
-            assert (s.length, [x.name for x in s.signals]) == (m.length, [x.name for x in m.signals])
+            want = longer.get(m.name.split("_")[0], m.length)
+            assert (s.length, [x.name for x in s.signals]) == (want, [x.name for x in m.signals])
+            assert [(x.start, x.length) for x in s.signals] == [(x.start, x.length) for x in m.signals]
     # a signed frame decodes with cantools, voltages and step as sent
     msg = SecOC(bytes(range(32)), 8).sign_command(Catalog(secured=True).encode_command(4, 77, 1.25, -2.5))
     d = sec.decode_message(msg.arbitration_id, bytes(msg.data))
@@ -539,6 +546,11 @@ class _SecuredScriptedBus:
         self._sync = self.cat.frame_id("sync")
 
     def send(self, msg, timeout=None) -> None:
+        if msg.arbitration_id == self.cat.frame_id("hello", None):  # the plant side's session (bus.secoc)
+            nonce = self.secoc.verify_hello(msg.arbitration_id, bytes(msg.data))
+            assert nonce is not None
+            self.secoc = self.secoc.session(nonce)
+            return
         if msg.arbitration_id != self._sync:
             return
         k = int(self.cat.decode(msg).fields["step"])
@@ -566,6 +578,8 @@ def test_the_real_time_plant_side_authenticates_commands(key_file):
     bus = _SecuredScriptedBus(SecOC(load_key(key_file), 8))
     loop = PlantLoop(sc, bus)
     try:
+        loop.clock.send_hello()  # the run's random session nonce, as in the start-up handshake
+        assert bus.secoc.nonce != bytes(8)
         loop.run()
         m = loop.metrics()
         tr = loop.trace.truncated()
