@@ -58,8 +58,9 @@ from wmr_cosim.errors import ARCHIVE_ERRORS, UserError
 from .records.rundir import atomic_write
 
 FORMAT = "wmr-cosim/checkpoint"
-VERSION = 3  # 2: log_sha256 and results; 3: the compiled step's state, without the weight senders' and
-#   receivers' configuration (its crc_fn is an address in the process that wrote it)
+VERSION = 4  # 2: log_sha256 and results; 3: the compiled step's state, without the weight senders' and
+#   receivers' configuration (its crc_fn is an address in the process that wrote it); 4: the nodes'
+#   rejects have a bad_mac column, authenticated runs MAC SYNC, sensor and heartbeat frames (issue 23)
 CHECKPOINT_DIR = "checkpoint"
 POINTER = "checkpoint.json"
 _JSON_KEY = "__state_json__"
