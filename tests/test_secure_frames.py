@@ -381,3 +381,35 @@ def test_an_unauthenticated_hello_is_counted_and_ignored_by_the_plant_side(key_f
         nonces.append(bytes(sent[0].data[16:24]))
         assert {bytes(m.data[16:24]) for m in sent} == {nonces[-1]}
     assert nonces[0] != nonces[1] and bytes(8) not in nonces
+
+
+def test_the_plant_bridge_signs_and_checks_single_frames_as_the_python_twin(key_file):
+    """`PlantBridge.sign` / `frame_ok` (the compiled rule the real-time plant side runs on SYNC, sensor
+    frames and heartbeats) against `SecOC.sign_frame` / `verify_frame` and hmac, every MAC length:
+    the same bytes, and any flipped bit, another ID or another session refused."""
+    from wmr_cosim.cosim.step.bridge import PlantBridge
+
+    cat = Catalog(secured=True)
+    key = load_key(key_file)
+    nonce = bytes(range(8))
+    kc, _ = session_keys(key, nonce)
+    for mb in (4, 6, 8):
+        sec = SecOC(key, mb, nonce)
+        b = PlantBridge(["r1", "r2"], cat, DT, 10, secoc=sec)
+        frames = [(cat.encode_sync(12345), 4), (cat.encode_sensor(1, 77, [0.1 * i for i in range(9)]), 32),
+                  (cat.encode_heartbeat(0, 9, "running", 3), 8)]
+        for msg, pdu in frames:
+            ref = sec.sign_frame(can.Message(arbitration_id=msg.arbitration_id, data=bytes(msg.data), is_fd=True), pdu)
+            got = b.sign(msg, pdu)
+            data = bytes(got.data)
+            assert data == bytes(ref.data)
+            assert data[pdu:pdu + 8] == frame_mac(kc, msg.arbitration_id, data[:pdu], mb)
+            assert data[pdu + 8:] == bytes(len(data) - pdu - 8)
+            assert b.frame_ok(got, pdu)
+            for bit in range(0, 8 * len(data), 7):
+                bad = bytearray(data)
+                bad[bit // 8] ^= 1 << (bit % 8)
+                assert not b.frame_ok(can.Message(arbitration_id=msg.arbitration_id, data=bad, is_fd=True), pdu)
+            assert not b.frame_ok(can.Message(arbitration_id=msg.arbitration_id + 1, data=data, is_fd=True), pdu)
+            other = PlantBridge(["r1", "r2"], cat, DT, 10, secoc=sec.session(bytes(8)))
+            assert not other.frame_ok(got, pdu)
