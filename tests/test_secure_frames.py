@@ -413,3 +413,27 @@ def test_the_plant_bridge_signs_and_checks_single_frames_as_the_python_twin(key_
             assert not b.frame_ok(can.Message(arbitration_id=msg.arbitration_id + 1, data=data, is_fd=True), pdu)
             other = PlantBridge(["r1", "r2"], cat, DT, 10, secoc=sec.session(bytes(8)))
             assert not other.frame_ok(got, pdu)
+
+
+def test_a_single_forged_frame_with_a_higher_seq_locks_no_genuine_array_out(key_file):
+    """One unauthenticated WSEG frame (seq = the next genuine seq + 1, index 0 of a 60-frame array) before
+    each genuine array: before the fix the receiver kept assembling the forged seq and refused every
+    genuine frame as "stale" (within 16 of it), so one frame per exchange locked the sender out. With
+    SecOC the assembly's seq is not trusted: the genuine frames replace it (the forged one is
+    "incomplete") and every genuine array is accepted. Compiled and Python receivers alike."""
+    from weights_twins import RxTwin, SenderTwin
+
+    rng = np.random.default_rng(7)
+    shape = (30, 2)
+    sec = SecOC(load_key(key_file), 8)
+    tx = SenderTwin(0, "float16", shape, sec=sec)
+    rx = RxTwin([0], shape, sec=sec)
+    cat = Catalog(secured=True)
+    accepted = lambda: [row[1] for row in outcome_rows(rx.O) if row[3] == "accepted"]  # noqa: E731
+    for seq in range(6):
+        rx.feed_all([cat.encode_segment(0, seq + 1, 0, 60, bytes(cat.weight_layout.payload_bytes))])
+        W = rng.normal(size=shape)
+        rx.feed_all(tx.encode(W))
+    assert accepted() == list(range(6))
+    assert rejects_dict(rx.R) == {"incomplete": 6}
+    np.testing.assert_array_equal(rx.R.latest[0].reshape(shape), W.astype(np.float16).astype(float))

@@ -33,7 +33,10 @@ caller clears it when it takes the array, as `poll`), PV_FRESH (SecOC freshness 
 last accepted array, -1 at start). PV_DONE_SEQ (duplicates, the stale window) and PV_FRESH
 (replays) move only when an array is accepted (MAC, freshness, CRC and every other check
 good): an array that is refused (a forged one with a higher seq or freshness, a broken one)
-locks no genuine array out. ``R.segs[p, i]`` segment payloads, ``R.have[p, i]``
+locks no genuine array out. With SecOC a frame of a seq older than the assembly in progress
+(within the stale window) is not refused either: it replaces the assembly (an "incomplete"
+outcome), since a single unauthenticated frame with a higher seq would otherwise lock the
+sender's genuine arrays out. ``R.segs[p, i]`` segment payloads, ``R.have[p, i]``
 which are there, ``R.mirror[p]`` the delta base, ``R.latest[p]`` the last accepted array;
 ``R.counts`` = (frames_in, arrays_in).
 """
@@ -315,7 +318,7 @@ def receiver_feed(R, cfg, p, data, dlen, O, K):
     if pv[PV_ASM_SEQ] != seq:
         if pv[PV_ASM_SEQ] >= 0:
             age = (pv[PV_ASM_SEQ] - seq) & 0xFFFF
-            if age <= sw:
+            if age <= sw and cfg.prefix == 0:  # with SecOC the assembly's seq is not trusted: no lockout
                 R.rejects[R_STALE - 1] += 1
                 return -R_STALE
             R.rejects[R_INCOMPLETE - 1] += 1  # a newer array started before this one completed

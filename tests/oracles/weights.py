@@ -306,7 +306,7 @@ class WeightReceiver:
         if peer.asm_seq != seq:
             if peer.asm_seq is not None:
                 age = (peer.asm_seq - seq) & 0xFFFF
-                if age <= self.stale_window:
+                if age <= self.stale_window and not self._prefix:  # with SecOC: the assembly's seq is untrusted
                     rej.add("stale")
                     return False
                 rej.add("incomplete")  # a newer array started before this one completed
