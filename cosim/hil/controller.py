@@ -397,6 +397,8 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
         stats["fault_counts"] = node_fault_counts(node, sc.run.dt)
         stats["faults_injected"] = faults.report() if faults is not None else {}
         stats["weight_frames_not_neighbour"] = port.filtered["weight_not_neighbour"] if port is not None else 0
+        if tap.secoc is not None:
+            stats["hello_bad_mac"] = tap.bad_hello  # HELLOs without a valid MAC, ignored (docs/security.md)
         stats["events"] = [[int(k), text, level] for k, text, level in node.events]
         stats["fault_events"] = faults.events if faults is not None else []
         if rec is not None:
