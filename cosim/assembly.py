@@ -5,11 +5,12 @@ The compiled lockstep system is built in one place (`cosim.step.system.LockstepS
 real-time controller's node in another (`cosim.step.nodeview.make_node`); both, and this
 module, take their numbers from `cosim.parts`. `assemble_plant(sc, ...)` builds the
 plant side of a real-time run: the plant FMUs (`PlantFMU`, or `PlantFMU3` for ``[plant] fmi = 3``:
-`cosim.parts.open_plants`), the plant bridge (the compiled one), the modelled bus for the load
+`cosim.step.plants.open_plants`), the plant bridge (the compiled one), the modelled bus for the load
 statistics (`cosim.step.busmodel`), the sampler and the CAN logger.
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,10 +18,12 @@ import can
 import numpy as np
 from wmr_cosim.bus.catalog import Catalog
 from wmr_cosim.bus.log import log_channel, open_logger
+from wmr_cosim.bus.secoc import NONCE_BYTES
 from wmr_cosim.plant_fmus.fmu import PlantFMU
 
-from .parts import NodeTiming, make_catalog, make_secoc, node_timing, open_plants, security_of
+from .parts import NodeTiming, make_catalog, make_secoc, node_timing, security_of
 from .records.sampler import Sampler
+from .step.plants import open_plants
 from .scenario import Scenario, ScenarioError
 
 REALTIME_WRITE_FRAMES = 256  # the real-time plant side's log writes: ~20 kB of text, well under 1 ms to compress
@@ -33,8 +36,9 @@ def make_bridge(sc: Scenario, cat: Catalog):
     from .step.bridge import PlantBridge
 
     sec = security_of(sc)
+    # real time: a random session nonce per run, announced in the plant side's authenticated HELLO
     return PlantBridge(sc.names, cat, sc.run.dt, node_timing(sc).command_timeout_steps, conflict=sec.conflict,
-                       u_max=sec.command_u_max, secoc=make_secoc(sc))
+                       u_max=sec.command_u_max, secoc=make_secoc(sc, nonce=os.urandom(NONCE_BYTES)))
 
 
 def make_scheduler(sc: Scenario, cat: Catalog):

@@ -1,16 +1,17 @@
 """Scenario -> the numbers every part of a co-simulation takes: the catalog (`Catalog.for_bus`:
 every `[bus]` field honoured, BRS included), the frame authentication (`make_secoc`), the node
 timing in steps (`node_timing`), the scenario's `[faults]`, `[security]` and `[plant]` with their
-defaults, the robots' plant FMUs of the scenario's FMI version (`open_plants`), and the lockstep
-bus URL check. Imports nothing that runs at import (the compiled step, the real-time processes
-and the assembly all take from here; `open_plants` loads fmpy when called)."""
+defaults, and the lockstep
+bus URL check. Imports nothing that runs (the compiled step, the real-time processes and the
+assembly all take from here; the plant FMUs are opened by `cosim.step.plants`)."""
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from pathlib import Path
+import hashlib
+import json
+from dataclasses import dataclass
 
 from wmr_cosim.bus.catalog import Catalog
-from wmr_cosim.bus.secoc import SecOC, SecurityConfig
+from wmr_cosim.bus.secoc import SecOC, SecurityConfig, lockstep_nonce
 from wmr_cosim.bus.url import BusURLError
 from wmr_cosim.timebase import period_steps, steps, to_ns
 
@@ -18,7 +19,7 @@ from .faults import FaultConfig
 from .scenario import PlantConfig, Scenario
 
 __all__ = ["check_lockstep_url", "make_catalog", "make_secoc", "node_timing", "NodeTiming", "faults_of",
-           "security_of", "plant_of", "plant_fmu_path", "open_plants", "fit_window"]
+           "security_of", "plant_of", "fit_window", "scenario_digest", "digest_dict", "DIGEST_EXCLUDED"]
 
 
 def check_lockstep_url(url: str) -> None:
@@ -40,9 +41,38 @@ def make_catalog(sc: Scenario) -> Catalog:
     return Catalog.for_bus(sc.bus, secured=security_of(sc).auth)
 
 
-def make_secoc(sc: Scenario) -> SecOC | None:
-    """The scenario's frame authentication (reads the key file), or None."""
-    return SecOC.from_config(security_of(sc))
+# the scenario digest (the real-time handshake's, cosim/hil/handshake.py, and the lockstep session's)
+DIGEST_EXCLUDED = ("run.name", "run.duration", "run.knowledge_window", "run.record_period", "run.realtime",
+                   "run.knowledge", "bus.url", "bus.log", "security.key_file")
+_DIGEST_PREFIX = b"wmr-cosim handshake 1\n"
+
+
+def digest_dict(sc: Scenario) -> dict:
+    """The resolved scenario without the `DIGEST_EXCLUDED` fields (what `scenario_digest` hashes)."""
+    d = sc.to_dict()
+    for path in DIGEST_EXCLUDED:
+        section, key = path.split(".")
+        d.get(section, {}).pop(key, None)
+    return d
+
+
+def scenario_digest(sc: Scenario) -> int:
+    """64-bit digest of `digest_dict(sc)` as canonical JSON (cosim/hil/handshake.py's docstring)."""
+    blob = json.dumps(digest_dict(sc), sort_keys=True, separators=(",", ":"), allow_nan=False,
+                      ensure_ascii=False).encode("utf-8")
+    return int.from_bytes(hashlib.sha256(_DIGEST_PREFIX + blob).digest()[:8], "little")
+
+
+def make_secoc(sc: Scenario, nonce: bytes | None = None) -> SecOC | None:
+    """The scenario's frame authentication (reads the key file), or None. The session is that of
+    `nonce` (a real-time plant side's random one), by default the lockstep session of the
+    scenario and seed (`bus.secoc.lockstep_nonce`)."""
+    cfg = security_of(sc)
+    if not cfg.auth:
+        return None
+    if nonce is None:
+        nonce = lockstep_nonce(scenario_digest(sc), sc.run.seed)
+    return SecOC.from_config(cfg, nonce)
 
 
 def faults_of(sc: Scenario) -> FaultConfig:
@@ -51,38 +81,6 @@ def faults_of(sc: Scenario) -> FaultConfig:
 
 def plant_of(sc: Scenario) -> PlantConfig:
     return getattr(sc, "plant", None) or PlantConfig()
-
-
-def plant_fmu_path(sc: Scenario, fmu_path: str | Path | None = None) -> Path:
-    """`fmu_path` (an FMU of the scenario's plant.fmi), or the cached build of that version."""
-    if fmu_path is not None:
-        return Path(fmu_path)
-    from wmr_cosim.plant_fmus.build import default_fmu, default_fmu3
-
-    return default_fmu3() if plant_of(sc).fmi == 3 else default_fmu()
-
-
-def open_plants(sc: Scenario, fmu_path: str | Path | None = None, **kw) -> list:
-    """One instance per robot, at its parameters and initial pose, of the scenario's plant FMU:
-    `PlantFMU` (plant.fmi = 2) or `PlantFMU3` (3), both with the same methods; `kw` goes to the
-    constructor (``compiled_log=True`` for stepping them from compiled code). On an error the
-    instances opened so far are closed."""
-    if plant_of(sc).fmi == 3:
-        from wmr_cosim.plant_fmus.fmu3 import PlantFMU3 as cls
-    else:
-        from wmr_cosim.plant_fmus.fmu import PlantFMU as cls
-    path = plant_fmu_path(sc, fmu_path)
-    plants = []
-    try:
-        for rb in sc.robots:
-            x, y, th, v, w = rb.initial_pose()
-            plants.append(cls(path, params=asdict(rb.plant), x0=x, y0=y, theta0=th, v0=v, omega0=w, name=rb.name,
-                              **kw))
-    except BaseException:
-        for p in plants:
-            p.close()
-        raise
-    return plants
 
 
 @dataclass(frozen=True)

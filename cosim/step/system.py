@@ -24,10 +24,11 @@ from wmr_cosim.controller.trajectory import REF_SIZE
 from wmr_cosim.plant_fmus.compiled import comp_addresses, function_addresses, plant_times, value_references
 from wmr_cosim.timebase import period_steps, to_ns
 
-from ..parts import check_lockstep_url, faults_of, make_catalog, make_secoc, node_timing, open_plants, plant_of, \
+from ..parts import check_lockstep_url, faults_of, make_catalog, make_secoc, node_timing, plant_of, \
     security_of
 from ..records.sampler import DEADLINE_MERGE_S, DEADLINE_SPAN_S, FAULT_SERIES, BusSeries, DeadlineLog, Sampler
 from ..scenario import Scenario
+from .plants import open_plants
 from .bridge import PlantBridge
 from .chunk import (N_XIV, X_FAULTS, X_INJECT_K, X_NETWORK, X_NODES, X_PER_STEP, X_PHASE, X_POOL_ROOM, X_R,
                     X_STEP_NS, X_SYNC_ID, X_WLOG_ROOM, Lock)
