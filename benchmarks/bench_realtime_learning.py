@@ -2,7 +2,7 @@
 
 Runs the paper's cooperative scenario for DURATION s at DT, once in lockstep and `--runs` times
 with `wmr-cosim run --realtime` (controllers in their own processes, on the default transport and
-levers: `shm://` with SCHED_FIFO where permitted; see `--rt` in the README), and
+levers: `shm://` with SCHED_FIFO where permitted; see `--rt` in docs/realtime.md), and
 prints per run: consensus_spread (final W^, lockstep's definition) and its ratio to lockstep's,
 |W_bar - W_bar(lockstep)| / |W_bar(lockstep)| of the knowledge files, pos_rms (last 10 %) per
 robot, deadline misses (fraction of the robot-steps), slips, and the load average before and

@@ -465,7 +465,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rt", action="append", default=[], metavar="KEY=VALUE",
                    help="real-time lever (repeatable): transport=shm|relay, sched=auto|fifo|other, priority=N, "
                         "pin=none|split, mlock=auto|on|off, gc=quiet|auto, spin_us=N, bus_spin_us=N, nodelay=on|off "
-                        "(README, 'Real-time (HIL) mode')")
+                        "(docs/realtime.md)")
     p.add_argument("--fault", type=_fault, action="append", default=[], metavar="KEY=VALUE",
                    help="set a [faults] field, e.g. loss.sensor=0.05 (repeatable; see scenarios/README.md)")
     p.add_argument("--checkpoint-every", type=_positive, default=None, metavar="SECONDS",

@@ -54,7 +54,7 @@ def test_priorities_follow_ids():
     assert len(set(all_ids)) == len(all_ids) == 162
 
 
-# The catalog as designed (README "How one step works" and "The bus budget"), written here and not
+# The catalog as designed (docs/design.md, "One communication step" and "The budget"), written here and not
 # taken from bus/gen_dbc.py: kind -> (ID of robot 0, bytes, sender, signals). A signal is (name, start
 # bit, length, signed, scale, unit); every signal is little-endian with offset 0 and the range its raw
 # bits allow (symmetric for signed ones). Resolutions: positions 10 um, angles and velocities 1e-6,

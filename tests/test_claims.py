@@ -1,4 +1,4 @@
-"""The paper's claims (README "The paper's results, reproduced") as tests.
+"""The paper's claims (docs/results.md, "The paper's results, reproduced") as tests.
 
 Two tiers:
 

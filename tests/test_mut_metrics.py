@@ -2,7 +2,7 @@
 
 Small stand-ins for the trace, the bus scheduler, the bridge and the nodes carry numbers whose
 metrics are worked out by hand here from the definitions in the module docstring and the
-README's metrics.json table: RMS over the last 10 % of the run, norms per weight column,
+metrics.json table of docs/runs.md: RMS over the last 10 % of the run, norms per weight column,
 consensus spread = max_ij |W_i - W_j| / mean_i |W_i|, JSON-safe values.
 """
 from __future__ import annotations

@@ -93,8 +93,8 @@ HELD_FAIL_FRACTION = 0.5  # a robot whose steps ran mostly on held commands: the
 
 # The python-can-remote relay (remote://, `--rt transport=relay`), measured in two-terminal mode
 # (relay, plant and 3 controllers as processes, one controller SIGKILLed half-way, 20 s runs at
-# load average 2-5 on 2 cores: benchmarks/bench_realtime.py --relay-two-terminal; README, "Real
-# time over the relay"): at 10 ms the living robots held 0.4-1.8 % of their steps and tracked
+# load average 2-5 on 2 cores: benchmarks/bench_realtime.py --relay-two-terminal; docs/benchmarks.md,
+# "Real time over the relay"): at 10 ms the living robots held 0.4-1.8 % of their steps and tracked
 # within 1.2x of lockstep (4 of 4 runs); at 5 ms 1-83 % held (3-6 % without the kill), command
 # round trip p50 1.4-3.4 ms, and the living robots lost tracking (0.6-2.2 m against 6-26 mm in
 # lockstep) in 4 of 8 runs with the kill.
