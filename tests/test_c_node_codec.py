@@ -8,6 +8,12 @@ ends, values just outside (refused where the Python encoders raise), half-LSB ti
 library's round() would round them away from zero, Python's round() to even), NaN and
 infinities, -2.5 m (truncation made it raw -249999) and random values; the bytes must be those
 of bus.catalog.Catalog's encoders and of cantools' encode.
+
+The frames the node reads (SYNC, its SENS) go through its readers (wmr_frames.h: wmr_read_sync,
+wmr_read_sensor) on data built from raw values: every signal's raw range ends, the invalid raw
+value just outside (-2^(n-1) of a signed signal), random raw values and random bytes, and wrong
+lengths; each value must be Catalog.decode's double exactly (and cantools' decode), and the
+frames the Catalog rejects must be the ones the node refuses.
 """
 from __future__ import annotations
 
@@ -18,6 +24,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import can
 import pytest
 
 from wmr_cosim.bus.catalog import SENSOR_FIELDS, Catalog, EncodeRangeError
@@ -151,3 +158,62 @@ def test_heartbeat_hello_and_sync_frames_are_the_python_codecs(codec_check):
         cases.append((f"sync {step}", _expect(lambda: CAT.encode_sync(step), sync, {"step": step})))
     got = _check(codec_check, cases)
     assert "range" in got and len(set(got)) > 20
+
+
+def _raw_edges(sig) -> list[int]:
+    """Raw values at and just outside a signal's raw range (the -2^(n-1) of a signed one marks invalid)."""
+    n = sig.length
+    if sig.is_signed:
+        return [-(2 ** (n - 1)), -(2 ** (n - 1)) + 1, -1, 0, 1, 2 ** (n - 1) - 1]
+    return [0, 1, 2**n - 1]
+
+
+def _decode_cases(msg, rng: random.Random) -> list[bytes]:
+    """Frame data for a message the node reads: raw edges per signal, random raws, random bytes, wrong lengths."""
+    def random_raw(sig):
+        n = sig.length
+        return rng.randrange(-(2 ** (n - 1)) + 1, 2 ** (n - 1)) if sig.is_signed else rng.randrange(2**n)
+
+    frames = []
+    for sig in msg.signals:
+        for r in _raw_edges(sig):
+            raw = {s.name: random_raw(s) for s in msg.signals}
+            raw[sig.name] = r
+            frames.append(bytes(msg.encode(raw, scaling=False, strict=False)))
+    frames += [bytes(msg.encode({s.name: random_raw(s) for s in msg.signals}, scaling=False, strict=False))
+               for _ in range(60)]
+    frames += [rng.randbytes(msg.length) for _ in range(40)]
+    frames += [rng.randbytes(n) for n in (0, msg.length - 1, msg.length + 1, 2 * msg.length)]
+    return frames
+
+
+def _check_reader(codec_check, op: str, msg, names: list[str], frames: list[bytes]) -> int:
+    """The node's decoded values (or its refusal) for every frame against Catalog.decode and cantools."""
+    got = codec_check([f"{op} {d.hex()}" for d in frames])
+    assert len(got) == len(frames)
+    refused = 0
+    for data, line in zip(frames, got):
+        frame = CAT.decode(can.Message(arbitration_id=msg.frame_id, is_extended_id=False, is_fd=True, data=data))
+        if frame is None:
+            assert line == "range", (data.hex(), line)
+            refused += 1
+            continue
+        values = [float(t) for t in line.split()]
+        want = [frame.fields[n] for n in names]
+        assert values == want and [math.copysign(1, v) for v in values] == [math.copysign(1, w) for w in want], \
+            (data.hex(), values, want)
+        ref = msg.decode(data, decode_choices=False)
+        assert values == [ref[n] for n in names], data.hex()
+    return refused
+
+
+def test_the_frames_the_node_reads_decode_as_the_python_codecs(codec_check):
+    rng = random.Random(24)
+    sens = CAT.message("sensor", K)
+    frames = _decode_cases(sens, rng)
+    refused = _check_reader(codec_check, "dsens", sens, [*SENSOR_FIELDS, "step"], frames)
+    # 9 signed signals x one invalid raw value, the 4 wrong lengths, and random bytes very rarely invalid
+    assert 9 + 4 <= refused <= 9 + 4 + 2, refused
+    sync = CAT.message("sync")
+    frames = _decode_cases(sync, rng)
+    assert _check_reader(codec_check, "dsync", sync, ["step"], frames) == 4  # wrong lengths only

@@ -12,8 +12,16 @@
  *   sens X Y THETA V OMEGA OMEGA_R OMEGA_L I_R I_L STEP
  *   sync STEP                        the other two messages, with the same generated encoders
  *
+ * and the node's readers (the frames it decodes) on frame data given in hex; they print the
+ * decoded values (%.17g, which names the double exactly), or "range" where the reader refuses
+ * the frame (a length other than the DBC's, a raw value outside its range):
+ *
+ *   dsync HEX                        wmr_read_sync: step
+ *   dsens HEX                        wmr_read_sensor: X Y THETA V OMEGA OMEGA_R OMEGA_L I_R I_L STEP
+ *
  * Numbers are read with strtod, which gives the double Python's repr() names.
  */
+#include <ctype.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -44,6 +52,25 @@ static int frame_sync(uint8_t *buf, double step) {
     return wmr_sync_pack(buf, &m, 64);
 }
 
+/* frame data from hex digits (up to 64 bytes): its length, or -1 */
+static int from_hex(const char *p, uint8_t *buf) {
+    int n = 0;
+    while (*p == ' ') p++;
+    for (; p[0] && p[0] != '\n'; p += 2) {
+        unsigned int b;
+        if (n == 64 || !isxdigit((unsigned char)p[0]) || !isxdigit((unsigned char)p[1]) ||
+            sscanf(p, "%2x", &b) != 1)
+            return -1;
+        buf[n++] = (uint8_t)b;
+    }
+    return n;
+}
+
+static void print_values(const double *v, int n) {
+    for (int i = 0; i < n; i++) printf(i ? " %.17g" : "%.17g", v[i]);
+    putchar('\n');
+}
+
 int main(void) {
     char line[1024];
     while (fgets(line, sizeof line, stdin)) {
@@ -54,6 +81,13 @@ int main(void) {
         if (sscanf(line, "%15s%n", kind, &off) != 1) continue;
         char *p = line + off, *end;
         int k = 0;
+        if (strcmp(kind, "dsync") == 0 || strcmp(kind, "dsens") == 0) {  /* the readers */
+            const int sync = strcmp(kind, "dsync") == 0, len = from_hex(p, buf);
+            if (len < 0) puts("bad line");
+            else if (sync ? wmr_read_sync(buf, len, v) : wmr_read_sensor(buf, len, v)) puts("range");
+            else print_values(v, sync ? 1 : 10);
+            continue;
+        }
         if (strcmp(kind, "hello") == 0) {  /* three numbers and a hex hash */
             for (; k < 3; k++, p = end) v[k] = strtod(p, &end);
             n = wmr_frame_hello(buf, v[0], v[1], v[2], strtoull(p, &end, 16));

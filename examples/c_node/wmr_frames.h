@@ -1,5 +1,5 @@
 /*
- * wmr_frames.h -- the frames the C node sends, built with the codecs generated from bus/wmr.dbc
+ * wmr_frames.h -- the frames the C node sends and reads, with the codecs generated from bus/wmr.dbc
  * (build.py: `cantools generate_c_source` with --use-round, its round() made rint()).
  *
  * Every physical value is range-checked first (the generated _is_in_phys_range: the DBC's
@@ -10,6 +10,12 @@
  * is Python's rule. Each builder returns the data length, or -1 if a value is outside its
  * signal's range (where the Python encoders raise EncodeRangeError), and is also compiled into
  * codec_check.c, which tests/test_c_node_codec.py holds to the Python codecs byte for byte.
+ *
+ * The frames it reads (SYNC, its SENS) are taken as the Python decoder (bus.catalog.Catalog.decode)
+ * takes them: the DBC's length exactly, every raw value inside its signal's DBC range (the generated
+ * _is_in_range: the raw value -2^(n-1) of a signed signal marks an invalid frame), physical value
+ * = raw * scale + offset in double (the generated _decode, the same product as cantools'). Each
+ * reader returns 0, or -1 for a frame the Python decoder rejects (the node counts it as rejected).
  *
  * Robot WMR_ROBOT (two digits, 0-based DBC index) is chosen at compile time: -DWMR_ROBOT=02.
  */
@@ -76,6 +82,38 @@ static inline int wmr_frame_hello(uint8_t *buf, double version, double n_robots,
     WMR_SET(MSG(wmr_hello_, _), h, dt, dt_s);
     h.hash = hash;
     return MSG(wmr_hello_, _pack)(buf, &h, 64);
+}
+
+/* check, then decode, one raw signal of an unpacked message: a raw value outside the DBC range -> -1 */
+#define WMR_GET(msg, var, sig, out)                                                      \
+    do {                                                                                 \
+        if (!PASTE3(msg, sig, _is_in_range)((var).sig)) return -1;                      \
+        (out) = PASTE3(msg, sig, _decode)((var).sig);                                    \
+    } while (0)
+
+/* SYNC: the step counter of a SYNC frame's data (len bytes) */
+static inline int wmr_read_sync(const uint8_t *data, int len, double *step) {
+    struct wmr_sync_t m;
+    if (len != WMR_SYNC_LENGTH || wmr_sync_unpack(&m, data, (size_t)len) != 0) return -1;
+    WMR_GET(wmr_sync_, m, step, *step);
+    return 0;
+}
+
+/* SENS: x, y, theta, v, omega, omega_R, omega_L, i_R, i_L, step (bus.catalog.SENSOR_FIELDS, then step) */
+static inline int wmr_read_sensor(const uint8_t *data, int len, double out[10]) {
+    struct MSG(wmr_sens_, _t) m;
+    if (len != SENS_LEN || MSG(wmr_sens_, _unpack)(&m, data, (size_t)len) != 0) return -1;
+    WMR_GET(MSG(wmr_sens_, _), m, x, out[0]);
+    WMR_GET(MSG(wmr_sens_, _), m, y, out[1]);
+    WMR_GET(MSG(wmr_sens_, _), m, theta, out[2]);
+    WMR_GET(MSG(wmr_sens_, _), m, v, out[3]);
+    WMR_GET(MSG(wmr_sens_, _), m, omega, out[4]);
+    WMR_GET(MSG(wmr_sens_, _), m, omega_r, out[5]);
+    WMR_GET(MSG(wmr_sens_, _), m, omega_l, out[6]);
+    WMR_GET(MSG(wmr_sens_, _), m, i_r, out[7]);
+    WMR_GET(MSG(wmr_sens_, _), m, i_l, out[8]);
+    WMR_GET(MSG(wmr_sens_, _), m, step, out[9]);
+    return 0;
 }
 
 #endif

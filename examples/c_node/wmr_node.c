@@ -15,8 +15,9 @@
  * SIGINT, or IDLE_S seconds (default 30) without a SYNC, and prints its counters as one JSON line.
  *
  * Frames the DBC does not allow (classic CAN for these CAN FD messages, a length other than the
- * DBC's, extended or remote frames, which the kernel filter already keeps out) are counted in
- * "rejected" and never used.
+ * DBC's, a raw value outside its signal's DBC range, extended or remote frames, which the kernel
+ * filter already keeps out) are counted in "rejected" and never used, as the Python decoder
+ * rejects them (wmr_frames.h: wmr_read_sync, wmr_read_sensor).
  *
  * The frames it sends are built in wmr_frames.h: range-checked, and rounded as the Python codecs
  * round (half to even), so its bytes are theirs. U_R, U_L, N_ROBOTS or DT_S outside the DBC's
@@ -152,18 +153,18 @@ int main(int argc, char **argv) {
         }
         uint32_t id = f.can_id & CAN_SFF_MASK;
         if (id == WMR_SYNC_FRAME_ID) {
-            struct wmr_sync_t m;
-            if (f.len != WMR_SYNC_LENGTH || wmr_sync_unpack(&m, f.data, f.len) != 0) { rejected++; continue; }
-            sync_step = (int64_t)wmr_sync_step_decode(m.step);
+            double step;
+            if (wmr_read_sync(f.data, f.len, &step) != 0) { rejected++; continue; }
+            sync_step = (int64_t)step;
             syncs++;
             started = 1;
             t_last = now_s();
         } else if (id == SENS_ID) {
-            struct MSG(wmr_sens_, _t) m;
-            if (f.len != SENS_LEN || MSG(wmr_sens_, _unpack)(&m, f.data, f.len) != 0) { rejected++; continue; }
-            sens_step = (int64_t)MSG(wmr_sens_, _step_decode)(m.step);
-            last_v = MSG(wmr_sens_, _v_decode)(m.v);
-            last_w = MSG(wmr_sens_, _omega_decode)(m.omega);
+            double y[10];
+            if (wmr_read_sensor(f.data, f.len, y) != 0) { rejected++; continue; }
+            sens_step = (int64_t)y[9];
+            last_v = y[3];
+            last_w = y[4];
             sensors++;
         } else {
             rejected++;
