@@ -5,7 +5,7 @@ bus/gen_dbc.py writes; every message names its sender and receivers as the desig
 (written here: who decodes which frame in bus/ and cosim/); GenMsgCycleTime is the period of
 the cyclic frames, computed here from the scenario defaults (RunConfig.dt for SYNC, CMD, SENS;
 BusConfig.heartbeat_period for HB); WSEG and HELLO are Spontaneous without a cycle time; and
-`python -m cantools dump` shows them. That the layouts did not change with the attributes is
+`python -m cantools dump` shows them; canmatrix (asammdf's DBC reader) reads the same. That the layouts did not change with the attributes is
 the design table of test_bus_catalog.py and the codecs' tests (cantools = Catalog = compiled).
 """
 from __future__ import annotations
@@ -80,3 +80,17 @@ def test_cantools_dump_shows_cycle_times_and_senders(secured):
         got = re.search(r"Cycle time:\s+(\d+) ms", body)
         assert (int(got.group(1)) if got else None) == cycle, name
         assert re.search(r"Senders:\s+(\S+)", body).group(1) == senders[0], name
+
+
+@pytest.mark.parametrize("secured", [False, True], ids=["wmr", "secoc"])
+def test_canmatrix_reads_the_same_tool_attributes(secured):
+    """A second DBC reader (canmatrix, the one asammdf decodes bus logs with) sees the same senders,
+    receivers, cycle times (0 = not cyclic) and send types as cantools and the design."""
+    formats = pytest.importorskip("canmatrix.formats")
+    db = formats.loadp(str(PATHS[secured]))[""]
+    assert len(db.frames) == 162
+    for f in db.frames:
+        senders, receivers, cycle, send_type = _design(f.name)
+        assert f.transmitters == senders and set(f.receivers) == receivers, f.name
+        assert f.cycle_time == (cycle or 0) and f.attribute("GenMsgSendType", db) == send_type, \
+            (f.name, f.cycle_time, f.attribute("GenMsgSendType", db))
