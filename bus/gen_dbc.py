@@ -99,7 +99,8 @@ COMMENTS = {
     "SYNC": "Step sync from the master: starts communication step k.",
     "CMD": "Voltage command of robot {k} for step k (controller -> master).",
     "SENS": "Sensor frame of robot {k} for step k (master -> controller).",
-    "WSEG": "NN-weight segment of robot {k}: 5-byte header + 59 payload bytes (see bus.weights).",
+    "WSEG": "NN-weight segment of robot {k}: 5-byte header + 59 payload bytes (see bus.weights). Not cyclic "
+            "(GenMsgSendType Spontaneous): the segments of an array are sent at each weight exchange.",
     "HB": "Heartbeat of robot {k}'s controller node.",
 }
 
@@ -114,7 +115,8 @@ LAYOUTS["HELLO"] = [
     ("hash", 64, 64, False, "1", "", "first 8 bytes (little endian) of the sender's scenario hash"),
 ]
 LENGTHS["HELLO"] = 16
-COMMENTS["HELLO"] = "Start-up handshake of {who}: the hash of the scenario it runs (real-time mode)."
+COMMENTS["HELLO"] = ("Start-up handshake of {who}: the hash of the scenario it runs (real-time mode). Not cyclic "
+                     "(GenMsgSendType Spontaneous): sent only before the first SYNC.")
 
 # cycle times [ms] of the cyclic frames (GenMsgCycleTime): SYNC, CMD, SENS once per communication
 # step at the default dt (cosim.scenario: run.dt = 0.002 s; a scenario's dt governs), HB every
@@ -138,7 +140,8 @@ SECOC_COMMENTS = {
     "HB": "Authenticated heartbeat of robot {k}'s controller node: 8-byte PDU, bytes 8..15 the truncated MAC "
           "(bus.secoc).",
     "HELLO": "Authenticated start-up handshake of {who}: 16-byte PDU, bytes 16..23 the session nonce, bytes "
-             "24..31 the truncated MAC under the long-term key (bus.secoc).",
+             "24..31 the truncated MAC under the long-term key (bus.secoc). Not cyclic (GenMsgSendType "
+             "Spontaneous): sent only before the first SYNC.",
 }
 
 

@@ -61,6 +61,7 @@ def test_senders_receivers_cycle_times_and_send_types(secured):
         assert m.senders == senders, m.name
         assert m.receivers == receivers and all(set(s.receivers) == receivers for s in m.signals), m.name
         assert m.cycle_time == cycle and m.send_type == send_type, (m.name, m.cycle_time, m.send_type)
+        assert ("Not cyclic (GenMsgSendType Spontaneous)" in m.comment) == (cycle is None), m.name  # says why
     defs = db.dbc.attribute_definitions
     assert (defs["GenMsgCycleTime"].type_name, defs["GenMsgCycleTime"].minimum, defs["GenMsgCycleTime"].maximum,
             defs["GenMsgCycleTime"].default_value) == ("INT", 0, 65535, 0)
