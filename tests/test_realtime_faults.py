@@ -336,7 +336,10 @@ def test_a_controller_killed_mid_run_stops_its_robot_the_run_goes_on_and_exits_1
     assert m["consensus_spread"] is None and "knowledge" not in m
     assert not (out / "knowledge.npz").exists() and not (out / "knowledge.json").exists()
     tr = Trace.load_npz(out / "trace.npz")
-    assert np.all(np.isnan(tr.z[1])) and np.isfinite(tr.z[0]).mean() > 0.9
+    # robot2's series NaN, robot1's merged: its kinematic errors z1, z2 (defined wherever the robot
+    # is; z3, z4 are NaN once a robot that ran on held commands on a loaded machine crossed its
+    # barrier, which this run does not judge: the commands and misses above do)
+    assert np.all(np.isnan(tr.z[1])) and np.isfinite(tr.z[0][:, :2]).mean() > 0.9
     assert not list(faulty_run["base"].glob(f".{faulty_run['tag']}.*"))  # no stage, no lock left
     _no_leftovers(faulty_run["tag"])
 
