@@ -110,7 +110,44 @@ def _free(slave, alive: list, *keep_alive) -> None:
             pass
 
 
-class PlantFMU:
+class _Instance:
+    """What `PlantFMU` and `plant_fmus.fmu3.PlantFMU3` share: the status check of every FMI call
+    (above warning: `PlantFMUError` with the FMU's last messages), the log drained from the
+    compiled logger's ring, and the instance pointer for compiled callers. Both FMI versions
+    number their statuses alike (OK 0, Warning 1, Discard 2, Error 3, Fatal 4)."""
+
+    name: str
+    _c: c_void_p
+    _ring: object
+    _sink: _LogSink
+
+    def _check(self, function: str, status: int) -> None:
+        if status > _FMI2_WARNING:
+            raise PlantFMUError(self.name, function, status, self._recent())
+        self.drain_log()
+        self._sink.since = 0
+
+    def _recent(self) -> list[str]:
+        self.drain_log()
+        return self._sink.recent()
+
+    def drain_log(self) -> list[tuple[int, str, str]]:
+        """compiled_log: the messages logged since the last drain, appended to ``log`` (as the
+        Python logger appends them) and returned as (status, category, message); else []."""
+        if self._ring is None:
+            return []
+        new = self._ring.drain()
+        self._sink.messages.extend(new)
+        self._sink.since += len(new)
+        return new
+
+    @property
+    def comp_address(self) -> int:
+        """The instance pointer (fmi2Component, fmi3Instance), for plant_fmus.compiled.step_plants."""
+        return int(self._c)
+
+
+class PlantFMU(_Instance):
     """One robot plant: instantiated, initialized and ready to step.
 
     ``params`` overrides parameters by name (``parameter_names``, from the
@@ -215,32 +252,7 @@ class PlantFMU:
             raise
         self._t = float(start_time)
 
-    # -- status ----------------------------------------------------------------
-    def _check(self, function: str, status: int) -> None:
-        if status > _FMI2_WARNING:
-            raise PlantFMUError(self.name, function, status, self._recent())
-        self.drain_log()
-        self._sink.since = 0
-
-    def _recent(self) -> list[str]:
-        self.drain_log()
-        return self._sink.recent()
-
-    def drain_log(self) -> list[tuple[int, str, str]]:
-        """compiled_log: the messages logged since the last drain, appended to ``log`` (as the
-        ctypes logger appends them) and returned as (status, category, message); else []."""
-        if self._ring is None:
-            return []
-        new = self._ring.drain()
-        self._sink.messages.extend(new)
-        self._sink.since += len(new)
-        return new
-
-    @property
-    def comp_address(self) -> int:
-        """The fmi2Component pointer, for plant_fmus.compiled.step_plants."""
-        return int(self._c)
-
+    # -- for compiled callers -----------------------------------------------------
     @property
     def function_addresses(self) -> tuple[int, int, int]:
         """The addresses of fmi2SetReal, fmi2DoStep, fmi2GetReal of the loaded library."""

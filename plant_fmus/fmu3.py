@@ -44,7 +44,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .fmu import _INITIAL_STATE, PlantFMUError, _free, _LogSink, _unzipped
+from .fmu import _INITIAL_STATE, PlantFMUError, _free, _Instance, _LogSink, _unzipped
 from .reference import INPUT_NAMES, OUTPUT_NAMES
 
 __all__ = ["PlantFMU3", "FMI3CApi"]
@@ -73,7 +73,7 @@ class _LogSink3(_LogSink):
         self.since += 1
 
 
-class PlantFMU3:
+class PlantFMU3(_Instance):
     """One robot plant (FMI 3.0): instantiated, initialized, in Step Mode and ready to step.
 
     ``params`` overrides parameters by name; the initial state is given by ``x0 ... omega0``;
@@ -170,32 +170,7 @@ class PlantFMU3:
             self.close()
             raise
 
-    # -- status ----------------------------------------------------------------
-    def _check(self, function: str, status: int) -> None:
-        if status > _WARNING:
-            raise PlantFMUError(self.name, function, status, self._recent())
-        self.drain_log()
-        self._sink.since = 0
-
-    def _recent(self) -> list[str]:
-        self.drain_log()
-        return self._sink.recent()
-
-    def drain_log(self) -> list[tuple[int, str, str]]:
-        """compiled_log: the messages logged since the last drain, appended to ``log`` (as the
-        Python logger appends them) and returned as (status, category, message); else []."""
-        if self._ring is None:
-            return []
-        new = self._ring.drain()
-        self._sink.messages.extend(new)
-        self._sink.since += len(new)
-        return new
-
-    @property
-    def comp_address(self) -> int:
-        """The fmi3Instance pointer, for plant_fmus.compiled.step_plants."""
-        return int(self._c)
-
+    # -- for compiled callers -----------------------------------------------------
     @property
     def function_addresses(self) -> tuple[int, int, int]:
         """The addresses of fmi3SetFloat64, fmi3DoStep, fmi3GetFloat64 of the loaded library."""
