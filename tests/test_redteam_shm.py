@@ -11,6 +11,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import random
 import shutil
 import signal
 import struct
@@ -235,7 +236,7 @@ def test_whatever_sits_at_a_bus_name_is_one_line_through_the_command_line(tmp_pa
     elif kind == "short":
         _fake_ring(p, struct.pack("<4I", shm.MAGIC, shm.VERSION, 16, 1024))
     elif kind == "junk":
-        _fake_ring(p, os.urandom(4096))
+        _fake_ring(p, random.Random(7).randbytes(4096))  # seeded: the same junk every run
     elif kind == "fifo":
         os.mkfifo(p)
     elif kind == "dir":

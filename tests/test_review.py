@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import gzip
 import json
-import os
+import random
 from pathlib import Path
 
 import can
@@ -259,13 +259,14 @@ def test_a_capture_with_unknown_ids_and_garbage_is_counted_and_listed(tmp_path, 
 
 def test_bad_captures_are_one_line_exit_2_and_write_nothing(run, tmp_path, capsys):
     good = (run["dir"] / "run" / "bus.log.gz").read_bytes()
-    (tmp_path / "noise.log").write_bytes(os.urandom(4096).replace(b"\n", b" "))
+    rng = random.Random(11)  # seeded: the same damaged captures every run
+    (tmp_path / "noise.log").write_bytes(rng.randbytes(4096).replace(b"\n", b" "))
     (tmp_path / "cut.log.gz").write_bytes(good[: len(good) // 2])
     (tmp_path / "notgz.log.gz").write_bytes(b"plain text, not gzip\n")
     (tmp_path / "dump.txt").write_text("(0.1) can0 080##100\n")
     (tmp_path / "empty.log").write_text("")
-    (tmp_path / "garbage.blf").write_bytes(b"LOGG" + os.urandom(200))
-    (tmp_path / "noise.mf4").write_bytes(os.urandom(2000))
+    (tmp_path / "garbage.blf").write_bytes(b"LOGG" + rng.randbytes(200))
+    (tmp_path / "noise.mf4").write_bytes(rng.randbytes(2000))
     sync_only = gzip.decompress(good).decode().splitlines()
     _candump([ln for ln in sync_only if " 010##" in ln][:20] + ["(1.0) can0 123##1AA"], tmp_path / "sync.log")
     cases = {"noise.log": "not a CAN capture", "cut.log.gz": "truncated or damaged",
