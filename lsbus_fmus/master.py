@@ -108,12 +108,14 @@ class _Fmu:
 
     def set(self, name: str, value) -> None:
         v = self.vars[name]
-        setter = {"Int64": self.fmu.setInt64, "Float64": self.fmu.setFloat64, "Boolean": self.fmu.setBoolean}[v.type]
+        setter = {"Int64": self.fmu.setInt64, "UInt64": self.fmu.setUInt64, "Float64": self.fmu.setFloat64,
+                  "Boolean": self.fmu.setBoolean}[v.type]
         setter([v.valueReference], [value])
 
     def get(self, name: str):
         v = self.vars[name]
-        getter = {"Int64": self.fmu.getInt64, "Float64": self.fmu.getFloat64, "Boolean": self.fmu.getBoolean}[v.type]
+        getter = {"Int64": self.fmu.getInt64, "UInt64": self.fmu.getUInt64, "Float64": self.fmu.getFloat64,
+                  "Boolean": self.fmu.getBoolean}[v.type]
         return getter([v.valueReference])[0]
 
     def interval_ns(self, vr: int):

@@ -17,7 +17,8 @@
  * = raw * scale + offset in double (the generated _decode, the same product as cantools'). Each
  * reader returns 0, or -1 for a frame the Python decoder rejects (the node counts it as rejected).
  *
- * Robot WMR_ROBOT (two digits, 0-based DBC index) is chosen at compile time: -DWMR_ROBOT=02.
+ * Robot WMR_ROBOT (two digits, 0-based DBC index) is chosen at compile time: -DWMR_ROBOT=02, or
+ * wmr_robot.h, which build.py writes beside the generated wmr.h.
  */
 #ifndef WMR_FRAMES_H
 #define WMR_FRAMES_H
@@ -27,7 +28,7 @@
 #include "wmr.h"
 
 #ifndef WMR_ROBOT
-#error "compile with -DWMR_ROBOT=NN (the robot's two-digit DBC index)"
+#include "wmr_robot.h" /* build.py writes it beside wmr.h: #define WMR_ROBOT NN (or compile with -DWMR_ROBOT=NN) */
 #endif
 
 #define PASTE3_(a, b, c) a##b##c

@@ -15,9 +15,12 @@
  * SIGINT, or IDLE_S seconds (default 30) without a SYNC, and prints its counters as one JSON line.
  *
  * Frames the DBC does not allow (classic CAN for these CAN FD messages, a length other than the
- * DBC's, a raw value outside its signal's DBC range, extended or remote frames, which the kernel
- * filter already keeps out) are counted in "rejected" and never used, as the Python decoder
- * rejects them (wmr_frames.h: wmr_read_sync, wmr_read_sensor).
+ * DBC's, a raw value outside its signal's DBC range) are counted in "rejected" and never used, as
+ * the Python decoder rejects them (wmr_frames.h: wmr_read_sync, wmr_read_sensor); other IDs,
+ * extended and remote frames are kept out by the kernel filter (and ignored by the core alike).
+ *
+ * The behaviour is the core's (wmr_core.c, shared with the FMI-LS-BUS Network FMU cnode_fmu.c);
+ * this file is the SocketCAN transport, the command line and the idle timeout.
  *
  * The frames it sends are built in wmr_frames.h: range-checked, and rounded as the Python codecs
  * round (half to even), so its bytes are theirs. U_R, U_L, N_ROBOTS or DT_S outside the DBC's
@@ -40,29 +43,28 @@
 #include <linux/can.h>
 #include <linux/can/raw.h>
 
-#include "wmr.h"
-#include "wmr_frames.h"
-
-#define INDEX_(n) (1##n - 100)
-#define INDEX(n) INDEX_(n)
+#include "wmr_core.h"
 
 static volatile sig_atomic_t stop_flag = 0;
 static void on_signal(int sig) { (void)sig; stop_flag = 1; }
 
-static double now_s(void) {
+static int64_t now_ns(void) {
     struct timespec ts;
     clock_gettime(CLOCK_MONOTONIC, &ts);
-    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+    return (int64_t)ts.tv_sec * 1000000000LL + (int64_t)ts.tv_nsec;
 }
 
-static int send_fd(int s, uint32_t id, const uint8_t *data, int len) {
+static double now_s(void) { return 1e-9 * (double)now_ns(); }
+
+/* one frame of the core (CAN FD, BRS set); counted by the core when written */
+static void send_frame(int s, WmrCore *core, const WmrFrame *w) {
     struct canfd_frame f;
     memset(&f, 0, sizeof f);
-    f.can_id = id;
-    f.len = (uint8_t)len;
+    f.can_id = w->id;
+    f.len = (uint8_t)w->len;
     f.flags = CANFD_BRS;
-    memcpy(f.data, data, (size_t)len);
-    return write(s, &f, CANFD_MTU) == CANFD_MTU ? 0 : -1;
+    memcpy(f.data, w->data, (size_t)w->len);
+    if (write(s, &f, CANFD_MTU) == CANFD_MTU) wmr_core_sent(core, w);
 }
 
 int main(int argc, char **argv) {
@@ -82,16 +84,16 @@ int main(int argc, char **argv) {
     const int n_robots = atoi(argv[5]);
     const double dt_s = atof(argv[6]);
     const double idle_s = argc > 7 ? atof(argv[7]) : 30.0;
-    {
-        uint8_t probe[64];
-        if (wmr_frame_command(probe, u_r, u_l, 0.0) < 0) {
-            fprintf(stderr, "wmr_node: U_R, U_L: outside the DBC range of CMD u_R, u_L\n");
-            return 2;
-        }
-        if (wmr_frame_hello(probe, 1.0, (double)n_robots, dt_s, (uint64_t)scenario_hash) < 0) {
-            fprintf(stderr, "wmr_node: N_ROBOTS, DT_S: outside the DBC range of HELLO n_robots, dt\n");
-            return 2;
-        }
+    WmrCore core;
+    switch (wmr_core_init(&core, u_r, u_l, (uint64_t)scenario_hash, (double)n_robots, dt_s)) {
+    case WMR_CORE_BAD_VOLTAGE:
+        fprintf(stderr, "wmr_node: U_R, U_L: outside the DBC range of CMD u_R, u_L\n");
+        return 2;
+    case WMR_CORE_BAD_HELLO:
+        fprintf(stderr, "wmr_node: N_ROBOTS, DT_S: outside the DBC range of HELLO n_robots, dt\n");
+        return 2;
+    default:
+        break;
     }
 
     int s = socket(PF_CAN, SOCK_RAW, CAN_RAW);
@@ -103,8 +105,8 @@ int main(int argc, char **argv) {
     }
     /* kernel acceptance filter: standard data frames with the SYNC or our sensor ID only */
     struct can_filter flt[2] = {
-        {WMR_SYNC_FRAME_ID, CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_SFF_MASK},
-        {SENS_ID, CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_SFF_MASK},
+        {wmr_core_sync_id(), CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_SFF_MASK},
+        {wmr_core_sensor_id(), CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_SFF_MASK},
     };
     if (setsockopt(s, SOL_CAN_RAW, CAN_RAW_FILTER, flt, sizeof flt) < 0) {
         perror("wmr_node: CAN_RAW_FILTER");
@@ -122,24 +124,15 @@ int main(int argc, char **argv) {
     signal(SIGTERM, on_signal);
     signal(SIGINT, on_signal);
 
-    long syncs = 0, sensors = 0, commands = 0, rejected = 0, heartbeats = 0;
-    int64_t sync_step = -1, answered = -1, sens_step = -1;
-    double last_v = NAN, last_w = NAN;
-    double t_last = now_s(), t_hb = 0.0;
+    double t_last = now_s();
     const double t_start = t_last;
-    int started = 0;
 
     while (!stop_flag) {
+        WmrFrame out[2];
+        int n_out = wmr_core_tick(&core, now_ns(), out);
+        for (int i = 0; i < n_out; i++) send_frame(s, &core, &out[i]);
         double t = now_s();
-        if (!started && t - t_hb >= 0.1) {
-            uint8_t buf[64];
-            int n = wmr_frame_heartbeat(buf, (double)HB_READY, 0.0, 0.0);
-            if (n == HB_LEN && send_fd(s, HB_ID, buf, n) == 0) heartbeats++;
-            n = wmr_frame_hello(buf, 1.0, (double)n_robots, dt_s, (uint64_t)scenario_hash);
-            if (n == HELLO_LEN) send_fd(s, HELLO_ID, buf, n);
-            t_hb = t;
-        }
-        if (t - (started ? t_last : t_start) > idle_s) break;
+        if (t - (core.started ? t_last : t_start) > idle_s) break;
         struct pollfd p = {s, POLLIN, 0};
         int r = poll(&p, 1, 50);
         if (r < 0) { if (errno == EINTR) continue; perror("wmr_node: poll"); return 1; }
@@ -147,43 +140,22 @@ int main(int argc, char **argv) {
         struct canfd_frame f;
         ssize_t nb = read(s, &f, sizeof f);
         if (nb < 0) { if (errno == EINTR) continue; perror("wmr_node: read"); return 1; }
-        if (nb != CANFD_MTU || (f.can_id & (CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG))) {
-            rejected++; /* classic CAN frame (every message of the DBC is CAN FD), or not a data frame */
-            continue;
-        }
-        uint32_t id = f.can_id & CAN_SFF_MASK;
-        if (id == WMR_SYNC_FRAME_ID) {
-            double step;
-            if (wmr_read_sync(f.data, f.len, &step) != 0) { rejected++; continue; }
-            sync_step = (int64_t)step;
-            syncs++;
-            started = 1;
-            t_last = now_s();
-        } else if (id == SENS_ID) {
-            double y[10];
-            if (wmr_read_sensor(f.data, f.len, y) != 0) { rejected++; continue; }
-            sens_step = (int64_t)y[9];
-            last_v = y[3];
-            last_w = y[4];
-            sensors++;
-        } else {
-            rejected++;
-            continue;
-        }
-        if (sync_step >= 0 && sens_step == sync_step && answered != sync_step) {
-            uint8_t buf[64];
-            int n = wmr_frame_command(buf, u_r, u_l, (double)sync_step);
-            if (n == CMD_LEN && send_fd(s, CMD_ID, buf, n) == 0) commands++;
-            answered = sync_step;
-        }
+        if (f.can_id & CAN_ERR_FLAG) continue; /* not a frame (error frames are not asked for) */
+        /* nb == CAN_MTU: a classic CAN frame (every message of the DBC is CAN FD): rejected */
+        int ext = (f.can_id & CAN_EFF_FLAG) != 0, rtr = (f.can_id & CAN_RTR_FLAG) != 0;
+        uint32_t id = f.can_id & (ext ? CAN_EFF_MASK : CAN_SFF_MASK);
+        int verdict = wmr_core_receive(&core, id, ext, rtr, nb == CANFD_MTU, f.data, f.len, out, &n_out);
+        if (verdict == WMR_RX_SYNC) t_last = now_s();
+        if (n_out) send_frame(s, &core, &out[0]);
     }
     close(s);
     char v[32] = "null", w[32] = "null";
-    if (!isnan(last_v)) snprintf(v, sizeof v, "%.9g", last_v);
-    if (!isnan(last_w)) snprintf(w, sizeof w, "%.9g", last_w);
+    if (!isnan(core.last_v)) snprintf(v, sizeof v, "%.9g", core.last_v);
+    if (!isnan(core.last_w)) snprintf(w, sizeof w, "%.9g", core.last_w);
     printf("{\"robot_index\": %d, \"syncs\": %ld, \"sensors\": %ld, \"commands\": %ld, \"rejected\": %ld, "
            "\"heartbeats\": %ld, \"last_step\": %lld, \"v\": %s, \"omega\": %s}\n",
-           INDEX(WMR_ROBOT), syncs, sensors, commands, rejected, heartbeats, (long long)sync_step, v, w);
+           wmr_core_robot_index(), core.syncs, core.sensors, core.commands, core.rejected, core.heartbeats,
+           (long long)core.sync_step, v, w);
     fflush(stdout);
     return 0;
 }

@@ -193,6 +193,16 @@ fmi3Status model_get_int64(Instance *in, fmi3ValueReference vr, fmi3Int64 *v) {
 fmi3Status model_set_int64(Instance *in, fmi3ValueReference vr, fmi3Int64 v) {
     (void)in; (void)vr; (void)v; return fmi3Error;
 }
+fmi3Status model_get_uint64(Instance *in, fmi3ValueReference vr, fmi3UInt64 *v) {
+    (void)v;
+    fmu_log(in, fmi3Error, "logStatusError", "fmi3GetUInt64: no such variable (vr %u)", vr);
+    return fmi3Error;
+}
+fmi3Status model_set_uint64(Instance *in, fmi3ValueReference vr, fmi3UInt64 v) {
+    (void)v;
+    fmu_log(in, fmi3Error, "logStatusError", "fmi3SetUInt64: no such variable (vr %u)", vr);
+    return fmi3Error;
+}
 fmi3Status model_get_boolean(Instance *in, fmi3ValueReference vr, fmi3Boolean *v) {
     (void)in; (void)vr; (void)v; return fmi3Error;
 }

@@ -4,8 +4,8 @@
  * It keeps the state machine of FMI 3.0 CS with event mode (a call in the wrong state returns
  * fmi3Error with a logger message naming the function and the state), checks pointers and array
  * sizes, and forwards each variable to the model. Functions these FMUs do not provide (Model
- * Exchange, Scheduled Execution, FMU states, derivatives, the types Float32, Int8..UInt64 except
- * Int64, String) return fmi3Error with a message, except for empty arrays (nothing to do).
+ * Exchange, Scheduled Execution, FMU states, derivatives, the types Float32, Int8..UInt32,
+ * String) return fmi3Error with a message, except for empty arrays (nothing to do).
  *
  * Only the fmi3 symbols are exported (compiled with -fvisibility=hidden; fmi3Functions.h marks
  * them); FMI3_FUNCTION_PREFIX may be defined by an importer that links the sources statically.
@@ -220,6 +220,8 @@ GETTER(fmi3Float64, fmi3GetFloat64, model_get_float64)
 SETTER(fmi3Float64, fmi3SetFloat64, model_set_float64)
 GETTER(fmi3Int64, fmi3GetInt64, model_get_int64)
 SETTER(fmi3Int64, fmi3SetInt64, model_set_int64)
+GETTER(fmi3UInt64, fmi3GetUInt64, model_get_uint64)
+SETTER(fmi3UInt64, fmi3SetUInt64, model_set_uint64)
 GETTER(fmi3Boolean, fmi3GetBoolean, model_get_boolean)
 SETTER(fmi3Boolean, fmi3SetBoolean, model_set_boolean)
 
@@ -245,7 +247,6 @@ UNUSED_GETTER(fmi3Int16, fmi3GetInt16)
 UNUSED_GETTER(fmi3UInt16, fmi3GetUInt16)
 UNUSED_GETTER(fmi3Int32, fmi3GetInt32)
 UNUSED_GETTER(fmi3UInt32, fmi3GetUInt32)
-UNUSED_GETTER(fmi3UInt64, fmi3GetUInt64)
 UNUSED_GETTER(fmi3String, fmi3GetString)
 UNUSED_SETTER(fmi3Float32, fmi3SetFloat32)
 UNUSED_SETTER(fmi3Int8, fmi3SetInt8)
@@ -254,7 +255,6 @@ UNUSED_SETTER(fmi3Int16, fmi3SetInt16)
 UNUSED_SETTER(fmi3UInt16, fmi3SetUInt16)
 UNUSED_SETTER(fmi3Int32, fmi3SetInt32)
 UNUSED_SETTER(fmi3UInt32, fmi3SetUInt32)
-UNUSED_SETTER(fmi3UInt64, fmi3SetUInt64)
 UNUSED_SETTER(fmi3String, fmi3SetString)
 
 fmi3Status fmi3GetBinary(fmi3Instance instance, const fmi3ValueReference valueReferences[], size_t nValueReferences,

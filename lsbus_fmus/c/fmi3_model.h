@@ -4,7 +4,7 @@
  * example Network FMU). A model handles its own value references; the layer checks states and
  * pointers and loops over the arrays.
  *
- * Variable types used by these FMUs: Float64, Int64, Boolean, Binary, Clock. Time is the
+ * Variable types used by these FMUs: Float64, Int64, UInt64, Boolean, Binary, Clock. Time is the
  * importer's double; models keep integer nanoseconds (fmu_ns()).
  */
 #ifndef FMI3_MODEL_H
@@ -48,6 +48,8 @@ fmi3Status model_get_float64(Instance *in, fmi3ValueReference vr, fmi3Float64 *v
 fmi3Status model_set_float64(Instance *in, fmi3ValueReference vr, fmi3Float64 v);
 fmi3Status model_get_int64(Instance *in, fmi3ValueReference vr, fmi3Int64 *v);
 fmi3Status model_set_int64(Instance *in, fmi3ValueReference vr, fmi3Int64 v);
+fmi3Status model_get_uint64(Instance *in, fmi3ValueReference vr, fmi3UInt64 *v);
+fmi3Status model_set_uint64(Instance *in, fmi3ValueReference vr, fmi3UInt64 v);
 fmi3Status model_get_boolean(Instance *in, fmi3ValueReference vr, fmi3Boolean *v);
 fmi3Status model_set_boolean(Instance *in, fmi3ValueReference vr, fmi3Boolean v);
 fmi3Status model_get_binary(Instance *in, fmi3ValueReference vr, const uint8_t **v, size_t *n);
