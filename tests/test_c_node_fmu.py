@@ -24,6 +24,7 @@ import pytest
 
 from wmr_cosim.bus.catalog import Catalog
 from wmr_cosim.lsbus_fmus.build import DEFAULT_BUILD_DIR, NodeFrame, build_bus, build_node
+from wmr_cosim.lsbus_fmus.c_node import C_NODE_VR, CNodeBuildError, build_c_node_fmu
 from wmr_cosim.lsbus_fmus.master import LsBusSystem, records
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,7 +46,7 @@ SYNC, SENS, CMD, HB, HELLO = (CAT.frame_id("sync"), CAT.frame_id("sensor", K), C
 @pytest.fixture(scope="module")
 def fmus():
     d = DEFAULT_BUILD_DIR / "c_node"  # rebuilt only when an input changes
-    return {"node": cb.build_fmu(d, ROBOT), "bus": build_bus(d, 2, "triggered"), "dir": d}
+    return {"node": build_c_node_fmu(d, ROBOT), "bus": build_bus(d, 2, "triggered"), "dir": d}
 
 
 def _sensor(k: int) -> list[float]:
@@ -115,7 +116,7 @@ def test_the_fmu_validates(fmus):
     md = read_model_description(str(fmus["node"]))
     assert md.coSimulation.modelIdentifier == "WMRCNode" and md.coSimulation.hasEventMode
     v = {x.name: x for x in md.modelVariables}
-    assert {n: v[n].valueReference for n in cb.FMU_VR} == cb.FMU_VR
+    assert {n: v[n].valueReference for n in cb.FMU_VR} == cb.FMU_VR == C_NODE_VR
     assert v["scenario_digest"].type == "UInt64" and v["CanChannel.Tx_Clock"].causality == "output"
     with zipfile.ZipFile(fmus["node"]) as z:
         names = set(z.namelist())
@@ -239,3 +240,5 @@ def test_the_cli_builds_it_and_rebuilds_only_when_a_source_changes(fmus, tmp_pat
     assert cb.build_fmu(d, 2).with_name(a.name + ".json").read_text() == stamp  # the same sources: kept
     (copy / "wmr_core.c").write_text((copy / "wmr_core.c").read_text() + "/* changed */\n")
     assert cb.build_fmu(d, 2).with_name(a.name + ".json").read_text() != stamp
+    with pytest.raises(CNodeBuildError, match="has no message .*HELLO_40.* for robot 41"):
+        build_c_node_fmu(d, 41)
