@@ -228,17 +228,31 @@ def test_the_program_and_the_fmu_share_one_core(fmus, tmp_path):
 
 def test_the_cli_builds_it_and_rebuilds_only_when_a_source_changes(fmus, tmp_path, monkeypatch, capsys):
     first = fmus["node"].stat().st_mtime_ns
-    assert cb.build_fmu(fmus["dir"], ROBOT) == fmus["node"] and fmus["node"].stat().st_mtime_ns == first
-    copy = tmp_path / "c_node"
+    assert cb.main(["--fmu", "--robot", str(ROBOT), "--out", str(fmus["dir"])]) == 0  # validated, else exit 1
+    assert capsys.readouterr().out.strip() == str(fmus["node"])
+    assert fmus["node"].stat().st_mtime_ns == first  # nothing changed: not rebuilt
+    copy, d = tmp_path / "c_node", tmp_path / "out"
     shutil.copytree(ROOT / "examples" / "c_node", copy)
-    d = tmp_path / "out"
-    assert cb.main(["--fmu", "--robot", "2", "--out", str(d)]) == 0  # validated by fmpy, else exit 1
-    a = d / "WMRCNode2.fmu"
-    assert capsys.readouterr().out.strip() == str(a.resolve())
-    stamp = a.with_name(a.name + ".json").read_text()
+    d.mkdir()
+    stamp = fmus["node"].with_name(fmus["node"].name + ".json")
+    for p in (fmus["node"], stamp):
+        shutil.copy2(p, d / p.name)
     monkeypatch.setattr(cb, "HERE", copy)
-    assert cb.build_fmu(d, 2).with_name(a.name + ".json").read_text() == stamp  # the same sources: kept
+    a = cb.build_fmu(d, ROBOT)
+    assert a.stat().st_mtime_ns == first and (d / stamp.name).read_text() == stamp.read_text()  # the same inputs
     (copy / "wmr_core.c").write_text((copy / "wmr_core.c").read_text() + "/* changed */\n")
-    assert cb.build_fmu(d, 2).with_name(a.name + ".json").read_text() != stamp
+    assert cb.build_fmu(d, ROBOT) == a and (d / stamp.name).read_text() != stamp.read_text()  # a source changed
     with pytest.raises(CNodeBuildError, match="has no message .*HELLO_40.* for robot 41"):
         build_c_node_fmu(d, 41)
+
+
+@pytest.mark.skipif(shutil.which("cmake") is None, reason="cmake not installed")
+def test_it_is_a_source_code_fmu_fmpys_builder_compiles(fmus, tmp_path):
+    from fmpy import extract
+    from fmpy.build import build_platform_binary
+
+    u = tmp_path / "u"
+    extract(str(fmus["node"]), str(u))
+    shutil.rmtree(u / "binaries")
+    build_platform_binary(str(u.resolve()))  # from sources/buildDescription.xml alone
+    assert [p.name for p in (u / "binaries").rglob("*.so")] == ["WMRCNode.so"]

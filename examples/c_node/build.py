@@ -31,6 +31,7 @@ holds its bytes to the Python codecs'.
 from __future__ import annotations
 
 import argparse
+import functools
 import re
 import shutil
 import subprocess
@@ -60,6 +61,14 @@ def rounding_encoders(source: str, n_integer_signals: int) -> str:
     return out
 
 
+@functools.lru_cache(maxsize=4)
+def _load_dbc(path: str, mtime_ns: int, size: int):
+    """The whole DBC, loaded once per process and version of the file (a few seconds for ~1 MB)."""
+    import cantools
+
+    return cantools.database.load_file(path, strict=True)
+
+
 def undated(text: str) -> str:
     """The generated C without the generator's time stamp (its first lines name the date): the
     same DBC gives the same files, and the FMU is not rebuilt for a new date."""
@@ -69,16 +78,17 @@ def undated(text: str) -> str:
 def generate(robot: int, dbc: Path = DBC) -> dict[str, str]:
     """The node's generated C for one robot: {file name: text} of wmr.dbc (the subset), wmr.h,
     wmr.c (encoders rounding half to even) and wmr_robot.h (#define WMR_ROBOT NN)."""
-    import cantools
+    from cantools.database.can import Database
 
     if not isinstance(robot, int) or robot < 1:
         raise SystemExit(f"build.py: robot {robot!r}: a robot number, 1-based")
-    db = cantools.database.load_file(str(dbc), strict=True)
+    st = Path(dbc).stat()
+    full = _load_dbc(str(Path(dbc).resolve()), st.st_mtime_ns, st.st_size)
     keep = set(messages_for(robot))
-    missing = keep - {m.name for m in db.messages}
+    missing = keep - {m.name for m in full.messages}
     if missing:
         raise SystemExit(f"build.py: {dbc} has no message {', '.join(sorted(missing))} for robot {robot}")
-    db.messages[:] = [m for m in db.messages if m.name in keep]
+    db = Database([m for m in full.messages if m.name in keep], full.nodes, full.buses, full.version, full.dbc)
     from cantools.database.can.c_source import generate as generate_c
 
     header, source, _, _ = generate_c(db, "wmr", "wmr.h", "wmr.c", "wmr_fuzzer.c", use_round=True)
