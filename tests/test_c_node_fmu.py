@@ -256,3 +256,17 @@ def test_it_is_a_source_code_fmu_fmpys_builder_compiles(fmus, tmp_path):
     shutil.rmtree(u / "binaries")
     build_platform_binary(str(u.resolve()))  # from sources/buildDescription.xml alone
     assert [p.name for p in (u / "binaries").rglob("*.so")] == ["WMRCNode.so"]
+
+
+def test_the_parameters_of_a_scenario_are_what_the_handshake_command_prints(capsys):
+    import json
+
+    from wmr_cosim.cosim.cli import main
+    from wmr_cosim.cosim.scenario import load_scenario
+    from wmr_cosim.lsbus_fmus.c_node import c_node_parameters
+
+    path = ROOT / "scenarios" / "ring-32-local.toml"
+    assert main(["handshake", "--json", str(path)]) == 0
+    hs = json.loads(capsys.readouterr().out)
+    assert c_node_parameters(load_scenario(path), 8.0, 4.0) == {
+        "u_R": 8.0, "u_L": 4.0, "n_robots": hs["robots"], "dt": hs["dt_s"], "scenario_digest": int(hs["digest"], 16)}
