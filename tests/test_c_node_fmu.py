@@ -270,3 +270,50 @@ def test_the_parameters_of_a_scenario_are_what_the_handshake_command_prints(caps
     hs = json.loads(capsys.readouterr().out)
     assert c_node_parameters(load_scenario(path), 8.0, 4.0) == {
         "u_R": 8.0, "u_L": 4.0, "n_robots": hs["robots"], "dt": hs["dt_s"], "scenario_digest": int(hs["digest"], 16)}
+
+
+def test_a_seeded_flood_is_rejected_exactly_where_the_socketcan_filter_passes_it(fmus):
+    """The rule of tests/test_socketcan.py for the program: of frames no node may use, those that
+    are standard data frames with the SYNC or SENS_02 ID are counted as rejected, the rest never
+    reach it. The flood goes out between two valid steps, so the commands must still come."""
+    import random
+
+    import cantools
+
+    rng = random.Random(25)
+    db = cantools.database.load_file(str(cb.DBC))
+    length = {m.frame_id: m.length for m in db.messages}
+    known = sorted({SYNC, SENS, CAT.frame_id("sensor", 0), CAT.frame_id("command", K), HB})
+    fd_lengths = [0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64]
+    flood = []
+    for i in range(60):
+        kind, t = i % 5, T0 + 1_000_000 + 10_000 * i
+        fid = rng.choice(known)
+        if kind == 0:  # unknown ID
+            fid = rng.choice([x for x in range(0x800) if x not in length])
+            flood.append(NodeFrame(t, fid, bytes(rng.randrange(256) for _ in range(rng.choice(fd_lengths)))))
+        elif kind == 1:  # catalog ID, another length
+            n = rng.choice([x for x in fd_lengths if x != length[fid]])
+            flood.append(NodeFrame(t, fid, bytes(n)))
+        elif kind == 2:  # classic CAN
+            flood.append(NodeFrame(t, fid, bytes(rng.randrange(9)), fd=False))
+        elif kind == 3:  # extended ID with a catalog number
+            flood.append(NodeFrame(t, fid, bytes(length[fid]), ext=True))
+        else:  # remote
+            flood.append(NodeFrame(t, fid, b"", fd=False, rtr=True))
+    to_c = [f for f in flood if not f.ext and not f.rtr and f.id in (SYNC, SENS)]
+    assert len(to_c) >= 5
+    cat = Catalog()
+    assert all(cat.decode(__import__("can").Message(arbitration_id=f.id, data=f.data, is_fd=f.fd)) is None
+               for f in to_c)
+    steps = [NodeFrame(T0 + k * 2_000_000, i, d) for k in (0, 1) for i, d in
+             ((SYNC, bytes(CAT.encode_sync(k).data)), (SENS, bytes(CAT.encode_sensor(K, k, _sensor(k)).data)))]
+    plant = build_node(fmus["dir"], "flood", steps + flood)
+    s = LsBusSystem([("bus", fmus["bus"]), ("c", fmus["node"]), ("plant", plant)],
+                    [("c", "CanChannel", "bus", "Node1"), ("plant", "CanChannel", "bus", "Node2")], 100_000,
+                    params={"c": PARAMS}, logging_on=False)
+    try:
+        s.run(T0 + 25_000_000)  # the flood keeps the wire busy for a few ms: the second step waits for it
+        assert [s.get("c", n) for n in ("Rejected", "Syncs", "Sensors", "Commands")] == [len(to_c), 2, 2, 2]
+    finally:
+        s.close()
