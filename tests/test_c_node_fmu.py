@@ -189,8 +189,8 @@ def test_two_runs_and_the_link_order_give_the_same_frames(fmus, run):
 def test_parameters_outside_the_dbc_are_one_line_errors(fmus):
     for params, words in (({**PARAMS, "u_R": 70.0}, "u_R = 70, u_L = -4.25: outside the DBC range of CMD u_R, u_L"),
                           ({**PARAMS, "n_robots": 300}, "n_robots = 300, dt = 0.002: outside the DBC range of HELLO")):
-        plant = build_node(fmus["dir"], "plant", [])
-        s = LsBusSystem([("c", fmus["node"]), ("plant", plant)], [("c", "CanChannel", "plant", "CanChannel")],
+        idle = build_node(fmus["dir"], "idle", [])  # its own name: "plant" stays built with its schedule
+        s = LsBusSystem([("c", fmus["node"]), ("plant", idle)], [("c", "CanChannel", "plant", "CanChannel")],
                         100_000, params={"c": params})
         try:
             with pytest.raises(Exception):
