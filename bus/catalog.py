@@ -59,6 +59,7 @@ from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import can
 import cantools
+from . import dbccache
 from .frames import fd_message
 
 DBC_PATH = Path(__file__).with_name("wmr.dbc")
@@ -341,12 +342,18 @@ def _weight_layout(msg) -> WeightLayout:
 
 
 @lru_cache(maxsize=8)
+def _database(path: str):
+    """The whole cantools Database of a DBC (attribute definitions, nodes): parsed when asked for."""
+    return cantools.database.load_file(path, strict=True)
+
+
+@lru_cache(maxsize=8)
 def _load(path: str):
-    db = cantools.database.load_file(path, strict=True)
+    msgs = dbccache.messages(path, strict=True)
     layouts: dict[int, _Layout] = {}
     by_kind: dict[str, dict[int | None, _Layout]] = {k: {} for k in KINDS}
     wlayout = None
-    for m in db.messages:
+    for m in msgs:
         prefix, _, num = m.name.partition("_")
         kind = _PREFIX.get(prefix)
         if kind is None or m.is_extended_frame:
@@ -366,7 +373,7 @@ def _load(path: str):
         lay = _Layout(m.name, m.frame_id, kind, robot, m.length, codec, m)
         layouts[m.frame_id] = lay
         by_kind[kind][robot] = lay
-    return db, layouts, by_kind, wlayout
+    return layouts, by_kind, wlayout
 
 
 class Catalog:
@@ -374,7 +381,7 @@ class Catalog:
 
     def __init__(self, path: str | Path | None = None, *, brs: bool = True, secured: bool = False) -> None:
         self.path = Path(path) if path is not None else (SECURED_DBC_PATH if secured else DBC_PATH)
-        self.db, self._by_id, by_kind, self.weight_layout = _load(str(self.path.resolve()))
+        self._by_id, by_kind, self.weight_layout = _load(str(self.path.resolve()))
         self.brs = bool(brs)
         self.rejects = RejectCounter()
         self._sync = by_kind["sync"].get(None)
@@ -415,6 +422,12 @@ class Catalog:
 
     def kind_map(self) -> dict[int, str]:
         return {fid: kind for fid, (kind, _) in self._kind_of.items()}
+
+    @property
+    def db(self):
+        """The DBC as a cantools Database (parsed on first use; the catalog itself is built from
+        the same DBC's messages through `bus.dbccache`)."""
+        return _database(str(self.path.resolve()))
 
     def message(self, kind: str, robot: int | None = None):
         """The cantools Message of a frame (for the reference codec and tests)."""
