@@ -2,12 +2,12 @@
 from __future__ import annotations
 
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pytest
+import rerun as rr
 from rerun.chunk import RrdReader
 
 from wmr_cosim.cosim.records.recorder import robot_colors, write_rrd
@@ -259,16 +259,28 @@ def test_empty_trace_is_refused(tmp_path):
     assert not (tmp_path / "x.rrd").exists()
 
 
-def test_write_3_robots_50k_samples_by_columns(tmp_path):
+def test_write_3_robots_50k_samples_by_columns(tmp_path, monkeypatch):
     """3.5 M scalars, column logging: every sample of a series comes back, in time order, when the
-    row bound allows them all. The write time (0.4-0.55 s measured on a loaded 2-core machine) is
-    printed by `benchmarks/bench_recorder.py --test-size`; the bound here only catches per-sample
-    logging (minutes), 18x above the loaded figure."""
+    row bound allows them all; and the number of calls into Rerun does not grow with the number of
+    samples (per-sample logging would take minutes). The write time (0.4-0.55 s on a loaded 2-core
+    machine) is printed by `benchmarks/bench_recorder.py --test-size`, not asserted."""
+    calls = {"n": 0}
+    for name in ("log", "send_columns"):
+        orig = getattr(rr.RecordingStream, name)
+
+        def counted(self, *a, _orig=orig, **k):
+            calls["n"] += 1
+            return _orig(self, *a, **k)
+        monkeypatch.setattr(rr.RecordingStream, name, counted)
+    per_size = {}
+    for n in (5_000, 50_000):
+        tr = synthetic_trace(3, n, n_weights=64, n_snap=50)
+        calls["n"] = 0
+        write_rrd(tr, tmp_path / f"big{n}.rrd", max_rows=50_000)
+        per_size[n] = calls["n"]
+    assert per_size[50_000] == per_size[5_000] > 0, per_size
     tr = synthetic_trace(3, 50_000, n_weights=64, n_snap=50)
-    t0 = time.perf_counter()
     write_rrd(tr, tmp_path / "big0.rrd", max_rows=50_000)
-    wall = time.perf_counter() - t0
-    assert wall < 10.0, f"write_rrd took {wall:.2f} s"
     t_ns, vals = read_series(tmp_path / "big0.rrd", "/robot3/z/z2")
     assert len(vals) == 50_000
     np.testing.assert_array_equal(np.asarray(vals)[:, 0], tr.z[2, :50_000, 1])
