@@ -279,8 +279,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
     elif args.rt:
         raise UserError("--rt: real-time levers need --realtime")
     else:
+        knowledge = None
+        if sc.run.learning == "static":  # a bad knowledge file is one line before numba is imported
+            from wmr_cosim.controller.knowledge import load_knowledge
+            knowledge = load_knowledge(sc.run.knowledge, expect_grid=sc.controller.rbf, expect_robots=sc.n_robots)
         from .run import run_scenario
-        m = run_scenario(sc, Path(args.out), progress=not args.quiet, checkpoint_every=args.checkpoint_every)
+        m = run_scenario(sc, Path(args.out), progress=not args.quiet, checkpoint_every=args.checkpoint_every,
+                         knowledge=knowledge)
     print(f"{args.out}: {sc.run.name}, {sc.run.duration:g} s")
     print(_summary(m))
     return 1 if m.get("failures") else 0
