@@ -14,6 +14,11 @@ Decode a candump log with the catalog::
 
     python -m cantools decode bus/wmr.dbc < run/bus.log
     zcat run/bus.log.gz | python -m cantools decode bus/wmr.dbc
+    zcat run/bus.log.gz | log2asc vcan0 > bus.asc      # can-utils
+
+Time base (`bus.logtime`): writers take an ``epoch`` (whole seconds of Unix time) and stamp
+``epoch + msg.timestamp``; a lockstep run logs with `LOG_EPOCH` (2000-01-01 UTC) and records it
+in its manifest, real-time runs stamp Unix time with epoch 0.
 """
 from __future__ import annotations
 
@@ -27,6 +32,8 @@ from pathlib import Path
 import can
 from can.io.canutils import CAN_ERR_BUSERROR, CAN_ERR_FLAG, CANFD_BRS, CANFD_ESI
 from wmr_cosim.errors import UserError
+
+from .logtime import LOG_EPOCH, check_epoch, stamp_text
 
 SUFFIXES = (".log", ".log.gz", ".asc", ".blf", ".mf4")
 APPENDABLE = (".log", ".log.gz")  # formats a resumed checkpoint truncates and appends to (CandumpWriter)
@@ -66,7 +73,7 @@ def log_channel(bus_url: str | None) -> str:
 
 
 def open_logger(path: str | Path, channel: str = DEFAULT_CHANNEL, *, append: bool = False,
-                python_can: bool = False, write_frames: int = 0) -> can.Listener:
+                python_can: bool = False, write_frames: int = 0, epoch: int = 0) -> can.Listener:
     """A python-can log writer chosen by suffix (.log candump, .log.gz, .asc, .blf, .mf4).
 
     ``channel`` is the interface name written into candump lines (``cantools decode``
@@ -76,24 +83,49 @@ def open_logger(path: str | Path, channel: str = DEFAULT_CHANNEL, *, append: boo
     candump logs through python-can's ``CanutilsLogWriter`` (one write per frame; the reference
     the tests hold `CandumpWriter` to). ``write_frames``: frames per write of a candump log
     (default `WRITE_FRAMES`; the real-time plant side writes smaller blocks, so that no single
-    write, compression included, takes a step's slack).
+    write, compression included, takes a step's slack). ``epoch`` (`bus.logtime`): the messages
+    are stamped in seconds after this Unix time (a lockstep run: `LOG_EPOCH`); the log holds
+    ``epoch + timestamp`` (candump: added in decimal; ASC/BLF: as python-can writes the sum; MF4:
+    the epoch is the start time and the time axis is the messages' own stamps).
     """
     suffix = check_log_name(str(path))
+    epoch = check_epoch(epoch)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     if python_can and suffix in APPENDABLE:  # python-can's own writer: the reference of CandumpWriter
         if suffix == ".log":
-            return can.CanutilsLogWriter(str(path), channel=channel, append=append)
-        return can.CanutilsLogWriter(gzip.open(path, "at" if append else "wt"), channel=channel)
+            w = can.CanutilsLogWriter(str(path), channel=channel, append=append)
+        else:
+            w = can.CanutilsLogWriter(gzip.open(path, "at" if append else "wt"), channel=channel)
+        return _Shifted(w, epoch) if epoch else w
     if suffix == ".log":
-        return CandumpWriter(path, channel, append=append, write_frames=write_frames or WRITE_FRAMES)
+        return CandumpWriter(path, channel, append=append, write_frames=write_frames or WRITE_FRAMES, epoch=epoch)
     if suffix == ".log.gz":
         return CandumpWriter(path, channel, append=append, compresslevel=GZIP_LEVEL,
-                             write_frames=write_frames or WRITE_FRAMES)
+                             write_frames=write_frames or WRITE_FRAMES, epoch=epoch)
     if append:
         raise ValueError(f"{Path(path).name}: only a candump .log or .log.gz can be appended to")
     if suffix == ".mf4":
-        return _mf4_writer(path, channel_number(channel))
-    return _OnChannel(can.Logger(str(path)), channel_number(channel))
+        return _mf4_writer(path, channel_number(channel), epoch=epoch)
+    w = _OnChannel(can.Logger(str(path)), channel_number(channel))
+    return _Shifted(w, epoch) if epoch else w
+
+
+class _Shifted(can.Listener):
+    """A writer fed messages stamped ``epoch`` seconds later (the float sum: python-can's writers)."""
+
+    def __init__(self, inner: can.Listener, epoch: int) -> None:
+        self.inner, self.epoch = inner, epoch
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.timestamp is not None:
+            msg.timestamp = msg.timestamp + self.epoch  # (the frame has been handled: only the log reads it)
+        self.inner.on_message_received(msg)
+
+    def stop(self) -> None:
+        self.inner.stop()
+
+    def __getattr__(self, name):  # file, last_timestamp, ... of the writer inside
+        return getattr(self.inner, name)
 
 
 def channel_number(channel: str | None) -> int:
@@ -158,6 +190,10 @@ class CandumpWriter(can.Listener):
     python-can's rule gave one log two interface names, its sent frames on ``vcan0`` and its
     received ones on the handle's name.
 
+    ``epoch`` (whole seconds, `bus.logtime`): the lines are stamped ``epoch + msg.timestamp``,
+    added in decimal (`stamp_text`); the first-time-stamp rule and ``last_timestamp`` stay in the
+    messages' own time base (a lockstep run's simulated seconds).
+
     ``compresslevel`` (``.log.gz``): every write is one complete gzip member (RFC 1952: mtime 0,
     no name, so equal frames give equal bytes). A gzip file may hold any number of members, and
     ``gzip``/``zcat``/python-can's reader read them as one stream; so the file always ends at a
@@ -166,7 +202,8 @@ class CandumpWriter(can.Listener):
     """
 
     def __init__(self, path: str | Path, channel: str = DEFAULT_CHANNEL, *, append: bool = False,
-                 compresslevel: int | None = None, write_frames: int = WRITE_FRAMES) -> None:
+                 compresslevel: int | None = None, write_frames: int = WRITE_FRAMES, epoch: int = 0) -> None:
+        self.epoch = check_epoch(epoch)
         self.raw = open(path, "ab" if append else "wb")  # noqa: SIM115 - closed by stop()
         self.write_frames = max(1, int(write_frames))
         self.channel = channel
@@ -190,10 +227,11 @@ class CandumpWriter(can.Listener):
         if pre is None:
             pre = self._prefix[key] = self._line_parts(msg)
         lines = self._lines
+        stamp = stamp_text(ts, self.epoch) if self.epoch else f"{ts:f}"
         if pre[1] is None:  # remote frame: no data
-            lines.append(f"({ts:f}){pre[0]}")
+            lines.append(f"({stamp}){pre[0]}")
         else:
-            lines.append(f"({ts:f}){pre[0]}{msg.data.hex().upper()}{pre[1]}")
+            lines.append(f"({stamp}){pre[0]}{msg.data.hex().upper()}{pre[1]}")
         if len(lines) >= self.write_frames:
             self.flush()
 
@@ -238,15 +276,18 @@ class CandumpWriter(can.Listener):
                 self.raw.close()
 
 
-def _mf4_writer(path: str | Path, bus_channel: int = 0) -> can.Listener:
+def _mf4_writer(path: str | Path, bus_channel: int = 0, epoch: int = 0) -> can.Listener:
     """python-can's MF4Writer with the DBC attached, on the messages' own time axis, batched.
 
     MF4Writer measures time from its creation on the wall clock; a lockstep run stamps frames
-    in simulated seconds from 0, which would come out negative. Here the file's time axis is
-    the time stamps as written (simulated seconds; the header's start time is then the epoch,
-    1970-01-01 UTC, so that readers which add it, python-can's MF4Reader, get them back), or,
-    for wall-clock stamps (real-time runs, after 2001), seconds since the first frame with the
-    header's start time at that frame. MF4Writer appends every frame to the MDF on its own (about 130 us a frame, more than the
+    in simulated seconds from 0, which would come out negative. Here, with an ``epoch`` (the
+    messages are seconds after it: a lockstep run's log, an export of a run that recorded its
+    epoch), the header's start time is the epoch and the time axis the stamps as given
+    (simulated seconds; readers that add the start time, python-can's MF4Reader, get epoch + t);
+    without one, the time axis is the time stamps as written (the header's start time is then
+    1970-01-01 UTC, so that readers which add it get them back), or, for stamps from
+    `LOG_EPOCH` on (wall-clock time of real-time runs, a lockstep log converted without its
+    epoch), seconds since the first frame with the header's start time at that frame. MF4Writer appends every frame to the MDF on its own (about 130 us a frame, more than the
     co-simulation step itself); here data frames are collected and appended in blocks of
     `MF4_BLOCK` rows, the same records in the same channel group.
     """
@@ -274,7 +315,11 @@ def _mf4_writer(path: str | Path, bus_channel: int = 0) -> can.Listener:
             if self._first:
                 self._first = False
                 ts0 = ts or 0.0
-                if ts0 > 1e9:
+                if epoch:
+                    self._mdf.header.start_time = datetime.fromtimestamp(epoch, timezone.utc)
+                    self._start_time = 0.0
+                    self.last_timestamp = ts0
+                elif ts0 >= LOG_EPOCH:
                     self._mdf.header.start_time = datetime.fromtimestamp(ts0, timezone.utc)
                     self._start_time = self.last_timestamp = ts0
                 else:  # simulated seconds: the header starts at t = 0 (the epoch), so readers add 0
@@ -354,25 +399,32 @@ def open_reader(path: str | Path):
 MAX_TIMESTAMP = 1e10  # s: |time stamp| of a frame any format holds (year 2286; BLF's SYSTEMTIME, MF4, ASC text)
 
 
-def convert_log(src: str | Path, dst: str | Path, channel: str = DEFAULT_CHANNEL) -> int:
+def convert_log(src: str | Path, dst: str | Path, channel: str = DEFAULT_CHANNEL, *, epoch: int = 0) -> int:
     """Write every frame of log `src` into a new log `dst` (formats by suffix); returns the count.
+
+    ``epoch`` (`bus.logtime`): the log's time base, a run's recorded ``log_epoch``; the stamps
+    stay the same absolute times (candump text: the same digits), and an MF4 `dst` starts at the
+    epoch with simulated seconds on its time axis.
 
     A damaged `src` (whatever its reader raises: a cut or bit-flipped gzip member or BLF
     container, an MF4 block that is no block) and a frame no format can hold (a time stamp that
     is not finite or beyond `MAX_TIMESTAMP`, anything the writer refuses) are a `LogError` (one
     line naming the file and the frame); OSError writing `dst` stays an OSError (a full disk)."""
-    check_log_name(str(src))
+    text_src = check_log_name(str(src)) in APPENDABLE
     suffix = check_log_name(str(dst))
     n = 0
     failed = True
     with _quiet_reader_finalizers():
-        writer = open_logger(dst, channel)
+        writer = open_logger(dst, channel, epoch=epoch)
         try:
             for msg in _frames_of(src):
                 ts = msg.timestamp
                 if ts is not None and not (math.isfinite(ts) and abs(ts) < MAX_TIMESTAMP):
                     raise LogError(f"{src}: frame {n + 1} has the time stamp {_short(ts)}, which no log format holds "
                                    f"(finite, |t| < {MAX_TIMESTAMP:g} s)")
+                if epoch and ts is not None:  # seconds after the epoch: the writer adds it back
+                    # (candump text holds microseconds: the float of the decimal difference, as `parse_stamp`)
+                    msg.timestamp = round((ts - epoch) * 1e6) / 1e6 if text_src else ts - epoch
                 if not isinstance(msg.channel, str):
                     msg.channel = None  # MF4/BLF bus numbers: candump lines get `channel`
                 try:

@@ -1,6 +1,6 @@
 """The CAN log writer thread of the compiled step: frame buffers in, log files out.
 
-    w = LogWriter(path, channel="vcan0", append=False)
+    w = LogWriter(path, channel="vcan0", append=False, epoch=0)
     w.submit(F)            # after a chunk: frames [0, F.n[0]) are copied; returns at once
     w.flush()              # checkpoints: returns when everything submitted is written to the file
     w.stop()               # the rest, and the file closed
@@ -10,7 +10,8 @@ at once and never waits for the disk; the pool grows while the disk lags) and qu
 thread formats candump ``.log`` / ``.log.gz`` with the compiled formatter
 (`bus.compiled.candump.candump_lines`, nogil, so it overlaps the next chunk), compresses with
 ``gzip.compress(..., mtime=0)`` and writes: exactly the bytes, and for ``.log.gz`` exactly the
-gzip members, of `bus.log.CandumpWriter` fed the same frames as `can.Message`s (``to_messages``)
+gzip members, of `bus.log.CandumpWriter` (the same ``epoch``: the lines are stamped
+``epoch + t``, `bus.logtime`) fed the same frames as `can.Message`s (``to_messages``)
 with ``flush()`` at the same points: one member per `WRITE_FRAMES` (4096) frames counted since the
 last member, and one at every ``flush()``/``stop()`` that has frames pending. ``.asc``, ``.blf``
 and ``.mf4`` go through `bus.log.open_logger`'s python-can/asammdf writers, fed with
@@ -37,6 +38,7 @@ from wmr_cosim.errors import StorageError
 from .compiled.candump import candump_lines, channel_bytes, line_max
 from .compiled.frames import Frames, make_frames, to_messages
 from .log import DEFAULT_CHANNEL, GZIP_LEVEL, WRITE_FRAMES, check_log_name, open_logger
+from .logtime import check_epoch
 
 __all__ = ["LogWriter"]
 
@@ -47,8 +49,10 @@ POOL_FRAMES = 256  # the smallest pooled copy buffer (a larger submission gets t
 class _Candump:
     """candump text into a file, one write (a gzip member for .log.gz) per block of frames."""
 
-    def __init__(self, path: Path, channel: str, append: bool, level: int | None, write_frames: int):
+    def __init__(self, path: Path, channel: str, append: bool, level: int | None, write_frames: int,
+                 epoch: int = 0):
         self.raw = open(path, "ab" if append else "wb")  # noqa: SIM115 - closed by close()
+        self.epoch = epoch
         self.level = level
         self.write_frames = max(1, int(write_frames))
         self.chan = channel_bytes(channel)
@@ -62,7 +66,8 @@ class _Candump:
         i = 0
         while i < n:
             k = min(n - i, self.write_frames - self.pending)
-            self.pos, j = candump_lines(B, i, i + k, self.chan, self.first, self.out, self.pos)
+            self.pos, j = candump_lines(B, i, i + k, self.chan, self.first, self.out, self.pos,
+                                        self.epoch)
             assert j == i + k  # (out holds write_frames longest lines)
             self.pending += k
             i += k
@@ -101,8 +106,8 @@ class _Candump:
 class _Listener:
     """A python-can / asammdf writer of `open_logger` (.asc, .blf, .mf4) fed with to_messages."""
 
-    def __init__(self, path: Path, channel: str):
-        self.inner = open_logger(path, channel)
+    def __init__(self, path: Path, channel: str, epoch: int = 0):
+        self.inner = open_logger(path, channel, epoch=epoch)
         self.frames = 0
         self.first = np.full(1, np.nan)
 
@@ -146,18 +151,19 @@ class LogWriter:
     """A CAN log written by a thread from frame buffers (module docstring)."""
 
     def __init__(self, path: str | Path, channel: str = DEFAULT_CHANNEL, *, append: bool = False,
-                 write_frames: int = WRITE_FRAMES) -> None:
+                 write_frames: int = WRITE_FRAMES, epoch: int = 0) -> None:
         self.path = Path(path)
         suffix = check_log_name(str(path))
+        self.epoch = check_epoch(epoch)
         if append and suffix not in (".log", ".log.gz"):
             raise ValueError(f"{self.path.name}: only a candump .log or .log.gz can be appended to")
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             if suffix in (".log", ".log.gz"):
                 level = GZIP_LEVEL if suffix == ".log.gz" else None
-                self._sink = _Candump(self.path, channel, append, level, write_frames)
+                self._sink = _Candump(self.path, channel, append, level, write_frames, self.epoch)
             else:
-                self._sink = _Listener(self.path, channel)
+                self._sink = _Listener(self.path, channel, self.epoch)
         except OSError as exc:
             raise StorageError(self._message(exc)) from None
         self.channel = channel

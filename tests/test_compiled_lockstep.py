@@ -25,6 +25,7 @@ from cantools.logreader import Parser
 from oracles.engine import Cosimulation as Oracle
 from wmr_cosim.bus.catalog import DBC_PATH
 from wmr_cosim.bus.log import WRITE_FRAMES, CandumpWriter, open_reader
+from wmr_cosim.bus.logtime import LOG_EPOCH
 from wmr_cosim.bus.topology import log_names
 from wmr_cosim.controller import save_knowledge
 from wmr_cosim.cosim.run import fit_window, knowledge_of
@@ -35,6 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SCEN = ROOT / "scenarios"
 COOP = SCEN / "paper-cooperative.toml"
 KEY_HEX = "00112233445566778899aabbccddeeff0123456789abcdeffedcba9876543210"
+EPOCH_US = LOG_EPOCH * 10**6  # the logs' stamps are epoch + t (bus.logtime); python-can reads them to the microsecond
 
 # every kind of injected fault, inside a 0.6 s run (cosim.faults.FaultConfig; robots 1-based)
 EVERY_FAULT = {
@@ -210,7 +212,7 @@ def test_every_fault_kind_in_one_run_is_bit_identical(dirs):
     assert set(inj["foreign_weight_arrays"]) == {"valid", "stale", "incomplete", "corrupted", "nonfinite"}
     # the log holds exactly the delivered frames (lost ones are not delivered), as python-can reads it
     log = dirs / "compiled" / "bus.log.gz"
-    rows = [(m.arbitration_id, bytes(m.data), round(m.timestamp * 1e6)) for m in open_reader(log)]
+    rows = [(m.arbitration_id, bytes(m.data), round(m.timestamp * 1e6) - EPOCH_US) for m in open_reader(log)]
     assert rows == [(m.arbitration_id, bytes(m.data), round(m.timestamp * 1e6)) for _, m in delivered]
     on_bus = got["stats"]["total"][0]  # frames that took bus time, lost ones included
     assert len(rows) == on_bus - sum(inj["lost"].values())
@@ -244,7 +246,7 @@ def test_log_decodes_to_the_delivered_frames_with_python_can_and_cantools(dirs):
     delivered: list = []
     log = dirs / "compiled" / "bus.log.gz"
     _compiled(sc, log, tap=delivered)
-    got = [(m.arbitration_id, bytes(m.data), round(m.timestamp * 1e6)) for m in open_reader(log)]
+    got = [(m.arbitration_id, bytes(m.data), round(m.timestamp * 1e6) - EPOCH_US) for m in open_reader(log)]
     want = [(m.arbitration_id, bytes(m.data), round(m.timestamp * 1e6)) for _, m in delivered]
     assert got == want and len(got) > 9 * sc.run.n_steps * 0.9
     db = cantools.database.load_file(str(DBC_PATH))

@@ -1,6 +1,6 @@
 """candump ``-L`` text of a frame buffer, compiled: byte for byte the lines of `bus.log.CandumpWriter`.
 
-``candump_lines(F, start, stop, chan, first, out, pos) -> (end, i)`` writes the lines of frames
+``candump_lines(F, start, stop, chan, first, out, pos, epoch=0) -> (end, i)`` writes the lines of frames
 [start, stop) of a `Frames` buffer into ``out[pos:]`` and returns the end of the text and the
 first frame not written (``stop`` unless ``out`` had no room for a longest line, `line_max`).
 A frame's line is what `CandumpWriter` writes for it as the `can.Message` of
@@ -14,6 +14,9 @@ A frame's line is what `CandumpWriter` writes for it as the `can.Message` of
 * The time stamp is ``'%f' % ts`` of the double ``ts = float(t_ns) * 1e-9``: the exact binary
   value of that double rounded to 6 decimals, ties to even (Python's correctly rounded
   formatting), computed here in integers (`format_time`), for every int64 ``t_ns``.
+* ``epoch`` (whole seconds, `bus.logtime`): the stamp is that text with ``epoch`` added in
+  decimal (`format_stamp`: ``bus.logtime.stamp_text(ts, epoch)``, `CandumpWriter`'s ``epoch``);
+  0 writes ``'%f' % ts`` itself.
 * The first-time-stamp rule: ``first[0]`` (float64, NaN = no frame yet) is set to the first
   frame's time stamp; a later frame stamped before it is written with it.
 * ``chan`` is the interface name as bytes (`channel_bytes`: python-can's ``can<N>`` for a
@@ -30,7 +33,7 @@ from numba import njit
 
 from .frames import FL_BRS, FL_ERR, FL_ESI, FL_EXT, FL_FD, FL_RTR, FL_TX, MAX_DATA
 
-__all__ = ["candump_lines", "format_time", "channel_bytes", "line_max", "ERR_ID"]
+__all__ = ["candump_lines", "format_time", "format_stamp", "channel_bytes", "line_max", "ERR_ID"]
 
 ERR_ID = 0x20000080  # python-can: CAN_ERR_FLAG | CAN_ERR_BUSERROR
 _LINE_FIXED = 24 + 2 + 12 + 3 + 2 * MAX_DATA + 3  # '(' time ')' ' ' ... ' ' id '#' '#F' data ' R\n'
@@ -125,6 +128,40 @@ def format_time(x, out, pos):
 
 
 @njit(cache=True, nogil=True)
+def format_stamp(x, epoch, out, pos):
+    """``bus.logtime.stamp_text(x, epoch)`` of a finite double with |x| < 4.6e12 into out[pos:]; the end.
+    ``'%f' % x`` rounded to whole microseconds (`_round_micro`), ``epoch`` seconds added to them."""
+    if epoch == 0:
+        return format_time(x, out, pos)
+    n = _round_micro(abs(x))
+    if x < 0.0:
+        n = -n
+    n += np.int64(epoch) * 1000000
+    if n < 0:
+        out[pos] = 45  # '-'
+        pos += 1
+        n = -n
+    ip = n // 1000000
+    fp = n - ip * 1000000
+    digits = 1
+    v = ip
+    while v >= 10:
+        v //= 10
+        digits += 1
+    v = ip
+    for j in range(digits - 1, -1, -1):
+        out[pos + j] = 48 + v % 10
+        v //= 10
+    pos += digits
+    out[pos] = 46  # '.'
+    pos += 1
+    for j in range(5, -1, -1):
+        out[pos + j] = 48 + fp % 10
+        fp //= 10
+    return pos + 6
+
+
+@njit(cache=True, nogil=True)
 def _hex(v, width, out, pos):
     """``f"{v:0{width}X}"`` (a negative v: '-' and width - 1 digits, as Python)."""
     if v < 0:
@@ -146,7 +183,7 @@ def _hex(v, width, out, pos):
 
 
 @njit(cache=True, nogil=True)
-def candump_lines(F, start, stop, chan, first, out, pos):
+def candump_lines(F, start, stop, chan, first, out, pos, epoch=0):
     """The candump -L lines of frames [start, stop) into out[pos:]: (end of text, next frame)."""
     room = out.shape[0]
     need = _LINE_FIXED + chan.shape[0]
@@ -162,7 +199,7 @@ def candump_lines(F, start, stop, chan, first, out, pos):
             ts = first[0]
         fl = np.int64(F.flags[i])
         out[pos] = 40  # '('
-        pos = format_time(ts, out, pos + 1)
+        pos = format_stamp(ts, epoch, out, pos + 1)
         out[pos] = 41  # ')'
         out[pos + 1] = 32
         pos += 2

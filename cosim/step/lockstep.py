@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from wmr_cosim.bus.compiled import sched as cs
+from wmr_cosim.bus.logtime import LOG_EPOCH
 from wmr_cosim.controller import Knowledge
 from wmr_cosim.plant_fmus.compiled import failure, store_times
 from wmr_cosim.errors import UserError
@@ -44,7 +45,7 @@ class Cosimulation:
     def __init__(self, scenario: Scenario, *, fmu_path: str | Path | None = None,
                  knowledge: Knowledge | None = None, log_path: str | Path | None = None,
                  progress: bool = False, backend: str = "numba", log_append: bool = False,
-                 transport: str = "direct", chunk_steps: int = 500):
+                 transport: str = "direct", chunk_steps: int = 500, log_epoch: int = LOG_EPOCH):
         if backend != "numba":
             raise ValueError("the compiled co-simulation runs the numba controller kernel (backend='numba')")
         if transport != "direct":
@@ -52,7 +53,7 @@ class Cosimulation:
         check_feasible(scenario)  # before anything is built: bus load, step cycle, memory
         self.sc = scenario
         self.system = LockstepSystem(scenario, fmu_path=fmu_path, knowledge=knowledge, log_path=log_path,
-                                     log_append=log_append, chunk_steps=chunk_steps)
+                                     log_append=log_append, chunk_steps=chunk_steps, log_epoch=log_epoch)
         self.progress = progress
         self.dt = scenario.run.dt
         self.n_steps = scenario.run.n_steps

@@ -17,6 +17,7 @@ from wmr_cosim.bus.compiled.frames import make_frames, to_messages
 from wmr_cosim.bus.compiled import sched as cs
 from wmr_cosim.bus.compiled import sched_stats
 from wmr_cosim.bus.log import log_channel
+from wmr_cosim.bus.logtime import LOG_EPOCH
 from wmr_cosim.bus.logwriter import LogWriter
 from wmr_cosim.bus.topology import log_names, segment_index, segments
 from wmr_cosim.controller.fast import trajectory_vector
@@ -91,9 +92,10 @@ class LockstepSystem:
     """Everything one compiled lockstep co-simulation is made of (module docstring)."""
 
     def __init__(self, sc: Scenario, *, fmu_path=None, knowledge=None, log_path=None, log_append: bool = False,
-                 chunk_steps: int = 500):
+                 chunk_steps: int = 500, log_epoch: int = LOG_EPOCH):
         check_lockstep_url(sc.bus.url)
         self.sc = sc
+        self.log_epoch = log_epoch  # the logs' time base: candump stamps are log_epoch + t (bus.logtime)
         run, R = sc.run, sc.n_robots
         self.cat = cat = make_catalog(sc)
         self.L = compile_layouts(cat)
@@ -213,10 +215,10 @@ class LockstepSystem:
             names = log_names(Path(log_path).name, sc.n_robots, sc.bus.topology)
             for name, bus_name in zip(names, self.bus_names):
                 self.writers.append(LogWriter(Path(log_path).parent / name, f"{log_channel(url)}-{bus_name}",
-                                              append=append))
+                                              append=append, epoch=self.log_epoch))
             self.logger = _Group(self.writers)
         else:
-            self.writers.append(LogWriter(log_path, log_channel(url), append=append))
+            self.writers.append(LogWriter(log_path, log_channel(url), append=append, epoch=self.log_epoch))
             self.logger = self.writers[0]
 
     def _lock(self) -> Lock:

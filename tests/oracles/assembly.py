@@ -14,7 +14,8 @@ comes out, and nothing else in the project constructs these parts:
   its one node with it too);
 * the fault manipulator (`cosim.faults.FaultInjector`, only if the scenario injects);
 * the sampler and trace (`records.sampler.Sampler`);
-* the CAN logger (`bus.log.open_logger`, one channel-name rule for every clock).
+* the CAN logger (`bus.log.open_logger`, one channel-name rule for every clock; lockstep logs
+  stamped `bus.logtime.LOG_EPOCH` + t, as the compiled step's).
 
 `assemble(sc, nodes=True)` is the lockstep system: the nodes run in this process and
 send into the modelled bus at the bus time of the event they react to (`System.now`); the
@@ -36,6 +37,7 @@ import numpy as np
 from wmr_cosim.bus import open_bus
 from wmr_cosim.bus.catalog import Catalog
 from wmr_cosim.bus.log import log_channel, open_logger
+from wmr_cosim.bus.logtime import LOG_EPOCH
 from wmr_cosim.bus.topology import log_names, segment_index, segments
 from wmr_cosim.controller import AdaptiveController, Knowledge
 from wmr_cosim.plant_fmus.build import default_fmu
@@ -265,6 +267,7 @@ def assemble(sc: Scenario, *, nodes: bool = True, bus_factory: Callable[[str], c
     url = sc.bus.url
     buses: list = []
     logger = None
+    epoch = LOG_EPOCH if nodes else 0  # lockstep: simulated seconds after the epoch; real time: Unix time
     try:
         if log_path is not None and multi:
             names = log_names(Path(log_path).name, sc.n_robots, sc.bus.topology)
@@ -272,10 +275,11 @@ def assemble(sc: Scenario, *, nodes: bool = True, bus_factory: Callable[[str], c
             logger = LogGroup(sched.loggers)
             for name, bus_name in zip(names, sched.names):
                 sched.loggers.append(open_logger(Path(log_path).parent / name, f"{log_channel(url)}-{bus_name}",
-                                                 append=log_append, python_can=transport == "python-can"))
+                                                 append=log_append, python_can=transport == "python-can",
+                                                 epoch=epoch))
         elif log_path is not None:
             logger = open_logger(log_path, log_channel(url), append=log_append, python_can=transport == "python-can",
-                                 write_frames=0 if nodes else REALTIME_WRITE_FRAMES)
+                                 write_frames=0 if nodes else REALTIME_WRITE_FRAMES, epoch=epoch)
         if not nodes:
             sampler = Sampler(sc, trajectories=[rb.make_trajectory() for rb in sc.robots], sched=sched,
                               mode="realtime")
