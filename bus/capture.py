@@ -2,6 +2,7 @@
 
     from wmr_cosim.bus.capture import read_capture
     cap = read_capture("can0-2025-06-01.log.gz")   # CaptureError (one line) if it cannot be read
+    cap = read_capture("run/bus.log.gz", epoch=946684800)  # stamps read as seconds after the epoch
     for msg in cap.frames():                        # python-can-like frames, in file order
         ...
     cap.bad_lines, cap.bad_examples                 # candump lines that are not frames (counted)
@@ -35,6 +36,7 @@ from typing import Iterator, NamedTuple
 from wmr_cosim.errors import UserError
 
 from .log import check_log_name, open_reader
+from .logtime import check_epoch, parse_stamp
 
 __all__ = ["CaptureError", "CaptureFrame", "Capture", "read_capture", "parse_candump_line", "BAD_EXAMPLES"]
 
@@ -65,8 +67,9 @@ class CaptureFrame(NamedTuple):
         return len(self.data)
 
 
-def parse_candump_line(line: str) -> CaptureFrame | None:
+def parse_candump_line(line: str, epoch: int = 0) -> CaptureFrame | None:
     """The frame of one ``candump -L`` line, None if the line is no frame (empty lines too).
+    ``epoch``: its time stamp is read as seconds after it (`bus.logtime.parse_stamp`, exact).
 
     ``(1.234567) can0 123#DEADBEEF``, ``(..) can0 123##1<data>`` (FD; flag digit BRS 1 | ESI 2),
     ``(..) can0 123#R`` (remote, optional DLC digit), 8 hex digits: an extended ID (with
@@ -84,7 +87,7 @@ def parse_candump_line(line: str) -> CaptureFrame | None:
     if not sep or len(ident) not in (3, 8):
         return None
     try:
-        ts = float(stamp[1:-1])
+        ts = parse_stamp(stamp[1:-1], epoch)
         can_id = int(ident, 16)
         ext = len(ident) == 8
         fd = brs = esi = rtr = False
@@ -110,8 +113,9 @@ def parse_candump_line(line: str) -> CaptureFrame | None:
 class Capture:
     """A capture file, checked for its format; `frames()` reads it (module docstring)."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, epoch: int = 0) -> None:
         self.path = Path(path)
+        self.epoch = check_epoch(epoch)
         try:
             self.suffix = check_log_name(str(self.path))
         except ValueError as exc:
@@ -143,11 +147,11 @@ class Capture:
         return open(self.path, encoding="utf-8", errors="replace", newline="\n")  # noqa: SIM115
 
     def _candump(self) -> Iterator[CaptureFrame]:
-        parse = parse_candump_line
+        parse, epoch = parse_candump_line, self.epoch
         try:
             with self._open_text() as fh:
                 for no, line in enumerate(fh, 1):
-                    f = parse(line)
+                    f = parse(line, epoch)
                     if f is not None:
                         self.frames_read += 1
                         yield f
@@ -179,6 +183,8 @@ class Capture:
                 raise CaptureError(f"{self.path}: not a readable {kind} file after {self.frames_read} frames "
                                    f"({_first_line(exc)})") from None
             self.frames_read += 1
+            if self.epoch and msg.timestamp is not None:
+                msg.timestamp -= self.epoch
             yield msg
         stop = getattr(reader, "stop", None)
         if stop is not None:
@@ -190,6 +196,8 @@ def _first_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text.splitlines()[0]}" if text else type(exc).__name__
 
 
-def read_capture(path: str | Path) -> Capture:
-    """The capture at `path`, its format checked (CaptureError otherwise); read it with `frames()`."""
-    return Capture(path)
+def read_capture(path: str | Path, epoch: int = 0) -> Capture:
+    """The capture at `path`, its format checked (CaptureError otherwise); read it with `frames()`.
+    ``epoch`` (`bus.logtime`): the frames' time stamps are seconds after it (a run's log: its
+    recorded ``log_epoch``; 0, the default: as written)."""
+    return Capture(path, epoch)

@@ -410,21 +410,18 @@ def convert_log(src: str | Path, dst: str | Path, channel: str = DEFAULT_CHANNEL
     container, an MF4 block that is no block) and a frame no format can hold (a time stamp that
     is not finite or beyond `MAX_TIMESTAMP`, anything the writer refuses) are a `LogError` (one
     line naming the file and the frame); OSError writing `dst` stays an OSError (a full disk)."""
-    text_src = check_log_name(str(src)) in APPENDABLE
+    check_log_name(str(src))
     suffix = check_log_name(str(dst))
     n = 0
     failed = True
     with _quiet_reader_finalizers():
         writer = open_logger(dst, channel, epoch=epoch)
         try:
-            for msg in _frames_of(src):
+            for msg in _frames_of(src, epoch):  # stamped in seconds after the epoch: the writer adds it back
                 ts = msg.timestamp
-                if ts is not None and not (math.isfinite(ts) and abs(ts) < MAX_TIMESTAMP):
-                    raise LogError(f"{src}: frame {n + 1} has the time stamp {_short(ts)}, which no log format holds "
-                                   f"(finite, |t| < {MAX_TIMESTAMP:g} s)")
-                if epoch and ts is not None:  # seconds after the epoch: the writer adds it back
-                    # (candump text holds microseconds: the float of the decimal difference, as `parse_stamp`)
-                    msg.timestamp = round((ts - epoch) * 1e6) / 1e6 if text_src else ts - epoch
+                if ts is not None and not (math.isfinite(ts) and abs(ts + epoch) < MAX_TIMESTAMP):
+                    raise LogError(f"{src}: frame {n + 1} has the time stamp {_short(ts + epoch)}, which no log format "
+                                   f"holds (finite, |t| < {MAX_TIMESTAMP:g} s)")
                 if not isinstance(msg.channel, str):
                     msg.channel = None  # MF4/BLF bus numbers: candump lines get `channel`
                 try:
@@ -454,8 +451,12 @@ def _why(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
-def _frames_of(src: str | Path):
-    """The frames of log `src`; anything its reader raises (other than FileNotFoundError) is a LogError."""
+def _frames_of(src: str | Path, epoch: int = 0):
+    """The frames of log `src`; anything its reader raises (other than FileNotFoundError) is a LogError.
+    `epoch`: time stamps in seconds after it, as written: candump text to its microseconds (the
+    float of the decimal difference, as `logtime.parse_stamp`), an MF4 that starts at the epoch
+    on its own time axis (python-can's MF4Reader adds the start time, rounding to 0.24 us at
+    2000-01-01), the others less the epoch."""
     suffix = log_suffix(str(src))
     try:
         reader = open_reader(src)
@@ -463,6 +464,11 @@ def _frames_of(src: str | Path):
         raise
     except Exception as exc:  # noqa: BLE001 - a damaged file: python-can, asammdf, gzip, zlib, isal, struct
         raise LogError(f"{src}: cannot be read as {suffix} ({_why(exc)})") from None
+    shift = float(epoch)
+    if epoch and getattr(reader, "_start_timestamp", None) == epoch:  # an MF4 of the epoch
+        reader._start_timestamp = 0.0  # (python-can 4.x adds it to each row's time as it reads)
+        shift = 0.0
+    micro = bool(epoch) and suffix in APPENDABLE
     it = iter(reader)
     try:
         while True:
@@ -472,6 +478,9 @@ def _frames_of(src: str | Path):
                 return
             except Exception as exc:  # noqa: BLE001
                 raise LogError(f"{src}: cannot be read as {suffix} ({_why(exc)})") from None
+            if shift and msg.timestamp is not None:
+                ts = msg.timestamp - shift
+                msg.timestamp = round(ts * 1e6) / 1e6 if micro else ts
             yield msg
     finally:
         stop = getattr(reader, "stop", None)

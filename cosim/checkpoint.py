@@ -16,7 +16,7 @@ made from), the events, and the byte length of bus.log.
 Files in DIR/checkpoint/::
 
     checkpoint.json         pointer: step, state file name and sha256, scenario sha256,
-                            bus.log byte length, sha256 of those bytes and last timestamp,
+                            bus.log byte length, sha256 of those bytes, last timestamp and epoch,
                             checkpoint period, the run id of the results DIR held at the start
     state-<step>.npz        the state: numpy arrays plus the JSON part (no pickle)
     scenario.resolved.toml  the scenario being run (every override applied)
@@ -53,6 +53,7 @@ from typing import Any
 
 import numpy as np
 
+from wmr_cosim.bus.logtime import check_epoch
 from wmr_cosim.errors import ARCHIVE_ERRORS, UserError
 
 from .records.rundir import atomic_write
@@ -237,8 +238,9 @@ def save_checkpoint(sim, ckdir: Path, *, every_steps: int, scenario_sha256: str,
     name = f"state-{sim.k:012d}.npz"
     path = ckdir / name
     atomic_write(path, lambda fh: np.savez(fh, **arrays), durable=True)
-    log_bytes, last_ts, log_sha = None, None, None
+    log_bytes, last_ts, log_sha, log_epoch = None, None, None, 0
     if log_name is not None and sim.logger is not None:
+        log_epoch = int(getattr(sim.logger, "epoch", 0))
         f = sim.logger.file
         f.flush()
         os.fsync(f.fileno())
@@ -253,6 +255,7 @@ def save_checkpoint(sim, ckdir: Path, *, every_steps: int, scenario_sha256: str,
         "scenario": "scenario.resolved.toml", "scenario_sha256": scenario_sha256, "source": source,
         "every_steps": int(every_steps), "log": log_name, "log_bytes": log_bytes, "log_sha256": log_sha,
         "log_last_timestamp": last_ts, "results": results,
+        "log_epoch": log_epoch,  # the log's time base (bus.logtime); a resume writes on in it
     }
     old = None
     pp = ckdir / POINTER
@@ -312,6 +315,10 @@ def read_pointer(out_dir: str | Path) -> tuple[Path, dict]:
         lt = ptr.get("log_last_timestamp")
         if lt is not None and not (isinstance(lt, (int, float)) and math.isfinite(lt)):
             raise CheckpointError(f"{pp}: field 'log_last_timestamp' must be a finite number")
+    try:
+        check_epoch(ptr.get("log_epoch", 0))
+    except ValueError as exc:
+        raise CheckpointError(f"{pp}: field 'log_epoch': {str(exc).split(': ', 1)[-1]}") from None
     if ptr.get("results") is not None and not isinstance(ptr["results"], str):
         raise CheckpointError(f"{pp}: field 'results' must be a run id or null")
     if ptr.get("source") is not None and not isinstance(ptr["source"], str):

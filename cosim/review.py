@@ -9,8 +9,9 @@ SENS 0x080 + k, WSEG 0x400 + k, HB 0x700 + k, HELLO 0x741 + k): robot k of the D
 then also give the load, and whose `[security]` the command layout).
 
 Timelines: ``sim_time``, the frame's time stamp less the whole second of the capture's first frame
-(a run's log, stamped in simulated seconds, keeps its times; a capture stamped in Unix time starts
-within its first second); ``step``, the step counter the frame carries (SENS, CMD, HB: where the
+(a run's log, stamped in simulated seconds after its epoch, `bus.logtime`, keeps its simulated
+times: the epoch its run recorded is taken off exactly, and a log copied out of its run starts in
+the epoch's whole second; a capture stamped in Unix time starts within its first second); ``step``, the step counter the frame carries (SENS, CMD, HB: where the
 sensor frame of step k and its command meet); ``capture_time``, the absolute time stamp, for
 captures stamped in wall-clock time (after 2001).
 
@@ -64,7 +65,7 @@ from wmr_cosim.errors import UserError
 from .records.envelope import envelope_rows
 from .records.recorder import (MAX_MAP_POINTS, MAX_MARKER_ROWS, MAX_SERIES_ROWS, TIMELINE, RrdRecorder, _part,
                                _tint, robot_colors)
-from .records.rundir import check_file_output, replaced_atomically
+from .records.rundir import check_file_output, log_epoch_of, replaced_atomically
 
 __all__ = ["ReviewError", "review_capture", "summary_line", "STEP_TIMELINE", "CAPTURE_TIMELINE", "MAX_LISTED"]
 
@@ -135,7 +136,7 @@ def review_capture(capture: str | Path, out: str | Path, *, scenario=None, windo
     out = _check_out(out, path)
     if not (isinstance(window, (int, float)) and math.isfinite(window) and window > 0):
         raise ReviewError(f"--window: must be a positive number of seconds, got {window!r}")
-    cap = read_capture(path)  # CaptureError: one line
+    cap = read_capture(path, log_epoch_of(path))  # CaptureError: one line
     secured = bool(scenario is not None and scenario.security.auth)
     cat = Catalog.for_bus(scenario.bus, secured=secured) if scenario is not None else Catalog()
     d = _decode(cap, cat)

@@ -138,7 +138,7 @@ def _finish(sim: Cosimulation, sc: Scenario, stage: Path | None, out_dir: Path, 
                     _link_or_copy(carry / name, stage / name)
         write_run_files(stage, sc=sc, trace=trace, metrics=metrics, recording_id=f"{sc.run.name}-{sc.sha256()[:12]}",
                         orbits=orbits, final=final, knowledge=kn, extra_scalars=extras, events=events)
-        commit(stage, out_dir, run_files(sc))
+        commit(stage, out_dir, run_files(sc), meta={"log_epoch": s.log_epoch})  # the log's time base (bus.logtime)
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)
         raise
@@ -255,7 +255,7 @@ def _resume(out_dir: Path, real: Path, stage: Path, ptr: dict, *, progress: bool
         ck = Checkpointer(stage, ptr["every_steps"], ptr["scenario_sha256"], ptr["log"], ptr.get("source"),
                           results=ptr.get("results"), log_hash=log_hash)
         with Cosimulation(sc, fmu_path=fmu_path, knowledge=knowledge, log_path=log, progress=progress,
-                          log_append=True) as sim:
+                          log_append=True, log_epoch=ptr.get("log_epoch", 0)) as sim:  # (0: checkpointed before the epoch)
             if sim.logger is not None:
                 fs = os.fstat(sim.logger.file.fileno())
                 if ident is not None and (fs.st_dev, fs.st_ino) != ident:

@@ -20,6 +20,7 @@ from asammdf import MDF
 from cantools.logreader import Parser
 
 from wmr_cosim.bus.catalog import DBC_PATH
+from wmr_cosim.bus.logtime import LOG_EPOCH
 from wmr_cosim.cosim.cli import main
 from wmr_cosim.cosim.run import fit_window, run_scenario
 from wmr_cosim.cosim.scenario import load_scenario
@@ -47,7 +48,7 @@ def cantools_frames(text: str):
             continue
         msg = DB.get_message_by_frame_id(fr.frame_id)
         ts, raw, phys = out.setdefault(fr.frame_id, ([], [], []))
-        ts.append(fr.timestamp.timestamp())
+        ts.append(fr.timestamp.timestamp() - LOG_EPOCH)  # stamped epoch + t (bus.logtime); an MF4's axis is t
         raw.append(msg.decode(fr.data, decode_choices=False, scaling=False))
         phys.append(msg.decode(fr.data, decode_choices=False))
     return out
@@ -275,7 +276,7 @@ def test_a_signal_during_export_log_leaves_nothing_partial(two_logs, tmp_path, c
     shutil.copytree(two_logs / "candump", d)
     before = {p.name: p.read_bytes() for p in d.iterdir()}
 
-    def convert_then_signal(src, dst, channel):
+    def convert_then_signal(src, dst, channel, **kw):
         Path(dst).write_bytes(b"half an export")  # the converter has begun writing
         os.kill(os.getpid(), getattr(signal_mod, sig))
 

@@ -6,7 +6,8 @@ Expectations, each from something the review did not produce:
   RrdReader) equal the run's trace.npz at the steps the frames carry, within half the DBC
   resolution of each signal (read from the DBC with cantools: x, y 5 um, theta 0.5 urad, currents
   1 mA) where the trace holds the FMU's floats, and exactly where it holds a decoded frame (the
-  bridge's commands); the frames' times are python-can's reading of the log; the frame rates per
+  bridge's commands); the frames' times are python-can's reading of the log less the epoch
+  (bus.logtime: the run's manifest records it, review takes it off); the frame rates per
   window are the frames python-can reads in each window; the mean bus load is the run's own
   (metrics.json, from the modelled bus); every weight array the run sent is one row, verified;
 * a synthetic candump capture written here with cantools (robot 2's frames, IDs the DBC does not
@@ -31,6 +32,7 @@ from rerun.chunk import RrdReader
 
 from wmr_cosim.bus.catalog import DBC_PATH
 from wmr_cosim.bus.log import convert_log
+from wmr_cosim.bus.logtime import LOG_EPOCH
 from wmr_cosim.cosim.cli import main
 from wmr_cosim.cosim.records.trace import Trace
 from wmr_cosim.cosim.review import review_capture, summary_line
@@ -93,9 +95,11 @@ def run(tmp_path_factory, fmu_path):
     metrics = run_scenario(sc, d / "run", fmu_path=fmu_path)
     rrd = d / "review.rrd"
     summary = review_capture(d / "run" / "bus.log.gz", rrd, recording_id="review-test")
+    log = list(can.LogReader(str(d / "run" / "bus.log.gz")))
+    for m in log:  # stamped LOG_EPOCH + t (bus.logtime): t, from the log's microseconds
+        m.timestamp = (round(m.timestamp * 1e6) - LOG_EPOCH * 10**6) / 1e6
     return {"dir": d, "sc": sc, "metrics": metrics, "rrd": rrd, "summary": summary,
-            "trace": Trace.load_npz(d / "run" / "trace.npz"),
-            "log": list(can.LogReader(str(d / "run" / "bus.log.gz")))}
+            "trace": Trace.load_npz(d / "run" / "trace.npz"), "log": log}
 
 
 def test_decoded_series_equal_the_trace_within_the_dbc_resolution(run):
@@ -183,9 +187,10 @@ def test_asc_blf_mf4_conversions_give_the_same_recording(run, tmp_path):
         assert {k: v for k, v in s.items() if k not in skip} == \
             {k: v for k, v in run["summary"].items() if k not in skip}, fmt
         # python-can writes ASC times from the first frame (its header's date has ms resolution): the
-        # ASC capture starts at 0, the others at the first frame's 49 us, as the log
+        # ASC capture starts at the epoch, the others at the first frame's 49 us after it, as the log.
+        # Converted outside the run (no epoch record), the files hold the absolute stamps
         shift = -run["summary"]["t_first"] if fmt == "asc" else 0.0
-        assert abs(s["t_last"] - run["summary"]["t_last"] - shift) < 1e-6, fmt
+        assert abs(s["t_last"] - LOG_EPOCH - run["summary"]["t_last"] - shift) < 1e-6, fmt
         assert sorted(p for p in entities(out) if not p.startswith(("/about", "/__"))) == names
         for p in names:
             got = series(out, p)
@@ -195,8 +200,9 @@ def test_asc_blf_mf4_conversions_give_the_same_recording(run, tmp_path):
             assert np.array_equal(got["step"], want[p]["step"]), (fmt, p)
             if windowed and shift:  # shifted frames cross window edges: the same frames, summed
                 assert np.isclose(got["values"].sum(), want[p]["values"].sum(), rtol=1e-12), (fmt, p)
-            elif p.startswith("/bus/weight_exchange/"):  # frames, and ms between two frame times
-                assert np.allclose(got["values"], want[p]["values"], rtol=0, atol=1e-6), (fmt, p)
+            elif p.startswith("/bus/weight_exchange/"):  # frames, and ms between two frame times: to 1 us,
+                # the stamps' resolution (these files hold 2000-01-01 + t, a double's 0.24 us there)
+                assert np.allclose(got["values"], want[p]["values"], rtol=0, atol=1e-3), (fmt, p)
             elif isinstance(want[p]["values"], np.ndarray):  # decoded values: bit for bit
                 assert np.array_equal(got["values"], want[p]["values"], equal_nan=True), (fmt, p)
             else:

@@ -73,6 +73,7 @@ import numpy as np
 from wmr_cosim.controller import Knowledge, save_knowledge
 
 from wmr_cosim.bus.log import SUFFIXES as LOG_FORMATS, LogError, convert_log, log_suffix, run_logs
+from wmr_cosim.bus.logtime import check_epoch
 from wmr_cosim.bus.topology import log_names
 from wmr_cosim.errors import UserError
 
@@ -82,7 +83,7 @@ from .metrics import clean_json
 __all__ = ["RUN_FILES", "MANIFEST", "SCRATCH", "run_files", "run_lock", "atomic_write", "write_json_atomic", "stage_dir",
            "commit", "lock_dir", "results_lock", "write_run_files", "DirectoryLocked", "OutputError", "resolve_out",
            "check_output", "check_results_dir", "enclosing_run", "incomplete_run", "record_sizes", "recover", "run_inputs",
-           "check_dir_name", "check_file_output", "replaced_atomically", "read_manifest", "estimate_bytes", "storage_error", "STORAGE_ERRNOS"]
+           "check_dir_name", "check_file_output", "replaced_atomically", "read_manifest", "log_epoch_of", "estimate_bytes", "storage_error", "STORAGE_ERRNOS"]
 
 RUN_FILES = ("trace.rrd", "metrics.json", "bus.log", "scenario.resolved.toml", "trace.npz", "orbits.npz",
              "knowledge.npz", "knowledge.json", "final_state.npz")
@@ -247,6 +248,18 @@ def read_manifest(d: Path) -> dict | None:
     if not isinstance(m, dict) or m.get("format") != MANIFEST_FORMAT or not isinstance(m.get("files"), list):
         return None
     return m
+
+
+def log_epoch_of(log: str | Path) -> int:
+    """The time base of a CAN log (`bus.logtime`): the ``log_epoch`` of the run whose directory
+    holds it (its manifest; exports beside the log too), else 0 (a run from before the epoch, a
+    real-time run, a capture: its stamps are read as written)."""
+    m = read_manifest(Path(log).parent)
+    e = m.get("log_epoch") if m else None
+    try:
+        return check_epoch(e) if e is not None else 0
+    except ValueError:
+        return 0
 
 
 def _log_stem(name: str) -> str | None:
@@ -737,7 +750,7 @@ def _signals_deferred():
             signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
-def commit(stage: Path, out_dir: str | Path, names: tuple[str, ...] = RUN_FILES) -> Path:
+def commit(stage: Path, out_dir: str | Path, names: tuple[str, ...] = RUN_FILES, *, meta: dict | None = None) -> Path:
     """Make the complete run in `stage` the run directory `out_dir`; returns the resolved DIR.
 
     The stage keeps only `names` (anything else in it is the run's own scratch), its files are
@@ -745,7 +758,8 @@ def commit(stage: Path, out_dir: str | Path, names: tuple[str, ...] = RUN_FILES)
     discarded (module docstring: the states a crash can leave). An error before the swap
     raises with the old DIR untouched and the stage left to the caller (who removes it); after
     the swap nothing raises (a leftover is reported and removed by the next `recover`), and the
-    stage's name is free again, so a caller's cleanup cannot touch the old run."""
+    stage's name is free again, so a caller's cleanup cannot touch the old run. `meta`: more
+    fields of the manifest (a lockstep run's ``log_epoch``, `log_epoch_of`)."""
     stage = Path(stage)
     real = resolve_out(out_dir)
     if stage.parent != real.parent:
@@ -763,6 +777,8 @@ def commit(stage: Path, out_dir: str | Path, names: tuple[str, ...] = RUN_FILES)
     manifest = {"format": MANIFEST_FORMAT, "version": 1, "run_id": uuid.uuid4().hex,
                 "finished_unix": time.time(), "files": files,
                 "sizes": {n: os.lstat(stage / n).st_size for n in files}}  # `incomplete_run` checks them
+    if meta:
+        manifest.update({k: v for k, v in meta.items() if k not in manifest})
     with _signals_deferred():
         write_json_atomic(stage / MANIFEST, manifest, durable=True)  # from here on the stage is complete
         os.chmod(stage, dir_mode())  # mkdtemp made it 0700
@@ -928,6 +944,7 @@ def export_log(run_dir: str | Path, fmt: str, out: str | Path | None = None) -> 
     if suffix not in LOG_FORMATS:
         raise LogError(f"--to {fmt}: unknown log format; use one of {', '.join(s[1:] for s in LOG_FORMATS)}")
     logs = run_logs(run_dir)
+    epoch = log_epoch_of(logs[0][0])  # the run's time base: an MF4 starts at it, on simulated seconds
     if out is not None and len(logs) > 1:
         raise LogError(f"--out {out}: {run_dir} holds {len(logs)} CAN logs, one per bus ({logs[0][0].name} ... "
                        f"{logs[-1][0].name}); leave out --out to export each beside its log")
@@ -944,7 +961,7 @@ def export_log(run_dir: str | Path, fmt: str, out: str | Path | None = None) -> 
         for src, channel, dst in jobs:
             tmp = stack.enter_context(replaced_atomically(dst, suffix=".tmp" + suffix))
             try:
-                convert_log(src, tmp, channel)
+                convert_log(src, tmp, channel, epoch=epoch)
             except OSError as exc:
                 if exc.errno in STORAGE_ERRNOS:
                     raise  # writing the export: exit 3 (replaced_atomically)
