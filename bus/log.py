@@ -480,7 +480,7 @@ def _frames_of(src: str | Path, epoch: int = 0):
                 raise LogError(f"{src}: cannot be read as {suffix} ({_why(exc)})") from None
             if shift and msg.timestamp is not None:
                 ts = msg.timestamp - shift
-                msg.timestamp = round(ts * 1e6) / 1e6 if micro else ts
+                msg.timestamp = round(ts * 1e6) / 1e6 if micro and math.isfinite(ts) else ts
             yield msg
     finally:
         stop = getattr(reader, "stop", None)

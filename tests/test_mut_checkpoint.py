@@ -116,7 +116,7 @@ def test_save_checkpoint_writes_the_state_and_a_pointer(tmp_path):
                    "scenario": "scenario.resolved.toml", "scenario_sha256": "ab" * 32, "source": "s.toml",
                    "every_steps": 250, "log": "bus.log", "log_bytes": 29,
                    "log_sha256": hashlib.sha256(b"(0.000000) can0 010#00000000\n").hexdigest(),
-                   "log_last_timestamp": 0.498, "results": None}
+                   "log_last_timestamp": 0.498, "results": None, "log_epoch": 0}  # (a logger without an epoch)
     assert (ckdir / "checkpoint.json").read_text().endswith("}\n")
     # the npz holds no pickle and reads back to the state
     with np.load(path, allow_pickle=False) as z:
@@ -262,6 +262,8 @@ def _without(key):
     ({**GOOD, "log": "bus.log", "log_sha256": SHA, "log_bytes": 1, "log_last_timestamp": "0.5"}, "'log_last_timestamp' must be a finite"),
     ({**GOOD, "log": "bus.log", "log_sha256": SHA, "log_bytes": 1, "log_last_timestamp": math.inf}, "'log_last_timestamp' must be a fin"),
     ({**GOOD, "log": "bus.log", "log_sha256": SHA, "log_bytes": 1, "log_last_timestamp": math.nan}, "'log_last_timestamp' must be a fin"),
+    ({**GOOD, "log_epoch": -1}, "field 'log_epoch': must be whole seconds"),
+    ({**GOOD, "log_epoch": 1.5}, "field 'log_epoch': must be whole seconds"),
     ({**GOOD, "source": 3}, "field 'source' must be a path or null"),
     ({**GOOD, "step": 0}, "inconsistent steps"),
     ({**GOOD, "step": 2, "steps_total": 2}, "inconsistent steps"),

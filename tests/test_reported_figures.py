@@ -23,6 +23,7 @@ import math
 import re
 import subprocess
 import sys
+from decimal import Decimal
 from pathlib import Path
 
 import numpy as np
@@ -131,13 +132,15 @@ KINDS = [("sync", 0x010, 0x010), ("command", 0x020, 0x07F), ("sensor", 0x080, 0x
 
 
 def parse_bus_log(path: Path):
-    """candump log lines `(t) iface ID##<flags><hex>` -> list of (t, id, data bytes)."""
+    """candump log lines `(t) iface ID##<flags><hex>` -> list of (t, id, data bytes); t is the stamp less
+    the log's epoch (the run's manifest records it, docs/runs.md), in decimal."""
     out = []
+    epoch = json.loads((path.parent / ".wmr-run.json").read_text()).get("log_epoch", 0)
     pat = re.compile(r"^\((\d+\.\d+)\)\s+\S+\s+([0-9A-Fa-f]+)##([0-9A-Fa-f])([0-9A-Fa-f]*)")
     for line in gzip.decompress(path.read_bytes()).decode().splitlines():  # the default log: gzip
         m = pat.match(line)
         assert m, f"not a CAN FD candump line: {line!r}"
-        out.append((float(m.group(1)), int(m.group(2), 16), bytes.fromhex(m.group(4))))
+        out.append((float(Decimal(m.group(1)) - epoch), int(m.group(2), 16), bytes.fromhex(m.group(4))))
     return out
 
 
