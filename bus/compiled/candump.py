@@ -143,21 +143,23 @@ def format_stamp(x, epoch, out, pos):
         n = -n
     ip = n // 1000000
     fp = n - ip * 1000000
-    digits = 1
-    v = ip
-    while v >= 10:
-        v //= 10
+    digits = 1  # (counted by powers of ten and written with one division a digit: the epoch's ten digits)
+    p = np.int64(10)
+    while p <= ip and digits < 18:
+        p *= 10
         digits += 1
     v = ip
     for j in range(digits - 1, -1, -1):
-        out[pos + j] = 48 + v % 10
-        v //= 10
+        q = v // 10
+        out[pos + j] = 48 + (v - 10 * q)
+        v = q
     pos += digits
     out[pos] = 46  # '.'
     pos += 1
     for j in range(5, -1, -1):
-        out[pos + j] = 48 + fp % 10
-        fp //= 10
+        q = fp // 10
+        out[pos + j] = 48 + (fp - 10 * q)
+        fp = q
     return pos + 6
 
 
