@@ -33,6 +33,7 @@ from hypothesis import strategies as st
 
 import wmr_cosim.cosim.step.lockstep as engine
 import wmr_cosim.cosim.records.rundir as rd
+import wmr_cosim.cosim.records.staging as staging
 from conftest import examples
 from wmr_cosim.cosim.checkpoint import CheckpointError, read_pointer
 from wmr_cosim.cosim.cli import main
@@ -105,7 +106,7 @@ class _Ops:
         for name in self.NAMES:
             setattr(os, name, self.wrap(name, getattr(os, name)))
         shutil.rmtree = self.wrap("rmtree", shutil.rmtree)
-        rd.exchange = self.wrap("exchange", rd.exchange) if exchange_ok else (lambda a, b: False)
+        staging.exchange = self.wrap("exchange", staging.exchange) if exchange_ok else (lambda a, b: False)
 
 
 def _commit_in_child(stage: Path, real: Path, crash_at: int | None, exchange_ok: bool, log: Path | None = None) -> int:
@@ -197,7 +198,7 @@ def test_exdev_at_any_rename_loses_nothing(tmp_path, monkeypatch, exchange_ok):
             return op
 
         monkeypatch.setattr(os, "rename", exdev(real_rename))
-        monkeypatch.setattr(rd, "exchange", exdev(REAL_EXCHANGE) if exchange_ok else (lambda a, b: False))
+        monkeypatch.setattr(staging, "exchange", exdev(REAL_EXCHANGE) if exchange_ok else (lambda a, b: False))
         try:
             rd.commit(stage, real, tuple(new))
             raised = None
@@ -205,14 +206,14 @@ def test_exdev_at_any_rename_loses_nothing(tmp_path, monkeypatch, exchange_ok):
             raised = exc
             shutil.rmtree(stage, ignore_errors=True)  # what every caller does
         monkeypatch.setattr(os, "rename", real_rename)
-        monkeypatch.setattr(rd, "exchange", REAL_EXCHANGE)
+        monkeypatch.setattr(staging, "exchange", REAL_EXCHANGE)
         rd.recover(real)
         assert _contents(real) == (old if raised is not None else new), i
         assert raised is None or raised.errno == errno.EXDEV
         assert (real / "notes.txt").read_text() == "mine" and _siblings(real) == []
 
 
-REAL_EXCHANGE = rd.exchange
+REAL_EXCHANGE = staging.exchange
 
 
 # ------------------------------------------------------------------------------------------
