@@ -374,7 +374,7 @@ MF4_BLOCK = 65536
 
 def mf4_module():
     """python-can's ``can.io.mf4`` with asammdf loaded (the CLI imports python-can without it,
-    `cosim.cli._import_can_lean`: then the module is executed again, now that asammdf imports)."""
+    `wmr_cosim.leanimport.import_can_lean`: then the module is executed again, now that asammdf imports)."""
     import can.io.mf4 as mf4
 
     if mf4.asammdf is None:

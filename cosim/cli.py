@@ -57,6 +57,7 @@ import sys
 from pathlib import Path
 
 from wmr_cosim.errors import StorageError, UserError
+from wmr_cosim.leanimport import import_can_lean
 
 # errno of an OSError that means "the output could not be written" (exit 3, not a traceback)
 _STORAGE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG})
@@ -620,23 +621,6 @@ def _one_line(exc: BaseException) -> str:
     return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
 
 
-def _import_can_lean() -> None:
-    """Import python-can without asammdf (and its pandas), unless already imported.
-
-    ``import can`` imports ``can.io.mf4``, which imports asammdf if it is installed: about half
-    of a short run's start-up, for a format only ``[bus] log = "*.mf4"`` and ``export-log --to
-    mf4`` use. Here asammdf is hidden while python-can loads; `bus.log.mf4_module` loads it (and
-    python-can's MF4 classes with it) when an MF4 file is written or read."""
-    if "can" in sys.modules or "asammdf" in sys.modules:
-        return
-    sys.modules["asammdf"] = None  # type: ignore[assignment] - makes `import asammdf` fail fast
-    try:
-        import can  # noqa: F401
-    finally:
-        if "asammdf" in sys.modules and sys.modules["asammdf"] is None:
-            del sys.modules["asammdf"]
-
-
 def entry() -> None:
     """The `wmr-cosim` command: `main`, then the exit with its code."""
     sys.exit(main(exiting=True))
@@ -647,7 +631,7 @@ def main(argv: list[str] | None = None, *, exiting: bool = False) -> int:
     done, SIGINT and SIGTERM are ignored until the process exits, so that a signal in the last
     moments (the interpreter's shutdown takes 0.1-0.3 s) cannot turn a finished, committed run
     into exit 130/143, whose meaning is "the unfinished run was removed"."""
-    _import_can_lean()
+    import_can_lean()
     ap = build_parser()
     args = ap.parse_args(argv)
     old = None

@@ -18,11 +18,11 @@ from pathlib import Path
 
 import pytest
 
-from wmr_cosim.cosim.cli import _import_can_lean
+from wmr_cosim.leanimport import import_can_lean
 
 # python-can without asammdf and pandas, as the CLI imports it (bus.log loads them for .mf4 files):
 # about 1 s of every test process's start here, half a minute in the emulated SocketCAN guest
-_import_can_lean()
+import_can_lean()
 
 # the number of examples a test asks for is scaled by max_examples / _BASE of the loaded profile
 _BASE = 100

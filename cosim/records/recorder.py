@@ -70,12 +70,15 @@ metrics, verdicts) when any of them is given: the .rrd alone says what run it is
 from __future__ import annotations
 
 import uuid
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+
+from wmr_cosim.leanimport import without_pandas
 
 from .envelope import envelope_rows
 from .trace import Trace, TraceError
@@ -137,15 +140,23 @@ class RrdRecorder:
         self.path = Path(path)
         self.max_rows = int(max_rows)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        # pyarrow imports pandas for every list Rerun converts (the blueprint, names, texts): the
+        # whole cost of a run's blueprint; not while this recording is written (wmr_cosim.leanimport)
+        self._lean = ExitStack()
+        self._lean.enter_context(without_pandas())
         rid = recording_id if recording_id is not None else uuid.uuid4().hex
         self.rec = rr.RecordingStream(application_id, recording_id=rid, send_properties=False)
         # into memory, written to the file by Python at close(): a full disk is then an OSError
         # (ENOSPC, one line and exit 3 in the CLI), where rerun's own file sink could block the
         # final flush for ever once its writer thread had died
         self._stream = self.rec.binary_stream()
-        if blueprint is not None:
-            self.rec.send_blueprint(blueprint, make_active=False, make_default=True)
         self._closed = False
+        if blueprint is not None:
+            try:
+                self.rec.send_blueprint(blueprint, make_active=False, make_default=True)
+            except BaseException:
+                self._lean.close()
+                raise
 
     # -- generic hooks -------------------------------------------------------------
     def log_scalar_columns(self, entity: str, t: np.ndarray, values: np.ndarray, *,
@@ -285,9 +296,12 @@ class RrdRecorder:
     def close(self) -> None:
         if not self._closed:
             self._closed = True
-            self.rec.flush()
-            data = self._stream.read(flush=True) or b""
-            self.rec.disconnect()
+            try:
+                self.rec.flush()
+                data = self._stream.read(flush=True) or b""
+                self.rec.disconnect()
+            finally:
+                self._lean.close()
             with open(self.path, "wb") as fh:
                 fh.write(data)
 
