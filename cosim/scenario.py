@@ -253,11 +253,13 @@ class Scenario:
     faults: FaultConfig = field(default_factory=FaultConfig)  # [faults]; all defaults = no faults
     security: SecurityConfig = field(default_factory=SecurityConfig)  # [security]; all defaults = none
     plant: PlantConfig = field(default_factory=PlantConfig)  # [plant]; the default = the FMI 2.0 FMU
+    network_fmus: tuple = ()  # [[network_fmus]]: cosim.netfmu_config.NetworkFmuConfig, in order
 
     # -- derived ------------------------------------------------------------
     def input_files(self) -> list[tuple[str, str]]:
         """Files besides the scenario and knowledge that a run reads (a run directory must not hold them)."""
-        return [("security.key_file", self.security.key_file)] if self.security.key_file else []
+        files = [("security.key_file", self.security.key_file)] if self.security.key_file else []
+        return files + [(f"network_fmus[{i}].fmu", n.fmu) for i, n in enumerate(self.network_fmus)]
 
     @property
     def n_robots(self) -> int:
@@ -300,6 +302,9 @@ class Scenario:
             out["security"] = _plain(self.security)
         if not self.plant.is_default():  # likewise: fmi = 2 resolves and hashes as before [plant] existed
             out["plant"] = _plain(self.plant)
+        if self.network_fmus:  # likewise: scenarios without Network FMUs resolve and hash as before
+            out["network_fmus"] = [{"fmu": n.fmu, "terminal": n.terminal, "replaces": n.replaces, "name": n.name}
+                                   for n in self.network_fmus]
         return out
 
     def to_toml(self) -> str:
@@ -412,7 +417,7 @@ def parse_scenario(data: Mapping, base_dir: str | Path | None = None, *, source:
 
 def _parse(data: Mapping, base_dir: Path, source: Path | None) -> Scenario:
     top = _table(data, "")
-    _no_unknown(top, ("run", "graph", "controller", "bus", "robots", "faults", "security", "plant"), "")
+    _no_unknown(top, ("run", "graph", "controller", "bus", "robots", "faults", "security", "plant", "network_fmus"), "")
 
     run = _parse_run(_table(top.get("run", {}), "run"), base_dir)
     controller = _build_dataclass(ControllerParams, top.get("controller", {}), "controller")
@@ -431,10 +436,14 @@ def _parse(data: Mapping, base_dir: Path, source: Path | None) -> Scenario:
     faults = _parse_faults(top.get("faults", {}), run, robots, bus, controller)
     security = _parse_security(top.get("security", {}), base_dir)
     plant = _parse_plant(top.get("plant", {}))
+    from .netfmu_config import parse_network_fmus
+
+    netfmus = parse_network_fmus(top.get("network_fmus"), base_dir, [r.name for r in robots], bus.topology,
+                                 ScenarioError)
 
     graph.setflags(write=False)
     return Scenario(run=run, graph=graph, controller=controller, bus=bus, robots=tuple(robots), source=source,
-                    faults=faults, security=security, plant=plant)
+                    faults=faults, security=security, plant=plant, network_fmus=netfmus)
 
 
 def _parse_plant(raw: Any) -> PlantConfig:
