@@ -6,6 +6,7 @@
     replaces = 2                        # optional: robots[2]'s controller node is left out; the
                                         # plant bridge takes that robot's commands from the FMU
     name = "c_node"                     # optional: the name in messages (default: the file's stem)
+    parameters = { u_R = 8.0, u_L = 4.0 }  # optional: start values of the FMU's parameters
 
 Validated when the scenario is read, each with a one-line error naming the field: the file
 exists and is a zip with modelDescription.xml of FMI 3 Co-Simulation with ``hasEventMode``; its
@@ -15,7 +16,9 @@ and whose Binary variables carry no MIME type or the LS-BUS CAN one); ``terminal
 them, or there is exactly one. ``replaces`` is a robot index (0-based, as ``robots[i]``) or a
 robot's name, each robot replaced at most once. The bus must be one wire (``bus.topology =
 "shared"``). A Configuration operation whose baud rate disagrees with [bus] is an error at run
-time (the FMU sends it when it runs).
+time (the FMU sends it when it runs). ``parameters`` names variables of causality parameter (or
+input) of the model description; a value's TOML type must fit the variable (Float32/64: a number;
+Int*/UInt*: an integer; Boolean: true/false; String: a string).
 """
 from __future__ import annotations
 
@@ -29,7 +32,8 @@ __all__ = ["NetworkFmuConfig", "parse_network_fmus", "can_terminals", "CAN_MIME"
 
 CAN_MIME = "application/org.fmi-standard.fmi-ls-bus.can"
 MEMBERS = ("Rx_Data", "Rx_Clock", "Tx_Data", "Tx_Clock")
-FIELDS = ("fmu", "terminal", "replaces", "name")
+FIELDS = ("fmu", "terminal", "replaces", "name", "parameters")
+_INT_TYPES = ("Int8", "UInt8", "Int16", "UInt16", "Int32", "UInt32", "Int64", "UInt64")
 
 
 @dataclass(frozen=True)
@@ -38,6 +42,7 @@ class NetworkFmuConfig:
     terminal: str  # the CAN Bus Terminal used
     replaces: int = -1  # robot index whose controller node it replaces (-1: none)
     name: str = ""
+    parameters: tuple = ()  # ((name, value), ...) in the scenario's order
 
 
 def _read(zf: zipfile.ZipFile, member: str) -> bytes | None:
@@ -111,7 +116,7 @@ def parse_network_fmus(raw: Any, base_dir: Path, robot_names: list[str], topolog
         if not path.is_file():
             raise error(f"{p}.fmu", f"file not found: {path}")
         try:
-            _, names, problem = can_terminals(path)
+            root, names, problem = can_terminals(path)
         except (zipfile.BadZipFile, OSError, ET.ParseError) as exc:
             raise error(f"{p}.fmu", f"{path.name} is not a readable FMU ({exc})") from None
         if problem:
@@ -145,9 +150,35 @@ def parse_network_fmus(raw: Any, base_dir: Path, robot_names: list[str], topolog
         name = t.get("name", "")
         if not isinstance(name, str):
             raise error(f"{p}.name", "expected a string")
-        out.append(NetworkFmuConfig(str(path), term, int(rep), name or path.stem))
+        params = _parameters(t.get("parameters", {}), root, f"{p}.parameters", path.name, error)
+        out.append(NetworkFmuConfig(str(path), term, int(rep), name or path.stem, params))
     if out and topology != "shared":
         raise error("network_fmus", f"Network FMUs join one bus: bus.topology must be \"shared\", not {topology!r}")
     if out and len(robot_names) + len(out) > 62:
         raise error("network_fmus", f"{len(robot_names)} robots and {len(out)} Network FMUs: at most 62 together")
+    return tuple(out)
+
+
+def _parameters(raw: Any, root: ET.Element, p: str, fname: str, error) -> tuple:
+    if not isinstance(raw, dict):
+        raise error(p, "expected a table of parameter values ({ name = value, ... })")
+    mv = root.find("ModelVariables")
+    by_name = {v.get("name"): v for v in (list(mv) if mv is not None else [])}
+    out = []
+    for k, val in raw.items():
+        v = by_name.get(k)
+        if v is None or v.get("causality") not in ("parameter", "input") or v.tag in ("Binary", "Clock"):
+            raise error(f"{p}.{k}", f"{fname} has no parameter {k!r}")
+        typ = v.tag
+        if typ in ("Float32", "Float64"):
+            ok = isinstance(val, (int, float)) and not isinstance(val, bool)
+        elif typ in _INT_TYPES:
+            ok = isinstance(val, int) and not isinstance(val, bool) and (val >= 0 or not typ.startswith("U"))
+        elif typ == "Boolean":
+            ok = isinstance(val, bool)
+        else:
+            ok = isinstance(val, str)
+        if not ok:
+            raise error(f"{p}.{k}", f"{k} is a {typ} parameter of {fname}; got {val!r}")
+        out.append((k, float(val) if typ.startswith("Float") else val))
     return tuple(out)

@@ -90,8 +90,11 @@ def lockstep_metrics(sim: Cosimulation) -> dict:
     bus = bus_metrics(s.sched, s.bridge, sim.rejected_frames(),
                       weight_exchanges=sum(n.counts["weight_exchanges"] for n in nodes),
                       weight_arrays_accepted=int(sum(n.counts["weight_arrays_accepted"] for n in nodes)))
-    return run_metrics(sc, steps=sim.k, dt=sim.dt, robots=robots, consensus=consensus_spread([n.ctrl.W for n in nodes]),
-                       bus=bus, wall_s=sim.wall_s, faults=sim.fault_report())
+    m = run_metrics(sc, steps=sim.k, dt=sim.dt, robots=robots, consensus=consensus_spread([n.ctrl.W for n in nodes]),
+                    bus=bus, wall_s=sim.wall_s, faults=sim.fault_report())
+    if s.netfmus:  # [[network_fmus]]: what each Network FMU sent and received (cosim.step.netview)
+        m["network_fmus"] = s.netfmus.report()
+    return m
 
 
 def _link_or_copy(src: Path, dst: Path) -> None:

@@ -303,8 +303,8 @@ class Scenario:
         if not self.plant.is_default():  # likewise: fmi = 2 resolves and hashes as before [plant] existed
             out["plant"] = _plain(self.plant)
         if self.network_fmus:  # likewise: scenarios without Network FMUs resolve and hash as before
-            out["network_fmus"] = [{"fmu": n.fmu, "terminal": n.terminal, "replaces": n.replaces, "name": n.name}
-                                   for n in self.network_fmus]
+            out["network_fmus"] = [{"fmu": n.fmu, "terminal": n.terminal, "replaces": n.replaces, "name": n.name,
+                                    "parameters": dict(n.parameters)} for n in self.network_fmus]
         return out
 
     def to_toml(self) -> str:

@@ -46,20 +46,22 @@ from wmr_cosim.plant_fmus.compiled import step_plants
 from .bridge import FL_OFFLINE, bridge_accept, bridge_begin, bridge_settle, bridge_sign
 from .faults import F_OFF_CHANGED, SIDE_CONTROLLER, SIDE_PLANT, fault_begin_step, fault_deliver, fault_end_step, \
     fault_send, fault_totals
+from .netfmu import nf_deliver, nf_step_start, nf_timer
 from .node import (I_DONE_STEP, I_TMR_DELAY, I_TMR_PENDING, I_TMR_STEP, I_WRECV_N, I_WSENT_N, N_DROPS, N_HOLDS,
                    N_TIMEOUT_STEPS, node_handle)
 from .sampler import S_EXCH_N, S_OBS_MARK, S_RECORD_EVERY, sample_step, track_currents, track_voltages
 
 __all__ = ["Lock", "run_chunk", "STOP_DONE", "STOP_ROOM", "STOP_FMU", "STOP_POOL", "STOP_INJECT", "STOP_RANGE",
            "N_XIV", "X_R", "X_NODES", "X_STEP_NS", "X_SYNC_ID", "X_NETWORK", "X_PER_STEP", "X_CODE", "X_NOW",
-           "X_FILTERED", "X_K", "X_WLOG_ROOM", "X_OFFLINE_MASK", "X_FAULTS", "X_INJECT_K", "X_PHASE"]
+           "X_FILTERED", "X_K", "X_WLOG_ROOM", "X_OFFLINE_MASK", "X_FAULTS", "X_INJECT_K", "X_PHASE",
+           "X_REPLACED", "STOP_NETFMU"]
 
 _JIT = dict(cache=True, nogil=True, _nrt=False)
-STOP_DONE, STOP_ROOM, STOP_FMU, STOP_POOL, STOP_INJECT, STOP_RANGE = range(6)
+STOP_DONE, STOP_ROOM, STOP_FMU, STOP_POOL, STOP_INJECT, STOP_RANGE, STOP_NETFMU = range(7)
 # Lock.iv
 (X_R, X_NODES, X_STEP_NS, X_SYNC_ID, X_NETWORK, X_PER_STEP, X_CODE, X_NOW, X_FILTERED, X_K, X_WLOG_ROOM,
- X_OFFLINE_MASK, X_FAULTS, X_INJECT_K, X_PHASE, X_POOL_ROOM) = range(16)
-N_XIV = 16
+ X_OFFLINE_MASK, X_FAULTS, X_INJECT_K, X_PHASE, X_POOL_ROOM, X_REPLACED) = range(17)
+N_XIV = 17
 
 
 class Lock(NamedTuple):
@@ -94,6 +96,7 @@ class Lock(NamedTuple):
     ev: np.ndarray  # int64[4] scratch of sched_next
     ftot: np.ndarray  # float64[n] the fault counters (FAULT_SERIES) for the sampler
     itot: np.ndarray  # int64[8] scratch of fault_totals
+    NF: tuple  # cosim.step.netfmu.NetFmus: the Network FMUs (none: NF.cfg[0] == 0)
 
 
 @njit(**_JIT)
@@ -114,6 +117,14 @@ def _drain_q(S, Q, iv):
         if sched_enqueue(S, Q.fid[i], Q.flags[i], Q.dlen[i], Q.data[i], Q.origin[i], Q.t[i]) == -1:
             iv[X_CODE] = -2
     frames_clear(Q)
+
+
+@njit(**_JIT)
+def _drain_out(S, F, Q, faults, iv, OUT):
+    """What the Network FMUs sent (NF.OUT), each frame at its instant, through the manipulator."""
+    for i in range(OUT.n[0]):
+        _enqueue(S, F, Q, faults, iv, OUT.origin[i], OUT.fid[i], OUT.flags[i], OUT.dlen[i], OUT.data[i], OUT.t[i])
+    frames_clear(OUT)
 
 
 @njit(**_JIT)
@@ -154,6 +165,14 @@ def lock_step(X, k):
     flags = L.scal[10]
     R = iv[X_R]
     n_nodes = iv[X_NODES]
+    NF = X.NF
+    n_fmus = NF.cfg[0]
+    if n_fmus > 0:  # the Network FMUs advanced to t_k (their initial Event Mode at k = 0), before SYNC(k)
+        c = nf_step_start(NF, S, t_ns)
+        _drain_out(S, F, Q, faults, iv, NF.OUT)
+        if c >= 0:
+            iv[X_CODE] = c
+            return STOP_NETFMU
     # SYNC(k) and the sensor frames
     for r in range(-1, R):
         if r < 0:
@@ -187,6 +206,8 @@ def lock_step(X, k):
         origin = -1
         idx = -1
         data = buf
+        keep = 1
+        tmask = np.int64(0)
         if e == EV_DELIVERY:
             idx = ev[0]
             wire = ev[1]
@@ -197,7 +218,6 @@ def lock_step(X, k):
             dlen = p[P_DLEN]
             origin = p[P_ORIGIN]
             data = S.data[idx]
-            keep = 1
             if faults:
                 frames_clear(Q)
                 keep = fault_deliver(F, BE, origin, fid, dlen, data, k, now, Q)
@@ -212,7 +232,7 @@ def lock_step(X, k):
                         targets = np.int64(1) << r
                 else:
                     mask = X.interest[fid] if 0 <= fid < 2048 else np.int64(0)
-                    mask &= ~iv[X_OFFLINE_MASK]
+                    mask &= ~(iv[X_OFFLINE_MASK] | iv[X_REPLACED])
                     if mask == 0:
                         m = L.id_msg[fid] if 0 <= fid < 2048 else -1
                         if m < 0:
@@ -229,6 +249,7 @@ def lock_step(X, k):
             now = ev[2]
             timer_step = ev[1]
             mask = ev[0]
+            tmask = mask
             for r in range(n_nodes):
                 if (mask >> r) & 1 and Nd.iv[r, I_DONE_STEP] < timer_step:
                     targets |= np.int64(1) << r
@@ -243,6 +264,15 @@ def lock_step(X, k):
             if Nd.iv[r, I_TMR_PENDING]:
                 Nd.iv[r, I_TMR_PENDING] = 0
                 sched_add_timer(S, now + Nd.iv[r, I_TMR_DELAY], r, Nd.iv[r, I_TMR_STEP])
+        if n_fmus > 0:  # the Network FMUs: the frame (Confirm to its sender, Bus Error if lost), or their timer
+            if idx >= 0:
+                c = nf_deliver(NF, S, keep, origin, fid, fl, dlen, data, now)
+            else:
+                c = nf_timer(NF, S, tmask, now)
+            _drain_out(S, F, Q, faults, iv, NF.OUT)
+            if c >= 0:
+                iv[X_CODE] = c
+                return STOP_NETFMU
         if to_bridge:
             bridge_accept(B, L, BE, fid, fl, dlen, data)
         if idx >= 0:

@@ -210,7 +210,7 @@ def _capture(F, c, dlen, data):
 def fault_deliver(F, E, origin, fid, dlen, data, k, t_ns, q):
     """A frame whose transmission ended at t_ns in step k: 0 lost, 1 delivered as it is,
     2 delivered with one bit flipped (the copy in F.flip). A babbler queues its next frame."""
-    if origin <= -3:
+    if origin <= -3 and -3 - origin < F.bab.shape[0]:  # a babbling node (a Network FMU: ORIGIN_BASE - j)
         i = -3 - origin
         b = F.bab[i]
         b[B_PENDING] = 0

@@ -25,7 +25,8 @@ from ..faults import ORIGIN_INJECT
 from ..feasibility import check_feasible
 from ..records.metrics import node_rejects
 from ..scenario import Scenario
-from .chunk import STOP_DONE, STOP_FMU, STOP_INJECT, STOP_POOL, STOP_RANGE, STOP_ROOM, X_CODE, X_FILTERED, run_chunk
+from .chunk import (STOP_DONE, STOP_FMU, STOP_INJECT, STOP_NETFMU, STOP_POOL, STOP_RANGE, STOP_ROOM, X_CODE, X_FILTERED,
+                    run_chunk)
 from .sampler import S_EXCH_N, S_N, S_NSNAP
 from .system import LockstepSystem
 
@@ -67,6 +68,8 @@ class Cosimulation:
             status, k = run_chunk(s.X, self.k, min(k1, self.k + self.chunk_steps))
             self.k = int(k)
             s.drain_log()
+            if s.netfmus:
+                s.netfmus.drain()
             if status == STOP_DONE:
                 continue
             if status == STOP_ROOM:
@@ -86,6 +89,8 @@ class Cosimulation:
                 p = s.plants[r]
                 msgs = [text for st, _, text in p.drain_log() if st > 1] or [text for _, _, text in list(p.log)[-5:]]
                 raise PlantFMUError(p.name, call, int(s.X.fstatus[r]), msgs)
+            if status == STOP_NETFMU:
+                raise s.netfmus.error(int(s.X.iv[X_CODE]), self.sc)
             if status == STOP_POOL:
                 raise RuntimeError("the bus model's frame pool overflowed (more frames queued than it holds)")
         store_times(s.plants, s.X.ft)
@@ -123,6 +128,9 @@ class Cosimulation:
     def state(self) -> dict:
         """Everything that evolves, as arrays and plain values (no pickle). Valid between steps."""
         s = self.system
+        if s.netfmus:
+            raise UserError("checkpoints: a run with Network FMUs ([[network_fmus]]) cannot be checkpointed "
+                            "(an FMU's state is not saved)")
         SR = s.SR
         n = int(SR.iv[S_N])
         return {

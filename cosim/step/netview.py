@@ -66,6 +66,9 @@ class _Opened:
                 raise NetworkFmuError(f"{self.label}: fmi3InstantiateCoSimulation failed{self._last()}")
             self.inst = c
             self.slave.component = c
+            self.vars = {v.name: v for v in md.modelVariables}
+            for k, val in cfg.parameters:
+                self.set(k, val)
             for call, status in (("fmi3EnterInitializationMode", dll.fmi3EnterInitializationMode(c, False, 0.0, 0.0,
                                                                                                    False, 0.0)),
                                  ("fmi3ExitInitializationMode", dll.fmi3ExitInitializationMode(c))):
@@ -75,6 +78,16 @@ class _Opened:
         except BaseException:
             self.close()
             raise
+
+    def set(self, name: str, value) -> None:
+        v = self.vars[name]
+        setter = getattr(self.slave, "set" + v.type)
+        setter([v.valueReference], [value.encode() if isinstance(value, str) else value])
+
+    def get(self, name: str):
+        """A variable's value (between chunks): fmpy's getter of its type."""
+        v = self.vars[name]
+        return getattr(self.slave, "get" + v.type)([v.valueReference])[0]
 
     def drain(self) -> None:
         self.log.extend(self.ring.drain())
@@ -127,6 +140,9 @@ class NetworkFmuSet:
 
     def __len__(self) -> int:
         return len(self.fmus)
+
+    def get(self, j: int, name: str):
+        return self.fmus[j].get(name)
 
     def drain(self) -> None:
         for o in self.fmus:

@@ -31,7 +31,7 @@ from ..scenario import Scenario
 from .plants import open_plants
 from .bridge import PlantBridge
 from .chunk import (N_XIV, X_FAULTS, X_INJECT_K, X_NETWORK, X_NODES, X_PER_STEP, X_PHASE, X_POOL_ROOM, X_R,
-                    X_STEP_NS, X_SYNC_ID, X_WLOG_ROOM, Lock)
+                    X_REPLACED, X_STEP_NS, X_SYNC_ID, X_WLOG_ROOM, Lock)
 from .faultview import FaultManipulator, dummy_faults
 from .nodeview import NodeSet
 from .sampler import (N_SIV, PLANT_COLS, S_BUS, S_EXCH_N, S_N, S_NODES, S_NSNAP, S_NWIRES, S_RECORD_EVERY,
@@ -102,6 +102,7 @@ class LockstepSystem:
         self.plants: list = []
         self.writers: list[LogWriter] = []
         self.taps: list = []  # Cosimulation.tap
+        self.netfmus = None  # [[network_fmus]]: cosim.step.netview.NetworkFmuSet
         try:
             self.plants = open_plants(sc, fmu_path, compiled_log=True)
             self.y = np.array([p.outputs() for p in self.plants])
@@ -111,6 +112,9 @@ class LockstepSystem:
                                       u_max=sec.command_u_max, secoc=make_secoc(sc),
                                       deadline_merge=max(1, period_steps(DEADLINE_MERGE_S, dt)),
                                       deadline_span=max(1, period_steps(DEADLINE_SPAN_S, dt)))
+            from .netview import NetworkFmuSet
+
+            self.netfmus = NetworkFmuSet(sc)
             self.ns = NodeSet(sc, knowledge=knowledge)
             self.nodes = self.ns.nodes
             self._build_sched()
@@ -231,6 +235,7 @@ class LockstepSystem:
         iv[X_PER_STEP] = self.per_step
         iv[X_WLOG_ROOM] = 0 if self.ns.logs_final() else 2 * self.per_step
         iv[X_POOL_ROOM] = self.pool_room
+        iv[X_REPLACED] = self.netfmus.replaced_mask
         interest = np.zeros(2048, np.int64)
         for r, n in enumerate(self.nodes):
             for fid in n.interested():
@@ -243,7 +248,8 @@ class LockstepSystem:
                     ns.WR, ns.KW, ns.KC, ns.OUT, F, make_frames(8), self.y, function_addresses(self.plants),
                     comp_addresses(self.plants), plant_times(self.plants), vr_in, vr_out,
                     np.zeros(R, np.int32), self.SR, self.log_buf, interest, known, self.wire_robot,
-                    np.zeros(64, np.uint8), np.zeros(4, np.int64), np.zeros(len(FAULT_SERIES)), np.zeros(8, np.int64))
+                    np.zeros(64, np.uint8), np.zeros(4, np.int64), np.zeros(len(FAULT_SERIES)), np.zeros(8, np.int64),
+                    self.netfmus.NF)
 
     def relock(self) -> None:
         """Rebuild the chunk's tuple after a view replaced an array (grown logs); the FMU times stay."""
@@ -339,6 +345,9 @@ class LockstepSystem:
             pass  # (the compiled step fills the sampler's fault_rec rows in place)
 
     def close(self) -> None:
+        if self.netfmus is not None:
+            self.netfmus.close()
+            self.netfmus = None
         for p in self.plants:
             try:
                 p.close()
