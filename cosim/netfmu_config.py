@@ -91,7 +91,7 @@ def can_terminals(path: str | Path) -> tuple[ET.Element, list[str], str]:
 
 
 def parse_network_fmus(raw: Any, base_dir: Path, robot_names: list[str], topology: str,
-                       error: Callable[[str, str], Exception]) -> tuple[NetworkFmuConfig, ...]:
+                       error: Callable[[str, str], Exception], realtime: bool = False) -> tuple[NetworkFmuConfig, ...]:
     """The `[[network_fmus]]` list, checked (module docstring); `error(field, text)` builds the
     scenario's one-line error."""
     if raw is None:
@@ -152,6 +152,8 @@ def parse_network_fmus(raw: Any, base_dir: Path, robot_names: list[str], topolog
             raise error(f"{p}.name", "expected a string")
         params = _parameters(t.get("parameters", {}), root, f"{p}.parameters", path.name, error)
         out.append(NetworkFmuConfig(str(path), term, int(rep), name or path.stem, params))
+    if out and realtime:
+        raise error("network_fmus", "Network FMUs run in lockstep only (run.realtime = false)")
     if out and topology != "shared":
         raise error("network_fmus", f"Network FMUs join one bus: bus.topology must be \"shared\", not {topology!r}")
     if out and len(robot_names) + len(out) > 62:

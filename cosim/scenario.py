@@ -439,7 +439,7 @@ def _parse(data: Mapping, base_dir: Path, source: Path | None) -> Scenario:
     from .netfmu_config import parse_network_fmus
 
     netfmus = parse_network_fmus(top.get("network_fmus"), base_dir, [r.name for r in robots], bus.topology,
-                                 ScenarioError)
+                                 ScenarioError, run.realtime)
 
     graph.setflags(write=False)
     return Scenario(run=run, graph=graph, controller=controller, bus=bus, robots=tuple(robots), source=source,

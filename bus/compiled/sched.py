@@ -69,7 +69,12 @@ N_IDS = 2048
 MAX_DATA = 64
 
 # column and index names; the last name of each group is the group's size
-CF_STEP, CF_NWIRES, CF_NETWORK, CF_NKINDS, CF_NOMINAL, CF_DATA, CF_BRS, CF_FD, CF_POOL, CF_TIMERS, CF_OBS, N_CFG = range(12)
+(CF_STEP, CF_NWIRES, CF_NETWORK, CF_NKINDS, CF_NOMINAL, CF_DATA, CF_BRS, CF_FD, CF_POOL, CF_TIMERS, CF_OBS, CF_EXACT,
+ N_CFG) = range(13)
+# frame-time table columns: dlen + FT_COLS * variant; variant 0 = every frame in the bus's format with
+# an 11-bit ID (BusScheduler's rule); with exact formats (CF_EXACT) 1 + _variant(flags): the frame's own
+FT_COLS = MAX_DATA + 1
+N_VARIANTS = 7  # 0, then (FD BRS, FD, classic) x (11-bit, 29-bit)
 (C_K, C_SEQ, C_DSEQ, C_TSEQ, C_TLAST, C_PHASE, C_NOW, C_FREE_N, C_TFREE_N, C_MAX_BACKLOG, C_OBS_N, C_OBS_LOST,
  N_CTR) = range(13)
 PH_IDLE, PH_START, PH_LOOP, PH_END = range(4)  # ctr[C_PHASE]
@@ -89,7 +94,7 @@ class Sched(NamedTuple):
     2W; an entry is (key, seqno, slot)."""
     cfg: np.ndarray  # int64[N_CFG]
     ctr: np.ndarray  # int64[N_CTR]
-    ft: np.ndarray  # int64[2, 65]: frame time [ns] (row 0) and bits (row 1) per data length
+    ft: np.ndarray  # int64[2, 65 * N_VARIANTS]: frame time [ns] (row 0) and bits (row 1) per data length and variant
     ids: np.ndarray  # int16[2, 2048]: kind index (row 0) and wire (row 1, -1: every sync wire) per 11-bit ID
     sync_wires: np.ndarray  # int16[n]
     pool: np.ndarray  # int64[P, N_POOL]: P_* columns
@@ -135,9 +140,14 @@ def max_deliveries_per_step(step_ns: int, nominal_bitrate: int, data_bitrate: in
 
 def make_sched(n_wires: int, step_ns: int, nominal_bitrate: int, data_bitrate: int, brs: bool, fd: bool,
                kind_of_id: np.ndarray, n_kinds: int, route: np.ndarray | None, sync_wires: Sequence[int],
-               pool_capacity: int, timer_capacity: int, obs_capacity: int, network: bool | None = None) -> Sched:
+               pool_capacity: int, timer_capacity: int, obs_capacity: int, network: bool | None = None,
+               exact_formats: bool = False) -> Sched:
     """A bus model in its initial state (k = 0). `network` defaults to n_wires > 1; one wire with
-    `network=True` follows the BusNetwork rules. `route` None: every frame on wire 0."""
+    `network=True` follows the BusNetwork rules. `route` None: every frame on wire 0.
+    `exact_formats`: each frame is timed in its own format (its flags: CAN FD with or without BRS,
+    or classic CAN; an 11- or 29-bit ID; `bus.timing.frame_time_ns`), not in the bus's with an
+    11-bit ID (the rule of BusScheduler, the default); the co-simulation sets it when Network FMUs,
+    whose frames may be of any format, are on the bus."""
     network = n_wires > 1 if network is None else bool(network)
     if step_ns <= 0 or n_wires < 1 or (n_wires > 1 and not network):
         raise ValueError("make_sched: step_ns > 0, and several wires only in network mode")
@@ -151,11 +161,18 @@ def make_sched(n_wires: int, step_ns: int, nominal_bitrate: int, data_bitrate: i
     if network and route.min() < 0 and not sync.size:
         raise ValueError("make_sched: frames routed to every sync wire, but there is none")
     W, P, T, O = int(n_wires), int(pool_capacity), int(timer_capacity), int(obs_capacity)
-    ft = np.zeros((2, MAX_DATA + 1), np.int64)
+    ft = np.zeros((2, FT_COLS * N_VARIANTS), np.int64)
     for n in range(MAX_DATA + 1 if fd else 9):
         ft[0, n] = frame_time_ns(n, int(nominal_bitrate), int(data_bitrate), bool(fd), bool(brs))
         ft[1, n] = frame_bits(n, bool(fd))
-    cfg = np.array([step_ns, W, network, n_kinds, nominal_bitrate, data_bitrate, brs, fd, P, T, O], np.int64)
+    for v in range(N_VARIANTS - 1):
+        ext, kind = v >= 3, v % 3  # kind 0: FD with BRS, 1: FD, 2: classic (up to 8 bytes)
+        for n in range(MAX_DATA + 1 if kind < 2 else 9):
+            c = n + FT_COLS * (1 + v)
+            ft[0, c] = frame_time_ns(n, int(nominal_bitrate), int(data_bitrate), kind < 2, kind == 0, ext)
+            ft[1, c] = frame_bits(n, kind < 2, ext)
+    cfg = np.array([step_ns, W, network, n_kinds, nominal_bitrate, data_bitrate, brs, fd, P, T, O,
+                    bool(exact_formats)], np.int64)
     ctr = np.zeros(N_CTR, np.int64)
     ctr[C_TLAST] = -1
     ctr[C_FREE_N] = P
@@ -256,6 +273,20 @@ def _mark(S, w):
         wr[W_ARB] = max(a, S.heap[W + w, 0, 0])
 
 
+@njit(**_JIT)
+def _ft_col(S, flags, dlen):
+    """The frame-time table column of a frame (module docstring of make_sched: exact_formats)."""
+    if S.cfg[CF_EXACT] == 0:
+        return dlen
+    if flags & 1:  # FL_FD
+        v = 0 if flags & 2 else 1  # FL_BRS
+    else:
+        v = 2 if dlen <= 8 else 1  # (a classic frame of more than 8 bytes: the bus refuses it on classic CAN)
+    if flags & 8:  # FL_EXT
+        v += 3
+    return dlen + FT_COLS * (1 + v)
+
+
 @njit(_sig_enqueue, **_JIT)
 def sched_enqueue(S, fid, flags, dlen, data, origin, t_ns):
     """Queue a frame (the first dlen bytes of data) sent at t_ns: its pool index (SYNC on several
@@ -347,8 +378,9 @@ def _deliver(S, x, w, out):
     lat = done - t
     st = S.stats[w, i]
     st[ST_FRAMES] += 1
-    st[ST_BITS] += S.ft[1, dl]
-    st[ST_BUSY] += S.ft[0, dl]
+    col = _ft_col(S, p[P_FLAGS], dl)
+    st[ST_BITS] += S.ft[1, col]
+    st[ST_BUSY] += S.ft[0, col]
     st[ST_LAT_SUM] += lat
     if lat > st[ST_LAT_MAX]:
         st[ST_LAT_MAX] = lat
@@ -400,7 +432,7 @@ def _start(S, w, now):
         return -1
     x = _hpop(h, cnt, w)
     p = S.pool[x]
-    done = now + S.ft[0, p[P_DLEN]]
+    done = now + S.ft[0, _ft_col(S, p[P_FLAGS], p[P_DLEN])]
     p[P_T_START], p[P_T_DONE], p[P_STATE] = now, done, PS_WIRE
     S.wires[w, W_BUS_FREE] = done
     S.ctr[C_DSEQ] += 1

@@ -3,6 +3,8 @@
 One communication step k, everything inside one nopython function (`lock_step`):
 
     bridge_begin(k)                     the acceptance window is step k
+    Network FMUs: step start            each advanced to t_k (its initial Event Mode at k = 0); what
+                                        it sends is queued at its instant (cosim.step.netfmu)
     faults: step start                  silences, babbling nodes (then the injected arrays)
     SYNC(k), every robot's sensor frame into the bus model at t_k (through the fault manipulator;
                                         with authentication they carry the plant side's MAC)
@@ -12,7 +14,10 @@ One communication step k, everything inside one nopython function (`lock_step`):
             bus; a local bus's SYNC: its one robot), then the plant bridge for frames of a node
             or a foreign node; what a node sends is queued at that bus time and competes in
             the same step
-        a timer: the sensor deadline of the nodes in its mask that have not answered
+            then every Network FMU: the frame, or Confirm to its sender (Bus Error for a lost
+            frame), and an event at t_done; what they send is queued at their instants
+        a timer: the sensor deadline of the nodes in its mask that have not answered; bit 62 - j:
+            Network FMU j's own instant (a countdown tick, nextEventTime)
     faults: step end                    reordered frames whose successor never came
     bridge_settle(k)                    deadline misses, the watchdog
     sampler rows                        the trace, the bus series, the peaks

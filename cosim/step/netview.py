@@ -32,7 +32,7 @@ class NetworkFmuError(UserError):
 class _Opened:
     """One Network FMU instance (module docstring)."""
 
-    def __init__(self, j: int, cfg, prefix: str):
+    def __init__(self, j: int, cfg, prefix: str, logging_on: bool = False):
         from fmpy import extract, read_model_description
         from fmpy.fmi3 import FMU3Slave, fmi3IntermediateUpdateCallback, fmi3LogMessageCallback
         from wmr_cosim.lsbus_fmus.master import LsBusError, terminals_of
@@ -51,7 +51,8 @@ class _Opened:
                 raise NetworkFmuError(f"{self.label}: terminal {cfg.terminal}: a Tx_Clock of interval variability "
                                       f"{self.term.tx_kind!r} is not supported (countdown or triggered output clocks)")
             self.ring = LogRing(1 << 16, fmi=3)
-            self.log: list[tuple[int, str, str]] = []
+            self.log: list[tuple[int, str, str]] = []  # (status, category, text); the last 200 unless logging_on
+            self.keep_log = bool(logging_on)
             self.slave = FMU3Slave(guid=md.instantiationToken, unzipDirectory=str(self.unzipdir),
                                    modelIdentifier=md.coSimulation.modelIdentifier, instanceName=cfg.name)
             dll = self.slave.dll
@@ -60,7 +61,7 @@ class _Opened:
             self._env = c_void_p(self.ring.env_address)
             resources = (self.unzipdir / "resources").as_posix() + "/"
             c = dll.fmi3InstantiateCoSimulation(cfg.name.encode(), md.instantiationToken.encode(), resources.encode(),
-                                                False, False, True, False, (c_uint32 * 0)(), 0, self._env,
+                                                False, bool(logging_on), True, False, (c_uint32 * 0)(), 0, self._env,
                                                 self._log_cb, self._no_update)
             if not c:
                 raise NetworkFmuError(f"{self.label}: fmi3InstantiateCoSimulation failed{self._last()}")
@@ -91,7 +92,8 @@ class _Opened:
 
     def drain(self) -> None:
         self.log.extend(self.ring.drain())
-        del self.log[:-200]
+        if not self.keep_log:
+            del self.log[:-200]
 
     def _last(self) -> str:
         self.drain()
@@ -117,7 +119,7 @@ class _Opened:
 class NetworkFmuSet:
     """The Network FMUs of a scenario, opened (module docstring)."""
 
-    def __init__(self, sc):
+    def __init__(self, sc, logging_on: bool = False):
         b = sc.bus
         cfgs = list(sc.network_fmus)
         self.cfgs = cfgs
@@ -126,7 +128,7 @@ class NetworkFmuSet:
         self.replaced_mask = 0
         try:
             for j, c in enumerate(cfgs):
-                o = _Opened(j, c, "network_fmus")
+                o = _Opened(j, c, "network_fmus", logging_on)
                 self.fmus.append(o)
                 self.NF.fn[j] = np.array(o.fn, np.int64)
                 t = o.term

@@ -162,7 +162,8 @@ class LockstepSystem:
             for i, s in enumerate(segs):
                 if s.carries_steps:
                     self.wire_robot[i] = s.robots[0]
-        self.per_step = cs.max_deliveries_per_step(step_ns, b.nominal_bitrate, b.data_bitrate, b.brs, True, W)
+        exact = bool(sc.network_fmus)  # Network FMUs' frames may be of any format: each timed in its own
+        self.per_step = cs.max_deliveries_per_step(step_ns, b.nominal_bitrate, b.data_bitrate, b.brs or exact, True, W)
         # frames one step can queue: SYNC on every wire, the sensor frames, every node's command,
         # heartbeat and a whole weight exchange with parity (a babbler queues one at a time)
         self.pool_room = W + sc.n_robots * 600 + 64 + 2 * len(faults_of(sc).babble)
@@ -170,7 +171,7 @@ class LockstepSystem:
         self.S = cs.make_sched(W, step_ns, b.nominal_bitrate, b.data_bitrate, b.brs, True, kind_of_id, len(kind_names),
                                route, [i for i, s in enumerate(segs) if s.carries_steps],
                                pool_capacity=max(4096, 2 * self.pool_room), timer_capacity=max(256, 8 * sc.n_robots),
-                               obs_capacity=self.per_step * (record_every + 1) + 64)
+                               obs_capacity=self.per_step * (record_every + 1) + 64, exact_formats=exact)
         self.sched = SchedView(self.S, kind_names, self.bus_names)
 
     def _build_sampler(self) -> None:
