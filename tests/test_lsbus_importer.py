@@ -224,12 +224,14 @@ def test_foreign_frames_are_arbitrated_and_logged_beside_ours(lockstep):
     # who sent it: the taps carry the Network FMU's origin
     origin = {(o, m.arbitration_id) for o, m in taps if o <= -1000}
     assert origin == {(-1000, f.id) for f in SCHED_A} | {(-1001, f.id) for f in SCHED_B} | {(-1001, 0x124)}
-    # a countdown frame starts at its time, or when the frame before it ends (the wire was busy)
-    ends = [round(m.timestamp * 1e9) for m in msgs]
+    # a countdown frame starts at its time, or when the frame before it ends (the wire was busy);
+    # times in ns from the taps (the log has microseconds), which see the log's frames in its order
+    assert [(m.arbitration_id, bytes(m.data)) for _, m in taps] == [(m.arbitration_id, bytes(m.data)) for m in msgs]
+    ends = [round(m.timestamp * 1e9) for _, m in taps]
     for f in SCHED_A:
-        i = next(i for i, m in enumerate(msgs) if m.arbitration_id == f.id)
-        m = msgs[i]
-        start = ends[i] - frame_time_ns(len(m.data), NOM, DAT, m.is_fd, m.bitrate_switch)
+        i = next(i for i, (_, m) in enumerate(taps) if m.arbitration_id == f.id)
+        m = taps[i][1]
+        start = ends[i] - frame_time_ns(len(m.data), NOM, DAT, m.is_fd, m.bitrate_switch, m.is_extended_id)
         assert start == f.t_ns or (start > f.t_ns and start in ends[:i]), (hex(f.id), start)
     # the nodes' own counters: every delivered frame but their own, a Confirm for each of their own
     for j, (name, sent) in enumerate((("imp_a", len(SCHED_A)), ("node_b", len(SCHED_B) + 1))):
@@ -263,10 +265,12 @@ def test_a_baud_rate_that_disagrees_with_the_bus_is_a_one_line_error(fmus, tmp_p
     scen = tmp_path / "s.toml"
     scen.write_text(f'[run]\nname = "slow"\nduration = 0.02\n[[robots]]\nname = "r1"\n'
                     f'[[network_fmus]]\nfmu = "{fmus["slow"]}"\n')
-    p = subprocess.run([sys.executable, "-m", "wmr_cosim.cosim.cli", "run", str(scen), "--out", str(tmp_path / "o")],
+    p = subprocess.run([sys.executable, "-m", "wmr_cosim.cosim.cli", "run", str(scen), "--out", str(tmp_path / "o"),
+                        "--quiet"],
                        capture_output=True, text=True)
     assert p.returncode == 2 and "network_fmus[0] (imp_slow): its Configuration" in p.stderr, p.stderr
-    assert len(p.stderr.strip().splitlines()) == 1
+    assert p.stderr.strip().splitlines() == ["wmr-cosim: error: " + str(ei.value)]
+    assert not (tmp_path / "o").exists()  # nothing written
 
 
 # -- the acceptance scenario: robot 3's controller is the C node as a Network FMU ---------------------
@@ -316,8 +320,14 @@ def test_robot3_by_the_c_node_fmu_reaches_the_analytic_steady_state(cnode_runs):
     cmd = [(s["step"], s["u_R"], s["u_L"]) for _, n, s in decoded if n == "CMD_02"]
     assert [k for k, _, _ in cmd] == list(range(steps))  # CMD(k) for every step, from the FMU
     assert {(u_r, u_l) for _, u_r, u_l in cmd} == {(8.0, 4.0)}
-    assert not [n for _, n, _ in decoded if n in ("HB_02", "W_SEG_02")] or all(
-        s["step"] == 0 for _, n, s in decoded if n == "HB_02")  # robot 3's own node is silent (the FMU: HB at 0 only)
+    c = r1["counters"][0]
+    count = {n: sum(1 for _, m, _ in decoded if m == n) for n in ("CMD_02", "HB_02", "HELLO_02", "WSEG_02", "WSEG_00")}
+    # robot 3's own node is left out (no weight segments of robot 3, while robot 1's are there); the FMU's
+    # heartbeat and HELLO only before the first SYNC (at t = 0), as many as it counts
+    assert count["WSEG_02"] == 0 and count["WSEG_00"] > 0
+    assert count["HB_02"] == count["HELLO_02"] == c["Heartbeats"] == 1
+    assert c["Syncs"] == c["Sensors"] == c["Commands"] == steps and c["Rejected"] == 0 and c["BusErrors"] == 0
+    assert c["Confirms"] == count["CMD_02"] + count["HB_02"] + count["HELLO_02"]
     p = dict(sc.to_dict()["robots"][2]["plant"])
     assert p["d_v"] == 0 and p["d_w"] == 0 and p["L_a"] == 0 and p["u_max"] == 0
     v_ss, w_ss = _steady_state(p, 8.0, 4.0)
@@ -327,8 +337,6 @@ def test_robot3_by_the_c_node_fmu_reaches_the_analytic_steady_state(cnode_runs):
     w = np.array([sens[k][1] for k in last])
     assert np.all(np.abs(v / v_ss - 1) < 0.01), (v, v_ss)
     assert np.all(np.abs(w / w_ss - 1) < 0.01), (w, w_ss)
-    c = r1["counters"][0]
-    assert c["Confirms"] == len([1 for _, n, _ in decoded if n in ("CMD_02", "HB_02", "HELLO_02")])
     # two runs, bit for bit
     assert (d / "one.log.gz").read_bytes() == (d / "two.log.gz").read_bytes()
     for k, a in r1["trace"].items():
