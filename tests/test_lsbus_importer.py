@@ -288,25 +288,32 @@ def _steady_state(p: dict, u_r: float, u_l: float) -> tuple[float, float]:
     return v, w
 
 
+ACCEPTANCE = Path(__file__).resolve().parents[1] / "scenarios" / "lsbus-cnode-robot3.toml"
+CNODE_COUNTERS = ("Confirms", "Commands", "Syncs", "Sensors", "Rejected", "BusErrors", "Heartbeats")
+
+
 @pytest.fixture(scope="module")
-def cnode_runs(tmp_path_factory):
+def cnode_fmu():
     import importlib.util
     import shutil
 
     if shutil.which("gcc") is None:
         pytest.skip("needs gcc")
-    from wmr_cosim.cosim.scenario import load_scenario
-
     root = Path(__file__).resolve().parents[1]
     spec = importlib.util.spec_from_file_location("c_node_build", root / "examples" / "c_node" / "build.py")
     cb = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(cb)
-    fmu = cb.build_fmu(DEFAULT_BUILD_DIR / "c_node", 3)
-    sc = load_scenario(root / "scenarios" / "lsbus-cnode-robot3.toml", {"network_fmus[0].fmu": str(fmu)})
+    return str(cb.build_fmu(DEFAULT_BUILD_DIR / "c_node", 3))  # rebuilt only when an input changes
+
+
+@pytest.fixture(scope="module")
+def cnode_runs(cnode_fmu, tmp_path_factory):
+    from wmr_cosim.cosim.scenario import load_scenario
+
+    sc = load_scenario(ACCEPTANCE, {"network_fmus[0].fmu": cnode_fmu})
     d = tmp_path_factory.mktemp("cnode")
-    names = ("Confirms", "Commands", "Syncs", "Sensors", "Rejected", "BusErrors", "Heartbeats")
-    r1 = _run_lockstep(sc, d / "one.log.gz", names=names)
-    r2 = _run_lockstep(sc, d / "two.log.gz", names=names)
+    r1 = _run_lockstep(sc, d / "one.log.gz", names=CNODE_COUNTERS)
+    r2 = _run_lockstep(sc, d / "two.log.gz", names=CNODE_COUNTERS)
     return sc, d, r1, r2
 
 
@@ -341,3 +348,22 @@ def test_robot3_by_the_c_node_fmu_reaches_the_analytic_steady_state(cnode_runs):
     assert (d / "one.log.gz").read_bytes() == (d / "two.log.gz").read_bytes()
     for k, a in r1["trace"].items():
         np.testing.assert_array_equal(a, r2["trace"][k], err_msg=k)
+
+
+def test_frames_the_fault_manipulator_loses_are_bus_errors_for_the_network_fmu(cnode_fmu, tmp_path):
+    """Lost command frames (faults.loss.command): every Network FMU gets a Bus Error for each lost
+    frame, the sender gets no Confirm for its own (counted by the C node itself)."""
+    from wmr_cosim.cosim.scenario import load_scenario
+    from wmr_cosim.cosim.step.lockstep import Cosimulation
+
+    sc = load_scenario(ACCEPTANCE, {"network_fmus[0].fmu": cnode_fmu, "faults.loss.command": 0.1,
+                                    "run.duration": 0.2})
+    with Cosimulation(sc, log_path=tmp_path / "f.log") as sim:
+        sim.run()
+        c = {n: sim.system.netfmus.get(0, n) for n in CNODE_COUNTERS}
+        lost = sim.faults.report()["lost"]
+    msgs = list(can.LogReader(str(tmp_path / "f.log")))
+    cmd3 = sum(1 for m in msgs if m.arbitration_id == 0x22)  # CMD_02 delivered
+    own = c["Commands"] + 2 * c["Heartbeats"]  # its frames: commands, heartbeat and HELLO
+    assert c["Commands"] == sc.run.n_steps and c["BusErrors"] == sum(lost.values()) > 0
+    assert own - c["Confirms"] == c["Commands"] - cmd3 > 0
