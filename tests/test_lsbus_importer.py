@@ -100,7 +100,7 @@ def test_scenario_errors_name_the_field(fmus, tmp_path):
 
 # -- the compiled importer against LsBusSystem + WMRCanBus ------------------------------------------
 
-def _harness(paths, steps):
+def _harness(paths, steps, step=STEP):
     """The compiled importer (netfmu) on the compiled bus model alone, as lock_step drives it."""
     from types import SimpleNamespace
 
@@ -112,7 +112,7 @@ def _harness(paths, steps):
     sc = SimpleNamespace(bus=SimpleNamespace(nominal_bitrate=NOM, data_bitrate=DAT), network_fmus=cfgs)
     fs = NetworkFmuSet(sc, logging_on=True)
     kind, names = cs.kind_table({})
-    S = cs.make_sched(1, STEP, NOM, DAT, True, True, kind, len(names), None, [0], pool_capacity=256,
+    S = cs.make_sched(1, step, NOM, DAT, True, True, kind, len(names), None, [0], pool_capacity=256,
                       timer_capacity=64, obs_capacity=256, exact_formats=True)
     NF, ev, out = fs.NF, np.zeros(4, np.int64), []
 
@@ -125,7 +125,7 @@ def _harness(paths, steps):
 
     try:
         for k in range(steps):
-            assert nf.nf_step_start(NF, S, np.int64(k * STEP)) < 0
+            assert nf.nf_step_start(NF, S, np.int64(k * step)) < 0
             enqueue()
             cs.sched_begin_step(S)
             while (e := cs.sched_next(S, ev)) != cs.EV_END:
@@ -367,3 +367,18 @@ def test_frames_the_fault_manipulator_loses_are_bus_errors_for_the_network_fmu(c
     own = c["Commands"] + 2 * c["Heartbeats"]  # its frames: commands, heartbeat and HELLO
     assert c["Commands"] == sc.run.n_steps and c["BusErrors"] == sum(lost.values()) > 0
     assert own - c["Confirms"] == c["Commands"] - cmd3 > 0
+
+
+def test_next_event_times_are_played_exactly_between_step_starts(cnode_fmu):
+    """The C node before any SYNC: heartbeat and HELLO every 100 ms, announced as nextEventTime;
+    with a 3 ms step (100 ms is no step start) they still leave at 0, 100 and 200 ms exactly."""
+    from wmr_cosim.bus.catalog import Catalog
+
+    cat = Catalog()
+    out, _, rep = _harness([("c", cnode_fmu)], 70, step=3_000_000)
+    starts = [(start, fid) for _, start, fid, _ in out]
+    hb, hello = cat.frame_id("heartbeat", 2), cat.frame_id("hello", 2)
+    assert [t for t, f in starts if f == hb] == [0, 100_000_000, 200_000_000]
+    ends = {start: done for done, start, _, _ in out}
+    assert [t for t, f in starts if f == hello] == [ends[t] for t in (0, 100_000_000, 200_000_000)]  # right after
+    assert rep[0]["frames_sent"] == rep[0]["confirms"] == 6
