@@ -38,6 +38,7 @@ SCHED_A = [NodeFrame(150_000, 0x123, bytes(range(8))), NodeFrame(1_250_000, 0x07
            NodeFrame(2_000_000, 0x060, b"\xAA" * 4), NodeFrame(2_400_000, 0x1ABCDE, b"\x05", ext=True),
            NodeFrame(3_100_000, 0x555, b"\x01\x02\x03", fd=False)]
 SCHED_B = [NodeFrame(2_000_000, 0x050, b"\x01\x02"), NodeFrame(3_000_000, 0x124, bytes(16))]
+SCHED_D = [NodeFrame(150_000, 0x200, b"\x0D"), NodeFrame(1_300_000, 0x201, b"\x0E")]  # DISCARD_AND_NOTIFY
 FOREIGN = {0x123, 0x124, 0x07A, 0x060, 0x1ABCDE, 0x555, 0x050}
 
 
@@ -47,7 +48,9 @@ def fmus():
     a = build_node(d, "imp_a", SCHED_A, [(1, NOM), (2, DAT)], countdown=True)
     b = build_node(d, "imp_b", SCHED_B, [(1, NOM)], reply=(0x123, 0x124))
     slow = build_node(d, "imp_slow", [NodeFrame(500_000, 0x321, b"\x01")], [(1, 500_000)])
-    return {"a": a, "b": b, "slow": slow, "bus": build_bus(d, 2, "countdown"), "dir": d}
+    return {"a": a, "b": b, "slow": slow, "bus": build_bus(d, 2, "countdown"), "dir": d,
+            "bus3": build_bus(d, 3, "countdown", fmu_name="WMRCanBus3"),
+            "d": build_node(d, "imp_d", SCHED_D, [(1, NOM), (4, 2)], countdown=True)}
 
 
 def _scenario(nets, duration=0.1, **extra):
@@ -134,7 +137,8 @@ def _harness(paths, steps, step=STEP):
                     p = S.pool[x]
                     out.append((int(ev[3]), int(ev[2]), int(p[cs.P_FID]), paths[nf.ORIGIN_BASE - int(p[cs.P_ORIGIN])][0]))
                     c = nf.nf_deliver(NF, S, np.int64(1), np.int64(p[cs.P_ORIGIN]), np.int64(p[cs.P_FID]),
-                                      np.int64(p[cs.P_FLAGS]), np.int64(p[cs.P_DLEN]), S.data[x], np.int64(ev[3]))
+                                      np.int64(p[cs.P_FLAGS]), np.int64(p[cs.P_DLEN]), S.data[x], np.int64(ev[2]),
+                                      np.int64(ev[3]))
                     cs.sched_release(S, x)
                 else:
                     c = nf.nf_timer(NF, S, np.int64(ev[0]), np.int64(ev[2]))
@@ -382,3 +386,28 @@ def test_next_event_times_are_played_exactly_between_step_starts(cnode_fmu):
     ends = {start: done for done, start, _, _ in out}
     assert [t for t, f in starts if f == hello] == [ends[t] for t in (0, 100_000_000, 200_000_000)]  # right after
     assert rep[0]["frames_sent"] == rep[0]["confirms"] == 6
+
+
+def test_arbitration_lost_under_discard_and_notify_as_wmrcanbus(fmus):
+    """Node d configures DISCARD_AND_NOTIFY: its frame that loses arbitration (0x200 against a's 0x123
+    at 150 us) is dropped and d gets Arbitration Lost at the end of the winning frame, on our bus
+    model as on WMRCanBus; 0x201, queued while a's 0x07A is on the wire, did not compete: it goes next."""
+    steps = 3
+    paths = [("a", fmus["a"]), ("b", fmus["b"]), ("d", fmus["d"])]
+    ours, our_log, rep = _harness(paths, steps)
+    s = LsBusSystem([("bus", fmus["bus3"]), *paths],
+                    [(n, "CanChannel", "bus", f"Node{i + 1}") for i, (n, _) in enumerate(paths)], STEP)
+    try:
+        s.run(steps * STEP)
+        theirs = [(r["t_ns"], r["start_ns"], r["id"], {"Node1": "a", "Node2": "b", "Node3": "d"}[r["from"]])
+                  for r in records(s.log, "bus", "frame")]
+        their_log = s.log
+    finally:
+        s.close()
+    assert ours == theirs
+    for n in ("a", "b", "d"):
+        assert _rx(our_log, n) == _rx(their_log, n)
+    lost = [(t, i) for t, op, i in _rx(our_log, "d") if op == "arbitration-lost"]
+    assert [i for _, i in lost] == [0x200] and not [x for x in ours if x[3] == "d" and x[2] == 0x200]
+    assert lost[0][0] == next(t for t, _, i, _ in ours if i == 0x123)
+    assert rep[2]["arbitration_lost"] == 1

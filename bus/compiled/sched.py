@@ -60,6 +60,7 @@ from ..timing import frame_bits, frame_time_ns
 
 __all__ = ["Sched", "make_sched", "grow_pool", "kind_table", "route_table", "max_deliveries_per_step",
            "sched_enqueue", "sched_add_timer", "sched_begin_step", "sched_next", "sched_release", "sched_end_step",
+           "sched_drop",
            "sched_pending", "sched_busy_ns", "sched_wire_busy_ns", "obs_clear",
            "pending", "busy_ns", "obs_rows", "state", "load_state",
            "EV_END", "EV_DELIVERY", "EV_TIMER"]
@@ -257,6 +258,44 @@ def _hpop(h, cnt, row):
     return top
 
 
+@njit(**_JIT)
+def _hremove(h, cnt, row, i):
+    """Remove entry i (not necessarily the least)."""
+    n = cnt[row] - 1
+    cnt[row] = n
+    if i == n:
+        return
+    k1, k2, x = h[row, n, 0], h[row, n, 1], h[row, n, 2]
+    j = i
+    while j > 0:  # up
+        p = (j - 1) >> 1
+        if k1 < h[row, p, 0] or (k1 == h[row, p, 0] and k2 < h[row, p, 1]):
+            h[row, j, 0] = h[row, p, 0]
+            h[row, j, 1] = h[row, p, 1]
+            h[row, j, 2] = h[row, p, 2]
+            j = p
+        else:
+            break
+    if j == i:  # down
+        while True:
+            c = 2 * j + 1
+            if c >= n:
+                break
+            if c + 1 < n and (h[row, c + 1, 0] < h[row, c, 0]
+                              or (h[row, c + 1, 0] == h[row, c, 0] and h[row, c + 1, 1] < h[row, c, 1])):
+                c += 1
+            if h[row, c, 0] < k1 or (h[row, c, 0] == k1 and h[row, c, 1] < k2):
+                h[row, j, 0] = h[row, c, 0]
+                h[row, j, 1] = h[row, c, 1]
+                h[row, j, 2] = h[row, c, 2]
+                j = c
+            else:
+                break
+    h[row, j, 0] = k1
+    h[row, j, 1] = k2
+    h[row, j, 2] = x
+
+
 # -- frames and timers in --------------------------------------------------------------------------
 
 @njit(**_JIT)
@@ -418,6 +457,27 @@ def sched_release(S, idx):
     S.free[S.ctr[C_FREE_N]] = idx
     S.ctr[C_FREE_N] += 1
     return 0
+
+
+@njit(_sig(int64, int64), **_JIT)
+def sched_drop(S, idx):
+    """Take a queued frame (not on a wire) out of the model undelivered: a Network FMU's frame that
+    lost arbitration under DISCARD_AND_NOTIFY. 0, or -1 if idx is not a queued frame."""
+    if idx < 0 or idx >= S.pool.shape[0] or S.pool[idx, P_STATE] != PS_QUEUED:
+        return -1
+    W = S.cfg[CF_NWIRES]
+    w = S.pool[idx, P_WIRE]
+    for row in (w, W + w):
+        for i in range(S.heap_n[row]):
+            if S.heap[row, i, 2] == idx:
+                _hremove(S.heap, S.heap_n, row, i)
+                S.pool[idx, P_STATE] = PS_FREE
+                S.free[S.ctr[C_FREE_N]] = idx
+                S.ctr[C_FREE_N] += 1
+                if S.cfg[CF_NETWORK] != 0:
+                    _mark(S, w)
+                return 0
+    return -1
 
 
 @njit(**_JIT)

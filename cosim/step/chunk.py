@@ -15,7 +15,8 @@ One communication step k, everything inside one nopython function (`lock_step`):
             or a foreign node; what a node sends is queued at that bus time and competes in
             the same step
             then every Network FMU: the frame, or Confirm to its sender (Bus Error for a lost
-            frame), and an event at t_done; what they send is queued at their instants
+            frame; Arbitration Lost under DISCARD_AND_NOTIFY), and an event at t_done; what they
+            send is queued at their instants
         a timer: the sensor deadline of the nodes in its mask that have not answered; bit 62 - j:
             Network FMU j's own instant (a countdown tick, nextEventTime)
     faults: step end                    reordered frames whose successor never came
@@ -271,7 +272,7 @@ def lock_step(X, k):
                 sched_add_timer(S, now + Nd.iv[r, I_TMR_DELAY], r, Nd.iv[r, I_TMR_STEP])
         if n_fmus > 0:  # the Network FMUs: the frame (Confirm to its sender, Bus Error if lost), or their timer
             if idx >= 0:
-                c = nf_deliver(NF, S, keep, origin, fid, fl, dlen, data, now)
+                c = nf_deliver(NF, S, keep, origin, fid, fl, dlen, data, ev[2], now)
             else:
                 c = nf_timer(NF, S, tmask, now)
             _drain_out(S, F, Q, faults, iv, NF.OUT)

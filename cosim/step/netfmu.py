@@ -11,7 +11,8 @@ The lockstep step (`cosim.step.chunk.lock_step`) calls three entries, each for F
                                          nextEventTime or an answer (Format Error) that is due
 
 `nf_event(NF, S, j, now)` first plays the FMU's own due instants before `now` (countdown ticks,
-nextEventTime, answers), each at its exact time; then at `now`: fmi3DoStep from the FMU's time
+nextEventTime, answers), each at its exact time (Rx operations queued for `now` wait for it);
+then at `now`: fmi3DoStep from the FMU's time
 to `now` (eventHandlingNeeded is read), and, if anything is due (the initial Event Mode, Rx
 operations, a tick, a next event time, eventHandlingNeeded), one Event Mode at `now`:
 
@@ -48,14 +49,14 @@ import numpy as np
 from numba import njit
 
 from wmr_cosim.bus.compiled.frames import make_frames
-from wmr_cosim.bus.compiled.lsbus import (OP_CODE, OP_D, OP_A, OP_B, OP_LEN, OP_OFF, lsbus_decode, lsbus_put_bus_error,
-                                          lsbus_put_confirm, lsbus_put_format_error, lsbus_put_transmit,
-                                          make_op_rows)
-from wmr_cosim.bus.compiled.sched import sched_add_timer
+from wmr_cosim.bus.compiled.lsbus import (OP_A, OP_B, OP_CODE, OP_LEN, OP_OFF, lsbus_decode,
+                                          lsbus_put_arbitration_lost, lsbus_put_bus_error, lsbus_put_confirm,
+                                          lsbus_put_format_error, lsbus_put_transmit, make_op_rows)
+from wmr_cosim.bus.compiled.sched import P_FID, P_ORIGIN, P_SEQ, P_STATE, P_T_ENQ, PS_QUEUED, sched_add_timer, sched_drop
 
 from .fmi3calls import addr_of, ccall1, ccall4, ccall5, ccall6, ccall7, ccall8, peek_u8
 
-__all__ = ["NetFmus", "make_netfmus", "nf_event", "nf_deliver", "nf_timer", "nf_step_start", "nf_rx_frame", "nf_rx_confirm", "nf_rx_bus_error",
+__all__ = ["NetFmus", "make_netfmus", "nf_event", "nf_deliver", "nf_timer", "nf_step_start", "nf_rx_arbitration_lost", "nf_rx_frame", "nf_rx_confirm", "nf_rx_bus_error",
            "timer_bit", "NF_OK", "NF_CALL", "NF_CONFIG", "NF_TERMINATE", "NF_ROUNDS", "NF_TIMERS", "CODE_NAMES",
            "CALL_NAMES", "COUNTERS", "ORIGIN_BASE", "MAX_ROUNDS"]
 
@@ -79,9 +80,10 @@ V_RX_DATA, V_RX_CLOCK, V_TX_DATA, V_TX_CLOCK = range(4)
 (I_ORIGIN, I_WIRE, I_COUNTDOWN, I_TF, I_MODE, I_TCD, I_TNEXT, I_TWAKE, I_RXN, I_CALL, I_STATUS, I_CONF_KIND,
  I_CONF_VALUE, I_ARB_BEHAVIOUR, I_BUS_STATUS,
  I_SENT, I_RX_FRAMES, I_CONFIRMS, I_BUS_ERRORS, I_FORMAT_ERRORS_SENT, I_FORMAT_ERRORS_IN, I_IGNORED, I_RX_LOST,
- I_TX_LOST, I_EVENTS, I_ARM_CD, I_ARM_NEXT, I_ARM_WAKE, N_I) = range(29)
+ I_TX_LOST, I_EVENTS, I_ARB_LOST, I_ARM_CD, I_ARM_NEXT, I_ARM_WAKE, N_I) = range(30)
 COUNTERS = ("frames_sent", "frames_received", "confirms", "bus_errors", "format_errors_sent",
-            "format_errors_received", "ignored_operations", "rx_bytes_dropped", "tx_frames_dropped", "events")
+            "format_errors_received", "ignored_operations", "rx_bytes_dropped", "tx_frames_dropped", "events",
+            "arbitration_lost")
 _C0 = I_SENT
 # NF.cfg
 CG_N, CG_NOMINAL, CG_DATA, CG_BIT_NS, N_CG = range(5)
@@ -142,6 +144,37 @@ def nf_rx_confirm(NF, j, fid):
         return
     NF.iv[j, I_RXN] = e
     NF.iv[j, I_CONFIRMS] += 1
+
+
+@njit(**_JIT)
+def nf_rx_arbitration_lost(NF, j, fid):
+    e = lsbus_put_arbitration_lost(NF.rx[j], NF.iv[j, I_RXN], fid)
+    if e < 0:
+        NF.iv[j, I_RX_LOST] += 12
+        return
+    NF.iv[j, I_RXN] = e
+    NF.iv[j, I_ARB_LOST] += 1
+
+
+@njit(**_JIT)
+def _discard_losers(NF, S, j, start):
+    """DISCARD_AND_NOTIFY: FMU j's frames that were queued when the delivered frame started
+    (t_enq <= start) lost that arbitration: out of the bus model, Arbitration Lost to j, in the
+    order they were queued."""
+    origin = NF.iv[j, I_ORIGIN]
+    pool = S.pool
+    while True:
+        best = -1
+        for x in range(pool.shape[0]):
+            p = pool[x]
+            if p[P_STATE] == PS_QUEUED and p[P_ORIGIN] == origin and p[P_T_ENQ] <= start:
+                if best < 0 or p[P_SEQ] < pool[best, P_SEQ]:
+                    best = x
+        if best < 0:
+            return
+        fid = pool[best, P_FID]
+        sched_drop(S, np.int64(best))
+        nf_rx_arbitration_lost(NF, j, fid)
 
 
 @njit(**_JIT)
@@ -245,13 +278,15 @@ def _read_tx(NF, j, now):
 
 
 @njit(**_JIT)
-def _play(NF, j, now, force):
-    """Advance FMU j to `now` and, if anything is due, one Event Mode at `now` (module docstring)."""
+def _play(NF, j, now, force, rx):
+    """Advance FMU j to `now` and, if anything is due, one Event Mode at `now` (module docstring);
+    `rx`: hand over the pending Rx operations (not at an earlier instant played before a delivery:
+    they are for the delivery's time)."""
     iv = NF.iv[j]
     fn = NF.fn[j]
     inst = fn[FN_INST]
     b = NF.b
-    event = force or iv[I_MODE] == 1 or iv[I_RXN] > 0
+    event = force or iv[I_MODE] == 1 or (rx and iv[I_RXN] > 0)
     if iv[I_TCD] >= 0 and iv[I_TCD] <= now:
         event = True
     if iv[I_TNEXT] >= 0 and iv[I_TNEXT] <= now:
@@ -295,7 +330,7 @@ def _play(NF, j, now, force):
         iv[I_TNEXT] = -1
     if iv[I_TWAKE] >= 0 and iv[I_TWAKE] <= now:
         iv[I_TWAKE] = -1
-    if iv[I_RXN] > 0:
+    if rx and iv[I_RXN] > 0:
         z = NF.z
         z[2] = iv[I_RXN]
         z[3] = addr_of(NF.rx[j])
@@ -395,20 +430,22 @@ def nf_event(NF, S, j, now, force):
         t = _due(iv)
         if t < 0 or t >= now or t < iv[I_TF]:
             break
-        code = _play(NF, j, t, False)
+        code = _play(NF, j, t, False, False)
         if code != NF_OK:
             return code
-    code = _play(NF, j, now if now > iv[I_TF] else iv[I_TF], force)
+    code = _play(NF, j, now if now > iv[I_TF] else iv[I_TF], force, True)
     if code != NF_OK:
         return code
     return _arm(S, iv, j)
 
 
 @njit(**_JIT)
-def nf_deliver(NF, S, keep, origin, fid, flags, dlen, data, now):
-    """A delivery at `now` to every Network FMU (module docstring): the frame to the others, Confirm
-    to its sender; a frame the fault manipulator lost (keep == 0): Bus Error (CRC) to every FMU,
-    the sender's with isSender and the secondary error flag (receivers detect a CRC error: primary). Then each FMU's event at `now`.
+def nf_deliver(NF, S, keep, origin, fid, flags, dlen, data, start, now):
+    """A delivery at `now` (the frame started at `start`) to every Network FMU (module docstring):
+    the frame to the others, Confirm to its sender; a frame the fault manipulator lost (keep == 0):
+    Bus Error (CRC) to every FMU, the sender's with isSender and the secondary error flag (receivers
+    detect a CRC error: primary); to an FMU in DISCARD_AND_NOTIFY, Arbitration Lost for each of its
+    frames that lost to this one (dropped). Then each FMU's event at `now`.
     -1, or 8 * j + code of the first FMU that failed."""
     for j in range(NF.cfg[CG_N]):
         mine = origin == NF.iv[j, I_ORIGIN]
@@ -419,6 +456,8 @@ def nf_deliver(NF, S, keep, origin, fid, flags, dlen, data, now):
                 nf_rx_frame(NF, j, fid, flags, dlen, data)
         else:
             nf_rx_bus_error(NF, j, fid, np.int64(4), np.int64(2) if mine else np.int64(1), mine)
+        if NF.iv[j, I_ARB_BEHAVIOUR] == 2 and not mine:
+            _discard_losers(NF, S, j, start)
         code = nf_event(NF, S, j, now, False)
         if code != NF_OK:
             return 8 * j + code
