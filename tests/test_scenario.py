@@ -40,7 +40,15 @@ def test_scenario_files_exist():
 
 @pytest.mark.parametrize("path", SCENARIO_FILES, ids=lambda p: p.name)
 def test_every_scenario_file_loads_and_round_trips(path, tmp_path):
-    scn = load_scenario(path)
+    overrides = {}
+    if "[[network_fmus]]" in path.read_text():  # its FMU is built, not shipped: the C node, here into tmp_path
+        from wmr_cosim.lsbus_fmus.c_node import build_c_node_fmu
+        import tomllib
+
+        for j, nf in enumerate(tomllib.loads(path.read_text())["network_fmus"]):
+            robot = int(Path(nf["fmu"]).stem.removeprefix("WMRCNode"))
+            overrides[f"network_fmus[{j}].fmu"] = str(build_c_node_fmu(tmp_path / "fmu", robot))
+    scn = load_scenario(path, overrides) if overrides else load_scenario(path)
     assert isinstance(scn, Scenario)
     assert scn.run.name == path.stem  # file name and run name agree
     dumped = scn.dump_resolved(tmp_path / "resolved.toml")
