@@ -31,6 +31,7 @@ from oracles.timing import BusScheduler  # noqa: E402
 
 from wmr_cosim.bus.catalog import Catalog  # noqa: E402
 from wmr_cosim.bus.compiled import sched as cs  # noqa: E402
+from wmr_cosim.bus.compiled import sched_host  # noqa: E402
 
 STEP = 2_000_000
 R = 3
@@ -96,7 +97,7 @@ def bench_compiled(kinds, names, network: bool, steps: int) -> tuple[float, int]
         got = run_compiled(S, k0, min(CHUNK, steps - k0), out, buf)
         assert got >= 0, "pool full"
         n += got
-        rows = cs.obs_rows(S)  # the drain between chunks
+        rows = sched_host.obs_rows(S)  # the drain between chunks
         assert rows["lost"] == 0
     return time.perf_counter() - t, n
 

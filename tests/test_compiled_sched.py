@@ -23,6 +23,7 @@ from conftest import examples
 from hypothesis import given, settings, strategies as st
 
 from wmr_cosim.bus.compiled import sched as cs
+from wmr_cosim.bus.compiled import sched_host
 from wmr_cosim.bus.compiled.sched_stats import per_bus_dict, stats_dict
 from oracles.network import BusNetwork
 from wmr_cosim.bus.timing import frame_time_ns
@@ -189,7 +190,7 @@ class CModel:
                 [cs.busy_ns(S, w) for w in range(self.n_wires)])
 
     def obs_rows(self):
-        o = cs.obs_rows(self.S)
+        o = sched_host.obs_rows(self.S)
         assert o["lost"] == 0
         return list(zip(*(o[n].tolist() for n in ("kind", "fid", "t_enq", "t_start", "t_done", "origin", "data8"))))
 
@@ -315,14 +316,14 @@ def test_state_round_trip_mid_run_continues_identically(network):
     _run(py, c, script[:17])
     assert cs.pending(c.S) > 0  # something is queued across the checkpoint
     buf = io.BytesIO()
-    np.savez(buf, **cs.state(c.S))
+    np.savez(buf, **sched_host.state(c.S))
     buf.seek(0)
     loaded = dict(np.load(buf, allow_pickle=False))
     c2 = CModel(rate, step_ns, n_wires, sync_wires, network)
-    cs.load_state(c2.S, loaded)
+    sched_host.load_state(c2.S, loaded)
     _run(py, c2, script[17:], k0=17)
     with pytest.raises(ValueError):
-        cs.load_state(CModel(RATES[1], step_ns, n_wires, sync_wires, network).S, loaded)
+        sched_host.load_state(CModel(RATES[1], step_ns, n_wires, sync_wires, network).S, loaded)
 
 
 def test_timer_merge_rule_and_codes():
@@ -360,13 +361,13 @@ def test_pool_and_timer_table_full_and_observation_overflow():
             assert cs.sched_release(S, int(out[0])) == -1  # only once
     cs.sched_end_step(S)
     assert evs == [cs.EV_TIMER, cs.EV_TIMER] + [cs.EV_DELIVERY] * 3
-    o = cs.obs_rows(S)
+    o = sched_host.obs_rows(S)
     assert len(o["fid"]) == 2 and o["lost"] == 1  # two rows kept, the third counted
     assert stats_dict(S, KIND_NAMES)["total"].frames == 3
     assert cs.sched_enqueue(S, 0x100, 0, 8, BUF, 0, 0) >= 0  # released slots are reused
     off = CModel(RATES[0], 200_000, 1, (0,), False, obs_capacity=0)  # observation off: nothing is lost
     off.apply([("F", 0x100, b"x", 0, 0)])
-    assert [e[0] for e in off.step(0)] == ["D"] and cs.obs_rows(off.S)["lost"] == 0
+    assert [e[0] for e in off.step(0)] == ["D"] and sched_host.obs_rows(off.S)["lost"] == 0
 
 
 def test_bound_of_deliveries_per_step():

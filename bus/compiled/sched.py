@@ -57,12 +57,13 @@ from numba import njit, typeof, types
 from numba.core.types import int64, none
 
 from ..timing import frame_bits, frame_time_ns
+from .heap import _hpop, _hpush, _hremove
 
-__all__ = ["Sched", "make_sched", "grow_pool", "kind_table", "route_table", "max_deliveries_per_step",
+__all__ = ["Sched", "make_sched", "kind_table", "route_table", "max_deliveries_per_step",
            "sched_enqueue", "sched_add_timer", "sched_begin_step", "sched_next", "sched_release", "sched_end_step",
            "sched_drop",
            "sched_pending", "sched_busy_ns", "sched_wire_busy_ns", "obs_clear",
-           "pending", "busy_ns", "obs_rows", "state", "load_state",
+           "pending", "busy_ns",
            "EV_END", "EV_DELIVERY", "EV_TIMER"]
 
 EV_END, EV_DELIVERY, EV_TIMER = 0, 1, 2
@@ -209,92 +210,7 @@ _sig_enqueue = int64(_ST, int64, int64, int64, types.Array(types.uint8, 1, "A"),
 _sig_out = int64(_ST, types.Array(types.int64, 1, "A"))
 
 
-# -- binary heaps: h[row, :cnt[row]] of (key, seqno, slot), least (key, seqno) first -------------------
-
-@njit(**_JIT)
-def _hpush(h, cnt, row, k1, k2, x):
-    i = cnt[row]
-    cnt[row] = i + 1
-    while i > 0:
-        p = (i - 1) >> 1
-        if k1 < h[row, p, 0] or (k1 == h[row, p, 0] and k2 < h[row, p, 1]):
-            h[row, i, 0] = h[row, p, 0]
-            h[row, i, 1] = h[row, p, 1]
-            h[row, i, 2] = h[row, p, 2]
-            i = p
-        else:
-            break
-    h[row, i, 0] = k1
-    h[row, i, 1] = k2
-    h[row, i, 2] = x
-
-
-@njit(**_JIT)
-def _hpop(h, cnt, row):
-    """Remove the least entry; its slot."""
-    top = h[row, 0, 2]
-    n = cnt[row] - 1
-    cnt[row] = n
-    if n > 0:
-        k1, k2, x = h[row, n, 0], h[row, n, 1], h[row, n, 2]
-        i = 0
-        while True:
-            c = 2 * i + 1
-            if c >= n:
-                break
-            if c + 1 < n and (h[row, c + 1, 0] < h[row, c, 0]
-                              or (h[row, c + 1, 0] == h[row, c, 0] and h[row, c + 1, 1] < h[row, c, 1])):
-                c += 1
-            if h[row, c, 0] < k1 or (h[row, c, 0] == k1 and h[row, c, 1] < k2):
-                h[row, i, 0] = h[row, c, 0]
-                h[row, i, 1] = h[row, c, 1]
-                h[row, i, 2] = h[row, c, 2]
-                i = c
-            else:
-                break
-        h[row, i, 0] = k1
-        h[row, i, 1] = k2
-        h[row, i, 2] = x
-    return top
-
-
-@njit(**_JIT)
-def _hremove(h, cnt, row, i):
-    """Remove entry i (not necessarily the least)."""
-    n = cnt[row] - 1
-    cnt[row] = n
-    if i == n:
-        return
-    k1, k2, x = h[row, n, 0], h[row, n, 1], h[row, n, 2]
-    j = i
-    while j > 0:  # up
-        p = (j - 1) >> 1
-        if k1 < h[row, p, 0] or (k1 == h[row, p, 0] and k2 < h[row, p, 1]):
-            h[row, j, 0] = h[row, p, 0]
-            h[row, j, 1] = h[row, p, 1]
-            h[row, j, 2] = h[row, p, 2]
-            j = p
-        else:
-            break
-    if j == i:  # down
-        while True:
-            c = 2 * j + 1
-            if c >= n:
-                break
-            if c + 1 < n and (h[row, c + 1, 0] < h[row, c, 0]
-                              or (h[row, c + 1, 0] == h[row, c, 0] and h[row, c + 1, 1] < h[row, c, 1])):
-                c += 1
-            if h[row, c, 0] < k1 or (h[row, c, 0] == k1 and h[row, c, 1] < k2):
-                h[row, j, 0] = h[row, c, 0]
-                h[row, j, 1] = h[row, c, 1]
-                h[row, j, 2] = h[row, c, 2]
-                j = c
-            else:
-                break
-    h[row, j, 0] = k1
-    h[row, j, 1] = k2
-    h[row, j, 2] = x
-
+# -- binary heaps (bus/compiled/heap.py) ------------------------------------------------------
 
 # -- frames and timers in --------------------------------------------------------------------------
 
@@ -664,33 +580,7 @@ def obs_clear(S):
     S.ctr[C_OBS_LOST] = 0
 
 
-# -- Python edges ----------------------------------------------------------------------------------
-
-def grow_pool(S: Sched, capacity: int) -> Sched:
-    """The model with a larger frame pool (between steps; nothing queued moves): a new `Sched`
-    whose pool, data, free list and heaps hold `capacity` frames. Pool slots are never seen
-    outside the model, so growing it changes no result."""
-    P = S.pool.shape[0]
-    P2 = int(capacity)
-    if P2 <= P:
-        return S
-    pool = np.zeros((P2, N_POOL), np.int64)
-    pool[:P] = S.pool
-    data = np.zeros((P2, MAX_DATA), np.uint8)
-    data[:P] = S.data
-    nfree = int(S.ctr[C_FREE_N])
-    free = np.zeros(P2, np.int32)
-    free[:P2 - P] = np.arange(P2 - 1, P - 1, -1, dtype=np.int32)  # the new slots at the bottom of the stack
-    free[P2 - P:P2 - P + nfree] = S.free[:nfree]
-    width = max(P2, S.timers.shape[0], 1)
-    heap = np.zeros((S.heap.shape[0], width, 3), np.int64)
-    heap[:, :S.heap.shape[1]] = S.heap
-    cfg = S.cfg.copy()
-    cfg[CF_POOL] = P2
-    ctr = S.ctr.copy()
-    ctr[C_FREE_N] = nfree + P2 - P
-    return S._replace(cfg=cfg, ctr=ctr, pool=pool, data=data, free=free, heap=heap)
-
+# -- Python edges (the rest: bus/compiled/sched_host.py) -------------------------------------------
 
 def pending(S: Sched) -> int:
     return int(sched_pending(S))
@@ -699,30 +589,3 @@ def pending(S: Sched) -> int:
 def busy_ns(S: Sched, wire: int | None = None) -> int:
     """`busy_ns` of the scheduler or the network (mean over the wires), or of one wire."""
     return int(sched_busy_ns(S) if wire is None else sched_wire_busy_ns(S, wire))
-
-
-def obs_rows(S: Sched, clear: bool = True) -> dict:
-    """Copies of the observation columns since the last clear (OBS_NAMES) and `lost` (rows dropped)."""
-    n = int(S.ctr[C_OBS_N])
-    out: dict = {name: S.obs[:n, j].copy() for j, name in enumerate(OBS_NAMES)}
-    out["lost"] = int(S.ctr[C_OBS_LOST])
-    if clear:
-        obs_clear(S)
-    return out
-
-
-def state(S: Sched) -> dict[str, np.ndarray]:
-    """Every array of the model, copied (checkpoints, between steps; the heaps stay valid heaps)."""
-    return {name: np.array(arr, copy=True) for name, arr in zip(S._fields, S)}
-
-
-def load_state(S: Sched, d: Mapping[str, np.ndarray]) -> None:
-    """Restore `state()` into a model made with the same numbers (configuration, tables and sizes)."""
-    for name in ("cfg", "ft", "ids", "sync_wires"):
-        if not np.array_equal(np.asarray(d[name]), getattr(S, name)):
-            raise ValueError(f"bus model state of another configuration ({name})")
-    for name, arr in zip(S._fields, S):
-        src = np.asarray(d[name])
-        if src.shape != arr.shape:
-            raise ValueError(f"bus model state: {name} has shape {src.shape}, not {arr.shape}")
-        arr[...] = src

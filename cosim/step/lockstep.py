@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from wmr_cosim.bus.compiled import sched as cs
+from wmr_cosim.bus.compiled import sched_host
 from wmr_cosim.bus.logtime import LOG_EPOCH
 from wmr_cosim.controller import Knowledge
 from wmr_cosim.plant_fmus.compiled import failure, store_times
@@ -141,7 +141,7 @@ class Cosimulation:
             "bridge": s.bridge.state(),
             "nodes": s.ns.state(),
             "faults": s.faults.state() if s.faults is not None else None,
-            "sched": cs.state(s.S),
+            "sched": sched_host.state(s.S),
             "sampler": {"iv": SR.iv.copy(), "fv": SR.fv.copy(), "trace": {"n": n, "n_snap": int(SR.iv[S_NSNAP]),
                                                                           **s.sampler.trace.arrays()},
                         "X": SR.X[:, :n].copy(), "peaks": np.stack([SR.u_peak, SR.u_applied_peak, SR.i_peak]),
@@ -168,9 +168,9 @@ class Cosimulation:
             s.faults.load_state(st["faults"])
         P = np.asarray(st["sched"]["pool"]).shape[0]
         if P > s.S.pool.shape[0]:  # the run had grown its frame pool (an overloaded bus)
-            s.S = cs.grow_pool(s.S, P)
+            s.S = sched_host.grow_pool(s.S, P)
             s.sched.S = s.S
-        cs.load_state(s.S, st["sched"])
+        sched_host.load_state(s.S, st["sched"])
         sp = st["sampler"]
         SR = s.SR
         n = int(sp["trace"]["n"])

@@ -15,6 +15,7 @@ import numpy as np
 from wmr_cosim.bus.compiled.codec import compile_layouts
 from wmr_cosim.bus.compiled.frames import make_frames, to_messages
 from wmr_cosim.bus.compiled import sched as cs
+from wmr_cosim.bus.compiled import sched_host
 from wmr_cosim.bus.compiled import sched_stats
 from wmr_cosim.bus.log import log_channel
 from wmr_cosim.bus.logtime import LOG_EPOCH
@@ -270,7 +271,7 @@ class LockstepSystem:
             args = (self.S, np.int64(F.fid[i]), np.int64(F.flags[i]), np.int64(F.dlen[i]), F.data[i],
                     np.int64(F.origin[i]), t_ns)
             if sched_enqueue(*args) == -1:  # the pool is full: a larger one (as between chunks)
-                self.S = cs.grow_pool(self.S, 2 * self.S.pool.shape[0])
+                self.S = sched_host.grow_pool(self.S, 2 * self.S.pool.shape[0])
                 self.sched.S = self.S
                 self.relock()
                 sched_enqueue(self.S, *args[1:])
@@ -304,7 +305,7 @@ class LockstepSystem:
         """Room for the next chunk: longer weight logs and exchange rows where they run short."""
         self.ns.grow_logs(2 * self.per_step)
         if int(self.S.ctr[cs.C_FREE_N]) < self.pool_room:
-            self.S = cs.grow_pool(self.S, 2 * self.S.pool.shape[0])
+            self.S = sched_host.grow_pool(self.S, 2 * self.S.pool.shape[0])
             self.sched.S = self.S
         SR = self.SR
         if SR.exch.shape[0] - int(SR.iv[S_EXCH_N]) < 4 * self.per_step:
