@@ -67,16 +67,52 @@ def check_knowledge_window(sc: Scenario) -> None:
                         f"use a longer --duration")
 
 
+STARTS = ("rest", "reference")  # how a static run starts (`static_scenario`)
+
+
+def start_suffix(start: str) -> str:
+    """The run-name suffix of a start: "" for "rest" (the paper's runs keep their names), "-from-reference"."""
+    return "" if start == "rest" else f"-from-{start}"
+
+
+def reference_start(trajectory: dict) -> tuple[tuple[float, float, float], tuple[float, float]]:
+    """(x0, xi0) on the reference `trajectory` (a scenario's resolved trajectory table) at t = 0:
+    x0 = the desired chained state x_d(0), xi0 = the desired chained velocity xi_d(0). Then
+    z1 = z2 = 0, x1e = 0, so the kinematic law gives xi_v = xi_d (controller/kinematics.py:
+    alpha = x2d, alpha' = xi2d) and z3 = xi_v - xi = 0: every error is zero and the NN input starts
+    on the trajectory's orbit (controller/orbits.py)."""
+    from wmr_cosim.controller.trajectory import REF_X1, REF_X2, REF_X3, REF_XI1, REF_XI2, make_trajectory
+
+    ref = make_trajectory(trajectory).chained(0.0)
+    return ((float(ref[REF_X1]), float(ref[REF_X2]), float(ref[REF_X3])),
+            (float(ref[REF_XI1]), float(ref[REF_XI2])))
+
+
 def static_scenario(base: Scenario, knowledge: Path, name: str, perm: tuple[int, ...] | None = None,
-                    shift: tuple[int, ...] = (2,)) -> Scenario:
-    """The static controller (58) on `knowledge`; with `perm`, robot r tracks trajectory perm[r] and
-    starts at the same offset from it as from its own: x0_k - x_dk(0) + x_dk'(0) for the chained
-    components k in `shift`, the others kept. The paper's ellipses all start at theta_d = pi/2,
-    x2d = 0 (up to rounding): only x3 moves (z1(0) = -0.2); the study's trajectories need all three."""
+                    shift: tuple[int, ...] = (2,), start: str = "rest") -> Scenario:
+    """The static controller (58) on `knowledge`; with `perm`, robot r tracks trajectory perm[r].
+
+    start = "rest" (the paper's): each robot starts at rest at the same offset from the trajectory
+    it tracks as from its own: x0_k - x_dk(0) + x_dk'(0) for the chained components k in `shift`,
+    the others kept. The paper's ellipses all start at theta_d = pi/2, x2d = 0 (up to rounding):
+    only x3 moves (z1(0) = -0.2); the study's trajectories need all three.
+    start = "reference": each robot starts on the trajectory it tracks, with its velocity
+    (`reference_start`: every error zero at t = 0), so the NN input is on the orbit from the start."""
+    if start not in STARTS:
+        raise UserError(f"start: expected one of {', '.join(STARTS)}, got {start!r}")
     # a robot that crosses a barrier stays stopped (0 V) as in the paper's comparison, instead of
     # re-entering on a delayed reference (faults.reentry = "retime", meant for outages)
     ov: dict = {"run.learning": "static", "run.knowledge": str(knowledge), "run.name": name,
                 "faults.reentry": "wait"}
+    if start == "reference":
+        for r in range(base.n_robots):
+            tr = dict(base.robots[r if perm is None else perm[r]].trajectory)
+            if perm is not None:
+                ov[f"robots[{r}].trajectory"] = tr
+            x0, xi0 = reference_start(tr)
+            ov[f"robots[{r}].x0"] = list(x0)
+            ov[f"robots[{r}].xi0"] = list(xi0)
+        return base.with_overrides(ov)
     if perm is not None:
         for r, j in enumerate(perm):
             tr = dict(base.robots[j].trajectory)
@@ -140,15 +176,20 @@ PAPER_FILES = ("metrics.json", "report.md", "compare-*.rrd")  # what `run_paper`
 PAPER_DIRS = ("figures",)
 
 
-def run_names(exchanges) -> list[str]:
-    """The run directories of `run_experiments`, in order: learning, static, exchanges."""
-    return list(LEARNING) + [f"static-{k}" for k in ("cooperative", "decentralized")] + \
-        [f"exchange-{p}-{k}" for p in exchanges for k in ("cooperative", "decentralized")]
+def run_names(exchanges, starts: tuple[str, ...] = ("rest",)) -> list[str]:
+    """The run directories of `run_experiments`, in order: learning, then per start static, exchanges."""
+    out = list(LEARNING)
+    for st in starts:
+        sfx = start_suffix(st)
+        out += [f"static-{k}{sfx}" for k in ("cooperative", "decentralized")]
+        out += [f"exchange-{p}-{k}{sfx}" for p in exchanges for k in ("cooperative", "decentralized")]
+    return out
 
 
 def run_experiments(out: Path, scs: dict[str, Scenario], exchanges: dict[str, tuple[int, ...]], *,
                     shift: tuple[int, ...] = (2,), progress: bool = True, log=print, fresh: bool = False,
-                    workers: int | None = 1, scheduler: str | None = None) -> tuple[dict, dict[str, Path]]:
+                    workers: int | None = 1, scheduler: str | None = None,
+                    starts: tuple[str, ...] = ("rest",)) -> tuple[dict, dict[str, Path]]:
     """The learning runs `scs` (keys `LEARNING`), the static runs on their knowledge, then the
     offline approximation errors; the machinery of `run_paper` and `cosim.studies.study`. On several
     workers a static run starts as soon as the learning run whose knowledge it uses has ended
@@ -158,7 +199,8 @@ def run_experiments(out: Path, scs: dict[str, Scenario], exchanges: dict[str, tu
     Static runs, on the knowledge of "cooperative" and of "decentralized" (adaptive beta), with the
     robots of `scs["cooperative"]`: static-{kind} on the robots' own trajectories, and
     exchange-{name}-{kind} for every exchange, a permutation (robot r takes trajectory perm[r]),
-    starting at the same offset from it (`static_scenario`, `shift`).
+    starting at the same offset from it (`static_scenario`, `shift`); for every start of `starts`
+    besides "rest" the same static runs again, started on the reference (names + `start_suffix`).
     A run directory out/<name> that holds a finished run of the same resolved scenario is reused
     unless `fresh`. Returns ({"duration_s", "experiments", "offline_approximation"}, {name: run dir})."""
     for sc in scs.values():
@@ -166,16 +208,20 @@ def run_experiments(out: Path, scs: dict[str, Scenario], exchanges: dict[str, tu
     metrics: dict = {"duration_s": scs["cooperative"].run.duration, "experiments": {}}
     runs: dict[str, Path] = {}
     base = scs["cooperative"]
-    order = run_names(exchanges)
+    order = run_names(exchanges, starts)
 
     def dependents(name: str) -> dict[str, Scenario]:
         """The static runs on the knowledge of learning run `name` (built once its knowledge exists)."""
         if name not in ("cooperative", "decentralized"):
             return {}
         know = runs[name] / "knowledge.npz"
-        out_ = {f"static-{name}": static_scenario(base, know, f"static-{name}")}
-        for pname, perm in exchanges.items():
-            out_[f"exchange-{pname}-{name}"] = static_scenario(base, know, f"exchange-{pname}-{name}", perm, shift)
+        out_ = {}
+        for st in starts:
+            sfx = start_suffix(st)
+            out_[f"static-{name}{sfx}"] = static_scenario(base, know, f"static-{name}{sfx}", start=st)
+            for pname, perm in exchanges.items():
+                rn = f"exchange-{pname}-{name}{sfx}"
+                out_[rn] = static_scenario(base, know, rn, perm, shift, start=st)
         return out_
 
     def queue(todo: dict[str, Scenario], priority: int) -> dict[str, RunJob]:

@@ -47,7 +47,7 @@ import numpy as np
 
 from wmr_cosim.errors import UserError
 
-from .experiments import LEARNING, run_experiments, run_names
+from .experiments import LEARNING, STARTS, run_experiments, run_names, start_suffix
 from ..records.rundir import atomic_write, check_results_dir, results_lock, write_json_atomic
 from ..run import fit_window
 from ..scenario import Scenario, ScenarioError, load_scenario
@@ -108,7 +108,7 @@ def load_study(path: str | Path) -> dict:
     if set(data) != {"study"} or not isinstance(st, dict):
         raise StudyError(f"{path}: expected exactly one table [study]")
     for k in st:
-        if k not in ("name", "cooperative", "decentralized", "exchanges", "duration"):
+        if k not in ("name", "cooperative", "decentralized", "exchanges", "duration", "starts"):
             raise StudyError(f"study.{k}: unknown field")
     name = st.get("name")
     if not isinstance(name, str) or not _NAME_RE.match(name):
@@ -117,7 +117,7 @@ def load_study(path: str | Path) -> dict:
     if dur is not None and (isinstance(dur, bool) or not isinstance(dur, (int, float)) or not 0 < dur < 1e7):
         raise StudyError(f"study.duration: expected seconds > 0, got {dur!r}")
     out = {"name": name, "source": path.resolve(), "exchanges": st.get("exchanges", "cyclic"),
-           "duration": float(dur) if dur is not None else None}
+           "duration": float(dur) if dur is not None else None, "starts": parse_starts(st.get("starts", ["rest"]))}
     if out["exchanges"] not in EXCHANGE_SETS:
         raise StudyError(f"study.exchanges: expected one of {', '.join(EXCHANGE_SETS)}, got {out['exchanges']!r}")
     for kind in ("cooperative", "decentralized"):
@@ -129,6 +129,18 @@ def load_study(path: str | Path) -> dict:
             raise StudyError(f"study.{kind}: file not found: {p}")
         out[kind] = p
     return out
+
+
+def parse_starts(v) -> tuple[str, ...]:
+    """study.starts: a non-empty list of distinct starts of the static runs ("rest", "reference")."""
+    if not isinstance(v, list) or not v or not all(isinstance(x, str) for x in v):
+        raise StudyError(f"study.starts: expected a non-empty list of strings from {', '.join(STARTS)}, got {v!r}")
+    for x in v:
+        if x not in STARTS:
+            raise StudyError(f"study.starts: unknown start {x!r} (expected {', '.join(STARTS)})")
+    if len(set(v)) != len(v):
+        raise StudyError(f"study.starts: {v!r} lists a start twice")
+    return tuple(v)
 
 
 def study_scenarios(study: dict, duration: float | None = None) -> dict[str, Scenario]:
@@ -177,9 +189,11 @@ def _robot(m: dict, name: str) -> dict:
             "z_max_ratio": max((float(z) for z in zmax if z is not None), default=math.nan)}
 
 
-def static_matrices(experiments: dict, names: list[str], exchanges: dict[str, tuple[int, ...]]) -> dict:
+def static_matrices(experiments: dict, names: list[str], exchanges: dict[str, tuple[int, ...]],
+                    suffix: str = "") -> dict:
     """{kind: {"pos_rms_m" | "violations" | "z_max_ratio" | "runs": n x n}}: row i = robot i with its
-    W_bar, column j = on trajectory j; the diagonal from static-{kind}, the rest from the exchanges.
+    W_bar, column j = on trajectory j; the diagonal from static-{kind}, the rest from the exchanges
+    (the runs of one start: run names + `suffix`, `experiments.start_suffix`).
     A cell covered by several runs (derangements) keeps the worst value; "spread_pos_rms_m" is the
     largest difference between the runs of one cell (0 when the robots do not interact)."""
     n = len(names)
@@ -187,9 +201,10 @@ def static_matrices(experiments: dict, names: list[str], exchanges: dict[str, tu
     for kind in ("cooperative", "decentralized"):
         cells: dict[tuple[int, int], list[dict]] = {}
         for i, nm in enumerate(names):
-            cells.setdefault((i, i), []).append(dict(_robot(experiments[f"static-{kind}"], nm), run=f"static-{kind}"))
+            run = f"static-{kind}{suffix}"
+            cells.setdefault((i, i), []).append(dict(_robot(experiments[run], nm), run=run))
         for pname, perm in exchanges.items():
-            run = f"exchange-{pname}-{kind}"
+            run = f"exchange-{pname}-{kind}{suffix}"
             for i, nm in enumerate(names):
                 cells.setdefault((i, perm[i]), []).append(dict(_robot(experiments[run], nm), run=run))
         M = {k: [[math.nan] * n for _ in range(n)] for k in ("pos_rms_m", "violations", "z_max_ratio")}
@@ -244,9 +259,12 @@ def verdicts(mats: dict, approx: dict, names: list[str]) -> dict:
     return {"verdicts": v, "figures": fig}
 
 
-def answer(v: dict, f: dict, approx: dict, duration: float) -> str:
+START_PHRASE = {"rest": "started from rest", "reference": "started on the reference"}
+
+
+def answer(v: dict, f: dict, approx: dict, duration: float, start: str = "rest") -> str:
     """The answer to "does cooperative knowledge generalise to distinct orbits?", from the verdicts and
-    their figures (`verdicts`)."""
+    their figures (`verdicts`) of the static runs of one start."""
     ok = list(v.values())
     n, cells = f["robots"], f["cells"]
     co = approx["frozen_beta"]["summary"]["cooperative"]
@@ -256,7 +274,8 @@ def answer(v: dict, f: dict, approx: dict, duration: float) -> str:
     offline = (f"Offline (β̂ frozen), cooperative W̄ approximates f with a relative error of {min(own):.3f}–"
                f"{max(own):.3f} on its own orbit and {min(foreign):.3f}–{max(foreign):.3f} on the others' (mean); "
                f"decentralized W̄ is {min(ratio):.2f}–{max(ratio):.2f} times worse there.")
-    closed = (f"Closed loop (static controller (58), {duration:g} s of learning): with cooperative knowledge "
+    closed = (f"Closed loop (static controller (58), {duration:g} s of learning, {START_PHRASE[start]}): "
+              f"with cooperative knowledge "
               f"{f['coop_own_violating_robots']} of {n} robots cross a barrier on their own trajectory and "
               f"{f['coop_foreign_violating_cells']} of {cells} (knowledge, foreign trajectory) cells cross; with "
               f"decentralized knowledge {f['dec_own_violating_robots']} of {n} and {f['dec_foreign_violating_cells']} "
@@ -289,22 +308,28 @@ def run_study(path: str | Path, out: str | Path, duration: float | None = None, 
     base = scs["cooperative"]
     names = base.names
     ex = {exchange_name(p): p for p in exchange_set(base.n_robots, kind)}
-    check_results_dir(out, STUDY_FILES, STUDY_DIRS + tuple(run_names(ex)), "study")
+    starts = study["starts"]
+    check_results_dir(out, STUDY_FILES, STUDY_DIRS + tuple(run_names(ex, STARTS)), "study")
     with results_lock(out, "study"):
         t0 = time.perf_counter()
         metrics, runs = run_experiments(out, scs, ex, shift=(0, 1, 2), progress=progress, log=log, fresh=fresh,
-                                        workers=workers, scheduler=scheduler)
+                                        workers=workers, scheduler=scheduler, starts=starts)
         metrics = {"study": study["name"], "exchange_set": kind,
-                   "exchanges": {k: list(p) for k, p in ex.items()}, "robots": names, **metrics}
-        mats = static_matrices(metrics["experiments"], names, ex)
-        metrics["static_matrices"] = mats
-        metrics.update(verdicts(mats, metrics["offline_approximation"], names))
-        metrics["answer"] = answer(metrics["verdicts"], metrics["figures"], metrics["offline_approximation"],
-                                   metrics["duration_s"])
+                   "exchanges": {k: list(p) for k, p in ex.items()}, "robots": names, "starts": list(starts),
+                   **metrics}
+        metrics["by_start"] = {}
+        for st in starts:
+            mats = static_matrices(metrics["experiments"], names, ex, start_suffix(st))
+            res = {"static_matrices": mats, **verdicts(mats, metrics["offline_approximation"], names)}
+            res["answer"] = answer(res["verdicts"], res["figures"], metrics["offline_approximation"],
+                                   metrics["duration_s"], st)
+            metrics["by_start"][st] = res
+        # the first start's results also at the top level (the layout of studies with one start)
+        metrics.update({k: v for k, v in metrics["by_start"][starts[0]].items()})
         metrics["orbit_distances"] = _orbit_distances(base)
         metrics["wall_s"] = time.perf_counter() - t0
         write_json_atomic(out / "metrics.json", metrics)
-        _write_table(out, mats, names)
+        _write_table(out, metrics["by_start"], names)
         write_report(out, metrics)
         return metrics
 
@@ -316,17 +341,19 @@ def _orbit_distances(sc: Scenario) -> dict:
     return {f"{a}|{b}": v for (a, b), v in tab.items()}
 
 
-def _write_table(out: Path, mats: dict, names: list[str]) -> None:
+def _write_table(out: Path, by_start: dict, names: list[str]) -> None:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["knowledge", "robot", "trajectory", "runs", "pos_rms_m", "own_pos_rms_m", "foreign_over_own",
+    w.writerow(["start", "knowledge", "robot", "trajectory", "runs", "pos_rms_m", "own_pos_rms_m", "foreign_over_own",
                 "violations", "z_max_ratio"])
-    for kind, M in mats.items():
-        for i, a in enumerate(names):
-            for j, b in enumerate(names):
-                own = M["pos_rms_m"][j][j]
-                w.writerow([kind, a, b, " ".join(M["runs"][i][j]), repr(M["pos_rms_m"][i][j]), repr(own),
-                            repr(M["pos_rms_m"][i][j] / own), M["violations"][i][j], repr(M["z_max_ratio"][i][j])])
+    for st, res in by_start.items():
+        for kind, M in res["static_matrices"].items():
+            for i, a in enumerate(names):
+                for j, b in enumerate(names):
+                    own = M["pos_rms_m"][j][j]
+                    w.writerow([st, kind, a, b, " ".join(M["runs"][i][j]), repr(M["pos_rms_m"][i][j]), repr(own),
+                                repr(M["pos_rms_m"][i][j] / own), M["violations"][i][j],
+                                repr(M["z_max_ratio"][i][j])])
     data = buf.getvalue().encode()
     atomic_write(out / "table.csv", lambda fh: fh.write(data))
 
@@ -347,24 +374,31 @@ def _matrix_md(names: list[str], cell) -> list[str]:
 
 def write_report(out: Path, m: dict) -> Path:
     names = m["robots"]
-    mats = m["static_matrices"]
-    plots = _plots(out, m)
+    by_start = m.get("by_start") or {"rest": {k: m[k] for k in ("static_matrices", "verdicts", "figures", "answer")}}
+    plots = _plots(out, m, by_start)
     L = [f"# Study {m['study']}", "",
          f"{m['duration_s']:g} s of learning per run; {len(m['experiments'])} co-simulations (WMRPlant FMUs, "
          "controller nodes, NN weights over the modelled CAN FD bus), study wall time "
          f"{m['wall_s']:.0f} s (finished runs reused). Exchange set `{m['exchange_set']}`: "
          + ", ".join(f"`exchange-{k}`" for k in m["exchanges"]) + " (robot r takes the trajectory of the r-th "
          "digit). `metrics.json` holds everything below; `table.csv` one row per cell of the matrices.", "",
-         "## Does cooperative knowledge generalise to distinct orbits?", "", m["answer"], ""]
-    L += ["| verdict | |", "| --- | --- |"]
-    L += [f"| {k} | {'PASS' if ok else 'MISS'} |" for k, ok in m["verdicts"].items()]
-    f = m["figures"]
-    L += ["", f"Figures: steps in violation, summed over the {f['cells']} foreign cells: {f['coop_foreign_violations']} "
-          f"(cooperative), {f['dec_foreign_violations']} (decentralized); worst foreign/own pos_rms "
-          f"{f['coop_foreign_over_own']:.2f} (cooperative), {f['dec_foreign_over_own']:.2f} (decentralized); "
-          f"cells where decentralized knowledge is >= {DEC_OVER_COOP_MIN:g}x worse or crosses: "
-          f"{f['dec_worse_cells']} of {f['cells']}; offline foreign-orbit ratio decentralized / cooperative "
-          f"(frozen beta) at least {f['offline_ratio_frozen_min']:.2f}.", ""]
+         "## Does cooperative knowledge generalise to distinct orbits?", ""]
+    for st, res in by_start.items():
+        L += [f"**Static runs {START_PHRASE[st]}.** " + res["answer"], ""]
+    L += ["| verdict | " + " | ".join(START_PHRASE[st] for st in by_start) + " |",
+          "| --- |" + " --- |" * len(by_start)]
+    for k in next(iter(by_start.values()))["verdicts"]:
+        L.append(f"| {k} | " + " | ".join("PASS" if res["verdicts"][k] else "MISS" for res in by_start.values())
+                 + " |")
+    L.append("")
+    for st, res in by_start.items():
+        f = res["figures"]
+        L += [f"Figures, {START_PHRASE[st]}: steps in violation, summed over the {f['cells']} foreign cells: "
+              f"{f['coop_foreign_violations']} (cooperative), {f['dec_foreign_violations']} (decentralized); worst "
+              f"foreign/own pos_rms {f['coop_foreign_over_own']:.2f} (cooperative), {f['dec_foreign_over_own']:.2f} "
+              f"(decentralized); cells where decentralized knowledge is >= {DEC_OVER_COOP_MIN:g}x worse or crosses: "
+              f"{f['dec_worse_cells']} of {f['cells']}; offline foreign-orbit ratio decentralized / cooperative "
+              f"(frozen beta) at least {f['offline_ratio_frozen_min']:.2f}.", ""]
     L += ["## Runs", "", "| run | learning | worst pos_rms (mm) | violations | consensus spread | wall (s) | rtf |",
           "| --- | --- | --- | --- | --- | --- | --- |"]
     for name, e in m["experiments"].items():
@@ -373,15 +407,17 @@ def write_report(out: Path, m: dict) -> Path:
                  f"{sum(r['constraint_violations'] for r in e['robots'].values())} | "
                  f"{e.get('consensus_spread', math.nan):.4f} | {e.get('wall_s', math.nan):.0f} | "
                  f"{e.get('rtf', math.nan):.1f} |")
-    for kind in ("cooperative", "decentralized"):
-        M = mats[kind]
-        L += ["", f"## Static runs on {kind} knowledge: pos_rms (mm), violations, max |z|/l_e", "",
-              "Row: the robot and its W_bar; column: the trajectory it tracks (the diagonal: `static-"
-              f"{kind}`, its own). Last 10 % of each run.", ""]
-        L += _matrix_md(names, lambda i, j, M=M: f"{_mm(M['pos_rms_m'][i][j])}, {M['violations'][i][j]}, "
-                                                 f"{M['z_max_ratio'][i][j]:.2f}")
-        if M["spread_pos_rms_m"] > 0:
-            L += ["", f"Cells covered by several runs differ by up to {_mm(M['spread_pos_rms_m'])} mm."]
+    for st, res in by_start.items():
+        for kind in ("cooperative", "decentralized"):
+            M = res["static_matrices"][kind]
+            L += ["", f"## Static runs on {kind} knowledge, {START_PHRASE[st]}: pos_rms (mm), violations, "
+                  "max |z|/l_e", "",
+                  "Row: the robot and its W_bar; column: the trajectory it tracks (the diagonal: `static-"
+                  f"{kind}{start_suffix(st)}`, its own). Last 10 % of each run.", ""]
+            L += _matrix_md(names, lambda i, j, M=M: f"{_mm(M['pos_rms_m'][i][j])}, {M['violations'][i][j]}, "
+                                                     f"{M['z_max_ratio'][i][j]:.2f}")
+            if M["spread_pos_rms_m"] > 0:
+                L += ["", f"Cells covered by several runs differ by up to {_mm(M['spread_pos_rms_m'])} mm."]
     for beta in ("adaptive_beta", "frozen_beta"):
         a = m["offline_approximation"][beta]
         L += ["", f"## Offline approximation error, {beta.replace('_', ' ')}", "",
@@ -404,7 +440,7 @@ def write_report(out: Path, m: dict) -> Path:
     return out / "report.md"
 
 
-def _plots(out: Path, m: dict) -> list[Path]:
+def _plots(out: Path, m: dict, by_start: dict) -> list[Path]:
     """Two figures: the static pos_rms matrices (cooperative, decentralized) and the offline errors with
     the foreign-orbit ratio. Colours on log10 scales; few ticks (plots are most of a rerun's time)."""
     import matplotlib
@@ -436,16 +472,17 @@ def _plots(out: Path, m: dict) -> list[Path]:
         ax.set_title(title, fontsize=9)
 
     files = []
-    fig, axs = plt.subplots(1, 2, figsize=(9, 4.2), layout="constrained")
-    sc = lim(*(m["static_matrices"][k]["pos_rms_m"] for k in ("cooperative", "decentralized")))
-    sc = tuple(v + 3.0 for v in sc) if sc[0] is not None else sc  # m -> mm
-    for ax, kind in zip(axs, ("cooperative", "decentralized")):
-        M = m["static_matrices"][kind]
-        heat(ax, np.asarray(M["pos_rms_m"]) * 1e3, f"static, {kind} knowledge: pos_rms (mm), ✗ violation",
-             lambda x: f"{x:.3g}", M["violations"], sc)
-    files.append(d / "static-pos-rms.png")
-    fig.savefig(files[-1], dpi=80)
-    plt.close(fig)
+    for st, res in by_start.items():
+        fig, axs = plt.subplots(1, 2, figsize=(9, 4.2), layout="constrained")
+        sc = lim(*(res["static_matrices"][k]["pos_rms_m"] for k in ("cooperative", "decentralized")))
+        sc = tuple(v + 3.0 for v in sc) if sc[0] is not None else sc  # m -> mm
+        for ax, kind in zip(axs, ("cooperative", "decentralized")):
+            M = res["static_matrices"][kind]
+            heat(ax, np.asarray(M["pos_rms_m"]) * 1e3, f"{kind} W̄, {START_PHRASE[st]}: pos_rms (mm), ✗ violation",
+                 lambda x: f"{x:.3g}", M["violations"], sc)
+        files.append(d / f"static-pos-rms{start_suffix(st)}.png")
+        fig.savefig(files[-1], dpi=80)
+        plt.close(fig)
     fig, axs = plt.subplots(1, 3, figsize=(13, 4.2), layout="constrained")
     a = m["offline_approximation"]["frozen_beta"]["relative_rms_error"]
     tabs = {kind: [[a[kind][p][q] for q in names] for p in names] for kind in ("cooperative", "decentralized")}
