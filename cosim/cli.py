@@ -327,6 +327,17 @@ def _cmd_study(args: argparse.Namespace) -> int:
     from .studies.study import run_study
 
     check_dir_name(args.out)
+    from .studies.transfer import is_transfer, run_transfer
+
+    if is_transfer(args.study):  # a [transfer] table: the curve of orbit distance (studies/README.md)
+        if args.duration is not None or args.exchanges is not None:
+            raise UserError("--duration and --exchanges do not apply to a transfer study (its file sets "
+                            "learning_duration and static_duration)")
+        t = run_transfer(args.study, Path(args.out), progress=not args.quiet, fresh=args.fresh,
+                         log=(lambda *a, **k: None) if args.quiet else print, workers=args.workers,
+                         scheduler=args.scheduler)
+        print(f"{args.out}/report.md written ({t['wall_s']:.0f} s): {t['answer']}")
+        return 0
     m = run_study(args.study, Path(args.out), args.duration, progress=not args.quiet, fresh=args.fresh,
                   log=(lambda *a, **k: None) if args.quiet else print, workers=args.workers,
                   scheduler=args.scheduler, exchanges=args.exchanges)

@@ -82,8 +82,9 @@ def test_study_table_has_every_knowledge_trajectory_pair_from_the_run_directorie
     names = [r["name"] for r in base["robots"]]
     assert names == ["circle", "lemniscate"]
     rows = (out / "table.csv").read_text().splitlines()
-    assert rows[0].startswith("knowledge,robot,trajectory,runs,pos_rms_m")
-    rows = [r.split(",") for r in rows[1:]]
+    assert rows[0].startswith("start,knowledge,robot,trajectory,runs,pos_rms_m")
+    assert all(r.startswith("rest,") for r in rows[1:])  # the study's one start (study.starts)
+    rows = [r.split(",")[1:] for r in rows[1:]]
     assert sorted((r[0], r[1], r[2]) for r in rows) == sorted(
         (k, a, b) for k in ("cooperative", "decentralized") for a in names for b in names)
     for kind, robot, traj, run, pos, own, ratio, viol, zmax in rows:
