@@ -537,7 +537,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=_cmd_sweep)
 
-    p = sub.add_parser("study", help="a study's learning, static and exchange runs, offline errors, report.md")
+    p = sub.add_parser("study", help="a study's learning, static and exchange runs, offline errors, report.md "
+                                     "(a [transfer] file: the curve of transfer against orbit distance)")
     p.add_argument("study", help="study directory (with study.toml) or study file; see studies/README.md")
     p.add_argument("--out", required=True, help="output directory (one run directory per experiment)")
     p.add_argument("--duration", type=_positive, default=None,

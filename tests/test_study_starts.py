@@ -94,6 +94,7 @@ def test_run_names_per_start():
     ('["rest", "rest"]', "lists a start twice"),
     ("[]", "study.starts: expected a non-empty list"),
     ('"rest"', "study.starts: expected a non-empty list"),
+    ('["rest"]\nstatic_duration = -1.0', "study.static_duration: expected seconds > 0"),
 ])
 def test_bad_starts_are_one_line_exit_2(tmp_path, capsys, value, fragment):
     from wmr_cosim.cosim.cli import main
@@ -106,5 +107,6 @@ def test_bad_starts_are_one_line_exit_2(tmp_path, capsys, value, fragment):
     assert not (tmp_path / "out").exists()
 
 
-def test_the_diverse_study_runs_both_starts():
-    assert load_study(STUDY)["starts"] == ("rest", "reference")
+def test_the_diverse_study_runs_both_starts_with_shorter_static_runs():
+    st = load_study(STUDY)
+    assert st["starts"] == ("rest", "reference") and 0 < st["static_duration"] < st["duration"]

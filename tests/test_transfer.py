@@ -88,8 +88,14 @@ def test_static_runs_of_a_case(t, cases, tmp_path):
     k = tmp_path / "knowledge.npz"
     k.write_bytes(b"")
     runs = tf.static_runs(t, cases[4], "cooperative", k)
-    assert set(runs) == {"own-cooperative", "exchange-cooperative", "own-cooperative-from-reference",
-                         "exchange-cooperative-from-reference"}
+    starts = tomllib.loads((STUDY / "study.toml").read_text())["transfer"]["starts"]
+    assert "reference" in starts
+    assert set(runs) == {f"{w}-cooperative{'' if st == 'rest' else '-from-' + st}" for w in ("own", "exchange")
+                         for st in starts}
+    t2 = dict(t, starts=("rest", "reference"))
+    assert set(tf.static_runs(t2, cases[4], "cooperative", k)) == {"own-cooperative", "exchange-cooperative",
+                                                                   "own-cooperative-from-reference",
+                                                                   "exchange-cooperative-from-reference"}
     base = cases[4]["learning"]["cooperative"]
     ex = runs["exchange-cooperative-from-reference"]
     assert ex.robots[0].trajectory == base.robots[1].trajectory and ex.robots[1].trajectory == base.robots[0].trajectory

@@ -189,7 +189,8 @@ def run_names(exchanges, starts: tuple[str, ...] = ("rest",)) -> list[str]:
 def run_experiments(out: Path, scs: dict[str, Scenario], exchanges: dict[str, tuple[int, ...]], *,
                     shift: tuple[int, ...] = (2,), progress: bool = True, log=print, fresh: bool = False,
                     workers: int | None = 1, scheduler: str | None = None,
-                    starts: tuple[str, ...] = ("rest",)) -> tuple[dict, dict[str, Path]]:
+                    starts: tuple[str, ...] = ("rest",),
+                    static_duration: float | None = None) -> tuple[dict, dict[str, Path]]:
     """The learning runs `scs` (keys `LEARNING`), the static runs on their knowledge, then the
     offline approximation errors; the machinery of `run_paper` and `cosim.studies.study`. On several
     workers a static run starts as soon as the learning run whose knowledge it uses has ended
@@ -201,6 +202,8 @@ def run_experiments(out: Path, scs: dict[str, Scenario], exchanges: dict[str, tu
     exchange-{name}-{kind} for every exchange, a permutation (robot r takes trajectory perm[r]),
     starting at the same offset from it (`static_scenario`, `shift`); for every start of `starts`
     besides "rest" the same static runs again, started on the reference (names + `start_suffix`).
+    `static_duration` (default: the learning runs') sets the static runs' run.duration (the knowledge
+    window, unused there, becomes their last 10 %).
     A run directory out/<name> that holds a finished run of the same resolved scenario is reused
     unless `fresh`. Returns ({"duration_s", "experiments", "offline_approximation"}, {name: run dir})."""
     for sc in scs.values():
@@ -222,6 +225,10 @@ def run_experiments(out: Path, scs: dict[str, Scenario], exchanges: dict[str, tu
             for pname, perm in exchanges.items():
                 rn = f"exchange-{pname}-{name}{sfx}"
                 out_[rn] = static_scenario(base, know, rn, perm, shift, start=st)
+        if static_duration is not None:
+            T = float(static_duration)
+            out_ = {k: fit_window(v.with_overrides({"run.duration": T, "run.knowledge_window": [0.9 * T, T]}))
+                    for k, v in out_.items()}
         return out_
 
     def queue(todo: dict[str, Scenario], priority: int) -> dict[str, RunJob]:

@@ -108,7 +108,7 @@ def load_study(path: str | Path) -> dict:
     if set(data) != {"study"} or not isinstance(st, dict):
         raise StudyError(f"{path}: expected exactly one table [study]")
     for k in st:
-        if k not in ("name", "cooperative", "decentralized", "exchanges", "duration", "starts"):
+        if k not in ("name", "cooperative", "decentralized", "exchanges", "duration", "starts", "static_duration"):
             raise StudyError(f"study.{k}: unknown field")
     name = st.get("name")
     if not isinstance(name, str) or not _NAME_RE.match(name):
@@ -116,7 +116,11 @@ def load_study(path: str | Path) -> dict:
     dur = st.get("duration")
     if dur is not None and (isinstance(dur, bool) or not isinstance(dur, (int, float)) or not 0 < dur < 1e7):
         raise StudyError(f"study.duration: expected seconds > 0, got {dur!r}")
+    sdur = st.get("static_duration")
+    if sdur is not None and (isinstance(sdur, bool) or not isinstance(sdur, (int, float)) or not 0 < sdur < 1e7):
+        raise StudyError(f"study.static_duration: expected seconds > 0, got {sdur!r}")
     out = {"name": name, "source": path.resolve(), "exchanges": st.get("exchanges", "cyclic"),
+           "static_duration": float(sdur) if sdur is not None else None,
            "duration": float(dur) if dur is not None else None, "starts": parse_starts(st.get("starts", ["rest"]))}
     if out["exchanges"] not in EXCHANGE_SETS:
         raise StudyError(f"study.exchanges: expected one of {', '.join(EXCHANGE_SETS)}, got {out['exchanges']!r}")
@@ -313,8 +317,9 @@ def run_study(path: str | Path, out: str | Path, duration: float | None = None, 
     with results_lock(out, "study"):
         t0 = time.perf_counter()
         metrics, runs = run_experiments(out, scs, ex, shift=(0, 1, 2), progress=progress, log=log, fresh=fresh,
-                                        workers=workers, scheduler=scheduler, starts=starts)
-        metrics = {"study": study["name"], "exchange_set": kind,
+                                        workers=workers, scheduler=scheduler, starts=starts,
+                                        static_duration=study["static_duration"])
+        metrics = {"study": study["name"], "exchange_set": kind, "static_duration_s": study["static_duration"],
                    "exchanges": {k: list(p) for k, p in ex.items()}, "robots": names, "starts": list(starts),
                    **metrics}
         metrics["by_start"] = {}
