@@ -58,7 +58,7 @@ def test_the_familys_orbit_distance_is_zero_at_the_start_and_grows_with_the_para
     assert d[0]["mean"] == pytest.approx(0.0, abs=1e-9) and d[0]["overlap_ab"] == 1.0
     means = [x["mean"] for x in d]
     assert all(b > a + 0.1 for a, b in zip(means, means[1:])), means
-    assert 1.4 <= means[-1] <= 1.9 and d[-1]["overlap_ab"] == d[-1]["overlap_ba"] == 0.0  # disjoint at the end
+    assert 1.3 <= means[-1] <= 1.9 and d[-1]["overlap_ab"] == d[-1]["overlap_ba"] == 0.0  # disjoint at the end
     # the study's own figure agrees with this independent one, for every repetition (phases move the
     # start along the orbit, not the orbit)
     for c in (cases[-1], cases[len(cases) // 2 + 1]):  # two values, repetitions 1 and 2

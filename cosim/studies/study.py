@@ -290,8 +290,8 @@ def answer(v: dict, f: dict, approx: dict, duration: float, start: str = "rest")
         head = ("Partly: no violation, but some foreign trajectories are tracked clearly worse than with their own "
                 "knowledge.")
     elif f["coop_own_violating_robots"]:
-        head = ("No, not at this learning time: the cooperative W̄ does not even keep the static controller inside "
-                "the barriers on the robots' own trajectories.")
+        head = (f"No, not after {duration:g} s of learning: the cooperative W̄ does not even keep the static "
+                "controller inside the barriers on the robots' own trajectories.")
     else:
         head = "No: with cooperative knowledge some robot crosses a barrier on another robot's trajectory."
     return f"{head} {closed} {offline}"

@@ -309,6 +309,10 @@ def curve_rows(rows: list[dict], distances: dict[float, dict], starts) -> list[d
         for st in starts:
             for kind in KINDS:
                 c[f"{st}_{kind}_transfers_all"] = all(r[f"{st}_{kind}_transfers"] for r in rs)
+                # repetitions where a robot crosses even with its own knowledge: transfer is not judged there
+                c[f"{st}_{kind}_own_crossing_reps"] = sum(1 for r in rs if r[f"{st}_{kind}_own_violating"])
+        c["learning_crossing_reps"] = sum(1 for r in rs if r["learning_violations_cooperative"]
+                                          or r["learning_violations_decentralized"])
         out.append(c)
     return out
 
@@ -465,7 +469,17 @@ def transfer_answer(res: dict) -> str:
                 s = f"up to {max(below):.2f} spacings, not from {first_bad:.2f}"
             phr = "from rest" if st == "rest" else "on the reference"
             parts.append(f"{kind} knowledge, started {phr}, transfers {s}")
-    return "; ".join(parts) + "."
+    out = "; ".join(parts) + "."
+    for st in res["starts"]:
+        own = [f"{c['distance_mean']:.2f}" for c in res["curve"]
+               if c[f"{st}_cooperative_own_crossing_reps"] or c[f"{st}_decentralized_own_crossing_reps"]]
+        if own:
+            out += (f" Own knowledge crosses a barrier too (started {'from rest' if st == 'rest' else 'on the reference'}) "
+                    f"at {', '.join(own)} spacings: there the exchange tests nothing.")
+    learn = [f"{c['distance_mean']:.2f}" for c in res["curve"] if c.get("learning_crossing_reps")]
+    if learn:
+        out += f" Learning itself crosses a barrier at {', '.join(learn)} spacings."
+    return out
 
 
 def write_transfer_report(out: Path, res: dict, plot: Path) -> Path:
@@ -488,9 +502,10 @@ def write_transfer_report(out: Path, res: dict, plot: Path) -> Path:
                  _range(c, "offline_foreign_over_own_cooperative"), _range(c, "offline_foreign_over_own_decentralized"),
                  _range(c, "offline_foreign_dec_over_coop")]
         for st in res["starts"]:
+            yn = {k: ("own crosses" if c[f"{st}_{k}_own_crossing_reps"] else
+                      "yes" if c[f"{st}_{k}_transfers_all"] else "no") for k in KINDS}
             cells += [_range(c, f"{st}_cooperative_foreign_over_own"), _range(c, f"{st}_decentralized_foreign_over_own"),
-                      f"{'yes' if c[f'{st}_cooperative_transfers_all'] else 'no'} / "
-                      f"{'yes' if c[f'{st}_decentralized_transfers_all'] else 'no'}"]
+                      f"{yn['cooperative']} / {yn['decentralized']}"]
         L.append("| " + " | ".join(cells) + " |")
     L += ["", "## Every case", "", "Robots crossing a barrier (of 2) in the static runs, own trajectories / exchanged.", "",
           "| case | value | learning worst pos_rms coop / dec (mm) | learning crossings coop / dec | " +
