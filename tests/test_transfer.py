@@ -27,7 +27,7 @@ def t():
 
 @pytest.fixture(scope="module")
 def cases(t):
-    return tf.transfer_cases(t)
+    return t["cases"]
 
 
 def test_the_file_loads_and_every_case_validates(t, cases):

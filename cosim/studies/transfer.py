@@ -110,8 +110,8 @@ def _integer(st: dict, key: str, lo: int, hi: int, default: int) -> int:
 
 def load_transfer(path: str | Path) -> dict:
     """The `[transfer]` table of a study file (a directory means DIR/study.toml), validated; every
-    case's scenarios are resolved and checked too (`transfer_cases`), so a bad value is refused
-    before anything runs."""
+    case's scenarios are resolved and checked too (`transfer_cases`, kept as "cases"), so a bad
+    value is refused before anything runs."""
     path = _study_file(Path(path))
     data = read_toml(path, TransferError)
     st = data.get("transfer")
@@ -153,7 +153,7 @@ def load_transfer(path: str | Path) -> dict:
         raise TransferError(f"transfer.starts: expected a non-empty list of distinct starts from "
                             f"{', '.join(STARTS)}, got {starts!r}")
     out["starts"] = tuple(starts)
-    transfer_cases(out)  # every case resolves and passes the loader's checks
+    out["cases"] = transfer_cases(out)  # every case resolves and passes the loader's checks
     return out
 
 
@@ -374,7 +374,7 @@ def run_transfer(path: str | Path, out: str | Path, *, progress: bool = True, lo
     once on the executor, each learning run's static runs as soon as its knowledge exists; finished
     run directories of the same resolved scenario are reused unless `fresh`."""
     t = load_transfer(path)
-    cases = transfer_cases(t)
+    cases = t["cases"]
     out = Path(out).resolve()  # the static scenarios name knowledge files by absolute path
     check_results_dir(out, FILES, DIRS, "study")
     with results_lock(out, "study"):
