@@ -471,11 +471,13 @@ def transfer_answer(res: dict) -> str:
             parts.append(f"{kind} knowledge, started {phr}, transfers {s}")
     out = "; ".join(parts) + "."
     for st in res["starts"]:
-        own = [f"{c['distance_mean']:.2f}" for c in res["curve"]
-               if c[f"{st}_cooperative_own_crossing_reps"] or c[f"{st}_decentralized_own_crossing_reps"]]
-        if own:
-            out += (f" Own knowledge crosses a barrier too (started {'from rest' if st == 'rest' else 'on the reference'}) "
-                    f"at {', '.join(own)} spacings: there the exchange tests nothing.")
+        for kind in KINDS:
+            own = [f"{c['distance_mean']:.2f} ({c[f'{st}_{kind}_own_crossing_reps']} of {c['repetitions']})"
+                   for c in res["curve"] if c[f"{st}_{kind}_own_crossing_reps"]]
+            if own:
+                out += (f" With {kind} knowledge a robot crosses on its own trajectory too (started "
+                        f"{'from rest' if st == 'rest' else 'on the reference'}) at {', '.join(own)} spacings "
+                        "(repetitions).")
     learn = [f"{c['distance_mean']:.2f}" for c in res["curve"] if c.get("learning_crossing_reps")]
     if learn:
         out += f" Learning itself crosses a barrier at {', '.join(learn)} spacings."
