@@ -8,10 +8,10 @@ step, whether the knowledge each robot learned carries over to the other's traje
     cooperative = "cooperative.toml"      # two robots, law (39)
     decentralized = "decentralized.toml"  # the same robots, law (40)
     parameter = "cy"                      # a field of robot 2's trajectory
-    values = [0.0, 0.2, 0.4, 0.6, 1.0, 1.4]
+    values = [0.0, 0.2, 0.4, 0.6, 1.0, 1.2]
     repeat = 3                            # repetitions per value (below)
     seed = 0
-    learning_duration = 120.0             # s of learning (knowledge window: the last 10 %)
+    learning_duration = 300.0             # s of learning (knowledge window: the last 10 %)
     static_duration = 40.0                # s of each static run (pos_rms: the last 10 %)
     starts = ["reference"]                # starts of the static runs (experiments.STARTS)
 
