@@ -333,6 +333,17 @@ def _cmd_study(args: argparse.Namespace) -> int:
     from .studies.study import run_study
 
     check_dir_name(args.out)
+    from .studies.transfer import is_transfer, run_transfer
+
+    if is_transfer(args.study):  # a [transfer] table: the curve of orbit distance (studies/README.md)
+        if args.duration is not None or args.exchanges is not None:
+            raise UserError("--duration and --exchanges do not apply to a transfer study (its file sets "
+                            "learning_duration and static_duration)")
+        t = run_transfer(args.study, Path(args.out), progress=not args.quiet, fresh=args.fresh,
+                         log=(lambda *a, **k: None) if args.quiet else print, workers=args.workers,
+                         scheduler=args.scheduler)
+        print(f"{args.out}/report.md written ({t['wall_s']:.0f} s): {t['answer']}")
+        return 0
     m = run_study(args.study, Path(args.out), args.duration, progress=not args.quiet, fresh=args.fresh,
                   log=(lambda *a, **k: None) if args.quiet else print, workers=args.workers,
                   scheduler=args.scheduler, exchanges=args.exchanges)
@@ -532,7 +543,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=_cmd_sweep)
 
-    p = sub.add_parser("study", help="a study's learning, static and exchange runs, offline errors, report.md")
+    p = sub.add_parser("study", help="a study's learning, static and exchange runs, offline errors, report.md "
+                                     "(a [transfer] file: the curve of transfer against orbit distance)")
     p.add_argument("study", help="study directory (with study.toml) or study file; see studies/README.md")
     p.add_argument("--out", required=True, help="output directory (one run directory per experiment)")
     p.add_argument("--duration", type=_positive, default=None,
