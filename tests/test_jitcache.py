@@ -38,7 +38,7 @@ def test_the_hash_covers_every_compiled_file_and_only_those(tmp_path):
         assert jitcache.source_hash(root) != h0, f  # a change to any compiled file: a fresh cache
         f.write_bytes(before)
     assert jitcache.source_hash(root) == h0
-    (root / "bus" / "catalog.py").write_text("# not compiled\n")  # not a compiled file: the same cache
+    (root / "cosim" / "cli.py").write_text("# not compiled\n")  # not a compiled file: the same cache
     assert jitcache.source_hash(root) == h0
 
 
@@ -68,3 +68,59 @@ def test_numba_cache_dir_set_by_the_user_wins(tmp_path, monkeypatch):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     jitcache.configure()  # numba is loaded: its config follows at once
     assert numba.config.CACHE_DIR == os.environ["NUMBA_CACHE_DIR"] == str(jitcache.cache_dir())
+
+
+def _project_file(root: Path, dotted: str) -> Path | None:
+    parts = dotted.split(".")
+    if parts and parts[0] == "wmr_cosim":
+        parts = parts[1:]
+    for base in (root, root / "wmr_cosim"):
+        p = base.joinpath(*parts) if parts else base
+        if p.with_suffix(".py").is_file():
+            return p.with_suffix(".py")
+        if (p / "__init__.py").is_file() and parts:
+            return p / "__init__.py"
+    return None
+
+
+def _imported(root: Path, f: Path) -> set[Path]:
+    import ast
+
+    out = set()
+    for n in ast.walk(ast.parse(f.read_text())):
+        names = []
+        if isinstance(n, ast.ImportFrom):
+            if n.level:
+                base = list(f.relative_to(root).parent.parts)[:len(f.relative_to(root).parent.parts) - (n.level - 1)]
+                mod = ".".join(base + ([n.module] if n.module else []))
+            else:
+                mod = n.module or ""
+            names = [f"{mod}.{a.name}" for a in n.names] + [mod]
+        elif isinstance(n, ast.Import):
+            names = [a.name for a in n.names]
+        for cand in names:
+            p = _project_file(root, cand)
+            if p is not None and p.name != "__init__.py":
+                out.add(p)
+    return out
+
+
+def test_the_hash_covers_every_module_the_compiled_code_imports():
+    """A constant that a compiled function reads from another project module is baked into its
+    machine code: that module must be in the hash too, else an edit to it would run stale code."""
+    import re
+
+    root = jitcache._root()
+    skip = ("tests", "benchmarks", "tools", "build", "examples")
+    compiled = [f for f in root.rglob("*.py") if not f.relative_to(root).parts[0].startswith((".",) + skip)
+                and re.search(r"@njit|\bnjit\(", f.read_text())]
+    assert any(f.name == "chunk.py" for f in compiled)
+    seen, todo = set(), list(compiled)
+    while todo:
+        f = todo.pop()
+        if f not in seen:
+            seen.add(f)
+            todo += _imported(root, f) - seen
+    hashed = {p.resolve() for pat in jitcache.COMPILED for p in root.glob(pat)}
+    missing = sorted(str(f.relative_to(root)) for f in seen if f.resolve() not in hashed)
+    assert not missing, f"compiled code imports modules outside jitcache.COMPILED: {missing}"

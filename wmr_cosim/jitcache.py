@@ -23,9 +23,13 @@ from pathlib import Path
 
 __all__ = ["configure", "cache_dir", "COMPILED"]
 
-# every file with compiled (numba) code, relative to the folder that holds the subpackages
-COMPILED = ("bus/compiled/*.py", "controller/fast.py", "plant_fmus/compiled.py",
-            *(f"cosim/step/{m}.py" for m in ("bridge", "chunk", "events", "faults", "node", "pcg", "reentry", "sampler")))
+# every file with compiled (numba) code and every project module those import (their constants
+# are baked into the machine code), relative to the folder that holds the subpackages;
+# tests/test_jitcache.py checks that this covers the import closure of the compiled modules
+COMPILED = ("bus/compiled/*.py", "cosim/step/*.py", "plant_fmus/compiled.py",
+            *(f"bus/{m}.py" for m in ("catalog", "dbccache", "fec", "frames", "lsbus", "secoc", "timing", "weights")),
+            *(f"controller/{m}.py" for m in ("fast", "telemetry", "trajectory")),
+            "errors.py", "timebase.py", "wmr_cosim/errors.py", "wmr_cosim/timebase.py")
 
 
 def _root() -> Path:
