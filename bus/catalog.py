@@ -6,6 +6,7 @@ when it is loaded; nothing about bit positions or scalings is written here twice
 ID map (11-bit IDs, lower ID wins arbitration; robot ``k`` is 0-based, 0..31)::
 
     0x010       SYNC      master -> all     step                                    4 B
+    0x011       END       master -> all     steps, reason, digest (real time only)   8 B
     0x020 + k   CMD_kk    robot k -> master u_R, u_L, step                           8 B
     0x080 + k   SENS_kk   master -> robot k x, y, theta, v, omega, omega_R, omega_L,
                                             i_R, i_L, step                          32 B
@@ -23,6 +24,11 @@ negative raw value of each signed signal lies outside the declared range and so
 marks an invalid frame. Quantisation is far below the controller's mm-level
 tracking: 5 um in position, 0.5 urad in heading, and the backward difference of a
 velocity over a 2 ms period sees at most 2.5e-4 m/s^2 of quantisation noise.
+
+END (the real-time plant side's end of the run, `cosim.hil.endframe`) is in the DBC but not a
+kind of this catalog (`REALTIME_ONLY`): the lockstep bus never carries it, so the catalog's kinds
+and the compiled step's tables built from them stay as they are; `decode` counts it as
+``unknown_id`` and `cosim.hil.endframe` codes it with cantools.
 
 API::
 
@@ -65,6 +71,7 @@ DBC_PATH = Path(__file__).with_name("wmr.dbc")
 SECURED_DBC_PATH = Path(__file__).with_name("wmr_secoc.dbc")  # authenticated commands (bus.secoc)
 
 KINDS = ("sync", "command", "sensor", "weight", "heartbeat", "hello")
+REALTIME_ONLY = ("END",)  # DBC messages that are no kind of the catalog (module docstring)
 _PREFIX = {"SYNC": "sync", "CMD": "command", "SENS": "sensor", "WSEG": "weight", "HB": "heartbeat", "HELLO": "hello"}
 SENSOR_FIELDS = ("x", "y", "theta", "v", "omega", "omega_R", "omega_L", "i_R", "i_L")
 COMMAND_FIELDS = ("u_R", "u_L")

@@ -1,6 +1,6 @@
 """Authoring tool for ``bus/wmr.dbc`` (the catalog itself is the DBC file).
 
-The DBC has 162 messages (SYNC + 4 kinds x 32 robots + 33 HELLO), too many to write by hand,
+The DBC has 163 messages (SYNC + 4 kinds x 32 robots + 33 HELLO + END), too many to write by hand,
 so this script writes it from the compact table below. At run time nothing reads
 this table: :mod:`bus.catalog` derives every layout from the DBC file, which stays
 the single source of truth (a test checks that the committed file equals what this
@@ -12,6 +12,7 @@ script writes, so the two cannot drift)::
 ID map (11-bit, lower ID wins arbitration; robot k = 0..31 is the k-th ``[[robots]]``):
 
     0x010         SYNC      master, step counter                 4 B
+    0x011         END       master -> all, the run has ended      8 B
     0x020 + k     CMD_kk    robot k -> master, u_R, u_L, step     8 B
     0x080 + k     SENS_kk   master -> robot k, pose/vel/wheels   32 B
     0x400 + k     WSEG_kk   robot k -> all, NN-weight segment    64 B
@@ -22,20 +23,26 @@ ID map (11-bit, lower ID wins arbitration; robot k = 0..31 is the k-th ``[[robot
 so SYNC and commands win over sensor frames, bulk weights come last and
 heartbeats (CANopen-style 0x700 + node) after them. HELLO frames are sent only
 before the first SYNC of a real-time run (cosim/hil/handshake.py), never during the steps.
+END (real time only, cosim/hil/endframe.py) is sent once, by the plant side, when its run ends
+(normally, on an error or when interrupted); every controller that takes it exits at once. Its ID
+follows SYNC's: the master's control frames win over every robot's, and no existing pair of IDs
+changes its order. The lockstep bus never carries it, and bus.catalog leaves it out of its kinds
+(the compiled step's tables stay as they are).
 
 Tool attributes: every message names its sender (``MASTER``, the plant side; ``Rkk``, robot k's
 controller node) and, on its signals, its receivers (``RECEIVERS`` below: who decodes it in
 bus/, cosim/); ``GenMsgCycleTime`` [ms] gives the period of the cyclic frames (SYNC, CMD, SENS
 every communication step, written for the default dt = 2 ms: a scenario's ``run.dt`` governs;
 HB every ``[bus] heartbeat_period``, default 0.1 s) and ``GenMsgSendType`` marks WSEG (sent per
-weight exchange) and HELLO (start-up only) as ``Spontaneous``, with cycle time 0. None of this
+weight exchange), HELLO (start-up only) and END (once, at the end) as ``Spontaneous``, with cycle time 0. None of this
 changes a layout: IDs, lengths and signals are those of the tables below.
 
 ``--secoc`` writes the catalog of authenticated runs (``[security] auth = true``,
 :mod:`bus.secoc`): the same IDs and layouts, except that CMD_kk is 16 bytes, the 8-byte
 authentic PDU followed by the signal ``mac`` (bytes 8..15: the truncated MAC, zero-filled
 beyond ``mac_bytes``), and SYNC (12 B), SENS_kk (48 B), HB_kk (16 B) and HELLO (32 B) are
-longer: their PDU keeps its layout and the MAC (and, in HELLO, the session nonce) follow it
+longer, and END is 16 bytes (its 8-byte PDU, then the MAC field under the session's frame key,
+as SYNC's): their PDU keeps its layout and the MAC (and, in HELLO, the session nonce) follow it
 in bytes that carry no DBC signal (their layout is in the message comments; bus.secoc
 fills and checks them). Weight frames keep their layout: the MAC of a weight array and its
 freshness value travel at the start of the segmented stream (bus.weights).
@@ -53,6 +60,7 @@ ID_CMD = 0x020
 ID_SENS = 0x080
 ID_WSEG = 0x400
 ID_HB = 0x700
+ID_END = 0x011
 
 # name, start bit, length, signed, factor, unit, comment   (all little endian)
 # signed signals use the symmetric range +-(2^(n-1)-1) * factor: the raw value
@@ -118,6 +126,20 @@ LENGTHS["HELLO"] = 16
 COMMENTS["HELLO"] = ("Start-up handshake of {who}: the hash of the scenario it runs (real-time mode). Not cyclic "
                      "(GenMsgSendType Spontaneous): sent only before the first SYNC.")
 
+# END: the plant side's announcement that the run is over (real time, cosim/hil/endframe.py). The
+# digest's low 24 bits tie it to the scenario of the handshake (a frame of another run's plant
+# side, or junk that happens to carry this ID, is not obeyed without authentication either).
+END_REASONS = {0: "complete", 1: "error", 2: "interrupted"}
+LAYOUTS["END"] = [
+    ("steps", 0, 32, False, "1", "", "steps done: the run ended before step k = steps"),
+    ("reason", 32, 8, False, "1", "", "why the run ended: 0 complete, 1 error, 2 interrupted"),
+    ("digest", 40, 24, False, "1", "", "low 24 bits of the sender's scenario digest (the handshake's)"),
+]
+LENGTHS["END"] = 8
+RAW_RANGE[("END", "reason")] = (0, 2)
+COMMENTS["END"] = ("End of the run, from the master (real-time mode): every controller node that takes it exits at "
+                   "once. Not cyclic (GenMsgSendType Spontaneous): sent once, when the run ends.")
+
 # cycle times [ms] of the cyclic frames (GenMsgCycleTime): SYNC, CMD, SENS once per communication
 # step at the default dt (cosim.scenario: run.dt = 0.002 s; a scenario's dt governs), HB every
 # [bus] heartbeat_period (bus.config: 0.1 s); WSEG and HELLO are not cyclic (GenMsgSendType)
@@ -125,12 +147,12 @@ DEFAULT_DT_MS = 2
 HEARTBEAT_PERIOD_MS = 100
 CYCLE_MS = {"SYNC": DEFAULT_DT_MS, "CMD": DEFAULT_DT_MS, "SENS": DEFAULT_DT_MS, "HB": HEARTBEAT_PERIOD_MS}
 SEND_TYPES = ("Cyclic", "Spontaneous")
-SPONTANEOUS = {"WSEG", "HELLO"}  # per weight exchange; the start-up handshake only
+SPONTANEOUS = {"WSEG", "HELLO", "END"}  # per weight exchange; the start-up handshake only; the end
 
 
 # the secured command frame (bus.secoc): authentic PDU + MAC field
 SECOC_MAC = ("mac", 64, 64, False, "1", "", "truncated MAC of the frame (first mac_bytes bytes), zero-filled; bus.secoc")
-SECOC_LENGTHS = {"CMD": 16, "SYNC": 12, "SENS": 48, "HB": 16, "HELLO": 32}
+SECOC_LENGTHS = {"CMD": 16, "SYNC": 12, "SENS": 48, "HB": 16, "HELLO": 32, "END": 16}
 SECOC_COMMENTS = {
     "CMD": "Authenticated voltage command of robot {k} for step k: 8-byte PDU + MAC (bus.secoc).",
     "SYNC": "Authenticated communication step of the master: 4-byte PDU, bytes 4..11 the truncated MAC "
@@ -142,6 +164,9 @@ SECOC_COMMENTS = {
     "HELLO": "Authenticated start-up handshake of {who}: 16-byte PDU, bytes 16..23 the session nonce, bytes "
              "24..31 the truncated MAC under the long-term key (bus.secoc). Not cyclic (GenMsgSendType "
              "Spontaneous): sent only before the first SYNC.",
+    "END": "Authenticated end of the run, from the master: 8-byte PDU, bytes 8..15 the truncated MAC under the "
+           "session's frame key (first mac_bytes bytes, zero-filled; bus.secoc). Not cyclic (GenMsgSendType "
+           "Spontaneous): sent once, when the run ends.",
 }
 
 
@@ -178,7 +203,7 @@ def _messages():
     """(kind, ID, robot, sender, receivers) of every message. Receivers are the nodes that decode
     it: SYNC every controller; CMD_k the master; SENS_k robot k; WSEG_k the other robots (their
     consensus) and the master (it counts weight exchanges); HB_k the master (the node states);
-    the master's HELLO every controller, robot k's HELLO the master."""
+    the master's HELLO every controller, robot k's HELLO the master, END every controller."""
     yield "SYNC", ID_SYNC, None, "MASTER", _robots()
     for kind in ("CMD", "SENS", "WSEG", "HB"):
         for k in range(N_ROBOTS):
@@ -188,6 +213,7 @@ def _messages():
     yield "HELLO", ID_HELLO, None, "MASTER", _robots()
     for k in range(N_ROBOTS):
         yield "HELLO", ID_HELLO + 1 + k, k, f"R{k:02d}", "MASTER"
+    yield "END", ID_END, None, "MASTER", _robots()
 
 
 def dbc_text(secured: bool = False) -> str:
@@ -226,8 +252,8 @@ def dbc_text(secured: bool = False) -> str:
         kinds.append(kind)
     timing = (" Cycle times (GenMsgCycleTime, ms): SYNC, CMD and SENS every communication step dt, written for "
               f"the default dt = {DEFAULT_DT_MS} ms (a scenario's run.dt governs); HB every [bus] heartbeat_period "
-              f"({HEARTBEAT_PERIOD_MS} ms by default); WSEG (per weight exchange) and HELLO (start-up only) are "
-              "not cyclic (GenMsgSendType Spontaneous).")
+              f"({HEARTBEAT_PERIOD_MS} ms by default); WSEG (per weight exchange), HELLO (start-up only) and END "
+              "(once, at the end) are not cyclic (GenMsgSendType Spontaneous).")
     if secured:
         out.append('CM_ "wmr-cosim CAN FD catalog with authenticated frames (bus.secoc): 11-bit IDs, up to 32 '
                    f'robots. Generated by bus/gen_dbc.py --secoc.{timing}";')
@@ -260,6 +286,7 @@ def dbc_text(secured: bool = False) -> str:
     states = " ".join(f'{v} "{n}"' for v, n in HB_STATES.items())
     for k in range(N_ROBOTS):
         out.append(f"VAL_ {ID_HB + k} state {states} ;")
+    out.append(f"VAL_ {ID_END} reason " + " ".join(f'{v} "{n}"' for v, n in END_REASONS.items()) + " ;")
     out.append("")
     return "\n".join(out)
 

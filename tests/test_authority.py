@@ -368,12 +368,12 @@ def test_secoc_macs_bind_id_freshness_and_every_bit(key_file):
 # -- the secured catalog, the bus load, the key file ------------------------------------------------
 
 def test_the_secured_dbc_is_the_plain_one_with_16_byte_commands_and_a_mac_signal():
-    """CMD_kk 16 B with a `mac` signal; SYNC 12, SENS_kk 48, HB_kk 16 and HELLO 32 B with the plain
+    """CMD_kk 16 B with a `mac` signal; SYNC 12, SENS_kk 48, HB_kk 16, END 16 and HELLO 32 B with the plain
     signals (the MAC, and HELLO's nonce, in bytes after them: bus.secoc); WSEG as in the plain DBC."""
     plain = cantools.database.load_file(str(DBC_PATH))
     sec = cantools.database.load_file(str(SECURED_DBC_PATH))
     assert SECURED_DBC_PATH.read_text() == gen_dbc.dbc_text(secured=True)
-    longer = {"SYNC": 12, "SENS": 48, "HB": 16, "HELLO": 32}
+    longer = {"SYNC": 12, "SENS": 48, "HB": 16, "HELLO": 32, "END": 16}
     for m in plain.messages:
         s = sec.get_message_by_frame_id(m.frame_id)
         if m.name.startswith("CMD_"):

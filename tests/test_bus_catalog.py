@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from conftest import examples
 
 from wmr_cosim.bus import gen_dbc
-from wmr_cosim.bus.catalog import DBC_PATH, KINDS, REJECT_REASONS, SENSOR_FIELDS, Catalog, EncodeRangeError
+from wmr_cosim.bus.catalog import DBC_PATH, KINDS, REALTIME_ONLY, REJECT_REASONS, SENSOR_FIELDS, Catalog, EncodeRangeError
 
 ROOT = Path(__file__).resolve().parents[1]
 CAT = Catalog()
@@ -29,8 +29,9 @@ def _all_layouts():
 
 def test_dbc_loads_with_every_message_fd_and_11_bit():
     names = {m.name for m in DB.messages}
-    assert len(DB.messages) == 1 + 4 * 32 + 1 + 32  # ... and the start-up HELLO of the master and of each robot
-    assert {"SYNC", "HELLO"} <= names
+    # ... the start-up HELLO of the master and of each robot, and the real-time END of the master
+    assert len(DB.messages) == 1 + 4 * 32 + 1 + 32 + 1
+    assert {"SYNC", "HELLO", "END"} <= names
     for k in range(32):
         assert {f"CMD_{k:02d}", f"SENS_{k:02d}", f"WSEG_{k:02d}", f"HB_{k:02d}", f"HELLO_{k:02d}"} <= names
     for m in DB.messages:
@@ -50,8 +51,12 @@ def test_priorities_follow_ids():
     # the start-up HELLO (real-time handshake, never during the steps) comes after every heartbeat
     hello = [CAT.frame_id("hello", None)] + [CAT.frame_id("hello", k) for k in range(32)]
     assert max(ids["heartbeat"]) < min(hello)
-    all_ids = [CAT.frame_id("sync")] + sum(ids.values(), []) + hello
-    assert len(set(all_ids)) == len(all_ids) == 162
+    # END (real time, once at the end of a run) right after SYNC: ahead of every robot's frame, and
+    # no pair of the other IDs changes its order
+    end = DB.get_message_by_name("END").frame_id
+    assert CAT.frame_id("sync") < end < min(ids["command"])
+    all_ids = [CAT.frame_id("sync"), end] + sum(ids.values(), []) + hello
+    assert len(set(all_ids)) == len(all_ids) == len(DB.messages) == 163
 
 
 # The catalog as designed (docs/design.md, "One communication step" and "The budget"), written here and not
@@ -77,6 +82,9 @@ _DESIGN = {
     # the master's HELLO at 0x740, robot k's at 0x741 + k: version, robot count, dt (1 us), 64-bit scenario digest
     "HELLO": (0x740, 16, "MASTER+R", [("version", 0, 8, False, 1, None), ("n_robots", 8, 8, False, 1, None),
                                       ("dt", 32, 32, False, 1e-6, "s"), ("hash", 64, 64, False, 1, None)]),
+    # the master's END at 0x011 (real time): steps done, reason 0..2, low 24 bits of the scenario digest
+    "END": (0x011, 8, "MASTER", [("steps", 0, 32, False, 1, None), ("reason", 32, 8, False, 1, None),
+                                 ("digest", 40, 24, False, 1, None)]),
 }
 N_ROBOTS = 32
 
@@ -84,8 +92,8 @@ N_ROBOTS = 32
 def _check_against_design(db) -> None:
     expected = {}
     for kind, (base, length, sender, sigs) in _DESIGN.items():
-        if kind == "SYNC":
-            expected["SYNC"] = (base, length, [sender], sigs)
+        if kind in ("SYNC", "END"):
+            expected[kind] = (base, length, [sender], sigs)
             continue
         if kind == "HELLO":
             expected["HELLO"] = (base, length, ["MASTER"], sigs)
@@ -111,6 +119,8 @@ def _check_against_design(db) -> None:
                 lo, hi = 0, 4094
             elif sname == "state":  # heartbeat states 0..3
                 lo, hi = 0, 3
+            elif sname == "reason":  # END: complete, error, interrupted
+                lo, hi = 0, 2
             assert s.minimum == pytest.approx(lo * scale) and s.maximum == pytest.approx(hi * scale), (name, sname)
         bits = sorted((s.start, s.start + s.length) for s in m.signals)  # no overlap, inside the frame
         assert all(a[1] <= b[0] for a, b in zip(bits, bits[1:])) and bits[-1][1] <= 8 * m.length, name
@@ -210,8 +220,16 @@ def test_generic_encode_matches_named_encoders():
 
 
 def test_round_trip_every_message_in_the_catalog():
-    """Every one of the 162 messages encodes and decodes back to its own kind and robot."""
+    """Every one of the catalog's 162 messages encodes and decodes back to its own kind and robot; the
+    real-time END (not a kind of the catalog: tests/test_end_frame.py) is counted as an unknown ID."""
     for m in DB.messages:
+        if m.name in REALTIME_ONLY:
+            assert CAT.kind_of(m.frame_id) is None
+            cat = Catalog()
+            assert cat.decode(can.Message(arbitration_id=m.frame_id, data=bytes(m.length), is_fd=True,
+                                          is_extended_id=False)) is None
+            assert cat.rejects.as_dict() == {"unknown_id": 1}
+            continue
         kind, robot = CAT.kind_of(m.frame_id)
         if kind == "weight":
             msg = CAT.encode_segment(robot, 65535, 7, 9, bytes(range(59)))
@@ -341,7 +359,7 @@ def _raw_in_range(sig, raw) -> bool:
     return conv(sig.minimum) <= raw <= conv(sig.maximum)
 
 
-_KNOWN = sorted(m.frame_id for m in DB.messages)
+_KNOWN = sorted(m.frame_id for m in DB.messages if m.name not in REALTIME_ONLY)  # the catalog's
 
 
 @settings(max_examples=examples(400), deadline=None, suppress_health_check=[HealthCheck.too_slow])

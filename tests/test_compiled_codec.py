@@ -24,13 +24,14 @@ from hypothesis import strategies as st
 from conftest import examples
 from test_mut_bus_catalog_layouts import HEAD, LAYOUTS, VALTYPES
 
-from wmr_cosim.bus.catalog import KINDS, REJECT_REASONS, SENSOR_FIELDS, Catalog, EncodeRangeError, _raw_bounds
+from wmr_cosim.bus.catalog import KINDS, REALTIME_ONLY, REJECT_REASONS, SENSOR_FIELDS, Catalog, EncodeRangeError, _raw_bounds
 from wmr_cosim.bus.compiled import codec as C
 from wmr_cosim.bus.compiled.frames import FL_BRS, FL_ERR, FL_ESI, FL_EXT, FL_FD, FL_RTR
 
 CATS = {False: Catalog(), True: Catalog(secured=True)}
 LAYS = {sec: C.compile_layouts(cat) for sec, cat in CATS.items()}
-MSGS = [(sec, m.name) for sec in (False, True) for m in CATS[sec].db.messages]
+MSGS = [(sec, m.name) for sec in (False, True) for m in CATS[sec].db.messages
+        if m.name not in REALTIME_ONLY]  # (END: no kind of the catalog, so none of the compiled codec)
 _HYP = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 

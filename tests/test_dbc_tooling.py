@@ -4,7 +4,7 @@ Both catalogs (bus/wmr.dbc, bus/wmr_secoc.dbc) load strictly in cantools and are
 bus/gen_dbc.py writes; every message names its sender and receivers as the design has them
 (written here: who decodes which frame in bus/ and cosim/); GenMsgCycleTime is the period of
 the cyclic frames, computed here from the scenario defaults (RunConfig.dt for SYNC, CMD, SENS;
-BusConfig.heartbeat_period for HB); WSEG and HELLO are Spontaneous without a cycle time; and
+BusConfig.heartbeat_period for HB); WSEG, HELLO and END are Spontaneous without a cycle time; and
 `python -m cantools dump` shows them; canmatrix (asammdf's DBC reader) reads the same. That the layouts did not change with the attributes is
 the design table of test_bus_catalog.py and the codecs' tests (cantools = Catalog = compiled).
 """
@@ -42,6 +42,7 @@ def _design(name: str):
         "WSEG": ([me], {"MASTER"} | set(ROBOTS) - {me}, None, "Spontaneous"),
         "HB": ([me], {"MASTER"}, HB_MS, "Cyclic"),
         "HELLO": ((["MASTER"], set(ROBOTS)) if k is None else ([me], {"MASTER"})) + (None, "Spontaneous"),
+        "END": (["MASTER"], set(ROBOTS), None, "Spontaneous"),
     }[kind]
 
 
@@ -55,7 +56,7 @@ def test_senders_receivers_cycle_times_and_send_types(secured):
     db = cantools.database.load_file(str(PATHS[secured]), strict=True)
     assert (DT_MS, HB_MS) == (2, 100)
     assert [n.name for n in db.nodes] == ["MASTER"] + ROBOTS and all(n.comment for n in db.nodes)
-    assert len(db.messages) == 162
+    assert len(db.messages) == 163
     for m in db.messages:
         senders, receivers, cycle, send_type = _design(m.name)
         assert m.senders == senders, m.name
@@ -75,7 +76,7 @@ def test_cantools_dump_shows_cycle_times_and_senders(secured):
     out = subprocess.run([sys.executable, "-m", "cantools", "dump", str(PATHS[secured])],
                          capture_output=True, text=True, check=True, cwd=ROOT).stdout
     blocks = re.findall(r"Name:\s+(\S+)\n(.*?)(?=\n  Name:|\Z)", out, flags=re.S)
-    assert len(blocks) == 162
+    assert len(blocks) == 163
     for name, body in blocks:
         senders, _, cycle, _ = _design(name)
         got = re.search(r"Cycle time:\s+(\d+) ms", body)
@@ -89,7 +90,7 @@ def test_canmatrix_reads_the_same_tool_attributes(secured):
     receivers, cycle times (0 = not cyclic) and send types as cantools and the design."""
     formats = pytest.importorskip("canmatrix.formats")
     db = formats.loadp(str(PATHS[secured]))[""]
-    assert len(db.frames) == 162
+    assert len(db.frames) == 163
     for f in db.frames:
         senders, receivers, cycle, send_type = _design(f.name)
         assert f.transmitters == senders and set(f.receivers) == receivers, f.name

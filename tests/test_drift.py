@@ -49,7 +49,7 @@ def test_design_frame_table_and_message_count_are_the_dbc():
         documented |= _expand(id_text, name, int(nbytes))
     assert documented == DBC_FRAMES, (sorted(documented - DBC_FRAMES)[:5], sorted(DBC_FRAMES - documented)[:5])
     count = re.search(r"the DBC has (\d+) messages", sec)
-    assert count and int(count.group(1)) == len(DB.messages) == 162
+    assert count and int(count.group(1)) == len(DB.messages) == 163
     robots = re.search(r"for up to (\d+) robots", sec)
     assert robots and int(robots.group(1)) == ROBOTS == Catalog().n_robots
 
