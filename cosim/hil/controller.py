@@ -26,13 +26,14 @@ from wmr_cosim.timebase import period_steps
 
 from wmr_cosim.bus.catalog import RejectCounter
 
-from ..parts import faults_of, make_catalog
+from ..parts import faults_of, make_catalog, make_secoc, security_of
 from . import rtsetup
 from .wallclock import BusLost, loop_gc, selectable, tcp_nodelay
 from ..faults import node_fault_counts, process_faults
 from ..step.nodeview import ControllerNode, make_node
 from .faults import RealtimeFaults
-from .handshake import VERSION as HELLO_VERSION, ScenarioMismatch, handshake_digest, mismatch_text
+from .handshake import VERSION as HELLO_VERSION, ScenarioMismatch, _HelloTap, handshake_digest, hello_frame
+from .endframe import EndCodec, EndTap
 from ..records.controller_record import ControllerRecord
 from ..records.rundir import (
     write_json_atomic,
@@ -61,62 +62,6 @@ def _bus_options(bus, rt: RtOptions) -> None:
         tcp_nodelay(bus)
     if hasattr(bus, "spin_s") and hasattr(bus, "timed_recv_ends"):
         bus.spin_s = rt.bus_spin_us * 1e-6
-
-
-class _HelloTap:
-    """A controller's bus until the start-up handshake is done (cosim/hil/handshake.py): it checks the
-    plant side's HELLO (another scenario digest: this side's HELLO once more, then
-    `ScenarioMismatch`) and refuses a SYNC that comes before it. `send` is the bus's own.
-
-    With authentication (`node.ns.secoc`) a HELLO counts only with a valid MAC (under the long-term
-    key): one without is counted (`bad_hello`) and ignored, never fatal, since any process on the
-    bus can send one; the plant side's authentic HELLO carries the run's session nonce, which the
-    node switches to. A SYNC before it cannot be checked yet: it goes to the node (whose MAC check
-    refuses it), not to a mismatch."""
-
-    def __init__(self, bus, cat: Catalog, r: int, hello: dict, name: str, bus_url: str, node=None):
-        self.bus = bus
-        self.send = bus.send
-        self.cat, self.r, self.hello, self.name, self.bus_url = cat, r, hello, name, bus_url
-        self.master_id = cat.frame_id("hello", None)
-        self.sync_id = cat.frame_id("sync")
-        self.ok = False
-        self.node = node
-        self.secoc = node.ns.secoc if node is not None else None
-        self.nonce = bytes(NONCE_BYTES)  # the plant side's session nonce, once its HELLO came
-        self.bad_hello = 0
-
-    def my_hello(self) -> can.Message:
-        h = self.hello
-        msg = self.cat.encode_hello(self.r, h["n_robots"], h["dt"], h["hash"], version=h["version"])
-        return self.secoc.sign_hello(msg, self.nonce) if self.secoc is not None else msg
-
-    def recv(self, timeout=None):
-        msg = self.bus.recv(timeout)
-        if msg is not None and not self.ok:
-            fid = msg.arbitration_id
-            if fid == self.master_id:
-                fr = self.cat.decode(msg)
-                if fr is not None:
-                    nonce = None
-                    if self.secoc is not None:
-                        nonce = self.secoc.verify_hello(fid, msg.data)
-                        if nonce is None:
-                            self.bad_hello += 1  # not from a key holder: ignored
-                            return msg
-                    f = fr.fields
-                    if int(f["version"]) != self.hello["version"] or int(f["hash"]) != self.hello["hash"]:
-                        self.bus.send(self.my_hello())  # the plant side stops too
-                        raise ScenarioMismatch(f"{self.name}: " + mismatch_text(
-                            f"the plant side on {self.bus_url}", f, "this controller", self.hello))
-                    if nonce is not None:
-                        self.nonce = nonce
-                        self.node.ns.set_session(nonce)  # every MAC of the run from now on
-                    self.ok = True
-            elif fid == self.sync_id and self.secoc is None:
-                raise ScenarioMismatch(f"{self.name}: SYNC on {self.bus_url} before the plant side's HELLO "
-                                       "(the plant side runs another version of wmr-cosim?)")
-        return msg
 
 
 # ---------------------------------------------------------------------------------------
@@ -255,6 +200,14 @@ def warm_up(sc: Scenario, r: int, knowledge=None) -> float:
     return time.perf_counter() - t
 
 
+def _listen_ids(sc: Scenario, r: int, cat: Catalog) -> set[int]:
+    """The IDs robot r's controller takes (its node's: SYNC, its sensor frame, its graph neighbours'
+    weight segments; and the plant side's HELLO), known before the node is built."""
+    nbrs = [j for j in range(sc.n_robots) if sc.graph[r, j] != 0] if sc.run.learning == "cooperative" else []
+    return ({cat.frame_id("sync"), cat.frame_id("sensor", r), cat.frame_id("hello", None)}
+            | {cat.frame_id("weight", j) for j in nbrs})
+
+
 def acceptance_filters(ids) -> list[dict]:
     """python-can `can_filters` passing exactly these 11-bit IDs."""
     return [{"can_id": int(i), "can_mask": 0x7FF, "extended": False} for i in sorted(ids)]
@@ -270,9 +223,12 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
     affinity, locked memory and the collector policy of this process (`_controller_setup`).
 
     The bus is opened with the node's IDs (SYNC, its sensor frame, its neighbours' weight
-    segments) as acceptance filters, so other robots' traffic costs the node nothing.
-    Heartbeats (state "ready") go out every bus.heartbeat_period (at most 0.1 s apart)
-    until the first SYNC so that the plant side sees the node. Ends on SIGTERM (when run
+    segments, the plant side's HELLO and END) as acceptance filters, so other robots' traffic
+    costs the node nothing. The node's HELLO goes out at once, before the node is built and
+    warmed up (numba's code loaded or compiled: seconds, minutes in an emulated guest); then
+    heartbeats (state "ready") and the HELLO every bus.heartbeat_period (at most 0.1 s apart)
+    until the first SYNC: the plant side starts the steps once every controller is ready.
+    Ends on the plant side's END frame (`cosim.hil.endframe`), on SIGTERM (when run
     in the main thread), on `stop` being set, or `idle_timeout` s after the last SYNC;
     raises `NoPlant` if no SYNC arrives within `idle_timeout` s of the start. Returns
     the node's counters; `stats_path` also gets them as JSON (with z_max_ratio, w_norm,
@@ -293,16 +249,31 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
     port: NodePort | None = None
     cat = make_catalog(sc)
     hello = {"version": HELLO_VERSION, "n_robots": sc.n_robots, "dt": sc.run.dt, "hash": handshake_digest(sc)}
-    timers = _Timers()
-    node = timers.node = make_node(sc, r, lambda m: None, knowledge=knowledge, timer=timers)
-    faults = controller_faults(sc, node, lambda m: port.transmit(m, node), lambda off: port.set_offline(node, off))
-    tx = PacedTx((lambda m: faults.send(r, m)) if faults is not None else (lambda m: port.transmit(m, node)), cat,
-                 period_steps(sc.bus.weight_period, sc.run.dt), bus_share(sc))
-    rec = ControllerRecord(sc, node, fault_totals=(lambda: _controller_totals(node, faults))
-                           if faults is not None else None) if records_path is not None else None
-    node.send = _recording(tx, rec, cat.frame_id("command", r)) if rec is not None else tx
-    bus = open_bus(bus_url, can_filters=acceptance_filters(set(node.interested()) | {cat.frame_id("hello", None)}))
-    _bus_options(bus, rt)
+    end = EndTap(EndCodec(cat, hello["hash"], auth=security_of(sc).auth))
+    # the HELLO first, before the node's slow warm-up (numba's code loaded or compiled): the plant side
+    # sees this controller at once, and waits for its "ready" heartbeats (docs/realtime.md)
+    bus = open_bus(bus_url, can_filters=acceptance_filters(_listen_ids(sc, r, cat) | {end.frame_id}))
+    try:
+        _bus_options(bus, rt)
+        try:
+            bus.send(hello_frame(cat, r, hello, make_secoc(sc), bytes(NONCE_BYTES)))  # (no session yet)
+        except Exception as exc:  # noqa: BLE001 - the bus went away before the run
+            raise BusLost(f"{name}: lost the bus {bus_url}: {_first_line(exc)}") from None
+        timers = _Timers()
+        node = timers.node = make_node(sc, r, lambda m: None, knowledge=knowledge, timer=timers)
+        faults = controller_faults(sc, node, lambda m: port.transmit(m, node), lambda off: port.set_offline(node, off))
+        tx = PacedTx((lambda m: faults.send(r, m)) if faults is not None else (lambda m: port.transmit(m, node)), cat,
+                     period_steps(sc.bus.weight_period, sc.run.dt), bus_share(sc))
+        rec = ControllerRecord(sc, node, fault_totals=(lambda: _controller_totals(node, faults))
+                               if faults is not None else None) if records_path is not None else None
+        node.send = _recording(tx, rec, cat.frame_id("command", r)) if rec is not None else tx
+        want = set(node.interested()) | {cat.frame_id("hello", None), end.frame_id}
+        if want != _listen_ids(sc, r, cat) | {end.frame_id}:
+            bus.set_filters(acceptance_filters(want))
+        end.set_secoc(node.ns.secoc)
+    except BaseException:
+        close_bus(bus)
+        raise
     tap = _HelloTap(bus, cat, r, hello, name, bus_url, node)
     stop = stop if stop is not None else threading.Event()
     old_handler = None
@@ -316,6 +287,7 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
     try:
         warm_up(sc, r, knowledge)
         port = StepPort(tap, [node], faults)  # the tap until the plant side's HELLO has matched
+        port.on_end = lambda m: end.offer(m, tap.ok, port.step_seen)
         can_block = selectable(bus)
         hb_period = min(0.1, sc.bus.heartbeat_period) if sc.bus.heartbeat_period > 0 else 0.1
         before = rtsetup.snapshot()
@@ -352,8 +324,12 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
                 outcome = "bus lost"
                 why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
                 raise BusLost(f"{name}: lost the bus {bus_url}: {why}") from None
+            if end.ended is not None:
+                outcome = "end of run"  # the plant side's END: this run is over (exit 0)
+                break
             if tap.ok and port.bus is tap:
                 port.bus = bus  # handshake done: frames straight from the bus
+                end.set_secoc(node.ns.secoc)  # (with authentication: the run's session)
             now = time.monotonic()
             if port.step_seen != last_sync:
                 last_sync = port.step_seen
@@ -397,6 +373,9 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
         stats["fault_counts"] = node_fault_counts(node, sc.run.dt)
         stats["faults_injected"] = faults.report() if faults is not None else {}
         stats["weight_frames_not_neighbour"] = port.filtered["weight_not_neighbour"] if port is not None else 0
+        stats["end"] = end.ended  # the plant side's END obeyed: {"steps", "reason"}, or None
+        stats["end_refused"] = end.refused_total  # END frames not obeyed (forged, another run's, ...)
+        stats["end_refused_by_reason"] = dict(end.refused)
         if tap.secoc is not None:
             stats["hello_bad_mac"] = tap.bad_hello  # HELLOs without a valid MAC, ignored (docs/security.md)
         stats["events"] = [[int(k), text, level] for k, text, level in node.events]
@@ -505,6 +484,7 @@ class StepPort(NodePort):
         cat = self.catalog
         self._step_len = {cat.frame_id("sync"): cat.length("sync")}
         self._step_len.update((n.sensor_id, cat.length("sensor")) for n in nodes)
+        self._end_id = cat.db.get_message_by_name("END").frame_id
         probe = [cat.encode_sync(0x1234567), *(cat.encode_sensor(n.index, 0x1234567, [0.0] * 9) for n in nodes)]
         self._tail = all(int.from_bytes(bytes(m.data[-4:]), "little") == 0x1234567 for m in probe)
 
@@ -518,9 +498,14 @@ class StepPort(NodePort):
         fr = self.catalog.decode(msg)
         return int(fr.fields["step"]) if fr is not None else None
 
+    on_end: Callable[[can.Message], object] | None = None  # the END frame's receiver (`endframe.EndTap`)
+
     def dispatch(self, msg: can.Message, origin=None) -> None:
         if origin is not None and len(self.nodes) == 1:
             return  # the local loopback has no other node to reach (its own weights are no foreign frames)
+        if origin is None and self.on_end is not None and msg.arbitration_id == self._end_id:
+            self.on_end(msg)  # the plant side's END (checked there), never a node's frame
+            return
         if origin is None and msg.arbitration_id in self._step_len:
             k = self._step(msg)
             if k is not None and k > self.step_seen:

@@ -39,12 +39,16 @@ that differ only in key order, comments or the excluded fields give the same dig
 """
 from __future__ import annotations
 
+import can
+
+from wmr_cosim.bus.catalog import Catalog
+from wmr_cosim.bus.secoc import NONCE_BYTES
 from wmr_cosim.errors import UserError
 
 from ..parts import DIGEST_EXCLUDED, digest_dict, scenario_digest
 
 __all__ = ["EXCLUDED", "VERSION", "ScenarioMismatch", "handshake_digest", "handshake_dict", "describe",
-           "mismatch_text"]
+           "mismatch_text", "hello_frame"]
 
 VERSION = 1
 EXCLUDED = DIGEST_EXCLUDED
@@ -68,3 +72,65 @@ def mismatch_text(who_else: str, theirs: dict, who_me: str, mine: dict) -> str:
     return (f"scenario mismatch: {who_else} runs scenario {describe(theirs['hash'], theirs['dt'], theirs['n_robots'])}, "
             f"{who_me} {describe(mine['hash'], mine['dt'], mine['n_robots'])}; start every process from the "
             f"same scenario (the digest covers the resolved scenario except {', '.join(EXCLUDED)})")
+
+
+def hello_frame(cat: Catalog, r: int | None, hello: dict, secoc=None, nonce: bytes | None = None) -> can.Message:
+    """The HELLO of robot r's controller (None: the plant side) with the fields `hello` (version,
+    n_robots, dt, hash); with authentication (`secoc`) signed under the long-term key, carrying
+    `nonce` (default: the session nonce of `secoc`; a controller's is the one it took, zeros before)."""
+    msg = cat.encode_hello(r, hello["n_robots"], hello["dt"], hello["hash"], version=hello["version"])
+    return secoc.sign_hello(msg, nonce) if secoc is not None else msg
+
+
+class _HelloTap:
+    """A controller's bus until the start-up handshake is done (cosim/hil/handshake.py): it checks the
+    plant side's HELLO (another scenario digest: this side's HELLO once more, then
+    `ScenarioMismatch`) and refuses a SYNC that comes before it. `send` is the bus's own.
+
+    With authentication (`node.ns.secoc`) a HELLO counts only with a valid MAC (under the long-term
+    key): one without is counted (`bad_hello`) and ignored, never fatal, since any process on the
+    bus can send one; the plant side's authentic HELLO carries the run's session nonce, which the
+    node switches to. A SYNC before it cannot be checked yet: it goes to the node (whose MAC check
+    refuses it), not to a mismatch."""
+
+    def __init__(self, bus, cat: Catalog, r: int, hello: dict, name: str, bus_url: str, node=None):
+        self.bus = bus
+        self.send = bus.send
+        self.cat, self.r, self.hello, self.name, self.bus_url = cat, r, hello, name, bus_url
+        self.master_id = cat.frame_id("hello", None)
+        self.sync_id = cat.frame_id("sync")
+        self.ok = False
+        self.node = node
+        self.secoc = node.ns.secoc if node is not None else None
+        self.nonce = bytes(NONCE_BYTES)  # the plant side's session nonce, once its HELLO came
+        self.bad_hello = 0
+
+    def my_hello(self) -> can.Message:
+        return hello_frame(self.cat, self.r, self.hello, self.secoc, self.nonce)
+
+    def recv(self, timeout=None):
+        msg = self.bus.recv(timeout)
+        if msg is not None and not self.ok:
+            fid = msg.arbitration_id
+            if fid == self.master_id:
+                fr = self.cat.decode(msg)
+                if fr is not None:
+                    nonce = None
+                    if self.secoc is not None:
+                        nonce = self.secoc.verify_hello(fid, msg.data)
+                        if nonce is None:
+                            self.bad_hello += 1  # not from a key holder: ignored
+                            return msg
+                    f = fr.fields
+                    if int(f["version"]) != self.hello["version"] or int(f["hash"]) != self.hello["hash"]:
+                        self.bus.send(self.my_hello())  # the plant side stops too
+                        raise ScenarioMismatch(f"{self.name}: " + mismatch_text(
+                            f"the plant side on {self.bus_url}", f, "this controller", self.hello))
+                    if nonce is not None:
+                        self.nonce = nonce
+                        self.node.ns.set_session(nonce)  # every MAC of the run from now on
+                    self.ok = True
+            elif fid == self.sync_id and self.secoc is None:
+                raise ScenarioMismatch(f"{self.name}: SYNC on {self.bus_url} before the plant side's HELLO "
+                                       "(the plant side runs another version of wmr-cosim?)")
+        return msg

@@ -259,6 +259,8 @@ def _plant_steps(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bo
             lost = exc
             b = loop.system.bridge
             b.event(loop.clock.steps_done * loop.dt, str(exc), "ERROR")
+        if lost is None:
+            loop.clock.send_end("complete")  # every controller exits at once (cosim.hil.endframe)
         controllers = collect() if collect is not None else {}
         got = records() if records is not None else None
         extras = merge_controller_records(loop, got["records"]) if got is not None else _plant_fault_series(loop)
@@ -295,10 +297,26 @@ def _plant_steps(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bo
             lost.metrics = json.loads(json.dumps(clean_json(metrics)))
             raise lost
         return json.loads(json.dumps(clean_json(metrics)))
+    except BaseException as exc:
+        if loop is not None:
+            _end_on_the_way_out(loop, exc)
+        raise
     finally:
         if loop is not None:
             loop.close()
         close_bus(bus)
+
+
+def _end_on_the_way_out(loop: PlantLoop, exc: BaseException) -> None:
+    """The END frame on an error or interrupt path (best effort: the bus may be gone), so that
+    the controllers that are there exit at once instead of at their idle timeout."""
+    if loop.clock.end_sent is not None or isinstance(exc, BusLost):
+        return
+    try:
+        loop.clock.send_end("interrupted" if isinstance(exc, (KeyboardInterrupt, SystemExit))
+                            or type(exc).__name__ == "Terminated" else "error")
+    except BaseException:  # noqa: BLE001 - the original error is the one to report
+        pass
 
 
 # ---------------------------------------------------------------------------------------

@@ -94,6 +94,10 @@ class BusLost(UserError):
         self.written = False
 
 
+def _s(x: float) -> float | None:
+    return round(float(x), 3) if np.isfinite(x) else None
+
+
 def _one_line(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
     return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
@@ -219,7 +223,12 @@ class WallClock:
         # the start-up handshake (cosim/hil/handshake.py): robot -> HELLO ID, and this side's HELLO fields
         self._hello_ids = {cat.frame_id("hello", r): r for r in range(R)}
         self.hello = {"version": HELLO_VERSION, "n_robots": R, "dt": dt, "hash": handshake_digest(s.sc)}
-        self.hello_ok = np.zeros(R, dtype=bool)
+        self.hello_ok = np.zeros(R, dtype=bool)  # the controller announced this scenario (its HELLO)
+        self.hb_ready = np.zeros(R, dtype=bool)  # ... and is ready: a valid "ready" heartbeat (after its warm-up)
+        self.t_hello = np.full(R, np.nan)  # s into `wait_for_controllers`: each controller's first HELLO,
+        self.t_ready = np.full(R, np.nan)  # and its first "ready" heartbeat
+        self._t_wait = None  # time.monotonic() when the wait began
+        self.end_sent: str | None = None  # the END frame's reason, once sent (`send_end`)
         self._secoc = s.bridge.secoc  # authentication: this run's session (a random nonce; bus.secoc)
         self.hello_bad_mac = 0  # HELLOs without a valid MAC (ignored)
         self.hb_bad_mac = np.zeros(R, dtype=np.int64)  # heartbeats with a bad MAC (ignored)
@@ -292,6 +301,10 @@ class WallClock:
                 self.hb_state[r] = st
                 if st == "fault":
                     self.hb_faults[r] += 1
+                elif st in ("ready", "running") and not self.hb_ready[r]:
+                    self.hb_ready[r] = True
+                    if self._t_wait is not None:
+                        self.t_ready[r] = time.monotonic() - self._t_wait
             return
         bridge = self.s.bridge
         r = bridge.accept(msg)
@@ -372,6 +385,17 @@ class WallClock:
         msg = self.s.cat.encode_hello(None, h["n_robots"], h["dt"], h["hash"], version=h["version"])
         self._send(self._secoc.sign_hello(msg) if self._secoc is not None else msg)  # with this run's nonce
 
+    def send_end(self, reason: str) -> None:
+        """The END frame (`cosim.hil.endframe`): the run is over, every controller exits. Sent once
+        (later calls do nothing); logged like every frame this side sends."""
+        if self.end_sent is not None:
+            return
+        from .endframe import EndCodec
+
+        self.end_sent = reason
+        self._send(EndCodec(self.s.cat, self.hello["hash"], self._secoc).encode(self.steps_done, reason))
+        self._flush_log()
+
     def on_hello(self, msg: can.Message) -> None:
         """A controller's HELLO (start-up handshake, cosim/hil/handshake.py): the same scenario digest, or
         `ScenarioMismatch` after this side's HELLO has gone out once more (the controller stops too)."""
@@ -396,25 +420,31 @@ class WallClock:
                                                  self.hello))
         if not self.hello_ok[r]:
             self.hello_ok[r] = True
+            if self._t_wait is not None:
+                self.t_hello[r] = time.monotonic() - self._t_wait
             self.send_hello()  # the controller that just announced itself sees this side's HELLO
 
     def wait_for_controllers(self, timeout: float) -> float:
         """Block until every robot's controller has sent its HELLO with this scenario's digest (the
-        start-up handshake); returns the seconds waited. This side's HELLO goes out every
-        `HELLO_EVERY_S` and at once after each controller's first.
+        start-up handshake) and is ready (a valid "ready" heartbeat: a controller announces
+        itself before its warm-up and sends heartbeats after it); returns the seconds waited.
+        This side's HELLO goes out every `HELLO_EVERY_S` and at once after each controller's first.
 
-        Raises `ControllersMissing` (one line naming the robots) after `timeout` s, and
-        `ScenarioMismatch` (one line) at a controller's HELLO with another digest."""
-        t_start = time.monotonic()
+        Raises `ControllersMissing` (one line naming the robots: absent, or announced but not
+        ready) after `timeout` s, and `ScenarioMismatch` (one line) at a controller's HELLO with
+        another digest."""
+        t_start = self._t_wait = time.monotonic()
         get, on = self._recv_until, self.on_frame
         next_check = next_hello = t_start
         s = self.s
         hello_ids = self._hello_ids
-        while not self.hello_ok.all():
+        while not (self.hello_ok & self.hb_ready).all():
             now = time.monotonic()
             if now - t_start > timeout:
-                missing = [s.sc.robots[r].name + ("" if not self.seen[r] else " (frames, but no HELLO)")
-                           for r in range(len(self.seen)) if not self.hello_ok[r]]
+                missing = [s.sc.robots[r].name + (" (announced itself, not ready yet: still warming up?)"
+                                                  if self.hello_ok[r] else
+                                                  " (frames, but no HELLO)" if self.seen[r] else "")
+                           for r in range(len(self.seen)) if not (self.hello_ok[r] and self.hb_ready[r])]
                 where = self.bus_url or "the bus"
                 raise ControllersMissing(
                     f"no controller for {', '.join(missing)} on {where} within {timeout:g} s "
@@ -626,6 +656,10 @@ class WallClock:
             **({"heartbeat_bad_mac_by_robot": {n: int(self.hb_bad_mac[r]) for r, n in enumerate(names)},
                 "hello_bad_mac": int(self.hello_bad_mac)} if self._secoc is not None else {}),
             "heartbeat_last_state_by_robot": {n: self.hb_state[r] for r, n in enumerate(names)},
+            # seconds into the wait for the controllers: each one's HELLO (before its warm-up) and "ready"
+            "controller_start_s": {n: {"hello": _s(self.t_hello[r]), "ready": _s(self.t_ready[r])}
+                                   for r, n in enumerate(names)},
+            "end_frame": self.end_sent,
             "gc_collections": self.gc.collections if self.gc is not None else 0,
             "events": [{"t": round(t, 9), "level": lv, "text": text} for t, text, lv in b.events[:1000]],
         }
