@@ -351,7 +351,8 @@ class _PlantBus(_Bus):
 def test_an_unauthenticated_hello_is_counted_and_ignored_by_the_plant_side(key_file):
     """The real-time plant side waiting for its controllers: a HELLO of another scenario without a
     MAC is counted (`hello_bad_mac`) and ignored (before the fix: ScenarioMismatch, exit 2, before the
-    first step); the controllers' authentic HELLOs start the run. The plant side's own HELLOs carry
+    first step); the controllers' authentic HELLOs and "ready" heartbeats start the run. The plant
+    side's own HELLOs carry
     this run's random nonce under the long-term key (checked with hmac), another one every run."""
     from wmr_cosim.cosim.hil.realtime import PlantLoop
 
@@ -367,9 +368,13 @@ def test_an_unauthenticated_hello_is_counted_and_ignored_by_the_plant_side(key_f
     for _ in range(2):
         bus = _PlantBus(list(inbox))
         loop = PlantLoop(sc, bus)
+        # then the controllers' "ready" heartbeats, signed in this run's session (the nonce of this
+        # plant side's HELLO): they start the run
+        sess = ctl.session(loop.clock._secoc.nonce)
+        bus.msgs += [sess.sign_frame(cat.encode_heartbeat(r, 0, "ready"), 8) for r in range(3)]
         try:
             loop.wait_for_controllers(5.0)
-            assert loop.clock.hello_bad_mac == 1 and loop.clock.hello_ok.all()
+            assert loop.clock.hello_bad_mac == 1 and loop.clock.hello_ok.all() and loop.clock.hb_ready.all()
         finally:
             loop.close()
         sent = [m for m in bus.sent if m.arbitration_id == cat.frame_id("hello", None)]
