@@ -191,7 +191,8 @@ def test_every_robot_gets_its_commands_in_time(rt_run):
     assert rt["duplicate_commands"] == 0  # nothing duplicates a frame without an injected fault
     assert m["faults"]["injected"] == {} and m["faults"]["plant"]["deadline_misses"] == rt["deadline_misses"]
     for name, ctl in rt["controllers"].items():
-        assert ctl["outcome"] == "stopped"  # ended by the parent's SIGTERM, counters written
+        # ended by the plant side's END frame (cosim/hil/endframe.py), before the parent's SIGTERM
+        assert ctl["outcome"] == "end of run" and ctl["end"] == {"steps": steps, "reason": "complete"}, ctl
         assert ctl["commands_sent"] >= steps - 1  # the controller answered (about) every SYNC
         # measured 0.3-3.3 % per robot at 5 ms with other jobs running, 6.3 % once (see RT_OVERRIDES;
         # benchmarks/bench_realtime.py prints them): the test only asks that most commands are in time,

@@ -186,7 +186,7 @@ def test_an_interface_that_does_not_exist_is_a_one_line_error():
 
 def _readme_socketcan_block() -> list[str]:
     text = (ROOT / "README.md").read_text()
-    sec = text.split("SocketCAN, on a Linux host", 1)[1].split("Without SocketCAN in the kernel", 1)[0]
+    sec = text.split("SocketCAN, on a Linux host", 1)[1].split("```")[1]  # the code block after it
     return [ln.strip() for ln in sec.splitlines() if ln.strip().startswith("sudo ")]
 
 
@@ -447,7 +447,8 @@ def test_the_stack_over_vcan0_ends_cleanly_with_a_complete_run_directory(stack):
     assert m["realtime"]["bus_url"] == "socketcan://vcan0"
     for k in (1, 2):
         st = json.loads((stack["base"] / f"c{k}.json").read_text())
-        assert st["outcome"] == "stopped"  # SIGTERM after the plant ended: counters written
+        # the plant side's END frame ended them (cosim/hil/endframe.py), before the test's SIGTERM
+        assert st["outcome"] == "end of run" and st["end"] == {"steps": m["steps"], "reason": "complete"}, st
 
 
 def test_every_robot_gets_valid_commands_for_most_steps(stack):
@@ -515,7 +516,7 @@ def test_candump_of_the_run_decodes_with_cantools_and_matches_the_plant_counts(s
     import cantools
 
     db = cantools.database.load_file(str(DBC), strict=True)
-    pat = re.compile(r"(SYNC|CMD_\d\d|SENS_\d\d|WSEG_\d\d|HB_\d\d|HELLO|HELLO_\d\d)")
+    pat = re.compile(r"(SYNC|CMD_\d\d|SENS_\d\d|WSEG_\d\d|HB_\d\d|HELLO|HELLO_\d\d|END)")
     out, bad = [], []
     for _, text in run_lines:
         fid, sep, rest = text.partition("##")
@@ -535,6 +536,7 @@ def test_candump_of_the_run_decodes_with_cantools_and_matches_the_plant_counts(s
     steps = m["steps"]
     assert names["SYNC"] == steps and names["SENS"] == 3 * steps  # sent by the plant, every one on the wire
     assert names["HELLO"] >= 1 + 3  # the plant's and every controller's (Python and C) handshake
+    assert names["END"] == 1  # the plant side's end of the run, once
     # per kind, the plant saw at least what candump saw between its first and last SYNC and at most
     # what candump saw in all (flood frames included): its counters start just before the first SYNC
     # and end after the last step, whose end is not on the wire
@@ -646,3 +648,44 @@ def test_the_c_node_drives_robot3_to_the_analytic_steady_state(stack):
     # and the node itself read the same state from its sensor frames (the DBC's layout, in C)
     c = _c_stats(stack)
     assert c["v"] == pytest.approx(v_ss, rel=0.01) and c["omega"] == pytest.approx(w_ss, rel=0.01)
+
+
+# ------------------------------------------------------------------------------------------
+# the SocketCAN demo, as the README gives it (examples/vcan/run.sh; CI: inside tools/vcan-guest)
+
+
+def test_the_vcan_demo_runs_as_written_and_ends_every_process(tmp_path):
+    """examples/vcan/run.sh on vcan0 exits 0 with every process it started ended; the controllers
+    left on the plant side's END (not at their idle timeout, which is the plant's whole --wait);
+    its capture holds every SYNC and sensor frame of the run and one END, decoded here by cantools."""
+    import cantools
+
+    out = tmp_path / "demo"
+    t = time.monotonic()
+    p = subprocess.run([str(ROOT / "examples" / "vcan" / "run.sh")], env=dict(os.environ, OUT=str(out), WAIT="500"),
+                       capture_output=True, text=True, timeout=900, cwd=tmp_path, stdin=subprocess.DEVNULL)
+    print(f"vcan demo: {time.monotonic() - t:.1f} s\n{p.stdout}", file=sys.stderr)
+    assert p.returncode == 0, p.stdout[-4000:] + p.stderr[-2000:]
+    for pid in (out / "pids").read_text().split():  # candump, the plant side, 3 controllers: all gone
+        cmdline = Path(f"/proc/{pid}/cmdline")
+        assert not cmdline.exists() or str(out) not in cmdline.read_bytes().decode(errors="replace"), pid
+    assert "every process ended; all parts succeeded" in p.stdout
+    m = json.loads((out / "run" / "metrics.json").read_text())
+    steps = m["steps"]
+    assert steps == 20 and m["complete"] and not m["failures"], m["failures"]
+    for k in (1, 2, 3):
+        st = json.loads((out / f"controller{k}.json").read_text())
+        assert st["outcome"] == "end of run" and st["end"] == {"steps": steps, "reason": "complete"}, st
+    db = cantools.database.load_file(str(DBC))
+    names = Counter()
+    for _, text in _parse_dump(out / "candump.log"):
+        fid, sep, rest = text.partition("##")
+        msg = db.get_message_by_frame_id(int(fid, 16))
+        fields = msg.decode(bytes.fromhex(rest[1:]), decode_choices=True)
+        names[msg.name.split("_")[0]] += 1
+        if msg.name == "END":
+            assert fields["steps"] == steps and fields["reason"] == "complete"
+    assert names["SYNC"] == steps and names["SENS"] == 3 * steps and names["END"] == 1, names
+    # the script's summary says the same
+    assert re.search(rf"^\s+SYNC\s+{steps}$", p.stdout, re.M) and re.search(rf"^\s+END\s+1$", p.stdout, re.M)
+    assert f"END: the plant side ended the run after {steps} steps (complete)" in p.stdout

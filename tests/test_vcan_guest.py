@@ -62,3 +62,36 @@ def test_modules_load_after_their_dependencies(tmp_path):
         assert all(names.index(d) < names.index(mod) for d in deps)
     with pytest.raises(vg.Fail, match="nope"):
         vg.module_order(tmp_path, ["nope"])
+
+
+def test_the_guests_numba_cache_is_built_here_first_only_when_its_stamp_is_missing(tmp_path, monkeypatch, capsys):
+    """`prepare_numba_cache`: the guest's NUMBA_CPU_NAME (generic) and NUMBA_CACHE_DIR ($WMR_VCAN_CACHE/
+    numba/<the compiled sources' hash>, wmr_cosim.jitcache's), and tools/warm-cache --realtime-only
+    run here with them when the cache has no stamp of that warm-up; nothing when it has one."""
+    from wmr_cosim.jitcache import source_hash
+
+    tool = _tool()
+    monkeypatch.setenv("WMR_VCAN_CACHE", str(tmp_path / "cache"))
+    calls = []
+
+    def fake_run(cmd, env=None, **kw):
+        calls.append((cmd, {k: env[k] for k in ("NUMBA_CPU_NAME", "NUMBA_CACHE_DIR")}))
+        return subprocess.CompletedProcess(cmd, 0, "", "")
+
+    monkeypatch.setattr(tool.subprocess, "run", fake_run)
+    env = {"PATH": os.environ.get("PATH", "")}
+    tool.prepare_numba_cache(env)
+    want_dir = str(tmp_path / "cache" / "numba" / source_hash())
+    assert env["NUMBA_CPU_NAME"] == "generic" and env["NUMBA_CACHE_DIR"] == want_dir
+    assert calls == [([str(ROOT / ".venv" / "bin" / "python"), str(ROOT / "tools" / "warm-cache"), "--realtime-only"],
+                      {"NUMBA_CPU_NAME": "generic", "NUMBA_CACHE_DIR": want_dir})]
+    err = capsys.readouterr().err
+    assert "numba's cache for the guest (generic CPU) is missing" in err and "--no-warm-cache" in err
+    # the stamp tools/warm-cache leaves: nothing to do
+    Path(want_dir).mkdir(parents=True)
+    (Path(want_dir) / "warm-realtime-generic").write_text("1 s\n")
+    calls.clear()
+    env = {"NUMBA_CPU_NAME": "generic"}
+    tool.prepare_numba_cache(env)
+    assert calls == [] and capsys.readouterr().err == "" and env["NUMBA_CACHE_DIR"] == want_dir
+

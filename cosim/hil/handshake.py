@@ -4,9 +4,13 @@ Before the first SYNC every process announces a HELLO frame (bus/wmr.dbc: the ma
 0x740, robot k's controller at 0x741 + k) with the digest of the scenario it runs, its dt
 and its robot count. A process that receives a HELLO with another digest sends its own
 once more (so the other side sees the mismatch too) and stops with one line naming both
-digests, dts and robot counts (`ScenarioMismatch`, exit 2). The plant side starts the steps
-only when every robot's controller has sent a HELLO with its digest; a controller acts on
-no SYNC before the plant's matching HELLO.
+digests, dts and robot counts (`ScenarioMismatch`, exit 2). A controller sends its first HELLO
+as soon as its bus is open, before it builds and warms up its node (numba's code loaded or
+compiled: seconds, minutes under an emulated CPU), so the plant side sees it, and a scenario
+mismatch, at once; after the warm-up it sends its HELLO with "ready" heartbeats (authenticated
+in the run's session with `[security] auth`). The plant side starts the steps only when every
+robot's controller has sent a HELLO with its digest and a valid "ready" heartbeat; a
+controller acts on no SYNC before the plant's matching HELLO.
 
 What is hashed (`handshake_digest`): the resolved scenario, `Scenario.to_dict()` (every
 default filled in), as canonical JSON: keys sorted at every level, separators "," and ":",

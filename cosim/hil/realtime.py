@@ -32,8 +32,8 @@ Keeping the loops on time in Python (the levers of `cosim.hil.rtsetup`, `--rt KE
     wake-up) rather than the python-can-remote relay's two websocket hops;
   * every process runs SCHED_FIFO (plant above controllers) with its memory locked, where the
     OS permits (one line where it does not);
-  * each controller process warms its node up (numba kernel, weight coder) before it
-    announces itself with heartbeats;
+  * each controller process warms its node up (numba kernel, weight coder) before its
+    "ready" heartbeats (its HELLO goes out before the warm-up: the plant side sees it at once);
   * automatic garbage collection is off inside the loops (setup objects frozen, a
     young-generation collection in slack time at most every 0.5 s);
   * the controller's bus has acceptance filters for the node's IDs: kernel filters on
@@ -53,8 +53,9 @@ Entry points (``cosim.cli``):
     scenario.resolved.toml into ``out_dir`` (if given; the controllers' records stay with
     them: `wmr-cosim controller --records FILE`).
 ``run_controller_process(sc, robot, bus_url)``
-    ``wmr-cosim controller``: one ControllerNode on a NodePort; heartbeats until the first
-    SYNC, then runs until SIGTERM or ``idle_timeout`` s without a SYNC.
+    ``wmr-cosim controller``: one ControllerNode on a NodePort; its HELLO at once, heartbeats
+    after its warm-up until the first SYNC, then runs until the plant side's END frame
+    (`cosim.hil.endframe`: exit 0 at once), SIGTERM or ``idle_timeout`` s without a SYNC.
 ``run_realtime(sc, out_dir)``
     ``wmr-cosim run --realtime``: for ``virtual://`` scenarios a ``shm://`` bus hosted by this
     process (or, with ``--rt transport=relay``, a python-can-remote relay on 127.0.0.1 in a

@@ -88,6 +88,7 @@ for k in 1 2 3; do
     ctl+=("$!")
     pids+=("$!")
 done
+echo "${pids[@]}" > "$out/pids"
 say "candump, the plant side and 3 controllers started on $iface (logs in $out)"
 
 wait "$plant"

@@ -20,7 +20,8 @@ from pathlib import Path
 import cantools
 
 ROOT = Path(__file__).resolve().parents[2]
-LINE = re.compile(r"^\((\d+\.\d+)\)\s+(\S+)\s+([0-9A-Fa-f]+)#(#?)([0-9A-Fa-f]?)([0-9A-Fa-f]*|R\d*)\s*$")
+# (time) interface ID#data, ID##Fdata (CAN FD, F the flags nibble) or ID#R; python-can's writer adds " R"/" T"
+LINE = re.compile(r"^\((\d+\.\d+)\)\s+(\S+)\s+([0-9A-Fa-f]+)#(#?)([0-9A-Fa-f]?)([0-9A-Fa-f]*|R\d*)(?:\s+[RT])?\s*$")
 
 
 def read_candump(path: Path) -> list[tuple[float, int, bytes]]:
