@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import json
 import os
 import threading
 import time
@@ -102,7 +103,7 @@ def test_an_end_is_obeyed_only_when_valid_and_every_refusal_is_counted():
 class _Controller:
     """`run_controller_process` in a thread on a virtual bus; this side listens on the same bus."""
 
-    def __init__(self, sc, r: int = 0, monkeypatch=None, order=None):
+    def __init__(self, sc, r: int = 0, monkeypatch=None, order=None, stats_path=None):
         from wmr_cosim.cosim.hil import controller as ctl
 
         self.url = f"virtual://end-{uuid.uuid4().hex[:8]}"
@@ -122,7 +123,8 @@ class _Controller:
 
         def run():
             try:
-                self.result["stats"] = ctl.run_controller_process(sc, r, self.url, idle_timeout=30.0)
+                self.result["stats"] = ctl.run_controller_process(sc, r, self.url, idle_timeout=30.0,
+                                                                  stats_path=stats_path)
             except BaseException as exc:  # noqa: BLE001 - reported by the test
                 self.result["error"] = exc
             self.result["t_end"] = time.monotonic()
@@ -198,25 +200,26 @@ def test_an_authenticated_controller_refuses_a_forged_end_and_obeys_the_sessions
     key.write_text(KEY.hex() + "\n")
     os.chmod(key, 0o600)
     sc = _load(**{"security.auth": True, "security.key_file": str(key)})
-    c = _Controller(sc, 1)
+    c = _Controller(sc, 1, stats_path=tmp_path / "stats.json")
     cat = Catalog(secured=True)
     try:
         assert c.frames(lambda m: m.arbitration_id == cat.frame_id("hello", 1))
         d = handshake_digest(sc)
         sec = SecOC(KEY, sc.security.mac_bytes, NONCE)  # this run's session
+        # all queued while it warms up, so they may come in one drain: the plant side's HELLO (the
+        # session), two ENDs it must refuse, the session's END (a plant side that gave up at once)
         c.bus.send(hello_frame(cat, None, {"version": 1, "n_robots": 3, "dt": sc.run.dt, "hash": d}, sec))
-        assert c.frames(lambda m: m.arbitration_id == cat.frame_id("heartbeat", 1))  # it took the session
         forged = can.Message(arbitration_id=0x011, is_fd=True, is_extended_id=False,
                              data=bytes(EndCodec(Catalog(), d).encode(0, "complete").data) + bytes(8))
         c.bus.send(forged)  # the right PDU with a zero MAC
         c.bus.send(EndCodec(cat, d, SecOC(KEY, sc.security.mac_bytes, bytes(8))).encode(0, "complete"))  # old session
-        time.sleep(0.5)
-        assert c.thread.is_alive()
         c.bus.send(EndCodec(cat, d, sec).encode(0, "interrupted"))
         c.thread.join(10)
         assert not c.thread.is_alive() and "error" not in c.result, c.result
         st = c.result["stats"]
         assert st["outcome"] == "end of run" and st["end_refused"] == 2
+        full = json.loads((tmp_path / "stats.json").read_text())  # (the returned counters are the flat ones)
+        assert full["end"] == {"steps": 0, "reason": "interrupted"} and full["end_refused_by_reason"] == {"bad_mac": 2}
     finally:
         c.close()
 

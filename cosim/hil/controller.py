@@ -287,7 +287,12 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
     try:
         warm_up(sc, r, knowledge)
         port = StepPort(tap, [node], faults)  # the tap until the plant side's HELLO has matched
-        port.on_end = lambda m: end.offer(m, tap.ok, port.step_seen)
+
+        def on_end(msg: can.Message) -> None:  # checked in the node's session (the plant side's HELLO may
+            end.set_secoc(node.ns.secoc)        # have come in this very drain, just before the END)
+            end.offer(msg, tap.ok, port.step_seen)
+
+        port.on_end = on_end
         can_block = selectable(bus)
         hb_period = min(0.1, sc.bus.heartbeat_period) if sc.bus.heartbeat_period > 0 else 0.1
         before = rtsetup.snapshot()
@@ -329,7 +334,6 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
                 break
             if tap.ok and port.bus is tap:
                 port.bus = bus  # handshake done: frames straight from the bus
-                end.set_secoc(node.ns.secoc)  # (with authentication: the run's session)
             now = time.monotonic()
             if port.step_seen != last_sync:
                 last_sync = port.step_seen
