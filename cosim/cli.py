@@ -486,7 +486,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bus", required=True, help=BUS_HELP)
     p.add_argument("--duration", type=_positive, default=None)
     p.add_argument("--out", default=None, help="run directory for metrics.json, trace.rrd and the CAN log (bus.log.gz)")
-    p.add_argument("--wait", type=_positive, default=10.0, help="seconds to wait for the controllers' heartbeats (default: 10)")
+    p.add_argument("--wait", type=_positive, default=10.0,
+                   help="seconds to wait for the controllers: their HELLO, then their 'ready' heartbeats (default: 10)")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--key-file", default=None, metavar="FILE",
                    help="authenticate command and weight frames with the key in FILE (hex, chmod 600; bus/secoc.py)")
@@ -499,7 +500,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "--robot 1 sends CMD_00 (0x020) and reads SENS_00 (0x080)")
     p.add_argument("--bus", required=True, help=BUS_HELP)
     p.add_argument("--idle-timeout", type=_positive, default=5.0,
-                   help="exit after this many seconds without a SYNC frame (default 5)")
+                   help="exit after this many seconds without a SYNC frame (default 5); at once, exit 0, "
+                        "on the plant side's END frame")
     p.add_argument("--stats", default=None, metavar="FILE", help="also write the node's counters to FILE as JSON")
     p.add_argument("--records", default=None, metavar="FILE",
                    help="also write the node's telemetry (z, f^, beta^, weights, events) to FILE (.npz)")

@@ -57,7 +57,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from wmr_cosim.bus.capture import read_capture
-from wmr_cosim.bus.catalog import HB_STATES, SENSOR_FIELDS, Catalog
+from wmr_cosim.bus.catalog import HB_STATES, REALTIME_ONLY, SENSOR_FIELDS, Catalog
 from wmr_cosim.bus.timing import frame_time
 from wmr_cosim.errors import UserError
 
@@ -167,6 +167,7 @@ def _decode(cap, cat: Catalog) -> dict:
     t_all, key_all, kind_all = array("d"), array("q"), array("b")
     codes: dict[str, int] = {}
     rej = cat.rejects.counts
+    end_id = next((m.frame_id for m in cat.db.messages if m.name in REALTIME_ONLY), None)  # END (real time)
     seen_rej = dict(rej)  # the reject counts after the last rejected frame: which reason a new one added
     decode, kind_of = cat.decode, cat.kind_of
     for msg in cap.frames():
@@ -176,6 +177,8 @@ def _decode(cap, cat: Catalog) -> dict:
         if msg.is_error_frame:
             kind = "error"
             rejected["error_frame"] += 1
+        elif msg.arbitration_id == end_id and not msg.is_extended_id:
+            kind = "end"  # the plant side's end of a real-time run: in the DBC, no kind of the catalog
         else:
             fr = decode(msg)
             if fr is not None:
