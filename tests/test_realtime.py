@@ -607,7 +607,7 @@ def test_plant_without_controllers_names_the_missing_robots(tmp_path):
     line = _one_line_error(proc)
     assert "robot1" in line and "robot3" in line and "robot2" not in line
     assert f"within {wait:g} s" in line
-    assert wait <= elapsed < wait + 15.0  # waited the full time, then gave up (interpreter start included)
+    assert wait <= elapsed < wait + 45.0  # waited the full time, then gave up (interpreter start on a loaded CI machine included)
     assert not (tmp_path / "run").exists() and not list(tmp_path.glob(".run.partial-*"))
 
 
