@@ -63,7 +63,7 @@ CONFIGS = {
 
 
 def _load(duration: float, dt: float):
-    from wmr_cosim.cosim.cli import _load as cli_load
+    from wmr_cosim.cosim.commands import _load as cli_load
 
     over = {"run.dt": dt, "run.record_period": max(dt, 0.01)}
     if dt < 0.002:  # the paper's traffic at 1 ms is 68.5 % worst-case load, over the 50 % design limit

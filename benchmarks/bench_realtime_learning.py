@@ -52,7 +52,7 @@ def main() -> None:
     ap.add_argument("--dt", type=float, default=0.005)
     ap.add_argument("--runs", type=int, default=1)
     a = ap.parse_args()
-    from wmr_cosim.cosim.cli import _load
+    from wmr_cosim.cosim.commands import _load
 
     with tempfile.TemporaryDirectory(prefix="bench-rt-learn-") as tmp:
         base = Path(tmp)

@@ -570,7 +570,7 @@ class _SecuredScriptedBus:
 
 
 def test_the_real_time_plant_side_authenticates_commands(key_file):
-    from wmr_cosim.cosim.cli import _load as cli_load
+    from wmr_cosim.cosim.commands import _load as cli_load
     from wmr_cosim.cosim.hil.realtime import PlantLoop
 
     sc = cli_load(str(ROOT / "scenarios" / "paper-cooperative.toml"), 0.25, True, key_file=str(key_file))

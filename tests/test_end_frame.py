@@ -33,7 +33,7 @@ DIGEST = 0x1234_5678_9ABC_DEF0
 
 
 def _load(duration: float = 1.0, **overrides):
-    from wmr_cosim.cosim.cli import _load as cli_load
+    from wmr_cosim.cosim.commands import _load as cli_load
 
     sc = cli_load(str(SCENARIO), duration, True)
     return sc.with_overrides(overrides) if overrides else sc

@@ -241,7 +241,7 @@ def test_the_summary_says_which_time_a_real_time_runs_wall_and_rtf_are():
     """Real time: wall_s counts the start-up (processes, handshake), rtf only the step loop; the
     summary line says so, so that "wall 7.2 s, rtf 1.0" for a 2 s run does not read as a
     contradiction. Lockstep lines are as before (rtf = duration / wall)."""
-    from wmr_cosim.cosim.cli import _summary
+    from wmr_cosim.cosim.commands import _summary
 
     base = {"robots": {}, "consensus_spread": None, "bus": {"load_pct": 10.0}, "wall_s": 7.2, "rtf": 1.0}
     assert _summary(base).splitlines()[-1].endswith("wall 7.2 s, rtf 1.0")

@@ -36,7 +36,7 @@ RT_DURATION = 3.0
 
 
 def _load(duration: float, realtime: bool = True):
-    from wmr_cosim.cosim.cli import _load as cli_load
+    from wmr_cosim.cosim.commands import _load as cli_load
 
     return cli_load(str(SCENARIO), duration, realtime)
 
