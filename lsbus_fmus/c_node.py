@@ -1,7 +1,7 @@
 """The foreign C node of examples/c_node as an FMI-LS-BUS Network FMU, from the package.
 
     build_c_node_fmu(out_dir, robot, dbc=None, force=False, fmu_name=None) -> out_dir/WMRCNode<robot>.fmu
-    c_node_parameters(scenario, u_R, u_L) -> {variable: value} for the FMU (what HELLO announces)
+    (its parameters for a scenario: `cosim.hil.handshake.c_node_parameters`)
 
 The builder is examples/c_node/build.py (`build_fmu`; its command line is
 ``python examples/c_node/build.py --fmu --robot K --out DIR``); this module loads it from the
@@ -18,7 +18,7 @@ from types import ModuleType
 
 from wmr_cosim.errors import UserError
 
-__all__ = ["CNodeUnavailable", "CNodeBuildError", "build_c_node_fmu", "c_node_parameters", "c_node_builder", "C_NODE_TERMINAL", "C_NODE_IDENTIFIER",
+__all__ = ["CNodeUnavailable", "CNodeBuildError", "build_c_node_fmu", "c_node_builder", "C_NODE_TERMINAL", "C_NODE_IDENTIFIER",
            "C_NODE_VR"]
 
 BUILD_PY = Path(__file__).resolve().parents[1] / "examples" / "c_node" / "build.py"
@@ -64,14 +64,6 @@ def build_c_node_fmu(out_dir: Path, robot: int, dbc: Path | None = None, force: 
         raise CNodeBuildError(str(exc)) from None
 
 
-def c_node_parameters(scenario, u_R: float, u_L: float) -> dict:
-    """The FMU's parameters for a loaded scenario (`cosim.scenario.load_scenario`): the constant
-    voltages and what its HELLO announces, as `wmr-cosim handshake --json` prints them (robots,
-    dt_s, digest) and the SocketCAN program takes them (`$(wmr-cosim handshake --args S)`)."""
-    from wmr_cosim.cosim.hil.handshake import handshake_digest
-
-    return {"u_R": float(u_R), "u_L": float(u_L), "n_robots": int(scenario.n_robots), "dt": float(scenario.run.dt),
-            "scenario_digest": int(handshake_digest(scenario))}
 
 
 def __getattr__(name: str):

@@ -263,7 +263,7 @@ def test_the_parameters_of_a_scenario_are_what_the_handshake_command_prints(caps
 
     from wmr_cosim.cosim.cli import main
     from wmr_cosim.cosim.scenario import load_scenario
-    from wmr_cosim.lsbus_fmus.c_node import c_node_parameters
+    from wmr_cosim.cosim.hil.handshake import c_node_parameters
 
     path = ROOT / "scenarios" / "ring-32-local.toml"
     assert main(["handshake", "--json", str(path)]) == 0

@@ -104,7 +104,7 @@ def test_the_modules_are_found():
                 "wmr_cosim.cosim.bridge", "wmr_cosim.bus.network"} & set(MODULES)
     # the parser sees relative, absolute and deferred imports
     assert "wmr_cosim.cosim.hil.wallclock" in GRAPH["wmr_cosim.cosim.hil.plant"]
-    assert "wmr_cosim.errors" in GRAPH["wmr_cosim.cosim.scenario"]
+    assert "wmr_cosim.errors" in GRAPH["wmr_cosim.cosim.scenario_fields"]
     assert "wmr_cosim.controller.fast" in GRAPH["wmr_cosim.controller.adaptive"]  # deferred (numba)
 
 

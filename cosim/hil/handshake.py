@@ -51,7 +51,7 @@ from wmr_cosim.errors import UserError
 
 from ..parts import DIGEST_EXCLUDED, digest_dict, scenario_digest
 
-__all__ = ["EXCLUDED", "VERSION", "ScenarioMismatch", "handshake_digest", "handshake_dict", "describe",
+__all__ = ["c_node_parameters", "EXCLUDED", "VERSION", "ScenarioMismatch", "handshake_digest", "handshake_dict", "describe",
            "mismatch_text", "hello_frame"]
 
 VERSION = 1
@@ -138,3 +138,11 @@ class _HelloTap:
                 raise ScenarioMismatch(f"{self.name}: SYNC on {self.bus_url} before the plant side's HELLO "
                                        "(the plant side runs another version of wmr-cosim?)")
         return msg
+
+
+def c_node_parameters(scenario, u_R: float, u_L: float) -> dict:
+    """The C-node Network FMU's parameters (`lsbus_fmus.c_node`) for a loaded scenario: the constant
+    voltages and what its HELLO announces, as `wmr-cosim handshake --json` prints them (robots,
+    dt_s, digest) and the SocketCAN program takes them (`$(wmr-cosim handshake --args S)`)."""
+    return {"u_R": float(u_R), "u_L": float(u_L), "n_robots": int(scenario.n_robots), "dt": float(scenario.run.dt),
+            "scenario_digest": int(handshake_digest(scenario))}
