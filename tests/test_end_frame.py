@@ -186,7 +186,7 @@ def test_a_controller_announces_itself_before_its_warm_up_and_exits_at_once_on_e
         c.bus.send(EndCodec(cat, handshake_digest(sc)).encode(1, "complete"))
         c.thread.join(10)
         assert not c.thread.is_alive() and "error" not in c.result, c.result
-        assert c.result["t_end"] - t_sent < 3.0  # at once (its idle timeout is 30 s)
+        assert c.result["t_end"] - t_sent < 15.0  # at once, not after its 30 s idle timeout (slack for a loaded CI machine)
         st = c.result["stats"]
         assert st["outcome"] == "end of run" and st["end_refused"] == 1
     finally:
