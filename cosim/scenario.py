@@ -53,8 +53,9 @@ from wmr_cosim.controller.params import ControllerParams
 from .faults import FaultConfig
 
 # the parts: the fields and their conversion; the sections' parsers and checks
-from .scenario_fields import (FMI_VERSIONS, LEARNING_MODES, PAPER_ROBOTS, PlantConfig, RobotConfig, RunConfig,
-                              ScenarioError, _build_dataclass, _no_unknown, _plain, _set_dotted, _table)
+from .scenario_fields import (FMI_VERSIONS, LEARNING_MODES, MAX_DURATION, MAX_ROBOTS, MAX_STEPS, PAPER_ROBOTS,
+                              PlantConfig, RobotConfig, RunConfig, ScenarioError, _build_dataclass,
+                              _no_unknown, _plain, _set_dotted, _table)
 from .scenario_checks import (_check_barriers, _check_bus, _check_consensus, _check_controller,
                               _check_substeps, _check_weight_stream, _default_window, _laplacian_eigmax,
                               _parse_faults, _parse_graph, _parse_plant, _parse_robots, _parse_run,
@@ -62,7 +63,8 @@ from .scenario_checks import (_check_barriers, _check_bus, _check_consensus, _ch
 
 __all__ = [
     "ScenarioError", "RunConfig", "RobotConfig", "PlantConfig", "Scenario",
-    "load_scenario", "parse_scenario", "PAPER_ROBOTS", "LEARNING_MODES", "FMI_VERSIONS",
+    "load_scenario", "parse_scenario", "PAPER_ROBOTS", "LEARNING_MODES", "FMI_VERSIONS", "MAX_DURATION",
+    "MAX_ROBOTS", "MAX_STEPS",
 ]
 
 
