@@ -367,8 +367,6 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
             quiet.__exit__()
         if setup:
             rtsetup.restore(before, setup)  # a controller run in a thread of a process that goes on
-        if old_handler is not None:
-            signal.signal(signal.SIGTERM, old_handler)
         close_bus(bus)
         stats = _controller_stats(node, name, outcome, syncs, t_first, t_last)
         stats["weight_frames_unsent"] = len(tx.queue)  # still queued when the run ended
@@ -388,6 +386,10 @@ def run_controller_process(sc: Scenario, robot_index0: int, bus_url: str, idle_t
             rec.save(records_path)  # before the stats: a parent that finds the stats finds the records
         if stats_path is not None:
             write_json_atomic(stats_path, stats)
+        # only now: the plant side's SIGTERM after its END (`_Controllers.collect`) can come while this
+        # node writes its records; with the handler still set it only sets `stop`, it cannot kill the writes
+        if old_handler is not None:
+            signal.signal(signal.SIGTERM, old_handler)
     return {k: v for k, v in stats.items() if not isinstance(v, (list, dict))}
 
 

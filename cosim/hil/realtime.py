@@ -123,6 +123,7 @@ __all__ = ["BusLost", "ControllerDied", "ControllersMissing", "NoPlant", "PacedT
            "acceptance_filters", "close_bus", "run_controller_process", "run_plant_process", "run_realtime", "warm_up"]
 
 COLLECT_S = 30.0  # s the controllers get after the run to write their counters and records (then SIGKILL)
+END_GRACE_S = 3.0  # s the controllers get to end on the END frame by themselves before the SIGTERM (harmless if it comes)
 SWITCH_INTERVAL_S = 5e-4  # GIL hand-over while the relay's threads share the plant's process (default 5 ms)
 
 
@@ -188,8 +189,15 @@ class _Controllers:
             self.died_t[r] = b.k * b.dt
             b.event(b.k * b.dt, f"{name}: controller process died ({why}); the watchdog stops the robot", "ERROR")
 
-    def stop(self, timeout: float = 5.0) -> None:
-        """SIGTERM (the node ends its loop and writes its counters), then SIGKILL what is left."""
+    def stop(self, timeout: float = 5.0, grace: float = 0.0) -> None:
+        """`grace` seconds for the nodes to end by themselves (after the plant side's END), then SIGTERM
+        (the node ends its loop and writes its counters), then SIGKILL what is left."""
+        end_by = time.monotonic() + grace
+        for p in self.procs:
+            try:
+                p.wait(max(0.0, end_by - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
         for p in self.procs:
             if p.poll() is None:
                 p.terminate()
@@ -219,7 +227,7 @@ class _Controllers:
         return {"records": recs, "missing": missing}
 
     def collect(self) -> dict[int, dict]:
-        self.stop(timeout=COLLECT_S)
+        self.stop(timeout=COLLECT_S, grace=END_GRACE_S)
         out = {}
         for r, f in enumerate(self.stats_files):
             try:
