@@ -159,11 +159,14 @@ def test_realtime_run_writes_a_run_directory(rt_run):
     from wmr_cosim.bus.log import open_reader
 
     cat = Catalog()
+    end_id = cat.db.get_message_by_name("END").frame_id  # the run's end (real time only, no catalog kind)
     kinds: dict[str, int] = {}
     for msg in open_reader(out / "bus.log.gz"):
-        fr = cat.decode(msg)
-        assert fr is not None
-        kinds[fr.kind] = kinds.get(fr.kind, 0) + 1
+        fr = cat.decode(msg) if msg.arbitration_id != end_id else None
+        assert fr is not None or msg.arbitration_id == end_id
+        kind = "end" if fr is None else fr.kind
+        kinds[kind] = kinds.get(kind, 0) + 1
+    assert kinds["end"] == 1  # the plant side's END, once, after the last step
     assert kinds["sync"] == 600 and kinds["sensor"] == 3 * 600
     assert kinds["command"] >= 0.95 * 3 * 600
     assert rt["deadline_misses"] == sum(rt["deadline_misses_by_robot"].values())

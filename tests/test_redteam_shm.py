@@ -139,12 +139,13 @@ def test_no_room_for_the_ring_is_one_line_exit_3(monkeypatch):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
     monkeypatch.setattr(os, "posix_fallocate", full)
+    name, run_name = _name(), _name()  # (other test files running beside this one make rings of their own)
     with pytest.raises(shm.ShmNoRoom, match="no room") as ei:
-        ShmHost(_name())
+        ShmHost(name)
     assert "\n" not in str(ei.value)
     with pytest.raises(StorageError, match="no room"):
-        realtime._shm_host(load_scenario(COOP))
-    assert not [n for n in os.listdir("/dev/shm") if n.startswith("wmr-can-t-")]
+        realtime._shm_host(load_scenario(COOP), run_name)
+    assert not [n for n in os.listdir("/dev/shm") if name in n or run_name in n]
 
 
 def _unshare_ok() -> bool:
@@ -343,8 +344,9 @@ def _fake_controllers(url: str, sc, answer, stop: threading.Event, ready: thread
             now = time.monotonic()
             if now - t_hello > 0.1:
                 t_hello = now
-                for r in range(sc.n_robots):
+                for r in range(sc.n_robots):  # the start-up handshake: HELLO, then "ready" (docs/realtime.md)
                     bus.send(cat.encode_hello(r, sc.n_robots, sc.run.dt, digest))
+                    bus.send(cat.encode_heartbeat(r, 0, "ready"))
             try:
                 m = bus.recv(0.01)
             except Exception:  # noqa: BLE001 - the bus went away: the plant side is done
