@@ -53,8 +53,9 @@ from .bridge import FL_OFFLINE, bridge_accept, bridge_begin, bridge_settle, brid
 from .faults import F_OFF_CHANGED, SIDE_CONTROLLER, SIDE_PLANT, fault_begin_step, fault_deliver, fault_end_step, \
     fault_send, fault_totals
 from .netfmu import nf_deliver, nf_step_start, nf_timer
-from .node import (I_DONE_STEP, I_TMR_DELAY, I_TMR_PENDING, I_TMR_STEP, I_WRECV_N, I_WSENT_N, N_DROPS, N_HOLDS,
-                   N_TIMEOUT_STEPS, node_handle)
+from .node import node_handle
+from .nodestate import (I_DONE_STEP, I_TMR_DELAY, I_TMR_PENDING, I_TMR_STEP, I_WRECV_N, I_WSENT_N, N_DROPS, N_HOLDS,
+                        N_TIMEOUT_STEPS)
 from .sampler import S_EXCH_N, S_OBS_MARK, S_RECORD_EVERY, sample_step, track_currents, track_voltages
 
 __all__ = ["Lock", "run_chunk", "STOP_DONE", "STOP_ROOM", "STOP_FMU", "STOP_POOL", "STOP_INJECT", "STOP_RANGE",
@@ -77,10 +78,10 @@ class Lock(NamedTuple):
     B: tuple  # cosim.step.bridge.BridgeState
     BE: tuple  # Events of the plant side (bridge, manipulator)
     S: tuple  # bus.compiled.sched.Sched
-    Nd: tuple  # cosim.step.node.Nodes
-    Ct: tuple  # cosim.step.node.Ctls
-    WS: tuple  # cosim.step.node.Senders
-    WR: tuple  # cosim.step.node.Receivers
+    Nd: tuple  # cosim.step.nodestate.Nodes
+    Ct: tuple  # cosim.step.nodestate.Ctls
+    WS: tuple  # cosim.step.nodestate.Senders
+    WR: tuple  # cosim.step.nodestate.Receivers
     KW: tuple  # HMAC context of the weight key (or a dummy)
     KC: tuple  # HMAC context of the command key (or a dummy)
     OUT: tuple  # Frames: what a node sent in its last call

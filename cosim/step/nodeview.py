@@ -29,16 +29,17 @@ from wmr_cosim.controller.trajectory import REF_SIZE
 from wmr_cosim.timebase import period_steps, steps
 
 from . import node as kn
+from . import nodestate as ks
 
 __all__ = ["NodeSet", "ControllerNode", "make_node", "U_LIMIT", "MAX_EVENTS", "OUT_REFUSED"]
 
 U_LIMIT = 65.5  # |u| the command frame can carry [V] (DBC range 65.534 V)
 MAX_EVENTS = 10_000  # per node; later events are counted, not kept
 OUT_BUFFER = 640  # frames one node call can send: a command, a float32 array with parity, a heartbeat
-OUT_REFUSED = kn.OUT_REFUSED
+OUT_REFUSED = ks.OUT_REFUSED
 _SENDER_FIELDS = cw.SenderConfig._fields
 _RECEIVER_SCALARS = tuple(f for f in cw.ReceiverConfig._fields if f not in ("senders", "fids", "id_slot"))
-assert len(_SENDER_FIELDS) == kn.N_SCFG and len(_RECEIVER_SCALARS) == kn.N_RCFG
+assert len(_SENDER_FIELDS) == ks.N_SCFG and len(_RECEIVER_SCALARS) == ks.N_RCFG
 
 
 class _Sender:
@@ -120,7 +121,7 @@ class _Acc:
 
     @property
     def count(self) -> int:
-        return int(self._ns.Nd.iv[self._i, kn.I_ACC_COUNT])
+        return int(self._ns.Nd.iv[self._i, ks.I_ACC_COUNT])
 
     @property
     def sum(self) -> np.ndarray:
@@ -147,16 +148,16 @@ class ControllerNode:
         self.send: Callable | None = None
         self.timer: Callable | None = None
         iv = ns.Nd.iv[i]
-        self.sender = _Sender(ns, i, encoding) if iv[kn.I_HAS_SENDER] else None
-        self.receiver = _Receiver(ns, i, neighbours) if iv[kn.I_HAS_RX] else None
-        self.fec = _Fec(ns, i) if iv[kn.I_HAS_FEC] else None
+        self.sender = _Sender(ns, i, encoding) if iv[ks.I_HAS_SENDER] else None
+        self.receiver = _Receiver(ns, i, neighbours) if iv[ks.I_HAS_RX] else None
+        self.fec = _Fec(ns, i) if iv[ks.I_HAS_FEC] else None
         fv = ns.Nd.fv[i]
-        self.acc = _Acc(ns, i, float(fv[kn.F_ACC_T1]), float(fv[kn.F_ACC_T2])) if iv[kn.I_HAS_ACC] else None
+        self.acc = _Acc(ns, i, float(fv[ks.F_ACC_T1]), float(fv[ks.F_ACC_T2])) if iv[ks.I_HAS_ACC] else None
 
     # -- the real-time entry ------------------------------------------------------------------
     def interested(self) -> set[int]:
         iv = self.ns.Nd.iv[self.i]
-        return {int(iv[kn.I_SYNC_ID]), int(iv[kn.I_SENSOR_ID]), *(self.cat.frame_id("weight", j) for j in self.neighbours)}
+        return {int(iv[ks.I_SYNC_ID]), int(iv[ks.I_SENSOR_ID]), *(self.cat.frame_id("weight", j) for j in self.neighbours)}
 
     def on_message(self, msg) -> None:
         """Handle one received frame (never raises for bad frames: they are counted)."""
@@ -169,33 +170,33 @@ class ControllerNode:
     def _v(self, col: int) -> int:
         return int(self.ns.Nd.iv[self.i, col])
 
-    sensor_id = property(lambda self: self._v(kn.I_SENSOR_ID))
-    sync_step = property(lambda self: self._v(kn.I_SYNC_STEP))
-    meas_step = property(lambda self: self._v(kn.I_MEAS_STEP))
-    done_step = property(lambda self: self._v(kn.I_DONE_STEP))
-    ctrl_step = property(lambda self: self._v(kn.I_CTRL_STEP))
-    ref_delay_steps = property(lambda self: self._v(kn.I_REF_DELAY))
-    violating = property(lambda self: bool(self._v(kn.I_VIOLATING)))
-    sensor_timeout = property(lambda self: bool(self._v(kn.I_SENSOR_TIMEOUT)))
+    sensor_id = property(lambda self: self._v(ks.I_SENSOR_ID))
+    sync_step = property(lambda self: self._v(ks.I_SYNC_STEP))
+    meas_step = property(lambda self: self._v(ks.I_MEAS_STEP))
+    done_step = property(lambda self: self._v(ks.I_DONE_STEP))
+    ctrl_step = property(lambda self: self._v(ks.I_CTRL_STEP))
+    ref_delay_steps = property(lambda self: self._v(ks.I_REF_DELAY))
+    violating = property(lambda self: bool(self._v(ks.I_VIOLATING)))
+    sensor_timeout = property(lambda self: bool(self._v(ks.I_SENSOR_TIMEOUT)))
 
     @property
     def z_max(self) -> np.ndarray:
-        return self.ns.Nd.fv[self.i, kn.F_ZMAX:kn.F_ZMAX + 4]
+        return self.ns.Nd.fv[self.i, ks.F_ZMAX:ks.F_ZMAX + 4]
 
     @property
     def u(self) -> tuple[float, float]:
         fv = self.ns.Nd.fv[self.i]
-        return float(fv[kn.F_UR]), float(fv[kn.F_UL])
+        return float(fv[ks.F_UR]), float(fv[ks.F_UL])
 
     @property
     def vel(self) -> tuple[float, float]:
         fv = self.ns.Nd.fv[self.i]
-        return float(fv[kn.F_V]), float(fv[kn.F_W])
+        return float(fv[ks.F_V]), float(fv[ks.F_W])
 
     @property
     def counts(self) -> dict:
-        a = self.ns.Nd.iv[self.i, kn.C0:]
-        return dict(zip(kn.COUNT_KEYS, (int(v) for v in a)))
+        a = self.ns.Nd.iv[self.i, ks.C0:]
+        return dict(zip(ks.COUNT_KEYS, (int(v) for v in a)))
 
     @property
     def events(self) -> list[tuple[int, str, str]]:
@@ -203,7 +204,7 @@ class ControllerNode:
         Nd, i = self.ns.Nd, self.i
         table = self.ns.event_table
         out = []
-        for row, vals in zip(Nd.ev[i, :int(Nd.iv[i, kn.I_EV_N])], Nd.evf[i]):
+        for row, vals in zip(Nd.ev[i, :int(Nd.iv[i, ks.I_EV_N])], Nd.evf[i]):
             text, level = table[int(row[1])](row, vals)
             out.append((int(row[0]), text, level))
         return out
@@ -220,23 +221,23 @@ class ControllerNode:
         """Rows [start:] of `weight_sent` (a reader that follows the log as a run goes on)."""
         Nd, i = self.ns.Nd, self.i
         return [(int(k), int(q), FMT_NAMES[int(f)], int(n), int(p), bool(tr))
-                for k, q, f, n, p, tr in Nd.wsent[i, start:int(Nd.iv[i, kn.I_WSENT_N])]]
+                for k, q, f, n, p, tr in Nd.wsent[i, start:int(Nd.iv[i, ks.I_WSENT_N])]]
 
     def weight_recv_from(self, start: int) -> list[tuple]:
         """Rows [start:] of `weight_recv`."""
         Nd, i = self.ns.Nd, self.i
         return [(int(k), int(j), int(q), int(n), "refused" if o == OUT_REFUSED else OUTCOMES[int(o)])
-                for k, j, q, n, o in Nd.wrecv[i, start:int(Nd.iv[i, kn.I_WRECV_N])]]
+                for k, j, q, n, o in Nd.wrecv[i, start:int(Nd.iv[i, ks.I_WRECV_N])]]
 
     def neighbour_weights(self) -> dict[int, np.ndarray]:
         """robot -> the latest accepted array of each neighbour in the consensus term (the former
         `ctrl.nbr`; copies)."""
         Nd, i = self.ns.Nd, self.i
-        return {int(Nd.nbr[i, p, kn.NB_ROBOT]): Nd.nbr_W[i, p].copy() for p in range(len(self.neighbours))
-                if Nd.nbr[i, p, kn.NB_PRESENT]}
+        return {int(Nd.nbr[i, p, ks.NB_ROBOT]): Nd.nbr_W[i, p].copy() for p in range(len(self.neighbours))
+                if Nd.nbr[i, p, ks.NB_PRESENT]}
 
     def rejects(self) -> dict[str, int]:
-        out = {kn.NODE_REJECTS[j]: int(n) for j, n in enumerate(self.ns.Nd.rej[self.i]) if n}
+        out = {ks.NODE_REJECTS[j]: int(n) for j, n in enumerate(self.ns.Nd.rej[self.i]) if n}
         if self.receiver is not None:
             for key, n in self.receiver.rejects.as_dict().items():
                 out[f"weight_{key}"] = n
@@ -246,7 +247,7 @@ class ControllerNode:
 def _log_rows(sc, neighbours) -> tuple[int, int]:
     """Initial rows of the weight logs (they grow between chunks, up to MAX_WEIGHT_LOG)."""
     ex = sc.run.n_steps // max(1, period_steps(sc.bus.weight_period, sc.run.dt)) + 2
-    return min(kn.MAX_WEIGHT_LOG, ex + 16), min(kn.MAX_WEIGHT_LOG, ex * max(1, len(neighbours)) * 2 + 64)
+    return min(ks.MAX_WEIGHT_LOG, ex + 16), min(ks.MAX_WEIGHT_LOG, ex * max(1, len(neighbours)) * 2 + 64)
 
 
 class NodeSet:
@@ -282,7 +283,7 @@ class NodeSet:
         N, cols = ctrls[0].W.shape
         k0 = ctrls[0]._fast
         G = k0.gbuf.shape[0]
-        Ct = kn.Ctls(np.zeros((n_nodes, N, cols)), np.zeros((n_nodes, N, cols)), np.zeros((n_nodes, N, cols)),
+        Ct = ks.Ctls(np.zeros((n_nodes, N, cols)), np.zeros((n_nodes, N, cols)), np.zeros((n_nodes, N, cols)),
                      np.zeros((n_nodes, 2)), np.zeros((n_nodes, 2)), np.zeros((n_nodes, 2)),
                      np.zeros((n_nodes, ctrls[0].tel.shape[0])), np.zeros((n_nodes, k0.traj.shape[0])),
                      np.zeros((n_nodes, REF_SIZE)), np.zeros(REF_SIZE), np.zeros((n_nodes, k0.P.shape[0])),
@@ -298,8 +299,8 @@ class NodeSet:
         self.Ct = Ct
         ws_rows = max(_log_rows(sc, nb)[0] for nb in nbrs)
         wr_rows = max(_log_rows(sc, nb)[1] for nb in nbrs)
-        Nd = kn.Nodes(np.zeros((n_nodes, kn.N_IV), np.int64), np.zeros((n_nodes, kn.N_FV)),
-                      np.zeros((n_nodes, len(kn.NODE_REJECTS)), np.int64), np.zeros((n_nodes, P, 5), np.int64),
+        Nd = ks.Nodes(np.zeros((n_nodes, ks.N_IV), np.int64), np.zeros((n_nodes, ks.N_FV)),
+                      np.zeros((n_nodes, len(ks.NODE_REJECTS)), np.int64), np.zeros((n_nodes, P, 5), np.int64),
                       np.zeros((n_nodes, P)), np.zeros((n_nodes, P, N, cols)), np.full((n_nodes, 2048), -1, np.int16),
                       np.zeros((n_nodes, ws_rows, 6), np.int64), np.zeros((n_nodes, wr_rows, 5), np.int64),
                       np.zeros((n_nodes, MAX_EVENTS, 6), np.int64), np.zeros((n_nodes, MAX_EVENTS, 3)),
@@ -309,42 +310,42 @@ class NodeSet:
         hold = int(fc.sensor_hold_steps)
         for i, (r, nb, c) in enumerate(zip(robots, nbrs, ctrls)):
             iv, fv = Nd.iv[i], Nd.fv[i]
-            iv[kn.I_INDEX] = r
-            iv[kn.I_SYNC_ID] = cat.frame_id("sync")
-            iv[kn.I_SENSOR_ID] = cat.frame_id("sensor", r)
-            iv[kn.I_CMD_ID] = cat.frame_id("command", r)
-            iv[kn.I_HB_ID] = cat.frame_id("heartbeat", r)
-            iv[kn.I_PERIOD] = period
-            iv[kn.I_OFFSET] = (r * period) // R
-            iv[kn.I_HB_PERIOD] = tm.heartbeat_period_steps
-            iv[kn.I_WAIT_NS] = tm.sensor_wait_ns
-            iv[kn.I_HOLD] = hold
-            iv[kn.I_WINDOW] = hold + 2
-            iv[kn.I_MAX_GAP] = max(1, hold)
-            iv[kn.I_NBR_TIMEOUT] = tm.neighbour_timeout_steps
-            iv[kn.I_RETIME] = 1 if fc.reentry == "retime" else 0
-            iv[kn.I_LEARN] = 1 if learn else 0
-            iv[kn.I_HAS_SENDER] = 1 if (learning == "cooperative" and R > 1) else 0
-            iv[kn.I_HAS_RX] = 1 if (nb and learn) else 0
-            iv[kn.I_HAS_FEC] = 1 if (nb and learn and fc.weight_parity > 0) else 0
-            iv[kn.I_HAS_ACC] = 1 if learn else 0
-            iv[kn.I_AUTH] = 1 if secoc is not None else 0
-            iv[kn.I_MAC_BYTES] = secoc.mac_bytes if secoc is not None else 8
-            iv[kn.I_STRIDE_01] = period_steps(0.1, dt)
-            iv[kn.I_STRIDE_001] = period_steps(0.01, dt)
-            iv[kn.I_STEPS_10] = steps(10.0, dt)
-            iv[kn.I_STEPS_2] = steps(2.0, dt)
-            iv[kn.I_N_NBR] = len(nb)
-            for col in (kn.I_SYNC_STEP, kn.I_MEAS_STEP, kn.I_DONE_STEP, kn.I_CTRL_STEP, kn.I_VIOL_SINCE):
+            iv[ks.I_INDEX] = r
+            iv[ks.I_SYNC_ID] = cat.frame_id("sync")
+            iv[ks.I_SENSOR_ID] = cat.frame_id("sensor", r)
+            iv[ks.I_CMD_ID] = cat.frame_id("command", r)
+            iv[ks.I_HB_ID] = cat.frame_id("heartbeat", r)
+            iv[ks.I_PERIOD] = period
+            iv[ks.I_OFFSET] = (r * period) // R
+            iv[ks.I_HB_PERIOD] = tm.heartbeat_period_steps
+            iv[ks.I_WAIT_NS] = tm.sensor_wait_ns
+            iv[ks.I_HOLD] = hold
+            iv[ks.I_WINDOW] = hold + 2
+            iv[ks.I_MAX_GAP] = max(1, hold)
+            iv[ks.I_NBR_TIMEOUT] = tm.neighbour_timeout_steps
+            iv[ks.I_RETIME] = 1 if fc.reentry == "retime" else 0
+            iv[ks.I_LEARN] = 1 if learn else 0
+            iv[ks.I_HAS_SENDER] = 1 if (learning == "cooperative" and R > 1) else 0
+            iv[ks.I_HAS_RX] = 1 if (nb and learn) else 0
+            iv[ks.I_HAS_FEC] = 1 if (nb and learn and fc.weight_parity > 0) else 0
+            iv[ks.I_HAS_ACC] = 1 if learn else 0
+            iv[ks.I_AUTH] = 1 if secoc is not None else 0
+            iv[ks.I_MAC_BYTES] = secoc.mac_bytes if secoc is not None else 8
+            iv[ks.I_STRIDE_01] = period_steps(0.1, dt)
+            iv[ks.I_STRIDE_001] = period_steps(0.01, dt)
+            iv[ks.I_STEPS_10] = steps(10.0, dt)
+            iv[ks.I_STEPS_2] = steps(2.0, dt)
+            iv[ks.I_N_NBR] = len(nb)
+            for col in (ks.I_SYNC_STEP, ks.I_MEAS_STEP, ks.I_DONE_STEP, ks.I_CTRL_STEP, ks.I_VIOL_SINCE):
                 iv[col] = -1
-            iv[kn.I_NBR_CHECK] = kn.NEVER
-            fv[kn.F_DT] = dt
-            fv[kn.F_U_LIMIT] = min(float(security_of(sc).command_u_max), U_LIMIT)
-            fv[kn.F_PARITY] = float(fc.weight_parity)
-            fv[kn.F_ACC_T1], fv[kn.F_ACC_T2] = run.knowledge_window
+            iv[ks.I_NBR_CHECK] = ks.NEVER
+            fv[ks.F_DT] = dt
+            fv[ks.F_U_LIMIT] = min(float(security_of(sc).command_u_max), U_LIMIT)
+            fv[ks.F_PARITY] = float(fc.weight_parity)
+            fv[ks.F_ACC_T1], fv[ks.F_ACC_T2] = run.knowledge_window
             for p, j in enumerate(nb):
-                Nd.nbr[i, p, kn.NB_ROBOT] = j
-                Nd.nbr[i, p, kn.NB_SEEN] = -1
+                Nd.nbr[i, p, ks.NB_ROBOT] = j
+                Nd.nbr[i, p, ks.NB_SEEN] = -1
                 Nd.nbr_a[i, p] = c.a.get(j, 0.0)
                 Nd.slot[i, cat.frame_id("weight", j)] = p
         # weight senders and receivers, stacked
@@ -352,7 +353,7 @@ class NodeSet:
         NS = N if (learning == "cooperative" and R > 1) else 1
         scfgs = [cw.sender_from_config(r, (NS, cols), sc.bus, catalog=cat, secoc=secoc) for r in robots]
         S0 = scfgs[0][1]
-        self.WS = kn.Senders(np.array([[getattr(cfg, f) if f != "threshold" else 0 for f in _SENDER_FIELDS]
+        self.WS = ks.Senders(np.array([[getattr(cfg, f) if f != "threshold" else 0 for f in _SENDER_FIELDS]
                                        for cfg, _ in scfgs], np.int64),
                              np.array([[cfg.threshold] for cfg, _ in scfgs], np.float64),
                              np.zeros((n_nodes, S0.v.shape[0]), np.int64), np.zeros((n_nodes, NS * cols)),
@@ -371,7 +372,7 @@ class NodeSet:
             return out
 
         ids = np.stack([rc.id_slot for rc, _ in rxs]) if n_nodes else np.zeros((0, 2048), np.int64)
-        self.WR = kn.Receivers(
+        self.WR = ks.Receivers(
             np.array([[getattr(rc, f) for f in _RECEIVER_SCALARS] for rc, _ in rxs], np.int64),
             stack(lambda rc, Rs, D: rc.senders, rc0.senders), stack(lambda rc, Rs, D: rc.fids, rc0.fids), ids,
             stack(lambda rc, Rs, D: Rs.pv, R0.pv), stack(lambda rc, Rs, D: Rs.segs, R0.segs),
@@ -386,7 +387,7 @@ class NodeSet:
         self.KW = cw.make_weight_mac(secoc)
         self.KC = make_hmac_key(secoc.command_key) if secoc is not None else make_sha256()
         self.OUT = make_frames(OUT_BUFFER)
-        self.event_table = kn.node_events(dt)
+        self.event_table = ks.node_events(dt)
         self.nodes = [ControllerNode(self, i, c, r, nb, sc.bus.weight_encoding, period)
                       for i, (r, nb, c) in enumerate(zip(robots, nbrs, ctrls))]
         for n in self.nodes:
@@ -441,22 +442,22 @@ class NodeSet:
                 for m in msgs:
                     node.send(m)
         iv = self.Nd.iv[i]
-        if iv[kn.I_TMR_PENDING]:
-            iv[kn.I_TMR_PENDING] = 0
+        if iv[ks.I_TMR_PENDING]:
+            iv[ks.I_TMR_PENDING] = 0
             if node.timer is not None:
-                node.timer(int(iv[kn.I_TMR_DELAY]), int(iv[kn.I_TMR_STEP]))
+                node.timer(int(iv[ks.I_TMR_DELAY]), int(iv[ks.I_TMR_STEP]))
 
     def grow_logs(self, need: int) -> bool:
         """Grow the weight logs short of `need` free rows (between chunks; doubling, at most
         MAX_WEIGHT_LOG rows, where the compiled node counts what it cannot keep); True if grown."""
         Nd = self.Nd
         new = {}
-        for name, used in (("wsent", kn.I_WSENT_N), ("wrecv", kn.I_WRECV_N)):
+        for name, used in (("wsent", ks.I_WSENT_N), ("wrecv", ks.I_WRECV_N)):
             a = getattr(Nd, name)
             cap = a.shape[1]
             free = cap - int(Nd.iv[:, used].max(initial=0))
-            if cap < kn.MAX_WEIGHT_LOG and free < max(need, 64):
-                b = np.zeros((a.shape[0], min(kn.MAX_WEIGHT_LOG, max(2 * cap, cap - free + 2 * need)), a.shape[2]),
+            if cap < ks.MAX_WEIGHT_LOG and free < max(need, 64):
+                b = np.zeros((a.shape[0], min(ks.MAX_WEIGHT_LOG, max(2 * cap, cap - free + 2 * need)), a.shape[2]),
                              a.dtype)
                 b[:, :cap] = a
                 new[name] = b
@@ -465,7 +466,7 @@ class NodeSet:
         return bool(new)
 
     def logs_final(self) -> bool:
-        return self.Nd.wsent.shape[1] >= kn.MAX_WEIGHT_LOG and self.Nd.wrecv.shape[1] >= kn.MAX_WEIGHT_LOG
+        return self.Nd.wsent.shape[1] >= ks.MAX_WEIGHT_LOG and self.Nd.wrecv.shape[1] >= ks.MAX_WEIGHT_LOG
 
     # -- checkpoints ------------------------------------------------------------------------
     _SCRATCH = {"Nodes": ("si", "sf", "sb", "nbr_W"), "Ctls": ("ref2", "axes", "axes_n"),

@@ -28,7 +28,7 @@ from numba import njit
 
 from wmr_cosim.controller.fast import _curve_ref
 
-from .node import I_CTRL_STEP, I_DONE_STEP, I_REF_DELAY
+from .nodestate import I_CTRL_STEP, I_DONE_STEP, I_REF_DELAY
 
 __all__ = ["SamplerRows", "sample_step", "track_voltages", "track_currents", "true_f", "PLANT_COLS"]
 
