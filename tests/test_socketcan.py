@@ -340,6 +340,10 @@ def _stop(p: subprocess.Popen, sig=signal.SIGTERM, timeout=60.0) -> int:
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
+    """The SocketCAN demo script (examples/vcan/run.sh, as the README gives it) on this scenario:
+    it starts candump, the plant side and the Python controllers of robots 1 and 2; this test adds
+    the C node for robot 3 and, during the run, the flood. One run of the stack serves every test
+    below: each Python process costs minutes of the guest's emulated CPU to start."""
     base = tmp_path_factory.mktemp("vcan-stack")
     sys.path.insert(0, str(ROOT / "examples" / "c_node"))
     try:
@@ -352,18 +356,12 @@ def stack(tmp_path_factory):
     # canplayer log: 4 ms apart, sent once the steps run
     (base / "flood.log").write_text("".join(f"({1000.0 + 0.004 * i:.6f}) vcan0 {_candump_line(m)}\n"
                                             for i, m in enumerate(flood)))
-    procs = {}
-    # candump with the plant's receive buffer: with the default one (a few hundred frames) it
-    # dropped weight segments in the slow emulated guest (it saw 880 where the plant counted 904)
-    from wmr_cosim.bus.url import SOCKETCAN_RCVBUF
-
-    procs["candump"] = _popen(["candump", "-L", "-r", str(SOCKETCAN_RCVBUF), "vcan0"], base / "dump.log")
-    time.sleep(0.5)
-    sc = ["--scenario", "scenario.toml", "--bus", "socketcan://vcan0"]
-    procs["plant"] = _popen(WMR + ["plant", *sc, "--wait", f"{START_S:g}", "--out", "run"], base / "plant.log")
-    for k in (1, 2):
-        procs[f"robot{k}"] = _popen(WMR + ["controller", *sc, "--robot", str(k), "--idle-timeout", f"{2 * START_S:g}",
-                                           "--stats", f"c{k}.json"], base / f"c{k}.log")
+    demo = base / "demo"
+    env = dict(os.environ, OUT=str(demo), WAIT=f"{START_S:g}", SCENARIO=str(base / "scenario.toml"),
+               CONTROLLERS="1 2", WMR_PYTHON=sys.executable)
+    if len(WMR) == 1:  # this interpreter's wmr-cosim (else the script's default, the checkout's .venv)
+        env["WMR_COSIM"] = WMR[0]
+    procs = {"script": _popen([str(ROOT / "examples" / "vcan" / "run.sh"), "vcan0"], base / "script.log", env=env)}
     flood_rc = {}
     try:
         # the C node is built while the Python processes start (the plant waits for its heartbeat)
@@ -382,13 +380,17 @@ def stack(tmp_path_factory):
 
         scn = load_scenario(base / "scenario.toml")
         hello = [f"{handshake_digest(scn):016x}", str(scn.n_robots), f"{scn.run.dt:g}"]
+        deadline = time.monotonic() + 120
+        while not (demo / "pids").exists():  # candump runs: the node's HELLOs are on its record
+            assert procs["script"].poll() is None and time.monotonic() < deadline, (base / "script.log").read_text()
+            time.sleep(0.1)
         # idle allowance from its own start: the plant's start-up (up to START_S, 200 s measured in a slow
         # CI run) and its wait for the Python controllers (up to START_S) come first
         procs["robot3"] = _popen([str(node), "vcan0", f"{U_R:g}", f"{U_L:g}", *hello, f"{2 * START_S:g}"],
                                  base / "c3.log")
         deadline = time.monotonic() + 2 * START_S + 120  # the plant's start-up, then its wait for the controllers
-        while "present after" not in (base / "plant.log").read_text() and time.monotonic() < deadline:
-            assert procs["plant"].poll() is None, (base / "plant.log").read_text()[-2000:]
+        while "present after" not in (demo / "plant.log").read_text() and time.monotonic() < deadline:
+            assert procs["script"].poll() is None, (base / "script.log").read_text()[-3000:]
             time.sleep(0.1)
         t_start = time.monotonic() - t0
         # during the run: the seeded malformed frames (canplayer), an unknown-ID burst (cangen: 64 bytes,
@@ -399,13 +401,9 @@ def stack(tmp_path_factory):
                                              "-g", "2", "-n", "50"], timeout=60).returncode
         flood_rc["cansend"] = [subprocess.run(["cansend", "vcan0", f], timeout=30).returncode
                                for f in ("082##1" + "00" * 8, "010##1" + "000102")]
-        rc_plant = procs["plant"].wait(START_S + 300)
+        rc = {"script": procs["script"].wait(START_S + 300)}
         t_end = time.monotonic() - t0
-        rc = {"plant": rc_plant}
-        for name in ("robot1", "robot2", "robot3"):
-            rc[name] = _stop(procs[name])
-        time.sleep(0.3)
-        rc["candump"] = _stop(procs["candump"], signal.SIGINT)
+        rc["robot3"] = _stop(procs["robot3"])  # the C node does not take END: stopped here
     finally:
         for p in procs.values():
             if p.poll() is None:
@@ -414,12 +412,18 @@ def stack(tmp_path_factory):
     extra = [can.Message(arbitration_id=0x7F0, data=bytes([i & 0xFF]) + bytes(63), is_fd=True, bitrate_switch=True,
                          is_extended_id=False) for i in range(50)]
     extra += [_fd(0x082, bytes(8)), _fd(0x010, b"\x00\x01\x02")]
-    print(f"vcan stack: C node built in {t_build:.1f} s, steps began after {t_start:.1f} s, plant done after "
+    print(f"vcan stack: C node built in {t_build:.1f} s, steps began after {t_start:.1f} s, script done after "
           f"{t_end:.1f} s", file=sys.stderr)
-    return {"base": base, "rc": rc, "flood_rc": flood_rc, "flood": flood, "extra": extra,
-            "out": base / "run", "logs": {n: (base / f).read_text() for n, f in
-                                          (("plant", "plant.log"), ("robot1", "c1.log"), ("robot2", "c2.log"),
-                                           ("robot3", "c3.log"))}}
+    return {"base": base, "dir": demo, "dump": demo / "candump.log", "rc": rc, "flood_rc": flood_rc, "flood": flood,
+            "extra": extra, "out": demo / "run", "script": (base / "script.log").read_text(),
+            "logs": {n: f.read_text() for n, f in
+                     (("plant", demo / "plant.log"), ("robot1", demo / "controller1.log"),
+                      ("robot2", demo / "controller2.log"), ("robot3", base / "c3.log"))}}
+
+
+def _ctl(stack, k: int) -> dict:
+    """Controller k's counters (`wmr-cosim controller --stats`, written by the demo script)."""
+    return json.loads((stack["dir"] / f"controller{k}.json").read_text())
 
 
 def _metrics(stack) -> dict:
@@ -435,20 +439,68 @@ def _c_stats(stack) -> dict:
 def test_the_stack_over_vcan0_ends_cleanly_with_a_complete_run_directory(stack):
     # the plant side exits 1 when a robot ran mostly (> 50 %) on held commands (issue 23 item 5): the
     # Python controllers under the emulated CPU of a loaded machine (up to 65 % measured)
-    fr = _metrics(stack)["realtime"]["deadline_miss_fraction_by_robot"]
+    m = _metrics(stack)
+    fr = m["realtime"]["deadline_miss_fraction_by_robot"]
     plant_rc = 1 if any(f > 0.5 for f in fr.values()) else 0
-    assert stack["rc"] == {"plant": plant_rc, "robot1": 0, "robot2": 0, "robot3": 0, "candump": 0}, stack["logs"]
+    assert m["failures"] == [f for f in m["failures"] if "ran on held commands" in f] and bool(m["failures"]) == bool(plant_rc)
     assert stack["flood_rc"] == {"canplayer": 0, "cangen": 0, "cansend": [0, 0]}
+    script = stack["script"]
+    assert "plant side ended after" in script and f"(exit {plant_rc})" in script, script[-3000:]
+    for k in (1, 2):
+        assert re.search(rf"^vcan-demo: controller {k} ended after [0-9.]+ s \(exit 0\)$", script, re.M), script[-3000:]
+    assert stack["rc"]["robot3"] == 0, stack["logs"]["robot3"][-2000:]
+    # the script's exit: 1, since its summary finds the flood's frames that the DBC does not decode
+    # (and the plant side's 1 if it failed); every process it started has ended
+    assert stack["rc"]["script"] == 1 and "vcan-demo: every process ended; a part failed" in script, script[-3000:]
+    for pid in (stack["dir"] / "pids").read_text().split():  # candump, the plant side, 2 controllers
+        cmdline = Path(f"/proc/{pid}/cmdline")
+        assert not cmdline.exists() or str(stack["dir"]) not in cmdline.read_bytes().decode(errors="replace"), pid
+    assert len((stack["dir"] / "pids").read_text().split()) == 4
     for name in ("metrics.json", "bus.log.gz", "trace.rrd", "trace.npz", "scenario.resolved.toml"):
         assert (stack["out"] / name).is_file() and (stack["out"] / name).stat().st_size > 0, name
-    assert not list(stack["base"].glob(".run.partial-*"))
-    m = _metrics(stack)
-    assert m["mode"] == "realtime" and m["steps"] == round(DURATION / DT)
+    assert not list(stack["dir"].glob(".run.partial-*"))
+    assert m["mode"] == "realtime" and m["steps"] == round(DURATION / DT) and m["complete"]
     assert m["realtime"]["bus_url"] == "socketcan://vcan0"
     for k in (1, 2):
-        st = json.loads((stack["base"] / f"c{k}.json").read_text())
-        # the plant side's END frame ended them (cosim/hil/endframe.py), before the test's SIGTERM
+        st = _ctl(stack, k)
+        # the plant side's END frame ended them (cosim/hil/endframe.py), before the script's end wait
         assert st["outcome"] == "end of run" and st["end"] == {"steps": m["steps"], "reason": "complete"}, st
+
+
+def test_the_demo_summary_counts_the_capture_as_cantools_decodes_it(stack):
+    """The script's summary (examples/vcan/summary.py) against this test's own reading of candump's
+    capture through the DBC with cantools: the frames per kind, the flood's frames that do not
+    decode, and the one END."""
+    import cantools
+
+    db = cantools.database.load_file(str(DBC))
+    kinds, bad = Counter(), Counter()
+    for _, text in _parse_dump(stack["dump"]):
+        if "#R" in text:
+            continue
+        fid, sep, rest = text.partition("##")
+        data = bytes.fromhex(rest[1:]) if sep else bytes.fromhex(text.partition("#")[2])
+        try:
+            msg = db.get_message_by_frame_id(int(fid, 16))
+        except KeyError:
+            msg = None
+        if msg is None or msg.is_extended_frame != (len(fid) == 8):
+            bad["unknown ID"] += 1
+            continue
+        try:
+            msg.decode(data)
+        except Exception:  # noqa: BLE001
+            bad[f"{msg.name}: does not decode"] += 1
+            continue
+        kinds[msg.name.split("_")[0]] += 1
+    script = stack["script"]
+    for kind, n in kinds.items():
+        assert re.search(rf"^  {kind}\s+{n}\b", script, re.M), (kind, n, script[-3000:])
+    assert bad["unknown ID"] >= 50  # cangen's burst at least
+    for why, n in bad.items():
+        assert f"  not decoded: {why}: {n}\n" in script, (why, n, script[-3000:])
+    steps = _metrics(stack)["steps"]
+    assert kinds["END"] == 1 and f"END: the plant side ended the run after {steps} steps (complete)" in script
 
 
 def test_every_robot_gets_valid_commands_for_most_steps(stack):
@@ -463,7 +515,7 @@ def test_every_robot_gets_valid_commands_for_most_steps(stack):
     m = _metrics(stack)
     rt, steps = m["realtime"], m["steps"]
     for k in (1, 2):
-        st = json.loads((stack["base"] / f"c{k}.json").read_text())
+        st = _ctl(stack, k)
         assert st["commands_sent"] >= steps - 1
     c = _c_stats(stack)
     assert c["syncs"] >= steps - 1 and c["commands"] == c["syncs"]
@@ -471,7 +523,7 @@ def test_every_robot_gets_valid_commands_for_most_steps(stack):
     for r in range(3):
         cmd = db.get_message_by_name(f"CMD_{r:02d}")
         got = set()
-        for _, text in _parse_dump(stack["base"] / "dump.log"):
+        for _, text in _parse_dump(stack["dump"]):
             fid, _, rest = text.partition("##")
             if fid == f"{cmd.frame_id:03X}" and len(rest) == 1 + 2 * cmd.length and flood[_frame_key(text)] == 0:
                 d = cmd.decode(bytes.fromhex(rest[1:]))  # cantools: in range, finite by construction
@@ -486,7 +538,7 @@ def test_every_robot_gets_valid_commands_for_most_steps(stack):
 
 def test_weights_are_exchanged_and_accepted_over_vcan0(stack):
     m = _metrics(stack)
-    st = {k: json.loads((stack["base"] / f"c{k}.json").read_text()) for k in (1, 2)}
+    st = {k: _ctl(stack, k) for k in (1, 2)}
     expected = round(DURATION / 0.1)
     for k in (1, 2):
         assert abs(st[k]["weight_exchanges"] - expected) <= 2, st[k]
@@ -497,7 +549,7 @@ def test_weights_are_exchanged_and_accepted_over_vcan0(stack):
 
 
 def test_candump_of_the_run_decodes_with_cantools_and_matches_the_plant_counts(stack):
-    dump = _parse_dump(stack["base"] / "dump.log")
+    dump = _parse_dump(stack["dump"])
     ours = Counter(_frame_key(_candump_line(m)) for m in stack["flood"] + stack["extra"])
     seen = Counter(_frame_key(t) for _, t in dump)
     assert not ours - seen, "some injected frames are missing from the dump"
@@ -575,7 +627,7 @@ def test_malformed_frames_are_counted_and_rejected_and_nothing_crashes(stack):
 
     assert m["bus"]["rejected_total"] == sum(map(counted, flood)), m["bus"]["rejected_frames"]
     for k in (1, 2):
-        st = json.loads((stack["base"] / f"c{k}.json").read_text())
+        st = _ctl(stack, k)
         assert st["rejected_frames"] > 0  # SYNC / own sensor / neighbour weight IDs in the flood
 
 
@@ -605,7 +657,7 @@ def test_the_c_node_drives_robot3_to_the_analytic_steady_state(stack):
     db = cantools.database.load_file(str(DBC))
     cmd = db.get_message_by_name("CMD_02")
     volts = set()
-    for _, text in _parse_dump(stack["base"] / "dump.log"):
+    for _, text in _parse_dump(stack["dump"]):
         fid, _, rest = text.partition("##")
         if fid == f"{cmd.frame_id:03X}" and len(rest) == 1 + 2 * cmd.length:
             d = cmd.decode(bytes.fromhex(rest[1:]))
@@ -621,7 +673,7 @@ def test_the_c_node_drives_robot3_to_the_analytic_steady_state(stack):
     sens = db.get_message_by_name("SENS_02")
     steps = _metrics(stack)["steps"]
     meas = {}
-    for _, text in _parse_dump(stack["base"] / "dump.log"):
+    for _, text in _parse_dump(stack["dump"]):
         fid, _, rest = text.partition("##")
         if fid == f"{sens.frame_id:03X}" and len(rest) == 1 + 2 * sens.length:
             d = sens.decode(bytes.fromhex(rest[1:]))
@@ -648,51 +700,3 @@ def test_the_c_node_drives_robot3_to_the_analytic_steady_state(stack):
     # and the node itself read the same state from its sensor frames (the DBC's layout, in C)
     c = _c_stats(stack)
     assert c["v"] == pytest.approx(v_ss, rel=0.01) and c["omega"] == pytest.approx(w_ss, rel=0.01)
-
-
-# ------------------------------------------------------------------------------------------
-# the SocketCAN demo, as the README gives it (examples/vcan/run.sh; CI: inside tools/vcan-guest)
-
-
-def test_the_vcan_demo_runs_as_written_and_ends_every_process(tmp_path):
-    """examples/vcan/run.sh on vcan0 exits 0 with every process it started ended; the controllers
-    left on the plant side's END (not at their idle timeout, which is the plant's whole --wait);
-    its capture holds every SYNC and sensor frame of the run and one END, decoded here by cantools."""
-    import cantools
-
-    out = tmp_path / "demo"
-    t = time.monotonic()
-    p = subprocess.run([str(ROOT / "examples" / "vcan" / "run.sh")], env=dict(os.environ, OUT=str(out), WAIT="500"),
-                       capture_output=True, text=True, timeout=900, cwd=tmp_path, stdin=subprocess.DEVNULL)
-    print(f"vcan demo: {time.monotonic() - t:.1f} s\n{p.stdout}", file=sys.stderr)
-    assert p.returncode in (0, 1), p.stdout[-4000:] + p.stderr[-2000:]
-    for pid in (out / "pids").read_text().split():  # candump, the plant side, 3 controllers: all gone
-        cmdline = Path(f"/proc/{pid}/cmdline")
-        assert not cmdline.exists() or str(out) not in cmdline.read_bytes().decode(errors="replace"), pid
-    m = json.loads((out / "run" / "metrics.json").read_text())
-    steps = m["steps"]
-    assert steps == 20 and m["complete"], m
-    # the emulated guest is not real time (TCG on a CPU the host suite shares): a robot that ran most
-    # of its steps on held commands fails the run, exit 1, and is the one failure the script may report
-    timing = [f for f in m["failures"] if "ran on held commands" in f]
-    assert m["failures"] == timing, m["failures"]
-    if p.returncode == 0:
-        assert "every process ended; all parts succeeded" in p.stdout and not timing
-    else:
-        assert timing and "every process ended; a part failed" in p.stdout, p.stdout[-4000:]
-    for k in (1, 2, 3):
-        st = json.loads((out / f"controller{k}.json").read_text())
-        assert st["outcome"] == "end of run" and st["end"] == {"steps": steps, "reason": "complete"}, st
-    db = cantools.database.load_file(str(DBC))
-    names = Counter()
-    for _, text in _parse_dump(out / "candump.log"):
-        fid, sep, rest = text.partition("##")
-        msg = db.get_message_by_frame_id(int(fid, 16))
-        fields = msg.decode(bytes.fromhex(rest[1:]), decode_choices=True)
-        names[msg.name.split("_")[0]] += 1
-        if msg.name == "END":
-            assert fields["steps"] == steps and fields["reason"] == "complete"
-    assert names["SYNC"] == steps and names["SENS"] == 3 * steps and names["END"] == 1, names
-    # the script's summary says the same
-    assert re.search(rf"^\s+SYNC\s+{steps}$", p.stdout, re.M) and re.search(rf"^\s+END\s+1$", p.stdout, re.M)
-    assert f"END: the plant side ended the run after {steps} steps (complete)" in p.stdout

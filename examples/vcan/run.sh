@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The SocketCAN demo: candump, the plant side and three controllers on vcan0, then a decoded summary.
+# The SocketCAN demo: candump, the plant side and a controller per robot on vcan0, then a decoded summary.
 #
 #   examples/vcan/run.sh [INTERFACE]          # on a Linux host with vcan0 (or as root: it creates it)
 #   tools/vcan-guest -- examples/vcan/run.sh  # anywhere else: in a QEMU guest that has vcan0
@@ -11,7 +11,10 @@
 # when it exits; exit code 0 only if the plant side, every controller, candump and the summary
 # succeeded. $WAIT: seconds the plant side waits for the controllers (default 600: their start-up
 # under an emulated CPU); $END_WAIT: seconds a controller may take to exit after the plant side
-# (default 30; with the END frame they exit at once).
+# (default 30; with the END frame they exit at once). $SCENARIO: another scenario (default the one
+# next to this script). $CONTROLLERS: the robots (1-based) to start a Python controller for (default
+# every robot of the scenario); leave one out to drive it with your own node, which must announce
+# itself as the plant side expects (docs/realtime.md).
 set -u
 here=$(cd "$(dirname "$0")" && pwd)
 root=$(cd "$here/../.." && pwd)
@@ -21,8 +24,24 @@ py=${WMR_PYTHON:-$root/.venv/bin/python}
 out=${OUT:-$PWD/runs/vcan-demo}
 wait_s=${WAIT:-600}
 end_wait=${END_WAIT:-30}
-scenario=$here/scenario.toml
+scenario=${SCENARIO:-$here/scenario.toml}
 say() { echo "vcan-demo: $*"; }
+[ -f "$scenario" ] || { say "scenario $scenario not found" >&2; exit 2; }
+scenario=$(cd "$(dirname "$scenario")" && pwd)/$(basename "$scenario")
+n_robots=$(grep -c '^[[:space:]]*\[\[robots\]\]' "$scenario")
+controllers=${CONTROLLERS-$(seq -s ' ' 1 "$n_robots")}
+seen=""
+for k in $controllers; do
+    case $k in
+        ''|*[!0-9]*) say "CONTROLLERS: '$k' is not a robot number (1 to $n_robots)" >&2; exit 2 ;;
+    esac
+    if [ "$k" -lt 1 ] || [ "$k" -gt "$n_robots" ]; then
+        say "CONTROLLERS: robot $k is not in $scenario (1 to $n_robots)" >&2
+        exit 2
+    fi
+    case " $seen " in *" $k "*) say "CONTROLLERS: robot $k twice" >&2; exit 2 ;; esac
+    seen="$seen $k"
+done
 
 for x in "$wmr" "$py"; do
     if [ ! -x "$x" ]; then
@@ -82,33 +101,36 @@ bus=(--scenario "$scenario" --bus "socketcan://$iface")
 plant=$!
 pids+=("$plant")
 ctl=()
-for k in 1 2 3; do
+ctl_k=()
+for k in $controllers; do
     "$wmr" controller "${bus[@]}" --robot "$k" --idle-timeout "$wait_s" --stats "$out/controller$k.json" \
         > "$out/controller$k.log" 2>&1 &
     ctl+=("$!")
+    ctl_k+=("$k")
     pids+=("$!")
 done
 echo "${pids[@]}" > "$out/pids"
-say "candump, the plant side and 3 controllers started on $iface (logs in $out)"
+say "candump, the plant side and ${#ctl[@]} controllers (robots ${ctl_k[*]}) started on $iface (logs in $out)"
 
 wait "$plant"
 plant_rc=$?
 say "plant side ended after $(since) s (exit $plant_rc)"
 failed=0
 [ "$plant_rc" = 0 ] || { failed=1; tail -n 5 "$out/plant.log" | sed 's/^/  plant: /'; }
-for i in 0 1 2; do
+for i in "${!ctl[@]}"; do
     p=${ctl[$i]}
+    k=${ctl_k[$i]}
     deadline=$(( $(date +%s) + end_wait ))
     while kill -0 "$p" 2>/dev/null && [ "$(date +%s)" -lt "$deadline" ]; do sleep 0.1; done
     if kill -0 "$p" 2>/dev/null; then
-        say "controller $((i + 1)) still running $end_wait s after the plant side: stopped" >&2
+        say "controller $k still running $end_wait s after the plant side: stopped" >&2
         kill -TERM "$p"
         failed=1
     fi
     wait "$p"
     rc=$?
-    say "controller $((i + 1)) ended after $(since) s (exit $rc)"
-    [ "$rc" = 0 ] || { failed=1; tail -n 3 "$out/controller$((i + 1)).log" | sed 's/^/  controller: /'; }
+    say "controller $k ended after $(since) s (exit $rc)"
+    [ "$rc" = 0 ] || { failed=1; tail -n 3 "$out/controller$k.log" | sed 's/^/  controller: /'; }
 done
 sleep 0.2  # the last frames into candump's file
 kill -INT "$dump"

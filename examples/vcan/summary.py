@@ -24,8 +24,9 @@ ROOT = Path(__file__).resolve().parents[2]
 LINE = re.compile(r"^\((\d+\.\d+)\)\s+(\S+)\s+([0-9A-Fa-f]+)#(#?)([0-9A-Fa-f]?)([0-9A-Fa-f]*|R\d*)(?:\s+[RT])?\s*$")
 
 
-def read_candump(path: Path) -> list[tuple[float, int, bytes]]:
-    """(time, ID, data) of every data frame of a `candump -L` file (remote frames are skipped)."""
+def read_candump(path: Path) -> list[tuple[float, int, bytes, bool]]:
+    """(time, ID, data, extended) of every data frame of a `candump -L` file (remote frames are
+    skipped; candump writes an extended ID with 8 hex digits, a standard one with 3)."""
     out = []
     for line in path.read_text(errors="replace").splitlines():
         m = LINE.match(line.strip())
@@ -33,17 +34,19 @@ def read_candump(path: Path) -> list[tuple[float, int, bytes]]:
             continue
         ts, fid, fd, flags, hexdata = float(m.group(1)), int(m.group(3), 16), m.group(4), m.group(5), m.group(6)
         data = bytes.fromhex(hexdata if fd else flags + hexdata)
-        out.append((ts, fid, data))
+        out.append((ts, fid, data, len(m.group(3)) == 8))
     return out
 
 
 def decode_counts(frames, db) -> tuple[Counter, Counter, list]:
     """(frames per message name, frames that did not decode per reason, the decoded END frames)."""
     names, bad, ends = Counter(), Counter(), []
-    for _, fid, data in frames:
+    for _, fid, data, extended in frames:
         try:
             msg = db.get_message_by_frame_id(fid)
         except KeyError:
+            msg = None
+        if msg is None or msg.is_extended_frame != extended:  # an extended ID is another ID than a standard one
             bad["unknown ID"] += 1
             continue
         try:
