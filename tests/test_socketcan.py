@@ -479,7 +479,9 @@ def test_the_demo_summary_counts_the_capture_as_cantools_decodes_it(stack):
         if "#R" in text:
             continue
         fid, sep, rest = text.partition("##")
-        data = bytes.fromhex(rest[1:]) if sep else bytes.fromhex(text.partition("#")[2])
+        if not sep:  # a classic frame: ID#data
+            fid, _, rest = text.partition("#")
+        data = bytes.fromhex(rest[1:] if sep else rest)
         try:
             msg = db.get_message_by_frame_id(int(fid, 16))
         except KeyError:
