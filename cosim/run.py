@@ -27,6 +27,7 @@ import numpy as np
 from wmr_cosim.bus.log import APPENDABLE, log_suffix
 from wmr_cosim.controller import Knowledge, load_knowledge
 
+from wmr_cosim.leanimport import prefetch
 from wmr_cosim.timebase import period_steps
 
 from .checkpoint import (
@@ -164,6 +165,7 @@ def run_scenario(sc: Scenario, out_dir: str | Path, *, progress: bool = False, f
         if sc.bus.topology != "shared":
             raise CheckpointError(f"bus.topology: checkpoints need the one shared bus, not {sc.bus.topology!r}")
     check_output(out_dir, sc=sc, inputs=run_inputs(sc))  # before loading anything big
+    prefetch(".records.recorder", __package__)  # Rerun's import while the steps run (wmr_cosim.leanimport)
     if sc.run.learning == "static" and knowledge is None:
         knowledge = load_knowledge(sc.run.knowledge, expect_grid=sc.controller.rbf, expect_robots=sc.n_robots)
     with run_lock(out_dir, sc=sc, inputs=run_inputs(sc)) as real:

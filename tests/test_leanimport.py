@@ -63,3 +63,22 @@ def test_inside_the_block_pandas_is_refused_in_this_thread():
                 print("refused", exc.name)
     """)
     assert out == "refused pandas"
+
+
+def test_prefetch_imports_in_a_thread_without_pandas_and_leaves_errors_to_the_caller():
+    out = _py("""
+        import sys
+        from wmr_cosim.leanimport import prefetch
+        t = prefetch(".records.recorder", "wmr_cosim.cosim")
+        t.join(120)
+        print(not t.is_alive(), "wmr_cosim.cosim.records.recorder" in sys.modules, "rerun" in sys.modules,
+              "pandas" in sys.modules)
+        print(prefetch("wmr_cosim.cosim.records.recorder"))   # imported already: nothing to do
+        t = prefetch("wmr_cosim.no_such_module")
+        t.join(30)
+        try:
+            import wmr_cosim.no_such_module
+        except ModuleNotFoundError as e:
+            print("caller:", e.name)
+    """)
+    assert out.splitlines() == ["True True True False", "None", "caller: wmr_cosim.no_such_module"]

@@ -13,6 +13,11 @@ Both are imports that a library we use makes on its own, for a feature we do not
   `without_pandas` makes ``import pandas`` fail in the calling thread only, while a recording is
   written, so pyarrow goes on as if pandas were not installed. Other threads import it as usual;
   a process that has already imported pandas keeps using it (nothing to save then).
+
+And one import that a run needs only at its end: `prefetch` imports a module in a background
+thread, so that Rerun's import (0.4-0.9 s) runs while the compiled step, which releases the GIL,
+steps the co-simulation. The module is imported as usual where it is used; if the thread is
+still at it there, that import waits for it (Python's per-module import lock).
 """
 from __future__ import annotations
 
@@ -21,7 +26,7 @@ import threading
 from contextlib import contextmanager
 from typing import Iterator
 
-__all__ = ["import_can_lean", "without_pandas"]
+__all__ = ["import_can_lean", "without_pandas", "prefetch"]
 
 
 def import_can_lean() -> None:
@@ -72,3 +77,28 @@ def without_pandas() -> Iterator[None]:
                 _finder.depth[me] = left
             else:
                 _finder.depth.pop(me, None)
+
+
+def prefetch(name: str, package: str | None = None) -> threading.Thread | None:
+    """Import module `name` (relative to `package` if it starts with a dot) in a daemon thread,
+    with pandas hidden as in `without_pandas`; None if it is imported already. An import error
+    is left to the caller's own import of the module, which raises it in the usual place."""
+    import importlib.util
+
+    try:
+        full = importlib.util.resolve_name(name, package) if name.startswith(".") else name
+    except ImportError:
+        return None
+    if full in sys.modules:
+        return None
+
+    def _run() -> None:
+        try:
+            with without_pandas():
+                importlib.import_module(full)
+        except BaseException:  # noqa: BLE001 - the caller's own import raises it where it is used
+            pass
+
+    t = threading.Thread(target=_run, name=f"prefetch {full}", daemon=True)
+    t.start()
+    return t
