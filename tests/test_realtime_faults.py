@@ -400,10 +400,13 @@ def test_a_silent_controller_in_real_time_gets_the_safe_stop(faulty_run):
 def test_the_trace_and_pos_rms_follow_the_reference_robot3_tracked_after_its_silence(faulty_run):
     """robot3 comes back from its silence and its controller may delay its reference (re-entry: it does
     when the robot stands where the delayed reference puts it deeper inside its barriers, which the
-    wall clock decides here; in some runs of this fixture it does, in others not). Either way the
-    run's trace holds the reference robot3 tracked, the trajectory at t - delay as the test evaluates
-    it (delay 0 without a re-entry), and pos_rms is against it, as in lockstep. The merge's own rule is
-    pinned without timing in tests/test_controller_record.py."""
+    wall clock decides here; in some runs of this fixture it does, in others not). A re-entry follows
+    any gap, so on a loaded machine steps the controller missed before the silence can bring one too
+    (measured in CI: re-entries at 0.305 and 0.435 s, none after the silence). Either way the run's
+    trace holds the reference robot3 tracked, the trajectory at t - delay as the test evaluates it
+    (delay 0 before the first re-entry, the run's total delay after the last one), and pos_rms is
+    against it, as in lockstep. The merge's own rule is pinned without timing in
+    tests/test_controller_record.py."""
     from wmr_cosim.cosim.records.trace import Trace
     from wmr_cosim.cosim.scenario import load_scenario
 
@@ -411,15 +414,15 @@ def test_the_trace_and_pos_rms_follow_the_reference_robot3_tracked_after_its_sil
     delay = m["faults"]["controllers"]["robot3"]["reference_delay_s"]
     re_entries = [e["t"] for e in m["faults"]["events"]
                   if e["text"].startswith("controller:robot3: re-entry: reference delayed by")]
-    assert (delay > 0) == bool(re_entries) and all(t >= SILENT[1] - 1e-9 for t in re_entries), (delay, re_entries)
+    assert (delay > 0) == bool(re_entries), (delay, re_entries)
     sc = load_scenario(out / "scenario.resolved.toml")
     traj = sc.robots[2].make_trajectory()
     tr = Trace.load_npz(out / "trace.npz").truncated()
     t = tr.t
     ref = lambda ts: np.array([traj.position(v) for v in ts]).T  # noqa: E731
-    before = t < SILENT[0]
-    after = t >= (re_entries[-1] if re_entries else SILENT[1]) + sc.run.record_period
-    assert before.sum() > 10 and after.sum() > 10
+    before = t < min([SILENT[0], *re_entries])
+    after = t >= max([SILENT[1], *re_entries]) + sc.run.record_period
+    assert after.sum() > 10 and (before.sum() > 10 or re_entries)
     np.testing.assert_allclose(np.stack([tr.xd[2, before], tr.yd[2, before]]), ref(t[before]), rtol=0, atol=1e-12)
     np.testing.assert_allclose(np.stack([tr.xd[2, after], tr.yd[2, after]]), ref(t[after] - delay), rtol=0, atol=1e-9)
     sel = t >= t[-1] - 0.1 * m["steps"] * sc.run.dt
