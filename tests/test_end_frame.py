@@ -114,12 +114,23 @@ class _Controller:
             real = ctl.warm_up
 
             def warm_up(*a, **k):
-                order.append(("warm-up begins", time.monotonic()))
+                order.append(("warm-up begins", threading.get_ident()))
                 out = real(*a, **k)
-                order.append(("warm-up ends", time.monotonic()))
+                order.append(("warm-up ends", threading.get_ident()))
                 return out
 
             monkeypatch.setattr(ctl, "warm_up", warm_up)
+            # every frame put on a virtual bus, in the order it was sent, with the sending thread: the
+            # order of events as they happened (the times a receiver takes them at are not)
+            from wmr_cosim.bus.virtual import FastVirtualBus
+
+            real_send, cat = FastVirtualBus.send, Catalog()
+
+            def send(bus, msg, timeout=None):
+                order.append((("sent",) + (_kind(cat, msg) or ("?", None)), threading.get_ident()))
+                return real_send(bus, msg, timeout)
+
+            monkeypatch.setattr(FastVirtualBus, "send", send)
 
         def run():
             try:
@@ -165,16 +176,17 @@ def test_a_controller_announces_itself_before_its_warm_up_and_exits_at_once_on_e
     try:
         first = c.frames(lambda m: _kind(cat, m) == ("hello", None))
         assert first and _kind(cat, first[-1][1]) == ("hello", None)
-        t_hello = first[-1][0]
         hello = cat.decode(first[-1][1]).fields
         assert (hello["hash"], hello["n_robots"]) == (handshake_digest(sc), 3)
         # the plant side's HELLO; the controller answers with "ready" heartbeats once warmed up
         c.bus.send(cat.encode_hello(None, 3, sc.run.dt, handshake_digest(sc)))
         rest = c.frames(lambda m: _kind(cat, m) == ("heartbeat", 1))
-        t_ready = rest[-1][0]
-        warm = dict(order)
-        assert t_hello < warm["warm-up begins"] < warm["warm-up ends"] < t_ready, (t_hello, order, t_ready)
-        assert not any(_kind(cat, m) == ("heartbeat", 1) for t, m in first + rest if t < warm["warm-up ends"])
+        assert rest
+        me = threading.get_ident()
+        ev = [e for e, tid in list(order) if tid != me]  # the controller's side, in the order it happened
+        i_hello, i_begin, i_end = ev.index(("sent", "hello", None)), ev.index("warm-up begins"), ev.index("warm-up ends")
+        i_ready = ev.index(("sent", "heartbeat", 1))
+        assert i_hello < i_begin < i_end < i_ready, ev[:20]
         # one step, then an END of another scenario (ignored), then the END (obeyed at once)
         c.bus.send(cat.encode_sync(0))
         c.bus.send(cat.encode_sensor(0, 0, list(sc.robots[0].initial_pose()) + [0.0] * 4))
