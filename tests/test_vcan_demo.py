@@ -49,9 +49,19 @@ def _end_line(steps: int) -> str:
     return f"(946684801.000000) vcan0 {end.frame_id:03X}##1{data.hex().upper()}"
 
 
-def _summary(d: Path, lines: list[str]) -> subprocess.CompletedProcess:
+def _summary(d: Path, lines: list[str], capsys) -> subprocess.CompletedProcess:
+    """summary.py on `lines` as d/candump.log: its main() in this process, as the script calls it
+    (python summary.py DIR), its exit code and what it printed."""
+    import importlib.util
+
     (d / "candump.log").write_text("\n".join(lines) + "\n")
-    return subprocess.run([sys.executable, str(DEMO / "summary.py"), str(d)], capture_output=True, text=True, timeout=120)
+    spec = importlib.util.spec_from_file_location("vcan_demo_summary", DEMO / "summary.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    capsys.readouterr()
+    rc = mod.main([str(d)])
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess(["summary.py", str(d)], rc, out.out, out.err)
 
 
 def _kinds(lines: list[str]) -> Counter:
@@ -66,9 +76,9 @@ def _kinds(lines: list[str]) -> Counter:
     return out
 
 
-def test_the_summary_of_a_clean_capture_counts_every_kind_and_exits_0(capture):
+def test_the_summary_of_a_clean_capture_counts_every_kind_and_exits_0(capture, capsys):
     lines = capture["lines"] + [_end_line(capture["steps"])]
-    p = _summary(capture["dir"], lines)
+    p = _summary(capture["dir"], lines, capsys)
     assert p.returncode == 0, p.stdout + p.stderr
     kinds = _kinds(lines)
     assert kinds["SYNC"] == capture["steps"] and kinds["END"] == 1
@@ -79,7 +89,7 @@ def test_the_summary_of_a_clean_capture_counts_every_kind_and_exits_0(capture):
     assert "not decoded" not in p.stdout
 
 
-def test_foreign_and_malformed_frames_are_counted_by_reason_and_fail_the_summary(capture):
+def test_foreign_and_malformed_frames_are_counted_by_reason_and_fail_the_summary(capture, capsys):
     db = cantools.database.load_file(str(DBC))
     sens = db.get_message_by_name("SENS_00")
     foreign = [
@@ -89,7 +99,7 @@ def test_foreign_and_malformed_frames_are_counted_by_reason_and_fail_the_summary
         f"(946684800.5) vcan0 {sens.frame_id:03X}#R",  # remote frames carry no data: skipped
     ]
     lines = capture["lines"] + foreign + [_end_line(capture["steps"])]
-    p = _summary(capture["dir"], lines)
+    p = _summary(capture["dir"], lines, capsys)
     assert p.returncode == 1, p.stdout + p.stderr
     assert "  not decoded: unknown ID: 2\n" in p.stdout and "  not decoded: SENS_00: does not decode: 1\n" in p.stdout
     assert f"candump.log: {len(lines) - 1} frames" in p.stdout  # the remote frame is not one of them
@@ -97,8 +107,8 @@ def test_foreign_and_malformed_frames_are_counted_by_reason_and_fail_the_summary
     assert re.search(rf"^  SENS\s+{kinds['SENS']}\b", p.stdout, re.M), p.stdout
 
 
-def test_a_capture_without_the_end_frame_fails_the_summary(capture):
-    p = _summary(capture["dir"], capture["lines"])
+def test_a_capture_without_the_end_frame_fails_the_summary(capture, capsys):
+    p = _summary(capture["dir"], capture["lines"], capsys)
     assert p.returncode == 1 and "no END frame" in p.stdout, p.stdout
 
 
