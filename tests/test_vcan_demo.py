@@ -112,13 +112,21 @@ def test_a_capture_without_the_end_frame_fails_the_summary(capture, capsys):
     assert p.returncode == 1 and "no END frame" in p.stdout, p.stdout
 
 
-@pytest.mark.parametrize("env, says", [
-    ({"CONTROLLERS": "4"}, "CONTROLLERS: robot 4 is not in"),
-    ({"CONTROLLERS": "1 x"}, "CONTROLLERS: 'x' is not a robot number (1 to 3)"),
-    ({"CONTROLLERS": "2 2"}, "CONTROLLERS: robot 2 twice"),
-    ({"SCENARIO": "no-such.toml"}, "scenario no-such.toml not found"),
+@pytest.mark.parametrize("env, scenario, says", [
+    ({"CONTROLLERS": "4"}, None, "CONTROLLERS: robot 4 is not in"),
+    ({"CONTROLLERS": "1 x"}, None, "CONTROLLERS: 'x' is not a robot number (1 to 3)"),
+    ({"CONTROLLERS": "2 2"}, None, "CONTROLLERS: robot 2 twice"),
+    ({"SCENARIO": "no-such.toml"}, None, "scenario no-such.toml not found"),
+    # no [[robots]]: the loader's default, the paper's three robots, as every process reads it
+    ({"CONTROLLERS": "4"}, '[run]\nduration = 1.0\n', "(1 to 3)"),
+    ({}, '[run]\nduration = -1.0\n', "run.duration"),  # the scenario's own one-line error
 ])
-def test_the_script_refuses_what_it_cannot_run_with_one_line_and_exit_2(tmp_path, env, says):
+def test_the_script_refuses_what_it_cannot_run_with_one_line_and_exit_2(tmp_path, env, scenario, says):
+    if scenario is not None:
+        (tmp_path / "s.toml").write_text(scenario)
+        env = dict(env, SCENARIO=str(tmp_path / "s.toml"))
+    if len(WMR) == 1:  # this interpreter's wmr-cosim (else the script's default, the checkout's .venv)
+        env = dict(env, WMR_COSIM=WMR[0], WMR_PYTHON=sys.executable)
     p = subprocess.run([str(DEMO / "run.sh")], env=dict(os.environ, OUT=str(tmp_path / "out"), **env),
                        capture_output=True, text=True, timeout=60, cwd=tmp_path)
     assert p.returncode == 2, p.stdout + p.stderr

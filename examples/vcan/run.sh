@@ -26,9 +26,17 @@ wait_s=${WAIT:-600}
 end_wait=${END_WAIT:-30}
 scenario=${SCENARIO:-$here/scenario.toml}
 say() { echo "vcan-demo: $*"; }
+for x in "$wmr" "$py"; do
+    if [ ! -x "$x" ]; then
+        say "$x not found: install first (python3 -m venv .venv && .venv/bin/pip install -e .)" >&2
+        exit 2
+    fi
+done
 [ -f "$scenario" ] || { say "scenario $scenario not found" >&2; exit 2; }
 scenario=$(cd "$(dirname "$scenario")" && pwd)/$(basename "$scenario")
-n_robots=$(grep -c '^[[:space:]]*\[\[robots\]\]' "$scenario")
+# the scenario as every process reads it (and checked before anything starts): digest, robots, dt
+hello=$("$wmr" handshake --args "$scenario") || exit 2
+read -r _ n_robots _ <<< "$hello"
 controllers=${CONTROLLERS-$(seq -s ' ' 1 "$n_robots")}
 seen=""
 for k in $controllers; do
@@ -41,13 +49,6 @@ for k in $controllers; do
     fi
     case " $seen " in *" $k "*) say "CONTROLLERS: robot $k twice" >&2; exit 2 ;; esac
     seen="$seen $k"
-done
-
-for x in "$wmr" "$py"; do
-    if [ ! -x "$x" ]; then
-        say "$x not found: install first (python3 -m venv .venv && .venv/bin/pip install -e .)" >&2
-        exit 2
-    fi
 done
 command -v candump >/dev/null || { say "candump not found: apt-get install can-utils" >&2; exit 2; }
 
