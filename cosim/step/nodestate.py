@@ -11,21 +11,8 @@ import numpy as np
 
 from wmr_cosim.bus.catalog import REJECT_REASONS
 
-__all__ = ["COUNT_KEYS", "NODE_REJECTS", "REJ_BAD_MAC", "N_IV", "N_FV", "NEVER", "OUT_REFUSED",
-           "MAX_WEIGHT_LOG", "N_SCFG", "N_RCFG", "NB_ROBOT", "NB_PRESENT", "NB_SEEN", "NB_DROPPED", "NB_ORDER", "I_INDEX", "I_SYNC_ID", "I_SENSOR_ID", "I_CMD_ID", "I_HB_ID",
-           "I_PERIOD", "I_OFFSET", "I_HB_PERIOD", "I_WAIT_NS", "I_HOLD", "I_WINDOW", "I_MAX_GAP",
-           "I_NBR_TIMEOUT", "I_RETIME", "I_LEARN", "I_HAS_SENDER", "I_HAS_RX", "I_HAS_FEC", "I_HAS_ACC",
-           "I_AUTH", "I_MAC_BYTES", "I_STRIDE_01", "I_STRIDE_001", "I_STEPS_10", "I_STEPS_2", "I_N_NBR",
-           "I_SYNC_STEP", "I_MEAS_STEP", "I_DONE_STEP", "I_CTRL_STEP", "I_NBR_CHECK", "I_REF_DELAY",
-           "I_VIOL_SINCE", "I_VIOLATING", "I_SENSOR_TIMEOUT", "I_CTRL_K", "I_ACC_COUNT", "I_N_ORDER",
-           "I_TMR_PENDING", "I_TMR_DELAY", "I_TMR_STEP", "I_WSENT_N", "I_WRECV_N", "I_EV_N", "C0", "N_CMDS",
-           "N_WEX", "N_WFRAMES", "N_WACC", "N_VIOL", "N_SAT", "N_IGNORED", "N_HOLDS", "N_TIMEOUT_STEPS",
-           "N_STALE_SENS", "N_IMPL_SENS", "N_RESTARTS", "N_DROPS", "N_REJOINS", "N_WREFUSED", "N_WENC_ERR",
-           "N_PARITY", "N_EV_DROPPED", "N_WLOG_DROPPED", "F_DT", "F_U_LIMIT", "F_PARITY", "F_ACC_T1",
-           "F_ACC_T2", "F_X", "F_Y", "F_TH", "F_V", "F_W", "F_UR", "F_UL", "F_A_SUM", "F_ZMAX",
-           "EV_NO_SENSOR", "EV_RESUME_BARRIER", "EV_VIOLATION", "EV_SENSOR_BACK", "EV_RESTART", "EV_RETIME",
-           "EV_RETIME_WAIT", "EV_WEIGHTS_NOT_SENT", "EV_REJOIN", "EV_DROP", "Nodes", "Ctls", "Senders",
-           "Receivers", "node_events"]
+__all__ = ["Nodes", "Ctls", "Senders", "Receivers", "COUNT_KEYS", "NODE_REJECTS", "node_events"]
+# (and the column numbers below: I_* of Nodes.iv, F_* of Nodes.fv, NB_* of Nodes.nbr, N_* the counters, EV_* the events)
 
 
 COUNT_KEYS = ("commands_sent", "weight_exchanges", "weight_frames_sent", "weight_arrays_accepted",
