@@ -124,3 +124,48 @@ def test_the_hash_covers_every_module_the_compiled_code_imports():
     hashed = {p.resolve() for pat in jitcache.COMPILED for p in root.glob(pat)}
     missing = sorted(str(f.relative_to(root)) for f in seen if f.resolve() not in hashed)
     assert not missing, f"compiled code imports modules outside jitcache.COMPILED: {missing}"
+
+
+_LEAN_MODULE = '''
+import numpy as np
+from numba import njit
+
+@njit(cache=True)
+def squares(n):
+    out = np.empty(n)  # allocates: the NRT's symbols must be there
+    for i in range(n):
+        out[i] = i * i
+    return out
+'''
+
+_LEAN_CHECK = '''
+import sys
+import numpy as np
+import wmr_cosim  # noqa: F401 - installs the lean load
+import lean_mod
+REGISTRY = "numba.typed.dictimpl"  # a module that only numba's registry refresh imports
+assert lean_mod.squares(5).tolist() == [0.0, 1.0, 4.0, 9.0, 16.0]
+print("hits", sum(lean_mod.squares.stats.cache_hits.values()), "refreshed", REGISTRY in sys.modules)
+from numba import njit
+g = njit(lambda x: np.median(x) + np.sum(x))  # a miss: compiled, with the registries it needs
+print("compiled", g(np.array([3.0, 1.0, 2.0])), "refreshed", REGISTRY in sys.modules)
+'''
+
+
+def test_a_cache_hit_skips_numbas_registry_refresh_and_a_miss_still_compiles(tmp_path):
+    """`lean_cache_loads`: machine code loaded from the cache runs (and allocates) without the
+    registries, which are not imported; a later compilation in the same process loads them."""
+    import subprocess
+    import sys
+
+    (tmp_path / "lean_mod.py").write_text(_LEAN_MODULE)
+    (tmp_path / "check.py").write_text(_LEAN_CHECK)
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"), PYTHONPATH=str(tmp_path))
+    runs = [subprocess.run([sys.executable, str(tmp_path / "check.py")], env=env, capture_output=True, text=True,
+                           timeout=300) for _ in range(2)]
+    for r in runs:
+        assert r.returncode == 0, r.stderr[-2000:]
+    first, second = (r.stdout.split() for r in runs)
+    assert first[:4] == ["hits", "0", "refreshed", "True"]  # compiled into the cache: registries loaded
+    assert second[:4] == ["hits", "1", "refreshed", "False"]  # from the cache, without them
+    assert second[4:] == ["compiled", "8.0", "refreshed", "True"]  # median 2 + sum 6
