@@ -154,6 +154,33 @@ def trajectory_vector(tr) -> np.ndarray:
     return v
 
 
+@njit(cache=True, nogil=True)
+def column_norms(W):
+    """(|W[:, 0]|, |W[:, 1]|) of an (n, 2) weight array: each sum of squares in four interleaved
+    partial sums (rows i = q mod 4 in partial q, added in row order; the tail rows into partial 0;
+    then (p0 + p1) + (p2 + p3)). A single running sum waits out the latency of every add: 2160
+    rows, 3 robots, every record step cost the compiled step 2 us a step
+    (`benchmarks/bench_cosim.py`); four independent sums overlap. The one rule of the trace's
+    weight norms (compiled sampler, `records.sampler.Sampler`)."""
+    n = W.shape[0]
+    a0 = a1 = a2 = a3 = 0.0
+    b0 = b1 = b2 = b3 = 0.0
+    m = n - n % 4
+    for i in range(0, m, 4):
+        a0 += W[i, 0] * W[i, 0]
+        a1 += W[i + 1, 0] * W[i + 1, 0]
+        a2 += W[i + 2, 0] * W[i + 2, 0]
+        a3 += W[i + 3, 0] * W[i + 3, 0]
+        b0 += W[i, 1] * W[i, 1]
+        b1 += W[i + 1, 1] * W[i + 1, 1]
+        b2 += W[i + 2, 1] * W[i + 2, 1]
+        b3 += W[i + 3, 1] * W[i + 3, 1]
+    for i in range(m, n):
+        a0 += W[i, 0] * W[i, 0]
+        b0 += W[i, 1] * W[i, 1]
+    return math.sqrt((a0 + a1) + (a2 + a3)), math.sqrt((b0 + b1) + (b2 + b3))
+
+
 @njit(cache=True)
 def _sgn(a):
     if a > 0.0:

@@ -154,3 +154,17 @@ def test_hmac_every_key_length_to_130():
         hmac_update(K, msg, n // 3, n - n // 3)
         hmac_final(K, out, 0)
         assert out.tobytes() == hmac.digest(key, msg.tobytes(), "sha256"), n
+
+
+# ----------------------------------------------------------------------------- the sampler's weight norms
+@settings(max_examples=examples(100))
+@given(st.integers(0, 41), st.integers(0, 2**32 - 1), st.floats(1e-3, 1e3))
+def test_the_samplers_column_norms_are_numpys(n, seed, scale):
+    """`controller.fast.column_norms` (partial sums, any row count: the tail rows too) against
+    numpy's norm, to the rounding of a sum of n squares."""
+    W = np.random.default_rng(seed).normal(0.0, scale, (n, 2))
+    from wmr_cosim.controller.fast import column_norms
+
+    a, b = column_norms(W)
+    ref = np.linalg.norm(W, axis=0)
+    assert np.allclose([a, b], ref, rtol=4 * max(n, 1) * np.finfo(float).eps, atol=0.0)

@@ -426,6 +426,8 @@ class Sampler:
         tr.y[:, j] = y[:, _Y]
         tr.theta[:, j] = y[:, _TH]
         if self.nodes:
+            from wmr_cosim.controller.fast import column_norms  # (numba: loaded where nodes run in this process)
+
             for r, node in enumerate(self.nodes):
                 c = node.ctrl
                 delay = node.ref_delay_steps
@@ -440,8 +442,7 @@ class Sampler:
                     tr.f[r, j] = true_f_scalar(self.plant_params[r], tel[TEL_X5], tel[TEL_X4], tel[TEL_XI1],
                                                tel[TEL_XI2], tel[TEL_XV1], tel[TEL_XV2], tel[TEL_DXV1],
                                                tel[TEL_DXV2], y[r, _V], y[r, _W])
-                W = c.W
-                tr.w_norm[r, j] = np.sqrt(np.einsum("ij,ij->j", W, W))
+                tr.w_norm[r, j] = column_norms(c.W)
         else:
             for r, traj in enumerate(self.trajs):
                 tr.xd[r, j], tr.yd[r, j] = traj.position(t)

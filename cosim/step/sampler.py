@@ -26,7 +26,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from wmr_cosim.controller.fast import _curve_ref
+from wmr_cosim.controller.fast import _curve_ref, column_norms
 
 from .nodestate import I_CTRL_STEP, I_DONE_STEP, I_REF_DELAY
 
@@ -241,14 +241,7 @@ def sample_step(S, k, y, u, Ct, niv, n_nodes, busy_ns, obs, n_obs, pending, faul
                                y[r, 3], y[r, 4], S.ref[10:12])
                         S.f[r, j, 0] = S.ref[10]
                         S.f[r, j, 1] = S.ref[11]
-                    W = Ct.W[r]
-                    a = 0.0
-                    b = 0.0
-                    for i in range(W.shape[0]):
-                        a += W[i, 0] * W[i, 0]
-                        b += W[i, 1] * W[i, 1]
-                    S.w_norm[r, j, 0] = math.sqrt(a)
-                    S.w_norm[r, j, 1] = math.sqrt(b)
+                    S.w_norm[r, j, 0], S.w_norm[r, j, 1] = column_norms(Ct.W[r])
             for r in range(R):
                 S.u[r, j, 0] = u[r, 0]
                 S.u[r, j, 1] = u[r, 1]
