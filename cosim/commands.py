@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from contextlib import nullcontext
 from pathlib import Path
 
 from wmr_cosim.errors import UserError
@@ -163,11 +164,22 @@ def _summary(m: dict) -> str:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    from .records import rrdhelper
+
+    # the recording's writer imports Rerun on another core while the scenario loads and the run
+    # goes on (records.rrdhelper); a run that ends without a recording kills it
+    with (None if args.realtime else rrdhelper.start()) or nullcontext() as helper:
+        return _run(args, helper)
+
+
+def _run(args: argparse.Namespace, helper) -> int:
     from .records.rundir import check_output, run_inputs
 
     sc = _load(args.scenario, args.duration, args.realtime, args.fault, args.key_file)
     check_output(Path(args.out), sc=sc, inputs=run_inputs(sc))  # before anything is simulated
     if sc.run.realtime:
+        if helper is not None:
+            helper.close()  # (no CPU to spare beside real time; its processes write their own recording)
         if args.checkpoint_every is not None:
             raise UserError("--checkpoint-every: not available in real-time mode")
         from .hil.realtime import run_realtime
@@ -181,8 +193,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
             from wmr_cosim.controller.knowledge import load_knowledge
             knowledge = load_knowledge(sc.run.knowledge, expect_grid=sc.controller.rbf, expect_robots=sc.n_robots)
         from .run import run_scenario
+
         m = run_scenario(sc, Path(args.out), progress=not args.quiet, checkpoint_every=args.checkpoint_every,
-                         knowledge=knowledge)
+                         knowledge=knowledge, helper=helper)
     print(f"{args.out}: {sc.run.name}, {sc.run.duration:g} s")
     print(_summary(m))
     return 1 if m.get("failures") else 0

@@ -116,7 +116,8 @@ def _link_or_copy(src: Path, dst: Path) -> None:
         os.close(fd)
 
 
-def _finish(sim: Cosimulation, sc: Scenario, stage: Path | None, out_dir: Path, carry: Path | None = None) -> dict:
+def _finish(sim: Cosimulation, sc: Scenario, stage: Path | None, out_dir: Path, carry: Path | None = None,
+            helper=None) -> dict:
     """Write the run files of a finished co-simulation into `stage` (a new one beside `out_dir` if
     None; `carry`: the checkpoint directory whose bus log and scenario are the run's), then swap
     it in as `out_dir`."""
@@ -141,7 +142,7 @@ def _finish(sim: Cosimulation, sc: Scenario, stage: Path | None, out_dir: Path, 
                 if name:
                     _link_or_copy(carry / name, stage / name)
         write_run_files(stage, sc=sc, trace=trace, metrics=metrics, recording_id=f"{sc.run.name}-{sc.sha256()[:12]}",
-                        orbits=orbits, final=final, knowledge=kn, extra_scalars=extras, events=events)
+                        orbits=orbits, final=final, knowledge=kn, extra_scalars=extras, events=events, helper=helper)
         commit(stage, out_dir, run_files(sc), meta={"log_epoch": s.log_epoch})  # the log's time base (bus.logtime)
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)
@@ -150,11 +151,13 @@ def _finish(sim: Cosimulation, sc: Scenario, stage: Path | None, out_dir: Path, 
 
 
 def run_scenario(sc: Scenario, out_dir: str | Path, *, progress: bool = False, fmu_path=None,
-                 knowledge: Knowledge | None = None, checkpoint_every: float | None = None) -> dict:
+                 knowledge: Knowledge | None = None, checkpoint_every: float | None = None, helper=None) -> dict:
     """Run `sc` (lockstep) and write its run directory; returns the metrics.
 
     `checkpoint_every` (simulated seconds): save the state in DIR/checkpoint/ that often, so
-    that `resume_run(DIR)` can continue after a crash or kill.
+    that `resume_run(DIR)` can continue after a crash or kill. `helper`: a
+    `records.rrdhelper.RrdHelper` that writes the recording (else Rerun is imported here, in a
+    background thread while the steps run).
     """
     out_dir = Path(out_dir)
     if checkpoint_every is not None:
@@ -165,14 +168,15 @@ def run_scenario(sc: Scenario, out_dir: str | Path, *, progress: bool = False, f
         if sc.bus.topology != "shared":
             raise CheckpointError(f"bus.topology: checkpoints need the one shared bus, not {sc.bus.topology!r}")
     check_output(out_dir, sc=sc, inputs=run_inputs(sc))  # before loading anything big
-    prefetch(".records.recorder", __package__)  # Rerun's import while the steps run (wmr_cosim.leanimport)
+    if helper is None:
+        prefetch(".records.recorder", __package__)  # Rerun's import while the steps run (wmr_cosim.leanimport)
     if sc.run.learning == "static" and knowledge is None:
         knowledge = load_knowledge(sc.run.knowledge, expect_grid=sc.controller.rbf, expect_robots=sc.n_robots)
     with run_lock(out_dir, sc=sc, inputs=run_inputs(sc)) as real:
         if checkpoint_every is not None:
             try:
                 return _run_checkpointed(sc, real, checkpoint_every, progress=progress, fmu_path=fmu_path,
-                                         knowledge=knowledge)
+                                         knowledge=knowledge, helper=helper)
             except OSError as exc:
                 if exc.errno in STORAGE_ERRNOS:
                     raise storage_error(exc, out_dir, checkpoint=True) from None
@@ -182,7 +186,7 @@ def run_scenario(sc: Scenario, out_dir: str | Path, *, progress: bool = False, f
             log = stage / sc.bus.log if sc.bus.log else None
             with Cosimulation(sc, fmu_path=fmu_path, knowledge=knowledge, log_path=log, progress=progress) as sim:
                 sim.run()
-                metrics = _finish(sim, sc, stage, real)
+                metrics = _finish(sim, sc, stage, real, helper=helper)
         except OSError as exc:
             shutil.rmtree(stage, ignore_errors=True)
             if exc.errno in STORAGE_ERRNOS:
@@ -194,7 +198,8 @@ def run_scenario(sc: Scenario, out_dir: str | Path, *, progress: bool = False, f
         return metrics
 
 
-def _run_checkpointed(sc: Scenario, real: Path, every_s: float, *, progress: bool, fmu_path, knowledge) -> dict:
+def _run_checkpointed(sc: Scenario, real: Path, every_s: float, *, progress: bool, fmu_path, knowledge,
+                      helper=None) -> dict:
     every = period_steps(every_s, sc.run.dt)
     real.mkdir(exist_ok=True)
     ck = checkpoint_dir(real)
@@ -210,7 +215,7 @@ def _run_checkpointed(sc: Scenario, real: Path, every_s: float, *, progress: boo
                           results=base["run_id"] if base else None)
         with Cosimulation(sc, fmu_path=fmu_path, knowledge=knowledge, log_path=log, progress=progress) as sim:
             sim.run(checkpoint=cp)
-            return _finish(sim, sc, None, real, carry=ck)
+            return _finish(sim, sc, None, real, carry=ck, helper=helper)
     finally:
         lock.close()
 

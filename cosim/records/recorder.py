@@ -69,6 +69,9 @@ metrics, verdicts) when any of them is given: the .rrd alone says what run it is
 """
 from __future__ import annotations
 
+import errno
+import os
+import shutil
 import uuid
 from contextlib import ExitStack
 from pathlib import Path
@@ -436,6 +439,19 @@ def make_blueprint(names: Sequence[str], *, with_extras: bool = False, with_even
     if about:
         tabs.append(_about_tab(about))
     return rrb.Blueprint(rrb.Tabs(*tabs, active_tab=0), collapse_panels=True)
+
+
+def write_recording(path: Path, trace: Trace, **kw) -> None:
+    """`write_rrd(trace, path, **kw)`, a full disk raised as the OSError it is (the run's
+    storage-error message depends on it)."""
+    try:
+        write_rrd(trace, path, **kw)
+    except RuntimeError as exc:  # rerun's file-writer thread dies on a full disk ("shut down prematurely")
+        from .runfiles import FULL_DISK_BYTES  # (not at the top: it imports python-can, which the helper needs not)
+
+        if shutil.disk_usage(Path(path).parent).free < FULL_DISK_BYTES:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path)) from exc
+        raise
 
 
 def write_rrd(trace: Trace, path: str | Path, *, bounds: Sequence[float] | None = None,

@@ -51,9 +51,6 @@ engine: the writers take the trace, arrays and dicts.
 """
 from __future__ import annotations
 
-import errno
-import os
-import shutil
 from contextlib import ExitStack
 from pathlib import Path
 
@@ -65,7 +62,7 @@ from wmr_cosim.bus.log import SUFFIXES as LOG_FORMATS, LogError, convert_log, lo
 from .atomic import STORAGE_ERRNOS, replaced_atomically, storage_error
 
 # the parts (each re-exported here: `rundir` is the one name callers import from)
-from .runfiles import (DirectoryLocked, FULL_DISK_BYTES, MANIFEST, OutputError, RUN_FILES, SCRATCH, atomic_write,
+from .runfiles import (DirectoryLocked, MANIFEST, OutputError, RUN_FILES, SCRATCH, atomic_write,
                        run_files, run_inputs, write_json_atomic)
 from .outcheck import (_export_of,  # noqa: F401 (re-exported)
                        check_dir_name, check_file_output, check_output, check_results_dir,
@@ -81,25 +78,23 @@ __all__ = ["RUN_FILES", "MANIFEST", "SCRATCH", "run_files", "run_lock", "atomic_
 
 def write_run_files(stage: Path, *, sc, trace, metrics: dict, recording_id: str, orbits: dict | None = None,
                     final: dict | None = None, knowledge: Knowledge | None = None,
-                    extra_scalars: dict | None = None, events=None) -> None:
+                    extra_scalars: dict | None = None, events=None, helper=None) -> None:
     """Write the files of a finished run into `stage` (bus.log is already there if logged).
 
     `trace` is truncated to its samples here; `metrics` gets a "knowledge" entry if
-    `knowledge` is given; metrics.json is written last."""
+    `knowledge` is given; metrics.json is written last. `helper`: a `rrdhelper.RrdHelper` that
+    writes the recording (else, or if it cannot, this process does)."""
     trace = trace.truncated()
     if trace.n:
         trace.save_npz(stage / "trace.npz")
-        from .recorder import write_rrd  # rerun (0.4 s of imports) only where a recording is written
-
         resolved = stage / "scenario.resolved.toml"
-        try:
-            write_rrd(trace, stage / "trace.rrd", bounds=sc.controller.l_e, recording_id=recording_id,
-                      extra_scalars=extra_scalars or None, events=events or None, metrics=metrics,
-                      scenario_toml=resolved.read_text(encoding="utf-8") if resolved.exists() else sc.to_toml())
-        except RuntimeError as exc:  # rerun's file-writer thread dies on a full disk ("shut down prematurely")
-            if shutil.disk_usage(stage).free < FULL_DISK_BYTES:
-                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(stage / "trace.rrd")) from exc
-            raise
+        kw = dict(bounds=list(sc.controller.l_e), recording_id=recording_id, extra_scalars=extra_scalars or None,
+                  events=list(events) if events else None, metrics=metrics,
+                  scenario_toml=resolved.read_text(encoding="utf-8") if resolved.exists() else sc.to_toml())
+        if helper is None or not helper.write(stage, **kw):
+            from .recorder import write_recording  # rerun (0.4 s of imports) only where a recording is written
+
+            write_recording(stage / "trace.rrd", trace, **kw)
     if orbits is not None:
         atomic_write(stage / "orbits.npz", lambda fh: np.savez_compressed(fh, **orbits))
     if final is not None:
