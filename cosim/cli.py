@@ -303,8 +303,17 @@ def _one_line(exc: BaseException) -> str:
 
 
 def entry() -> None:
-    """The `wmr-cosim` command: `main`, then the exit with its code."""
-    sys.exit(main(exiting=True))
+    """The `wmr-cosim` command: `main`, then the exit with its code.
+
+    Before the exit, every object is moved out of the garbage collector's reach (`gc.freeze`):
+    the interpreter's shutdown otherwise runs full collections over numba's and Rerun's object
+    graphs, 0.3 s of a 1.5 s short run (`python -X importtime` and perf, docs/benchmarks.md). The
+    shutdown still runs atexit handlers and finalizers; only cycles are left for the OS to free."""
+    code = main(exiting=True)
+    import gc
+
+    gc.freeze()
+    sys.exit(code)
 
 
 def main(argv: list[str] | None = None, *, exiting: bool = False) -> int:
