@@ -147,7 +147,7 @@ REGISTRY = "numba.typed.dictimpl"  # a module that only numba's registry refresh
 assert lean_mod.squares(5).tolist() == [0.0, 1.0, 4.0, 9.0, 16.0]
 print("hits", sum(lean_mod.squares.stats.cache_hits.values()), "refreshed", REGISTRY in sys.modules)
 from numba import njit
-g = njit(lambda x: np.median(x) + np.sum(x))  # a miss: compiled, with the registries it needs
+g = njit(lambda x: x.sum())  # a miss: compiled, with the registries it needs (arraymath's sum)
 print("compiled", g(np.array([3.0, 1.0, 2.0])), "refreshed", REGISTRY in sys.modules)
 '''
 
@@ -168,4 +168,4 @@ def test_a_cache_hit_skips_numbas_registry_refresh_and_a_miss_still_compiles(tmp
     first, second = (r.stdout.split() for r in runs)
     assert first[:4] == ["hits", "0", "refreshed", "True"]  # compiled into the cache: registries loaded
     assert second[:4] == ["hits", "1", "refreshed", "False"]  # from the cache, without them
-    assert second[4:] == ["compiled", "8.0", "refreshed", "True"]  # median 2 + sum 6
+    assert second[4:] == ["compiled", "6.0", "refreshed", "True"]

@@ -361,13 +361,13 @@ def test_a_sweep_into_a_directory_that_cannot_be_written_is_exit_2_like_run(tmp_
     """A --out whose directory (or nearest existing parent) cannot be written is a bad --out: one
     line, exit 2, before any run, as for `run` (it was exit 3 "while writing the output" once
     the first file failed). `os.access` stands in for a read-only mount (root may write anywhere)."""
-    import wmr_cosim.cosim.records.rundir as rd
+    import os
 
     f = _sweep(tmp_path, '"controller.gamma_w" = [150.0, 300.0]\n')
     ro = tmp_path / "ro"
     ro.mkdir()
-    real_access = rd.os.access
-    monkeypatch.setattr(rd.os, "access", lambda p, mode: False if Path(p) == ro else real_access(p, mode))
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode: False if Path(p) == ro else real_access(p, mode))
     for out in (ro, ro / "sw"):
         rc, _, err = run_cli(["sweep", str(f), "--out", str(out), "--workers", "1"])
         assert rc == 2 and err.count("\n") == 1 and f"cannot write in {ro}" in err, err
