@@ -86,7 +86,7 @@ from wmr_cosim.leanimport import without_pandas
 from .envelope import envelope_rows
 from .trace import Trace, TraceError
 
-__all__ = ["write_rrd", "RrdRecorder", "robot_colors", "Z_NAMES", "TIMELINE", "about_texts", "add_about", "bus_layout"]
+__all__ = ["write_rrd", "write_recording", "RrdRecorder", "robot_colors", "Z_NAMES", "TIMELINE", "about_texts", "add_about", "bus_layout"]
 
 TIMELINE = "sim_time"
 Z_NAMES = ("z1", "z2", "z31", "z32")
