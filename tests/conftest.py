@@ -24,6 +24,11 @@ from wmr_cosim.leanimport import import_can_lean
 # about 1 s of every test process's start here, half a minute in the emulated SocketCAN guest
 import_can_lean()
 
+# `wmr-cosim run` writes its recording in a helper process when the machine has a core to spare
+# (cosim.records.rrdhelper): in the suite never, so that no run depends on the load; the tests
+# of the helper ask for it (and test_rundir's full disk runs both ways)
+os.environ.setdefault("WMR_COSIM_RRD_HELPER", "never")
+
 # the number of examples a test asks for is scaled by max_examples / _BASE of the loaded profile
 _BASE = 100
 FUZZ_FACTOR = 10

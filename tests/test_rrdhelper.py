@@ -110,7 +110,17 @@ def test_a_helper_that_is_gone_leaves_the_recording_to_the_run(tmp_path):
 def test_no_helper_where_it_would_not_save_time(monkeypatch):
     import sys
 
+    from wmr_cosim.errors import UserError
+
+    monkeypatch.setenv(rrdhelper.ENV, "auto")  # (the suite sets never)
     assert "rerun" in sys.modules and rrdhelper.start() is None  # (this test process has Rerun)
+    monkeypatch.setenv(rrdhelper.ENV, "always")
+    with rrdhelper.start() as helper:
+        assert helper.proc.poll() is None
+    monkeypatch.setenv(rrdhelper.ENV, "sometimes")
+    with pytest.raises(UserError, match=r"^\$WMR_COSIM_RRD_HELPER: must be auto, always or never, got 'sometimes'$"):
+        rrdhelper.start()
+    monkeypatch.setenv(rrdhelper.ENV, "auto")
     monkeypatch.delitem(sys.modules, "rerun")
     monkeypatch.setattr(rrdhelper.os, "getloadavg", lambda: (0.2, 0.2, 0.2))
     monkeypatch.setattr(rrdhelper.os, "cpu_count", lambda: 1)

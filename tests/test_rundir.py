@@ -270,7 +270,9 @@ def test_runs_into_another_file_system_land_where_the_user_sees_them(tmp_path, t
     assert "a mount point" in _one_line(capsys.readouterr().err)
 
 
-def test_a_full_disk_is_one_line_exit_3_and_the_old_run_stays(tmp_path, tmpfs, capsys, monkeypatch):
+@pytest.mark.parametrize("helper", ["never", "always"])  # the recording written here, or by the helper process
+def test_a_full_disk_is_one_line_exit_3_and_the_old_run_stays(tmp_path, tmpfs, capsys, monkeypatch, helper):
+    monkeypatch.setenv("WMR_COSIM_RRD_HELPER", helper)
     mnt = tmpfs("small", "1500k")
     assert _run(mnt / "run") == 0  # the old run: about 0.4 MB
     old = _contents(mnt / "run")

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["RrdHelper", "start", "encode_job", "decode_job"]
+__all__ = ["RrdHelper", "start", "encode_job", "decode_job", "ENV"]
 # (imports nothing of the project at its top but numpy: the helper process's start-up is
 # Python, numpy and Rerun)
 
@@ -153,10 +153,22 @@ def _spare_core() -> bool:
     return cores >= 2 and load <= cores - 1
 
 
+ENV = "WMR_COSIM_RRD_HELPER"  # auto (the default), always, never
+
+
 def start(*, always: bool = False) -> RrdHelper | None:
     """A helper that is importing Rerun now; None where it would not save time (Rerun imported in
-    this process already, or no core to spare: `_spare_core`), unless `always`."""
-    if not always and ("rerun" in sys.modules or not _spare_core()):
+    this process already, or no core to spare: `_spare_core`), unless `always` or $WMR_COSIM_RRD_HELPER
+    is "always"; None if that is "never" (the test suite's setting: its runs do not depend on the
+    load of the machine)."""
+    mode = os.environ.get(ENV, "auto").strip().lower() or "auto"
+    if mode not in ("auto", "always", "never"):
+        from wmr_cosim.errors import UserError
+
+        raise UserError(f"${ENV}: must be auto, always or never, got {os.environ[ENV]!r}")
+    if always or mode == "always":
+        pass
+    elif mode == "never" or "rerun" in sys.modules or not _spare_core():
         return None
     try:
         proc = subprocess.Popen([sys.executable, "-m", __name__], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
