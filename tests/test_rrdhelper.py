@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import errno
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -68,6 +69,20 @@ def test_the_helper_writes_what_this_process_writes(tmp_path):
         ta, va = read_series(a, entity)
         tb, vb = read_series(b, entity)
         assert len(ta) > 0 and np.array_equal(ta, tb) and va == vb, entity
+
+
+def test_any_directory_name_a_run_may_have(tmp_path):
+    """Names that are not UTF-8 or hold spaces go to the helper as bytes; one with a newline,
+    which the one-line job cannot carry, is written by the run itself."""
+    for name in (b"caf\xe9 run", b"a\nb"):
+        stage = tmp_path / os.fsdecode(name)
+        stage.mkdir()
+        small_trace(n=10).truncated().save_npz(stage / "trace.npz")
+        with rrdhelper.start(always=True) as helper:
+            done = helper.write(stage, **_job())
+        assert done is (b"\n" not in name)
+        assert (stage / "trace.rrd").exists() is done
+        assert sorted(p.name for p in stage.iterdir()) == ["trace.npz"] + (["trace.rrd"] if done else [])
 
 
 def test_a_helper_error_is_raised_in_the_run_and_leaves_no_job_behind(tmp_path):

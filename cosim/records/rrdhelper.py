@@ -94,7 +94,8 @@ class RrdHelper:
         """Write <stage>/trace.rrd from <stage>/trace.npz and `kw` (`rundir.write_recording`'s
         arguments but the trace) in the helper; False (nothing written) if the helper is gone or
         cannot take the job. Raises the helper's error."""
-        if self.proc.poll() is not None:
+        where = os.fsencode(Path(stage).resolve())
+        if self.proc.poll() is not None or b"\n" in where:  # (the job's path goes as one line)
             return False
         try:
             text, arrays = encode_job(kw)
@@ -105,7 +106,7 @@ class RrdHelper:
             np.savez(fh, **arrays)
         base.with_suffix(".json").write_text(text, encoding="utf-8")
         try:
-            out, err = self.proc.communicate(f"{stage}\n".encode())  # (a helper gone by now: EPIPE ignored)
+            out, err = self.proc.communicate(where + b"\n")  # (a helper gone by now: EPIPE ignored)
         finally:
             self._clean(base)
         reply = out.decode("utf-8", "replace").strip().splitlines()
@@ -183,10 +184,10 @@ def _serve() -> int:
 
     with without_pandas():  # pandas hidden, as `leanimport.prefetch` imports it
         from .recorder import write_recording  # Rerun: the import this process is for
-    line = sys.stdin.readline()
-    if not line.strip():
+    line = sys.stdin.buffer.readline().rstrip(b"\n")
+    if not line:
         return 0  # the run ended without a recording for us
-    stage = Path(line.strip())
+    stage = Path(os.fsdecode(line))
     base = stage / _JOB
     try:
         with np.load(base.with_suffix(".npz"), allow_pickle=False) as z:
