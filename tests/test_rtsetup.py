@@ -111,3 +111,44 @@ def test_restore_undoes_apply_for_a_process_that_goes_on():
     sched, mlock = got.split()
     if sched.startswith("fifo") or mlock == "True":  # what this OS permits was applied, and undone
         assert during != first
+
+
+def test_the_plant_side_holds_the_levers_for_its_loop_only(tmp_path):
+    """An in-process `run --realtime` (shm://, sched auto: FIFO where permitted): the plant side's
+    warm-up runs before it takes the levers and the run's files are written after it gave them back
+    (SCHED_OTHER, no locked memory), and its memory is locked before it raises its priority: none of
+    that work at SCHED_FIFO, where it starved the controllers of another run on the machine
+    (rtsetup's docstring); during the loop it holds the levers."""
+    code = textwrap.dedent(f"""
+        import os, sys
+        from wmr_cosim.cosim.commands import _load
+        from wmr_cosim.cosim.hil import plant, realtime
+        def state():
+            lck = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmLck:"))
+            return (os.sched_getscheduler(0) & 0xFF, lck > 0)
+        seen = {{}}
+        def spy(name, fn):
+            def wrapped(*a, **k):
+                seen.setdefault(name, state())
+                return fn(*a, **k)
+            return wrapped
+        plant.warm_up_plant = spy("warm-up", plant.warm_up_plant)
+        if hasattr(realtime, "warm_up_plant"):
+            realtime.warm_up_plant = spy("warm-up", realtime.warm_up_plant)
+        plant.write_run_files = spy("files", plant.write_run_files)
+        from wmr_cosim.cosim.hil import rtsetup
+        rtsetup._mlockall = spy("mlock", rtsetup._mlockall)
+        run = plant.PlantLoop.run
+        plant.PlantLoop.run = lambda self, *a, **k: (seen.setdefault("loop", state()), run(self, *a, **k))[1]
+        sc = _load({str(ROOT / "scenarios" / "paper-cooperative.toml")!r}, 0.1, True)
+        m = realtime.run_realtime(sc, {str(tmp_path / "out")!r})
+        print(seen["warm-up"], seen["loop"], seen["files"], seen.get("mlock", str((os.SCHED_OTHER, False))),
+              m["realtime"]["process_setup"]["plant"]["sched"], sep=" | ")
+    """)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    warm, loop, files, mlock, sched = p.stdout.strip().splitlines()[-1].split(" | ")
+    other = str((os.SCHED_OTHER, False))
+    assert warm == other and files == other and mlock == other, p.stdout  # (mlock: when it was called)
+    if sched.startswith("fifo"):  # (where the OS permits it) the loop itself ran at SCHED_FIFO
+        assert loop.startswith(f"({os.SCHED_FIFO},"), p.stdout

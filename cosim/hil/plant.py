@@ -207,34 +207,40 @@ def _run_plant(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bool
                plant_bus: Callable[[], can.BusABC] | None = None,
                started: Callable[[PlantLoop], None] | None = None, rt: RtOptions | None = None,
                setup: dict | None = None, records: Callable[[], dict] | None = None,
-               dead: Callable[[], set[int]] | None = None) -> dict:
+               dead: Callable[[], set[int]] | None = None,
+               release: Callable[[], None] | None = None, warmed: bool = False) -> dict:
     """The plant loop on `plant_bus()` (default `open_bus(bus_url)`: the URL the controllers use);
     `started(loop)` is called once every controller is present, before the first step. `rt`: the
     real-time options (`cosim.hil.rtsetup`); `setup`: what `rtsetup.apply` obtained for this process
-    (applied here when None); `records()` (after `collect()`) gives the controllers' records to
-    merge (`_Controllers.records`); `dead()` the robots whose controller process died (no
-    held-commands failure for them: their death is one)."""
+    (applied here when None) and `release` what gives it back (called once the last step is done);
+    `warmed`: the caller ran `warm_up_plant` (the compiled bridge, bus model and fault manipulator
+    loaded before any deadline) before it set the process up; `records()` (after `collect()`)
+    gives the controllers' records to merge (`_Controllers.records`); `dead()` the robots whose
+    controller process died (no held-commands failure for them: their death is one)."""
     check_realtime_scenario(sc)
     rt = rt or rtsetup.from_env()
     claim = plant_claim(bus_url)  # (shm://: one plant side per bus; `run --realtime` holds it already)
-    before = None
     try:
+        if not warmed:
+            warm_up_plant(sc)  # at normal priority: seconds of CPU at SCHED_FIFO would starve others
         if setup is None:
             before = rtsetup.snapshot()
             setup = rtsetup.apply(rt, "plant", bus_url=bus_url)
+            release = rtsetup.releaser(before, setup)  # applied here: undone here (the caller may go on)
         return _plant_steps(sc, bus_url, stage, progress=progress, start_timeout=start_timeout, check=check,
                             collect=collect, plant_bus=plant_bus, started=started, rt=rt, setup=setup,
-                            records=records, dead=dead)
+                            records=records, dead=dead, release=release or (lambda: None))
     finally:
-        if before is not None:
-            rtsetup.restore(before, setup)  # applied here: undone here (the caller may go on)
+        if release is not None:
+            release()
         if claim is not None:
             claim.release()
 
 
 def _plant_steps(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bool, start_timeout: float,
-                 check, collect, plant_bus, started, rt: RtOptions, setup: dict, records, dead=None) -> dict:
-    """`_run_plant` once the process is set up."""
+                 check, collect, plant_bus, started, rt: RtOptions, setup: dict, records, dead=None,
+                 release: Callable[[], None] = lambda: None) -> dict:
+    """`_run_plant` once the process is set up; `release()` gives the real-time levers back."""
     t_wall = time.perf_counter()
     warning = relay_warning(bus_url, sc.run.dt)
     bus = plant_bus() if plant_bus is not None else open_bus(bus_url)
@@ -242,7 +248,6 @@ def _plant_steps(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bo
     loop = None
     try:
         log = stage / sc.bus.log if (stage is not None and sc.bus.log) else None
-        warm_up_plant(sc)  # the compiled bridge, bus model and fault manipulator, before any deadline
         loop = PlantLoop(sc, bus, log_path=log, progress=progress, bus_url=bus_url, check=check, rt=rt)
         waited = loop.wait_for_controllers(start_timeout)
         if warning is not None:  # once the steps begin (an error before them stays the one line); --quiet too
@@ -261,6 +266,7 @@ def _plant_steps(sc: Scenario, bus_url: str, stage: Path | None, *, progress: bo
             b.event(loop.clock.steps_done * loop.dt, str(exc), "ERROR")
         if lost is None:
             loop.clock.send_end("complete")  # every controller exits at once (cosim.hil.endframe)
+        release()  # the last step is done: what follows is no real-time work (rtsetup's docstring)
         controllers = collect() if collect is not None else {}
         got = records() if records is not None else None
         extras = merge_controller_records(loop, got["records"]) if got is not None else _plant_fault_series(loop)

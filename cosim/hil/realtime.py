@@ -117,7 +117,7 @@ from ..scenario import Scenario
 
 from .common import ControllerDied, NoPlant, _exit_text, check_realtime_scenario, close_bus, plant_claim
 from .controller import PacedTx, acceptance_filters, run_controller_process, warm_up
-from .plant import (PlantLoop, run_plant_process, _incomplete, _run_plant)
+from .plant import (PlantLoop, run_plant_process, warm_up_plant, _incomplete, _run_plant)
 
 __all__ = ["BusLost", "ControllerDied", "ControllersMissing", "NoPlant", "PacedTx", "PlantLoop", "ScenarioMismatch",
            "acceptance_filters", "close_bus", "run_controller_process", "run_plant_process", "run_realtime", "warm_up"]
@@ -313,8 +313,11 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
     try:
         # before the relay's threads and the controllers start: with SCHED_RESET_ON_FORK they start
         # SCHED_OTHER (the controllers set themselves up after their warm-up)
+        # the plant side's warm-up first, at normal priority (at SCHED_FIFO it would starve others)
+        warm_up_plant(sc)
         before = rtsetup.snapshot()
         setup = rtsetup.apply(rt, "plant", bus_url=url, quiet=not progress)
+        release = rtsetup.releaser(before, setup)
         scenario_file = sc.dump_resolved(stage / "scenario.resolved.toml")
         plant_bus = None
         if scheme == "virtual" and rt.transport == "shm":
@@ -347,7 +350,7 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
         try:
             m = _run_plant(sc, bus_url, stage, progress=progress, start_timeout=start_timeout, check=ctrls.check,
                            collect=ctrls.collect, plant_bus=plant_bus, started=ctrls.tolerate, rt=rt, setup=setup,
-                           records=ctrls.records, dead=lambda: set(ctrls.died))
+                           records=ctrls.records, dead=lambda: set(ctrls.died), release=release, warmed=True)
         except BusLost as exc:  # a remote:// or socketcan:// bus that went away (the relay thread here cannot)
             if not exc.written:
                 raise
@@ -372,7 +375,7 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
         if ctrls is not None:
             ctrls.stop(timeout=3.0)
         if setup is not None:
-            rtsetup.restore(before, setup)  # this process goes on: no FIFO, no locked memory any more
+            release()  # (done already after the last step) this process goes on: no FIFO, no locked memory
         if server is not None:
             server.stop()
         if claim is not None:

@@ -30,7 +30,14 @@ on stderr, the run goes on without it, and `apply()` returns what was obtained
 A SCHED_FIFO process that never blocks would starve everything else on its CPU: every
 wait in these loops blocks (select, futex, sleep) except the spin tails, which are bounded
 (``spin_us`` before a step start, ``bus_spin_us`` in a receive); the kernel's RT throttling
-(``kernel.sched_rt_runtime_us``, 95 % by default) is the last resort.
+(``kernel.sched_rt_runtime_us``, 95 % by default) is the last resort. The levers last only
+as long as the loop they are for, and nothing heavy runs at SCHED_FIFO: a process takes them
+after its warm-up, locks its memory before it raises its priority (mlockall faults in every
+mapped page), and gives them back (`releaser`) as soon as its last step is done, before the work
+after it (merging the controllers' records, writing the recording and the log: seconds of CPU).
+Measured: a run's controllers, at SCHED_FIFO 10, went 20-200 ms without a command, every robot
+at once, while their plant side (priority 11) kept time, whenever the controllers of another
+real-time run on the machine called mlockall at that same priority.
 """
 from __future__ import annotations
 
@@ -43,7 +50,7 @@ from dataclasses import asdict, dataclass, fields, replace
 
 from wmr_cosim.errors import UserError
 
-__all__ = ["RtOptions", "parse_rt_options", "apply", "ENV"]
+__all__ = ["RtOptions", "parse_rt_options", "apply", "releaser", "ENV"]
 
 ENV = "WMR_RT"
 _CHOICES = {"transport": ("shm", "relay"), "sched": ("auto", "fifo", "other"), "pin": ("none", "split"),
@@ -154,12 +161,8 @@ def restore(before: dict, got: dict) -> None:
     """Undo `apply` in a process that goes on after the real-time part (an in-process
     `run_realtime`: tests, a notebook): the threads' scheduling class and CPU set of `before`
     (threads started since then: the calling thread's), and no more locked memory. Without this
-    the caller would stay SCHED_FIFO with every later allocation locked and faulted in."""
-    if got.get("mlock"):
-        try:
-            ctypes.CDLL(None, use_errno=True).munlockall()
-        except (OSError, AttributeError):
-            pass
+    the caller would stay SCHED_FIFO with every later allocation locked and faulted in. The
+    scheduling class goes back first: munlockall, like mlockall, is kernel work on every page."""
     default = before.get(threading.get_native_id()) or next(iter(before.values()), None)
     for tid in _threads():
         pol, prio, cpus = before.get(tid, default) or (os.SCHED_OTHER, 0, None)
@@ -169,6 +172,26 @@ def restore(before: dict, got: dict) -> None:
                 os.sched_setaffinity(tid, cpus)
         except (OSError, AttributeError):
             pass  # a thread that ended meanwhile
+    if got.get("mlock"):
+        try:
+            ctypes.CDLL(None, use_errno=True).munlockall()
+        except (OSError, AttributeError):
+            pass
+
+
+def releaser(before: dict, got: dict):
+    """A function that undoes `apply` (`restore(before, got)`) the first time it is called and
+    does nothing after: the end of the loop gives the levers back, the caller's `finally` makes
+    sure of it on every other way out."""
+    done = False
+
+    def release() -> None:
+        nonlocal done
+        if not done:
+            done = True
+            restore(before, got)
+
+    return release
 
 
 def apply(opts: RtOptions, role: str, *, bus_url: str = "", quiet: bool = False) -> dict:
@@ -179,6 +202,15 @@ def apply(opts: RtOptions, role: str, *, bus_url: str = "", quiet: bool = False)
     got: dict = {"sched": "other", "cpus": None, "mlock": False}
     notes = []
     tids = _threads()
+    # the memory first, at the process's normal priority: mlockall faults in and locks every mapped
+    # page (tens of ms of kernel time for a process with numba's code loaded); at SCHED_FIFO that
+    # starved the controllers of another run on the machine (module docstring)
+    if opts.locks(bus_url):
+        why = _mlockall()
+        if why is None:
+            got["mlock"] = True
+        else:
+            notes.append(f"mlockall not permitted ({why}); pages may be swapped out")
     if opts.fifo(bus_url):
         prio = min(99, opts.priority + (1 if role == "plant" else 0))
         try:
@@ -197,12 +229,6 @@ def apply(opts: RtOptions, role: str, *, bus_url: str = "", quiet: bool = False)
             got["cpus"] = sorted(want)
         except (OSError, AttributeError) as exc:
             notes.append(f"CPU affinity not set ({getattr(exc, 'strerror', None) or exc})")
-    if opts.locks(bus_url):
-        why = _mlockall()
-        if why is None:
-            got["mlock"] = True
-        else:
-            notes.append(f"mlockall not permitted ({why}); pages may be swapped out")
     got["gc"] = opts.gc
     if not opts.quiet_gc:
         gc.enable()
