@@ -311,10 +311,10 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
     ctrls: _Controllers | None = None
     setup = before = None
     try:
-        # before the relay's threads and the controllers start: with SCHED_RESET_ON_FORK they start
-        # SCHED_OTHER (the controllers set themselves up after their warm-up)
         # the plant side's warm-up first, at normal priority (at SCHED_FIFO it would starve others)
         warm_up_plant(sc)
+        # the levers before the relay's threads and the controllers start: with SCHED_RESET_ON_FORK
+        # they start SCHED_OTHER (the controllers set themselves up after their warm-up)
         before = rtsetup.snapshot()
         setup = rtsetup.apply(rt, "plant", bus_url=url, quiet=not progress)
         release = rtsetup.releaser(before, setup)

@@ -348,6 +348,10 @@ class Sampler:
         self.R = R = sc.n_robots
         self.trajs = list(trajectories)
         self.nodes = list(nodes)
+        self._column_norms = None
+        if self.nodes:  # (numba's code: loaded only where nodes run in this process)
+            from wmr_cosim.controller.fast import column_norms
+            self._column_norms = column_norms
         self.sched = sched
         self.plant_params = [rb.plant for rb in sc.robots]
         self.record_every = run.record_every
@@ -426,8 +430,7 @@ class Sampler:
         tr.y[:, j] = y[:, _Y]
         tr.theta[:, j] = y[:, _TH]
         if self.nodes:
-            from wmr_cosim.controller.fast import column_norms  # (numba: loaded where nodes run in this process)
-
+            column_norms = self._column_norms
             for r, node in enumerate(self.nodes):
                 c = node.ctrl
                 delay = node.ref_delay_steps
