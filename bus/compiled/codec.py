@@ -527,13 +527,13 @@ def _typed(L, m, vals, raws, out):
     return L.msg[m, M_LENGTH] if e == 0 else -1 - e
 
 
-@njit(cache=True, nogil=True)
+@njit(**_INLINE)
 def encode_sync(L, step, out):
     """SYNC(step): the data length, or ERR_NO_MESSAGE, or -2 - s (signal s out of range)."""
     return _typed(L, _msg_index(L.kind_msg, K_SYNC, -1), _Z10, (step, 0, 0, 0, 0, 0, 0, 0, 0, 0), out)
 
 
-@njit(cache=True, nogil=True)
+@njit(**_INLINE)
 def encode_command(L, robot, step, uR, uL, out):
     """CMD of `robot` (secured layout: the MAC field left zero)."""
     m = _msg_index(L.kind_msg, K_COMMAND, robot)
@@ -542,7 +542,7 @@ def encode_command(L, robot, step, uR, uL, out):
     return _typed(L, m, (uR, uL, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0), (0, 0, step, 0, 0, 0, 0, 0, 0, 0), out)
 
 
-@njit(cache=True, nogil=True)
+@njit(**_INLINE)
 def encode_heartbeat(L, robot, step, state, rejects, out):
     """HB of `robot`; `rejects` saturates at 65535 as Catalog.encode_heartbeat."""
     return _typed(L, _msg_index(L.kind_msg, K_HEARTBEAT, robot), _Z10,
@@ -556,7 +556,7 @@ def encode_hello(L, robot, version, n_robots, dt, digest, out):
                   (version, n_robots, 0, digest, 0, 0, 0, 0, 0, 0), out)
 
 
-@njit(cache=True, nogil=True)
+@njit(**_INLINE)
 def encode_sensor(L, robot, step, y, out):
     """SENS of `robot`: y float64[9] in SENSOR_FIELDS order."""
     return _typed(L, _msg_index(L.kind_msg, K_SENSOR, robot), (y[0], y[1], y[2], y[3], y[4], y[5], y[6], y[7], y[8], 0.0),

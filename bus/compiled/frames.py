@@ -39,7 +39,7 @@ def make_frames(capacity: int) -> Frames:
                   np.zeros((n, MAX_DATA), np.uint8))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def frames_append(F, fid, flags, dlen, data, origin, wire, t):
     """Append one frame (the first `dlen` bytes of `data`); its index, or -1 if F is full."""
     i = F.n[0]
@@ -61,7 +61,7 @@ def frames_append(F, fid, flags, dlen, data, origin, wire, t):
     return i
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def frames_clear(F):
     F.n[0] = 0
 

@@ -197,8 +197,12 @@ def make_sched(n_wires: int, step_ns: int, nominal_bitrate: int, data_bitrate: i
 # and sched_enqueue(S, 0x20, 0, 8, ...) would be two compilations of a second each); with them,
 # literals are cast to int64 and everything compiles (or loads from the cache) once, at import.
 # Inside, helpers get no literal arguments for the same reason (np.int64(0), not 0).
-# (inline="always" for the helpers measured ~1.5x faster per frame but ~40 % longer compiles.)
+# The helpers of the step's hot path (sched_next and what it calls, sched_enqueue, sched_release)
+# are inline="always": a call that is not inlined passes every field of every array of `S` as
+# its own argument (131-141 scalars), and the lockstep step makes about 30 such calls a step
+# (docs/compiled-step.md, "Calls"). The public functions still compile for Python callers.
 _JIT = dict(cache=True, nogil=True, _nrt=False)
+_INLINE = dict(_JIT, inline="always")
 _ST = typeof(make_sched(1, 1, 1, 1, True, True, np.zeros(N_IDS, np.int16), 1, None, [0], 1, 1, 1))
 
 
@@ -214,7 +218,7 @@ _sig_out = int64(_ST, types.Array(types.int64, 1, "A"))
 
 # -- frames and timers in --------------------------------------------------------------------------
 
-@njit(**_JIT)
+@njit(**_INLINE)
 def _mark(S, w):
     """BusNetwork._mark: an idle wire's next arbitration (once it is free and a frame is queued)."""
     wr = S.wires[w]
@@ -242,7 +246,7 @@ def _ft_col(S, flags, dlen):
     return dlen + FT_COLS * (1 + v)
 
 
-@njit(_sig_enqueue, **_JIT)
+@njit(_sig_enqueue, **_INLINE)
 def sched_enqueue(S, fid, flags, dlen, data, origin, t_ns):
     """Queue a frame (the first dlen bytes of data) sent at t_ns: its pool index (SYNC on several
     wires: the first copy's), -1 pool full, -2 a data length the bus cannot carry."""
@@ -309,7 +313,7 @@ def sched_add_timer(S, t_ns, node, step):
 
 # -- events out ------------------------------------------------------------------------------------
 
-@njit(**_JIT)
+@njit(**_INLINE)
 def _pop_timer(S, out):
     x = _hpop(S.heap, S.heap_n, 2 * S.cfg[CF_NWIRES])
     c = S.ctr
@@ -322,7 +326,7 @@ def _pop_timer(S, out):
     return EV_TIMER
 
 
-@njit(**_JIT)
+@njit(**_INLINE)
 def _deliver(S, x, w, out):
     """BusScheduler._record and the observer row; out for EV_DELIVERY."""
     p = S.pool[x]
@@ -364,7 +368,7 @@ def _deliver(S, x, w, out):
     return EV_DELIVERY
 
 
-@njit(_sig(int64, int64), **_JIT)
+@njit(_sig(int64, int64), **_INLINE)
 def sched_release(S, idx):
     """Free the pool slot of a delivery the caller has handled: 0, or -1 if idx is not one."""
     if idx < 0 or idx >= S.pool.shape[0] or S.pool[idx, P_STATE] != PS_DONE:
@@ -396,7 +400,7 @@ def sched_drop(S, idx):
     return -1
 
 
-@njit(**_JIT)
+@njit(**_INLINE)
 def _start(S, w, now):
     """Future frames of wire w sent by `now` become ready; the least (ID, seqno) starts: its slot."""
     W = S.cfg[CF_NWIRES]
@@ -447,7 +451,7 @@ def sched_end_step(S):
     S.ctr[C_PHASE] = PH_IDLE
 
 
-@njit(**_JIT)
+@njit(**_INLINE)
 def _next_single(S, out):
     c = S.ctr
     step = S.cfg[CF_STEP]
@@ -492,7 +496,7 @@ def _next_single(S, out):
     return EV_END
 
 
-@njit(**_JIT)
+@njit(**_INLINE)
 def _next_network(S, out):
     c = S.ctr
     if c[C_PHASE] != PH_LOOP:
@@ -537,7 +541,7 @@ def _next_network(S, out):
         wires[aw, W_ON_WIRE] = _start(S, aw, best_t)
 
 
-@njit(_sig_out, **_JIT)
+@njit(_sig_out, **_INLINE)
 def sched_next(S, out):
     """The step's next event: EV_DELIVERY (out = pool index, wire, t_start, t_done), EV_TIMER
     (out = node mask, step, t_ns) or EV_END (the step's bus time is played)."""

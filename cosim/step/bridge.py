@@ -175,7 +175,7 @@ def bridge_begin(B, k):
     B.iv[I_K] = k
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, inline='always')
 def bridge_accept(B, L, E, fid, flags, dlen, data):
     """Take one received frame; returns the robot whose command was applied, `ACC_REFUSED`, or
     `ACC_REJECT - reason` when the catalog refused it (the reason is counted in B.rejects)."""

@@ -33,6 +33,11 @@ the bus model fails; it returns (status, next step). Nothing in it allocates or 
 Compile time: numba compiles a function per call site with all of its arguments, so no helper
 here takes the whole system (`Lock`): `lock_step` unpacks it and every call passes the arrays
 it needs; each part (node, bridge, bus model, sampler) is called from one place.
+
+Calls: a numba call that is not inlined passes each array of a state tuple as 7-11 scalars
+(`lock_step` itself took 2091, the node's helpers 350-590, the bus model's 131-141), so the
+functions the step calls for every frame are inline="always" (docs/compiled-step.md, "Calls");
+what runs rarely (faults, weight exchanges, FMU errors) stays a call.
 """
 from __future__ import annotations
 
@@ -64,6 +69,7 @@ __all__ = ["Lock", "run_chunk", "STOP_DONE", "STOP_ROOM", "STOP_FMU", "STOP_POOL
            "X_REPLACED", "STOP_NETFMU"]
 
 _JIT = dict(cache=True, nogil=True, _nrt=False)
+_INLINE = dict(_JIT, inline="always")
 STOP_DONE, STOP_ROOM, STOP_FMU, STOP_POOL, STOP_INJECT, STOP_RANGE, STOP_NETFMU = range(7)
 # Lock.iv
 (X_R, X_NODES, X_STEP_NS, X_SYNC_ID, X_NETWORK, X_PER_STEP, X_CODE, X_NOW, X_FILTERED, X_K, X_WLOG_ROOM,
@@ -106,13 +112,18 @@ class Lock(NamedTuple):
     NF: tuple  # cosim.step.netfmu.NetFmus: the Network FMUs (none: NF.cfg[0] == 0)
 
 
-@njit(**_JIT)
+@njit(**_INLINE)
 def _enqueue(S, F, Q, faults, iv, origin, fid, flags, dlen, data, t_ns):
     """A frame handed to the bus model (through the manipulator when faults are injected)."""
     if not faults:
         if sched_enqueue(S, fid, flags, dlen, data, origin, t_ns) == -1:
             iv[X_CODE] = -2
         return
+    _enqueue_faulty(S, F, Q, iv, origin, fid, flags, dlen, data, t_ns)
+
+
+@njit(**_JIT)
+def _enqueue_faulty(S, F, Q, iv, origin, fid, flags, dlen, data, t_ns):
     frames_clear(Q)
     fault_send(F, origin, fid, flags, dlen, data, t_ns, Q)
     _drain_q(S, Q, iv)
@@ -159,7 +170,7 @@ def _phase_a(iv, B, BE, F, S, Q, k):
             _apply_offline(F, B, iv, iv[X_R], iv[X_NODES])
 
 
-@njit(**_JIT)
+@njit(**_INLINE)
 def lock_step(X, k):
     """One communication step after its first phase (module docstring): STOP_DONE, or STOP_RANGE /
     STOP_FMU (iv[X_CODE] says which robot)."""

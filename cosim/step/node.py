@@ -140,7 +140,7 @@ def _recompute_sum(nbr, nbr_a, nbr_W, n_order, S):
     return a_sum
 
 
-@njit(**_JIT)
+@njit(**_INLINE)
 def _take_outcomes(Nd, Ct, WR, r):
     """The receiver's array decisions of this call: into the weight log; accepted arrays into the
     consensus term (the former on_outcome / on_array hooks, in their order)."""
@@ -257,7 +257,7 @@ def _retime(Nd, Ct, r, k, gap):
     return False
 
 
-@njit(**_JIT)
+@njit(**_INLINE)
 def _control(Nd, Ct, WS, r, k):
     """The controller step of step k on the node's measurement: (u_R, u_L), saturated, 0 V at a barrier."""
     iv = Nd.iv
@@ -324,7 +324,7 @@ def _control(Nd, Ct, WS, r, k):
     return uR, uL
 
 
-@njit(**_JIT)
+@njit(**_INLINE)
 def _act(Nd, Ct, WS, KW, KC, OUT, L, r, k, uR, uL):
     """Send the command of step k and do the step's periodic work (weights, heartbeat, timeouts)."""
     iv = Nd.iv
@@ -397,7 +397,7 @@ def _act(Nd, Ct, WS, KW, KC, OUT, L, r, k, uR, uL):
             frames_append(OUT, iv[r, I_HB_ID], flags, n, buf, rob, 0, 0)
 
 
-@njit(**_JIT)
+@njit(**_INLINE)
 def _weights_in(Nd, Ct, WR, KW, r, p, dlen, data):
     """A neighbour's weight frame into the node's receiver (through its erasure decoder)."""
     cfg, R, D = _receiver(WR, r)

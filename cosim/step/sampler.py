@@ -201,7 +201,7 @@ def _bus_window(S, obs, n_obs, j, window):
         row[kind, ST_ARBMAX] = np.float32(S.arb[kind, n - 1])
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, _nrt=False, inline='always')
 def sample_step(S, k, y, u, Ct, niv, n_nodes, busy_ns, obs, n_obs, pending, fault_totals):
     """`Sampler.sample(k, y, u)`: a trace row at every record step, a W snapshot every snap step.
 
