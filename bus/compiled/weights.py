@@ -43,8 +43,9 @@ of the algorithm. Here the entries are ranked by (|diff| descending, index ascen
 and the first m_max are taken: on a tie at the boundary the lower indices win. The set
 is therefore the same as Python's whenever the m_max-th and (m_max+1)-th largest |diff|
 differ (no tie at the boundary), and the frames are then byte-identical. The selection is
-a radix select over the IEEE bits of |diff| (non-negative doubles order as their bits):
-eight passes of a 256-bin histogram, O(n), no recursion, deterministic.
+a radix select over the IEEE bits of |diff| (non-negative doubles order as their bits): one
+pass of a 2048-bin histogram of the exponents over every entry, then 8-bit passes over the
+few entries left in the boundary bin; O(n), no recursion, deterministic.
 """
 from __future__ import annotations
 
@@ -116,7 +117,7 @@ class SenderState(NamedTuple):
     diff: np.ndarray  # float64[n] scratch: W - mirror
     absd: np.ndarray  # float64[n] scratch: |diff|
     idx: np.ndarray  # int64[n] scratch: entries of a delta
-    hist: np.ndarray  # int64[256] scratch: radix select
+    hist: np.ndarray  # int64[2048] scratch: radix select
     stream: np.ndarray  # uint8[frames * per_frame] scratch: prefix + stream + padding
     head: np.ndarray  # uint8[16] scratch: the MAC's ID/seq/count/freshness head
     mac: np.ndarray  # uint8[32] scratch
@@ -154,7 +155,7 @@ def make_sender(robot: int, shape: tuple[int, int] = (2160, 2), encoding: str = 
         crc_fn=simd_crc32(), **_layout_numbers(cat))
     frames = full_frames(n, "float32" if encoding == "float32" else "float16", wl.payload_bytes, prefix)
     S = SenderState(np.zeros(_S_SIZE, np.int64), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n),
-                    np.zeros(n, np.int64), np.zeros(256, np.int64), np.zeros(frames * wl.payload_bytes, np.uint8),
+                    np.zeros(n, np.int64), np.zeros(2048, np.int64), np.zeros(frames * wl.payload_bytes, np.uint8),
                     np.zeros(16, np.uint8), np.zeros(32, np.uint8))
     return cfg, S
 
@@ -234,41 +235,45 @@ def _f16_body(w, recon, stream, o, n):
 def _select_largest(S, n, m_max):
     """S.idx[:m_max] = the m_max largest S.absd, ties at the boundary to the lower indices, ascending.
 
-    Non-negative doubles order as their bits: a radix select over the bits, the first pass over
-    the top 16 bits (sign, exponent, 4 mantissa bits: 65536 bins would be too many; 2048 bins of
-    the top 11), then over the candidates left in the boundary bin only (kept in S.diff's scratch
-    twin S.recon as indices), 8 bits at a time."""
+    Non-negative doubles order as their bits: a radix select over the bits. The first pass, over
+    every entry, takes the 11 exponent bits (2048 bins; the sign bit of |diff| is 0): the entries
+    of a delta differ in size more than in anything else, so this pass leaves a few of them in
+    the boundary bin, kept in S.diff's scratch twin S.recon as indices. The passes after it take
+    8 bits at a time over those candidates only (the last pass the lowest 4 bits)."""
     absd, hist, cand = S.absd, S.hist, S.recon
-    # pass 1: the top byte (bits 56..63)
-    for d in range(256):
+    k = np.int64(m_max)
+    for d in range(2048):
         hist[d] = 0
     for i in range(n):
-        hist[(f64_bits(absd[i]) >> 56) & 0xFF] += 1
-    k = np.int64(m_max)
-    top = 255
+        hist[f64_bits(absd[i]) >> 52] += 1
+    top = 2047
     while top > 0 and k > hist[top]:
         k -= hist[top]
         top -= 1
-    prefix = np.int64(top) << 56
-    mask = np.int64(0xFF) << 56
+    prefix = np.int64(top) << 52
+    mask = np.int64(0x7FF) << 52
     # the candidates of the boundary bin, as indices (float64 scratch holds them exactly)
     nc = 0
     for i in range(n):
         if (f64_bits(absd[i]) & mask) == prefix:
             cand[nc] = i
             nc += 1
-    for p in range(1, 8):
-        shift = 56 - 8 * p
-        for d in range(256):
+    for p in range(7):  # bits 44..51, 36..43, ..., 4..11, then 0..3
+        shift = 44 - 8 * p
+        dm = np.int64(0xFF)
+        if shift < 0:
+            shift = 0
+            dm = np.int64(0xF)
+        for d in range(dm + 1):
             hist[d] = 0
         for c in range(nc):
-            hist[(f64_bits(absd[np.int64(cand[c])]) >> shift) & 0xFF] += 1
-        for d in range(255, -1, -1):
+            hist[(f64_bits(absd[np.int64(cand[c])]) >> shift) & dm] += 1
+        for d in range(dm, -1, -1):
             if k <= hist[d]:
                 prefix |= np.int64(d) << shift
                 break
             k -= hist[d]
-        mask |= np.int64(0xFF) << shift
+        mask |= dm << shift
         w = 0
         for c in range(nc):
             i = np.int64(cand[c])
