@@ -119,7 +119,9 @@ def _enqueue(S, F, Q, faults, iv, origin, fid, flags, dlen, data, t_ns):
         if sched_enqueue(S, fid, flags, dlen, data, origin, t_ns) == -1:
             iv[X_CODE] = -2
         return
-    _enqueue_faulty(S, F, Q, iv, origin, fid, flags, dlen, data, t_ns)
+    # int64 arguments: one compilation for every call site (they pass literals, int16 and int32 columns)
+    _enqueue_faulty(S, F, Q, iv, np.int64(origin), np.int64(fid), np.int64(flags), np.int64(dlen), data,
+                    np.int64(t_ns))
 
 
 @njit(**_JIT)
