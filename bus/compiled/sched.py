@@ -420,7 +420,7 @@ def _start(S, w, now):
     return x
 
 
-@njit(_sig(none), **_JIT)
+@njit(_sig(none), **_INLINE)
 def sched_begin_step(S):
     """Step k: backlog statistics (and the network marks its idle wires)."""
     c = S.ctr
@@ -568,7 +568,7 @@ def sched_wire_busy_ns(S, w):
     return tot
 
 
-@njit(_sig(int64), **_JIT)
+@njit(_sig(int64), **_INLINE)
 def sched_busy_ns(S):
     """Bus time of the frames delivered so far; a network's: the mean over its wires (BusNetwork.busy_ns)."""
     W = S.cfg[CF_NWIRES]

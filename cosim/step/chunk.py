@@ -160,16 +160,21 @@ def _apply_offline(F, B, iv, R, n_nodes):
     F.iv[F_OFF_CHANGED] = 0
 
 
-@njit(**_JIT)
+@njit(**_INLINE)
 def _phase_a(iv, B, BE, F, S, Q, k):
     """The step's start up to the injected arrays (which Python builds when they are due)."""
     bridge_begin(B, k)
-    if iv[X_FAULTS]:
-        frames_clear(Q)
-        fault_begin_step(F, BE, k, Q)
-        _drain_q(S, Q, iv)
-        if F.iv[F_OFF_CHANGED]:
-            _apply_offline(F, B, iv, iv[X_R], iv[X_NODES])
+    if iv[X_FAULTS]:  # a call only with faults (it passes the fault state's 300 arguments)
+        _faults_begin(iv, B, BE, F, S, Q, k)
+
+
+@njit(**_JIT)
+def _faults_begin(iv, B, BE, F, S, Q, k):
+    frames_clear(Q)
+    fault_begin_step(F, BE, k, Q)
+    _drain_q(S, Q, iv)
+    if F.iv[F_OFF_CHANGED]:
+        _apply_offline(F, B, iv, iv[X_R], iv[X_NODES])
 
 
 @njit(**_INLINE)
