@@ -7,7 +7,7 @@ Frames like a run's: CAN FD with BRS, 11-bit IDs, 8 to 64 data bytes, 100 us apa
 (a) CandumpWriter.on_message_received + its writes (from ready can.Message objects; the
     conversion to_messages is not counted), .log and .log.gz
 (b) bus.compiled.candump.candump_lines alone (text into a buffer)
-(c) (b) + gzip.compress level 6 per 4096 frames (the .log.gz members), in the calling thread
+(c) (b) + gzip.compress at bus.log.GZIP_LEVEL per 4096 frames (the .log.gz members), in the calling thread
 (d) LogWriter end to end (submit in blocks of 1000 frames, then stop), .log and .log.gz: the
     caller's time in submit alone is printed too (the thread lagging: the pool grows)
 (e) what the step pays when the thread keeps up: submit of 1000 frames into a warm pool
@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from wmr_cosim.bus.compiled.candump import candump_lines, channel_bytes, line_max  # noqa: E402
 from wmr_cosim.bus.compiled.frames import FL_BRS, FL_FD, frames_append, make_frames, to_messages  # noqa: E402
-from wmr_cosim.bus.log import CandumpWriter  # noqa: E402
+from wmr_cosim.bus.log import GZIP_LEVEL, CandumpWriter  # noqa: E402
 from wmr_cosim.bus.logwriter import LogWriter  # noqa: E402
 
 
@@ -94,12 +94,12 @@ def main(argv: list[str] | None = None) -> int:
                 w.stop()
             return run
 
-        formatter(6)()  # compile / load
+        formatter(GZIP_LEVEL)()  # compile / load
         writer(".log")()
         res["a .log"] = best(a.repeat, candump(None))
-        res["a .log.gz"] = best(a.repeat, candump(6))
+        res["a .log.gz"] = best(a.repeat, candump(GZIP_LEVEL))
         res["b"] = best(a.repeat, formatter(None))
-        res["c"] = best(a.repeat, formatter(6))
+        res["c"] = best(a.repeat, formatter(GZIP_LEVEL))
         res["d .log"] = best(a.repeat, writer(".log"))
         res["d .log.gz"] = best(a.repeat, writer(".log.gz"))
         assert (d / "new.log.gz").read_bytes() == (d / "ref.log.gz").read_bytes()
@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  (a) CandumpWriter .log:                  {n / res['a .log']:12,.0f}")
     print(f"  (a) CandumpWriter .log.gz:               {n / res['a .log.gz']:12,.0f}")
     print(f"  (b) compiled formatter alone:            {n / res['b']:12,.0f}")
-    print(f"  (c) compiled formatter + gzip level 6:   {n / res['c']:12,.0f}")
+    print(f"  (c) compiled formatter + gzip level {GZIP_LEVEL}:   {n / res['c']:12,.0f}")
     print(f"  (d) LogWriter .log end to end:           {n / res['d .log']:12,.0f}"
           f"   (submit alone: {submit_s['.log'] / n * 1e9:.0f} ns a frame)")
     print(f"  (d) LogWriter .log.gz end to end:        {n / res['d .log.gz']:12,.0f}"

@@ -155,7 +155,10 @@ class _OnChannel(can.Listener):
         self.inner.stop()
 
 
-GZIP_LEVEL = 6  # .log.gz: see CandumpWriter
+# .log.gz (see CandumpWriter): level 1 compresses a run's candump text 2.8:1 at 146 MB/s, level 6
+# 3.1:1 at 41 MB/s; at 6 the writer thread needed more CPU a step than the whole compiled step
+# (18.8 against 15 us: docs/benchmarks.md, "The log's compression level")
+GZIP_LEVEL = 1
 WRITE_FRAMES = 4096  # frames buffered between writes
 
 

@@ -18,7 +18,7 @@ from conftest import examples
 from wmr_cosim.bus.compiled.candump import candump_lines, channel_bytes, format_time, line_max
 from wmr_cosim.bus.compiled.frames import (FL_BRS, FL_ERR, FL_ESI, FL_EXT, FL_FD, FL_RTR, FL_TX, flags_of,
                                            frames_append, from_messages, make_frames, to_messages)
-from wmr_cosim.bus.log import CandumpWriter, open_logger, open_reader
+from wmr_cosim.bus.log import GZIP_LEVEL, CandumpWriter, open_logger, open_reader
 from wmr_cosim.bus.logwriter import LogWriter
 from wmr_cosim.errors import StorageError
 
@@ -165,7 +165,7 @@ def test_fl_tx_maps_to_is_rx():
 
 
 # -- the writer thread: candump text ----------------------------------------------------------
-@pytest.mark.parametrize("suffix,level", [(".log", None), (".log.gz", 6)])
+@pytest.mark.parametrize("suffix,level", [(".log", None), (".log.gz", GZIP_LEVEL)])
 def test_writer_files_are_candumpwriters_bytes_with_the_same_flush_points(tmp_path, suffix, level):
     F = random_frames(3, 9500)
     cuts = [0, 100, 1000, 1001, 5000, 5100, 9500]  # submissions [cuts[i], cuts[i+1])
@@ -218,7 +218,7 @@ def test_python_cans_reader_gives_the_frames_back(tmp_path, suffix):
 
 def test_submit_copies_and_the_first_time_stamp_carries_over_a_resume(tmp_path):
     F = random_frames(5, 300)
-    ref = reference_file(tmp_path / "ref.log.gz", F, flush_at={120}, level=6)
+    ref = reference_file(tmp_path / "ref.log.gz", F, flush_at={120}, level=GZIP_LEVEL)
     path = tmp_path / "bus.log.gz"
     w = LogWriter(path)
     G = make_frames(300)
