@@ -11,6 +11,8 @@ load of a shared machine hits all of them alike), for 20 s of paper-cooperative 
     over compiled kernels ("python", what a hand-written script does), and that Python loop with
     the FMUs as plants ("fmu": the floor of any Python master stepping these FMUs through
     ctypes, the bus costing nothing);
+  * the compiled step with parallel nodes (`cosim.step.parallel`: a second thread runs the
+    controller steps while the step goes on; it holds a second core);
   * the ratios compiled / monolithic (target of issue 16: <= 1.0) and fmu / njit, fmu / python.
 With --oracle direct (and/or --oracle python-can), also the Python lockstep engine the compiled
 step replaced (`tests/oracles/engine.py`, kept for the tests) with that transport, and its ratio
@@ -43,10 +45,10 @@ from wmr_cosim.cosim.step.lockstep import Cosimulation  # noqa: E402
 SCENARIO = HERE.parent / "scenarios" / "paper-cooperative.toml"
 
 
-def run_compiled(sc, log: str | None) -> float:
+def run_compiled(sc, log: str | None, parallel_nodes: bool = False) -> float:
     """Wall s of the compiled co-simulation's steps after the first (JIT cache, FMU warm-up)."""
     with tempfile.TemporaryDirectory() as d:
-        with Cosimulation(sc, log_path=Path(d) / log if log else None) as sim:
+        with Cosimulation(sc, log_path=Path(d) / log if log else None, parallel_nodes=parallel_nodes) as sim:
             sim.run(until_step=1)
             t0 = time.perf_counter()
             sim.run()
@@ -95,6 +97,7 @@ def main() -> None:
     h = sc.robots[0].plant.h_max
     log = args.log or None
     runs = {"compiled step": lambda: run_compiled(sc, log),
+            "parallel nodes": lambda: run_compiled(sc, log, True),
             "monolithic njit": lambda: monolithic.run(sc, "njit")[0],
             "monolithic python": lambda: monolithic.run(sc, "python")[0],
             "monolithic fmu": lambda: monolithic.run(sc, "fmu")[0]}
@@ -112,6 +115,8 @@ def main() -> None:
         print(f"  {k:18s} wall {best[k]:7.3f} s  {us[k]:7.1f} us/step  rtf {T / best[k]:7.1f}")
     for m in ("monolithic njit", "monolithic python"):
         print(f"  compiled step / {m}: {best['compiled step'] / best[m]:5.2f}   (target <= 1.0)")
+    print(f"  parallel nodes / monolithic njit: {best['parallel nodes'] / best['monolithic njit']:5.2f}   (the step "
+          "with a second thread for the controller steps: it holds a second core)")
     for m in ("monolithic njit", "monolithic python"):
         print(f"  monolithic fmu / {m}: {best['monolithic fmu'] / best[m]:5.2f}   (a Python master stepping "
               "these FMUs through ctypes, the bus costing nothing)")

@@ -158,6 +158,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.add_argument("--key-file", default=None, metavar="FILE",
                    help="authenticate command and weight frames with the key in FILE (hex, chmod 600; bus/secoc.py)")
+    p.add_argument("--parallel-nodes", action="store_true",
+                   help="run the controller steps on a second thread: the same results, sooner, but the thread "
+                        "holds a second core (fault-free lockstep runs; docs/compiled-step.md)")
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("resume", help="continue a checkpointed run (run --checkpoint-every) in DIR")

@@ -182,6 +182,8 @@ def _run(args: argparse.Namespace, helper) -> int:
             helper.close()  # (no CPU to spare beside real time; its processes write their own recording)
         if args.checkpoint_every is not None:
             raise UserError("--checkpoint-every: not available in real-time mode")
+        if args.parallel_nodes:
+            raise UserError("--parallel-nodes: for lockstep runs (in real time every node is a process of its own)")
         from .hil.realtime import run_realtime
         from .hil.rtsetup import parse_rt_options
         m = run_realtime(sc, Path(args.out), progress=not args.quiet, rt=parse_rt_options(args.rt))
@@ -194,8 +196,13 @@ def _run(args: argparse.Namespace, helper) -> int:
             knowledge = load_knowledge(sc.run.knowledge, expect_grid=sc.controller.rbf, expect_robots=sc.n_robots)
         from .run import run_scenario
 
+        from .step.system import serial_reason
+
+        why = serial_reason(sc) if args.parallel_nodes else None
+        if why and not args.quiet:
+            print(f"--parallel-nodes: this run's nodes answer on one thread: {why}", file=sys.stderr)
         m = run_scenario(sc, Path(args.out), progress=not args.quiet, checkpoint_every=args.checkpoint_every,
-                         knowledge=knowledge, helper=helper)
+                         knowledge=knowledge, helper=helper, parallel_nodes=args.parallel_nodes)
     print(f"{args.out}: {sc.run.name}, {sc.run.duration:g} s")
     print(_summary(m))
     return 1 if m.get("failures") else 0

@@ -151,8 +151,12 @@ def _finish(sim: Cosimulation, sc: Scenario, stage: Path | None, out_dir: Path, 
 
 
 def run_scenario(sc: Scenario, out_dir: str | Path, *, progress: bool = False, fmu_path=None,
-                 knowledge: Knowledge | None = None, checkpoint_every: float | None = None, helper=None) -> dict:
+                 knowledge: Knowledge | None = None, checkpoint_every: float | None = None, helper=None,
+                 parallel_nodes: bool = False) -> dict:
     """Run `sc` (lockstep) and write its run directory; returns the metrics.
+
+    `parallel_nodes`: the controller steps on a second thread (cosim.step.parallel; the same
+    results, a second core held while the run goes on).
 
     `checkpoint_every` (simulated seconds): save the state in DIR/checkpoint/ that often, so
     that `resume_run(DIR)` can continue after a crash or kill. `helper`: a
@@ -176,7 +180,7 @@ def run_scenario(sc: Scenario, out_dir: str | Path, *, progress: bool = False, f
         if checkpoint_every is not None:
             try:
                 return _run_checkpointed(sc, real, checkpoint_every, progress=progress, fmu_path=fmu_path,
-                                         knowledge=knowledge, helper=helper)
+                                         knowledge=knowledge, helper=helper, parallel_nodes=parallel_nodes)
             except OSError as exc:
                 if exc.errno in STORAGE_ERRNOS:
                     raise storage_error(exc, out_dir, checkpoint=True) from None
@@ -184,7 +188,8 @@ def run_scenario(sc: Scenario, out_dir: str | Path, *, progress: bool = False, f
         stage = stage_dir(real)
         try:
             log = stage / sc.bus.log if sc.bus.log else None
-            with Cosimulation(sc, fmu_path=fmu_path, knowledge=knowledge, log_path=log, progress=progress) as sim:
+            with Cosimulation(sc, fmu_path=fmu_path, knowledge=knowledge, log_path=log, progress=progress,
+                              parallel_nodes=parallel_nodes) as sim:
                 sim.run()
                 metrics = _finish(sim, sc, stage, real, helper=helper)
         except OSError as exc:
@@ -199,7 +204,7 @@ def run_scenario(sc: Scenario, out_dir: str | Path, *, progress: bool = False, f
 
 
 def _run_checkpointed(sc: Scenario, real: Path, every_s: float, *, progress: bool, fmu_path, knowledge,
-                      helper=None) -> dict:
+                      helper=None, parallel_nodes: bool = False) -> dict:
     every = period_steps(every_s, sc.run.dt)
     real.mkdir(exist_ok=True)
     ck = checkpoint_dir(real)
@@ -213,7 +218,8 @@ def _run_checkpointed(sc: Scenario, real: Path, every_s: float, *, progress: boo
         log = ck / sc.bus.log if sc.bus.log else None
         cp = Checkpointer(ck, every, sc.sha256(), sc.bus.log or None, str(sc.source) if sc.source is not None else None,
                           results=base["run_id"] if base else None)
-        with Cosimulation(sc, fmu_path=fmu_path, knowledge=knowledge, log_path=log, progress=progress) as sim:
+        with Cosimulation(sc, fmu_path=fmu_path, knowledge=knowledge, log_path=log, progress=progress,
+                          parallel_nodes=parallel_nodes) as sim:
             sim.run(checkpoint=cp)
             return _finish(sim, sc, None, real, carry=ck, helper=helper)
     finally:

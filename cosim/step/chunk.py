@@ -58,19 +58,22 @@ from .bridge import FL_OFFLINE, bridge_accept, bridge_begin, bridge_settle, brid
 from .faults import F_OFF_CHANGED, SIDE_CONTROLLER, SIDE_PLANT, fault_begin_step, fault_deliver, fault_end_step, \
     fault_send, fault_totals
 from .netfmu import nf_deliver, nf_step_start, nf_timer
-from .node import node_handle
-from .nodestate import (I_DONE_STEP, I_TMR_DELAY, I_TMR_PENDING, I_TMR_STEP, I_WRECV_N, I_WSENT_N, N_DROPS, N_HOLDS,
-                        N_TIMEOUT_STEPS)
+from .node import node_answer, node_take, sends_heartbeat, sends_weights
+from .nodestate import (I_CMD_ID, I_DONE_STEP, I_HB_ID, I_TMR_DELAY, I_TMR_PENDING, I_TMR_STEP, I_WRECV_N, I_WSENT_N,
+                        N_DROPS, N_HOLDS, N_TIMEOUT_STEPS)
+from .parallel import (C_DONE, C_K, C_POSTED, C_R, C_TAKEN, FR_BQ, FR_DLEN, FR_FID, FR_FLAGS, FR_LOG, FR_POOL,
+                       P_BUSY, P_ERR, P_NFR, P_ON, atomic_claim, atomic_load, atomic_store, cpu_relax,
+                       worker_answer)
 from .sampler import S_EXCH_N, S_OBS_MARK, S_RECORD_EVERY, sample_step, track_currents, track_voltages
 
 __all__ = ["Lock", "run_chunk", "STOP_DONE", "STOP_ROOM", "STOP_FMU", "STOP_POOL", "STOP_INJECT", "STOP_RANGE",
            "N_XIV", "X_R", "X_NODES", "X_STEP_NS", "X_SYNC_ID", "X_NETWORK", "X_PER_STEP", "X_CODE", "X_NOW",
            "X_FILTERED", "X_K", "X_WLOG_ROOM", "X_OFFLINE_MASK", "X_FAULTS", "X_INJECT_K", "X_PHASE",
-           "X_REPLACED", "STOP_NETFMU"]
+           "X_REPLACED", "STOP_NETFMU", "STOP_PARALLEL"]
 
 _JIT = dict(cache=True, nogil=True, _nrt=False)
 _INLINE = dict(_JIT, inline="always")
-STOP_DONE, STOP_ROOM, STOP_FMU, STOP_POOL, STOP_INJECT, STOP_RANGE, STOP_NETFMU = range(7)
+STOP_DONE, STOP_ROOM, STOP_FMU, STOP_POOL, STOP_INJECT, STOP_RANGE, STOP_NETFMU, STOP_PARALLEL = range(8)
 # Lock.iv
 (X_R, X_NODES, X_STEP_NS, X_SYNC_ID, X_NETWORK, X_PER_STEP, X_CODE, X_NOW, X_FILTERED, X_K, X_WLOG_ROOM,
  X_OFFLINE_MASK, X_FAULTS, X_INJECT_K, X_PHASE, X_POOL_ROOM, X_REPLACED) = range(17)
@@ -110,6 +113,7 @@ class Lock(NamedTuple):
     ftot: np.ndarray  # float64[n] the fault counters (FAULT_SERIES) for the sampler
     itot: np.ndarray  # int64[8] scratch of fault_totals
     NF: tuple  # cosim.step.netfmu.NetFmus: the Network FMUs (none: NF.cfg[0] == 0)
+    PN: tuple  # cosim.step.parallel.ParNodes: the worker thread's task and scratch (off: PN.iv[P_ON] == 0)
 
 
 @njit(**_INLINE)
@@ -177,6 +181,123 @@ def _faults_begin(iv, B, BE, F, S, Q, k):
         _apply_offline(F, B, iv, iv[X_R], iv[X_NODES])
 
 
+# ------------------------------------------------------------------ parallel nodes (cosim.step.parallel)
+
+@njit(**_INLINE)
+def _row(dst, src, r):
+    a = dst[r]
+    b = src[r]
+    for i in range(a.shape[0]):
+        a[i] = b[i]
+
+
+@njit(**_JIT)
+def _rows(fv, beta, xi_prev, varrho, tel, gbuf, ref, fv2, beta2, xi_prev2, varrho2, tel2, gbuf2, ref2, r):
+    _row(fv2, fv, r)
+    _row(beta2, beta, r)
+    _row(xi_prev2, xi_prev, r)
+    _row(varrho2, varrho, r)
+    _row(tel2, tel, r)
+    _row(gbuf2, gbuf, r)
+    _row(ref2, ref, r)
+
+
+@njit(**_INLINE)
+def _par_rows(Nd, Ct, Nd2, Ct2, r):
+    """Robot r's rows from (Nd, Ct) into (Nd2, Ct2): parallel.PRIVATE_ROWS, in and back (a call
+    that takes only those arrays: the calls of the parallel step pass as few arguments as they can)."""
+    _rows(Nd.fv, Ct.beta, Ct.xi_prev, Ct.varrho, Ct.tel, Ct.gbuf, Ct.ref, Nd2.fv, Ct2.beta, Ct2.xi_prev,
+          Ct2.varrho, Ct2.tel, Ct2.gbuf, Ct2.ref, r)
+
+
+@njit(**_JIT)  # (a call, once a step: inlined, it made the serial step's code slower by 10 %)
+def _par_post(ctl, piv, fr, lens, out_n, S, iv, niv, flags, r, k, now, zeros):
+    """Node r's answer of step k to the worker (its rows are in the worker's arrays); its command
+    (and heartbeat) queued without data."""
+    out_n[0] = 0  # (the worker's OUT)
+    ctl[C_R] = r
+    ctl[C_K] = k
+    atomic_store(ctl, C_POSTED, ctl[C_POSTED] + 1)
+    piv[P_BUSY] = r
+    n = 2 if sends_heartbeat(niv, r, k) else 1
+    piv[P_NFR] = n
+    for j in range(n):
+        fr[j, FR_FID] = niv[r, I_CMD_ID] if j == 0 else niv[r, I_HB_ID]
+        fr[j, FR_FLAGS] = flags
+        fr[j, FR_DLEN] = lens[r, j]
+        fr[j, FR_LOG] = -1
+        fr[j, FR_BQ] = -1
+        fr[j, FR_POOL] = sched_enqueue(S, fr[j, FR_FID], flags, fr[j, FR_DLEN], zeros, r, now)  # (data: at the join)
+        if fr[j, FR_POOL] < 0:
+            iv[X_CODE] = -2
+
+
+@njit(**_INLINE)
+def _fill(dst, i, src, n):
+    if i >= 0:
+        row = dst[i]
+        for b in range(n):
+            row[b] = src[b]
+
+
+@njit(**_JIT)
+def _par_wait(ctl, piv, fr, OUT, bq_data, pool_data, log_data):
+    """The join: wait for the worker (`_join` has taken the task back if it had not started),
+    check that it sent the frames queued for it, fill in their data wherever they are (the pool,
+    the log, the held plant-side frames)."""
+    want = ctl[C_POSTED]
+    while atomic_load(ctl, C_DONE) < want:
+        cpu_relax()
+    r = piv[P_BUSY]
+    piv[P_BUSY] = -1
+    n = piv[P_NFR]
+    ok = OUT.n[0] == n
+    for j in range(n):
+        if not ok or OUT.fid[j] != fr[j, FR_FID] or OUT.dlen[j] != fr[j, FR_DLEN] or OUT.flags[j] != fr[j, FR_FLAGS]:
+            ok = False
+            break
+        src = OUT.data[j]
+        _fill(pool_data, fr[j, FR_POOL], src, OUT.dlen[j])
+        _fill(log_data, fr[j, FR_LOG], src, OUT.dlen[j])
+        _fill(bq_data, fr[j, FR_BQ], src, OUT.dlen[j])
+    if not ok and piv[P_ERR] == 0:
+        piv[P_ERR] = r + 1
+    return r
+
+
+@njit(**_JIT)
+def _bq_flush(B, L, BE, BQ):
+    """The plant side's frames held while a frame without data was out, in delivery order."""
+    for i in range(BQ.n[0]):
+        bridge_accept(B, L, BE, BQ.fid[i], BQ.flags[i], BQ.dlen[i], BQ.data[i])
+    frames_clear(BQ)
+
+
+@njit(**_INLINE)
+def _join(PN, S, log, B, L, BE, Nd, Ct, WS, KW):
+    if PN.iv[P_BUSY] >= 0:
+        ctl = PN.ctl
+        want = ctl[C_POSTED]
+        if atomic_claim(ctl, C_TAKEN, want - 1, want):  # not started (a preempted worker): answered here
+            worker_answer(PN, WS, KW, L)
+            atomic_store(ctl, C_DONE, want)
+        r = _par_wait(ctl, PN.iv, PN.fr, PN.OUT, PN.BQ.data, S.data, log.data)
+        _par_rows(PN.Nd, PN.Ct, Nd, Ct, r)
+    if PN.BQ.n[0] > 0:
+        _bq_flush(B, L, BE, PN.BQ)
+
+
+@njit(**_INLINE)
+def _par_frame(PN, idx):
+    """j if pool entry idx is frame j of the answer out (no data yet), else -1."""
+    if PN.iv[P_BUSY] < 0:
+        return -1
+    for j in range(PN.iv[P_NFR]):
+        if PN.fr[j, FR_POOL] == idx:
+            return j
+    return -1
+
+
 @njit(**_INLINE)
 def lock_step(X, k):
     """One communication step after its first phase (module docstring): STOP_DONE, or STOP_RANGE /
@@ -192,6 +313,8 @@ def lock_step(X, k):
     n_nodes = iv[X_NODES]
     NF = X.NF
     n_fmus = NF.cfg[0]
+    PN = X.PN
+    par = PN.iv[P_ON] != 0  # (set only without faults and Network FMUs)
     if n_fmus > 0:  # the Network FMUs advanced to t_k (their initial Event Mode at k = 0), before SYNC(k)
         c = nf_step_start(NF, S, t_ns)
         _drain_out(S, F, Q, faults, iv, NF.OUT)
@@ -220,8 +343,6 @@ def lock_step(X, k):
     log = X.log
     while True:
         e = sched_next(S, ev)
-        if e == EV_END:
-            break
         timer_step = -1
         targets = np.int64(0)
         to_bridge = False
@@ -233,6 +354,11 @@ def lock_step(X, k):
         data = buf
         keep = 1
         tmask = np.int64(0)
+        unknown = False
+        filtered = False
+        pj = -1
+        now = ev[2]
+        wire = ev[1]
         if e == EV_DELIVERY:
             idx = ev[0]
             wire = ev[1]
@@ -250,7 +376,6 @@ def lock_step(X, k):
                 if keep == 2:
                     data = F.flip
             if keep:
-                frames_append(log, fid, fl, dlen, data, origin, wire, now)
                 if iv[X_NETWORK] and fid == iv[X_SYNC_ID] and X.wire_robot[wire] >= 0:
                     r = X.wire_robot[wire]  # a local bus's SYNC: its one controller
                     if not (iv[X_OFFLINE_MASK] >> r) & 1:
@@ -261,16 +386,15 @@ def lock_step(X, k):
                     if mask == 0:
                         m = L.id_msg[fid] if 0 <= fid < 2048 else -1
                         if m < 0:
-                            if n_nodes > 0:
-                                Nd.rej[0, 0] += 1  # unknown_id, in the first node's catalog (the port's)
+                            unknown = n_nodes > 0  # unknown_id, in the first node's catalog (the port's)
                         elif L.msg[m, M_KIND] == K_WEIGHT and not X.known[fid]:
-                            iv[X_FILTERED] += 1  # weight frames of robots no node listens to
+                            filtered = True  # weight frames of robots no node listens to
                     elif origin >= 0:
                         targets = mask & ~(np.int64(1) << origin)
                     else:
                         targets = mask
                     to_bridge = origin != -1
-        else:  # a timer: the sensor deadline of the nodes in its mask that have not answered
+        elif e != EV_END:  # a timer: the sensor deadline of the nodes in its mask that have not answered
             now = ev[2]
             timer_step = ev[1]
             mask = ev[0]
@@ -278,11 +402,38 @@ def lock_step(X, k):
             for r in range(n_nodes):
                 if (mask >> r) & 1 and Nd.iv[r, I_DONE_STEP] < timer_step:
                     targets |= np.int64(1) << r
+        if par and PN.iv[P_BUSY] >= 0:  # an answer is out on the worker (cosim.step.parallel): the join?
+            b = PN.iv[P_BUSY]
+            pj = _par_frame(PN, idx) if idx >= 0 and keep else -1
+            if e == EV_END or (targets >> b) & 1 or (pj >= 0 and targets != 0) or (unknown and b == 0):
+                # the end of the bus time, node b takes this event, a node reads this frame of b's
+                # answer, or node 0's reject counts change (b's heartbeat reads them)
+                _join(PN, S, log, B, L, BE, Nd, Ct, WS, KW)
+                pj = -1
+        if e == EV_END:
+            break
+        if keep and idx >= 0:
+            li = frames_append(log, fid, fl, dlen, data, origin, wire, now)
+            if pj >= 0:  # a frame of the answer out, delivered before its data: they go into its record at the join
+                PN.fr[pj, FR_LOG] = li
+                PN.fr[pj, FR_POOL] = -1
+            if unknown:
+                Nd.rej[0, 0] += 1
+            if filtered:
+                iv[X_FILTERED] += 1
         iv[X_NOW] = now
         for r in range(n_nodes):
             if not (targets >> r) & 1:
                 continue
-            node_handle(Nd, Ct, WS, WR, KW, KC, OUT, L, r, timer_step, fid, fl, dlen, data)
+            ka, zero = node_take(Nd, Ct, WR, KW, KC, L, r, timer_step, fid, fl, dlen, data)
+            if ka < 0:
+                pass
+            elif (par and PN.iv[P_BUSY] < 0 and not zero and PN.lens[r, 0] > 0
+                  and not sends_weights(Nd.iv, r, ka)):
+                _par_rows(Nd, Ct, PN.Nd, PN.Ct, r)
+                _par_post(PN.ctl, PN.iv, PN.fr, PN.lens, PN.OUT.n, S, iv, Nd.iv, flags, np.int64(r), ka, now, buf)
+            else:
+                node_answer(Nd, Ct, WS, KW, KC, OUT, L, r, ka, zero)
             for i in range(OUT.n[0]):  # what the node sent, at this bus time, in its order
                 _enqueue(S, F, Q, faults, iv, r, OUT.fid[i], OUT.flags[i], OUT.dlen[i], OUT.data[i], now)
             frames_clear(OUT)
@@ -299,9 +450,19 @@ def lock_step(X, k):
                 iv[X_CODE] = c
                 return STOP_NETFMU
         if to_bridge:
-            bridge_accept(B, L, BE, fid, fl, dlen, data)
+            if par and (PN.iv[P_BUSY] >= 0 or PN.BQ.n[0] > 0):  # held in order while a frame has no data
+                bi = frames_append(PN.BQ, fid, fl, dlen, data, origin, 0, now)
+                if bi < 0:
+                    iv[X_CODE] = -2
+                elif pj >= 0:
+                    PN.fr[pj, FR_BQ] = bi
+            else:
+                bridge_accept(B, L, BE, fid, fl, dlen, data)
         if idx >= 0:
             sched_release(S, idx)
+    if par and PN.iv[P_ERR]:  # (the answer out was joined at EV_END)
+        iv[X_CODE] = PN.iv[P_ERR] - 1
+        return STOP_PARALLEL
     sched_end_step(S)
     if faults:
         frames_clear(Q)

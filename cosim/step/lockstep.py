@@ -26,8 +26,9 @@ from ..faults import ORIGIN_INJECT
 from ..feasibility import check_feasible
 from ..records.metrics import node_rejects
 from ..scenario import Scenario
-from .chunk import (STOP_DONE, STOP_FMU, STOP_INJECT, STOP_NETFMU, STOP_POOL, STOP_RANGE, STOP_ROOM, X_CODE, X_FILTERED,
-                    run_chunk)
+from .chunk import (STOP_DONE, STOP_FMU, STOP_INJECT, STOP_NETFMU, STOP_PARALLEL, STOP_POOL, STOP_RANGE, STOP_ROOM,
+                    X_CODE, X_FILTERED, run_chunk)
+from .parallel import NodeWorker
 from .sampler import S_EXCH_N, S_N, S_NSNAP
 from .system import LockstepSystem
 
@@ -46,7 +47,8 @@ class Cosimulation:
     def __init__(self, scenario: Scenario, *, fmu_path: str | Path | None = None,
                  knowledge: Knowledge | None = None, log_path: str | Path | None = None,
                  progress: bool = False, backend: str = "numba", log_append: bool = False,
-                 transport: str = "direct", chunk_steps: int = 500, log_epoch: int = LOG_EPOCH):
+                 transport: str = "direct", chunk_steps: int = 500, log_epoch: int = LOG_EPOCH,
+                 parallel_nodes: bool = False):
         if backend != "numba":
             raise ValueError("the compiled co-simulation runs the numba controller kernel (backend='numba')")
         if transport != "direct":
@@ -54,7 +56,8 @@ class Cosimulation:
         check_feasible(scenario)  # before anything is built: bus load, step cycle, memory
         self.sc = scenario
         self.system = LockstepSystem(scenario, fmu_path=fmu_path, knowledge=knowledge, log_path=log_path,
-                                     log_append=log_append, chunk_steps=chunk_steps, log_epoch=log_epoch)
+                                     log_append=log_append, chunk_steps=chunk_steps, log_epoch=log_epoch,
+                                     parallel_nodes=parallel_nodes)
         self.progress = progress
         self.dt = scenario.run.dt
         self.n_steps = scenario.run.n_steps
@@ -66,7 +69,8 @@ class Cosimulation:
     def _chunk(self, k1: int) -> None:
         s = self.system
         while self.k < k1:
-            status, k = run_chunk(s.X, self.k, min(k1, self.k + self.chunk_steps))
+            with NodeWorker(s.X):  # (parallel nodes: the worker thread of this chunk; else nothing)
+                status, k = run_chunk(s.X, self.k, min(k1, self.k + self.chunk_steps))
             self.k = int(k)
             s.drain_log()
             if s.netfmus:
@@ -92,6 +96,10 @@ class Cosimulation:
                 raise PlantFMUError(p.name, call, int(s.X.fstatus[r]), msgs)
             if status == STOP_NETFMU:
                 raise s.netfmus.error(int(s.X.iv[X_CODE]), self.sc)
+            if status == STOP_PARALLEL:  # (never expected: frame_lengths decides which nodes run in parallel)
+                r = int(s.X.iv[X_CODE])
+                raise RuntimeError(f"parallel nodes: {self.sc.robots[r].name}'s controller sent other frames than "
+                                   "were queued for it; run without parallel nodes")
             if status == STOP_POOL:
                 raise RuntimeError("the bus model's frame pool overflowed (more frames queued than it holds)")
         store_times(s.plants, s.X.ft)

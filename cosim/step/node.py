@@ -72,7 +72,7 @@ from .nodestate import (REJ_BAD_MAC, NEVER, NB_ROBOT, NB_PRESENT, NB_SEEN, NB_DR
                         EV_WEIGHTS_NOT_SENT, EV_REJOIN, EV_DROP)
 from .reentry import retime_search
 
-__all__ = ["node_handle"]
+__all__ = ["node_handle", "node_take", "node_answer", "sends_weights", "sends_heartbeat"]
 
 _JIT = dict(cache=True, nogil=True, _nrt=False)
 _INLINE = dict(_JIT, inline="always")
@@ -325,13 +325,24 @@ def _control(Nd, Ct, WS, r, k):
 
 
 @njit(**_INLINE)
+def sends_weights(iv, r, k):
+    """Node r sends its weights at step k (every `period` steps, staggered by robot)."""
+    return iv[r, I_HAS_SENDER] != 0 and iv[r, I_PERIOD] > 0 and k % iv[r, I_PERIOD] == iv[r, I_OFFSET]
+
+
+@njit(**_INLINE)
+def sends_heartbeat(iv, r, k):
+    hb = iv[r, I_HB_PERIOD]
+    return hb > 0 and k % hb == iv[r, I_OFFSET] % hb
+
+
+@njit(**_INLINE)
 def _act(Nd, Ct, WS, KW, KC, OUT, L, r, k, uR, uL):
     """Send the command of step k and do the step's periodic work (weights, heartbeat, timeouts)."""
     iv = Nd.iv
     fv = Nd.fv
     fv[r, F_UR] = uR
     fv[r, F_UL] = uL
-    iv[r, I_DONE_STEP] = k
     buf = Nd.sb
     flags = L.scal[10]
     rob = iv[r, I_INDEX]  # the robot (row r of the arrays is this process's r-th node)
@@ -351,7 +362,7 @@ def _act(Nd, Ct, WS, KW, KC, OUT, L, r, k, uR, uL):
         iv[r, I_ACC_COUNT] += 1
     if k >= iv[r, I_NBR_CHECK]:
         _check_neighbours(Nd, Ct, r, k)
-    if iv[r, I_HAS_SENDER] and iv[r, I_PERIOD] > 0 and k % iv[r, I_PERIOD] == iv[r, I_OFFSET]:
+    if sends_weights(iv, r, k):
         n0 = OUT.n[0]
         cfg, S = _sender(WS, r)
         status = sender_encode(S, cfg, Ct.W[r], OUT, 0, KW)
@@ -384,8 +395,7 @@ def _act(Nd, Ct, WS, KW, KC, OUT, L, r, k, uR, uL):
                     iv[r, I_WSENT_N] = j + 1
                 else:
                     iv[r, N_WLOG_DROPPED] += 1
-    hb = iv[r, I_HB_PERIOD]
-    if hb > 0 and k % hb == iv[r, I_OFFSET] % hb:
+    if sends_heartbeat(iv, r, k):
         rej = 0
         for i in range(Nd.rej.shape[1]):
             rej += Nd.rej[r, i]
@@ -414,16 +424,39 @@ def _weights_in(Nd, Ct, WR, KW, r, p, dlen, data):
 
 # ------------------------------------------------------------------------------------- the entry
 
-@njit(**_INLINE)  # one call site in the lockstep step (and Python's for real time)
+@njit(**_INLINE)  # (Python's entry for real time)
 def node_handle(Nd, Ct, WS, WR, KW, KC, OUT, L, r, timer_step, fid, flags, dlen, data):
     """Node r takes one frame (timer_step < 0) or the sensor deadline of step `timer_step`."""
+    k, zero = node_take(Nd, Ct, WR, KW, KC, L, r, timer_step, fid, flags, dlen, data)
+    if k >= 0:
+        node_answer(Nd, Ct, WS, KW, KC, OUT, L, r, k, zero)
+
+
+@njit(**_INLINE)
+def node_answer(Nd, Ct, WS, KW, KC, OUT, L, r, k, zero):
+    """Node r answers step k (`node_take`): its controller step (0 V if `zero`: no measurement),
+    its command and the step's periodic work. Reads and writes only row r of the node arrays and
+    Nd's scratch (si, sf, sb), Ct.ref2 and KC's context: a second thread with its own scratch can
+    run it for one node while the step goes on (cosim.step.parallel)."""
+    uR = 0.0
+    uL = 0.0
+    if not zero:
+        uR, uL = _control(Nd, Ct, WS, r, k)
+    _act(Nd, Ct, WS, KW, KC, OUT, L, r, k, uR, uL)
+
+
+@njit(**_INLINE)  # one call site in the lockstep step
+def node_take(Nd, Ct, WR, KW, KC, L, r, timer_step, fid, flags, dlen, data):
+    """Node r takes one frame (timer_step < 0) or the sensor deadline of step `timer_step`: the
+    step it answers now (its `done` step from here on) and whether without a measurement (0 V),
+    or (-1, False)."""
     iv = Nd.iv
     k = -1  # the step the node answers now (-1: none)
     zero = False  # answer it with 0 V without a controller step (no measurement)
     if timer_step >= 0:
         s = timer_step
         if iv[r, I_DONE_STEP] >= s or iv[r, I_SYNC_STEP] != s:
-            return  # answered already, or a newer SYNC superseded it
+            return -1, False  # answered already, or a newer SYNC superseded it
         age = s - iv[r, I_MEAS_STEP]
         if iv[r, I_MEAS_STEP] >= 0 and age <= iv[r, I_HOLD]:
             iv[r, N_HOLDS] += 1
@@ -438,10 +471,10 @@ def node_handle(Nd, Ct, WS, WR, KW, KC, OUT, L, r, timer_step, fid, flags, dlen,
         code = decode(L, fid, flags, dlen, data, Nd.si, Nd.sf)
         if code != 0:
             Nd.rej[r, code - 1] += 1
-            return
+            return -1, False
         if iv[r, I_AUTH] and not frame_mac_ok(KC, fid, data, PDU_SYNC, dlen, iv[r, I_MAC_BYTES], Nd.sb):
             Nd.rej[r, REJ_BAD_MAC] += 1  # forged: dropped before it counts for anything
-            return
+            return -1, False
         s = Nd.si[0]
         iv[r, I_SYNC_STEP] = s
         if s > iv[r, I_DONE_STEP]:
@@ -455,17 +488,17 @@ def node_handle(Nd, Ct, WS, WR, KW, KC, OUT, L, r, timer_step, fid, flags, dlen,
         code = decode(L, fid, flags, dlen, data, Nd.si, Nd.sf)
         if code != 0:
             Nd.rej[r, code - 1] += 1
-            return
+            return -1, False
         if iv[r, I_AUTH] and not frame_mac_ok(KC, fid, data, PDU_SENSOR, dlen, iv[r, I_MAC_BYTES], Nd.sb):
             Nd.rej[r, REJ_BAD_MAC] += 1  # forged: the genuine frame of its step is still taken
-            return
+            return -1, False
         s = Nd.si[SENS_STEP]
         if s <= iv[r, I_MEAS_STEP]:
             iv[r, N_STALE_SENS] += 1
-            return
+            return -1, False
         if s != iv[r, I_SYNC_STEP] and s - iv[r, I_MEAS_STEP] > iv[r, I_WINDOW]:
             iv[r, N_IMPL_SENS] += 1
-            return
+            return -1, False
         fv = Nd.fv
         fv[r, F_X] = Nd.sf[SENS_X]
         fv[r, F_Y] = Nd.sf[SENS_Y]
@@ -482,17 +515,13 @@ def node_handle(Nd, Ct, WS, WR, KW, KC, OUT, L, r, timer_step, fid, flags, dlen,
         if p >= 0:
             if iv[r, I_HAS_RX] and not (flags & _NOT_DATA):  # extended, remote, error frames: not weights
                 _weights_in(Nd, Ct, WR, KW, r, p, dlen, data)
-            return
+            return -1, False
         m = L.id_msg[fid] if 0 <= fid < 2048 else -1
         if m < 0:
             Nd.rej[r, 0] += 1  # unknown_id
         else:
             iv[r, N_IGNORED] += 1
-        return
-    if k < 0:
-        return
-    uR = 0.0
-    uL = 0.0
-    if not zero:
-        uR, uL = _control(Nd, Ct, WS, r, k)
-    _act(Nd, Ct, WS, KW, KC, OUT, L, r, k, uR, uL)
+        return -1, False
+    if k >= 0:
+        iv[r, I_DONE_STEP] = k
+    return k, zero

@@ -36,6 +36,8 @@ from .chunk import (N_XIV, X_FAULTS, X_INJECT_K, X_NETWORK, X_NODES, X_PER_STEP,
                     X_REPLACED, X_STEP_NS, X_SYNC_ID, X_WLOG_ROOM, Lock)
 from .faultview import FaultManipulator, dummy_faults
 from .nodeview import NodeSet
+from .nodestate import F_U_LIMIT
+from .parallel import P_ON, frame_lengths, make_par, par_view
 from .sampler import (N_SIV, PLANT_COLS, S_BUS, S_EXCH_N, S_N, S_NODES, S_NSNAP, S_NWIRES, S_RECORD_EVERY,
                       S_SNAP_EVERY, S_WEIGHT_KIND, SamplerRows)
 
@@ -89,11 +91,22 @@ class _Group:
             w.stop()
 
 
+def serial_reason(sc) -> str | None:
+    """Why a scenario's nodes answer on one thread even with parallel nodes asked for, or None."""
+    if sc.n_robots < 2:
+        return "one robot"
+    if faults_of(sc).injects:
+        return "injected faults (the manipulator reads every frame's data)"
+    if sc.network_fmus:
+        return "Network FMUs (they read every frame's data)"
+    return None
+
+
 class LockstepSystem:
     """Everything one compiled lockstep co-simulation is made of (module docstring)."""
 
     def __init__(self, sc: Scenario, *, fmu_path=None, knowledge=None, log_path=None, log_append: bool = False,
-                 chunk_steps: int = 500, log_epoch: int = LOG_EPOCH):
+                 chunk_steps: int = 500, log_epoch: int = LOG_EPOCH, parallel_nodes: bool = False):
         check_lockstep_url(sc.bus.url)
         self.sc = sc
         self.log_epoch = log_epoch  # the logs' time base: candump stamps are log_epoch + t (bus.logtime)
@@ -130,6 +143,7 @@ class LockstepSystem:
                                                weight_shape=self.nodes[0].ctrl.W.shape)
                 self.bridge.fault_events = self.faults.event_table
             self.chunk_steps = int(chunk_steps)
+            self._build_par(parallel_nodes)
             self.X = self._lock()
             self.X.iv[X_PHASE] = -1
             if self.faults is not None:
@@ -210,6 +224,19 @@ class LockstepSystem:
                               np.zeros((K, window), np.int64), np.zeros(K, np.int64), np.full(32, -1, np.int64),
                               np.zeros((n_ex, 5), np.int64), fault_rec)
 
+    def _build_par(self, wanted: bool) -> None:
+        """Parallel nodes (cosim.step.parallel): only asked for, fault-free, without Network FMUs,
+        with two nodes or more; a node whose command or heartbeat might not encode answers serial."""
+        ns = self.ns
+        Nd, Ct = ns.Nd, ns.Ct
+        self.par = make_par(len(self.nodes), Nd, Ct)
+        self.parallel_nodes = bool(wanted and serial_reason(self.sc) is None)
+        if self.parallel_nodes:
+            lens = self.par["lens"]
+            frame_lengths(self.L, ns.KC, Nd.iv, np.ascontiguousarray(Nd.fv[:, F_U_LIMIT]),
+                          np.int64(self.sc.run.n_steps), lens, np.zeros(128, np.uint8))
+            self.par["iv"][P_ON] = 1
+
     def _open_logs(self, log_path, append: bool) -> None:
         self.log_buf = make_frames(max(16384, 64 * self.per_step))
         self.logger = None
@@ -253,7 +280,7 @@ class LockstepSystem:
                     comp_addresses(self.plants), plant_times(self.plants), vr_in, vr_out,
                     np.zeros(R, np.int32), self.SR, self.log_buf, interest, known, self.wire_robot,
                     np.zeros(64, np.uint8), np.zeros(4, np.int64), np.zeros(len(FAULT_SERIES)), np.zeros(8, np.int64),
-                    self.netfmus.NF)
+                    self.netfmus.NF, par_view(self.par, ns.Nd, ns.Ct, ns.KC))
 
     def relock(self) -> None:
         """Rebuild the chunk's tuple after a view replaced an array (grown logs); the FMU times stay."""
