@@ -357,11 +357,10 @@ def lock_step(X, k):
         unknown = False
         filtered = False
         pj = -1
-        now = ev[2]
-        wire = ev[1]
+        now = ev[2]  # a timer's time (a delivery's is ev[3])
+        wire = ev[1]  # a delivery's wire (a timer's step)
         if e == EV_DELIVERY:
             idx = ev[0]
-            wire = ev[1]
             now = ev[3]
             p = S.pool[idx]
             fid = p[P_FID]
@@ -395,7 +394,6 @@ def lock_step(X, k):
                         targets = mask
                     to_bridge = origin != -1
         elif e != EV_END:  # a timer: the sensor deadline of the nodes in its mask that have not answered
-            now = ev[2]
             timer_step = ev[1]
             mask = ev[0]
             tmask = mask

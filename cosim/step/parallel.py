@@ -50,7 +50,7 @@ from .nodestate import I_AUTH, I_CMD_ID, I_HB_ID, I_INDEX, I_MAC_BYTES
 __all__ = ["ParNodes", "make_par", "par_view", "frame_lengths", "worker_loop", "worker_answer", "NodeWorker",
            "atomic_load", "atomic_store", "atomic_claim", "cpu_relax", "C_POSTED", "C_R", "C_K", "C_QUIT", "C_DONE",
            "C_TAKEN", "P_ON", "P_BUSY", "P_NFR", "P_ERR",
-           "P_STEP", "FR_FID", "FR_FLAGS", "FR_DLEN", "FR_POOL", "FR_LOG", "FR_BQ"]
+           "FR_FID", "FR_FLAGS", "FR_DLEN", "FR_POOL", "FR_LOG", "FR_BQ"]
 
 _JIT = dict(cache=True, nogil=True, _nrt=False)
 # ParNodes.ctl: the two threads' words, a cache line each: the step's thread writes the first
@@ -61,7 +61,7 @@ C_POSTED, C_R, C_K, C_QUIT = 0, 1, 2, 3
 C_DONE = 8
 C_TAKEN = 16
 # ParNodes.iv (the step's thread only)
-P_ON, P_BUSY, P_NFR, P_ERR, P_STEP = range(5)
+P_ON, P_BUSY, P_NFR, P_ERR = range(4)
 # ParNodes.fr: the frames the worker's answer will send, queued without data
 FR_FID, FR_FLAGS, FR_DLEN, FR_POOL, FR_LOG, FR_BQ = range(6)
 
@@ -128,7 +128,7 @@ def sched_yield(typingctx):
 
 class ParNodes(NamedTuple):
     ctl: np.ndarray  # int64[24]: C_* (posted task count, its node and step, quit; done count; claimed count)
-    iv: np.ndarray  # int64[8]: P_* (on, the node whose answer is out or -1, its frames, error, step)
+    iv: np.ndarray  # int64[8]: P_* (on, the node whose answer is out or -1, its frames, error)
     fr: np.ndarray  # int64[4, 6]: FR_* of each frame the answer out will send
     lens: np.ndarray  # int64[R, 2]: node r's command and heartbeat frame lengths (0: answers serial)
     Nd: tuple  # the worker's Nodes: the shared arrays, its own scratch
@@ -154,10 +154,13 @@ def _own(a: np.ndarray) -> np.ndarray:
     return raw[o:o + a.nbytes].view(a.dtype).reshape(a.shape)
 
 
-def make_par(R: int, Nd, Ct) -> dict:
-    """The arrays a ParNodes keeps across chunks (par_view puts them over the current node arrays)."""
+def make_par(R: int, Nd, Ct, per_step: int) -> dict:
+    """The arrays a ParNodes keeps across chunks (par_view puts them over the current node arrays).
+    The held plant-side frames are at most one step's deliveries (`per_step`): every step joins at
+    its end, and every join hands them to the bridge."""
     P = {"ctl": _own(np.zeros(24, np.int64)), "iv": np.zeros(8, np.int64), "fr": np.full((4, 6), -1, np.int64),
-         "lens": np.zeros((max(1, R), 2), np.int64), "OUT": make_frames(8), "BQ": make_frames(64)}
+         "lens": np.zeros((max(1, R), 2), np.int64), "OUT": make_frames(8),
+         "BQ": make_frames(max(64, int(per_step)))}
     for part, X in (("Nd", Nd), ("Ct", Ct)):
         for f in SCRATCH[part] + PRIVATE_ROWS[part]:
             P[f] = _own(getattr(X, f))

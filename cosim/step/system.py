@@ -229,7 +229,7 @@ class LockstepSystem:
         with two nodes or more; a node whose command or heartbeat might not encode answers serial."""
         ns = self.ns
         Nd, Ct = ns.Nd, ns.Ct
-        self.par = make_par(len(self.nodes), Nd, Ct)
+        self.par = make_par(len(self.nodes), Nd, Ct, self.per_step)
         self.parallel_nodes = bool(wanted and serial_reason(self.sc) is None)
         if self.parallel_nodes:
             lens = self.par["lens"]
