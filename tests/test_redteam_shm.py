@@ -460,6 +460,7 @@ def test_sigkill_of_run_realtime_leaves_nothing_that_lasts(tmp_path):
         target = os.readlink(link)
         assert target.startswith(f"/proc/{proc.pid}/fd/")
         assert os.readlink(target).startswith("/memfd:wmr-can-")  # the ring is the plant process's memfd
+        assert len(_controllers_of(tmp_path)) == 3  # the scenario's three, found by their stage
         proc.kill()
         proc.wait(10)
     finally:
@@ -467,9 +468,9 @@ def test_sigkill_of_run_realtime_leaves_nothing_that_lasts(tmp_path):
             proc.kill()
             proc.wait()
     deadline = time.monotonic() + 20
-    while time.monotonic() < deadline and _controllers_of(sc):
+    while time.monotonic() < deadline and _controllers_of(tmp_path):
         time.sleep(0.1)
-    assert _controllers_of(sc) == []  # they saw the host go and ended
+    assert _controllers_of(tmp_path) == []  # they saw the host go and ended
     assert os.path.islink(link) and not os.path.exists(link)  # only a name, no memory
     assert not list(tmpdir.glob("wmr-rt-*"))
     stages = list(tmp_path.glob(".run.partial-*"))
@@ -484,7 +485,9 @@ def test_sigkill_of_run_realtime_leaves_nothing_that_lasts(tmp_path):
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".run")]  # no lock, stage or old run left
 
 
-def _controllers_of(scenario_file: Path) -> list[str]:
+def _controllers_of(run_parent: Path) -> list[str]:
+    """The live controller processes of runs into `run_parent`: their scenario and files are in
+    the run's stage there (`run --realtime` hands them `STAGE/scenario.resolved.toml`)."""
     out = []
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
@@ -493,7 +496,7 @@ def _controllers_of(scenario_file: Path) -> list[str]:
             cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
         except OSError:
             continue
-        if " controller " in cmd and str(scenario_file) in cmd:
+        if " controller " in cmd and f" {run_parent}/" in cmd:
             out.append(cmd)
     return out
 

@@ -612,6 +612,35 @@ def test_a_stage_left_by_sigkill_goes_with_the_next_run_but_not_under_a_live_loc
     assert not stage.exists() and _siblings(out) == [] and rd.read_manifest(out) is not None
 
 
+def test_a_stale_stage_that_will_not_go_is_a_warning_and_the_next_lock_removes_it(tmp_path, capsys, monkeypatch):
+    """A killed real-time run's controllers may still be writing into its stage's scratch when
+    the next run into DIR takes the lock: the removal fails (ENOTEMPTY); that run goes on with
+    one warning naming the stage, and the lock after it removes the stage."""
+    out = tmp_path / "run"
+    stage = rd.stage_dir(out)
+    (stage / rd.SCRATCH).mkdir()
+    (stage / rd.SCRATCH / "controller1.json").write_text("{}")
+    real_rmtree = shutil.rmtree
+
+    def busy(path, *a, **k):
+        raise OSError(errno.ENOTEMPTY, os.strerror(errno.ENOTEMPTY), str(path))
+
+    monkeypatch.setattr(staging.shutil, "rmtree", busy)
+    with rd.run_lock(out) as real:
+        assert real == out.resolve()
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("wmr-cosim: warning: "), err
+    warning = lines[0]
+    assert stage.name in warning and "not fully removed" in warning and "Directory not empty" in warning
+    assert (stage / rd.SCRATCH / "controller1.json").exists()
+    monkeypatch.setattr(staging.shutil, "rmtree", real_rmtree)
+    with rd.run_lock(out):
+        pass
+    assert not stage.exists() and _siblings(out) == []
+    assert capsys.readouterr().err == ""
+
+
 # ------------------------------------------------------------------------------------------
 # a run inside a run, and what a finished run must hold to be reused
 

@@ -343,4 +343,7 @@ def recover(real: Path) -> None:
             os.rename(pick, real)
             fsync_dir(real.parent)
     for d in stages + olds:
-        discard_old(d, real if os.path.isdir(real) else None)
+        try:
+            discard_old(d, real if os.path.isdir(real) else None)
+        except OSError as exc:  # e.g. a killed run's controller still writing its files into the stage
+            _warn(f"{d}: not fully removed ({exc.strerror or exc}); the next run into {real.name} removes it")
