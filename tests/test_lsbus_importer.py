@@ -104,7 +104,7 @@ def test_scenario_errors_name_the_field(fmus, tmp_path):
 # -- the compiled importer against LsBusSystem + WMRCanBus ------------------------------------------
 
 def _harness(paths, steps, step=STEP):
-    """The compiled importer (netfmu) on the compiled bus model alone, as lock_step drives it."""
+    """The compiled importer (netfmu) on the compiled bus model alone, as the lockstep step drives it."""
     from types import SimpleNamespace
 
     from wmr_cosim.cosim.netfmu_config import NetworkFmuConfig

@@ -1,6 +1,6 @@
 """The lockstep step, compiled, run in chunks of steps (docs/compiled-step.md).
 
-One communication step k, everything inside one nopython function (`lock_step`):
+One communication step k, everything inside one nopython function (`run_chunk`, one pass of its loop):
 
     bridge_begin(k)                     the acceptance window is step k
     Network FMUs: step start            each advanced to t_k (its initial Event Mode at k = 0); what
@@ -31,11 +31,11 @@ more step, when the fault manipulator needs Python (injected arrays), or when an
 the bus model fails; it returns (status, next step). Nothing in it allocates or raises.
 
 Compile time: numba compiles a function per call site with all of its arguments, so no helper
-here takes the whole system (`Lock`): `lock_step` unpacks it and every call passes the arrays
+here takes the whole system (`Lock`): `run_chunk` unpacks it and every call passes the arrays
 it needs; each part (node, bridge, bus model, sampler) is called from one place.
 
 Calls: a numba call that is not inlined passes each array of a state tuple as 7-11 scalars
-(`lock_step` itself took 2091, the node's helpers 350-590, the bus model's 131-141), so the
+(the step as a function took 2091, the node's helpers 350-590, the bus model's 131-141), so the
 functions the step calls for every frame are inline="always" (docs/compiled-step.md, "Calls");
 what runs rarely (faults, weight exchanges, FMU errors) stays a call.
 """
@@ -298,192 +298,6 @@ def _par_frame(PN, idx):
     return -1
 
 
-@njit(**_INLINE)
-def lock_step(X, k):
-    """One communication step after its first phase (module docstring): STOP_DONE, or STOP_RANGE /
-    STOP_FMU (iv[X_CODE] says which robot)."""
-    iv = X.iv
-    L, B, BE, S, F, Q = X.L, X.B, X.BE, X.S, X.F, X.Q
-    Nd, Ct, WS, WR, KW, KC, OUT = X.Nd, X.Ct, X.WS, X.WR, X.KW, X.KC, X.OUT
-    faults = iv[X_FAULTS] != 0
-    t_ns = k * iv[X_STEP_NS]
-    buf = X.buf
-    flags = L.scal[10]
-    R = iv[X_R]
-    n_nodes = iv[X_NODES]
-    NF = X.NF
-    n_fmus = NF.cfg[0]
-    PN = X.PN
-    par = PN.iv[P_ON] != 0  # (set only without faults and Network FMUs)
-    if n_fmus > 0:  # the Network FMUs advanced to t_k (their initial Event Mode at k = 0), before SYNC(k)
-        c = nf_step_start(NF, S, t_ns)
-        _drain_out(S, F, Q, faults, iv, NF.OUT)
-        if c >= 0:
-            iv[X_CODE] = c
-            return STOP_NETFMU
-    # SYNC(k) and the sensor frames
-    for r in range(-1, R):
-        if r < 0:
-            n = encode_sync(L, k, buf)
-            fid = iv[X_SYNC_ID]
-            n = bridge_sign(B, fid, buf, PDU_SYNC, n)  # with authentication: the MAC field (bus.secoc)
-        else:
-            if B.flags[r, FL_OFFLINE]:
-                continue
-            n = encode_sensor(L, r, k, X.y[r], buf)
-            fid = L.msg[L.kind_msg[2, r + 1], 0]
-            if n < 0:
-                iv[X_CODE] = r  # the plant's outputs are beyond its sensor frame's range
-                return STOP_RANGE
-            n = bridge_sign(B, fid, buf, PDU_SENSOR, n)
-        _enqueue(S, F, Q, faults, iv, -1, fid, flags, n, buf, t_ns)
-    # the bus time of the step
-    sched_begin_step(S)
-    ev = X.ev
-    log = X.log
-    while True:
-        e = sched_next(S, ev)
-        timer_step = -1
-        targets = np.int64(0)
-        to_bridge = False
-        fid = -1
-        fl = 0
-        dlen = 0
-        origin = -1
-        idx = -1
-        data = buf
-        keep = 1
-        tmask = np.int64(0)
-        unknown = False
-        filtered = False
-        pj = -1
-        now = ev[2]  # a timer's time (a delivery's is ev[3])
-        wire = ev[1]  # a delivery's wire (a timer's step)
-        if e == EV_DELIVERY:
-            idx = ev[0]
-            now = ev[3]
-            p = S.pool[idx]
-            fid = p[P_FID]
-            fl = p[P_FLAGS]
-            dlen = p[P_DLEN]
-            origin = p[P_ORIGIN]
-            data = S.data[idx]
-            if faults:
-                frames_clear(Q)
-                keep = fault_deliver(F, BE, origin, fid, dlen, data, k, now, Q)
-                _drain_q(S, Q, iv)
-                if keep == 2:
-                    data = F.flip
-            if keep:
-                if iv[X_NETWORK] and fid == iv[X_SYNC_ID] and X.wire_robot[wire] >= 0:
-                    r = X.wire_robot[wire]  # a local bus's SYNC: its one controller
-                    if not (iv[X_OFFLINE_MASK] >> r) & 1:
-                        targets = np.int64(1) << r
-                else:
-                    mask = X.interest[fid] if 0 <= fid < 2048 else np.int64(0)
-                    mask &= ~(iv[X_OFFLINE_MASK] | iv[X_REPLACED])
-                    if mask == 0:
-                        m = L.id_msg[fid] if 0 <= fid < 2048 else -1
-                        if m < 0:
-                            unknown = n_nodes > 0  # unknown_id, in the first node's catalog (the port's)
-                        elif L.msg[m, M_KIND] == K_WEIGHT and not X.known[fid]:
-                            filtered = True  # weight frames of robots no node listens to
-                    elif origin >= 0:
-                        targets = mask & ~(np.int64(1) << origin)
-                    else:
-                        targets = mask
-                    to_bridge = origin != -1
-        elif e != EV_END:  # a timer: the sensor deadline of the nodes in its mask that have not answered
-            timer_step = ev[1]
-            mask = ev[0]
-            tmask = mask
-            for r in range(n_nodes):
-                if (mask >> r) & 1 and Nd.iv[r, I_DONE_STEP] < timer_step:
-                    targets |= np.int64(1) << r
-        if par and PN.iv[P_BUSY] >= 0:  # an answer is out on the worker (cosim.step.parallel): the join?
-            b = PN.iv[P_BUSY]
-            pj = _par_frame(PN, idx) if idx >= 0 and keep else -1
-            if e == EV_END or (targets >> b) & 1 or (pj >= 0 and targets != 0) or (unknown and b == 0):
-                # the end of the bus time, node b takes this event, a node reads this frame of b's
-                # answer, or node 0's reject counts change (b's heartbeat reads them)
-                _join(PN, S, log, B, L, BE, Nd, Ct, WS, KW)
-                pj = -1
-        if e == EV_END:
-            break
-        if keep and idx >= 0:
-            li = frames_append(log, fid, fl, dlen, data, origin, wire, now)
-            if pj >= 0:  # a frame of the answer out, delivered before its data: they go into its record at the join
-                PN.fr[pj, FR_LOG] = li
-                PN.fr[pj, FR_POOL] = -1
-            if unknown:
-                Nd.rej[0, 0] += 1
-            if filtered:
-                iv[X_FILTERED] += 1
-        iv[X_NOW] = now
-        for r in range(n_nodes):
-            if not (targets >> r) & 1:
-                continue
-            ka, zero = node_take(Nd, Ct, WR, KW, KC, L, r, timer_step, fid, fl, dlen, data)
-            if ka < 0:
-                pass
-            elif (par and PN.iv[P_BUSY] < 0 and not zero and PN.lens[r, 0] > 0
-                  and not sends_weights(Nd.iv, r, ka)):
-                _par_rows(Nd, Ct, PN.Nd, PN.Ct, r)
-                _par_post(PN.ctl, PN.iv, PN.fr, PN.lens, PN.OUT.n, S, iv, Nd.iv, flags, np.int64(r), ka, now, buf)
-            else:
-                node_answer(Nd, Ct, WS, KW, KC, OUT, L, r, ka, zero)
-            for i in range(OUT.n[0]):  # what the node sent, at this bus time, in its order
-                _enqueue(S, F, Q, faults, iv, r, OUT.fid[i], OUT.flags[i], OUT.dlen[i], OUT.data[i], now)
-            frames_clear(OUT)
-            if Nd.iv[r, I_TMR_PENDING]:
-                Nd.iv[r, I_TMR_PENDING] = 0
-                sched_add_timer(S, now + Nd.iv[r, I_TMR_DELAY], r, Nd.iv[r, I_TMR_STEP])
-        if n_fmus > 0:  # the Network FMUs: the frame (Confirm to its sender, Bus Error if lost), or their timer
-            if idx >= 0:
-                c = nf_deliver(NF, S, keep, origin, fid, fl, dlen, data, ev[2], now)
-            else:
-                c = nf_timer(NF, S, tmask, now)
-            _drain_out(S, F, Q, faults, iv, NF.OUT)
-            if c >= 0:
-                iv[X_CODE] = c
-                return STOP_NETFMU
-        if to_bridge:
-            if par and (PN.iv[P_BUSY] >= 0 or PN.BQ.n[0] > 0):  # held in order while a frame has no data
-                bi = frames_append(PN.BQ, fid, fl, dlen, data, origin, 0, now)
-                if bi < 0:
-                    iv[X_CODE] = -2
-                elif pj >= 0:
-                    PN.fr[pj, FR_BQ] = bi
-            else:
-                bridge_accept(B, L, BE, fid, fl, dlen, data)
-        if idx >= 0:
-            sched_release(S, idx)
-    if par and PN.iv[P_ERR]:  # (the answer out was joined at EV_END)
-        iv[X_CODE] = PN.iv[P_ERR] - 1
-        return STOP_PARALLEL
-    sched_end_step(S)
-    if faults:
-        frames_clear(Q)
-        fault_end_step(F, k, Q)
-        _drain_q(S, Q, iv)
-    bridge_settle(B, BE, k)
-    SR = X.SR
-    if faults and k % SR.iv[S_RECORD_EVERY] == 0:
-        _fault_series(X.ftot, X.itot, F, B, Nd.iv, WR.rejects, n_nodes)
-    sample_step(SR, k, X.y, B.u, Ct, Nd.iv, n_nodes, sched_busy_ns(S), S.obs, S.ctr[C_OBS_N], sched_pending(S),
-                X.ftot)
-    if SR.iv[S_OBS_MARK] == S.ctr[C_OBS_N]:  # every observation row is in the trace: the next window starts empty
-        S.ctr[C_OBS_N] = 0
-        SR.iv[S_OBS_MARK] = 0
-    track_voltages(SR, B.u)
-    code = step_plants(X.fn, X.comps, B.u, X.y, X.ft, X.fv[0], X.vr_in, X.vr_out, X.fstatus)
-    track_currents(SR, X.y)
-    if code >= 0:
-        iv[X_CODE] = code
-        return STOP_FMU
-    return STOP_DONE
-
-
 @njit(**_JIT)
 def _fault_series(ftot, itot, F, B, niv, rej, n_nodes):
     """The cumulative fault counters in FAULT_SERIES order (the recording's /extra series)."""
@@ -530,32 +344,225 @@ def _room(iv, log, Nd, SR, S, n_nodes):
     return True
 
 
+@njit(**_INLINE)
+def _step_start(iv, L, B, S, F, Q, NF, y, buf, faults, flags, R, n_fmus, k):
+    """The Network FMUs advanced to t_k (their initial Event Mode at k = 0), then SYNC(k) and every
+    robot's sensor frame into the bus model at t_k: STOP_DONE, STOP_NETFMU or STOP_RANGE (robot
+    iv[X_CODE]'s outputs are beyond its sensor frame's range)."""
+    t_ns = k * iv[X_STEP_NS]
+    if n_fmus > 0:
+        c = nf_step_start(NF, S, t_ns)
+        _drain_out(S, F, Q, faults, iv, NF.OUT)
+        if c >= 0:
+            iv[X_CODE] = c
+            return STOP_NETFMU
+    for r in range(-1, R):
+        if r < 0:
+            n = encode_sync(L, k, buf)
+            fid = iv[X_SYNC_ID]
+            n = bridge_sign(B, fid, buf, PDU_SYNC, n)  # with authentication: the MAC field (bus.secoc)
+        else:
+            if B.flags[r, FL_OFFLINE]:
+                continue
+            n = encode_sensor(L, r, k, y[r], buf)
+            fid = L.msg[L.kind_msg[2, r + 1], 0]
+            if n < 0:
+                iv[X_CODE] = r
+                return STOP_RANGE
+            n = bridge_sign(B, fid, buf, PDU_SENSOR, n)
+        _enqueue(S, F, Q, faults, iv, -1, fid, flags, n, buf, t_ns)
+    return STOP_DONE
+
+
 @njit(**_JIT)
 def run_chunk(X, k0, k1):
     """Steps k0..k1-1; (status, next step). STOP_ROOM: drain the log / grow the buffers and call
     again; STOP_INJECT: build the injected arrays of step k (its first phase is done) and call
     again; STOP_FMU: iv[X_CODE] says which robot's which call failed; STOP_RANGE: robot iv[X_CODE]'s
-    plant left its sensor frame's range; STOP_POOL: the bus model's pool or timer table is full."""
+    plant left its sensor frame's range; STOP_POOL: the bus model's pool or timer table is full.
+
+    The step is written out in this loop (module docstring; its start is `_step_start`), neither
+    a call (it would pass about 2000 scalar arguments a step) nor an inlined function: numba's
+    inliner copies a callee's IR block by block, each block with the callee's whole scope, and
+    the step's 7500 statements cost 37 s of the cold compile that way (docs/compiled-step.md,
+    "Calls"). One exit: every stop breaks out of the loop."""
     iv = X.iv
+    L, B, BE, S, F, Q = X.L, X.B, X.BE, X.S, X.F, X.Q
+    Nd, Ct, WS, WR, KW, KC, OUT = X.Nd, X.Ct, X.WS, X.WR, X.KW, X.KC, X.OUT
+    buf, ev, log, SR, NF, PN = X.buf, X.ev, X.log, X.SR, X.NF, X.PN
+    faults = iv[X_FAULTS] != 0  # (Python sets these between chunks)
+    flags = L.scal[10]
+    R = iv[X_R]
+    n_nodes = iv[X_NODES]
+    n_fmus = NF.cfg[0]
+    par = PN.iv[P_ON] != 0  # (set only without faults and Network FMUs)
+    status = STOP_DONE
     k = k0
     while k < k1:
         if iv[X_PHASE] != k:  # the step's first phase (not yet done for k)
-            if not _room(iv, X.log, X.Nd, X.SR, X.S, iv[X_NODES]):
-                iv[X_K] = k
-                return STOP_ROOM, k
-            _phase_a(iv, X.B, X.BE, X.F, X.S, X.Q, k)
+            if not _room(iv, log, Nd, SR, S, n_nodes):
+                status = STOP_ROOM
+                break
+            _phase_a(iv, B, BE, F, S, Q, k)
             iv[X_PHASE] = k
-            if iv[X_FAULTS] and iv[X_INJECT_K] == k:
-                iv[X_K] = k
-                return STOP_INJECT, k
-        status = lock_step(X, k)
+            if faults and iv[X_INJECT_K] == k:
+                status = STOP_INJECT
+                break
+        status = _step_start(iv, L, B, S, F, Q, NF, X.y, buf, faults, flags, R, n_fmus, k)
         if status == STOP_RANGE:  # nothing of the step beyond its first phase has happened
-            iv[X_K] = k
-            return STOP_RANGE, k
-        k += 1
-        iv[X_K] = k
-        if iv[X_CODE] == -2:
-            return STOP_POOL, k
+            break
+        if status == STOP_NETFMU:
+            k += 1
+            break
+        # the bus time of the step
+        sched_begin_step(S)
+        while True:
+            e = sched_next(S, ev)
+            timer_step = -1
+            targets = np.int64(0)
+            to_bridge = False
+            fid = -1
+            fl = 0
+            dlen = 0
+            origin = -1
+            idx = -1
+            data = buf
+            keep = 1
+            tmask = np.int64(0)
+            unknown = False
+            filtered = False
+            pj = -1
+            now = ev[2]  # a timer's time (a delivery's is ev[3])
+            wire = ev[1]  # a delivery's wire (a timer's step)
+            if e == EV_DELIVERY:
+                idx = ev[0]
+                now = ev[3]
+                p = S.pool[idx]
+                fid = p[P_FID]
+                fl = p[P_FLAGS]
+                dlen = p[P_DLEN]
+                origin = p[P_ORIGIN]
+                data = S.data[idx]
+                if faults:
+                    frames_clear(Q)
+                    keep = fault_deliver(F, BE, origin, fid, dlen, data, k, now, Q)
+                    _drain_q(S, Q, iv)
+                    if keep == 2:
+                        data = F.flip
+                if keep:
+                    if iv[X_NETWORK] and fid == iv[X_SYNC_ID] and X.wire_robot[wire] >= 0:
+                        r = X.wire_robot[wire]  # a local bus's SYNC: its one controller
+                        if not (iv[X_OFFLINE_MASK] >> r) & 1:
+                            targets = np.int64(1) << r
+                    else:
+                        mask = X.interest[fid] if 0 <= fid < 2048 else np.int64(0)
+                        mask &= ~(iv[X_OFFLINE_MASK] | iv[X_REPLACED])
+                        if mask == 0:
+                            m = L.id_msg[fid] if 0 <= fid < 2048 else -1
+                            if m < 0:
+                                unknown = n_nodes > 0  # unknown_id, in the first node's catalog (the port's)
+                            elif L.msg[m, M_KIND] == K_WEIGHT and not X.known[fid]:
+                                filtered = True  # weight frames of robots no node listens to
+                        elif origin >= 0:
+                            targets = mask & ~(np.int64(1) << origin)
+                        else:
+                            targets = mask
+                        to_bridge = origin != -1
+            elif e != EV_END:  # a timer: the sensor deadline of the nodes in its mask that have not answered
+                timer_step = ev[1]
+                mask = ev[0]
+                tmask = mask
+                for r in range(n_nodes):
+                    if (mask >> r) & 1 and Nd.iv[r, I_DONE_STEP] < timer_step:
+                        targets |= np.int64(1) << r
+            if par and PN.iv[P_BUSY] >= 0:  # an answer is out on the worker (cosim.step.parallel): the join?
+                b = PN.iv[P_BUSY]
+                pj = _par_frame(PN, idx) if idx >= 0 and keep else -1
+                if e == EV_END or (targets >> b) & 1 or (pj >= 0 and targets != 0) or (unknown and b == 0):
+                    # the end of the bus time, node b takes this event, a node reads this frame of b's
+                    # answer, or node 0's reject counts change (b's heartbeat reads them)
+                    _join(PN, S, log, B, L, BE, Nd, Ct, WS, KW)
+                    pj = -1
+            if e == EV_END:
+                break
+            if keep and idx >= 0:
+                li = frames_append(log, fid, fl, dlen, data, origin, wire, now)
+                if pj >= 0:  # a frame of the answer out, delivered before its data: they go into its record at the join
+                    PN.fr[pj, FR_LOG] = li
+                    PN.fr[pj, FR_POOL] = -1
+                if unknown:
+                    Nd.rej[0, 0] += 1
+                if filtered:
+                    iv[X_FILTERED] += 1
+            iv[X_NOW] = now
+            for r in range(n_nodes):
+                if not (targets >> r) & 1:
+                    continue
+                ka, zero = node_take(Nd, Ct, WR, KW, KC, L, r, timer_step, fid, fl, dlen, data)
+                if ka < 0:
+                    pass
+                elif (par and PN.iv[P_BUSY] < 0 and not zero and PN.lens[r, 0] > 0
+                      and not sends_weights(Nd.iv, r, ka)):
+                    _par_rows(Nd, Ct, PN.Nd, PN.Ct, r)
+                    _par_post(PN.ctl, PN.iv, PN.fr, PN.lens, PN.OUT.n, S, iv, Nd.iv, flags, np.int64(r), ka, now, buf)
+                else:
+                    node_answer(Nd, Ct, WS, KW, KC, OUT, L, r, ka, zero)
+                for i in range(OUT.n[0]):  # what the node sent, at this bus time, in its order
+                    _enqueue(S, F, Q, faults, iv, r, OUT.fid[i], OUT.flags[i], OUT.dlen[i], OUT.data[i], now)
+                frames_clear(OUT)
+                if Nd.iv[r, I_TMR_PENDING]:
+                    Nd.iv[r, I_TMR_PENDING] = 0
+                    sched_add_timer(S, now + Nd.iv[r, I_TMR_DELAY], r, Nd.iv[r, I_TMR_STEP])
+            if n_fmus > 0:  # the Network FMUs: the frame (Confirm to its sender, Bus Error if lost), or their timer
+                if idx >= 0:
+                    c = nf_deliver(NF, S, keep, origin, fid, fl, dlen, data, ev[2], now)
+                else:
+                    c = nf_timer(NF, S, tmask, now)
+                _drain_out(S, F, Q, faults, iv, NF.OUT)
+                if c >= 0:
+                    iv[X_CODE] = c
+                    status = STOP_NETFMU
+                    break
+            if to_bridge:
+                if par and (PN.iv[P_BUSY] >= 0 or PN.BQ.n[0] > 0):  # held in order while a frame has no data
+                    bi = frames_append(PN.BQ, fid, fl, dlen, data, origin, 0, now)
+                    if bi < 0:
+                        iv[X_CODE] = -2
+                    elif pj >= 0:
+                        PN.fr[pj, FR_BQ] = bi
+                else:
+                    bridge_accept(B, L, BE, fid, fl, dlen, data)
+            if idx >= 0:
+                sched_release(S, idx)
+        if status == STOP_DONE and par and PN.iv[P_ERR]:  # (the answer out was joined at EV_END)
+            iv[X_CODE] = PN.iv[P_ERR] - 1
+            status = STOP_PARALLEL
         if status != STOP_DONE:
-            return status, k
-    return STOP_DONE, k
+            k += 1
+            break
+        sched_end_step(S)
+        if faults:
+            frames_clear(Q)
+            fault_end_step(F, k, Q)
+            _drain_q(S, Q, iv)
+        bridge_settle(B, BE, k)
+        if faults and k % SR.iv[S_RECORD_EVERY] == 0:
+            _fault_series(X.ftot, X.itot, F, B, Nd.iv, WR.rejects, n_nodes)
+        sample_step(SR, k, X.y, B.u, Ct, Nd.iv, n_nodes, sched_busy_ns(S), S.obs, S.ctr[C_OBS_N], sched_pending(S),
+                    X.ftot)
+        if SR.iv[S_OBS_MARK] == S.ctr[C_OBS_N]:  # every observation row is in the trace: the next window starts empty
+            S.ctr[C_OBS_N] = 0
+            SR.iv[S_OBS_MARK] = 0
+        track_voltages(SR, B.u)
+        code = step_plants(X.fn, X.comps, B.u, X.y, X.ft, X.fv[0], X.vr_in, X.vr_out, X.fstatus)
+        track_currents(SR, X.y)
+        k += 1
+        if code >= 0:
+            iv[X_CODE] = code
+            status = STOP_FMU
+            break
+        if iv[X_CODE] == -2:
+            status = STOP_POOL
+            break
+    iv[X_K] = k
+    return status, k

@@ -1,7 +1,7 @@
 """Network FMUs (FMI-LS-BUS, one CAN terminal each) on the modelled bus, compiled: the importer's
 side of FMI 3 Co-Simulation with event mode, called by address (`cosim.step.fmi3calls`).
 
-The lockstep step (`cosim.step.chunk.lock_step`) calls three entries, each for FMU j:
+The lockstep step (`cosim.step.chunk.run_chunk`) calls three entries, each for FMU j:
 
     nf_event(NF, S, j, t_k)              at the step start (before SYNC(k)): advance to t_k
     nf_rx_frame / nf_rx_confirm /        a delivery on the FMU's wire at t_done: the frame (from
