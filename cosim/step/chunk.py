@@ -25,14 +25,15 @@ One communication step k, everything inside one nopython function (`run_chunk`, 
     the plants' doStep                  by address: fmi2SetReal / fmi2DoStep / fmi2GetReal, or the
                                         fmi3 calls ([plant] fmi = 3; plant_fmus.compiled.step_plants)
 
-`run_chunk(X, k0, k1)` runs steps k0..k1-1 and stops early (at a step boundary, or after the
+`run_chunk(*X, k0, k1)` runs steps k0..k1-1 and stops early (at a step boundary, or after the
 first phase of a step) when a buffer the Python shell drains or grows is short of room for one
 more step, when the fault manipulator needs Python (injected arrays), or when an FMU call or
 the bus model fails; it returns (status, next step). Nothing in it allocates or raises.
 
 Compile time: numba compiles a function per call site with all of its arguments, so no helper
-here takes the whole system (`Lock`): `run_chunk` unpacks it and every call passes the arrays
-it needs; each part (node, bridge, bus model, sampler) is called from one place.
+here takes the whole system (`Lock`), not even `run_chunk`: Python passes it the Lock's fields
+as its arguments (`run_chunk(*X, k0, k1)`), and every call passes the arrays it needs; each
+part (node, bridge, bus model, sampler) is called from one place.
 
 Calls: a numba call that is not inlined passes each array of a state tuple as 7-11 scalars
 (the step as a function took 2091, the node's helpers 350-590, the bus model's 131-141), so the
@@ -375,7 +376,8 @@ def _step_start(iv, L, B, S, F, Q, NF, y, buf, faults, flags, R, n_fmus, k):
 
 
 @njit(**_JIT)
-def run_chunk(X, k0, k1):
+def run_chunk(iv, fv, L, B, BE, S, Nd, Ct, WS, WR, KW, KC, OUT, F, Q, y, fn, comps, ft, vr_in, vr_out, fstatus,
+              SR, log, interest, known, wire_robot, buf, ev, ftot, itot, NF, PN, k0, k1):
     """Steps k0..k1-1; (status, next step). STOP_ROOM: drain the log / grow the buffers and call
     again; STOP_INJECT: build the injected arrays of step k (its first phase is done) and call
     again; STOP_FMU: iv[X_CODE] says which robot's which call failed; STOP_RANGE: robot iv[X_CODE]'s
@@ -385,11 +387,9 @@ def run_chunk(X, k0, k1):
     a call (it would pass about 2000 scalar arguments a step) nor an inlined function: numba's
     inliner copies a callee's IR block by block, each block with the callee's whole scope, and
     the step's 7500 statements cost 37 s of the cold compile that way (docs/compiled-step.md,
-    "Calls"). One exit: every stop breaks out of the loop."""
-    iv = X.iv
-    L, B, BE, S, F, Q = X.L, X.B, X.BE, X.S, X.F, X.Q
-    Nd, Ct, WS, WR, KW, KC, OUT = X.Nd, X.Ct, X.WS, X.WR, X.KW, X.KC, X.OUT
-    buf, ev, log, SR, NF, PN = X.buf, X.ev, X.log, X.SR, X.NF, X.PN
+    "Calls"). One exit: every stop breaks out of the loop. The Lock's fields are its arguments, not
+    the Lock: numba loads a tuple variable whole at every use, and the Lock's 33 uses here, 2091
+    scalars each, were a third of what LLVM's SROA pass had to split."""
     faults = iv[X_FAULTS] != 0  # (Python sets these between chunks)
     flags = L.scal[10]
     R = iv[X_R]
@@ -408,7 +408,7 @@ def run_chunk(X, k0, k1):
             if faults and iv[X_INJECT_K] == k:
                 status = STOP_INJECT
                 break
-        status = _step_start(iv, L, B, S, F, Q, NF, X.y, buf, faults, flags, R, n_fmus, k)
+        status = _step_start(iv, L, B, S, F, Q, NF, y, buf, faults, flags, R, n_fmus, k)
         if status == STOP_RANGE:  # nothing of the step beyond its first phase has happened
             break
         if status == STOP_NETFMU:
@@ -450,18 +450,18 @@ def run_chunk(X, k0, k1):
                     if keep == 2:
                         data = F.flip
                 if keep:
-                    if iv[X_NETWORK] and fid == iv[X_SYNC_ID] and X.wire_robot[wire] >= 0:
-                        r = X.wire_robot[wire]  # a local bus's SYNC: its one controller
+                    if iv[X_NETWORK] and fid == iv[X_SYNC_ID] and wire_robot[wire] >= 0:
+                        r = wire_robot[wire]  # a local bus's SYNC: its one controller
                         if not (iv[X_OFFLINE_MASK] >> r) & 1:
                             targets = np.int64(1) << r
                     else:
-                        mask = X.interest[fid] if 0 <= fid < 2048 else np.int64(0)
+                        mask = interest[fid] if 0 <= fid < 2048 else np.int64(0)
                         mask &= ~(iv[X_OFFLINE_MASK] | iv[X_REPLACED])
                         if mask == 0:
                             m = L.id_msg[fid] if 0 <= fid < 2048 else -1
                             if m < 0:
                                 unknown = n_nodes > 0  # unknown_id, in the first node's catalog (the port's)
-                            elif L.msg[m, M_KIND] == K_WEIGHT and not X.known[fid]:
+                            elif L.msg[m, M_KIND] == K_WEIGHT and not known[fid]:
                                 filtered = True  # weight frames of robots no node listens to
                         elif origin >= 0:
                             targets = mask & ~(np.int64(1) << origin)
@@ -547,15 +547,15 @@ def run_chunk(X, k0, k1):
             _drain_q(S, Q, iv)
         bridge_settle(B, BE, k)
         if faults and k % SR.iv[S_RECORD_EVERY] == 0:
-            _fault_series(X.ftot, X.itot, F, B, Nd.iv, WR.rejects, n_nodes)
-        sample_step(SR, k, X.y, B.u, Ct, Nd.iv, n_nodes, sched_busy_ns(S), S.obs, S.ctr[C_OBS_N], sched_pending(S),
-                    X.ftot)
+            _fault_series(ftot, itot, F, B, Nd.iv, WR.rejects, n_nodes)
+        sample_step(SR, k, y, B.u, Ct, Nd.iv, n_nodes, sched_busy_ns(S), S.obs, S.ctr[C_OBS_N], sched_pending(S),
+                    ftot)
         if SR.iv[S_OBS_MARK] == S.ctr[C_OBS_N]:  # every observation row is in the trace: the next window starts empty
             S.ctr[C_OBS_N] = 0
             SR.iv[S_OBS_MARK] = 0
         track_voltages(SR, B.u)
-        code = step_plants(X.fn, X.comps, B.u, X.y, X.ft, X.fv[0], X.vr_in, X.vr_out, X.fstatus)
-        track_currents(SR, X.y)
+        code = step_plants(fn, comps, B.u, y, ft, fv[0], vr_in, vr_out, fstatus)
+        track_currents(SR, y)
         k += 1
         if code >= 0:
             iv[X_CODE] = code

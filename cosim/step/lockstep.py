@@ -70,7 +70,7 @@ class Cosimulation:
         s = self.system
         while self.k < k1:
             with NodeWorker(s.X):  # (parallel nodes: the worker thread of this chunk; else nothing)
-                status, k = run_chunk(s.X, self.k, min(k1, self.k + self.chunk_steps))
+                status, k = run_chunk(*s.X, self.k, min(k1, self.k + self.chunk_steps))
             self.k = int(k)
             s.drain_log()
             if s.netfmus:

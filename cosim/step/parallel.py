@@ -241,7 +241,7 @@ def worker_loop(P, WS, KW, L):
 
 
 class NodeWorker:
-    """The worker thread of one chunk (`with NodeWorker(X): run_chunk(X, ...)`); nothing when the
+    """The worker thread of one chunk (`with NodeWorker(X): run_chunk(*X, ...)`); nothing when the
     chunk's ParNodes is off."""
 
     def __init__(self, X):
