@@ -60,6 +60,8 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "slow: long runs (minutes of simulated time); deselect with -m 'not slow'")
     config.addinivalue_line("markers", "socketcan: needs AF_CAN and vcan0/vcan1 (CAN FD); where the kernel has none: "
                             "tools/vcan-guest -- .venv/bin/python -m pytest -m socketcan")
+    config.addinivalue_line("markers", "realtime: runs wall-clock real-time processes on this machine and asserts what "
+                            "they held; these files are collected last (`pytest_collection_modifyitems`)")
 
 
 def _socketcan_missing() -> str:
@@ -74,8 +76,13 @@ def _socketcan_missing() -> str:
 
 
 def pytest_collection_modifyitems(config, items):
-    """`socketcan` tests skip where AF_CAN or vcan0/vcan1 are missing, except under
-    WMR_REQUIRE_SOCKETCAN=1 (CI's guest run), where that is an error: they must run there."""
+    """`realtime` tests go last, in their files' order: pytest-xdist (--dist loadfile) hands out
+    files in collection order, so they run when the machine's other jobs are most likely done (in
+    CI the SocketCAN guest, which emulates two CPUs beside the suite's start; a controller process
+    starved there in its first second's transient can reach its barrier). `socketcan` tests skip
+    where AF_CAN or vcan0/vcan1 are missing, except under WMR_REQUIRE_SOCKETCAN=1 (CI's guest
+    run), where that is an error: they must run there."""
+    items.sort(key=lambda it: "realtime" in it.keywords)  # (stable: the order within each group is kept)
     marked = [it for it in items if "socketcan" in it.keywords]
     if not marked:
         return

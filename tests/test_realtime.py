@@ -29,6 +29,8 @@ from conftest import examples, rrd_scalars
 from wmr_cosim.bus.catalog import Catalog
 from wmr_cosim.bus.url import open_bus, start_remote_server
 
+pytestmark = pytest.mark.realtime  # (collected last: tests/conftest.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "scenarios" / "paper-cooperative.toml"
 CLI = [sys.executable, "-m", "wmr_cosim.cosim.cli"]

@@ -33,7 +33,8 @@ from conftest import examples
 from wmr_cosim.bus import shm
 from wmr_cosim.bus.shm import ShmBus, ShmHost, shm_available, shm_path
 
-pytestmark = pytest.mark.skipif(not shm_available()[0], reason=shm_available()[1])
+pytestmark = [pytest.mark.skipif(not shm_available()[0], reason=shm_available()[1]),
+              pytest.mark.realtime]  # (collected last: tests/conftest.py)
 
 ROOT = Path(__file__).resolve().parents[1]
 COOP = ROOT / "scenarios" / "paper-cooperative.toml"

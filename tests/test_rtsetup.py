@@ -13,6 +13,8 @@ import pytest
 from wmr_cosim.cosim.hil.rtsetup import RtOptions, parse_rt_options
 from wmr_cosim.errors import UserError
 
+pytestmark = pytest.mark.realtime  # (collected last: tests/conftest.py)
+
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "wmr_cosim.cosim.cli"]
 
