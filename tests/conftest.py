@@ -64,6 +64,20 @@ def pytest_configure(config):
                             "they held; these files are collected last (`pytest_collection_modifyitems`)")
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _one_realtime_file_at_a_time(request, tmp_path_factory):
+    """A `realtime` file holds a lock shared by the session's xdist workers while it runs: two
+    real-time runs side by side on two cores starve each other's processes."""
+    if request.node.get_closest_marker("realtime") is None:
+        yield
+        return
+    import fcntl
+
+    with open(tmp_path_factory.getbasetemp().parent / "wmr-realtime.lock", "a+") as fh:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        yield
+
+
 def _socketcan_missing() -> str:
     """'' if AF_CAN works and vcan0, vcan1 exist, else why not."""
     from wmr_cosim.bus.url import socketcan_available
@@ -76,10 +90,11 @@ def _socketcan_missing() -> str:
 
 
 def pytest_collection_modifyitems(config, items):
-    """`realtime` tests go last, in their files' order: pytest-xdist (--dist loadfile) hands out
-    files in collection order, so they run when the machine's other jobs are most likely done (in
-    CI the SocketCAN guest, which emulates two CPUs beside the suite's start; a controller process
-    starved there in its first second's transient can reach its barrier). `socketcan` tests skip
+    """`realtime` tests go last, in their files' order, one file at a time (the fixture above):
+    pytest-xdist (--dist loadfile) hands out files in collection order, so they run when the
+    machine's other jobs are most likely done (in CI the SocketCAN guest, which emulates two CPUs
+    beside the suite's start; a controller process starved in its first second's transient can
+    reach its barrier). `socketcan` tests skip
     where AF_CAN or vcan0/vcan1 are missing, except under WMR_REQUIRE_SOCKETCAN=1 (CI's guest
     run), where that is an error: they must run there."""
     items.sort(key=lambda it: "realtime" in it.keywords)  # (stable: the order within each group is kept)
