@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from numba import njit
 
 from wmr_cosim.bus.compiled.crc import crc32_f64, crc32_update
-from wmr_cosim.bus.compiled.half import f16_bits_to_f64, f64_to_f16_bits
+from wmr_cosim.bus.compiled.half import all_finite, f16_bits_to_f64, f64_to_f16_bits
 from wmr_cosim.bus.compiled.sha256 import (
     hmac_begin, hmac_final, hmac_sha256, hmac_update, make_hmac_key, make_sha256, sha256, sha256_final,
     sha256_init, sha256_update,
@@ -107,6 +107,32 @@ def test_random_bit_patterns_round_as_numpy():
     bits = (bits & ~(np.int64(0x7FF) << 52)) | (e.astype(np.int64) << 52)
     x = bits.view(np.float64)
     assert np.array_equal(_half(x), _np_half_bits(x))
+
+
+@njit(cache=True)
+def _all_finite(x, n):
+    return all_finite(x, n)
+
+
+@settings(max_examples=examples(200))
+@given(st.lists(st.floats(allow_nan=True, allow_infinity=True, allow_subnormal=True, width=64), max_size=40),
+       st.integers(0, 40))
+def test_all_finite_is_numpys_over_the_prefix(values, n):
+    x = np.array(values + [np.nan], dtype=np.float64)  # a NaN just past every prefix but the whole
+    n = min(n, len(values))
+    assert _all_finite(x, n) == bool(np.isfinite(x[:n]).all())
+
+
+def test_all_finite_finds_one_bad_value_anywhere_in_a_weight_array():
+    rng = np.random.default_rng(5)
+    w = rng.normal(size=4320) * 10.0 ** rng.integers(-300, 300, 4320)  # every exponent but all ones
+    assert _all_finite(w, w.size)
+    for bad in (np.inf, -np.inf, np.nan, np.float64(np.uint64(0x7FF0000000000001).view(np.float64))):
+        for i in (0, 1, 7, 8, 2159, 4319):
+            x = w.copy()
+            x[i] = bad
+            assert not _all_finite(x, x.size)
+            assert _all_finite(x, i)  # the bad value just past the prefix
 
 
 # ----------------------------------------------------------------------------- SHA-256, HMAC

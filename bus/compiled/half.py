@@ -21,7 +21,7 @@ from llvmlite import ir
 from numba import njit, types
 from numba.extending import intrinsic
 
-__all__ = ["f64_to_f16_bits", "f16_bits_to_f64", "f64_bits", "f64_from_bits", "f32_bits", "f32_from_bits"]
+__all__ = ["f64_to_f16_bits", "f16_bits_to_f64", "all_finite", "f64_bits", "f64_from_bits", "f32_bits", "f32_from_bits"]
 
 
 @intrinsic
@@ -34,6 +34,17 @@ def f64_bits(typingctx, x):
         return builder.bitcast(args[0], ir.IntType(64))
 
     return types.int64(types.float64), codegen
+
+
+@njit(cache=True, nogil=True, inline="always")
+def all_finite(x, n):
+    """np.isfinite(x[:n]).all(), in one pass without an early exit or a branch, so that LLVM
+    vectorizes it (a loop that returns at the first non-finite value runs one scalar compare and
+    branch an entry): the exponent bits of every value, all ones for inf and NaN."""
+    bad = np.int64(0)
+    for i in range(n):
+        bad |= np.int64(((f64_bits(x[i]) >> 52) & 0x7FF) == 0x7FF)
+    return bad == 0
 
 
 @intrinsic

@@ -62,7 +62,7 @@ from ..weights import (
 )
 from .crc import crc32_array, crc32_update, simd_crc32
 from .frames import FL_BRS, FL_FD
-from .half import f16_bits_to_f64, f32_bits, f64_bits, f64_to_f16_bits
+from .half import all_finite, f16_bits_to_f64, f32_bits, f64_bits, f64_to_f16_bits
 from .le import put16, put32
 from .sha256 import hmac_begin, hmac_final, hmac_update, make_hmac_key, make_sha256
 
@@ -225,9 +225,8 @@ def _f16_body(w, recon, stream, o, n):
         h = f64_to_f16_bits(w[i])
         recon[i] = f16_bits_to_f64(h)
         put16(stream, o + 2 * i, h)
-    for i in range(n):
-        if not np.isfinite(recon[i]):
-            return E_F16_INF
+    if not all_finite(recon, n):
+        return E_F16_INF
     return E_OK
 
 
@@ -303,14 +302,13 @@ def _delta_body(S, cfg, w, o):
     mirror, diff, absd, idx, recon, stream = S.mirror, S.diff, S.absd, S.idx, S.recon, S.stream
     thr = cfg.threshold
     m = 0
-    for i in range(n):
+    for i in range(n):  # branch-free: which entries pass is data, and a branch on it mispredicts
         d = w[i] - mirror[i]
         diff[i] = d
         a = abs(d)
         absd[i] = a
-        if a > thr + F16_REL * abs(w[i]):
-            idx[m] = i
-            m += 1
+        idx[m] = i  # (m <= i < n: idx has n entries)
+        m += np.int64(a > thr + F16_REL * abs(w[i]))
     bm = (n + 7) // 8
     pairs_ok = n <= 65536
     cost = bm + 2 * m
@@ -365,9 +363,8 @@ def sender_encode(S, cfg, W, out, t_ns, K):
     if W.size != n or not (nd == 1 or (nd == 2 and W.shape[0] == cfg.rows and W.shape[nd - 1] == cfg.cols)):
         return E_SHAPE
     w = W.reshape(n)
-    for i in range(n):
-        if not np.isfinite(w[i]):
-            return E_NONFINITE
+    if not all_finite(w, n):
+        return E_NONFINITE
     v = S.v
     seq = v[S_SEQ]
     P = cfg.prefix

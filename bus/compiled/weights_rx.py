@@ -51,7 +51,7 @@ from ..catalog import Catalog
 from ..weights import DESCRIPTOR_BYTES, FMT_BITMAP, FMT_FLOAT16, FMT_FLOAT32, FMT_PAIRS, WEIGHT_REJECT_REASONS
 from .crc import crc32_array, crc32_update, simd_crc32
 from .frames import FL_ERR, FL_EXT, FL_RTR
-from .half import f16_bits_to_f64, f32_from_bits
+from .half import all_finite, f16_bits_to_f64, f32_from_bits
 from .le import get16, get32
 from .sha256 import hmac_begin, hmac_final, hmac_update
 
@@ -277,9 +277,8 @@ def _complete(R, cfg, p, seq, count, K):
                 if (stream[o + (i >> 3)] >> (i & 7)) & 1:
                     cand[i] += f16_bits_to_f64(get16(stream, vo + 2 * k))
                     k += 1
-    for i in range(n):
-        if not np.isfinite(cand[i]):
-            return R_NONFINITE
+    if not all_finite(cand, n):
+        return R_NONFINITE
     if crc32_array(cfg.crc_fn, crc32_update(_0, stream, P, _8), cand) != crc:
         return R_CHECKSUM
     return 0

@@ -127,15 +127,17 @@ class _Outcomes(NamedTuple):  # bus.compiled.weights_rx.Outcomes over the Receiv
 @njit(**_JIT)
 def _recompute_sum(nbr, nbr_a, nbr_W, n_order, S):
     """nbr_sum = sum_j a_ij W_j over present neighbours, in join order; returns a_sum."""
-    S[:, :] = 0.0
+    n = S.shape[0] * S.shape[1]
+    s = S.reshape(n)  # flat loops over the C-contiguous rows: vectorized (an inner loop of 2 is not)
+    for i in range(n):
+        s[i] = 0.0
     a_sum = 0.0
     for o in range(n_order):
         p = nbr[o, NB_ORDER]
         a = nbr_a[p]
-        Wj = nbr_W[p]
-        for i in range(S.shape[0]):
-            for c in range(S.shape[1]):
-                S[i, c] += a * Wj[i, c]
+        w = nbr_W[p].reshape(n)
+        for i in range(n):
+            s[i] += a * w[i]
         a_sum += a
     return a_sum
 
@@ -354,11 +356,12 @@ def _act(Nd, Ct, WS, KW, KC, OUT, L, r, k, uR, uL):
         iv[r, N_CMDS] += 1
     t = k * fv[r, F_DT]
     if iv[r, I_HAS_ACC] and fv[r, F_ACC_T1] <= t <= fv[r, F_ACC_T2]:
-        A = Ct.acc_sum[r]
-        W = Ct.W[r]
+        # one flat loop over the C-contiguous rows: LLVM vectorizes it (a loop over (2160, 2) with
+        # its inner loop of 2 ran as 2160 scalar iterations, 0.9 us of every step in the window)
+        A = Ct.acc_sum[r].reshape(Ct.acc_sum.shape[1] * Ct.acc_sum.shape[2])
+        W = Ct.W[r].reshape(Ct.W.shape[1] * Ct.W.shape[2])
         for i in range(A.shape[0]):
-            for c in range(A.shape[1]):
-                A[i, c] += W[i, c]
+            A[i] += W[i]
         iv[r, I_ACC_COUNT] += 1
     if k >= iv[r, I_NBR_CHECK]:
         _check_neighbours(Nd, Ct, r, k)
