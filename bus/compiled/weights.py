@@ -253,10 +253,9 @@ def _select_largest(S, n, m_max):
     mask = np.int64(0x7FF) << 52
     # the candidates of the boundary bin, as indices (float64 scratch holds them exactly)
     nc = 0
-    for i in range(n):
-        if (f64_bits(absd[i]) & mask) == prefix:
-            cand[nc] = i
-            nc += 1
+    for i in range(n):  # (branch-free, as the passes below: which entries match is data)
+        cand[nc] = i
+        nc += np.int64((f64_bits(absd[i]) & mask) == prefix)
     for p in range(7):  # bits 44..51, 36..43, ..., 4..11, then 0..3
         shift = 44 - 8 * p
         dm = np.int64(0xFF)
@@ -276,21 +275,18 @@ def _select_largest(S, n, m_max):
         w = 0
         for c in range(nc):
             i = np.int64(cand[c])
-            if (f64_bits(absd[i]) & mask) == prefix:
-                cand[w] = i
-                w += 1
+            cand[w] = i
+            w += np.int64((f64_bits(absd[i]) & mask) == prefix)
         nc = w
     # prefix: the bits of the m_max-th largest |diff|; k: how many entries equal to it to take
     j = 0
+    idx = S.idx
     for i in range(n):
         b = f64_bits(absd[i])
-        if b > prefix:
-            S.idx[j] = i
-            j += 1
-        elif b == prefix and k > 0:
-            S.idx[j] = i
-            j += 1
-            k -= 1
+        tie = np.int64(b == prefix) & np.int64(k > 0)
+        idx[j] = i  # (j <= i < n: idx has n entries)
+        j += np.int64(b > prefix) | tie
+        k -= tie
     return j
 
 
