@@ -65,16 +65,18 @@ def pytest_configure(config):
 
 
 @pytest.fixture(scope="module", autouse=True)
-def _one_realtime_file_at_a_time(request, tmp_path_factory):
-    """A `realtime` file holds a lock shared by the session's xdist workers while it runs: two
-    real-time runs side by side on two cores starve each other's processes."""
-    if request.node.get_closest_marker("realtime") is None:
-        yield
-        return
+def _realtime_files_run_alone(request, tmp_path_factory):
+    """A `realtime` file runs alone: it holds a lock that the session's xdist workers share
+    exclusively, and every other file holds it shared. So it starts when the other worker's file
+    is done, and nothing starts beside it. Two real-time runs side by side on two cores starve
+    each other's processes (CI at 9dda768), and so does a real-time run beside a file that keeps
+    the other core busy (CI at ffccaa1: a 3 s run at 5 ms held 4.7 % of its commands, and a robot
+    that lockstep takes to 0.83 of a barrier reached it)."""
     import fcntl
 
+    mode = fcntl.LOCK_SH if request.node.get_closest_marker("realtime") is None else fcntl.LOCK_EX
     with open(tmp_path_factory.getbasetemp().parent / "wmr-realtime.lock", "a+") as fh:
-        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        fcntl.flock(fh.fileno(), mode)
         yield
 
 
@@ -90,7 +92,7 @@ def _socketcan_missing() -> str:
 
 
 def pytest_collection_modifyitems(config, items):
-    """`realtime` tests go last, in their files' order, one file at a time (the fixture above):
+    """`realtime` tests go last, in their files' order, each file alone (the fixture above):
     pytest-xdist (--dist loadfile) hands out files in collection order, so they run when the
     machine's other jobs are most likely done (in CI the SocketCAN guest, which emulates two CPUs
     beside the suite's start; a controller process starved in its first second's transient can
