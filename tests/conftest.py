@@ -70,7 +70,7 @@ def _realtime_files_run_alone(request, tmp_path_factory):
     exclusively, and every other file holds it shared. So it starts when the other worker's file
     is done, and nothing starts beside it. Two real-time runs side by side on two cores starve
     each other's processes (CI at 9dda768), and so does a real-time run beside a file that keeps
-    the other core busy (CI at ffccaa1: a 3 s run at 5 ms held 4.7 % of its commands, and a robot
+    the other core busy (CI at 4a8ea8d: a 3 s run at 5 ms held 4.7 % of its commands, and a robot
     that lockstep takes to 0.83 of a barrier reached it)."""
     import fcntl
 
