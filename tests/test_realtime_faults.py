@@ -537,6 +537,34 @@ def test_a_controller_dying_before_the_steps_is_one_line_exit_3_and_nothing_writ
                     "nothing written")
 
 
+def test_a_run_refused_before_the_steps_stops_its_controllers_before_it_removes_its_stage(tmp_path, monkeypatch):
+    """The stage goes only after every controller has ended: robot2's process dies before the steps
+    while robot1's writes into its scratch in the stage until it is stopped (as a controller writes
+    its files there on its way out). Removing the stage first left it behind (CI at 29fb43c)."""
+    writer = tmp_path / "writer.py"
+    writer.write_text(
+        "import os, pathlib, signal, sys\n"
+        "scratch = pathlib.Path(sys.argv[sys.argv.index('--stats') + 1]).parent\n"
+        "signal.signal(signal.SIGTERM, lambda *_: os._exit(0))\n"
+        "i = 0\n"
+        "while True:\n"
+        "    scratch.mkdir(parents=True, exist_ok=True)\n"
+        "    (scratch / f'late{i % 64}').write_bytes(b'x')\n"
+        "    i += 1\n")
+    from wmr_cosim.cosim.hil import realtime
+
+    start = realtime._Controllers.start
+
+    def start_with_robot1_writing(self):
+        self.cmds[0] = [sys.executable, str(writer)] + self.cmds[0][1:]
+        start(self)
+
+    monkeypatch.setattr(realtime._Controllers, "start", start_with_robot1_writing)
+    line = _refused_before_the_steps(tmp_path, monkeypatch, lambda cmd: [
+        sys.executable, "-c", "import os, signal; os.kill(os.getpid(), signal.SIGKILL)"])
+    assert "controller process of robot2 failed before the run: killed by SIGKILL" in line
+
+
 def test_a_controller_process_that_cannot_start_is_one_line_exit_3_and_nothing_written(tmp_path, monkeypatch):
     """robot2's controller cannot be started (its interpreter not executable for this user, as for a
     user without access to the venv's Python): one line naming the robot and the OS's reason, exit 3,

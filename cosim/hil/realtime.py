@@ -369,11 +369,13 @@ def _run_realtime(sc: Scenario, out_dir: Path, *, progress: bool, start_timeout:
             raise _incomplete(lost, out_dir) from None
         return m
     except BaseException:
+        if ctrls is not None:  # first: the controllers write their files into the stage until they end
+            ctrls.stop(timeout=3.0)
         shutil.rmtree(stage, ignore_errors=True)
         raise
     finally:
         if ctrls is not None:
-            ctrls.stop(timeout=3.0)
+            ctrls.stop(timeout=3.0)  # (a no-op for processes that have ended)
         if setup is not None:
             release()  # (done already after the last step) this process goes on: no FIFO, no locked memory
         if server is not None:
