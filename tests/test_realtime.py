@@ -702,8 +702,14 @@ def test_controller_without_a_plant_gives_up_after_its_idle_timeout():
                 states.append((fr.robot, fr.fields["state"]))
     finally:
         probe.shutdown()
-    assert 0.5 <= elapsed < 10.0
-    assert len(states) >= 3 and all(s == (2, 1) for s in states)  # robot index 2, state "ready", ~every 0.1 s
+    # The idle time is counted from the end of the warm-up, which on a loaded 2-core machine takes 4-11 s
+    # (CI): the wall clock only guards against a hang. How long it waited idle is the heartbeats' count:
+    # one at the start, then one every hb_period (the documented rule: bus.heartbeat_period, at most 0.1 s)
+    # until the 0.5 s are over, fewer if the machine holds the process up.
+    assert 0.5 <= elapsed < 60.0
+    hb = min(0.1, sc.bus.heartbeat_period) if sc.bus.heartbeat_period > 0 else 0.1
+    assert 3 <= len(states) <= int(0.5 / hb + 1e-9) + 1, len(states)
+    assert all(s == (2, 1) for s in states)  # robot index 2, state "ready"
 
 
 # ------------------------------------------------------------------------------------------
