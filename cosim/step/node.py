@@ -357,7 +357,8 @@ def _act(Nd, Ct, WS, KW, KC, OUT, L, r, k, uR, uL):
     t = k * fv[r, F_DT]
     if iv[r, I_HAS_ACC] and fv[r, F_ACC_T1] <= t <= fv[r, F_ACC_T2]:
         # one flat loop over the C-contiguous rows: LLVM vectorizes it (a loop over (2160, 2) with
-        # its inner loop of 2 ran as 2160 scalar iterations, 0.9 us of every step in the window)
+        # its inner loop of 2 ran as 2160 scalar iterations: about 10 us of every step in the
+        # window, 1 us a step over a run; docs/benchmarks.md, "Vectorized loops")
         A = Ct.acc_sum[r].reshape(Ct.acc_sum.shape[1] * Ct.acc_sum.shape[2])
         W = Ct.W[r].reshape(Ct.W.shape[1] * Ct.W.shape[2])
         for i in range(A.shape[0]):
