@@ -12,18 +12,23 @@ import random
 import struct
 import zlib
 
+from typing import NamedTuple
+
 import numpy as np
 import pytest
 from conftest import examples
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from numba import njit
 from weights_twins import CAT, SHAPE, RxTwin, SenderTwin, frame, secoc
 
 from wmr_cosim.bus.compiled.frames import make_frames, to_messages
+from wmr_cosim.bus.compiled.half import f64_bits
 from wmr_cosim.bus.compiled.weights import (
     E_ENTRIES, E_F16_RANGE, E_FULL, E_NONFINITE, E_OK, E_SHAPE, S_FORCE_KEY, load_state, make_receiver, make_sender,
     make_weight_mac, sender_encode, sender_force_keyframe, state,
 )
+from wmr_cosim.bus.compiled.weights import _select_largest  # noqa: PLC2701 - its own property test
 from wmr_cosim.bus.weights import float16_stream
 from oracles.weights import WeightReceiver, WeightSender
 
@@ -90,6 +95,48 @@ def test_key_frame_chosen_by_the_delta_path_has_the_previous_seq_as_base():
     msgs = tw.encode(W + 0.5)  # every entry changes: a float16 key-frame from the delta path
     assert tw.py.last.fmt == "float16"
     assert struct.unpack_from("<H", bytes(msgs[0].data), 5 + 4)[0] == 0  # base_seq = seq - 1 = 0
+
+
+@njit(cache=True)
+def _select(absd, m_max):
+    S = _SelState(absd, np.zeros(2048, np.int64), np.zeros(absd.size), np.zeros(absd.size, np.int64))
+    top = np.int64(0)
+    for a in absd:
+        top = max(top, f64_bits(a))
+    j = _select_largest(S, absd.size, m_max, top)
+    return S.idx[:j].copy()
+
+
+class _SelState(NamedTuple):  # the fields of SenderState that the selection uses
+    absd: np.ndarray
+    hist: np.ndarray
+    recon: np.ndarray
+    idx: np.ndarray
+
+
+_MAGNITUDES = {
+    "one binade": lambda rng, n: rng.uniform(1.0, 2.0, n),
+    "normal": lambda rng, n: np.abs(rng.normal(0, 0.01, n)),
+    "a bump": lambda rng, n: 0.01 * np.exp(-((np.arange(n) - n / 3) / (n / 8)) ** 2) * rng.uniform(0.8, 1.2, n),
+    "every exponent": lambda rng, n: rng.uniform(1, 2, n) * 2.0 ** rng.integers(-1074, 1023, n),
+    "a few large, many tiny": lambda rng, n: np.where(rng.random(n) < 0.02, 1e3, 1e-9) * rng.uniform(1, 2, n),
+    "ties": lambda rng, n: rng.choice([0.0, 2.0 ** -30, 0.25, 0.5, 1.0], n),
+    "subnormals and zeros": lambda rng, n: rng.choice([0.0, 5e-324, 1e-310, 2.0 ** -1022], n),
+}
+
+
+@settings(max_examples=examples(300), deadline=None)
+@given(st.sampled_from(sorted(_MAGNITUDES)), st.integers(1, 900), st.integers(0, 2**32 - 1), st.floats(0.0, 1.0))
+def test_capped_selection_is_the_largest_then_the_lower_indices(kind, n, seed, frac):
+    """The select of a capped delta (`_select_largest`) against numpy: the m_max first entries in
+    the order (|diff| descending, index ascending), as a sorted list. The magnitudes reach every
+    path: the boundary in a fine bin, below the 16 binades the fine bins span (every exponent;
+    a few large, many tiny), one candidate or many, and ties at the boundary."""
+    rng = np.random.default_rng(seed)
+    absd = _MAGNITUDES[kind](rng, n).astype(np.float64)
+    m_max = max(1, int(round(frac * n)))
+    order = np.lexsort((np.arange(n), -absd))
+    assert np.array_equal(_select(absd, m_max), np.sort(order[:m_max]))
 
 
 def test_capped_delta_without_ties_is_identical_and_with_ties_takes_the_lower_indices():

@@ -44,8 +44,9 @@ and the first m_max are taken: on a tie at the boundary the lower indices win. T
 is therefore the same as Python's whenever the m_max-th and (m_max+1)-th largest |diff|
 differ (no tie at the boundary), and the frames are then byte-identical. The selection is
 a radix select over the IEEE bits of |diff| (non-negative doubles order as their bits): one
-pass of a 2048-bin histogram of the exponents over every entry, then 8-bit passes over the
-few entries left in the boundary bin; O(n), no recursion, deterministic.
+pass of a 1024-bin histogram (64 bins a binade, the 16 binades below the largest |diff|) over
+every entry, then 8-bit passes over the few entries left in the boundary bin
+(`_select_largest`); O(n), no recursion, deterministic.
 """
 from __future__ import annotations
 
@@ -114,7 +115,6 @@ class SenderState(NamedTuple):
     v: np.ndarray  # int64[13]: S_* and L_* above
     mirror: np.ndarray  # float64[n]
     recon: np.ndarray  # float64[n] scratch: the array of this exchange
-    diff: np.ndarray  # float64[n] scratch: W - mirror
     absd: np.ndarray  # float64[n] scratch: |diff|
     idx: np.ndarray  # int64[n] scratch: entries of a delta
     hist: np.ndarray  # int64[2048] scratch: radix select
@@ -124,7 +124,7 @@ class SenderState(NamedTuple):
 
 
 # fields of each state type that are scratch (not saved by `state`)
-_SCRATCH = {"SenderState": ("recon", "diff", "absd", "idx", "hist", "stream", "head", "mac"),
+_SCRATCH = {"SenderState": ("recon", "absd", "idx", "hist", "stream", "head", "mac"),
             "ReceiverState": ("cand", "head", "mac"),
             "FecState": ("A", "B", "missing", "prow", "out", "nout")}
 
@@ -154,7 +154,7 @@ def make_sender(robot: int, shape: tuple[int, int] = (2160, 2), encoding: str = 
         mac_bytes=int(secoc.mac_bytes) if secoc is not None else 0, frame_bits=int(frame_bits(64)),
         crc_fn=simd_crc32(), **_layout_numbers(cat))
     frames = full_frames(n, "float32" if encoding == "float32" else "float16", wl.payload_bytes, prefix)
-    S = SenderState(np.zeros(_S_SIZE, np.int64), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n),
+    S = SenderState(np.zeros(_S_SIZE, np.int64), np.zeros(n), np.zeros(n), np.zeros(n),
                     np.zeros(n, np.int64), np.zeros(2048, np.int64), np.zeros(frames * wl.payload_bytes, np.uint8),
                     np.zeros(16, np.uint8), np.zeros(32, np.uint8))
     return cfg, S
@@ -231,62 +231,92 @@ def _f16_body(w, recon, stream, o, n):
 
 
 @njit(cache=True, nogil=True, inline="always")  # one call site: no library of its own
-def _select_largest(S, n, m_max):
-    """S.idx[:m_max] = the m_max largest S.absd, ties at the boundary to the lower indices, ascending.
+def _select_largest(S, n, m_max, top_bits):
+    """S.idx[:m_max] = the m_max largest S.absd, ties at the boundary to the lower indices, ascending;
+    top_bits: the bits of the largest S.absd.
 
     Non-negative doubles order as their bits: a radix select over the bits. The first pass, over
-    every entry, takes the 11 exponent bits (2048 bins; the sign bit of |diff| is 0): the entries
-    of a delta differ in size more than in anything else, so this pass leaves a few of them in
-    the boundary bin, kept in S.diff's scratch twin S.recon as indices. The passes after it take
-    8 bits at a time over those candidates only (the last pass the lowest 4 bits)."""
-    absd, hist, cand = S.absd, S.hist, S.recon
+    every entry, counts the top 17 bits (the exponent and 6 bits of the significand: 64 bins a
+    binade) of the 16 binades below the largest |diff|, 1024 bins. A capped delta takes a few
+    per cent of the entries, so its boundary lies in one of these bins, which holds a few entries
+    (the candidates). Where it does not (fewer than m_max entries within 16 binades of the largest),
+    the pass is done again on the 11 exponent bits of every entry (2048 bins). The passes after it
+    take 8 bits at a time over the candidates only, in S.recon's scratch, and stop when one is
+    left. The last pass, over every entry, lists the entries at or above the boundary; only
+    where more entries equal the boundary than are to be taken does a pass over that list drop
+    the ones of the higher indices. The passes over every entry are branch-free: which entries
+    pass is data, and a branch on it mispredicts."""
+    absd, hist, cand, idx = S.absd, S.hist, S.recon, S.idx
     k = np.int64(m_max)
-    for d in range(2048):
+    base = (top_bits >> 46) - 1023
+    for d in range(1024):
         hist[d] = 0
     for i in range(n):
-        hist[f64_bits(absd[i]) >> 52] += 1
-    top = 2047
+        hist[max((f64_bits(absd[i]) >> 46) - base, 0)] += 1
+    top = 1023
     while top > 0 and k > hist[top]:
         k -= hist[top]
         top -= 1
-    prefix = np.int64(top) << 52
-    mask = np.int64(0x7FF) << 52
-    # the candidates of the boundary bin, as indices (float64 scratch holds them exactly)
+    if top > 0:  # the boundary in a bin of 1/64 binade
+        prefix = (base + top) << 46
+        mask = np.int64(0x1FFFF) << 46
+        hi = 46
+    else:  # below the 16 binades: the exponents of every entry
+        k = np.int64(m_max)
+        for d in range(2048):
+            hist[d] = 0
+        for i in range(n):
+            hist[f64_bits(absd[i]) >> 52] += 1
+        top = 2047
+        while top > 0 and k > hist[top]:
+            k -= hist[top]
+            top -= 1
+        prefix = np.int64(top) << 52
+        mask = np.int64(0x7FF) << 52
+        hi = 52
     nc = 0
-    for i in range(n):  # (branch-free, as the passes below: which entries match is data)
-        cand[nc] = i
-        nc += np.int64((f64_bits(absd[i]) & mask) == prefix)
-    for p in range(7):  # bits 44..51, 36..43, ..., 4..11, then 0..3
-        shift = 44 - 8 * p
-        dm = np.int64(0xFF)
-        if shift < 0:
-            shift = 0
-            dm = np.int64(0xF)
+    for i in range(n):  # (a branch: a few entries are in the boundary bin, or many in the rare case above)
+        if (f64_bits(absd[i]) & mask) == prefix:
+            cand[nc] = i  # (float64 scratch holds the index exactly)
+            nc += 1
+    while hi > 0:  # the bits below hi, 8 at a time
+        if nc == 1:  # one candidate left (and so k == 1): it is the boundary
+            prefix = f64_bits(absd[np.int64(cand[0])])
+            break
+        lo = max(hi - 8, 0)
+        dm = (np.int64(1) << (hi - lo)) - 1
         for d in range(dm + 1):
             hist[d] = 0
         for c in range(nc):
-            hist[(f64_bits(absd[np.int64(cand[c])]) >> shift) & dm] += 1
+            hist[(f64_bits(absd[np.int64(cand[c])]) >> lo) & dm] += 1
         for d in range(dm, -1, -1):
             if k <= hist[d]:
-                prefix |= np.int64(d) << shift
+                prefix |= np.int64(d) << lo
                 break
             k -= hist[d]
-        mask |= dm << shift
+        mask |= dm << lo
         w = 0
-        for c in range(nc):
+        for c in range(nc):  # (branch-free: which candidates match is data)
             i = np.int64(cand[c])
             cand[w] = i
             w += np.int64((f64_bits(absd[i]) & mask) == prefix)
         nc = w
+        hi = lo
     # prefix: the bits of the m_max-th largest |diff|; k: how many entries equal to it to take
     j = 0
-    idx = S.idx
     for i in range(n):
-        b = f64_bits(absd[i])
-        tie = np.int64(b == prefix) & np.int64(k > 0)
         idx[j] = i  # (j <= i < n: idx has n entries)
-        j += np.int64(b > prefix) | tie
-        k -= tie
+        j += np.int64(f64_bits(absd[i]) >= prefix)
+    if j > m_max:  # more entries equal the boundary than k: the first k of them stay
+        w = 0
+        for c in range(j):
+            i = idx[c]
+            b = f64_bits(absd[i])
+            tie = np.int64(b == prefix) & np.int64(k > 0)
+            idx[w] = i
+            w += np.int64(b > prefix) | tie
+            k -= tie
+        j = w
     return j
 
 
@@ -295,16 +325,15 @@ def _delta_body(S, cfg, w, o):
     """`WeightSender._delta`: (status, fmt, body bytes, entries, truncated)."""
     n = cfg.n
     P = cfg.prefix
-    mirror, diff, absd, idx, recon, stream = S.mirror, S.diff, S.absd, S.idx, S.recon, S.stream
+    mirror, absd, idx, recon, stream = S.mirror, S.absd, S.idx, S.recon, S.stream
     thr = cfg.threshold
     m = 0
-    for i in range(n):  # branch-free: which entries pass is data, and a branch on it mispredicts
-        d = w[i] - mirror[i]
-        diff[i] = d
-        a = abs(d)
+    top_bits = np.int64(0)
+    for i in range(n):  # |diff|, the count and the largest only: LLVM vectorizes this (the list is a second pass)
+        a = abs(w[i] - mirror[i])
         absd[i] = a
-        idx[m] = i  # (m <= i < n: idx has n entries)
         m += np.int64(a > thr + F16_REL * abs(w[i]))
+        top_bits = max(top_bits, f64_bits(a))
     bm = (n + 7) // 8
     pairs_ok = n <= 65536
     cost = bm + 2 * m
@@ -322,10 +351,15 @@ def _delta_body(S, cfg, w, o):
         if pairs_ok and cap // 4 > m_max:
             m_max = cap // 4
         m_max = max(0, min(m_max, m, 0xFFFF))
-        m = _select_largest(S, n, m_max) if m_max > 0 else 0
+        m = _select_largest(S, n, m_max, top_bits) if m_max > 0 else 0
         truncated = 1
     if m > 0xFFFF:
         return E_ENTRIES, 0, 0, 0, 0
+    if not truncated:
+        m = 0
+        for i in range(n):  # branch-free: which entries pass is data, and a branch on it mispredicts
+            idx[m] = i  # (m <= i < n: idx has n entries)
+            m += np.int64(absd[i] > thr + F16_REL * abs(w[i]))
     for i in range(n):
         recon[i] = mirror[i]
     pairs = pairs_ok and 4 * m <= bm + 2 * m
@@ -342,7 +376,7 @@ def _delta_body(S, cfg, w, o):
             stream[o + (i >> 3)] |= np.uint8(1 << (i & 7))
     for k in range(m):
         i = idx[k]
-        v = min(max(diff[i], -F16_MAX), F16_MAX)
+        v = min(max(w[i] - mirror[i], -F16_MAX), F16_MAX)  # (diff[i], as counted)
         h = f64_to_f16_bits(v)
         put16(stream, vo + 2 * k, h)
         recon[i] += f16_bits_to_f64(h)

@@ -103,7 +103,7 @@ def _sender(WS, r):
     c = WS.cfg[r]
     cfg = SenderConfig(c[0], c[1], c[2], c[3], c[4], c[5], c[6], WS.cfgf[r, 0], c[8], c[9], c[10], c[11], c[12],
                        c[13], c[14], c[15], c[16], c[17], c[18], c[19], c[20])
-    S = SenderState(WS.v[r], WS.mirror[r], WS.recon, WS.diff, WS.absd, WS.idx, WS.hist, WS.stream, WS.head, WS.mac)
+    S = SenderState(WS.v[r], WS.mirror[r], WS.recon, WS.absd, WS.idx, WS.hist, WS.stream, WS.head, WS.mac)
     return cfg, S
 
 

@@ -95,7 +95,6 @@ class Senders(NamedTuple):
     v: np.ndarray  # int64[R, 13]
     mirror: np.ndarray  # float64[R, n]
     recon: np.ndarray  # scratch (SenderState's)
-    diff: np.ndarray
     absd: np.ndarray
     idx: np.ndarray
     hist: np.ndarray

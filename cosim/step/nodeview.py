@@ -52,7 +52,7 @@ class _Sender:
     @property
     def last(self) -> ExchangeStats | None:
         ns, i = self._ns, self._i
-        return cw.last_stats(cw.SenderState(ns.WS.v[i], *([None] * 9)))
+        return cw.last_stats(cw.SenderState(ns.WS.v[i], *([None] * 8)))
 
     @property
     def mirror(self) -> np.ndarray | None:
@@ -357,7 +357,7 @@ class NodeSet:
                                        for cfg, _ in scfgs], np.int64),
                              np.array([[cfg.threshold] for cfg, _ in scfgs], np.float64),
                              np.zeros((n_nodes, S0.v.shape[0]), np.int64), np.zeros((n_nodes, NS * cols)),
-                             S0.recon, S0.diff, S0.absd, S0.idx, S0.hist, S0.stream, S0.head, S0.mac)
+                             S0.recon, S0.absd, S0.idx, S0.hist, S0.stream, S0.head, S0.mac)
         rxs = [make_receiver(nb if (nb and learn) else (), (N, cols), catalog=cat, secoc=secoc) for nb in nbrs]
         fecs = [make_fec(rc) for rc, _ in rxs]
         pad = [make_receiver(tuple(range(P)), (N, cols), catalog=cat, secoc=secoc)]  # the P-slot shapes
@@ -470,7 +470,7 @@ class NodeSet:
 
     # -- checkpoints ------------------------------------------------------------------------
     _SCRATCH = {"Nodes": ("si", "sf", "sb", "nbr_W"), "Ctls": ("ref2", "axes", "axes_n"),
-                "Senders": ("recon", "diff", "absd", "idx", "hist", "stream", "head", "mac"),
+                "Senders": ("recon", "absd", "idx", "hist", "stream", "head", "mac"),
                 "Receivers": ("cand", "head", "mac", "A", "B", "missing", "prow", "fout", "nout", "on", "orows")}
     # the weight senders' and receivers' configuration: built from the scenario, never taken from a
     # checkpoint (its crc_fn column is the address of the library CRC-32 in THIS process: a
