@@ -199,28 +199,28 @@ def fmi3_do_step(typingctx, fn, comp, t, dt, no_set_prior):
 
 
 # -- the call layer: the one place where the FMI versions differ ----------------------------------
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _set_inputs(v3, fn, c, vr, n, u, off):
     if v3:
         return fmi3_set_float64(fn, c, vr, n, u, off)
     return fmi2_set_real(fn, c, vr, n, u, off)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _do_step(v3, fn, c, t, dt):
     if v3:
         return fmi3_do_step(fn, c, t, dt, np.int32(1))
     return fmi2_do_step(fn, c, t, dt, np.int32(1))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _get_outputs(v3, fn, c, vr, n, y, off):
     if v3:
         return fmi3_get_float64(fn, c, vr, n, y, off)
     return fmi2_get_real(fn, c, vr, n, y, off)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def step_plants(fn, comps, u, y, t, dt, vr_in, vr_out, status):
     """Step every robot as PlantFMU.step / PlantFMU3.step does; -1, or 4 * r + call of the first
     failing call.

@@ -26,6 +26,7 @@ from test_mut_bus_catalog_layouts import HEAD, LAYOUTS, VALTYPES
 
 from wmr_cosim.bus.catalog import KINDS, REALTIME_ONLY, REJECT_REASONS, SENSOR_FIELDS, Catalog, EncodeRangeError, _raw_bounds
 from wmr_cosim.bus.compiled import codec as C
+from wmr_cosim.bus.compiled import codec_gen, codegen
 from wmr_cosim.bus.compiled.frames import FL_BRS, FL_ERR, FL_ESI, FL_EXT, FL_FD, FL_RTR
 
 CATS = {False: Catalog(), True: Catalog(secured=True)}
@@ -502,11 +503,8 @@ def test_other_layouts_against_cantools_and_the_catalog(tmp_path, name):
         assert C.R_NON_FINITE in reasons
 
 
-def test_field_overflow_masks_in_shift_mask_messages_and_fails_in_struct_ones(tmp_path):
-    """A DBC range wider than its field: the Catalog's shift/mask code masks the raw value, its
-    struct code raises struct.error; the compiled encoder does the same (mask / error code)."""
-    p = tmp_path / "wide.dbc"
-    p.write_text(HEAD + '''BO_ 32 CMD_00: 8 R00
+# a DBC range wider than its field: in a shift/mask message (CMD_00) and a struct one (CMD_01)
+_WIDE = '''BO_ 32 CMD_00: 8 R00
  SG_ u_R : 0|12@1- (0.01,0) [-30|30] "V" MASTER
  SG_ u_L : 12|20@1+ (0.5,0) [0|1000] "V" MASTER
  SG_ step : 32|32@1+ (1,0) [0|4294967295] "" MASTER
@@ -515,7 +513,14 @@ BO_ 33 CMD_01: 8 R01
  SG_ u_R : 0|16@1- (0.002,0) [-100|100] "V" MASTER
  SG_ u_L : 16|16@1- (0.002,0) [-65.534|65.534] "V" MASTER
  SG_ step : 32|32@1+ (1,0) [0|4294967295] "" MASTER
-''')
+'''
+
+
+def test_field_overflow_masks_in_shift_mask_messages_and_fails_in_struct_ones(tmp_path):
+    """A DBC range wider than its field: the Catalog's shift/mask code masks the raw value, its
+    struct code raises struct.error; the compiled encoder does the same (mask / error code)."""
+    p = tmp_path / "wide.dbc"
+    p.write_text(HEAD + _WIDE)
     cat = Catalog(p)
     L = C.compile_layouts(cat)
     for v in (25.0, -25.0, 20.48, -20.49, 7.0):
@@ -582,3 +587,204 @@ SIG_VALTYPE_ 32 u_R : 1;
         p.write_text(HEAD + "BO_ 16 SYNC: 4 MASTER\n" + text + "\n")
         with pytest.raises(ValueError, match=name):
             C.compile_layouts(Catalog(p))
+
+
+# ---------------------------------------------------------------------- the generated blocks
+# bus/compiled/codegen.py writes bus/compiled/codec_gen.py from the shipped DBCs' tables; `decode`
+# and `encode` run its straight-line block for every message whose layout it was written for.
+# Held here to the table code (a Layouts copy with M_GEN = -1 runs it) on any bytes and values,
+# and, for layouts no shipped DBC has, through a module generated from them in tmp_path.
+
+
+def _table_only(L):
+    msg = L.msg.copy()
+    msg[:, C.M_GEN] = -1
+    return L._replace(msg=msg)
+
+
+def test_the_generated_module_is_what_the_shipped_dbcs_give(capsys):
+    assert codegen.GENERATED.read_text() == codegen.generate(codegen.shipped_keys())
+    assert codegen.main(["--check"]) == 0 and "up to date" in capsys.readouterr().out
+    assert len(codec_gen.KEYS) == len(set(codec_gen.KEYS)) == len(codegen.shipped_keys())
+
+
+@pytest.mark.parametrize("sec", [False, True], ids=["plain", "secoc"])
+def test_every_shipped_message_runs_a_generated_block_and_weights_none(sec):
+    L = LAYS[sec]
+    for m in range(L.msg.shape[0]):
+        g = int(L.msg[m, C.M_GEN])
+        if L.msg[m, C.M_KIND] == C.K_WEIGHT:
+            assert g == -1
+        else:
+            assert 0 <= g < len(codec_gen.KEYS) and codec_gen.KEYS[g] == codegen.layout_key(L, m)
+
+
+def test_a_layout_edited_after_generation_runs_the_table_code(tmp_path):
+    """A DBC whose sensor scale differs from bus/wmr.dbc's: no block has its key, so its sensor
+    messages run the table code (and decode as the Catalog does); the others keep their blocks."""
+    text = Catalog().path.read_text()
+    edited = text.replace('SG_ x : 0|32@1- (0.00001,0)', 'SG_ x : 0|32@1- (0.00002,0)')
+    assert edited != text
+    p = tmp_path / "edited.dbc"
+    p.write_text(edited)
+    cat = Catalog(p)
+    L = C.compile_layouts(cat)
+    for m in range(L.msg.shape[0]):
+        kind = KINDS[L.msg[m, C.M_KIND]]
+        if kind == "sensor":
+            assert L.msg[m, C.M_GEN] == -1
+        elif kind != "weight":
+            assert L.msg[m, C.M_GEN] >= 0
+    fr = cat.encode("sensor", 2, dict(zip(SENSOR_FIELDS, (1.25, -0.5, 0.1, 0.2, 0.3, 1.0, 2.0, 0.5, -0.5))) | {"step": 7})
+    code, raw, val = _decode(L, fr.arbitration_id, FL_FD, bytes(fr.data))
+    names = _names(cat, fr.arbitration_id)
+    assert code == 0
+    _assert_same_fields(L, int(L.id_msg[fr.arbitration_id]), names, cat.decode(fr).fields, raw, val)
+
+
+def _same_decode(dec_a, dec_b, L, data: bytes):
+    """Two decoders on the same bytes: the same code, and the same raw and value bits written."""
+    outs = []
+    for dec in (dec_a, dec_b):
+        raw, val = C.make_signal_buffers(L)
+        raw[:] = -12345
+        val[:] = -0.0
+        buf = np.zeros(64, np.uint8)
+        buf[: len(data)] = np.frombuffer(data, np.uint8)
+        outs.append((dec(buf, raw, val), raw.tobytes(), val.tobytes()))
+    assert outs[0] == outs[1], data.hex()
+    return outs[0][0]
+
+
+def _same_encode(enc_a, enc_b, length: int, vals, raws):
+    outs = []
+    for enc in (enc_a, enc_b):
+        out = np.full(64, 0xA5, np.uint8)
+        outs.append((enc(vals, raws, out), out.tobytes()))
+    assert outs[0] == outs[1], (vals, raws)
+    return outs[0][0]
+
+
+def _inputs(rng: random.Random, L, m: int):
+    """Frame bytes and signal values for message m: in range, at and past the bounds, garbage,
+    NaN/inf, raw integers of any 64 bits."""
+    n, length = int(L.msg[m, C.M_NSIG]), int(L.msg[m, C.M_LENGTH])
+    data = bytearray(rng.randbytes(length))
+    if rng.random() < 0.3:  # small raw values: mostly in range
+        for j in range(length):
+            data[j] = rng.choice((0, 1, 0xFF, data[j] & 0x0F))
+    vals = np.zeros(n)
+    raws = np.zeros(n, np.int64)
+    tame = rng.random() < 0.4  # every signal in range (a frame that encodes)
+    for s in range(n):
+        lo, hi = L.sigf[m, s, C.F_PHYS_LO], L.sigf[m, s, C.F_PHYS_HI]
+        rlo, rhi = int(L.sig[m, s, C.G_RAW_LO]), int(L.sig[m, s, C.G_RAW_HI])
+        fin = [x for x in (lo, hi) if math.isfinite(x)] or [0.0]
+        inside = rng.uniform(min(fin), max(fin))
+        vals[s] = inside if tame else rng.choice([inside, lo, hi, min(fin) - 1e-9, max(fin) * 1.5, math.nan,
+                                                  math.inf, -math.inf, 0.0, -0.0, 1e300, rng.uniform(-1e6, 1e6)])
+        inside = rng.randint(min(rlo, rhi), max(rlo, rhi)) if rlo <= rhi or rhi >= 0 else rng.randint(0, 2**62)
+        raws[s] = inside if tame else rng.choice([rlo, rhi, rlo - 1 if rlo > -2**63 else rlo, rhi + 1 if rhi < 2**63 - 1 else rhi,
+                                                  0, -1, rng.randint(-2**63, 2**63 - 1), inside])
+    return bytes(data), vals, raws
+
+
+@pytest.mark.parametrize("sec", [False, True], ids=["plain", "secoc"])
+def test_generated_blocks_decode_and_encode_as_the_table_code(sec):
+    L = LAYS[sec]
+    T = _table_only(L)
+    rng = random.Random(20 + sec)
+    seen = set()
+    for m in range(L.msg.shape[0]):
+        if L.msg[m, C.M_GEN] < 0:
+            continue
+        fid = int(L.msg[m, C.M_FID])
+        length = int(L.msg[m, C.M_LENGTH])
+        for _ in range(200):
+            data, vals, raws = _inputs(rng, L, m)
+            seen.add(("dec", _same_decode(lambda b, r, v: C.decode(L, fid, FL_FD, length, b, r, v),
+                                          lambda b, r, v: C.decode(T, fid, FL_FD, length, b, r, v), L, data)))
+            seen.add(("enc", _same_encode(lambda a, b, o: C.encode(L, m, a, b, o),
+                                          lambda a, b, o: C.encode(T, m, a, b, o), length, vals, raws)))
+    assert ("dec", 0) in seen and ("dec", C.R_OUT_OF_RANGE) in seen and ("enc", 0) in seen
+    assert any(k == "enc" and c > 0 for k, c in seen)
+
+
+def _generated_module(tmp_path, keys):
+    """codegen's module for these layouts, imported from a file (numba caches by file)."""
+    import importlib.util
+
+    src = codegen.generate(keys).replace("from .half import", "from wmr_cosim.bus.compiled.half import")
+    p = tmp_path / "codec_gen_test.py"
+    p.write_text(src)
+    spec = importlib.util.spec_from_file_location(f"codec_gen_test_{abs(hash(src))}", p)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+# layouts for the generator only: field overflow (shift/mask: masked; struct: an error), a float32
+# range past float32, and fields that end inside a byte at every bit
+_GEN_EXTRA = {
+    "wide": (HEAD + _WIDE, (32, 33)),
+    "f32-range": (HEAD + """BO_ 34 CMD_02: 12 R00
+ SG_ u_R : 0|32@1- (1,0) [-1e300|1e300] "V" MASTER
+ SG_ u_L : 32|32@1- (1,0) [-100|100] "V" MASTER
+ SG_ step : 64|32@1+ (1,0) [0|4294967295] "" MASTER
+
+SIG_VALTYPE_ 34 u_R : 1;
+SIG_VALTYPE_ 34 u_L : 1;
+""", (34,)),
+    "odd-bits": (HEAD + """BO_ 1792 HB_00: 8 R00
+ SG_ state : 1|6@1+ (1,0) [0|40] "" MASTER
+ SG_ rejects : 9|14@1- (1,0) [-5000|5000] "" MASTER
+ SG_ step : 26|37@1+ (1,0) [0|100000000000] "" MASTER
+
+BO_ 1793 HB_01: 8 R01
+ SG_ state : 0|7@1+ (1,0) [0|100] "" MASTER
+ SG_ rejects : 7|9@1- (1,0) [-200|200] "" MASTER
+ SG_ step : 16|48@1+ (1,0) [0|200000000000000] "" MASTER
+""", (1792, 1793)),
+}
+
+
+def test_the_generator_on_layouts_no_shipped_dbc_has(tmp_path):
+    """The shipped layouts and others: shift/mask packing with field overflow, offsets, integer
+    scales, float32/float64 with scales and ranges, gaps, reordered signals, fields ending at every
+    bit of a byte (the DBCs of the tests above and `_GEN_EXTRA`): the generated blocks against the
+    table code that runs these layouts, on any bytes and values."""
+    cases = []
+    for sec, L in LAYS.items():  # the shipped layouts too: a change to the generator is held to them
+        T = _table_only(L)
+        for m in range(L.msg.shape[0]):
+            k = codegen.layout_key(L, m)
+            if L.msg[m, C.M_KIND] != C.K_WEIGHT and k not in [codegen.layout_key(*c[1:]) for c in cases]:
+                cases.append((f"shipped {sec} {m}", T, m))
+    for name in _OTHER:
+        if name in ("motorola", "float-unaligned"):
+            continue  # refused by compile_layouts (the Catalog hands them to cantools)
+        cat, msg, kind, robot = _other(tmp_path, name)
+        L = C.compile_layouts(cat)
+        cases.append((name, L, int(L.id_msg[msg.frame_id])))
+    for name, (text, fids) in _GEN_EXTRA.items():
+        p = tmp_path / f"{name}.dbc"
+        p.write_text(text)
+        L = C.compile_layouts(Catalog(p))
+        cases += [(f"{name} {fid:#x}", L, int(L.id_msg[fid])) for fid in fids]
+    keys = [codegen.layout_key(L, m) for _, L, m in cases]
+    mod = _generated_module(tmp_path, keys)
+    rng = random.Random(7)
+    codes = {}
+    for g, (name, L, m) in enumerate(cases):
+        assert L.msg[m, C.M_GEN] == -1  # (no shipped block: the table code is the reference here)
+        fid, length = int(L.msg[m, C.M_FID]), int(L.msg[m, C.M_LENGTH])
+        for _ in range(400):
+            data, vals, raws = _inputs(rng, L, m)
+            d = _same_decode(lambda b, r, v: mod.gen_decode(g, b, r, v),
+                             lambda b, r, v: C.decode(L, fid, FL_FD, length, b, r, v), L, data)
+            e = _same_encode(lambda a, b, o: mod.gen_encode(g, a, b, length, o),
+                             lambda a, b, o: C.encode(L, m, a, b, o), length, vals, raws)
+            codes.setdefault(name, set()).update({("dec", d), ("enc", e)})
+    for name, seen in codes.items():
+        assert ("dec", 0) in seen and ("enc", 0) in seen, (name, seen)
+    assert ("enc", 1 + C.CMD_UR) in codes["wide 0x21"] and ("enc", 1 + C.CMD_UR) in codes["f32-range 0x22"]

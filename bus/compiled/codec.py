@@ -3,7 +3,10 @@
 `compile_layouts(catalog)` turns the messages of a `bus.catalog.Catalog` (bus/wmr.dbc, or
 bus/wmr_secoc.dbc for authenticated runs) into a `Layouts` named tuple of numpy arrays;
 `decode`, `encode` and the typed helpers below read nothing else, so the DBC stays the one
-source of frame layouts. Every rule is that of the Catalog's generated Python codecs
+source of frame layouts. A message whose layout is one of the shipped DBCs' runs the
+straight-line block generated from these tables for it (`bus.compiled.codegen`, in
+`bus.compiled.codec_gen`; ``msg[m, M_GEN]``); any other runs the table code below, which is the
+generated blocks' reference. Every rule is that of the Catalog's generated Python codecs
 (themselves byte-identical to cantools), which remain the reference:
 
 * Message m is the m-th catalog message in ID order. Its signals are numbered in the order
@@ -49,7 +52,9 @@ from numba import njit, types
 from numba.extending import intrinsic
 
 from ..catalog import KINDS, REJECT_REASONS, SENSOR_FIELDS, Catalog, _raw_bounds
+from . import codec_gen as _gen
 from . import frames as _frames
+from .codec_gen import gen_decode, gen_encode
 
 __all__ = ["Layouts", "compile_layouts", "make_signal_buffers", "decode", "encode", "msg_index",
            "encode_sync", "encode_command", "encode_sensor", "encode_heartbeat", "encode_hello",
@@ -99,8 +104,8 @@ CV_F32, CV_F64 = 3, 4  # IEEE float, identity
 CV_F32_LINEAR, CV_F64_LINEAR = 5, 6  # IEEE float, phys = raw * scale + offset
 
 # columns of Layouts.msg[m, :]
-M_FID, M_KIND, M_ROBOT, M_LENGTH, M_NSIG, M_STEP, M_WRAP = range(7)
-N_MSG = 7
+M_FID, M_KIND, M_ROBOT, M_LENGTH, M_NSIG, M_STEP, M_WRAP, M_GEN = range(8)
+N_MSG = 8
 # columns of Layouts.sig[m, s, :] (int64) and Layouts.sigf[m, s, :] (float64)
 G_START, G_BITS, G_SIGNED, G_FLOAT, G_CONV, G_RAW_LO, G_RAW_HI, G_ISCALE, G_IOFFSET, G_ORDER = range(10)
 N_SIG = 10
@@ -122,7 +127,8 @@ class Layouts(NamedTuple):
 
     * ``msg[m]``: ``M_FID`` the 11-bit ID, ``M_KIND`` the index in KINDS, ``M_ROBOT`` (-1 none),
       ``M_LENGTH`` DBC bytes, ``M_NSIG``, ``M_STEP`` the index of `step` (-1 none), ``M_WRAP`` 1 where
-      the Catalog packs with shift/mask code (a field overflow is masked, not an error).
+      the Catalog packs with shift/mask code (a field overflow is masked, not an error), ``M_GEN``
+      the block of `bus.compiled.codec_gen` generated for its layout (-1: none, the table code).
     * ``sig[m, s]``: ``G_START`` bit, ``G_BITS`` length, ``G_SIGNED``, ``G_FLOAT``, ``G_CONV`` (CV_*),
       ``G_RAW_LO``/``G_RAW_HI`` the raw range the decoder accepts (`bus.catalog._raw_bounds`; uint64
       as its bits; the encoder's range of identity integers), ``G_ISCALE``/``G_IOFFSET`` the integer
@@ -249,7 +255,7 @@ def _build(catalog: Catalog) -> Layouts:
             raise ValueError(f"{lay.name}: signals {names} are not one of {SIGNALS[lay.kind]}")
         sigs = {s.name: s for s in lay.message.signals}
         msg[m] = (lay.frame_id, k, -1 if lay.robot is None else lay.robot, lay.length, len(names),
-                  names.index("step") if "step" in names else -1, int(wrap))
+                  names.index("step") if "step" in names else -1, int(wrap), -1)
         for s, name in enumerate(names):
             g, f = _signal_row(lay.name, sigs[name], wrap)
             if (g[G_CONV] == CV_INT) != (name in RAW_SIGNALS):
@@ -261,6 +267,12 @@ def _build(catalog: Catalog) -> Layouts:
                 sigf[m, s, col] = val
         sig[m, :len(names), G_ORDER] = sorted(range(len(names)), key=lambda i: sigs[names[i]].start)
     out = Layouts(id_msg, kind_msg, msg, sig, sigf, scal)
+    from .codegen import layout_key  # (codegen reads this module's constants)
+
+    blocks = {k: g for g, k in enumerate(_gen.KEYS)}
+    for m in range(M):
+        if msg[m, M_KIND] != K_WEIGHT:
+            msg[m, M_GEN] = blocks.get(layout_key(out, m), -1)
     for a in out:
         a.setflags(write=False)
     return out
@@ -303,7 +315,12 @@ def _bits_f32(typingctx, x):
 # pruning does not remove inside these loops (measured 25-60 ns per signal: more than the
 # signal's whole work); so each public function reads the arrays out of L once, and the bit
 # loops over `data`/`out` are written where the arrays are.
-_INLINE = dict(cache=True, nogil=True, inline="always")
+# No function here allocates, so none needs numba's reference counting: with `_nrt=False` a call
+# that is not inlined does not incref and decref each array it is passed or reads out of L (the
+# decoder's many early returns defeat numba's refcount pruning: a sensor frame's decode took 80 ns
+# with them, 20 ns without, benchmarks/bench_codec.py).
+_JIT = dict(cache=True, nogil=True, _nrt=False)
+_INLINE = dict(_JIT, inline="always")
 
 
 @njit(**_INLINE)
@@ -398,7 +415,7 @@ def _msg_index(kind_msg, kind, robot):
 # ---------------------------------------------------------------------- decoder
 
 
-@njit(cache=True, nogil=True)
+@njit(**_JIT)
 def decode(L, fid, flags, dlen, data, raw_out, val_out):
     """0 (accepted; raw_out/val_out hold the signals) or the reject code R_* of the frame."""
     if flags & FL_EXT:
@@ -433,6 +450,9 @@ def decode(L, fid, flags, dlen, data, raw_out, val_out):
         raw_out[WSEG_SEQ], raw_out[WSEG_INDEX], raw_out[WSEG_COUNT] = seq, index, count
         val_out[WSEG_SEQ], val_out[WSEG_INDEX], val_out[WSEG_COUNT] = seq, index, count
         return 0
+    g = msg[m, M_GEN]
+    if g >= 0:  # the straight-line block generated for this layout (bus.compiled.codegen)
+        return gen_decode(g, data, raw_out, val_out)
     sig = L.sig
     sigf = L.sigf
     for t in range(n):
@@ -460,11 +480,23 @@ def decode(L, fid, flags, dlen, data, raw_out, val_out):
 # ---------------------------------------------------------------------- encoders
 
 
-@njit(cache=True, nogil=True)
+@njit(**_JIT)
 def _encode(L, m, vals, raws, out):
+    """Message m from the 10-tuples vals (values) and raws (identity integers, int64): 0 or 1 + the
+    first bad signal; the generated block of its layout, or the table code. One signature: the
+    typed helpers build their tuples of float64 and int64 alone (a literal 0 among them would make
+    another tuple type, and another compilation of every generated block)."""
+    g = L.msg[m, M_GEN]
+    if g >= 0:  # the straight-line block generated for this layout (bus.compiled.codegen)
+        return gen_encode(g, vals, raws, L.msg[m, M_LENGTH], out)
+    return _encode_table(L, m, vals, raws, out)
+
+
+@njit(**_JIT)
+def _encode_table(L, m, vals, raws, out):
     """Message m from vals[s] (values) and raws[s] (identity integers), arrays or tuples (missing
     entries: 0): 0 or 1 + the first bad signal. Every range check first, then the packing, as the
-    generated encoder."""
+    Catalog's generated Python encoder."""
     msg = L.msg
     sig = L.sig
     sigf = L.sigf
@@ -501,21 +533,43 @@ def _encode(L, m, vals, raws, out):
     return 0
 
 
-@njit(cache=True, nogil=True)
+@njit(**_JIT)
 def encode(L, m, val_in, raw_in, out):
     """Message m's data bytes into out[:length]: 0, or 1 + the first bad signal, or -1 (no codec)."""
     if m < 0 or m >= L.msg.shape[0] or L.msg[m, M_KIND] == K_WEIGHT:
         return -1
-    return _encode(L, m, val_in, raw_in, out)
+    if L.msg[m, M_GEN] >= 0:  # (a generated layout has at most 10 signals: bus.compiled.codegen)
+        return _encode(L, m, _f10(val_in), _i10(raw_in), out)
+    return _encode_table(L, m, val_in, raw_in, out)
 
 
-@njit(cache=True, nogil=True)
+@njit(**_INLINE)
+def _f10(a):
+    n = a.shape[0]
+    return (np.float64(a[0]) if n > 0 else 0.0, np.float64(a[1]) if n > 1 else 0.0,
+            np.float64(a[2]) if n > 2 else 0.0, np.float64(a[3]) if n > 3 else 0.0,
+            np.float64(a[4]) if n > 4 else 0.0, np.float64(a[5]) if n > 5 else 0.0,
+            np.float64(a[6]) if n > 6 else 0.0, np.float64(a[7]) if n > 7 else 0.0,
+            np.float64(a[8]) if n > 8 else 0.0, np.float64(a[9]) if n > 9 else 0.0)
+
+
+@njit(**_INLINE)
+def _i10(a):
+    n = a.shape[0]
+    return (np.int64(a[0]) if n > 0 else _Z, np.int64(a[1]) if n > 1 else _Z, np.int64(a[2]) if n > 2 else _Z,
+            np.int64(a[3]) if n > 3 else _Z, np.int64(a[4]) if n > 4 else _Z, np.int64(a[5]) if n > 5 else _Z,
+            np.int64(a[6]) if n > 6 else _Z, np.int64(a[7]) if n > 7 else _Z, np.int64(a[8]) if n > 8 else _Z,
+            np.int64(a[9]) if n > 9 else _Z)
+
+
+@njit(**_JIT)
 def msg_index(L, kind, robot):
     """The message of a kind (K_*) and robot (-1: none), or -1."""
     return _msg_index(L.kind_msg, kind, robot)
 
 
 _Z10 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+_Z = np.int64(0)  # (an int64 zero: a literal 0 in a tuple types as Literal[int](0))
 
 
 @njit(**_INLINE)
@@ -530,7 +584,7 @@ def _typed(L, m, vals, raws, out):
 @njit(**_INLINE)
 def encode_sync(L, step, out):
     """SYNC(step): the data length, or ERR_NO_MESSAGE, or -2 - s (signal s out of range)."""
-    return _typed(L, _msg_index(L.kind_msg, K_SYNC, -1), _Z10, (step, 0, 0, 0, 0, 0, 0, 0, 0, 0), out)
+    return _typed(L, _msg_index(L.kind_msg, K_SYNC, -1), _Z10, (np.int64(step), _Z, _Z, _Z, _Z, _Z, _Z, _Z, _Z, _Z), out)
 
 
 @njit(**_INLINE)
@@ -538,32 +592,36 @@ def encode_command(L, robot, step, uR, uL, out):
     """CMD of `robot` (secured layout: the MAC field left zero)."""
     m = _msg_index(L.kind_msg, K_COMMAND, robot)
     if m >= 0 and L.msg[m, M_STEP] == CMD_STEP_SECURED:  # u_R, u_L, mac, step
-        return _typed(L, m, (uR, uL, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0), (0, 0, 0, step, 0, 0, 0, 0, 0, 0), out)
-    return _typed(L, m, (uR, uL, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0), (0, 0, step, 0, 0, 0, 0, 0, 0, 0), out)
+        return _typed(L, m, (np.float64(uR), np.float64(uL), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+                      (_Z, _Z, _Z, np.int64(step), _Z, _Z, _Z, _Z, _Z, _Z), out)
+    return _typed(L, m, (np.float64(uR), np.float64(uL), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+                  (_Z, _Z, np.int64(step), _Z, _Z, _Z, _Z, _Z, _Z, _Z), out)
 
 
 @njit(**_INLINE)
 def encode_heartbeat(L, robot, step, state, rejects, out):
     """HB of `robot`; `rejects` saturates at 65535 as Catalog.encode_heartbeat."""
     return _typed(L, _msg_index(L.kind_msg, K_HEARTBEAT, robot), _Z10,
-                  (state, min(rejects, 65535), step, 0, 0, 0, 0, 0, 0, 0), out)
+                  (np.int64(state), np.int64(min(rejects, 65535)), np.int64(step), _Z, _Z, _Z, _Z, _Z, _Z, _Z), out)
 
 
-@njit(cache=True, nogil=True)
+@njit(**_JIT)
 def encode_hello(L, robot, version, n_robots, dt, digest, out):
     """HELLO of `robot` (-1: the master); `digest` the 64-bit scenario hash as int64 bits."""
-    return _typed(L, _msg_index(L.kind_msg, K_HELLO, robot), (0.0, 0.0, dt, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
-                  (version, n_robots, 0, digest, 0, 0, 0, 0, 0, 0), out)
+    return _typed(L, _msg_index(L.kind_msg, K_HELLO, robot), (0.0, 0.0, np.float64(dt), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+                  (np.int64(version), np.int64(n_robots), _Z, np.int64(digest), _Z, _Z, _Z, _Z, _Z, _Z), out)
 
 
 @njit(**_INLINE)
 def encode_sensor(L, robot, step, y, out):
     """SENS of `robot`: y float64[9] in SENSOR_FIELDS order."""
-    return _typed(L, _msg_index(L.kind_msg, K_SENSOR, robot), (y[0], y[1], y[2], y[3], y[4], y[5], y[6], y[7], y[8], 0.0),
-                  (0, 0, 0, 0, 0, 0, 0, 0, 0, step), out)
+    return _typed(L, _msg_index(L.kind_msg, K_SENSOR, robot),
+                  (np.float64(y[0]), np.float64(y[1]), np.float64(y[2]), np.float64(y[3]), np.float64(y[4]),
+                   np.float64(y[5]), np.float64(y[6]), np.float64(y[7]), np.float64(y[8]), 0.0),
+                  (_Z, _Z, _Z, _Z, _Z, _Z, _Z, _Z, _Z, np.int64(step)), out)
 
 
-@njit(cache=True, nogil=True)
+@njit(**_JIT)
 def encode_segment_header(L, seq, index, count, out):
     """The WSEG header into out[:header_bytes] (the payload follows it): the header length, or
     -1 where Catalog.segment_bytes refuses (0 <= index < count <= max_count, 0 <= seq <= mask)."""

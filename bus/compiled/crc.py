@@ -38,7 +38,7 @@ def _tables() -> np.ndarray:
 CRC_TABLES = _tables()
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def crc32_update(crc, buf, start, n):
     """zlib.crc32(buf[start:start + n], crc) for a uint8 array `buf`; int64 result in 0..2^32-1."""
     T = CRC_TABLES
@@ -57,7 +57,7 @@ def crc32_update(crc, buf, start, n):
     return c ^ 0xFFFFFFFF
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def crc32_f64(crc, a):
     """zlib.crc32 of the little-endian float64 bytes of the C-contiguous array `a`, continuing `crc`."""
     T = CRC_TABLES
@@ -99,7 +99,7 @@ def _crc_call(typingctx, fn, crc, a):
     return sig, codegen
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def crc32_array(fn, crc, a):
     """`crc32_f64(crc, a)`, through the library CRC at address fn when fn != 0 (`simd_crc32`)."""
     if fn != 0:

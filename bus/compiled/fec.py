@@ -82,7 +82,7 @@ def make_fec(rcfg) -> FecState:
                     np.zeros(1, np.int64))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def parity_count(n_data, ratio):
     """bus.fec.parity_count (a NaN ratio, which Python refuses with ValueError, gives 0)."""
     if not ratio > 0 or n_data < 1:
@@ -92,7 +92,7 @@ def parity_count(n_data, ratio):
     return max(0, min(_M - n_data, c))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def fec_parity(F, start, n, p, cfg):
     """Append the p parity frames of the n data frames F[start:start + n]; p, or -1 if F is full.
     (p is cut to 256 - n, the most the code has.)"""
@@ -132,7 +132,7 @@ def fec_parity(F, start, n, p, cfg):
     return p
 
 
-@njit(cache=True, nogil=True, inline="always")  # one call site: no library of its own
+@njit(cache=True, nogil=True, _nrt=False, inline="always")  # one call site: no library of its own
 def _solve(D, m, per):
     """D.A[:m, :m] X = D.B[:m] over GF(2^8), Gauss-Jordan; X in D.B. False if singular (never for Cauchy)."""
     A, B = D.A, D.B
@@ -168,7 +168,7 @@ def _solve(D, m, per):
     return True
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _rebuild(D, cfg, p):
     """ErasureDecoder._rebuild: solve for the missing data segments, into D.out."""
     g = D.gv[p]
@@ -218,7 +218,7 @@ def _rebuild(D, cfg, p):
     D.nout[0] = m
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def fec_take(D, cfg, p, data, dlen):
     """ErasureDecoder.feed for peer slot p (-1: not a configured sender), without the forwarding:
     FT_FORWARD, FT_DATA or FT_PARITY, and the rebuilt frames in D.out[:D.nout[0]] (module docstring)."""

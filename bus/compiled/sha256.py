@@ -73,7 +73,7 @@ def make_hmac_key(key: bytes) -> Sha256:
     return C
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _compress(h, w, src, o):
     """One 64-byte block src[o:o + 64] into the state h."""
     for t in range(16):
@@ -111,7 +111,7 @@ def _compress(h, w, src, o):
     h[7] = (h[7] + hh) & _M
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def sha256_init(C):
     for i in range(8):
         C.h[i] = _IV[i]
@@ -119,7 +119,7 @@ def sha256_init(C):
     C.n[N_TOTAL] = 0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def sha256_update(C, src, start, n):
     """Hash src[start:start + n] (uint8) into C."""
     i = np.int64(start)
@@ -146,7 +146,7 @@ def sha256_update(C, src, start, n):
     C.n[N_BUF] = k
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def sha256_final(C, out, o):
     """Pad, finish, and write the 32-byte digest to out[o:o + 32]."""
     bits = C.n[N_TOTAL] * 8
@@ -172,7 +172,7 @@ def sha256_final(C, out, o):
     C.n[N_BUF] = 0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def sha256(C, src, start, n, out, o):
     """SHA-256 of src[start:start + n] into out[o:o + 32] (C: scratch context)."""
     sha256_init(C)
@@ -180,7 +180,7 @@ def sha256(C, src, start, n, out, o):
     sha256_final(C, out, o)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def hmac_begin(C):
     for i in range(8):
         C.h[i] = C.inner[i]
@@ -188,12 +188,12 @@ def hmac_begin(C):
     C.n[N_TOTAL] = 64
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def hmac_update(C, src, start, n):
     sha256_update(C, src, start, n)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def hmac_final(C, out, o):
     """Finish the MAC begun with hmac_begin: 32 bytes at out[o:o + 32]."""
     sha256_final(C, C.digest, _0)
@@ -205,7 +205,7 @@ def hmac_final(C, out, o):
     sha256_final(C, out, o)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def hmac_sha256(C, src, start, n, out, o):
     """HMAC-SHA256 of src[start:start + n] with C's key into out[o:o + 32]."""
     hmac_begin(C)

@@ -205,13 +205,13 @@ def load_state(X, st: dict) -> None:
 
 
 # ----------------------------------------------------------------------------------- compiled helpers
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def sender_force_keyframe(S):
     """`WeightSender.force_keyframe`: the next delta exchange is a key-frame."""
     S.v[S_FORCE_KEY] = 1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _f16_body(w, recon, stream, o, n):
     """Float16 body of w at stream[o:]; recon = its values. `WeightSender._f16`'s checks."""
     mx = 0.0
@@ -230,7 +230,7 @@ def _f16_body(w, recon, stream, o, n):
     return E_OK
 
 
-@njit(cache=True, nogil=True, inline="always")  # one call site: no library of its own
+@njit(cache=True, nogil=True, _nrt=False, inline="always")  # one call site: no library of its own
 def _select_largest(S, n, m_max, top_bits):
     """S.idx[:m_max] = the m_max largest S.absd, ties at the boundary to the lower indices, ascending;
     top_bits: the bits of the largest S.absd.
@@ -320,7 +320,7 @@ def _select_largest(S, n, m_max, top_bits):
     return j
 
 
-@njit(cache=True, nogil=True, inline="always")  # one call site: no library of its own
+@njit(cache=True, nogil=True, _nrt=False, inline="always")  # one call site: no library of its own
 def _delta_body(S, cfg, w, o):
     """`WeightSender._delta`: (status, fmt, body bytes, entries, truncated)."""
     n = cfg.n
@@ -385,7 +385,7 @@ def _delta_body(S, cfg, w, o):
     return E_OK, FMT_BITMAP, bm + 2 * m, m, truncated
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def sender_encode(S, cfg, W, out, t_ns, K):
     """One exchange of W into the frame buffer `out` (module docstring); a status code."""
     n = cfg.n

@@ -167,7 +167,7 @@ def outcome_rows(O: Outcomes, start: int = 0) -> list[tuple[int, int, int, str]]
     return [(int(a), int(b), int(c), OUTCOMES[int(d)]) for a, b, c, d in O.rows[start:int(O.n[0])]]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _outcome(O, sender, seq, frames, code):
     i = O.n[0]
     if i >= O.rows.shape[0]:
@@ -180,7 +180,7 @@ def _outcome(O, sender, seq, frames, code):
     O.n[0] = i + 1
 
 
-@njit(cache=True, nogil=True, inline="always")  # one call site: no library of its own
+@njit(cache=True, nogil=True, _nrt=False, inline="always")  # one call site: no library of its own
 def _complete(R, cfg, p, seq, count, K):
     """`WeightReceiver._complete` on the stream R.segs[p, :count]: 0 or the reject code."""
     per = cfg.per_frame
@@ -284,7 +284,7 @@ def _complete(R, cfg, p, seq, count, K):
     return 0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def receiver_feed(R, cfg, p, data, dlen, O, K):
     """One WSEG frame (data[:dlen]) of peer slot p (-1: not a configured sender); module docstring."""
     if p < 0 or p >= cfg.n_peers:
@@ -367,7 +367,7 @@ def receiver_feed(R, cfg, p, data, dlen, O, K):
     return FEED_ACCEPTED
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def receiver_feed_frames(R, cfg, F, start, stop, O, K):
     """`WeightReceiver.feed_many` over F[start:stop]: the number of frames taken (Python's True)."""
     taken = 0
