@@ -221,6 +221,17 @@ def _signal_row(msgname: str, sig, wrap: bool) -> tuple[dict, dict]:
     return g, f
 
 
+def layout_key(L: Layouts, m: int) -> tuple:
+    """What the generated block of message m (`bus.compiled.codegen`) depends on: its packing and
+    its signals' rows, floats by their hex digits (not its length, which the callers check and
+    pass: a secured message shares the block of the plain one whose signals it has)."""
+    msg = L.msg[m]
+    n = int(msg[M_NSIG])
+    sig = tuple(tuple(int(v) for v in L.sig[m, s]) for s in range(n))
+    sigf = tuple(tuple(float(v).hex() for v in L.sigf[m, s]) for s in range(n))
+    return (n, int(msg[M_WRAP]), sig, sigf)
+
+
 def _build(catalog: Catalog) -> Layouts:
     lays = sorted(catalog._by_id.values(), key=lambda x: x.frame_id)
     M = len(lays)
@@ -267,8 +278,6 @@ def _build(catalog: Catalog) -> Layouts:
                 sigf[m, s, col] = val
         sig[m, :len(names), G_ORDER] = sorted(range(len(names)), key=lambda i: sigs[names[i]].start)
     out = Layouts(id_msg, kind_msg, msg, sig, sigf, scal)
-    from .codegen import layout_key  # (codegen reads this module's constants)
-
     blocks = {k: g for g, k in enumerate(_gen.KEYS)}
     for m in range(M):
         if msg[m, M_KIND] != K_WEIGHT:

@@ -32,6 +32,7 @@ import numpy as np
 from . import codec as C
 
 __all__ = ["layout_key", "shipped_keys", "generate", "main", "GENERATED"]
+layout_key = C.layout_key
 
 GENERATED = Path(__file__).with_name("codec_gen.py")
 _I64_MIN = -(2**63)
@@ -45,17 +46,6 @@ def _f(x: float) -> str:
     if math.isnan(x):
         raise ValueError("NaN in a layout table")
     return repr(x)
-
-
-def layout_key(L: C.Layouts, m: int) -> tuple:
-    """What the generated block of message m depends on: its packing and its signals' rows (not
-    its length, which the callers check and pass: a secured message shares the block of the plain
-    one whose signals it has)."""
-    msg = L.msg[m]
-    n = int(msg[C.M_NSIG])
-    sig = tuple(tuple(int(v) for v in L.sig[m, s]) for s in range(n))
-    sigf = tuple(tuple(float(v).hex() for v in L.sigf[m, s]) for s in range(n))
-    return (n, int(msg[C.M_WRAP]), sig, sigf)
 
 
 def _int_ok(var: str, lo: int, hi: int, signed: bool) -> str:
