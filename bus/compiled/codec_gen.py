@@ -46,7 +46,9 @@ def _enc0(vals, raws, length, out):
     r0 = raws[0] if 0 < len(raws) else 0
     if not (0 <= r0 <= 4294967295):
         return 1
-    for j in range(length):
+    for j in range(4):  # out[:length] = 0: the signals' bytes (a constant loop),
+        out[j] = 0
+    for j in range(4, length):  # then the rest (a secured message's MAC)
         out[j] = 0
     raw0 = r0
     out[0] = out[0] | np.uint8((raw0 & 255))  # signal 0
@@ -97,7 +99,9 @@ def _enc1(vals, raws, length, out):
         return 2
     if not (0 <= r2 <= 4294967295):
         return 3
-    for j in range(length):
+    for j in range(8):  # out[:length] = 0: the signals' bytes (a constant loop),
+        out[j] = 0
+    for j in range(8, length):  # then the rest (a secured message's MAC)
         out[j] = 0
     x0 = np.rint((v0 - 0.0) / 0.002)  # half to even
     if -9.223372036854775808e18 <= x0 < 9.223372036854775808e18:
@@ -243,7 +247,9 @@ def _enc2(vals, raws, length, out):
         return 9
     if not (0 <= r9 <= 4294967295):
         return 10
-    for j in range(length):
+    for j in range(32):  # out[:length] = 0: the signals' bytes (a constant loop),
+        out[j] = 0
+    for j in range(32, length):  # then the rest (a secured message's MAC)
         out[j] = 0
     x0 = np.rint((v0 - 0.0) / 1e-05)  # half to even
     if -9.223372036854775808e18 <= x0 < 9.223372036854775808e18:
@@ -383,7 +389,9 @@ def _enc3(vals, raws, length, out):
         return 2
     if not (0 <= r2 <= 4294967295):
         return 3
-    for j in range(length):
+    for j in range(8):  # out[:length] = 0: the signals' bytes (a constant loop),
+        out[j] = 0
+    for j in range(8, length):  # then the rest (a secured message's MAC)
         out[j] = 0
     raw0 = r0
     out[0] = out[0] | np.uint8((raw0 & 255))  # signal 0
@@ -447,7 +455,9 @@ def _enc4(vals, raws, length, out):
         return 3
     if not (-9223372036854775808 <= (r3 ^ _I64_MIN) <= 9223372036854775807):
         return 4
-    for j in range(length):
+    for j in range(16):  # out[:length] = 0: the signals' bytes (a constant loop),
+        out[j] = 0
+    for j in range(16, length):  # then the rest (a secured message's MAC)
         out[j] = 0
     raw0 = r0
     out[0] = out[0] | np.uint8((raw0 & 255))  # signal 0
@@ -527,7 +537,9 @@ def _enc5(vals, raws, length, out):
         return 4
     if not (-9223372036854775808 <= (r2 ^ _I64_MIN) <= 9223372036854775807):
         return 3
-    for j in range(length):
+    for j in range(16):  # out[:length] = 0: the signals' bytes (a constant loop),
+        out[j] = 0
+    for j in range(16, length):  # then the rest (a secured message's MAC)
         out[j] = 0
     x0 = np.rint((v0 - 0.0) / 0.002)  # half to even
     if -9.223372036854775808e18 <= x0 < 9.223372036854775808e18:

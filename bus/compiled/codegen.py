@@ -138,7 +138,10 @@ def _encode_block(key: tuple, ind: str) -> list[str]:
         else:
             out.append(f"{ind}if not ({_f(f[C.F_PHYS_LO])} <= v{s} <= {_f(f[C.F_PHYS_HI])}):")
         out.append(f"{ind}    return {1 + s}")
-    out.append(f"{ind}for j in range(length):")
+    span = max((sig[s][C.G_START] + sig[s][C.G_BITS] + 7) // 8 for s in order) if order else 0
+    out.append(f"{ind}for j in range({span}):  # out[:length] = 0: the signals' bytes (a constant loop),")
+    out.append(f"{ind}    out[j] = 0")
+    out.append(f"{ind}for j in range({span}, length):  # then the rest (a secured message's MAC)")
     out.append(f"{ind}    out[j] = 0")
     for s in order:
         g, f = sig[s], [float.fromhex(x) for x in sigf[s]]
