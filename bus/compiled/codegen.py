@@ -27,8 +27,6 @@ import math
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from . import codec as C
 
 __all__ = ["layout_key", "shipped_keys", "generate", "main", "GENERATED"]
